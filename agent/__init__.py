@@ -1,0 +1,1 @@
+"""Onboard agent: one process per vehicle (vision, control, autopilot seam)."""

@@ -1,0 +1,1 @@
+"""Control: distributed formation law, collision avoidance, gridlock resolution (pure)."""

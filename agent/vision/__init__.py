@@ -1,0 +1,1 @@
+"""Vision: feature front end and relative-pose estimation (pure numpy cores)."""

@@ -1,0 +1,1 @@
+"""Deployment: mission files, the `swarmsight` CLI, launcher, bandwidth profiler."""

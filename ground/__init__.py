@@ -1,0 +1,1 @@
+"""Ground station: gain design, mission state machine, reports."""

@@ -1,0 +1,1 @@
+"""Wire protocol: key expressions, messages and codecs, Zenoh transport adapter."""

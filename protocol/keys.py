@@ -1,0 +1,122 @@
+"""Canonical Zenoh key expressions, built once per fleet.
+
+Every key lives under a verbatim version chunk (``@v1``) so wildcards from other protocol
+versions never match: ``swarmsight/<fleet>/@v1/...``. A profiler or recorder subscribes to
+``swarmsight/<fleet>/@v1/**`` explicitly (``swarmsight/**`` does not see verbatim chunks).
+
+Inter-agent streams (counted against the per-link budget):
+    uav/<id>/features   FeatureFrame from vehicle <id> to its neighbours
+    uav/<id>/status     small status/heartbeat of vehicle <id>
+    uav/<id>/coord      gridlock/assignment coordination messages from <id>
+Ground <-> agents:
+    ground/gains/<id>   queryable: gains for vehicle <id>
+    ground/cmd          mission commands from the ground station
+    uav/<id>/ack        command acknowledgements from vehicle <id>
+    ground/status       ground station mission state
+Presence (liveliness tokens):
+    alive/uav/<id>, alive/ground, alive/sim
+Simulation only (loopback, never budgeted):
+    sim/clock, sim/uav/<id>/camera/<cam>, sim/truth
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+PROTOCOL_VERSION = 1
+ROOT = "swarmsight"
+
+
+@dataclass(frozen=True)
+class FleetKeys:
+    """All key expressions of one fleet. Build with ``FleetKeys.for_fleet("demo")``."""
+
+    fleet: str
+    prefix: str
+
+    @classmethod
+    def for_fleet(cls, fleet: str) -> FleetKeys:
+        if not fleet or any(c in fleet for c in "/*$?#@ "):
+            raise ValueError(f"fleet must be a single plain key chunk, got {fleet!r}")
+        return cls(fleet=fleet, prefix=f"{ROOT}/{fleet}/@v{PROTOCOL_VERSION}")
+
+    # --- inter-agent streams
+    def features(self, vehicle_id: int) -> str:
+        return f"{self.prefix}/uav/{int(vehicle_id)}/features"
+
+    def status(self, vehicle_id: int) -> str:
+        return f"{self.prefix}/uav/{int(vehicle_id)}/status"
+
+    def coord(self, vehicle_id: int) -> str:
+        return f"{self.prefix}/uav/{int(vehicle_id)}/coord"
+
+    def ack(self, vehicle_id: int) -> str:
+        return f"{self.prefix}/uav/{int(vehicle_id)}/ack"
+
+    # --- ground station
+    def gains(self, vehicle_id: int) -> str:
+        return f"{self.prefix}/ground/gains/{int(vehicle_id)}"
+
+    @property
+    def gains_all(self) -> str:
+        return f"{self.prefix}/ground/gains/*"
+
+    @property
+    def command(self) -> str:
+        return f"{self.prefix}/ground/cmd"
+
+    @property
+    def ground_status(self) -> str:
+        return f"{self.prefix}/ground/status"
+
+    # --- presence
+    def alive_uav(self, vehicle_id: int) -> str:
+        return f"{self.prefix}/alive/uav/{int(vehicle_id)}"
+
+    @property
+    def alive_uav_all(self) -> str:
+        return f"{self.prefix}/alive/uav/*"
+
+    @property
+    def alive_ground(self) -> str:
+        return f"{self.prefix}/alive/ground"
+
+    @property
+    def alive_sim(self) -> str:
+        return f"{self.prefix}/alive/sim"
+
+    # --- simulation only
+    @property
+    def sim_clock(self) -> str:
+        return f"{self.prefix}/sim/clock"
+
+    def sim_camera(self, vehicle_id: int, camera: int = 0) -> str:
+        return f"{self.prefix}/sim/uav/{int(vehicle_id)}/camera/{int(camera)}"
+
+    @property
+    def sim_control(self) -> str:
+        return f"{self.prefix}/sim/control"
+
+    # --- wildcards
+    @property
+    def everything(self) -> str:
+        return f"{self.prefix}/**"
+
+    @property
+    def all_uav_streams(self) -> str:
+        return f"{self.prefix}/uav/**"
+
+    @staticmethod
+    def parse_uav_key(key: str) -> tuple[int, str] | None:
+        """``.../uav/<id>/<stream>`` -> (id, stream), or None if not an inter-agent key."""
+        parts = key.split("/")
+        try:
+            k = parts.index("uav")
+        except ValueError:
+            return None
+        if k + 2 >= len(parts) + 0 or "sim" in parts[:k]:
+            return None
+        try:
+            return int(parts[k + 1]), "/".join(parts[k + 2:])
+        except (ValueError, IndexError):
+            return None

@@ -1,0 +1,102 @@
+"""Zenoh session configuration with zenoh-python's usual flags.
+
+Every process accepts ``--mode --connect --listen --config --cfg KEY:VALUE`` (the same
+flags as zenoh-python's examples) plus our defaults for budgeted links: multicast
+scouting off (explicit endpoints on loopback), and **shared memory off** (on one host SHM
+would carry large payloads outside TCP and hide them from the link budget).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+
+@dataclass(frozen=True)
+class ZenohSettings:
+    """What a session is opened with. ``cfg`` holds extra ``(key, json5 value)`` pairs."""
+
+    mode: str = "peer"
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    config_file: str | None = None
+    multicast_scouting: bool = False
+    shared_memory: bool = False
+    cfg: tuple[tuple[str, str], ...] = field(default_factory=tuple)
+
+    def with_endpoints(
+        self, listen: Sequence[str] = (), connect: Sequence[str] = ()
+    ) -> ZenohSettings:
+        """Copy with default endpoints: ``listen`` used only if none was given, ``connect``
+        appended to the user's."""
+        return ZenohSettings(
+            mode=self.mode,
+            connect=tuple(dict.fromkeys([*self.connect, *connect])),
+            listen=self.listen or tuple(listen),
+            config_file=self.config_file,
+            multicast_scouting=self.multicast_scouting,
+            shared_memory=self.shared_memory,
+            cfg=self.cfg,
+        )
+
+
+def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add zenoh-python's standard flags to ``parser``."""
+    g = parser.add_argument_group("zenoh")
+    g.add_argument("--mode", "-m", choices=["peer", "client", "router"], default=None,
+                   help="zenoh session mode (default: from mission, else peer)")
+    g.add_argument("--connect", "-e", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to connect to (repeatable), e.g. tcp/127.0.0.1:7450")
+    g.add_argument("--listen", "-l", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to listen on (repeatable)")
+    g.add_argument("--config", "-c", default=None, metavar="FILE", help="zenoh JSON5 config file")
+    g.add_argument("--cfg", action="append", default=[], metavar="KEY:VALUE",
+                   help="extra zenoh config entry, value in JSON5, e.g. "
+                        "'transport/link/tx/lease:3000' (repeatable)")
+    g.add_argument("--multicast-scouting", action="store_true",
+                   help="enable multicast scouting (off by default)")
+
+
+def settings_from_args(args: argparse.Namespace, default_mode: str = "peer") -> ZenohSettings:
+    """Build :class:`ZenohSettings` from parsed flags (see :func:`add_zenoh_arguments`)."""
+    cfg = []
+    for item in args.cfg:
+        if ":" not in item:
+            raise ValueError(f"--cfg expects KEY:VALUE, got {item!r}")
+        key, value = item.split(":", 1)
+        cfg.append((key, value))
+    return ZenohSettings(
+        mode=args.mode or default_mode,
+        connect=tuple(args.connect),
+        listen=tuple(args.listen),
+        config_file=args.config,
+        multicast_scouting=bool(getattr(args, "multicast_scouting", False)),
+        cfg=tuple(cfg),
+    )
+
+
+def build_config(settings: ZenohSettings) -> Any:
+    """A ``zenoh.Config`` for ``settings`` (imports zenoh lazily)."""
+    import zenoh
+
+    conf = zenoh.Config.from_file(settings.config_file) if settings.config_file else zenoh.Config()
+    conf.insert_json5("mode", json.dumps(settings.mode))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
+    conf.insert_json5("transport/shared_memory/enabled", json.dumps(settings.shared_memory))
+    if settings.connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
+    if settings.listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
+    for key, value in settings.cfg:
+        conf.insert_json5(key, value)
+    return conf
+
+
+def open_session(settings: ZenohSettings) -> Any:
+    """Open a zenoh session; use as ``with open_session(s) as session:`` (always closed)."""
+    import zenoh
+
+    return zenoh.open(build_config(settings))

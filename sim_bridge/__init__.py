@@ -1,0 +1,1 @@
+"""Embedded simulator: quadrotor dynamics, PX4-compatible MAVLink, rendered cameras."""
