@@ -1,0 +1,175 @@
+"""Link budget: a wire-cost model and a per-stream token bucket that never overspends.
+
+Wire-cost model (Zenoh 1.10 over TCP, shared memory off; see docs STACK.md, checked by
+``bench/wire.py`` against a loopback capture):
+
+    wire(payload) = payload + ZENOH_FRAME_BYTES (+ key suffix when the subscriber used a
+                    wildcard) + TCPIP_HEADER_BYTES per TCP segment (MSS ``mss``)
+
+plus, on the reverse direction, one TCP ACK per segment (``TCPIP_HEADER_BYTES``) and
+Zenoh keep-alives (``KEEPALIVE_BYTES_PER_S`` each way, per session pair) when idle.
+
+:class:`TokenBucket` is a token bucket whose tokens come back exactly ``window_s`` after
+they were spent ("sliding-window" bucket): the bytes sent in *any* window of length
+``window_s`` never exceed ``capacity``. (A classic rate + burst bucket only bounds a 1 s
+window by burst + rate, which is either loose or forbids large messages.)
+
+:class:`FeatureRatePlanner` is the sender's policy: given the stream budget, the bytes per
+feature and per frame, it picks features per frame and frame rate, and per frame trims the
+feature count to the tokens actually available (skipping the frame if fewer than
+``min_features`` fit).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+ZENOH_FRAME_BYTES = 11
+TCPIP_HEADER_BYTES = 52  # IPv4 20 + TCP 20 + timestamp option 12
+DEFAULT_MSS = 1448  # Ethernet MTU 1500; loopback has MTU 65536 (one segment per message)
+LOOPBACK_MSS = 65483
+KEEPALIVE_BYTES_PER_S = 45.0
+
+
+def wire_bytes(payload_len: int, *, key_suffix_len: int = 0, mss: int = DEFAULT_MSS) -> int:
+    """Estimated bytes on the wire (forward direction) for one Zenoh put of
+    ``payload_len`` bytes: payload + Zenoh framing + TCP/IP headers per segment."""
+    if payload_len < 0:
+        raise ValueError("payload_len must be >= 0")
+    body = payload_len + ZENOH_FRAME_BYTES + key_suffix_len
+    segments = max(1, math.ceil(body / mss))
+    return body + segments * TCPIP_HEADER_BYTES
+
+
+def ack_bytes(payload_len: int, *, key_suffix_len: int = 0, mss: int = DEFAULT_MSS) -> int:
+    """Estimated reverse-direction bytes (TCP ACKs) caused by one put (upper bound: one
+    ACK per segment; delayed ACKs often halve it)."""
+    body = payload_len + ZENOH_FRAME_BYTES + key_suffix_len
+    return max(1, math.ceil(body / mss)) * TCPIP_HEADER_BYTES
+
+
+class TokenBucket:
+    """At most ``capacity`` bytes in any window of ``window_s`` seconds.
+
+    Time is passed in explicitly (seconds, any monotonic origin) so the policy is pure and
+    testable. ``try_spend`` either records the spend and returns True, or leaves the state
+    unchanged and returns False.
+    """
+
+    def __init__(self, capacity: float, window_s: float = 1.0) -> None:
+        if capacity <= 0 or window_s <= 0:
+            raise ValueError("capacity and window_s must be > 0")
+        self.capacity = float(capacity)
+        self.window_s = float(window_s)
+        self._spent: deque[tuple[float, int]] = deque()
+        self._in_window = 0
+        self._last = -math.inf
+
+    def _expire(self, now_s: float) -> None:
+        if now_s < self._last:
+            raise ValueError("time went backwards")
+        self._last = now_s
+        horizon = now_s - self.window_s
+        while self._spent and self._spent[0][0] <= horizon:
+            self._in_window -= self._spent.popleft()[1]
+
+    def available(self, now_s: float) -> float:
+        """Bytes that may be spent at ``now_s``."""
+        self._expire(now_s)
+        return self.capacity - self._in_window
+
+    def try_spend(self, now_s: float, nbytes: int) -> bool:
+        """Spend ``nbytes`` at ``now_s`` if they fit; True if spent."""
+        if nbytes < 0:
+            raise ValueError("nbytes must be >= 0")
+        if nbytes > self.available(now_s):
+            return False
+        self._spent.append((now_s, int(nbytes)))
+        self._in_window += int(nbytes)
+        return True
+
+    def next_time_for(self, now_s: float, nbytes: int) -> float:
+        """Earliest time >= now_s at which ``nbytes`` would fit (inf if never)."""
+        if nbytes > self.capacity:
+            return math.inf
+        free = self.available(now_s)
+        if nbytes <= free:
+            return now_s
+        for t, b in self._spent:
+            free += b
+            if nbytes <= free:
+                return t + self.window_s
+        return math.inf
+
+
+@dataclass(frozen=True)
+class FramePlan:
+    """Steady-state plan: ``features`` per frame at ``rate_hz``; ``wire_bytes_per_s`` the
+    resulting estimated stream rate."""
+
+    features: int
+    rate_hz: float
+    frame_wire_bytes: int
+    wire_bytes_per_s: float
+
+
+class FeatureRatePlanner:
+    """Chooses features per frame and frame rate inside a stream budget.
+
+    header_bytes: encoded size of a frame with zero features (bytes);
+    feature_bytes: bytes each feature adds (keypoint 4 B + descriptor dim B);
+    budget_bytes_per_s: the stream's share of the link, in estimated wire bytes per second.
+    """
+
+    def __init__(self, *, budget_bytes_per_s: float, header_bytes: int, feature_bytes: int,
+                 target_rate_hz: float = 2.0, max_features: int = 60, min_features: int = 20,
+                 mss: int = DEFAULT_MSS, window_s: float = 1.0) -> None:
+        if min_features < 1 or max_features < min_features:
+            raise ValueError("need 1 <= min_features <= max_features")
+        if target_rate_hz <= 0:
+            raise ValueError("target_rate_hz must be > 0")
+        self.budget = float(budget_bytes_per_s)
+        self.header_bytes = int(header_bytes)
+        self.feature_bytes = int(feature_bytes)
+        self.target_rate_hz = float(target_rate_hz)
+        self.max_features = int(max_features)
+        self.min_features = int(min_features)
+        self.mss = int(mss)
+        self.bucket = TokenBucket(self.budget * window_s, window_s)
+        self._plan = self.plan()
+
+    def frame_wire(self, n: int) -> int:
+        """Estimated wire bytes of one frame with ``n`` features (a few bytes of msgpack
+        length prefixes are covered by the 3-byte allowance)."""
+        return wire_bytes(self.header_bytes + n * self.feature_bytes + 3, mss=self.mss)
+
+    def plan(self) -> FramePlan:
+        """Most features (<= max) at the target rate; if even ``min_features`` do not fit at
+        the target rate, ``min_features`` at the highest rate that fits."""
+        per_frame = self.budget / self.target_rate_hz
+        n = self.max_features
+        while n > self.min_features and self.frame_wire(n) > per_frame:
+            n -= 1
+        rate = self.target_rate_hz
+        if self.frame_wire(n) > per_frame:
+            rate = self.budget / self.frame_wire(n)
+        w = self.frame_wire(n)
+        return FramePlan(features=n, rate_hz=rate, frame_wire_bytes=w, wire_bytes_per_s=w * rate)
+
+    def features_now(self, now_s: float, wanted: int) -> int:
+        """How many of ``wanted`` features fit in the tokens available at ``now_s``
+        (0 = skip this frame), never more than the steady-state plan's count, so the
+        frame rate, not the frame size, absorbs the pacing.
+        Does not spend: call :meth:`commit` with the real size."""
+        free = self.bucket.available(now_s)
+        n = min(wanted, self._plan.features)
+        while n >= self.min_features and self.frame_wire(n) > free:
+            n -= 1
+        return n if n >= self.min_features else 0
+
+    def commit(self, now_s: float, payload_len: int) -> bool:
+        """Spend the wire cost of an encoded payload; False (send nothing) if it does not
+        fit — the caller must then drop the frame."""
+        return self.bucket.try_spend(now_s, wire_bytes(payload_len, mss=self.mss))

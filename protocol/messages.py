@@ -1,0 +1,519 @@
+"""Versioned msgpack messages between agents (and agents <-> ground), with strict decoders.
+
+Every message is one msgpack array ``[type_code, version, field, ...]``. Arrays (not maps)
+keep the per-message overhead to a few bytes, which matters on a 5 KB/s link. Floats are
+packed as float32 (``use_single_float``), times as integer microseconds, arrays as raw
+little-endian bytes with their shape carried in explicit count fields, never pickles.
+
+Decoders (:func:`decode`, ``FeatureFrame.decode``, ...) raise exactly one error type,
+:class:`protocol.errors.DecodeError`, for anything malformed: too large, wrong version,
+wrong type code, wrong field count or type, out-of-range, NaN/inf, or internally
+inconsistent (e.g. a keypoint blob whose length does not match the feature count). No other
+exception escapes a decoder; :func:`decode_counted` also records the reject reason in a
+:class:`protocol.errors.RejectCounter`.
+
+The small validation helpers (``check_int``, ``check_float``, ``check_bytes``,
+``check_str``, :func:`pack_message`, :func:`unpack_envelope`) are public so other wire
+modules (e.g. ``protocol/coord.py``) can build their messages the same way.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import msgpack
+import numpy as np
+
+from protocol.errors import DecodeError, RejectCounter
+
+WIRE_VERSION = 1
+
+#: hard ceiling for any single message on an inter-agent stream (bytes of payload)
+MAX_MESSAGE_BYTES = 16 * 1024
+
+# type codes (first array element); 0 is never used so an all-zero buffer is rejected
+TYPE_FEATURES = 1
+TYPE_STATUS = 2
+TYPE_COMMAND = 3
+TYPE_ACK = 4
+# 10..19 are reserved for protocol/coord.py
+
+U16_MAX = 0xFFFF
+U32_MAX = 0xFFFF_FFFF
+I64_MAX = 2**63 - 1
+
+# ------------------------------------------------------------------ generic codec helpers
+
+
+def pack_message(type_code: int, fields: list[Any]) -> bytes:
+    """``[type_code, WIRE_VERSION, *fields]`` as msgpack, float32 floats, bin for bytes."""
+    return msgpack.packb([type_code, WIRE_VERSION, *fields], use_bin_type=True,
+                         use_single_float=True)
+
+
+def unpack_envelope(data: Any, type_code: int, n_fields: int,
+                    max_bytes: int = MAX_MESSAGE_BYTES) -> list[Any]:
+    """Check size, msgpack well-formedness, type code, version and field count.
+
+    Returns the ``n_fields`` fields after the ``[type_code, version]`` header.
+    Raises :class:`DecodeError` (reasons: ``type``, ``oversized``, ``msgpack``,
+    ``schema``, ``version``, ``wrong_type``).
+    """
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise DecodeError("type", f"payload must be bytes, got {type(data).__name__}")
+    if len(data) > max_bytes:
+        raise DecodeError("oversized", f"{len(data)} bytes > limit {max_bytes}")
+    if len(data) == 0:
+        raise DecodeError("msgpack", "empty payload")
+    try:
+        obj = msgpack.unpackb(
+            bytes(data), raw=False, use_list=True, strict_map_key=True,
+            max_bin_len=max_bytes, max_str_len=4096,
+            max_array_len=4096, max_map_len=256, max_ext_len=0, timestamp=0,
+        )
+    except Exception as exc:  # msgpack raises several types (ExtraData, ValueError, ...)
+        raise DecodeError("msgpack", f"not a single msgpack object: {type(exc).__name__}") from None
+    if not isinstance(obj, list) or len(obj) < 2:
+        raise DecodeError("schema", "message must be an array [type, version, ...]")
+    code, version = obj[0], obj[1]
+    if type(code) is not int or type(version) is not int:
+        raise DecodeError("schema", "type code and version must be integers")
+    if version != WIRE_VERSION:
+        raise DecodeError("version", f"wire version {version}, this build reads {WIRE_VERSION}")
+    if code != type_code:
+        raise DecodeError("wrong_type", f"type code {code}, expected {type_code}")
+    if len(obj) != 2 + n_fields:
+        raise DecodeError("schema", f"{len(obj) - 2} fields, expected {n_fields}")
+    return obj[2:]
+
+
+def check_int(v: Any, name: str, lo: int, hi: int) -> int:
+    """``v`` must be an int (not bool) in ``[lo, hi]``."""
+    if type(v) is not int:
+        raise DecodeError("schema", f"{name} must be an integer, got {type(v).__name__}")
+    if not lo <= v <= hi:
+        raise DecodeError("range", f"{name}={v} outside [{lo}, {hi}]")
+    return v
+
+
+def check_float(v: Any, name: str, lo: float, hi: float) -> float:
+    """``v`` must be a finite float/int in ``[lo, hi]`` (NaN/inf -> reason ``nan``)."""
+    if type(v) is not float and type(v) is not int:
+        raise DecodeError("schema", f"{name} must be a number, got {type(v).__name__}")
+    x = float(v)
+    if not math.isfinite(x):
+        raise DecodeError("nan", f"{name} is not finite")
+    if not lo <= x <= hi:
+        raise DecodeError("range", f"{name}={x:g} outside [{lo:g}, {hi:g}]")
+    return x
+
+
+def check_bytes(v: Any, name: str, length: int | None = None, max_len: int = MAX_MESSAGE_BYTES
+                ) -> bytes:
+    """``v`` must be msgpack bin of exactly ``length`` bytes (or at most ``max_len``)."""
+    if type(v) is not bytes:
+        raise DecodeError("schema", f"{name} must be bytes, got {type(v).__name__}")
+    if length is not None and len(v) != length:
+        raise DecodeError("inconsistent", f"{name} has {len(v)} bytes, expected {length}")
+    if len(v) > max_len:
+        raise DecodeError("range", f"{name} has {len(v)} bytes > {max_len}")
+    return v
+
+
+def check_str(v: Any, name: str, max_len: int = 64, choices: tuple[str, ...] | None = None
+              ) -> str:
+    """``v`` must be a str of at most ``max_len`` characters (and in ``choices``)."""
+    if type(v) is not str:
+        raise DecodeError("schema", f"{name} must be a string, got {type(v).__name__}")
+    if len(v) > max_len:
+        raise DecodeError("range", f"{name} longer than {max_len}")
+    if choices is not None and v not in choices:
+        raise DecodeError("range", f"{name}={v!r} not one of {', '.join(choices)}")
+    return v
+
+
+def check_bool(v: Any, name: str) -> bool:
+    if type(v) is not bool:
+        raise DecodeError("schema", f"{name} must be a boolean, got {type(v).__name__}")
+    return v
+
+
+def guarded(decoder: Callable[..., Any]) -> Callable[..., Any]:
+    """Wrap a decoder so that anything but :class:`DecodeError` becomes one (``internal``)."""
+
+    def wrapper(*args: Any) -> Any:
+        try:
+            return decoder(*args)
+        except DecodeError:
+            raise
+        except Exception as exc:
+            raise DecodeError("internal", f"{type(exc).__name__}: {exc}") from None
+
+    wrapper.__doc__ = decoder.__doc__
+    wrapper.__name__ = decoder.__name__
+    return wrapper
+
+
+def _finite_f32(x: float, name: str) -> float:
+    if not math.isfinite(float(x)):
+        raise ValueError(f"{name} must be finite, got {x!r}")
+    return float(x)
+
+
+# ------------------------------------------------------------------ FeatureFrame
+
+#: descriptor kinds: code -> (name, numpy dtype, dimension or 0 for "any")
+DESCRIPTOR_KINDS: dict[int, tuple[str, str, int]] = {
+    1: ("rootsift_pca_i8", "i1", 0),  # RootSIFT projected on the shipped PCA basis, int8
+    2: ("orb", "u1", 32),  # raw 256-bit ORB
+    3: ("sift_u8", "u1", 128),  # full SIFT, each value <= 255
+}
+DESCRIPTOR_CODES = {name: code for code, (name, _, _) in DESCRIPTOR_KINDS.items()}
+
+#: keypoints are sent as uint16 in 1/KP_SUBPIXEL px
+KP_SUBPIXEL = 8
+MAX_FEATURES = 1024
+MAX_DESC_DIM = 128
+
+
+@dataclass(frozen=True, eq=False)
+class FeatureFrame:
+    """One camera frame's compressed features, sent by ``sender`` to its neighbours.
+
+    keypoints_q: ``(N, 2)`` uint16, pixel coordinates (x right, y down) times
+        :data:`KP_SUBPIXEL` (1/8 px); :meth:`keypoints_px` gives float pixels.
+    descriptors: ``(N, D)`` int8 (``rootsift_pca_i8``) or uint8 (``orb``, ``sift_u8``).
+    stamp_us: capture time on the sender's clock, integer microseconds.
+    camera_id: which camera of the sender; K is carried as (fx, fy, cx, cy) px.
+    mount_pitch_deg: optical axis below body forward (90 = down), see agent.camera.
+    altitude_m: the sender's altitude above ground at capture (m).
+    roll_rad, pitch_rad: the sender's IMU attitude at capture (FRD body w.r.t. level NED).
+    keyframe_id: >= 0 identifies a keyframe the receiver may keep; ``basis_id`` names the
+        PCA basis the descriptors were projected on (0 when not PCA).
+    """
+
+    TYPE: ClassVar[int] = TYPE_FEATURES
+    N_FIELDS: ClassVar[int] = 16
+
+    sender: int
+    sequence: int
+    stamp_us: int
+    camera_id: int
+    intrinsics: tuple[float, float, float, float]
+    width: int
+    height: int
+    mount_pitch_deg: float
+    altitude_m: float
+    roll_rad: float
+    pitch_rad: float
+    descriptor_kind: str
+    basis_id: int
+    keypoints_q: np.ndarray
+    descriptors: np.ndarray
+    keyframe_id: int = 0
+
+    @property
+    def n(self) -> int:
+        return int(self.keypoints_q.shape[0])
+
+    def keypoints_px(self) -> np.ndarray:
+        """``(N, 2)`` float64 pixel coordinates."""
+        return self.keypoints_q.astype(np.float64) / KP_SUBPIXEL
+
+    def K(self) -> np.ndarray:
+        fx, fy, cx, cy = self.intrinsics
+        return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+    @staticmethod
+    def quantize_keypoints(kp_px: np.ndarray) -> np.ndarray:
+        """``(N, 2)`` float pixels -> uint16 1/8-px (rounded, clipped to the uint16 range)."""
+        q = np.rint(np.asarray(kp_px, dtype=np.float64) * KP_SUBPIXEL)
+        return np.clip(q, 0, U16_MAX).astype(np.uint16).reshape(-1, 2)
+
+    def encode(self) -> bytes:
+        """msgpack bytes. Raises ValueError for frames that the decoder would reject."""
+        kind = DESCRIPTOR_CODES.get(self.descriptor_kind)
+        if kind is None:
+            raise ValueError(f"unknown descriptor kind {self.descriptor_kind!r}")
+        _, dt, fixed_dim = DESCRIPTOR_KINDS[kind]
+        kp = np.ascontiguousarray(self.keypoints_q, dtype="<u2").reshape(-1, 2)
+        desc = np.ascontiguousarray(self.descriptors, dtype=dt)
+        if desc.ndim != 2 or desc.shape[0] != kp.shape[0]:
+            raise ValueError(f"descriptors {desc.shape} do not match keypoints {kp.shape}")
+        if kp.shape[0] > MAX_FEATURES:
+            raise ValueError(f"{kp.shape[0]} features > {MAX_FEATURES}")
+        dim = int(desc.shape[1])
+        if fixed_dim and dim != fixed_dim:
+            raise ValueError(f"{self.descriptor_kind} needs dimension {fixed_dim}, got {dim}")
+        vals = [*self.intrinsics, self.mount_pitch_deg, self.altitude_m, self.roll_rad,
+                self.pitch_rad]
+        for i, v in enumerate(vals):
+            _finite_f32(v, f"float field {i}")
+        data = pack_message(self.TYPE, [
+            int(self.sender), int(self.sequence), int(self.stamp_us), int(self.camera_id),
+            [float(x) for x in self.intrinsics], [int(self.width), int(self.height)],
+            float(self.mount_pitch_deg), float(self.altitude_m), float(self.roll_rad),
+            float(self.pitch_rad), [kind, int(self.basis_id), dim], int(self.keyframe_id),
+            int(kp.shape[0]), kp.tobytes(), desc.tobytes(),
+            0,  # reserved flags
+        ])
+        if len(data) > MAX_MESSAGE_BYTES:
+            raise ValueError(f"encoded frame is {len(data)} bytes > {MAX_MESSAGE_BYTES}")
+        return data
+
+    @classmethod
+    @guarded
+    def decode(cls, data: Any) -> FeatureFrame:
+        """Strictly decode; raises :class:`DecodeError` only."""
+        f = unpack_envelope(data, cls.TYPE, cls.N_FIELDS)
+        sender = check_int(f[0], "sender", 0, U16_MAX)
+        seq = check_int(f[1], "sequence", 0, U32_MAX)
+        stamp = check_int(f[2], "stamp_us", 0, I64_MAX)
+        cam = check_int(f[3], "camera_id", 0, 255)
+        if type(f[4]) is not list or len(f[4]) != 4:
+            raise DecodeError("schema", "intrinsics must be [fx, fy, cx, cy]")
+        fx = check_float(f[4][0], "fx", 1.0, 1e5)
+        fy = check_float(f[4][1], "fy", 1.0, 1e5)
+        cx = check_float(f[4][2], "cx", -1e5, 1e5)
+        cy = check_float(f[4][3], "cy", -1e5, 1e5)
+        if type(f[5]) is not list or len(f[5]) != 2:
+            raise DecodeError("schema", "size must be [width, height]")
+        w = check_int(f[5][0], "width", 1, 8191)
+        h = check_int(f[5][1], "height", 1, 8191)
+        mount = check_float(f[6], "mount_pitch_deg", -180.0, 180.0)
+        alt = check_float(f[7], "altitude_m", -1000.0, 20000.0)
+        roll = check_float(f[8], "roll_rad", -math.pi, math.pi)
+        pitch = check_float(f[9], "pitch_rad", -math.pi / 2, math.pi / 2)
+        if type(f[10]) is not list or len(f[10]) != 3:
+            raise DecodeError("schema", "descriptor spec must be [kind, basis_id, dim]")
+        kind = check_int(f[10][0], "descriptor kind", 0, 255)
+        if kind not in DESCRIPTOR_KINDS:
+            raise DecodeError("range", f"unknown descriptor kind {kind}")
+        kname, dt, fixed_dim = DESCRIPTOR_KINDS[kind]
+        basis = check_int(f[10][1], "basis_id", 0, U32_MAX)
+        dim = check_int(f[10][2], "descriptor dim", 1, MAX_DESC_DIM)
+        if fixed_dim and dim != fixed_dim:
+            raise DecodeError("inconsistent", f"{kname} has dimension {fixed_dim}, got {dim}")
+        keyframe = check_int(f[11], "keyframe_id", 0, U32_MAX)
+        n = check_int(f[12], "feature count", 0, MAX_FEATURES)
+        kpb = check_bytes(f[13], "keypoints", length=4 * n)
+        db = check_bytes(f[14], "descriptors", length=n * dim)
+        check_int(f[15], "flags", 0, 0)
+        kp = np.frombuffer(kpb, dtype="<u2").reshape(n, 2).astype(np.uint16)
+        if n and (int(kp[:, 0].max()) > w * KP_SUBPIXEL or int(kp[:, 1].max()) > h * KP_SUBPIXEL):
+            raise DecodeError("inconsistent", "keypoint outside the image")
+        desc = np.frombuffer(db, dtype=dt).reshape(n, dim).copy()
+        return cls(sender=sender, sequence=seq, stamp_us=stamp, camera_id=cam,
+                   intrinsics=(fx, fy, cx, cy), width=w, height=h, mount_pitch_deg=mount,
+                   altitude_m=alt, roll_rad=roll, pitch_rad=pitch, descriptor_kind=kname,
+                   basis_id=basis, keypoints_q=kp, descriptors=desc, keyframe_id=keyframe)
+
+    def same_as(self, other: FeatureFrame) -> bool:
+        """Field-wise equality, arrays by value (floats compared at float32 precision)."""
+        f32 = np.float32
+        return (
+            self.sender == other.sender and self.sequence == other.sequence
+            and self.stamp_us == other.stamp_us and self.camera_id == other.camera_id
+            and all(f32(a) == f32(b) for a, b in zip(self.intrinsics, other.intrinsics,
+                                                     strict=True))
+            and (self.width, self.height) == (other.width, other.height)
+            and all(f32(a) == f32(b) for a, b in (
+                (self.mount_pitch_deg, other.mount_pitch_deg),
+                (self.altitude_m, other.altitude_m), (self.roll_rad, other.roll_rad),
+                (self.pitch_rad, other.pitch_rad)))
+            and self.descriptor_kind == other.descriptor_kind
+            and self.basis_id == other.basis_id and self.keyframe_id == other.keyframe_id
+            and np.array_equal(self.keypoints_q, other.keypoints_q)
+            and np.array_equal(np.asarray(self.descriptors), np.asarray(other.descriptors))
+        )
+
+
+# ------------------------------------------------------------------ Status / heartbeat
+
+#: agent phases shown in status messages
+PHASES = ("boot", "idle", "armed", "takeoff", "formation", "hold", "landing", "landed",
+          "fault")
+
+
+@dataclass(frozen=True)
+class Status:
+    """Small periodic status/heartbeat of one vehicle (also what the ground station shows).
+
+    phase: one of :data:`PHASES`; altitude_m above ground; neighbours_seen: ids of the
+    neighbours with a fresh relative estimate; formation_error: the agent's own local
+    error figure (m, or -1 if unknown); flags: bitfield of faults (0 = none).
+    """
+
+    TYPE: ClassVar[int] = TYPE_STATUS
+    N_FIELDS: ClassVar[int] = 8
+
+    sender: int
+    sequence: int
+    stamp_us: int
+    phase: str
+    altitude_m: float
+    neighbours_seen: tuple[int, ...] = ()
+    formation_error: float = -1.0
+    flags: int = 0
+
+    def encode(self) -> bytes:
+        if self.phase not in PHASES:
+            raise ValueError(f"unknown phase {self.phase!r}")
+        _finite_f32(self.altitude_m, "altitude_m")
+        _finite_f32(self.formation_error, "formation_error")
+        return pack_message(self.TYPE, [
+            int(self.sender), int(self.sequence), int(self.stamp_us), PHASES.index(self.phase),
+            float(self.altitude_m), [int(i) for i in self.neighbours_seen],
+            float(self.formation_error), int(self.flags)])
+
+    @classmethod
+    @guarded
+    def decode(cls, data: Any) -> Status:
+        f = unpack_envelope(data, cls.TYPE, cls.N_FIELDS, max_bytes=1024)
+        if type(f[5]) is not list or len(f[5]) > 64:
+            raise DecodeError("schema", "neighbours_seen must be a list of <= 64 ids")
+        return cls(
+            sender=check_int(f[0], "sender", 0, U16_MAX),
+            sequence=check_int(f[1], "sequence", 0, U32_MAX),
+            stamp_us=check_int(f[2], "stamp_us", 0, I64_MAX),
+            phase=PHASES[check_int(f[3], "phase", 0, len(PHASES) - 1)],
+            altitude_m=check_float(f[4], "altitude_m", -1000.0, 20000.0),
+            neighbours_seen=tuple(check_int(v, "neighbour id", 0, U16_MAX) for v in f[5]),
+            formation_error=check_float(f[6], "formation_error", -1.0, 1e6),
+            flags=check_int(f[7], "flags", 0, U32_MAX),
+        )
+
+
+# ------------------------------------------------------------------ Command / Ack
+
+COMMANDS = ("takeoff", "start", "hold", "land", "abort", "set_formation", "ping")
+GROUND_SENDER = U16_MAX  # sender id of the ground station
+
+
+@dataclass(frozen=True)
+class Command:
+    """A mission command. ``target`` is a vehicle id or -1 for every vehicle; ``args`` is a
+    small ``{name: number}`` mapping (e.g. ``{"altitude_m": 20}``)."""
+
+    TYPE: ClassVar[int] = TYPE_COMMAND
+    N_FIELDS: ClassVar[int] = 6
+
+    sender: int
+    sequence: int
+    stamp_us: int
+    command: str
+    target: int = -1
+    args: dict[str, float] = field(default_factory=dict)
+
+    def encode(self) -> bytes:
+        if self.command not in COMMANDS:
+            raise ValueError(f"unknown command {self.command!r}")
+        for k, v in self.args.items():
+            _finite_f32(v, f"args[{k}]")
+        return pack_message(self.TYPE, [
+            int(self.sender), int(self.sequence), int(self.stamp_us), self.command,
+            int(self.target), {str(k): float(v) for k, v in self.args.items()}])
+
+    @classmethod
+    @guarded
+    def decode(cls, data: Any) -> Command:
+        f = unpack_envelope(data, cls.TYPE, cls.N_FIELDS, max_bytes=2048)
+        if type(f[5]) is not dict or len(f[5]) > 16:
+            raise DecodeError("schema", "args must be a mapping of <= 16 entries")
+        args = {check_str(k, "arg name", 32): check_float(v, f"args[{k}]", -1e9, 1e9)
+                for k, v in f[5].items()}
+        return cls(
+            sender=check_int(f[0], "sender", 0, U16_MAX),
+            sequence=check_int(f[1], "sequence", 0, U32_MAX),
+            stamp_us=check_int(f[2], "stamp_us", 0, I64_MAX),
+            command=check_str(f[3], "command", 32, COMMANDS),
+            target=check_int(f[4], "target", -1, U16_MAX),
+            args=args,
+        )
+
+
+@dataclass(frozen=True)
+class Ack:
+    """Acknowledgement of command ``command_sequence`` by vehicle ``sender``."""
+
+    TYPE: ClassVar[int] = TYPE_ACK
+    N_FIELDS: ClassVar[int] = 6
+
+    sender: int
+    sequence: int
+    stamp_us: int
+    command_sequence: int
+    ok: bool
+    reason: str = ""
+
+    def encode(self) -> bytes:
+        return pack_message(self.TYPE, [
+            int(self.sender), int(self.sequence), int(self.stamp_us),
+            int(self.command_sequence), bool(self.ok), str(self.reason)[:128]])
+
+    @classmethod
+    @guarded
+    def decode(cls, data: Any) -> Ack:
+        f = unpack_envelope(data, cls.TYPE, cls.N_FIELDS, max_bytes=1024)
+        return cls(
+            sender=check_int(f[0], "sender", 0, U16_MAX),
+            sequence=check_int(f[1], "sequence", 0, U32_MAX),
+            stamp_us=check_int(f[2], "stamp_us", 0, I64_MAX),
+            command_sequence=check_int(f[3], "command_sequence", 0, U32_MAX),
+            ok=check_bool(f[4], "ok"),
+            reason=check_str(f[5], "reason", 128),
+        )
+
+
+# ------------------------------------------------------------------ dispatch
+
+MESSAGE_TYPES: dict[int, Any] = {
+    TYPE_FEATURES: FeatureFrame, TYPE_STATUS: Status, TYPE_COMMAND: Command, TYPE_ACK: Ack,
+}
+Message = FeatureFrame | Status | Command | Ack
+
+
+def peek_type(data: Any) -> int:
+    """The type code of a message without full decoding (DecodeError if unreadable)."""
+    if not isinstance(data, (bytes, bytearray, memoryview)) or len(data) < 2:
+        raise DecodeError("schema", "too short")
+    b0, b1 = data[0], data[1]
+    if not 0x91 <= b0 <= 0x9F and b0 not in (0xDC, 0xDD):
+        raise DecodeError("schema", "not a msgpack array")
+    if b0 == 0xDC:
+        b1 = data[3] if len(data) > 3 else -1
+    elif b0 == 0xDD:
+        b1 = data[5] if len(data) > 5 else -1
+    if not 0 <= b1 <= 0x7F:
+        raise DecodeError("schema", "type code is not a small integer")
+    return int(b1)
+
+
+def decode(data: Any) -> Message:
+    """Decode any known message type by its type code; raises :class:`DecodeError` only."""
+    try:
+        code = peek_type(data)
+        cls = MESSAGE_TYPES.get(code)
+        if cls is None:
+            raise DecodeError("wrong_type", f"unknown type code {code}")
+        return cls.decode(data)
+    except DecodeError:
+        raise
+    except Exception as exc:  # defensive: a decoder must never leak another error type
+        raise DecodeError("internal", f"{type(exc).__name__}: {exc}") from None
+
+
+def decode_counted(data: Any, stream: str, counter: RejectCounter,
+                   decoder: Callable[[Any], Any] = decode) -> Any | None:
+    """``decoder(data)``, or None after counting the reject reason under ``stream``."""
+    try:
+        return decoder(data)
+    except DecodeError as exc:
+        counter.add(stream, exc.reason)
+        return None
+    except Exception:
+        counter.add(stream, "internal")
+        return None

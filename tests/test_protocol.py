@@ -1,0 +1,212 @@
+"""Codec round trips, strict rejects and fuzzing of every decoder (>= 10^5 cases)."""
+
+from __future__ import annotations
+
+import math
+
+import msgpack
+import numpy as np
+import pytest
+
+from protocol.errors import DecodeError, RejectCounter
+from protocol.messages import (
+    WIRE_VERSION,
+    Ack,
+    Command,
+    FeatureFrame,
+    Status,
+    decode,
+    decode_counted,
+    pack_message,
+)
+
+
+def make_frame(n: int = 50, seed: int = 0, kind: str = "rootsift_pca_i8") -> FeatureFrame:
+    rng = np.random.default_rng(seed)
+    dim, dt = {"rootsift_pca_i8": (32, np.int8), "orb": (32, np.uint8),
+               "sift_u8": (128, np.uint8)}[kind]
+    info = np.iinfo(dt)
+    return FeatureFrame(
+        sender=3, sequence=12345, stamp_us=1_700_000_123_456, camera_id=0,
+        intrinsics=(160.0, 160.0, 160.0, 120.0), width=320, height=240,
+        mount_pitch_deg=90.0, altitude_m=20.25, roll_rad=0.0123, pitch_rad=-0.031,
+        descriptor_kind=kind, basis_id=0xBEEF if kind == "rootsift_pca_i8" else 0,
+        keypoints_q=FeatureFrame.quantize_keypoints(
+            np.column_stack([rng.uniform(0, 319, n), rng.uniform(0, 239, n)])),
+        descriptors=rng.integers(info.min, info.max + 1, (n, dim), dtype=dt), keyframe_id=4)
+
+
+def valid_messages() -> list[bytes]:
+    return [
+        make_frame(50).encode(), make_frame(0).encode(), make_frame(20, 1, "orb").encode(),
+        make_frame(10, 2, "sift_u8").encode(),
+        Status(2, 7, 99, "formation", 19.5, (0, 1), 0.25, 0).encode(),
+        Command(0xFFFF, 3, 123, "takeoff", -1, {"altitude_m": 20.0}).encode(),
+        Ack(1, 4, 124, 3, True, "").encode(),
+    ]
+
+
+@pytest.mark.parametrize("kind", ["rootsift_pca_i8", "orb", "sift_u8"])
+def test_feature_frame_round_trip(kind: str) -> None:
+    f = make_frame(60, 5, kind)
+    data = f.encode()
+    g = FeatureFrame.decode(data)
+    assert g.same_as(f) and isinstance(decode(data), FeatureFrame)
+    assert np.allclose(g.keypoints_px(), f.keypoints_q / 8.0)
+    assert g.K()[0, 0] == 160.0
+
+
+def test_feature_frame_size_is_tight() -> None:
+    small, big = len(make_frame(0).encode()), len(make_frame(50).encode())
+    assert small < 80  # header: ids, time, K, size, attitude, altitude, descriptor spec
+    assert big - small == 50 * 36 + 1  # 4 B keypoint + 32 B descriptor; 1 B length growth
+
+
+def test_keypoint_quantisation_is_eighth_pixel() -> None:
+    kp = np.array([[10.06, 200.94], [0.0, 239.99]])
+    q = FeatureFrame.quantize_keypoints(kp)
+    assert np.abs(q / 8.0 - kp).max() <= 1 / 16 + 1e-12
+
+
+def test_small_messages_round_trip() -> None:
+    for m in (Status(2, 7, 99, "formation", 19.5, (0, 1), 0.25, 0),
+              Command(0xFFFF, 3, 123, "set_formation", 2, {"scale": 1.5}),
+              Ack(1, 4, 124, 3, False, "not armed")):
+        back = type(m).decode(m.encode())
+        assert back == m and decode(m.encode()) == m
+    assert len(Status(2, 7, 99, "formation", 19.5, (0, 1), 0.25, 0).encode()) < 40
+
+
+def _mutate_fields(data: bytes, i: int, value) -> bytes:
+    obj = msgpack.unpackb(data, raw=False)
+    obj[i] = value
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+@pytest.mark.parametrize(("index", "value", "reason"), [
+    (1, WIRE_VERSION + 1, "version"),
+    (0, 99, "wrong_type"),
+    (9, float("nan"), "nan"),
+    (9, float("inf"), "nan"),
+    (9, -5000.0, "range"),  # altitude far below ground
+    (8, 400.0, "range"),  # mount pitch beyond a half turn
+    (4, 2**64 - 1, "range"),  # stamp beyond int64
+    (2, True, "schema"),  # bool is not an int
+    (15, b"\x00" * 5, "inconsistent"),  # keypoint blob shorter than 4 * n
+    (14, 51, "inconsistent"),  # count disagrees with blobs
+    (12, [1, 7, 31], "inconsistent"),  # dim disagrees with descriptor blob
+    (12, [9, 7, 32], "range"),  # unknown descriptor kind
+    (7, [320, 99999], "range"),
+])
+def test_feature_frame_rejects_with_reason(index: int, value, reason: str) -> None:
+    bad = _mutate_fields(make_frame(50).encode(), index, value)
+    with pytest.raises(DecodeError) as info:
+        FeatureFrame.decode(bad)
+    assert info.value.reason == reason
+
+
+def test_rejects_oversized_truncated_extra_and_wrong_shape() -> None:
+    good = make_frame(50).encode()
+    cases = {
+        "oversized": b"\x90" * 20000,
+        "msgpack": good[:-1],
+        "schema": pack_message(1, [1, 2, 3]),
+    }
+    for reason, data in cases.items():
+        with pytest.raises(DecodeError) as info:
+            FeatureFrame.decode(data)
+        assert info.value.reason == reason
+    with pytest.raises(DecodeError):
+        FeatureFrame.decode(good + b"\x00")  # trailing bytes
+    obj = msgpack.unpackb(good, raw=False)
+    kp = np.frombuffer(obj[15], dtype="<u2").copy()
+    kp[0] = 320 * 8 + 1  # keypoint beyond the image width
+    obj[15] = kp.tobytes()
+    with pytest.raises(DecodeError) as info:
+        FeatureFrame.decode(msgpack.packb(obj, use_bin_type=True))
+    assert info.value.reason == "inconsistent"
+    with pytest.raises(DecodeError):
+        decode("not bytes")  # type: ignore[arg-type]
+
+
+def test_encoders_refuse_what_decoders_reject() -> None:
+    f = make_frame(5)
+    with pytest.raises(ValueError):
+        FeatureFrame(**{**f.__dict__, "altitude_m": math.nan}).encode()
+    with pytest.raises(ValueError):
+        Status(1, 1, 1, "dancing", 1.0).encode()
+
+
+def _check_no_escape(data: bytes, counter: RejectCounter) -> bool:
+    """Decode with every decoder; only DecodeError may come out."""
+    ok = True
+    for dec in (decode, FeatureFrame.decode, Status.decode, Command.decode, Ack.decode):
+        try:
+            dec(data)
+        except DecodeError as exc:
+            counter.add("fuzz", exc.reason)
+        except Exception as exc:  # pragma: no cover - this is the failure being tested for
+            ok = False
+            print("escaped:", type(exc).__name__, exc, data[:40])
+    return ok
+
+
+def test_fuzz_random_bytes_and_mutated_frames() -> None:
+    """>= 10^5 decodes: random bytes, and valid messages with flipped/inserted/deleted
+    bytes, truncations and spliced msgpack. Nothing but DecodeError may escape, and every
+    accepted frame must satisfy its own invariants."""
+    rng = np.random.default_rng(1234)
+    counter = RejectCounter()
+    seeds = valid_messages()
+    cases = 0
+    escaped = 0
+    accepted = 0
+    for k in range(22_000):
+        kind = k % 4
+        if kind == 0:
+            data = rng.integers(0, 256, int(rng.integers(0, 64)), dtype=np.uint8).tobytes()
+            if k % 8 == 0:  # random bytes behind a plausible header
+                data = bytes([0x90 + int(rng.integers(0, 16)), 1, 1]) + data
+        else:
+            base = bytearray(seeds[k % len(seeds)])
+            n_mut = int(rng.integers(1, 4))
+            for _ in range(n_mut):
+                op = int(rng.integers(0, 4))
+                pos = int(rng.integers(0, len(base)))
+                if op == 0:
+                    base[pos] = int(rng.integers(0, 256))
+                elif op == 1:
+                    base.insert(pos, int(rng.integers(0, 256)))
+                elif op == 2 and len(base) > 1:
+                    del base[pos]
+                else:
+                    base = base[:pos]
+                    if not base:
+                        break
+            data = bytes(base)
+        escaped += not _check_no_escape(data, counter)
+        cases += 5
+        try:
+            msg = decode(data)
+        except DecodeError:
+            continue
+        accepted += 1
+        if isinstance(msg, FeatureFrame):
+            assert msg.keypoints_q.shape == (msg.n, 2)
+            assert msg.descriptors.shape[0] == msg.n
+            assert np.isfinite(msg.altitude_m)
+            assert msg.same_as(FeatureFrame.decode(msg.encode()))
+    assert escaped == 0
+    assert cases >= 100_000
+    snap = counter.snapshot()
+    assert counter.total > 0.8 * cases and len(snap) >= 5
+
+
+def test_decode_counted_counts_by_reason() -> None:
+    counter = RejectCounter()
+    assert decode_counted(b"\xc1", "features", counter) is None
+    assert decode_counted(_mutate_fields(make_frame(3).encode(), 1, 2), "features",
+                          counter) is None
+    assert isinstance(decode_counted(make_frame(3).encode(), "features", counter),
+                      FeatureFrame)
+    assert counter.snapshot() == {"features/schema": 1, "features/version": 1}
