@@ -1,0 +1,714 @@
+"""The onboard agent: a pure state machine with failsafes, and the asyncio shell around it.
+
+:class:`AgentCore` is pure: no sockets, no clocks. Each control tick the shell hands it an
+:class:`AgentInputs` (telemetry, the neighbours' latest relative-position fixes, liveliness,
+ground commands, all stamped with the caller's time ``t_s`` in seconds) and gets back an
+:class:`AgentOutput` (what the autopilot should do, the acks to send, logged events).
+
+Frames (see ``agent/camera.py``):
+- *level frame*: the vehicle's own horizontal frame, x forward and y right of its IMU heading
+  projected on the level plane (PX4 ``BODY_NED`` velocity frame). Neighbour positions and the
+  control ``u`` live here; no frame is shared between vehicles.
+- *odometry frame*: the vehicle's own dead-reckoned NED-aligned frame, integrated from the
+  autopilot's velocity estimate and IMU yaw. It only carries neighbour fixes from their
+  capture time to now (a few hundred ms); it never leaves the agent and is never a position
+  reported by the autopilot.
+
+Inputs the agent uses: camera, IMU attitude, altitude above ground, own velocity estimate,
+neighbours' messages. **Never horizontal position.**
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Protocol
+
+import numpy as np
+
+from deploy.mission import FlightConfig
+
+# --------------------------------------------------------------------------- data types
+
+
+class Phase(StrEnum):
+    """Agent mission phase (the value is what status shows)."""
+
+    BOOT = "boot"  # waiting for the autopilot link and health
+    READY = "ready"  # on the ground, healthy, waiting for takeoff
+    TAKEOFF = "takeoff"  # arm + PX4 takeoff issued
+    CLIMB = "climb"  # offboard climb to the mission altitude
+    HOVER = "hover"  # at altitude, zero horizontal velocity (hold)
+    FORMATION = "formation"  # running the formation control law
+    LANDING = "landing"  # land issued
+    LANDED = "landed"  # back on the ground after a flight
+
+
+class Mode(StrEnum):
+    """What the autopilot shell should be doing."""
+
+    IDLE = "idle"  # on the ground, nothing
+    TAKEOFF = "takeoff"  # arm and take off (PX4 AUTO.TAKEOFF)
+    VELOCITY = "velocity"  # offboard, body-frame velocity setpoint
+    LAND = "land"  # PX4 AUTO.LAND
+
+
+#: ground commands the agent obeys (names as in protocol.messages.COMMANDS; "start" = fly formation)
+COMMANDS = ("takeoff", "start", "hold", "land", "abort", "ping")
+
+
+@dataclass(frozen=True)
+class Telemetry:
+    """Autopilot state at one instant. Velocity is the autopilot's own estimate in NED m/s;
+    attitude radians (NED/FRD); altitude metres above ground (NaN if unknown)."""
+
+    connected: bool = False
+    healthy: bool = False
+    armed: bool = False
+    in_air: bool = False
+    altitude_m: float = float("nan")
+    velocity_ned_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    roll_rad: float = 0.0
+    pitch_rad: float = 0.0
+    yaw_rad: float = 0.0
+
+
+@dataclass(frozen=True)
+class NeighbourFix:
+    """One estimate of neighbour ``vehicle_id``: ``position_m`` (2,) metres in this agent's
+    level frame at ``stamp_s`` (this agent's clock: when its own image was captured),
+    ``quality`` in [0, 1]."""
+
+    vehicle_id: int
+    position_m: tuple[float, float]
+    stamp_s: float
+    quality: float = 1.0
+
+
+@dataclass(frozen=True)
+class Command:
+    """A ground command. ``epoch`` identifies the ground station run, ``seq`` increases."""
+
+    epoch: int
+    seq: int
+    name: str
+    gains_version: int = 0
+
+
+@dataclass(frozen=True)
+class Ack:
+    """Acknowledgement of one command by this agent."""
+
+    epoch: int
+    seq: int
+    name: str
+    ok: bool
+    reason: str = ""
+
+
+@dataclass(frozen=True)
+class ControlResult:
+    """What a formation controller returns: ``u`` (2,) m/s in the level frame (saturated),
+    the avoidance rotation applied (rad), whether avoidance stopped the agent, and a short
+    gridlock-resolution state tag."""
+
+    u_mps: tuple[float, float]
+    avoidance_rad: float = 0.0
+    stopped: bool = False
+    gridlock: str = "none"
+
+
+class FormationController(Protocol):
+    """The formation-control seam: maps current neighbour positions (level frame, metres,
+    already compensated to now) to a velocity command."""
+
+    neighbours: tuple[int, ...]
+
+    def compute(self, t_s: float, q_local: Mapping[int, np.ndarray]) -> ControlResult: ...
+
+
+@dataclass(frozen=True)
+class AgentInputs:
+    """Everything the core sees at one tick; ``t_s`` seconds on the caller's clock."""
+
+    t_s: float
+    telemetry: Telemetry
+    fixes: tuple[NeighbourFix, ...] = ()
+    alive: frozenset[int] = frozenset()  # vehicles whose liveliness token is present
+    ground_alive: bool = False
+    commands: tuple[Command, ...] = ()
+
+
+@dataclass(frozen=True)
+class Setpoint:
+    """Autopilot intent: ``mode`` plus, for VELOCITY, a body-frame setpoint
+    (forward, right, down m/s; yaw rate deg/s, PX4 ``VelocityBodyYawspeed`` units)."""
+
+    mode: Mode
+    forward_mps: float = 0.0
+    right_mps: float = 0.0
+    down_mps: float = 0.0
+    yawspeed_dps: float = 0.0
+
+
+@dataclass(frozen=True)
+class AgentOutput:
+    setpoint: Setpoint
+    acks: tuple[Ack, ...] = ()
+    events: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class NeighbourView:
+    """Status view of one neighbour estimate."""
+
+    vehicle_id: int
+    age_s: float
+    quality: float
+    position_m: tuple[float, float]
+
+
+@dataclass(frozen=True)
+class AgentSnapshot:
+    """Status content (published at 1-2 Hz by the shell)."""
+
+    vehicle_id: int
+    phase: str
+    failsafes: tuple[str, ...]
+    altitude_m: float
+    gains_version: int
+    neighbours: tuple[NeighbourView, ...]
+    local_error: float  # similarity-aligned error of own neighbourhood / its size, NaN if none
+    avoidance_rad: float
+    stopped: bool
+    gridlock: str
+    speed_mps: float
+
+
+# --------------------------------------------------------------------------- pure helpers
+
+
+def rot2(yaw_rad: float) -> np.ndarray:
+    """2x2 rotation taking level-frame (forward, right) vectors to NED (north, east)."""
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    return np.array([[c, -s], [s, c]])
+
+
+def wrap_pi(a: float) -> float:
+    """Angle wrapped to [-pi, pi)."""
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def local_formation_error(
+    positions_m: Mapping[int, np.ndarray], shape: np.ndarray, self_id: int
+) -> float:
+    """Similarity-aligned error of an agent's neighbourhood, as a fraction of its size.
+
+    ``positions_m`` maps neighbour id -> (2,) position in the agent's level frame (the agent
+    itself is at the origin); ``shape`` is the desired ``(n, 2)`` formation. Fits
+    ``z = a w + b`` (complex a: rotation + scale, b: translation) by least squares between
+    desired ``w`` and measured ``z`` and returns RMS residual / RMS size of the desired
+    subset about its centroid. NaN with fewer than 2 neighbours (nothing to compare).
+    """
+    ids = [self_id, *sorted(positions_m)]
+    if len(ids) < 3:
+        return float("nan")
+    z = np.array([0j] + [complex(*np.asarray(positions_m[j], float)[:2]) for j in ids[1:]])
+    w = np.array([complex(*shape[j][:2]) for j in ids])
+    wc, zc = w - w.mean(), z - z.mean()
+    size = math.sqrt(float(np.mean(np.abs(wc) ** 2)))
+    if size <= 0 or not np.all(np.isfinite(z)):
+        return float("nan")
+    a = np.vdot(wc, zc) / np.vdot(wc, wc)
+    zsize = math.sqrt(float(np.mean(np.abs(zc) ** 2)))
+    if zsize <= 1e-9:
+        return 1.0
+    # residual measured relative to the measured size: scale-free
+    resid = zc - a * wc
+    return float(math.sqrt(float(np.mean(np.abs(resid) ** 2))) / zsize)
+
+
+class Odometry:
+    """Dead reckoning in the agent's own NED-aligned frame from its velocity estimate and
+    IMU yaw, kept for a few seconds to carry neighbour fixes from capture time to now."""
+
+    def __init__(self, horizon_s: float = 5.0) -> None:
+        self._hist: deque[tuple[float, float, float, float]] = deque()
+        self._horizon = horizon_s
+
+    def update(self, t_s: float, v_north: float, v_east: float, yaw_rad: float) -> None:
+        if self._hist:
+            t0, x0, y0, _ = self._hist[-1]
+            dt = min(max(t_s - t0, 0.0), 1.0)
+            x, y = x0 + v_north * dt, y0 + v_east * dt
+        else:
+            x = y = 0.0
+        self._hist.append((t_s, x, y, yaw_rad))
+        while len(self._hist) > 2 and self._hist[0][0] < t_s - self._horizon:
+            self._hist.popleft()
+
+    def at(self, t_s: float) -> tuple[float, float, float] | None:
+        """(x, y, yaw) at ``t_s`` (linear interpolation; clamped to the kept history)."""
+        if not self._hist:
+            return None
+        h = self._hist
+        if t_s <= h[0][0]:
+            return h[0][1:]
+        if t_s >= h[-1][0]:
+            return h[-1][1:]
+        for k in range(len(h) - 1, 0, -1):
+            ta, tb = h[k - 1][0], h[k][0]
+            if ta <= t_s <= tb:
+                f = 0.0 if tb <= ta else (t_s - ta) / (tb - ta)
+                xa, ya, wa = h[k - 1][1:]
+                xb, yb, wb = h[k][1:]
+                return (xa + f * (xb - xa), ya + f * (yb - ya), wa + f * wrap_pi(wb - wa))
+        return h[-1][1:]
+
+    def carry(self, position_m: np.ndarray, stamp_s: float, now_s: float) -> np.ndarray:
+        """A level-frame position fixed at ``stamp_s`` expressed in the level frame at
+        ``now_s`` (compensates own translation and yaw since capture)."""
+        a, b = self.at(stamp_s), self.at(now_s)
+        if a is None or b is None:
+            return np.asarray(position_m, float)
+        p_world = np.array(a[:2]) + rot2(a[2]) @ np.asarray(position_m, float)
+        return rot2(b[2]).T @ (p_world - np.array(b[:2]))
+
+
+# --------------------------------------------------------------------------- the core
+
+
+@dataclass
+class CoreConfig:
+    """Tunables of the core (mission flight limits plus shell-level gains)."""
+
+    flight: FlightConfig = field(default_factory=FlightConfig)
+    takeoff_altitude_m: float = 3.0  # PX4 takeoff height before the offboard climb
+    climb_speed_mps: float = 2.0
+    altitude_tolerance_m: float = 1.0
+    k_altitude: float = 0.8  # 1/s
+    k_yaw: float = 1.0  # 1/s
+    max_yawspeed_dps: float = 30.0
+    ground_timeout_s: float = 3.0  # ground silent this long -> lost
+    reconnect_grace_s: float = 2.0
+
+
+class AgentCore:
+    """The agent's mission state machine and failsafes (pure: time passed in).
+
+    ``controller_factory(gains)`` builds the formation controller from the gains handed out
+    by the ground station; :meth:`set_gains` installs them (``None`` = no valid gains: the
+    agent refuses the ``formation`` command).
+    """
+
+    def __init__(self, vehicle_id: int, shape: np.ndarray, config: CoreConfig | None = None,
+                 controller_factory: Callable[[object], FormationController] | None = None
+                 ) -> None:
+        self.vehicle_id = int(vehicle_id)
+        self.shape = np.asarray(shape, float)
+        self.cfg = config or CoreConfig()
+        self._factory = controller_factory
+        self.phase = Phase.BOOT
+        self.controller: FormationController | None = None
+        self.gains_version = 0
+        self.failsafes: set[str] = set()
+        self._fixes: dict[int, NeighbourFix] = {}
+        self._last_any_fix_s: float | None = None
+        self._formation_since_s: float | None = None
+        self._ground_seen_s: float | None = None
+        self._ground_lost_since_s: float | None = None
+        self._last_cmd: tuple[int, int] = (-1, -1)
+        self._last_ack: Ack | None = None
+        self._formation_pending = False
+        self._yaw_ref: float | None = None
+        self._airborne_since_s: float | None = None
+        self._disconnected_since_s: float | None = None
+        self._odom = Odometry()
+        self._last_ctrl = ControlResult((0.0, 0.0))
+        self._last_error = float("nan")
+        self._tel = Telemetry()
+        self._t = 0.0
+
+    # ---------------------------------------------------------------- gains
+    def set_gains(self, gains: object | None, version: int) -> str | None:
+        """Install gains (or clear them with ``None``); returns an error text or None."""
+        if gains is None:
+            self.controller = None
+            self.gains_version = 0
+            return None
+        if self._factory is None:
+            return "no controller factory"
+        try:
+            ctrl = self._factory(gains)
+        except (ValueError, KeyError, TypeError) as exc:
+            self.controller = None
+            self.gains_version = 0
+            return f"invalid gains: {exc}"
+        self.controller = ctrl
+        self.gains_version = int(version)
+        return None
+
+    # ---------------------------------------------------------------- helpers
+    def _fail_on(self, name: str, events: list[str]) -> None:
+        if name not in self.failsafes:
+            self.failsafes.add(name)
+            events.append(f"failsafe on: {name}")
+
+    def _fail_off(self, name: str, events: list[str]) -> None:
+        if name in self.failsafes:
+            self.failsafes.discard(name)
+            events.append(f"failsafe off: {name}")
+
+    def _goto(self, phase: Phase, events: list[str], why: str = "") -> None:
+        if phase != self.phase:
+            events.append(f"phase {self.phase.value} -> {phase.value}" + (f" ({why})" if why
+                                                                         else ""))
+            self.phase = phase
+            if phase == Phase.FORMATION:
+                self._formation_since_s = self._t
+            if phase in (Phase.CLIMB, Phase.HOVER) and self._yaw_ref is None:
+                self._yaw_ref = self._tel.yaw_rad
+
+    def _hold_setpoint(self, tel: Telemetry, u: tuple[float, float] = (0.0, 0.0)) -> Setpoint:
+        """Velocity setpoint with altitude and heading hold; ``u`` horizontal (level frame)."""
+        target = self.cfg.flight.altitude_m
+        down = 0.0
+        if math.isfinite(tel.altitude_m):
+            down = self.cfg.k_altitude * (tel.altitude_m - target)
+            down = max(-self.cfg.climb_speed_mps, min(self.cfg.climb_speed_mps, down))
+        yaw_ref = self._yaw_ref if self._yaw_ref is not None else tel.yaw_rad
+        yawspeed = -math.degrees(self.cfg.k_yaw * wrap_pi(tel.yaw_rad - yaw_ref))
+        lim = self.cfg.max_yawspeed_dps
+        yawspeed = max(-lim, min(lim, yawspeed))
+        return Setpoint(Mode.VELOCITY, float(u[0]), float(u[1]), down, yawspeed)
+
+    # ---------------------------------------------------------------- commands
+    def _handle_command(self, cmd: Command, events: list[str]) -> Ack:
+        def ack(ok: bool, reason: str = "") -> Ack:
+            return Ack(cmd.epoch, cmd.seq, cmd.name, ok, reason)
+
+        airborne = self.phase in (Phase.TAKEOFF, Phase.CLIMB, Phase.HOVER, Phase.FORMATION)
+        name = cmd.name
+        if name not in COMMANDS:
+            return ack(False, f"unknown command {name!r}")
+        if name == "takeoff":
+            if self.phase == Phase.READY:
+                self._goto(Phase.TAKEOFF, events, "command")
+                return ack(True)
+            if airborne:
+                return ack(True, "already airborne")
+            return ack(False, f"cannot take off in phase {self.phase.value}")
+        if name == "ping":
+            return ack(True, self.phase.value)
+        if name == "start":
+            if self.controller is None:
+                return ack(False, "no valid gains")
+            if cmd.gains_version and cmd.gains_version != self.gains_version:
+                return ack(False, f"gains version {self.gains_version} != {cmd.gains_version}")
+            if self.phase in (Phase.HOVER, Phase.FORMATION):
+                self._goto(Phase.FORMATION, events, "command")
+                return ack(True)
+            if self.phase in (Phase.TAKEOFF, Phase.CLIMB, Phase.READY):
+                self._formation_pending = True
+                return ack(True, "queued until at altitude")
+            return ack(False, f"cannot fly formation in phase {self.phase.value}")
+        if name == "hold":
+            self._formation_pending = False
+            if self.phase == Phase.FORMATION:
+                self._goto(Phase.HOVER, events, "hold command")
+            return ack(True)
+        # land / abort
+        self._formation_pending = False
+        if airborne:
+            self._goto(Phase.LANDING, events, f"{name} command")
+            return ack(True)
+        return ack(True, f"not airborne ({self.phase.value})")
+
+    # ---------------------------------------------------------------- tick
+    def step(self, inp: AgentInputs) -> AgentOutput:
+        """Advance the state machine by one control tick."""
+        events: list[str] = []
+        t, tel = inp.t_s, inp.telemetry
+        self._t, self._tel = t, tel
+        self._odom.update(t, tel.velocity_ned_mps[0], tel.velocity_ned_mps[1], tel.yaw_rad)
+
+        # --- autopilot link
+        if not tel.connected:
+            if self._disconnected_since_s is None:
+                self._disconnected_since_s = t
+            if t - self._disconnected_since_s >= self.cfg.reconnect_grace_s or \
+                    self.phase == Phase.BOOT:
+                self._fail_on("mavlink_lost", events)
+        else:
+            self._disconnected_since_s = None
+            self._fail_off("mavlink_lost", events)
+
+        if self.phase == Phase.BOOT and tel.connected and tel.healthy and not tel.in_air:
+            self._goto(Phase.READY, events, "autopilot healthy")
+
+        # --- ground liveness
+        if inp.ground_alive or inp.commands:
+            self._ground_seen_s = t
+        if self._ground_seen_s is not None and t - self._ground_seen_s > \
+                self.cfg.ground_timeout_s:
+            if self._ground_lost_since_s is None:
+                self._ground_lost_since_s = self._ground_seen_s
+            self._fail_on("ground_lost", events)
+        else:
+            self._ground_lost_since_s = None
+            self._fail_off("ground_lost", events)
+
+        # --- commands
+        acks = []
+        for cmd in inp.commands:
+            key = (cmd.epoch, cmd.seq)
+            if cmd.epoch == self._last_cmd[0] and cmd.seq <= self._last_cmd[1]:
+                if cmd.seq == self._last_cmd[1] and self._last_ack is not None:
+                    acks.append(self._last_ack)  # repeated command: repeat the ack
+                continue
+            self._last_cmd = key
+            a = self._handle_command(cmd, events)
+            self._last_ack = a
+            events.append(f"command {cmd.name} #{cmd.seq}: {'ok' if a.ok else 'refused'}"
+                          + (f" ({a.reason})" if a.reason else ""))
+            acks.append(a)
+
+        # --- neighbour fixes
+        for fx in inp.fixes:
+            pos = np.asarray(fx.position_m, float)
+            if pos.shape != (2,) or not np.all(np.isfinite(pos)) or not math.isfinite(fx.stamp_s):
+                events.append(f"dropped non-finite fix of {fx.vehicle_id}")
+                continue
+            old = self._fixes.get(fx.vehicle_id)
+            if old is None or fx.stamp_s >= old.stamp_s:
+                self._fixes[fx.vehicle_id] = fx
+            self._last_any_fix_s = max(self._last_any_fix_s or fx.stamp_s, fx.stamp_s)
+
+        sp = self._phase_step(inp, events)
+        return AgentOutput(sp, tuple(acks), tuple(events))
+
+    def _fresh_positions(self, t: float, ids: tuple[int, ...]) -> dict[int, np.ndarray]:
+        out = {}
+        max_age = self.cfg.flight.estimate_max_age_s
+        for j in ids:
+            fx = self._fixes.get(j)
+            if fx is not None and t - fx.stamp_s <= max_age:
+                out[j] = self._odom.carry(np.asarray(fx.position_m, float), fx.stamp_s, t)
+        return out
+
+    def _phase_step(self, inp: AgentInputs, events: list[str]) -> Setpoint:
+        t, tel, fl = inp.t_s, inp.telemetry, self.cfg.flight
+        ph = self.phase
+        if tel.in_air and self._airborne_since_s is None:
+            self._airborne_since_s = t
+
+        # ground lost for too long while airborne -> land
+        if (self._ground_lost_since_s is not None and ph in
+                (Phase.CLIMB, Phase.HOVER, Phase.FORMATION, Phase.TAKEOFF)
+                and t - self._ground_lost_since_s >= fl.ground_lost_land_s):
+            self._goto(Phase.LANDING, events, "ground lost timeout")
+        # agent-side mission timeout
+        if (self._airborne_since_s is not None and ph in (Phase.HOVER, Phase.FORMATION)
+                and t - self._airborne_since_s >= fl.mission_timeout_s):
+            self._goto(Phase.LANDING, events, "mission timeout")
+
+        ph = self.phase
+        if ph in (Phase.BOOT, Phase.READY, Phase.LANDED):
+            return Setpoint(Mode.IDLE)
+        if ph == Phase.TAKEOFF:
+            if tel.in_air and math.isfinite(tel.altitude_m) and \
+                    tel.altitude_m >= self.cfg.takeoff_altitude_m - 0.5:
+                self._goto(Phase.CLIMB, events, "takeoff done")
+            else:
+                return Setpoint(Mode.TAKEOFF)
+        if self.phase == Phase.LANDING:
+            if not tel.in_air and (not math.isfinite(tel.altitude_m) or tel.altitude_m < 0.5):
+                self._goto(Phase.LANDED, events, "on ground")
+                return Setpoint(Mode.IDLE)
+            return Setpoint(Mode.LAND)
+        if self.phase == Phase.CLIMB:
+            if math.isfinite(tel.altitude_m) and \
+                    abs(tel.altitude_m - fl.altitude_m) <= self.cfg.altitude_tolerance_m:
+                self._goto(Phase.HOVER, events, "at altitude")
+                if self._formation_pending and self.controller is not None:
+                    self._formation_pending = False
+                    self._goto(Phase.FORMATION, events, "queued formation command")
+            else:
+                return self._hold_setpoint(tel)
+
+        # HOVER or FORMATION
+        ctrl = self.controller
+        ids = ctrl.neighbours if ctrl is not None else ()
+        fresh = self._fresh_positions(t, ids)
+        self._last_error = local_formation_error(fresh, self.shape, self.vehicle_id) \
+            if len(fresh) == len(ids) else float("nan")
+
+        # failsafes that matter in formation
+        lost = tuple(j for j in ids if j not in inp.alive)
+        for j in ids:
+            (self._fail_on if j in lost else self._fail_off)(f"neighbour_lost:{j}", events)
+        start = self._formation_since_s if self._formation_since_s is not None else t
+        last = max(self._last_any_fix_s or -math.inf, start)
+        no_est = self.phase == Phase.FORMATION and t - last > fl.no_estimate_hover_s
+        (self._fail_on if no_est else self._fail_off)("no_estimate", events)
+
+        if self.phase != Phase.FORMATION or ctrl is None:
+            self._last_ctrl = ControlResult((0.0, 0.0))
+            return self._hold_setpoint(tel)
+        if lost or no_est or "ground_lost" in self.failsafes or not fresh:
+            self._last_ctrl = ControlResult((0.0, 0.0), gridlock=self._last_ctrl.gridlock)
+            return self._hold_setpoint(tel)
+        res = ctrl.compute(t, fresh)
+        u = np.asarray(res.u_mps, float)
+        if u.shape != (2,) or not np.all(np.isfinite(u)):
+            events.append("controller returned non-finite command; hovering")
+            u = np.zeros(2)
+        speed = float(np.hypot(*u))
+        if speed > fl.max_speed_mps:
+            u = u * (fl.max_speed_mps / speed)
+        self._last_ctrl = ControlResult((float(u[0]), float(u[1])), res.avoidance_rad,
+                                        res.stopped, res.gridlock)
+        return self._hold_setpoint(tel, (float(u[0]), float(u[1])))
+
+    # ---------------------------------------------------------------- status
+    def snapshot(self) -> AgentSnapshot:
+        """Status content at the last tick."""
+        views = []
+        for j, fx in sorted(self._fixes.items()):
+            views.append(NeighbourView(j, round(self._t - fx.stamp_s, 3), float(fx.quality),
+                                       (float(fx.position_m[0]), float(fx.position_m[1]))))
+        u = self._last_ctrl.u_mps
+        return AgentSnapshot(
+            vehicle_id=self.vehicle_id, phase=self.phase.value,
+            failsafes=tuple(sorted(self.failsafes)), altitude_m=float(self._tel.altitude_m),
+            gains_version=self.gains_version, neighbours=tuple(views),
+            local_error=float(self._last_error), avoidance_rad=float(self._last_ctrl.avoidance_rad),
+            stopped=bool(self._last_ctrl.stopped), gridlock=self._last_ctrl.gridlock,
+            speed_mps=float(math.hypot(*u)),
+        )
+
+
+# --------------------------------------------------------------------------- status wire
+
+TYPE_AGENT_REPORT = 20  # protocol.messages reserves 1-4, protocol.coord 10-19
+
+
+@dataclass(frozen=True)
+class AgentReport:
+    """The agent's status message on ``FleetKeys.status(id)`` (1-2 Hz, ~100-200 B).
+
+    Carries the :class:`AgentSnapshot` plus link usage: ``tx_bps``/``rx_bps`` wire bytes/s
+    this agent sends/receives on the inter-agent streams, and its decoder reject count.
+    Neighbour entries are ``(id, age_ms, quality_permille, x_cm, y_cm)`` (level frame).
+    """
+
+    sender: int
+    sequence: int
+    stamp_us: int
+    phase: str
+    failsafes: tuple[str, ...]
+    altitude_m: float
+    gains_version: int
+    local_error: float  # NaN when unknown (sent as -1)
+    avoidance_rad: float
+    stopped: bool
+    gridlock: str
+    speed_mps: float
+    neighbours: tuple[tuple[int, int, int, int, int], ...]
+    tx_bps: float = 0.0
+    rx_bps: float = 0.0
+    rejects: int = 0
+
+    N_FIELDS = 16
+
+    @classmethod
+    def from_snapshot(cls, snap: AgentSnapshot, sequence: int, stamp_us: int,
+                      tx_bps: float = 0.0, rx_bps: float = 0.0, rejects: int = 0
+                      ) -> AgentReport:
+        def clip(x: float, lo: int, hi: int) -> int:
+            return int(max(lo, min(hi, round(x)))) if math.isfinite(x) else hi
+
+        nb = tuple((v.vehicle_id, clip(v.age_s * 1000, 0, 10**7), clip(v.quality * 1000, 0, 1000),
+                    clip(v.position_m[0] * 100, -10**7, 10**7),
+                    clip(v.position_m[1] * 100, -10**7, 10**7)) for v in snap.neighbours)
+        return cls(snap.vehicle_id, sequence, stamp_us, snap.phase, snap.failsafes,
+                   snap.altitude_m if math.isfinite(snap.altitude_m) else -1.0,
+                   snap.gains_version, snap.local_error, snap.avoidance_rad, snap.stopped,
+                   snap.gridlock, snap.speed_mps, nb, tx_bps, rx_bps, rejects)
+
+    def encode(self) -> bytes:
+        from protocol.messages import pack_message
+
+        err = self.local_error if math.isfinite(self.local_error) else -1.0
+        return pack_message(TYPE_AGENT_REPORT, [
+            int(self.sender), int(self.sequence), int(self.stamp_us), self.phase,
+            list(self.failsafes)[:16], float(self.altitude_m), int(self.gains_version),
+            float(min(err, 1e6)), float(self.avoidance_rad), bool(self.stopped),
+            str(self.gridlock)[:32], float(self.speed_mps),
+            [list(n) for n in self.neighbours][:64], float(self.tx_bps), float(self.rx_bps),
+            int(self.rejects)])
+
+    @classmethod
+    def decode(cls, data: object) -> AgentReport:
+        """Strict decode; raises :class:`protocol.errors.DecodeError` only."""
+        from protocol.errors import DecodeError
+        from protocol.messages import (
+            check_bool,
+            check_float,
+            check_int,
+            check_str,
+            unpack_envelope,
+        )
+
+        try:
+            f = unpack_envelope(data, TYPE_AGENT_REPORT, cls.N_FIELDS, max_bytes=4096)
+            if type(f[4]) is not list or len(f[4]) > 16:
+                raise DecodeError("schema", "failsafes must be a list of <= 16 names")
+            if type(f[12]) is not list or len(f[12]) > 64:
+                raise DecodeError("schema", "neighbours must be a list of <= 64 entries")
+            nbs = []
+            for e in f[12]:
+                if type(e) is not list or len(e) != 5:
+                    raise DecodeError("schema", "neighbour entry must have 5 integers")
+                nbs.append((check_int(e[0], "neighbour id", 0, 65535),
+                            check_int(e[1], "age_ms", 0, 10**7),
+                            check_int(e[2], "quality", 0, 1000),
+                            check_int(e[3], "x_cm", -10**7, 10**7),
+                            check_int(e[4], "y_cm", -10**7, 10**7)))
+            err = check_float(f[7], "local_error", -1.0, 1e6)
+            return cls(
+                sender=check_int(f[0], "sender", 0, 65535),
+                sequence=check_int(f[1], "sequence", 0, 2**32 - 1),
+                stamp_us=check_int(f[2], "stamp_us", 0, 2**63 - 1),
+                phase=check_str(f[3], "phase", 16, tuple(p.value for p in Phase)),
+                failsafes=tuple(check_str(s, "failsafe", 32) for s in f[4]),
+                altitude_m=check_float(f[5], "altitude_m", -1000.0, 20000.0),
+                gains_version=check_int(f[6], "gains_version", 0, 2**31),
+                local_error=err if err >= 0 else float("nan"),
+                avoidance_rad=check_float(f[8], "avoidance_rad", -7.0, 7.0),
+                stopped=check_bool(f[9], "stopped"),
+                gridlock=check_str(f[10], "gridlock", 32),
+                speed_mps=check_float(f[11], "speed_mps", 0.0, 1000.0),
+                neighbours=tuple(nbs),
+                tx_bps=check_float(f[13], "tx_bps", 0.0, 1e9),
+                rx_bps=check_float(f[14], "rx_bps", 0.0, 1e9),
+                rejects=check_int(f[15], "rejects", 0, 2**53),
+            )
+        except DecodeError:
+            raise
+        except Exception as exc:
+            raise DecodeError("internal", f"{type(exc).__name__}: {exc}") from None
+
+    def to_record(self) -> dict[str, object]:
+        """Plain dict for the ground's run record."""
+        return {"id": self.sender, "seq": self.sequence, "stamp_us": self.stamp_us,
+                "phase": self.phase, "failsafes": list(self.failsafes),
+                "alt": round(self.altitude_m, 2), "gains": self.gains_version,
+                "err": None if not math.isfinite(self.local_error) else round(self.local_error, 4),
+                "avoid": round(self.avoidance_rad, 3), "stopped": self.stopped,
+                "gridlock": self.gridlock, "speed": round(self.speed_mps, 3),
+                "nb": [list(n) for n in self.neighbours], "tx_bps": round(self.tx_bps, 1),
+                "rx_bps": round(self.rx_bps, 1), "rejects": self.rejects}

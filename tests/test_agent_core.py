@@ -1,0 +1,280 @@
+"""Agent state machine and failsafes (pure core, time passed in)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from agent.runtime import (
+    AgentCore,
+    AgentInputs,
+    AgentReport,
+    Command,
+    ControlResult,
+    CoreConfig,
+    Mode,
+    NeighbourFix,
+    Odometry,
+    Phase,
+    Telemetry,
+    local_formation_error,
+)
+from deploy.mission import FlightConfig
+from protocol.errors import DecodeError
+
+SHAPE = np.array([[0.0, 0.0], [6.0, 0.0], [3.0, 5.196]])
+
+
+class TowardsShape:
+    """Test controller for the seam: steers to the desired offsets (a known answer)."""
+
+    neighbours = (1, 2)
+
+    def __init__(self, gains: object) -> None:
+        if gains != "ok":
+            raise ValueError("bad gains")
+        self.calls = 0
+
+    def compute(self, t_s, q_local):
+        self.calls += 1
+        u = sum(np.asarray(q) - (SHAPE[j] - SHAPE[0]) for j, q in q_local.items())
+        return ControlResult((float(u[0]) * 0.2, float(u[1]) * 0.2))
+
+
+def tel(alt: float = 0.0, in_air: bool = False, **kw) -> Telemetry:
+    return Telemetry(connected=kw.pop("connected", True), healthy=True, armed=in_air,
+                     in_air=in_air, altitude_m=alt, **kw)
+
+
+class Sim:
+    """Drives an AgentCore through a scripted flight with a trivial vertical model."""
+
+    def __init__(self, flight: FlightConfig | None = None) -> None:
+        self.core = AgentCore(0, SHAPE, CoreConfig(flight=flight or FlightConfig(altitude_m=20)),
+                              controller_factory=TowardsShape)
+        self.t = 0.0
+        self.alt = 0.0
+        self.seq = 0
+        self.events: list[str] = []
+
+    def cmd(self, name: str) -> Command:
+        self.seq += 1
+        return Command(epoch=7, seq=self.seq, name=name)
+
+    def tick(self, *, commands=(), fixes=(), alive=frozenset({1, 2}), ground=True,
+             connected=True, dt=0.1):
+        self.t += dt
+        out = self.core.step(AgentInputs(
+            t_s=self.t, telemetry=tel(self.alt, self.alt > 0.2, connected=connected),
+            fixes=tuple(fixes), alive=alive, ground_alive=ground, commands=tuple(commands)))
+        sp = out.setpoint
+        if sp.mode == Mode.TAKEOFF:
+            self.alt = min(self.alt + 0.5, 3.0)
+        elif sp.mode == Mode.VELOCITY:
+            self.alt -= sp.down_mps * dt * 3
+        elif sp.mode == Mode.LAND:
+            self.alt = max(0.0, self.alt - 1.0)
+        self.events += out.events
+        return out
+
+    def fly_to_hover(self):
+        self.tick()
+        assert self.core.phase == Phase.READY
+        assert self.core.set_gains("ok", 1) is None
+        out = self.tick(commands=[self.cmd("takeoff")])
+        assert out.acks[0].ok
+        for _ in range(400):
+            self.tick()
+            if self.core.phase == Phase.HOVER:
+                break
+        assert self.core.phase == Phase.HOVER
+        assert abs(self.alt - 20) <= 1.0
+
+    def fixes(self, stamp=None):
+        s = self.t if stamp is None else stamp
+        return [NeighbourFix(1, (5.0, 1.0), s, 0.9), NeighbourFix(2, (3.0, 4.0), s, 0.8)]
+
+
+def test_full_flight_and_acks() -> None:
+    s = Sim()
+    s.fly_to_hover()
+    out = s.tick(commands=[s.cmd("start")], fixes=s.fixes())
+    assert out.acks[0].ok and s.core.phase == Phase.FORMATION
+    out = s.tick(fixes=s.fixes())
+    assert out.setpoint.mode == Mode.VELOCITY
+    assert math.hypot(out.setpoint.forward_mps, out.setpoint.right_mps) > 0
+    assert math.hypot(out.setpoint.forward_mps, out.setpoint.right_mps) <= 1.0 + 1e-9
+    out = s.tick(commands=[s.cmd("hold")], fixes=s.fixes())
+    assert s.core.phase == Phase.HOVER and out.setpoint.forward_mps == 0
+    s.tick(commands=[s.cmd("land")])
+    for _ in range(50):
+        s.tick()
+    assert s.core.phase == Phase.LANDED
+    assert any("phase landing -> landed" in e for e in s.events)
+
+
+def test_repeated_command_is_reacked_once_executed() -> None:
+    s = Sim()
+    s.tick()
+    c = s.cmd("takeoff")
+    a1 = s.tick(commands=[c]).acks
+    a2 = s.tick(commands=[c]).acks
+    assert a1 == a2 and a1[0].ok
+    assert s.core.phase in (Phase.TAKEOFF, Phase.CLIMB)
+
+
+def test_refuses_formation_without_gains() -> None:
+    s = Sim()
+    s.tick()
+    s.tick(commands=[s.cmd("takeoff")])
+    for _ in range(400):
+        s.tick()
+    assert s.core.phase == Phase.HOVER
+    out = s.tick(commands=[s.cmd("start")])
+    assert not out.acks[0].ok and "gains" in out.acks[0].reason
+    assert s.core.phase == Phase.HOVER
+    assert s.core.set_gains("garbage", 3) is not None  # invalid gains are refused too
+    assert s.core.controller is None
+
+
+def test_unknown_command_refused() -> None:
+    s = Sim()
+    s.tick()
+    out = s.tick(commands=[Command(1, 1, "selfdestruct")])
+    assert not out.acks[0].ok
+
+
+def test_no_estimate_failsafe_hovers_then_recovers() -> None:
+    s = Sim(FlightConfig(altitude_m=20, no_estimate_hover_s=2.0, estimate_max_age_s=1.0))
+    s.fly_to_hover()
+    s.tick(commands=[s.cmd("start")], fixes=s.fixes())
+    for _ in range(25):
+        out = s.tick()
+    assert "no_estimate" in s.core.failsafes
+    assert (out.setpoint.forward_mps, out.setpoint.right_mps) == (0.0, 0.0)
+    assert s.core.snapshot().failsafes == ("no_estimate",)
+    out = s.tick(fixes=s.fixes())
+    assert "no_estimate" not in s.core.failsafes
+    assert out.setpoint.forward_mps != 0.0
+
+
+def test_stale_estimates_are_not_used() -> None:
+    s = Sim(FlightConfig(altitude_m=20, estimate_max_age_s=1.0))
+    s.fly_to_hover()
+    s.tick(commands=[s.cmd("start")], fixes=s.fixes())
+    ctrl = s.core.controller
+    calls = ctrl.calls
+    for _ in range(15):
+        s.tick()
+    # fixes are 1.5 s old now: the controller is no longer called, the agent hovers
+    out = s.tick()
+    assert ctrl.calls <= calls + 10
+    assert out.setpoint.forward_mps == 0.0
+
+
+def test_neighbour_lost_hovers() -> None:
+    s = Sim()
+    s.fly_to_hover()
+    s.tick(commands=[s.cmd("start")], fixes=s.fixes())
+    out = s.tick(fixes=s.fixes(), alive=frozenset({1}))
+    assert "neighbour_lost:2" in s.core.failsafes
+    assert out.setpoint.forward_mps == 0.0 and out.setpoint.mode == Mode.VELOCITY
+
+
+def test_ground_lost_hover_then_land() -> None:
+    s = Sim(FlightConfig(altitude_m=20, ground_lost_land_s=5.0))
+    s.fly_to_hover()
+    s.tick(commands=[s.cmd("start")], fixes=s.fixes())
+    for _ in range(40):
+        out = s.tick(fixes=s.fixes(), ground=False)
+    assert "ground_lost" in s.core.failsafes and s.core.phase == Phase.FORMATION
+    assert out.setpoint.forward_mps == 0.0
+    for _ in range(30):
+        out = s.tick(fixes=s.fixes(), ground=False)
+    assert s.core.phase in (Phase.LANDING, Phase.LANDED)
+    assert any("ground lost timeout" in e for e in s.events)
+
+
+def test_mavlink_lost_is_flagged_and_recovers() -> None:
+    s = Sim()
+    s.fly_to_hover()
+    for _ in range(30):
+        s.tick(connected=False)
+    assert "mavlink_lost" in s.core.failsafes
+    s.tick()
+    assert "mavlink_lost" not in s.core.failsafes
+    assert any("failsafe on: mavlink_lost" in e for e in s.events)
+
+
+def test_non_finite_fix_dropped() -> None:
+    s = Sim()
+    s.fly_to_hover()
+    s.tick(commands=[s.cmd("start")])
+    out = s.tick(fixes=[NeighbourFix(1, (math.nan, 0.0), s.t), NeighbourFix(2, (1.0, 1.0),
+                                                                            math.inf)])
+    assert any("non-finite" in e for e in out.events)
+    assert s.core.snapshot().neighbours == ()
+
+
+def test_formation_queued_during_climb() -> None:
+    s = Sim()
+    s.tick()
+    s.core.set_gains("ok", 1)
+    s.tick(commands=[s.cmd("takeoff")])
+    out = s.tick(commands=[s.cmd("start")])
+    assert out.acks[0].ok and "queued" in out.acks[0].reason
+    for _ in range(400):
+        s.tick(fixes=s.fixes())
+        if s.core.phase == Phase.FORMATION:
+            break
+    assert s.core.phase == Phase.FORMATION
+
+
+def test_local_error_is_similarity_invariant() -> None:
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        th, sc = rng.uniform(-np.pi, np.pi), rng.uniform(0.3, 3)
+        R = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+        pos = {j: sc * R @ (SHAPE[j] - SHAPE[0]) for j in (1, 2)}
+        assert local_formation_error(pos, SHAPE, 0) < 1e-9
+    bad = {1: np.array([6.0, 0.0]), 2: np.array([12.0, 0.1])}
+    assert local_formation_error(bad, SHAPE, 0) > 0.2
+    assert math.isnan(local_formation_error({1: np.ones(2)}, SHAPE, 0))
+
+
+def test_odometry_carries_fix_through_own_motion() -> None:
+    odo = Odometry()
+    # fly north at 1 m/s while yawing 90 degrees over 2 s
+    for k in range(21):
+        t = k * 0.1
+        odo.update(t, 1.0, 0.0, math.pi / 2 * t / 2.0)
+    # a neighbour 5 m ahead (north) at t = 0 ...
+    q = odo.carry(np.array([5.0, 0.0]), 0.0, 2.0)
+    # ... is 3 m north of us at t = 2; we face east, so it is on our left (-y)
+    assert np.allclose(q, [0.0, -3.0], atol=0.15)
+
+
+def test_report_round_trip_and_rejects() -> None:
+    s = Sim()
+    s.fly_to_hover()
+    s.tick(commands=[s.cmd("start")], fixes=s.fixes())
+    rep = AgentReport.from_snapshot(s.core.snapshot(), 5, 123456, 2100.0, 1800.0, 3)
+    data = rep.encode()
+    assert len(data) < 300
+    back = AgentReport.decode(data)
+    assert back.phase == "formation" and back.sender == 0 and back.rejects == 3
+    assert [n[0] for n in back.neighbours] == [1, 2]
+    rng = np.random.default_rng(0)
+    for _ in range(3000):
+        b = bytearray(data)
+        for _ in range(rng.integers(1, 4)):
+            b[rng.integers(len(b))] = rng.integers(256)
+        try:
+            AgentReport.decode(bytes(b))
+        except DecodeError:
+            pass
+    for junk in (b"", b"\x00" * 10, b"\xff" * 5000, 42):
+        with pytest.raises(DecodeError):
+            AgentReport.decode(junk)

@@ -1,0 +1,129 @@
+"""Ground mission state machine (pure core, time passed in) and ground wire messages."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from ground.station import (
+    AgentView,
+    GainsReply,
+    GroundConfig,
+    GroundStatus,
+    MissionCore,
+    MissionPhase,
+)
+from protocol.errors import DecodeError
+
+ALL = frozenset({0, 1, 2})
+
+
+def views(phase: str, err: float = math.nan, t: float = 0.0, gains: int = 1) -> dict:
+    return {i: AgentView(phase, err, (), gains, 20.0, t) for i in range(3)}
+
+
+def run_to(core: MissionCore, t: float, phase: str, err: float = math.nan, alive=ALL,
+           acks=()):
+    out = core.step(t, alive, views(phase, err, t, core.gains_version), acks)
+    return out
+
+
+def test_nominal_mission() -> None:
+    core = MissionCore(3, GroundConfig(converge_hold_s=2.0, hold_after_converged_s=1.0))
+    out = run_to(core, 0.0, "ready")
+    assert core.phase == MissionPhase.WAIT_AGENTS and not out.commands  # no gains yet
+    core.gains_ready(1, (0, 1, 2))
+    out = run_to(core, 0.1, "ready")
+    assert [c.name for c in out.commands] == ["takeoff"]
+    # every agent acks; no more resends
+    acks = tuple((i, out.commands[0].seq, True, "") for i in range(3))
+    out = run_to(core, 1.5, "climb", acks=acks)
+    assert not out.commands and core.phase == MissionPhase.TAKEOFF
+    out = run_to(core, 10.0, "hover")
+    assert [c.name for c in out.commands] == ["start"] and core.altitude_at_s == 10.0
+    run_to(core, 11.0, "formation", 0.2)
+    run_to(core, 12.0, "formation", 0.04)
+    run_to(core, 13.0, "formation", 0.2)  # not held long enough
+    assert core.phase == MissionPhase.FORMATION
+    for t in (14.0, 15.0, 16.5):
+        out = run_to(core, t, "formation", 0.03)
+    assert core.phase == MissionPhase.HOLD and core.converged and core.converged_at_s == 14.0
+    out = run_to(core, 18.0, "hover")
+    assert "land" in [c.name for c in out.commands]
+    run_to(core, 30.0, "landed")
+    assert core.phase == MissionPhase.DONE and core.success
+
+
+def test_resend_until_acked() -> None:
+    core = MissionCore(3, GroundConfig(resend_s=1.0))
+    core.gains_ready(1, (0, 1, 2))
+    out = run_to(core, 0.0, "ready")
+    seq = out.commands[0].seq
+    out = run_to(core, 1.1, "ready", acks=((0, seq, True, ""),))
+    assert [c.seq for c in out.commands] == [seq]  # resent for 1 and 2
+    out = run_to(core, 2.2, "ready", acks=((1, seq, True, ""), (2, seq, False, "no")))
+    assert not out.commands
+
+
+def test_wait_for_all_alive_and_gains_version() -> None:
+    core = MissionCore(3)
+    core.gains_ready(2, (0, 1, 2))
+    out = core.step(0.0, frozenset({0, 1}), views("ready", gains=2))
+    assert not out.commands
+    out = core.step(0.1, ALL, views("ready", gains=1))  # old gains on the agents
+    assert not out.commands
+    out = core.step(0.2, ALL, views("ready", gains=2))
+    assert out.commands
+
+
+def test_lost_agent_triggers_redesign_and_restart() -> None:
+    core = MissionCore(3)
+    core.gains_ready(1, (0, 1, 2))
+    run_to(core, 0.0, "ready")
+    run_to(core, 5.0, "hover")
+    assert core.phase == MissionPhase.FORMATION
+    out = core.step(6.0, frozenset({0, 1}), views("formation", 0.3, 6.0))
+    assert out.redesign_for == (0, 1) and any("vehicle 2 lost" in e for e in out.events)
+    core.gains_ready(2, (0, 1))
+    v = {0: AgentView("hover", math.nan, ("neighbour_lost:2",), 2, 20, 7.0),
+         1: AgentView("hover", math.nan, ("neighbour_lost:2",), 2, 20, 7.0)}
+    out = core.step(7.0, frozenset({0, 1}), v)
+    assert [c.name for c in out.commands] == ["start"]
+
+
+def test_operator_abort_and_unknown() -> None:
+    core = MissionCore(3, GroundConfig(auto_start=False))
+    core.gains_ready(1, (0, 1, 2))
+    out = run_to(core, 0.0, "ready")
+    assert not out.commands  # waits for the operator
+    out = core.step(0.1, ALL, views("ready"), (), ("start",))
+    assert [c.name for c in out.commands] == ["takeoff"]
+    out = core.step(0.2, ALL, views("climb"), (), ("dance",))
+    assert any("unknown command" in e for e in out.events)
+    out = core.step(0.3, ALL, views("climb"), (), ("abort",))
+    assert [c.name for c in out.commands] == ["abort"] and core.phase == MissionPhase.LANDING
+    run_to(core, 5.0, "landed")
+    assert core.phase == MissionPhase.DONE and not core.success
+
+
+def test_formation_timeout_lands_unsuccessfully() -> None:
+    core = MissionCore(3, GroundConfig(formation_timeout_s=10))
+    core.gains_ready(1, (0, 1, 2))
+    run_to(core, 0.0, "ready")
+    run_to(core, 1.0, "hover")
+    out = run_to(core, 12.0, "formation", 0.5)
+    assert "land" in [c.name for c in out.commands]
+    run_to(core, 20.0, "landed")
+    assert core.phase == MissionPhase.DONE and not core.success
+    assert core.result == "formation timeout"
+
+
+def test_ground_messages_round_trip_and_reject() -> None:
+    st = GroundStatus(5, 9, 1000, "formation", 2, (0, 1))
+    assert GroundStatus.decode(st.encode()) == st
+    gr = GainsReply(1, 2, (0, 1, 2), b"x" * 300)
+    assert GainsReply.decode(gr.encode()) == gr
+    for junk in (b"", b"\x93\x15\x01\x00", st.encode()[:-1], gr.encode()):
+        with pytest.raises(DecodeError):
+            GroundStatus.decode(junk)
