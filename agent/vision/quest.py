@@ -1,0 +1,295 @@
+"""QuEst minimal solver: relative pose from 5 ray correspondences, batched over samples.
+
+Model (Fathian et al., RA-L 2018): rays ``m_i`` (view 1) and ``n_i`` (view 2), any per-ray
+scale, with ``z_i R m_i + t = z'_i n_i`` (``X_cam2 = R @ X_cam1 + t``). The rotation is a
+Hamilton quaternion ``q = (w, x, y, z)`` and ``R(q)`` is written homogeneously as
+``sum_k mu_k(q) R_k`` over the 10 quadratic monomials. Eliminating depths and ``t``
+gives 10 quartics in ``q``; multiplied by ``w, x, y, z`` they form a 40x56 linear system
+in the degree-5 monomials whose 20-dimensional null space holds the solutions. The
+action of ``x/w`` on that null space (a 20x20 matrix) has the solutions as eigenvectors;
+the quaternion is read off the eigenvector without root finding. Translation and depths
+then follow in closed form.
+
+Everything is float64 numpy, batched: rays come in as ``(B, 5, 3)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from itertools import combinations, combinations_with_replacement
+
+import numpy as np
+
+
+def _monomials(degree: int) -> np.ndarray:
+    """Exponent rows ``(n, 4)`` of all degree-``degree`` monomials in (w, x, y, z)."""
+    out = []
+    for combo in combinations_with_replacement(range(4), degree):
+        e = [0, 0, 0, 0]
+        for v in combo:
+            e[v] += 1
+        out.append(e)
+    return np.array(out, dtype=np.int64)
+
+
+MONO2 = _monomials(2)  # 10: w2 wx wy wz x2 xy xz y2 yz z2
+MONO4 = _monomials(4)  # 35
+MONO5 = _monomials(5)  # 56
+_INDEX5 = {tuple(e): i for i, e in enumerate(MONO5)}
+_INDEX4 = {tuple(e): i for i, e in enumerate(MONO4)}
+
+
+def _rotation_basis() -> np.ndarray:
+    """``(10, 3, 3)`` constant matrices ``R_k`` with ``R(q) = sum_k mu_k(q) R_k``."""
+    rk = np.zeros((10, 3, 3))
+    table = {
+        (2, 0, 0, 0): np.eye(3),
+        (0, 2, 0, 0): np.diag([1.0, -1.0, -1.0]),
+        (0, 0, 2, 0): np.diag([-1.0, 1.0, -1.0]),
+        (0, 0, 0, 2): np.diag([-1.0, -1.0, 1.0]),
+        (1, 1, 0, 0): np.array([[0, 0, 0], [0, 0, -2], [0, 2, 0]], dtype=float),
+        (1, 0, 1, 0): np.array([[0, 0, 2], [0, 0, 0], [-2, 0, 0]], dtype=float),
+        (1, 0, 0, 1): np.array([[0, -2, 0], [2, 0, 0], [0, 0, 0]], dtype=float),
+        (0, 1, 1, 0): np.array([[0, 2, 0], [2, 0, 0], [0, 0, 0]], dtype=float),
+        (0, 1, 0, 1): np.array([[0, 0, 2], [0, 0, 0], [2, 0, 0]], dtype=float),
+        (0, 0, 1, 1): np.array([[0, 0, 0], [0, 0, 2], [0, 2, 0]], dtype=float),
+    }
+    for k, e in enumerate(MONO2):
+        rk[k] = table[tuple(e)]
+    return rk
+
+
+R_BASIS = _rotation_basis()
+
+
+def _product_map() -> np.ndarray:
+    """``(100, 35)``: flattened outer product of two quadratics -> quartic coefficients."""
+    p = np.zeros((10, 10, 35))
+    for a, ea in enumerate(MONO2):
+        for b, eb in enumerate(MONO2):
+            p[a, b, _INDEX4[tuple(ea + eb)]] = 1.0
+    return p.reshape(100, 35)
+
+
+_PROD = _product_map()
+#: ``_MUL[v]``: degree-5 index of (v-th variable) x (each degree-4 monomial), shape (4, 35).
+_MUL = np.array([[_INDEX5[tuple(e + np.eye(4, dtype=np.int64)[v])] for e in MONO4]
+                 for v in range(4)])
+#: ``_READ[v]``: degree-5 indices of v^4 * (w, x, y, z): read-off groups, shape (4, 4).
+_READ = np.array([[_INDEX5[tuple(4 * np.eye(4, dtype=np.int64)[v] + np.eye(4, dtype=np.int64)[c])]
+                   for c in range(4)] for v in range(4)])
+PAIRS = np.array(list(combinations(range(5), 2)))  # 10 (i, j), i < j
+TRIPLES = np.array(list(combinations(range(5), 3)))  # 10 (i, j, k)
+_PAIR_INDEX = {tuple(p): r for r, p in enumerate(PAIRS)}
+_TRI_IJ = np.array([_PAIR_INDEX[(i, j)] for i, j, _ in TRIPLES])
+_TRI_IK = np.array([_PAIR_INDEX[(i, k)] for i, _, k in TRIPLES])
+#: Quartics used for the 36x56 system (the 10th is generically in the span of the rest).
+N_QUARTICS_USED = 9
+
+
+@dataclass(frozen=True)
+class QuestCandidates:
+    """All candidate poses from a batch of minimal samples (``M`` candidates in total).
+
+    R: ``(M, 3, 3)`` rotations, t: ``(M, 3)`` unit translations (``X2 = R X1 + t``).
+    sample: ``(M,)`` int index of the sample each candidate came from.
+    real: ``(M,)`` bool, True if from a real eigenvalue (False: real part of a complex one).
+    depths1, depths2: ``(M, 5)`` depths of the sample points along the given rays
+    (for unit t; in units of the ray's own scale).
+    cheiral: ``(M,)`` bool, all 10 depths positive.
+    degenerate: ``(B,)`` bool per sample: the 36x56 system lost rank (near-pure rotation
+    or a degenerate configuration), candidates of such samples are unreliable.
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    sample: np.ndarray
+    real: np.ndarray
+    depths1: np.ndarray
+    depths2: np.ndarray
+    cheiral: np.ndarray
+    degenerate: np.ndarray
+
+
+def quartic_coefficients(m: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """``(B, 10, 35)`` coefficients of the 10 QuEst quartics for rays ``(B, 5, 3)``.
+
+    Quartic for the triple (i, j, k): ``num_ij den_ik - den_ij num_ik`` where
+    ``num_ij = n_j^T R (m_i x m_j)`` and ``den_ij = (n_j x n_i)^T R m_j``.
+    """
+    mi, mj = m[:, PAIRS[:, 0]], m[:, PAIRS[:, 1]]
+    ni, nj = n[:, PAIRS[:, 0]], n[:, PAIRS[:, 1]]
+    num = np.einsum("kab,...a,...b->...k", R_BASIS, nj, np.cross(mi, mj))  # (B, 10, 10)
+    den = np.einsum("kab,...a,...b->...k", R_BASIS, np.cross(nj, ni), mj)
+    bsz = m.shape[0]
+    outer = (num[:, _TRI_IJ, :, None] * den[:, _TRI_IK, None, :]
+             - den[:, _TRI_IJ, :, None] * num[:, _TRI_IK, None, :])
+    return (outer.reshape(bsz, 10, 100) @ _PROD).reshape(bsz, 10, 35)
+
+
+def degree5_system(coef4: np.ndarray, n_quartics: int = N_QUARTICS_USED) -> np.ndarray:
+    """``(B, 4 n_quartics, 56)``: each quartic times w, x, y, z over the degree-5 monomials."""
+    bsz = coef4.shape[0]
+    a = np.zeros((bsz, n_quartics, 4, 56))
+    for v in range(4):
+        a[:, :, v, _MUL[v]] = coef4[:, :n_quartics]
+    return a.reshape(bsz, 4 * n_quartics, 56)
+
+
+def quat_to_rotation(q: np.ndarray) -> np.ndarray:
+    """``(..., 4)`` quaternions (w, x, y, z), any norm -> ``(..., 3, 3)`` rotations."""
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    r = np.empty(q.shape[:-1] + (3, 3))
+    r[..., 0, 0] = w * w + x * x - y * y - z * z
+    r[..., 0, 1] = 2 * (x * y - w * z)
+    r[..., 0, 2] = 2 * (x * z + w * y)
+    r[..., 1, 0] = 2 * (x * y + w * z)
+    r[..., 1, 1] = w * w - x * x + y * y - z * z
+    r[..., 1, 2] = 2 * (y * z - w * x)
+    r[..., 2, 0] = 2 * (x * z - w * y)
+    r[..., 2, 1] = 2 * (y * z + w * x)
+    r[..., 2, 2] = w * w - x * x - y * y + z * z
+    return r
+
+
+def translation_and_depths(R: np.ndarray, m: np.ndarray, n: np.ndarray
+                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Closed-form unit ``t`` and depths for rotations ``(M, 3, 3)`` and rays ``(M, P, 3)``.
+
+    ``t`` is the least-squares null vector of ``c_i = (R m_i) x n_i`` (smallest eigenvector
+    of ``sum c_i c_i^T``), its sign chosen so most depths are positive. Depths ``(M, P)``
+    solve ``z R m + t = z' n`` per point in least squares.
+    """
+    rm = np.einsum("mab,mpb->mpa", R, m)
+    c = np.cross(rm, n)
+    _, vec = np.linalg.eigh(np.einsum("mpa,mpb->mab", c, c))
+    t = vec[:, :, 0]
+    # 2x2 normal equations of [rm, -n] [z, z']^T = -t.
+    a11 = np.einsum("mpa,mpa->mp", rm, rm)
+    a22 = np.einsum("mpa,mpa->mp", n, n)
+    a12 = -np.einsum("mpa,mpa->mp", rm, n)
+    b1 = -np.einsum("mpa,ma->mp", rm, t)
+    b2 = np.einsum("mpa,ma->mp", n, t)
+    det = a11 * a22 - a12 * a12
+    det = np.where(np.abs(det) < 1e-300, 1e-300, det)
+    z1 = (a22 * b1 - a12 * b2) / det
+    z2 = (a11 * b2 - a12 * b1) / det
+    flip = np.sum(z1 > 0, axis=1) + np.sum(z2 > 0, axis=1) < m.shape[1]
+    sgn = np.where(flip, -1.0, 1.0)
+    return t * sgn[:, None], z1 * sgn[:, None], z2 * sgn[:, None]
+
+
+def _real_part_aligned(x: np.ndarray) -> np.ndarray:
+    """Real part of complex vectors ``(..., D)`` after the phase that maximises its norm."""
+    a, b = x.real, x.imag
+    aa = np.sum(a * a, axis=-1)
+    bb = np.sum(b * b, axis=-1)
+    ab = np.sum(a * b, axis=-1)
+    th = 0.5 * np.arctan2(2.0 * ab, aa - bb)
+    return np.cos(th)[..., None] * a + np.sin(th)[..., None] * b
+
+
+def null_space_batch(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Null basis ``(B, 56, 20)`` of ``(B, 36, 56)`` systems via complete QR of ``a^T``.
+
+    Also returns ``(B,)`` the rank indicator ``|r_36| / |r_1|`` (tiny = rank lost).
+    """
+    q, r = np.linalg.qr(np.swapaxes(a, 1, 2), mode="complete")
+    rank_ratio = np.abs(r[:, a.shape[1] - 1, a.shape[1] - 1]) / np.maximum(
+        np.abs(r[:, 0, 0]), 1e-300)
+    return q[:, :, a.shape[1]:], rank_ratio
+
+
+def solve_batch(
+    m: np.ndarray,
+    n: np.ndarray,
+    *,
+    keep_complex: bool = True,
+    complex_ratio_max: float = 1.0,
+    twisted: bool = True,
+    rank_tol: float = 1e-9,
+) -> QuestCandidates:
+    """All QuEst candidates for ``B`` minimal samples of rays ``m``, ``n`` ``(B, 5, 3)``.
+
+    keep_complex: also return the (phase-aligned) real parts of complex eigenvectors whose
+    eigenvalue has ``|Im| / |lambda| <= complex_ratio_max`` (one per conjugate pair).
+    twisted: add each candidate's twisted pair ``(2 t t^T - I) R`` (same essential matrix)
+    so that a rotation near 180 deg, badly read off the x/w action, is recovered through
+    its well-conditioned partner. Cheirality is reported, not enforced.
+    """
+    m = np.asarray(m, dtype=np.float64)
+    n = np.asarray(n, dtype=np.float64)
+    if m.ndim != 3 or m.shape[1:] != (5, 3) or n.shape != m.shape:
+        raise ValueError(f"rays must both be (B, 5, 3); got {m.shape} and {n.shape}")
+    # Rays of unit length keep the system well scaled.
+    m = m / np.linalg.norm(m, axis=2, keepdims=True)
+    n = n / np.linalg.norm(n, axis=2, keepdims=True)
+    coef = quartic_coefficients(m, n)
+    coef /= np.maximum(np.linalg.norm(coef, axis=2, keepdims=True), 1e-300)
+    null, rank_ratio = null_space_batch(degree5_system(coef))
+    degenerate = ~(rank_ratio > rank_tol)
+    a0 = null[:, _MUL[0], :]  # w * (degree-4 monomials)
+    a1 = null[:, _MUL[1], :]  # x * (degree-4 monomials)
+    q0, r0 = np.linalg.qr(a0)
+    act = np.linalg.solve(r0, np.swapaxes(q0, 1, 2) @ a1)
+    ok = np.all(np.isfinite(act), axis=(1, 2))
+    act[~ok] = 0.0
+    lam, vec = np.linalg.eig(act)
+    xs = null.astype(np.complex128) @ vec  # (B, 56, 20) complex solution vectors
+    xs = np.swapaxes(xs, 1, 2)  # (B, 20, 56)
+    im = np.abs(lam.imag)
+    rel = im / np.maximum(np.abs(lam), 1e-300)
+    is_real = rel <= 1e-10
+    keep = is_real.copy()
+    if keep_complex:
+        keep |= (lam.imag > 0) & (rel <= complex_ratio_max)
+    keep &= ok[:, None]
+    bi, ei = np.nonzero(keep)
+    x = _real_part_aligned(xs[bi, ei])  # (M, 56)
+    groups = x[:, _READ]  # (M, 4 groups, 4)
+    best = np.argmax(np.sum(groups * groups, axis=2), axis=1)
+    q = groups[np.arange(len(best)), best]
+    good = np.linalg.norm(q, axis=1) > 0
+    q, bi, real = q[good], bi[good], is_real[bi, ei][good]
+    R = quat_to_rotation(q)
+    mm, nn = m[bi], n[bi]
+    t, z1, z2 = translation_and_depths(R, mm, nn)
+    if twisted:
+        tw = 2.0 * t[:, :, None] * t[:, None, :] - np.eye(3)
+        R2 = tw @ R
+        t2, z1b, z2b = translation_and_depths(R2, mm, nn)
+        R = np.concatenate([R, R2])
+        t = np.concatenate([t, t2])
+        z1 = np.concatenate([z1, z1b])
+        z2 = np.concatenate([z2, z2b])
+        bi = np.concatenate([bi, bi])
+        real = np.concatenate([real, real])
+    cheiral = np.all(z1 > 0, axis=1) & np.all(z2 > 0, axis=1)
+    return QuestCandidates(R=R, t=t, sample=bi, real=real, depths1=z1, depths2=z2,
+                           cheiral=cheiral, degenerate=degenerate)
+
+
+def rotation_only_batch(m: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """Pure-rotation fallback: ``(B, 3, 3)`` least-squares ``R`` with ``n ~ R m`` (Kabsch).
+
+    Rays ``(B, P, 3)`` of any scale (normalised here). Used when the sample is consistent
+    with a rotation alone, where the 5-point system loses rank.
+    """
+    m = m / np.linalg.norm(m, axis=2, keepdims=True)
+    n = n / np.linalg.norm(n, axis=2, keepdims=True)
+    h = np.einsum("bpa,bpc->bac", n, m)
+    u, _, vt = np.linalg.svd(h)
+    d = np.sign(np.linalg.det(u @ vt))
+    u[:, :, 2] *= d[:, None]
+    return u @ vt
+
+
+def solve(m: np.ndarray, n: np.ndarray, **kwargs) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Cheiral candidate poses ``[(R, t), ...]`` for one sample of rays ``(5, 3)``.
+
+    Real-eigenvalue candidates only unless ``keep_complex=True`` is passed.
+    """
+    kwargs.setdefault("keep_complex", False)
+    c = solve_batch(np.asarray(m)[None], np.asarray(n)[None], **kwargs)
+    return [(c.R[i], c.t[i]) for i in np.nonzero(c.cheiral)[0]]

@@ -1,0 +1,309 @@
+"""Robust relative pose (public API): QuEst hypotheses, MSAC, LO-RANSAC, LM refinement.
+
+Convention: ``X_cam2 = R @ X_cam1 + t`` (OpenCV camera frames), ``t`` a unit vector.
+
+- :func:`estimate_relative_pose` takes ``(N, 2)`` pixel matches and the two 3x3 pinhole
+  intrinsics; errors are Sampson errors in the normalised image plane and the threshold
+  is given in pixels (divided by the mean focal length).
+- :func:`estimate_relative_pose_bearings` takes ``(N, 3)`` bearing vectors (any central
+  camera) and a threshold in radians (tangent-plane Sampson error on the unit sphere).
+
+Pipeline: batches of random 5-point samples -> all QuEst candidates (real and filtered
+real parts of complex solutions, plus twisted pairs) -> cheirality on the sample -> MSAC
+score on every point -> local optimisation of each new best (LM on the inliers,
+re-threshold, repeat) -> adaptive stopping on the best inlier ratio -> final LM
+refinement -> per-point depths for inliers. No peer library is used at run time.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agent.vision import epipolar, quest
+
+
+@dataclass(frozen=True)
+class RansacOptions:
+    """Options of the robust estimator.
+
+    max_iterations / min_iterations: bounds on the number of 5-point samples drawn.
+    confidence: probability of drawing at least one all-inlier sample (adaptive stop).
+    batch_size: samples solved together per round (numpy batching).
+    lo_iterations: rounds of (refine on inliers, re-threshold) for each new best model.
+    refine: final LM refinement on the inliers of the best model.
+    keep_complex: use real parts of complex QuEst solutions as extra hypotheses.
+    complex_ratio_max: keep a complex solution only if ``|Im l| / |l|`` is at most this.
+    seed: seed of the sampler (results are deterministic for a given seed).
+    """
+
+    max_iterations: int = 1000
+    min_iterations: int = 16
+    confidence: float = 0.999
+    batch_size: int = 8
+    lo_iterations: int = 3
+    refine: bool = True
+    keep_complex: bool = True
+    complex_ratio_max: float = 1.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.max_iterations < 1 or self.min_iterations < 0:
+            raise ValueError("max_iterations must be >= 1 and min_iterations >= 0")
+        if not 0.0 < self.confidence < 1.0:
+            raise ValueError(f"confidence must be in (0, 1), got {self.confidence}")
+        if self.batch_size < 1 or self.lo_iterations < 0:
+            raise ValueError("batch_size must be >= 1 and lo_iterations >= 0")
+
+
+@dataclass(frozen=True)
+class RelativePose:
+    """Result of the robust estimator.
+
+    ok: False when no pose could be estimated (``reason`` says why; R, t are NaN).
+    R: ``(3, 3)`` rotation, t: ``(3,)`` unit translation, ``X_cam2 = R X_cam1 + t``.
+    inliers: ``(N,)`` bool; num_inliers; iterations: 5-point samples drawn.
+    depths1, depths2: ``(N,)`` depths of each inlier in view 1 / view 2 in units of the
+    (unknown) baseline ``|t|``: camera-frame Z for the pixel API, range along the bearing
+    for the bearings API; NaN for outliers. Multiply by a metric baseline to get metres,
+    or divide a known metric depth by them to recover the baseline.
+    score: final MSAC cost (sum over points of min(err^2, thr^2), normalised units).
+    pure_rotation: the inliers are explained by the rotation alone (no usable parallax),
+    so ``t`` and the depths are not reliable.
+    """
+
+    ok: bool
+    reason: str
+    R: np.ndarray
+    t: np.ndarray
+    inliers: np.ndarray
+    num_inliers: int
+    iterations: int
+    depths1: np.ndarray
+    depths2: np.ndarray
+    score: float = math.inf
+    pure_rotation: bool = False
+    refined: bool = False
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def depths(self) -> np.ndarray:
+        """Alias of ``depths1`` (depths in view 1)."""
+        return self.depths1
+
+
+def _failure(n: int, reason: str, iterations: int = 0) -> RelativePose:
+    nan = np.full(n, np.nan)
+    return RelativePose(ok=False, reason=reason, R=np.full((3, 3), np.nan),
+                        t=np.full(3, np.nan), inliers=np.zeros(n, dtype=bool), num_inliers=0,
+                        iterations=iterations, depths1=nan, depths2=nan.copy())
+
+
+def _check_intrinsics(K: np.ndarray, name: str) -> np.ndarray:
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3):
+        raise ValueError(f"{name} must be 3x3, got shape {K.shape}")
+    if not np.all(np.isfinite(K)):
+        raise ValueError(f"{name} contains NaN or inf")
+    if abs(K[2, 2]) < 1e-12 or np.any(K[2, :2] != 0.0):
+        raise ValueError(f"{name} must have last row [0, 0, k] with k != 0")
+    if not (K[0, 0] > 0 and K[1, 1] > 0):
+        raise ValueError(f"{name} focal lengths must be positive, got {K[0, 0]}, {K[1, 1]}")
+    if np.linalg.cond(K) > 1e12:
+        raise ValueError(f"{name} is singular or degenerate")
+    return K / K[2, 2]
+
+
+def _check_points(x1: np.ndarray, x2: np.ndarray, dim: int) -> tuple[np.ndarray, np.ndarray]:
+    x1 = np.asarray(x1, dtype=np.float64)
+    x2 = np.asarray(x2, dtype=np.float64)
+    if x1.ndim != 2 or x1.shape[1] != dim or x2.shape != x1.shape:
+        raise ValueError(f"points must both be (N, {dim}); got {x1.shape} and {x2.shape}")
+    if x1.shape[0] < 5:
+        raise ValueError(f"need at least 5 correspondences, got {x1.shape[0]}")
+    if not (np.all(np.isfinite(x1)) and np.all(np.isfinite(x2))):
+        raise ValueError("points contain NaN or inf")
+    return x1, x2
+
+
+def estimate_relative_pose(
+    x1: np.ndarray,
+    x2: np.ndarray,
+    K1: np.ndarray,
+    K2: np.ndarray,
+    *,
+    threshold_px: float = 2.0,
+    options: RansacOptions | None = None,
+) -> RelativePose:
+    """Robust relative pose from pixel matches.
+
+    x1, x2: ``(N, 2)`` float pixel coordinates (u right, v down) of matched points, N >= 5.
+    K1, K2: ``(3, 3)`` pinhole intrinsics (pixels). threshold_px: inlier threshold on the
+    Sampson error, pixels. Returns a :class:`RelativePose` (``ok=False`` with a reason
+    when the data admit no pose). Raises ``ValueError`` on malformed input.
+    """
+    x1, x2 = _check_points(x1, x2, 2)
+    K1 = _check_intrinsics(K1, "K1")
+    K2 = _check_intrinsics(K2, "K2")
+    if not (threshold_px > 0 and math.isfinite(threshold_px)):
+        raise ValueError(f"threshold_px must be positive, got {threshold_px}")
+    m = np.linalg.solve(K1, np.column_stack([x1, np.ones(len(x1))]).T).T
+    n = np.linalg.solve(K2, np.column_stack([x2, np.ones(len(x2))]).T).T
+    focal = 0.25 * (K1[0, 0] + K1[1, 1] + K2[0, 0] + K2[1, 1])
+    return _estimate(m, n, threshold_px / focal, spherical=False,
+                     options=options or RansacOptions())
+
+
+def estimate_relative_pose_bearings(
+    b1: np.ndarray,
+    b2: np.ndarray,
+    *,
+    threshold_rad: float = 2.0 / 300.0,
+    options: RansacOptions | None = None,
+) -> RelativePose:
+    """Robust relative pose from ``(N, 3)`` bearing vectors (any norm, non-zero).
+
+    threshold_rad: inlier threshold on the tangent-plane Sampson error (radians).
+    """
+    b1, b2 = _check_points(b1, b2, 3)
+    n1 = np.linalg.norm(b1, axis=1)
+    n2 = np.linalg.norm(b2, axis=1)
+    if np.any(n1 < 1e-12) or np.any(n2 < 1e-12):
+        raise ValueError("bearing vectors must be non-zero")
+    if not (threshold_rad > 0 and math.isfinite(threshold_rad)):
+        raise ValueError(f"threshold_rad must be positive, got {threshold_rad}")
+    return _estimate(b1 / n1[:, None], b2 / n2[:, None], threshold_rad, spherical=True,
+                     options=options or RansacOptions())
+
+
+def _spread_ok(r: np.ndarray) -> bool:
+    u = r / np.linalg.norm(r, axis=1, keepdims=True)
+    c = u - u.mean(axis=0)
+    return float(np.max(np.linalg.norm(c, axis=1))) > 1e-9
+
+
+def _msac(R: np.ndarray, t: np.ndarray, m: np.ndarray, n: np.ndarray, th2: float,
+          spherical: bool) -> tuple[np.ndarray, np.ndarray]:
+    """MSAC costs ``(M,)`` and squared errors ``(M, N)`` of M poses."""
+    e2 = epipolar.sampson_sq(R, t, m, n, spherical)
+    return np.minimum(e2, th2).sum(axis=1), e2
+
+
+def _required_iterations(inlier_ratio: float, confidence: float) -> float:
+    p = inlier_ratio**5
+    if p >= 1.0 - 1e-12:
+        return 0.0
+    if p <= 1e-12:
+        return math.inf
+    return math.log(1.0 - confidence) / math.log(1.0 - p)
+
+
+def _local_optimise(R: np.ndarray, t: np.ndarray, m: np.ndarray, n: np.ndarray, th2: float,
+                    spherical: bool, rounds: int, lm_iterations: int
+                    ) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
+    """Refine on the inliers, re-threshold, repeat; returns the best (R, t, cost, e2)."""
+    cost, e2 = _msac(R[None], t[None], m, n, th2, spherical)
+    best = (R, t, float(cost[0]), e2[0])
+    for _ in range(rounds):
+        inl = best[3] < th2
+        if inl.sum() < 6:
+            break
+        R2, t2, _ = epipolar.refine_pose(best[0], best[1], m[inl], n[inl], spherical=spherical,
+                                         iterations=lm_iterations)
+        cost, e2 = _msac(R2[None], t2[None], m, n, th2, spherical)
+        if not cost[0] < best[2]:
+            break
+        best = (R2, t2, float(cost[0]), e2[0])
+    return best
+
+
+def _estimate(m: np.ndarray, n: np.ndarray, thr: float, *, spherical: bool,
+              options: RansacOptions) -> RelativePose:
+    """Core LO-RANSAC on rays ``m``, ``n`` ``(N, 3)`` with threshold ``thr`` (normalised)."""
+    npts = len(m)
+    if not (_spread_ok(m) and _spread_ok(n)):
+        return _failure(npts, "all points identical: no geometry")
+    rng = np.random.default_rng(options.seed)
+    th2 = thr * thr
+    best_R = best_t = None
+    best_cost = math.inf
+    best_e2 = None
+    iterations = 0
+    needed = max(options.min_iterations, 1)
+    while iterations < min(options.max_iterations, needed):
+        bsz = min(options.batch_size, options.max_iterations - iterations)
+        idx = np.argpartition(rng.random((bsz, npts)), 5, axis=1)[:, :5]
+        iterations += bsz
+        ms, ns = m[idx], n[idx]
+        cands = quest.solve_batch(ms, ns, keep_complex=options.keep_complex,
+                                  complex_ratio_max=options.complex_ratio_max)
+        Rs, ts = cands.R[cands.cheiral], cands.t[cands.cheiral]
+        rot_R, rot_t = _rotation_hypotheses(ms, ns, thr)
+        if len(rot_R):
+            Rs = np.concatenate([Rs, rot_R])
+            ts = np.concatenate([ts, rot_t])
+        if len(Rs) == 0:
+            continue
+        costs, _ = _msac(Rs, ts, m, n, th2, spherical)
+        k = int(np.argmin(costs))
+        if costs[k] < best_cost:
+            R, t, cost, e2 = _local_optimise(Rs[k], ts[k], m, n, th2, spherical,
+                                             options.lo_iterations, 4)
+            best_R, best_t, best_cost, best_e2 = R, t, cost, e2
+            ratio = float(np.mean(e2 < th2))
+            needed = max(options.min_iterations,
+                         min(options.max_iterations,
+                             _required_iterations(ratio, options.confidence)))
+    if best_R is None:
+        return _failure(npts, "no hypothesis passed cheirality", iterations)
+    R, t = best_R, best_t
+    refined = False
+    if options.refine:
+        R, t, cost, e2 = _local_optimise(R, t, m, n, th2, spherical, 3, 20)
+        refined = True
+        best_cost, best_e2 = cost, e2
+    inl = best_e2 < th2
+    if inl.sum() < 5:
+        return _failure(npts, f"only {int(inl.sum())} inliers", iterations)
+    z1, z2 = epipolar.triangulate_depths(R, t, m, n)
+    inl &= (z1 > 0) & (z2 > 0)
+    d1 = np.where(inl, z1, np.nan)
+    d2 = np.where(inl, z2, np.nan)
+    pure = _is_pure_rotation(R, m[inl], n[inl], thr)
+    return RelativePose(ok=True, reason="", R=R, t=t, inliers=inl, num_inliers=int(inl.sum()),
+                        iterations=iterations, depths1=d1, depths2=d2, score=float(best_cost),
+                        pure_rotation=pure, refined=refined)
+
+
+def _angles(R: np.ndarray, m: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """Angles (rad) between ``R m`` and ``n`` for batched rays ``(..., P, 3)``."""
+    rm = np.einsum("...ab,...pb->...pa", R, m)
+    rm = rm / np.linalg.norm(rm, axis=-1, keepdims=True)
+    nn = n / np.linalg.norm(n, axis=-1, keepdims=True)
+    return np.arctan2(np.linalg.norm(np.cross(rm, nn), axis=-1), np.sum(rm * nn, axis=-1))
+
+
+def _rotation_hypotheses(ms: np.ndarray, ns: np.ndarray, thr: float
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation-only hypotheses for samples that a rotation alone explains (no parallax).
+
+    The 5-point system loses rank there; a Kabsch rotation plus the least-squares ``t``
+    is the fallback. Returns ``(K, 3, 3)`` and ``(K, 3)`` (K may be 0).
+    """
+    Rr = quest.rotation_only_batch(ms, ns)
+    ang = _angles(Rr, ms, ns)
+    keep = np.max(ang, axis=1) < 3.0 * thr
+    if not np.any(keep):
+        return np.zeros((0, 3, 3)), np.zeros((0, 3))
+    Rr = Rr[keep]
+    t, _, _ = quest.translation_and_depths(Rr, ms[keep], ns[keep])
+    return Rr, t
+
+
+def _is_pure_rotation(R: np.ndarray, m: np.ndarray, n: np.ndarray, thr: float) -> bool:
+    if len(m) < 5:
+        return False
+    Rr = quest.rotation_only_batch(m[None], n[None])[0]
+    return bool(np.median(_angles(Rr, m, n)) < thr)
