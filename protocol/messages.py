@@ -169,7 +169,7 @@ def _finite_f32(x: float, name: str) -> float:
 DESCRIPTOR_KINDS: dict[int, tuple[str, str, int]] = {
     1: ("rootsift_pca_i8", "i1", 0),  # RootSIFT projected on the shipped PCA basis, int8
     2: ("orb", "u1", 32),  # raw 256-bit ORB
-    3: ("sift_u8", "u1", 128),  # full SIFT, each value <= 255
+    3: ("sift_u8", "u1", 128),  # full RootSIFT x 255, rounded to uint8
 }
 DESCRIPTOR_CODES = {name: code for code, (name, _, _) in DESCRIPTOR_KINDS.items()}
 

@@ -1,0 +1,211 @@
+"""Feature extraction, spatially spread selection and descriptor compression.
+
+Pipeline on the sender: :func:`extract` (SIFT by default, ORB selectable) -> RootSIFT
+(:func:`root_sift`) -> :func:`grid_select` (spread the N sent features over the image by
+response) -> :meth:`PcaBasis.quantize` (project on the shipped PCA basis, int8). The receiver
+keeps its own *full* feature set (projected, not quantised) to match against.
+
+Conventions: keypoints are ``(N, 2)`` float64 pixel coordinates (x right, y down, integer
+values at pixel centres, OpenCV's convention). Descriptors: RootSIFT ``(N, 128)`` float32
+with unit L2 norm; ORB ``(N, 32)`` uint8.
+
+The PCA basis (``agent/vision/data/rootsift_pca32.npz``) was made by
+``agent/vision/train_pca.py`` from simulator imagery of world seeds that the benchmark does
+not use.
+"""
+
+from __future__ import annotations
+
+import functools
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+DATA_DIR = Path(__file__).resolve().parent / "data"
+DEFAULT_BASIS = DATA_DIR / "rootsift_pca32.npz"
+
+
+@dataclass(frozen=True)
+class FeatureSet:
+    """Features of one image.
+
+    keypoints: ``(N, 2)`` float64 px; responses: ``(N,)`` float32 detector score;
+    sizes: ``(N,)`` float32 keypoint diameter px; descriptors: ``(N, 128)`` float32 RootSIFT
+    (``kind="sift"``) or ``(N, 32)`` uint8 (``kind="orb"``); image_size: (width, height).
+    """
+
+    keypoints: np.ndarray
+    descriptors: np.ndarray
+    responses: np.ndarray
+    sizes: np.ndarray
+    kind: str
+    image_size: tuple[int, int]
+
+    @property
+    def n(self) -> int:
+        return int(self.keypoints.shape[0])
+
+    def subset(self, idx: np.ndarray) -> FeatureSet:
+        """The features at indices ``idx`` (in that order)."""
+        return FeatureSet(self.keypoints[idx], self.descriptors[idx], self.responses[idx],
+                          self.sizes[idx], self.kind, self.image_size)
+
+
+@dataclass(frozen=True)
+class ExtractorOptions:
+    """Detector settings. ``max_features`` bounds the full set kept for matching.
+    ``contrast_threshold`` is SIFT's (lower than OpenCV's 0.04: rendered low-texture fields
+    need it); ``fast_threshold`` is ORB's."""
+
+    method: str = "sift"
+    max_features: int = 800
+    contrast_threshold: float = 0.015
+    edge_threshold: float = 10.0
+    n_octave_layers: int = 3
+    fast_threshold: int = 10
+
+
+@functools.lru_cache(maxsize=8)
+def _detector(opts: ExtractorOptions) -> cv2.Feature2D:
+    if opts.method == "sift":
+        return cv2.SIFT_create(nfeatures=opts.max_features, nOctaveLayers=opts.n_octave_layers,
+                               contrastThreshold=opts.contrast_threshold,
+                               edgeThreshold=opts.edge_threshold)
+    if opts.method == "orb":
+        return cv2.ORB_create(nfeatures=opts.max_features, fastThreshold=opts.fast_threshold)
+    raise ValueError(f"unknown feature method {opts.method!r} (sift | orb)")
+
+
+def root_sift(desc: np.ndarray) -> np.ndarray:
+    """RootSIFT (Arandjelovic & Zisserman 2012): L1-normalise, square root -> unit L2.
+    ``(N, 128)`` any non-negative numbers -> ``(N, 128)`` float32."""
+    d = np.asarray(desc, dtype=np.float32)
+    d = d / np.maximum(d.sum(axis=1, keepdims=True), 1e-12)
+    return np.sqrt(d)
+
+
+def extract(image: np.ndarray, options: ExtractorOptions | None = None) -> FeatureSet:
+    """Detect and describe features in an ``(H, W)`` uint8 gray (or BGR) image.
+
+    SIFT descriptors come back as RootSIFT. Features are ordered by decreasing response.
+    """
+    opts = options or ExtractorOptions()
+    img = np.asarray(image)
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    if img.dtype != np.uint8 or img.ndim != 2:
+        raise ValueError(f"image must be (H, W) uint8, got {img.shape} {img.dtype}")
+    h, w = img.shape
+    kps, desc = _detector(opts).detectAndCompute(img, None)
+    dim = 128 if opts.method == "sift" else 32
+    if desc is None or len(kps) == 0:
+        empty = np.zeros((0, dim), np.float32 if opts.method == "sift" else np.uint8)
+        return FeatureSet(np.zeros((0, 2)), empty, np.zeros(0, np.float32),
+                          np.zeros(0, np.float32), opts.method, (w, h))
+    pts = np.array([k.pt for k in kps], dtype=np.float64)
+    resp = np.array([k.response for k in kps], dtype=np.float32)
+    size = np.array([k.size for k in kps], dtype=np.float32)
+    order = np.argsort(-resp, kind="stable")
+    d = root_sift(desc) if opts.method == "sift" else np.asarray(desc, np.uint8)
+    return FeatureSet(pts[order], d[order], resp[order], size[order], opts.method, (w, h))
+
+
+def grid_select(keypoints: np.ndarray, responses: np.ndarray, n: int,
+                image_size: tuple[int, int], grid: tuple[int, int] = (4, 3),
+                min_sep_px: float = 4.0) -> np.ndarray:
+    """Indices of up to ``n`` features spread over a ``grid`` = (cols, rows) of cells.
+
+    Round-robin over cells, each cell giving its next-strongest feature, cells visited in
+    order of their best remaining response; features closer than ``min_sep_px`` to an
+    already chosen one are skipped (duplicate detections at other scales). The returned
+    order is the sending priority: a budget cut keeps the prefix, which stays spread.
+    """
+    kp = np.asarray(keypoints, dtype=np.float64).reshape(-1, 2)
+    r = np.asarray(responses, dtype=np.float64).reshape(-1)
+    if len(kp) == 0 or n <= 0:
+        return np.zeros(0, dtype=np.int64)
+    w, h = image_size
+    gx, gy = grid
+    cx = np.clip((kp[:, 0] / w * gx).astype(int), 0, gx - 1)
+    cy = np.clip((kp[:, 1] / h * gy).astype(int), 0, gy - 1)
+    cell = cy * gx + cx
+    queues: list[list[int]] = []
+    for c in range(gx * gy):
+        members = np.flatnonzero(cell == c)
+        queues.append(list(members[np.argsort(-r[members], kind="stable")]))
+    chosen: list[int] = []
+    chosen_pts = np.zeros((0, 2))
+    sep2 = min_sep_px**2
+    while len(chosen) < n and any(queues):
+        live = [c for c in range(len(queues)) if queues[c]]
+        live.sort(key=lambda c: -r[queues[c][0]])
+        for c in live:
+            while queues[c]:
+                i = queues[c].pop(0)
+                if len(chosen_pts) and np.min(((chosen_pts - kp[i]) ** 2).sum(1)) < sep2:
+                    continue
+                chosen.append(i)
+                chosen_pts = np.vstack([chosen_pts, kp[i]])
+                break
+            if len(chosen) >= n:
+                break
+    return np.asarray(chosen, dtype=np.int64)
+
+
+@dataclass(frozen=True)
+class PcaBasis:
+    """Linear compression of RootSIFT: ``y = components @ (d - mean)``, quantised per
+    dimension with step ``steps`` to int8.
+
+    mean: ``(128,)`` float32; components: ``(D, 128)`` float32 orthonormal rows;
+    steps: ``(D,)`` float32 quantisation step per output dimension; basis_id: CRC32 of the
+    arrays (sent in each FeatureFrame so mismatched bases are detected).
+    """
+
+    mean: np.ndarray
+    components: np.ndarray
+    steps: np.ndarray
+    basis_id: int
+
+    @property
+    def dim(self) -> int:
+        return int(self.components.shape[0])
+
+    @staticmethod
+    def make(mean: np.ndarray, components: np.ndarray, steps: np.ndarray) -> PcaBasis:
+        m = np.asarray(mean, np.float32)
+        c = np.asarray(components, np.float32)
+        s = np.asarray(steps, np.float32)
+        bid = zlib.crc32(m.tobytes() + c.tobytes() + s.tobytes())
+        return PcaBasis(m, c, s, bid)
+
+    def project(self, desc: np.ndarray) -> np.ndarray:
+        """``(N, 128)`` RootSIFT -> ``(N, D)`` float32 (not quantised)."""
+        return ((np.asarray(desc, np.float32) - self.mean) @ self.components.T).astype(np.float32)
+
+    def quantize(self, desc: np.ndarray) -> np.ndarray:
+        """``(N, 128)`` RootSIFT -> ``(N, D)`` int8 codes."""
+        q = np.rint(self.project(desc) / self.steps)
+        return np.clip(q, -127, 127).astype(np.int8)
+
+    def dequantize(self, codes: np.ndarray) -> np.ndarray:
+        """``(N, D)`` int8 codes -> ``(N, D)`` float32 in the projected space."""
+        return np.asarray(codes, np.float32) * self.steps
+
+    def save(self, path: Path) -> None:
+        np.savez_compressed(path, mean=self.mean, components=self.components.astype(np.float16),
+                            steps=self.steps)
+
+    @staticmethod
+    def load(path: Path) -> PcaBasis:
+        with np.load(path) as z:
+            return PcaBasis.make(z["mean"], z["components"].astype(np.float32), z["steps"])
+
+
+@functools.lru_cache(maxsize=4)
+def load_basis(path: str | None = None) -> PcaBasis:
+    """The shipped PCA basis (or the one at ``path``), cached."""
+    return PcaBasis.load(Path(path) if path else DEFAULT_BASIS)

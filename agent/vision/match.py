@@ -1,0 +1,121 @@
+"""Matching a neighbour's compressed features against the agent's own full feature set.
+
+Nearest neighbours by L2 distance (PCA-projected RootSIFT) or Hamming distance (ORB), with
+Lowe's ratio test on the two nearest own features and a mutual (cross) check: a pair is
+kept only if each is the other's nearest neighbour.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from agent.vision.features import FeatureSet, PcaBasis
+from protocol.messages import FeatureFrame
+
+
+@dataclass(frozen=True)
+class Matches:
+    """Putative correspondences. ``query``: ``(M,)`` indices into the neighbour's features;
+    ``train``: ``(M,)`` indices into the agent's own features; ``distance`` ``(M,)`` and
+    ``ratio`` ``(M,)`` (nearest / second nearest distance, < 1)."""
+
+    query: np.ndarray
+    train: np.ndarray
+    distance: np.ndarray
+    ratio: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return int(self.query.shape[0])
+
+
+def _empty() -> Matches:
+    z = np.zeros(0, dtype=np.int64)
+    return Matches(z, z, np.zeros(0), np.zeros(0))
+
+
+def _select(d: np.ndarray, ratio: float, mutual: bool) -> Matches:
+    """Ratio test + mutual check on a ``(Nq, Nt)`` distance matrix."""
+    nq, nt = d.shape
+    if nq == 0 or nt < 2:
+        return _empty()
+    part = np.argpartition(d, 1, axis=1)[:, :2]
+    rows = np.arange(nq)
+    d0 = d[rows, part[:, 0]]
+    d1 = d[rows, part[:, 1]]
+    swap = d1 < d0
+    best = np.where(swap, part[:, 1], part[:, 0])
+    first = np.minimum(d0, d1)
+    second = np.maximum(d0, d1)
+    r = first / np.maximum(second, 1e-12)
+    keep = r < ratio
+    if mutual:
+        back = np.argmin(d, axis=0)
+        keep &= back[best] == rows
+    q = np.flatnonzero(keep)
+    return Matches(q, best[q].astype(np.int64), first[q], r[q])
+
+
+def match_l2(query: np.ndarray, train: np.ndarray, *, ratio: float = 0.85,
+             mutual: bool = True) -> Matches:
+    """Match ``(Nq, D)`` float descriptors against ``(Nt, D)`` by Euclidean distance."""
+    q = np.asarray(query, np.float32)
+    t = np.asarray(train, np.float32)
+    if q.ndim != 2 or t.ndim != 2 or (len(q) and len(t) and q.shape[1] != t.shape[1]):
+        raise ValueError(f"descriptor shapes {q.shape} and {t.shape} do not match")
+    d2 = (q * q).sum(1)[:, None] + (t * t).sum(1)[None, :] - 2.0 * (q @ t.T)
+    return _select(np.sqrt(np.maximum(d2, 0.0)), ratio, mutual)
+
+
+def match_hamming(query: np.ndarray, train: np.ndarray, *, ratio: float = 0.85,
+                  mutual: bool = True) -> Matches:
+    """Match ``(Nq, 32)`` uint8 binary descriptors by Hamming distance."""
+    q = np.ascontiguousarray(query, np.uint8)
+    t = np.ascontiguousarray(train, np.uint8)
+    if len(q) == 0 or len(t) < 2:
+        return _empty()
+    d = cv2.batchDistance(q, t, cv2.CV_32S, normType=cv2.NORM_HAMMING)[0].astype(np.float64)
+    return _select(d, ratio, mutual)
+
+
+def own_descriptors_for(frame: FeatureFrame, own: FeatureSet, basis: PcaBasis | None
+                        ) -> np.ndarray:
+    """The agent's own descriptors in the space of the neighbour's frame."""
+    if frame.descriptor_kind == "rootsift_pca_i8":
+        if basis is None or basis.basis_id != frame.basis_id:
+            raise ValueError(f"frame uses PCA basis {frame.basis_id}, have "
+                             f"{None if basis is None else basis.basis_id}")
+        return basis.project(own.descriptors)
+    if frame.descriptor_kind == "sift_u8":
+        return own.descriptors
+    return own.descriptors
+
+
+def match_frame(frame: FeatureFrame, own: FeatureSet, basis: PcaBasis | None, *,
+                ratio: float = 0.85, own_projected: np.ndarray | None = None
+                ) -> tuple[np.ndarray, np.ndarray, Matches]:
+    """Match a received frame against the agent's own features.
+
+    Returns ``(x_own (M, 2), x_neighbour (M, 2), matches)`` pixel coordinates.
+    ``own_projected`` may carry :func:`own_descriptors_for`'s result computed once per own
+    frame (it is the same for every neighbour).
+    """
+    if frame.descriptor_kind == "orb":
+        if own.kind != "orb":
+            raise ValueError("ORB frame needs an ORB own feature set")
+        m = match_hamming(frame.descriptors, own.descriptors, ratio=ratio)
+    else:
+        if own.kind != "sift":
+            raise ValueError("SIFT frame needs a SIFT own feature set")
+        own_d = own_projected if own_projected is not None else own_descriptors_for(
+            frame, own, basis)
+        if frame.descriptor_kind == "rootsift_pca_i8":
+            assert basis is not None
+            q = basis.dequantize(frame.descriptors)
+        else:
+            q = frame.descriptors.astype(np.float32) / 255.0
+        m = match_l2(q, own_d, ratio=ratio)
+    return own.keypoints[m.train], frame.keypoints_px()[m.query], m
