@@ -21,11 +21,13 @@ neighbours' messages. **Never horizontal position.**
 from __future__ import annotations
 
 import math
+import time
 from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from enum import StrEnum
-from typing import Protocol
+from pathlib import Path
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -712,3 +714,483 @@ class AgentReport:
                 "gridlock": self.gridlock, "speed": round(self.speed_mps, 3),
                 "nb": [list(n) for n in self.neighbours], "tx_bps": round(self.tx_bps, 1),
                 "rx_bps": round(self.rx_bps, 1), "rejects": self.rejects}
+
+
+# --------------------------------------------------------------------------- controller glue
+
+
+class GainsController:
+    """Formation controller of one agent built from the ground's gains file.
+
+    ``active`` lists the vehicle ids in slot order of the gains design; this agent flies
+    slot ``active.index(vehicle_id)``. ``compute`` applies the control law
+    ``u_i = sum_j A_ij q_j^i`` (``agent.control``), collision avoidance on the agent's own
+    estimated neighbour positions, and saturation.
+    """
+
+    def __init__(self, gains_text: bytes, active: tuple[int, ...], vehicle_id: int,
+                 flight: FlightConfig, gain_scale: float = 1.0) -> None:
+        from ground.gains import loads_gains
+
+        design = loads_gains(gains_text)
+        if vehicle_id not in active:
+            raise ValueError(f"vehicle {vehicle_id} is not in the active set {list(active)}")
+        if design.n != len(active):
+            raise ValueError(f"gains for {design.n} agents, active set has {len(active)}")
+        if not design.eig_ok:
+            raise ValueError("gains failed their eigen-checks")
+        self.design = design
+        self.active = tuple(active)
+        self.slot = self.active.index(vehicle_id)
+        self.gains = design.agent_gains(self.slot)
+        self.neighbours = tuple(self.active[s] for s in self.gains.neighbours)
+        self.flight = flight
+        self.gain_scale = float(gain_scale)
+
+    def compute(self, t_s: float, q_local: Mapping[int, np.ndarray]) -> ControlResult:
+        u = np.zeros(2)
+        for block, j in zip(self.gains.blocks, self.neighbours, strict=True):
+            if j in q_local:
+                u += np.asarray(block)[:2, :2] @ np.asarray(q_local[j], float)[:2]
+        u *= self.gain_scale
+        speed = float(np.hypot(*u))
+        if speed > self.flight.max_speed_mps:
+            u *= self.flight.max_speed_mps / speed
+        return ControlResult((float(u[0]), float(u[1])))
+
+
+# --------------------------------------------------------------------------- the shell
+
+
+class AgentShell:
+    """Wires camera -> features -> transport -> neighbour poses -> core -> autopilot.
+
+    Runs the control loop on asyncio at ``flight.control_rate_hz``; the vision work
+    (feature extraction, matching, relative pose) runs on its own thread so the control
+    loop never waits for it. Every external input is decoded strictly; rejects are counted
+    and reported in status.
+    """
+
+    def __init__(self, mission: Any, vehicle_id: int, transport: Any, autopilot: Any,
+                 camera: Any | None, out_dir: Path | None = None,
+                 log: Callable[[str], None] | None = None) -> None:
+        import threading
+
+        from protocol.errors import RejectCounter
+        from protocol.keys import FleetKeys
+
+        self.mission = mission
+        self.vid = int(vehicle_id)
+        self.keys = FleetKeys.for_fleet(mission.fleet)
+        self.transport = transport
+        self.autopilot = autopilot
+        self.camera = camera
+        self.flight = mission.flight
+        self.rejects = RejectCounter()
+        self._print = log or (lambda s: print(s, flush=True))
+        self._t0 = time.monotonic()
+        shape = np.asarray(mission.formation.shape, float)
+        self.core = AgentCore(self.vid, shape, CoreConfig(flight=mission.flight),
+                              controller_factory=self._make_controller)
+        self.graph_neighbours = mission.formation.neighbours(self.vid)
+        self._fix_lock = threading.Lock()
+        self._fixes: list[NeighbourFix] = []
+        self._stop = threading.Event()
+        self._epoch = -1
+        self._ground_phase = ""
+        self._ground_gains_version = 0
+        self._ground_active: tuple[int, ...] = ()
+        self._gains_wanted = True
+        self._gains_fetching = False
+        self._last_ground_status = -1e9
+        self._ack_seq = 0
+        self._status_seq = 0
+        self.vision_stats: dict[str, float] = {"frames": 0, "sent": 0, "skipped": 0,
+                                                "received": 0, "fixes": 0, "no_pose": 0}
+        self._record = None
+        if out_dir is not None:
+            Path(out_dir).mkdir(parents=True, exist_ok=True)
+            self._record = open(Path(out_dir) / f"agent{self.vid}.jsonl", "a",  # noqa: SIM115
+                                buffering=1)
+        self.drop_features = 0.0  # receive-side loss injected on the feature streams
+        self._tx_window: deque[tuple[float, int]] = deque()
+        self._rx_window: deque[tuple[float, int]] = deque()
+
+    # ---------------------------------------------------------------- logging
+    def now(self) -> float:
+        return time.monotonic() - self._t0
+
+    def log(self, text: str) -> None:
+        self._print(f"[agent{self.vid} {self.now():7.1f}s] {text}")
+        self.record("event", text=text)
+
+    def record(self, kind: str, **data: Any) -> None:
+        if self._record is not None:
+            import json
+
+            self._record.write(json.dumps({"t": round(self.now(), 3), "wall": time.time(),
+                                           "kind": kind, **data}) + "\n")
+
+    # ---------------------------------------------------------------- gains
+    def _make_controller(self, gains: object) -> FormationController:
+        text, active = gains  # type: ignore[misc]
+        return GainsController(text, active, self.vid, self.flight)
+
+    def _fetch_gains(self) -> None:
+        """Query the ground's gains queryable (blocking; runs on a worker thread)."""
+        from ground.station import GainsReply
+        from protocol.errors import DecodeError
+
+        try:
+            replies = self.transport.session.get(self.keys.gains(self.vid), timeout=3.0)
+            for reply in replies:
+                if reply.ok is None:
+                    continue
+                try:
+                    gr = GainsReply.decode(reply.ok.payload.to_bytes())
+                except DecodeError as exc:
+                    self.rejects.add("gains", exc.reason)
+                    continue
+                if gr.vehicle_id != self.vid:
+                    self.rejects.add("gains", "vehicle")
+                    continue
+                err = self.core.set_gains((gr.gains, gr.active), gr.gains_version)
+                if err:
+                    self.log(f"gains v{gr.gains_version} refused: {err}")
+                else:
+                    ctrl = self.core.controller
+                    self.log(f"gains v{gr.gains_version} installed: slot {ctrl.slot}, "  # type: ignore[union-attr]
+                             f"neighbours {list(ctrl.neighbours)}")
+                    self._gains_wanted = False
+                break
+        except Exception as exc:  # ground not up yet, session closing, ...
+            self.record("gains_fetch_failed", error=f"{type(exc).__name__}: {exc}")
+        finally:
+            self._gains_fetching = False
+
+    # ---------------------------------------------------------------- inputs
+    def _commands(self) -> tuple[Command, ...]:
+        from protocol.messages import Command as CmdMsg
+        from protocol.messages import decode_counted
+
+        out = []
+        for item in self._cmd_inbox.drain():
+            msg = decode_counted(item.payload, "cmd", self.rejects, CmdMsg.decode)
+            if msg is None:
+                continue
+            if msg.target not in (-1, self.vid):
+                continue
+            epoch = int(msg.args.get("epoch", 0))
+            out.append(Command(epoch, msg.sequence, msg.command,
+                               int(msg.args.get("gains_version", 0))))
+        return tuple(out)
+
+    def _ground_status(self) -> None:
+        from ground.station import GroundStatus
+        from protocol.messages import decode_counted
+
+        for item in self._gstatus_inbox.drain():
+            st = decode_counted(item.payload, "ground_status", self.rejects, GroundStatus.decode)
+            if st is None:
+                continue
+            self._last_ground_status = self.now()
+            self._ground_phase = st.phase
+            self._ground_active = st.active
+            if st.gains_version != self.core.gains_version and self.vid in st.active:
+                self._gains_wanted = True
+            self._ground_gains_version = st.gains_version
+
+    def _alive(self) -> frozenset[int]:
+        ids = set()
+        for key in self._presence.alive():
+            try:
+                ids.add(int(key.rsplit("/", 1)[1]))
+            except ValueError:
+                continue
+        return frozenset(ids)
+
+    # ---------------------------------------------------------------- link usage
+    def _window_bps(self, win: deque[tuple[float, int]]) -> float:
+        now = self.now()
+        while win and win[0][0] < now - 1.0:
+            win.popleft()
+        return float(sum(b for _, b in win))
+
+    # ---------------------------------------------------------------- status
+    def _publish_status(self) -> None:
+        self._status_seq += 1
+        rep = AgentReport.from_snapshot(
+            self.core.snapshot(), self._status_seq, int(time.time() * 1e6),
+            tx_bps=self._window_bps(self._tx_window), rx_bps=self._window_bps(self._rx_window),
+            rejects=self.rejects.total)
+        self.transport.publish(self.keys.status(self.vid), rep.encode())
+
+    def _publish_acks(self, acks: tuple[Ack, ...]) -> None:
+        from protocol.messages import Ack as AckMsg
+
+        for a in acks:
+            self._ack_seq += 1
+            msg = AckMsg(self.vid, self._ack_seq, int(time.time() * 1e6), a.seq, a.ok, a.reason)
+            self.transport.publish(self.keys.ack(self.vid), msg.encode())
+
+    # ---------------------------------------------------------------- vision thread
+    def _vision_loop(self) -> None:
+        link = VisionLink(self)
+        while not self._stop.is_set():
+            try:
+                busy = link.step()
+            except Exception as exc:  # keep the agent flying; the failure is logged
+                self.log(f"vision step failed: {type(exc).__name__}: {exc}")
+                busy = False
+            if not busy:
+                self._stop.wait(0.02)
+
+    def push_fix(self, fix: NeighbourFix) -> None:
+        with self._fix_lock:
+            self._fixes.append(fix)
+
+    def _take_fixes(self) -> tuple[NeighbourFix, ...]:
+        with self._fix_lock:
+            out, self._fixes = tuple(self._fixes), []
+        return out
+
+    # ---------------------------------------------------------------- main loop
+    async def run(self, max_runtime_s: float | None = None) -> int:
+        import asyncio
+        import threading
+
+        tr, k = self.transport, self.keys
+        tr.declare_token(k.alive_uav(self.vid))
+        self._presence = tr.watch_presence(k.alive_uav_all)
+        self._ground_presence = tr.watch_presence(k.alive_ground)
+        self._cmd_inbox = tr.subscribe(k.command, maxsize=64)
+        self._gstatus_inbox = tr.subscribe(k.ground_status, maxsize=16)
+        self.log(f"connecting to the autopilot on {self.autopilot.url}")
+        while not self._stop.is_set():
+            try:
+                await self.autopilot.connect(timeout_s=10.0)
+                break
+            except TimeoutError as exc:
+                self.log(f"{exc}; retrying")
+        vision = threading.Thread(target=self._vision_loop, name="vision", daemon=True)
+        if self.camera is not None:
+            vision.start()
+        period = 1.0 / self.flight.control_rate_hz
+        next_tick = time.monotonic()
+        last_status = -1e9
+        landed_done_since: float | None = None
+        try:
+            while not self._stop.is_set():
+                next_tick += period
+                t = self.now()
+                self._ground_status()
+                if self._gains_wanted and not self._gains_fetching:
+                    self._gains_fetching = True
+                    threading.Thread(target=self._fetch_gains, daemon=True).start()
+                ground_alive = bool(self._ground_presence.alive()) and \
+                    t - self._last_ground_status < 3.0
+                inp = AgentInputs(t_s=t, telemetry=self.autopilot.telemetry(),
+                                  fixes=self._take_fixes(), alive=self._alive(),
+                                  ground_alive=ground_alive, commands=self._commands())
+                out = self.core.step(inp)
+                for e in out.events:
+                    self.log(e)
+                self._publish_acks(out.acks)
+                await self.autopilot.apply(out.setpoint)
+                if t - last_status >= 1.0:
+                    last_status = t
+                    self._publish_status()
+                    snap = self.core.snapshot()
+                    self.record("status", phase=snap.phase, failsafes=list(snap.failsafes),
+                                err=None if math.isnan(snap.local_error) else snap.local_error,
+                                alt=snap.altitude_m, vision=dict(self.vision_stats),
+                                rejects=self.rejects.snapshot())
+                if self.core.phase == Phase.LANDED and self._ground_phase in ("done",
+                                                                              "aborted"):
+                    landed_done_since = landed_done_since or t
+                    if t - landed_done_since > 2.0:
+                        self.log("mission over: exiting")
+                        break
+                if max_runtime_s is not None and t > max_runtime_s:
+                    break
+                await asyncio.sleep(max(0.0, next_tick - time.monotonic()))
+                if time.monotonic() - next_tick > 1.0:
+                    next_tick = time.monotonic()  # fell far behind: do not burst
+        finally:
+            self._stop.set()
+            if vision.is_alive():
+                vision.join(timeout=3.0)
+            await self.autopilot.close()
+            if self._record is not None:
+                self._record.close()
+                self._record = None
+        return 0
+
+    def stop(self) -> None:
+        self._stop.set()
+
+
+# --------------------------------------------------------------------------- vision link
+
+
+@dataclass
+class _OwnFrame:
+    t_s: float  # agent clock when the frame was taken from the camera
+    stamp_us: int  # camera (sim) clock
+    features: Any  # agent.vision.features.FeatureSet
+    projected: Any  # (N, D) float32 descriptors in the PCA space (for matching)
+    frame: Any  # agent.camera.Frame
+    altitude_m: float
+
+
+class VisionLink:
+    """The agent's vision loop (runs on the shell's vision thread).
+
+    Own frame: extract RootSIFT, send the budgeted, grid-spread, PCA-compressed subset to
+    the neighbours (``FeatureRatePlanner`` keeps every 1 s window inside the stream's share of
+    the link budget). Neighbour frames: match against the own frame closest in capture
+    time, estimate the neighbour's metric position in this agent's level frame
+    (``agent.vision.neighbor_pose``), hand a :class:`NeighbourFix` to the core.
+    """
+
+    #: share of the per-link budget given to the feature stream (status, acks and
+    #: coordination messages use the rest)
+    FEATURE_SHARE = 0.6
+
+    def __init__(self, shell: AgentShell) -> None:
+        from agent.vision.features import ExtractorOptions, load_basis
+        from protocol.budget import FeatureRatePlanner
+        from protocol.transport import FaultSpec
+
+        self.shell = shell
+        m = shell.mission
+        self.vehicle = m.vehicle(shell.vid)
+        self.basis = load_basis()
+        self.options = ExtractorOptions()
+        cam = self.vehicle.camera
+        probe = self._encode_probe()
+        self.planner = FeatureRatePlanner(
+            budget_bytes_per_s=m.link.budget_bytes_per_s * self.FEATURE_SHARE,
+            header_bytes=probe, feature_bytes=4 + self.basis.dim,
+            target_rate_hz=cam.rate_hz, max_features=60, min_features=20)
+        self.own: deque[_OwnFrame] = deque(maxlen=6)
+        self.seq = 0
+        drop = getattr(shell, "drop_features", 0.0)
+        faults = FaultSpec(drop_prob=drop) if drop > 0 else None
+        self.inboxes = {j: shell.transport.subscribe(shell.keys.features(j), maxsize=4,
+                                                     faults=faults)
+                        for j in shell.graph_neighbours}
+
+    def _encode_probe(self) -> int:
+        """Encoded size of a zero-feature frame (the planner's header cost)."""
+        from protocol.messages import FeatureFrame
+
+        f = FeatureFrame(sender=self.shell.vid, sequence=2**31, stamp_us=2**50, camera_id=0,
+                         intrinsics=(160.0, 160.0, 160.0, 120.0), width=320, height=240,
+                         mount_pitch_deg=90.0, altitude_m=20.0, roll_rad=0.01, pitch_rad=0.01,
+                         descriptor_kind="rootsift_pca_i8", basis_id=self.basis.basis_id,
+                         keypoints_q=np.zeros((0, 2), np.uint16),
+                         descriptors=np.zeros((0, self.basis.dim), np.int8))
+        return len(f.encode())
+
+    def step(self) -> bool:
+        """One pass; True if it did any work."""
+        busy = False
+        cam = self.shell.camera
+        frame = cam.latest() if cam is not None else None
+        if frame is not None:
+            self._own_frame(frame)
+            busy = True
+        for j, inbox in self.inboxes.items():
+            items = inbox.drain()
+            if not items:
+                continue
+            self.shell.vision_stats["received"] += len(items)
+            for it in items:
+                self.shell._rx_window.append((self.shell.now(), len(it.payload) + 63))
+            self._neighbour_frame(j, items[-1].payload)
+            busy = True
+        return busy
+
+    def _own_frame(self, frame: Any) -> None:
+        from agent.vision.features import extract, grid_select
+        from protocol.messages import FeatureFrame
+
+        sh = self.shell
+        t = sh.now()
+        tel = sh.autopilot.telemetry()
+        alt = tel.altitude_m
+        feats = extract(frame.image, self.options)
+        sh.vision_stats["frames"] += 1
+        projected = self.basis.project(feats.descriptors) if feats.n else \
+            np.zeros((0, self.basis.dim), np.float32)
+        self.own.append(_OwnFrame(t, int(frame.stamp_us), feats, projected, frame, alt))
+        if not math.isfinite(alt) or alt < 2.0 or feats.n == 0:
+            return  # on the ground: nothing worth sending
+        now = time.monotonic()
+        n = self.planner.features_now(now, feats.n)
+        if n == 0:
+            sh.vision_stats["skipped"] += 1
+            return
+        idx = grid_select(feats.keypoints, feats.responses, n, feats.image_size)
+        K = np.asarray(frame.K, float)
+        self.seq += 1
+        msg = FeatureFrame(
+            sender=sh.vid, sequence=self.seq, stamp_us=int(frame.stamp_us),
+            camera_id=int(frame.camera_id), intrinsics=(K[0, 0], K[1, 1], K[0, 2], K[1, 2]),
+            width=frame.width, height=frame.height, mount_pitch_deg=float(frame.mount_pitch_deg),
+            altitude_m=float(alt), roll_rad=float(frame.roll_rad), pitch_rad=float(frame.pitch_rad),
+            descriptor_kind="rootsift_pca_i8", basis_id=self.basis.basis_id,
+            keypoints_q=FeatureFrame.quantize_keypoints(feats.keypoints[idx]),
+            descriptors=self.basis.quantize(feats.descriptors[idx]))
+        data = msg.encode()
+        if not self.planner.commit(now, len(data)):
+            sh.vision_stats["skipped"] += 1
+            return
+        sh.transport.publish(sh.keys.features(sh.vid), data)
+        sh.vision_stats["sent"] += 1
+        sh._tx_window.append((sh.now(), len(data) + 63))
+
+    def _neighbour_frame(self, j: int, payload: bytes) -> None:
+        from protocol.messages import FeatureFrame, decode_counted
+
+        sh = self.shell
+        fr = decode_counted(payload, "features", sh.rejects, FeatureFrame.decode)
+        if fr is None:
+            return
+        if fr.sender != j:
+            sh.rejects.add("features", "sender")
+            return
+        if not self.own:
+            return
+        own = min(self.own, key=lambda o: abs(o.stamp_us - fr.stamp_us))
+        if abs(own.stamp_us - fr.stamp_us) > 600_000:
+            sh.vision_stats["no_pose"] += 1
+            return
+        fix = self._estimate(j, fr, own)
+        if fix is None:
+            sh.vision_stats["no_pose"] += 1
+            return
+        sh.vision_stats["fixes"] += 1
+        sh.push_fix(fix)
+        sh.record("fix", j=j, stamp_us=own.stamp_us, nb_stamp_us=fr.stamp_us,
+                  x=round(fix.position_m[0], 3), y=round(fix.position_m[1], 3),
+                  q=round(fix.quality, 3))
+
+    def _estimate(self, j: int, fr: Any, own: _OwnFrame) -> NeighbourFix | None:
+        """Match and estimate; None when there is no trustworthy pose."""
+        from agent.vision import neighbor_pose
+        from agent.vision.match import match_frame
+
+        x_own, x_nb, _ = match_frame(fr, own.features, self.basis, own_projected=own.projected)
+        if len(x_own) < 8:
+            return None
+        est = neighbor_pose.estimate_neighbour(
+            x_own, x_nb, own.frame, fr, own_altitude_m=own.altitude_m)
+        if est is None or not getattr(est, "ok", True):
+            return None
+        pos = np.asarray(est.position_m, float)[:2]
+        if not np.all(np.isfinite(pos)):
+            return None
+        return NeighbourFix(j, (float(pos[0]), float(pos[1])), own.t_s,
+                            float(getattr(est, "quality", 1.0)))

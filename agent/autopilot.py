@@ -1,0 +1,264 @@
+"""The autopilot seam: an :class:`Autopilot` protocol and its MAVSDK 4.x implementation.
+
+The agent core decides *what* the vehicle should do (a :class:`agent.runtime.Setpoint`:
+idle, take off, body-frame velocity with altitude/heading hold, land); the autopilot shell
+makes PX4 do it and reports a :class:`agent.runtime.Telemetry` snapshot.
+
+MAVSDK 4.x is a native (ctypes) binding: ``Mavsdk(Configuration...)``,
+``add_any_connection(url)``, ``first_autopilot(timeout_s)``, per-system plugins from
+``mavsdk.asyncio``. Telemetry is fanned out inside the process with **one subscription per
+stream** (a second subscription to the same stream cancels the first): one task per stream
+copies the newest value into :class:`TelemetryState`, which every reader shares.
+
+Streams used: attitude (Euler), velocity NED (the autopilot's own estimate), distance sensor
+(altitude above ground; the ALTITUDE message's relative altitude as fallback), in-air,
+armed, health, connection state. **No horizontal position stream is subscribed.**
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+from agent.runtime import Mode, Setpoint, Telemetry
+
+
+class Autopilot(Protocol):
+    """What the agent shell needs from a flight controller."""
+
+    async def connect(self, timeout_s: float) -> None:
+        """Open the link and wait for the vehicle (raises TimeoutError)."""
+        ...
+
+    def telemetry(self) -> Telemetry:
+        """The newest telemetry snapshot (never blocks)."""
+        ...
+
+    async def apply(self, setpoint: Setpoint) -> None:
+        """Make the vehicle follow ``setpoint``; called at the control rate (>= 10 Hz)."""
+        ...
+
+    async def close(self) -> None: ...
+
+
+@dataclass
+class TelemetryState:
+    """Mutable newest values written by the stream tasks (single asyncio thread)."""
+
+    connected: bool = False
+    healthy: bool = False
+    armed: bool = False
+    in_air: bool = False
+    range_m: float = float("nan")
+    range_stamp: float = 0.0
+    baro_rel_m: float = float("nan")
+    velocity_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    roll_rad: float = 0.0
+    pitch_rad: float = 0.0
+    yaw_rad: float = 0.0
+    updates: int = 0
+
+    def snapshot(self, now: float) -> Telemetry:
+        alt = self.range_m if now - self.range_stamp < 1.0 and math.isfinite(self.range_m) \
+            else self.baro_rel_m
+        return Telemetry(connected=self.connected, healthy=self.healthy, armed=self.armed,
+                         in_air=self.in_air, altitude_m=alt, velocity_ned_mps=self.velocity_ned,
+                         roll_rad=self.roll_rad, pitch_rad=self.pitch_rad, yaw_rad=self.yaw_rad)
+
+
+class MavsdkAutopilot:
+    """PX4 through MAVSDK 4.x. ``url`` e.g. ``udpin://0.0.0.0:14540`` or
+    ``serial:///dev/ttyACM0:921600``. ``log`` receives one line per notable event."""
+
+    def __init__(self, url: str, *, takeoff_altitude_m: float = 3.0,
+                 log: Callable[[str], None] | None = None) -> None:
+        self.url = url
+        self.takeoff_altitude_m = float(takeoff_altitude_m)
+        self.state = TelemetryState()
+        self._log = log or (lambda s: None)
+        self._tasks: list[asyncio.Task[Any]] = []
+        self._mavsdk: Any = None
+        self._system: Any = None
+        self._action: Any = None
+        self._offboard: Any = None
+        self._telemetry: Any = None
+        self._mode = Mode.IDLE
+        self._offboard_on = False
+        self._last_attempt = 0.0
+        self._was_connected = False
+        self.setpoints_sent = 0
+        self.errors: dict[str, int] = {}
+
+    # ---------------------------------------------------------------- connection
+    async def connect(self, timeout_s: float = 30.0) -> None:
+        import mavsdk
+        from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+        from mavsdk.asyncio.plugins.action import ActionAsync
+        from mavsdk.asyncio.plugins.offboard import OffboardAsync
+        from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+
+        def quiet(level: Any, message: str, file: Any, line: int) -> bool:
+            if getattr(level, "name", "") in ("WARN", "ERR", "ERROR", "WARNING"):
+                self._log(f"mavsdk {level.name}: {message}")
+            return True
+
+        with contextlib.suppress(Exception):
+            mavsdk.log_subscribe(quiet)
+        self._mavsdk = Mavsdk(Configuration.create_with_component_type(
+            ComponentType.GROUND_STATION))
+        await self._mavsdk.add_any_connection(self.url)
+        system = await self._mavsdk.first_autopilot(timeout_s)
+        if system is None:
+            raise TimeoutError(f"no autopilot on {self.url} within {timeout_s:g} s")
+        self._system = system
+        self._action = ActionAsync(system)
+        self._offboard = OffboardAsync(system)
+        self._telemetry = TelemetryAsync(system)
+        self.state.connected = True
+        self._was_connected = True
+        with contextlib.suppress(Exception):
+            await self._action.set_takeoff_altitude(self.takeoff_altitude_m)
+        tel = self._telemetry
+        self._tasks = [
+            asyncio.create_task(self._follow(system.is_connected_state(), self._on_connected)),
+            asyncio.create_task(self._follow(tel.subscribe_attitude_euler(), self._on_att)),
+            asyncio.create_task(self._follow(tel.subscribe_velocity_ned(), self._on_vel)),
+            asyncio.create_task(self._follow(tel.subscribe_distance_sensor(), self._on_range)),
+            asyncio.create_task(self._follow(tel.subscribe_altitude(), self._on_altitude)),
+            asyncio.create_task(self._follow(tel.subscribe_in_air(), self._on_in_air)),
+            asyncio.create_task(self._follow(tel.subscribe_armed(), self._on_armed)),
+            asyncio.create_task(self._follow(tel.subscribe_health(), self._on_health)),
+        ]
+        self._log(f"autopilot connected on {self.url}")
+
+    async def _follow(self, gen: Any, handler: Callable[[Any], None]) -> None:
+        """Consume one telemetry stream (the only subscription to it) into the state."""
+        try:
+            async for item in gen:
+                try:
+                    handler(item)
+                    self.state.updates += 1
+                except (TypeError, ValueError, AttributeError) as exc:
+                    self._count(f"telemetry:{type(exc).__name__}")
+        except asyncio.CancelledError:
+            raise
+        except Exception as exc:  # a stream that dies is logged, the others continue
+            self._log(f"telemetry stream ended: {type(exc).__name__}: {exc}")
+        finally:
+            with contextlib.suppress(Exception):
+                await gen.aclose()
+
+    def _on_connected(self, c: bool) -> None:
+        c = bool(c)
+        if c != self.state.connected:
+            self._log(f"MAVLink {'reconnected' if c else 'lost (PX4 holds on its own)'}")
+        self.state.connected = c
+        if not c:
+            self._offboard_on = False  # PX4 left offboard when setpoints stopped
+
+    def _on_att(self, e: Any) -> None:
+        self.state.roll_rad = math.radians(e.roll_deg)
+        self.state.pitch_rad = math.radians(e.pitch_deg)
+        self.state.yaw_rad = math.radians(e.yaw_deg)
+
+    def _on_vel(self, v: Any) -> None:
+        vel = (float(v.north_m_s), float(v.east_m_s), float(v.down_m_s))
+        if all(math.isfinite(x) for x in vel):
+            self.state.velocity_ned = vel
+
+    def _on_range(self, d: Any) -> None:
+        r = float(d.current_distance_m)
+        if math.isfinite(r):
+            self.state.range_m = r
+            self.state.range_stamp = time.monotonic()
+
+    def _on_altitude(self, a: Any) -> None:
+        r = float(a.altitude_relative_m)
+        if math.isfinite(r):
+            self.state.baro_rel_m = r
+
+    def _on_in_air(self, b: bool) -> None:
+        self.state.in_air = bool(b)
+
+    def _on_armed(self, b: bool) -> None:
+        self.state.armed = bool(b)
+
+    def _on_health(self, h: Any) -> None:
+        # no local/global position requirement: this agent never uses position
+        self.state.healthy = bool(h.is_gyrometer_calibration_ok
+                                  and h.is_accelerometer_calibration_ok and h.is_armable)
+
+    def telemetry(self) -> Telemetry:
+        return self.state.snapshot(time.monotonic())
+
+    def _count(self, what: str) -> None:
+        self.errors[what] = self.errors.get(what, 0) + 1
+
+    # ---------------------------------------------------------------- commands
+    async def apply(self, sp: Setpoint) -> None:
+        """Follow ``sp``. Mode changes issue MAVSDK actions once (retried after 2 s if they
+        failed); VELOCITY streams a body-frame setpoint and (re)enters offboard."""
+        from mavsdk.asyncio.plugins.offboard import VelocityBodyYawspeed
+
+        if self._system is None or not self.state.connected:
+            return
+        now = time.monotonic()
+        changed = sp.mode != self._mode
+        retry = now - self._last_attempt >= 2.0
+        try:
+            if sp.mode == Mode.TAKEOFF:
+                if (changed or (retry and not self.state.in_air)):
+                    self._last_attempt = now
+                    self._mode = sp.mode
+                    if not self.state.armed:
+                        await self._action.arm()
+                        self._log("armed")
+                    await self._action.takeoff()
+                    self._log(f"takeoff to {self.takeoff_altitude_m:g} m")
+            elif sp.mode == Mode.VELOCITY:
+                self._mode = sp.mode
+                vb = VelocityBodyYawspeed(sp.forward_mps, sp.right_mps, sp.down_mps,
+                                          sp.yawspeed_dps)
+                await self._offboard.set_velocity_body(vb)
+                self.setpoints_sent += 1
+                if not self._offboard_on and (changed or retry):
+                    self._last_attempt = now
+                    await self._offboard.start()
+                    self._offboard_on = True
+                    self._log("offboard started (body-frame velocity)")
+            elif sp.mode == Mode.LAND:
+                if changed or (now - self._last_attempt >= 5.0 and self.state.in_air):
+                    self._last_attempt = now
+                    self._mode = sp.mode
+                    if self._offboard_on:
+                        with contextlib.suppress(Exception):
+                            await self._offboard.stop()
+                        self._offboard_on = False
+                    await self._action.land()
+                    self._log("land")
+            else:
+                self._mode = sp.mode
+        except Exception as exc:  # MAVSDK raises ActionError/OffboardError with a result
+            name = getattr(getattr(exc, "result", None), "name", type(exc).__name__)
+            self._count(f"{sp.mode.value}:{name}")
+            self._log(f"{sp.mode.value} failed: {name}: {exc}")
+
+    async def close(self) -> None:
+        for t in self._tasks:
+            t.cancel()
+        for t in self._tasks:
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await t
+        self._tasks.clear()
+        for plugin in (self._offboard, self._action, self._telemetry):
+            with contextlib.suppress(Exception):
+                plugin._plugin.destroy()
+        if self._mavsdk is not None:
+            with contextlib.suppress(Exception):
+                self._mavsdk.destroy()
+            self._mavsdk = None

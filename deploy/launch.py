@@ -1,0 +1,386 @@
+"""``swarmsight launch MISSION``: the simulator, ground station, one agent per vehicle and the
+bandwidth profiler, each a separate process; ``swarmsight demo`` launches ``triangle3``.
+
+Every child is a plain subprocess (``python -m deploy.cli <command> ...``; never a fork of
+a process holding a Zenoh session) in its own session/process group, with stdout+stderr in
+``DIR/logs/<name>.log``. The launcher writes the effective mission to ``DIR/mission.yaml``
+(speed factor and test options applied) so every child reads the same file, gives each
+Zenoh peer its own loopback endpoint and the full list of the others (a full mesh with
+multicast scouting off), shows the ground station's progress lines, and on Ctrl-C, on
+failure or at the end stops every child (SIGTERM to its group, SIGKILL after a grace period).
+At the end it writes ``DIR/report.json`` and plots (``ground.report``); the exit code is 0
+only if the mission succeeded (ground saw convergence, report confirms it, no collision).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from deploy.mission import Mission, MissionError, load_mission, parse_mission
+
+
+@dataclass
+class Child:
+    """One launched process."""
+
+    name: str
+    argv: list[str]
+    role: str  # sim | ground | agent | profiler
+    vehicle_id: int | None = None
+    proc: subprocess.Popen[bytes] | None = None
+    log_path: Path | None = None
+    expected_exit: bool = False  # killed on purpose (fault injection)
+    started_s: float = 0.0
+
+
+@dataclass
+class LaunchOptions:
+    """What the launcher was asked to do (CLI flags, also used by bench/missions.py)."""
+
+    mission: str = "triangle3"
+    out: Path = field(default_factory=lambda: Path("runs") / time.strftime("%Y%m%d-%H%M%S"))
+    speed: float | None = None
+    headless: bool = False
+    timeout_s: float | None = None
+    kill_agent: int | None = None  # kill -9 this agent ...
+    kill_at_s: float = 40.0  # ... this many seconds after the formation phase started
+    drop_features: float = 0.0  # receive-side message loss on every feature stream
+    drift: bool = False  # simulated vehicles report drifting, offset horizontal positions
+    profiler: bool = True
+    quiet: bool = False
+    agent_args: tuple[str, ...] = ()
+
+
+def effective_mission(opts: LaunchOptions) -> Mission:
+    """The mission file with the launcher's overrides applied."""
+    m = load_mission(opts.mission)
+    d = m.to_dict()
+    if opts.speed is not None:
+        d["sim"]["speed_factor"] = float(opts.speed)
+    if opts.drift:
+        d["sim"]["position_drift_mps"] = 0.5
+        d["sim"]["position_offset_m"] = [250.0, -130.0]
+    return parse_mission(d, source=m.source)
+
+
+def _endpoints(m: Mission) -> dict[str, str]:
+    net = m.network
+    eps = {f"agent{v.id}": net.vehicle_endpoint(v.id) for v in m.vehicles}
+    eps["ground"] = net.ground_endpoint
+    eps["profiler"] = net.profiler_endpoint
+    eps["sim"] = net.sim_endpoint
+    return eps
+
+
+def zenoh_flags(m: Mission, name: str, names: list[str]) -> list[str]:
+    """``--mode/--listen/--connect`` flags of process ``name`` in a full mesh of ``names``."""
+    eps = _endpoints(m)
+    flags = ["--mode", m.network.mode, "--listen", eps[name]]
+    for other in names:
+        if other != name:
+            flags += ["--connect", eps[other]]
+    for e in m.network.connect:
+        flags += ["--connect", e]
+    return flags
+
+
+def plan(m: Mission, opts: LaunchOptions, mission_file: Path, out: Path) -> list[Child]:
+    """The processes to start, in start order."""
+    py = [sys.executable, "-m", "deploy.cli"]
+    names = ["sim", "ground"] + [f"agent{v.id}" for v in m.vehicles]
+    if opts.profiler:
+        names.append("profiler")
+    mf = str(mission_file)
+    kids = [Child("sim", [*py, "sim", "--mission", mf, "--out", str(out),
+                         *zenoh_flags(m, "sim", names)], "sim")]
+    if opts.profiler:
+        kids.append(Child("profiler", [*py, "bandwidth", "--mission", mf,
+                                       "--json", str(out / "bandwidth.json"),
+                                       *zenoh_flags(m, "profiler", names)], "profiler"))
+    kids.append(Child("ground", [*py, "ground", "--mission", mf, "--out", str(out),
+                                 *zenoh_flags(m, "ground", names)], "ground"))
+    for v in m.vehicles:
+        extra = list(opts.agent_args)
+        if opts.drop_features > 0:
+            extra += ["--drop-features", str(opts.drop_features)]
+        kids.append(Child(f"agent{v.id}", [*py, "agent", "--mission", mf, "--vehicle-id",
+                                           str(v.id), "--out", str(out), *extra,
+                                           *zenoh_flags(m, f"agent{v.id}", names)],
+                          "agent", v.id))
+    return kids
+
+
+class Launcher:
+    """Starts, watches and stops the children of one run."""
+
+    def __init__(self, opts: LaunchOptions) -> None:
+        self.opts = opts
+        self.out = Path(opts.out)
+        self.logs = self.out / "logs"
+        self.children: list[Child] = []
+        self.t0 = time.monotonic()
+        self._stopping = False
+        self.failure = ""
+
+    def say(self, text: str) -> None:
+        if not self.opts.quiet:
+            print(f"[launch {time.monotonic() - self.t0:7.1f}s] {text}", flush=True)
+
+    # ---------------------------------------------------------------- processes
+    def start(self, child: Child) -> None:
+        child.log_path = self.logs / f"{child.name}.log"
+        fh = open(child.log_path, "wb")  # noqa: SIM115 (kept by the child)
+        env = dict(os.environ)
+        env.setdefault("PYTHONUNBUFFERED", "1")
+        env.setdefault("MPLBACKEND", "Agg")
+        root = str(Path(__file__).resolve().parents[1])
+        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH")
+                                    else "")
+        child.proc = subprocess.Popen(child.argv, stdout=fh, stderr=subprocess.STDOUT,
+                                      stdin=subprocess.DEVNULL, env=env,
+                                      start_new_session=True, cwd=root)
+        fh.close()
+        child.started_s = time.monotonic()
+        self.say(f"started {child.name} (pid {child.proc.pid})")
+
+    def signal_child(self, child: Child, sig: int) -> None:
+        if child.proc is None or child.proc.poll() is not None:
+            return
+        try:
+            os.killpg(child.proc.pid, sig)
+        except (ProcessLookupError, PermissionError):
+            pass
+
+    def stop_all(self, grace_s: float = 8.0, order: tuple[str, ...] = ("agent", "ground",
+                                                                       "profiler", "sim")
+                 ) -> None:
+        """SIGTERM every child (agents first, the simulator last so its record is
+        complete), then SIGKILL what is left after ``grace_s``."""
+        self._stopping = True
+        for role in order:
+            group = [c for c in self.children if c.role == role]
+            for c in group:
+                self.signal_child(c, signal.SIGTERM)
+            deadline = time.monotonic() + grace_s
+            for c in group:
+                if c.proc is None:
+                    continue
+                try:
+                    c.proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    self.say(f"{c.name} did not stop in {grace_s:.0f} s: SIGKILL")
+                    self.signal_child(c, signal.SIGKILL)
+                    try:
+                        c.proc.wait(timeout=5)
+                    except subprocess.TimeoutExpired:
+                        pass
+
+    def child(self, name: str) -> Child:
+        return next(c for c in self.children if c.name == name)
+
+    # ---------------------------------------------------------------- run
+    def run(self) -> int:
+        opts = self.opts
+        self.logs.mkdir(parents=True, exist_ok=True)
+        m = effective_mission(opts)
+        mission_file = self.out / "mission.yaml"
+        mission_file.write_text(yaml.safe_dump(m.to_dict(), sort_keys=False))
+        speed = m.sim.speed_factor
+        timeout = opts.timeout_s or (m.flight.mission_timeout_s + 120.0) / speed
+        self.children = plan(m, opts, mission_file, self.out)
+        (self.out / "launch.json").write_text(json.dumps({
+            "mission": m.name, "speed_factor": speed, "timeout_s": timeout,
+            "kill_agent": opts.kill_agent, "kill_at_s": opts.kill_at_s,
+            "drop_features": opts.drop_features, "drift": opts.drift,
+            "children": {c.name: c.argv for c in self.children}}, indent=2))
+        self.say(f"mission {m.name}: {m.n} vehicles, speed factor {speed:g}, run folder "
+                 f"{self.out}")
+
+        def on_signal(signum: int, _frame: Any) -> None:
+            raise KeyboardInterrupt
+
+        old = signal.signal(signal.SIGTERM, on_signal)
+        ground_rc: int | None = None
+        interrupted = False
+        try:
+            for c in self.children:
+                self.start(c)
+                if c.role == "sim":
+                    time.sleep(1.0)
+            ground_rc = self._watch(timeout)
+        except KeyboardInterrupt:
+            interrupted = True
+            self.failure = self.failure or "interrupted"
+            self.say("interrupted: stopping every child")
+        finally:
+            self.stop_all()
+            signal.signal(signal.SIGTERM, old)
+        return self._finish(m, ground_rc, interrupted)
+
+    def _ground_progress(self, pos: int) -> int:
+        """Print new progress lines of the ground log; returns the new file offset."""
+        g = self.child("ground")
+        if g.log_path is None or not g.log_path.exists():
+            return pos
+        with open(g.log_path, "rb") as fh:
+            fh.seek(pos)
+            data = fh.read()
+        if not data:
+            return pos
+        cut = data.rfind(b"\n") + 1
+        for line in data[:cut].decode(errors="replace").splitlines():
+            if line.startswith("[ground") and not self.opts.quiet:
+                print(line, flush=True)
+        return pos + cut
+
+    def _formation_started_s(self) -> float | None:
+        rec = self.out / "ground.jsonl"
+        if not rec.exists():
+            return None
+        with open(rec) as fh:
+            for line in fh:
+                if '"mission takeoff -> formation' in line:
+                    return time.monotonic()
+        return None
+
+    def _watch(self, timeout: float) -> int | None:
+        ground = self.child("ground")
+        deadline = time.monotonic() + timeout
+        pos = 0
+        formation_seen: float | None = None
+        killed = False
+        while True:
+            time.sleep(0.25)
+            pos = self._ground_progress(pos)
+            if ground.proc is not None and ground.proc.poll() is not None:
+                rc = ground.proc.returncode
+                self.say(f"ground station finished (exit {rc})")
+                return rc
+            for c in self.children:
+                if c is ground or c.proc is None or c.expected_exit:
+                    continue
+                if c.proc.poll() is not None:
+                    self.failure = f"{c.name} exited unexpectedly (exit {c.proc.returncode}); " \
+                                   f"see {c.log_path}"
+                    self.say(self.failure)
+                    if c.role != "profiler":
+                        return None
+                    c.expected_exit = True
+            if self.opts.kill_agent is not None and not killed:
+                if formation_seen is None:
+                    formation_seen = self._formation_started_s()
+                elif time.monotonic() - formation_seen >= self.opts.kill_at_s / max(
+                        1e-3, effective_speed(self.out)):
+                    victim = self.child(f"agent{self.opts.kill_agent}")
+                    victim.expected_exit = True
+                    self.signal_child(victim, signal.SIGKILL)
+                    killed = True
+                    self.say(f"fault: kill -9 {victim.name} (pid {victim.proc.pid})")
+                    (self.out / "fault.json").write_text(json.dumps(
+                        {"kill": self.opts.kill_agent, "wall": time.time()}))
+            if time.monotonic() > deadline:
+                self.failure = f"launcher timeout after {timeout:.0f} s"
+                self.say(self.failure)
+                return None
+
+    def _finish(self, m: Mission, ground_rc: int | None, interrupted: bool) -> int:
+        report: dict[str, Any] = {}
+        try:
+            from ground.report import write_report
+
+            report = write_report(self.out, m)
+        except Exception as exc:  # the run is over; say why there is no report
+            self.say(f"report failed: {type(exc).__name__}: {exc}")
+            self.failure = self.failure or f"report failed: {exc}"
+        ok = (not interrupted and ground_rc == 0 and bool(report.get("converged"))
+              and report.get("collisions", 1) == 0)
+        if report:
+            keys = ("converged", "convergence_time_s", "final_formation_error",
+                    "min_separation_m", "collisions", "max_link_wire_kbps", "real_time_factor",
+                    "estimate_error_med")
+            self.say("report: " + ", ".join(f"{k}={report.get(k)}" for k in keys))
+        self.say(f"mission {'SUCCEEDED' if ok else 'FAILED'}"
+                 + ("" if ok else f" ({self.failure or 'see report.json'})")
+                 + f"; run folder {self.out}")
+        if interrupted:
+            return 130
+        return 0 if ok else 1
+
+
+def effective_speed(out: Path) -> float:
+    try:
+        return float(json.loads((out / "launch.json").read_text())["speed_factor"])
+    except (OSError, ValueError, KeyError):
+        return 1.0
+
+
+def _parser(prog: str) -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", type=Path, default=None, help="run folder (default runs/<time>)")
+    ap.add_argument("--speed", type=float, default=None,
+                    help="simulation speed factor (default: the mission's sim.speed_factor)")
+    ap.add_argument("--headless", action="store_true", help="no windows (always true here)")
+    ap.add_argument("--timeout", type=float, default=None, help="wall-clock limit, seconds")
+    ap.add_argument("--kill-agent", type=int, default=None, metavar="ID",
+                    help="fault: kill -9 this agent --kill-at seconds into the formation")
+    ap.add_argument("--kill-at", type=float, default=40.0, metavar="S")
+    ap.add_argument("--drop-features", type=float, default=0.0, metavar="P",
+                    help="fault: drop this fraction of feature messages on every link")
+    ap.add_argument("--drift", action="store_true",
+                    help="simulated vehicles report drifting, offset horizontal positions")
+    ap.add_argument("--no-profiler", action="store_true", help="do not start the profiler")
+    ap.add_argument("--quiet", action="store_true")
+    return ap
+
+
+def _options(args: argparse.Namespace, mission: str) -> LaunchOptions:
+    opts = LaunchOptions(mission=mission, speed=args.speed, headless=args.headless,
+                         timeout_s=args.timeout, kill_agent=args.kill_agent,
+                         kill_at_s=args.kill_at, drop_features=args.drop_features,
+                         drift=args.drift, profiler=not args.no_profiler, quiet=args.quiet)
+    if args.out is not None:
+        opts = replace(opts, out=args.out)
+    return opts
+
+
+def launch(opts: LaunchOptions) -> int:
+    """Run one mission; returns the exit code (0 = mission succeeded)."""
+    try:
+        effective_mission(opts)
+    except MissionError as exc:
+        print(f"swarmsight launch: invalid mission: {exc}", file=sys.stderr)
+        return 2
+    return Launcher(opts).run()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``swarmsight launch MISSION [--out DIR] [--speed F] [--headless]``."""
+    ap = _parser("swarmsight launch")
+    ap.add_argument("mission", help="mission file or bundled mission name (triangle3, grid9)")
+    args = ap.parse_args(argv)
+    return launch(_options(args, args.mission))
+
+
+def demo_main(argv: list[str] | None = None) -> int:
+    """``swarmsight demo``: the default mission (triangle3) in simulation."""
+    ap = _parser("swarmsight demo")
+    ap.add_argument("mission", nargs="?", default="triangle3")
+    args = ap.parse_args(argv)
+    if args.out is None:
+        args.out = Path("runs") / f"demo-{time.strftime('%Y%m%d-%H%M%S')}"
+    return launch(_options(args, args.mission))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

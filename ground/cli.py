@@ -1,0 +1,119 @@
+"""``swarmsight ground --mission FILE`` + Zenoh flags: the ground station.
+
+Validates the mission (errors name the bad field), designs the formation gains or loads
+them from the cache (keyed by the formation inputs and the active vehicle set), serves them
+through the gains queryable, runs the mission state machine with a live text status, and
+records the run in ``--out DIR`` (``ground.jsonl``). Operator commands (start, hold, land,
+abort) are read from stdin when it is a terminal. Exit code 0 only if the mission succeeded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import os
+import sys
+import threading
+from pathlib import Path
+
+from deploy.mission import Mission, MissionError, load_mission
+from protocol.zenoh_config import add_zenoh_arguments, open_session, settings_from_args
+
+
+def default_cache_dir() -> Path:
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "swarmsight" / "gains"
+
+
+def gains_provider(mission: Mission, cache_dir: Path | None, log=print):
+    """A function ``active -> gains file bytes`` for ``mission``: designs the gains for the
+    sub-formation of the ``active`` vehicles, cached on disk by the inputs' hash."""
+    import numpy as np
+
+    from ground.gains import design_gains, dumps_gains, loads_gains
+
+    shape = np.asarray(mission.formation.shape, float)
+    adj = mission.formation.adjacency()
+
+    def provide(active: tuple[int, ...]) -> bytes:
+        idx = list(active)
+        key = hashlib.sha256(f"{mission.digest()}:{idx}".encode()).hexdigest()[:20]
+        path = cache_dir / f"{key}.json" if cache_dir else None
+        if path is not None and path.exists():
+            text = path.read_text()
+            try:
+                loads_gains(text)  # validated before use
+                log(f"gains loaded from cache {path}")
+                return text.encode()
+            except ValueError as exc:
+                log(f"gains cache {path} invalid ({exc}); redesigning")
+        design = design_gains(shape[idx], adj[np.ix_(idx, idx)], dim=mission.formation.dim)
+        if not design.eig_ok:
+            raise ValueError("designed gains failed the eigen-checks")
+        text = dumps_gains(design)
+        log(f"gains designed for {idx}: lambda*={design.lambda_star:.3f} "
+            f"({design.solver}, {design.solve_time_s:.2f} s)")
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(".tmp")
+            tmp.write_text(text)
+            tmp.replace(path)
+        return text.encode()
+
+    return provide
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="swarmsight ground", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--mission", required=True, help="mission file or bundled mission name")
+    ap.add_argument("--out", type=Path, default=None, help="run folder (ground.jsonl)")
+    ap.add_argument("--gains-cache", type=Path, default=None,
+                    help=f"gains cache folder (default {default_cache_dir()}); 'none' disables")
+    ap.add_argument("--no-auto-start", action="store_true",
+                    help="wait for the operator's 'start' instead of starting when all are ready")
+    ap.add_argument("--timeout", type=float, default=None,
+                    help="wall-clock limit in seconds (default: from the mission)")
+    ap.add_argument("--quiet", action="store_true", help="no live status lines")
+    add_zenoh_arguments(ap)
+    args = ap.parse_args(argv)
+    try:
+        mission = load_mission(args.mission)
+    except MissionError as exc:
+        print(f"swarmsight ground: invalid mission: {exc}", file=sys.stderr)
+        return 2
+
+    from ground.station import GroundConfig, GroundStation
+
+    cache = None if str(args.gains_cache) == "none" else (args.gains_cache or default_cache_dir())
+    fl = mission.flight
+    speed = mission.sim.speed_factor
+    cfg = GroundConfig(converge_error=fl.converge_error, converge_hold_s=fl.converge_hold_s / 1.0,
+                       formation_timeout_s=fl.mission_timeout_s / speed,
+                       takeoff_timeout_s=max(60.0, fl.takeoff_timeout_s) / speed,
+                       landing_timeout_s=90.0 / speed, auto_start=not args.no_auto_start)
+    settings = settings_from_args(args, default_mode=mission.network.mode).with_endpoints(
+        listen=[mission.network.ground_endpoint])
+    timeout = args.timeout or (fl.mission_timeout_s + 3 * 90.0) / speed + 60.0
+    with open_session(settings) as session:
+        station = GroundStation(mission, session, gains_provider(mission, cache),
+                                out_dir=args.out, config=cfg, live=not args.quiet)
+        try:
+            station.open()
+            if sys.stdin is not None and sys.stdin.isatty():
+                def read_operator() -> None:
+                    for line in sys.stdin:
+                        station.operator(line)
+
+                threading.Thread(target=read_operator, daemon=True).start()
+                print("operator commands: start, hold, land, abort", flush=True)
+            ok = station.run(timeout)
+        except KeyboardInterrupt:
+            station.say("interrupted: commanding land")
+            ok = False
+        finally:
+            station.close()
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
