@@ -1,0 +1,866 @@
+"""Formation gain design by semidefinite programming (pure: numpy in, frozen dataclasses out).
+
+The team applies ``u_i = sum_j A_ij q_j^i`` (``q_j^i`` = neighbour j in agent i's frame).
+``A`` (``(d n, d n)``, row/column layout ``[x0, y0, (z0), x1, y1, ...]``) is designed so that
+its kernel is exactly the formation's similarity directions (translations, rotation about
+"up", scale; in 3-D a separate vertical scale) and every other eigenvalue is negative.
+
+Blocks: 2-D ``A_ij = [[a, -b], [b, a]]`` (complex gain ``a + i b``, commutes with every
+planar rotation, so agents need no shared heading); 3-D ``[[a, -b, 0], [b, a, 0], [0, 0, c]]``
+(shared "up", no shared heading). Because the blocks decouple, the design splits into a
+complex Hermitian problem on the horizontal coordinates ``z = x + i y`` and a real one on the
+altitudes. Let ``L = -A`` (complex form); the decision variables are the edge weights
+``L_kl`` (2 reals per undirected edge, plus 1 for the vertical gain in 3-D), restricted to
+the subspace where ``L 1 = 0``, ``L z* = 0`` (and ``L_z h* = 0``) and the diagonal is real.
+With ``Q`` an orthonormal basis of the kernel's complement,
+
+    maximise lambda_min(Q^H L Q)   subject to   trace(-A) = d n - dim(kernel)
+
+so ``lambda_star`` (the smallest non-kernel eigenvalue of ``-A`` divided by their mean) is a
+scale-free graph quality in (0, 1]; the complete graph gives 1.
+
+Solvers: ``"cvxpy"`` (Clarabel, falling back to SCS) for small teams, and ``"eig"``, a
+structure-exploiting solver of this module: smoothed eigenvalue optimisation over the edge
+weights (soft-min of the eigenvalues, log-sum-exp with increasing sharpness, L-BFGS), one
+``(n-2)``-sized Hermitian eigendecomposition per step. ``"auto"`` picks cvxpy up to 16
+agents and ``"eig"`` above. Both are checked against each other in the tests.
+
+Gains serialise with :func:`dumps_gains` / :func:`loads_gains` (JSON, every float as
+``float.hex``: exact round trip); the ground station hands the whole file to every agent,
+because a slot swap (``agent.control.gridlock``) makes an agent use another slot's row.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg
+import scipy.optimize
+
+GAINS_FORMAT = "swarmsight-gains"
+GAINS_VERSION = 1
+
+
+class GainDesignError(ValueError):
+    """The formation/graph cannot be given gains; the message names the agents at fault."""
+
+
+# --------------------------------------------------------------------------- dataclasses
+
+
+@dataclass(frozen=True, eq=False)
+class AgentGains:
+    """What one agent in formation slot ``slot`` needs for the control law.
+
+    ``neighbours``: slots of its sensing neighbours (sorted); ``blocks``: ``(k, d, d)`` gain
+    blocks ``A_slot,j`` in that order; ``desired_dist_m``: ``(k,)`` desired distances to those
+    neighbours in the units of the design's shape (for the optional fixed-scale term);
+    ``diag_re``: real part of ``-A_slot,slot`` (the sum of the horizontal gains ``a``), used by
+    the slot-swap cost.
+    """
+
+    slot: int
+    dim: int
+    neighbours: tuple[int, ...]
+    blocks: np.ndarray
+    desired_dist_m: np.ndarray
+    diag_re: float
+
+
+@dataclass(frozen=True, eq=False)
+class GainDesign:
+    """A designed gain set.
+
+    ``shape``: ``(n, d)`` desired positions (metres, any world frame); ``edges``: undirected
+    ``(i, j)`` with ``i < j``; ``edge_gains``: ``(m, 2)`` rows ``(a, b)`` or ``(m, 3)`` rows
+    ``(a, b, c)`` of the block ``A_ij`` for ``i < j`` (``A_ji = A_ij^T``); ``A``: the full
+    ``(d n, d n)`` matrix assembled from them; ``lambda_star``: normalised graph quality;
+    ``eig_kernel_residual``: ``||A N|| / ||A||`` for the similarity basis ``N``;
+    ``eig_max_nonkernel``: the largest eigenvalue of ``A`` outside the kernel (negative, in the
+    same normalisation); ``eig_ok``: both checks passed.
+    """
+
+    dim: int
+    shape: np.ndarray
+    edges: tuple[tuple[int, int], ...]
+    edge_gains: np.ndarray
+    A: np.ndarray
+    lambda_star: float
+    solver: str
+    solve_time_s: float
+    kernel_dim: int
+    eig_kernel_residual: float
+    eig_max_nonkernel: float
+    eig_ok: bool
+    info: dict = field(default_factory=dict)
+
+    @property
+    def n(self) -> int:
+        return int(self.shape.shape[0])
+
+    @property
+    def adjacency(self) -> np.ndarray:
+        """Symmetric boolean ``(n, n)`` adjacency of the sensing graph."""
+        adj = np.zeros((self.n, self.n), dtype=bool)
+        for i, j in self.edges:
+            adj[i, j] = adj[j, i] = True
+        return adj
+
+    def block(self, i: int, j: int) -> np.ndarray:
+        """The ``(d, d)`` block ``A_ij`` (zero for non-neighbours)."""
+        d = self.dim
+        return self.A[d * i:d * i + d, d * j:d * j + d].copy()
+
+    def neighbours(self, i: int) -> tuple[int, ...]:
+        return tuple(sorted({b for a, b in self.edges if a == i} | {a for a, b in self.edges
+                                                                     if b == i}))
+
+    def agent_gains(self, slot: int) -> AgentGains:
+        """Gains of formation slot ``slot`` (what the agent flying that slot applies)."""
+        if not 0 <= slot < self.n:
+            raise IndexError(f"slot {slot} out of range 0..{self.n - 1}")
+        nb = self.neighbours(slot)
+        blocks = np.stack([self.block(slot, j) for j in nb]) if nb else np.zeros((0, 2, 2))
+        dist = np.array([np.linalg.norm(self.shape[j] - self.shape[slot]) for j in nb])
+        d = self.dim
+        diag_re = float(-self.A[d * slot, d * slot])
+        return AgentGains(slot=slot, dim=d, neighbours=nb, blocks=blocks, desired_dist_m=dist,
+                          diag_re=diag_re)
+
+
+# --------------------------------------------------------------------------- input checks
+
+
+def _check_inputs(shape: object, adjacency: object, dim: int | None
+                  ) -> tuple[np.ndarray, np.ndarray, int]:
+    q = np.asarray(shape, dtype=float)
+    if q.ndim != 2 or q.shape[1] not in (2, 3):
+        raise GainDesignError(f"shape must be (n, 2) or (n, 3), got {q.shape}")
+    n = q.shape[0]
+    if n < 3:
+        raise GainDesignError(f"need at least 3 agents, got {n}")
+    if not np.all(np.isfinite(q)):
+        raise GainDesignError("shape has non-finite coordinates")
+    if dim is None:
+        dim = q.shape[1]
+    if dim not in (2, 3):
+        raise GainDesignError(f"dim must be 2 or 3, got {dim}")
+    if q.shape[1] == 2 and dim == 3:
+        q = np.hstack([q, np.zeros((n, 1))])
+    elif q.shape[1] == 3 and dim == 2:
+        raise GainDesignError("shape is (n, 3) but dim=2 was asked")
+    span = float(np.max(np.ptp(q, axis=0)))
+    diff = np.linalg.norm(q[:, None, :] - q[None, :, :], axis=2)
+    iu = np.triu_indices(n, 1)
+    close = diff[iu] < 1e-9 * max(span, 1.0)
+    if np.any(close):
+        k = int(np.argmax(close))
+        raise GainDesignError(f"agents {iu[0][k]} and {iu[1][k]} have duplicate formation "
+                              f"points {q[iu[1][k]].tolist()}")
+    adj = np.asarray(adjacency)
+    if adj.shape != (n, n):
+        raise GainDesignError(f"adjacency must be ({n}, {n}) for {n} agents, got {adj.shape}")
+    if adj.dtype != bool:
+        if not np.all(np.isin(adj, (0, 1))):
+            raise GainDesignError("adjacency must be boolean (0/1 entries)")
+        adj = adj.astype(bool)
+    if not np.array_equal(adj, adj.T):
+        i, j = np.argwhere(adj != adj.T)[0]
+        raise GainDesignError(f"adjacency must be symmetric: [{i}, {j}] != [{j}, {i}]")
+    if np.any(np.diag(adj)):
+        raise GainDesignError(f"adjacency has a self-loop on agent {int(np.argmax(np.diag(adj)))}")
+    return q, adj, dim
+
+
+# --------------------------------------------------------------------------- problem set-up
+
+
+def _orth_complement(basis: np.ndarray, tol: float = 1e-9) -> tuple[np.ndarray, int]:
+    """Orthonormal basis of the complement of span(basis columns); and the span's rank."""
+    u, s, _ = np.linalg.svd(basis, full_matrices=True)
+    rank = int(np.sum(s > tol * max(s[0], 1.0)))
+    return u[:, rank:], rank
+
+
+@dataclass(frozen=True, eq=False)
+class _Problem:
+    """Edge-weight parametrisation. Weights ``w = F y``: first ``2m`` entries are (Re, Im) of
+    the complex ``L_kl`` (k < l), then (3-D) ``m`` vertical weights ``Lz_kl``."""
+
+    n: int
+    dim: int
+    shape: np.ndarray
+    edges: np.ndarray  # (m, 2)
+    F: np.ndarray  # (nw, p)
+    Qxy: np.ndarray  # (n, n - kxy) complex
+    Qz: np.ndarray | None  # (n, n - kz) real
+    kernel_dim: int
+    target_trace: float  # trace of -A (real form) after normalisation
+    n_eigs: int  # number of real non-kernel eigenvalues of -A
+    dead_agents: tuple[int, ...]
+    Nxy_proj: np.ndarray  # (n, n) orthogonal projector onto the horizontal kernel
+    Nz_proj: np.ndarray | None
+
+    @property
+    def m(self) -> int:
+        return int(self.edges.shape[0])
+
+    def laplacians(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """Complex ``L`` (n, n) Hermitian and real ``Lz`` (n, n) from the weight vector."""
+        n, m = self.n, self.m
+        k, l_ = self.edges[:, 0], self.edges[:, 1]
+        wc = w[0:2 * m:2] + 1j * w[1:2 * m:2]
+        L = np.zeros((n, n), dtype=complex)
+        L[k, l_] = wc
+        L[l_, k] = np.conj(wc)
+        L[np.arange(n), np.arange(n)] = -L.sum(axis=1).real
+        Lz = None
+        if self.dim == 3:
+            wz = w[2 * m:3 * m]
+            Lz = np.zeros((n, n))
+            Lz[k, l_] = wz
+            Lz[l_, k] = wz
+            Lz[np.arange(n), np.arange(n)] = -Lz.sum(axis=1)
+        return L, Lz
+
+    def real_trace(self, w: np.ndarray) -> float:
+        m = self.m
+        t = -4.0 * float(np.sum(w[0:2 * m:2]))  # 2 * trace(L) = 2 * (-2 sum Re w)
+        if self.dim == 3:
+            t += -2.0 * float(np.sum(w[2 * m:3 * m]))
+        return t
+
+    def reduced(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        L, Lz = self.laplacians(w)
+        Mxy = self.Qxy.conj().T @ L @ self.Qxy
+        Mz = None if Lz is None else self.Qz.T @ Lz @ self.Qz
+        return Mxy, Mz
+
+    def min_eig(self, w: np.ndarray) -> float:
+        Mxy, Mz = self.reduced(w)
+        lam = float(np.linalg.eigvalsh(0.5 * (Mxy + Mxy.conj().T))[0])
+        if Mz is not None and Mz.shape[0] > 0:
+            lam = min(lam, float(np.linalg.eigvalsh(0.5 * (Mz + Mz.T))[0]))
+        return lam
+
+
+def _edge_list(adj: np.ndarray) -> np.ndarray:
+    i, j = np.nonzero(np.triu(adj, 1))
+    return np.stack([i, j], axis=1).astype(int)
+
+
+def _build_problem(q: np.ndarray, adj: np.ndarray, dim: int) -> _Problem:
+    n = q.shape[0]
+    edges = _edge_list(adj)
+    m = edges.shape[0]
+    z = q[:, 0] + 1j * q[:, 1]
+    rows = []
+    # Horizontal: per agent k, sum_l L_kl (z_l - z_k) = 0 (2 reals) and Im sum_l L_kl = 0.
+    for k in range(n):
+        re = np.zeros(2 * m)
+        im = np.zeros(2 * m)
+        ims = np.zeros(2 * m)
+        for e, (a, b) in enumerate(edges):
+            if k not in (a, b):
+                continue
+            other = b if k == a else a
+            dz = z[other] - z[k]
+            sgn = 1.0 if k == a else -1.0  # row b holds conj(w)
+            # (wr + i sgn wi) * dz
+            re[2 * e] += dz.real
+            re[2 * e + 1] += -sgn * dz.imag
+            im[2 * e] += dz.imag
+            im[2 * e + 1] += sgn * dz.real
+            ims[2 * e + 1] += sgn
+        rows += [re, im, ims]
+    Cxy = np.array(rows)
+    Fxy = scipy.linalg.null_space(Cxy, rcond=1e-10)
+    Nxy = np.stack([np.ones(n, dtype=complex), z - z.mean()], axis=1)
+    Qxy, kxy = _orth_complement(Nxy)
+    kernel_dim = 2 * kxy
+    n_eigs = 2 * (n - kxy)
+    Qz = None
+    F = Fxy
+    if dim == 3:
+        h = q[:, 2]
+        flat = float(np.ptp(h)) <= 1e-9 * max(float(np.max(np.ptp(q, axis=0))), 1.0)
+        Nz = np.ones((n, 1)) if flat else np.stack([np.ones(n), h - h.mean()], axis=1)
+        Qz, kz = _orth_complement(Nz)
+        Cz = np.zeros((n, m)) if flat else np.zeros((n, m))
+        if not flat:
+            for e, (a, b) in enumerate(edges):
+                Cz[a, e] += h[b] - h[a]
+                Cz[b, e] += h[a] - h[b]
+            Fz = scipy.linalg.null_space(Cz, rcond=1e-10)
+        else:
+            Fz = np.eye(m)
+        F = scipy.linalg.block_diag(Fxy, Fz)
+        kernel_dim += kz
+        n_eigs += n - kz
+    # Agents all of whose weights are forced to zero by the kernel constraints.
+    dead = []
+    nz = np.abs(F) > 1e-9
+    for k in range(n):
+        inc = [e for e, (a, b) in enumerate(edges) if k in (a, b)]
+        idx_xy = [2 * e for e in inc] + [2 * e + 1 for e in inc]
+        idx = list(idx_xy) + ([2 * m + e for e in inc] if dim == 3 else [])
+        if not np.any(nz[idx_xy]) or (dim == 3 and not np.any(nz[[2 * m + e for e in inc]])):
+            dead.append(k)
+        del idx
+    target = float(n_eigs)  # mean non-kernel eigenvalue of -A normalised to 1
+    Pxy = np.eye(n) - Qxy @ Qxy.conj().T
+    Pz = None if Qz is None else np.eye(n) - Qz @ Qz.T
+    return _Problem(n=n, dim=dim, shape=q, edges=edges, F=F, Qxy=Qxy, Qz=Qz,
+                    kernel_dim=kernel_dim, target_trace=target, n_eigs=n_eigs,
+                    dead_agents=tuple(dead), Nxy_proj=Pxy, Nz_proj=Pz)
+
+
+def _diagnose(prob: _Problem, w: np.ndarray | None) -> str:
+    """Name the agents whose motion the graph leaves unconstrained."""
+    deg = np.zeros(prob.n, dtype=int)
+    for a, b in prob.edges:
+        deg[a] += 1
+        deg[b] += 1
+    msgs = []
+    low = [k for k in range(prob.n) if deg[k] < 2]
+    for k in low:
+        msgs.append(f"agent {k} has fewer than 2 neighbours")
+    for k in prob.dead_agents:
+        if k not in low:
+            what = ("non-collinear neighbours" if prob.dim == 2 else
+                    "neighbours giving it horizontal and vertical constraints")
+            msgs.append(f"agent {k} has fewer than 2 {what}")
+    if not msgs and w is not None:
+        Mxy, Mz = prob.reduced(w)
+        vals, vecs = np.linalg.eigh(0.5 * (Mxy + Mxy.conj().T))
+        v, lam = prob.Qxy @ vecs[:, 0], vals[0]
+        if Mz is not None and Mz.shape[0]:
+            vz, vecz = np.linalg.eigh(0.5 * (Mz + Mz.T))
+            if vz[0] < lam:
+                v = prob.Qz @ vecz[:, 0]
+        mag = np.abs(v) / max(np.max(np.abs(v)), 1e-300)
+        worst = [int(k) for k in np.argsort(-mag) if mag[k] > 0.5]
+        msgs.append(f"agents {worst} have a motion no neighbour constrains (the graph is not "
+                    f"rigid enough for this shape)")
+    return "; ".join(msgs)
+
+
+# --------------------------------------------------------------------------- solvers
+
+
+def _reduced_operators(prob: _Problem) -> tuple[list[np.ndarray], list[int]]:
+    """For each LMI block, the (k*k, p) real matrix mapping y to the vectorised real block."""
+    p = prob.F.shape[1]
+    blocks: list[np.ndarray] = []
+    sizes: list[int] = []
+    dxy = prob.Qxy.shape[1]
+    Bxy = np.zeros(((2 * dxy) ** 2, p))
+    dz = prob.Qz.shape[1] if prob.Qz is not None else 0
+    Bz = np.zeros((dz * dz, p)) if dz else None
+    for c in range(p):
+        Mxy, Mz = prob.reduced(prob.F[:, c])
+        E = np.block([[Mxy.real, -Mxy.imag], [Mxy.imag, Mxy.real]])
+        Bxy[:, c] = E.reshape(-1, order="F")
+        if Bz is not None and Mz is not None:
+            Bz[:, c] = Mz.reshape(-1, order="F")
+    blocks.append(Bxy)
+    sizes.append(2 * dxy)
+    if Bz is not None:
+        blocks.append(Bz)
+        sizes.append(dz)
+    return blocks, sizes
+
+
+def _solve_cvxpy(prob: _Problem, solvers: Sequence[str] = ("CLARABEL", "SCS")
+                 ) -> tuple[np.ndarray, str]:
+    import cvxpy as cp
+
+    p = prob.F.shape[1]
+    blocks, sizes = _reduced_operators(prob)
+    trace_vec = np.array([prob.real_trace(prob.F[:, c]) for c in range(p)])
+    y = cp.Variable(p)
+    t = cp.Variable()
+    cons = [trace_vec @ y == prob.target_trace]
+    for B, k in zip(blocks, sizes, strict=True):
+        S = cp.reshape(B @ y, (k, k), order="F")
+        cons.append(0.5 * (S + S.T) - t * np.eye(k) >> 0)
+    problem = cp.Problem(cp.Maximize(t), cons)
+    last = "no solver ran"
+    for name in solvers:
+        if name not in cp.installed_solvers():
+            last = f"{name} not installed"
+            continue
+        try:
+            problem.solve(solver=name)
+        except cp.error.SolverError as exc:
+            last = f"{name}: {exc}"
+            continue
+        if problem.status in ("optimal", "optimal_inaccurate") and y.value is not None:
+            return prob.F @ y.value, f"cvxpy/{name.lower()}"
+        last = f"{name}: status {problem.status}"
+    raise GainDesignError(f"SDP solvers failed ({last}); {_diagnose(prob, None)}")
+
+
+def _softmin_value_grad(prob: _Problem, y: np.ndarray, beta: float
+                        ) -> tuple[float, np.ndarray, float]:
+    """Soft-min of the non-kernel eigenvalues of -A (real form) and its gradient in y.
+
+    Works on the full ``n x n`` Laplacians shifted by ``mu`` on the kernel (``L + mu N N^H``)
+    so no projection is formed; the kernel eigenvalues sit at ``mu`` above the spectrum and
+    are dropped. Only eigenvectors with non-negligible soft-min weight enter the gradient."""
+    w = prob.F @ y
+    L, Lz = prob.laplacians(w)
+    m = prob.m
+    k, l_ = prob.edges[:, 0], prob.edges[:, 1]
+    mu = 2.0 * float(np.abs(w).sum()) + 1.0
+    parts = [(L + mu * prob.Nxy_proj, prob.n - prob.Qxy.shape[1], 2.0)]
+    if Lz is not None:
+        parts.append((Lz + mu * prob.Nz_proj, prob.n - prob.Qz.shape[1], 1.0))
+    eig = []
+    for M, kdim, mult in parts:
+        lam, V = np.linalg.eigh(M)
+        eig.append((lam[:prob.n - kdim], V[:, :prob.n - kdim], mult))
+    lmin = min(float(e[0][0]) for e in eig)
+    Z = 0.0
+    wts = []
+    for lam, _, mult in eig:
+        e = mult * np.exp(-beta * (lam - lmin))
+        wts.append(e)
+        Z += float(e.sum())
+    f = lmin - math.log(Z) / beta
+    g_w = np.zeros_like(w)
+    for part, ((_lam, V, _), e) in enumerate(zip(eig, wts, strict=True)):
+        keep = e > 1e-14 * Z
+        Vk = V[:, keep]
+        p = e[keep] / Z / (2.0 if part == 0 else 1.0)
+        Gkl = np.einsum("er,er,r->e", Vk[k], Vk[l_].conj(), p)
+        Gkk = np.einsum("er,er,r->e", Vk[k], Vk[k].conj(), p).real
+        Gll = np.einsum("er,er,r->e", Vk[l_], Vk[l_].conj(), p).real
+        if part == 0:
+            # <G, L> = Re sum conj(G) L: L_kl = re + i im, L_lk = conj, L_kk, L_ll -= re.
+            # The real form counts each complex eigenvalue twice.
+            g_w[0:2 * m:2] = 2.0 * (2.0 * Gkl.real - Gkk - Gll)
+            g_w[1:2 * m:2] = 2.0 * (2.0 * Gkl.imag)
+        else:
+            g_w[2 * m:3 * m] = 2.0 * Gkl.real - Gkk - Gll
+    return f, prob.F.T @ g_w, lmin
+
+
+def _lbfgs(fun: object, x: np.ndarray, max_iter: int = 150, memory: int = 12,
+           gtol: float = 1e-10) -> np.ndarray:
+    """Minimise a smooth convex ``fun(x) -> (f, g)`` by L-BFGS with Armijo backtracking.
+
+    (Plain numpy: for a few hundred variables scipy's L-BFGS-B wrapper cost more per
+    iteration here than the eigendecomposition it drives.)"""
+    f, g = fun(x)  # type: ignore[operator]
+    S: list[np.ndarray] = []
+    Y: list[np.ndarray] = []
+    for _ in range(max_iter):
+        if float(np.linalg.norm(g)) < gtol:
+            break
+        q = g.copy()
+        alphas = []
+        for s, yv in zip(reversed(S), reversed(Y), strict=True):
+            a = (s @ q) / (yv @ s)
+            alphas.append(a)
+            q -= a * yv
+        if S:
+            q *= (S[-1] @ Y[-1]) / (Y[-1] @ Y[-1])
+        else:
+            q *= 1.0 / max(float(np.linalg.norm(g)), 1e-300)
+        for (s, yv), a in zip(zip(S, Y, strict=True), reversed(alphas), strict=True):
+            b = (yv @ q) / (yv @ s)
+            q += (a - b) * s
+        d = -q
+        slope = float(g @ d)
+        if slope >= 0:
+            d, slope = -g, -float(g @ g)
+            S.clear()
+            Y.clear()
+        step = 1.0
+        for _ls in range(30):
+            xn = x + step * d
+            fn, gn = fun(xn)  # type: ignore[operator]
+            if fn <= f + 1e-4 * step * slope:
+                break
+            step *= 0.5
+        else:
+            break
+        s, yv = xn - x, gn - g
+        if float(s @ yv) > 1e-16:
+            S.append(s)
+            Y.append(yv)
+            if len(S) > memory:
+                S.pop(0)
+                Y.pop(0)
+        converged = abs(f - fn) <= 1e-14 * max(abs(f), 1.0)
+        x, f, g = xn, fn, gn
+        if converged:
+            break
+    return x
+
+
+def _solve_eig(prob: _Problem, tol: float = 2e-3) -> tuple[np.ndarray, str]:
+    """Maximise lambda_min over the edge weights on the trace-normalised hyperplane.
+
+    Soft-min continuation: the sharpness ``beta`` grows as ``c / lambda`` so the soft-min's
+    bias ``log(D) / beta`` shrinks to a small fraction of the current ``lambda``; each stage
+    is a warm-started L-BFGS run. Stops when a stage improves ``lambda`` by less than
+    ``tol`` (relative)."""
+    p = prob.F.shape[1]
+    c = np.array([prob.real_trace(prob.F[:, j]) for j in range(p)])
+    if not np.any(np.abs(c) > 1e-12):
+        raise GainDesignError(f"no admissible gains; {_diagnose(prob, None)}")
+    m = prob.m
+    w0 = np.zeros(prob.F.shape[0])
+    w0[0:2 * m:2] = -1.0
+    if prob.dim == 3:
+        w0[2 * m:3 * m] = -1.0
+    y = prob.F.T @ w0  # F has orthonormal columns
+    if abs(c @ y) < 1e-9:
+        y = c.copy()
+    y *= prob.target_trace / (c @ y)
+    cn = c / np.linalg.norm(c)
+    y0 = y.copy()
+    scale = prob.target_trace / max(prob.n_eigs, 1)
+    lmin = prob.min_eig(prob.F @ y)
+    lam_ref = max(lmin, 0.02 * scale)
+    zvec = np.zeros(p)
+    for stage, cfac in enumerate((6.0, 25.0, 100.0, 400.0, 1600.0, 6400.0)):
+        b = cfac / lam_ref
+
+        def fun(zz: np.ndarray, b: float = b) -> tuple[float, np.ndarray]:
+            zz = zz - cn * (cn @ zz)  # stay on the trace hyperplane
+            f, g, _ = _softmin_value_grad(prob, y0 + zz, b)
+            g = g - cn * (cn @ g)
+            return -f, -g
+
+        zvec = _lbfgs(fun, zvec, max_iter=150)
+        zvec = zvec - cn * (cn @ zvec)
+        new = prob.min_eig(prob.F @ (y0 + zvec))
+        done = stage >= 2 and new - lmin < tol * max(new, 1e-12)
+        lmin = max(new, lmin)
+        lam_ref = max(lmin, 0.02 * scale)
+        if done:
+            break
+    return prob.F @ (y0 + zvec), "eig"
+
+
+# --------------------------------------------------------------------------- assembly/checks
+
+
+def _edge_gains_from_w(prob: _Problem, w: np.ndarray) -> np.ndarray:
+    m = prob.m
+    a = -w[0:2 * m:2]
+    b = -w[1:2 * m:2]
+    if prob.dim == 2:
+        return np.stack([a, b], axis=1)
+    return np.stack([a, b, -w[2 * m:3 * m]], axis=1)
+
+
+def assemble_gain_matrix(n: int, dim: int, edges: Sequence[tuple[int, int]],
+                         edge_gains: np.ndarray) -> np.ndarray:
+    """The full ``(d n, d n)`` gain matrix from per-edge ``(a, b[, c])`` of ``A_ij`` (i < j).
+
+    Deterministic summation order, so the same inputs always give bit-identical output
+    (which is what makes the gains file round trip exact)."""
+    d = dim
+    A = np.zeros((d * n, d * n))
+    for (i, j), g in zip(edges, np.asarray(edge_gains, dtype=float), strict=True):
+        blk = np.zeros((d, d))
+        blk[0, 0] = blk[1, 1] = g[0]
+        blk[0, 1] = -g[1]
+        blk[1, 0] = g[1]
+        if d == 3:
+            blk[2, 2] = g[2]
+        A[d * i:d * i + d, d * j:d * j + d] = blk
+        A[d * j:d * j + d, d * i:d * i + d] = blk.T
+    for i in range(n):
+        acc = np.zeros((d, d))
+        for j in range(n):
+            if j != i:
+                acc = acc + A[d * i:d * i + d, d * j:d * j + d]
+        A[d * i:d * i + d, d * i:d * i + d] = -acc
+    return A
+
+
+def similarity_basis(shape: np.ndarray, dim: int) -> np.ndarray:
+    """Real ``(d n, k)`` basis of the formation's similarity directions (the desired kernel):
+    translations, rotation about "up" and scale (3-D: horizontal scale and, unless flat,
+    vertical scale)."""
+    q = np.asarray(shape, dtype=float)
+    n = q.shape[0]
+    cols = []
+    xy = q[:, :2] - q[:, :2].mean(axis=0)
+    rot = np.stack([-xy[:, 1], xy[:, 0]], axis=1)
+    d = dim
+    for vec2 in (xy, rot):
+        v = np.zeros((n, d))
+        v[:, :2] = vec2
+        cols.append(v.reshape(-1))
+    for ax in range(d):
+        v = np.zeros((n, d))
+        v[:, ax] = 1.0
+        cols.append(v.reshape(-1))
+    if d == 3 and np.ptp(q[:, 2]) > 1e-9 * max(float(np.max(np.ptp(q, axis=0))), 1.0):
+        v = np.zeros((n, d))
+        v[:, 2] = q[:, 2] - q[:, 2].mean()
+        cols.append(v.reshape(-1))
+    return np.stack(cols, axis=1)
+
+
+def eigen_checks(A: np.ndarray, shape: np.ndarray, dim: int) -> tuple[float, float, int]:
+    """``(kernel_residual, max_nonkernel_eig, kernel_dim)`` of ``A`` against the similarity
+    basis: ``||A N|| / ||A||`` and the largest eigenvalue of ``A`` on span(N)^perp."""
+    N = similarity_basis(shape, dim)
+    Nq, _ = np.linalg.qr(N)
+    resid = float(np.linalg.norm(A @ Nq) / max(np.linalg.norm(A), 1e-300))
+    P, _ = _orth_complement(Nq)
+    ev = np.linalg.eigvalsh(0.5 * (P.T @ A @ P + (P.T @ A @ P).T))
+    return resid, float(ev[-1]), Nq.shape[1]
+
+
+def _finish(prob: _Problem, w: np.ndarray, solver: str, t0: float, eps: float) -> GainDesign:
+    tr = prob.real_trace(w)
+    if not tr > 0:
+        raise GainDesignError(f"no positive design found; {_diagnose(prob, w)}")
+    w = w * (prob.target_trace / tr)
+    lam = prob.min_eig(w) * prob.n_eigs / prob.target_trace
+    if lam <= eps:
+        raise GainDesignError(f"lambda_star = {lam:.3g} <= {eps:g}: {_diagnose(prob, w)}")
+    edges = tuple((int(a), int(b)) for a, b in prob.edges)
+    eg = _edge_gains_from_w(prob, w)
+    A = assemble_gain_matrix(prob.n, prob.dim, edges, eg)
+    resid, top, kdim = eigen_checks(A, prob.shape, prob.dim)
+    ok = resid < 1e-6 and top < -0.5 * lam * prob.target_trace / prob.n_eigs
+    return GainDesign(dim=prob.dim, shape=prob.shape.copy(), edges=edges, edge_gains=eg, A=A,
+                      lambda_star=float(min(lam, 1.0)), solver=solver,
+                      solve_time_s=time.perf_counter() - t0, kernel_dim=kdim,
+                      eig_kernel_residual=resid, eig_max_nonkernel=top, eig_ok=bool(ok))
+
+
+def design_gains(shape: object, adjacency: object, *, dim: int | None = None,
+                 solver: str = "auto", eps: float = 1e-3) -> GainDesign:
+    """Design formation gains.
+
+    ``shape``: ``(n, 2)`` or ``(n, 3)`` desired positions in metres (any world frame; only the
+    shape up to translation, rotation about "up" and scale matters). ``adjacency``: symmetric
+    boolean ``(n, n)`` sensing graph. ``dim``: 2 or 3 (default: the shape's columns; a 2-D
+    shape with ``dim=3`` is a flat 3-D formation). ``solver``: ``"auto"``, ``"cvxpy"``
+    (Clarabel then SCS), ``"clarabel"``, ``"scs"`` or ``"eig"``. ``eps``: smallest accepted
+    ``lambda_star``. Raises :class:`GainDesignError` for bad input or a graph that cannot
+    hold the shape (naming the agents that lack constraints).
+    """
+    t0 = time.perf_counter()
+    q, adj, dim = _check_inputs(shape, adjacency, dim)
+    prob = _build_problem(q, adj, dim)
+    if prob.dead_agents or np.any(adj.sum(axis=1) < 2):
+        raise GainDesignError(f"infeasible: {_diagnose(prob, None)}")
+    if prob.F.shape[1] == 0:
+        raise GainDesignError(f"infeasible: no admissible gains; {_diagnose(prob, None)}")
+    if solver == "auto":
+        solver = "cvxpy" if q.shape[0] <= 16 else "eig"
+    if solver == "cvxpy":
+        w, used = _solve_cvxpy(prob)
+    elif solver in ("clarabel", "scs"):
+        w, used = _solve_cvxpy(prob, (solver.upper(),))
+    elif solver == "eig":
+        w, used = _solve_eig(prob)
+    else:
+        raise GainDesignError(f"unknown solver {solver!r} (auto, cvxpy, clarabel, scs, eig)")
+    return _finish(prob, w, used, t0, eps)
+
+
+# --------------------------------------------------------------------------- switching graphs
+
+
+@dataclass(frozen=True, eq=False)
+class SwitchingGainDesign:
+    """One gain set per graph of a switching family, sharing the Lyapunov certificate
+    ``V = 1/2 ||Q^T q||^2``: every ``-A_s`` has non-kernel eigenvalues >= ``lambda_star``
+    (normalised as in :class:`GainDesign`), and an agent whose neighbour set is the same in
+    two graphs has the same gains in both (so it only needs to know its own neighbours)."""
+
+    designs: tuple[GainDesign, ...]
+    lambda_star: float
+    solver: str
+    solve_time_s: float
+
+    def gains_for(self, slot: int, neighbours: Sequence[int]) -> AgentGains:
+        """The gains of ``slot`` for its current neighbour set (any graph that has it)."""
+        want = tuple(sorted(int(j) for j in neighbours))
+        for dsg in self.designs:
+            if dsg.neighbours(slot) == want:
+                return dsg.agent_gains(slot)
+        raise KeyError(f"no graph of the family gives slot {slot} the neighbours {list(want)}")
+
+
+def design_switching_gains(shape: object, adjacencies: Sequence[object], *,
+                           dim: int | None = None, eps: float = 1e-3) -> SwitchingGainDesign:
+    """Joint design over a family of graphs (cvxpy, Clarabel then SCS): maximise a common
+    ``t`` with ``Q^T (-A_s) Q >= t I`` for every graph ``s`` and ``trace(-A_s)`` normalised,
+    with agent ``i``'s row of gains equal across graphs where its neighbour set is equal."""
+    import cvxpy as cp
+
+    t0 = time.perf_counter()
+    if len(adjacencies) == 0:
+        raise GainDesignError("need at least one graph")
+    probs = []
+    for s, adj in enumerate(adjacencies):
+        q, a, d = _check_inputs(shape, adj, dim)
+        pr = _build_problem(q, a, d)
+        if pr.dead_agents or np.any(a.sum(axis=1) < 2):
+            raise GainDesignError(f"graph {s} infeasible: {_diagnose(pr, None)}")
+        probs.append(pr)
+    t = cp.Variable()
+    ys = [cp.Variable(pr.F.shape[1]) for pr in probs]
+    cons = []
+    for pr, y in zip(probs, ys, strict=True):
+        blocks, sizes = _reduced_operators(pr)
+        c = np.array([pr.real_trace(pr.F[:, j]) for j in range(pr.F.shape[1])])
+        cons.append(c @ y == pr.target_trace)
+        for B, k in zip(blocks, sizes, strict=True):
+            S = cp.reshape(B @ y, (k, k), order="F")
+            cons.append(0.5 * (S + S.T) - t * np.eye(k) >> 0)
+    # Shared rows: edge (i, l) weight equal across graphs s, r where N_i^s == N_i^r.
+    for s in range(len(probs)):
+        for r in range(s + 1, len(probs)):
+            ps, pr_ = probs[s], probs[r]
+            es = {tuple(e): k for k, e in enumerate(ps.edges.tolist())}
+            er = {tuple(e): k for k, e in enumerate(pr_.edges.tolist())}
+            nb_s = [set(np.nonzero(ps.F.any(axis=1))[0])]  # noqa: F841 (kept simple below)
+            for i in range(ps.n):
+                ni_s = {b for a, b in es if a == i} | {a for a, b in es if b == i}
+                ni_r = {b for a, b in er if a == i} | {a for a, b in er if b == i}
+                if ni_s != ni_r:
+                    continue
+                for j in ni_s:
+                    e = (min(i, j), max(i, j))
+                    ks, kr = es[e], er[e]
+                    idx_s = [2 * ks, 2 * ks + 1] + ([2 * ps.m + ks] if ps.dim == 3 else [])
+                    idx_r = [2 * kr, 2 * kr + 1] + ([2 * pr_.m + kr] if pr_.dim == 3 else [])
+                    cons.append(ps.F[idx_s] @ ys[s] == pr_.F[idx_r] @ ys[r])
+    problem = cp.Problem(cp.Maximize(t), cons)
+    used = None
+    for name in ("CLARABEL", "SCS"):
+        try:
+            problem.solve(solver=name)
+        except cp.error.SolverError:
+            continue
+        if problem.status in ("optimal", "optimal_inaccurate"):
+            used = f"cvxpy/{name.lower()}"
+            break
+    if used is None:
+        raise GainDesignError(f"joint design failed (status {problem.status})")
+    designs = []
+    for pr, y in zip(probs, ys, strict=True):
+        w = pr.F @ y.value
+        designs.append(_finish(pr, w, used, t0, eps))
+    lam = min(dsg.lambda_star for dsg in designs)
+    return SwitchingGainDesign(designs=tuple(designs), lambda_star=lam, solver=used,
+                               solve_time_s=time.perf_counter() - t0)
+
+
+# --------------------------------------------------------------------------- serialisation
+
+
+def _hex(x: float) -> str:
+    return float(x).hex()
+
+
+def dumps_gains(design: GainDesign) -> str:
+    """The gains file (JSON text; every float as ``float.hex`` so the round trip is exact)."""
+    doc = {
+        "format": GAINS_FORMAT,
+        "version": GAINS_VERSION,
+        "dim": design.dim,
+        "n": design.n,
+        "shape": [[_hex(v) for v in row] for row in design.shape],
+        "edges": [[i, j, *(_hex(v) for v in g)] for (i, j), g in
+                  zip(design.edges, design.edge_gains, strict=True)],
+        "lambda_star": _hex(design.lambda_star),
+        "solver": design.solver,
+        "solve_time_s": _hex(design.solve_time_s),
+        "kernel_dim": design.kernel_dim,
+        "eig_kernel_residual": _hex(design.eig_kernel_residual),
+        "eig_max_nonkernel": _hex(design.eig_max_nonkernel),
+        "eig_ok": design.eig_ok,
+    }
+    return json.dumps(doc, separators=(",", ":"))
+
+
+def _unhex(v: object, what: str) -> float:
+    if not isinstance(v, str):
+        raise GainDesignError(f"gains file: {what} must be a float.hex string, got {v!r}")
+    try:
+        x = float.fromhex(v)
+    except ValueError:
+        raise GainDesignError(f"gains file: {what} is not a float.hex string: {v!r}") from None
+    if not math.isfinite(x):
+        raise GainDesignError(f"gains file: {what} is not finite")
+    return x
+
+
+def loads_gains(text: str | bytes) -> GainDesign:
+    """Parse a gains file written by :func:`dumps_gains` (validated; the eigen-checks are
+    recomputed and must agree with the file)."""
+    try:
+        doc = json.loads(text)
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise GainDesignError(f"gains file: not JSON: {exc}") from None
+    if not isinstance(doc, dict) or doc.get("format") != GAINS_FORMAT:
+        raise GainDesignError("gains file: not a swarmsight gains file")
+    if doc.get("version") != GAINS_VERSION:
+        raise GainDesignError(f"gains file: unsupported version {doc.get('version')!r}")
+    dim, n = doc.get("dim"), doc.get("n")
+    if dim not in (2, 3) or not isinstance(n, int) or n < 3:
+        raise GainDesignError(f"gains file: bad dim/n {dim!r}/{n!r}")
+    shape_raw = doc.get("shape")
+    if not isinstance(shape_raw, list) or len(shape_raw) != n:
+        raise GainDesignError("gains file: shape must list n points")
+    shape = np.array([[_unhex(v, f"shape[{i}]") for v in row] for i, row in enumerate(shape_raw)])
+    if shape.shape != (n, dim):
+        raise GainDesignError(f"gains file: shape must be ({n}, {dim})")
+    edges = []
+    gains = []
+    for k, row in enumerate(doc.get("edges") or []):
+        if not isinstance(row, list) or len(row) != 2 + (2 if dim == 2 else 3):
+            raise GainDesignError(f"gains file: edges[{k}] has the wrong length")
+        i, j = row[0], row[1]
+        if not (isinstance(i, int) and isinstance(j, int) and 0 <= i < j < n):
+            raise GainDesignError(f"gains file: edges[{k}] bad agent ids {i!r}, {j!r}")
+        edges.append((i, j))
+        gains.append([_unhex(v, f"edges[{k}]") for v in row[2:]])
+    if len(set(edges)) != len(edges) or not edges:
+        raise GainDesignError("gains file: edges empty or duplicated")
+    eg = np.array(gains)
+    A = assemble_gain_matrix(n, dim, edges, eg)
+    return GainDesign(dim=dim, shape=shape, edges=tuple(edges), edge_gains=eg, A=A,
+                      lambda_star=_unhex(doc.get("lambda_star"), "lambda_star"),
+                      solver=str(doc.get("solver")),
+                      solve_time_s=_unhex(doc.get("solve_time_s"), "solve_time_s"),
+                      kernel_dim=int(doc.get("kernel_dim", 0)),
+                      eig_kernel_residual=_unhex(doc.get("eig_kernel_residual"), "residual"),
+                      eig_max_nonkernel=_unhex(doc.get("eig_max_nonkernel"), "max eig"),
+                      eig_ok=bool(doc.get("eig_ok")))
+
+
+def knn_graph(points: np.ndarray, k: int) -> np.ndarray:
+    """Symmetrised k-nearest-neighbour boolean adjacency of ``(n, d)`` points."""
+    p = np.asarray(points, dtype=float)
+    dist = np.linalg.norm(p[:, None] - p[None], axis=2)
+    np.fill_diagonal(dist, np.inf)
+    adj = np.zeros(dist.shape, dtype=bool)
+    nn = np.argsort(dist, axis=1)[:, :k]
+    adj[np.repeat(np.arange(p.shape[0]), k), nn.reshape(-1)] = True
+    return adj | adj.T
+
+
+def complete_graph(n: int) -> np.ndarray:
+    """Boolean ``(n, n)`` adjacency of the complete graph."""
+    return ~np.eye(n, dtype=bool)
