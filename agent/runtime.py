@@ -1075,6 +1075,7 @@ class VisionLink:
             target_rate_hz=cam.rate_hz, max_features=60, min_features=20)
         self.own: deque[_OwnFrame] = deque(maxlen=6)
         self.seq = 0
+        self.seed = 1000 * shell.vid
         drop = getattr(shell, "drop_features", 0.0)
         faults = FaultSpec(drop_prob=drop) if drop > 0 else None
         self.inboxes = {j: shell.transport.subscribe(shell.keys.features(j), maxsize=4,
@@ -1179,18 +1180,24 @@ class VisionLink:
 
     def _estimate(self, j: int, fr: Any, own: _OwnFrame) -> NeighbourFix | None:
         """Match and estimate; None when there is no trustworthy pose."""
-        from agent.vision import neighbor_pose
         from agent.vision.match import match_frame
+        from agent.vision.neighbor_pose import ViewInfo, estimate_neighbor
 
         x_own, x_nb, _ = match_frame(fr, own.features, self.basis, own_projected=own.projected)
         if len(x_own) < 8:
             return None
-        est = neighbor_pose.estimate_neighbour(
-            x_own, x_nb, own.frame, fr, own_altitude_m=own.altitude_m)
-        if est is None or not getattr(est, "ok", True):
+        f = own.frame
+        mine = ViewInfo(K=np.asarray(f.K, float), roll_rad=float(f.roll_rad),
+                        pitch_rad=float(f.pitch_rad), mount_pitch_deg=float(f.mount_pitch_deg),
+                        altitude_m=float(own.altitude_m), stamp_us=int(own.stamp_us))
+        self.seed += 1
+        est = estimate_neighbor(x_own, x_nb, mine, ViewInfo.from_feature_frame(fr),
+                                seed=self.seed)
+        if not est.ok:
+            self.shell.vision_stats[f"fail_{est.reason}"] = \
+                self.shell.vision_stats.get(f"fail_{est.reason}", 0) + 1
             return None
         pos = np.asarray(est.position_m, float)[:2]
         if not np.all(np.isfinite(pos)):
             return None
-        return NeighbourFix(j, (float(pos[0]), float(pos[1])), own.t_s,
-                            float(getattr(est, "quality", 1.0)))
+        return NeighbourFix(j, (float(pos[0]), float(pos[1])), own.t_s, float(est.quality))

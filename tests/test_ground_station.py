@@ -1,0 +1,121 @@
+"""Ground station over real Zenoh on loopback: gains queryable, presence, commands, rogue
+peers (two sessions, explicit endpoints, multicast scouting off)."""
+
+from __future__ import annotations
+
+import socket
+import time
+
+import numpy as np
+import pytest
+
+from agent.runtime import AgentCore, AgentReport, CoreConfig, GainsController, Telemetry
+from deploy.mission import load_mission
+from ground.cli import gains_provider
+from ground.station import GainsReply, GroundStation, GroundStatus
+from protocol.keys import FleetKeys
+from protocol.messages import Ack, Command
+from protocol.transport import ZenohTransport
+from protocol.zenoh_config import ZenohSettings, open_session
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture()
+def pair(tmp_path):
+    mission = load_mission("triangle3")
+    port = free_port()
+    gs = ZenohSettings(listen=(f"tcp/127.0.0.1:{port}",))
+    ags = ZenohSettings(connect=(f"tcp/127.0.0.1:{port}",))
+    with open_session(gs) as session, ZenohTransport(ags) as agent:
+        station = GroundStation(mission, session, gains_provider(mission, tmp_path / "cache"),
+                                out_dir=tmp_path, live=False)
+        station.open()
+        time.sleep(0.3)
+        try:
+            yield mission, station, agent
+        finally:
+            station.close()
+
+
+def _get_gains(agent: ZenohTransport, keys: FleetKeys, vid: int) -> list:
+    return [r for r in agent.session.get(keys.gains(vid), timeout=3.0)]
+
+
+def test_gains_queryable_hands_out_valid_gains(pair, tmp_path) -> None:
+    mission, station, agent = pair
+    keys = FleetKeys.for_fleet(mission.fleet)
+    replies = _get_gains(agent, keys, 1)
+    ok = [r.ok for r in replies if r.ok is not None]
+    assert len(ok) == 1
+    gr = GainsReply.decode(ok[0].payload.to_bytes())
+    assert gr.vehicle_id == 1 and gr.gains_version == 1 and gr.active == (0, 1, 2)
+    ctrl = GainsController(gr.gains, gr.active, 1, mission.flight)
+    assert ctrl.neighbours == (0, 2)
+    # the agent core accepts them and then obeys 'start'
+    core = AgentCore(1, np.asarray(mission.formation.shape),
+                     CoreConfig(flight=mission.flight),
+                     controller_factory=lambda g: GainsController(g[0], g[1], 1, mission.flight))
+    assert core.set_gains((gr.gains, gr.active), gr.gains_version) is None
+    # the design went to the cache and is reused
+    assert list((tmp_path / "cache").glob("*.json"))
+    again = gains_provider(mission, tmp_path / "cache")((0, 1, 2))
+    assert again == gr.gains
+    # a vehicle outside the mission gets an error reply, not gains
+    bad = _get_gains(agent, keys, 7)
+    assert all(r.ok is None for r in bad)
+
+
+def test_presence_reports_and_rogue_messages(pair) -> None:
+    mission, station, agent = pair
+    keys = FleetKeys.for_fleet(mission.fleet)
+    agent.declare_token(keys.alive_uav(2))
+    core = AgentCore(2, np.asarray(mission.formation.shape))
+    from agent.runtime import AgentInputs
+
+    core.step(AgentInputs(0.0, Telemetry(connected=True, healthy=True, altitude_m=0.0)))
+    good = AgentReport.from_snapshot(core.snapshot(), 1, 1).encode()
+    garbage = [b"", b"\x00", b"\x95\x14\x01\x00\x00\x00", b"\xff" * 3000,
+               Command(1, 1, 1, "land").encode(), good[:-3] + b"\xc1\xc1\xc1"]
+    time.sleep(0.3)
+    for g in garbage:
+        agent.publish(keys.status(2), g)
+        agent.publish(keys.ack(2), g)
+    agent.publish(keys.status(1), good)  # sender 2 on vehicle 1's key: rejected
+    agent.publish(keys.status(2), good)
+    agent.publish(keys.ack(2), Ack(2, 1, 5, 99, True, "").encode())
+    deadline = time.time() + 5
+    while time.time() < deadline and (2 not in station.views or 2 not in station.alive):
+        station._drain(1.0)
+        time.sleep(0.05)
+    assert 2 in station.alive
+    assert station.views[2].phase == "ready"
+    rej = station.rejects.snapshot()
+    assert sum(v for k, v in rej.items() if k.startswith("status/")) >= len(garbage)
+    assert sum(v for k, v in rej.items() if k.startswith("ack/")) >= len(garbage) - 1
+    assert rej.get("status/sender", 0) >= 1
+
+
+def test_commands_and_status_reach_agents(pair) -> None:
+    mission, station, agent = pair
+    keys = FleetKeys.for_fleet(mission.fleet)
+    cmds = agent.subscribe(keys.command)
+    st = agent.subscribe(keys.ground_status)
+    time.sleep(0.3)
+    from ground.station import OutCommand
+
+    station._send(OutCommand(3, "takeoff"))
+    station._publish_status()
+    deadline = time.time() + 5
+    got_c = got_s = None
+    while time.time() < deadline and (got_c is None or got_s is None):
+        got_c = got_c or cmds.get(0.05)
+        got_s = got_s or st.get(0.05)
+    c = Command.decode(got_c.payload)
+    assert c.command == "takeoff" and c.sequence == 3 and c.args["gains_version"] == 1
+    s = GroundStatus.decode(got_s.payload)
+    assert s.phase == "wait_agents" and s.active == (0, 1, 2)
