@@ -1,0 +1,368 @@
+"""A neighbour's metric position in the agent's own horizontal frame, from matched features.
+
+Frames (all right-handed):
+- camera frame (OpenCV): x right, y down, z forward;
+- body frame (FRD) and attitude as in :mod:`agent.camera`;
+- **horizontal frame H of a vehicle**: origin at its camera (= body origin), x forward along
+  its heading projected on the level plane, y right (level), z down (gravity). It is the
+  body frame with roll and pitch removed: ``R_H_cam = euler_to_rotation(roll, pitch, 0) @
+  mount_rotation(mount_pitch_deg)``. No vehicle's yaw is used: headings are never
+  compared across vehicles, only measured relative to each other from the images.
+
+View 1 is always the agent's own (i), view 2 the neighbour's (j); the relative pose is
+``X_cam_j = R @ X_cam_i + t`` (the estimator's convention).
+
+Outputs (:class:`NeighborPose`): ``position_m`` = neighbour's camera position in H_i
+(x forward, y right, z down; metres), ``bearing_rad = atan2(y, x)`` (clockwise from own
+heading seen from above), ``relative_yaw_rad`` = neighbour heading minus own heading
+(clockwise positive, wrapped to (-pi, pi]).
+
+Models: ``"E"`` = QuEst LO-RANSAC (:func:`agent.vision.relpose.estimate_relative_pose`) for
+general 3-D scenes; ``"H"`` = a plane-induced homography (``cv2.findHomography``) decomposed
+here, the plane normal chosen by gravity (both IMUs' roll/pitch). Candidates whose relative
+rotation is not a pure yaw to within the IMUs' tilt accuracy are rejected; the remaining
+candidate with the lowest robust epipolar cost over all matches wins.
+
+Metric scale: the ground plane (from the homography, or robustly fitted to the E model's
+triangulated inliers) at a distance from each camera fixed by that vehicle's altitude above
+ground: two equations (one per vehicle) solved in least squares for the baseline length.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from agent.camera import euler_to_rotation, mount_rotation
+from agent.vision.relpose import RansacOptions, estimate_relative_pose
+
+E3 = np.array([0.0, 0.0, 1.0])
+
+
+@dataclass(frozen=True)
+class ViewInfo:
+    """What is known about one view besides its pixels.
+
+    K: ``(3, 3)`` intrinsics (px); roll_rad, pitch_rad: IMU attitude (FRD w.r.t. level NED);
+    mount_pitch_deg: optical axis below body forward; altitude_m: camera height above the
+    ground beneath the vehicle (m); stamp_us: capture time (µs, that vehicle's clock).
+    """
+
+    K: np.ndarray
+    roll_rad: float
+    pitch_rad: float
+    mount_pitch_deg: float
+    altitude_m: float
+    stamp_us: int = 0
+
+    def R_H_cam(self) -> np.ndarray:
+        """``(3, 3)``: camera axes expressed in this vehicle's horizontal frame H."""
+        return euler_to_rotation(self.roll_rad, self.pitch_rad, 0.0) @ mount_rotation(
+            self.mount_pitch_deg)
+
+    @staticmethod
+    def from_feature_frame(f: object) -> ViewInfo:
+        """From a :class:`protocol.messages.FeatureFrame`."""
+        return ViewInfo(K=f.K(), roll_rad=f.roll_rad, pitch_rad=f.pitch_rad,  # type: ignore[attr-defined]
+                        mount_pitch_deg=f.mount_pitch_deg,  # type: ignore[attr-defined]
+                        altitude_m=f.altitude_m, stamp_us=f.stamp_us)  # type: ignore[attr-defined]
+
+
+@dataclass(frozen=True)
+class PoseOptions:
+    """threshold_px: inlier threshold (px) for both models; max_tilt_deg: largest allowed
+    non-yaw part of the relative rotation between the two horizontal frames (IMU accuracy
+    plus margin); min_inliers: fewer -> no estimate; ransac: options of the E estimator."""
+
+    threshold_px: float = 1.5
+    max_tilt_deg: float = 3.0
+    min_inliers: int = 12
+    ransac: RansacOptions = field(default_factory=lambda: RansacOptions(max_iterations=400))
+    use_homography: bool = True
+    use_essential: bool = True
+
+
+@dataclass(frozen=True)
+class NeighborPose:
+    """Result; see the module docstring for frames. When ``ok`` is False only ``reason``,
+    counts and stamps are meaningful (arrays are NaN)."""
+
+    ok: bool
+    reason: str
+    position_m: np.ndarray
+    bearing_rad: float
+    relative_yaw_rad: float
+    distance_m: float
+    sigma_m: float
+    quality: float
+    num_matches: int
+    num_inliers: int
+    model: str
+    R: np.ndarray
+    t: np.ndarray
+    baseline_m: float
+    tilt_residual_deg: float
+    stamp_own_us: int
+    stamp_neighbor_us: int
+
+
+def _fail(reason: str, n: int, own: ViewInfo, nbr: ViewInfo, n_inl: int = 0,
+          model: str = "") -> NeighborPose:
+    nan3 = np.full(3, np.nan)
+    return NeighborPose(False, reason, nan3, math.nan, math.nan, math.nan, math.inf, 0.0, n,
+                        n_inl, model, np.full((3, 3), np.nan), nan3, math.nan, math.nan,
+                        int(own.stamp_us), int(nbr.stamp_us))
+
+
+def _rays(x: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """``(N, 2)`` px -> ``(N, 3)`` normalised homogeneous rays ``K^-1 [u, v, 1]``."""
+    h = np.column_stack([x, np.ones(len(x))])
+    return h @ np.linalg.inv(K).T
+
+
+def _sampson_px(R: np.ndarray, t: np.ndarray, m: np.ndarray, n: np.ndarray, f: float
+                ) -> np.ndarray:
+    """Sampson epipolar error (px, approx.) of rays ``m`` (view 1), ``n`` (view 2)."""
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    E = tx @ R
+    Em = m @ E.T
+    Etn = n @ E
+    num = np.einsum("ij,ij->i", n, Em)
+    den = Em[:, 0] ** 2 + Em[:, 1] ** 2 + Etn[:, 0] ** 2 + Etn[:, 1] ** 2
+    return np.abs(num) / np.sqrt(np.maximum(den, 1e-30)) * f
+
+
+def decompose_homography(G: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """All decompositions ``G ~ R + T N^T`` of a calibrated homography (rays 1 -> rays 2).
+
+    ``G`` (3, 3) may have any scale and sign; it is normalised by its middle singular value
+    (Ma, Soatto, Kosecka, Sastry, "An Invitation to 3-D Vision", sec. 5.3). Returns up to four
+    ``(R, T, N)`` with ``X2 = R X1 + T d``, plane ``N^T X1 = d`` (so ``T = t / d``), sign of
+    ``G`` not yet fixed by cheirality: callers keep solutions with ``N^T m > 0``.
+    """
+    sv = np.linalg.svd(G, compute_uv=False)
+    H = G / sv[1]
+    w, V = np.linalg.eigh(H.T @ H)  # ascending
+    s3, s1 = w[0], w[2]
+    v1, v2, v3 = V[:, 2], V[:, 1], V[:, 0]
+    if np.linalg.det(V) < 0:
+        v2 = -v2
+    if s1 - s3 < 1e-9:  # pure rotation: H = R, any plane
+        R = H if np.linalg.det(H) > 0 else -H
+        return [(R, np.zeros(3), v3)]
+    a = math.sqrt(max(1.0 - s3, 0.0))
+    b = math.sqrt(max(s1 - 1.0, 0.0))
+    den = math.sqrt(s1 - s3)
+    out = []
+    for u in ((a * v1 + b * v3) / den, (a * v1 - b * v3) / den):
+        U = np.column_stack([v2, u, np.cross(v2, u)])
+        Hv2, Hu = H @ v2, H @ u
+        W = np.column_stack([Hv2, Hu, np.cross(Hv2, Hu)])
+        R = W @ U.T
+        N = np.cross(v2, u)
+        T = (H - R) @ N
+        out.append((R, T, N))
+        out.append((R, -T, -N))
+    return out
+
+
+def _tilt_and_yaw(R: np.ndarray, own: ViewInfo, nbr: ViewInfo) -> tuple[float, float]:
+    """(non-yaw residual deg, relative yaw rad) of ``R_Hi_Hj = A_i R^T A_j^T``."""
+    M = own.R_H_cam() @ R.T @ nbr.R_H_cam().T
+    tilt = math.degrees(math.acos(float(np.clip(M[2, 2], -1.0, 1.0))))
+    yaw = math.atan2(M[1, 0], M[0, 0])
+    return tilt, yaw
+
+
+def _fit_plane(P: np.ndarray, down: np.ndarray, rng: np.random.Generator, iters: int = 60
+               ) -> tuple[np.ndarray, float, np.ndarray] | None:
+    """Robust plane ``n^T X = d`` (n towards the plane, ``d > 0``) through ``(N, 3)`` points
+    seen from the origin, normal within 30 deg of ``down``. Returns (n, d, inlier mask)."""
+    if len(P) < 6:
+        return None
+    depth = np.median(np.abs(P @ down))
+    thr = 0.02 * depth
+    best: tuple[int, np.ndarray, float] | None = None
+    for _ in range(iters):
+        s = P[rng.choice(len(P), 3, replace=False)]
+        n = np.cross(s[1] - s[0], s[2] - s[0])
+        nn = np.linalg.norm(n)
+        if nn < 1e-12:
+            continue
+        n /= nn
+        if n @ down < 0:
+            n = -n
+        if n @ down < math.cos(math.radians(30)):
+            continue
+        d = float(n @ s[0])
+        inl = np.abs(P @ n - d) < thr
+        c = int(inl.sum())
+        if best is None or c > best[0]:
+            best = (c, n, d)
+    if best is None or best[0] < 6:
+        return None
+    _, n, d = best
+    for _ in range(3):  # least-squares refit on inliers
+        inl = np.abs(P @ n - d) < thr
+        Q = P[inl]
+        c = Q.mean(axis=0)
+        _, _, Vt = np.linalg.svd(Q - c)
+        n = Vt[2] if Vt[2] @ down > 0 else -Vt[2]
+        d = float(n @ c)
+    return n, d, np.abs(P @ n - d) < thr
+
+
+def _metric_scale(n_i: np.ndarray, d_unit: float, R: np.ndarray, t_unit: np.ndarray,
+                  own: ViewInfo, nbr: ViewInfo) -> float:
+    """Baseline length (m) from the plane ``n_i^T X_i = d_unit`` (cam i, baseline units) and
+    both altitudes: camera i is ``alt_i (n . g_i)`` from the plane, camera j
+    ``alt_j (n_j . g_j)`` (g = down in each camera frame)."""
+    g_i = own.R_H_cam().T @ E3
+    g_j = nbr.R_H_cam().T @ E3
+    n_j = R @ n_i
+    a1 = own.altitude_m * float(n_i @ g_i)
+    a2 = nbr.altitude_m * float(n_j @ g_j)
+    b1 = d_unit
+    b2 = d_unit + float(n_j @ t_unit)
+    den = b1 * b1 + b2 * b2
+    return (a1 * b1 + a2 * b2) / den if den > 1e-12 else math.nan
+
+
+@dataclass(frozen=True)
+class _Candidate:
+    model: str
+    R: np.ndarray
+    t: np.ndarray  # unit
+    inliers: np.ndarray
+    plane: tuple[np.ndarray, float] | None  # (n in cam i, d in baseline units)
+    cost: float
+    tilt_deg: float
+    yaw_rad: float
+
+
+def _homography_candidate(x1: np.ndarray, x2: np.ndarray, m: np.ndarray, n: np.ndarray,
+                          own: ViewInfo, nbr: ViewInfo, opts: PoseOptions
+                          ) -> _Candidate | None:
+    H, mask = cv2.findHomography(x1, x2, cv2.RANSAC, opts.threshold_px, maxIters=500,
+                                 confidence=0.999)
+    if H is None or mask is None:
+        return None
+    inl = mask.ravel().astype(bool)
+    if inl.sum() < opts.min_inliers:
+        return None
+    G = np.linalg.inv(nbr.K) @ H @ own.K
+    g_i = own.R_H_cam().T @ E3
+    best: _Candidate | None = None
+    for R, T, N in decompose_homography(G):
+        if np.linalg.norm(T) < 1e-9:
+            continue
+        # cheirality: inlier rays in front of camera 1 (N^T m > 0 since d > 0)
+        if np.mean(m[inl] @ N > 0) < 0.9 or N @ g_i < math.cos(math.radians(35)):
+            continue
+        tilt, yaw = _tilt_and_yaw(R, own, nbr)
+        tn = float(np.linalg.norm(T))
+        t_unit = T / tn
+        err = _sampson_px(R, t_unit, m, n, float(own.K[0, 0]))
+        cost = float(np.sum(np.minimum(err, 2 * opts.threshold_px) ** 2))
+        c = _Candidate("H", R, t_unit, inl, (N, 1.0 / tn), cost, tilt, yaw)
+        if best is None or abs(tilt) < abs(best.tilt_deg):
+            best = c
+    return best
+
+
+def _essential_candidate(x1: np.ndarray, x2: np.ndarray, m: np.ndarray, n: np.ndarray,
+                         own: ViewInfo, nbr: ViewInfo, opts: PoseOptions,
+                         rng: np.random.Generator) -> _Candidate | None:
+    rp = estimate_relative_pose(x1, x2, own.K, nbr.K, threshold_px=opts.threshold_px,
+                                options=opts.ransac)
+    if not rp.ok or rp.num_inliers < opts.min_inliers or rp.pure_rotation:
+        return None
+    inl = np.asarray(rp.inliers, bool)
+    depths = np.asarray(rp.depths1, float)
+    ok = inl & np.isfinite(depths) & (depths > 0)
+    P = m[ok] * depths[ok, None]
+    g_i = own.R_H_cam().T @ E3
+    plane = _fit_plane(P, g_i, rng)
+    if plane is None:
+        return None
+    err = _sampson_px(rp.R, rp.t, m, n, float(own.K[0, 0]))
+    cost = float(np.sum(np.minimum(err, 2 * opts.threshold_px) ** 2))
+    tilt, yaw = _tilt_and_yaw(rp.R, own, nbr)
+    return _Candidate("E", rp.R, rp.t / np.linalg.norm(rp.t), inl, (plane[0], plane[1]),
+                      cost, tilt, yaw)
+
+
+def estimate_neighbor(x_own: np.ndarray, x_nbr: np.ndarray, own: ViewInfo, nbr: ViewInfo,
+                      options: PoseOptions | None = None, *, seed: int = 0) -> NeighborPose:
+    """Neighbour position from ``(N, 2)`` matched pixels in the own / neighbour image.
+
+    Bad input (too few matches, degenerate geometry, impossible rotation, non-finite
+    values) gives ``ok=False`` with a reason; it never raises for data-dependent failures.
+    """
+    opts = options or PoseOptions()
+    x1 = np.asarray(x_own, np.float64).reshape(-1, 2)
+    x2 = np.asarray(x_nbr, np.float64).reshape(-1, 2)
+    nm = len(x1)
+    if len(x2) != nm:
+        raise ValueError(f"x_own has {nm} points, x_nbr {len(x2)}")
+    if nm < opts.min_inliers:
+        return _fail("too_few_matches", nm, own, nbr)
+    if not (np.isfinite(x1).all() and np.isfinite(x2).all()):
+        return _fail("non_finite", nm, own, nbr)
+    if not (own.altitude_m > 0 and nbr.altitude_m > 0):
+        return _fail("no_altitude", nm, own, nbr)
+    rng = np.random.default_rng(seed)
+    m = _rays(x1, own.K)
+    n = _rays(x2, nbr.K)
+    cands: list[_Candidate] = []
+    if opts.use_essential:
+        c = _essential_candidate(x1, x2, m, n, own, nbr, opts, rng)
+        if c is not None:
+            cands.append(c)
+    if opts.use_homography:
+        c = _homography_candidate(x1, x2, m, n, own, nbr, opts)
+        if c is not None:
+            cands.append(c)
+    if not cands:
+        return _fail("no_model", nm, own, nbr)
+    plausible = [c for c in cands if c.tilt_deg <= opts.max_tilt_deg]
+    if not plausible:
+        best = min(cands, key=lambda c: c.tilt_deg)
+        return _fail("impossible_rotation", nm, own, nbr, int(best.inliers.sum()), best.model)
+    best = min(plausible, key=lambda c: c.cost)
+    assert best.plane is not None
+    s = _metric_scale(best.plane[0], best.plane[1], best.R, best.t, own, nbr)
+    if not (math.isfinite(s) and s > 0):
+        return _fail("no_scale", nm, own, nbr, int(best.inliers.sum()), best.model)
+    C_i = -best.R.T @ best.t * s  # neighbour camera centre in cam i (m)
+    p = own.R_H_cam() @ C_i
+    dist = float(math.hypot(p[0], p[1]))
+    n_inl = int(best.inliers.sum())
+    # uncertainty figure: reprojection noise over the inliers mapped to a direction error
+    # through the depth/baseline ratio, plus the plane-distance (scale) spread
+    err = _sampson_px(best.R, best.t, m[best.inliers], n[best.inliers], float(own.K[0, 0]))
+    rms = float(np.sqrt(np.mean(err**2))) if n_inl else math.inf
+    depth_m = s * best.plane[1]
+    sigma_dir = rms / float(own.K[0, 0]) / math.sqrt(max(n_inl, 1)) * depth_m / max(s, 1e-6)
+    sigma_m = float(np.linalg.norm(p)) * math.sqrt(sigma_dir**2 + 0.01**2)
+    quality = float(n_inl / nm) * math.exp(-best.tilt_deg / opts.max_tilt_deg)
+    yaw = math.atan2(math.sin(best.yaw_rad), math.cos(best.yaw_rad))
+    return NeighborPose(True, "", p, math.atan2(p[1], p[0]), yaw, dist, sigma_m, quality,
+                        nm, n_inl, best.model, best.R, best.t, s, best.tilt_deg,
+                        int(own.stamp_us), int(nbr.stamp_us))
+
+
+def true_relative(pos_own_enu: np.ndarray, yaw_own_ned: float, pos_nbr_enu: np.ndarray,
+                  yaw_nbr_ned: float) -> tuple[np.ndarray, float]:
+    """Ground truth for tests and benchmarks: neighbour position in the own horizontal frame
+    (x forward, y right, z down; m) and relative yaw (rad), from ENU positions and NED yaws
+    (the camera sits at the body origin)."""
+    d = np.asarray(pos_nbr_enu, float) - np.asarray(pos_own_enu, float)
+    d_ned = np.array([d[1], d[0], -d[2]])
+    c, s = math.cos(yaw_own_ned), math.sin(yaw_own_ned)
+    p = np.array([c * d_ned[0] + s * d_ned[1], -s * d_ned[0] + c * d_ned[1], d_ned[2]])
+    dy = yaw_nbr_ned - yaw_own_ned
+    return p, math.atan2(math.sin(dy), math.cos(dy))

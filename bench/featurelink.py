@@ -1,0 +1,297 @@
+"""Feature-link benchmark: rendered image pairs -> compressed features -> neighbour position.
+
+For each camera setup (downward camera at 20 m, forward camera at 40 m) and each link
+setting (descriptor, features per frame, rate), on rendered pairs from the simulator's
+world with seeds the PCA basis was not trained on (2001, 2002; training used 9001-9004):
+wire bytes per frame and per second (wire-cost model of protocol/budget.py, checked against
+a loopback capture by bench/wire.py), rotation error, translation-direction error, relative
+position error as % of distance, success rate (rotation < 2 deg and position < 5 %), and CPU
+ms per frame (extract + encode + decode + match + estimate).
+
+    .venv/bin/python bench/featurelink.py [--quick] [--pairs 100] [--json out.json]
+
+Pairs: baselines uniform in 3-15 m (horizontal, random direction) with +-1 m height
+difference; own yaw uniform; relative yaw uniform +-180 deg (down) / +-20 deg (forward);
+roll/pitch N(0, 3 deg) each. The IMU attitude handed to the estimator carries N(0, 0.2 deg)
+noise; altitudes above ground carry N(0, 0.1 m).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from agent.vision.features import (  # noqa: E402
+    ExtractorOptions,
+    FeatureSet,
+    extract,
+    grid_select,
+    load_basis,
+)
+from agent.vision.match import match_frame  # noqa: E402
+from agent.vision.neighbor_pose import (  # noqa: E402
+    NeighborPose,
+    PoseOptions,
+    ViewInfo,
+    estimate_neighbor,
+    true_relative,
+)
+from protocol.budget import FeatureRatePlanner, wire_bytes  # noqa: E402
+from protocol.messages import FeatureFrame  # noqa: E402
+
+BENCH_WORLD_SEEDS = (2001, 2002)
+SETUPS = {
+    "down20": {"mount_pitch_deg": 90.0, "altitude_m": 20.0, "rel_yaw_deg": 180.0},
+    "fwd40": {"mount_pitch_deg": 0.0, "altitude_m": 40.0, "rel_yaw_deg": 20.0},
+}
+K_DEFAULT = np.array([[160.0, 0.0, 160.0], [0.0, 160.0, 120.0], [0.0, 0.0, 1.0]])
+W, H = 320, 240
+IMU_NOISE_DEG = 0.2
+ALT_NOISE_M = 0.1
+
+
+@dataclass(frozen=True)
+class Setting:
+    """A link setting: descriptor kind, features per frame, frame rate (Hz)."""
+
+    descriptor: str  # rootsift_pca_i8 | sift_u8 | orb
+    features: int
+    rate_hz: float
+
+
+SETTINGS: dict[str, Setting] = {
+    "sift_pca32_60_2hz": Setting("rootsift_pca_i8", 60, 2.0),
+    "sift_pca32_40_3hz": Setting("rootsift_pca_i8", 40, 3.0),
+    "sift_pca32_100_1.2hz": Setting("rootsift_pca_i8", 100, 1.2),
+    "sift_u8_25_2hz": Setting("sift_u8", 25, 2.0),
+    "orb_60_2hz": Setting("orb", 60, 2.0),
+}
+DEFAULT = "sift_pca32_60_2hz"
+
+
+@dataclass(frozen=True)
+class Pair:
+    """Two rendered views with their metadata and ground truth."""
+
+    setup: str
+    img_own: np.ndarray
+    img_nbr: np.ndarray
+    own: ViewInfo
+    nbr: ViewInfo
+    R_true: np.ndarray
+    t_true: np.ndarray  # unit
+    pos_true: np.ndarray  # neighbour in own horizontal frame (m)
+    yaw_true: float
+
+
+def make_pairs(setup: str, count: int, seed: int, world_seeds=BENCH_WORLD_SEEDS,
+               backend: str = "auto") -> list[Pair]:
+    """``count`` rendered pairs of camera ``setup`` (see :data:`SETUPS`)."""
+    from sim_bridge.render import camera_pose_from_vehicle, create_renderer
+    from sim_bridge.world import World
+
+    cfg = SETUPS[setup]
+    rng = np.random.default_rng(seed)
+    pairs: list[Pair] = []
+    per_world = math.ceil(count / len(world_seeds))
+    for ws in world_seeds:
+        world = World(ws)
+        renderer = create_renderer(world, backend)
+        try:
+            while len(pairs) < count and len(pairs) < per_world * (world_seeds.index(ws) + 1):
+                xy = rng.uniform(0, world.tile_m, 2)
+                base = rng.uniform(3.0, 15.0)
+                ang = rng.uniform(-math.pi, math.pi)
+                xy2 = xy + base * np.array([math.cos(ang), math.sin(ang)])
+                alt1 = cfg["altitude_m"] + rng.uniform(-1.0, 1.0)
+                alt2 = cfg["altitude_m"] + rng.uniform(-1.0, 1.0)
+                p1 = np.array([*xy, float(world.ground_height(*xy)) + alt1])
+                p2 = np.array([*xy2, float(world.ground_height(*xy2)) + alt2])
+                yaw1 = rng.uniform(-math.pi, math.pi)
+                yaw2 = yaw1 + math.radians(rng.uniform(-cfg["rel_yaw_deg"], cfg["rel_yaw_deg"]))
+                att = rng.normal(0.0, math.radians(3.0), 4)
+                mount = cfg["mount_pitch_deg"]
+                c1, Rw1 = camera_pose_from_vehicle(p1, att[0], att[1], yaw1, mount)
+                c2, Rw2 = camera_pose_from_vehicle(p2, att[2], att[3], yaw2, mount)
+                img1 = renderer.render(c1, Rw1, K_DEFAULT, W, H)
+                img2 = renderer.render(c2, Rw2, K_DEFAULT, W, H)
+                R = Rw2.T @ Rw1
+                t = Rw2.T @ (c1 - c2)
+                pos, yaw_rel = true_relative(p1, yaw1, p2, yaw2)
+                nz = rng.normal(0.0, math.radians(IMU_NOISE_DEG), 4)
+                an = rng.normal(0.0, ALT_NOISE_M, 2)
+                own = ViewInfo(K_DEFAULT, att[0] + nz[0], att[1] + nz[1], mount, alt1 + an[0],
+                               1_000_000)
+                nbr = ViewInfo(K_DEFAULT, att[2] + nz[2], att[3] + nz[3], mount, alt2 + an[1],
+                               1_000_500)
+                pairs.append(Pair(setup, img1, img2, own, nbr, R, t / np.linalg.norm(t), pos,
+                                  yaw_rel))
+        finally:
+            renderer.close()
+    return pairs
+
+
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    c = float(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)))
+    return math.degrees(math.acos(max(-1.0, min(1.0, c))))
+
+
+def _rot_err_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    c = (np.trace(Ra.T @ Rb) - 1.0) / 2.0
+    return math.degrees(math.acos(max(-1.0, min(1.0, c))))
+
+
+def encode_frame(fs: FeatureSet, setting: Setting, view: ViewInfo, seq: int = 0) -> bytes:
+    """Sender side: select ``setting.features`` spread features and encode a FeatureFrame."""
+    idx = grid_select(fs.keypoints, fs.responses, setting.features, fs.image_size)
+    basis_id = 0
+    if setting.descriptor == "rootsift_pca_i8":
+        basis = load_basis()
+        desc = basis.quantize(fs.descriptors[idx])
+        basis_id = basis.basis_id
+    elif setting.descriptor == "sift_u8":
+        desc = np.clip(np.rint(fs.descriptors[idx] * 255.0), 0, 255).astype(np.uint8)
+    else:
+        desc = fs.descriptors[idx]
+    K = view.K
+    frame = FeatureFrame(
+        sender=1, sequence=seq, stamp_us=view.stamp_us, camera_id=0,
+        intrinsics=(K[0, 0], K[1, 1], K[0, 2], K[1, 2]), width=fs.image_size[0],
+        height=fs.image_size[1], mount_pitch_deg=view.mount_pitch_deg,
+        altitude_m=view.altitude_m, roll_rad=view.roll_rad, pitch_rad=view.pitch_rad,
+        descriptor_kind=setting.descriptor, basis_id=basis_id,
+        keypoints_q=FeatureFrame.quantize_keypoints(fs.keypoints[idx]), descriptors=desc)
+    return frame.encode()
+
+
+def run_pair(pair: Pair, setting: Setting, opts: PoseOptions, own_max: int = 800
+             ) -> tuple[NeighborPose, dict[str, float], int]:
+    """One link update; returns (pose, cpu ms per stage, payload bytes)."""
+    method = "orb" if setting.descriptor == "orb" else "sift"
+    ex = ExtractorOptions(method=method, max_features=own_max)
+    t0 = time.process_time()
+    fs_nbr = extract(pair.img_nbr, ex)
+    t1 = time.process_time()
+    data = encode_frame(fs_nbr, setting, pair.nbr)
+    t2 = time.process_time()
+    frame = FeatureFrame.decode(data)
+    t3 = time.process_time()
+    fs_own = extract(pair.img_own, ex)
+    basis = load_basis() if setting.descriptor == "rootsift_pca_i8" else None
+    t4 = time.process_time()
+    x_own, x_nbr, _ = match_frame(frame, fs_own, basis)
+    t5 = time.process_time()
+    pose = estimate_neighbor(x_own, x_nbr, pair.own, ViewInfo.from_feature_frame(frame), opts)
+    t6 = time.process_time()
+    ms = {"extract": (t1 - t0) * 1e3, "encode": (t2 - t1) * 1e3, "decode": (t3 - t2) * 1e3,
+          "match": (t5 - t4) * 1e3, "estimate": (t6 - t5) * 1e3}
+    return pose, ms, len(data)
+
+
+def evaluate(pairs: list[Pair], setting: Setting, opts: PoseOptions | None = None
+             ) -> dict[str, object]:
+    """Metrics of one setting over ``pairs`` (all of one camera setup)."""
+    opts = opts or PoseOptions()
+    rot, tdir, rel, ok, sizes, cpu, models = [], [], [], [], [], [], []
+    for p in pairs:
+        pose, ms, nbytes = run_pair(p, setting, opts)
+        sizes.append(nbytes)
+        cpu.append(ms)
+        if pose.ok:
+            re = _rot_err_deg(pose.R, p.R_true)
+            te = _angle_deg(pose.t, p.t_true)
+            pe = 100.0 * float(np.linalg.norm(pose.position_m - p.pos_true)
+                               / np.linalg.norm(p.pos_true))
+            models.append(pose.model)
+        else:
+            re = te = pe = math.inf
+            models.append("fail:" + pose.reason)
+        rot.append(re)
+        tdir.append(te)
+        rel.append(pe)
+        ok.append(re < 2.0 and pe < 5.0)
+    med_size = int(np.median(sizes))
+    fw = wire_bytes(max(sizes))
+    # frames at rate_hz: the most frames any 1 s window can hold is ceil(rate)
+    wire_max = fw * math.ceil(setting.rate_hz - 1e-9)
+    stage = {k: round(float(np.mean([c[k] for c in cpu])), 2) for k in cpu[0]}
+    return {
+        "camera": pairs[0].setup, "descriptor": setting.descriptor,
+        "features_per_frame": setting.features, "rate_hz": setting.rate_hz,
+        "bytes_per_frame_med": med_size, "wire_bytes_per_frame_med": wire_bytes(med_size),
+        "wire_kbps_max": round(wire_max / 1000.0, 3),
+        "wire_kbps_mean": round(wire_bytes(med_size) * setting.rate_hz / 1000.0, 3),
+        "rot_err_med_deg": round(float(np.median(rot)), 3),
+        "tdir_err_med_deg": round(float(np.median(tdir)), 3),
+        "relpos_err_med_pct": round(float(np.median(rel)), 3),
+        "relpos_err_p90_pct": round(float(np.percentile(rel, 90)), 3),
+        "success_rate": round(float(np.mean(ok)), 4),
+        "cpu_ms_per_frame": round(float(sum(stage.values())), 2),
+        "cpu_ms_stages": stage,
+        "models": {m: models.count(m) for m in sorted(set(models))},
+        "pairs": len(pairs),
+    }
+
+
+def budget_check(setting: Setting, payload_len: int, budget: float = 5000.0) -> bool:
+    """Does the planner allow this setting's frames at its rate within ``budget``?"""
+    header = payload_len - setting.features * (4 + (128 if setting.descriptor == "sift_u8"
+                                                    else 32))
+    fp = FeatureRatePlanner(budget_bytes_per_s=budget, header_bytes=header,
+                            feature_bytes=payload_len // max(setting.features, 1),
+                            target_rate_hz=setting.rate_hz, max_features=setting.features,
+                            min_features=min(20, setting.features))
+    plan = fp.plan()
+    return plan.features == setting.features and plan.rate_hz >= setting.rate_hz - 1e-9
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="fewer pairs and settings (< 2 min)")
+    ap.add_argument("--pairs", type=int, default=100, help="pairs per camera setup")
+    ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--settings", nargs="*", default=None)
+    ap.add_argument("--setups", nargs="*", default=list(SETUPS))
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args(argv)
+    n = 12 if args.quick else args.pairs
+    names = args.settings or ([DEFAULT, "orb_60_2hz"] if args.quick else list(SETTINGS))
+    out: dict[str, object] = {"default": DEFAULT, "settings": {}, "pairs_per_setup": n,
+                              "world_seeds": list(BENCH_WORLD_SEEDS)}
+    results: dict[str, object] = {}
+    t0 = time.time()
+    for setup in args.setups:
+        pairs = make_pairs(setup, n, args.seed + 1000 * list(SETUPS).index(setup))
+        for name in names:
+            r = evaluate(pairs, SETTINGS[name])
+            key = f"{setup}/{name}"
+            results[key] = r
+            print(f"{key:32s} B/frame {r['bytes_per_frame_med']:5d} "
+                  f"kB/s max {r['wire_kbps_max']:.2f} rot {r['rot_err_med_deg']:.3f} "
+                  f"tdir {r['tdir_err_med_deg']:.2f} rel% {r['relpos_err_med_pct']:.2f} "
+                  f"succ {r['success_rate']:.3f} cpu {r['cpu_ms_per_frame']:.1f} ms "
+                  f"{r['models']}", flush=True)
+    out["settings"] = results
+    out["default"] = f"{args.setups[0]}/{DEFAULT}"
+    out["default_settings"] = [f"{s}/{DEFAULT}" for s in args.setups]
+    out["seconds"] = round(time.time() - t0, 1)
+    text = json.dumps(out, indent=2)
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(text + "\n")
+    else:
+        print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
