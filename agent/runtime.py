@@ -724,12 +724,14 @@ class GainsController:
 
     ``active`` lists the vehicle ids in slot order of the gains design; this agent flies
     slot ``active.index(vehicle_id)``. ``compute`` applies the control law
-    ``u_i = sum_j A_ij q_j^i`` (``agent.control``), collision avoidance on the agent's own
-    estimated neighbour positions, and saturation.
+    (:func:`agent.control.law.formation_control`: ``u_i = k sum_j A_ij q_j^i`` plus a small
+    fixed-scale term, since the altitude gives metric distances) and the paper's
+    rotation-based collision avoidance (:func:`agent.control.avoidance.avoid`) on the
+    agent's own estimated neighbour positions, saturated at the mission's speed limit.
     """
 
     def __init__(self, gains_text: bytes, active: tuple[int, ...], vehicle_id: int,
-                 flight: FlightConfig, gain_scale: float = 1.0) -> None:
+                 flight: FlightConfig, gain: float = 0.5, scale_gain: float = 0.15) -> None:
         from ground.gains import loads_gains
 
         design = loads_gains(gains_text)
@@ -744,19 +746,24 @@ class GainsController:
         self.slot = self.active.index(vehicle_id)
         self.gains = design.agent_gains(self.slot)
         self.neighbours = tuple(self.active[s] for s in self.gains.neighbours)
+        self._slot_of = {v: k for k, v in enumerate(self.active)}
         self.flight = flight
-        self.gain_scale = float(gain_scale)
+        self.gain = float(gain)
+        self.scale_gain = float(scale_gain)
 
     def compute(self, t_s: float, q_local: Mapping[int, np.ndarray]) -> ControlResult:
-        u = np.zeros(2)
-        for block, j in zip(self.gains.blocks, self.neighbours, strict=True):
-            if j in q_local:
-                u += np.asarray(block)[:2, :2] @ np.asarray(q_local[j], float)[:2]
-        u *= self.gain_scale
-        speed = float(np.hypot(*u))
-        if speed > self.flight.max_speed_mps:
-            u *= self.flight.max_speed_mps / speed
-        return ControlResult((float(u[0]), float(u[1])))
+        from agent.control.avoidance import avoid
+        from agent.control.law import formation_control
+
+        by_slot = {self._slot_of[j]: np.asarray(q, float)[:2] for j, q in q_local.items()
+                   if j in self._slot_of and self._slot_of[j] in self.gains.neighbours}
+        u = formation_control(by_slot, self.gains, gain=self.gain,
+                              v_max=self.flight.max_speed_mps, scale_gain=self.scale_gain)
+        rel = np.array([np.asarray(q, float)[:2] for q in q_local.values()]).reshape(-1, 2)
+        res = avoid(u, rel, self.flight.safety_radius_m)
+        return ControlResult((float(res.u[0]), float(res.u[1])), float(res.angle_rad),
+                             bool(res.stopped), "stopped" if res.stopped else
+                             ("avoiding" if res.active else "none"))
 
 
 # --------------------------------------------------------------------------- the shell

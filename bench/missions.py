@@ -1,0 +1,113 @@
+"""Missions end to end: the paper's two runs and the fault cases, as a benchmark.
+
+``python bench/missions.py --json OUT.json [--quick] [--only NAME ...] [--speed F]``
+
+Each scenario is a full multi-process run through the launcher (simulator, ground station,
+one agent per vehicle, bandwidth profiler) in its own run folder under ``--runs``; the
+figures come from each run's ``report.json`` (truth joined after the run). Targets are
+checked here and reported as booleans next to the figures; nothing is loosened.
+
+Scenarios:
+- ``triangle3``: 3 UAVs, line start, 20 m, downward cameras, equilateral triangle.
+- ``grid9``: 9 UAVs, line start, 40 m, forward cameras, 3x3 grid.
+- ``triangle3_drift``: the simulator reports drifting, offset horizontal positions; the
+  result must not change (the agents never use horizontal position).
+- ``triangle3_drop20``: 20% loss on every feature stream.
+- ``grid9_kill``: kill -9 one agent mid-formation; the others must stay collision-free and
+  hold or re-form.
+``--quick`` runs ``triangle3`` only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from deploy.launch import LaunchOptions, launch  # noqa: E402
+
+SCENARIOS: dict[str, dict] = {
+    "triangle3": {"mission": "triangle3"},
+    "grid9": {"mission": "grid9"},
+    "triangle3_drift": {"mission": "triangle3", "drift": True},
+    "triangle3_drop20": {"mission": "triangle3", "drop_features": 0.2},
+    "grid9_kill": {"mission": "grid9", "kill_agent": 4, "kill_at_s": 30.0},
+}
+
+TARGETS = {
+    "triangle3": {"convergence_time_s": 60.0, "final_formation_error": 0.05,
+                  "max_link_wire_kbps": 5.0, "real_time_factor": 1.0},
+    "grid9": {"convergence_time_s": 120.0, "max_link_wire_kbps": 5.0},
+}
+
+
+def check(name: str, rep: dict) -> dict[str, bool | None]:
+    """Target checks for one scenario's report (None when the figure is missing)."""
+    base = name.split("_")[0]
+    t = TARGETS.get(base, {})
+    out: dict[str, bool | None] = {"collision_free": rep.get("collisions") == 0}
+
+    def le(key: str, lim: float) -> bool | None:
+        v = rep.get(key)
+        return None if v is None else bool(v <= lim)
+
+    if name.endswith("_kill"):
+        out["others_safe"] = rep.get("collisions") == 0
+        return out
+    out["converged"] = bool(rep.get("converged"))
+    if "convergence_time_s" in t:
+        out["convergence_time"] = le("convergence_time_s", t["convergence_time_s"])
+    if "final_formation_error" in t:
+        out["final_error"] = le("final_formation_error", t["final_formation_error"])
+    if "max_link_wire_kbps" in t:
+        out["link_budget"] = le("max_link_wire_kbps", t["max_link_wire_kbps"])
+    if "real_time_factor" in t:
+        v = rep.get("real_time_factor")
+        out["real_time"] = None if v is None else bool(v >= t["real_time_factor"])
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--json", type=Path, default=None, help="write the figures here")
+    ap.add_argument("--quick", action="store_true", help="triangle3 only")
+    ap.add_argument("--only", nargs="*", default=None, choices=sorted(SCENARIOS))
+    ap.add_argument("--speed", type=float, default=None, help="simulation speed factor")
+    ap.add_argument("--runs", type=Path, default=ROOT / "runs" / "bench")
+    args = ap.parse_args(argv)
+    names = args.only or (["triangle3"] if args.quick else list(SCENARIOS))
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    results: dict[str, dict] = {}
+    for name in names:
+        spec = dict(SCENARIOS[name])
+        out = args.runs / f"{stamp}-{name}"
+        opts = LaunchOptions(mission=spec.pop("mission"), out=out, speed=args.speed,
+                             headless=True, quiet=True, **spec)
+        t0 = time.monotonic()
+        rc = launch(opts)
+        wall = time.monotonic() - t0
+        rep_path = out / "report.json"
+        rep = json.loads(rep_path.read_text()) if rep_path.exists() else {}
+        results[name] = {"exit_code": rc, "wall_s": round(wall, 1), "run": str(out),
+                         "targets": check(name, rep), **rep}
+        keys = ("converged", "convergence_time_s", "final_formation_error", "min_separation_m",
+                "collisions", "max_link_wire_kbps", "real_time_factor", "estimate_error_med")
+        print(f"{name}: exit {rc}, {wall:.0f} s wall; "
+              + ", ".join(f"{k}={rep.get(k)}" for k in keys), flush=True)
+    doc = {"scenarios": results, "speed_factor": args.speed}
+    text = json.dumps(doc, indent=2)
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(text)
+    else:
+        print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

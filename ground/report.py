@@ -1,0 +1,389 @@
+"""The run report: ``DIR/report.json`` and the plots a reviewer would put in the paper.
+
+The ground station has no ground truth; this module runs **after** the mission and joins
+the simulator's truth record (evaluation only) with the ground's record (``ground.jsonl``),
+the agents' records (``agent<i>.jsonl``: their relative-position estimates) and the bandwidth
+profiler's JSON.
+
+Metrics (pure functions over arrays; truth positions ENU metres, yaw NED radians):
+- formation error: similarity-aligned (translation, rotation, scale fitted by least squares
+  on the horizontal positions), RMS residual as a fraction of the formation's RMS size;
+- ``converged`` / ``convergence_time_s``: the error stays below ``flight.converge_error``
+  for at least ``max(1, flight.converge_hold_s)`` s; time counted from the moment every
+  vehicle reached the mission altitude;
+- ``final_formation_error``: median error over the last 2 s before the landing started;
+- ``min_separation_m`` (3-D, over the whole run) and ``collisions`` (simulator events, or
+  separations below twice the body radius);
+- ``max_link_wire_kbps``: worst 1 s window of any directed link (profiler);
+- ``real_time_factor``: simulated seconds per wall second (simulator);
+- ``estimate_error_med``: median of |estimate - truth| / |truth| over every relative position
+  estimate the agents made (plus the median in metres).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from deploy.mission import Mission
+
+# --------------------------------------------------------------------------- truth record
+
+
+@dataclass(frozen=True)
+class Truth:
+    """Ground truth resampled on a common time base.
+
+    t_s: ``(T,)`` simulated seconds; pos_enu: ``(T, n, 3)`` metres; yaw_ned: ``(T, n)`` rad;
+    wall_s: ``(T,)`` wall-clock seconds (epoch) or NaN; collisions: list of event dicts;
+    rtf: achieved real-time factor reported by the simulator (NaN if unknown).
+    """
+
+    t_s: np.ndarray
+    pos_enu: np.ndarray
+    yaw_ned: np.ndarray
+    wall_s: np.ndarray
+    collisions: tuple[dict[str, Any], ...]
+    rtf: float
+
+
+def load_truth(out_dir: Path, n: int) -> Truth:
+    """Read the simulator's truth record from ``out_dir`` (``truth.jsonl`` or ``truth.npz``)."""
+    from sim_bridge.truth import read_truth  # the simulator owns its record format
+
+    rec = read_truth(out_dir)
+    t = np.asarray(rec["t"], float)
+    pos = np.asarray(rec["pos"], float).reshape(len(t), n, 3)
+    yaw = np.asarray(rec["yaw"], float).reshape(len(t), n)
+    wall = np.asarray(rec.get("wall", np.full(len(t), np.nan)), float)
+    cols = tuple(rec.get("collisions", ()))
+    rtf = float(rec.get("rtf", math.nan))
+    return Truth(t, pos, yaw, wall, cols, rtf)
+
+
+# --------------------------------------------------------------------------- pure metrics
+
+
+def formation_error(xy: np.ndarray, shape: np.ndarray) -> float:
+    """Similarity-aligned error of ``(k, 2)`` horizontal positions against ``(k, 2)`` desired
+    ones: RMS residual / RMS size of the measured formation (scale-free, in [0, 1])."""
+    z = xy[:, 0] + 1j * xy[:, 1]
+    w = shape[:, 0] + 1j * shape[:, 1]
+    zc, wc = z - z.mean(), w - w.mean()
+    zs = float(np.sqrt(np.mean(np.abs(zc) ** 2)))
+    if zs < 1e-9:
+        return 1.0
+    a = np.vdot(wc, zc) / np.vdot(wc, wc)
+    return float(np.sqrt(np.mean(np.abs(zc - a * wc) ** 2)) / zs)
+
+
+def error_series(pos_enu: np.ndarray, shape: np.ndarray, ids: Sequence[int]) -> np.ndarray:
+    """Formation error over time for the vehicles ``ids``: ``(T,)``."""
+    idx = list(ids)
+    sub = shape[idx, :2]
+    return np.array([formation_error(p[idx, :2], sub) for p in pos_enu])
+
+
+def min_separation_series(pos_enu: np.ndarray, ids: Sequence[int] | None = None) -> np.ndarray:
+    """Minimum pairwise 3-D distance over time: ``(T,)`` metres."""
+    p = pos_enu if ids is None else pos_enu[:, list(ids)]
+    d = np.linalg.norm(p[:, :, None, :] - p[:, None, :, :], axis=3)
+    k = p.shape[1]
+    d[:, np.arange(k), np.arange(k)] = np.inf
+    return d.reshape(len(p), -1).min(axis=1)
+
+
+def convergence(t: np.ndarray, err: np.ndarray, t_start: float, threshold: float,
+                hold_s: float, t_end: float | None = None) -> float | None:
+    """First time >= ``t_start`` from which ``err`` stays below ``threshold`` for ``hold_s``
+    (within ``t_end``); None if never."""
+    sel = (t >= t_start) & (t <= (t_end if t_end is not None else np.inf))
+    ts, es = t[sel], err[sel]
+    since = None
+    for ti, ei in zip(ts, es, strict=True):
+        if ei < threshold:
+            since = ti if since is None else since
+            if ti - since >= hold_s:
+                return float(since)
+        else:
+            since = None
+    return None
+
+
+def true_relative_level(p_i: np.ndarray, yaw_i: float, p_j: np.ndarray) -> np.ndarray:
+    """Neighbour j in vehicle i's level frame (x forward, y right) from ENU truth."""
+    d = np.asarray(p_j, float) - np.asarray(p_i, float)
+    north, east = d[1], d[0]
+    c, s = math.cos(yaw_i), math.sin(yaw_i)
+    return np.array([c * north + s * east, -s * north + c * east])
+
+
+# --------------------------------------------------------------------------- records
+
+
+def _jsonl(path: Path) -> list[dict[str, Any]]:
+    out = []
+    if not path.exists():
+        return out
+    with open(path) as fh:
+        for line in fh:
+            line = line.strip()
+            if not line:
+                continue
+            try:
+                out.append(json.loads(line))
+            except ValueError:
+                continue  # a line cut by a killed process
+    return out
+
+
+def _sim_time_at(truth: Truth, stamp_us: float) -> float:
+    return float(stamp_us) * 1e-6
+
+
+def estimate_errors(truth: Truth, fixes: dict[int, list[dict[str, Any]]]) -> tuple[
+        np.ndarray, np.ndarray]:
+    """Relative (fraction of distance) and absolute (m) errors of every agent estimate."""
+    rel, ab = [], []
+    t = truth.t_s
+    if len(t) < 2:
+        return np.zeros(0), np.zeros(0)
+    for i, recs in fixes.items():
+        for r in recs:
+            ts = _sim_time_at(truth, r["stamp_us"])
+            if ts < t[0] or ts > t[-1]:
+                continue
+            k = int(np.clip(np.searchsorted(t, ts), 1, len(t) - 1))
+            f = (ts - t[k - 1]) / max(t[k] - t[k - 1], 1e-9)
+            p = truth.pos_enu[k - 1] * (1 - f) + truth.pos_enu[k] * f
+            yaw = truth.yaw_ned[k - 1, i] + f * math.remainder(
+                truth.yaw_ned[k, i] - truth.yaw_ned[k - 1, i], 2 * math.pi)
+            j = int(r["j"])
+            q = true_relative_level(p[i], yaw, p[j])
+            e = float(np.hypot(r["x"] - q[0], r["y"] - q[1]))
+            ab.append(e)
+            rel.append(e / max(float(np.hypot(*q)), 1e-6))
+    return np.asarray(rel), np.asarray(ab)
+
+
+def link_usage(bandwidth: dict[str, Any]) -> tuple[float, dict[str, Any]]:
+    """Worst 1 s window of any directed link (kB/s of estimated wire bytes) and the per-link
+    series for the plot, from the profiler's JSON."""
+    from deploy.bandwidth import worst_link_kbps
+
+    return worst_link_kbps(bandwidth)
+
+
+# --------------------------------------------------------------------------- report
+
+
+def compute_report(mission: Mission, truth: Truth, ground: list[dict[str, Any]],
+                   fixes: dict[int, list[dict[str, Any]]], bandwidth: dict[str, Any] | None,
+                   killed: int | None = None, kill_wall_s: float | None = None
+                   ) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(report dict, series for the plots)."""
+    fl = mission.flight
+    shape = np.asarray(mission.formation.shape, float)
+    n = mission.n
+    t, pos = truth.t_s, truth.pos_enu
+    alt = pos[:, :, 2] - 0.0
+    ids = [i for i in range(n) if i != killed]
+    # altitude reached: every (remaining) vehicle within 1 m of the mission altitude
+    at_alt = np.all(np.abs(_agl(truth, alt)[:, ids] - fl.altitude_m) <= 1.0, axis=1)
+    t_alt = float(t[np.argmax(at_alt)]) if at_alt.any() else None
+    # landing start: after t_alt, the first time the mean altitude drops 2 m below
+    t_land = None
+    if t_alt is not None:
+        after = (t > t_alt) & (np.mean(_agl(truth, alt)[:, ids], axis=1) < fl.altitude_m - 2.0)
+        t_land = float(t[np.argmax(after)]) if after.any() else float(t[-1])
+    t_kill = None
+    if killed is not None and kill_wall_s is not None and np.isfinite(truth.wall_s).any():
+        k = int(np.searchsorted(truth.wall_s, kill_wall_s))
+        t_kill = float(t[min(k, len(t) - 1)])
+    err_all = error_series(pos, shape, range(n))
+    err = error_series(pos, shape, ids) if killed is not None else err_all
+    hold = max(1.0, fl.converge_hold_s)
+    t_conv = None
+    if t_alt is not None:
+        t_conv = convergence(t, err, t_alt, fl.converge_error, hold, t_land)
+    final = math.nan
+    if t_land is not None:
+        sel = (t >= t_land - 2.0) & (t <= t_land)
+        if sel.any():
+            final = float(np.median(err[sel]))
+    sep = min_separation_series(pos)
+    cols = list(truth.collisions)
+    body = fl.body_radius_m
+    n_close = int(np.sum(np.diff(np.concatenate([[0], (sep < 2 * body).astype(int)])) == 1))
+    collisions = max(len(cols), n_close)
+    rel, ab = estimate_errors(truth, fixes)
+    max_kbps, link_series = (math.nan, {})
+    if bandwidth:
+        try:
+            max_kbps, link_series = link_usage(bandwidth)
+        except (KeyError, ValueError, TypeError, ImportError):
+            max_kbps, link_series = math.nan, {}
+    ground_result = next((r for r in reversed(ground) if r.get("kind") == "result"), {})
+    report = {
+        "mission": mission.name,
+        "vehicles": n,
+        "converged": t_conv is not None,
+        "convergence_time_s": None if t_conv is None or t_alt is None
+        else round(t_conv - t_alt, 2),
+        "final_formation_error": _r(final, 4),
+        "min_separation_m": _r(float(np.min(sep)) if len(sep) else math.nan, 3),
+        "collisions": collisions,
+        "max_link_wire_kbps": _r(max_kbps, 3),
+        "link_budget_kbps": mission.link.budget_bytes_per_s / 1000.0,
+        "real_time_factor": _r(truth.rtf, 3),
+        "speed_factor": mission.sim.speed_factor,
+        "estimate_error_med": _r(float(np.median(rel)) if len(rel) else math.nan, 4),
+        "estimate_error_med_m": _r(float(np.median(ab)) if len(ab) else math.nan, 3),
+        "estimate_error_p90": _r(float(np.quantile(rel, 0.9)) if len(rel) else math.nan, 4),
+        "estimates": int(len(rel)),
+        "altitude_reached_s": _r(t_alt, 2),
+        "landing_started_s": _r(t_land, 2),
+        "sim_duration_s": _r(float(t[-1] - t[0]) if len(t) else math.nan, 2),
+        "ground_success": bool(ground_result.get("success", False)),
+        "ground_result": ground_result.get("result", "no result (ground did not finish)"),
+        "killed_agent": killed,
+        "kill_time_s": _r(t_kill, 2),
+        "position_drift_mps": mission.sim.position_drift_mps,
+        "feature_drop": None,
+    }
+    series = {"t": t, "err": err_all, "err_eval": err, "sep": sep, "links": link_series,
+              "t_alt": t_alt, "t_land": t_land, "t_conv": t_conv, "t_kill": t_kill}
+    return report, series
+
+
+def _agl(truth: Truth, alt: np.ndarray) -> np.ndarray:
+    """Altitude above the ground under each vehicle (the record's ``agl`` if given)."""
+    return alt
+
+
+def _r(x: float | None, nd: int) -> float | None:
+    if x is None or not math.isfinite(x):
+        return None
+    return round(float(x), nd)
+
+
+# --------------------------------------------------------------------------- plots
+
+
+def plot(out_dir: Path, mission: Mission, truth: Truth, series: dict[str, Any]) -> list[str]:
+    """Write the four figures; returns their file names."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    files = []
+    pos, t = truth.pos_enu, truth.t_s
+    n = mission.n
+    # 1. top view with the sensing graph at the final formation (seed Fig. 4)
+    fig, ax = plt.subplots(figsize=(6, 6))
+    k_end = len(t) - 1
+    if series.get("t_land") is not None:
+        k_end = int(np.clip(np.searchsorted(t, series["t_land"]), 0, len(t) - 1))
+    for i, j in mission.formation.edges:
+        ax.plot(pos[k_end, [i, j], 0], pos[k_end, [i, j], 1], color="0.7", lw=1.5, zorder=1)
+    cmap = plt.get_cmap("tab10")
+    for i in range(n):
+        ax.plot(pos[: k_end + 1, i, 0], pos[: k_end + 1, i, 1], color=cmap(i % 10), lw=1.2)
+        ax.plot(*pos[0, i, :2], "o", mfc="none", color=cmap(i % 10))
+        ax.plot(*pos[k_end, i, :2], "^", color=cmap(i % 10), ms=9)
+        ax.annotate(str(i), pos[k_end, i, :2], textcoords="offset points", xytext=(5, 5))
+    ax.set_aspect("equal")
+    ax.set_xlabel("east (m)")
+    ax.set_ylabel("north (m)")
+    ax.set_title(f"{mission.name}: trajectories (o start, ^ end), sensing graph in grey")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out_dir / "trajectories.png", dpi=120)
+    plt.close(fig)
+    files.append("trajectories.png")
+
+    def marks(ax: Any) -> None:
+        for key, lab, c in (("t_alt", "at altitude", "g"), ("t_conv", "converged", "b"),
+                            ("t_land", "landing", "k"), ("t_kill", "agent killed", "r")):
+            if series.get(key) is not None:
+                ax.axvline(series[key], color=c, ls="--", lw=1, label=lab)
+
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    ax.plot(t, 100 * series["err"], label="all vehicles")
+    if series.get("t_kill") is not None:
+        ax.plot(t, 100 * series["err_eval"], label="remaining vehicles")
+    ax.axhline(100 * mission.flight.converge_error, color="0.5", lw=1, label="threshold")
+    marks(ax)
+    ax.set_yscale("log")
+    ax.set_xlabel("simulated time (s)")
+    ax.set_ylabel("formation error (% of size)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out_dir / "formation_error.png", dpi=120)
+    plt.close(fig)
+    files.append("formation_error.png")
+
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    ax.plot(t, series["sep"])
+    ax.axhline(2 * mission.flight.body_radius_m, color="r", lw=1, label="collision")
+    ax.axhline(mission.flight.safety_radius_m, color="0.5", lw=1, ls=":", label="safety radius")
+    marks(ax)
+    ax.set_xlabel("simulated time (s)")
+    ax.set_ylabel("minimum separation (m)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out_dir / "min_separation.png", dpi=120)
+    plt.close(fig)
+    files.append("min_separation.png")
+
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    for name, (ts, kbps) in sorted(series.get("links", {}).items()):
+        ax.plot(ts, kbps, lw=0.8, label=name)
+    ax.axhline(mission.link.budget_bytes_per_s / 1000.0, color="r", lw=1, label="budget")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("wire kB/s (1 s window)")
+    ax.set_title("per directed link")
+    if len(series.get("links", {})) <= 12:
+        ax.legend(fontsize=6, ncol=3)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out_dir / "bandwidth.png", dpi=120)
+    plt.close(fig)
+    files.append("bandwidth.png")
+    return files
+
+
+def write_report(out_dir: Path, mission: Mission) -> dict[str, Any]:
+    """Join the records in ``out_dir``, write ``report.json`` and the plots; return the
+    report."""
+    out_dir = Path(out_dir)
+    truth = load_truth(out_dir, mission.n)
+    ground = _jsonl(out_dir / "ground.jsonl")
+    fixes = {v.id: [r for r in _jsonl(out_dir / f"agent{v.id}.jsonl") if r.get("kind") == "fix"]
+             for v in mission.vehicles}
+    bw_path = out_dir / "bandwidth.json"
+    bandwidth = json.loads(bw_path.read_text()) if bw_path.exists() else None
+    killed = kill_wall = None
+    fpath = out_dir / "fault.json"
+    if fpath.exists():
+        f = json.loads(fpath.read_text())
+        killed, kill_wall = f.get("kill"), f.get("wall")
+    report, series = compute_report(mission, truth, ground, fixes, bandwidth, killed, kill_wall)
+    launch = out_dir / "launch.json"
+    if launch.exists():
+        report["feature_drop"] = json.loads(launch.read_text()).get("drop_features")
+    try:
+        report["plots"] = plot(out_dir, mission, truth, series)
+    except Exception as exc:  # a plot must not lose the figures
+        report["plots_error"] = f"{type(exc).__name__}: {exc}"
+    (out_dir / "report.json").write_text(json.dumps(report, indent=2))
+    return report
