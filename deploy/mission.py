@@ -173,6 +173,12 @@ class SimConfig:
     position_drift_mps: float = 0.0  # reported horizontal position drifts (proof of no use)
     position_offset_m: tuple[float, float] = (0.0, 0.0)
     faults: tuple[Mapping[str, Any], ...] = ()
+    attitude_noise_deg: float = 0.2  # IMU roll/pitch/yaw noise (1 sigma)
+    heading_bias_deg: float = 2.0  # per-vehicle constant IMU yaw error (1 sigma)
+    velocity_noise_mps: float = 0.02
+    range_noise_m: float = 0.02  # rangefinder noise
+    baro_noise_m: float = 0.1  # barometric altitude noise
+    truth_rate_hz: float = 20.0  # ground-truth record rate
 
 
 @dataclass(frozen=True)
@@ -460,6 +466,12 @@ def parse_mission(doc: Any, source: str | None = None) -> Mission:
         "position_drift_mps": lambda v, p: _number(v, p, 0, 50),
         "position_offset_m": _pair,
         "faults": _parse_faults,
+        "attitude_noise_deg": lambda v, p: _number(v, p, 0, 30),
+        "heading_bias_deg": lambda v, p: _number(v, p, 0, 180),
+        "velocity_noise_mps": lambda v, p: _number(v, p, 0, 10),
+        "range_noise_m": lambda v, p: _number(v, p, 0, 10),
+        "baro_noise_m": lambda v, p: _number(v, p, 0, 100),
+        "truth_rate_hz": lambda v, p: _number(v, p, 0, 1000, open_lo=True),
     })
     vehicles = _parse_vehicles(m["vehicles"], "vehicles", formation.n, sim.mavlink_port_base)
     if isinstance(sim.spawn, tuple) and len(sim.spawn) != formation.n:
