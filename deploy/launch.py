@@ -107,6 +107,7 @@ def plan(m: Mission, opts: LaunchOptions, mission_file: Path, out: Path) -> list
     if opts.profiler:
         kids.append(Child("profiler", [*py, "bandwidth", "--mission", mf,
                                        "--json", str(out / "bandwidth.json"),
+                                       "--png", str(out / "bandwidth_links.png"), "--quiet",
                                        *zenoh_flags(m, "profiler", names)], "profiler"))
     kids.append(Child("ground", [*py, "ground", "--mission", mf, "--out", str(out),
                                  *zenoh_flags(m, "ground", names)], "ground"))
@@ -165,26 +166,30 @@ class Launcher:
     def stop_all(self, grace_s: float = 8.0, order: tuple[str, ...] = ("agent", "ground",
                                                                        "profiler", "sim")
                  ) -> None:
-        """SIGTERM every child (agents first, the simulator last so its record is
-        complete), then SIGKILL what is left after ``grace_s``."""
+        """SIGINT every child (agents first, the simulator last so its record is
+        complete; every child treats SIGINT as "finish and write your records"), SIGTERM
+        after ``grace_s``, SIGKILL after another 3 s."""
         self._stopping = True
         for role in order:
             group = [c for c in self.children if c.role == role]
             for c in group:
-                self.signal_child(c, signal.SIGTERM)
-            deadline = time.monotonic() + grace_s
-            for c in group:
-                if c.proc is None:
-                    continue
-                try:
-                    c.proc.wait(timeout=max(0.1, deadline - time.monotonic()))
-                except subprocess.TimeoutExpired:
-                    self.say(f"{c.name} did not stop in {grace_s:.0f} s: SIGKILL")
-                    self.signal_child(c, signal.SIGKILL)
+                self.signal_child(c, signal.SIGINT)
+            for sig, wait_s in ((signal.SIGTERM, grace_s), (signal.SIGKILL, 3.0)):
+                deadline = time.monotonic() + wait_s
+                for c in group:
+                    if c.proc is None or c.proc.poll() is not None:
+                        continue
                     try:
-                        c.proc.wait(timeout=5)
+                        c.proc.wait(timeout=max(0.1, deadline - time.monotonic()))
                     except subprocess.TimeoutExpired:
-                        pass
+                        self.say(f"{c.name} did not stop: {signal.Signals(sig).name}")
+                        self.signal_child(c, sig)
+            for c in group:
+                if c.proc is not None:
+                    try:
+                        c.proc.wait(timeout=3.0)
+                    except subprocess.TimeoutExpired:
+                        self.say(f"{c.name} (pid {c.proc.pid}) could not be stopped")
 
     def child(self, name: str) -> Child:
         return next(c for c in self.children if c.name == name)

@@ -172,12 +172,12 @@ def estimate_errors(truth: Truth, fixes: dict[int, list[dict[str, Any]]]) -> tup
     return np.asarray(rel), np.asarray(ab)
 
 
-def link_usage(bandwidth: dict[str, Any]) -> tuple[float, dict[str, Any]]:
-    """Worst 1 s window of any directed link (kB/s of estimated wire bytes) and the per-link
-    series for the plot, from the profiler's JSON."""
-    from deploy.bandwidth import worst_link_kbps
-
-    return worst_link_kbps(bandwidth)
+def link_usage(bandwidth: dict[str, Any]) -> tuple[float, dict[str, float]]:
+    """Worst 1 s window of any directed link (kB/s of estimated wire bytes) and each link's
+    worst window, from the profiler's JSON (``deploy.bandwidth``)."""
+    peaks = {name: float(e["total"]["peak_wire_bytes_1s"]) / 1000.0
+             for name, e in bandwidth["links"].items()}
+    return (max(peaks.values()) if peaks else math.nan), peaks
 
 
 # --------------------------------------------------------------------------- report
@@ -345,20 +345,22 @@ def plot(out_dir: Path, mission: Mission, truth: Truth, series: dict[str, Any]) 
     plt.close(fig)
     files.append("min_separation.png")
 
-    fig, ax = plt.subplots(figsize=(7, 3.5))
-    for name, (ts, kbps) in sorted(series.get("links", {}).items()):
-        ax.plot(ts, kbps, lw=0.8, label=name)
-    ax.axhline(mission.link.budget_bytes_per_s / 1000.0, color="r", lw=1, label="budget")
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel("wire kB/s (1 s window)")
-    ax.set_title("per directed link")
-    if len(series.get("links", {})) <= 12:
-        ax.legend(fontsize=6, ncol=3)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(out_dir / "bandwidth.png", dpi=120)
-    plt.close(fig)
-    files.append("bandwidth.png")
+    peaks = series.get("links", {})
+    if peaks:
+        fig, ax = plt.subplots(figsize=(max(6, 0.35 * len(peaks)), 3.5))
+        names = sorted(peaks)
+        ax.bar(range(len(names)), [peaks[k] for k in names], color="tab:blue")
+        ax.axhline(mission.link.budget_bytes_per_s / 1000.0, color="r", lw=1, label="budget")
+        ax.set_xticks(range(len(names)), names, rotation=90, fontsize=7)
+        ax.set_ylabel("worst 1 s window (wire kB/s)")
+        ax.set_title("per directed link (time series: bandwidth_links.png)")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(out_dir / "bandwidth_peaks.png", dpi=120)
+        plt.close(fig)
+        files.append("bandwidth_peaks.png")
+    if (out_dir / "bandwidth_links.png").exists():
+        files.append("bandwidth_links.png")
     return files
 
 
