@@ -22,9 +22,8 @@ from protocol.zenoh_config import add_zenoh_arguments, settings_from_args
 def _camera(kind: str, transport: object, mission: object, vehicle_id: int) -> object | None:
     if kind == "none":
         return None
-    from sim_bridge.camera_client import ZenohCamera
-
     from protocol.keys import FleetKeys
+    from sim_bridge.camera_client import ZenohCamera
 
     keys = FleetKeys.for_fleet(mission.fleet)  # type: ignore[attr-defined]
     return ZenohCamera(transport.session, keys, vehicle_id)  # type: ignore[attr-defined]
@@ -62,11 +61,19 @@ def main(argv: list[str] | None = None) -> int:
         connect=[mission.network.ground_endpoint])
     url = args.mavlink or vehicle.mavlink
     with ZenohTransport(settings, seed=1000 + vehicle.id) as transport:
-        camera = None
+        camera = clock = None
         try:
             camera = _camera(args.camera, transport, mission, vehicle.id)
+            clock_us = None
+            if args.camera == "sim":
+                from protocol.keys import FleetKeys
+                from sim_bridge.camera_client import SimClock
+
+                clock = SimClock(transport.session, FleetKeys.for_fleet(mission.fleet))
+                clock_us = clock.now_us
             autopilot = MavsdkAutopilot(url, log=lambda s: shell.log(s))
-            shell = AgentShell(mission, vehicle.id, transport, autopilot, camera, args.out)
+            shell = AgentShell(mission, vehicle.id, transport, autopilot, camera, args.out,
+                               clock_us=clock_us)
             shell.drop_features = float(args.drop_features)
 
             async def run() -> int:
@@ -77,8 +84,9 @@ def main(argv: list[str] | None = None) -> int:
 
             return asyncio.run(run())
         finally:
-            if camera is not None:
-                camera.close()  # type: ignore[attr-defined]
+            for res in (camera, clock):
+                if res is not None:
+                    res.close()  # type: ignore[attr-defined]
 
 
 if __name__ == "__main__":

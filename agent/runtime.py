@@ -780,7 +780,8 @@ class AgentShell:
 
     def __init__(self, mission: Any, vehicle_id: int, transport: Any, autopilot: Any,
                  camera: Any | None, out_dir: Path | None = None,
-                 log: Callable[[str], None] | None = None) -> None:
+                 log: Callable[[str], None] | None = None,
+                 clock_us: Callable[[], int | None] | None = None) -> None:
         import threading
 
         from protocol.errors import RejectCounter
@@ -796,6 +797,10 @@ class AgentShell:
         self.rejects = RejectCounter()
         self._print = log or (lambda s: print(s, flush=True))
         self._t0 = time.monotonic()
+        #: sim clock (microseconds) when flying in simulation: every time the core sees is
+        #: then simulated seconds, consistent with frame stamps at any speed factor
+        self._clock_us = clock_us
+        self.sim_time = clock_us is not None
         shape = np.asarray(mission.formation.shape, float)
         self.core = AgentCore(self.vid, shape, CoreConfig(flight=mission.flight),
                               controller_factory=self._make_controller)
@@ -825,6 +830,11 @@ class AgentShell:
 
     # ---------------------------------------------------------------- logging
     def now(self) -> float:
+        """Seconds: simulated time in simulation, else monotonic since start."""
+        if self._clock_us is not None:
+            t = self._clock_us()
+            if t is not None:
+                return t * 1e-6
         return time.monotonic() - self._t0
 
     def log(self, text: str) -> None:
@@ -1132,7 +1142,8 @@ class VisionLink:
         sh.vision_stats["frames"] += 1
         projected = self.basis.project(feats.descriptors) if feats.n else \
             np.zeros((0, self.basis.dim), np.float32)
-        self.own.append(_OwnFrame(t, int(frame.stamp_us), feats, projected, frame, alt))
+        t_cap = frame.stamp_us * 1e-6 if sh.sim_time else t
+        self.own.append(_OwnFrame(t_cap, int(frame.stamp_us), feats, projected, frame, alt))
         if not math.isfinite(alt) or alt < 2.0 or feats.n == 0:
             return  # on the ground: nothing worth sending
         now = time.monotonic()
