@@ -1,0 +1,305 @@
+"""Wire benchmark: the profiler's wire-byte estimate against a loopback packet capture.
+
+Three real Zenoh peers on loopback (multicast scouting off, shared memory off): a
+publisher ``uav0``, its neighbour ``uav1`` (subscribed to the exact keys, as agents are)
+and the bandwidth profiler (``deploy.bandwidth.LinkProfiler`` on a ``@v1/**`` subscriber).
+``tcpdump`` (installed with apt-get if missing) captures the uav0 <-> uav1 TCP connection.
+For each link setting of ``bench/featurelink.py`` (its real encoded FeatureFrame size), the
+publisher sends feature frames through the budget planner plus a status message at 2 Hz;
+we compare the profiler's estimate of uav0 -> uav1 wire bytes with the captured IP bytes
+in that direction (target within +-10 %), and check the captured peak 1 s window against
+the 5 KB/s link budget.
+
+Also fuzzes every decoder with random and mutated messages (more cases than the tests).
+
+    .venv/bin/python bench/wire.py [--quick] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from deploy.bandwidth import LinkProfiler  # noqa: E402
+from protocol.budget import LOOPBACK_MSS, FeatureRatePlanner  # noqa: E402
+from protocol.errors import DecodeError  # noqa: E402
+from protocol.keys import FleetKeys  # noqa: E402
+from protocol.messages import FeatureFrame, Status, decode  # noqa: E402
+from protocol.transport import ZenohTransport  # noqa: E402
+from protocol.zenoh_config import ZenohSettings  # noqa: E402
+
+KEYS = FleetKeys.for_fleet("wirebench")
+BUDGET = 5000.0
+
+
+def ensure_tcpdump() -> str:
+    """Path of tcpdump, installing the Debian package if needed."""
+    path = shutil.which("tcpdump")
+    if path:
+        return path
+    env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
+    subprocess.run(["apt-get", "update", "-qq"], check=False, env=env,
+                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    subprocess.run(["apt-get", "install", "-y", "-qq", "tcpdump"], check=True, env=env,
+                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    path = shutil.which("tcpdump")
+    if not path:
+        raise RuntimeError("tcpdump could not be installed")
+    return path
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def read_pcap(path: Path) -> list[tuple[float, int, int, int]]:
+    """``[(t_s, ip_total_len, src_port, dst_port)]`` of the IPv4/TCP packets in a pcap."""
+    data = path.read_bytes()
+    if len(data) < 24:
+        return []
+    magic = struct.unpack("<I", data[:4])[0]
+    endian = "<" if magic in (0xA1B2C3D4, 0xA1B23C4D) else ">"
+    nano = magic in (0xA1B23C4D, 0x4D3CB2A1)
+    linktype = struct.unpack(endian + "I", data[20:24])[0]
+    l2 = {1: 14, 113: 16, 276: 20, 0: 4, 12: 0, 101: 0}.get(linktype)
+    if l2 is None:
+        raise ValueError(f"unsupported pcap link type {linktype}")
+    out = []
+    off = 24
+    while off + 16 <= len(data):
+        sec, frac, incl, _orig = struct.unpack(endian + "IIII", data[off:off + 16])
+        pkt = data[off + 16: off + 16 + incl]
+        off += 16 + incl
+        ip = pkt[l2:]
+        if len(ip) < 20 or ip[0] >> 4 != 4 or ip[9] != 6:
+            continue
+        ihl = (ip[0] & 0x0F) * 4
+        total = struct.unpack(">H", ip[2:4])[0]
+        if len(ip) < ihl + 4:
+            continue
+        sport, dport = struct.unpack(">HH", ip[ihl:ihl + 4])
+        out.append((sec + frac * (1e-9 if nano else 1e-6), total, sport, dport))
+    return out
+
+
+def _frame(n: int, dim_kind: str, seq: int, rng: np.random.Generator) -> FeatureFrame:
+    dim = 128 if dim_kind == "sift_u8" else 32
+    dt = np.int8 if dim_kind == "rootsift_pca_i8" else np.uint8
+    info = np.iinfo(dt)
+    return FeatureFrame(
+        sender=0, sequence=seq, stamp_us=10**12 + seq * 500_000, camera_id=0,
+        intrinsics=(160.0, 160.0, 160.0, 120.0), width=320, height=240, mount_pitch_deg=90.0,
+        altitude_m=20.0, roll_rad=0.01, pitch_rad=0.02, descriptor_kind=dim_kind,
+        basis_id=123 if dim_kind == "rootsift_pca_i8" else 0,
+        keypoints_q=FeatureFrame.quantize_keypoints(rng.uniform(0, 239, (n, 2))),
+        descriptors=rng.integers(info.min, info.max + 1, (n, dim), dtype=dt))
+
+
+def _peak_window(times: np.ndarray, sizes: np.ndarray, window: float = 1.0) -> int:
+    best = 0
+    j = 0
+    s = 0
+    for i in range(len(times)):
+        s += int(sizes[i])
+        while times[j] <= times[i] - window:
+            s -= int(sizes[j])
+            j += 1
+        best = max(best, s)
+    return best
+
+
+def run_link(tcpdump: str, descriptor: str, features: int, rate_hz: float, seconds: float,
+             seed: int = 0) -> dict[str, object]:
+    """One capture run; returns estimate vs capture figures."""
+    p_sub, p_prof, p_pub = free_port(), free_port(), free_port()
+    sub_ep, prof_ep = f"tcp/127.0.0.1:{p_sub}", f"tcp/127.0.0.1:{p_prof}"
+    rng = np.random.default_rng(seed)
+    pub = ZenohTransport(ZenohSettings(listen=(f"tcp/127.0.0.1:{p_pub}",),
+                                       connect=(sub_ep, prof_ep)))
+    sub = prof_t = None
+    proc = None
+    try:
+        sub = ZenohTransport(ZenohSettings(listen=(sub_ep,)))
+        prof_t = ZenohTransport(ZenohSettings(listen=(prof_ep,)))
+        prof = LinkProfiler(KEYS, lambda p, s: ["uav1"] if p == "uav0" else [],
+                            budget_bytes_per_s=BUDGET, mss=LOOPBACK_MSS)
+        prof_sub = prof_t.session.declare_subscriber(
+            KEYS.everything, lambda s: prof.observe(time.monotonic(), str(s.key_expr),
+                                                    len(s.payload)))
+        kf, ks = KEYS.features(0), KEYS.status(0)
+        in_f, in_s = sub.subscribe(kf, maxsize=1000), sub.subscribe(ks, maxsize=1000)
+        t_wait = time.monotonic()
+        while not (pub.has_subscribers(kf) and pub.has_subscribers(ks)):
+            if time.monotonic() - t_wait > 10:
+                raise RuntimeError("subscribers not matched")
+            time.sleep(0.05)
+        time.sleep(0.5)
+        with tempfile.TemporaryDirectory() as td:
+            pcap = Path(td) / "cap.pcap"
+            proc = subprocess.Popen([tcpdump, "-i", "lo", "-s", "128", "-U", "-w", str(pcap),
+                                     f"tcp port {p_sub}"], stdout=subprocess.DEVNULL,
+                                    stderr=subprocess.PIPE)
+            time.sleep(1.0)  # let the capture start
+            header = len(_frame(0, descriptor, 0, rng).encode())
+            fb = 4 + (128 if descriptor == "sift_u8" else 32)
+            planner = FeatureRatePlanner(budget_bytes_per_s=BUDGET * 0.9, header_bytes=header,
+                                         feature_bytes=fb, target_rate_hz=rate_hz,
+                                         max_features=features, min_features=min(20, features),
+                                         mss=LOOPBACK_MSS)
+            t0 = time.monotonic()
+            seq = 0
+            next_f = t0
+            next_s = t0 + 0.25
+            sent_f = sent_s = 0
+            while time.monotonic() - t0 < seconds:
+                now = time.monotonic()
+                if now >= next_f:
+                    next_f += 1.0 / rate_hz
+                    n = planner.features_now(now - t0, features)
+                    if n:
+                        data = _frame(n, descriptor, seq, rng).encode()
+                        if planner.commit(now - t0, len(data)):
+                            pub.publish(kf, data)
+                            sent_f += 1
+                    seq += 1
+                if now >= next_s:
+                    next_s += 0.5
+                    pub.publish(ks, Status(0, seq, seq, "formation", 20.0, (1,), 0.25).encode())
+                    sent_s += 1
+                time.sleep(0.005)
+            time.sleep(1.0)  # let the last messages and their ACKs be captured
+            proc.send_signal(signal.SIGINT)
+            proc.wait(timeout=10)
+            proc = None
+            pkts = read_pcap(pcap)
+        prof_sub.undeclare()
+        fwd = [(t, n) for t, n, sp, dp in pkts if dp == p_sub]
+        rev = [(t, n) for t, n, sp, dp in pkts if sp == p_sub]
+        cap_fwd = sum(n for _, n in fwd)
+        cap_rev = sum(n for _, n in rev)
+        rep = prof.report()
+        link = rep["links"].get("uav0->uav1", {"total": {"wire_bytes_per_s": 0.0},
+                                               "streams": {}})
+        est_fwd = sum(s["messages"] for s in link["streams"].values()) and sum(
+            s["wire_bytes_per_s"] for s in link["streams"].values()) * rep["duration_s"]
+        tf = np.array([t for t, _ in fwd])
+        sf = np.array([n for _, n in fwd])
+        received = in_f.received + in_s.received
+        return {
+            "descriptor": descriptor, "features": features, "rate_hz": rate_hz,
+            "seconds": seconds, "frames_sent": sent_f, "status_sent": sent_s,
+            "received": received, "frame_payload_bytes": len(_frame(features, descriptor, 0,
+                                                                     rng).encode()),
+            "estimated_fwd_bytes": int(round(est_fwd)), "captured_fwd_bytes": int(cap_fwd),
+            "captured_fwd_packets": len(fwd), "captured_rev_bytes": int(cap_rev),
+            "estimate_error_pct": round(100.0 * (est_fwd - cap_fwd) / max(cap_fwd, 1), 2),
+            "captured_peak_1s_bytes": _peak_window(tf, sf) if len(tf) else 0,
+            "profiler_peak_1s_bytes": link["total"].get("peak_wire_bytes_1s", 0),
+            "budget_bytes_per_s": BUDGET,
+        }
+    finally:
+        if proc is not None:
+            proc.kill()
+        for t in (prof_t, sub, pub):
+            if t is not None:
+                t.close()
+
+
+def fuzz(cases: int, seed: int = 99) -> dict[str, object]:
+    """Random bytes and mutated valid messages through :func:`protocol.messages.decode`."""
+    rng = np.random.default_rng(seed)
+    seeds = [_frame(n, k, 1, rng).encode() for n, k in
+             ((60, "rootsift_pca_i8"), (0, "rootsift_pca_i8"), (30, "orb"), (10, "sift_u8"))]
+    seeds.append(Status(1, 2, 3, "hold", 20.0, (0, 2), 0.5).encode())
+    escaped = rejected = accepted = 0
+    t0 = time.process_time()
+    for k in range(cases):
+        if k % 3 == 0:
+            data = rng.integers(0, 256, int(rng.integers(0, 80)), dtype=np.uint8).tobytes()
+        else:
+            b = bytearray(seeds[k % len(seeds)])
+            for _ in range(int(rng.integers(1, 5))):
+                pos = int(rng.integers(0, len(b)))
+                op = int(rng.integers(0, 3))
+                if op == 0:
+                    b[pos] = int(rng.integers(0, 256))
+                elif op == 1:
+                    b.insert(pos, int(rng.integers(0, 256)))
+                elif len(b) > 1:
+                    del b[pos]
+            data = bytes(b)
+        try:
+            decode(data)
+            accepted += 1
+        except DecodeError:
+            rejected += 1
+        except Exception:
+            escaped += 1
+    dt = time.process_time() - t0
+    return {"cases": cases, "escaped": escaped, "rejected": rejected, "accepted": accepted,
+            "us_per_case": round(dt / cases * 1e6, 2)}
+
+
+SETTINGS = [  # (descriptor, features, rate) as in bench/featurelink.py
+    ("rootsift_pca_i8", 30, 2.0),
+    ("rootsift_pca_i8", 60, 2.0),
+    ("rootsift_pca_i8", 100, 1.2),
+    ("sift_u8", 25, 2.0),
+    ("orb", 60, 2.0),
+]
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--seconds", type=float, default=10.0)
+    ap.add_argument("--fuzz", type=int, default=1_000_000)
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args(argv)
+    seconds = 4.0 if args.quick else args.seconds
+    settings = SETTINGS[:2] if args.quick else SETTINGS
+    tcpdump = ensure_tcpdump()
+    runs = []
+    for i, (d, n, r) in enumerate(settings):
+        res = run_link(tcpdump, d, n, r, seconds, seed=i)
+        runs.append(res)
+        print(f"{d:16s} n={n:3d} {r:.1f} Hz: estimate {res['estimated_fwd_bytes']:7d} B, "
+              f"captured {res['captured_fwd_bytes']:7d} B ({res['estimate_error_pct']:+.1f} %), "
+              f"captured peak 1 s {res['captured_peak_1s_bytes']} B", flush=True)
+    fz = fuzz(200_000 if args.quick else args.fuzz)
+    print(f"fuzz: {fz}")
+    out = {
+        "runs": runs,
+        "max_abs_estimate_error_pct": max(abs(r["estimate_error_pct"]) for r in runs),
+        "max_captured_peak_1s_bytes": max(r["captured_peak_1s_bytes"] for r in runs),
+        "budget_bytes_per_s": BUDGET,
+        "fuzz": fz,
+    }
+    text = json.dumps(out, indent=2)
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(text + "\n")
+    else:
+        print(text)
+    ok = out["max_abs_estimate_error_pct"] <= 10.0 and fz["escaped"] == 0
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,118 @@
+"""The bandwidth profiler against known traffic patterns (pure core and real Zenoh peers)."""
+
+from __future__ import annotations
+
+import json
+import socket
+import time
+
+import pytest
+import yaml
+
+from deploy.bandwidth import LinkProfiler, main, mission_subscribers, stream_of
+from deploy.mission import load_mission, resolve_mission_path
+from protocol.budget import DEFAULT_MSS, TCPIP_HEADER_BYTES, ZENOH_FRAME_BYTES, wire_bytes
+from protocol.keys import FleetKeys
+from protocol.messages import Status
+from protocol.transport import ZenohTransport
+from protocol.zenoh_config import ZenohSettings
+
+KEYS = FleetKeys.for_fleet("demo")
+
+
+def test_stream_classification() -> None:
+    assert stream_of(KEYS.features(3), KEYS) == ("uav3", "features")
+    assert stream_of(KEYS.status(0), KEYS) == ("uav0", "status")
+    assert stream_of(KEYS.command, KEYS) == ("ground", "cmd")
+    assert stream_of(KEYS.sim_camera(1), KEYS) is None
+    assert stream_of(KEYS.alive_uav(1), KEYS) is None
+    assert stream_of("swarmsight/other/@v1/uav/1/features", KEYS) is None
+
+
+def test_wire_model_segments() -> None:
+    assert wire_bytes(1000) == 1000 + ZENOH_FRAME_BYTES + TCPIP_HEADER_BYTES
+    two = wire_bytes(2000)  # > MSS: two TCP segments
+    assert two == 2000 + ZENOH_FRAME_BYTES + 2 * TCPIP_HEADER_BYTES
+    assert wire_bytes(DEFAULT_MSS - ZENOH_FRAME_BYTES) < wire_bytes(DEFAULT_MSS)
+
+
+def test_known_pattern_per_link_and_type() -> None:
+    mission = load_mission("triangle3")  # complete graph on 3 vehicles
+    prof = LinkProfiler(KEYS, mission_subscribers(mission), budget_bytes_per_s=5000)
+    # uav0: features 1000 B at 2 Hz and status 30 B at 1 Hz for 10 s; p95 from a size ramp
+    events = [(k * 0.5, KEYS.features(0), 900 + 10 * k) for k in range(20)]
+    events += [(k * 1.0 + 0.25, KEYS.status(0), 30) for k in range(10)]
+    for t, key, size in sorted(events):  # a live feed is in time order
+        prof.observe(t, key, size)
+    prof.observe(1.0, KEYS.sim_clock, 8)  # not link traffic
+    rep = prof.report(duration_s=10.0)
+    assert set(rep["links"]) == {"uav0->uav1", "uav0->uav2"}
+    link = rep["links"]["uav0->uav1"]
+    f = link["streams"]["features"]
+    sizes = [900 + 10 * k for k in range(20)]
+    assert f["messages_per_s"] == pytest.approx(2.0)
+    assert f["payload_bytes_per_s"] == pytest.approx(sum(sizes) / 10.0, abs=0.1)
+    assert f["wire_bytes_per_s"] == pytest.approx(sum(wire_bytes(s) for s in sizes) / 10, abs=0.1)
+    assert f["p95_message_bytes"] == int(round(sorted(sizes)[18] + 0.05 * 10))
+    s = link["streams"]["status"]
+    assert s["messages_per_s"] == pytest.approx(1.0)
+    assert s["payload_bytes_per_s"] == pytest.approx(30.0)
+    assert link["total"]["budget_violations"] == 0
+    assert link["total"]["peak_wire_bytes_1s"] == wire_bytes(1090) + wire_bytes(1080) + \
+        wire_bytes(30)
+    assert rep["ignored_messages"] == 1
+
+
+def test_budget_violations_counted() -> None:
+    mission = load_mission("triangle3")
+    prof = LinkProfiler(KEYS, mission_subscribers(mission), budget_bytes_per_s=5000)
+    for k in range(6):  # 6 x 1263 wire B within 0.5 s: windows from the 4th message on exceed
+        prof.observe(k * 0.1, KEYS.features(1), 1200)
+    rep = prof.report(duration_s=1.0)
+    assert rep["links"]["uav1->uav0"]["total"]["budget_violations"] == 3
+    assert rep["links"]["uav1->uav2"]["total"]["budget_violations"] == 3
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_profiler_cli_attached_to_real_peers(tmp_path) -> None:
+    """A publisher peer at the mission's vehicle-0 endpoint; `swarmsight bandwidth` attaches
+    as a peer (listen on the profiler endpoint) and counts exactly what was sent."""
+    base = _free_port()
+    doc = yaml.safe_load(resolve_mission_path("triangle3").read_text())
+    doc["network"]["listen_base"] = f"tcp/127.0.0.1:{base}"
+    doc["fleet"] = "bwtest"
+    path = tmp_path / "m.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    mission = load_mission(path)
+    keys = FleetKeys.for_fleet("bwtest")
+    import threading
+
+    pub = ZenohTransport(ZenohSettings(listen=(mission.network.vehicle_endpoint(0),)))
+    try:
+        out_json, out_png = tmp_path / "bw.json", tmp_path / "bw.png"
+        result: list[int] = []
+        th = threading.Thread(target=lambda: result.append(main([
+            "--mission", str(path), "--duration", "3.0", "--quiet", "--json", str(out_json),
+            "--png", str(out_png)])))
+        th.start()
+        t0 = time.monotonic()
+        while not pub.has_subscribers(keys.status(0)) and time.monotonic() - t0 < 10:
+            time.sleep(0.05)
+        for k in range(25):
+            pub.publish(keys.status(0), Status(0, k, k, "hold", 20.0).encode())
+            time.sleep(0.02)
+        th.join(timeout=20)
+    finally:
+        pub.close()
+    assert result == [0]
+    rep = json.loads(out_json.read_text())
+    st = rep["links"]["uav0->uav1"]["streams"]["status"]
+    assert st["messages"] == 25
+    size = len(Status(0, 1, 1, "hold", 20.0).encode())
+    assert st["p95_message_bytes"] in (size, size + 1)
+    assert out_png.stat().st_size > 1000
