@@ -18,6 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from itertools import combinations, combinations_with_replacement
 
+import numba as nb
 import numpy as np
 
 
@@ -83,6 +84,7 @@ TRIPLES = np.array(list(combinations(range(5), 3)))  # 10 (i, j, k)
 _PAIR_INDEX = {tuple(p): r for r, p in enumerate(PAIRS)}
 _TRI_IJ = np.array([_PAIR_INDEX[(i, j)] for i, j, _ in TRIPLES])
 _TRI_IK = np.array([_PAIR_INDEX[(i, k)] for i, _, k in TRIPLES])
+_TRI_PAIRS = np.column_stack([_TRI_IJ, _TRI_IK])
 #: Quartics used for the 36x56 system (the 10th is generically in the span of the rest).
 N_QUARTICS_USED = 9
 
@@ -201,22 +203,20 @@ def null_space_batch(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return q[:, :, a.shape[1]:], rank_ratio
 
 
-def solve_batch(
+def solution_vectors(
     m: np.ndarray,
     n: np.ndarray,
     *,
     keep_complex: bool = True,
     complex_ratio_max: float = 1.0,
-    twisted: bool = True,
     rank_tol: float = 1e-9,
-) -> QuestCandidates:
-    """All QuEst candidates for ``B`` minimal samples of rays ``m``, ``n`` ``(B, 5, 3)``.
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Real degree-5 solution vectors of ``B`` samples of rays ``(B, 5, 3)``.
 
-    keep_complex: also return the (phase-aligned) real parts of complex eigenvectors whose
-    eigenvalue has ``|Im| / |lambda| <= complex_ratio_max`` (one per conjugate pair).
-    twisted: add each candidate's twisted pair ``(2 t t^T - I) R`` (same essential matrix)
-    so that a rotation near 180 deg, badly read off the x/w action, is recovered through
-    its well-conditioned partner. Cheirality is reported, not enforced.
+    Returns ``(x, sample, real, degenerate, m_unit, n_unit)``: ``x`` ``(M, 56)`` monomial
+    vectors (phase-aligned real parts for complex eigenvalues), ``sample`` ``(M,)`` the
+    sample index, ``real`` ``(M,)`` True for real eigenvalues, ``degenerate`` ``(B,)`` rank
+    loss flags, and the unit-normalised rays.
     """
     m = np.asarray(m, dtype=np.float64)
     n = np.asarray(n, dtype=np.float64)
@@ -236,22 +236,46 @@ def solve_batch(
     ok = np.all(np.isfinite(act), axis=(1, 2))
     act[~ok] = 0.0
     lam, vec = np.linalg.eig(act)
-    xs = null.astype(np.complex128) @ vec  # (B, 56, 20) complex solution vectors
-    xs = np.swapaxes(xs, 1, 2)  # (B, 20, 56)
-    im = np.abs(lam.imag)
-    rel = im / np.maximum(np.abs(lam), 1e-300)
+    rel = np.abs(lam.imag) / np.maximum(np.abs(lam), 1e-300)
     is_real = rel <= 1e-10
     keep = is_real.copy()
     if keep_complex:
         keep |= (lam.imag > 0) & (rel <= complex_ratio_max)
     keep &= ok[:, None]
     bi, ei = np.nonzero(keep)
-    x = _real_part_aligned(xs[bi, ei])  # (M, 56)
+    # Solution vectors N c of the kept eigenvectors only.
+    nb_ = null[bi]
+    v = vec[bi, :, ei]
+    xs = (nb_ @ v.real[:, :, None])[:, :, 0] + 1j * (nb_ @ v.imag[:, :, None])[:, :, 0]
+    x = _real_part_aligned(xs)  # (M, 56)
+    return x, bi, is_real[bi, ei], degenerate, m, n
+
+
+def solve_batch(
+    m: np.ndarray,
+    n: np.ndarray,
+    *,
+    keep_complex: bool = True,
+    complex_ratio_max: float = 1.0,
+    twisted: bool = True,
+    rank_tol: float = 1e-9,
+) -> QuestCandidates:
+    """All QuEst candidates for ``B`` minimal samples of rays ``m``, ``n`` ``(B, 5, 3)``.
+
+    keep_complex: also return the (phase-aligned) real parts of complex eigenvectors whose
+    eigenvalue has ``|Im| / |lambda| <= complex_ratio_max`` (one per conjugate pair).
+    twisted: add each candidate's twisted pair ``(2 t t^T - I) R`` (same essential matrix)
+    so that a rotation near 180 deg, badly read off the x/w action, is recovered through
+    its well-conditioned partner. Cheirality is reported, not enforced.
+    """
+    x, bi, real, degenerate, m, n = solution_vectors(
+        m, n, keep_complex=keep_complex, complex_ratio_max=complex_ratio_max,
+        rank_tol=rank_tol)
     groups = x[:, _READ]  # (M, 4 groups, 4)
     best = np.argmax(np.sum(groups * groups, axis=2), axis=1)
     q = groups[np.arange(len(best)), best]
     good = np.linalg.norm(q, axis=1) > 0
-    q, bi, real = q[good], bi[good], is_real[bi, ei][good]
+    q, bi, real = q[good], bi[good], real[good]
     R = quat_to_rotation(q)
     mm, nn = m[bi], n[bi]
     t, z1, z2 = translation_and_depths(R, mm, nn)
@@ -293,3 +317,204 @@ def solve(m: np.ndarray, n: np.ndarray, **kwargs) -> list[tuple[np.ndarray, np.n
     kwargs.setdefault("keep_complex", False)
     c = solve_batch(np.asarray(m)[None], np.asarray(n)[None], **kwargs)
     return [(c.R[i], c.t[i]) for i in np.nonzero(c.cheiral)[0]]
+
+
+# --- compiled fast path (numba) ---------------------------------------------------------
+
+_NB = {"cache": True, "nogil": True, "error_model": "numpy"}
+_PROD_INDEX = np.array([[_INDEX4[tuple(ea + eb)] for eb in MONO2] for ea in MONO2])
+
+
+@nb.njit(**_NB)
+def _system_one(m: np.ndarray, n: np.ndarray, rk: np.ndarray, prod: np.ndarray,
+                mul: np.ndarray, pairs: np.ndarray, tri: np.ndarray, a: np.ndarray) -> None:
+    """Fill ``a`` (36, 56) with the degree-5 system of one sample of unit rays (5, 3)."""
+    num = np.zeros((10, 10))
+    den = np.zeros((10, 10))
+    for p in range(10):
+        i, j = pairs[p, 0], pairs[p, 1]
+        c = np.array([m[i, 1] * m[j, 2] - m[i, 2] * m[j, 1],
+                      m[i, 2] * m[j, 0] - m[i, 0] * m[j, 2],
+                      m[i, 0] * m[j, 1] - m[i, 1] * m[j, 0]])
+        d = np.array([n[j, 1] * n[i, 2] - n[j, 2] * n[i, 1],
+                      n[j, 2] * n[i, 0] - n[j, 0] * n[i, 2],
+                      n[j, 0] * n[i, 1] - n[j, 1] * n[i, 0]])
+        for k in range(10):
+            sn = 0.0
+            sd = 0.0
+            for r in range(3):
+                for s in range(3):
+                    sn += rk[k, r, s] * n[j, r] * c[s]
+                    sd += rk[k, r, s] * d[r] * m[j, s]
+            num[p, k] = sn
+            den[p, k] = sd
+    a[:, :] = 0.0
+    q4 = np.zeros(35)
+    for r in range(N_QUARTICS_USED):
+        pij, pik = tri[r, 0], tri[r, 1]
+        q4[:] = 0.0
+        for u in range(10):
+            for v in range(10):
+                q4[prod[u, v]] += num[pij, u] * den[pik, v] - den[pij, u] * num[pik, v]
+        s = np.sqrt(np.sum(q4 * q4))
+        if s > 0:
+            q4 /= s
+        for v in range(4):
+            for c in range(35):
+                a[4 * r + v, mul[v, c]] = q4[c]
+
+
+@nb.njit(**_NB)
+def _null_space_gj(a: np.ndarray, null: np.ndarray, tol: float) -> bool:
+    """Null basis (56, 20) of ``a`` (36, 56) by Gauss-Jordan elimination (in place on a).
+
+    Row pivoting, with a column swap when the column has no usable pivot. Returns False
+    if the rank is below 36 (pivot below ``tol`` times the largest entry).
+    """
+    rows, cols = a.shape
+    perm = np.arange(cols)
+    scale = np.max(np.abs(a))
+    if not scale > 0:
+        return False
+    for k in range(rows):
+        p = k
+        best = abs(a[k, k])
+        for i in range(k + 1, rows):
+            v = abs(a[i, k])
+            if v > best:
+                best = v
+                p = i
+        if best < 1e-3 * scale:
+            # Search the remaining columns for a larger pivot.
+            bj = k
+            for j in range(k, cols):
+                for i in range(k, rows):
+                    v = abs(a[i, j])
+                    if v > best:
+                        best = v
+                        p = i
+                        bj = j
+            if bj != k:
+                for i in range(rows):
+                    tmp = a[i, k]
+                    a[i, k] = a[i, bj]
+                    a[i, bj] = tmp
+                tj = perm[k]
+                perm[k] = perm[bj]
+                perm[bj] = tj
+        if best < tol * scale:
+            return False
+        if p != k:
+            for j in range(k, cols):
+                tmp = a[k, j]
+                a[k, j] = a[p, j]
+                a[p, j] = tmp
+        inv = 1.0 / a[k, k]
+        for j in range(k + 1, cols):
+            a[k, j] *= inv
+        a[k, k] = 1.0
+        for i in range(rows):
+            if i == k:
+                continue
+            f = a[i, k]
+            if f != 0.0:
+                for j in range(k + 1, cols):
+                    a[i, j] -= f * a[k, j]
+                a[i, k] = 0.0
+    nfree = cols - rows
+    null[:, :] = 0.0
+    for j in range(nfree):
+        for i in range(rows):
+            null[perm[i], j] = -a[i, rows + j]
+        null[perm[rows + j], j] = 1.0
+    return True
+
+
+@nb.njit(**_NB)
+def _action_batch(m: np.ndarray, n: np.ndarray, rk: np.ndarray, prod: np.ndarray,
+                  mul: np.ndarray, pairs: np.ndarray, tri: np.ndarray, tol: float
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Action matrices ``(B, 20, 20)`` of x/w, null bases ``(B, 56, 20)``, ok flags ``(B,)``."""
+    B = m.shape[0]
+    act = np.zeros((B, 20, 20))
+    nulls = np.zeros((B, 56, 20))
+    ok = np.zeros(B, dtype=np.bool_)
+    a = np.empty((36, 56))
+    a0 = np.empty((35, 20))
+    a1 = np.empty((35, 20))
+    for b in range(B):
+        _system_one(m[b], n[b], rk, prod, mul, pairs, tri, a)
+        if not _null_space_gj(a, nulls[b], tol):
+            continue
+        qn = nulls[b]
+        for c in range(35):
+            a0[c] = qn[mul[0, c]]
+            a1[c] = qn[mul[1, c]]
+        q0, r0 = np.linalg.qr(a0)
+        x = np.linalg.solve(r0, np.ascontiguousarray(q0.T) @ a1)
+        if np.all(np.isfinite(x)):
+            act[b] = x
+            ok[b] = True
+    return act, nulls, ok
+
+
+@nb.njit(**_NB)
+def _vectors_from_eig(nulls: np.ndarray, lam: np.ndarray, vec: np.ndarray, ok: np.ndarray,
+                      keep_complex: bool, ratio_max: float
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Phase-aligned real solution vectors ``(M, 56)`` and their sample index ``(M,)``."""
+    B, ne = lam.shape
+    cap = B * ne
+    xs = np.empty((cap, 56))
+    si = np.empty(cap, dtype=np.int64)
+    k = 0
+    xc = np.empty(56, dtype=np.complex128)
+    for b in range(B):
+        if not ok[b]:
+            continue
+        for e in range(ne):
+            lv = lam[b, e]
+            rel = abs(lv.imag) / max(abs(lv), 1e-300)
+            real = rel <= 1e-10
+            if not real and not (keep_complex and lv.imag > 0 and rel <= ratio_max):
+                continue
+            aa = 0.0
+            bb = 0.0
+            ab = 0.0
+            for r in range(56):
+                s = 0.0j
+                for c in range(20):
+                    s += nulls[b, r, c] * vec[b, c, e]
+                xc[r] = s
+                aa += s.real * s.real
+                bb += s.imag * s.imag
+                ab += s.real * s.imag
+            th = 0.5 * np.arctan2(2.0 * ab, aa - bb)
+            ct, st = np.cos(th), np.sin(th)
+            for r in range(56):
+                xs[k, r] = ct * xc[r].real + st * xc[r].imag
+            si[k] = b
+            k += 1
+    return xs[:k].copy(), si[:k].copy()
+
+
+def hypotheses(m: np.ndarray, n: np.ndarray, *, keep_complex: bool = True,
+               complex_ratio_max: float = 1.0, twisted: bool = True,
+               rank_tol: float = 1e-10) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Compiled fast path: cheiral candidate poses of ``B`` samples of rays ``(B, 5, 3)``.
+
+    Same candidates as :func:`solve_batch` (real and phase-aligned complex solutions,
+    twisted pairs, cheirality on the sample enforced) but with the system, null space
+    (Gauss-Jordan) and read-off compiled; only the batched 20x20 eigendecomposition runs
+    in LAPACK through numpy. Returns ``R (K, 3, 3)``, ``t (K, 3)``, ``sample (K,)``.
+    """
+    from agent.vision.ransac_kernels import candidates_from_vectors
+
+    m = np.ascontiguousarray(m / np.linalg.norm(m, axis=2, keepdims=True))
+    n = np.ascontiguousarray(n / np.linalg.norm(n, axis=2, keepdims=True))
+    act, nulls, ok = _action_batch(m, n, R_BASIS, _PROD_INDEX, _MUL, PAIRS, _TRI_PAIRS,
+                                   rank_tol)
+    lam, vec = np.linalg.eig(act)
+    xs, si = _vectors_from_eig(nulls, lam.astype(np.complex128), vec.astype(np.complex128),
+                               ok, keep_complex, complex_ratio_max)
+    return candidates_from_vectors(xs, si, m, n, _READ, twisted)

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from agent.vision import epipolar, quest
+from agent.vision import ransac_kernels as kernels
 
 
 @dataclass(frozen=True)
@@ -184,13 +185,6 @@ def _spread_ok(r: np.ndarray) -> bool:
     return float(np.max(np.linalg.norm(c, axis=1))) > 1e-9
 
 
-def _msac(R: np.ndarray, t: np.ndarray, m: np.ndarray, n: np.ndarray, th2: float,
-          spherical: bool) -> tuple[np.ndarray, np.ndarray]:
-    """MSAC costs ``(M,)`` and squared errors ``(M, N)`` of M poses."""
-    e2 = epipolar.sampson_sq(R, t, m, n, spherical)
-    return np.minimum(e2, th2).sum(axis=1), e2
-
-
 def _required_iterations(inlier_ratio: float, confidence: float) -> float:
     p = inlier_ratio**5
     if p >= 1.0 - 1e-12:
@@ -198,25 +192,6 @@ def _required_iterations(inlier_ratio: float, confidence: float) -> float:
     if p <= 1e-12:
         return math.inf
     return math.log(1.0 - confidence) / math.log(1.0 - p)
-
-
-def _local_optimise(R: np.ndarray, t: np.ndarray, m: np.ndarray, n: np.ndarray, th2: float,
-                    spherical: bool, rounds: int, lm_iterations: int
-                    ) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
-    """Refine on the inliers, re-threshold, repeat; returns the best (R, t, cost, e2)."""
-    cost, e2 = _msac(R[None], t[None], m, n, th2, spherical)
-    best = (R, t, float(cost[0]), e2[0])
-    for _ in range(rounds):
-        inl = best[3] < th2
-        if inl.sum() < 6:
-            break
-        R2, t2, _ = epipolar.refine_pose(best[0], best[1], m[inl], n[inl], spherical=spherical,
-                                         iterations=lm_iterations)
-        cost, e2 = _msac(R2[None], t2[None], m, n, th2, spherical)
-        if not cost[0] < best[2]:
-            break
-        best = (R2, t2, float(cost[0]), e2[0])
-    return best
 
 
 def _estimate(m: np.ndarray, n: np.ndarray, thr: float, *, spherical: bool,
@@ -237,20 +212,19 @@ def _estimate(m: np.ndarray, n: np.ndarray, thr: float, *, spherical: bool,
         idx = np.argpartition(rng.random((bsz, npts)), 5, axis=1)[:, :5]
         iterations += bsz
         ms, ns = m[idx], n[idx]
-        cands = quest.solve_batch(ms, ns, keep_complex=options.keep_complex,
-                                  complex_ratio_max=options.complex_ratio_max)
-        Rs, ts = cands.R[cands.cheiral], cands.t[cands.cheiral]
+        Rs, ts, _ = quest.hypotheses(ms, ns, keep_complex=options.keep_complex,
+                                     complex_ratio_max=options.complex_ratio_max)
         rot_R, rot_t = _rotation_hypotheses(ms, ns, thr)
         if len(rot_R):
             Rs = np.concatenate([Rs, rot_R])
             ts = np.concatenate([ts, rot_t])
         if len(Rs) == 0:
             continue
-        costs, _ = _msac(Rs, ts, m, n, th2, spherical)
+        costs = kernels.msac_costs(Rs, ts, m, n, th2, spherical, best_cost)
         k = int(np.argmin(costs))
         if costs[k] < best_cost:
-            R, t, cost, e2 = _local_optimise(Rs[k], ts[k], m, n, th2, spherical,
-                                             options.lo_iterations, 4)
+            R, t, cost, e2 = kernels.local_optimise(Rs[k], ts[k], m, n, th2, spherical,
+                                                    options.lo_iterations, 4)
             best_R, best_t, best_cost, best_e2 = R, t, cost, e2
             ratio = float(np.mean(e2 < th2))
             needed = max(options.min_iterations,
@@ -261,7 +235,7 @@ def _estimate(m: np.ndarray, n: np.ndarray, thr: float, *, spherical: bool,
     R, t = best_R, best_t
     refined = False
     if options.refine:
-        R, t, cost, e2 = _local_optimise(R, t, m, n, th2, spherical, 3, 20)
+        R, t, cost, e2 = kernels.local_optimise(R, t, m, n, th2, spherical, 3, 20)
         refined = True
         best_cost, best_e2 = cost, e2
     inl = best_e2 < th2

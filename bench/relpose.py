@@ -1,0 +1,293 @@
+"""Relative-pose benchmark: QuEst LO-RANSAC vs OpenCV, PoseLib and pycolmap, same problems.
+
+Usage: ``python bench/relpose.py --json OUT.json [--quick] [--problems N]``
+
+Every method sees the same generated problems (``agent.vision.synthetic``), interleaved
+per problem so machine load hits all of them alike; all run single-threaded. Output:
+``{"scenarios": {SCENARIO: {METHOD: {"rot_err_med_deg", "tdir_err_med_deg", "fail_rate",
+"time_med_ms", ...}}}, "startup": {...}, "targets": {...}}``; failure = rotation error
+> 5 deg or translation-direction error > 20 deg.
+
+Minimal scenarios (``minimal_0px``, ``minimal_1px``) solve 5-point samples and select
+one candidate with 5 extra points by Sampson error (no ground truth); ``best`` fields
+report the candidate closest to the ground truth.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from agent.vision import epipolar, quest, relpose, synthetic  # noqa: E402
+
+try:
+    import cv2
+except ImportError:  # pragma: no cover
+    cv2 = None
+try:
+    import poselib
+except ImportError:  # pragma: no cover
+    poselib = None
+try:
+    import pycolmap
+except ImportError:  # pragma: no cover
+    pycolmap = None
+
+FAIL = (synthetic.FAIL_ROT_DEG, synthetic.FAIL_TDIR_DEG)
+
+
+def _summary(rows: list[tuple[float, float, float]]) -> dict:
+    a = np.array(rows, dtype=np.float64)
+    rot, tdir, t_ms = a[:, 0], a[:, 1], a[:, 2]
+    fails = np.array([synthetic.is_failure(r, d) for r, d in zip(rot, tdir, strict=True)])
+    return {
+        "rot_err_med_deg": float(np.median(rot)),
+        "tdir_err_med_deg": float(np.median(tdir)),
+        "fail_rate": float(np.mean(fails)),
+        "time_med_ms": float(np.median(t_ms)),
+        "rot_err_mean_deg": float(np.mean(np.minimum(rot, 180.0))),
+        "n": len(rows),
+    }
+
+
+# --- robust estimators ------------------------------------------------------------------
+
+def _run_quest(p: synthetic.RelPoseProblem, thr: float):
+    r = relpose.estimate_relative_pose(p.x1, p.x2, p.K1, p.K2, threshold_px=thr)
+    if not r.ok:
+        return None
+    return r.R, r.t
+
+
+def _run_opencv(p: synthetic.RelPoseProblem, thr: float, method: int):
+    E, mask = cv2.findEssentialMat(p.x1, p.x2, p.K1, method=method, prob=0.999,
+                                   threshold=thr, maxIters=1000)
+    if E is None or E.shape[0] < 3:
+        return None
+    _, R, t, _ = cv2.recoverPose(E[:3], p.x1, p.x2, p.K1, mask=mask)
+    return R, t.ravel()
+
+
+def _cam_dict(K: np.ndarray, w: int, h: int) -> dict:
+    return {"model": "PINHOLE", "width": w, "height": h,
+            "params": [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]}
+
+
+def _run_poselib(p: synthetic.RelPoseProblem, thr: float):
+    c1 = _cam_dict(p.K1, 640, 480)
+    c2 = _cam_dict(p.K2, 640, 480)
+    pose, _ = poselib.estimate_relative_pose(p.x1, p.x2, c1, c2, {"max_epipolar_error": thr})
+    return pose.R, pose.t
+
+
+def _run_pycolmap(p: synthetic.RelPoseProblem, thr: float):
+    K1, K2 = p.K1, p.K2
+    c1 = pycolmap.Camera(model="PINHOLE", width=640, height=480,
+                         params=[K1[0, 0], K1[1, 1], K1[0, 2], K1[1, 2]])
+    c2 = pycolmap.Camera(model="PINHOLE", width=640, height=480,
+                         params=[K2[0, 0], K2[1, 1], K2[0, 2], K2[1, 2]])
+    opt = pycolmap.RANSACOptions()
+    opt.max_error = thr
+    opt.num_threads = 1
+    opt.random_seed = 0
+    r = pycolmap.estimate_relative_pose(c1, p.x1, c2, p.x2, opt)
+    if r is None:
+        return None
+    pose = r["cam2_from_cam1"]
+    return pose.rotation.matrix(), np.asarray(pose.translation)
+
+
+def robust_methods() -> dict:
+    out = {"quest": _run_quest}
+    if cv2 is not None:
+        out["opencv_usac"] = lambda p, thr: _run_opencv(p, thr, cv2.USAC_DEFAULT)
+        out["opencv_ransac"] = lambda p, thr: _run_opencv(p, thr, cv2.RANSAC)
+    if poselib is not None:
+        out["poselib"] = _run_poselib
+    if pycolmap is not None:
+        out["pycolmap"] = _run_pycolmap
+    return out
+
+
+def run_robust(name: str, n_problems: int, seed: int, thr: float, **gen) -> dict:
+    rng = np.random.default_rng(seed)
+    methods = robust_methods()
+    rows: dict[str, list] = {k: [] for k in methods}
+    for _ in range(n_problems):
+        p = synthetic.make_problem(rng, **gen)
+        for key, fn in methods.items():
+            t0 = time.perf_counter()
+            res = fn(p, thr)
+            dt = (time.perf_counter() - t0) * 1e3
+            if res is None:
+                rows[key].append((180.0, 180.0, dt))
+            else:
+                rows[key].append(synthetic.pose_errors(res[0], res[1], p) + (dt,))
+    result = {k: _summary(v) for k, v in rows.items()}
+    print(f"{name:14s} " + "  ".join(
+        f"{k}: {v['rot_err_med_deg']:.3f}/{v['tdir_err_med_deg']:.2f}deg "
+        f"f{v['fail_rate']:.2f} {v['time_med_ms']:.1f}ms" for k, v in result.items()),
+        flush=True)
+    return result
+
+
+# --- minimal samples --------------------------------------------------------------------
+
+def _select(cands: list[tuple[np.ndarray, np.ndarray]], m: np.ndarray, n: np.ndarray):
+    """Candidate with the least Sampson error on the extra rays (no ground truth)."""
+    if not cands:
+        return None
+    R = np.array([c[0] for c in cands])
+    t = np.array([c[1] for c in cands])
+    e2 = epipolar.sampson_sq(R, t, m, n, spherical=False).sum(axis=1)
+    k = int(np.argmin(e2))
+    return R[k], t[k]
+
+
+def run_minimal(name: str, n_samples: int, seed: int, noise_px: float) -> dict:
+    rng = np.random.default_rng(seed)
+    probs = [synthetic.make_problem(rng, 10, noise_px=noise_px) for _ in range(n_samples)]
+    rays1 = np.array([synthetic.to_rays(p.x1, p.K1) for p in probs])
+    rays2 = np.array([synthetic.to_rays(p.x2, p.K2) for p in probs])
+    bear1 = rays1 / np.linalg.norm(rays1, axis=2, keepdims=True)
+    bear2 = rays2 / np.linalg.norm(rays2, axis=2, keepdims=True)
+    result = {}
+    variants = {"quest": True, "quest_real_only": False}
+    for key, keep_complex in variants.items():
+        t0 = time.perf_counter()
+        c = quest.solve_batch(rays1[:, :5], rays2[:, :5], keep_complex=keep_complex)
+        dt_ms = (time.perf_counter() - t0) * 1e3 / n_samples
+        rows, best_rot = [], []
+        for b, p in enumerate(probs):
+            sel = np.nonzero((c.sample == b) & c.cheiral)[0]
+            cands = [(c.R[i], c.t[i]) for i in sel]
+            pick = _select(cands, rays1[b, 5:], rays2[b, 5:])
+            errs = [synthetic.rotation_error_deg(R, p.R) for R, _ in cands]
+            best_rot.append(min(errs) if errs else 180.0)
+            rows.append((synthetic.pose_errors(*pick, p) if pick else (180.0, 180.0))
+                        + (dt_ms,))
+        result[key] = _summary(rows)
+        result[key]["best_rot_err_med_deg"] = float(np.median(best_rot))
+        result[key]["best_frac_rot_below_1e-5deg"] = float(np.mean(np.array(best_rot) < 1e-5))
+    if poselib is not None:
+        rows, best_rot = [], []
+        for b, p in enumerate(probs):
+            t0 = time.perf_counter()
+            poses = poselib.relpose_5pt(bear1[b, :5], bear2[b, :5])
+            dt = (time.perf_counter() - t0) * 1e3
+            cands = [(q.R, np.asarray(q.t) / max(np.linalg.norm(q.t), 1e-300)) for q in poses]
+            pick = _select(cands, rays1[b, 5:], rays2[b, 5:])
+            errs = [synthetic.rotation_error_deg(R, p.R) for R, _ in cands]
+            best_rot.append(min(errs) if errs else 180.0)
+            rows.append((synthetic.pose_errors(*pick, p) if pick else (180.0, 180.0)) + (dt,))
+        result["poselib_5pt"] = _summary(rows)
+        result["poselib_5pt"]["best_rot_err_med_deg"] = float(np.median(best_rot))
+        result["poselib_5pt"]["best_frac_rot_below_1e-5deg"] = float(
+            np.mean(np.array(best_rot) < 1e-5))
+    print(f"{name:14s} " + "  ".join(
+        f"{k}: sel {v['rot_err_med_deg']:.3g}deg fail {v['fail_rate']:.3f} "
+        f"best<1e-5: {v['best_frac_rot_below_1e-5deg']:.3f} {v['time_med_ms']:.3f}ms"
+        for k, v in result.items()), flush=True)
+    return result
+
+
+def startup_cost() -> dict:
+    """First-call cost of the estimator in a fresh process (numba cache load included)."""
+    code = (
+        "import time; t0 = time.perf_counter();"
+        "import numpy as np; from agent.vision import relpose, synthetic;"
+        "t1 = time.perf_counter();"
+        "p = synthetic.make_problem(np.random.default_rng(0), 100, outlier_ratio=0.2);"
+        "t2 = time.perf_counter();"
+        "relpose.estimate_relative_pose(p.x1, p.x2, p.K1, p.K2);"
+        "t3 = time.perf_counter();"
+        "relpose.estimate_relative_pose(p.x1, p.x2, p.K1, p.K2);"
+        "t4 = time.perf_counter();"
+        "print(t1 - t0, t3 - t2, t4 - t3)"
+    )
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True,
+                         text=True, check=True).stdout.split()
+    imp, first, second = (float(x) for x in out[-3:])
+    return {"import_s": imp, "first_call_s": first, "second_call_s": second}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", required=True, help="output JSON path")
+    ap.add_argument("--quick", action="store_true", help="fewer problems (< 1 minute)")
+    ap.add_argument("--problems", type=int, default=None, help="problems per sweep scenario")
+    ap.add_argument("--seed", type=int, default=12345)
+    args = ap.parse_args(argv)
+    if cv2 is not None:
+        cv2.setNumThreads(1)
+    n_sweep = args.problems or (20 if args.quick else 100)
+    n_ref = max(100, args.problems or 0)
+    n_min = 500 if args.quick else 2000
+    base = {"n_points": 200, "outlier_ratio": 0.3, "noise_px": 1.0, "f_px": 300.0,
+            "width": 640, "height": 480}
+    startup = startup_cost()
+    print("startup", startup, flush=True)
+    sc: dict[str, dict] = {}
+    sc["reference"] = run_robust("reference", n_ref, args.seed, 2.0, **base)
+    sc["minimal_0px"] = run_minimal("minimal_0px", n_min, args.seed + 1, 0.0)
+    sc["minimal_1px"] = run_minimal("minimal_1px", n_min, args.seed + 2, 1.0)
+    for i, noise in enumerate((0.0, 0.5, 1.0, 2.0)):
+        sc[f"noise_{noise:g}px"] = run_robust(
+            f"noise_{noise:g}px", n_sweep, args.seed + 10 + i, max(2.0, 2.0 * noise),
+            **{**base, "noise_px": noise})
+    for i, out in enumerate((0.0, 0.15, 0.3, 0.45, 0.6)):
+        sc[f"outliers_{int(out * 100)}"] = run_robust(
+            f"outliers_{int(out * 100)}", n_sweep, args.seed + 20 + i, 2.0,
+            **{**base, "outlier_ratio": out})
+    for i, scene in enumerate(("planar", "forward", "rotation")):
+        key = "near_pure_rotation" if scene == "rotation" else scene
+        sc[key] = run_robust(key, n_sweep, args.seed + 30 + i, 2.0, **{**base, "scene": scene})
+
+    ref, mn, m0 = sc["reference"], sc["minimal_1px"], sc["minimal_0px"]
+    targets = {"noise_free_best_within_1e-5deg": {
+        "value": m0["quest"]["best_frac_rot_below_1e-5deg"], "target": ">= 0.99"}}
+    if "poselib_5pt" in mn:
+        ratio = mn["quest"]["fail_rate"] / max(mn["poselib_5pt"]["fail_rate"], 1e-12)
+        targets["minimal_1px_fail_ratio_vs_poselib_5pt"] = {"value": ratio, "target": "<= 0.6"}
+    if "poselib" in ref:
+        targets["reference_rot_ratio_vs_poselib"] = {
+            "value": ref["quest"]["rot_err_med_deg"] / ref["poselib"]["rot_err_med_deg"],
+            "target": "<= 1.05"}
+        targets["reference_tdir_ratio_vs_poselib"] = {
+            "value": ref["quest"]["tdir_err_med_deg"] / ref["poselib"]["tdir_err_med_deg"],
+            "target": "<= 1.05"}
+    if "opencv_usac" in ref:
+        targets["reference_time_ratio_vs_opencv_usac"] = {
+            "value": ref["quest"]["time_med_ms"] / ref["opencv_usac"]["time_med_ms"],
+            "target": "<= 2.0"}
+    for v in targets.values():
+        print(v)
+    out = {"scenarios": sc, "startup": startup, "targets": targets,
+           "settings": {"quick": args.quick, "seed": args.seed, "n_reference": n_ref,
+                        "n_sweep": n_sweep, "n_minimal": n_min,
+                        "threads": "single-threaded peers (cv2.setNumThreads(1), "
+                                   "pycolmap num_threads=1)",
+                        "quest_options": repr(relpose.RansacOptions())}}
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(out, indent=1, default=_json_default))
+    return 0
+
+
+def _json_default(o):
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    raise TypeError(type(o))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
