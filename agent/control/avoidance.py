@@ -1,0 +1,141 @@
+"""Rotation-based collision avoidance (pure), on the agent's own estimated relative positions.
+
+From the seed paper: if moving along the control vector ``u`` would lead into a nearby
+agent, rotate ``u`` by the smallest angle that clears every nearby agent; never rotate by
+more than 90 degrees (which keeps the formation's convergence argument: the Lyapunov
+function cannot increase), else stop. Every agent closer than ``safety_radius`` blocks a set
+of headings around the direction towards it:
+
+* ``method="halfplane"`` (the public UTD planar code): the whole half-plane towards it;
+* ``method="sector"`` (aclswarm style): the sector of half-angle ``asin(keep_out / d)``
+  whose edges are tangent to a keep-out disc of radius ``keep_out`` around it (the half-plane
+  once inside the disc).
+
+Positions are estimates in the agent's frame (noise, unknown positive scale): the result is
+only as safe as they are, so ``keep_out`` should include a margin for the scale error.
+3-D: the rule acts on the horizontal components (rotation about "up"); agents more than
+``safety_radius`` above or below are ignored.
+
+The core works on complex arrays with any leading batch shape (one agent, or a simulated
+batch of teams), so the simulator and the agent run the same code.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+METHODS = ("sector", "halfplane")
+
+
+@dataclass(frozen=True, eq=False)
+class AvoidanceResult:
+    """``u``: the command to fly (``(d,)``, same frame as the input); ``angle_rad``: signed
+    rotation applied about "up" (counter-clockwise positive; ``|angle| <= max_rotation``);
+    ``stopped``: no admissible heading, so ``u`` is zero; ``active``: some agent was inside
+    the safety radius and constrained the choice; ``blocking``: indices (into the input
+    rows) of the agents inside the safety radius."""
+
+    u: np.ndarray
+    angle_rad: float
+    stopped: bool
+    active: bool
+    blocking: tuple[int, ...]
+
+
+def _wrap(a: np.ndarray) -> np.ndarray:
+    return (a + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def choose_rotation(u: np.ndarray, rel: np.ndarray, valid: np.ndarray, safety_radius: float,
+                    keep_out: float, method: str = "sector",
+                    max_rotation_rad: float = math.pi / 2, prefer_right_rad: float = 0.0
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Vectorised core. ``u``: complex ``(...)`` commands; ``rel``: complex ``(..., k)``
+    relative positions of other agents (same frame); ``valid``: bool ``(..., k)``.
+
+    Returns ``(theta, stopped, active)`` of shape ``(...)``: the signed rotation, whether
+    the agent must stop, whether any agent was within ``safety_radius``. The chosen heading
+    is the admissible one with the smallest ``|theta| + prefer_right_rad * [theta > 0]``.
+    """
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    dist = np.abs(rel)
+    near = valid & (dist < safety_radius) & (dist > 0)
+    active = np.any(near, axis=-1)
+    phi = np.angle(rel)
+    if method == "halfplane":
+        alpha = np.full(dist.shape, np.pi / 2)
+    else:
+        alpha = np.arcsin(np.clip(keep_out / np.maximum(dist, 1e-12), 0.0, 1.0))
+    alpha = np.where(near, alpha, -1.0)  # -1: blocks nothing
+    psi_u = np.angle(u)
+    # Candidate rotations: none, and just past each sector edge.
+    eps = 1e-6
+    edges = np.concatenate([phi + alpha + eps, phi - alpha - eps], axis=-1)
+    cand = np.concatenate([np.zeros(u.shape + (1,)), _wrap(edges - psi_u[..., None])], axis=-1)
+    cand_valid = np.concatenate([np.ones(u.shape + (1,), dtype=bool),
+                                 np.concatenate([near, near], axis=-1)], axis=-1)
+    heading = psi_u[..., None] + cand  # (..., c)
+    off = np.abs(_wrap(heading[..., :, None] - phi[..., None, :]))  # (..., c, k)
+    blocked = np.any(off < alpha[..., None, :], axis=-1)
+    ok = cand_valid & ~blocked & (np.abs(cand) <= max_rotation_rad + 1e-9)
+    cost = np.where(ok, np.abs(cand) + prefer_right_rad * (cand > 0), np.inf)
+    best = np.argmin(cost, axis=-1)
+    theta = np.take_along_axis(cand, best[..., None], axis=-1)[..., 0]
+    stopped = ~np.any(ok, axis=-1)
+    moving = np.abs(u) > 0
+    theta = np.where(stopped | ~moving, 0.0, theta)
+    return theta, stopped & moving, active
+
+
+def avoid(u: np.ndarray, neighbours_rel_positions_est: np.ndarray, safety_radius: float, *,
+          keep_out_m: float | None = None, method: str = "sector",
+          max_rotation_rad: float = math.pi / 2, prefer_right_rad: float = 0.0
+          ) -> AvoidanceResult:
+    """Rotate the command ``u`` (``(d,)``, d = 2 or 3, agent frame) clear of nearby agents.
+
+    ``neighbours_rel_positions_est``: ``(k, d)`` estimated positions of the other agents in
+    this agent's frame (metres, any agents the agent can see, not only graph neighbours;
+    rows with non-finite values are dropped). ``safety_radius``: agents closer than this
+    (metres) block headings. ``keep_out_m``: radius of the disc the sector rule keeps clear
+    (default ``safety_radius / 2``). ``max_rotation_rad``: at most pi/2 (the convergence
+    argument's limit). ``prefer_right_rad``: bias towards clockwise rotations, a traffic
+    rule that breaks symmetric head-on standoffs.
+    """
+    u = np.asarray(u, dtype=float)
+    rel = np.asarray(neighbours_rel_positions_est, dtype=float)
+    if u.ndim != 1 or u.shape[0] not in (2, 3):
+        raise ValueError(f"u must have shape (2,) or (3,), got {u.shape}")
+    d = u.shape[0]
+    if rel.size == 0:
+        rel = rel.reshape(0, d)
+    if rel.ndim != 2 or rel.shape[1] != d:
+        raise ValueError(f"neighbour positions must be (k, {d}), got {rel.shape}")
+    if not (safety_radius > 0 and math.isfinite(safety_radius)):
+        raise ValueError(f"safety_radius must be a positive number, got {safety_radius}")
+    if not 0 <= max_rotation_rad <= math.pi / 2 + 1e-12:
+        raise ValueError(f"max_rotation_rad must be in [0, pi/2], got {max_rotation_rad}")
+    if not np.all(np.isfinite(u)):
+        raise ValueError("u must be finite")
+    keep = safety_radius / 2 if keep_out_m is None else float(keep_out_m)
+    valid = np.all(np.isfinite(rel), axis=1)
+    rel = np.where(valid[:, None], rel, 0.0)
+    if d == 3:
+        valid &= np.abs(rel[:, 2]) < safety_radius
+    rc = rel[:, 0] + 1j * rel[:, 1]
+    uc = complex(u[0], u[1])
+    theta, stopped, active = choose_rotation(np.array(uc), rc, valid, safety_radius, keep,
+                                             method, max_rotation_rad, prefer_right_rad)
+    th = float(theta)
+    blocking = tuple(int(k) for k in np.nonzero(valid & (np.abs(rc) < safety_radius))[0])
+    if bool(stopped):
+        return AvoidanceResult(u=np.zeros(d), angle_rad=0.0, stopped=True, active=True,
+                               blocking=blocking)
+    out = u.copy()
+    c, s = math.cos(th), math.sin(th)
+    out[0], out[1] = c * u[0] - s * u[1], s * u[0] + c * u[1]
+    return AvoidanceResult(u=out, angle_rad=th, stopped=False, active=bool(active),
+                           blocking=blocking)

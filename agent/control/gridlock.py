@@ -1,0 +1,252 @@
+"""Gridlock resolution by agreed formation-slot swaps (pure: no sockets, no clocks).
+
+Why swaps, and why they terminate
+---------------------------------
+The formation law is the gradient flow of ``V(q) = -1/2 q^T A q`` (plus the fixed-scale
+term), with ``A`` indexed by formation *slot*. Rotating commands by at most 90 degrees or
+stopping never increases ``V``, but it can leave the team stuck where agents block each
+other (gridlock). Two agents ``i`` and ``j`` in slots ``s`` and ``r`` that exchange slots
+change ``V`` by exactly (``V`` is quadratic)
+
+    dV_ij = (u_j - u_i) . d_ij + 1/2 |d_ij|^2 (abar_s + abar_r + 2 a_sr),
+
+with ``d_ij = q_j - q_i``, ``u`` the unsaturated formation term ``sum A q`` of each agent,
+``abar_s`` the real part of ``-A_ss`` and ``a_sr`` the real part of ``A_sr``. Each half is
+computable by one agent in its own frame from what it measures: agent i knows
+``h_i(j) = -u_i . q_j^i`` and ``|q_j^i|^2``; agent j knows ``h_j(i)``; dot products and norms
+do not depend on the unknown headings. So ``dV_ij = h_i(j) + h_j(i) + 1/2 mean(|d|^2)
+(abar_s + abar_r + 2 a_sr)`` once the two exchange their halves, and both compute the same
+number from the same two messages.
+
+A swap is made only when ``dV_ij < -margin`` and the pair is *mutually best* (each is the
+other's lowest-``dV`` partner), so disjoint pairs swap concurrently and no agent is in two
+swaps. Every swap lowers ``V`` by at least ``margin`` and motion never raises it, so only
+finitely many swaps happen (no cycling), and between swaps the +-90 degree convergence
+argument holds unchanged.
+
+Gains for a permuted assignment: the ground station hands every agent the *whole* gains
+file (``ground.gains.dumps_gains``: a few hundred bytes for nine agents), so after a swap an
+agent simply applies the row of its new slot, and the permutation is consistent because
+each agent announces its own slot.
+
+Protocol (messages in ``protocol.coord``; every ``period_s`` seconds, a round):
+1. each agent broadcasts a :class:`~protocol.coord.SwapBid` with its slot, an assignment
+   epoch and, for each candidate partner in range, ``(partner, h, |d|^2)``;
+2. having the bids of its candidates, an agent computes ``dV`` for each and broadcasts a
+   :class:`~protocol.coord.SwapPropose` naming its best partner (or none);
+3. two agents that proposed to each other for the same round swap slots and broadcast a
+   :class:`~protocol.coord.SlotClaim` (agent, slot, epoch). Everyone keeps the latest claim
+   per agent (higher epoch wins) as the team's slot map.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ground.gains import GainDesign
+from protocol.coord import SlotClaim, SwapBid, SwapPropose, f32
+
+
+def slot_matrices(design: GainDesign) -> tuple[np.ndarray, np.ndarray]:
+    """Complex ``(n, n)`` slot gain matrix ``a + i b`` (zero diagonal and non-edges) and the
+    real ``(n,)`` ``abar`` (real part of ``-A_ss``) used by the swap cost (horizontal part)."""
+    n, d = design.n, design.dim
+    Ac = np.zeros((n, n), dtype=complex)
+    for (i, j), g in zip(design.edges, design.edge_gains, strict=True):
+        Ac[i, j] = g[0] + 1j * g[1]
+        Ac[j, i] = g[0] - 1j * g[1]
+    abar = np.array([-design.A[d * s, d * s] for s in range(n)])
+    return Ac, abar
+
+
+def half_cost(u_formation: np.ndarray, rel: np.ndarray) -> np.ndarray:
+    """``h = -u . q`` for each candidate: ``u_formation`` ``(..., 2)`` (the agent's
+    unsaturated formation term), ``rel`` ``(..., k, 2)`` partner positions (same frame)."""
+    return -np.einsum("...d,...kd->...k", u_formation, rel)
+
+
+def pair_cost(h_ij: np.ndarray, h_ji: np.ndarray, d2_ij: np.ndarray, d2_ji: np.ndarray,
+              slot_i: np.ndarray, slot_j: np.ndarray, Ac: np.ndarray, abar: np.ndarray
+              ) -> np.ndarray:
+    """``dV`` of swapping the slots of i and j (arrays broadcast together)."""
+    quad = abar[slot_i] + abar[slot_j] + 2.0 * Ac[slot_i, slot_j].real
+    return h_ij + h_ji + 0.25 * (d2_ij + d2_ji) * quad
+
+
+def mutual_best(dv: np.ndarray, candidate: np.ndarray, margin: float) -> np.ndarray:
+    """Partner of each agent in the agreed swaps, or -1. ``dv`` ``(..., n, n)`` symmetric
+    swap costs, ``candidate`` bool ``(..., n, n)`` symmetric. Pure and vectorised."""
+    n = dv.shape[-1]
+    cost = np.where(candidate & (dv < -margin), dv, np.inf)
+    idx = np.arange(n)
+    cost[..., idx, idx] = np.inf
+    best = np.argmin(cost, axis=-1)
+    has = np.isfinite(np.take_along_axis(cost, best[..., None], axis=-1)[..., 0])
+    best = np.where(has, best, -1)
+    back = np.take_along_axis(best, np.maximum(best, 0), axis=-1)
+    mutual = has & (back == idx)
+    return np.where(mutual, best, -1)
+
+
+# --------------------------------------------------------------------------- state machine
+
+
+@dataclass
+class SwapCoordinator:
+    """One agent's side of the slot-swap protocol. Feed it messages and measurements; it
+    returns the messages to publish. Time is passed in (seconds, any monotonic origin).
+
+    ``agent_id``: this vehicle; ``slots``: initial slot of every agent (index = agent id);
+    ``design``: the full gain set; ``period_s``: round period; ``margin``: minimum ``-dV``
+    for a swap; ``range_m``: partners must be estimated closer than this (or be graph
+    neighbours); ``bid_timeout_s``: a round's bids older than this are ignored.
+    """
+
+    agent_id: int
+    slots: list[int]
+    design: GainDesign
+    period_s: float = 1.0
+    margin: float = 0.05
+    range_m: float = 4.0
+    bid_timeout_s: float = 0.6
+    epoch: int = 0
+    round: int = -1
+    swaps: int = 0
+    _bids: dict[int, SwapBid] = field(default_factory=dict)
+    _proposals: dict[int, SwapPropose] = field(default_factory=dict)
+    _claims: dict[int, tuple[int, int]] = field(default_factory=dict)
+    _my_bid: SwapBid | None = None
+    _my_proposal: SwapPropose | None = None
+    _round_t: float = -1e18
+
+    def __post_init__(self) -> None:
+        n = self.design.n
+        if sorted(self.slots) != list(range(n)):
+            raise ValueError(f"slots must be a permutation of 0..{n - 1}, got {self.slots}")
+        if not 0 <= self.agent_id < n:
+            raise ValueError(f"agent_id {self.agent_id} out of range")
+        self.slots = list(self.slots)
+        self._Ac, self._abar = slot_matrices(self.design)
+        self._claims = {a: (s, 0) for a, s in enumerate(self.slots)}
+
+    @property
+    def slot(self) -> int:
+        return self.slots[self.agent_id]
+
+    def agent_in_slot(self, slot: int) -> int:
+        return self.slots.index(slot)
+
+    def neighbour_agents(self) -> tuple[int, ...]:
+        """Agents currently flying the slots adjacent to this agent's slot."""
+        return tuple(self.agent_in_slot(s) for s in self.design.neighbours(self.slot))
+
+    # -- inbound
+    def on_message(self, msg: SwapBid | SwapPropose | SlotClaim) -> None:
+        """Record a message from another agent (own messages are ignored)."""
+        if msg.sender == self.agent_id:
+            return
+        if not 0 <= msg.sender < self.design.n:
+            return
+        if isinstance(msg, SlotClaim):
+            self._apply_claim(msg.sender, msg.slot, msg.epoch)
+        elif isinstance(msg, SwapBid):
+            self._bids[msg.sender] = msg
+        elif isinstance(msg, SwapPropose):
+            self._proposals[msg.sender] = msg
+
+    def _apply_claim(self, agent: int, slot: int, epoch: int) -> None:
+        if not 0 <= slot < self.design.n:
+            return
+        old_slot, old_epoch = self._claims.get(agent, (-1, -1))
+        if epoch <= old_epoch:
+            return
+        self._claims[agent] = (slot, epoch)
+        self.epoch = max(self.epoch, epoch)
+        # The agent that held ``slot`` takes the claimant's old slot unless it has since
+        # claimed something newer itself (a swap moves both).
+        holder = self.slots.index(slot)
+        if holder != agent:
+            self.slots[holder] = self.slots[agent]
+        self.slots[agent] = slot
+        del old_slot
+
+    # -- outbound
+    def make_bid(self, t_s: float, u_formation: np.ndarray, rel: dict[int, np.ndarray]
+                 ) -> SwapBid | None:
+        """Start a round if ``period_s`` has passed: ``u_formation`` ``(2,)`` this agent's
+        unsaturated formation term, ``rel`` estimated positions ``{agent: (2,)}`` of agents
+        it can see (own frame, metres). Returns the bid to publish, or None."""
+        if t_s - self._round_t < self.period_s:
+            return None
+        self._round_t = t_s
+        self.round += 1
+        self._bids = {k: v for k, v in self._bids.items() if v.round >= self.round}
+        self._proposals = {}
+        nbrs = set(self.neighbour_agents())
+        entries = []
+        u = np.asarray(u_formation, dtype=float)[:2]
+        for j, p in sorted(rel.items()):
+            p = np.asarray(p, dtype=float)[:2]
+            if j == self.agent_id or not np.all(np.isfinite(p)):
+                continue
+            d2 = float(p @ p)
+            if j in nbrs or d2 < self.range_m ** 2:
+                entries.append((int(j), f32(-(u @ p)), f32(d2)))
+        self._my_bid = SwapBid(sender=self.agent_id, round=self.round, epoch=self.epoch,
+                               slot=self.slot, entries=tuple(entries))
+        self._my_proposal = None
+        return self._my_bid
+
+    def _dv(self, j: int) -> float | None:
+        mine, theirs = self._my_bid, self._bids.get(j)
+        if mine is None or theirs is None or theirs.round != mine.round:
+            return None
+        if theirs.slot != self.slots[j]:
+            return None  # their view of their slot disagrees with ours: skip this round
+        a = next((e for e in mine.entries if e[0] == j), None)
+        b = next((e for e in theirs.entries if e[0] == self.agent_id), None)
+        if a is None or b is None:
+            return None
+        si, sj = np.array(self.slot), np.array(self.slots[j])
+        return float(pair_cost(np.array(a[1]), np.array(b[1]), np.array(a[2]), np.array(b[2]),
+                               si, sj, self._Ac, self._abar))
+
+    def make_proposal(self) -> SwapPropose | None:
+        """After the round's bids arrived: the proposal to publish (partner -1 = none).
+
+        An agent proposes to its lowest-``dV`` partner only if that partner would also pick
+        it among the pairs this agent can evaluate (both see the same pair costs, so a
+        mutual choice is the usual outcome)."""
+        if self._my_bid is None or self._my_proposal is not None:
+            return None
+        best, best_dv = -1, -self.margin
+        for j in sorted({e[0] for e in self._my_bid.entries}):
+            dv = self._dv(j)
+            if dv is not None and dv < best_dv:
+                best, best_dv = j, dv
+        self._my_proposal = SwapPropose(sender=self.agent_id, round=self.round,
+                                        epoch=self.epoch, partner=best,
+                                        dv=float(best_dv if best >= 0 else 0.0))
+        return self._my_proposal
+
+    def make_claim(self) -> SlotClaim | None:
+        """If this agent and its chosen partner proposed to each other this round: swap,
+        and return this agent's new :class:`SlotClaim` to publish."""
+        mine = self._my_proposal
+        if mine is None or mine.partner < 0:
+            return None
+        theirs = self._proposals.get(mine.partner)
+        if theirs is None or theirs.round != mine.round or theirs.partner != self.agent_id:
+            return None
+        j = mine.partner
+        new_slot, their_new = self.slots[j], self.slot
+        epoch = max(self.epoch, mine.epoch, theirs.epoch) + 1
+        self.slots[j], self.slots[self.agent_id] = their_new, new_slot
+        self._claims[self.agent_id] = (new_slot, epoch)
+        self._claims[j] = (their_new, epoch)
+        self.epoch = epoch
+        self.swaps += 1
+        self._my_proposal = None
+        return SlotClaim(sender=self.agent_id, epoch=epoch, slot=new_slot)
