@@ -1,0 +1,101 @@
+"""The agent's vision link end to end on rendered frames: extract, budgeted send over real
+Zenoh (loopback), decode, match, neighbour pose -> NeighbourFix vs ground truth."""
+
+from __future__ import annotations
+
+import socket
+import time
+
+import numpy as np
+
+from agent.camera import Frame
+from agent.runtime import AgentShell, Telemetry, VisionLink
+from agent.vision.neighbor_pose import true_relative
+from deploy.mission import load_mission
+from protocol.transport import ZenohTransport
+from protocol.zenoh_config import ZenohSettings
+
+
+class HoverAutopilot:
+    """Telemetry of a vehicle hovering at a known altitude (the link only reads it)."""
+
+    url = "test://hover"
+
+    def __init__(self, altitude_m: float) -> None:
+        self.altitude_m = altitude_m
+
+    def telemetry(self) -> Telemetry:
+        return Telemetry(connected=True, healthy=True, in_air=True, altitude_m=self.altitude_m)
+
+
+class OneShotCamera:
+    def __init__(self) -> None:
+        self.frame: Frame | None = None
+
+    def latest(self) -> Frame | None:
+        f, self.frame = self.frame, None
+        return f
+
+
+def test_vision_link_estimates_neighbour_from_rendered_frames() -> None:
+    from sim_bridge.render import camera_pose_from_vehicle, create_renderer
+    from sim_bridge.world import World
+
+    m = load_mission("triangle3")
+    world = World(m.sim.world_seed)
+    renderer = create_renderer(world, "auto")
+    K = m.vehicles[0].camera.intrinsics()
+
+    def frame(vid: int, pos: np.ndarray, yaw: float, stamp: int) -> Frame:
+        cp, R = camera_pose_from_vehicle(pos, 0.02, -0.01, yaw, 90.0)
+        return Frame(vid, 0, stamp, renderer.render(cp, R, K, 320, 240), K, 0.02, -0.01, yaw,
+                     90.0)
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    ta = ZenohTransport(ZenohSettings(listen=(f"tcp/127.0.0.1:{port}",)))
+    tb = ZenohTransport(ZenohSettings(connect=(f"tcp/127.0.0.1:{port}",)))
+    try:
+        ca, cb = OneShotCamera(), OneShotCamera()
+        sa = AgentShell(m, 0, ta, HoverAutopilot(20.0), ca)
+        sb = AgentShell(m, 1, tb, HoverAutopilot(20.0), cb)
+        la, lb = VisionLink(sa), VisionLink(sb)
+        time.sleep(0.5)
+        rng = np.random.default_rng(4)
+        errs = []
+        for k in range(6):
+            pa = np.array([rng.uniform(-20, 20), rng.uniform(-20, 20), 0.0])
+            pb = pa + np.array([rng.uniform(-8, 8), rng.uniform(-8, 8), 0.0])
+            for p in (pa, pb):
+                p[2] = float(world.ground_height(p[0], p[1])) + 20.0
+            ya, yb = rng.uniform(-3, 3), rng.uniform(-3, 3)
+            stamp = 1_000_000 * (k + 1)
+            ca.frame, cb.frame = frame(0, pa, ya, stamp), frame(1, pb, yb, stamp)
+            la.step()
+            lb.step()
+            deadline = time.time() + 3
+            fixes = ()
+            while time.time() < deadline and not fixes:
+                lb.step()
+                fixes = sb._take_fixes()
+                time.sleep(0.02)
+            q, _ = true_relative(pb, yb, pa, ya)
+            if fixes:
+                fx = fixes[-1]
+                assert fx.vehicle_id == 0 and 0 < fx.quality <= 1
+                errs.append(np.hypot(*(np.array(fx.position_m) - q[:2])) / np.hypot(*q[:2]))
+        assert len(errs) >= 3, sb.vision_stats
+        assert np.median(errs) < 0.08, errs
+        # frames in quick succession: the budget skips some rather than overspend
+        assert sa.vision_stats["sent"] + sa.vision_stats["skipped"] == 6
+        assert sa.vision_stats["sent"] >= 3
+        # a rogue frame on the feature key is rejected and counted, nothing escapes
+        ta.publish(sa.keys.features(0), b"\x9f\x01\x01garbage")
+        time.sleep(0.3)
+        lb.step()
+        assert sb.rejects.total >= 1
+    finally:
+        ta.close()
+        tb.close()
+        renderer.close()
