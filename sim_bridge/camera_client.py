@@ -1,0 +1,115 @@
+"""Agent-side seam to the simulator: a :class:`agent.camera.Camera` fed over Zenoh, and the
+simulation clock. Both subscribe to sim-only keys (``FleetKeys.sim_camera``,
+``FleetKeys.sim_clock``); Zenoh callbacks only decode and store (they run on Zenoh threads).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+from agent.camera import Frame
+from protocol.errors import DecodeError, RejectCounter
+from protocol.keys import FleetKeys
+from sim_bridge.frames import decode_clock, decode_frame
+
+
+class ZenohCamera:
+    """Frames of one simulated camera (``vehicle_id``, ``camera_id``) from a Zenoh session.
+
+    Implements :class:`agent.camera.Camera`: :meth:`latest` returns the newest frame not yet
+    returned (older undelivered frames are dropped and counted in ``dropped``).
+    Malformed messages are counted in ``rejects`` and ignored.
+    """
+
+    def __init__(self, session, keys: FleetKeys, vehicle_id: int, camera_id: int = 0) -> None:
+        self.vehicle_id = int(vehicle_id)
+        self.camera_id = int(camera_id)
+        self.rejects = RejectCounter()
+        self.received = 0
+        self.dropped = 0
+        self._lock = threading.Lock()
+        self._cond = threading.Condition(self._lock)
+        self._frame: Frame | None = None
+        self._sub = session.declare_subscriber(keys.sim_camera(vehicle_id, camera_id),
+                                               self._on_sample)
+
+    def _on_sample(self, sample) -> None:
+        try:
+            frame = decode_frame(bytes(sample.payload.to_bytes()))
+            if frame.vehicle_id != self.vehicle_id or frame.camera_id != self.camera_id:
+                raise DecodeError("mismatch", "frame for another camera")
+        except DecodeError as exc:
+            self.rejects.add("sim_camera", exc.reason)
+            return
+        with self._cond:
+            if self._frame is not None:
+                self.dropped += 1
+            self._frame = frame
+            self.received += 1
+            self._cond.notify_all()
+
+    def latest(self) -> Frame | None:
+        """The newest frame not yet returned, or None."""
+        with self._lock:
+            f, self._frame = self._frame, None
+            return f
+
+    def wait(self, timeout_s: float) -> Frame | None:
+        """Block up to ``timeout_s`` (wall seconds) for a new frame; None on timeout."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while self._frame is None:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+                self._cond.wait(left)
+            f, self._frame = self._frame, None
+            return f
+
+    def close(self) -> None:
+        try:
+            self._sub.undeclare()
+        except Exception:
+            pass
+
+
+class SimClock:
+    """The simulator's clock as last published (sim microseconds, achieved RTF)."""
+
+    def __init__(self, session, keys: FleetKeys) -> None:
+        self.rejects = RejectCounter()
+        self._lock = threading.Lock()
+        self._t_us: int | None = None
+        self._rtf = 0.0
+        self._speed = 1.0
+        self._wall = 0.0
+        self._sub = session.declare_subscriber(keys.sim_clock, self._on_sample)
+
+    def _on_sample(self, sample) -> None:
+        try:
+            t_us, rtf, speed = decode_clock(bytes(sample.payload.to_bytes()))
+        except DecodeError as exc:
+            self.rejects.add("sim_clock", exc.reason)
+            return
+        with self._lock:
+            self._t_us, self._rtf, self._speed = t_us, rtf, speed
+            self._wall = time.monotonic()
+
+    def now_us(self) -> int | None:
+        """Sim time extrapolated from the last tick at the nominal speed (None before one)."""
+        with self._lock:
+            if self._t_us is None:
+                return None
+            return self._t_us + int((time.monotonic() - self._wall) * self._speed * 1e6)
+
+    @property
+    def rtf(self) -> float:
+        with self._lock:
+            return self._rtf
+
+    def close(self) -> None:
+        try:
+            self._sub.undeclare()
+        except Exception:
+            pass

@@ -1,0 +1,80 @@
+"""``swarmsight sim --mission FILE``: run the embedded simulator until SIGINT/SIGTERM."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+from deploy.mission import MissionError, load_mission
+from protocol.zenoh_config import add_zenoh_arguments, settings_from_args
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="swarmsight sim", description=__doc__)
+    ap.add_argument("--mission", required=True, help="mission file or bundled mission name")
+    ap.add_argument("--out", default=None, metavar="DIR",
+                    help="run folder for truth.jsonl and sim_summary.json (default: none)")
+    ap.add_argument("--speed", type=float, default=None,
+                    help="real-time factor to run at (default: mission sim.speed_factor)")
+    ap.add_argument("--port-base", type=int, default=None,
+                    help="MAVLink UDP port of vehicle 0 (vehicle i uses base + i)")
+    ap.add_argument("--render", choices=["worker", "inline", "off"], default="worker",
+                    help="render cameras in a worker process (default), inline, or not at all")
+    ap.add_argument("--backend", choices=["auto", "gl", "cv"], default=None,
+                    help="renderer backend (default: mission sim.render_backend)")
+    ap.add_argument("--duration", type=float, default=None,
+                    help="stop after this many simulated seconds")
+    ap.add_argument("--no-zenoh", action="store_true",
+                    help="do not open a Zenoh session (no cameras or clock published)")
+    add_zenoh_arguments(ap)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; returns 0 on a clean shutdown, 1 on a bad mission, 2 on bad options."""
+    args = build_parser().parse_args(argv)
+    try:
+        mission = load_mission(args.mission)
+    except MissionError as exc:
+        print(f"swarmsight sim: invalid mission: {exc}", file=sys.stderr)
+        return 1
+    if args.speed is not None and not 0 < args.speed <= 100:
+        print("swarmsight sim: --speed must be in (0, 100]", file=sys.stderr)
+        return 2
+    from sim_bridge.simulator import SimOptions, Simulator
+
+    zenoh_settings = None if args.no_zenoh else settings_from_args(args, mission.network.mode)
+    opts = SimOptions(out_dir=Path(args.out) if args.out else None, speed_factor=args.speed,
+                      port_base=args.port_base, render=args.render,
+                      render_backend=args.backend, zenoh=zenoh_settings)
+    stop = threading.Event()
+
+    def _stop(signum, frame) -> None:
+        stop.set()
+
+    old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        with Simulator(mission, opts) as sim:
+            ports = [ep.remote[1] if ep.remote else ep.local_address[1] for ep in sim.endpoints]
+            print(f"swarmsight sim: {mission.name}, {mission.n} vehicles, MAVLink ports "
+                  f"{ports}, render {sim.render_backend}, speed {sim.speed:g}", flush=True)
+            t0 = time.monotonic()
+            sim.run(stop, duration_s=args.duration)
+            summary = sim.summary()
+            print(f"swarmsight sim: stopped at t={sim.t:.2f} s after "
+                  f"{time.monotonic() - t0:.1f} s wall, achieved RTF "
+                  f"{summary['achieved_rtf']}", flush=True)
+            print(json.dumps({"achieved_rtf": summary["achieved_rtf"],
+                              "counters": summary["counters"]}), flush=True)
+    except ValueError as exc:
+        print(f"swarmsight sim: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    return 0

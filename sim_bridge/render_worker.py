@@ -1,0 +1,98 @@
+"""Camera rendering off the physics thread: a spawned process owning the world and renderer.
+
+The simulator sends ``RenderRequest`` tuples over a pipe and receives
+``(request_id, image bytes)``; it never blocks on a render. (moderngl holds the GIL while
+drawing, so a thread would stall physics; a process also uses the second core.)
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+from typing import Any
+
+import numpy as np
+
+
+def _worker(conn, world_seed: int, backend: str) -> None:
+    from sim_bridge.render import create_renderer
+    from sim_bridge.world import World
+
+    renderer = create_renderer(World(world_seed), backend)
+    conn.send(("ready", renderer.backend))
+    try:
+        while True:
+            req = conn.recv()
+            if req is None:
+                break
+            rid, c, R, K, w, h = req
+            img = renderer.render(np.asarray(c), np.asarray(R), np.asarray(K), w, h)
+            conn.send((rid, img.tobytes()))
+    except (EOFError, KeyboardInterrupt, BrokenPipeError):
+        pass
+    finally:
+        renderer.close()
+        conn.close()
+
+
+class RenderWorker:
+    """Handle on one render process. ``submit`` queues a request; ``results`` drains."""
+
+    def __init__(self, world_seed: int, backend: str = "auto", start_timeout_s: float = 60.0
+                 ) -> None:
+        ctx = mp.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_worker, args=(child, world_seed, backend),
+                                 name="swarmsight-render", daemon=True)
+        self._proc.start()
+        child.close()
+        if not self._conn.poll(start_timeout_s):
+            self.close()
+            raise RuntimeError("render worker did not start")
+        tag, self.backend = self._conn.recv()
+        self.pending = 0
+
+    @property
+    def pid(self) -> int | None:
+        return self._proc.pid
+
+    def submit(self, rid: Any, cam_pos: np.ndarray, R: np.ndarray, K: np.ndarray, width: int,
+               height: int) -> None:
+        self._conn.send((rid, np.asarray(cam_pos).tolist(), np.asarray(R).tolist(),
+                         np.asarray(K).tolist(), int(width), int(height)))
+        self.pending += 1
+
+    def results(self) -> list[tuple[Any, bytes]]:
+        out = []
+        while self.pending and self._conn.poll():
+            out.append(self._conn.recv())
+            self.pending -= 1
+        return out
+
+    def fileno(self) -> int:
+        return self._conn.fileno()
+
+    def cpu_seconds(self) -> float:
+        try:
+            import psutil
+
+            t = psutil.Process(self._proc.pid).cpu_times()
+            return float(t.user + t.system)
+        except Exception:
+            return 0.0
+
+    def close(self) -> None:
+        try:
+            self._conn.send(None)
+        except (OSError, BrokenPipeError):
+            pass
+        self._proc.join(timeout=5)
+        if self._proc.is_alive():
+            self._proc.terminate()
+            self._proc.join(timeout=2)
+        self._conn.close()
+
+
+def default_worker_count() -> int:
+    """One render process (the physics process is the other core's user)."""
+    return 1 if (os.cpu_count() or 1) >= 2 else 0
