@@ -41,30 +41,39 @@ class Truth:
     """Ground truth resampled on a common time base.
 
     t_s: ``(T,)`` simulated seconds; pos_enu: ``(T, n, 3)`` metres; yaw_ned: ``(T, n)`` rad;
-    wall_s: ``(T,)`` wall-clock seconds (epoch) or NaN; collisions: list of event dicts;
-    rtf: achieved real-time factor reported by the simulator (NaN if unknown).
+    agl: ``(T, n)`` metres above the ground under each vehicle; collisions: vehicle
+    collision events; rtf: achieved real-time factor reported by the simulator (NaN if
+    unknown).
     """
 
     t_s: np.ndarray
     pos_enu: np.ndarray
     yaw_ned: np.ndarray
-    wall_s: np.ndarray
+    agl: np.ndarray
     collisions: tuple[dict[str, Any], ...]
     rtf: float
 
 
 def load_truth(out_dir: Path, n: int) -> Truth:
-    """Read the simulator's truth record from ``out_dir`` (``truth.jsonl`` or ``truth.npz``)."""
+    """Read the simulator's truth record (``truth.jsonl``, via ``sim_bridge.truth``) and its
+    run summary (``sim_summary.json``: achieved real-time factor) from ``out_dir``."""
     from sim_bridge.truth import read_truth  # the simulator owns its record format
 
-    rec = read_truth(out_dir)
-    t = np.asarray(rec["t"], float)
-    pos = np.asarray(rec["pos"], float).reshape(len(t), n, 3)
-    yaw = np.asarray(rec["yaw"], float).reshape(len(t), n)
-    wall = np.asarray(rec.get("wall", np.full(len(t), np.nan)), float)
-    cols = tuple(rec.get("collisions", ()))
-    rtf = float(rec.get("rtf", math.nan))
-    return Truth(t, pos, yaw, wall, cols, rtf)
+    rec = read_truth(Path(out_dir) / "truth.jsonl")
+    t = np.asarray(rec.t, float)
+    pos = np.asarray(rec.pos_enu, float).reshape(len(t), n, 3)
+    yaw = np.asarray(rec.att, float).reshape(len(t), n, 3)[:, :, 2]
+    agl = np.asarray(rec.agl, float).reshape(len(t), n)
+    cols = tuple(e for e in rec.events if e.get("event") == "vehicle_collision")
+    rtf = math.nan
+    summ = Path(out_dir) / "sim_summary.json"
+    if summ.exists():
+        try:
+            v = json.loads(summ.read_text()).get("achieved_rtf")
+            rtf = float(v) if v is not None else math.nan
+        except (ValueError, TypeError):
+            pass
+    return Truth(t, pos, yaw, agl, cols, rtf)
 
 
 # --------------------------------------------------------------------------- pure metrics
@@ -185,7 +194,7 @@ def link_usage(bandwidth: dict[str, Any]) -> tuple[float, dict[str, float]]:
 
 def compute_report(mission: Mission, truth: Truth, ground: list[dict[str, Any]],
                    fixes: dict[int, list[dict[str, Any]]], bandwidth: dict[str, Any] | None,
-                   killed: int | None = None, kill_wall_s: float | None = None
+                   killed: int | None = None, kill_t_s: float | None = None
                    ) -> tuple[dict[str, Any], dict[str, Any]]:
     """(report dict, series for the plots)."""
     fl = mission.flight
@@ -202,10 +211,7 @@ def compute_report(mission: Mission, truth: Truth, ground: list[dict[str, Any]],
     if t_alt is not None:
         after = (t > t_alt) & (np.mean(_agl(truth, alt)[:, ids], axis=1) < fl.altitude_m - 2.0)
         t_land = float(t[np.argmax(after)]) if after.any() else float(t[-1])
-    t_kill = None
-    if killed is not None and kill_wall_s is not None and np.isfinite(truth.wall_s).any():
-        k = int(np.searchsorted(truth.wall_s, kill_wall_s))
-        t_kill = float(t[min(k, len(t) - 1)])
+    t_kill = kill_t_s if killed is not None else None
     err_all = error_series(pos, shape, range(n))
     err = error_series(pos, shape, ids) if killed is not None else err_all
     hold = max(1.0, fl.converge_hold_s)
@@ -263,8 +269,8 @@ def compute_report(mission: Mission, truth: Truth, ground: list[dict[str, Any]],
 
 
 def _agl(truth: Truth, alt: np.ndarray) -> np.ndarray:
-    """Altitude above the ground under each vehicle (the record's ``agl`` if given)."""
-    return alt
+    """Altitude above the ground under each vehicle (from the truth record)."""
+    return truth.agl
 
 
 def _r(x: float | None, nd: int) -> float | None:
@@ -374,12 +380,14 @@ def write_report(out_dir: Path, mission: Mission) -> dict[str, Any]:
              for v in mission.vehicles}
     bw_path = out_dir / "bandwidth.json"
     bandwidth = json.loads(bw_path.read_text()) if bw_path.exists() else None
-    killed = kill_wall = None
+    killed = kill_t = None
     fpath = out_dir / "fault.json"
     if fpath.exists():
-        f = json.loads(fpath.read_text())
-        killed, kill_wall = f.get("kill"), f.get("wall")
-    report, series = compute_report(mission, truth, ground, fixes, bandwidth, killed, kill_wall)
+        killed = json.loads(fpath.read_text()).get("kill")
+        # the victim's last record is the kill time (agents log simulated seconds)
+        last = _jsonl(out_dir / f"agent{killed}.jsonl")
+        kill_t = float(last[-1]["t"]) if last else None
+    report, series = compute_report(mission, truth, ground, fixes, bandwidth, killed, kill_t)
     launch = out_dir / "launch.json"
     if launch.exists():
         report["feature_drop"] = json.loads(launch.read_text()).get("drop_features")

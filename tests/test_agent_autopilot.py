@@ -1,0 +1,90 @@
+"""The MAVSDK 4.x autopilot adapter against the simulated PX4 vehicle (real MAVLink over
+UDP, unmodified MAVSDK): connect, health, arm + takeoff, body-frame velocity with altitude
+hold, land. Only attitude, velocity and altitude telemetry is read."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import socket
+import threading
+import time
+
+import numpy as np
+
+from agent.autopilot import MavsdkAutopilot
+from agent.runtime import Mode, Setpoint
+from deploy.mission import load_mission
+
+
+def test_takeoff_body_velocity_and_land() -> None:
+    from sim_bridge.simulator import SimOptions, Simulator
+
+    m = load_mission("triangle3")
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    sim = Simulator(m, SimOptions(render="off", port_base=port))
+    stop = threading.Event()
+    th = threading.Thread(target=sim.run, args=(stop,), daemon=True)
+    th.start()
+    log: list[str] = []
+
+    async def fly() -> dict:
+        ap = MavsdkAutopilot(f"udpin://0.0.0.0:{port}", log=log.append)
+        out: dict = {}
+        try:
+            await ap.connect(10)
+            for _ in range(50):
+                if ap.telemetry().healthy:
+                    break
+                await asyncio.sleep(0.1)
+            out["healthy"] = ap.telemetry().healthy
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 20:
+                await ap.apply(Setpoint(Mode.TAKEOFF))
+                tel = ap.telemetry()
+                if tel.in_air and tel.altitude_m > 2.0:
+                    break
+                await asyncio.sleep(0.1)
+            out["airborne"] = ap.telemetry().in_air
+            p0 = sim.truth_positions_enu()[0].copy()
+            yaw0 = ap.telemetry().yaw_rad
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 6:
+                tel = ap.telemetry()
+                down = max(-2.0, min(2.0, 0.8 * (tel.altitude_m - 6.0)))
+                await ap.apply(Setpoint(Mode.VELOCITY, 0.0, 1.0, down, 0.0))  # 1 m/s right
+                await asyncio.sleep(0.1)
+            out["tel"] = ap.telemetry()
+            out["moved"] = sim.truth_positions_enu()[0] - p0
+            out["yaw0"] = yaw0
+            out["rate_hz"] = ap.setpoints_sent / 6.0
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 30:
+                await ap.apply(Setpoint(Mode.LAND))
+                await asyncio.sleep(0.2)
+                if not ap.telemetry().in_air:
+                    break
+            out["landed"] = not ap.telemetry().in_air
+            out["errors"] = dict(ap.errors)
+        finally:
+            await ap.close()
+        return out
+
+    try:
+        out = asyncio.run(fly())
+    finally:
+        stop.set()
+        th.join(5)
+        sim.close()
+    assert out["healthy"] and out["airborne"] and out["landed"], (out, log)
+    assert out["errors"] == {}
+    assert out["rate_hz"] >= 9.0
+    assert abs(out["tel"].altitude_m - 6.0) < 1.5
+    # 'right' in the body frame: east-north direction (yaw measured from north to east)
+    true_yaw = float(sim.state.att[0, 2])
+    right_enu = np.array([math.cos(true_yaw), -math.sin(true_yaw)])  # (east, north)
+    moved = out["moved"][:2]
+    assert float(moved @ right_enu) > 3.0, moved
+    assert abs(float(moved @ np.array([right_enu[1], -right_enu[0]]))) < 1.5
