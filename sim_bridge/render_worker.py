@@ -38,19 +38,39 @@ def _worker(conn, world_seed: int, backend: str) -> None:
 class RenderWorker:
     """Handle on one render process. ``submit`` queues a request; ``results`` drains."""
 
-    def __init__(self, world_seed: int, backend: str = "auto", start_timeout_s: float = 60.0
-                 ) -> None:
+    def __init__(self, world_seed: int, backend: str = "auto", wait_s: float = 0.0) -> None:
+        """Start the process; it becomes :attr:`ready` once its world and renderer exist
+        (seconds on a loaded machine). ``wait_s`` > 0 blocks up to that long for it."""
         ctx = mp.get_context("spawn")
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(target=_worker, args=(child, world_seed, backend),
                                  name="swarmsight-render", daemon=True)
         self._proc.start()
         child.close()
-        if not self._conn.poll(start_timeout_s):
+        self.backend = "starting"
+        self.pending = 0
+        self._ready = False
+        if wait_s > 0 and not self.wait_ready(wait_s):
             self.close()
             raise RuntimeError("render worker did not start")
-        tag, self.backend = self._conn.recv()
-        self.pending = 0
+
+    @property
+    def ready(self) -> bool:
+        """True once the worker has reported its backend (non-blocking check)."""
+        if not self._ready and self._proc.is_alive() and self._conn.poll():
+            tag, self.backend = self._conn.recv()
+            self._ready = tag == "ready"
+        return self._ready
+
+    def wait_ready(self, timeout_s: float) -> bool:
+        """Block up to ``timeout_s`` for :attr:`ready`."""
+        if not self._ready and self._conn.poll(timeout_s):
+            return self.ready
+        return self._ready
+
+    @property
+    def alive(self) -> bool:
+        return self._proc.is_alive()
 
     @property
     def pid(self) -> int | None:
@@ -63,7 +83,9 @@ class RenderWorker:
         self.pending += 1
 
     def results(self) -> list[tuple[Any, bytes]]:
-        out = []
+        out: list[tuple[Any, bytes]] = []
+        if not self.ready:
+            return out
         while self.pending and self._conn.poll():
             out.append(self._conn.recv())
             self.pending -= 1

@@ -240,7 +240,7 @@ class Simulator:
             from sim_bridge.render_worker import RenderWorker
 
             self._worker = RenderWorker(sim.world_seed, backend)
-            self.render_backend = self._worker.backend
+            self.render_backend = "worker"
         elif self.opt.render == "inline":
             self._renderer = create_renderer(self.world, backend)
             self.render_backend = self._renderer.backend
@@ -267,6 +267,15 @@ class Simulator:
     def _close_endpoints(self) -> None:
         for ep in self.endpoints:
             ep.close()
+
+    def wait_render_ready(self, timeout_s: float = 120.0) -> bool:
+        """Block until the render worker is up (True at once for inline/off rendering)."""
+        if self._worker is None:
+            return True
+        ok = self._worker.wait_ready(timeout_s)
+        if ok:
+            self.render_backend = self._worker.backend
+        return ok
 
     def close(self) -> None:
         """Stop rendering, close sockets and Zenoh, flush the truth record and summary."""
@@ -513,7 +522,7 @@ class Simulator:
             self.endpoints[v].cut = True
         elif kind == "restore_link":
             self.endpoints[v].cut = False
-        self._event("fault", kind=kind, vehicle=v, camera=fault["camera"])
+        self._event("fault", fault=kind, vehicle=v, camera=fault["camera"])
         if fault.get("duration_s") and kind in ("freeze_camera", "drop_camera", "cut_link"):
             undo = "restore_link" if kind == "cut_link" else "restore_camera"
             self._restores.append({"kind": undo, "vehicle": v, "camera": fault["camera"],
@@ -552,6 +561,10 @@ class Simulator:
             if cam.frozen and cam.last_image is not None:
                 self._deliver(cam, meta, cam.last_image)
             elif self._worker is not None:
+                if not self._worker.ready:
+                    self.counters["camera_not_ready"] += 1
+                    continue
+                self.render_backend = self._worker.backend
                 if self._worker.pending >= 2 * len(self.cameras):
                     self.counters["render_overrun"] += 1
                     continue
@@ -585,10 +598,10 @@ class Simulator:
 
     # ------------------------------------------------------------------ truth and events
 
-    def _event(self, kind: str, **data: Any) -> None:
-        self.counters[f"event:{kind}"] += 1
+    def _event(self, name: str, **data: Any) -> None:
+        self.counters[f"event:{name}"] += 1
         if self.recorder is not None:
-            self.recorder.event(self.t, kind, **data)
+            self.recorder.event(self.t, name, **data)
 
     def _flush_events(self) -> None:
         for px in self.vehicles:

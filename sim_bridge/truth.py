@@ -46,8 +46,8 @@ class TruthRecorder:
                      "armed": [bool(a) for a in armed], "alive": [bool(a) for a in alive],
                      "mode": list(mode)})
 
-    def event(self, t: float, kind: str, **data: Any) -> None:
-        self._write({"type": "event", "t": round(float(t), 6), "event": kind, **data})
+    def event(self, t: float, name: str, **data: Any) -> None:
+        self._write({"type": "event", "t": round(float(t), 6), "event": name, **data})
 
     def flush(self) -> None:
         if not self._f.closed:

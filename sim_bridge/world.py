@@ -22,10 +22,16 @@ from __future__ import annotations
 
 import functools
 import math
+import os
+import tempfile
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
+
+#: bump when the generator changes (invalidates the on-disk tile cache)
+WORLD_VERSION = 1
 
 #: Direction *towards* the sun (ENU, unit), used for shading and painted tree shadows.
 SUN_DIR = np.array([0.35, -0.45, 0.82]) / np.linalg.norm([0.35, -0.45, 0.82])
@@ -99,19 +105,27 @@ class _Painter:
                         angle_deg, 0, 360, int(value), -1, cv2.LINE_AA, self.SHIFT)
 
 
+def _heights(rng: np.random.Generator, height_px: int, relief_m: float) -> np.ndarray:
+    """Periodic fBm terrain heights ``(M, M)`` float32 m, peak-to-peak about ``relief_m``
+    (the first draw from the world's random stream)."""
+    h = _periodic_fbm(rng, height_px, beta=3.6, cutoff=1.0)
+    if relief_m > 0:
+        return (h * relief_m / 4.0).astype(np.float32)
+    return np.zeros((height_px, height_px), np.float32)
+
+
+@functools.lru_cache(maxsize=8)
+def _cached_heights(seed: int, height_px: int, relief_m: float) -> np.ndarray:
+    return _heights(np.random.default_rng(seed), height_px, relief_m)
+
+
 def _build_tile(seed: int, tile_m: float, texture_px: int, height_px: int, relief_m: float,
                 tree_count: int) -> _Tile:
     rng = np.random.default_rng(seed)
     n = texture_px
     texel = tile_m / n
 
-    # ---- terrain heights (periodic fBm), peak-to-peak about relief_m
-    if relief_m > 0:
-        h = _periodic_fbm(rng, height_px, beta=3.6, cutoff=1.0)
-        heights = (h * relief_m / 4.0).astype(np.float32)
-    else:
-        _periodic_fbm(rng, height_px, beta=3.6, cutoff=1.0)  # keep the stream aligned
-        heights = np.zeros((height_px, height_px), np.float32)
+    heights = _heights(rng, height_px, relief_m)
 
     # ---- base ground: large-scale soil/grass variation + mid-scale mottling
     coarse = cv2.resize(_periodic_fbm(rng, 256, beta=2.6, cutoff=2.0).astype(np.float32),
@@ -239,10 +253,39 @@ def _build_tile(seed: int, tile_m: float, texture_px: int, height_px: int, relie
     return _Tile(heights=heights, albedo=albedo, trees=tree_arr)
 
 
+def _cache_dir() -> Path | None:
+    root = os.environ.get("SWARMSIGHT_CACHE", str(Path.home() / ".cache" / "swarmsight"))
+    if root in ("", "0", "off"):
+        return None
+    return Path(root)
+
+
 @functools.lru_cache(maxsize=4)
 def _cached_tile(seed: int, tile_m: float, texture_px: int, height_px: int, relief_m: float,
                  tree_count: int) -> _Tile:
-    return _build_tile(seed, tile_m, texture_px, height_px, relief_m, tree_count)
+    """Build a tile, or load it from the on-disk cache (``$SWARMSIGHT_CACHE``, default
+    ``~/.cache/swarmsight``; ``off`` disables). Files are keyed by every generation input
+    and :data:`WORLD_VERSION`, written atomically."""
+    root = _cache_dir()
+    name = f"world_v{WORLD_VERSION}_{seed}_{tile_m:g}_{texture_px}_{height_px}_{relief_m:g}" \
+           f"_{tree_count}.npz"
+    if root is not None:
+        try:
+            with np.load(root / name) as z:
+                return _Tile(heights=z["heights"], albedo=z["albedo"], trees=z["trees"])
+        except (OSError, KeyError, ValueError):
+            pass
+    tile = _build_tile(seed, tile_m, texture_px, height_px, relief_m, tree_count)
+    if root is not None:
+        try:
+            root.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=root, suffix=".tmp")
+            with os.fdopen(fd, "wb") as f:
+                np.savez(f, heights=tile.heights, albedo=tile.albedo, trees=tile.trees)
+            os.replace(tmp, root / name)
+        except OSError:
+            pass
+    return tile
 
 
 class World:
@@ -250,7 +293,8 @@ class World:
 
     ``World(seed)`` gives the default natural world (relief and trees). ``relief_m=0`` and
     ``trees=False`` give a flat textured plane at z = 0 (used to compare renderers).
-    Building a world of a new seed takes about a second; it is cached per process.
+    Heights are built at once; the albedo texture and trees on first use (~3 s, cached per
+    process), so physics-only users never pay for them.
     """
 
     def __init__(self, seed: int, *, tile_m: float = 256.0, texture_px: int = 4096,
@@ -262,16 +306,35 @@ class World:
         self.texture_px = int(texture_px)
         self.relief_m = float(relief_m)
         self.height_px = max(16, int(round(tile_m / 1.0)))
-        tile = _cached_tile(self.seed, self.tile_m, self.texture_px, self.height_px,
-                            self.relief_m, int(tree_count))
-        self.albedo: np.ndarray = tile.albedo
-        self.heights: np.ndarray = tile.heights
-        trees_arr = tile.trees if trees else np.zeros((0, 5), np.float32)
-        z = self.ground_height(trees_arr[:, 0], trees_arr[:, 1]) if len(trees_arr) else []
-        #: ``(T, 6)`` float32 rows ``(x, y, z_base, height_m, crown_radius_m, kind)``
-        self.trees: np.ndarray = np.column_stack(
-            [trees_arr[:, :2], np.asarray(z, np.float32).reshape(-1), trees_arr[:, 2:]]
-        ).astype(np.float32) if len(trees_arr) else np.zeros((0, 6), np.float32)
+        self._tree_count = int(tree_count)
+        self._with_trees = bool(trees)
+        #: ``(M, M)`` float32 terrain heights (m), see :meth:`ground_height`
+        self.heights: np.ndarray = _cached_heights(self.seed, self.height_px, self.relief_m)
+        self._albedo: np.ndarray | None = None
+        self._trees: np.ndarray | None = None
+
+    def _tile(self) -> _Tile:
+        return _cached_tile(self.seed, self.tile_m, self.texture_px, self.height_px,
+                            self.relief_m, self._tree_count)
+
+    @property
+    def albedo(self) -> np.ndarray:
+        """``(N, N)`` uint8 ground albedo texture (built on first use, ~3 s, cached)."""
+        if self._albedo is None:
+            self._albedo = self._tile().albedo
+        return self._albedo
+
+    @property
+    def trees(self) -> np.ndarray:
+        """``(T, 6)`` float32 rows ``(x, y, z_base, height_m, crown_radius_m, kind)``."""
+        if self._trees is None:
+            t = self._tile().trees if self._with_trees else np.zeros((0, 5), np.float32)
+            if len(t):
+                z = np.asarray(self.ground_height(t[:, 0], t[:, 1]), np.float32).reshape(-1)
+                self._trees = np.column_stack([t[:, :2], z, t[:, 2:]]).astype(np.float32)
+            else:
+                self._trees = np.zeros((0, 6), np.float32)
+        return self._trees
 
     @property
     def texel_m(self) -> float:
