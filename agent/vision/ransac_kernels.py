@@ -62,25 +62,66 @@ def sampson_sq(R: np.ndarray, t: np.ndarray, m: np.ndarray, n: np.ndarray,
 
 @nb.njit(**_NB)
 def msac_costs(Rs: np.ndarray, ts: np.ndarray, m: np.ndarray, n: np.ndarray, th2: float,
-               spherical: bool, bailout: float) -> np.ndarray:
+               spherical: bool, bailout: float, cheirality: bool) -> np.ndarray:
     """MSAC costs ``(M,)`` = sum_i min(e_i^2, th2) of poses ``(M,3,3)``, ``(M,3)``.
 
     Scoring of a pose stops (cost set to inf) as soon as its partial cost exceeds
-    ``bailout`` (the best cost so far), which cannot change the winner.
+    ``bailout`` (the best cost so far), which cannot change the winner. With
+    ``cheirality`` a point within the threshold that triangulates behind a camera counts
+    as an outlier.
     """
     M = Rs.shape[0]
     out = np.empty(M)
     for k in range(M):
-        E = _essential(Rs[k], ts[k])
+        R = Rs[k]
+        t = ts[k]
+        E = _essential(R, t)
         c = 0.0
         for i in range(m.shape[0]):
             e2 = _sampson_sq_point(E, m, n, i, spherical)
+            if e2 < th2 and cheirality and not _in_front(R, t, m, n, i):
+                e2 = th2
             c += e2 if e2 < th2 else th2
             if c > bailout:
                 c = np.inf
                 break
         out[k] = c
     return out
+
+
+@nb.njit(**_NB)
+def _in_front(R: np.ndarray, t: np.ndarray, m: np.ndarray, n: np.ndarray, i: int) -> bool:
+    """True if point ``i`` triangulates (least squares) in front of both cameras."""
+    m0, m1, m2 = m[i, 0], m[i, 1], m[i, 2]
+    u0 = R[0, 0] * m0 + R[0, 1] * m1 + R[0, 2] * m2
+    u1 = R[1, 0] * m0 + R[1, 1] * m1 + R[1, 2] * m2
+    u2 = R[2, 0] * m0 + R[2, 1] * m1 + R[2, 2] * m2
+    n0, n1, n2 = n[i, 0], n[i, 1], n[i, 2]
+    a11 = u0 * u0 + u1 * u1 + u2 * u2
+    a22 = n0 * n0 + n1 * n1 + n2 * n2
+    a12 = -(u0 * n0 + u1 * n1 + u2 * n2)
+    b1 = -(u0 * t[0] + u1 * t[1] + u2 * t[2])
+    b2 = n0 * t[0] + n1 * t[1] + n2 * t[2]
+    det = a11 * a22 - a12 * a12
+    z1 = (a22 * b1 - a12 * b2) * det
+    z2 = (a11 * b2 - a12 * b1) * det
+    return z1 > 0.0 and z2 > 0.0
+
+
+@nb.njit(**_NB)
+def msac_cost_one(R: np.ndarray, t: np.ndarray, m: np.ndarray, n: np.ndarray, th2: float,
+                  spherical: bool, cheirality: bool) -> tuple[float, np.ndarray]:
+    """MSAC cost of one pose and its ``(N,)`` effective squared errors (th2 if behind)."""
+    E = _essential(R, t)
+    e = np.empty(m.shape[0])
+    c = 0.0
+    for i in range(m.shape[0]):
+        e2 = _sampson_sq_point(E, m, n, i, spherical)
+        if e2 < th2 and cheirality and not _in_front(R, t, m, n, i):
+            e2 = th2
+        e[i] = e2
+        c += e2 if e2 < th2 else th2
+    return c, e
 
 
 @nb.njit(**_NB)
@@ -115,9 +156,14 @@ def _rodrigues(w: np.ndarray) -> np.ndarray:
 
 @nb.njit(**_NB)
 def _normal_equations(R: np.ndarray, t: np.ndarray, Bt: np.ndarray, m: np.ndarray,
-                      n: np.ndarray, mask: np.ndarray, spherical: bool
+                      n: np.ndarray, mask: np.ndarray, spherical: bool, loss_scale: float
                       ) -> tuple[np.ndarray, np.ndarray, float]:
-    """``J^T J`` (5x5), ``J^T r`` (5,) and ``r^T r`` of signed Sampson residuals on ``mask``."""
+    """Weighted ``J^T W J`` (5x5), ``J^T W r`` (5,) and the cost on ``mask`` points.
+
+    ``loss_scale == 0``: least squares (cost ``sum r^2``); ``> 0``: Cauchy loss
+    ``c^2 log(1 + r^2 / c^2)`` with IRLS weights ``1 / (1 + r^2 / c^2)``; ``< 0``: loss
+    truncated at ``|loss_scale|`` (``min(r^2, c^2)``, zero weight beyond).
+    """
     H = np.zeros((5, 5))
     g = np.zeros(5)
     cost = 0.0
@@ -189,30 +235,46 @@ def _normal_equations(R: np.ndarray, t: np.ndarray, Bt: np.ndarray, m: np.ndarra
         sd = math.sqrt(d)
         r = f / sd
         c2 = 0.5 * f / (d * sd)
-        cost += r * r
+        if loss_scale > 0.0:
+            s2 = loss_scale * loss_scale
+            cost += s2 * math.log1p(r * r / s2)
+            wgt = 1.0 / (1.0 + r * r / s2)
+        elif loss_scale < 0.0:
+            s2 = loss_scale * loss_scale
+            if r * r < s2:
+                cost += r * r
+                wgt = 1.0
+            else:
+                cost += s2
+                wgt = 0.0
+        else:
+            cost += r * r
+            wgt = 1.0
         for k in range(5):
             jk = df[k] / sd - c2 * dd[k]
-            g[k] += jk * r
+            g[k] += wgt * jk * r
             dd[k] = jk  # reuse as the Jacobian row
         for k in range(5):
             for j in range(5):
-                H[k, j] += dd[k] * dd[j]
+                H[k, j] += wgt * dd[k] * dd[j]
     return H, g, cost
 
 
 @nb.njit(**_NB)
 def refine_pose(R: np.ndarray, t: np.ndarray, m: np.ndarray, n: np.ndarray,
-                mask: np.ndarray, spherical: bool, iterations: int
+                mask: np.ndarray, spherical: bool, iterations: int, loss_scale: float = 0.0
                 ) -> tuple[np.ndarray, np.ndarray, float]:
     """Levenberg-Marquardt on the Sampson error of the ``mask`` points, 5-DOF manifold.
 
     Left rotation increments ``R <- exp([w]_x) R`` and tangent steps of unit ``t``.
-    Returns ``(R, t, cost)``, cost = sum of squared Sampson errors on the mask.
+    ``loss_scale > 0`` selects a Cauchy loss of that scale (error units), ``< 0`` a loss
+    truncated at ``|loss_scale|``.
+    Returns ``(R, t, cost)``, cost = (robust) sum of squared Sampson errors on the mask.
     """
     R = R.copy()
     t = t / math.sqrt(t[0] ** 2 + t[1] ** 2 + t[2] ** 2)
     Bt = _tangent_basis(t)
-    H, g, cost = _normal_equations(R, t, Bt, m, n, mask, spherical)
+    H, g, cost = _normal_equations(R, t, Bt, m, n, mask, spherical, loss_scale)
     lam = 1e-4
     for _ in range(iterations):
         improved = False
@@ -227,7 +289,7 @@ def refine_pose(R: np.ndarray, t: np.ndarray, m: np.ndarray, n: np.ndarray,
             t_new /= math.sqrt(t_new[0] ** 2 + t_new[1] ** 2 + t_new[2] ** 2)
             Bt_new = _tangent_basis(t_new)
             H_new, g_new, cost_new = _normal_equations(R_new, t_new, Bt_new, m, n, mask,
-                                                       spherical)
+                                                       spherical, loss_scale)
             if cost_new < cost:
                 rel = (cost - cost_new) / max(cost, 1e-300)
                 R, t, Bt, H, g, cost = R_new, t_new, Bt_new, H_new, g_new, cost_new
@@ -243,21 +305,23 @@ def refine_pose(R: np.ndarray, t: np.ndarray, m: np.ndarray, n: np.ndarray,
 
 @nb.njit(**_NB)
 def local_optimise(R: np.ndarray, t: np.ndarray, m: np.ndarray, n: np.ndarray, th2: float,
-                   spherical: bool, rounds: int, lm_iterations: int
+                   spherical: bool, rounds: int, lm_iterations: int,
+                   inlier_factor: float = 1.0, loss_scale: float = 0.0,
+                   cheirality: bool = True
                    ) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
     """LO step: refine on the inliers, re-threshold, repeat while the MSAC cost drops.
 
-    Returns ``(R, t, msac_cost, e2)`` with ``e2`` the ``(N,)`` squared errors of the result.
+    Each round refines on the points with ``e2 < inlier_factor * th2`` (Cauchy loss of
+    scale ``loss_scale`` if > 0), then re-scores. Returns ``(R, t, msac_cost, e2)`` with
+    ``e2`` the ``(N,)`` squared errors of the result.
     """
-    e2 = sampson_sq(R, t, m, n, spherical)
-    cost = np.minimum(e2, th2).sum()
+    cost, e2 = msac_cost_one(R, t, m, n, th2, spherical, cheirality)
     for _ in range(rounds):
-        mask = e2 < th2
+        mask = e2 < inlier_factor * th2
         if mask.sum() < 6:
             break
-        R2, t2, _ = refine_pose(R, t, m, n, mask, spherical, lm_iterations)
-        e2n = sampson_sq(R2, t2, m, n, spherical)
-        c2 = np.minimum(e2n, th2).sum()
+        R2, t2, _ = refine_pose(R, t, m, n, mask, spherical, lm_iterations, loss_scale)
+        c2, e2n = msac_cost_one(R2, t2, m, n, th2, spherical, cheirality)
         if not c2 < cost:
             break
         R, t, cost, e2 = R2, t2, c2, e2n

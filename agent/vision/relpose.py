@@ -35,6 +35,11 @@ class RansacOptions:
     batch_size: samples solved together per round (numpy batching).
     lo_iterations: rounds of (refine on inliers, re-threshold) for each new best model.
     refine: final LM refinement on the inliers of the best model.
+    lo_inlier_factor: LO refines on points with err^2 < factor * thr^2, with
+    ``lo_lm_iterations`` LM steps per round and a loss truncated at ``lo_truncation * thr``
+    (0: plain least squares).
+    refine_iterations, refine_inlier_factor, refine_loss: final LM on the points with
+    err^2 < factor * thr^2, Cauchy loss of scale ``refine_loss * thr`` (0: least squares).
     keep_complex: use real parts of complex QuEst solutions as extra hypotheses.
     complex_ratio_max: keep a complex solution only if ``|Im l| / |l|`` is at most this.
     seed: seed of the sampler (results are deterministic for a given seed).
@@ -46,6 +51,12 @@ class RansacOptions:
     batch_size: int = 8
     lo_iterations: int = 3
     refine: bool = True
+    lo_inlier_factor: float = 1.0
+    lo_lm_iterations: int = 4
+    lo_truncation: float = 0.0
+    refine_iterations: int = 25
+    refine_inlier_factor: float = 5.0
+    refine_loss: float = 0.5
     keep_complex: bool = True
     complex_ratio_max: float = 1.0
     seed: int = 0
@@ -220,11 +231,14 @@ def _estimate(m: np.ndarray, n: np.ndarray, thr: float, *, spherical: bool,
             ts = np.concatenate([ts, rot_t])
         if len(Rs) == 0:
             continue
-        costs = kernels.msac_costs(Rs, ts, m, n, th2, spherical, best_cost)
+        costs = kernels.msac_costs(Rs, ts, m, n, th2, spherical, best_cost, True)
         k = int(np.argmin(costs))
         if costs[k] < best_cost:
             R, t, cost, e2 = kernels.local_optimise(Rs[k], ts[k], m, n, th2, spherical,
-                                                    options.lo_iterations, 4)
+                                                    options.lo_iterations,
+                                                    options.lo_lm_iterations,
+                                                    options.lo_inlier_factor,
+                                                    -options.lo_truncation * thr)
             best_R, best_t, best_cost, best_e2 = R, t, cost, e2
             ratio = float(np.mean(e2 < th2))
             needed = max(options.min_iterations,
@@ -235,9 +249,12 @@ def _estimate(m: np.ndarray, n: np.ndarray, thr: float, *, spherical: bool,
     R, t = best_R, best_t
     refined = False
     if options.refine:
-        R, t, cost, e2 = kernels.local_optimise(R, t, m, n, th2, spherical, 3, 20)
-        refined = True
-        best_cost, best_e2 = cost, e2
+        mask = best_e2 < options.refine_inlier_factor * th2
+        if mask.sum() >= 6:
+            R, t, _ = kernels.refine_pose(R, t, m, n, mask, spherical, options.refine_iterations,
+                                          options.refine_loss * thr)
+            refined = True
+            best_cost, best_e2 = kernels.msac_cost_one(R, t, m, n, th2, spherical, True)
     inl = best_e2 < th2
     if inl.sum() < 5:
         return _failure(npts, f"only {int(inl.sum())} inliers", iterations)
