@@ -66,6 +66,8 @@ class Setting:
     descriptor: str  # rootsift_pca_i8 | sift_u8 | orb
     features: int
     rate_hz: float
+    dim: int = 32  # PCA dimensions sent (nested basis: any leading subset)
+    roi: tuple[float, float, float, float] = (0.0, 0.0, 1.0, 1.0)  # selection priority region
 
 
 SETTINGS: dict[str, Setting] = {
@@ -152,11 +154,12 @@ def _rot_err_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
 
 def encode_frame(fs: FeatureSet, setting: Setting, view: ViewInfo, seq: int = 0) -> bytes:
     """Sender side: select ``setting.features`` spread features and encode a FeatureFrame."""
-    idx = grid_select(fs.keypoints, fs.responses, setting.features, fs.image_size)
+    idx = grid_select(fs.keypoints, fs.responses, setting.features, fs.image_size,
+                      roi=setting.roi)
     basis_id = 0
     if setting.descriptor == "rootsift_pca_i8":
         basis = load_basis()
-        desc = basis.quantize(fs.descriptors[idx])
+        desc = basis.quantize(fs.descriptors[idx], setting.dim)
         basis_id = basis.basis_id
     elif setting.descriptor == "sift_u8":
         desc = np.clip(np.rint(fs.descriptors[idx] * 255.0), 0, 255).astype(np.uint8)

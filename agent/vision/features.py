@@ -115,13 +115,17 @@ def extract(image: np.ndarray, options: ExtractorOptions | None = None) -> Featu
 
 def grid_select(keypoints: np.ndarray, responses: np.ndarray, n: int,
                 image_size: tuple[int, int], grid: tuple[int, int] = (4, 3),
-                min_sep_px: float = 4.0) -> np.ndarray:
+                min_sep_px: float = 4.0,
+                roi: tuple[float, float, float, float] = (0.0, 0.0, 1.0, 1.0)) -> np.ndarray:
     """Indices of up to ``n`` features spread over a ``grid`` = (cols, rows) of cells.
 
     Round-robin over cells, each cell giving its next-strongest feature, cells visited in
     order of their best remaining response; features closer than ``min_sep_px`` to an
     already chosen one are skipped (duplicate detections at other scales). The returned
     order is the sending priority: a budget cut keeps the prefix, which stays spread.
+    ``roi`` = (x0, y0, x1, y1) as fractions of the image: the grid covers that region and
+    features outside it come only after every feature inside (for a downward camera the
+    image centre is seen by any neighbour closer than half the footprint).
     """
     kp = np.asarray(keypoints, dtype=np.float64).reshape(-1, 2)
     r = np.asarray(responses, dtype=np.float64).reshape(-1)
@@ -129,9 +133,13 @@ def grid_select(keypoints: np.ndarray, responses: np.ndarray, n: int,
         return np.zeros(0, dtype=np.int64)
     w, h = image_size
     gx, gy = grid
-    cx = np.clip((kp[:, 0] / w * gx).astype(int), 0, gx - 1)
-    cy = np.clip((kp[:, 1] / h * gy).astype(int), 0, gy - 1)
-    cell = cy * gx + cx
+    x0, y0, x1, y1 = roi
+    fx = (kp[:, 0] / w - x0) / max(x1 - x0, 1e-9)
+    fy = (kp[:, 1] / h - y0) / max(y1 - y0, 1e-9)
+    inside = (fx >= 0) & (fx < 1) & (fy >= 0) & (fy < 1)
+    cx = np.clip((fx * gx).astype(int), 0, gx - 1)
+    cy = np.clip((fy * gy).astype(int), 0, gy - 1)
+    cell = np.where(inside, cy * gx + cx, gx * gy)  # outside the roi: one last cell
     queues: list[list[int]] = []
     for c in range(gx * gy):
         members = np.flatnonzero(cell == c)
@@ -139,7 +147,12 @@ def grid_select(keypoints: np.ndarray, responses: np.ndarray, n: int,
     chosen: list[int] = []
     chosen_pts = np.zeros((0, 2))
     sep2 = min_sep_px**2
-    while len(chosen) < n and any(queues):
+    outside = np.flatnonzero(cell == gx * gy)
+    outside = list(outside[np.argsort(-r[outside], kind="stable")])
+    while len(chosen) < n and (any(queues) or outside):
+        if not any(queues):
+            queues = [outside]
+            outside = []
         live = [c for c in range(len(queues)) if queues[c]]
         live.sort(key=lambda c: -r[queues[c][0]])
         for c in live:
@@ -182,18 +195,27 @@ class PcaBasis:
         bid = zlib.crc32(m.tobytes() + c.tobytes() + s.tobytes())
         return PcaBasis(m, c, s, bid)
 
-    def project(self, desc: np.ndarray) -> np.ndarray:
-        """``(N, 128)`` RootSIFT -> ``(N, D)`` float32 (not quantised)."""
-        return ((np.asarray(desc, np.float32) - self.mean) @ self.components.T).astype(np.float32)
+    def project(self, desc: np.ndarray, dim: int | None = None) -> np.ndarray:
+        """``(N, 128)`` RootSIFT -> ``(N, dim)`` float32 (not quantised). PCA components are
+        nested: the first ``dim`` (<= D) outputs are a valid lower-dimensional code."""
+        c = self.components if dim is None else self.components[:dim]
+        return ((np.asarray(desc, np.float32) - self.mean) @ c.T).astype(np.float32)
 
-    def quantize(self, desc: np.ndarray) -> np.ndarray:
-        """``(N, 128)`` RootSIFT -> ``(N, D)`` int8 codes."""
-        q = np.rint(self.project(desc) / self.steps)
+    def quantize(self, desc: np.ndarray, dim: int | None = None) -> np.ndarray:
+        """``(N, 128)`` RootSIFT -> ``(N, dim)`` int8 codes (default: all D dimensions)."""
+        d = self.dim if dim is None else int(dim)
+        if not 1 <= d <= self.dim:
+            raise ValueError(f"dim must be in [1, {self.dim}], got {dim}")
+        q = np.rint(self.project(desc, d) / self.steps[:d])
         return np.clip(q, -127, 127).astype(np.int8)
 
     def dequantize(self, codes: np.ndarray) -> np.ndarray:
-        """``(N, D)`` int8 codes -> ``(N, D)`` float32 in the projected space."""
-        return np.asarray(codes, np.float32) * self.steps
+        """``(N, d)`` int8 codes (d <= D leading dimensions) -> ``(N, d)`` float32 in the
+        projected space."""
+        c = np.asarray(codes, np.float32)
+        if c.ndim != 2 or c.shape[1] > self.dim:
+            raise ValueError(f"codes must be (N, <= {self.dim}), got {c.shape}")
+        return c * self.steps[: c.shape[1]]
 
     def save(self, path: Path) -> None:
         np.savez_compressed(path, mean=self.mean, components=self.components.astype(np.float16),

@@ -83,7 +83,8 @@ def match_hamming(query: np.ndarray, train: np.ndarray, *, ratio: float = 0.85,
 
 def own_descriptors_for(frame: FeatureFrame, own: FeatureSet, basis: PcaBasis | None
                         ) -> np.ndarray:
-    """The agent's own descriptors in the space of the neighbour's frame."""
+    """The agent's own descriptors in the space of the neighbour's frame (for PCA codes: all
+    D projected dimensions; :func:`match_frame` uses the leading ones the frame carries)."""
     if frame.descriptor_kind == "rootsift_pca_i8":
         if basis is None or basis.basis_id != frame.basis_id:
             raise ValueError(f"frame uses PCA basis {frame.basis_id}, have "
@@ -115,6 +116,7 @@ def match_frame(frame: FeatureFrame, own: FeatureSet, basis: PcaBasis | None, *,
         if frame.descriptor_kind == "rootsift_pca_i8":
             assert basis is not None
             q = basis.dequantize(frame.descriptors)
+            own_d = own_d[:, : q.shape[1]]  # nested PCA: a shorter code uses the leading dims
         else:
             q = frame.descriptors.astype(np.float32) / 255.0
         m = match_l2(q, own_d, ratio=ratio)
