@@ -730,6 +730,8 @@ class GainsController:
     agent's own estimated neighbour positions, saturated at the mission's speed limit.
     """
 
+    FLIP = np.array([1.0, -1.0])
+
     def __init__(self, gains_text: bytes, active: tuple[int, ...], vehicle_id: int,
                  flight: FlightConfig, gain: float = 0.5, scale_gain: float = 0.15) -> None:
         from ground.gains import loads_gains
@@ -755,13 +757,19 @@ class GainsController:
         from agent.control.avoidance import avoid
         from agent.control.law import formation_control
 
-        by_slot = {self._slot_of[j]: np.asarray(q, float)[:2] for j, q in q_local.items()
+        # The level frame (x forward, y right) seen from above is a mirror image of the
+        # mission's right-handed x-y frame (z up); the law runs in (forward, left) so the
+        # formation comes out as drawn, not mirrored. FLIP maps both ways.
+        flip = self.FLIP
+        by_slot = {self._slot_of[j]: flip * np.asarray(q, float)[:2] for j, q in q_local.items()
                    if j in self._slot_of and self._slot_of[j] in self.gains.neighbours}
         u = formation_control(by_slot, self.gains, gain=self.gain,
                               v_max=self.flight.max_speed_mps, scale_gain=self.scale_gain)
-        rel = np.array([np.asarray(q, float)[:2] for q in q_local.values()]).reshape(-1, 2)
+        rel = np.array([flip * np.asarray(q, float)[:2] for q in q_local.values()]
+                       ).reshape(-1, 2)
         res = avoid(u, rel, self.flight.safety_radius_m)
-        return ControlResult((float(res.u[0]), float(res.u[1])), float(res.angle_rad),
+        u_level = flip * np.asarray(res.u, float)[:2]
+        return ControlResult((float(u_level[0]), float(u_level[1])), -float(res.angle_rad),
                              bool(res.stopped), "stopped" if res.stopped else
                              ("avoiding" if res.active else "none"))
 
@@ -1073,6 +1081,8 @@ class VisionLink:
     #: share of the per-link budget given to the feature stream (status, acks and
     #: coordination messages use the rest)
     FEATURE_SHARE = 0.6
+    #: at most one pose estimate per neighbour in this many seconds (CPU: ~90 ms each)
+    MIN_NEIGHBOUR_INTERVAL_S = 0.4
 
     def __init__(self, shell: AgentShell) -> None:
         from agent.vision.features import ExtractorOptions, load_basis
@@ -1083,7 +1093,9 @@ class VisionLink:
         m = shell.mission
         self.vehicle = m.vehicle(shell.vid)
         self.basis = load_basis()
-        self.options = ExtractorOptions()
+        # 500 own features: matching and pose cost grow with it; 300+ survive on these views
+        self.options = ExtractorOptions(max_features=500)
+        self._last_nb: dict[int, float] = {}
         cam = self.vehicle.camera
         probe = self._encode_probe()
         self.planner = FeatureRatePlanner(
@@ -1098,6 +1110,12 @@ class VisionLink:
         self.inboxes = {j: shell.transport.subscribe(shell.keys.features(j), maxsize=4,
                                                      faults=faults)
                         for j in shell.graph_neighbours}
+
+    def _timing(self, name: str, t0: float) -> None:
+        """Exponential average of a stage's wall time (ms) in the vision stats."""
+        ms = (time.perf_counter() - t0) * 1e3
+        st = self.shell.vision_stats
+        st[name] = round(ms if name not in st else 0.9 * st[name] + 0.1 * ms, 1)
 
     def _encode_probe(self) -> int:
         """Encoded size of a zero-feature frame (the planner's header cost)."""
@@ -1124,9 +1142,17 @@ class VisionLink:
             if not items:
                 continue
             self.shell.vision_stats["received"] += len(items)
+            now = self.shell.now()
             for it in items:
-                self.shell._rx_window.append((self.shell.now(), len(it.payload) + 63))
+                self.shell._rx_window.append((now, len(it.payload) + 63))
+            if now - self._last_nb.get(j, -1e9) < self.MIN_NEIGHBOUR_INTERVAL_S:
+                self.shell.vision_stats["superseded"] = \
+                    self.shell.vision_stats.get("superseded", 0) + len(items)
+                continue
+            self._last_nb[j] = now
+            t0 = time.perf_counter()
             self._neighbour_frame(j, items[-1].payload)
+            self._timing("pose_ms", t0)
             busy = True
         return busy
 
@@ -1138,7 +1164,9 @@ class VisionLink:
         t = sh.now()
         tel = sh.autopilot.telemetry()
         alt = tel.altitude_m
+        t0 = time.perf_counter()
         feats = extract(frame.image, self.options)
+        self._timing("extract_ms", t0)
         sh.vision_stats["frames"] += 1
         projected = self.basis.project(feats.descriptors) if feats.n else \
             np.zeros((0, self.basis.dim), np.float32)

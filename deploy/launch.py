@@ -229,8 +229,14 @@ class Launcher:
             self.failure = self.failure or "interrupted"
             self.say("interrupted: stopping every child")
         finally:
-            self.stop_all()
-            signal.signal(signal.SIGTERM, old)
+            # a second Ctrl-C (or a signal forwarded by a wrapper) must not abandon children
+            old_int = signal.signal(signal.SIGINT, signal.SIG_IGN)
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
+            try:
+                self.stop_all()
+            finally:
+                signal.signal(signal.SIGINT, old_int)
+                signal.signal(signal.SIGTERM, old)
         return self._finish(m, ground_rc, interrupted)
 
     def _ground_progress(self, pos: int) -> int:

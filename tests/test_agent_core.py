@@ -278,3 +278,34 @@ def test_report_round_trip_and_rejects() -> None:
     for junk in (b"", b"\x00" * 10, b"\xff" * 5000, 42):
         with pytest.raises(DecodeError):
             AgentReport.decode(junk)
+
+
+def test_gains_controller_forms_the_shape_not_its_mirror() -> None:
+    """Single integrators in an ENU world, each agent measuring its neighbours in its own
+    level frame (x forward, y right, random unknown heading): the team must reach the
+    mission's shape as drawn (a mirror image would be a frame bug)."""
+    from agent.runtime import GainsController, rot2
+    from ground.gains import design_gains, dumps_gains
+    from ground.report import formation_error
+
+    flight = FlightConfig(max_speed_mps=1.0)
+    shape = np.array([[0.0, 0.0], [6.0, 0.0], [2.0, 5.0], [7.0, 6.0]])  # chiral shape
+    adj = ~np.eye(4, dtype=bool)
+    text = dumps_gains(design_gains(shape, adj)).encode()
+    ctrls = [GainsController(text, (0, 1, 2, 3), i, flight) for i in range(4)]
+    rng = np.random.default_rng(1)
+    p = rng.uniform(0, 12, (4, 2))  # ENU (east, north)
+    yaw = rng.uniform(-np.pi, np.pi, 4)  # NED heading of each agent
+    dt = 0.1
+    for k in range(1500):
+        u_enu = np.zeros((4, 2))
+        for i, c in enumerate(ctrls):
+            q = {}
+            for j in c.neighbours:
+                d_ne = np.array([p[j, 1] - p[i, 1], p[j, 0] - p[i, 0]])  # (north, east)
+                q[j] = rot2(yaw[i]).T @ d_ne  # level frame (forward, right)
+            r = c.compute(k * dt, q)
+            v_ne = rot2(yaw[i]) @ np.asarray(r.u_mps)
+            u_enu[i] = (v_ne[1], v_ne[0])
+        p = p + dt * u_enu
+    assert formation_error(p, shape) < 0.01
