@@ -150,14 +150,17 @@ def step(s: QuadState, sp: Setpoints, prm: QuadParams, dt: float, p_est: np.ndar
     gains_p = np.array([prm.vel_p_xy, prm.vel_p_xy, prm.vel_p_z])
     gains_i = np.array([prm.vel_i_xy, prm.vel_i_xy, prm.vel_i_z])
     vel_ctrl = (kind == POSITION) | (kind == VELOCITY)
-    grow = vel_ctrl & ~s.on_ground
-    s.integ[grow] = np.clip(s.integ[grow] + gains_i * e_v[grow] * dt, -prm.integ_limit,
-                            prm.integ_limit)
     s.integ[~vel_ctrl | s.on_ground & ~flying] = 0.0
-    a_cmd = gains_p * e_v + s.integ - prm.vel_d_xy * np.array([1.0, 1.0, 0.0]) * s.acc + sp.a
-    a_cmd = np.where(vel_ctrl[:, None], a_cmd, sp.a)
-    a_cmd = _clip_norm_xy(a_cmd, prm.acc_max_xy)
+    a_raw = gains_p * e_v + s.integ - prm.vel_d_xy * np.array([1.0, 1.0, 0.0]) * s.acc + sp.a
+    a_raw = np.where(vel_ctrl[:, None], a_raw, sp.a)
+    a_cmd = _clip_norm_xy(a_raw, prm.acc_max_xy)
     a_cmd[:, 2] = np.clip(a_cmd[:, 2], -prm.acc_max_up, prm.acc_max_down)
+    # anti-windup: integrate only on axes whose acceleration demand is not saturated
+    free = np.abs(a_cmd - a_raw) < 1e-9
+    free[:, 0] = free[:, 1] = free[:, 0] & free[:, 1]
+    grow = (vel_ctrl & ~s.on_ground)[:, None] & free
+    s.integ = np.where(grow, np.clip(s.integ + gains_i * e_v * dt, -prm.integ_limit,
+                                     prm.integ_limit), s.integ)
 
     # ---- thrust vector with tilt limit; desired body z axis (down) is -f/|f|
     f = a_cmd - np.array([0.0, 0.0, G])  # specific force the rotors must produce

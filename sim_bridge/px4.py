@@ -181,6 +181,11 @@ class MavlinkEndpoint:
             if self.cut:
                 continue
             self.rx_bytes += len(data)
+            # a UDP datagram carries whole packets: never let a broken one swallow the next
+            self.mav.buf = bytearray()
+            self.mav.buf_index = 0
+            self.mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+            self.mav.have_prefix_error = False
             try:
                 msgs = self.mav.parse_buffer(data) or []
             except Exception:

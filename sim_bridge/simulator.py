@@ -406,8 +406,7 @@ class Simulator:
     def advance(self, sim_seconds: float, poll: bool = True) -> None:
         """Step ``sim_seconds`` of simulation as fast as possible, polling I/O between
         control ticks (tests and benchmarks)."""
-        end = self.t + sim_seconds - 1e-9
-        while self.t < end:
+        for _ in range(max(0, int(round(sim_seconds / self.dt)))):
             self._physics_step()
             if poll and self.steps % self.ctrl_every == 0:
                 self.poll_io()
