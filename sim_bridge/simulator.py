@@ -75,6 +75,28 @@ class _Camera:
     published: int = 0
 
 
+def find_free_port_base(n: int, start: int = 20000, stop: int = 60000, step: int = 20) -> int:
+    """A UDP port ``base`` such that ``base .. base + n - 1`` are free on loopback now
+    (for running several swarms, or tests, side by side)."""
+    import socket
+
+    first = start + (int(time.time() * 1000) * 7 % max(1, (stop - start) // step)) * step
+    for base in list(range(first, stop, step)) + list(range(start, first, step)):
+        socks = []
+        try:
+            for i in range(n):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", base + i))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError(f"no {n} consecutive free UDP ports in [{start}, {stop})")
+
+
 def _spawn_points(mission: Mission) -> np.ndarray:
     """``(N, 2)`` ENU spawn positions (m)."""
     sim = mission.sim

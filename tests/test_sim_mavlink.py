@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import math
 import socket
-import time
 from dataclasses import replace
 
 import numpy as np
@@ -17,25 +16,7 @@ from pymavlink.dialects.v20 import common as mav
 
 from deploy.mission import load_mission
 from sim_bridge import px4
-from sim_bridge.simulator import SimOptions, Simulator
-
-
-def _free_udp_base(n: int) -> int:
-    """A base port with n consecutive free UDP ports on loopback."""
-    for base in range(23000 + (int(time.time() * 1000) % 200) * 25, 60000, 25):
-        socks = []
-        try:
-            for i in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                s.bind(("127.0.0.1", base + i))
-                socks.append(s)
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free ports")
+from sim_bridge.simulator import SimOptions, Simulator, find_free_port_base
 
 
 class Gcs:
@@ -78,7 +59,7 @@ class Gcs:
 @pytest.fixture()
 def rig():
     """A 3-vehicle simulator (no rendering, no Zenoh) and a GCS on vehicle 0's port."""
-    base = _free_udp_base(3)
+    base = find_free_port_base(3)
     mission = load_mission("triangle3")
     mission = replace(mission, sim=replace(mission.sim, position_drift_mps=0.5,
                                            position_offset_m=(3.0, -2.0)))
@@ -317,7 +298,7 @@ def test_cut_link_and_kill_faults(rig) -> None:
 
 
 def test_vehicle_collisions_are_recorded(tmp_path) -> None:
-    base = _free_udp_base(3)
+    base = find_free_port_base(3)
     m = load_mission("triangle3")
     m = replace(m, sim=replace(m.sim, spawn=((0.0, 0.0), (0.3, 0.0), (10.0, 0.0))))
     with Simulator(m, SimOptions(render="off", port_base=base, out_dir=tmp_path)) as sim:
