@@ -43,6 +43,7 @@ class SimParams:
     keep_out_m: float = 0.8
     body_radius_m: float = 0.25
     sense_radius_m: float = 4.0  # other agents are estimated within this range
+    avoid_k: int = 8  # the avoidance rule looks at this many nearest estimated agents
     lag_tau_s: float = 0.0  # first-order velocity lag (0: none)
     noise_rel: float = 0.0  # measurement noise, std as a fraction of the distance
     noise_abs_m: float = 0.0
@@ -184,9 +185,15 @@ def simulate(design: GainDesign, starts: np.ndarray, params: SimParams,
         u = u * forced
         avoiding = np.zeros((B, n), dtype=bool)
         if p.controller != "no_avoidance":
-            visible = ~eye[None] & (np.abs(meas) < p.sense_radius_m)
+            # Only the few nearest estimated agents can be inside the safety radius.
+            dm = np.where(eye[None], np.inf, np.abs(meas))
+            kk = min(n - 1, p.avoid_k)
+            near = np.argpartition(dm, kk - 1, axis=2)[:, :, :kk] if kk < n - 1 else \
+                np.argsort(dm, axis=2)[:, :, :kk]
+            rel_k = np.take_along_axis(meas, near, axis=2)
+            vis_k = np.take_along_axis(dm, near, axis=2) < p.sense_radius_m
             theta, stopped, active = choose_rotation(
-                u, meas, visible, p.safety_radius_m, p.keep_out_m, method, math.pi / 2, bias)
+                u, rel_k, vis_k, p.safety_radius_m, p.keep_out_m, method, math.pi / 2, bias)
             u = np.where(stopped, 0.0, u * np.exp(1j * theta))
             avoiding = active & ((theta != 0) | stopped)
         if p.controller == "resolved" and k % swap_every == 0:
