@@ -3,7 +3,9 @@
 Usage: ``python bench/relpose.py --json OUT.json [--quick] [--problems N]``
 
 Every method sees the same generated problems (``agent.vision.synthetic``), interleaved
-per problem so machine load hits all of them alike; all run single-threaded. Output:
+per problem so machine load hits all of them alike; all run single-threaded. Times are
+reported as wall clock (``time_med_ms``) and thread CPU time (``cpu_med_ms``, which a
+loaded machine does not inflate for long-running methods more than for short ones). Output:
 ``{"scenarios": {SCENARIO: {METHOD: {"rot_err_med_deg", "tdir_err_med_deg", "fail_rate",
 "time_med_ms", ...}}}, "startup": {...}, "targets": {...}}``; failure = rotation error
 > 5 deg or translation-direction error > 20 deg.
@@ -45,15 +47,17 @@ except ImportError:  # pragma: no cover
 FAIL = (synthetic.FAIL_ROT_DEG, synthetic.FAIL_TDIR_DEG)
 
 
-def _summary(rows: list[tuple[float, float, float]]) -> dict:
+def _summary(rows: list[tuple]) -> dict:
     a = np.array(rows, dtype=np.float64)
     rot, tdir, t_ms = a[:, 0], a[:, 1], a[:, 2]
+    cpu_ms = a[:, 3] if a.shape[1] > 3 else t_ms
     fails = np.array([synthetic.is_failure(r, d) for r, d in zip(rot, tdir, strict=True)])
     return {
         "rot_err_med_deg": float(np.median(rot)),
         "tdir_err_med_deg": float(np.median(tdir)),
         "fail_rate": float(np.mean(fails)),
         "time_med_ms": float(np.median(t_ms)),
+        "cpu_med_ms": float(np.median(cpu_ms)),
         "rot_err_mean_deg": float(np.mean(np.minimum(rot, 180.0))),
         "n": len(rows),
     }
@@ -106,8 +110,18 @@ def _run_pycolmap(p: synthetic.RelPoseProblem, thr: float):
     return pose.rotation.matrix(), np.asarray(pose.translation)
 
 
-def robust_methods() -> dict:
+def _run_quest_conf99(p: synthetic.RelPoseProblem, thr: float):
+    r = relpose.estimate_relative_pose(p.x1, p.x2, p.K1, p.K2, threshold_px=thr,
+                                       options=relpose.RansacOptions(confidence=0.99))
+    if not r.ok:
+        return None
+    return r.R, r.t
+
+
+def robust_methods(extra: bool = False) -> dict:
     out = {"quest": _run_quest}
+    if extra:
+        out["quest_conf99"] = _run_quest_conf99
     if cv2 is not None:
         out["opencv_usac"] = lambda p, thr: _run_opencv(p, thr, cv2.USAC_DEFAULT)
         out["opencv_ransac"] = lambda p, thr: _run_opencv(p, thr, cv2.RANSAC)
@@ -118,24 +132,28 @@ def robust_methods() -> dict:
     return out
 
 
-def run_robust(name: str, n_problems: int, seed: int, thr: float, **gen) -> dict:
+def run_robust(name: str, n_problems: int, seed: int, thr: float, extra: bool = False,
+               **gen) -> dict:
     rng = np.random.default_rng(seed)
-    methods = robust_methods()
+    methods = robust_methods(extra)
     rows: dict[str, list] = {k: [] for k in methods}
     for _ in range(n_problems):
         p = synthetic.make_problem(rng, **gen)
         for key, fn in methods.items():
+            c0 = time.thread_time()
             t0 = time.perf_counter()
             res = fn(p, thr)
             dt = (time.perf_counter() - t0) * 1e3
+            dc = (time.thread_time() - c0) * 1e3
             if res is None:
-                rows[key].append((180.0, 180.0, dt))
+                rows[key].append((180.0, 180.0, dt, dc))
             else:
-                rows[key].append(synthetic.pose_errors(res[0], res[1], p) + (dt,))
+                rows[key].append(synthetic.pose_errors(res[0], res[1], p) + (dt, dc))
     result = {k: _summary(v) for k, v in rows.items()}
     print(f"{name:14s} " + "  ".join(
         f"{k}: {v['rot_err_med_deg']:.3f}/{v['tdir_err_med_deg']:.2f}deg "
-        f"f{v['fail_rate']:.2f} {v['time_med_ms']:.1f}ms" for k, v in result.items()),
+        f"f{v['fail_rate']:.2f} {v['time_med_ms']:.1f}ms/cpu {v['cpu_med_ms']:.1f}ms"
+        for k, v in result.items()),
         flush=True)
     return result
 
@@ -238,7 +256,7 @@ def main(argv: list[str] | None = None) -> int:
     startup = startup_cost()
     print("startup", startup, flush=True)
     sc: dict[str, dict] = {}
-    sc["reference"] = run_robust("reference", n_ref, args.seed, 2.0, **base)
+    sc["reference"] = run_robust("reference", n_ref, args.seed, 2.0, extra=True, **base)
     sc["minimal_0px"] = run_minimal("minimal_0px", n_min, args.seed + 1, 0.0)
     sc["minimal_1px"] = run_minimal("minimal_1px", n_min, args.seed + 2, 1.0)
     for i, noise in enumerate((0.0, 0.5, 1.0, 2.0)):
@@ -269,7 +287,10 @@ def main(argv: list[str] | None = None) -> int:
     if "opencv_usac" in ref:
         targets["reference_time_ratio_vs_opencv_usac"] = {
             "value": ref["quest"]["time_med_ms"] / ref["opencv_usac"]["time_med_ms"],
-            "target": "<= 2.0"}
+            "target": "<= 2.0", "note": "wall clock"}
+        targets["reference_cpu_time_ratio_vs_opencv_usac"] = {
+            "value": ref["quest"]["cpu_med_ms"] / ref["opencv_usac"]["cpu_med_ms"],
+            "target": "<= 2.0", "note": "thread CPU time (robust to a loaded machine)"}
     for v in targets.values():
         print(v)
     out = {"scenarios": sc, "startup": startup, "targets": targets,

@@ -322,6 +322,16 @@ def solve(m: np.ndarray, n: np.ndarray, **kwargs) -> list[tuple[np.ndarray, np.n
 # --- compiled fast path (numba) ---------------------------------------------------------
 
 _NB = {"cache": True, "nogil": True, "error_model": "numpy"}
+#: Elimination template: the 20 degree-5 monomials divisible by w^2 form the basis; the
+#: 36 with w-degree <= 1 are eliminated. The action of x/w on a basis monomial w^2 mu
+#: is w x mu: a basis monomial again, or an eliminated one expressed in the basis.
+_BASIS = np.nonzero(MONO5[:, 0] >= 2)[0]
+_ELIM = np.nonzero(MONO5[:, 0] <= 1)[0]
+_ACTION_TARGET = np.array([_INDEX5[tuple(e + np.array([-1, 1, 0, 0]))] for e in MONO5[_BASIS]])
+_POS = np.full(56, -1)
+_POS[_BASIS] = np.arange(20)
+_POS[_ELIM] = np.arange(36)
+_IS_BASIS = MONO5[:, 0] >= 2
 _PROD_INDEX = np.array([[_INDEX4[tuple(ea + eb)] for eb in MONO2] for ea in MONO2])
 
 
@@ -431,10 +441,77 @@ def _null_space_gj(a: np.ndarray, null: np.ndarray, tol: float) -> bool:
 
 
 @nb.njit(**_NB)
+def _template_action(a: np.ndarray, basis: np.ndarray, elim: np.ndarray, target: np.ndarray,
+                     pos: np.ndarray, is_basis: np.ndarray, act: np.ndarray, null: np.ndarray,
+                     pivot_tol: float) -> bool:
+    """Action matrix by the elimination template (no least squares); False if unstable.
+
+    Gauss-Jordan with row pivoting on the 36 eliminated columns, carrying the 20 basis
+    columns along, gives ``v_elim = -F v_basis``. Fails (returns False) when a pivot falls
+    below ``pivot_tol`` times the largest entry, which signals an ill-conditioned template.
+    """
+    w = np.empty((36, 56))
+    for r in range(36):
+        for c in range(36):
+            w[r, c] = a[r, elim[c]]
+        for c in range(20):
+            w[r, 36 + c] = a[r, basis[c]]
+    scale = np.max(np.abs(w[:, :36]))
+    if not scale > 0:
+        return False
+    for k in range(36):
+        p = k
+        best = abs(w[k, k])
+        for i in range(k + 1, 36):
+            v = abs(w[i, k])
+            if v > best:
+                best = v
+                p = i
+        if best < pivot_tol * scale:
+            return False
+        if p != k:
+            for j in range(k, 56):
+                tmp = w[k, j]
+                w[k, j] = w[p, j]
+                w[p, j] = tmp
+        inv = 1.0 / w[k, k]
+        for j in range(k + 1, 56):
+            w[k, j] *= inv
+        for i in range(36):
+            if i == k:
+                continue
+            f = w[i, k]
+            if f != 0.0:
+                for j in range(k + 1, 56):
+                    w[i, j] -= f * w[k, j]
+    # Basis (56, 20): identity on basis monomials, -F on the eliminated ones.
+    null[:, :] = 0.0
+    for c in range(20):
+        null[basis[c], c] = 1.0
+    for r in range(36):
+        for c in range(20):
+            null[elim[r], c] = -w[r, 36 + c]
+    for i in range(20):
+        j = target[i]
+        if is_basis[j]:
+            act[i, :] = 0.0
+            act[i, pos[j]] = 1.0
+        else:
+            act[i, :] = null[j, :]
+    return True
+
+
+@nb.njit(**_NB)
 def _action_batch(m: np.ndarray, n: np.ndarray, rk: np.ndarray, prod: np.ndarray,
-                  mul: np.ndarray, pairs: np.ndarray, tri: np.ndarray, tol: float
+                  mul: np.ndarray, pairs: np.ndarray, tri: np.ndarray, tol: float,
+                  basis: np.ndarray, elim: np.ndarray, target: np.ndarray, pos: np.ndarray,
+                  is_basis: np.ndarray, pivot_tol: float
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Action matrices ``(B, 20, 20)`` of x/w, null bases ``(B, 56, 20)``, ok flags ``(B,)``."""
+    """Action matrices ``(B, 20, 20)`` of x/w, null bases ``(B, 56, 20)``, ok flags ``(B,)``.
+
+    Template first; where it is ill-conditioned, a pivoted Gauss-Jordan null space and a
+    35x20 least-squares action (basis-independent, robust) instead.
+    """
     B = m.shape[0]
     act = np.zeros((B, 20, 20))
     nulls = np.zeros((B, 56, 20))
@@ -444,6 +521,10 @@ def _action_batch(m: np.ndarray, n: np.ndarray, rk: np.ndarray, prod: np.ndarray
     a1 = np.empty((35, 20))
     for b in range(B):
         _system_one(m[b], n[b], rk, prod, mul, pairs, tri, a)
+        if pivot_tol > 0.0 and _template_action(a, basis, elim, target, pos, is_basis,
+                                                act[b], nulls[b], pivot_tol):
+            ok[b] = np.all(np.isfinite(act[b]))
+            continue
         if not _null_space_gj(a, nulls[b], tol):
             continue
         qn = nulls[b]
@@ -500,20 +581,24 @@ def _vectors_from_eig(nulls: np.ndarray, lam: np.ndarray, vec: np.ndarray, ok: n
 
 def hypotheses(m: np.ndarray, n: np.ndarray, *, keep_complex: bool = True,
                complex_ratio_max: float = 1.0, twisted: bool = True,
-               rank_tol: float = 1e-10) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+               rank_tol: float = 1e-10, template_pivot_tol: float = 1e-8
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Compiled fast path: cheiral candidate poses of ``B`` samples of rays ``(B, 5, 3)``.
 
     Same candidates as :func:`solve_batch` (real and phase-aligned complex solutions,
-    twisted pairs, cheirality on the sample enforced) but with the system, null space
-    (Gauss-Jordan) and read-off compiled; only the batched 20x20 eigendecomposition runs
-    in LAPACK through numpy. Returns ``R (K, 3, 3)``, ``t (K, 3)``, ``sample (K,)``.
+    twisted pairs, cheirality on the sample enforced) but with the system, the action
+    matrix (elimination template, or Gauss-Jordan null space + least squares where the
+    template pivots fall below ``template_pivot_tol``; 0 disables the template) and the
+    read-off compiled; only the batched 20x20 eigendecomposition runs in LAPACK.
+    Returns ``R (K, 3, 3)``, ``t (K, 3)``, ``sample (K,)``.
     """
     from agent.vision.ransac_kernels import candidates_from_vectors
 
     m = np.ascontiguousarray(m / np.linalg.norm(m, axis=2, keepdims=True))
     n = np.ascontiguousarray(n / np.linalg.norm(n, axis=2, keepdims=True))
     act, nulls, ok = _action_batch(m, n, R_BASIS, _PROD_INDEX, _MUL, PAIRS, _TRI_PAIRS,
-                                   rank_tol)
+                                   rank_tol, _BASIS, _ELIM, _ACTION_TARGET, _POS, _IS_BASIS,
+                                   template_pivot_tol)
     lam, vec = np.linalg.eig(act)
     xs, si = _vectors_from_eig(nulls, lam.astype(np.complex128), vec.astype(np.complex128),
                                ok, keep_complex, complex_ratio_max)

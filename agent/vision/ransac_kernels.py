@@ -498,3 +498,56 @@ def candidates_from_vectors(x: np.ndarray, sample: np.ndarray, ms: np.ndarray, n
                 si[k] = b
                 k += 1
     return Rs[:k].copy(), ts[:k].copy(), si[:k].copy()
+
+
+@nb.njit(**_NB)
+def rotation_hypotheses(ms: np.ndarray, ns: np.ndarray, max_angle: float
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation-only hypotheses for samples of unit rays ``(B, P, 3)`` with no parallax.
+
+    A sample qualifies when a rotation alone maps every ``m_i`` to ``n_i`` within
+    ``max_angle`` (radians): pairwise angles are compared first (cheap), then a Kabsch
+    fit is checked. ``t`` is the least-squares one of that rotation (unreliable by
+    nature). Returns ``R (K, 3, 3)``, ``t (K, 3)``.
+    """
+    B, P = ms.shape[0], ms.shape[1]
+    Rs = np.empty((B, 3, 3))
+    ts = np.empty((B, 3))
+    k = 0
+    cmax = math.cos(max_angle)
+    for b in range(B):
+        m = ms[b]
+        n = ns[b]
+        ok = True
+        for i in range(P):
+            for j in range(i + 1, P):
+                am = math.acos(min(1.0, max(-1.0, m[i] @ m[j])))
+                an = math.acos(min(1.0, max(-1.0, n[i] @ n[j])))
+                if abs(am - an) > 2.0 * max_angle:
+                    ok = False
+                    break
+            if not ok:
+                break
+        if not ok:
+            continue
+        H = np.zeros((3, 3))
+        for i in range(P):
+            for r in range(3):
+                for c in range(3):
+                    H[r, c] += n[i, r] * m[i, c]
+        u, _, vt = np.linalg.svd(H)
+        R = u @ vt
+        if np.linalg.det(R) < 0:
+            u[:, 2] *= -1.0
+            R = u @ vt
+        for i in range(P):
+            rm = R @ m[i]
+            if rm @ n[i] < cmax:
+                ok = False
+                break
+        if not ok:
+            continue
+        Rs[k] = R
+        translation_cheirality(R, m, n, ts[k])
+        k += 1
+    return Rs[:k].copy(), ts[:k].copy()

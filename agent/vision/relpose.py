@@ -213,6 +213,8 @@ def _estimate(m: np.ndarray, n: np.ndarray, thr: float, *, spherical: bool,
         return _failure(npts, "all points identical: no geometry")
     rng = np.random.default_rng(options.seed)
     th2 = thr * thr
+    mu = m / np.linalg.norm(m, axis=1, keepdims=True)
+    nu = n / np.linalg.norm(n, axis=1, keepdims=True)
     best_R = best_t = None
     best_cost = math.inf
     best_e2 = None
@@ -223,9 +225,10 @@ def _estimate(m: np.ndarray, n: np.ndarray, thr: float, *, spherical: bool,
         idx = np.argpartition(rng.random((bsz, npts)), 5, axis=1)[:, :5]
         iterations += bsz
         ms, ns = m[idx], n[idx]
+        ms_unit, ns_unit = mu[idx], nu[idx]
         Rs, ts, _ = quest.hypotheses(ms, ns, keep_complex=options.keep_complex,
                                      complex_ratio_max=options.complex_ratio_max)
-        rot_R, rot_t = _rotation_hypotheses(ms, ns, thr)
+        rot_R, rot_t = kernels.rotation_hypotheses(ms_unit, ns_unit, 3.0 * thr)
         if len(rot_R):
             Rs = np.concatenate([Rs, rot_R])
             ts = np.concatenate([ts, rot_t])
@@ -274,23 +277,6 @@ def _angles(R: np.ndarray, m: np.ndarray, n: np.ndarray) -> np.ndarray:
     rm = rm / np.linalg.norm(rm, axis=-1, keepdims=True)
     nn = n / np.linalg.norm(n, axis=-1, keepdims=True)
     return np.arctan2(np.linalg.norm(np.cross(rm, nn), axis=-1), np.sum(rm * nn, axis=-1))
-
-
-def _rotation_hypotheses(ms: np.ndarray, ns: np.ndarray, thr: float
-                         ) -> tuple[np.ndarray, np.ndarray]:
-    """Rotation-only hypotheses for samples that a rotation alone explains (no parallax).
-
-    The 5-point system loses rank there; a Kabsch rotation plus the least-squares ``t``
-    is the fallback. Returns ``(K, 3, 3)`` and ``(K, 3)`` (K may be 0).
-    """
-    Rr = quest.rotation_only_batch(ms, ns)
-    ang = _angles(Rr, ms, ns)
-    keep = np.max(ang, axis=1) < 3.0 * thr
-    if not np.any(keep):
-        return np.zeros((0, 3, 3)), np.zeros((0, 3))
-    Rr = Rr[keep]
-    t, _, _ = quest.translation_and_depths(Rr, ms[keep], ns[keep])
-    return Rr, t
 
 
 def _is_pure_rotation(R: np.ndarray, m: np.ndarray, n: np.ndarray, thr: float) -> bool:
