@@ -27,7 +27,7 @@ from sim_bridge.world import AMBIENT, DIFFUSE, FOG_DISTANCE_M, HAZE, SUN_DIR, Wo
 #: ENU <-> NED axis swap (its own inverse): v_enu = R_ENU_NED @ v_ned
 R_ENU_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 
-NEAR_M = 0.3
+NEAR_M = 0.1
 FAR_M = 12000.0
 MAX_ANISO = 8  # texture taps along the pixel footprint's major axis (both backends)
 TREE_RADIUS_M = 400.0  # trees are drawn up to this distance from the camera

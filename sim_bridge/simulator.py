@@ -37,6 +37,7 @@ from sim_bridge.render import camera_pose_from_vehicle, create_renderer
 from sim_bridge.world import World
 
 CONTROL_HZ = 50.0
+CAMERA_ABOVE_FEET_M = 0.25  # the state is the landing-gear point; cameras sit above it
 IMPACT_MPS = 1.0  # touching the ground faster than this is a collision
 RANGE_MAX_M = 100.0
 CLOCK_HZ = 10.0
@@ -571,7 +572,9 @@ class Simulator:
                     not self.opt.frame_sinks and self._zenoh_session is None:
                 continue
             r = self.readings[i]
-            pos_enu = np.array([s.p[i, 1], s.p[i, 0], -s.p[i, 2]])
+            lever_ned = dyn.rotation_ned_body(s.att[i:i + 1])[0] @ [0, 0, -CAMERA_ABOVE_FEET_M]
+            p_cam = s.p[i] + lever_ned
+            pos_enu = np.array([p_cam[1], p_cam[0], -p_cam[2]])
             c, R = camera_pose_from_vehicle(pos_enu, s.att[i, 0], s.att[i, 1], s.att[i, 2],
                                             cam.mount_pitch_deg)
             meta = Frame(vehicle_id=i, camera_id=cam.index, stamp_us=int(round(self.t * 1e6)),
