@@ -61,6 +61,10 @@ class Mode(StrEnum):
 #: ground commands the agent obeys (names as in protocol.messages.COMMANDS; "start" = fly formation)
 COMMANDS = ("takeoff", "start", "hold", "land", "abort", "ping")
 
+#: level-frame (forward, right) -> the mission shape's right-handed (x, y) frame seen from
+#: above with z up: (forward, left). Its own inverse.
+LEVEL_TO_SHAPE = np.array([1.0, -1.0])
+
 
 @dataclass(frozen=True)
 class Telemetry:
@@ -142,6 +146,7 @@ class AgentInputs:
     alive: frozenset[int] = frozenset()  # vehicles whose liveliness token is present
     ground_alive: bool = False
     commands: tuple[Command, ...] = ()
+    vision_ready: bool = True  # the vision pipeline is warmed up (JIT compiled)
 
 
 @dataclass(frozen=True)
@@ -209,8 +214,9 @@ def local_formation_error(
 ) -> float:
     """Similarity-aligned error of an agent's neighbourhood, as a fraction of its size.
 
-    ``positions_m`` maps neighbour id -> (2,) position in the agent's level frame (the agent
-    itself is at the origin); ``shape`` is the desired ``(n, 2)`` formation. Fits
+    ``positions_m`` maps neighbour id -> (2,) position in a frame of the same handedness as
+    ``shape`` (the agent itself at the origin; level-frame positions times
+    :data:`LEVEL_TO_SHAPE`); ``shape`` is the desired ``(n, 2)`` formation. Fits
     ``z = a w + b`` (complex a: rotation + scale, b: translation) by least squares between
     desired ``w`` and measured ``z`` and returns RMS residual / RMS size of the desired
     subset about its centroid. NaN with fewer than 2 neighbours (nothing to compare).
@@ -296,6 +302,10 @@ class CoreConfig:
     max_yawspeed_dps: float = 30.0
     ground_timeout_s: float = 3.0  # ground silent this long -> lost
     reconnect_grace_s: float = 2.0
+    gate_m: float = 1.5  # outlier gate on a new fix vs the carried previous one ...
+    gate_frac: float = 0.3  # ... or this fraction of the distance, whichever is larger
+    gate_resets: int = 3  # this many outliers in a row are accepted
+    smoothing: float = 0.6  # weight of a new fix against the prediction
 
 
 class AgentCore:
@@ -318,6 +328,8 @@ class AgentCore:
         self.gains_version = 0
         self.failsafes: set[str] = set()
         self._fixes: dict[int, NeighbourFix] = {}
+        self._outliers: dict[int, int] = {}
+        self.outliers_total = 0
         self._last_any_fix_s: float | None = None
         self._formation_since_s: float | None = None
         self._ground_seen_s: float | None = None
@@ -448,8 +460,9 @@ class AgentCore:
             self._disconnected_since_s = None
             self._fail_off("mavlink_lost", events)
 
-        if self.phase == Phase.BOOT and tel.connected and tel.healthy and not tel.in_air:
-            self._goto(Phase.READY, events, "autopilot healthy")
+        if self.phase == Phase.BOOT and tel.connected and tel.healthy and not tel.in_air \
+                and inp.vision_ready:
+            self._goto(Phase.READY, events, "autopilot healthy, vision ready")
 
         # --- ground liveness
         if inp.ground_alive or inp.commands:
@@ -484,13 +497,41 @@ class AgentCore:
             if pos.shape != (2,) or not np.all(np.isfinite(pos)) or not math.isfinite(fx.stamp_s):
                 events.append(f"dropped non-finite fix of {fx.vehicle_id}")
                 continue
-            old = self._fixes.get(fx.vehicle_id)
-            if old is None or fx.stamp_s >= old.stamp_s:
-                self._fixes[fx.vehicle_id] = fx
+            fx = self._filter_fix(fx, pos)
+            if fx is None:
+                continue
+            self._fixes[fx.vehicle_id] = fx
             self._last_any_fix_s = max(self._last_any_fix_s or fx.stamp_s, fx.stamp_s)
 
         sp = self._phase_step(inp, events)
         return AgentOutput(sp, tuple(acks), tuple(events))
+
+    def _filter_fix(self, fx: NeighbourFix, pos: np.ndarray) -> NeighbourFix | None:
+        """Gate and smooth a new fix against the previous estimate carried to its stamp.
+
+        A fix farther than ``max(gate_m, gate_frac * distance)`` from the prediction is an
+        outlier (a wrong pose) and dropped; ``gate_resets`` outliers in a row are accepted
+        (the prediction itself was wrong). Accepted fixes are blended with the prediction
+        (``smoothing`` = weight of the new fix). Returns the fix to keep, or None.
+        """
+        old = self._fixes.get(fx.vehicle_id)
+        if old is not None and fx.stamp_s < old.stamp_s:
+            return None  # out of order
+        if old is None or fx.stamp_s - old.stamp_s > self.cfg.flight.estimate_max_age_s:
+            self._outliers[fx.vehicle_id] = 0
+            return fx
+        pred = self._odom.carry(np.asarray(old.position_m, float), old.stamp_s, fx.stamp_s)
+        gate = max(self.cfg.gate_m, self.cfg.gate_frac * float(np.hypot(*pred)))
+        if float(np.hypot(*(pos - pred))) > gate:
+            self._outliers[fx.vehicle_id] = self._outliers.get(fx.vehicle_id, 0) + 1
+            self.outliers_total += 1
+            if self._outliers[fx.vehicle_id] < self.cfg.gate_resets:
+                return None
+        self._outliers[fx.vehicle_id] = 0
+        a = self.cfg.smoothing
+        blended = pred + a * (pos - pred)
+        return NeighbourFix(fx.vehicle_id, (float(blended[0]), float(blended[1])), fx.stamp_s,
+                            fx.quality)
 
     def _fresh_positions(self, t: float, ids: tuple[int, ...]) -> dict[int, np.ndarray]:
         out = {}
@@ -545,7 +586,8 @@ class AgentCore:
         ctrl = self.controller
         ids = ctrl.neighbours if ctrl is not None else ()
         fresh = self._fresh_positions(t, ids)
-        self._last_error = local_formation_error(fresh, self.shape, self.vehicle_id) \
+        self._last_error = local_formation_error(
+            {j: q * LEVEL_TO_SHAPE for j, q in fresh.items()}, self.shape, self.vehicle_id) \
             if len(fresh) == len(ids) else float("nan")
 
         # failsafes that matter in formation
@@ -730,7 +772,7 @@ class GainsController:
     agent's own estimated neighbour positions, saturated at the mission's speed limit.
     """
 
-    FLIP = np.array([1.0, -1.0])
+    FLIP = LEVEL_TO_SHAPE
 
     def __init__(self, gains_text: bytes, active: tuple[int, ...], vehicle_id: int,
                  flight: FlightConfig, gain: float = 0.5, scale_gain: float = 0.15) -> None:
@@ -833,6 +875,7 @@ class AgentShell:
             self._record = open(Path(out_dir) / f"agent{self.vid}.jsonl", "a",  # noqa: SIM115
                                 buffering=1)
         self.drop_features = 0.0  # receive-side loss injected on the feature streams
+        self.vision_ready = False
         self._tx_window: deque[tuple[float, int]] = deque()
         self._rx_window: deque[tuple[float, int]] = deque()
 
@@ -961,6 +1004,10 @@ class AgentShell:
     # ---------------------------------------------------------------- vision thread
     def _vision_loop(self) -> None:
         link = VisionLink(self)
+        t0 = time.perf_counter()
+        link.warm_up()
+        self.vision_ready = True
+        self.log(f"vision ready (warm-up {time.perf_counter() - t0:.1f} s)")
         while not self._stop.is_set():
             try:
                 busy = link.step()
@@ -1016,7 +1063,8 @@ class AgentShell:
                     t - self._last_ground_status < 3.0
                 inp = AgentInputs(t_s=t, telemetry=self.autopilot.telemetry(),
                                   fixes=self._take_fixes(), alive=self._alive(),
-                                  ground_alive=ground_alive, commands=self._commands())
+                                  ground_alive=ground_alive, commands=self._commands(),
+                                  vision_ready=self.vision_ready or self.camera is None)
                 out = self.core.step(inp)
                 for e in out.events:
                     self.log(e)
@@ -1029,6 +1077,7 @@ class AgentShell:
                     self.record("status", phase=snap.phase, failsafes=list(snap.failsafes),
                                 err=None if math.isnan(snap.local_error) else snap.local_error,
                                 alt=snap.altitude_m, vision=dict(self.vision_stats),
+                                outliers=self.core.outliers_total,
                                 rejects=self.rejects.snapshot())
                 if self.core.phase == Phase.LANDED and self._ground_phase in ("done",
                                                                               "aborted"):
@@ -1080,7 +1129,7 @@ class VisionLink:
 
     #: share of the per-link budget given to the feature stream (status, acks and
     #: coordination messages use the rest)
-    FEATURE_SHARE = 0.6
+    FEATURE_SHARE = 0.5
     #: at most one pose estimate per neighbour in this many seconds (CPU: ~90 ms each)
     MIN_NEIGHBOUR_INTERVAL_S = 0.4
 
@@ -1110,6 +1159,38 @@ class VisionLink:
         self.inboxes = {j: shell.transport.subscribe(shell.keys.features(j), maxsize=4,
                                                      faults=faults)
                         for j in shell.graph_neighbours}
+
+    def warm_up(self) -> None:
+        """Run the relative-pose estimator once on a synthetic two-view problem so that its
+        compiled kernels are loaded (or compiled) on the ground, not in the first second
+        of formation flight."""
+        from agent.vision.neighbor_pose import ViewInfo, estimate_neighbor
+
+        rng = np.random.default_rng(7)
+        cam = self.vehicle.camera
+        K = cam.intrinsics()
+        mount = cam.effective_pitch_deg
+        alt = self.shell.flight.altitude_m
+        a = ViewInfo(K, 0.01, -0.01, mount, alt, 1)
+        b = ViewInfo(K, -0.01, 0.02, mount, alt, 1)
+        # ground points seen by both cameras (camera i at the origin, j 5 m to its right)
+        R_i = a.R_H_cam()
+        R_j = b.R_H_cam()
+        pts_h = np.column_stack([rng.uniform(-12, 12, 150), rng.uniform(-12, 12, 150),
+                                 np.full(150, alt) + rng.uniform(-1.5, 1.5, 150)])
+        if mount < 45:  # forward camera: points ahead
+            pts_h[:, 0] += 60.0
+            pts_h[:, 2] = alt
+        c_j = np.array([0.0, 5.0, 0.0])
+
+        def project(R: np.ndarray, c: np.ndarray) -> np.ndarray:
+            xc = (pts_h - c) @ R  # camera coordinates
+            uv = xc @ K.T
+            return uv[:, :2] / uv[:, 2:3]
+
+        x_i, x_j = project(R_i, np.zeros(3)), project(R_j, c_j)
+        for seed in range(2):
+            estimate_neighbor(x_i, x_j, a, b, seed=seed)
 
     def _timing(self, name: str, t0: float) -> None:
         """Exponential average of a stage's wall time (ms) in the vision stats."""

@@ -309,3 +309,16 @@ def test_gains_controller_forms_the_shape_not_its_mirror() -> None:
             u_enu[i] = (v_ne[1], v_ne[0])
         p = p + dt * u_enu
     assert formation_error(p, shape) < 0.01
+
+
+def test_outlier_fix_is_gated_and_repeated_ones_accepted() -> None:
+    s = Sim()
+    s.fly_to_hover()
+    s.tick(commands=[s.cmd("start")], fixes=s.fixes())
+    good = s.core.snapshot().neighbours[0].position_m
+    s.tick(fixes=[NeighbourFix(1, (-20.0, 15.0), s.t, 0.5)])  # a wrong pose
+    assert s.core.snapshot().neighbours[0].position_m == good
+    assert s.core.outliers_total == 1
+    for _ in range(2):  # the same far answer again and again: the prediction was wrong
+        s.tick(fixes=[NeighbourFix(1, (-20.0, 15.0), s.t, 0.5)])
+    assert s.core.snapshot().neighbours[0].position_m != good
