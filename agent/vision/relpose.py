@@ -39,7 +39,10 @@ class RansacOptions:
     ``lo_lm_iterations`` LM steps per round and a loss truncated at ``lo_truncation * thr``
     (0: plain least squares).
     refine_iterations, refine_inlier_factor, refine_loss: final LM on the points with
-    err^2 < factor * thr^2, Cauchy loss of scale ``refine_loss * thr`` (0: least squares).
+    err^2 < factor * thr^2, Cauchy loss of scale ``refine_loss * thr`` (0: least squares);
+    refine_final_factor: if > 0, a second LM pass on err^2 < factor * thr^2.
+    refine_sigma_k: the Cauchy scale is at most ``refine_sigma_k`` times the robust
+    spread (1.4826 x median) of the inlier residuals.
     keep_complex: use real parts of complex QuEst solutions as extra hypotheses.
     complex_ratio_max: keep a complex solution only if ``|Im l| / |l|`` is at most this.
     seed: seed of the sampler (results are deterministic for a given seed).
@@ -57,6 +60,8 @@ class RansacOptions:
     refine_iterations: int = 25
     refine_inlier_factor: float = 5.0
     refine_loss: float = 0.5
+    refine_final_factor: float = 0.0
+    refine_sigma_k: float = 2.0
     keep_complex: bool = True
     complex_ratio_max: float = 1.0
     seed: int = 0
@@ -252,10 +257,21 @@ def _estimate(m: np.ndarray, n: np.ndarray, thr: float, *, spherical: bool,
     R, t = best_R, best_t
     refined = False
     if options.refine:
-        mask = best_e2 < options.refine_inlier_factor * th2
-        if mask.sum() >= 6:
-            R, t, _ = kernels.refine_pose(R, t, m, n, mask, spherical, options.refine_iterations,
-                                          options.refine_loss * thr)
+        # Wide window first (recovers inliers the LO threshold cut), then the final
+        # inlier set; both with a Cauchy loss so stragglers pull little.
+        for factor in (options.refine_inlier_factor, options.refine_final_factor):
+            if factor <= 0:
+                continue
+            mask = best_e2 < factor * th2
+            if mask.sum() < 6:
+                break
+            # Cauchy scale: refine_loss * thr, shrunk to the robust spread of the inlier
+            # residuals when the data are cleaner than the threshold assumes.
+            sigma = 1.4826 * math.sqrt(float(np.median(best_e2[best_e2 < th2])))
+            scale = min(options.refine_loss * thr, max(options.refine_sigma_k * sigma,
+                                                       1e-6 * thr))
+            R, t, _ = kernels.refine_pose(R, t, m, n, mask, spherical,
+                                          options.refine_iterations, scale)
             refined = True
             best_cost, best_e2 = kernels.msac_cost_one(R, t, m, n, th2, spherical, True)
     inl = best_e2 < th2
