@@ -183,13 +183,18 @@ def translation_and_depths(R: np.ndarray, m: np.ndarray, n: np.ndarray
 
 
 def _real_part_aligned(x: np.ndarray) -> np.ndarray:
-    """Real part of complex vectors ``(..., D)`` after the phase that maximises its norm."""
-    a, b = x.real, x.imag
+    """Real part of complex vectors ``(M, 56)`` after the phase that maximises it.
+
+    The phase is chosen on the 16 read-off entries (the quaternion groups), so the
+    quaternion read from a complex solution is as real as a common phase can make it.
+    """
+    r = x[:, _READ.ravel()]
+    a, b = r.real, r.imag
     aa = np.sum(a * a, axis=-1)
     bb = np.sum(b * b, axis=-1)
     ab = np.sum(a * b, axis=-1)
     th = 0.5 * np.arctan2(2.0 * ab, aa - bb)
-    return np.cos(th)[..., None] * a + np.sin(th)[..., None] * b
+    return np.cos(th)[..., None] * x.real + np.sin(th)[..., None] * x.imag
 
 
 def null_space_batch(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -541,15 +546,17 @@ def _action_batch(m: np.ndarray, n: np.ndarray, rk: np.ndarray, prod: np.ndarray
 
 @nb.njit(**_NB)
 def _vectors_from_eig(nulls: np.ndarray, lam: np.ndarray, vec: np.ndarray, ok: np.ndarray,
-                      keep_complex: bool, ratio_max: float
+                      keep_complex: bool, ratio_max: float, rows: np.ndarray
                       ) -> tuple[np.ndarray, np.ndarray]:
-    """Phase-aligned real solution vectors ``(M, 56)`` and their sample index ``(M,)``."""
+    """Phase-aligned real read-off entries ``(M, 16)`` (rows ``rows`` of ``N c``) and the
+    sample index ``(M,)`` of every kept eigenvector."""
     B, ne = lam.shape
+    nr = rows.shape[0]
     cap = B * ne
-    xs = np.empty((cap, 56))
+    xs = np.empty((cap, nr))
     si = np.empty(cap, dtype=np.int64)
     k = 0
-    xc = np.empty(56, dtype=np.complex128)
+    xc = np.empty(nr, dtype=np.complex128)
     for b in range(B):
         if not ok[b]:
             continue
@@ -562,21 +569,26 @@ def _vectors_from_eig(nulls: np.ndarray, lam: np.ndarray, vec: np.ndarray, ok: n
             aa = 0.0
             bb = 0.0
             ab = 0.0
-            for r in range(56):
+            for r in range(nr):
                 s = 0.0j
+                row = rows[r]
                 for c in range(20):
-                    s += nulls[b, r, c] * vec[b, c, e]
+                    s += nulls[b, row, c] * vec[b, c, e]
                 xc[r] = s
                 aa += s.real * s.real
                 bb += s.imag * s.imag
                 ab += s.real * s.imag
             th = 0.5 * np.arctan2(2.0 * ab, aa - bb)
             ct, st = np.cos(th), np.sin(th)
-            for r in range(56):
+            for r in range(nr):
                 xs[k, r] = ct * xc[r].real + st * xc[r].imag
             si[k] = b
             k += 1
     return xs[:k].copy(), si[:k].copy()
+
+
+_READ_ROWS = _READ.ravel().copy()
+_READ_COMPACT = np.arange(16).reshape(4, 4)
 
 
 def hypotheses(m: np.ndarray, n: np.ndarray, *, keep_complex: bool = True,
@@ -601,5 +613,5 @@ def hypotheses(m: np.ndarray, n: np.ndarray, *, keep_complex: bool = True,
                                    template_pivot_tol)
     lam, vec = np.linalg.eig(act)
     xs, si = _vectors_from_eig(nulls, lam.astype(np.complex128), vec.astype(np.complex128),
-                               ok, keep_complex, complex_ratio_max)
-    return candidates_from_vectors(xs, si, m, n, _READ, twisted)
+                               ok, keep_complex, complex_ratio_max, _READ_ROWS)
+    return candidates_from_vectors(xs, si, m, n, _READ_COMPACT, twisted)

@@ -450,10 +450,11 @@ def translation_cheirality(R: np.ndarray, ms: np.ndarray, ns: np.ndarray,
 def candidates_from_vectors(x: np.ndarray, sample: np.ndarray, ms: np.ndarray, ns: np.ndarray,
                             read: np.ndarray, twisted: bool
                             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Cheiral poses from real degree-5 solution vectors ``x`` ``(M, 56)``.
+    """Cheiral poses from real solution vectors ``x`` ``(M, D)`` (degree-5 monomials, or
+    just the read-off entries).
 
     The quaternion is read off the group ``v^4 (w, x, y, z)`` of largest norm (``read``
-    ``(4, 4)`` indices), then R, t and cheirality on sample ``sample[k]`` of rays
+    ``(4, 4)`` column indices into ``x``), then R, t and cheirality on sample ``sample[k]`` of rays
     ``ms``, ``ns`` ``(B, 5, 3)``. With ``twisted`` the twisted pair ``(2tt^T - I) R`` is
     tried too. Returns ``(K, 3, 3)`` R, ``(K, 3)`` t, ``(K,)`` sample index (cheiral only).
     """
