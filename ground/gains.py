@@ -35,6 +35,7 @@ from __future__ import annotations
 import json
 import math
 import time
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -383,20 +384,23 @@ def _solve_cvxpy(prob: _Problem, solvers: Sequence[str] = ("CLARABEL", "SCS")
     p = prob.F.shape[1]
     blocks, sizes = _reduced_operators(prob)
     trace_vec = np.array([prob.real_trace(prob.F[:, c]) for c in range(p)])
+    # Homogeneous form of "maximise lambda_min at fixed trace": minimise the trace subject to
+    # Q^H L Q >= I (strictly feasible, which Clarabel needs); _finish rescales the trace.
     y = cp.Variable(p)
-    t = cp.Variable()
-    cons = [trace_vec @ y == prob.target_trace]
+    cons = []
     for B, k in zip(blocks, sizes, strict=True):
         S = cp.reshape(B @ y, (k, k), order="F")
-        cons.append(0.5 * (S + S.T) - t * np.eye(k) >> 0)
-    problem = cp.Problem(cp.Maximize(t), cons)
+        cons.append(0.5 * (S + S.T) - np.eye(k) >> 0)
+    problem = cp.Problem(cp.Minimize(trace_vec @ y), cons)
     last = "no solver ran"
     for name in solvers:
         if name not in cp.installed_solvers():
             last = f"{name} not installed"
             continue
         try:
-            problem.solve(solver=name)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)  # "may be inaccurate": checked
+                problem.solve(solver=name)
         except cp.error.SolverError as exc:
             last = f"{name}: {exc}"
             continue
@@ -505,7 +509,7 @@ def _lbfgs(fun: object, x: np.ndarray, max_iter: int = 150, memory: int = 12,
     return x
 
 
-def _solve_eig(prob: _Problem, tol: float = 2e-3) -> tuple[np.ndarray, str]:
+def _solve_eig(prob: _Problem, tol: float = 5e-3) -> tuple[np.ndarray, str]:
     """Maximise lambda_min over the edge weights on the trace-normalised hyperplane.
 
     Soft-min continuation: the sharpness ``beta`` grows as ``c / lambda`` so the soft-min's
@@ -540,10 +544,10 @@ def _solve_eig(prob: _Problem, tol: float = 2e-3) -> tuple[np.ndarray, str]:
             g = g - cn * (cn @ g)
             return -f, -g
 
-        zvec = _lbfgs(fun, zvec, max_iter=150)
+        zvec = _lbfgs(fun, zvec, max_iter=100)
         zvec = zvec - cn * (cn @ zvec)
         new = prob.min_eig(prob.F @ (y0 + zvec))
-        done = stage >= 2 and new - lmin < tol * max(new, 1e-12)
+        done = stage >= 1 and new - lmin < tol * max(new, 1e-12)
         lmin = max(new, lmin)
         lam_ref = max(lmin, 0.02 * scale)
         if done:
@@ -625,11 +629,12 @@ def eigen_checks(A: np.ndarray, shape: np.ndarray, dim: int) -> tuple[float, flo
     return resid, float(ev[-1]), Nq.shape[1]
 
 
-def _finish(prob: _Problem, w: np.ndarray, solver: str, t0: float, eps: float) -> GainDesign:
+def _finish(prob: _Problem, w: np.ndarray, solver: str, t0: float, eps: float,
+            factor: float | None = None) -> GainDesign:
     tr = prob.real_trace(w)
     if not tr > 0:
         raise GainDesignError(f"no positive design found; {_diagnose(prob, w)}")
-    w = w * (prob.target_trace / tr)
+    w = w * (prob.target_trace / tr if factor is None else factor)
     lam = prob.min_eig(w) * prob.n_eigs / prob.target_trace
     if lam <= eps:
         raise GainDesignError(f"lambda_star = {lam:.3g} <= {eps:g}: {_diagnose(prob, w)}")
@@ -642,6 +647,18 @@ def _finish(prob: _Problem, w: np.ndarray, solver: str, t0: float, eps: float) -
                       lambda_star=float(min(lam, 1.0)), solver=solver,
                       solve_time_s=time.perf_counter() - t0, kernel_dim=kdim,
                       eig_kernel_residual=resid, eig_max_nonkernel=top, eig_ok=bool(ok))
+
+
+def _single_thread_blas():  # noqa: ANN202
+    """Small eigenproblems run fastest on one BLAS thread, and much faster than with
+    oversubscribed threads on a loaded machine (measured 4x at n = 100 on 2 busy cores)."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # optional: without it the solver is just slower
+        import contextlib
+
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
 
 
 def design_gains(shape: object, adjacency: object, *, dim: int | None = None,
@@ -670,7 +687,8 @@ def design_gains(shape: object, adjacency: object, *, dim: int | None = None,
     elif solver in ("clarabel", "scs"):
         w, used = _solve_cvxpy(prob, (solver.upper(),))
     elif solver == "eig":
-        w, used = _solve_eig(prob)
+        with _single_thread_blas():
+            w, used = _solve_eig(prob)
     else:
         raise GainDesignError(f"unknown solver {solver!r} (auto, cvxpy, clarabel, scs, eig)")
     return _finish(prob, w, used, t0, eps)
@@ -717,23 +735,22 @@ def design_switching_gains(shape: object, adjacencies: Sequence[object], *,
         if pr.dead_agents or np.any(a.sum(axis=1) < 2):
             raise GainDesignError(f"graph {s} infeasible: {_diagnose(pr, None)}")
         probs.append(pr)
-    t = cp.Variable()
+    tau = cp.Variable()
     ys = [cp.Variable(pr.F.shape[1]) for pr in probs]
     cons = []
     for pr, y in zip(probs, ys, strict=True):
         blocks, sizes = _reduced_operators(pr)
         c = np.array([pr.real_trace(pr.F[:, j]) for j in range(pr.F.shape[1])])
-        cons.append(c @ y == pr.target_trace)
+        cons.append(c @ y <= tau)
         for B, k in zip(blocks, sizes, strict=True):
             S = cp.reshape(B @ y, (k, k), order="F")
-            cons.append(0.5 * (S + S.T) - t * np.eye(k) >> 0)
+            cons.append(0.5 * (S + S.T) - np.eye(k) >> 0)
     # Shared rows: edge (i, l) weight equal across graphs s, r where N_i^s == N_i^r.
     for s in range(len(probs)):
         for r in range(s + 1, len(probs)):
             ps, pr_ = probs[s], probs[r]
             es = {tuple(e): k for k, e in enumerate(ps.edges.tolist())}
             er = {tuple(e): k for k, e in enumerate(pr_.edges.tolist())}
-            nb_s = [set(np.nonzero(ps.F.any(axis=1))[0])]  # noqa: F841 (kept simple below)
             for i in range(ps.n):
                 ni_s = {b for a, b in es if a == i} | {a for a, b in es if b == i}
                 ni_r = {b for a, b in er if a == i} | {a for a, b in er if b == i}
@@ -745,11 +762,13 @@ def design_switching_gains(shape: object, adjacencies: Sequence[object], *,
                     idx_s = [2 * ks, 2 * ks + 1] + ([2 * ps.m + ks] if ps.dim == 3 else [])
                     idx_r = [2 * kr, 2 * kr + 1] + ([2 * pr_.m + kr] if pr_.dim == 3 else [])
                     cons.append(ps.F[idx_s] @ ys[s] == pr_.F[idx_r] @ ys[r])
-    problem = cp.Problem(cp.Maximize(t), cons)
+    problem = cp.Problem(cp.Minimize(tau), cons)
     used = None
     for name in ("CLARABEL", "SCS"):
         try:
-            problem.solve(solver=name)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)
+                problem.solve(solver=name)
         except cp.error.SolverError:
             continue
         if problem.status in ("optimal", "optimal_inaccurate"):
@@ -758,9 +777,10 @@ def design_switching_gains(shape: object, adjacencies: Sequence[object], *,
     if used is None:
         raise GainDesignError(f"joint design failed (status {problem.status})")
     designs = []
+    factor = probs[0].target_trace / float(tau.value)  # one factor keeps rows shared
     for pr, y in zip(probs, ys, strict=True):
         w = pr.F @ y.value
-        designs.append(_finish(pr, w, used, t0, eps))
+        designs.append(_finish(pr, w, used, t0, eps, factor=factor))
     lam = min(dsg.lambda_star for dsg in designs)
     return SwitchingGainDesign(designs=tuple(designs), lambda_star=lam, solver=used,
                                solve_time_s=time.perf_counter() - t0)
