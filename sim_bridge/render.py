@@ -29,8 +29,9 @@ R_ENU_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 
 NEAR_M = 0.1
 FAR_M = 12000.0
-MAX_ANISO = 8  # texture taps along the pixel footprint's major axis (both backends)
+MAX_ANISO = 4  # texture taps along the pixel footprint's major axis (both backends)
 TREE_RADIUS_M = 400.0  # trees are drawn up to this distance from the camera
+TREE_LOD_M = 120.0  # beyond this, trees use a low-poly mesh
 
 
 def camera_pose_from_vehicle(pos_enu: np.ndarray, roll_rad: float, pitch_rad: float,
@@ -62,6 +63,14 @@ class Renderer(Protocol):
         ...
 
     def close(self) -> None: ...
+
+
+def anisotropic_taps(R_world_cam: np.ndarray) -> int:
+    """Texture taps per pixel for a camera orientation (the same rule in both backends):
+    1 for cameras within 35 deg of straight down (footprints nearly round), else
+    :data:`MAX_ANISO`."""
+    down = -float(np.asarray(R_world_cam)[2, 2])  # cos of the optical axis' angle to nadir
+    return 1 if down > math.cos(math.radians(35.0)) else MAX_ANISO
 
 
 def _check_pose(cam_pos_world: np.ndarray, R_world_cam: np.ndarray, K: np.ndarray,
@@ -159,8 +168,9 @@ class CVRenderer:
         ly = np.hypot(duy, dvy)
         major = np.maximum(lx, ly)
         minor = np.minimum(lx, ly)
-        taps = np.clip(np.ceil(major / np.maximum(minor, 1e-6)), 1, MAX_ANISO)
-        rho = np.maximum(major / MAX_ANISO, minor)
+        ntaps = anisotropic_taps(R)
+        taps = np.full(major.shape, float(ntaps))
+        rho = np.maximum(major / ntaps, minor)
         level = np.clip(np.log2(np.maximum(rho, 1e-9)), 0.0, len(self._mips) - 1.001)
         level = np.where(np.isfinite(level), level, len(self._mips) - 1.001)
         major_u = np.where(lx > ly, dux, duy)
@@ -267,14 +277,15 @@ void main() {
     vec2 major_uv = lx > ly ? gx : gy;
     float major = max(lx, ly);
     float minor = max(min(lx, ly), 1e-6);
-    float taps = clamp(ceil(major / minor), 1.0, MAX_ANISO);
-    float lod = log2(max(max(major / MAX_ANISO, minor), 1e-6));
+    // TAPS is a compile-time constant (one program per tap count): llvmpipe runs any
+    // data-dependent or uniform-bounded loop to its maximum
+    float ntaps = float(TAPS);
+    float lod = log2(max(max(major / ntaps, minor), 1e-6));
     float a = 0.0;
-    for (int k = 0; k < int(MAX_ANISO); k++) {
-        if (float(k) >= taps) break;
-        a += textureLod(albedo, t + major_uv * ((float(k) + 0.5) / taps - 0.5), lod).r;
+    for (int k = 0; k < TAPS; k++) {
+        a += textureLod(albedo, t + major_uv * ((float(k) + 0.5) / ntaps - 0.5), lod).r;
     }
-    a /= taps;
+    a /= ntaps;
     vec3 n = vec3(0.0, 0.0, 1.0);
     if (relief != 0) {
         float dx = (hgt(wxy + vec2(1.0, 0.0)) - hgt(wxy - vec2(1.0, 0.0))) * 0.5;
@@ -410,24 +421,33 @@ class GLRenderer:
         self._heights.filter = (moderngl.LINEAR, moderngl.LINEAR)
         self._heights.repeat_x = self._heights.repeat_y = True
 
-        self._tprog = ctx.program(vertex_shader=_TERRAIN_VS, fragment_shader=_TERRAIN_FS)
         xy, idx = _polar_grid()
         self._tvbo = ctx.buffer(xy.tobytes())
         self._tibo = ctx.buffer(idx.tobytes())
-        self._tvao = ctx.vertex_array(self._tprog, [(self._tvbo, "2f", "local_xy")],
-                                      index_buffer=self._tibo, index_element_size=4)
-        self._tprog["albedo"] = 0
-        self._tprog["heights"] = 1
-        self._tprog["tile_m"] = world.tile_m
-        self._tprog["tex_px"] = float(n)
-        self._tprog["relief"] = int(world.relief_m > 0)
+        self._tprogs = {}
+        self._tvaos = {}
+        for taps in sorted({1, MAX_ANISO}):
+            fs = _TERRAIN_FS.replace("#version 330", f"#version 330\nconst int TAPS = {taps};", 1)
+            prog = ctx.program(vertex_shader=_TERRAIN_VS, fragment_shader=fs)
+            prog["albedo"] = 0
+            prog["heights"] = 1
+            prog["tile_m"] = world.tile_m
+            prog["tex_px"] = float(n)
+            prog["relief"] = int(world.relief_m > 0)
+            self._tprogs[taps] = prog
+            self._tvaos[taps] = ctx.vertex_array(prog, [(self._tvbo, "2f", "local_xy")],
+                                                 index_buffer=self._tibo, index_element_size=4)
 
         self._rprog = ctx.program(vertex_shader=_TREE_VS, fragment_shader=_TREE_FS)
         conifer = np.concatenate([_prism(0.0, 0.3, 5, 0.0), _cone(0.2, 0.62, 1.0, 7, 1.0),
                                   _cone(0.5, 1.0, 0.7, 7, 1.0)])
         broad = np.concatenate([_prism(0.0, 0.5, 5, 0.0), _blob(0.68, 0.32 / 1.0)])
+        # far level of detail (beyond TREE_LOD_M): a few faces, no trunk
+        conifer_far = _cone(0.2, 1.0, 1.0, 4, 1.0)
+        broad_far = np.concatenate([_cone(0.68, 1.0, 1.0, 4, 1.0), _cone(0.68, 0.36, 1.0, 4,
+                                                                          1.0)])
         self._meshes = []
-        for mesh in (conifer, broad):
+        for mesh in (conifer, broad, conifer_far, broad_far):
             vbo = ctx.buffer(mesh.tobytes())
             ibuf = ctx.buffer(reserve=16, dynamic=True)
             vao = ctx.vertex_array(self._rprog, [
@@ -451,11 +471,11 @@ class GLRenderer:
 
     def _visible_trees(self, c: np.ndarray, R: np.ndarray, K: np.ndarray, width: int,
                        height: int) -> list[np.ndarray]:
-        """Per tree kind, ``(I, 6)`` float32 instance rows (offset xyz, h, r, albedo)."""
+        """``(I, 6)`` float32 instance rows (offset xyz, h, r, albedo) for (conifer, broadleaf)
+        near, then (conifer, broadleaf) far."""
         t = self.world.trees
-        out = [np.zeros((0, 6), np.float32), np.zeros((0, 6), np.float32)]
         if len(t) == 0:
-            return out
+            return [np.zeros((0, 6), np.float32)] * 4
         tile = self.world.tile_m
         k = int(math.ceil(TREE_RADIUS_M / tile)) + 1
         base = np.floor(c[:2] / tile)
@@ -480,8 +500,11 @@ class GLRenderer:
         keep &= np.abs(centre[:, 0]) * math.cos(half_w) - zc * math.sin(half_w) < rad
         keep &= np.abs(centre[:, 1]) * math.cos(half_h) - zc * math.sin(half_h) < rad
         rows = np.column_stack([xy, z, h, r, alb]).astype(np.float32)
-        for q in (0, 1):
-            out[q] = np.ascontiguousarray(rows[keep & (kind == q)])
+        near = d2 < TREE_LOD_M ** 2
+        out = []
+        for lod in (near, ~near):
+            for q in (0, 1):
+                out.append(np.ascontiguousarray(rows[keep & lod & (kind == q)]))
         return out
 
     def render(self, cam_pos_world: np.ndarray, R_world_cam: np.ndarray, K: np.ndarray,
@@ -499,16 +522,18 @@ class GLRenderer:
         Rcw = R.T.astype(np.float32)
         kvec = (float(Km[0, 0]), float(Km[1, 1]), float(Km[0, 2]), float(Km[1, 2]))
         tile = self.world.tile_m
-        for prog in (self._tprog, self._rprog):
+        taps = anisotropic_taps(R)
+        tprog = self._tprogs[taps]
+        for prog in (tprog, self._rprog):
             # GLSL mat3 is column-major: pass the transpose's bytes
             prog["R_cam_world"].write(np.ascontiguousarray(Rcw.T).tobytes())
             prog["kvec"] = kvec
             prog["size"] = (float(width), float(height))
-        self._tprog["cam_xy_mod"] = (float(np.mod(c[0], tile)), float(np.mod(c[1], tile)))
-        self._tprog["cam_z"] = float(c[2])
+        tprog["cam_xy_mod"] = (float(np.mod(c[0], tile)), float(np.mod(c[1], tile)))
+        tprog["cam_z"] = float(c[2])
         self._albedo.use(0)
         self._heights.use(1)
-        self._tvao.render(moderngl.TRIANGLES)
+        self._tvaos[taps].render(moderngl.TRIANGLES)
         for q, inst in enumerate(self._visible_trees(c, R, Km, width, height)):
             if len(inst) == 0:
                 continue
