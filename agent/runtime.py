@@ -302,10 +302,10 @@ class CoreConfig:
     max_yawspeed_dps: float = 30.0
     ground_timeout_s: float = 3.0  # ground silent this long -> lost
     reconnect_grace_s: float = 2.0
-    gate_m: float = 1.5  # outlier gate on a new fix vs the carried previous one ...
-    gate_frac: float = 0.3  # ... or this fraction of the distance, whichever is larger
+    gate_m: float = 1.0  # outlier gate on a new fix vs the carried previous one ...
+    gate_frac: float = 0.15  # ... or this fraction of the distance, whichever is larger
     gate_resets: int = 3  # this many outliers in a row are accepted
-    smoothing: float = 0.6  # weight of a new fix against the prediction
+    smoothing: float = 0.4  # weight of a new fix against the prediction
 
 
 class AgentCore:
@@ -775,7 +775,7 @@ class GainsController:
     FLIP = LEVEL_TO_SHAPE
 
     def __init__(self, gains_text: bytes, active: tuple[int, ...], vehicle_id: int,
-                 flight: FlightConfig, gain: float = 0.5, scale_gain: float = 0.15) -> None:
+                 flight: FlightConfig, gain: float = 0.4, scale_gain: float = 0.15) -> None:
         from ground.gains import loads_gains
 
         design = loads_gains(gains_text)

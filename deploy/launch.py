@@ -59,6 +59,7 @@ class LaunchOptions:
     drift: bool = False  # simulated vehicles report drifting, offset horizontal positions
     profiler: bool = True
     quiet: bool = False
+    port_offset: int = 0  # shift every Zenoh and MAVLink port (several swarms on one host)
     agent_args: tuple[str, ...] = ()
 
 
@@ -71,6 +72,15 @@ def effective_mission(opts: LaunchOptions) -> Mission:
     if opts.drift:
         d["sim"]["position_drift_mps"] = 0.5
         d["sim"]["position_offset_m"] = [250.0, -130.0]
+    if opts.port_offset:
+        off = int(opts.port_offset)
+        host, port = d["network"]["listen_base"].rsplit(":", 1)
+        d["network"]["listen_base"] = f"{host}:{int(port) + off}"
+        d["sim"]["mavlink_port_base"] = int(d["sim"]["mavlink_port_base"]) + off
+        for v in d["vehicles"]:
+            scheme_host, vport = v["mavlink"].rsplit(":", 1)
+            if v["mavlink"].startswith(("udpin://", "udpout://", "tcpin://", "tcpout://")):
+                v["mavlink"] = f"{scheme_host}:{int(vport) + off}"
     return parse_mission(d, source=m.source)
 
 
@@ -150,7 +160,8 @@ class Launcher:
                                     else "")
         child.proc = subprocess.Popen(child.argv, stdout=fh, stderr=subprocess.STDOUT,
                                       stdin=subprocess.DEVNULL, env=env,
-                                      start_new_session=True, cwd=root)
+                                      start_new_session=True, cwd=root,
+                                      preexec_fn=_default_signals)
         fh.close()
         child.started_s = time.monotonic()
         self.say(f"started {child.name} (pid {child.proc.pid})")
@@ -216,6 +227,7 @@ class Launcher:
             raise KeyboardInterrupt
 
         old = signal.signal(signal.SIGTERM, on_signal)
+        signal.signal(signal.SIGINT, signal.default_int_handler)  # even when started with &
         ground_rc: int | None = None
         interrupted = False
         try:
@@ -329,6 +341,14 @@ class Launcher:
         return 0 if ok else 1
 
 
+def _default_signals() -> None:
+    """In the child before exec: default SIGINT/SIGTERM dispositions. A launcher started in
+    the background has SIGINT ignored, and an ignored signal survives exec: the children
+    would then never see the SIGINT that asks them to finish and write their records."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
 def effective_speed(out: Path) -> float:
     try:
         return float(json.loads((out / "launch.json").read_text())["speed_factor"])
@@ -351,6 +371,8 @@ def _parser(prog: str) -> argparse.ArgumentParser:
     ap.add_argument("--drift", action="store_true",
                     help="simulated vehicles report drifting, offset horizontal positions")
     ap.add_argument("--no-profiler", action="store_true", help="do not start the profiler")
+    ap.add_argument("--port-offset", type=int, default=0, metavar="N",
+                    help="shift every Zenoh and MAVLink port by N (run several swarms)")
     ap.add_argument("--quiet", action="store_true")
     return ap
 
@@ -359,7 +381,8 @@ def _options(args: argparse.Namespace, mission: str) -> LaunchOptions:
     opts = LaunchOptions(mission=mission, speed=args.speed, headless=args.headless,
                          timeout_s=args.timeout, kill_agent=args.kill_agent,
                          kill_at_s=args.kill_at, drop_features=args.drop_features,
-                         drift=args.drift, profiler=not args.no_profiler, quiet=args.quiet)
+                         drift=args.drift, profiler=not args.no_profiler, quiet=args.quiet,
+                         port_offset=args.port_offset)
     if args.out is not None:
         opts = replace(opts, out=args.out)
     return opts
