@@ -54,8 +54,8 @@ SUBSCRIBER = textwrap.dedent("""
     with zenoh.open(conf) as s:
         sub = s.declare_subscriber("%s", on)
         print("ready", flush=True)
-        sys.stdin.readline()
-        print(count[0], count[1], flush=True)
+        while sys.stdin.readline().strip() == "count":
+            print(count[0], flush=True)
 """)
 
 
@@ -63,6 +63,12 @@ def _free_tcp_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def _subscriber_count(sub: subprocess.Popen) -> int:
+    sub.stdin.write("count\n")
+    sub.stdin.flush()
+    return int(sub.stdout.readline())
 
 
 def _take_off(sim: Simulator, altitude_m: float) -> None:
@@ -84,13 +90,14 @@ def _take_off(sim: Simulator, altitude_m: float) -> None:
             break
 
 
-def bench_vehicles(mission_name: str, seconds: float) -> dict:
+def bench_vehicles(mission_name: str, seconds: float, workers: int = 1) -> dict:
     mission = load_mission(mission_name)
     zport = _free_tcp_port()
     key = f"swarmsight/{mission.fleet}/@v1/sim/uav/*/camera/*"
     sub = subprocess.Popen([sys.executable, "-c", SUBSCRIBER % (f"tcp/127.0.0.1:{zport}", key)],
                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-    opts = SimOptions(render="worker", port_base=find_free_port_base(mission.n),
+    opts = SimOptions(render="worker", render_workers=workers,
+                      port_base=find_free_port_base(mission.n),
                       zenoh=ZenohSettings(listen=(f"tcp/127.0.0.1:{zport}",)))
     with Simulator(mission, opts) as sim:
         assert sub.stdout.readline().strip() == "ready"
@@ -99,20 +106,28 @@ def bench_vehicles(mission_name: str, seconds: float) -> dict:
         _take_off(sim, mission.flight.altitude_m)
         airborne = float(np.mean(sim._agl))
         time.sleep(1.0)  # let the subscriber connect
-        cpu0, w0 = time.process_time(), sim._worker.cpu_seconds()
+        for _ in range(200):  # deliver the frames queued while taking off
+            sim.poll_io()
+            if sim.render_backlog() == 0:
+                break
+            time.sleep(0.05)
+        sub_base = _subscriber_count(sub)
+        cpu0, w0 = time.process_time(), sim.render_worker_cpu_s()
         frames0 = sim.counters["frames"]
+        over0 = sim.counters.get("render_overrun", 0)
         sim.run(duration_s=seconds)
         cpu_main = time.process_time() - cpu0
-        cpu_worker = sim._worker.cpu_seconds() - w0
+        cpu_worker = sim.render_worker_cpu_s() - w0
         frames = sim.counters["frames"] - frames0
         summ = sim.summary()
         sim_s = sim._run_sim_s
         rtf = sim._run_sim_s / sim._run_wall_s
         backend = sim.render_backend
-        overruns = sim.counters.get("render_overrun", 0)
-    sub.stdin.write("\n")
+        overruns = sim.counters.get("render_overrun", 0) - over0
+        time.sleep(0.5)
+    got = _subscriber_count(sub) - sub_base
+    sub.stdin.write("quit\n")
     sub.stdin.flush()
-    got, nbytes = (int(x) for x in sub.stdout.readline().split())
     sub.wait(10)
     tx = sum(m["tx_bytes"] for m in summ["mavlink"])
     return {
@@ -123,7 +138,8 @@ def bench_vehicles(mission_name: str, seconds: float) -> dict:
         "sim_s": round(sim_s, 2), "frames_rendered": frames,
         "frames_expected": int(round(sim_s * sum(v.camera.rate_hz for v in mission.vehicles))),
         "frames_received_by_subscriber": got, "render_overruns": overruns,
-        "render_backend": backend, "mean_agl_m": round(airborne, 2),
+        "render_backend": backend, "render_workers": workers,
+        "mean_agl_m": round(airborne, 2),
         "mavlink_tx_bytes_per_s": int(tx / max(sim.t, 1e-9)),
         "camera": f"{mission.vehicles[0].camera.mount} {mission.vehicles[0].camera.width}x"
                   f"{mission.vehicles[0].camera.height} @ {mission.vehicles[0].camera.rate_hz} Hz",
@@ -202,8 +218,10 @@ def main(argv: list[str] | None = None) -> int:
     render_ms, render_extra, features = bench_render(world, views, 2 if args.quick else 5)
     vehicles = {"3": bench_vehicles("triangle3", seconds), "9": bench_vehicles("grid9", seconds)}
     v3, v9 = vehicles["3"], vehicles["9"]
+    v9w2 = bench_vehicles("grid9", seconds, workers=2)
     result = {
         "vehicles": vehicles,
+        "vehicles_9_two_render_workers": v9w2,
         "render_ms": render_ms,
         "features": features,
         "render": render_extra,

@@ -25,6 +25,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="MAVLink UDP port of vehicle 0 (vehicle i uses base + i)")
     ap.add_argument("--render", choices=["worker", "inline", "off"], default="worker",
                     help="render cameras in a worker process (default), inline, or not at all")
+    ap.add_argument("--render-workers", type=int, default=1,
+                    help="render processes in worker mode (default 1)")
     ap.add_argument("--backend", choices=["auto", "gl", "cv"], default=None,
                     help="renderer backend (default: mission sim.render_backend)")
     ap.add_argument("--duration", type=float, default=None,
@@ -51,6 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     zenoh_settings = None if args.no_zenoh else settings_from_args(args, mission.network.mode)
     opts = SimOptions(out_dir=Path(args.out) if args.out else None, speed_factor=args.speed,
                       port_base=args.port_base, render=args.render,
+                      render_workers=args.render_workers,
                       render_backend=args.backend, zenoh=zenoh_settings)
     stop = threading.Event()
 

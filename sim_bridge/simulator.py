@@ -53,6 +53,7 @@ class SimOptions:
     speed_factor: float | None = None  # overrides mission.sim.speed_factor
     port_base: int | None = None  # overrides the vehicles' MAVLink ports (base + i)
     render: str = "worker"  # worker | inline | off
+    render_workers: int = 1  # render processes (worker mode); frames go to the least busy
     render_backend: str | None = None  # overrides mission.sim.render_backend
     zenoh: Any = None  # protocol.zenoh_config.ZenohSettings, or None for no Zenoh
     seed: int = 0  # sensor-noise seed offset
@@ -222,7 +223,7 @@ class Simulator:
         self.truth_period = 1.0 / sim.truth_rate_hz
         self._next_truth = 0.0
         self.recorder = None
-        self._worker = None
+        self._workers: list = []
         self._renderer = None
         self._pending: dict[int, tuple[_Camera, Frame]] = {}
         self._rid = 0
@@ -262,7 +263,10 @@ class Simulator:
         if self.opt.render == "worker":
             from sim_bridge.render_worker import RenderWorker
 
-            self._worker = RenderWorker(sim.world_seed, backend)
+            if not 1 <= self.opt.render_workers <= 8:
+                raise ValueError("render_workers must be in 1..8")
+            self._workers = [RenderWorker(sim.world_seed, backend)
+                             for _ in range(self.opt.render_workers)]
             self.render_backend = "worker"
         elif self.opt.render == "inline":
             self._renderer = create_renderer(self.world, backend)
@@ -291,14 +295,22 @@ class Simulator:
         for ep in self.endpoints:
             ep.close()
 
+    def render_worker_cpu_s(self) -> float:
+        """CPU seconds used so far by the render processes."""
+        return sum(w.cpu_seconds() for w in self._workers)
+
+    def render_backlog(self) -> int:
+        """Frames submitted to render processes and not yet delivered."""
+        return sum(w.pending for w in self._workers)
+
     def wait_render_ready(self, timeout_s: float = 120.0) -> bool:
         """Block until the render worker is up (True at once for inline/off rendering)."""
-        if self._worker is None:
-            return True
-        ok = self._worker.wait_ready(timeout_s)
-        if ok:
-            self.render_backend = self._worker.backend
-        return ok
+        deadline = time.monotonic() + timeout_s
+        for w in self._workers:
+            if not w.wait_ready(max(0.0, deadline - time.monotonic())):
+                return False
+            self.render_backend = w.backend
+        return True
 
     def close(self) -> None:
         """Stop rendering, close sockets and Zenoh, flush the truth record and summary."""
@@ -306,9 +318,10 @@ class Simulator:
             return
         self._closed = True
         summary = self.summary()
-        if self._worker is not None:
-            summary["render_worker_cpu_s"] = self._worker.cpu_seconds()
-            self._worker.close()
+        if self._workers:
+            summary["render_worker_cpu_s"] = self.render_worker_cpu_s()
+            for w in self._workers:
+                w.close()
         if self._renderer is not None:
             self._renderer.close()
         self._close_endpoints()
@@ -444,8 +457,7 @@ class Simulator:
         cpu0 = time.process_time()
         next_clock = 0.0
         socks = [ep.sock for ep in self.endpoints]
-        if self._worker is not None:
-            socks.append(self._worker)
+        socks.extend(self._workers)
         lag_resets = 0
         while not stop.is_set():
             if duration_s is not None and self.t - t0 >= duration_s:
@@ -502,8 +514,8 @@ class Simulator:
                 queue, self._control_queue = self._control_queue, []
             for raw in queue:
                 self._apply_control(raw)
-        if self._worker is not None:
-            for rid, img in self._worker.results():
+        for w in self._workers:
+            for rid, img in w.results():
                 item = self._pending.pop(rid, None)
                 if item is not None:
                     cam, meta = item
@@ -584,17 +596,19 @@ class Simulator:
             cam.seq += 1
             if cam.frozen and cam.last_image is not None:
                 self._deliver(cam, meta, cam.last_image)
-            elif self._worker is not None:
-                if not self._worker.ready:
+            elif self._workers:
+                ready = [w for w in self._workers if w.ready]
+                if not ready:
                     self.counters["camera_not_ready"] += 1
                     continue
-                self.render_backend = self._worker.backend
-                if self._worker.pending >= 2 * len(self.cameras):
+                worker = min(ready, key=lambda w: w.pending)
+                self.render_backend = worker.backend
+                if worker.pending >= 2:  # it is behind: drop this frame, never queue up lag
                     self.counters["render_overrun"] += 1
                     continue
                 self._rid += 1
                 self._pending[self._rid] = (cam, meta)
-                self._worker.submit(self._rid, c, R, cam.K, cam.width, cam.height)
+                worker.submit(self._rid, c, R, cam.K, cam.width, cam.height)
             elif self._renderer is not None:
                 t0 = time.perf_counter()
                 img = self._renderer.render(c, R, cam.K, cam.width, cam.height)
