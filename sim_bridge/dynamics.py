@@ -122,6 +122,17 @@ def wrap_pi(a: np.ndarray) -> np.ndarray:
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of ``(N, 3)`` arrays (np.cross is slow for small N)."""
+    return np.column_stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1],
+                            a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+                            a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]])
+
+
+def _norm_rows(a: np.ndarray) -> np.ndarray:
+    return np.sqrt(np.einsum("ij,ij->i", a, a))
+
+
 def _clip_norm_xy(vec: np.ndarray, limit: float) -> np.ndarray:
     nrm = np.hypot(vec[:, 0], vec[:, 1])
     scale = np.minimum(1.0, limit / np.maximum(nrm, 1e-9))
@@ -167,15 +178,15 @@ def step(s: QuadState, sp: Setpoints, prm: QuadParams, dt: float, p_est: np.ndar
     fz = np.minimum(f[:, 2], -0.1 * G)  # never ask for downward thrust
     fxy = f[:, :2]
     max_xy = -fz * np.tan(prm.tilt_max_rad)
-    nxy = np.linalg.norm(fxy, axis=1)
+    nxy = np.hypot(fxy[:, 0], fxy[:, 1])
     fxy = fxy * np.minimum(1.0, max_xy / np.maximum(nxy, 1e-9))[:, None]
     f = np.column_stack([fxy, fz])
-    b3 = -f / np.linalg.norm(f, axis=1, keepdims=True)
+    b3 = -f / _norm_rows(f)[:, None]
     yaw = s.att[:, 2]
     xc = np.column_stack([np.cos(yaw), np.sin(yaw), np.zeros_like(yaw)])
-    b2 = np.cross(b3, xc)
-    b2 /= np.linalg.norm(b2, axis=1, keepdims=True)
-    b1 = np.cross(b2, b3)
+    b2 = _cross(b3, xc)
+    b2 /= _norm_rows(b2)[:, None]
+    b1 = _cross(b2, b3)
     roll_des = np.arctan2(b2[:, 2], b3[:, 2])
     pitch_des = -np.arcsin(np.clip(b1[:, 2], -1.0, 1.0))
 
@@ -207,7 +218,7 @@ def step(s: QuadState, sp: Setpoints, prm: QuadParams, dt: float, p_est: np.ndar
     # ---- translation
     R = rotation_ned_body(s.att)
     air = s.v - wind_ned
-    speed = np.linalg.norm(air, axis=1, keepdims=True)
+    speed = _norm_rows(air)[:, None]
     acc = -s.thrust[:, None] * R[:, :, 2] + np.array([0.0, 0.0, G]) \
         - prm.drag_linear * air - prm.drag_quadratic * speed * air
     # ground reaction: resting vehicles are held unless the rotors lift them

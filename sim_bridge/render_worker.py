@@ -56,10 +56,16 @@ class RenderWorker:
 
     @property
     def ready(self) -> bool:
-        """True once the worker has reported its backend (non-blocking check)."""
-        if not self._ready and self._proc.is_alive() and self._conn.poll():
-            tag, self.backend = self._conn.recv()
-            self._ready = tag == "ready"
+        """True once the worker has reported its backend and while it lives (non-blocking)."""
+        if self._ready and not self._proc.is_alive():
+            self._ready = False
+            self.backend = "dead"
+        try:
+            if not self._ready and self._proc.is_alive() and self._conn.poll():
+                tag, self.backend = self._conn.recv()
+                self._ready = tag == "ready"
+        except (EOFError, OSError):
+            self._ready = False
         return self._ready
 
     def wait_ready(self, timeout_s: float) -> bool:
@@ -78,17 +84,24 @@ class RenderWorker:
 
     def submit(self, rid: Any, cam_pos: np.ndarray, R: np.ndarray, K: np.ndarray, width: int,
                height: int) -> None:
-        self._conn.send((rid, np.asarray(cam_pos).tolist(), np.asarray(R).tolist(),
-                         np.asarray(K).tolist(), int(width), int(height)))
-        self.pending += 1
+        try:
+            self._conn.send((rid, np.asarray(cam_pos).tolist(), np.asarray(R).tolist(),
+                             np.asarray(K).tolist(), int(width), int(height)))
+            self.pending += 1
+        except (OSError, BrokenPipeError):
+            self._ready = False
 
     def results(self) -> list[tuple[Any, bytes]]:
         out: list[tuple[Any, bytes]] = []
         if not self.ready:
             return out
-        while self.pending and self._conn.poll():
-            out.append(self._conn.recv())
-            self.pending -= 1
+        try:
+            while self.pending and self._conn.poll():
+                out.append(self._conn.recv())
+                self.pending -= 1
+        except (EOFError, OSError):
+            self._ready = False  # the worker died; the simulator carries on without frames
+            self.pending = 0
         return out
 
     def fileno(self) -> int:

@@ -204,8 +204,10 @@ class Simulator:
                 remote, bind = _parse_url(v.mavlink, v.id, self.opt.port_base)
                 ep = MavlinkEndpoint(v.id + 1, remote, bind)
                 self.endpoints.append(ep)
-                self.vehicles.append(Px4Vehicle(v.id, ep, self.origin[v.id],
-                                                takeoff_alt_m=2.5))
+                px = Px4Vehicle(v.id, ep, self.origin[v.id], takeoff_alt_m=2.5)
+                # MAVSDK drops a vehicle silent for ~3 wall seconds: keep >= 1 Hz wall
+                px.rates[0] = max(px.rates[0], 1.0 / self.speed)
+                self.vehicles.append(px)
         except Exception:
             self._close_endpoints()
             raise
