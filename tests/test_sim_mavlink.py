@@ -310,3 +310,33 @@ def test_vehicle_collisions_are_recorded(tmp_path) -> None:
     tr = read_truth(tmp_path / "truth.jsonl")
     ev = tr.events_of("vehicle_collision")
     assert ev and ev[0]["vehicles"] == [0, 1]
+
+
+def test_mission_fault_schedule_and_validation() -> None:
+    m = load_mission("triangle3")
+    faults = ({"kind": "drop_camera", "at_s": 0.4, "vehicle": 1, "duration_s": 1.2},
+              {"kind": "kill", "at_s": 1.0, "vehicle": 2})
+    m = replace(m, sim=replace(m.sim, faults=faults, gust_mps=1.0))
+    frames: list = []
+    opts = SimOptions(render="inline", render_backend="gl", port_base=find_free_port_base(3),
+                      frame_sinks=[frames.append])
+    try:
+        sim = Simulator(m, opts)
+    except Exception as exc:  # EGL unavailable: the CV fallback is tested elsewhere
+        pytest.skip(f"no GL renderer: {exc}")
+    with sim:
+        sim.advance(3.0)
+        assert not sim.alive[2] and sim.alive[:2].all()
+        stamps = {i: [f.stamp_us for f in frames if f.vehicle_id == i] for i in range(3)}
+        assert len(stamps[0]) == 5  # 2 Hz, first capture after one period
+        # vehicle 1's camera was dark from 0.4 s to 1.6 s, then came back
+        assert all(not 400_000 < t < 1_600_000 for t in stamps[1]) and max(stamps[1]) > 1.6e6
+        assert max(stamps[2]) < 1_000_000  # dead after 1.0 s
+        f = frames[0]
+        assert f.image.shape == (240, 320) and f.K[0, 0] == pytest.approx(160.0)
+    bad = replace(m, sim=replace(m.sim, faults=({"kind": "kill", "at_s": 1.0, "vehicle": 9},)))
+    with pytest.raises(ValueError, match=r"sim.faults\[0\].vehicle"):
+        Simulator(bad, SimOptions(render="off", port_base=find_free_port_base(3)))
+    bad = replace(m, sim=replace(m.sim, faults=({"kind": "melt", "at_s": 1.0, "vehicle": 0},)))
+    with pytest.raises(ValueError, match=r"sim.faults\[0\].kind"):
+        Simulator(bad, SimOptions(render="off", port_base=find_free_port_base(3)))

@@ -127,3 +127,37 @@ def test_sim_process_frames_faults_and_shutdown(sim_process) -> None:
     summary = json.loads((out / "sim_summary.json").read_text())
     assert summary["achieved_rtf"] > 0.5
     assert summary["frames_per_camera"][1] >= 2
+
+
+def test_sigint_shutdown_flushes_record(tmp_path) -> None:
+    out = tmp_path / "run2"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "deploy.cli", "sim", "--mission", "grid9", "--out", str(out),
+         "--port-base", str(find_free_port_base(9)), "--render", "off", "--no-zenoh"],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        start_new_session=True)
+    try:
+        first = proc.stdout.readline()
+        assert "9 vehicles" in first, first
+        time.sleep(2.0)
+        proc.send_signal(signal.SIGINT)
+        rest, _ = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 0, rest
+    tr = read_truth(out / "truth.jsonl")
+    assert tr.events[-1]["event"] == "shutdown" and len(tr.t) >= 20
+    assert tr.pos_enu.shape[1] == 9
+    assert json.loads((out / "sim_summary.json").read_text())["achieved_rtf"] > 0.3
+
+
+def test_bad_mission_and_options_fail_cleanly(tmp_path) -> None:
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("name: x\nformation: {shape: [[0, 0]], graph: complete}\nvehicles: []\n")
+    r = subprocess.run([sys.executable, "-m", "deploy.cli", "sim", "--mission", str(bad)],
+                       cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1 and "invalid mission" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "deploy.cli", "sim", "--mission", "triangle3",
+                        "--speed", "0"], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
