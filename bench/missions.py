@@ -13,8 +13,8 @@ Scenarios:
 - ``triangle3_drift``: the simulator reports drifting, offset horizontal positions; the
   result must not change (the agents never use horizontal position).
 - ``triangle3_drop20``: 20% loss on every feature stream.
-- ``grid9_kill``: kill -9 one agent mid-formation; the others must stay collision-free and
-  hold or re-form.
+- ``triangle3_kill`` / ``grid9_kill``: kill -9 one agent mid-formation; the others must stay
+  collision-free and hold (default) or re-form.
 ``--quick`` runs ``triangle3`` only.
 """
 
@@ -36,6 +36,7 @@ SCENARIOS: dict[str, dict] = {
     "grid9": {"mission": "grid9"},
     "triangle3_drift": {"mission": "triangle3", "drift": True},
     "triangle3_drop20": {"mission": "triangle3", "drop_features": 0.2},
+    "triangle3_kill": {"mission": "triangle3", "kill_agent": 2, "kill_at_s": 4.0},
     "grid9_kill": {"mission": "grid9", "kill_agent": 4, "kill_at_s": 30.0},
 }
 

@@ -74,6 +74,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--timeout", type=float, default=None,
                     help="wall-clock limit in seconds (default: from the mission)")
     ap.add_argument("--quiet", action="store_true", help="no live status lines")
+    ap.add_argument("--reform-on-loss", action="store_true",
+                    help="when a vehicle is lost in flight, redesign the gains for the rest "
+                         "(>= 3) and re-form, instead of holding and landing")
     add_zenoh_arguments(ap)
     args = ap.parse_args(argv)
     try:
@@ -90,7 +93,8 @@ def main(argv: list[str] | None = None) -> int:
     cfg = GroundConfig(converge_error=fl.converge_error, converge_hold_s=fl.converge_hold_s / 1.0,
                        formation_timeout_s=fl.mission_timeout_s / speed,
                        takeoff_timeout_s=max(60.0, fl.takeoff_timeout_s) / speed,
-                       landing_timeout_s=90.0 / speed, auto_start=not args.no_auto_start)
+                       landing_timeout_s=90.0 / speed, auto_start=not args.no_auto_start,
+                       reform_on_loss=args.reform_on_loss)
     settings = settings_from_args(args, default_mode=mission.network.mode).with_endpoints(
         listen=[mission.network.ground_endpoint])
     timeout = args.timeout or (fl.mission_timeout_s + 3 * 90.0) / speed + 60.0

@@ -175,6 +175,7 @@ class GroundConfig:
     ack_timeout_s: float = 15.0
     report_timeout_s: float = 5.0
     auto_start: bool = True
+    reform_on_loss: bool = False  # redesign gains for the rest (>= 3) instead of holding
 
 
 class MissionCore:
@@ -273,13 +274,17 @@ class MissionCore:
         airborne = self.phase in (MissionPhase.TAKEOFF, MissionPhase.FORMATION,
                                   MissionPhase.HOLD)
         # participants lost
+        hold_for_loss = False
         for i in self.active:
             if i not in alive and i not in self.lost and self.phase != MissionPhase.WAIT_AGENTS:
                 self.lost.add(i)
                 events.append(f"vehicle {i} lost")
-                if airborne and len([j for j in self.active if j not in self.lost]) >= 2:
-                    redesign = tuple(j for j in self.active if j not in self.lost)
+                rest = tuple(j for j in self.active if j not in self.lost)
+                if airborne and self.cfg.reform_on_loss and len(rest) >= 3:
+                    redesign = rest
                     self._redesign_pending = True
+                elif airborne:
+                    hold_for_loss = True
 
         # operator
         for op in operator:
@@ -303,6 +308,12 @@ class MissionCore:
             elif op:
                 events.append(f"operator: unknown command {op!r} (start, hold, land, abort)")
 
+        if hold_for_loss and self.phase in (MissionPhase.TAKEOFF, MissionPhase.FORMATION):
+            # no re-formation: everybody holds where it is (the lost vehicle's autopilot
+            # holds too), then the mission lands
+            self._issue("hold", t, out, alive)
+            self.result = f"vehicle {sorted(self.lost)} lost: held, then landed"
+            self._goto(MissionPhase.HOLD, t, events, "vehicle lost")
         ph = self.phase
         cfg = self.cfg
         if ph == MissionPhase.WAIT_AGENTS:
@@ -356,7 +367,8 @@ class MissionCore:
             down = all(i not in alive or (i in views and views[i].phase in ("landed", "ready"))
                        for i in self.active)
             if down or t - self._phase_since > cfg.landing_timeout_s:
-                self.success = self.converged and not self.result.startswith("aborted")
+                self.success = self.converged and not self.result.startswith(
+                    ("aborted", "vehicle"))
                 if not self.result:
                     self.result = "converged" if self.converged else "not converged"
                 self._goto(MissionPhase.DONE, t, events,

@@ -77,19 +77,36 @@ def test_wait_for_all_alive_and_gains_version() -> None:
     assert out.commands
 
 
-def test_lost_agent_triggers_redesign_and_restart() -> None:
-    core = MissionCore(3)
+def test_lost_agent_holds_then_lands_by_default() -> None:
+    core = MissionCore(3, GroundConfig(hold_after_converged_s=2.0))
     core.gains_ready(1, (0, 1, 2))
     run_to(core, 0.0, "ready")
     run_to(core, 5.0, "hover")
-    assert core.phase == MissionPhase.FORMATION
     out = core.step(6.0, frozenset({0, 1}), views("formation", 0.3, 6.0))
-    assert out.redesign_for == (0, 1) and any("vehicle 2 lost" in e for e in out.events)
-    core.gains_ready(2, (0, 1))
-    v = {0: AgentView("hover", math.nan, ("neighbour_lost:2",), 2, 20, 7.0),
-         1: AgentView("hover", math.nan, ("neighbour_lost:2",), 2, 20, 7.0)}
-    out = core.step(7.0, frozenset({0, 1}), v)
-    assert [c.name for c in out.commands] == ["start"]
+    assert out.redesign_for is None and [c.name for c in out.commands][-1] == "hold"
+    assert core.phase == MissionPhase.HOLD
+    out = core.step(8.5, frozenset({0, 1}), views("hover", math.nan, 8.5))
+    assert "land" in [c.name for c in out.commands]
+    core.step(20.0, frozenset({0, 1}), views("landed", math.nan, 20.0))
+    assert core.phase == MissionPhase.DONE and not core.success and "lost" in core.result
+
+
+def test_lost_agent_triggers_redesign_and_restart() -> None:
+    core = MissionCore(4, GroundConfig(reform_on_loss=True))
+    core.gains_ready(1, (0, 1, 2, 3))
+    every = frozenset(range(4))
+
+    def v4(phase, err=math.nan, t=0.0, gains=1, ids=range(4)):
+        return {i: AgentView(phase, err, (), gains, 20.0, t) for i in ids}
+
+    core.step(0.0, every, v4("ready"))
+    core.step(5.0, every, v4("hover"))
+    assert core.phase == MissionPhase.FORMATION
+    out = core.step(6.0, frozenset({0, 1, 2}), v4("formation", 0.3, 6.0))
+    assert out.redesign_for == (0, 1, 2) and any("vehicle 3 lost" in e for e in out.events)
+    core.gains_ready(2, (0, 1, 2))
+    out = core.step(7.0, frozenset({0, 1, 2}), v4("hover", t=7.0, gains=2, ids=range(3)))
+    assert "start" in [c.name for c in out.commands]
 
 
 def test_operator_abort_and_unknown() -> None:
