@@ -208,6 +208,24 @@ def null_space_batch(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return q[:, :, a.shape[1]:], rank_ratio
 
 
+def _least_squares_action(null: np.ndarray) -> np.ndarray:
+    """``(B, 20, 20)`` action of x/w on null bases ``(B, 56, 20)`` (least squares)."""
+    a0 = null[:, _MUL[0], :]  # w * (degree-4 monomials)
+    a1 = null[:, _MUL[1], :]  # x * (degree-4 monomials)
+    q0, r0 = np.linalg.qr(a0)
+    with np.errstate(all="ignore"):
+        try:
+            return np.linalg.solve(r0, np.swapaxes(q0, 1, 2) @ a1)
+        except np.linalg.LinAlgError:
+            out = np.full((null.shape[0], 20, 20), np.nan)
+            for b in range(null.shape[0]):
+                try:
+                    out[b] = np.linalg.solve(r0[b], q0[b].T @ a1[b])
+                except np.linalg.LinAlgError:
+                    pass
+            return out
+
+
 def solution_vectors(
     m: np.ndarray,
     n: np.ndarray,
@@ -234,10 +252,7 @@ def solution_vectors(
     coef /= np.maximum(np.linalg.norm(coef, axis=2, keepdims=True), 1e-300)
     null, rank_ratio = null_space_batch(degree5_system(coef))
     degenerate = ~(rank_ratio > rank_tol)
-    a0 = null[:, _MUL[0], :]  # w * (degree-4 monomials)
-    a1 = null[:, _MUL[1], :]  # x * (degree-4 monomials)
-    q0, r0 = np.linalg.qr(a0)
-    act = np.linalg.solve(r0, np.swapaxes(q0, 1, 2) @ a1)
+    act = _least_squares_action(null)
     ok = np.all(np.isfinite(act), axis=(1, 2))
     act[~ok] = 0.0
     lam, vec = np.linalg.eig(act)
@@ -343,106 +358,49 @@ _PROD_INDEX = np.array([[_INDEX4[tuple(ea + eb)] for eb in MONO2] for ea in MONO
 @nb.njit(**_NB)
 def _system_one(m: np.ndarray, n: np.ndarray, rk: np.ndarray, prod: np.ndarray,
                 mul: np.ndarray, pairs: np.ndarray, tri: np.ndarray, a: np.ndarray) -> None:
-    """Fill ``a`` (36, 56) with the degree-5 system of one sample of unit rays (5, 3)."""
-    num = np.zeros((10, 10))
-    den = np.zeros((10, 10))
-    for p in range(10):
+    """Fill ``a`` (36, 56) with the degree-5 system of one sample of unit rays (5, 3).
+
+    Loop bounds come from the array shapes on purpose: constant trip counts make LLVM
+    unroll these nests completely and compilation then takes tens of seconds.
+    """
+    npair, nmono, dim = pairs.shape[0], rk.shape[0], m.shape[1]
+    num = np.zeros((npair, nmono))
+    den = np.zeros((npair, nmono))
+    c = np.empty(dim)
+    d = np.empty(dim)
+    for p in range(npair):
         i, j = pairs[p, 0], pairs[p, 1]
-        c = np.array([m[i, 1] * m[j, 2] - m[i, 2] * m[j, 1],
-                      m[i, 2] * m[j, 0] - m[i, 0] * m[j, 2],
-                      m[i, 0] * m[j, 1] - m[i, 1] * m[j, 0]])
-        d = np.array([n[j, 1] * n[i, 2] - n[j, 2] * n[i, 1],
-                      n[j, 2] * n[i, 0] - n[j, 0] * n[i, 2],
-                      n[j, 0] * n[i, 1] - n[j, 1] * n[i, 0]])
-        for k in range(10):
+        c[0] = m[i, 1] * m[j, 2] - m[i, 2] * m[j, 1]
+        c[1] = m[i, 2] * m[j, 0] - m[i, 0] * m[j, 2]
+        c[2] = m[i, 0] * m[j, 1] - m[i, 1] * m[j, 0]
+        d[0] = n[j, 1] * n[i, 2] - n[j, 2] * n[i, 1]
+        d[1] = n[j, 2] * n[i, 0] - n[j, 0] * n[i, 2]
+        d[2] = n[j, 0] * n[i, 1] - n[j, 1] * n[i, 0]
+        for k in range(nmono):
             sn = 0.0
             sd = 0.0
-            for r in range(3):
-                for s in range(3):
-                    sn += rk[k, r, s] * n[j, r] * c[s]
-                    sd += rk[k, r, s] * d[r] * m[j, s]
+            for r in range(dim):
+                for q in range(dim):
+                    sn += rk[k, r, q] * n[j, r] * c[q]
+                    sd += rk[k, r, q] * d[r] * m[j, q]
             num[p, k] = sn
             den[p, k] = sd
     a[:, :] = 0.0
-    q4 = np.zeros(35)
-    for r in range(N_QUARTICS_USED):
+    nq4 = mul.shape[1]
+    nvar = mul.shape[0]
+    q4 = np.zeros(nq4)
+    for r in range(a.shape[0] // nvar):
         pij, pik = tri[r, 0], tri[r, 1]
         q4[:] = 0.0
-        for u in range(10):
-            for v in range(10):
+        for u in range(nmono):
+            for v in range(nmono):
                 q4[prod[u, v]] += num[pij, u] * den[pik, v] - den[pij, u] * num[pik, v]
         s = np.sqrt(np.sum(q4 * q4))
         if s > 0:
             q4 /= s
-        for v in range(4):
-            for c in range(35):
-                a[4 * r + v, mul[v, c]] = q4[c]
-
-
-@nb.njit(**_NB)
-def _null_space_gj(a: np.ndarray, null: np.ndarray, tol: float) -> bool:
-    """Null basis (56, 20) of ``a`` (36, 56) by Gauss-Jordan elimination (in place on a).
-
-    Row pivoting, with a column swap when the column has no usable pivot. Returns False
-    if the rank is below 36 (pivot below ``tol`` times the largest entry).
-    """
-    rows, cols = a.shape
-    perm = np.arange(cols)
-    scale = np.max(np.abs(a))
-    if not scale > 0:
-        return False
-    for k in range(rows):
-        p = k
-        best = abs(a[k, k])
-        for i in range(k + 1, rows):
-            v = abs(a[i, k])
-            if v > best:
-                best = v
-                p = i
-        if best < 1e-3 * scale:
-            # Search the remaining columns for a larger pivot.
-            bj = k
-            for j in range(k, cols):
-                for i in range(k, rows):
-                    v = abs(a[i, j])
-                    if v > best:
-                        best = v
-                        p = i
-                        bj = j
-            if bj != k:
-                for i in range(rows):
-                    tmp = a[i, k]
-                    a[i, k] = a[i, bj]
-                    a[i, bj] = tmp
-                tj = perm[k]
-                perm[k] = perm[bj]
-                perm[bj] = tj
-        if best < tol * scale:
-            return False
-        if p != k:
-            for j in range(k, cols):
-                tmp = a[k, j]
-                a[k, j] = a[p, j]
-                a[p, j] = tmp
-        inv = 1.0 / a[k, k]
-        for j in range(k + 1, cols):
-            a[k, j] *= inv
-        a[k, k] = 1.0
-        for i in range(rows):
-            if i == k:
-                continue
-            f = a[i, k]
-            if f != 0.0:
-                for j in range(k + 1, cols):
-                    a[i, j] -= f * a[k, j]
-                a[i, k] = 0.0
-    nfree = cols - rows
-    null[:, :] = 0.0
-    for j in range(nfree):
-        for i in range(rows):
-            null[perm[i], j] = -a[i, rows + j]
-        null[perm[rows + j], j] = 1.0
-    return True
+        for v in range(nvar):
+            for c4 in range(nq4):
+                a[nvar * r + v, mul[v, c4]] = q4[c4]
 
 
 @nb.njit(**_NB)
@@ -455,19 +413,21 @@ def _template_action(a: np.ndarray, basis: np.ndarray, elim: np.ndarray, target:
     columns along, gives ``v_elim = -F v_basis``. Fails (returns False) when a pivot falls
     below ``pivot_tol`` times the largest entry, which signals an ill-conditioned template.
     """
-    w = np.empty((36, 56))
-    for r in range(36):
-        for c in range(36):
+    ne, nbas = elim.shape[0], basis.shape[0]  # 36, 20 (runtime bounds: see _system_one)
+    ncol = ne + nbas
+    w = np.empty((a.shape[0], ncol))
+    for r in range(ne):
+        for c in range(ne):
             w[r, c] = a[r, elim[c]]
-        for c in range(20):
-            w[r, 36 + c] = a[r, basis[c]]
-    scale = np.max(np.abs(w[:, :36]))
+        for c in range(nbas):
+            w[r, ne + c] = a[r, basis[c]]
+    scale = np.max(np.abs(w[:, :ne]))
     if not scale > 0:
         return False
-    for k in range(36):
+    for k in range(ne):
         p = k
         best = abs(w[k, k])
-        for i in range(k + 1, 36):
+        for i in range(k + 1, ne):
             v = abs(w[i, k])
             if v > best:
                 best = v
@@ -475,28 +435,28 @@ def _template_action(a: np.ndarray, basis: np.ndarray, elim: np.ndarray, target:
         if best < pivot_tol * scale:
             return False
         if p != k:
-            for j in range(k, 56):
+            for j in range(k, ncol):
                 tmp = w[k, j]
                 w[k, j] = w[p, j]
                 w[p, j] = tmp
         inv = 1.0 / w[k, k]
-        for j in range(k + 1, 56):
+        for j in range(k + 1, ncol):
             w[k, j] *= inv
-        for i in range(36):
+        for i in range(ne):
             if i == k:
                 continue
             f = w[i, k]
             if f != 0.0:
-                for j in range(k + 1, 56):
+                for j in range(k + 1, ncol):
                     w[i, j] -= f * w[k, j]
     # Basis (56, 20): identity on basis monomials, -F on the eliminated ones.
     null[:, :] = 0.0
-    for c in range(20):
+    for c in range(nbas):
         null[basis[c], c] = 1.0
-    for r in range(36):
-        for c in range(20):
-            null[elim[r], c] = -w[r, 36 + c]
-    for i in range(20):
+    for r in range(ne):
+        for c in range(nbas):
+            null[elim[r], c] = -w[r, ne + c]
+    for i in range(nbas):
         j = target[i]
         if is_basis[j]:
             act[i, :] = 0.0
@@ -508,40 +468,26 @@ def _template_action(a: np.ndarray, basis: np.ndarray, elim: np.ndarray, target:
 
 @nb.njit(**_NB)
 def _action_batch(m: np.ndarray, n: np.ndarray, rk: np.ndarray, prod: np.ndarray,
-                  mul: np.ndarray, pairs: np.ndarray, tri: np.ndarray, tol: float,
-                  basis: np.ndarray, elim: np.ndarray, target: np.ndarray, pos: np.ndarray,
+                  mul: np.ndarray, pairs: np.ndarray, tri: np.ndarray, basis: np.ndarray,
+                  elim: np.ndarray, target: np.ndarray, pos: np.ndarray,
                   is_basis: np.ndarray, pivot_tol: float
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Action matrices ``(B, 20, 20)`` of x/w, null bases ``(B, 56, 20)``, ok flags ``(B,)``.
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Template action matrices ``(B, 20, 20)``, bases ``(B, 56, 20)``, ok flags ``(B,)``.
 
-    Template first; where it is ill-conditioned, a pivoted Gauss-Jordan null space and a
-    35x20 least-squares action (basis-independent, robust) instead.
+    Also returns the ``(B, 36, 56)`` systems so that samples whose template is
+    ill-conditioned (ok False) can take the least-squares route in numpy.
     """
     B = m.shape[0]
     act = np.zeros((B, 20, 20))
     nulls = np.zeros((B, 56, 20))
+    systems = np.empty((B, 36, 56))
     ok = np.zeros(B, dtype=np.bool_)
-    a = np.empty((36, 56))
-    a0 = np.empty((35, 20))
-    a1 = np.empty((35, 20))
     for b in range(B):
-        _system_one(m[b], n[b], rk, prod, mul, pairs, tri, a)
-        if pivot_tol > 0.0 and _template_action(a, basis, elim, target, pos, is_basis,
-                                                act[b], nulls[b], pivot_tol):
+        _system_one(m[b], n[b], rk, prod, mul, pairs, tri, systems[b])
+        if _template_action(systems[b], basis, elim, target, pos, is_basis, act[b],
+                            nulls[b], pivot_tol):
             ok[b] = np.all(np.isfinite(act[b]))
-            continue
-        if not _null_space_gj(a, nulls[b], tol):
-            continue
-        qn = nulls[b]
-        for c in range(35):
-            a0[c] = qn[mul[0, c]]
-            a1[c] = qn[mul[1, c]]
-        q0, r0 = np.linalg.qr(a0)
-        x = np.linalg.solve(r0, np.ascontiguousarray(q0.T) @ a1)
-        if np.all(np.isfinite(x)):
-            act[b] = x
-            ok[b] = True
-    return act, nulls, ok
+    return act, nulls, ok, systems
 
 
 @nb.njit(**_NB)
@@ -608,9 +554,18 @@ def hypotheses(m: np.ndarray, n: np.ndarray, *, keep_complex: bool = True,
 
     m = np.ascontiguousarray(m / np.linalg.norm(m, axis=2, keepdims=True))
     n = np.ascontiguousarray(n / np.linalg.norm(n, axis=2, keepdims=True))
-    act, nulls, ok = _action_batch(m, n, R_BASIS, _PROD_INDEX, _MUL, PAIRS, _TRI_PAIRS,
-                                   rank_tol, _BASIS, _ELIM, _ACTION_TARGET, _POS, _IS_BASIS,
-                                   template_pivot_tol)
+    act, nulls, ok, systems = _action_batch(m, n, R_BASIS, _PROD_INDEX, _MUL, PAIRS,
+                                            _TRI_PAIRS, _BASIS, _ELIM, _ACTION_TARGET, _POS,
+                                            _IS_BASIS, template_pivot_tol)
+    bad = np.nonzero(~ok)[0]
+    if len(bad):
+        # Ill-conditioned template: orthonormal null space (QR) and least-squares action.
+        null, rank_ratio = null_space_batch(systems[bad])
+        a_ls = _least_squares_action(null)
+        good = (rank_ratio > rank_tol) & np.all(np.isfinite(a_ls), axis=(1, 2))
+        act[bad[good]] = a_ls[good]
+        nulls[bad[good]] = null[good]
+        ok[bad[good]] = True
     lam, vec = np.linalg.eig(act)
     xs, si = _vectors_from_eig(nulls, lam.astype(np.complex128), vec.astype(np.complex128),
                                ok, keep_complex, complex_ratio_max, _READ_ROWS)

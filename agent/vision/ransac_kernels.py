@@ -261,6 +261,39 @@ def _normal_equations(R: np.ndarray, t: np.ndarray, Bt: np.ndarray, m: np.ndarra
 
 
 @nb.njit(**_NB)
+def _solve_small(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Solve a small dense system by Gaussian elimination with partial pivoting.
+
+    Returns zeros if the matrix is singular (the LM loop then rejects the step).
+    """
+    n = A.shape[0]
+    M = A.copy()
+    x = b.copy()
+    for k in range(n):
+        p = k
+        for i in range(k + 1, n):
+            if abs(M[i, k]) > abs(M[p, k]):
+                p = i
+        if M[p, k] == 0.0:
+            return np.zeros(n)
+        if p != k:
+            for j in range(n):
+                M[k, j], M[p, j] = M[p, j], M[k, j]
+            x[k], x[p] = x[p], x[k]
+        for i in range(k + 1, n):
+            f = M[i, k] / M[k, k]
+            for j in range(k, n):
+                M[i, j] -= f * M[k, j]
+            x[i] -= f * x[k]
+    for k in range(n - 1, -1, -1):
+        acc = x[k]
+        for j in range(k + 1, n):
+            acc -= M[k, j] * x[j]
+        x[k] = acc / M[k, k]
+    return x
+
+
+@nb.njit(**_NB)
 def refine_pose(R: np.ndarray, t: np.ndarray, m: np.ndarray, n: np.ndarray,
                 mask: np.ndarray, spherical: bool, iterations: int, loss_scale: float = 0.0
                 ) -> tuple[np.ndarray, np.ndarray, float]:
@@ -283,7 +316,9 @@ def refine_pose(R: np.ndarray, t: np.ndarray, m: np.ndarray, n: np.ndarray,
             A = H.copy()
             for k in range(5):
                 A[k, k] += lam * (H[k, k] + 1e-12)
-            step = -np.linalg.solve(A, g)
+            step = _solve_small(A, g)
+            for k in range(5):
+                step[k] = -step[k]
             R_new = _rodrigues(step[:3]) @ R
             t_new = t + step[3] * Bt[0] + step[4] * Bt[1]
             t_new /= math.sqrt(t_new[0] ** 2 + t_new[1] ** 2 + t_new[2] ** 2)
@@ -299,8 +334,8 @@ def refine_pose(R: np.ndarray, t: np.ndarray, m: np.ndarray, n: np.ndarray,
             lam *= 10.0
         if not improved or rel < 1e-10:
             break
-    u, _, vt = np.linalg.svd(R)
-    return u @ vt, t, cost
+    # Rodrigues increments keep R orthonormal to rounding; no re-projection needed.
+    return R, t, cost
 
 
 @nb.njit(**_NB)
@@ -390,8 +425,8 @@ def smallest_eigvec_sym3(C: np.ndarray, out: np.ndarray) -> None:
         s = 1.0 / math.sqrt(nz)
         out[0], out[1], out[2] = z0 * s, z1 * s, z2 * s
     else:
-        _, vec = np.linalg.eigh(C)
-        out[:] = vec[:, 0]
+        # C is a multiple of the identity: every direction is as good.
+        out[0], out[1], out[2] = 0.0, 0.0, 1.0
 
 
 @nb.njit(**_NB)
@@ -502,53 +537,25 @@ def candidates_from_vectors(x: np.ndarray, sample: np.ndarray, ms: np.ndarray, n
 
 
 @nb.njit(**_NB)
-def rotation_hypotheses(ms: np.ndarray, ns: np.ndarray, max_angle: float
-                        ) -> tuple[np.ndarray, np.ndarray]:
-    """Rotation-only hypotheses for samples of unit rays ``(B, P, 3)`` with no parallax.
-
-    A sample qualifies when a rotation alone maps every ``m_i`` to ``n_i`` within
-    ``max_angle`` (radians): pairwise angles are compared first (cheap), then a Kabsch
-    fit is checked. ``t`` is the least-squares one of that rotation (unreliable by
-    nature). Returns ``R (K, 3, 3)``, ``t (K, 3)``.
-    """
+def rotation_consistent(ms: np.ndarray, ns: np.ndarray, max_angle: float) -> np.ndarray:
+    """``(B,)`` bool: samples of unit rays ``(B, P, 3)`` whose pairwise ray angles agree
+    between the views within ``2 max_angle`` (necessary for a rotation-only explanation)."""
     B, P = ms.shape[0], ms.shape[1]
-    Rs = np.empty((B, 3, 3))
-    ts = np.empty((B, 3))
-    k = 0
-    cmax = math.cos(max_angle)
+    out = np.zeros(B, dtype=np.bool_)
     for b in range(B):
         m = ms[b]
         n = ns[b]
         ok = True
         for i in range(P):
             for j in range(i + 1, P):
-                am = math.acos(min(1.0, max(-1.0, m[i] @ m[j])))
-                an = math.acos(min(1.0, max(-1.0, n[i] @ n[j])))
+                am = math.acos(min(1.0, max(-1.0, m[i, 0] * m[j, 0] + m[i, 1] * m[j, 1]
+                                            + m[i, 2] * m[j, 2])))
+                an = math.acos(min(1.0, max(-1.0, n[i, 0] * n[j, 0] + n[i, 1] * n[j, 1]
+                                            + n[i, 2] * n[j, 2])))
                 if abs(am - an) > 2.0 * max_angle:
                     ok = False
                     break
             if not ok:
                 break
-        if not ok:
-            continue
-        H = np.zeros((3, 3))
-        for i in range(P):
-            for r in range(3):
-                for c in range(3):
-                    H[r, c] += n[i, r] * m[i, c]
-        u, _, vt = np.linalg.svd(H)
-        R = u @ vt
-        if np.linalg.det(R) < 0:
-            u[:, 2] *= -1.0
-            R = u @ vt
-        for i in range(P):
-            rm = R @ m[i]
-            if rm @ n[i] < cmax:
-                ok = False
-                break
-        if not ok:
-            continue
-        Rs[k] = R
-        translation_cheirality(R, m, n, ts[k])
-        k += 1
-    return Rs[:k].copy(), ts[:k].copy()
+        out[b] = ok
+    return out

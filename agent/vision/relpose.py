@@ -216,6 +216,8 @@ def _estimate(m: np.ndarray, n: np.ndarray, thr: float, *, spherical: bool,
     npts = len(m)
     if not (_spread_ok(m) and _spread_ok(n)):
         return _failure(npts, "all points identical: no geometry")
+    m = np.ascontiguousarray(m)
+    n = np.ascontiguousarray(n)
     rng = np.random.default_rng(options.seed)
     th2 = thr * thr
     mu = m / np.linalg.norm(m, axis=1, keepdims=True)
@@ -233,7 +235,7 @@ def _estimate(m: np.ndarray, n: np.ndarray, thr: float, *, spherical: bool,
         ms_unit, ns_unit = mu[idx], nu[idx]
         Rs, ts, _ = quest.hypotheses(ms, ns, keep_complex=options.keep_complex,
                                      complex_ratio_max=options.complex_ratio_max)
-        rot_R, rot_t = kernels.rotation_hypotheses(ms_unit, ns_unit, 3.0 * thr)
+        rot_R, rot_t = _rotation_hypotheses(ms_unit, ns_unit, 3.0 * thr)
         if len(rot_R):
             Rs = np.concatenate([Rs, rot_R])
             ts = np.concatenate([ts, rot_t])
@@ -293,6 +295,25 @@ def _angles(R: np.ndarray, m: np.ndarray, n: np.ndarray) -> np.ndarray:
     rm = rm / np.linalg.norm(rm, axis=-1, keepdims=True)
     nn = n / np.linalg.norm(n, axis=-1, keepdims=True)
     return np.arctan2(np.linalg.norm(np.cross(rm, nn), axis=-1), np.sum(rm * nn, axis=-1))
+
+
+def _rotation_hypotheses(ms: np.ndarray, ns: np.ndarray, max_angle: float
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation-only hypotheses for samples (unit rays ``(B, 5, 3)``) without parallax.
+
+    The 5-point system loses rank there; a Kabsch rotation and its least-squares ``t``
+    (unreliable by nature) are the fallback. Returns ``(K, 3, 3)``, ``(K, 3)``.
+    """
+    cand = kernels.rotation_consistent(ms, ns, max_angle)
+    if not np.any(cand):
+        return np.zeros((0, 3, 3)), np.zeros((0, 3))
+    Rr = quest.rotation_only_batch(ms[cand], ns[cand])
+    keep = np.max(_angles(Rr, ms[cand], ns[cand]), axis=1) < max_angle
+    if not np.any(keep):
+        return np.zeros((0, 3, 3)), np.zeros((0, 3))
+    Rr = Rr[keep]
+    t, _, _ = quest.translation_and_depths(Rr, ms[cand][keep], ns[cand][keep])
+    return Rr, t
 
 
 def _is_pure_rotation(R: np.ndarray, m: np.ndarray, n: np.ndarray, thr: float) -> bool:
