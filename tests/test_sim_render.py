@@ -137,3 +137,41 @@ def test_world_is_matchable_down_and_forward(world: World) -> None:
                 assert len(sift.detect(img)) >= 300, (r.backend, alt, mount, x, y)
     finally:
         r.close()
+
+
+def _relative_pose_errors(r, c1, R1, c2, R2) -> tuple[int, float, float]:
+    """SIFT + ratio test + 5-point MAGSAC between two renders; (inliers, rot err deg,
+    translation direction err deg) against the known poses."""
+    sift = cv2.SIFT_create()
+    a = r.render(c1, R1, K, 320, 240)
+    b = r.render(c2, R2, K, 320, 240)
+    k1, d1 = sift.detectAndCompute(a, None)
+    k2, d2 = sift.detectAndCompute(b, None)
+    good = [m for m, n in cv2.BFMatcher().knnMatch(d1, d2, k=2) if m.distance < 0.8 * n.distance]
+    x1 = np.float64([k1[g.queryIdx].pt for g in good])
+    x2 = np.float64([k2[g.trainIdx].pt for g in good])
+    E, mask = cv2.findEssentialMat(x1, x2, K, cv2.USAC_MAGSAC, 0.999, 1.0)
+    _, R, t, _ = cv2.recoverPose(E, x1, x2, K, mask=mask)
+    R21 = R2.T @ R1  # camera 1 -> camera 2 (OpenCV frames)
+    t21 = R2.T @ (c1 - c2)
+    t21 /= np.linalg.norm(t21)
+    rot = math.degrees(math.acos(np.clip((np.trace(R.T @ R21) - 1) / 2, -1, 1)))
+    tdir = math.degrees(math.acos(np.clip(float(t.ravel() @ t21), -1, 1)))
+    return int(mask.sum()), rot, tdir
+
+
+def test_rendered_pairs_give_correct_essential_matrix_poses(world: World) -> None:
+    """Relief and trees make the 5-point method work on rendered pairs (6-10 m baselines)."""
+    r = create_renderer(world, "auto")
+    try:
+        for x, y in ((37.0, 55.0), (-410.0, 230.0)):
+            g = world.ground_height(x, y)
+            for alt, mount, off in ((20.0, 90.0, (6.0, 2.0)), (40.0, 30.0, (6.0, 8.0))):
+                c1, R1 = camera_pose_from_vehicle(np.array([x, y, g + alt]), 0, 0, 0.3, mount)
+                c2, R2 = camera_pose_from_vehicle(
+                    np.array([x + off[0], y + off[1], g + alt + 0.5]), 0.03, 0.05, 0.4, mount)
+                inliers, rot, tdir = _relative_pose_errors(r, c1, R1, c2, R2)
+                assert inliers >= 100, (x, y, mount)
+                assert rot < 1.0 and tdir < 3.0, (x, y, mount, rot, tdir)
+    finally:
+        r.close()
