@@ -1218,6 +1218,8 @@ class VisionLink:
         if frame is not None:
             self._own_frame(frame)
             busy = True
+        self.shell.vision_stats["dropped_fault"] = sum(ib.dropped_fault
+                                                       for ib in self.inboxes.values())
         for j, inbox in self.inboxes.items():
             items = inbox.drain()
             if not items:
