@@ -154,3 +154,15 @@ def test_rejects_bad_shapes() -> None:
         quest.solve_batch(np.zeros((2, 4, 3)), np.zeros((2, 4, 3)))
     with pytest.raises(ValueError):
         quest.solve_batch(np.zeros((2, 5, 3)), np.zeros((3, 5, 3)))
+
+
+def test_least_squares_fallback_matches_template() -> None:
+    # template_pivot_tol=1 rejects every template: all samples take the QR/least-squares
+    # route, which must give the same solutions.
+    m, n, probs = _samples(9, 30)
+    Ra, ta, sa = quest.hypotheses(m, n)
+    Rb, tb, sb = quest.hypotheses(m, n, template_pivot_tol=1.0)
+    rot_a, _ = _best_errors(Ra, ta, sa, probs)
+    rot_b, _ = _best_errors(Rb, tb, sb, probs)
+    assert np.max(rot_a) < 1e-5 and np.max(rot_b) < 1e-5
+    assert abs(len(Ra) - len(Rb)) <= 2

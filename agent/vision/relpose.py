@@ -8,17 +8,20 @@ Convention: ``X_cam2 = R @ X_cam1 + t`` (OpenCV camera frames), ``t`` a unit vec
 - :func:`estimate_relative_pose_bearings` takes ``(N, 3)`` bearing vectors (any central
   camera) and a threshold in radians (tangent-plane Sampson error on the unit sphere).
 
-Pipeline: batches of random 5-point samples -> all QuEst candidates (real and filtered
-real parts of complex solutions, plus twisted pairs) -> cheirality on the sample -> MSAC
-score on every point -> local optimisation of each new best (LM on the inliers,
-re-threshold, repeat) -> adaptive stopping on the best inlier ratio -> final LM
-refinement -> per-point depths for inliers. No peer library is used at run time.
+Pipeline: batches of random 5-point samples -> all QuEst candidates (real and
+phase-aligned real parts of complex solutions, plus twisted pairs; compiled fast path
+:func:`agent.vision.quest.hypotheses`) and rotation-only candidates for samples without
+parallax -> cheirality on the sample -> MSAC score on every point (points behind a
+camera count as outliers) -> local optimisation of each new best (LM on the Sampson
+error of the inliers, re-threshold, repeat) -> adaptive stopping on the best inlier
+ratio -> final LM refinement (Cauchy loss) -> per-point depths for inliers. No peer
+library is used at run time.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -89,6 +92,7 @@ class RelativePose:
     score: final MSAC cost (sum over points of min(err^2, thr^2), normalised units).
     pure_rotation: the inliers are explained by the rotation alone (no usable parallax),
     so ``t`` and the depths are not reliable.
+    refined: the final nonlinear refinement ran.
     """
 
     ok: bool
@@ -103,7 +107,6 @@ class RelativePose:
     score: float = math.inf
     pure_rotation: bool = False
     refined: bool = False
-    extra: dict = field(default_factory=dict)
 
     @property
     def depths(self) -> np.ndarray:
