@@ -1027,16 +1027,20 @@ class AgentShell:
         return out
 
     # ---------------------------------------------------------------- main loop
-    async def run(self, max_runtime_s: float | None = None) -> int:
-        import asyncio
-        import threading
-
+    def open_inputs(self) -> None:
+        """Presence token and watchers, ground command and status subscriptions."""
         tr, k = self.transport, self.keys
         tr.declare_token(k.alive_uav(self.vid))
         self._presence = tr.watch_presence(k.alive_uav_all)
         self._ground_presence = tr.watch_presence(k.alive_ground)
         self._cmd_inbox = tr.subscribe(k.command, maxsize=64)
         self._gstatus_inbox = tr.subscribe(k.ground_status, maxsize=16)
+
+    async def run(self, max_runtime_s: float | None = None) -> int:
+        import asyncio
+        import threading
+
+        self.open_inputs()
         self.log(f"connecting to the autopilot on {self.autopilot.url}")
         while not self._stop.is_set():
             try:
