@@ -86,7 +86,7 @@ def _take_off(sim: Simulator, altitude_m: float) -> None:
                                           nan, nan, nan), sim.t)
     for _ in range(int(altitude_m / 1.5 + 15)):
         sim.advance(1.0, poll=False)
-        if np.all(sim._agl > altitude_m - 1.5):
+        if np.all(sim.agl_m > altitude_m - 1.5):
             break
 
 
@@ -104,7 +104,7 @@ def bench_vehicles(mission_name: str, seconds: float, workers: int = 1) -> dict:
         if not sim.wait_render_ready(180):
             raise RuntimeError("render worker did not start")
         _take_off(sim, mission.flight.altitude_m)
-        airborne = float(np.mean(sim._agl))
+        airborne = float(np.mean(sim.agl_m))
         time.sleep(1.0)  # let the subscriber connect
         for _ in range(200):  # deliver the frames queued while taking off
             sim.poll_io()
@@ -115,13 +115,13 @@ def bench_vehicles(mission_name: str, seconds: float, workers: int = 1) -> dict:
         cpu0, w0 = time.process_time(), sim.render_worker_cpu_s()
         frames0 = sim.counters["frames"]
         over0 = sim.counters.get("render_overrun", 0)
-        sim.run(duration_s=seconds)
+        run = sim.run(duration_s=seconds)
         cpu_main = time.process_time() - cpu0
         cpu_worker = sim.render_worker_cpu_s() - w0
         frames = sim.counters["frames"] - frames0
         summ = sim.summary()
-        sim_s = sim._run_sim_s
-        rtf = sim._run_sim_s / sim._run_wall_s
+        sim_s = run["sim_s"]
+        rtf = run["rtf"]
         backend = sim.render_backend
         overruns = sim.counters.get("render_overrun", 0) - over0
         time.sleep(0.5)

@@ -67,7 +67,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"swarmsight sim: {mission.name}, {mission.n} vehicles, MAVLink ports "
                   f"{ports}, render {sim.render_backend}, speed {sim.speed:g}", flush=True)
             t0 = time.monotonic()
-            sim.run(stop, duration_s=args.duration)
+            def status(st: dict) -> None:
+                print("swarmsight sim: " + " ".join(f"{k}={v}" for k, v in st.items()),
+                      flush=True)
+
+            sim.run(stop, duration_s=args.duration, on_status=status)
             summary = sim.summary()
             print(f"swarmsight sim: stopped at t={sim.t:.2f} s after "
                   f"{time.monotonic() - t0:.1f} s wall, achieved RTF "

@@ -449,10 +449,16 @@ class Simulator:
             if poll and self.steps % self.ctrl_every == 0:
                 self.poll_io()
 
-    def run(self, stop: threading.Event | None = None, duration_s: float | None = None) -> None:
+    def run(self, stop: threading.Event | None = None, duration_s: float | None = None,
+            on_status: Callable[[dict[str, Any]], None] | None = None,
+            status_every_s: float = 10.0) -> dict[str, float]:
         """Real-time loop (times the speed factor) until ``stop`` is set or ``duration_s``
-        simulated seconds have passed."""
+        simulated seconds have passed. ``on_status`` gets a small dict every
+        ``status_every_s`` wall seconds. Returns ``{"sim_s", "wall_s", "rtf", "cpu_s"}``
+        of this run (``cpu_s``: this process; render workers: :meth:`render_worker_cpu_s`).
+        """
         stop = stop or threading.Event()
+        next_status = time.monotonic() + status_every_s
         wall0 = time.monotonic()
         self._wall0 = wall0
         self._t_run0 = t0 = self.t
@@ -480,6 +486,11 @@ class Simulator:
             if now >= next_clock:
                 next_clock = now + 1.0 / CLOCK_HZ
                 self._publish_clock(now)
+            if on_status is not None and now >= next_status:
+                next_status = now + status_every_s
+                on_status({"t": round(self.t, 2), "rtf": round(self.achieved_rtf, 3),
+                           "frames": self.counters["frames"], "lag_resets": lag_resets,
+                           "render_overruns": self.counters.get("render_overrun", 0)})
             wait = (self.t + self.dt - t0) / self.speed + wall0 - time.monotonic()
             if wait > 0:
                 try:
@@ -490,6 +501,14 @@ class Simulator:
         self.counters["run_cpu_s_x1000"] += int(1000 * (time.process_time() - cpu0))
         self._run_wall_s = time.monotonic() - self._wall0
         self._run_sim_s = self.t - t0
+        return {"sim_s": self._run_sim_s, "wall_s": self._run_wall_s,
+                "rtf": self._run_sim_s / self._run_wall_s if self._run_wall_s > 0 else 0.0,
+                "cpu_s": time.process_time() - cpu0}
+
+    @property
+    def agl_m(self) -> np.ndarray:
+        """``(N,)`` true heights above the terrain (m) at the last control tick (truth)."""
+        return self._agl.copy()
 
     @property
     def achieved_rtf(self) -> float:
