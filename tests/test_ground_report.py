@@ -1,0 +1,66 @@
+"""Report metrics on a synthetic truth record with known answers."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from deploy.mission import load_mission
+from ground.report import Truth, compute_report, formation_error, true_relative_level
+
+
+def _flight() -> Truth:
+    m = load_mission("triangle3")
+    shape = np.asarray(m.formation.shape)
+    t = np.arange(0.0, 100.0, 0.1)
+    start = np.array([[0.0, 0.0], [4.0, 0.0], [8.0, 0.0]])
+    c, s = math.cos(0.7), math.sin(0.7)
+    goal = (shape - shape.mean(0)) @ np.array([[c, s], [-s, c]]) * 1.2 + [4.0, 3.0]
+    pos = np.zeros((len(t), 3, 3))
+    agl = np.zeros((len(t), 3))
+    for k, tk in enumerate(t):
+        f = np.clip((tk - 20.0) / 20.0, 0, 1)  # formation from 20 s to 40 s
+        pos[k, :, :2] = (1 - f) * start + f * goal
+        agl[k] = np.clip(tk - 0.0, 0, 20) if tk < 80 else max(0.0, 20 - (tk - 80) * 2)
+    pos[:, :, 2] = agl
+    yaw = np.tile([0.1, -1.0, 2.0], (len(t), 1))
+    return Truth(t, pos, yaw, agl, ({"event": "vehicle_collision", "t": 1.0},), 0.97)
+
+
+def test_report_metrics_known_answers() -> None:
+    m = load_mission("triangle3")
+    truth = _flight()
+    # two exact estimates and one 10% off
+    k = 300  # t = 30 s
+    q01 = true_relative_level(truth.pos_enu[k, 0], truth.yaw_ned[k, 0], truth.pos_enu[k, 1])
+    q02 = true_relative_level(truth.pos_enu[k, 0], truth.yaw_ned[k, 0], truth.pos_enu[k, 2])
+    fixes = {0: [{"j": 1, "stamp_us": 30_000_000, "x": q01[0], "y": q01[1]},
+                 {"j": 2, "stamp_us": 30_000_000, "x": q02[0], "y": q02[1]},
+                 {"j": 2, "stamp_us": 30_000_000, "x": 1.1 * q02[0], "y": 1.1 * q02[1]}]}
+    bw = {"links": {"uav0->uav1": {"total": {"peak_wire_bytes_1s": 2500}},
+                    "uav1->uav0": {"total": {"peak_wire_bytes_1s": 4100}}}}
+    rep, series = compute_report(m, truth, [{"kind": "result", "success": True,
+                                             "result": "converged"}], fixes, bw)
+    assert rep["converged"] is True
+    assert rep["altitude_reached_s"] == 19.0  # within 1 m of 20 m
+    # the error falls below 5% shortly before 40 s; from altitude that is ~20 s
+    assert 15.0 < rep["convergence_time_s"] < 21.0
+    assert rep["final_formation_error"] < 1e-6
+    assert rep["landing_started_s"] == 81.1
+    assert rep["collisions"] == 1
+    assert rep["max_link_wire_kbps"] == 4.1
+    assert rep["real_time_factor"] == 0.97
+    assert rep["estimates"] == 3 and rep["estimate_error_med"] == 0.0
+    assert abs(rep["estimate_error_p90"] - 0.08) < 1e-3
+    assert len(series["err"]) == len(truth.t_s)
+
+
+def test_formation_error_similarity_invariant_and_mirror_sensitive() -> None:
+    shape = np.array([[0.0, 0.0], [6.0, 0.0], [2.0, 5.0]])
+    rng = np.random.default_rng(0)
+    th = rng.uniform(-3, 3)
+    R = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
+    assert formation_error(3.0 * shape @ R.T + 7.0, shape) < 1e-12
+    mirrored = shape * [1.0, -1.0]
+    assert formation_error(mirrored, shape) > 0.3
