@@ -876,6 +876,7 @@ class AgentShell:
                                 buffering=1)
         self.drop_features = 0.0  # receive-side loss injected on the feature streams
         self.vision_ready = False
+        self.exit_code = 0
         self._tx_window: deque[tuple[float, int]] = deque()
         self._rx_window: deque[tuple[float, int]] = deque()
 
@@ -1003,9 +1004,15 @@ class AgentShell:
 
     # ---------------------------------------------------------------- vision thread
     def _vision_loop(self) -> None:
-        link = VisionLink(self)
         t0 = time.perf_counter()
-        link.warm_up()
+        try:
+            link = VisionLink(self)
+            link.warm_up()
+        except Exception as exc:  # cannot see: cannot fly formation; end the agent loudly
+            self.log(f"vision pipeline failed to start: {type(exc).__name__}: {exc}")
+            self.exit_code = 3
+            self._stop.set()
+            return
         self.vision_ready = True
         self.log(f"vision ready (warm-up {time.perf_counter() - t0:.1f} s)")
         while not self._stop.is_set():
@@ -1102,7 +1109,7 @@ class AgentShell:
             if self._record is not None:
                 self._record.close()
                 self._record = None
-        return 0
+        return self.exit_code
 
     def stop(self) -> None:
         self._stop.set()
