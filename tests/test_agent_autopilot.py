@@ -18,9 +18,14 @@ from deploy.mission import load_mission
 
 
 def test_takeoff_body_velocity_and_land() -> None:
+    from deploy.mission import parse_mission
     from sim_bridge.simulator import SimOptions, Simulator
 
-    m = load_mission("triangle3")
+    d = load_mission("triangle3").to_dict()
+    # MAVLink to vehicle 0 cut for 4 s (simulated seconds 14-18): PX4 holds, MAVSDK must
+    # report the loss, and the adapter must re-enter offboard when the link returns
+    d["sim"]["faults"] = [{"kind": "cut_link", "at_s": 14.0, "vehicle": 0, "duration_s": 4.0}]
+    m = parse_mission(d)
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
@@ -60,6 +65,15 @@ def test_takeoff_body_velocity_and_land() -> None:
             out["moved"] = sim.truth_positions_enu()[0] - p0
             out["yaw0"] = yaw0
             out["rate_hz"] = ap.setpoints_sent / 6.0
+            # across the link cut: keep commanding; see the loss and the recovery
+            states = []
+            while sim.t < 24.0:
+                tel = ap.telemetry()
+                states.append(tel.connected)
+                down = max(-2.0, min(2.0, 0.8 * (tel.altitude_m - 6.0)))
+                await ap.apply(Setpoint(Mode.VELOCITY, 0.5, 0.0, down, 0.0))
+                await asyncio.sleep(0.1)
+            out["offboard_starts"] = sum("offboard started" in x for x in log)
             t0 = time.monotonic()
             while time.monotonic() - t0 < 30:
                 await ap.apply(Setpoint(Mode.LAND))
@@ -67,6 +81,7 @@ def test_takeoff_body_velocity_and_land() -> None:
                 if not ap.telemetry().in_air:
                     break
             out["landed"] = not ap.telemetry().in_air
+            out["states"] = states
             out["errors"] = dict(ap.errors)
         finally:
             await ap.close()
@@ -79,8 +94,10 @@ def test_takeoff_body_velocity_and_land() -> None:
         th.join(5)
         sim.close()
     assert out["healthy"] and out["airborne"] and out["landed"], (out, log)
-    assert out["errors"] == {}
     assert out["rate_hz"] >= 9.0
+    assert not all(out["states"]) and out["states"][-1], "link loss not seen or not recovered"
+    assert any("lost" in x for x in log) and any("reconnected" in x for x in log), log
+    assert out["offboard_starts"] == 2, log
     assert abs(out["tel"].altitude_m - 6.0) < 1.5
     # 'right' in the body frame: east-north direction (yaw measured from north to east)
     true_yaw = float(sim.state.att[0, 2])
