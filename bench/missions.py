@@ -80,6 +80,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only", nargs="*", default=None, choices=sorted(SCENARIOS))
     ap.add_argument("--speed", type=float, default=None, help="simulation speed factor")
     ap.add_argument("--runs", type=Path, default=ROOT / "runs" / "bench")
+    ap.add_argument("--port-offset", type=int, default=2000,
+                    help="shift Zenoh/MAVLink ports (keeps clear of a swarm on the defaults)")
     args = ap.parse_args(argv)
     names = args.only or (["triangle3"] if args.quick else list(SCENARIOS))
     stamp = time.strftime("%Y%m%d-%H%M%S")
@@ -88,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
         spec = dict(SCENARIOS[name])
         out = args.runs / f"{stamp}-{name}"
         opts = LaunchOptions(mission=spec.pop("mission"), out=out, speed=args.speed,
-                             headless=True, quiet=True, **spec)
+                             headless=True, quiet=True, port_offset=args.port_offset, **spec)
         t0 = time.monotonic()
         rc = launch(opts)
         wall = time.monotonic() - t0
