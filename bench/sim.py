@@ -25,6 +25,7 @@ import subprocess
 import sys
 import textwrap
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -39,6 +40,8 @@ from protocol.zenoh_config import ZenohSettings  # noqa: E402
 from sim_bridge.render import camera_pose_from_vehicle, create_renderer  # noqa: E402
 from sim_bridge.simulator import SimOptions, Simulator, find_free_port_base  # noqa: E402
 from sim_bridge.world import World  # noqa: E402
+
+CAMERA_HZ = 2.0
 
 SUBSCRIBER = textwrap.dedent("""
     import sys, time, zenoh
@@ -92,6 +95,9 @@ def _take_off(sim: Simulator, altitude_m: float) -> None:
 
 def bench_vehicles(mission_name: str, seconds: float, workers: int = 1) -> dict:
     mission = load_mission(mission_name)
+    # the benchmark's configuration: 2 Hz cameras whatever the mission file says today
+    mission = replace(mission, vehicles=tuple(
+        replace(v, camera=replace(v.camera, rate_hz=CAMERA_HZ)) for v in mission.vehicles))
     zport = _free_tcp_port()
     key = f"swarmsight/{mission.fleet}/@v1/sim/uav/*/camera/*"
     sub = subprocess.Popen([sys.executable, "-c", SUBSCRIBER % (f"tcp/127.0.0.1:{zport}", key)],
