@@ -45,7 +45,7 @@ from agent.vision.neighbor_pose import (  # noqa: E402
     estimate_neighbor,
     true_relative,
 )
-from protocol.budget import FeatureRatePlanner, wire_bytes  # noqa: E402
+from protocol.budget import wire_bytes  # noqa: E402
 from protocol.messages import FeatureFrame  # noqa: E402
 
 BENCH_WORLD_SEEDS = (2001, 2002)
@@ -71,13 +71,18 @@ class Setting:
 
 
 SETTINGS: dict[str, Setting] = {
-    "sift_pca32_60_2hz": Setting("rootsift_pca_i8", 60, 2.0),
-    "sift_pca32_40_3hz": Setting("rootsift_pca_i8", 40, 3.0),
-    "sift_pca32_100_1.2hz": Setting("rootsift_pca_i8", 100, 1.2),
-    "sift_u8_25_2hz": Setting("sift_u8", 25, 2.0),
-    "orb_60_2hz": Setting("orb", 60, 2.0),
+    "sift_pca16x4b_90_2hz": Setting("rootsift_pca_i4", 90, 2.0, 16),
+    "sift_pca16x4b_60_3hz": Setting("rootsift_pca_i4", 60, 3.0, 16),
+    "sift_pca16x4b_190_2hz": Setting("rootsift_pca_i4", 190, 2.0, 16),
+    "sift_pca12_68_2hz": Setting("rootsift_pca_i8", 68, 2.0, 12),
+    "sift_pca12_45_3hz": Setting("rootsift_pca_i8", 45, 3.0, 12),
+    "sift_pca12_140_2hz": Setting("rootsift_pca_i8", 140, 2.0, 12),
+    "sift_pca32_30_2hz": Setting("rootsift_pca_i8", 30, 2.0, 32),
+    "sift_pca32_60_2hz": Setting("rootsift_pca_i8", 60, 2.0, 32),
+    "sift_u8_18_2hz": Setting("sift_u8", 18, 2.0),
+    "orb_120_1hz": Setting("orb", 120, 1.0),
 }
-DEFAULT = "sift_pca32_60_2hz"
+DEFAULT = "sift_pca16x4b_90_2hz"
 
 
 @dataclass(frozen=True)
@@ -161,6 +166,10 @@ def encode_frame(fs: FeatureSet, setting: Setting, view: ViewInfo, seq: int = 0)
         basis = load_basis()
         desc = basis.quantize(fs.descriptors[idx], setting.dim)
         basis_id = basis.basis_id
+    elif setting.descriptor == "rootsift_pca_i4":
+        basis = load_basis()
+        desc = basis.quantize4(fs.descriptors[idx], setting.dim)
+        basis_id = basis.basis_id
     elif setting.descriptor == "sift_u8":
         desc = np.clip(np.rint(fs.descriptors[idx] * 255.0), 0, 255).astype(np.uint8)
     else:
@@ -176,27 +185,43 @@ def encode_frame(fs: FeatureSet, setting: Setting, view: ViewInfo, seq: int = 0)
     return frame.encode()
 
 
+_EXTRACT_CACHE: dict[tuple[int, str], tuple[FeatureSet, FeatureSet, float]] = {}
+
+
+def _features(pair: Pair, method: str, own_max: int) -> tuple[FeatureSet, FeatureSet, float]:
+    """(neighbour set, own set, CPU ms of one extraction), computed once per pair/method."""
+    key = (id(pair), method)
+    if key not in _EXTRACT_CACHE:
+        ex = ExtractorOptions(method=method, max_features=own_max)
+        t0 = time.process_time()
+        fs_nbr = extract(pair.img_nbr, ex)
+        t1 = time.process_time()
+        fs_own = extract(pair.img_own, ex)
+        _EXTRACT_CACHE[key] = (fs_nbr, fs_own, (t1 - t0) * 1e3)
+    return _EXTRACT_CACHE[key]
+
+
 def run_pair(pair: Pair, setting: Setting, opts: PoseOptions, own_max: int = 800
              ) -> tuple[NeighborPose, dict[str, float], int]:
-    """One link update; returns (pose, cpu ms per stage, payload bytes)."""
+    """One link update; returns (pose, cpu ms per stage, payload bytes).
+
+    CPU per frame = one extraction (each vehicle extracts its own frame once) + encode +
+    decode + match + estimate (per neighbour link)."""
     method = "orb" if setting.descriptor == "orb" else "sift"
-    ex = ExtractorOptions(method=method, max_features=own_max)
-    t0 = time.process_time()
-    fs_nbr = extract(pair.img_nbr, ex)
+    fs_nbr, fs_own, extract_ms = _features(pair, method, own_max)
+    basis = load_basis() if setting.descriptor.startswith("rootsift_pca") else None
     t1 = time.process_time()
     data = encode_frame(fs_nbr, setting, pair.nbr)
     t2 = time.process_time()
     frame = FeatureFrame.decode(data)
     t3 = time.process_time()
-    fs_own = extract(pair.img_own, ex)
-    basis = load_basis() if setting.descriptor == "rootsift_pca_i8" else None
-    t4 = time.process_time()
-    x_own, x_nbr, _ = match_frame(frame, fs_own, basis)
+    own_proj = basis.project(fs_own.descriptors) if basis is not None else None
+    x_own, x_nbr, _ = match_frame(frame, fs_own, basis, own_projected=own_proj)
     t5 = time.process_time()
     pose = estimate_neighbor(x_own, x_nbr, pair.own, ViewInfo.from_feature_frame(frame), opts)
     t6 = time.process_time()
-    ms = {"extract": (t1 - t0) * 1e3, "encode": (t2 - t1) * 1e3, "decode": (t3 - t2) * 1e3,
-          "match": (t5 - t4) * 1e3, "estimate": (t6 - t5) * 1e3}
+    ms = {"extract": extract_ms, "encode": (t2 - t1) * 1e3, "decode": (t3 - t2) * 1e3,
+          "match": (t5 - t3) * 1e3, "estimate": (t6 - t5) * 1e3}
     return pose, ms, len(data)
 
 
@@ -232,6 +257,7 @@ def evaluate(pairs: list[Pair], setting: Setting, opts: PoseOptions | None = Non
         "features_per_frame": setting.features, "rate_hz": setting.rate_hz,
         "bytes_per_frame_med": med_size, "wire_bytes_per_frame_med": wire_bytes(med_size),
         "wire_kbps_max": round(wire_max / 1000.0, 3),
+        "within_5kbps": bool(wire_max <= 5000),
         "wire_kbps_mean": round(wire_bytes(med_size) * setting.rate_hz / 1000.0, 3),
         "rot_err_med_deg": round(float(np.median(rot)), 3),
         "tdir_err_med_deg": round(float(np.median(tdir)), 3),
@@ -245,18 +271,6 @@ def evaluate(pairs: list[Pair], setting: Setting, opts: PoseOptions | None = Non
     }
 
 
-def budget_check(setting: Setting, payload_len: int, budget: float = 5000.0) -> bool:
-    """Does the planner allow this setting's frames at its rate within ``budget``?"""
-    header = payload_len - setting.features * (4 + (128 if setting.descriptor == "sift_u8"
-                                                    else 32))
-    fp = FeatureRatePlanner(budget_bytes_per_s=budget, header_bytes=header,
-                            feature_bytes=payload_len // max(setting.features, 1),
-                            target_rate_hz=setting.rate_hz, max_features=setting.features,
-                            min_features=min(20, setting.features))
-    plan = fp.plan()
-    return plan.features == setting.features and plan.rate_hz >= setting.rate_hz - 1e-9
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer pairs and settings (< 2 min)")
@@ -267,7 +281,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
     n = 12 if args.quick else args.pairs
-    names = args.settings or ([DEFAULT, "orb_60_2hz"] if args.quick else list(SETTINGS))
+    names = args.settings or ([DEFAULT, "sift_pca32_30_2hz"] if args.quick else list(SETTINGS))
     out: dict[str, object] = {"default": DEFAULT, "settings": {}, "pairs_per_setup": n,
                               "world_seeds": list(BENCH_WORLD_SEEDS)}
     results: dict[str, object] = {}

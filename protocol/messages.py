@@ -170,7 +170,29 @@ DESCRIPTOR_KINDS: dict[int, tuple[str, str, int]] = {
     1: ("rootsift_pca_i8", "i1", 0),  # RootSIFT projected on the shipped PCA basis, int8
     2: ("orb", "u1", 32),  # raw 256-bit ORB
     3: ("sift_u8", "u1", 128),  # full RootSIFT x 255, rounded to uint8
+    4: ("rootsift_pca_i4", "i1", 0),  # PCA codes in [-8, 7], two per byte (even dim)
 }
+PACKED_KINDS = {4}
+
+
+def pack_nibbles(codes: np.ndarray) -> bytes:
+    """``(N, D)`` ints in [-8, 7], D even -> N*D/2 bytes (first code in the low nibble)."""
+    c = np.asarray(codes)
+    if c.ndim != 2 or c.shape[1] % 2:
+        raise ValueError(f"4-bit codes need an even dimension, got {c.shape}")
+    if c.size and (c.min() < -8 or c.max() > 7):
+        raise ValueError("4-bit codes must be in [-8, 7]")
+    u = (c.astype(np.int16) + 8).astype(np.uint8)
+    return (u[:, 0::2] | (u[:, 1::2] << 4)).astype(np.uint8).tobytes()
+
+
+def unpack_nibbles(data: bytes, n: int, dim: int) -> np.ndarray:
+    """Inverse of :func:`pack_nibbles`: ``(n, dim)`` int8 in [-8, 7]."""
+    b = np.frombuffer(data, dtype=np.uint8).reshape(n, dim // 2)
+    out = np.empty((n, dim), dtype=np.int8)
+    out[:, 0::2] = (b & 0x0F).astype(np.int8) - 8
+    out[:, 1::2] = (b >> 4).astype(np.int8) - 8
+    return out
 DESCRIPTOR_CODES = {name: code for code, (name, _, _) in DESCRIPTOR_KINDS.items()}
 
 #: keypoints are sent as uint16 in 1/KP_SUBPIXEL px
@@ -185,7 +207,8 @@ class FeatureFrame:
 
     keypoints_q: ``(N, 2)`` uint16, pixel coordinates (x right, y down) times
         :data:`KP_SUBPIXEL` (1/8 px); :meth:`keypoints_px` gives float pixels.
-    descriptors: ``(N, D)`` int8 (``rootsift_pca_i8``) or uint8 (``orb``, ``sift_u8``).
+    descriptors: ``(N, D)`` int8 (``rootsift_pca_i8``; ``rootsift_pca_i4``: values in
+        [-8, 7], sent two per byte) or uint8 (``orb``, ``sift_u8``).
     stamp_us: capture time on the sender's clock, integer microseconds.
     camera_id: which camera of the sender; K is carried as (fx, fy, cx, cy) px.
     mount_pitch_deg: optical axis below body forward (90 = down), see agent.camera.
@@ -257,7 +280,8 @@ class FeatureFrame:
             [float(x) for x in self.intrinsics], [int(self.width), int(self.height)],
             float(self.mount_pitch_deg), float(self.altitude_m), float(self.roll_rad),
             float(self.pitch_rad), [kind, int(self.basis_id), dim], int(self.keyframe_id),
-            int(kp.shape[0]), kp.tobytes(), desc.tobytes(),
+            int(kp.shape[0]), kp.tobytes(),
+            pack_nibbles(desc) if kind in PACKED_KINDS else desc.tobytes(),
             0,  # reserved flags
         ])
         if len(data) > MAX_MESSAGE_BYTES:
@@ -300,12 +324,16 @@ class FeatureFrame:
         keyframe = check_int(f[11], "keyframe_id", 0, U32_MAX)
         n = check_int(f[12], "feature count", 0, MAX_FEATURES)
         kpb = check_bytes(f[13], "keypoints", length=4 * n)
-        db = check_bytes(f[14], "descriptors", length=n * dim)
+        packed = kind in PACKED_KINDS
+        if packed and dim % 2:
+            raise DecodeError("inconsistent", f"{kname} needs an even dimension, got {dim}")
+        db = check_bytes(f[14], "descriptors", length=n * dim // 2 if packed else n * dim)
         check_int(f[15], "flags", 0, 0)
         kp = np.frombuffer(kpb, dtype="<u2").reshape(n, 2).astype(np.uint16)
         if n and (int(kp[:, 0].max()) > w * KP_SUBPIXEL or int(kp[:, 1].max()) > h * KP_SUBPIXEL):
             raise DecodeError("inconsistent", "keypoint outside the image")
-        desc = np.frombuffer(db, dtype=dt).reshape(n, dim).copy()
+        desc = unpack_nibbles(db, n, dim) if packed else \
+            np.frombuffer(db, dtype=dt).reshape(n, dim).copy()
         return cls(sender=sender, sequence=seq, stamp_us=stamp, camera_id=cam,
                    intrinsics=(fx, fy, cx, cy), width=w, height=h, mount_pitch_deg=mount,
                    altitude_m=alt, roll_rad=roll, pitch_rad=pitch, descriptor_kind=kname,

@@ -26,6 +26,15 @@ import numpy as np
 
 DATA_DIR = Path(__file__).resolve().parent / "data"
 DEFAULT_BASIS = DATA_DIR / "rootsift_pca32.npz"
+#: PCA dimensions sent by default (int8 each): 12 -> 16 B per feature with the keypoint; at a
+#: fixed budget more, shorter codes match better than fewer long ones (bench/featurelink.py)
+DEFAULT_CODE_DIM = 12
+#: the default link setting sends 16 PCA dimensions at 4 bits (8 B + 4 B keypoint per
+#: feature), 90 features per frame, 2 Hz: <= 2.5 KB/s per link (bench/featurelink.py)
+DEFAULT_I4_DIM = 16
+DEFAULT_FEATURES_PER_FRAME = 90
+#: 4-bit code step in standard deviations of each PCA output (+-7 levels cover +-2 sigma)
+I4_STEP_SIGMA = 2.0 / 7.0
 
 
 @dataclass(frozen=True)
@@ -175,13 +184,15 @@ class PcaBasis:
 
     mean: ``(128,)`` float32; components: ``(D, 128)`` float32 orthonormal rows;
     steps: ``(D,)`` float32 quantisation step per output dimension; basis_id: CRC32 of the
-    arrays (sent in each FeatureFrame so mismatched bases are detected).
+    arrays (sent in each FeatureFrame so mismatched bases are detected); code_dim: how many
+    leading dimensions :meth:`quantize` sends by default (``code_dim`` bytes per feature).
     """
 
     mean: np.ndarray
     components: np.ndarray
     steps: np.ndarray
     basis_id: int
+    code_dim: int = DEFAULT_CODE_DIM
 
     @property
     def dim(self) -> int:
@@ -202,12 +213,31 @@ class PcaBasis:
         return ((np.asarray(desc, np.float32) - self.mean) @ c.T).astype(np.float32)
 
     def quantize(self, desc: np.ndarray, dim: int | None = None) -> np.ndarray:
-        """``(N, 128)`` RootSIFT -> ``(N, dim)`` int8 codes (default: all D dimensions)."""
-        d = self.dim if dim is None else int(dim)
+        """``(N, 128)`` RootSIFT -> ``(N, dim)`` int8 codes (default: ``code_dim``)."""
+        d = self.code_dim if dim is None else int(dim)
         if not 1 <= d <= self.dim:
             raise ValueError(f"dim must be in [1, {self.dim}], got {dim}")
         q = np.rint(self.project(desc, d) / self.steps[:d])
         return np.clip(q, -127, 127).astype(np.int8)
+
+    def steps4(self, dim: int) -> np.ndarray:
+        """4-bit quantisation steps of the first ``dim`` outputs."""
+        sigma = self.steps[:dim] * 127.0 / 4.0  # steps were 4 sigma / 127 (train_pca.py)
+        return (sigma * I4_STEP_SIGMA).astype(np.float32)
+
+    def quantize4(self, desc: np.ndarray, dim: int = DEFAULT_I4_DIM) -> np.ndarray:
+        """``(N, 128)`` RootSIFT -> ``(N, dim)`` int8 codes in [-7, 7] (4-bit, even dim)."""
+        if not 1 <= dim <= self.dim or dim % 2:
+            raise ValueError(f"dim must be even and in [2, {self.dim}], got {dim}")
+        q = np.rint(self.project(desc, dim) / self.steps4(dim))
+        return np.clip(q, -7, 7).astype(np.int8)
+
+    def dequantize4(self, codes: np.ndarray) -> np.ndarray:
+        """``(N, d)`` 4-bit codes -> ``(N, d)`` float32 in the projected space."""
+        c = np.asarray(codes, np.float32)
+        if c.ndim != 2 or c.shape[1] > self.dim:
+            raise ValueError(f"codes must be (N, <= {self.dim}), got {c.shape}")
+        return c * self.steps4(c.shape[1])
 
     def dequantize(self, codes: np.ndarray) -> np.ndarray:
         """``(N, d)`` int8 codes (d <= D leading dimensions) -> ``(N, d)`` float32 in the

@@ -26,6 +26,7 @@ class Matches:
     train: np.ndarray
     distance: np.ndarray
     ratio: np.ndarray
+    rank: np.ndarray | None = None  # candidate rank per query (0 = nearest), multi-candidate
 
     @property
     def n(self) -> int:
@@ -70,6 +71,40 @@ def match_l2(query: np.ndarray, train: np.ndarray, *, ratio: float = 0.85,
     return _select(np.sqrt(np.maximum(d2, 0.0)), ratio, mutual)
 
 
+def match_l2_candidates(query: np.ndarray, train: np.ndarray, *, k: int = 3,
+                        ratio: float = 0.95, spread: float = 1.15) -> Matches:
+    """Up to ``k`` candidates per query for geometric verification downstream.
+
+    A query is kept when its nearest/second-nearest ratio is below ``ratio``; its rank-r
+    candidate (r >= 1) is kept when its distance is within ``spread`` times the nearest.
+    No mutual check (it would drop every candidate but the first). Rows of one query share
+    ``query``; ``rank`` gives each row's rank.
+    """
+    q = np.asarray(query, np.float32)
+    t = np.asarray(train, np.float32)
+    if len(q) == 0 or len(t) < k + 1:
+        return _empty()
+    d2 = (q * q).sum(1)[:, None] + (t * t).sum(1)[None, :] - 2.0 * (q @ t.T)
+    d = np.sqrt(np.maximum(d2, 0.0))
+    part = np.argpartition(d, k, axis=1)[:, : k + 1]
+    rows = np.arange(len(q))[:, None]
+    order = np.argsort(d[rows, part], axis=1)
+    idx = part[rows, order]  # (Nq, k+1) nearest first
+    dd = d[rows, idx]
+    r0 = dd[:, 0] / np.maximum(dd[:, 1], 1e-12)
+    qs, ts, ds, rs, ks = [], [], [], [], []
+    for r in range(k):
+        keep = r0 < ratio if r == 0 else (r0 < ratio) & (dd[:, r] <= spread * dd[:, 0])
+        qi = np.flatnonzero(keep)
+        qs.append(qi)
+        ts.append(idx[qi, r])
+        ds.append(dd[qi, r])
+        rs.append(dd[qi, r] / np.maximum(dd[qi, k], 1e-12))
+        ks.append(np.full(len(qi), r))
+    return Matches(np.concatenate(qs).astype(np.int64), np.concatenate(ts).astype(np.int64),
+                   np.concatenate(ds), np.concatenate(rs), np.concatenate(ks).astype(np.int64))
+
+
 def match_hamming(query: np.ndarray, train: np.ndarray, *, ratio: float = 0.85,
                   mutual: bool = True) -> Matches:
     """Match ``(Nq, 32)`` uint8 binary descriptors by Hamming distance."""
@@ -85,7 +120,7 @@ def own_descriptors_for(frame: FeatureFrame, own: FeatureSet, basis: PcaBasis | 
                         ) -> np.ndarray:
     """The agent's own descriptors in the space of the neighbour's frame (for PCA codes: all
     D projected dimensions; :func:`match_frame` uses the leading ones the frame carries)."""
-    if frame.descriptor_kind == "rootsift_pca_i8":
+    if frame.descriptor_kind in ("rootsift_pca_i8", "rootsift_pca_i4"):
         if basis is None or basis.basis_id != frame.basis_id:
             raise ValueError(f"frame uses PCA basis {frame.basis_id}, have "
                              f"{None if basis is None else basis.basis_id}")
@@ -96,13 +131,19 @@ def own_descriptors_for(frame: FeatureFrame, own: FeatureSet, basis: PcaBasis | 
 
 
 def match_frame(frame: FeatureFrame, own: FeatureSet, basis: PcaBasis | None, *,
-                ratio: float = 0.85, own_projected: np.ndarray | None = None
-                ) -> tuple[np.ndarray, np.ndarray, Matches]:
+                ratio: float = 0.9, own_projected: np.ndarray | None = None,
+                candidates: int = 1) -> tuple[np.ndarray, np.ndarray, Matches]:
     """Match a received frame against the agent's own features.
 
     Returns ``(x_own (M, 2), x_neighbour (M, 2), matches)`` pixel coordinates.
-    ``own_projected`` may carry :func:`own_descriptors_for`'s result computed once per own
-    frame (it is the same for every neighbour).
+    ``ratio`` 0.9 is looser than Lowe's 0.8: the gravity-aware prefilter and RANSAC of
+    :mod:`agent.vision.neighbor_pose` remove the extra outliers, and with ~70 features per
+    frame every true match counts. ``own_projected`` may carry
+    :func:`own_descriptors_for`'s result computed once per own frame (the same for every
+    neighbour). ``candidates > 1`` (float descriptors only) returns up to that many
+    candidates per neighbour feature (:func:`match_l2_candidates`): pass the returned
+    ``matches`` to :func:`agent.vision.neighbor_pose.estimate_neighbor` so that geometric
+    verification picks one per feature.
     """
     if frame.descriptor_kind == "orb":
         if own.kind != "orb":
@@ -113,11 +154,15 @@ def match_frame(frame: FeatureFrame, own: FeatureSet, basis: PcaBasis | None, *,
             raise ValueError("SIFT frame needs a SIFT own feature set")
         own_d = own_projected if own_projected is not None else own_descriptors_for(
             frame, own, basis)
-        if frame.descriptor_kind == "rootsift_pca_i8":
+        if frame.descriptor_kind in ("rootsift_pca_i8", "rootsift_pca_i4"):
             assert basis is not None
-            q = basis.dequantize(frame.descriptors)
+            q = (basis.dequantize(frame.descriptors) if frame.descriptor_kind.endswith("i8")
+                 else basis.dequantize4(frame.descriptors))
             own_d = own_d[:, : q.shape[1]]  # nested PCA: a shorter code uses the leading dims
         else:
             q = frame.descriptors.astype(np.float32) / 255.0
-        m = match_l2(q, own_d, ratio=ratio)
+        if candidates > 1:
+            m = match_l2_candidates(q, own_d, k=candidates)
+        else:
+            m = match_l2(q, own_d, ratio=ratio)
     return own.keypoints[m.train], frame.keypoints_px()[m.query], m

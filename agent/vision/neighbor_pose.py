@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import cv2
 import numpy as np
@@ -78,8 +79,9 @@ class PoseOptions:
     plus margin); min_inliers: fewer -> no estimate; ransac: options of the E estimator."""
 
     threshold_px: float = 1.5
-    max_tilt_deg: float = 3.0
-    min_inliers: int = 12
+    max_tilt_deg: float = 1.5
+    min_inliers: int = 8
+    prefilter: bool = True
     ransac: RansacOptions = field(default_factory=lambda: RansacOptions(max_iterations=400))
     use_homography: bool = True
     use_essential: bool = True
@@ -175,6 +177,84 @@ def _tilt_and_yaw(R: np.ndarray, own: ViewInfo, nbr: ViewInfo) -> tuple[float, f
     tilt = math.degrees(math.acos(float(np.clip(M[2, 2], -1.0, 1.0))))
     yaw = math.atan2(M[1, 0], M[0, 0])
     return tilt, yaw
+
+
+def ground_offsets(x: np.ndarray, view: ViewInfo, min_depression: float = 0.05
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels -> points on a level ground plane ``altitude_m`` below the camera, in the
+    view's horizontal frame: ``((N, 2) metres x forward / y right, (N,) bool valid)``.
+    Rays less than ``min_depression`` (tan of the angle) below the horizon are invalid."""
+    u = _rays(x, view.K) @ view.R_H_cam().T
+    ok = u[:, 2] > min_depression * np.linalg.norm(u[:, :2], axis=1)
+    z = np.where(ok, u[:, 2], 1.0)
+    return view.altitude_m * u[:, :2] / z[:, None], ok
+
+
+@dataclass(frozen=True)
+class PlanarFit:
+    """Ground-projection similarity ``g_i = a g_j + b`` (complex x + iy, metres, H frames):
+    ``b`` is the neighbour's nadir in the own horizontal frame, ``arg(a)`` the relative yaw,
+    ``|a|`` ~ 1 checks the altitudes. ``inliers``: ``(N,)`` bool over the input matches."""
+
+    inliers: np.ndarray
+    a: complex
+    b: complex
+    residual: np.ndarray  # (N,) residual / tolerance (inf where the ray misses the ground)
+
+
+def planar_prefilter(x_own: np.ndarray, x_nbr: np.ndarray, own: ViewInfo, nbr: ViewInfo, *,
+                     noise_rad: float = 0.01, relief_m: float = 2.0, iterations: int = 200,
+                     rng: np.random.Generator | None = None) -> PlanarFit | None:
+    """Gravity-aware 2-point RANSAC on the matches' ground projections.
+
+    With both IMUs' roll/pitch and altitudes, a match on level ground maps between the two
+    horizontal frames by a 2-D similarity (relative yaw, horizontal offset, scale ~ 1).
+    A minimal sample is two matches, so the inlier set is found even at low inlier ratios;
+    the tolerance grows with range (relief parallax ``relief_m``, ray noise ``noise_rad``).
+    Returns a :class:`PlanarFit` (inlier mask False for rays near or above the horizon), or
+    None when no similarity with a plausible scale is supported by 6+ matches.
+    """
+    rng = rng or np.random.default_rng(0)
+    gi, oki = ground_offsets(x_own, own)
+    gj, okj = ground_offsets(x_nbr, nbr)
+    ok = oki & okj
+    idx = np.flatnonzero(ok)
+    if len(idx) < 6:
+        return None
+    zi = gi[idx, 0] + 1j * gi[idx, 1]
+    zj = gj[idx, 0] + 1j * gj[idx, 1]
+    alt = 0.5 * (own.altitude_m + nbr.altitude_m)
+    tol = noise_rad * (alt * alt + np.abs(zi) ** 2) / alt + relief_m * np.abs(zi) / alt
+    k = len(idx)
+    s = rng.integers(0, k, size=(iterations, 2))
+    s = s[s[:, 0] != s[:, 1]]
+    dz = zj[s[:, 0]] - zj[s[:, 1]]
+    good = np.abs(dz) > 1e-6
+    s, dz = s[good], dz[good]
+    a = (zi[s[:, 0]] - zi[s[:, 1]]) / dz
+    b = zi[s[:, 0]] - a * zj[s[:, 0]]
+    plaus = (np.abs(a) > 0.7) & (np.abs(a) < 1.4)
+    if not plaus.any():
+        return None
+    a, b = a[plaus], b[plaus]
+    res = np.abs(zi[None, :] - (a[:, None] * zj[None, :] + b[:, None]))
+    inl = res < tol[None, :]
+    score = inl.sum(axis=1)
+    best = int(np.argmax(score))
+    if score[best] < 6:
+        return None
+    mask_k = inl[best]
+    for _ in range(2):  # least-squares similarity refit on the inliers, re-threshold
+        A = np.column_stack([zj[mask_k], np.ones(int(mask_k.sum()))])
+        sol, *_ = np.linalg.lstsq(A, zi[mask_k], rcond=None)
+        mask_k = np.abs(zi - (sol[0] * zj + sol[1])) < tol
+        if mask_k.sum() < 6:
+            return None
+    out = np.zeros(len(x_own), dtype=bool)
+    out[idx[mask_k]] = True
+    resid = np.full(len(x_own), np.inf)
+    resid[idx] = np.abs(zi - (sol[0] * zj + sol[1])) / tol
+    return PlanarFit(out, complex(sol[0]), complex(sol[1]), resid)
 
 
 def _fit_plane(P: np.ndarray, down: np.ndarray, rng: np.random.Generator, iters: int = 60
@@ -296,8 +376,14 @@ def _essential_candidate(x1: np.ndarray, x2: np.ndarray, m: np.ndarray, n: np.nd
 
 
 def estimate_neighbor(x_own: np.ndarray, x_nbr: np.ndarray, own: ViewInfo, nbr: ViewInfo,
-                      options: PoseOptions | None = None, *, seed: int = 0) -> NeighborPose:
+                      options: PoseOptions | None = None, *, seed: int = 0,
+                      matches: Any = None) -> NeighborPose:
     """Neighbour position from ``(N, 2)`` matched pixels in the own / neighbour image.
+
+    ``matches`` (the :class:`agent.vision.match.Matches` the pixels came from) enables
+    multi-candidate input: rows sharing a ``query`` are alternatives for one neighbour
+    feature; the gravity-aware planar prefilter keeps the best-fitting one per feature
+    (without a planar fit, only rank-0 candidates are used).
 
     Bad input (too few matches, degenerate geometry, impossible rotation, non-finite
     values) gives ``ok=False`` with a reason; it never raises for data-dependent failures.
@@ -308,6 +394,13 @@ def estimate_neighbor(x_own: np.ndarray, x_nbr: np.ndarray, own: ViewInfo, nbr: 
     nm = len(x1)
     if len(x2) != nm:
         raise ValueError(f"x_own has {nm} points, x_nbr {len(x2)}")
+    groups = ranks = None
+    if matches is not None and getattr(matches, "rank", None) is not None:
+        groups = np.asarray(matches.query)
+        ranks = np.asarray(matches.rank)
+        if len(groups) != nm:
+            raise ValueError("matches do not correspond to the pixel arrays")
+        nm = len(np.unique(groups))
     if nm < opts.min_inliers:
         return _fail("too_few_matches", nm, own, nbr)
     if not (np.isfinite(x1).all() and np.isfinite(x2).all()):
@@ -315,6 +408,23 @@ def estimate_neighbor(x_own: np.ndarray, x_nbr: np.ndarray, own: ViewInfo, nbr: 
     if not (own.altitude_m > 0 and nbr.altitude_m > 0):
         return _fail("no_altitude", nm, own, nbr)
     rng = np.random.default_rng(seed)
+    pf = None
+    if opts.prefilter:
+        pf = planar_prefilter(x1, x2, own, nbr, rng=rng,
+                              iterations=200 if groups is None else 800)
+        if pf is not None and pf.inliers.sum() >= opts.min_inliers:
+            keep = pf.inliers
+            if groups is not None:  # best-fitting candidate per neighbour feature
+                rows = np.flatnonzero(keep)
+                order = rows[np.lexsort((pf.residual[rows], groups[rows]))]
+                _, first = np.unique(groups[order], return_index=True)
+                keep = np.zeros(len(x1), dtype=bool)
+                keep[order[first]] = True
+            x1, x2 = x1[keep], x2[keep]
+        elif ranks is not None:
+            x1, x2 = x1[ranks == 0], x2[ranks == 0]
+    elif ranks is not None:
+        x1, x2 = x1[ranks == 0], x2[ranks == 0]
     m = _rays(x1, own.K)
     n = _rays(x2, nbr.K)
     cands: list[_Candidate] = []
