@@ -213,7 +213,12 @@ def compute_report(mission: Mission, truth: Truth, ground: list[dict[str, Any]],
         t_land = float(t[np.argmax(after)]) if after.any() else float(t[-1])
     t_kill = kill_t_s if killed is not None else None
     err_all = error_series(pos, shape, range(n))
-    err = error_series(pos, shape, ids) if killed is not None else err_all
+    if killed is None:
+        err = err_all
+    elif len(ids) >= 3:
+        err = error_series(pos, shape, ids)
+    else:  # two points always fit a similarity: no formation left to evaluate
+        err = np.full(len(t), np.nan)
     hold = max(1.0, fl.converge_hold_s)
     t_conv = None
     if t_alt is not None:
@@ -221,8 +226,8 @@ def compute_report(mission: Mission, truth: Truth, ground: list[dict[str, Any]],
     final = math.nan
     if t_land is not None:
         sel = (t >= t_land - 2.0) & (t <= t_land)
-        if sel.any():
-            final = float(np.median(err[sel]))
+        if sel.any() and np.isfinite(err[sel]).any():
+            final = float(np.nanmedian(err[sel]))
     sep = min_separation_series(pos)
     cols = list(truth.collisions)
     body = fl.body_radius_m
