@@ -13,7 +13,8 @@ Scenarios:
 - ``triangle3_drift``: the simulator reports drifting, offset horizontal positions; the
   result must not change (the agents never use horizontal position).
 - ``triangle3_drop20``: 20% loss on every feature stream.
-- ``triangle3_kill`` / ``grid9_kill``: kill -9 one agent mid-formation; the others must stay
+- ``triangle3_kill`` (and ``grid9_kill`` with ``--only``): kill -9 one agent mid-formation;
+  the others must stay
   collision-free and hold (default) or re-form.
 ``--quick`` runs ``triangle3`` only.
 """
@@ -33,11 +34,11 @@ from deploy.launch import LaunchOptions, launch  # noqa: E402
 
 SCENARIOS: dict[str, dict] = {
     "triangle3": {"mission": "triangle3"},
-    "grid9": {"mission": "grid9"},
+    "grid9": {"mission": "grid9", "speed": 0.25},
     "triangle3_drift": {"mission": "triangle3", "drift": True},
     "triangle3_drop20": {"mission": "triangle3", "drop_features": 0.2},
     "triangle3_kill": {"mission": "triangle3", "kill_agent": 2, "kill_at_s": 4.0},
-    "grid9_kill": {"mission": "grid9", "kill_agent": 4, "kill_at_s": 30.0},
+    "grid9_kill": {"mission": "grid9", "kill_agent": 4, "kill_at_s": 30.0, "speed": 0.25},
 }
 
 TARGETS = {
@@ -78,18 +79,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, default=None, help="write the figures here")
     ap.add_argument("--quick", action="store_true", help="triangle3 only")
     ap.add_argument("--only", nargs="*", default=None, choices=sorted(SCENARIOS))
-    ap.add_argument("--speed", type=float, default=None, help="simulation speed factor")
+    ap.add_argument("--speed", type=float, default=None,
+                    help="simulation speed factor for every scenario (default: 1, grid9 0.25: "
+                         "nine vision pipelines do not fit two cores in real time)")
     ap.add_argument("--runs", type=Path, default=ROOT / "runs" / "bench")
     ap.add_argument("--port-offset", type=int, default=2000,
                     help="shift Zenoh/MAVLink ports (keeps clear of a swarm on the defaults)")
     args = ap.parse_args(argv)
-    names = args.only or (["triangle3"] if args.quick else list(SCENARIOS))
+    names = args.only or (["triangle3"] if args.quick else
+                          [k for k in SCENARIOS if k != "grid9_kill"])
     stamp = time.strftime("%Y%m%d-%H%M%S")
     results: dict[str, dict] = {}
     for name in names:
         spec = dict(SCENARIOS[name])
         out = args.runs / f"{stamp}-{name}"
-        opts = LaunchOptions(mission=spec.pop("mission"), out=out, speed=args.speed,
+        speed = args.speed if args.speed is not None else spec.pop("speed", None)
+        spec.pop("speed", None)
+        opts = LaunchOptions(mission=spec.pop("mission"), out=out, speed=speed,
                              headless=True, quiet=True, port_offset=args.port_offset, **spec)
         t0 = time.monotonic()
         rc = launch(opts)

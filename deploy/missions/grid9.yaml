@@ -19,17 +19,17 @@ flight:
   altitude_m: 40
   max_speed_mps: 1.0
   safety_radius_m: 1.5
-  mission_timeout_s: 400
+  mission_timeout_s: 200
 vehicles:
-  - {id: 0, camera: {mount: forward, rate_hz: 2}}
-  - {id: 1, camera: {mount: forward, rate_hz: 2}}
-  - {id: 2, camera: {mount: forward, rate_hz: 2}}
-  - {id: 3, camera: {mount: forward, rate_hz: 2}}
-  - {id: 4, camera: {mount: forward, rate_hz: 2}}
-  - {id: 5, camera: {mount: forward, rate_hz: 2}}
-  - {id: 6, camera: {mount: forward, rate_hz: 2}}
-  - {id: 7, camera: {mount: forward, rate_hz: 2}}
-  - {id: 8, camera: {mount: forward, rate_hz: 2}}
+  - {id: 0, camera: {mount: forward, rate_hz: 1}}
+  - {id: 1, camera: {mount: forward, rate_hz: 1}}
+  - {id: 2, camera: {mount: forward, rate_hz: 1}}
+  - {id: 3, camera: {mount: forward, rate_hz: 1}}
+  - {id: 4, camera: {mount: forward, rate_hz: 1}}
+  - {id: 5, camera: {mount: forward, rate_hz: 1}}
+  - {id: 6, camera: {mount: forward, rate_hz: 1}}
+  - {id: 7, camera: {mount: forward, rate_hz: 1}}
+  - {id: 8, camera: {mount: forward, rate_hz: 1}}
 sim:
   world_seed: 2
   spawn: line
