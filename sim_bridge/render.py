@@ -90,6 +90,22 @@ def _check_pose(cam_pos_world: np.ndarray, R_world_cam: np.ndarray, K: np.ndarra
 # ----------------------------------------------------------------------------- CV backend
 
 
+def _remap_points(img: np.ndarray, col: np.ndarray, row: np.ndarray) -> np.ndarray:
+    """Bilinear samples of a periodic image at flat float pixel coordinates (OpenCV pixel
+    centres); float32 result. cv2.remap needs 2-D maps below 32767 columns: pad and fold."""
+    cnt = col.size
+    cols = 1024
+    pad = (-cnt) % cols
+    # BORDER_WRAP wraps any integer pixel index, so no modulo is needed here
+    mu = np.zeros(cnt + pad, np.float32)
+    mv = np.zeros(cnt + pad, np.float32)
+    mu[:cnt] = col
+    mv[:cnt] = row
+    val = cv2.remap(img, mu.reshape(-1, cols), mv.reshape(-1, cols), cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_WRAP)
+    return val.reshape(-1)[:cnt].astype(np.float32)
+
+
 class CVRenderer:
     """Pure numpy/OpenCV terrain ray caster (no trees). Deterministic, ~10-20 ms at 320x240."""
 
@@ -114,90 +130,106 @@ class CVRenderer:
             self._rays[key] = pix @ np.linalg.inv(K).T  # (H, W, 3), z = 1
         return self._rays[key]
 
-    def _sample(self, u: np.ndarray, v: np.ndarray, level: np.ndarray) -> np.ndarray:
-        """Trilinear sample of the albedo pyramid at level-0 texel coords (u=col, v=row)."""
+    def _sample(self, u: np.ndarray, v: np.ndarray,
+                groups: list[tuple[int, np.ndarray, np.ndarray]]) -> np.ndarray:
+        """Trilinear samples of the albedo pyramid at level-0 texel coords (u=col, v=row);
+        ``groups``: (mip level, pixel indices, fraction towards the next level)."""
         out = np.zeros(u.shape, np.float32)
-        lo = np.floor(level).astype(np.int32)
-        frac = (level - lo).astype(np.float32)
         top = len(self._mips) - 1
-        for lev in np.unique(lo):
-            idx = lo == lev
-            acc = np.zeros(int(idx.sum()), np.float32)
-            for k, w in ((int(lev), 1.0 - frac[idx]), (min(int(lev) + 1, top), frac[idx])):
-                img = self._mips[k]
-                n = img.shape[0]
-                s = float(2 ** k)
-                cnt = acc.size
-                cols = 1024
-                pad = (-cnt) % cols
-                mu = np.mod((u[idx] + 0.5) / s - 0.5, n).astype(np.float32)
-                mv = np.mod((v[idx] + 0.5) / s - 0.5, n).astype(np.float32)
-                mu = np.concatenate([mu, np.zeros(pad, np.float32)]).reshape(-1, cols)
-                mv = np.concatenate([mv, np.zeros(pad, np.float32)]).reshape(-1, cols)
-                val = cv2.remap(img, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
-                acc += w * val.reshape(-1)[:cnt].astype(np.float32)
+        for lev, idx, frac in groups:
+            ui, vi = u[idx], v[idx]
+            s0 = float(2 ** lev)
+            acc = (1.0 - frac) * _remap_points(self._mips[lev], (ui + 0.5) / s0 - 0.5,
+                                               (vi + 0.5) / s0 - 0.5)
+            if lev < top:
+                s1 = 2.0 * s0
+                acc += frac * _remap_points(self._mips[lev + 1], (ui + 0.5) / s1 - 0.5,
+                                            (vi + 0.5) / s1 - 0.5)
             out[idx] = acc
         return out
+
+    @staticmethod
+    def _level_groups(level: np.ndarray) -> list[tuple[int, np.ndarray, np.ndarray]]:
+        lo = np.floor(level).astype(np.int32)
+        order = np.argsort(lo, kind="stable")
+        levels, starts = np.unique(lo[order], return_index=True)
+        ends = np.append(starts[1:], len(order))
+        frac = (level - lo).astype(np.float32)
+        return [(int(lv), order[a:b], frac[order[a:b]])
+                for lv, a, b in zip(levels, starts, ends, strict=True)]
+
+    def _height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Bilinear terrain height at world x, y (flat arrays), as the GL height texture."""
+        s = self.world.height_spacing_m
+        return _remap_points(self.world.heights, x / s - 0.5, y / s - 0.5)
 
     def render(self, cam_pos_world: np.ndarray, R_world_cam: np.ndarray, K: np.ndarray,
                width: int, height: int) -> np.ndarray:
         c, R, Km = _check_pose(cam_pos_world, R_world_cam, K, width, height)
         w = self.world
-        d = self._camera_rays(Km, int(width), int(height)) @ R.T  # (H, W, 3) world rays
-        dz = d[..., 2]
-        ground = dz < -1e-6
-        t = np.full(dz.shape, np.inf)
+        H, W = int(height), int(width)
+        d = self._camera_rays(Km, W, H).reshape(-1, 3) @ R.T  # (H*W, 3) world rays
+        gi = np.nonzero(d[:, 2] < -1e-6)[0]
+        dg = d[gi]
+        dz = -dg[:, 2]
+        x0, y0 = np.mod(c[0], w.tile_m), np.mod(c[1], w.tile_m)  # the world is periodic
         # fixed-point iteration on the terrain height along each downward ray
-        z = np.zeros(dz.shape)
+        z = np.zeros(len(gi))
         for _ in range(4 if w.relief_m > 0 else 1):
-            t = np.where(ground, (c[2] - z) / np.where(ground, -dz, 1.0), np.inf)
-            t = np.minimum(t, FAR_M)
-            x = c[0] + t * d[..., 0]
-            y = c[1] + t * d[..., 1]
-            z = np.asarray(w.ground_height(x, y)) if w.relief_m > 0 else z
-        x = c[0] + t * d[..., 0]
-        y = c[1] + t * d[..., 1]
-        zg = c[2] + t * dz
-        ground &= t < FAR_M
-        u = x / w.texel_m - 0.5
-        v = y / w.texel_m - 0.5
-        # mip level as the GPU picks it with 16x anisotropic filtering
+            t = np.minimum((c[2] - z) / dz, FAR_M)
+            x = x0 + t * dg[:, 0]
+            y = y0 + t * dg[:, 1]
+            if w.relief_m > 0:
+                z = self._height(x, y).astype(np.float64)
+        t = np.minimum((c[2] - z) / dz, FAR_M)
+        x = x0 + t * dg[:, 0]
+        y = y0 + t * dg[:, 1]
+        keep = t < FAR_M
+        gi, x, y, t, dg = gi[keep], x[keep], y[keep], t[keep], dg[keep]
+        u = np.full(H * W, np.nan)
+        v = np.full(H * W, np.nan)
+        u[gi] = x / w.texel_m - 0.5
+        v[gi] = y / w.texel_m - 0.5
+        u, v = u.reshape(H, W), v.reshape(H, W)
+        # mip level and footprint axis from screen-space derivatives, as the GPU does
         dux, dvx = np.gradient(u, axis=1), np.gradient(v, axis=1)
         duy, dvy = np.gradient(u, axis=0), np.gradient(v, axis=0)
-        lx = np.hypot(dux, dvx)
-        ly = np.hypot(duy, dvy)
+        lx = np.hypot(dux, dvx).ravel()[gi]
+        ly = np.hypot(duy, dvy).ravel()[gi]
+        xmaj = lx > ly
+        major_u = np.where(xmaj, dux.ravel()[gi], duy.ravel()[gi])
+        major_v = np.where(xmaj, dvx.ravel()[gi], dvy.ravel()[gi])
         major = np.maximum(lx, ly)
         minor = np.minimum(lx, ly)
         ntaps = anisotropic_taps(R)
-        taps = np.full(major.shape, float(ntaps))
         rho = np.maximum(major / ntaps, minor)
-        level = np.clip(np.log2(np.maximum(rho, 1e-9)), 0.0, len(self._mips) - 1.001)
-        level = np.where(np.isfinite(level), level, len(self._mips) - 1.001)
-        major_u = np.where(lx > ly, dux, duy)
-        major_v = np.where(lx > ly, dvx, dvy)
-        img = np.full(dz.shape, HAZE, np.float32)
-        gi = np.nonzero(ground)
-        alb = np.zeros(len(gi[0]), np.float32)
-        taps_g = taps[gi]
-        for k in range(MAX_ANISO):
-            sel = np.nonzero(taps_g > k)[0]
-            if len(sel) == 0:
-                break
-            f = (k + 0.5) / taps_g[sel] - 0.5
-            pu = u[gi][sel] + major_u[gi][sel] * f
-            pv = v[gi][sel] + major_v[gi][sel] * f
-            alb[sel] += self._sample(pu, pv, level[gi][sel])
-        alb /= taps_g.astype(np.float32)
+        top = len(self._mips) - 1.001
+        level = np.clip(np.log2(np.maximum(rho, 1e-9)), 0.0, top)
+        bad = ~np.isfinite(level)  # the last rows before the horizon
+        level[bad] = top
+        major_u[bad] = major_v[bad] = 0.0
+        ug, vg = u.ravel()[gi], v.ravel()[gi]
+        alb = np.zeros(len(gi), np.float32)
+        groups = self._level_groups(level)
+        for k in range(ntaps):
+            f = (k + 0.5) / ntaps - 0.5
+            alb += self._sample(ug + major_u * f, vg + major_v * f, groups)
+        alb /= ntaps
         if w.relief_m > 0:
-            nrm = w.ground_normal(x[gi], y[gi])
+            e = 1.0
+            dzdx = (self._height(x + e, y) - self._height(x - e, y)) / (2 * e)
+            dzdy = (self._height(x, y + e) - self._height(x, y - e)) / (2 * e)
+            nrm = np.column_stack([-dzdx, -dzdy, np.ones_like(dzdx)])
+            nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
             lam = np.maximum(nrm @ SUN_DIR, 0.0)
         else:
             lam = np.full(alb.shape, max(SUN_DIR[2], 0.0))
         col = alb * (AMBIENT + DIFFUSE * lam).astype(np.float32)
-        dist = np.sqrt((x[gi] - c[0]) ** 2 + (y[gi] - c[1]) ** 2 + (zg[gi] - c[2]) ** 2)
+        dist = t * np.linalg.norm(dg, axis=1)
         fog = (1.0 - np.exp(-dist / FOG_DISTANCE_M)).astype(np.float32)
+        img = np.full(H * W, HAZE, np.float32)
         img[gi] = col * (1.0 - fog) + HAZE * fog
-        return np.clip(np.round(img), 0, 255).astype(np.uint8)
+        return np.clip(np.round(img), 0, 255).astype(np.uint8).reshape(H, W)
 
     def close(self) -> None:
         self._rays.clear()
