@@ -92,6 +92,7 @@ class NeighbourFix:
     position_m: tuple[float, float]
     stamp_s: float
     quality: float = 1.0
+    relative_yaw_rad: float = float("nan")  # neighbour heading - own heading (clockwise +)
 
 
 @dataclass(frozen=True)
@@ -133,7 +134,11 @@ class FormationController(Protocol):
 
     neighbours: tuple[int, ...]
 
-    def compute(self, t_s: float, q_local: Mapping[int, np.ndarray]) -> ControlResult: ...
+    def compute(self, t_s: float, q_local: Mapping[int, np.ndarray],
+                others: Mapping[int, np.ndarray] | None = None) -> ControlResult:
+        """``others``: positions of further agents (not sensing neighbours) known second
+        hand, for collision avoidance only."""
+        ...
 
 
 @dataclass(frozen=True)
@@ -147,6 +152,7 @@ class AgentInputs:
     ground_alive: bool = False
     commands: tuple[Command, ...] = ()
     vision_ready: bool = True  # the vision pipeline is warmed up (JIT compiled)
+    second_hop: tuple[NeighbourFix, ...] = ()  # non-neighbours from neighbours' reports
 
 
 @dataclass(frozen=True)
@@ -306,6 +312,7 @@ class CoreConfig:
     gate_frac: float = 0.15  # ... or this fraction of the distance, whichever is larger
     gate_resets: int = 3  # this many outliers in a row are accepted
     smoothing: float = 0.4  # weight of a new fix against the prediction
+    second_hop_age_s: float = 3.0  # second-hand positions older than this are dropped
 
 
 class AgentCore:
@@ -329,6 +336,7 @@ class AgentCore:
         self.failsafes: set[str] = set()
         self._fixes: dict[int, NeighbourFix] = {}
         self._outliers: dict[int, int] = {}
+        self._second_hop: dict[int, NeighbourFix] = {}
         self.outliers_total = 0
         self._last_any_fix_s: float | None = None
         self._formation_since_s: float | None = None
@@ -503,6 +511,13 @@ class AgentCore:
             self._fixes[fx.vehicle_id] = fx
             self._last_any_fix_s = max(self._last_any_fix_s or fx.stamp_s, fx.stamp_s)
 
+        for fx in inp.second_hop:
+            pos = np.asarray(fx.position_m, float)
+            if pos.shape == (2,) and np.all(np.isfinite(pos)) and math.isfinite(fx.stamp_s):
+                old = self._second_hop.get(fx.vehicle_id)
+                if old is None or fx.stamp_s >= old.stamp_s:
+                    self._second_hop[fx.vehicle_id] = fx
+
         sp = self._phase_step(inp, events)
         return AgentOutput(sp, tuple(acks), tuple(events))
 
@@ -531,7 +546,17 @@ class AgentCore:
         a = self.cfg.smoothing
         blended = pred + a * (pos - pred)
         return NeighbourFix(fx.vehicle_id, (float(blended[0]), float(blended[1])), fx.stamp_s,
-                            fx.quality)
+                            fx.quality, fx.relative_yaw_rad)
+
+    def _second_hop_positions(self, t: float, ids: tuple[int, ...]) -> dict[int, np.ndarray]:
+        """Agents that are not sensing neighbours, placed from a neighbour's report of its
+        own estimates (for avoidance only), carried to now."""
+        out = {}
+        for k, fx in self._second_hop.items():
+            if k in ids or k == self.vehicle_id or t - fx.stamp_s > self.cfg.second_hop_age_s:
+                continue
+            out[k] = self._odom.carry(np.asarray(fx.position_m, float), fx.stamp_s, t)
+        return out
 
     def _fresh_positions(self, t: float, ids: tuple[int, ...]) -> dict[int, np.ndarray]:
         out = {}
@@ -605,7 +630,7 @@ class AgentCore:
         if lost or no_est or "ground_lost" in self.failsafes or not fresh:
             self._last_ctrl = ControlResult((0.0, 0.0), gridlock=self._last_ctrl.gridlock)
             return self._hold_setpoint(tel)
-        res = ctrl.compute(t, fresh)
+        res = ctrl.compute(t, fresh, self._second_hop_positions(t, ids))
         u = np.asarray(res.u_mps, float)
         if u.shape != (2,) or not np.all(np.isfinite(u)):
             events.append("controller returned non-finite command; hovering")
@@ -795,7 +820,8 @@ class GainsController:
         self.gain = float(gain)
         self.scale_gain = float(scale_gain)
 
-    def compute(self, t_s: float, q_local: Mapping[int, np.ndarray]) -> ControlResult:
+    def compute(self, t_s: float, q_local: Mapping[int, np.ndarray],
+                others: Mapping[int, np.ndarray] | None = None) -> ControlResult:
         from agent.control.avoidance import avoid
         from agent.control.law import formation_control
 
@@ -807,8 +833,8 @@ class GainsController:
                    if j in self._slot_of and self._slot_of[j] in self.gains.neighbours}
         u = formation_control(by_slot, self.gains, gain=self.gain,
                               v_max=self.flight.max_speed_mps, scale_gain=self.scale_gain)
-        rel = np.array([flip * np.asarray(q, float)[:2] for q in q_local.values()]
-                       ).reshape(-1, 2)
+        seen = [*q_local.values(), *(others or {}).values()]
+        rel = np.array([flip * np.asarray(q, float)[:2] for q in seen]).reshape(-1, 2)
         res = avoid(u, rel, self.flight.safety_radius_m)
         u_level = flip * np.asarray(res.u, float)[:2]
         return ControlResult((float(u_level[0]), float(u_level[1])), -float(res.angle_rad),
@@ -1042,6 +1068,38 @@ class AgentShell:
         self._ground_presence = tr.watch_presence(k.alive_ground)
         self._cmd_inbox = tr.subscribe(k.command, maxsize=64)
         self._gstatus_inbox = tr.subscribe(k.ground_status, maxsize=16)
+        self._nb_status = {j: tr.subscribe(k.status(j), maxsize=4)
+                           for j in self.graph_neighbours}
+
+    def _second_hop_inputs(self) -> tuple[NeighbourFix, ...]:
+        """Agents seen by a neighbour but not by us: from neighbour j's report of its own
+        estimates (its level frame), through our estimate of j and of j's relative yaw."""
+        out = []
+        now = self.now()
+        for j, inbox in self._nb_status.items():
+            items = inbox.drain()
+            if not items:
+                continue
+            try:
+                rep = AgentReport.decode(items[-1].payload)
+            except ValueError as exc:  # DecodeError
+                self.rejects.add("status", getattr(exc, "reason", "schema"))
+                continue
+            if rep.sender != j:
+                self.rejects.add("status", "sender")
+                continue
+            fj = self.core._fixes.get(j)
+            if fj is None or not math.isfinite(fj.relative_yaw_rad) or \
+                    now - fj.stamp_s > self.flight.estimate_max_age_s:
+                continue
+            for k, age_ms, _q, x_cm, y_cm in rep.neighbours:
+                if k in (self.vid, j) or k in self.graph_neighbours:
+                    continue
+                stamp = now - age_ms * 1e-3
+                p_j = self.core._odom.carry(np.asarray(fj.position_m, float), fj.stamp_s, stamp)
+                p_k = p_j + rot2(fj.relative_yaw_rad) @ np.array([x_cm, y_cm]) * 0.01
+                out.append(NeighbourFix(k, (float(p_k[0]), float(p_k[1])), stamp, 0.5))
+        return tuple(out)
 
     async def run(self, max_runtime_s: float | None = None) -> int:
         import asyncio
@@ -1075,7 +1133,8 @@ class AgentShell:
                 inp = AgentInputs(t_s=t, telemetry=self.autopilot.telemetry(),
                                   fixes=self._take_fixes(), alive=self._alive(),
                                   ground_alive=ground_alive, commands=self._commands(),
-                                  vision_ready=self.vision_ready or self.camera is None)
+                                  vision_ready=self.vision_ready or self.camera is None,
+                                  second_hop=self._second_hop_inputs())
                 out = self.core.step(inp)
                 for e in out.events:
                     self.log(e)
@@ -1340,4 +1399,5 @@ class VisionLink:
         pos = np.asarray(est.position_m, float)[:2]
         if not np.all(np.isfinite(pos)):
             return None
-        return NeighbourFix(j, (float(pos[0]), float(pos[1])), own.t_s, float(est.quality))
+        return NeighbourFix(j, (float(pos[0]), float(pos[1])), own.t_s, float(est.quality),
+                            float(est.relative_yaw_rad))

@@ -37,7 +37,7 @@ class TowardsShape:
             raise ValueError("bad gains")
         self.calls = 0
 
-    def compute(self, t_s, q_local):
+    def compute(self, t_s, q_local, others=None):
         self.calls += 1
         u = sum(np.asarray(q) - (SHAPE[j] - SHAPE[0]) for j, q in q_local.items())
         return ControlResult((float(u[0]) * 0.2, float(u[1]) * 0.2))
@@ -322,3 +322,22 @@ def test_outlier_fix_is_gated_and_repeated_ones_accepted() -> None:
     for _ in range(2):  # the same far answer again and again: the prediction was wrong
         s.tick(fixes=[NeighbourFix(1, (-20.0, 15.0), s.t, 0.5)])
     assert s.core.snapshot().neighbours[0].position_m != good
+
+
+def test_second_hop_agents_reach_avoidance_only() -> None:
+    class Recorder(TowardsShape):
+        def compute(self, t_s, q_local, others=None):
+            self.last = (dict(q_local), dict(others or {}))
+            return super().compute(t_s, q_local, others)
+
+    s = Sim()
+    s.core._factory = Recorder
+    s.fly_to_hover()
+    s.tick(commands=[s.cmd("start")], fixes=s.fixes())
+    s.tick(fixes=s.fixes(), alive=frozenset({1, 2, 3}))
+    hop = NeighbourFix(3, (1.0, -2.0), s.t, 0.5)
+    s.core.step(AgentInputs(t_s=s.t + 0.1, telemetry=tel(20.0, True), fixes=tuple(s.fixes()),
+                            alive=frozenset({1, 2, 3}), ground_alive=True, second_hop=(hop,)))
+    q, others = s.core.controller.last
+    assert set(q) == {1, 2} and set(others) == {3}
+    assert np.allclose(others[3], [1.0, -2.0], atol=0.05)
