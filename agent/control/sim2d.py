@@ -37,10 +37,10 @@ class SimParams:
     t_max_s: float = 120.0
     v_max_mps: float = 1.0
     gain: float = 3.0  # multiplier on the designed gains
-    scale_gain: float = 0.5  # fixed-scale term weight (0: scale-free law)
+    scale_gain: float = 0.3  # fixed-scale term weight (0: scale-free law)
     formation_scale: float = 1.0  # metres per unit of the designed shape
     safety_radius_m: float = 1.5
-    keep_out_m: float = 0.8
+    keep_out_m: float = 1.0
     body_radius_m: float = 0.25
     sense_radius_m: float = 4.0  # other agents are estimated within this range
     avoid_k: int = 8  # the avoidance rule looks at this many nearest estimated agents
@@ -142,23 +142,48 @@ def simulate(design: GainDesign, starts: np.ndarray, params: SimParams,
     win_steps = int(round(p.gridlock_window_s / p.dt_s))
     swap_every = max(1, int(round(p.swap_period_s / p.dt_s)))
     eye = np.eye(n, dtype=bool)
+    method = "halfplane" if p.controller == "paper_rule" else "sector"
+    bias = p.prefer_right_rad if p.controller == "resolved" else 0.0
+    # Outputs, indexed by run.
+    out_min_sep = np.full(B, np.inf)
+    out_t_conv = np.full(B, np.nan)
+    out_path = np.zeros(B)
+    out_swaps = np.zeros(B, dtype=int)
+    out_grid = np.zeros(B, dtype=bool)
+    out_err = np.ones(B)
+    # Live state; finished runs are compacted away every few steps.
+    gid = np.arange(B)
     min_sep = np.full(B, np.inf)
     hold = np.zeros(B, dtype=int)
     t_conv = np.full(B, np.nan)
-    done = np.zeros(B, dtype=bool)
     path = np.zeros(B)
     swaps = np.zeros(B, dtype=int)
     blocked_run = np.zeros((B, n), dtype=int)  # consecutive steps in avoidance/stopped
     still_run = np.zeros(B, dtype=int)
     gridlocked = np.zeros(B, dtype=bool)
     err = np.ones(B)
-    bidx = np.arange(B)[:, None]
-    method = "halfplane" if p.controller == "paper_rule" else "sector"
-    bias = p.prefer_right_rad if p.controller == "resolved" else 0.0
+    done = np.zeros(B, dtype=bool)
+
+    def flush(mask: np.ndarray) -> None:
+        g = gid[mask]
+        out_min_sep[g], out_t_conv[g], out_path[g] = min_sep[mask], t_conv[mask], path[mask]
+        out_swaps[g], out_grid[g], out_err[g] = swaps[mask], gridlocked[mask], err[mask]
+
     for k in range(steps):
-        live = ~done
-        if not np.any(live):
+        if k % 10 == 0 and np.any(done):
+            flush(done)
+            keep = ~done
+            (gid, z, vel, slot, rot_w, scale, forced, min_sep, hold, t_conv, path, swaps,
+             blocked_run, still_run, gridlocked, err) = (
+                a[keep] for a in (gid, z, vel, slot, rot_w, scale, forced, min_sep, hold,
+                                  t_conv, path, swaps, blocked_run, still_run, gridlocked,
+                                  err))
+            done = np.zeros(gid.size, dtype=bool)
+        if gid.size == 0:
             break
+        Bl = gid.size
+        live = ~done
+        bidx = np.arange(Bl)[:, None]
         rel_w = z[:, None, :] - z[:, :, None]  # [b, i, j] = z_j - z_i, world
         dist = np.abs(rel_w)
         dist_o = np.where(eye, np.inf, dist)
@@ -167,8 +192,8 @@ def simulate(design: GainDesign, starts: np.ndarray, params: SimParams,
         meas = scale[:, :, None] * rel_w * np.conj(rot_w)[:, :, None]
         if p.noise_rel > 0 or p.noise_abs_m > 0:
             sd = p.noise_rel * dist + p.noise_abs_m
-            meas = meas + sd * (rng.standard_normal((B, n, n)) +
-                                1j * rng.standard_normal((B, n, n))) / math.sqrt(2)
+            meas = meas + sd * (rng.standard_normal((Bl, n, n)) +
+                                1j * rng.standard_normal((Bl, n, n))) / math.sqrt(2)
         meas = np.where(eye, 0.0, meas)
         # Formation term with slot-indexed gains.
         G = Ac[slot[:, :, None], slot[:, None, :]]  # [b, i, j]
@@ -183,7 +208,7 @@ def simulate(design: GainDesign, starts: np.ndarray, params: SimParams,
         nrm = np.abs(u)
         u = u * np.minimum(1.0, p.v_max_mps / np.maximum(nrm, 1e-300))
         u = u * forced
-        avoiding = np.zeros((B, n), dtype=bool)
+        avoiding = np.zeros((Bl, n), dtype=bool)
         if p.controller != "no_avoidance":
             # Only the few nearest estimated agents can be inside the safety radius.
             dm = np.where(eye[None], np.inf, np.abs(meas))
@@ -231,14 +256,102 @@ def simulate(design: GainDesign, starts: np.ndarray, params: SimParams,
         gl = (blocked_run.max(axis=1) >= int(0.95 * win_steps)) | (still_run >= win_steps)
         gridlocked = np.where(live, gl & ~ok, gridlocked)
         done = done | newly
-    collision = min_sep < 2 * p.body_radius_m
-    converged = ~np.isnan(t_conv)
+    flush(np.ones(gid.size, dtype=bool))
+    collision = out_min_sep < 2 * p.body_radius_m
+    converged = ~np.isnan(out_t_conv)
     success = converged & ~collision
-    gridlock = ~converged & ~collision & gridlocked
+    gridlock = ~converged & ~collision & out_grid
     return SimResult(success=success, converged=converged, collision=collision,
-                     gridlock=gridlock, min_separation_m=min_sep, t_conv_s=t_conv,
-                     path_length_m=path, swaps=swaps, final_error=err)
+                     gridlock=gridlock, min_separation_m=out_min_sep, t_conv_s=out_t_conv,
+                     path_length_m=out_path, swaps=out_swaps, final_error=out_err)
 
 
 def with_controller(params: SimParams, controller: str) -> SimParams:
     return replace(params, controller=controller)
+
+
+def simulate_agents(design: GainDesign, start: np.ndarray, params: SimParams, seed: int = 0,
+                    *, headings_rad: np.ndarray | None = None) -> dict:
+    """One team, agent by agent, through the agent-facing API: ``law.formation_control``,
+    ``avoidance.avoid`` and, for ``resolved``, a :class:`~agent.control.gridlock.
+    SwapCoordinator` per agent whose messages go through the ``protocol.coord`` codec with
+    a one-step delay (bids, then proposals, then claims: a swap takes three control steps).
+    Slower than :func:`simulate` but exercises exactly what an agent process calls.
+
+    Returns ``{"converged", "t_conv_s", "min_separation_m", "swaps", "final_error",
+    "slots"}``."""
+    from agent.control.avoidance import avoid
+    from agent.control.gridlock import SwapCoordinator
+    from agent.control.law import formation_control
+    from protocol import coord
+
+    p = params
+    rng = np.random.default_rng(seed)
+    n = design.n
+    q = np.asarray(start, dtype=float).copy()
+    yaw = rng.uniform(-np.pi, np.pi, n) if headings_rad is None else np.asarray(headings_rad)
+    coords = [SwapCoordinator(agent_id=i, slots=list(range(n)), design=design,
+                              period_s=p.swap_period_s, margin=p.swap_margin,
+                              range_m=p.sense_radius_m) for i in range(n)]
+    inbox: list[bytes] = []
+    steps = int(round(p.t_max_s / p.dt_s))
+    hold = 0
+    min_sep = np.inf
+    t_conv = float("nan")
+    err = 1.0
+    bias = p.prefer_right_rad if p.controller == "resolved" else 0.0
+    method = "halfplane" if p.controller == "paper_rule" else "sector"
+    for k in range(steps):
+        t = k * p.dt_s
+        for raw in inbox:  # last step's messages, through the real codec
+            msg = coord.decode(raw)
+            for c in coords:
+                c.on_message(msg)
+        inbox = []
+        diff = q[None, :, :] - q[:, None, :]  # [i, j] = q_j - q_i
+        dist = np.linalg.norm(diff, axis=2) + np.diag(np.full(n, np.inf))
+        min_sep = min(min_sep, float(dist.min()))
+        v = np.zeros((n, 2))
+        for i in range(n):
+            c, s = math.cos(yaw[i]), math.sin(yaw[i])
+            R_T = np.array([[c, s], [-s, c]])  # world -> agent i frame
+            local = diff[i] @ R_T.T
+            cd = coords[i]
+            gains = design.agent_gains(cd.slot)
+            q_local = {sl: local[cd.agent_in_slot(sl)] for sl in gains.neighbours}
+            u_form = formation_control(q_local, gains)
+            u = formation_control(q_local, gains, gain=p.gain, v_max=p.v_max_mps,
+                                  scale_gain=p.scale_gain, formation_scale=p.formation_scale)
+            others = [j for j in range(n) if j != i and dist[i, j] < p.sense_radius_m]
+            if p.controller != "no_avoidance":
+                res = avoid(u, local[others] if others else np.zeros((0, 2)),
+                            p.safety_radius_m, keep_out_m=p.keep_out_m, method=method,
+                            prefer_right_rad=bias)
+                u = res.u
+            if p.controller == "resolved":
+                out = []
+                bid = cd.make_bid(t, u_form, {j: local[j] for j in others})
+                if bid is not None:
+                    out.append(bid)
+                elif cd._my_bid is not None and cd._my_proposal is None:
+                    prop = cd.make_proposal()
+                    if prop is not None:
+                        out.append(prop)
+                else:
+                    claim = cd.make_claim()
+                    if claim is not None:
+                        out.append(claim)
+                inbox.extend(coord.encode(m) for m in out)
+            v[i] = u @ R_T  # agent frame -> world (R u)
+        q = q + v * p.dt_s
+        slots = np.array(coords[0].slots)
+        order = np.argsort(slots)
+        err = float(similarity_error(q[order], design.shape))
+        hold = hold + 1 if err < p.conv_error else 0
+        if hold >= int(round(p.conv_hold_s / p.dt_s)):
+            t_conv = (k + 2 - hold) * p.dt_s
+            break
+    consistent = all(c.slots == coords[0].slots for c in coords)
+    return {"converged": not math.isnan(t_conv), "t_conv_s": t_conv,
+            "min_separation_m": min_sep, "swaps": sum(c.swaps for c in coords) // 2,
+            "final_error": err, "slots": list(coords[0].slots), "consistent": consistent}
