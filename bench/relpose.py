@@ -179,10 +179,14 @@ def run_minimal(name: str, n_samples: int, seed: int, noise_px: float) -> dict:
     bear1 = rays1 / np.linalg.norm(rays1, axis=2, keepdims=True)
     bear2 = rays2 / np.linalg.norm(rays2, axis=2, keepdims=True)
     result = {}
-    variants = {"quest": True, "quest_real_only": False}
-    for key, keep_complex in variants.items():
+    # quest: real + phase-aligned complex solutions, complex ones polished on the sample;
+    # quest_no_polish: without the polish; quest_real_only: real eigenvalues only.
+    variants = {"quest": (True, quest.POLISH_ITERATIONS), "quest_no_polish": (True, 0),
+                "quest_real_only": (False, 0)}
+    for key, (keep_complex, polish) in variants.items():
         t0 = time.perf_counter()
-        c = quest.solve_batch(rays1[:, :5], rays2[:, :5], keep_complex=keep_complex)
+        c = quest.solve_batch(rays1[:, :5], rays2[:, :5], keep_complex=keep_complex,
+                              polish_iterations=polish)
         dt_ms = (time.perf_counter() - t0) * 1e3 / n_samples
         rows, best_rot = [], []
         for b, p in enumerate(probs):
@@ -250,7 +254,7 @@ def main(argv: list[str] | None = None) -> int:
         cv2.setNumThreads(1)
     n_sweep = args.problems or (20 if args.quick else 100)
     n_ref = max(100, args.problems or 0)
-    n_min = 500 if args.quick else 2000
+    n_min = 1000 if args.quick else 5000
     base = {"n_points": 200, "outlier_ratio": 0.3, "noise_px": 1.0, "f_px": 300.0,
             "width": 640, "height": 480}
     startup = startup_cost()

@@ -87,6 +87,8 @@ _TRI_IK = np.array([_PAIR_INDEX[(i, k)] for i, _, k in TRIPLES])
 _TRI_PAIRS = np.column_stack([_TRI_IJ, _TRI_IK])
 #: Quartics used for the 36x56 system (the 10th is generically in the span of the rest).
 N_QUARTICS_USED = 9
+#: LM steps polishing the real part of a complex solution on its own 5 points.
+POLISH_ITERATIONS = 5
 
 
 @dataclass(frozen=True)
@@ -279,6 +281,7 @@ def solve_batch(
     complex_ratio_max: float = 1.0,
     twisted: bool = True,
     rank_tol: float = 1e-9,
+    polish_iterations: int = POLISH_ITERATIONS,
 ) -> QuestCandidates:
     """All QuEst candidates for ``B`` minimal samples of rays ``m``, ``n`` ``(B, 5, 3)``.
 
@@ -286,7 +289,10 @@ def solve_batch(
     eigenvalue has ``|Im| / |lambda| <= complex_ratio_max`` (one per conjugate pair).
     twisted: add each candidate's twisted pair ``(2 t t^T - I) R`` (same essential matrix)
     so that a rotation near 180 deg, badly read off the x/w action, is recovered through
-    its well-conditioned partner. Cheirality is reported, not enforced.
+    its well-conditioned partner. polish_iterations: a complex solution's real part is not
+    an exact solution; that many LM steps on the sample's own 5 Sampson errors move it to
+    the nearest real near-solution, added as a further candidate (0: off). Cheirality is
+    reported, not enforced.
     """
     x, bi, real, degenerate, m, n = solution_vectors(
         m, n, keep_complex=keep_complex, complex_ratio_max=complex_ratio_max,
@@ -297,6 +303,18 @@ def solve_batch(
     good = np.linalg.norm(q, axis=1) > 0
     q, bi, real = q[good], bi[good], real[good]
     R = quat_to_rotation(q)
+    if polish_iterations > 0 and np.any(~real):
+        from agent.vision.ransac_kernels import refine_pose
+
+        idx = np.nonzero(~real)[0]
+        t0, _, _ = translation_and_depths(R[idx], m[bi[idx]], n[bi[idx]])
+        mask = np.ones(5, dtype=bool)
+        Rp = np.array([refine_pose(R[i], t0[j], np.ascontiguousarray(m[bi[i]]),
+                                   np.ascontiguousarray(n[bi[i]]), mask, True,
+                                   polish_iterations, 0.0)[0] for j, i in enumerate(idx)])
+        R = np.concatenate([R, Rp.reshape(-1, 3, 3)])
+        bi = np.concatenate([bi, bi[idx]])
+        real = np.concatenate([real, real[idx]])
     mm, nn = m[bi], n[bi]
     t, z1, z2 = translation_and_depths(R, mm, nn)
     if twisted:
@@ -494,13 +512,14 @@ def _action_batch(m: np.ndarray, n: np.ndarray, rk: np.ndarray, prod: np.ndarray
 def _vectors_from_eig(nulls: np.ndarray, lam: np.ndarray, vec: np.ndarray, ok: np.ndarray,
                       keep_complex: bool, ratio_max: float, rows: np.ndarray
                       ) -> tuple[np.ndarray, np.ndarray]:
-    """Phase-aligned real read-off entries ``(M, 16)`` (rows ``rows`` of ``N c``) and the
-    sample index ``(M,)`` of every kept eigenvector."""
+    """Phase-aligned real read-off entries ``(M, 16)`` (rows ``rows`` of ``N c``), the
+    sample index ``(M,)`` and a real-eigenvalue flag ``(M,)`` of every kept eigenvector."""
     B, ne = lam.shape
     nr = rows.shape[0]
     cap = B * ne
     xs = np.empty((cap, nr))
     si = np.empty(cap, dtype=np.int64)
+    isreal = np.empty(cap, dtype=np.bool_)
     k = 0
     xc = np.empty(nr, dtype=np.complex128)
     for b in range(B):
@@ -529,8 +548,9 @@ def _vectors_from_eig(nulls: np.ndarray, lam: np.ndarray, vec: np.ndarray, ok: n
             for r in range(nr):
                 xs[k, r] = ct * xc[r].real + st * xc[r].imag
             si[k] = b
+            isreal[k] = real
             k += 1
-    return xs[:k].copy(), si[:k].copy()
+    return xs[:k].copy(), si[:k].copy(), isreal[:k].copy()
 
 
 _READ_ROWS = _READ.ravel().copy()
@@ -539,7 +559,8 @@ _READ_COMPACT = np.arange(16).reshape(4, 4)
 
 def hypotheses(m: np.ndarray, n: np.ndarray, *, keep_complex: bool = True,
                complex_ratio_max: float = 1.0, twisted: bool = True,
-               rank_tol: float = 1e-10, template_pivot_tol: float = 1e-8
+               rank_tol: float = 1e-10, template_pivot_tol: float = 1e-8,
+               polish_iterations: int = POLISH_ITERATIONS
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Compiled fast path: cheiral candidate poses of ``B`` samples of rays ``(B, 5, 3)``.
 
@@ -548,6 +569,8 @@ def hypotheses(m: np.ndarray, n: np.ndarray, *, keep_complex: bool = True,
     matrix (elimination template, or Gauss-Jordan null space + least squares where the
     template pivots fall below ``template_pivot_tol``; 0 disables the template) and the
     read-off compiled; only the batched 20x20 eigendecomposition runs in LAPACK.
+    ``polish_iterations``: LM steps that polish complex-solution candidates on the
+    sample's own 5 points (0: off), see :func:`solve_batch`.
     Returns ``R (K, 3, 3)``, ``t (K, 3)``, ``sample (K,)``.
     """
     from agent.vision.ransac_kernels import candidates_from_vectors
@@ -567,6 +590,8 @@ def hypotheses(m: np.ndarray, n: np.ndarray, *, keep_complex: bool = True,
         nulls[bad[good]] = null[good]
         ok[bad[good]] = True
     lam, vec = np.linalg.eig(act)
-    xs, si = _vectors_from_eig(nulls, lam.astype(np.complex128), vec.astype(np.complex128),
-                               ok, keep_complex, complex_ratio_max, _READ_ROWS)
-    return candidates_from_vectors(xs, si, m, n, _READ_COMPACT, twisted)
+    xs, si, real = _vectors_from_eig(nulls, lam.astype(np.complex128),
+                                     vec.astype(np.complex128), ok, keep_complex,
+                                     complex_ratio_max, _READ_ROWS)
+    return candidates_from_vectors(xs, si, real, m, n, _READ_COMPACT, twisted,
+                                   polish_iterations)

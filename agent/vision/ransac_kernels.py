@@ -482,27 +482,55 @@ def translation_cheirality(R: np.ndarray, ms: np.ndarray, ns: np.ndarray,
 
 
 @nb.njit(**_NB)
-def candidates_from_vectors(x: np.ndarray, sample: np.ndarray, ms: np.ndarray, ns: np.ndarray,
-                            read: np.ndarray, twisted: bool
+def _emit(Rs: np.ndarray, ts: np.ndarray, si: np.ndarray, k: int, R: np.ndarray,
+          t: np.ndarray, cheiral: bool, b: int, twisted: bool, ms: np.ndarray,
+          ns: np.ndarray) -> int:
+    """Append (R, t) if cheiral and, with ``twisted``, its cheiral twisted pair."""
+    if cheiral:
+        Rs[k] = R
+        ts[k] = t
+        si[k] = b
+        k += 1
+    if twisted:
+        T = np.empty((3, 3))
+        for r in range(3):
+            for c in range(3):
+                T[r, c] = 2.0 * t[r] * t[c] - (1.0 if r == c else 0.0)
+        R2 = T @ R
+        t2 = np.empty(3)
+        if translation_cheirality(R2, ms, ns, t2):
+            Rs[k] = R2
+            ts[k] = t2
+            si[k] = b
+            k += 1
+    return k
+
+
+@nb.njit(**_NB)
+def candidates_from_vectors(x: np.ndarray, sample: np.ndarray, real: np.ndarray,
+                            ms: np.ndarray, ns: np.ndarray, read: np.ndarray, twisted: bool,
+                            polish_iterations: int
                             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Cheiral poses from real solution vectors ``x`` ``(M, D)`` (degree-5 monomials, or
     just the read-off entries).
 
     The quaternion is read off the group ``v^4 (w, x, y, z)`` of largest norm (``read``
-    ``(4, 4)`` column indices into ``x``), then R, t and cheirality on sample ``sample[k]`` of rays
-    ``ms``, ``ns`` ``(B, 5, 3)``. With ``twisted`` the twisted pair ``(2tt^T - I) R`` is
-    tried too. Returns ``(K, 3, 3)`` R, ``(K, 3)`` t, ``(K,)`` sample index (cheiral only).
+    ``(4, 4)`` column indices into ``x``), then R, t and cheirality on sample
+    ``sample[k]`` of unit rays ``ms``, ``ns`` ``(B, 5, 3)``. With ``twisted`` the twisted
+    pair ``(2tt^T - I) R`` is tried too. Candidates from complex eigenvalues
+    (``real[k]`` False) are also polished by ``polish_iterations`` LM steps on the
+    sample's own 5 Sampson errors (the nearest real near-solution), and the polished pose
+    is added. Returns ``(K, 3, 3)`` R, ``(K, 3)`` t, ``(K,)`` sample index (cheiral only).
     """
     M = x.shape[0]
-    cap = 2 * M if twisted else M
+    cap = 4 * M
     Rs = np.empty((cap, 3, 3))
     ts = np.empty((cap, 3))
     si = np.empty(cap, dtype=np.int64)
     q = np.empty(4)
     R = np.empty((3, 3))
     t = np.empty(3)
-    t2 = np.empty(3)
-    T = np.empty((3, 3))
+    tp = np.empty(3)
     k = 0
     for j in range(M):
         best = -1.0
@@ -518,21 +546,13 @@ def candidates_from_vectors(x: np.ndarray, sample: np.ndarray, ms: np.ndarray, n
             continue
         q /= math.sqrt(best)
         b = sample[j]
-        if _pose_from_quaternion(q, ms[b], ns[b], R, t):
-            Rs[k] = R
-            ts[k] = t
-            si[k] = b
-            k += 1
-        if twisted:
-            for r in range(3):
-                for c in range(3):
-                    T[r, c] = 2.0 * t[r] * t[c] - (1.0 if r == c else 0.0)
-            R2 = T @ R
-            if translation_cheirality(R2, ms[b], ns[b], t2):
-                Rs[k] = R2
-                ts[k] = t2
-                si[k] = b
-                k += 1
+        ok = _pose_from_quaternion(q, ms[b], ns[b], R, t)
+        k = _emit(Rs, ts, si, k, R, t, ok, b, twisted, ms[b], ns[b])
+        if polish_iterations > 0 and not real[j]:
+            mask = np.ones(ms.shape[1], dtype=np.bool_)
+            Rp, _, _ = refine_pose(R, t, ms[b], ns[b], mask, True, polish_iterations, 0.0)
+            okp = translation_cheirality(Rp, ms[b], ns[b], tp)
+            k = _emit(Rs, ts, si, k, Rp, tp, okp, b, twisted, ms[b], ns[b])
     return Rs[:k].copy(), ts[:k].copy(), si[:k].copy()
 
 

@@ -48,6 +48,10 @@ class RansacOptions:
     spread (1.4826 x median) of the inlier residuals.
     keep_complex: use real parts of complex QuEst solutions as extra hypotheses.
     complex_ratio_max: keep a complex solution only if ``|Im l| / |l|`` is at most this.
+    polish_iterations: LM steps polishing complex-solution candidates on their own sample
+    (see :func:`agent.vision.quest.solve_batch`). Off by default here: it helps a lone
+    minimal sample, but inside RANSAC the LO step does that job and polishing every
+    hypothesis cost +60% time for no accuracy gain (measured on the reference problem).
     seed: seed of the sampler (results are deterministic for a given seed).
     """
 
@@ -67,6 +71,7 @@ class RansacOptions:
     refine_sigma_k: float = 2.0
     keep_complex: bool = True
     complex_ratio_max: float = 1.0
+    polish_iterations: int = 0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -237,7 +242,8 @@ def _estimate(m: np.ndarray, n: np.ndarray, thr: float, *, spherical: bool,
         ms, ns = m[idx], n[idx]
         ms_unit, ns_unit = mu[idx], nu[idx]
         Rs, ts, _ = quest.hypotheses(ms, ns, keep_complex=options.keep_complex,
-                                     complex_ratio_max=options.complex_ratio_max)
+                                     complex_ratio_max=options.complex_ratio_max,
+                                     polish_iterations=options.polish_iterations)
         rot_R, rot_t = _rotation_hypotheses(ms_unit, ns_unit, 3.0 * thr)
         if len(rot_R):
             Rs = np.concatenate([Rs, rot_R])
