@@ -137,16 +137,23 @@ def _sampson_px(R: np.ndarray, t: np.ndarray, m: np.ndarray, n: np.ndarray, f: f
     return np.abs(num) / np.sqrt(np.maximum(den, 1e-30)) * f
 
 
-def decompose_homography(G: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+def decompose_homography(G: np.ndarray, m: np.ndarray | None = None,
+                         n: np.ndarray | None = None
+                         ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """All decompositions ``G ~ R + T N^T`` of a calibrated homography (rays 1 -> rays 2).
 
-    ``G`` (3, 3) may have any scale and sign; it is normalised by its middle singular value
-    (Ma, Soatto, Kosecka, Sastry, "An Invitation to 3-D Vision", sec. 5.3). Returns up to four
-    ``(R, T, N)`` with ``X2 = R X1 + T d``, plane ``N^T X1 = d`` (so ``T = t / d``), sign of
-    ``G`` not yet fixed by cheirality: callers keep solutions with ``N^T m > 0``.
+    ``G`` (3, 3) may have any scale; it is normalised by its middle singular value
+    (Ma, Soatto, Kosecka, Sastry, "An Invitation to 3-D Vision", sec. 5.3). Its sign is
+    fixed from matched rays ``m`` (view 1) and ``n`` (view 2), ``(N, 3)``, when given
+    (points in front of both cameras: ``n . (G m) > 0``); otherwise ``G`` must already have
+    the sign of ``R + T N^T``. Returns up to four ``(R, T, N)`` with ``X2 = R X1 + T d``,
+    plane ``N^T X1 = d`` (so ``T = t / d``); callers keep solutions with ``N^T m > 0``.
     """
     sv = np.linalg.svd(G, compute_uv=False)
     H = G / sv[1]
+    if m is not None and n is not None and len(m):
+        if np.sum(np.einsum("ij,ij->i", n, m @ H.T)) < 0:
+            H = -H
     w, V = np.linalg.eigh(H.T @ H)  # ascending
     s3, s1 = w[0], w[2]
     v1, v2, v3 = V[:, 2], V[:, 1], V[:, 0]
@@ -336,7 +343,7 @@ def _homography_candidate(x1: np.ndarray, x2: np.ndarray, m: np.ndarray, n: np.n
     G = np.linalg.inv(nbr.K) @ H @ own.K
     g_i = own.R_H_cam().T @ E3
     best: _Candidate | None = None
-    for R, T, N in decompose_homography(G):
+    for R, T, N in decompose_homography(G, m[inl], n[inl]):
         if np.linalg.norm(T) < 1e-9:
             continue
         # cheirality: inlier rays in front of camera 1 (N^T m > 0 since d > 0)
