@@ -90,7 +90,9 @@ def main(argv: list[str] | None = None) -> int:
     cache = None if str(args.gains_cache) == "none" else (args.gains_cache or default_cache_dir())
     fl = mission.flight
     speed = mission.sim.speed_factor
-    cfg = GroundConfig(converge_error=fl.converge_error, converge_hold_s=fl.converge_hold_s / 1.0,
+    # the ground runs on wall time; mission times are simulated seconds (speed factor)
+    cfg = GroundConfig(converge_error=fl.converge_error, converge_hold_s=fl.converge_hold_s / speed,
+                       hold_after_converged_s=5.0 / speed, report_timeout_s=5.0 / speed,
                        formation_timeout_s=fl.mission_timeout_s / speed,
                        takeoff_timeout_s=max(60.0, fl.takeoff_timeout_s) / speed,
                        landing_timeout_s=90.0 / speed, auto_start=not args.no_auto_start,
