@@ -102,8 +102,8 @@ def test_complex_real_parts_reduce_failures_under_noise() -> None:
     from agent.vision import epipolar
 
     fails = {}
-    for keep in (False, True):
-        c = quest.solve_batch(m[:, :5], n[:, :5], keep_complex=keep)
+    for keep, polish in ((False, 0), (True, 0), (True, quest.POLISH_ITERATIONS)):
+        c = quest.solve_batch(m[:, :5], n[:, :5], keep_complex=keep, polish_iterations=polish)
         bad = 0
         for b, p in enumerate(probs):
             idx = np.nonzero((c.sample == b) & c.cheiral)[0]
@@ -113,8 +113,9 @@ def test_complex_real_parts_reduce_failures_under_noise() -> None:
             e2 = epipolar.sampson_sq(c.R[idx], c.t[idx], m[b, 5:], n[b, 5:], False).sum(1)
             k = idx[int(np.argmin(e2))]
             bad += synthetic.is_failure(*synthetic.pose_errors(c.R[k], c.t[k], p))
-        fails[keep] = bad
-    assert fails[True] < 0.8 * fails[False]
+        fails[(keep, polish)] = bad
+    assert fails[(True, 0)] < 0.8 * fails[(False, 0)]
+    assert fails[(True, quest.POLISH_ITERATIONS)] < fails[(True, 0)]
 
 
 def test_rotation_near_180_degrees() -> None:

@@ -35,6 +35,14 @@ def test_recovers_pose_with_outliers() -> None:
         assert r.refined and not r.pure_rotation
 
 
+def test_exactly_five_points() -> None:
+    p = _problem(12, n_points=5, outlier_ratio=0.0, noise_px=0.0)
+    r = estimate_relative_pose(p.x1, p.x2, p.K1, p.K2)
+    assert r.ok and r.num_inliers == 5
+    rot, tdir = synthetic.pose_errors(r.R, r.t, p)
+    assert rot < 1e-6 and tdir < 1e-5
+
+
 def test_depths_give_scale() -> None:
     p = _problem(11, outlier_ratio=0.2, noise_px=0.5)
     r = estimate_relative_pose(p.x1, p.x2, p.K1, p.K2)

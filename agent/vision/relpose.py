@@ -237,7 +237,7 @@ def _estimate(m: np.ndarray, n: np.ndarray, thr: float, *, spherical: bool,
     needed = max(options.min_iterations, 1)
     while iterations < min(options.max_iterations, needed):
         bsz = min(options.batch_size, options.max_iterations - iterations)
-        idx = np.argpartition(rng.random((bsz, npts)), 5, axis=1)[:, :5]
+        idx = np.argpartition(rng.random((bsz, npts)), 4, axis=1)[:, :5]
         iterations += bsz
         ms, ns = m[idx], n[idx]
         ms_unit, ns_unit = mu[idx], nu[idx]
