@@ -513,6 +513,7 @@ class Px4Vehicle:
 
     def update(self, r: Reading) -> None:
         """Mode/arming logic for the latest sensor reading (call at the control rate)."""
+        dt = r.t - self.last.t if self.last is not None else 0.0
         self.last = r
         if not self.alive:
             return
@@ -533,7 +534,7 @@ class Px4Vehicle:
             self._set_mode(HOLD)
         if self.mode == TAKEOFF:
             climb = self.params["MPC_TKO_SPEED"]
-            self.ramp_z = max(self.takeoff_z, self.ramp_z - climb * 0.02)
+            self.ramp_z = max(self.takeoff_z, self.ramp_z - climb * max(dt, 0.0))
             if r.pos[2] - self.takeoff_z < 0.3:
                 self.hold_p = np.array([self.hold_p[0], self.hold_p[1], self.takeoff_z])
                 self._set_mode(HOLD)
