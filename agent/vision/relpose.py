@@ -268,8 +268,9 @@ def _estimate(m: np.ndarray, n: np.ndarray, thr: float, *, spherical: bool,
     R, t = best_R, best_t
     refined = False
     if options.refine:
-        # Wide window first (recovers inliers the LO threshold cut), then the final
-        # inlier set; both with a Cauchy loss so stragglers pull little.
+        # A window wider than the threshold (recovers inliers the LO threshold cut) with
+        # a Cauchy loss so stragglers pull little; optionally a second pass on a
+        # narrower window.
         for factor in (options.refine_inlier_factor, options.refine_final_factor):
             if factor <= 0:
                 continue
@@ -285,11 +286,10 @@ def _estimate(m: np.ndarray, n: np.ndarray, thr: float, *, spherical: bool,
                                           options.refine_iterations, scale)
             refined = True
             best_cost, best_e2 = kernels.msac_cost_one(R, t, m, n, th2, spherical, True)
-    inl = best_e2 < th2
+    z1, z2 = epipolar.triangulate_depths(R, t, m, n)
+    inl = (best_e2 < th2) & (z1 > 0) & (z2 > 0)
     if inl.sum() < 5:
         return _failure(npts, f"only {int(inl.sum())} inliers", iterations)
-    z1, z2 = epipolar.triangulate_depths(R, t, m, n)
-    inl &= (z1 > 0) & (z2 > 0)
     d1 = np.where(inl, z1, np.nan)
     d2 = np.where(inl, z2, np.nan)
     pure = _is_pure_rotation(R, m[inl], n[inl], thr)
