@@ -112,6 +112,7 @@ class Reading:
     yaw: float  # rad, IMU attitude (noisy)
     rates: tuple[float, float, float]  # body rad/s
     pos: tuple[float, float, float]  # reported local NED (horizontal drift/offset applied)
+    pos_internal: tuple[float, float, float]  # what the autopilot itself controls against
     vel: tuple[float, float, float]  # local NED m/s (noisy)
     acc_body: tuple[float, float, float]  # specific force FRD m/s^2
     range_m: float  # rangefinder distance along body z (m), inf if out of range
@@ -205,6 +206,12 @@ class MavlinkEndpoint:
 class Px4Vehicle:
     """PX4 commander, navigator and MAVLink module of one vehicle, minus the physics.
 
+    Positions: the autopilot holds, takes off and lands on ``Reading.pos_internal`` (a good
+    estimate); everything it *reports* (LOCAL_POSITION_NED, GLOBAL_POSITION_INT,
+    HOME_POSITION) and absolute LOCAL_NED setpoints use ``Reading.pos``, which carries the
+    simulated horizontal report error (offset + drift). So agents relying on reported
+    positions go wrong in truth, while PX4's own hold stays put.
+
     Feed received messages to :meth:`handle`; call :meth:`update` every control tick with
     the latest :class:`Reading` (it runs mode logic and returns nothing); read the control
     demand with :meth:`setpoint`; call :meth:`stream` to send due telemetry.
@@ -280,7 +287,7 @@ class Px4Vehicle:
     def _hold_here(self) -> None:
         r = self.last
         if r is not None:
-            self.hold_p = np.array(r.pos, float)
+            self.hold_p = np.array(r.pos_internal, float)
             self.hold_yaw = r.yaw
 
     def _arm(self, t: float) -> None:
@@ -292,7 +299,7 @@ class Px4Vehicle:
             self.next_send[mavlink.MAVLINK_MSG_ID_HEARTBEAT] = 0.0
             r = self.last
             if r is not None:  # PX4 sets home on arming
-                self.home_local = np.array(r.pos, float)
+                self.home_local = np.array(r.pos_internal, float)
                 self.home_set = True
                 self.send_home()
 
@@ -417,7 +424,7 @@ class Px4Vehicle:
             return mavlink.MAV_RESULT_DENIED
         self._hold_here()
         self.takeoff_z = self.home_local[2] - rel
-        self.ramp_z = self.last.pos[2]
+        self.ramp_z = self.last.pos_internal[2]
         self._set_mode(TAKEOFF)
         return mavlink.MAV_RESULT_ACCEPTED
 
@@ -518,7 +525,7 @@ class Px4Vehicle:
         if not self.alive:
             return
         if not self.home_set:  # PX4 sets home at the first position fix, again on arming
-            self.home_local = np.array(r.pos, float)
+            self.home_local = np.array(r.pos_internal, float)
             self.home_set = True
         if r.on_ground:
             if self.ground_since is None:
@@ -535,7 +542,7 @@ class Px4Vehicle:
         if self.mode == TAKEOFF:
             climb = self.params["MPC_TKO_SPEED"]
             self.ramp_z = max(self.takeoff_z, self.ramp_z - climb * max(dt, 0.0))
-            if r.pos[2] - self.takeoff_z < 0.3:
+            if r.pos_internal[2] - self.takeoff_z < 0.3:
                 self.hold_p = np.array([self.hold_p[0], self.hold_p[1], self.takeoff_z])
                 self._set_mode(HOLD)
         if self.armed and self.landed:
@@ -572,7 +579,7 @@ class Px4Vehicle:
         if self.mode == LAND:
             fast = r.range_m > self.params["MPC_LAND_ALT2"]
             vz = self.params["MPC_Z_VEL_MAX_DN"] if fast else self.params["MPC_LAND_SPEED"]
-            vxy = 0.95 * (self.hold_p[:2] - np.array(r.pos[:2]))
+            vxy = 0.95 * (self.hold_p[:2] - np.array(r.pos_internal[:2]))
             return dyn.VELOCITY, z3, np.array([vxy[0], vxy[1], vz]), z3, self.hold_yaw, 0.0, \
                 False
         return dyn.POSITION, self.hold_p, z3, z3, self.hold_yaw, 0.0, False
@@ -661,6 +668,8 @@ class Px4Vehicle:
 
     def send_home(self) -> None:
         h = self.home_local
+        if self.last is not None:  # reported like every position: with the report error
+            h = h + np.array(self.last.pos) - np.array(self.last.pos_internal)
         lat, lon = self._latlon(h[0], h[1])
         t = self.last.t if self.last else 0.0
         self.mav.home_position_send(lat, lon, int((self.origin_amsl_m - h[2]) * 1000), *h,
@@ -718,6 +727,9 @@ def decode_setpoint(msg, t: float, r: Reading | None) -> OffboardSetpoint | str:
                    mavlink.MAV_FRAME_BODY_OFFSET_NED)
     if frame not in local_frames + body_frames:
         return "frame"
+    if frame == mavlink.MAV_FRAME_LOCAL_NED and use_p and r is not None:
+        # absolute positions are in the frame the vehicle reports: map to its internal one
+        p = p - (np.array(r.pos) - np.array(r.pos_internal))
     if frame != mavlink.MAV_FRAME_LOCAL_NED:
         if r is None:
             return "no_estimate"
@@ -726,7 +738,7 @@ def decode_setpoint(msg, t: float, r: Reading | None) -> OffboardSetpoint | str:
             rot = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
             p, v, a = rot @ p, rot @ v, rot @ a
         if use_p:
-            p = p + np.array(r.pos)
+            p = p + np.array(r.pos_internal)
     if use_p:
         kind = dyn.POSITION
         if not use_v:

@@ -8,7 +8,8 @@ sim clock on sim-only Zenoh keys, and records ground truth to ``truth.jsonl``.
 
 World/truth frame: ENU metres (x east, y north, z up). Each vehicle's PX4 local frame is
 NED with its origin on the ground at its spawn point; the *reported* horizontal position
-gets ``position_offset_m`` plus a drift of ``position_drift_mps`` in a random direction.
+gets ``position_offset_m`` plus a drift of ``position_drift_mps`` in a random direction
+(PX4's own hold/takeoff/land use a good internal estimate, see :class:`Px4Vehicle`).
 """
 
 from __future__ import annotations
@@ -359,11 +360,10 @@ class Simulator:
         n = self.n
         ground = np.asarray(self.world.ground_height(s.p[:, 1], s.p[:, 0]))
         agl = -s.p[:, 2] - ground
-        local = s.p - self.origin
-        rep = local.copy()
-        rep[:, :2] += self.offset + self.drift_vel * self.t
-        rep[:, 2] += rng.normal(0, 0.02, n)
-        self.p_est = rep
+        internal = s.p - self.origin + rng.normal(0, 0.02, (n, 3))  # PX4's own estimate
+        rep = internal.copy()
+        rep[:, :2] += self.offset + self.drift_vel * self.t  # the reported (faulty) one
+        self.p_est = internal
         vel = s.v + rng.normal(0, sim.velocity_noise_mps, (n, 3))
         att_noise = np.radians(sim.attitude_noise_deg) * rng.standard_normal((n, 3))
         att = s.att + att_noise
@@ -385,6 +385,7 @@ class Simulator:
             self.readings.append(Reading(
                 t=self.t, roll=float(att[i, 0]), pitch=float(att[i, 1]), yaw=float(att[i, 2]),
                 rates=tuple(float(x) for x in rates[i]), pos=tuple(float(x) for x in rep[i]),
+                pos_internal=tuple(float(x) for x in internal[i]),
                 vel=tuple(float(x) for x in vel[i]), acc_body=tuple(float(x) for x in f_body[i]),
                 range_m=float(rng_m[i]), baro_amsl_m=float(baro[i]),
                 alt_rel_m=float(baro[i] - home_amsl), terrain_amsl_m=float(HOME_AMSL_M + ground[i]),

@@ -164,6 +164,13 @@ def test_arm_takeoff_hold_land_disarm(rig) -> None:
     assert _mode(gcs.of("HEARTBEAT")[-1]) == px4.HOLD  # takeoff done -> hold
     height_above_home = sim.truth_positions_enu()[0, 2] + sim.origin[0, 2]
     assert height_above_home == pytest.approx(6.0, abs=0.35)
+    # reported positions drift at 0.5 m/s (rig), yet PX4's own hold stays put in truth
+    here = sim.truth_positions_enu()[0].copy()
+    lp0 = gcs.of("LOCAL_POSITION_NED")[-1]
+    _step(sim, gcs, 4.0)
+    lp1 = gcs.of("LOCAL_POSITION_NED")[-1]
+    assert np.linalg.norm(sim.truth_positions_enu()[0, :2] - here[:2]) < 0.3
+    assert math.hypot(lp1.x - lp0.x, lp1.y - lp0.y) == pytest.approx(2.0, rel=0.15)
     assert gcs.of("EXTENDED_SYS_STATE")[-1].landed_state == mav.MAV_LANDED_STATE_IN_AIR
     _cmd(gcs, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0)  # no disarm in flight
     msgs = _step(sim, gcs, 0.1)
@@ -340,3 +347,36 @@ def test_mission_fault_schedule_and_validation() -> None:
     bad = replace(m, sim=replace(m.sim, faults=({"kind": "melt", "at_s": 1.0, "vehicle": 0},)))
     with pytest.raises(ValueError, match=r"sim.faults\[0\].kind"):
         Simulator(bad, SimOptions(render="off", port_base=find_free_port_base(3)))
+
+
+def test_local_ned_position_setpoints_are_read_in_the_reported_frame(rig) -> None:
+    """A position setpoint = reported position + (6 m north, 5 m up) moves the vehicle by
+    that much in truth, although the reported frame is offset and drifting."""
+    sim, gcs = rig
+    _step(sim, gcs, 0.2)
+    lp = gcs.of("LOCAL_POSITION_NED")[-1]
+    start = sim.truth_positions_enu()[0].copy()
+    mask_pos_yaw = 0b0000_1001_1111_1000
+    target = (lp.x + 6.0, lp.y, lp.z - 5.0)
+
+    def send() -> None:
+        # the target drifts with the reported frame (as an agent using it would see)
+        t = sim.t
+        drift = sim.drift_vel[0] * (t - lp_t)
+        gcs.mav.set_position_target_local_ned_send(0, 1, 1, mav.MAV_FRAME_LOCAL_NED,
+                                                    mask_pos_yaw, target[0] + drift[0],
+                                                    target[1] + drift[1], target[2],
+                                                    0, 0, 0, 0, 0, 0, 0.0, 0)
+
+    lp_t = sim.t
+    _cmd(gcs, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    send()
+    _step(sim, gcs, 0.1)
+    _cmd(gcs, mav.MAV_CMD_DO_SET_MODE, 1, px4.MAIN_OFFBOARD, 0)
+    for _ in range(240):  # 12 s at 20 Hz
+        send()
+        _step(sim, gcs, 0.05)
+    moved = sim.truth_positions_enu()[0] - start
+    assert moved[1] == pytest.approx(6.0, abs=0.3)  # north = ENU y
+    assert abs(moved[0]) < 0.3
+    assert moved[2] == pytest.approx(5.0, abs=0.3)
