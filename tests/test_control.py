@@ -1,0 +1,269 @@
+"""Control law, avoidance and gridlock resolution (pure modules and the planar simulator)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from agent.control.avoidance import avoid
+from agent.control.gridlock import mutual_best, pair_cost, slot_matrices
+from agent.control.law import formation_control, saturate
+from agent.control.sim2d import (
+    SimParams,
+    random_starts,
+    similarity_error,
+    simulate,
+    simulate_agents,
+)
+from deploy.mission import load_mission
+from ground.gains import complete_graph, design_gains
+
+
+@pytest.fixture(scope="module")
+def grid9():
+    f = load_mission("grid9").formation
+    return design_gains(np.array(f.shape, dtype=float), f.adjacency())
+
+
+@pytest.fixture(scope="module")
+def tri():
+    f = load_mission("triangle3").formation
+    return design_gains(np.array(f.shape, dtype=float), complete_graph(3))
+
+
+def _rot(a: float) -> np.ndarray:
+    return np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+
+
+# --------------------------------------------------------------------------- control law
+
+
+def test_control_is_invariant_to_each_agents_heading(grid9) -> None:
+    rng = np.random.default_rng(0)
+    q = rng.uniform(0, 10, (9, 2))
+    world = (grid9.A @ q.reshape(-1)).reshape(9, 2)  # u_i = sum_j A_ij (q_j - q_i)
+    for i in range(9):
+        g = grid9.agent_gains(i)
+        for yaw in rng.uniform(-np.pi, np.pi, 5):
+            R = _rot(yaw)  # agent frame -> world
+            local = {j: R.T @ (q[j] - q[i]) for j in g.neighbours}
+            u_local = formation_control(local, g)
+            assert np.allclose(R @ u_local, world[i], atol=1e-9)
+
+
+def test_law_inputs_array_dict_missing_and_errors(grid9) -> None:
+    g = grid9.agent_gains(0)
+    rel = np.array([[6.0, 0.0], [0.0, 6.0], [6.0, 6.0]])
+    as_dict = dict(zip(g.neighbours, rel, strict=True))
+    assert np.allclose(formation_control(rel, g), formation_control(as_dict, g))
+    partial = formation_control({g.neighbours[0]: rel[0]}, g)
+    assert np.allclose(partial, g.blocks[0] @ rel[0])
+    with_nan = dict(as_dict)
+    with_nan[g.neighbours[1]] = np.array([np.nan, 0.0])
+    assert np.all(np.isfinite(formation_control(with_nan, g)))
+    with pytest.raises(ValueError, match="must be"):
+        formation_control(rel[:2], g)
+    with pytest.raises(ValueError, match="non-neighbours"):
+        formation_control({8: rel[0]}, g)
+    with pytest.raises(ValueError, match="gain"):
+        formation_control(rel, g, gain=-1.0)
+    # At the desired formation (any rotation/scale) the command vanishes...
+    assert np.allclose(formation_control(rel * 0.3 @ _rot(1.0).T, g), 0.0, atol=1e-12)
+    # ...and the fixed-scale term pulls towards the metric size only.
+    u = formation_control(rel * 0.5, g, scale_gain=1.0)
+    assert u @ rel.sum(axis=0) < 0  # neighbours too close: the scale term moves away
+    assert np.linalg.norm(formation_control(rel, g, scale_gain=1.0)) < 1e-12
+
+
+def test_saturation_keeps_direction() -> None:
+    u = np.array([[3.0, 4.0], [0.3, 0.4]])
+    s = saturate(u, 1.0)
+    assert np.allclose(s[0], [0.6, 0.8]) and np.allclose(s[1], u[1])
+
+
+@pytest.mark.parametrize("name", ["tri", "grid9"])
+def test_converges_under_rotated_and_scaled_controls(name, request) -> None:
+    """Forced per-agent rotations up to 85 deg and scale errors in [0.5, 2]: all converge."""
+    design = request.getfixturevalue(name)
+    starts = random_starts(np.random.default_rng(7), 40, design.n, 10.0, 1.0)
+    p = SimParams(controller="no_avoidance", scale_gain=0.0, gain=0.5, dt_s=0.05,
+                  rotation_max_rad=math.radians(85), scale_err=(0.5, 2.0), t_max_s=200.0)
+    res = simulate(design, starts, p, seed=1)
+    assert res.converged.all(), res.final_error[~res.converged]
+
+
+def test_rotations_beyond_90_degrees_can_fail(grid9) -> None:
+    starts = random_starts(np.random.default_rng(8), 40, 9, 10.0, 1.0)
+    p = SimParams(controller="no_avoidance", scale_gain=0.0, gain=0.5, dt_s=0.05,
+                  rotation_max_rad=math.radians(150), scale_err=(0.5, 2.0), t_max_s=60.0)
+    assert simulate(grid9, starts, p, seed=1).converged.mean() < 0.9
+
+
+def test_similarity_error_is_scale_and_rotation_free() -> None:
+    s = np.array([[0.0, 0.0], [6.0, 0.0], [3.0, 5.0], [1.0, 1.0]])
+    q = 0.2 * s @ _rot(2.0).T + np.array([5.0, -3.0])
+    assert similarity_error(q, s) < 1e-6  # sqrt(1 - cos^2) of rounding
+    assert similarity_error(q[[1, 0, 2, 3]], s) > 0.1
+
+
+# --------------------------------------------------------------------------- avoidance
+
+
+def _blocked(direction: np.ndarray, rel: np.ndarray, radius: float, keep: float,
+             method: str) -> bool:
+    ang = math.atan2(direction[1], direction[0])
+    for r in rel:
+        d = float(np.linalg.norm(r))
+        if d >= radius:
+            continue
+        half = math.pi / 2 if method == "halfplane" else math.asin(min(1.0, keep / d))
+        off = abs((ang - math.atan2(r[1], r[0]) + math.pi) % (2 * math.pi) - math.pi)
+        if off < half - 1e-6:
+            return True
+    return False
+
+
+@pytest.mark.parametrize("method", ["sector", "halfplane"])
+def test_avoidance_never_rotates_more_than_90_degrees(method: str) -> None:
+    rng = np.random.default_rng(3)
+    stops = rotations = 0
+    for _ in range(2000):
+        u = rng.normal(size=2)
+        rel = rng.uniform(-2.5, 2.5, (rng.integers(0, 7), 2))
+        res = avoid(u, rel, 1.5, keep_out_m=0.8, method=method,
+                    prefer_right_rad=rng.uniform(0, 0.3))
+        assert abs(res.angle_rad) <= math.pi / 2 + 1e-9
+        if res.stopped:
+            stops += 1
+            assert not np.any(res.u)
+            continue
+        assert np.linalg.norm(res.u) == pytest.approx(np.linalg.norm(u))
+        cosang = res.u @ u / (np.linalg.norm(u) ** 2)
+        assert cosang >= -1e-9  # within 90 degrees of the command
+        assert not _blocked(res.u, rel, 1.5, 0.8, method)
+        rotations += res.angle_rad != 0
+    assert stops > 0 and rotations > 0  # both branches exercised
+
+
+def test_avoidance_smallest_rotation_and_3d() -> None:
+    u = np.array([1.0, 0.0])
+    # Agent dead ahead at 1 m, keep-out 0.5: sector half-angle 30 deg.
+    res = avoid(u, np.array([[1.0, 0.0]]), 1.5, keep_out_m=0.5)
+    assert abs(res.angle_rad) == pytest.approx(math.radians(30), abs=1e-4)
+    res_r = avoid(u, np.array([[1.0, 0.0]]), 1.5, keep_out_m=0.5, prefer_right_rad=0.1)
+    assert res_r.angle_rad < 0  # clockwise preference
+    far = avoid(u, np.array([[3.0, 0.0]]), 1.5)
+    assert far.angle_rad == 0 and not far.active
+    # Boxed in by the half-plane rule: stop.
+    box = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+    assert avoid(u, box, 1.5, method="halfplane").stopped
+    # 3-D: rotation about up; an agent well above is ignored; z component kept.
+    u3 = np.array([1.0, 0.0, 0.3])
+    r3 = avoid(u3, np.array([[1.0, 0.0, 0.0]]), 1.5, keep_out_m=0.5)
+    assert r3.u[2] == 0.3 and abs(r3.angle_rad) > 0
+    assert avoid(u3, np.array([[1.0, 0.0, 3.0]]), 1.5).angle_rad == 0
+
+
+def test_avoidance_bad_input() -> None:
+    with pytest.raises(ValueError, match="u must"):
+        avoid(np.zeros(4), np.zeros((0, 4)), 1.0)
+    with pytest.raises(ValueError, match="neighbour positions"):
+        avoid(np.ones(2), np.zeros((3, 3)), 1.0)
+    with pytest.raises(ValueError, match="safety_radius"):
+        avoid(np.ones(2), np.zeros((1, 2)), -1.0)
+    with pytest.raises(ValueError, match="max_rotation"):
+        avoid(np.ones(2), np.zeros((1, 2)), 1.0, max_rotation_rad=2.0)
+    res = avoid(np.ones(2), np.array([[np.nan, 0.0], [5.0, 5.0]]), 1.0)  # NaN row dropped
+    assert not res.stopped and res.angle_rad == 0
+
+
+# --------------------------------------------------------------------------- gridlock
+
+
+def test_swap_cost_is_the_exact_change_of_V(grid9) -> None:
+    rng = np.random.default_rng(5)
+    Ac, abar = slot_matrices(grid9)
+    A = grid9.A
+    for _ in range(20):
+        q = rng.uniform(0, 10, (9, 2))
+        slots = rng.permutation(9)  # agent -> slot
+        qs = np.zeros((9, 2))
+        qs[slots] = q  # slot-ordered positions
+
+        def V(x: np.ndarray) -> float:
+            return float(-0.5 * x.reshape(-1) @ A @ x.reshape(-1))
+
+        u = (A @ qs.reshape(-1)).reshape(9, 2)[slots]  # agent-ordered formation term
+        i, j = rng.choice(9, 2, replace=False)
+        d = q[j] - q[i]
+        dv = pair_cost(np.array(-(u[i] @ d)), np.array(u[j] @ d), np.array(d @ d),
+                       np.array(d @ d), np.array(slots[i]), np.array(slots[j]), Ac, abar)
+        swapped = slots.copy()
+        swapped[i], swapped[j] = slots[j], slots[i]
+        qs2 = np.zeros((9, 2))
+        qs2[swapped] = q
+        assert float(dv) == pytest.approx(V(qs2) - V(qs), abs=1e-9)
+
+
+def test_mutual_best_pairs_are_disjoint() -> None:
+    rng = np.random.default_rng(2)
+    for _ in range(50):
+        dv = rng.normal(size=(7, 7))
+        dv = dv + dv.T
+        cand = rng.random((7, 7)) < 0.7
+        cand = cand & cand.T
+        part = mutual_best(dv, cand, 0.1)
+        for i, j in enumerate(part):
+            if j >= 0:
+                assert part[j] == i and dv[i, j] < -0.1 and cand[i, j]
+
+
+def _gridlock_case(design):
+    """Random grid9 starts where the paper's rule ends in gridlock (searched once)."""
+    starts = random_starts(np.random.default_rng(12), 60, 9, 10.0, 1.0)
+    res = simulate(design, starts, SimParams(controller="paper_rule", t_max_s=60.0), seed=2)
+    idx = np.nonzero(res.gridlock)[0]
+    assert idx.size >= 2
+    return starts[idx[:2]]
+
+
+def test_constructed_gridlock_is_broken_by_slot_swaps(grid9) -> None:
+    cases = _gridlock_case(grid9)
+    for k, start in enumerate(cases):
+        paper = simulate_agents(grid9, start, SimParams(controller="paper_rule", t_max_s=40),
+                                seed=k)
+        assert not paper["converged"]
+        fixed = simulate_agents(grid9, start, SimParams(controller="resolved", t_max_s=60),
+                                seed=k)
+        assert fixed["converged"] and fixed["consistent"], fixed
+        assert fixed["swaps"] > 0
+        assert fixed["min_separation_m"] > 0.5
+        assert sorted(fixed["slots"]) == list(range(9))
+
+
+def test_head_on_pair_does_not_collide(tri) -> None:
+    # Two agents that must pass through each other's position.
+    start = np.array([[0.0, 0.0], [6.0, 0.0], [3.0, -5.196]])
+    for c in ("paper_rule", "resolved"):
+        out = simulate_agents(tri, start, SimParams(controller=c, t_max_s=60), seed=0)
+        assert out["min_separation_m"] > 0.5
+
+
+def test_resolved_beats_paper_rule_on_grid9(grid9) -> None:
+    starts = random_starts(np.random.default_rng(21), 80, 9, 10.0, 1.0)
+    res = {c: simulate(grid9, starts, SimParams(controller=c, t_max_s=80.0), seed=3)
+           for c in ("no_avoidance", "paper_rule", "resolved")}
+    assert res["resolved"].success.all()
+    assert not res["resolved"].collision.any()
+    assert res["no_avoidance"].collision.mean() > 0.5
+    assert res["paper_rule"].success.mean() < res["resolved"].success.mean()
+    assert res["resolved"].min_separation_m.min() > 0.5
+
+
+def test_sim_rejects_bad_arguments(grid9, tri) -> None:
+    with pytest.raises(ValueError, match="controller"):
+        simulate(grid9, np.zeros((1, 9, 2)), SimParams(controller="magic"))
+    with pytest.raises(ValueError, match="agents"):
+        simulate(grid9, np.zeros((1, 3, 2)), SimParams())
