@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from itertools import combinations, combinations_with_replacement
+from typing import Any
 
 import numba as nb
 import numpy as np
@@ -359,7 +360,7 @@ def solve(m: np.ndarray, n: np.ndarray, **kwargs) -> list[tuple[np.ndarray, np.n
 
 # --- compiled fast path (numba) ---------------------------------------------------------
 
-_NB = {"cache": True, "nogil": True, "error_model": "numpy"}
+_NB: dict[str, Any] = {"cache": True, "nogil": True, "error_model": "numpy"}
 #: Elimination template: the 20 degree-5 monomials divisible by w^2 form the basis; the
 #: 36 with w-degree <= 1 are eliminated. The action of x/w on a basis monomial w^2 mu
 #: is w x mu: a basis monomial again, or an eliminated one expressed in the basis.
@@ -511,7 +512,7 @@ def _action_batch(m: np.ndarray, n: np.ndarray, rk: np.ndarray, prod: np.ndarray
 @nb.njit(**_NB)
 def _vectors_from_eig(nulls: np.ndarray, lam: np.ndarray, vec: np.ndarray, ok: np.ndarray,
                       keep_complex: bool, ratio_max: float, rows: np.ndarray
-                      ) -> tuple[np.ndarray, np.ndarray]:
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Phase-aligned real read-off entries ``(M, 16)`` (rows ``rows`` of ``N c``), the
     sample index ``(M,)`` and a real-eigenvalue flag ``(M,)`` of every kept eigenvector."""
     B, ne = lam.shape

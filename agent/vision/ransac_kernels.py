@@ -11,11 +11,12 @@ of the normalised-image-plane ones (rays ``[x, y, 1]``). Pose: ``X2 = R X1 + t``
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numba as nb
 import numpy as np
 
-_NB = {"cache": True, "nogil": True, "fastmath": False, "error_model": "numpy"}
+_NB: dict[str, Any] = {"cache": True, "nogil": True, "fastmath": False, "error_model": "numpy"}
 
 
 @nb.njit(**_NB)

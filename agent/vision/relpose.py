@@ -230,11 +230,12 @@ def _estimate(m: np.ndarray, n: np.ndarray, thr: float, *, spherical: bool,
     th2 = thr * thr
     mu = m / np.linalg.norm(m, axis=1, keepdims=True)
     nu = n / np.linalg.norm(n, axis=1, keepdims=True)
-    best_R = best_t = None
+    best_R: np.ndarray | None = None
+    best_t = np.zeros(3)
     best_cost = math.inf
-    best_e2 = None
+    best_e2 = np.full(npts, np.inf)
     iterations = 0
-    needed = max(options.min_iterations, 1)
+    needed: float = max(options.min_iterations, 1)
     while iterations < min(options.max_iterations, needed):
         bsz = min(options.batch_size, options.max_iterations - iterations)
         idx = np.argpartition(rng.random((bsz, npts)), 4, axis=1)[:, :5]
