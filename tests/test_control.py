@@ -220,6 +220,40 @@ def test_mutual_best_pairs_are_disjoint() -> None:
                 assert part[j] == i and dv[i, j] < -0.1 and cand[i, j]
 
 
+def test_concurrent_swaps_do_not_interfere_and_lower_V(grid9) -> None:
+    from agent.control.gridlock import non_interfering
+
+    rng = np.random.default_rng(9)
+    Ac, abar = slot_matrices(grid9)
+    A, adj = grid9.A, grid9.adjacency
+    went = 0
+    for _ in range(100):
+        q = rng.uniform(0, 10, (9, 2))
+        slots = rng.permutation(9)
+        qs = np.zeros((9, 2))
+        qs[slots] = q
+        u = (A @ qs.reshape(-1)).reshape(9, 2)[slots]
+        d = q[None, :, :] - q[:, None, :]  # [i, j] = q_j - q_i
+        h = -np.einsum("id,ijd->ij", u, d)
+        d2 = np.sum(d * d, axis=2)
+        dv = pair_cost(h, h.T, d2, d2.T, slots[:, None], slots[None, :], Ac, abar)
+        part = non_interfering(mutual_best(dv, ~np.eye(9, dtype=bool), 0.0), dv, slots, adj)
+        new = slots.copy()
+        total = 0.0
+        for i, j in enumerate(part):
+            if j > i:
+                new[i], new[j] = slots[j], slots[i]
+                total += dv[i, j]
+                went += 1
+        qs2 = np.zeros((9, 2))
+        qs2[new] = q
+        v0 = -0.5 * qs.reshape(-1) @ A @ qs.reshape(-1)
+        v1 = -0.5 * qs2.reshape(-1) @ A @ qs2.reshape(-1)
+        assert v1 - v0 == pytest.approx(total, abs=1e-8)  # costs add: no cross terms
+        assert total <= 0
+    assert went > 100
+
+
 def _gridlock_case(design):
     """Random grid9 starts where the paper's rule ends in gridlock (searched once)."""
     starts = random_starts(np.random.default_rng(12), 60, 9, 10.0, 1.0)

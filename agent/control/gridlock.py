@@ -18,11 +18,14 @@ do not depend on the unknown headings. So ``dV_ij = h_i(j) + h_j(i) + 1/2 mean(|
 (abar_s + abar_r + 2 a_sr)`` once the two exchange their halves, and both compute the same
 number from the same two messages.
 
-A swap is made only when ``dV_ij < -margin`` and the pair is *mutually best* (each is the
-other's lowest-``dV`` partner), so disjoint pairs swap concurrently and no agent is in two
-swaps. Every swap lowers ``V`` by at least ``margin`` and motion never raises it, so only
-finitely many swaps happen (no cycling), and between swaps the +-90 degree convergence
-argument holds unchanged.
+A swap is made only when ``dV_ij < -margin``, the pair is *mutually best* (each is the
+other's lowest-``dV`` partner, so no agent is in two swaps), and no *interfering* mutual
+pair (one holding a slot equal or adjacent to one of theirs) has a lower cost. Pairs that
+do not interfere have no cross term in ``V``, so concurrent swaps lower ``V`` by the sum of
+their costs: every swap round lowers ``V`` by at least ``margin`` (the best pair always
+goes), motion never raises it, so only finitely many swaps happen (no cycling), and between
+swaps the +-90 degree convergence argument holds unchanged. (With noisy measurements the
+computed ``dV`` is an estimate; the margin absorbs small errors.)
 
 Gains for a permuted assignment: the ground station hands every agent the *whole* gains
 file (``ground.gains.dumps_gains``: a few hundred bytes for nine agents), so after a swap an
@@ -88,6 +91,36 @@ def mutual_best(dv: np.ndarray, candidate: np.ndarray, margin: float) -> np.ndar
     back = np.take_along_axis(best, np.maximum(best, 0), axis=-1)
     mutual = has & (back == idx)
     return np.where(mutual, best, -1)
+
+
+def non_interfering(partner: np.ndarray, dv: np.ndarray, slots: np.ndarray,
+                    slot_adj: np.ndarray) -> np.ndarray:
+    """Keep only mutual pairs that beat every *interfering* pair (vectorised).
+
+    Two pairs interfere when a slot of one is equal or adjacent to a slot of the other:
+    then their costs do not add (``V`` has a cross term). A pair is kept only if its ``dv``
+    is lower than that of every interfering pair (ties: lower agent id), so the kept pairs
+    are mutually non-interfering, their ``dv`` add exactly, and the best pair always stays.
+    ``partner`` ``(..., n)`` from :func:`mutual_best`, ``dv`` ``(..., n, n)``, ``slots``
+    ``(..., n)`` slot of each agent, ``slot_adj`` bool ``(n, n)``."""
+    n = partner.shape[-1]
+    has = partner >= 0
+    pj = np.maximum(partner, 0)
+    mydv = np.where(has, np.take_along_axis(dv, pj[..., None], axis=-1)[..., 0], np.inf)
+    pid = np.where(has, np.minimum(np.arange(n), pj), n)
+    close = slot_adj[slots[..., :, None], slots[..., None, :]] | np.eye(n, dtype=bool)
+    # conf[a, b]: agent b is close to agent a or to a's partner.
+    close_p = np.take_along_axis(close, pj[..., :, None].repeat(n, axis=-1), axis=-2)
+    conf = (close | close_p) & has[..., :, None] & has[..., None, :]
+    same = (np.arange(n)[:, None] == np.arange(n)[None, :]) | (pj[..., :, None] ==
+                                                               np.arange(n)[None, :])
+    conf &= ~same
+    better = (mydv[..., None, :] < mydv[..., :, None]) | (
+        (mydv[..., None, :] == mydv[..., :, None]) & (pid[..., None, :] < pid[..., :, None]))
+    beaten = np.any(conf & better, axis=-1)
+    keep = has & ~beaten
+    keep = keep & np.take_along_axis(keep, pj, axis=-1)  # both ends agree
+    return np.where(keep, partner, -1)
 
 
 # --------------------------------------------------------------------------- state machine
@@ -241,6 +274,8 @@ class SwapCoordinator:
         if theirs is None or theirs.round != mine.round or theirs.partner != self.agent_id:
             return None
         j = mine.partner
+        if self._beaten_by_interfering_pair(j, mine.dv):
+            return None
         new_slot, their_new = self.slots[j], self.slot
         epoch = max(self.epoch, mine.epoch, theirs.epoch) + 1
         self.slots[j], self.slots[self.agent_id] = their_new, new_slot
@@ -250,3 +285,23 @@ class SwapCoordinator:
         self.swaps += 1
         self._my_proposal = None
         return SlotClaim(sender=self.agent_id, epoch=epoch, slot=new_slot)
+
+    def _beaten_by_interfering_pair(self, j: int, dv: float) -> bool:
+        """Another mutual pair of this round, with a slot equal or adjacent to ours or our
+        partner's, has a lower cost (ties: lower agent id): let it go first."""
+        adj = self.design.adjacency
+        ours = {self.slot, self.slots[j]}
+        my_id = min(self.agent_id, j)
+        for a, pa in self._proposals.items():
+            b = pa.partner
+            if a in (self.agent_id, j) or b < 0 or b in (self.agent_id, j) or a > b:
+                continue
+            pb = self._proposals.get(b)
+            if pb is None or pb.round != self.round or pa.round != self.round or \
+                    pb.partner != a:
+                continue
+            theirs = {self.slots[a], self.slots[b]}
+            touching = any(x == y or adj[x, y] for x in ours for y in theirs)
+            if touching and (pa.dv < dv or (pa.dv == dv and min(a, b) < my_id)):
+                return True
+        return False

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from agent.control.avoidance import choose_rotation
-from agent.control.gridlock import mutual_best, pair_cost, slot_matrices
+from agent.control.gridlock import mutual_best, non_interfering, pair_cost, slot_matrices
 from ground.gains import GainDesign
 
 CONTROLLERS = ("no_avoidance", "paper_rule", "resolved")
@@ -229,6 +229,7 @@ def simulate(design: GainDesign, starts: np.ndarray, params: SimParams,
             dv = pair_cost(h, np.swapaxes(h, 1, 2), d2, np.swapaxes(d2, 1, 2),
                            slot[:, :, None], slot[:, None, :], Ac, abar)
             partner = mutual_best(dv, cand & live[:, None, None], p.swap_margin)
+            partner = non_interfering(partner, dv, slot, adj)
             has = partner >= 0
             if np.any(has):
                 new_slot = np.where(has, slot[bidx, np.maximum(partner, 0)], slot)

@@ -1,0 +1,131 @@
+"""Coordination messages: codec round trip, strict rejects, and the swap state machine."""
+
+from __future__ import annotations
+
+import math
+
+import msgpack
+import numpy as np
+import pytest
+
+from agent.control.gridlock import SwapCoordinator
+from deploy.mission import load_mission
+from ground.gains import design_gains
+from protocol import coord
+from protocol.coord import SlotClaim, SwapBid, SwapPropose
+from protocol.errors import DecodeError
+
+
+@pytest.fixture(scope="module")
+def grid9():
+    f = load_mission("grid9").formation
+    return design_gains(np.array(f.shape, dtype=float), f.adjacency())
+
+
+def test_round_trip_and_size() -> None:
+    bid = SwapBid(sender=3, round=12, epoch=2, slot=5,
+                  entries=tuple((j, coord.f32(0.1 * j), coord.f32(j * 1.5)) for j in range(8)
+                                if j != 3))
+    for msg in (bid, SwapPropose(sender=1, round=4, epoch=0, partner=-1, dv=0.0),
+                SwapPropose(sender=1, round=4, epoch=7, partner=2, dv=coord.f32(-0.25)),
+                SlotClaim(sender=0, epoch=9, slot=8)):
+        data = coord.encode(msg)
+        assert coord.decode(data) == msg
+        assert len(data) <= coord.MAX_MESSAGE_BYTES
+    assert len(coord.encode(bid)) < 100  # small: counts against the link budget
+
+
+def _raw(body) -> bytes:
+    return msgpack.packb(body)
+
+
+@pytest.mark.parametrize(
+    ("data", "reason"),
+    [
+        (b"\xc1", "msgpack"),
+        (b"x" * 600, "oversized"),
+        (_raw({"a": 1}), "msgpack"),  # maps are refused by the unpacker
+        (_raw([2, 3, 0, 1, 1]), "version"),
+        (_raw([1, 9, 0]), "kind"),
+        (_raw([1, 3, 0, 1]), "schema"),
+        (_raw([1, 3, -1, 1, 1]), "range"),
+        (_raw([1, 3, 0, 1, "2"]), "schema"),
+        (_raw([1, 3, True, 1, 1]), "schema"),
+        (_raw([1, 2, 0, 1, 1, 0, 0.0]), "schema"),  # proposes to itself
+        (_raw([1, 2, 0, 1, 1, 1, float("nan")]), "nan"),
+        (_raw([1, 1, 0, 1, 1, 1, [[2, 0.5]]]), "schema"),
+        (_raw([1, 1, 0, 1, 1, 1, [[2, 0.5, -1.0]]]), "range"),
+        (_raw([1, 1, 0, 1, 1, 1, [[2, 0.5, 1.0], [2, 0.1, 1.0]]]), "schema"),
+        (_raw([1, 1, 0, 1, 1, 1, [[0, 0.5, 1.0]]]), "schema"),
+        (_raw([1, 1, 0, 1, 1, 1, [[2, math.inf, 1.0]]]), "nan"),
+        (_raw([1, 1, 0, 1, 1, 1, [[k + 1, 0.0, 1.0] for k in range(40)]]), "oversized"),
+    ],
+)
+def test_bad_messages_raise_decode_error(data: bytes, reason: str) -> None:
+    with pytest.raises(DecodeError) as exc:
+        coord.decode(data)
+    assert exc.value.reason == reason
+
+
+def test_encode_refuses_invalid_messages() -> None:
+    with pytest.raises(DecodeError):
+        coord.encode(SlotClaim(sender=0, epoch=-1, slot=0))
+    with pytest.raises(TypeError):
+        coord.encode("hello")  # type: ignore[arg-type]
+
+
+def _exchange(coords, msgs):
+    """Deliver encoded messages to every coordinator (through the codec)."""
+    for m in msgs:
+        decoded = coord.decode(coord.encode(m))
+        for c in coords:
+            c.on_message(decoded)
+
+
+def test_two_agents_agree_on_a_beneficial_swap(grid9) -> None:
+    # Agents 0 and 8 sit in each other's corners; everyone else is in place.
+    shape = grid9.shape
+    q = shape.copy()
+    q[0], q[8] = shape[8] + [0.5, 0.0], shape[0] + [-0.5, 0.0]
+    coords = [SwapCoordinator(agent_id=i, slots=list(range(9)), design=grid9, range_m=30.0)
+              for i in range(9)]
+    A = grid9.A
+    u = (A @ q.reshape(-1)).reshape(9, 2)  # headings all zero: local frame = world
+    bids = []
+    for i, c in enumerate(coords):
+        rel = {j: q[j] - q[i] for j in range(9) if j != i}
+        bids.append(c.make_bid(0.0, u[i], rel))
+    _exchange(coords, bids)
+    props = [c.make_proposal() for c in coords]
+    assert props[0].partner == 8 and props[8].partner == 0
+    _exchange(coords, props)
+    claims = [c.make_claim() for c in coords]
+    sent = [m for m in claims if m is not None]
+    assert {m.sender for m in sent} == {0, 8}
+    _exchange(coords, sent)
+    for c in coords:
+        assert c.slots == [8, 1, 2, 3, 4, 5, 6, 7, 0]
+    assert coords[0].slot == 8 and coords[0].neighbour_agents() == tuple(
+        coords[0].agent_in_slot(s) for s in grid9.neighbours(8))
+    # Nothing more to gain next round (the team is at the formation): no proposals.
+    u2 = np.zeros((9, 2))
+    bids = [c.make_bid(1.0, u2[i], {j: q[j] - q[i] for j in range(9) if j != i})
+            for i, c in enumerate(coords)]
+    _exchange(coords, bids)
+    assert all(c.make_proposal().partner == -1 for c in coords)
+
+
+def test_coordinator_ignores_stale_and_foreign_messages(grid9) -> None:
+    c = SwapCoordinator(agent_id=0, slots=list(range(9)), design=grid9)
+    c.on_message(SlotClaim(sender=3, epoch=2, slot=5))
+    assert c.slots[3] == 5 and c.slots[5] == 3
+    c.on_message(SlotClaim(sender=3, epoch=1, slot=7))  # older epoch: ignored
+    assert c.slots[3] == 5
+    c.on_message(SlotClaim(sender=30, epoch=9, slot=1))  # unknown agent: ignored
+    c.on_message(SlotClaim(sender=2, epoch=9, slot=99))  # bad slot: ignored
+    assert sorted(c.slots) == list(range(9))
+    # No bid of ours yet -> no proposal; a proposal without a mutual answer -> no claim.
+    assert c.make_proposal() is None
+    assert c.make_claim() is None
+    with pytest.raises(ValueError, match="permutation"):
+        SwapCoordinator(agent_id=0, slots=[0, 0, 1, 2, 3, 4, 5, 6, 7], design=grid9)
