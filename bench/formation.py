@@ -141,6 +141,15 @@ def main(argv: list[str] | None = None) -> int:
     st = random_starts(np.random.default_rng(14), n_other, 9, 10.0, 1.0)
     scen["grid9_noisy"] = _run(d_grid, st, noisy, CONTROLLERS, 4, log)
 
+    # Ablation of the resolution on grid9: which part does the work.
+    log(f"grid9 ablation ({n_other} seeds)")
+    st = random_starts(np.random.default_rng(12), n_other, 9, 10.0, 1.0)
+    abl = {}
+    for key, p in (("sectors_only_no_swaps", replace(base, swap_margin=math.inf)),
+                   ("swaps_no_right_bias", replace(base, prefer_right_rad=0.0))):
+        abl[key] = _run(d_grid, st, p, ("resolved",), 2, log)["resolved"]
+    result["ablation_grid9"] = abl
+
     # Robustness: scale-free law, no avoidance, forced rotations and scale errors.
     rob = {}
     for name, dsg, n in (("triangle3", d_tri, 3), ("grid9", d_grid, 9)):
