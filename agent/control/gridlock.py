@@ -153,6 +153,8 @@ class SwapCoordinator:
     _my_bid: SwapBid | None = None
     _my_proposal: SwapPropose | None = None
     _round_t: float = -1e18
+    _proposed: bool = False
+    _claimed: bool = False
 
     def __post_init__(self) -> None:
         n = self.design.n
@@ -230,6 +232,7 @@ class SwapCoordinator:
         self._my_bid = SwapBid(sender=self.agent_id, round=self.round, epoch=self.epoch,
                                slot=self.slot, entries=tuple(entries))
         self._my_proposal = None
+        self._proposed = self._claimed = False
         return self._my_bid
 
     def _dv(self, j: int) -> float | None:
@@ -285,6 +288,32 @@ class SwapCoordinator:
         self.swaps += 1
         self._my_proposal = None
         return SlotClaim(sender=self.agent_id, epoch=epoch, slot=new_slot)
+
+    def step(self, t_s: float, u_formation: np.ndarray, rel: dict[int, np.ndarray],
+             phase_s: float = 0.2) -> list[SwapBid | SwapPropose | SlotClaim]:
+        """Drive one round by time: a bid when a round is due, the proposal ``phase_s``
+        later, the claim (if any) ``2 * phase_s`` later. Call every control step after
+        feeding received messages to :meth:`on_message`; publish what it returns (each on
+        this agent's ``FleetKeys.coord(id)`` key, encoded with ``protocol.coord.encode``)."""
+        if not 0 < 2 * phase_s < self.period_s:
+            raise ValueError("need 0 < 2 * phase_s < period_s")
+        bid = self.make_bid(t_s, u_formation, rel)
+        if bid is not None:
+            return [bid]
+        out: list[SwapBid | SwapPropose | SlotClaim] = []
+        since = t_s - self._round_t
+        if self._my_bid is not None and self._my_proposal is None and not self._proposed \
+                and since >= phase_s - 1e-9:
+            prop = self.make_proposal()
+            self._proposed = True
+            if prop is not None:
+                out.append(prop)
+        elif self._proposed and not self._claimed and since >= 2 * phase_s - 1e-9:
+            self._claimed = True
+            claim = self.make_claim()
+            if claim is not None:
+                out.append(claim)
+        return out
 
     def _beaten_by_interfering_pair(self, j: int, dv: float) -> bool:
         """Another mutual pair of this round, with a slot equal or adjacent to ours or our

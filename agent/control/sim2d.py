@@ -330,18 +330,7 @@ def simulate_agents(design: GainDesign, start: np.ndarray, params: SimParams, se
                             prefer_right_rad=bias)
                 u = res.u
             if p.controller == "resolved":
-                out = []
-                bid = cd.make_bid(t, u_form, {j: local[j] for j in others})
-                if bid is not None:
-                    out.append(bid)
-                elif cd._my_bid is not None and cd._my_proposal is None:
-                    prop = cd.make_proposal()
-                    if prop is not None:
-                        out.append(prop)
-                else:
-                    claim = cd.make_claim()
-                    if claim is not None:
-                        out.append(claim)
+                out = cd.step(t, u_form, {j: local[j] for j in others}, phase_s=p.dt_s)
                 inbox.extend(coord.encode(m) for m in out)
             v[i] = u @ R_T  # agent frame -> world (R u)
         q = q + v * p.dt_s
