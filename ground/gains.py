@@ -250,6 +250,17 @@ class _Problem:
         return lam
 
 
+def _null_space(C: np.ndarray, rtol: float = 1e-10) -> np.ndarray:
+    """Orthonormal basis of the null space of ``C`` by rank-revealing QR of ``C^T`` (much
+    cheaper than an SVD for the sparse, wide constraint matrices here)."""
+    if C.shape[0] == 0:
+        return np.eye(C.shape[1])
+    Q, R, _ = scipy.linalg.qr(C.T, pivoting=True, mode="full")
+    diag = np.abs(np.diag(R))
+    rank = int(np.sum(diag > rtol * max(float(diag[0]) if diag.size else 0.0, 1.0)))
+    return Q[:, rank:]
+
+
 def _edge_list(adj: np.ndarray) -> np.ndarray:
     i, j = np.nonzero(np.triu(adj, 1))
     return np.stack([i, j], axis=1).astype(int)
@@ -280,7 +291,7 @@ def _build_problem(q: np.ndarray, adj: np.ndarray, dim: int) -> _Problem:
             ims[2 * e + 1] += sgn
         rows += [re, im, ims]
     Cxy = np.array(rows)
-    Fxy = scipy.linalg.null_space(Cxy, rcond=1e-10)
+    Fxy = _null_space(Cxy)
     Nxy = np.stack([np.ones(n, dtype=complex), z - z.mean()], axis=1)
     Qxy, kxy = _orth_complement(Nxy)
     kernel_dim = 2 * kxy
@@ -297,7 +308,7 @@ def _build_problem(q: np.ndarray, adj: np.ndarray, dim: int) -> _Problem:
             for e, (a, b) in enumerate(edges):
                 Cz[a, e] += h[b] - h[a]
                 Cz[b, e] += h[a] - h[b]
-            Fz = scipy.linalg.null_space(Cz, rcond=1e-10)
+            Fz = _null_space(Cz)
         else:
             Fz = np.eye(m)
         F = scipy.linalg.block_diag(Fxy, Fz)
@@ -673,6 +684,12 @@ def design_gains(shape: object, adjacency: object, *, dim: int | None = None,
     ``lambda_star``. Raises :class:`GainDesignError` for bad input or a graph that cannot
     hold the shape (naming the agents that lack constraints).
     """
+    with _single_thread_blas():
+        return _design(shape, adjacency, dim, solver, eps)
+
+
+def _design(shape: object, adjacency: object, dim: int | None, solver: str, eps: float
+            ) -> GainDesign:
     t0 = time.perf_counter()
     q, adj, dim = _check_inputs(shape, adjacency, dim)
     prob = _build_problem(q, adj, dim)
@@ -687,8 +704,7 @@ def design_gains(shape: object, adjacency: object, *, dim: int | None = None,
     elif solver in ("clarabel", "scs"):
         w, used = _solve_cvxpy(prob, (solver.upper(),))
     elif solver == "eig":
-        with _single_thread_blas():
-            w, used = _solve_eig(prob)
+        w, used = _solve_eig(prob)
     else:
         raise GainDesignError(f"unknown solver {solver!r} (auto, cvxpy, clarabel, scs, eig)")
     return _finish(prob, w, used, t0, eps)
