@@ -201,7 +201,41 @@ def _features(pair: Pair, method: str, own_max: int) -> tuple[FeatureSet, Featur
     return _EXTRACT_CACHE[key]
 
 
-def run_pair(pair: Pair, setting: Setting, opts: PoseOptions, own_max: int = 800
+def peer_estimates(x_own: np.ndarray, x_nbr: np.ndarray, pair: Pair
+                   ) -> dict[str, tuple[float, float, float]]:
+    """Same matches through peer estimators (relative rotation and translation direction
+    only: neither gives metric position): {name: (rot err deg, t-dir err deg, CPU ms)}."""
+    import cv2
+
+    out: dict[str, tuple[float, float, float]] = {}
+    if len(x_own) < 8:
+        return {"opencv_E": (math.inf, math.inf, 0.0), "poselib": (math.inf, math.inf, 0.0)}
+    t0 = time.process_time()
+    E, mask = cv2.findEssentialMat(x_own, x_nbr, pair.own.K, method=cv2.USAC_MAGSAC,
+                                   prob=0.999, threshold=1.5)
+    if E is not None and E.shape == (3, 3):
+        _, R, t, _ = cv2.recoverPose(E, x_own, x_nbr, pair.own.K, mask=mask)
+        ms = (time.process_time() - t0) * 1e3
+        out["opencv_E"] = (_rot_err_deg(R, pair.R_true), _angle_deg(t.ravel(), pair.t_true), ms)
+    else:
+        out["opencv_E"] = (math.inf, math.inf, (time.process_time() - t0) * 1e3)
+    try:
+        import poselib
+
+        cam = {"model": "PINHOLE", "width": W, "height": H,
+               "params": [pair.own.K[0, 0], pair.own.K[1, 1], pair.own.K[0, 2], pair.own.K[1, 2]]}
+        t0 = time.process_time()
+        pose, _ = poselib.estimate_relative_pose(x_own, x_nbr, cam, cam,
+                                                 {"max_epipolar_error": 1.5})
+        ms = (time.process_time() - t0) * 1e3
+        out["poselib"] = (_rot_err_deg(pose.R, pair.R_true), _angle_deg(pose.t, pair.t_true), ms)
+    except ImportError:
+        pass
+    return out
+
+
+def run_pair(pair: Pair, setting: Setting, opts: PoseOptions, own_max: int = 800,
+             peers: dict[str, list[tuple[float, float, float]]] | None = None
              ) -> tuple[NeighborPose, dict[str, float], int]:
     """One link update; returns (pose, cpu ms per stage, payload bytes).
 
@@ -220,18 +254,24 @@ def run_pair(pair: Pair, setting: Setting, opts: PoseOptions, own_max: int = 800
     t5 = time.process_time()
     pose = estimate_neighbor(x_own, x_nbr, pair.own, ViewInfo.from_feature_frame(frame), opts)
     t6 = time.process_time()
-    ms = {"extract": extract_ms, "encode": (t2 - t1) * 1e3, "decode": (t3 - t2) * 1e3,
+    if peers is not None:
+        for name, v in peer_estimates(x_own, x_nbr, pair).items():
+            peers.setdefault(name, []).append(v)
+    ms = {"extract": extract_ms / 2.0, "encode": (t2 - t1) * 1e3, "decode": (t3 - t2) * 1e3,
           "match": (t5 - t3) * 1e3, "estimate": (t6 - t5) * 1e3}
     return pose, ms, len(data)
 
 
-def evaluate(pairs: list[Pair], setting: Setting, opts: PoseOptions | None = None
-             ) -> dict[str, object]:
-    """Metrics of one setting over ``pairs`` (all of one camera setup)."""
+def evaluate(pairs: list[Pair], setting: Setting, opts: PoseOptions | None = None,
+             with_peers: bool = False) -> dict[str, object]:
+    """Metrics of one setting over ``pairs`` (all of one camera setup). CPU per frame counts
+    one image extraction (each vehicle extracts its own frame once) plus one link's
+    encode, decode, match and estimate."""
     opts = opts or PoseOptions()
     rot, tdir, rel, ok, sizes, cpu, models = [], [], [], [], [], [], []
+    peers: dict[str, list[tuple[float, float, float]]] | None = {} if with_peers else None
     for p in pairs:
-        pose, ms, nbytes = run_pair(p, setting, opts)
+        pose, ms, nbytes = run_pair(p, setting, opts, peers=peers)
         sizes.append(nbytes)
         cpu.append(ms)
         if pose.ok:
@@ -268,6 +308,14 @@ def evaluate(pairs: list[Pair], setting: Setting, opts: PoseOptions | None = Non
         "cpu_ms_stages": stage,
         "models": {m: models.count(m) for m in sorted(set(models))},
         "pairs": len(pairs),
+        **({"peers_same_matches": {
+            name: {"rot_err_med_deg": round(float(np.median([v[0] for v in vals])), 3),
+                   "tdir_err_med_deg": round(float(np.median([v[1] for v in vals])), 3),
+                   "rot_lt_2deg_rate": round(float(np.mean([v[0] < 2.0 for v in vals])), 4),
+                   "cpu_ms": round(float(np.mean([v[2] for v in vals])), 2)}
+            for name, vals in peers.items()},
+            "ours_rot_lt_2deg_rate": round(float(np.mean([r < 2.0 for r in rot])), 4)}
+           if peers else {}),
     }
 
 
@@ -286,10 +334,13 @@ def main(argv: list[str] | None = None) -> int:
                               "world_seeds": list(BENCH_WORLD_SEEDS)}
     results: dict[str, object] = {}
     t0 = time.time()
+    warm = make_pairs("down20", 1, 12345, world_seeds=(BENCH_WORLD_SEEDS[0],))
+    evaluate(warm, SETTINGS[DEFAULT])  # numba kernels loaded/compiled outside the timings
+    _EXTRACT_CACHE.clear()
     for setup in args.setups:
         pairs = make_pairs(setup, n, args.seed + 1000 * list(SETUPS).index(setup))
         for name in names:
-            r = evaluate(pairs, SETTINGS[name])
+            r = evaluate(pairs, SETTINGS[name], with_peers=name == DEFAULT)
             key = f"{setup}/{name}"
             results[key] = r
             print(f"{key:32s} B/frame {r['bytes_per_frame_med']:5d} "

@@ -31,7 +31,7 @@ ground: two equations (one per vehicle) solved in least squares for the baseline
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import cv2
@@ -85,6 +85,7 @@ class PoseOptions:
     ransac: RansacOptions = field(default_factory=lambda: RansacOptions(max_iterations=400))
     use_homography: bool = True
     use_essential: bool = True
+    upright: bool = True  # gravity-aware 3-point fallback when the 5-point RANSAC fails
 
 
 @dataclass(frozen=True)
@@ -272,28 +273,27 @@ def _fit_plane(P: np.ndarray, down: np.ndarray, rng: np.random.Generator, iters:
         return None
     depth = np.median(np.abs(P @ down))
     thr = 0.02 * depth
-    best: tuple[int, np.ndarray, float] | None = None
-    for _ in range(iters):
-        s = P[rng.choice(len(P), 3, replace=False)]
-        n = np.cross(s[1] - s[0], s[2] - s[0])
-        nn = np.linalg.norm(n)
-        if nn < 1e-12:
-            continue
-        n /= nn
-        if n @ down < 0:
-            n = -n
-        if n @ down < math.cos(math.radians(30)):
-            continue
-        d = float(n @ s[0])
-        inl = np.abs(P @ n - d) < thr
-        c = int(inl.sum())
-        if best is None or c > best[0]:
-            best = (c, n, d)
-    if best is None or best[0] < 6:
+    s = np.stack([rng.choice(len(P), 3, replace=False) for _ in range(iters)])
+    a, b_, c = P[s[:, 0]], P[s[:, 1]], P[s[:, 2]]
+    nrm = np.cross(b_ - a, c - a)
+    nn = np.linalg.norm(nrm, axis=1)
+    ok = nn > 1e-12
+    nrm = nrm[ok] / nn[ok, None]
+    nrm *= np.where(nrm @ down < 0, -1.0, 1.0)[:, None]
+    ok2 = nrm @ down >= math.cos(math.radians(30))
+    nrm, a = nrm[ok2], a[ok][ok2]
+    if len(nrm) == 0:
         return None
-    _, n, d = best
+    dd = np.einsum("ij,ij->i", nrm, a)
+    counts = (np.abs(P @ nrm.T - dd[None, :]) < thr).sum(axis=0)
+    k = int(np.argmax(counts))
+    if counts[k] < 6:
+        return None
+    n, d = nrm[k], float(dd[k])
     for _ in range(3):  # least-squares refit on inliers
         inl = np.abs(P @ n - d) < thr
+        if inl.sum() < 3:
+            break
         Q = P[inl]
         c = Q.mean(axis=0)
         _, _, Vt = np.linalg.svd(Q - c)
@@ -360,11 +360,89 @@ def _homography_candidate(x1: np.ndarray, x2: np.ndarray, m: np.ndarray, n: np.n
     return best
 
 
+def upright_ransac(m: np.ndarray, n: np.ndarray, own: ViewInfo, nbr: ViewInfo,
+                   threshold_px: float, *, iterations: int = 300,
+                   rng: np.random.Generator | None = None) -> np.ndarray | None:
+    """Gravity-aware 3-point RANSAC (known vertical in both views): inlier mask or None.
+
+    With both views rotated to their horizontal frames (IMU roll/pitch), the relative
+    rotation is a yaw ``theta`` and the epipolar constraint reads
+    ``t . (Rz(theta) u_k x v_k) = 0``. Three matches give ``det[c_1 c_2 c_3](theta) = 0``,
+    a degree-6 polynomial in ``tan(theta / 2)``; each real root fixes ``t`` from two of
+    them. Needs far fewer clean samples than a 5-point solver, so it still finds the
+    inliers when only a few of the matches are right (forests, low texture).
+    """
+    rng = rng or np.random.default_rng(0)
+    N = len(m)
+    if N < 5:
+        return None
+    Ai, Aj = own.R_H_cam(), nbr.R_H_cam()
+    u = m @ Ai.T
+    v = n @ Aj.T
+    a = np.column_stack([u[:, 0], u[:, 1], np.zeros(N)])
+    b = np.column_stack([-u[:, 1], u[:, 0], np.zeros(N)])
+    e = np.column_stack([np.zeros(N), np.zeros(N), u[:, 2]])
+    A = np.cross(a, v)
+    B = np.cross(b, v)
+    C = np.cross(e, v)
+    # c_k(s) (1 + s^2) = s^2 (C - A) + s (2 B) + (A + C)
+    q2, q1, q0 = C - A, 2.0 * B, A + C
+    samples = np.array([rng.choice(N, 3, replace=False) for _ in range(iterations)])
+    svals = np.linspace(-1.5, 1.5, 7)
+    f = float(own.K[0, 0])
+    best_count, best_mask = 0, None
+    # det of the 3 columns at the 7 sample values of s, all samples at once
+    cols = (svals[None, :, None, None] ** 2 * q2[samples][:, None]
+            + svals[None, :, None, None] * q1[samples][:, None] + q0[samples][:, None])
+    dets = np.linalg.det(cols)  # (iterations, 7)
+    V = np.vander(svals, 7)
+    coefs = np.linalg.solve(V, dets.T).T  # (iterations, 7) highest power first
+    for it in range(iterations):
+        roots = np.roots(coefs[it])
+        roots = roots[np.abs(roots.imag) < 1e-6].real
+        for sr in roots:
+            th = 2.0 * math.atan(sr)
+            c, s_ = math.cos(th), math.sin(th)
+            Q = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
+            k0, k1 = samples[it, 0], samples[it, 1]
+            ck0 = np.cross(Q @ u[k0], v[k0])
+            ck1 = np.cross(Q @ u[k1], v[k1])
+            t = np.cross(ck0, ck1)
+            tn = np.linalg.norm(t)
+            if tn < 1e-12:
+                continue
+            R_cam = Aj.T @ Q @ Ai
+            t_cam = Aj.T @ (t / tn)
+            err = _sampson_px(R_cam, t_cam, m, n, f)
+            mask = err < threshold_px
+            cnt = int(mask.sum())
+            if cnt > best_count:
+                best_count, best_mask = cnt, mask
+    if best_mask is None or best_count < 6:
+        return None
+    return best_mask
+
+
 def _essential_candidate(x1: np.ndarray, x2: np.ndarray, m: np.ndarray, n: np.ndarray,
                          own: ViewInfo, nbr: ViewInfo, opts: PoseOptions,
                          rng: np.random.Generator) -> _Candidate | None:
     rp = estimate_relative_pose(x1, x2, own.K, nbr.K, threshold_px=opts.threshold_px,
                                 options=opts.ransac)
+    tilt_ok = rp.ok and _tilt_and_yaw(rp.R, own, nbr)[0] <= opts.max_tilt_deg
+    if (not rp.ok or rp.num_inliers < opts.min_inliers or not tilt_ok) and opts.upright:
+        # few right matches: find them with the gravity-aware 3-point solver, then let the
+        # 5-point LO-RANSAC refine on that set
+        mask = upright_ransac(m, n, own, nbr, 2.0 * opts.threshold_px, rng=rng)
+        if mask is not None and mask.sum() >= opts.min_inliers:
+            idx = np.flatnonzero(mask)
+            rp2 = estimate_relative_pose(x1[idx], x2[idx], own.K, nbr.K,
+                                         threshold_px=opts.threshold_px, options=opts.ransac)
+            if rp2.ok:
+                full = np.zeros(len(x1), dtype=bool)
+                full[idx[np.asarray(rp2.inliers, bool)]] = True
+                d1 = np.full(len(x1), np.nan)
+                d1[idx] = np.asarray(rp2.depths1, float)
+                rp = replace(rp2, inliers=full, depths1=d1, num_inliers=int(full.sum()))
     if not rp.ok or rp.num_inliers < opts.min_inliers or rp.pure_rotation:
         return None
     inl = np.asarray(rp.inliers, bool)
