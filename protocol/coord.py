@@ -8,8 +8,9 @@ every problem raises :class:`protocol.errors.DecodeError`.
     SwapPropose [1, 2, sender, round, epoch, partner, dv]                      (partner -1: none)
     SlotClaim   [1, 3, sender, epoch, slot]
 
-A bid with 8 entries is about 90 bytes; at one round per second each agent sends about
-130 B/s of coordination traffic, 3% of a 5 kB/s link.
+Sizes (measured): a bid with 8 entries is 106 bytes, a proposal 14, a claim 6; at one
+round per second an agent sends about 130 B/s of payload (under 3% of a 5 kB/s link,
+plus Zenoh framing).
 """
 
 from __future__ import annotations
