@@ -175,3 +175,31 @@ def test_rendered_pairs_give_correct_essential_matrix_poses(world: World) -> Non
                 assert rot < 1.0 and tdir < 3.0, (x, y, mount, rot, tdir)
     finally:
         r.close()
+
+
+def test_auto_falls_back_to_cv_without_egl(flat: World, monkeypatch) -> None:
+    import sim_bridge.render as render_mod
+
+    def no_egl(world):
+        raise RuntimeError("EGL: no display, no device")
+
+    monkeypatch.setattr(render_mod, "GLRenderer", no_egl)
+    r = render_mod.create_renderer(flat, "auto")
+    assert r.backend == "cv"
+    with pytest.raises(RuntimeError):
+        render_mod.create_renderer(flat, "gl")  # an explicit request is not silently changed
+
+
+def test_simulator_frames_with_the_cv_fallback() -> None:
+    from deploy.mission import load_mission
+    from sim_bridge.simulator import SimOptions, Simulator, find_free_port_base
+
+    frames: list = []
+    opts = SimOptions(render="inline", render_backend="cv", port_base=find_free_port_base(3),
+                      frame_sinks=[frames.append])
+    with Simulator(load_mission("triangle3"), opts) as sim:
+        assert sim.render_backend == "cv"
+        sim.advance(1.05)
+    assert sorted({f.vehicle_id for f in frames}) == [0, 1, 2]
+    assert all(f.image.shape == (240, 320) for f in frames)
+    assert [f.sequence for f in frames if f.vehicle_id == 0] == [0, 1]
