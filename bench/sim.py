@@ -11,7 +11,9 @@ every vehicle, 2 Hz 320x240 cameras rendered in the worker process and published
 to a subscriber in another process), flying: each vehicle is armed and taken off through
 its MAVLink command handler first (3 vehicles: triangle3, downward cameras at 20 m;
 9 vehicles: grid9, forward cameras at 40 m). CPU = simulator process + render worker.
-Targets: 9 vehicles under 1 CPU core in total; 300+ SIFT features per view.
+Targets: 9 vehicles under 1 CPU core in total; 300+ SIFT features per view. Peers in the
+same run: 9 vehicles with two render workers, and at speed 0.5 (CPU per simulated second
+with every frame delivered when the machine is too busy for real time).
 """
 
 from __future__ import annotations
@@ -93,7 +95,8 @@ def _take_off(sim: Simulator, altitude_m: float) -> None:
             break
 
 
-def bench_vehicles(mission_name: str, seconds: float, workers: int = 1) -> dict:
+def bench_vehicles(mission_name: str, seconds: float, workers: int = 1,
+                   speed: float = 1.0) -> dict:
     mission = load_mission(mission_name)
     # the benchmark's configuration: 2 Hz cameras whatever the mission file says today
     mission = replace(mission, vehicles=tuple(
@@ -102,7 +105,7 @@ def bench_vehicles(mission_name: str, seconds: float, workers: int = 1) -> dict:
     key = f"swarmsight/{mission.fleet}/@v1/sim/uav/*/camera/*"
     sub = subprocess.Popen([sys.executable, "-c", SUBSCRIBER % (f"tcp/127.0.0.1:{zport}", key)],
                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-    opts = SimOptions(render="worker", render_workers=workers,
+    opts = SimOptions(render="worker", render_workers=workers, speed_factor=speed,
                       port_base=find_free_port_base(mission.n),
                       zenoh=ZenohSettings(listen=(f"tcp/127.0.0.1:{zport}",)))
     with Simulator(mission, opts) as sim:
@@ -144,7 +147,7 @@ def bench_vehicles(mission_name: str, seconds: float, workers: int = 1) -> dict:
         "sim_s": round(sim_s, 2), "frames_rendered": frames,
         "frames_expected": int(round(sim_s * sum(v.camera.rate_hz for v in mission.vehicles))),
         "frames_received_by_subscriber": got, "render_overruns": overruns,
-        "render_backend": backend, "render_workers": workers,
+        "render_backend": backend, "render_workers": workers, "speed_factor": speed,
         "mean_agl_m": round(airborne, 2),
         "mavlink_tx_bytes_per_s": int(tx / max(sim.t, 1e-9)),
         "camera": f"{mission.vehicles[0].camera.mount} {mission.vehicles[0].camera.width}x"
@@ -225,9 +228,11 @@ def main(argv: list[str] | None = None) -> int:
     vehicles = {"3": bench_vehicles("triangle3", seconds), "9": bench_vehicles("grid9", seconds)}
     v3, v9 = vehicles["3"], vehicles["9"]
     v9w2 = bench_vehicles("grid9", seconds, workers=2)
+    v9half = bench_vehicles("grid9", seconds, speed=0.5)
     result = {
         "vehicles": vehicles,
         "vehicles_9_two_render_workers": v9w2,
+        "vehicles_9_speed_0.5": v9half,
         "render_ms": render_ms,
         "features": features,
         "render": render_extra,
