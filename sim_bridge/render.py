@@ -490,6 +490,14 @@ class GLRenderer:
         t = world.trees
         rng = np.random.default_rng(world.seed + 12345)
         self._tree_alb = (rng.uniform(0.14, 0.32, len(t)) if len(t) else np.zeros(0))
+        self._rep = None
+        if len(t):
+            k = int(math.ceil(TREE_RADIUS_M / world.tile_m)) + 1
+            offs = np.array([(i, j) for i in range(-k, k + 1) for j in range(-k, k + 1)],
+                            float) * world.tile_m
+            rep_xy = (t[None, :, :2].astype(np.float64) + offs[:, None, :]).reshape(-1, 2)
+            attr = np.column_stack([t[:, 2], t[:, 3], t[:, 4], t[:, 5], self._tree_alb])
+            self._rep = (rep_xy, np.tile(attr, (len(offs), 1)))
         self._fbo = None
         self._fbo_size = (0, 0)
 
@@ -505,32 +513,26 @@ class GLRenderer:
                        height: int) -> list[np.ndarray]:
         """``(I, 6)`` float32 instance rows (offset xyz, h, r, albedo) for (conifer, broadleaf)
         near, then (conifer, broadleaf) far."""
-        t = self.world.trees
-        if len(t) == 0:
+        if self._rep is None:
             return [np.zeros((0, 6), np.float32)] * 4
+        rep_xy, rep_attr = self._rep  # tile copies around the camera's tile (static)
         tile = self.world.tile_m
-        k = int(math.ceil(TREE_RADIUS_M / tile)) + 1
-        base = np.floor(c[:2] / tile)
-        offs = np.array([(i, j) for i in range(-k, k + 1) for j in range(-k, k + 1)], float)
-        offs = (offs + base) * tile
-        xy = (t[None, :, :2].astype(np.float64) + offs[:, None, :]).reshape(-1, 2) - c[:2]
-        rep = len(offs)
-        z = np.tile(t[:, 2], rep).astype(np.float64) - c[2]
-        h = np.tile(t[:, 3], rep)
-        r = np.tile(t[:, 4], rep)
-        kind = np.tile(t[:, 5], rep)
-        alb = np.tile(self._tree_alb, rep)
+        base = np.floor(c[:2] / tile) * tile
+        xy = rep_xy + (base - c[:2])
         d2 = xy[:, 0] ** 2 + xy[:, 1] ** 2
-        keep = d2 < TREE_RADIUS_M ** 2
+        sel = np.nonzero(d2 < TREE_RADIUS_M ** 2)[0]
+        xy, d2, attr = xy[sel], d2[sel], rep_attr[sel]
+        z = attr[:, 0] - c[2]
+        h, r, kind, alb = attr[:, 1], attr[:, 2], attr[:, 3], attr[:, 4]
         # frustum cull on the tree's bounding sphere (centre at half height)
         centre = np.column_stack([xy, z + 0.5 * h]) @ R  # camera coords
         rad = 0.6 * h + r
         zc = centre[:, 2]
-        keep &= zc > -rad
         half_w = math.atan2(max(K[0, 2], width - K[0, 2]), K[0, 0])
         half_h = math.atan2(max(K[1, 2], height - K[1, 2]), K[1, 1])
-        keep &= np.abs(centre[:, 0]) * math.cos(half_w) - zc * math.sin(half_w) < rad
-        keep &= np.abs(centre[:, 1]) * math.cos(half_h) - zc * math.sin(half_h) < rad
+        keep = (zc > -rad) \
+            & (np.abs(centre[:, 0]) * math.cos(half_w) - zc * math.sin(half_w) < rad) \
+            & (np.abs(centre[:, 1]) * math.cos(half_h) - zc * math.sin(half_h) < rad)
         rows = np.column_stack([xy, z, h, r, alb]).astype(np.float32)
         near = d2 < TREE_LOD_M ** 2
         out = []
