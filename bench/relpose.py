@@ -12,7 +12,9 @@ loaded machine does not inflate for long-running methods more than for short one
 
 Minimal scenarios (``minimal_0px``, ``minimal_1px``) solve 5-point samples and select
 one candidate with 5 extra points by Sampson error (no ground truth); ``best`` fields
-report the candidate closest to the ground truth.
+report the candidate closest to the ground truth. QuEst runs its compiled path
+(:func:`agent.vision.quest.hypotheses`, cheiral candidates, batches of 64); its time is
+the batch time per sample, PoseLib's the per-call time.
 """
 
 from __future__ import annotations
@@ -184,19 +186,31 @@ def run_minimal(name: str, n_samples: int, seed: int, noise_px: float) -> dict:
     variants = {"quest": (True, quest.POLISH_ITERATIONS), "quest_no_polish": (True, 0),
                 "quest_real_only": (False, 0)}
     for key, (keep_complex, polish) in variants.items():
+        # The production (compiled) path, batched as RANSAC batches it; warmed up first
+        # so that loading the compiled code is not timed.
+        quest.hypotheses(rays1[:8, :5], rays2[:8, :5], keep_complex=keep_complex,
+                         polish_iterations=polish)
         t0 = time.perf_counter()
-        c = quest.solve_batch(rays1[:, :5], rays2[:, :5], keep_complex=keep_complex,
-                              polish_iterations=polish)
+        c0 = time.thread_time()
+        Rs, ts, ss = [], [], []
+        for s0 in range(0, n_samples, 64):
+            R_, t_, s_ = quest.hypotheses(rays1[s0:s0 + 64, :5], rays2[s0:s0 + 64, :5],
+                                          keep_complex=keep_complex, polish_iterations=polish)
+            Rs.append(R_)
+            ts.append(t_)
+            ss.append(s_ + s0)
         dt_ms = (time.perf_counter() - t0) * 1e3 / n_samples
+        dc_ms = (time.thread_time() - c0) * 1e3 / n_samples
+        R_all, t_all, s_all = np.concatenate(Rs), np.concatenate(ts), np.concatenate(ss)
         rows, best_rot = [], []
         for b, p in enumerate(probs):
-            sel = np.nonzero((c.sample == b) & c.cheiral)[0]
-            cands = [(c.R[i], c.t[i]) for i in sel]
+            sel = np.nonzero(s_all == b)[0]
+            cands = [(R_all[i], t_all[i]) for i in sel]
             pick = _select(cands, rays1[b, 5:], rays2[b, 5:])
             errs = [synthetic.rotation_error_deg(R, p.R) for R, _ in cands]
             best_rot.append(min(errs) if errs else 180.0)
             rows.append((synthetic.pose_errors(*pick, p) if pick else (180.0, 180.0))
-                        + (dt_ms,))
+                        + (dt_ms, dc_ms))
         result[key] = _summary(rows)
         result[key]["best_rot_err_med_deg"] = float(np.median(best_rot))
         result[key]["best_frac_rot_below_1e-5deg"] = float(np.mean(np.array(best_rot) < 1e-5))
@@ -204,13 +218,16 @@ def run_minimal(name: str, n_samples: int, seed: int, noise_px: float) -> dict:
         rows, best_rot = [], []
         for b, p in enumerate(probs):
             t0 = time.perf_counter()
+            c0 = time.thread_time()
             poses = poselib.relpose_5pt(bear1[b, :5], bear2[b, :5])
+            dc = (time.thread_time() - c0) * 1e3
             dt = (time.perf_counter() - t0) * 1e3
             cands = [(q.R, np.asarray(q.t) / max(np.linalg.norm(q.t), 1e-300)) for q in poses]
             pick = _select(cands, rays1[b, 5:], rays2[b, 5:])
             errs = [synthetic.rotation_error_deg(R, p.R) for R, _ in cands]
             best_rot.append(min(errs) if errs else 180.0)
-            rows.append((synthetic.pose_errors(*pick, p) if pick else (180.0, 180.0)) + (dt,))
+            rows.append((synthetic.pose_errors(*pick, p) if pick else (180.0, 180.0))
+                        + (dt, dc))
         result["poselib_5pt"] = _summary(rows)
         result["poselib_5pt"]["best_rot_err_med_deg"] = float(np.median(best_rot))
         result["poselib_5pt"]["best_frac_rot_below_1e-5deg"] = float(
@@ -218,6 +235,7 @@ def run_minimal(name: str, n_samples: int, seed: int, noise_px: float) -> dict:
     print(f"{name:14s} " + "  ".join(
         f"{k}: sel {v['rot_err_med_deg']:.3g}deg fail {v['fail_rate']:.3f} "
         f"best<1e-5: {v['best_frac_rot_below_1e-5deg']:.3f} {v['time_med_ms']:.3f}ms"
+        f"/cpu {v['cpu_med_ms']:.3f}ms"
         for k, v in result.items()), flush=True)
     return result
 
