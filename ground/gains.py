@@ -239,7 +239,7 @@ class _Problem:
     def reduced(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         L, Lz = self.laplacians(w)
         Mxy = self.Qxy.conj().T @ L @ self.Qxy
-        Mz = None if Lz is None else self.Qz.T @ Lz @ self.Qz
+        Mz = None if Lz is None or self.Qz is None else self.Qz.T @ Lz @ self.Qz
         return Mxy, Mz
 
     def min_eig(self, w: np.ndarray) -> float:
@@ -434,7 +434,7 @@ def _softmin_value_grad(prob: _Problem, y: np.ndarray, beta: float
     k, l_ = prob.edges[:, 0], prob.edges[:, 1]
     mu = 2.0 * float(np.abs(w).sum()) + 1.0
     parts = [(L + mu * prob.Nxy_proj, prob.n - prob.Qxy.shape[1], 2.0)]
-    if Lz is not None:
+    if Lz is not None and prob.Nz_proj is not None and prob.Qz is not None:
         parts.append((Lz + mu * prob.Nz_proj, prob.n - prob.Qz.shape[1], 1.0))
     eig = []
     for M, kdim, mult in parts:
@@ -634,7 +634,7 @@ def eigen_checks(A: np.ndarray, shape: np.ndarray, dim: int) -> tuple[float, flo
     basis: ``||A N|| / ||A||`` and the largest eigenvalue of ``A`` on span(N)^perp."""
     N = similarity_basis(shape, dim)
     Nq, _ = np.linalg.qr(N)
-    resid = float(np.linalg.norm(A @ Nq) / max(np.linalg.norm(A), 1e-300))
+    resid = float(np.linalg.norm(A @ Nq)) / max(float(np.linalg.norm(A)), 1e-300)
     P, _ = _orth_complement(Nq)
     ev = np.linalg.eigvalsh(0.5 * (P.T @ A @ P + (P.T @ A @ P).T))
     return resid, float(ev[-1]), Nq.shape[1]
@@ -793,7 +793,7 @@ def design_switching_gains(shape: object, adjacencies: Sequence[object], *,
     if used is None:
         raise GainDesignError(f"joint design failed (status {problem.status})")
     designs = []
-    factor = probs[0].target_trace / float(tau.value)  # one factor keeps rows shared
+    factor = probs[0].target_trace / float(np.asarray(tau.value))  # one factor: rows shared
     for pr, y in zip(probs, ys, strict=True):
         w = pr.F @ y.value
         designs.append(_finish(pr, w, used, t0, eps, factor=factor))

@@ -173,11 +173,11 @@ def simulate(design: GainDesign, starts: np.ndarray, params: SimParams,
         if k % 10 == 0 and np.any(done):
             flush(done)
             keep = ~done
+            kept: list = [a[keep] for a in (gid, z, vel, slot, rot_w, scale, forced, min_sep,
+                                            hold, t_conv, path, swaps, blocked_run,
+                                            still_run, gridlocked, err)]
             (gid, z, vel, slot, rot_w, scale, forced, min_sep, hold, t_conv, path, swaps,
-             blocked_run, still_run, gridlocked, err) = (
-                a[keep] for a in (gid, z, vel, slot, rot_w, scale, forced, min_sep, hold,
-                                  t_conv, path, swaps, blocked_run, still_run, gridlocked,
-                                  err))
+             blocked_run, still_run, gridlocked, err) = kept
             done = np.zeros(gid.size, dtype=bool)
         if gid.size == 0:
             break
@@ -314,8 +314,8 @@ def simulate_agents(design: GainDesign, start: np.ndarray, params: SimParams, se
         min_sep = min(min_sep, float(dist.min()))
         v = np.zeros((n, 2))
         for i in range(n):
-            c, s = math.cos(yaw[i]), math.sin(yaw[i])
-            R_T = np.array([[c, s], [-s, c]])  # world -> agent i frame
+            cy, sy = math.cos(yaw[i]), math.sin(yaw[i])
+            R_T = np.array([[cy, sy], [-sy, cy]])  # world -> agent i frame
             local = diff[i] @ R_T.T
             cd = coords[i]
             gains = design.agent_gains(cd.slot)
