@@ -10,7 +10,17 @@ action of ``x/w`` on that null space (a 20x20 matrix) has the solutions as eigen
 the quaternion is read off the eigenvector without root finding. Translation and depths
 then follow in closed form.
 
-Everything is float64 numpy, batched: rays come in as ``(B, 5, 3)``.
+Two implementations, float64, batched (rays come in as ``(B, 5, 3)``):
+- :func:`solve_batch`: numpy reference (complete-QR null space, least-squares action);
+- :func:`hypotheses`: the fast path used by RANSAC: the system and an elimination
+  template (the 20 monomials divisible by w^2 as basis: the action matrix is read off
+  the eliminated system, no null space or least squares) compiled with numba; samples
+  whose template pivots are tiny fall back to the reference route; only the batched
+  20x20 eigendecomposition runs in LAPACK (it dominates the cost).
+Both keep the phase-aligned real parts of complex solutions (optionally polished on
+the sample), add twisted pairs (recovering rotations near 180 deg, where the x/w action
+degenerates) and report cheirality. Pure rotation makes the system lose rank: flagged
+by :func:`solve_batch`; :func:`rotation_only_batch` is the fallback solve.
 """
 
 from __future__ import annotations
