@@ -359,7 +359,10 @@ void main() {
 """
 
 
-def _polar_grid(rings: int = 170, segments: int = 200) -> tuple[np.ndarray, np.ndarray]:
+RINGS, SEGMENTS = 170, 200
+
+
+def _polar_grid(rings: int = RINGS, segments: int = SEGMENTS) -> tuple[np.ndarray, np.ndarray]:
     """Camera-centred terrain mesh: ``(V, 2)`` float32 offsets (m) and ``(F, 3)`` indices.
     Ring radii grow geometrically from 0.4 m to beyond the far plane's useful range."""
     r = np.concatenate([[0.0], 0.4 * 1.058 ** np.arange(rings)])
@@ -453,7 +456,9 @@ class GLRenderer:
         self._heights.filter = (moderngl.LINEAR, moderngl.LINEAR)
         self._heights.repeat_x = self._heights.repeat_y = True
 
-        xy, idx = _polar_grid()
+        xy, idx = _polar_grid(RINGS, SEGMENTS)
+        self._ring_r = np.concatenate([[0.0], 0.4 * 1.058 ** np.arange(RINGS)])
+        self._zmin = float(world.heights.min())
         self._tvbo = ctx.buffer(xy.tobytes())
         self._tibo = ctx.buffer(idx.tobytes())
         self._tprogs = {}
@@ -508,6 +513,23 @@ class GLRenderer:
             self._fbo = self.ctx.simple_framebuffer((width, height), components=1)
             self._fbo_size = (width, height)
         return self._fbo
+
+    def _terrain_indices(self, c: np.ndarray, R: np.ndarray, K: np.ndarray, width: int,
+                         height: int) -> int:
+        """Index count of the rings that can be in view: all of them if the view reaches the
+        horizon, else up to the farthest image corner's ground point (on the lowest terrain,
+        so never too few), with a margin. Rings are stored innermost first."""
+        total = RINGS * SEGMENTS * 6
+        corners = np.array([[0, 0, 1], [width, 0, 1], [0, height, 1], [width, height, 1]], float)
+        d = corners @ np.linalg.inv(K).T @ R.T
+        if np.any(d[:, 2] > -0.05):
+            return total
+        drop = c[2] - self._zmin
+        if drop <= 0:
+            return total
+        reach = float(np.max(drop / -d[:, 2] * np.hypot(d[:, 0], d[:, 1])))
+        k = int(np.searchsorted(self._ring_r, 1.2 * reach + 5.0)) + 1
+        return min(total, k * SEGMENTS * 6)
 
     def _visible_trees(self, c: np.ndarray, R: np.ndarray, K: np.ndarray, width: int,
                        height: int) -> list[np.ndarray]:
@@ -567,7 +589,8 @@ class GLRenderer:
         tprog["cam_z"] = float(c[2])
         self._albedo.use(0)
         self._heights.use(1)
-        self._tvaos[taps].render(moderngl.TRIANGLES)
+        self._tvaos[taps].render(moderngl.TRIANGLES, vertices=self._terrain_indices(c, R, Km,
+                                                                               width, height))
         for q, inst in enumerate(self._visible_trees(c, R, Km, width, height)):
             if len(inst) == 0:
                 continue
