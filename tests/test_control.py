@@ -254,6 +254,22 @@ def test_concurrent_swaps_do_not_interfere_and_lower_V(grid9) -> None:
     assert went > 100
 
 
+def test_gridlock_monitor() -> None:
+    from agent.control.gridlock import GridlockMonitor
+
+    m = GridlockMonitor()
+    flags = [m.update(0.1 * k, avoiding=True, stopped=False, u_norm=0.5) for k in range(15)]
+    assert not any(flags[:9]) and flags[-1]  # needs a full window of avoidance
+    assert not m.update(1.6, avoiding=True, stopped=False, u_norm=0.0)  # at its slot
+    m2 = GridlockMonitor()
+    out = [m2.update(0.1 * k, avoiding=k % 2 == 0, stopped=False, u_norm=0.5)
+           for k in range(30)]
+    assert not any(out)  # half the time avoiding: not locked
+    m3 = GridlockMonitor(fraction=1.1)  # only the long-stop rule can fire
+    res = [m3.update(0.1 * k, avoiding=False, stopped=True, u_norm=0.5) for k in range(35)]
+    assert not res[29] and res[30] and res[34]
+
+
 def _gridlock_case(design):
     """Random grid9 starts where the paper's rule ends in gridlock (searched once)."""
     starts = random_starts(np.random.default_rng(12), 60, 9, 10.0, 1.0)

@@ -123,6 +123,43 @@ def non_interfering(partner: np.ndarray, dv: np.ndarray, slots: np.ndarray,
     return np.where(keep, partner, -1)
 
 
+@dataclass
+class GridlockMonitor:
+    """Flags gridlock for one agent from its own avoidance outcomes (pure; time passed in).
+
+    Gridlock: the agent has been avoiding (rotated or stopped) for at least ``fraction`` of
+    the last ``window_s`` seconds, or stopped continuously for ``stop_s`` seconds, while its
+    formation command is not negligible (``u_min`` m/s: an agent at its slot is not locked).
+    For status reports and logs; the swap protocol runs regardless, because a swap that
+    lowers ``V`` is worth making whether or not anyone is blocked yet.
+    """
+
+    window_s: float = 1.0
+    fraction: float = 0.95
+    stop_s: float = 3.0
+    u_min: float = 0.05
+    _hist: list[tuple[float, bool]] = field(default_factory=list)
+    _stopped_since: float | None = None
+
+    def update(self, t_s: float, avoiding: bool, stopped: bool, u_norm: float) -> bool:
+        """Record one control step; returns whether the agent is gridlocked now."""
+        if self._hist and t_s < self._hist[-1][0]:
+            self._hist.clear()  # time went backwards: restart
+        self._hist.append((t_s, bool(avoiding or stopped)))
+        while self._hist and self._hist[0][0] < t_s - self.window_s:
+            self._hist.pop(0)
+        if stopped:
+            self._stopped_since = t_s if self._stopped_since is None else self._stopped_since
+        else:
+            self._stopped_since = None
+        if u_norm < self.u_min:
+            return False
+        span_ok = self._hist[0][0] <= t_s - self.window_s * 0.9
+        frac = sum(a for _, a in self._hist) / len(self._hist)
+        long_stop = self._stopped_since is not None and t_s - self._stopped_since >= self.stop_s
+        return bool((span_ok and frac >= self.fraction) or long_stop)
+
+
 # --------------------------------------------------------------------------- state machine
 
 
