@@ -98,17 +98,21 @@ def read_pcap(path: Path) -> list[tuple[float, int, int, int]]:
     return out
 
 
-def _frame(n: int, dim_kind: str, seq: int, rng: np.random.Generator) -> FeatureFrame:
-    dim = 128 if dim_kind == "sift_u8" else 32
-    dt = np.int8 if dim_kind == "rootsift_pca_i8" else np.uint8
-    info = np.iinfo(dt)
+def _frame(n: int, dim_kind: str, seq: int, rng: np.random.Generator, dim: int = 32
+           ) -> FeatureFrame:
+    if dim_kind == "sift_u8":
+        dim = 128
+    elif dim_kind == "orb":
+        dim = 32
+    dt = np.int8 if dim_kind.startswith("rootsift_pca") else np.uint8
+    lo, hi = (-8, 8) if dim_kind == "rootsift_pca_i4" else (np.iinfo(dt).min, np.iinfo(dt).max + 1)
     return FeatureFrame(
         sender=0, sequence=seq, stamp_us=10**12 + seq * 500_000, camera_id=0,
         intrinsics=(160.0, 160.0, 160.0, 120.0), width=320, height=240, mount_pitch_deg=90.0,
         altitude_m=20.0, roll_rad=0.01, pitch_rad=0.02, descriptor_kind=dim_kind,
-        basis_id=123 if dim_kind == "rootsift_pca_i8" else 0,
+        basis_id=123 if dim_kind.startswith("rootsift_pca") else 0,
         keypoints_q=FeatureFrame.quantize_keypoints(rng.uniform(0, 239, (n, 2))),
-        descriptors=rng.integers(info.min, info.max + 1, (n, dim), dtype=dt))
+        descriptors=rng.integers(lo, hi, (n, dim), dtype=dt))
 
 
 def _peak_window(times: np.ndarray, sizes: np.ndarray, window: float = 1.0) -> int:
@@ -125,7 +129,7 @@ def _peak_window(times: np.ndarray, sizes: np.ndarray, window: float = 1.0) -> i
 
 
 def run_link(tcpdump: str, descriptor: str, features: int, rate_hz: float, seconds: float,
-             seed: int = 0) -> dict[str, object]:
+             seed: int = 0, dim: int = 32, default: bool = False) -> dict[str, object]:
     """One capture run; returns estimate vs capture figures."""
     p_sub, p_prof, p_pub = free_port(), free_port(), free_port()
     sub_ep, prof_ep = f"tcp/127.0.0.1:{p_sub}", f"tcp/127.0.0.1:{p_prof}"
@@ -156,9 +160,13 @@ def run_link(tcpdump: str, descriptor: str, features: int, rate_hz: float, secon
                                      f"tcp port {p_sub}"], stdout=subprocess.DEVNULL,
                                     stderr=subprocess.PIPE)
             time.sleep(1.0)  # let the capture start
-            header = len(_frame(0, descriptor, 0, rng).encode())
-            fb = 4 + (128 if descriptor == "sift_u8" else 32)
-            planner = FeatureRatePlanner(budget_bytes_per_s=BUDGET * 0.9, header_bytes=header,
+            header = len(_frame(0, descriptor, 0, rng, dim).encode())
+            full = len(_frame(features, descriptor, 0, rng, dim).encode())
+            fb = max(1, (full - header) // max(features, 1))
+            # the feature stream's share: the default setting is specified at <= 2.5 KB/s,
+            # the others get the link budget less room for the 2 Hz status stream
+            stream_budget = 2500.0 if default else BUDGET - 300.0
+            planner = FeatureRatePlanner(budget_bytes_per_s=stream_budget, header_bytes=header,
                                          feature_bytes=fb, target_rate_hz=rate_hz,
                                          max_features=features, min_features=min(20, features),
                                          mss=LOOPBACK_MSS)
@@ -171,9 +179,13 @@ def run_link(tcpdump: str, descriptor: str, features: int, rate_hz: float, secon
                 now = time.monotonic()
                 if now >= next_f:
                     next_f += 1.0 / rate_hz
+                    wait = planner.wait_s(now - t0)
+                    if 0 < wait < 0.1:  # tokens come back within a few ms: wait, not drop
+                        time.sleep(wait + 1e-4)
+                        now = time.monotonic()
                     n = planner.features_now(now - t0, features)
                     if n:
-                        data = _frame(n, descriptor, seq, rng).encode()
+                        data = _frame(n, descriptor, seq, rng, dim).encode()
                         if planner.commit(now - t0, len(data)):
                             pub.publish(kf, data)
                             sent_f += 1
@@ -203,9 +215,11 @@ def run_link(tcpdump: str, descriptor: str, features: int, rate_hz: float, secon
         received = in_f.received + in_s.received
         return {
             "descriptor": descriptor, "features": features, "rate_hz": rate_hz,
-            "seconds": seconds, "frames_sent": sent_f, "status_sent": sent_s,
-            "received": received, "frame_payload_bytes": len(_frame(features, descriptor, 0,
-                                                                     rng).encode()),
+            "seconds": seconds, "frames_sent": sent_f,
+            "frames_per_s": round(sent_f / seconds, 3), "status_sent": sent_s,
+            "feature_stream_budget": stream_budget,
+            "received": received,
+            "frame_payload_bytes": len(_frame(features, descriptor, 0, rng, dim).encode()),
             "estimated_fwd_bytes": int(round(est_fwd)), "captured_fwd_bytes": int(cap_fwd),
             "captured_fwd_packets": len(fwd), "captured_rev_bytes": int(cap_rev),
             "estimate_error_pct": round(100.0 * (est_fwd - cap_fwd) / max(cap_fwd, 1), 2),
@@ -224,8 +238,9 @@ def run_link(tcpdump: str, descriptor: str, features: int, rate_hz: float, secon
 def fuzz(cases: int, seed: int = 99) -> dict[str, object]:
     """Random bytes and mutated valid messages through :func:`protocol.messages.decode`."""
     rng = np.random.default_rng(seed)
-    seeds = [_frame(n, k, 1, rng).encode() for n, k in
-             ((60, "rootsift_pca_i8"), (0, "rootsift_pca_i8"), (30, "orb"), (10, "sift_u8"))]
+    seeds = [_frame(n, k, 1, rng, 16).encode() for n, k in
+             ((60, "rootsift_pca_i8"), (0, "rootsift_pca_i8"), (30, "orb"), (10, "sift_u8"),
+              (90, "rootsift_pca_i4"))]
     seeds.append(Status(1, 2, 3, "hold", 20.0, (0, 2), 0.5).encode())
     escaped = rejected = accepted = 0
     t0 = time.process_time()
@@ -256,13 +271,13 @@ def fuzz(cases: int, seed: int = 99) -> dict[str, object]:
             "us_per_case": round(dt / cases * 1e6, 2)}
 
 
-SETTINGS = [  # (descriptor, features, rate) as in bench/featurelink.py
-    ("rootsift_pca_i8", 30, 2.0),
-    ("rootsift_pca_i8", 60, 2.0),
-    ("rootsift_pca_i8", 100, 1.2),
-    ("sift_u8", 25, 2.0),
-    ("orb", 60, 2.0),
-]
+def _settings() -> list[tuple[str, str, int, float, int]]:
+    """(name, descriptor, features, rate, dim) of every bench/featurelink.py setting."""
+    from featurelink import DEFAULT, SETTINGS  # bench/ is on sys.path when run as a script
+
+    names = [DEFAULT] + [n for n in SETTINGS if n != DEFAULT]
+    return [(n, SETTINGS[n].descriptor, SETTINGS[n].features, SETTINGS[n].rate_hz,
+             SETTINGS[n].dim) for n in names]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -273,13 +288,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
     seconds = 4.0 if args.quick else args.seconds
-    settings = SETTINGS[:2] if args.quick else SETTINGS
+    settings = _settings()[:2] if args.quick else _settings()
     tcpdump = ensure_tcpdump()
     runs = []
-    for i, (d, n, r) in enumerate(settings):
-        res = run_link(tcpdump, d, n, r, seconds, seed=i)
+    for i, (name, d, n, r, dim) in enumerate(settings):
+        res = run_link(tcpdump, d, n, r, seconds, seed=i, dim=dim, default=i == 0)
+        res["setting"] = name
         runs.append(res)
-        print(f"{d:16s} n={n:3d} {r:.1f} Hz: estimate {res['estimated_fwd_bytes']:7d} B, "
+        print(f"{name:22s} n={n:3d} {r:.1f} Hz: estimate {res['estimated_fwd_bytes']:7d} B, "
               f"captured {res['captured_fwd_bytes']:7d} B ({res['estimate_error_pct']:+.1f} %), "
               f"captured peak 1 s {res['captured_peak_1s_bytes']} B", flush=True)
     fz = fuzz(200_000 if args.quick else args.fuzz)
@@ -288,6 +304,7 @@ def main(argv: list[str] | None = None) -> int:
         "runs": runs,
         "max_abs_estimate_error_pct": max(abs(r["estimate_error_pct"]) for r in runs),
         "max_captured_peak_1s_bytes": max(r["captured_peak_1s_bytes"] for r in runs),
+        "all_within_budget": all(r["captured_peak_1s_bytes"] <= BUDGET for r in runs),
         "budget_bytes_per_s": BUDGET,
         "fuzz": fz,
     }

@@ -169,6 +169,13 @@ class FeatureRatePlanner:
             n -= 1
         return n if n >= self.min_features else 0
 
+    def wait_s(self, now_s: float) -> float:
+        """Seconds from ``now_s`` until a frame of the planned size fits (0: it fits now).
+        A sender at exactly the planned rate sees a few ms of jitter push a third frame into
+        some 1 s window; waiting this long (when short) keeps the rate instead of dropping."""
+        t = self.bucket.next_time_for(now_s, self.frame_wire(self._plan.features))
+        return max(0.0, t - now_s)
+
     def commit(self, now_s: float, payload_len: int) -> bool:
         """Spend the wire cost of an encoded payload; False (send nothing) if it does not
         fit — the caller must then drop the frame."""
