@@ -38,6 +38,7 @@ import time
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import scipy.linalg
@@ -884,6 +885,13 @@ def loads_gains(text: str | bytes) -> GainDesign:
                       eig_kernel_residual=_unhex(doc.get("eig_kernel_residual"), "residual"),
                       eig_max_nonkernel=_unhex(doc.get("eig_max_nonkernel"), "max eig"),
                       eig_ok=bool(doc.get("eig_ok")))
+
+
+def design_for_formation(formation: Any, *, solver: str = "auto") -> GainDesign:
+    """Design gains for a mission's ``FormationConfig`` (``deploy.mission``): its ``dim``,
+    ``shape`` and sensing graph (``adjacency()``)."""
+    shape = np.array(formation.shape, dtype=float)
+    return design_gains(shape, formation.adjacency(), dim=int(formation.dim), solver=solver)
 
 
 def knn_graph(points: np.ndarray, k: int) -> np.ndarray:

@@ -172,6 +172,13 @@ def test_bad_input_gives_clear_errors(shape, adj, match) -> None:
         design_gains(shape, adj)
 
 
+def test_design_for_mission_formation() -> None:
+    from ground.gains import design_for_formation
+
+    d = design_for_formation(load_mission("triangle3").formation)
+    assert d.n == 3 and d.lambda_star == pytest.approx(1.0, abs=1e-4)
+
+
 def test_unknown_solver_rejected() -> None:
     with pytest.raises(GainDesignError, match="unknown solver"):
         design_gains(TRIANGLE, complete_graph(3), solver="magic")
