@@ -34,8 +34,8 @@ from agent.vision.features import (  # noqa: E402
     ExtractorOptions,
     FeatureSet,
     extract,
-    grid_select,
     load_basis,
+    make_feature_frame,
 )
 from agent.vision.match import match_frame  # noqa: E402
 from agent.vision.neighbor_pose import (  # noqa: E402
@@ -159,30 +159,12 @@ def _rot_err_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
 
 def encode_frame(fs: FeatureSet, setting: Setting, view: ViewInfo, seq: int = 0) -> bytes:
     """Sender side: select ``setting.features`` spread features and encode a FeatureFrame."""
-    idx = grid_select(fs.keypoints, fs.responses, setting.features, fs.image_size,
-                      roi=setting.roi)
-    basis_id = 0
-    if setting.descriptor == "rootsift_pca_i8":
-        basis = load_basis()
-        desc = basis.quantize(fs.descriptors[idx], setting.dim)
-        basis_id = basis.basis_id
-    elif setting.descriptor == "rootsift_pca_i4":
-        basis = load_basis()
-        desc = basis.quantize4(fs.descriptors[idx], setting.dim)
-        basis_id = basis.basis_id
-    elif setting.descriptor == "sift_u8":
-        desc = np.clip(np.rint(fs.descriptors[idx] * 255.0), 0, 255).astype(np.uint8)
-    else:
-        desc = fs.descriptors[idx]
-    K = view.K
-    frame = FeatureFrame(
-        sender=1, sequence=seq, stamp_us=view.stamp_us, camera_id=0,
-        intrinsics=(K[0, 0], K[1, 1], K[0, 2], K[1, 2]), width=fs.image_size[0],
-        height=fs.image_size[1], mount_pitch_deg=view.mount_pitch_deg,
-        altitude_m=view.altitude_m, roll_rad=view.roll_rad, pitch_rad=view.pitch_rad,
-        descriptor_kind=setting.descriptor, basis_id=basis_id,
-        keypoints_q=FeatureFrame.quantize_keypoints(fs.keypoints[idx]), descriptors=desc)
-    return frame.encode()
+    frame = make_feature_frame(
+        fs, setting.features, sender=1, sequence=seq, stamp_us=view.stamp_us, K=view.K,
+        mount_pitch_deg=view.mount_pitch_deg, altitude_m=view.altitude_m,
+        roll_rad=view.roll_rad, pitch_rad=view.pitch_rad, descriptor=setting.descriptor,
+        dim=setting.dim, roi=setting.roi)
+    return frame.encode()  # type: ignore[attr-defined]
 
 
 _EXTRACT_CACHE: dict[tuple[int, str], tuple[FeatureSet, FeatureSet, float]] = {}

@@ -261,3 +261,37 @@ class PcaBasis:
 def load_basis(path: str | None = None) -> PcaBasis:
     """The shipped PCA basis (or the one at ``path``), cached."""
     return PcaBasis.load(Path(path) if path else DEFAULT_BASIS)
+
+
+def make_feature_frame(fs: FeatureSet, n: int, *, sender: int, sequence: int, stamp_us: int,
+                       K: np.ndarray, mount_pitch_deg: float, altitude_m: float,
+                       roll_rad: float, pitch_rad: float, camera_id: int = 0,
+                       descriptor: str = "rootsift_pca_i4", dim: int = DEFAULT_I4_DIM,
+                       basis: PcaBasis | None = None,
+                       roi: tuple[float, float, float, float] = (0.0, 0.0, 1.0, 1.0)) -> object:
+    """The sender's side of the link: pick ``n`` spread features of ``fs`` and build a
+    :class:`protocol.messages.FeatureFrame` (default: the benchmark's default setting,
+    16 PCA dimensions at 4 bits). ``K`` (3, 3) px; attitude/altitude as in the frame."""
+    from protocol.messages import FeatureFrame
+
+    idx = grid_select(fs.keypoints, fs.responses, n, fs.image_size, roi=roi)
+    basis_id = 0
+    if descriptor in ("rootsift_pca_i4", "rootsift_pca_i8"):
+        b = basis or load_basis()
+        desc = b.quantize4(fs.descriptors[idx], dim) if descriptor.endswith("i4") else \
+            b.quantize(fs.descriptors[idx], dim)
+        basis_id = b.basis_id
+    elif descriptor == "sift_u8":
+        desc = np.clip(np.rint(fs.descriptors[idx] * 255.0), 0, 255).astype(np.uint8)
+    elif descriptor == "orb":
+        desc = fs.descriptors[idx]
+    else:
+        raise ValueError(f"unknown descriptor {descriptor!r}")
+    Km = np.asarray(K, dtype=np.float64)
+    return FeatureFrame(
+        sender=int(sender), sequence=int(sequence), stamp_us=int(stamp_us),
+        camera_id=int(camera_id), intrinsics=(Km[0, 0], Km[1, 1], Km[0, 2], Km[1, 2]),
+        width=fs.image_size[0], height=fs.image_size[1], mount_pitch_deg=float(mount_pitch_deg),
+        altitude_m=float(altitude_m), roll_rad=float(roll_rad), pitch_rad=float(pitch_rad),
+        descriptor_kind=descriptor, basis_id=basis_id,
+        keypoints_q=FeatureFrame.quantize_keypoints(fs.keypoints[idx]), descriptors=desc)
