@@ -115,6 +115,16 @@ def test_two_agents_agree_on_a_beneficial_swap(grid9) -> None:
     assert all(c.make_proposal().partner == -1 for c in coords)
 
 
+def test_rounds_are_numbered_from_the_shared_clock(grid9) -> None:
+    a = SwapCoordinator(agent_id=0, slots=list(range(9)), design=grid9)
+    b = SwapCoordinator(agent_id=8, slots=list(range(9)), design=grid9)
+    bid_a = a.make_bid(10.05, np.zeros(2), {8: np.array([1.0, 0.0])})
+    bid_b = b.make_bid(10.31, np.zeros(2), {0: np.array([-1.0, 0.0])})  # joined later
+    assert bid_a.round == bid_b.round == 10
+    assert a.make_bid(10.9, np.zeros(2), {}) is None  # one bid per round
+    assert a.make_bid(11.0, np.zeros(2), {}).round == 11
+
+
 def test_coordinator_ignores_stale_and_foreign_messages(grid9) -> None:
     c = SwapCoordinator(agent_id=0, slots=list(range(9)), design=grid9)
     c.on_message(SlotClaim(sender=3, epoch=2, slot=5))

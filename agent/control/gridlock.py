@@ -44,6 +44,7 @@ Protocol (messages in ``protocol.coord``; every ``period_s`` seconds, a round):
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -247,15 +248,20 @@ class SwapCoordinator:
     # -- outbound
     def make_bid(self, t_s: float, u_formation: np.ndarray, rel: dict[int, np.ndarray]
                  ) -> SwapBid | None:
-        """Start a round if ``period_s`` has passed: ``u_formation`` ``(2,)`` this agent's
+        """Start a round when a new one is due: ``u_formation`` ``(2,)`` this agent's
         unsaturated formation term, ``rel`` estimated positions ``{agent: (2,)}`` of agents
-        it can see (own frame, metres). Returns the bid to publish, or None."""
-        if t_s - self._round_t < self.period_s:
+        it can see (own frame, metres). Returns the bid to publish, or None.
+
+        ``t_s`` is a clock the team shares (the simulator clock, or synchronised wall-clock
+        time): round ``r`` starts at ``r * period_s``, so agents that joined at different
+        times still number their rounds alike."""
+        r = int(math.floor(t_s / self.period_s))
+        if r <= self.round:
             return None
-        self._round_t = t_s
-        self.round += 1
-        self._bids = {k: v for k, v in self._bids.items() if v.round >= self.round}
-        self._proposals = {}
+        self.round = r
+        self._round_t = r * self.period_s
+        self._bids = {k: v for k, v in self._bids.items() if v.round >= r}
+        self._proposals = {k: v for k, v in self._proposals.items() if v.round >= r}
         nbrs = set(self.neighbour_agents())
         entries = []
         u = np.asarray(u_formation, dtype=float)[:2]
