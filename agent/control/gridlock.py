@@ -24,8 +24,12 @@ pair (one holding a slot equal or adjacent to one of theirs) has a lower cost. P
 do not interfere have no cross term in ``V``, so concurrent swaps lower ``V`` by the sum of
 their costs: every swap round lowers ``V`` by at least ``margin`` (the best pair always
 goes), motion never raises it, so only finitely many swaps happen (no cycling), and between
-swaps the +-90 degree convergence argument holds unchanged. (With noisy measurements the
-computed ``dV`` is an estimate; the margin absorbs small errors.)
+swaps the +-90 degree convergence argument holds unchanged. Caveats, stated plainly: the
+argument is exact for the scale-free law; with the fixed-scale term on, the Lyapunov
+function is ``V + W`` and a swap can raise ``W`` (no proof of termination there: the
+benchmark measures it); with noisy measurements the computed ``dV`` is an estimate (the
+margin absorbs small errors); and at a finite control rate the +-90 degree argument needs
+``gain * scale * lambda_max(-A) * dt`` well below ``2 cos(theta)``.
 
 Gains for a permuted assignment: the ground station hands every agent the *whole* gains
 file (``ground.gains.dumps_gains``: a few hundred bytes for nine agents), so after a swap an
@@ -37,9 +41,11 @@ Protocol (messages in ``protocol.coord``; every ``period_s`` seconds, a round):
    epoch and, for each candidate partner in range, ``(partner, h, |d|^2)``;
 2. having the bids of its candidates, an agent computes ``dV`` for each and broadcasts a
    :class:`~protocol.coord.SwapPropose` naming its best partner (or none);
-3. two agents that proposed to each other for the same round swap slots and broadcast a
+3. two agents that proposed to each other for the same round, and see no interfering
+   mutual pair of that round with a lower cost, swap slots and broadcast a
    :class:`~protocol.coord.SlotClaim` (agent, slot, epoch). Everyone keeps the latest claim
-   per agent (higher epoch wins) as the team's slot map.
+   per agent (higher epoch wins) as the team's slot map; a claim also moves the previous
+   holder of that slot, so one received claim of a pair is enough for consistency.
 """
 
 from __future__ import annotations
