@@ -153,6 +153,8 @@ class AgentInputs:
     commands: tuple[Command, ...] = ()
     vision_ready: bool = True  # the vision pipeline is warmed up (JIT compiled)
     second_hop: tuple[NeighbourFix, ...] = ()  # non-neighbours from neighbours' reports
+    #: (agent, distance_m, stamp_s): a neighbour reported seeing *this* agent that close
+    close_calls: tuple[tuple[int, float, float], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -313,6 +315,10 @@ class CoreConfig:
     gate_resets: int = 3  # this many outliers in a row are accepted
     smoothing: float = 0.4  # weight of a new fix against the prediction
     second_hop_age_s: float = 3.0  # second-hand positions older than this are dropped
+    #: an agent within the safety radius whose estimate is older than this (or that reports
+    #: us within the safety radius while we have no fresh estimate of it): stop
+    proximity_stale_s: float = 1.0
+    close_call_hold_s: float = 2.0
 
 
 class AgentCore:
@@ -337,6 +343,7 @@ class AgentCore:
         self._fixes: dict[int, NeighbourFix] = {}
         self._outliers: dict[int, int] = {}
         self._second_hop: dict[int, NeighbourFix] = {}
+        self._close_calls: dict[int, tuple[float, float]] = {}
         self.outliers_total = 0
         self._last_any_fix_s: float | None = None
         self._formation_since_s: float | None = None
@@ -518,6 +525,10 @@ class AgentCore:
                 if old is None or fx.stamp_s >= old.stamp_s:
                     self._second_hop[fx.vehicle_id] = fx
 
+        for j, dist, stamp in inp.close_calls:
+            if math.isfinite(dist) and math.isfinite(stamp):
+                self._close_calls[int(j)] = (float(dist), float(stamp))
+
         sp = self._phase_step(inp, events)
         return AgentOutput(sp, tuple(acks), tuple(events))
 
@@ -547,6 +558,25 @@ class AgentCore:
         blended = pred + a * (pos - pred)
         return NeighbourFix(fx.vehicle_id, (float(blended[0]), float(blended[1])), fx.stamp_s,
                             fx.quality, fx.relative_yaw_rad)
+
+    def _proximity_blind(self, t: float, fresh: Mapping[int, np.ndarray]) -> set[int]:
+        """Agents near us that we cannot currently place: our estimate of it puts it inside
+        the safety radius but is stale, or it reported us inside the safety radius and we
+        have no recent estimate of it. Avoidance cannot steer around those: stop."""
+        radius = self.cfg.flight.safety_radius_m
+        stale = self.cfg.proximity_stale_s
+        out = set()
+        for j, q in fresh.items():
+            fx = self._fixes[j]
+            if float(np.hypot(*q)) < radius and t - fx.stamp_s > stale:
+                out.add(j)
+        for j, (dist, stamp) in self._close_calls.items():
+            if t - stamp > self.cfg.close_call_hold_s or dist >= radius:
+                continue
+            fx = self._fixes.get(j)
+            if fx is None or t - fx.stamp_s > stale:
+                out.add(j)
+        return out
 
     def _second_hop_positions(self, t: float, ids: tuple[int, ...]) -> dict[int, np.ndarray]:
         """Agents that are not sensing neighbours, placed from a neighbour's report of its
@@ -629,6 +659,12 @@ class AgentCore:
             return self._hold_setpoint(tel)
         if lost or no_est or "ground_lost" in self.failsafes or not fresh:
             self._last_ctrl = ControlResult((0.0, 0.0), gridlock=self._last_ctrl.gridlock)
+            return self._hold_setpoint(tel)
+        blind = self._proximity_blind(t, fresh)
+        for j in set(ids) | set(self._close_calls):
+            (self._fail_on if j in blind else self._fail_off)(f"proximity:{j}", events)
+        if blind:
+            self._last_ctrl = ControlResult((0.0, 0.0), stopped=True, gridlock="proximity")
             return self._hold_setpoint(tel)
         res = ctrl.compute(t, fresh, self._second_hop_positions(t, ids))
         u = np.asarray(res.u_mps, float)
@@ -903,6 +939,7 @@ class AgentShell:
         self.drop_features = 0.0  # receive-side loss injected on the feature streams
         self.vision_ready = False
         self.exit_code = 0
+        self._close: list[tuple[int, float, float]] = []
         self._tx_window: deque[tuple[float, int]] = deque()
         self._rx_window: deque[tuple[float, int]] = deque()
 
@@ -1071,6 +1108,10 @@ class AgentShell:
         self._nb_status = {j: tr.subscribe(k.status(j), maxsize=4)
                            for j in self.graph_neighbours}
 
+    def _take_close_calls(self) -> tuple[tuple[int, float, float], ...]:
+        out, self._close = tuple(self._close), []
+        return out
+
     def _second_hop_inputs(self) -> tuple[NeighbourFix, ...]:
         """Agents seen by a neighbour but not by us: from neighbour j's report of its own
         estimates (its level frame), through our estimate of j and of j's relative yaw."""
@@ -1088,6 +1129,9 @@ class AgentShell:
             if rep.sender != j:
                 self.rejects.add("status", "sender")
                 continue
+            for k, age_ms, _q, x_cm, y_cm in rep.neighbours:
+                if k == self.vid:
+                    self._close.append((j, math.hypot(x_cm, y_cm) * 0.01, now - age_ms * 1e-3))
             fj = self.core._fixes.get(j)
             if fj is None or not math.isfinite(fj.relative_yaw_rad) or \
                     now - fj.stamp_s > self.flight.estimate_max_age_s:
@@ -1134,7 +1178,8 @@ class AgentShell:
                                   fixes=self._take_fixes(), alive=self._alive(),
                                   ground_alive=ground_alive, commands=self._commands(),
                                   vision_ready=self.vision_ready or self.camera is None,
-                                  second_hop=self._second_hop_inputs())
+                                  second_hop=self._second_hop_inputs(),
+                                  close_calls=self._take_close_calls())
                 out = self.core.step(inp)
                 for e in out.events:
                     self.log(e)

@@ -341,3 +341,26 @@ def test_second_hop_agents_reach_avoidance_only() -> None:
     q, others = s.core.controller.last
     assert set(q) == {1, 2} and set(others) == {3}
     assert np.allclose(others[3], [1.0, -2.0], atol=0.05)
+
+
+def test_proximity_stops_when_a_close_agent_cannot_be_placed() -> None:
+    s = Sim(FlightConfig(altitude_m=20, safety_radius_m=1.5))
+    s.fly_to_hover()
+    near = [NeighbourFix(1, (1.0, 0.2), s.t, 0.9), NeighbourFix(2, (3.0, 4.0), s.t, 0.8)]
+    s.tick(commands=[s.cmd("start")], fixes=near)
+    out = s.tick(fixes=[NeighbourFix(2, (3.0, 4.0), s.t, 0.8)])
+    assert "proximity:1" not in s.core.failsafes  # fresh: avoidance handles it
+    for _ in range(12):  # 1.2 s without a new fix of the close neighbour
+        out = s.tick(fixes=[NeighbourFix(2, (3.0, 4.0), s.t, 0.8)])
+    assert "proximity:1" in s.core.failsafes
+    assert (out.setpoint.forward_mps, out.setpoint.right_mps) == (0.0, 0.0)
+    # a neighbour says we are 0.8 m from it, and we have no recent estimate of it: stop
+    s2 = Sim()
+    s2.fly_to_hover()
+    s2.tick(commands=[s2.cmd("start")], fixes=s2.fixes())
+    s2.t += 2.0
+    out = s2.core.step(AgentInputs(t_s=s2.t, telemetry=tel(20.0, True),
+                                   fixes=(NeighbourFix(1, (5.0, 1.0), s2.t, 0.9),),
+                                   alive=frozenset({1, 2}), ground_alive=True,
+                                   close_calls=((2, 0.8, s2.t - 0.3),)))
+    assert "proximity:2" in s2.core.failsafes and out.setpoint.forward_mps == 0.0
