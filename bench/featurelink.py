@@ -75,11 +75,9 @@ SETTINGS: dict[str, Setting] = {
     "sift_pca16x4b_60_3hz": Setting("rootsift_pca_i4", 60, 3.0, 16),
     "sift_pca16x4b_190_2hz": Setting("rootsift_pca_i4", 190, 2.0, 16),
     "sift_pca12_68_2hz": Setting("rootsift_pca_i8", 68, 2.0, 12),
-    "sift_pca12_45_3hz": Setting("rootsift_pca_i8", 45, 3.0, 12),
-    "sift_pca12_140_2hz": Setting("rootsift_pca_i8", 140, 2.0, 12),
     "sift_pca32_30_2hz": Setting("rootsift_pca_i8", 30, 2.0, 32),
     "sift_pca32_60_2hz": Setting("rootsift_pca_i8", 60, 2.0, 32),
-    "sift_u8_18_2hz": Setting("sift_u8", 18, 2.0),
+    "sift_u8_16_2hz": Setting("sift_u8", 16, 2.0),
     "orb_120_1hz": Setting("orb", 120, 1.0),
 }
 DEFAULT = "sift_pca16x4b_90_2hz"
@@ -325,6 +323,9 @@ def main(argv: list[str] | None = None) -> int:
             r = evaluate(pairs, SETTINGS[name], with_peers=name == DEFAULT)
             key = f"{setup}/{name}"
             results[key] = r
+            if args.json:  # partial results survive an interrupted run
+                args.json.parent.mkdir(parents=True, exist_ok=True)
+                args.json.write_text(json.dumps({**out, "settings": results}, indent=2) + "\n")
             print(f"{key:32s} B/frame {r['bytes_per_frame_med']:5d} "
                   f"kB/s max {r['wire_kbps_max']:.2f} rot {r['rot_err_med_deg']:.3f} "
                   f"tdir {r['tdir_err_med_deg']:.2f} rel% {r['relpos_err_med_pct']:.2f} "

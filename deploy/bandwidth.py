@@ -126,7 +126,7 @@ class LinkProfiler:
                 win = self._window[link]
                 win.append((t_s, w))
                 self._win_sum[link] += w
-                while win and win[0][0] <= t_s - self.window_s:
+                while win and win[0][0] <= t_s - self.window_s + 1e-6:  # (t - 1 s, t]
                     self._win_sum[link] -= win.popleft()[1]
                 s = self._win_sum[link]
                 self.peak[link] = max(self.peak[link], s)

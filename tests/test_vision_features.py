@@ -13,7 +13,7 @@ from agent.vision.features import (
     load_basis,
     root_sift,
 )
-from agent.vision.match import match_l2, match_l2_candidates
+from agent.vision.match import match_hamming, match_l2, match_l2_candidates
 from protocol.messages import pack_nibbles, unpack_nibbles
 
 
@@ -75,6 +75,18 @@ def test_match_l2_recovers_a_permutation_and_rejects_ambiguous() -> None:
     assert not set(m2.train.tolist()) & set(range(5))
     c = match_l2_candidates(query, train, k=3)
     assert (c.rank == 0).sum() >= 58 and set(c.query.tolist()) <= set(range(60))
+
+
+def test_match_hamming_on_binary_descriptors() -> None:
+    rng = np.random.default_rng(4)
+    train = rng.integers(0, 256, (200, 32), dtype=np.uint8)
+    perm = rng.permutation(200)[:40]
+    query = train[perm].copy()
+    flips = rng.integers(0, 32, 40)
+    query[np.arange(40), flips] ^= 0x01  # one bit off
+    m = match_hamming(query, train)
+    assert m.n == 40 and np.array_equal(m.train, perm[m.query])
+    assert np.all(m.distance == 1.0)
 
 
 @pytest.fixture(scope="module")

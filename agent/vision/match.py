@@ -9,7 +9,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from agent.vision.features import FeatureSet, PcaBasis
@@ -105,6 +104,9 @@ def match_l2_candidates(query: np.ndarray, train: np.ndarray, *, k: int = 3,
                    np.concatenate(ds), np.concatenate(rs), np.concatenate(ks).astype(np.int64))
 
 
+_POPCOUNT = np.unpackbits(np.arange(256, dtype=np.uint8)[:, None], axis=1).sum(1).astype(np.uint8)
+
+
 def match_hamming(query: np.ndarray, train: np.ndarray, *, ratio: float = 0.85,
                   mutual: bool = True) -> Matches:
     """Match ``(Nq, 32)`` uint8 binary descriptors by Hamming distance."""
@@ -112,8 +114,8 @@ def match_hamming(query: np.ndarray, train: np.ndarray, *, ratio: float = 0.85,
     t = np.ascontiguousarray(train, np.uint8)
     if len(q) == 0 or len(t) < 2:
         return _empty()
-    d = cv2.batchDistance(q, t, cv2.CV_32S, normType=cv2.NORM_HAMMING)[0].astype(np.float64)
-    return _select(d, ratio, mutual)
+    d = _POPCOUNT[q[:, None, :] ^ t[None, :, :]].sum(axis=2, dtype=np.int32)
+    return _select(d.astype(np.float64), ratio, mutual)
 
 
 def own_descriptors_for(frame: FeatureFrame, own: FeatureSet, basis: PcaBasis | None
