@@ -24,8 +24,9 @@ from protocol.messages import (
 def make_frame(n: int = 50, seed: int = 0, kind: str = "rootsift_pca_i8") -> FeatureFrame:
     rng = np.random.default_rng(seed)
     dim, dt = {"rootsift_pca_i8": (32, np.int8), "orb": (32, np.uint8),
-               "sift_u8": (128, np.uint8)}[kind]
+               "sift_u8": (128, np.uint8), "rootsift_pca_i4": (16, np.int8)}[kind]
     info = np.iinfo(dt)
+    lo, hi = (-8, 8) if kind == "rootsift_pca_i4" else (info.min, info.max + 1)
     return FeatureFrame(
         sender=3, sequence=12345, stamp_us=1_700_000_123_456, camera_id=0,
         intrinsics=(160.0, 160.0, 160.0, 120.0), width=320, height=240,
@@ -33,20 +34,20 @@ def make_frame(n: int = 50, seed: int = 0, kind: str = "rootsift_pca_i8") -> Fea
         descriptor_kind=kind, basis_id=0xBEEF if kind == "rootsift_pca_i8" else 0,
         keypoints_q=FeatureFrame.quantize_keypoints(
             np.column_stack([rng.uniform(0, 319, n), rng.uniform(0, 239, n)])),
-        descriptors=rng.integers(info.min, info.max + 1, (n, dim), dtype=dt), keyframe_id=4)
+        descriptors=rng.integers(lo, hi, (n, dim), dtype=dt), keyframe_id=4)
 
 
 def valid_messages() -> list[bytes]:
     return [
         make_frame(50).encode(), make_frame(0).encode(), make_frame(20, 1, "orb").encode(),
-        make_frame(10, 2, "sift_u8").encode(),
+        make_frame(10, 2, "sift_u8").encode(), make_frame(90, 3, "rootsift_pca_i4").encode(),
         Status(2, 7, 99, "formation", 19.5, (0, 1), 0.25, 0).encode(),
         Command(0xFFFF, 3, 123, "takeoff", -1, {"altitude_m": 20.0}).encode(),
         Ack(1, 4, 124, 3, True, "").encode(),
     ]
 
 
-@pytest.mark.parametrize("kind", ["rootsift_pca_i8", "orb", "sift_u8"])
+@pytest.mark.parametrize("kind", ["rootsift_pca_i8", "orb", "sift_u8", "rootsift_pca_i4"])
 def test_feature_frame_round_trip(kind: str) -> None:
     f = make_frame(60, 5, kind)
     data = f.encode()
@@ -60,6 +61,16 @@ def test_feature_frame_size_is_tight() -> None:
     small, big = len(make_frame(0).encode()), len(make_frame(50).encode())
     assert small < 80  # header: ids, time, K, size, attitude, altitude, descriptor spec
     assert big - small == 50 * 36 + 1  # 4 B keypoint + 32 B descriptor; 1 B length growth
+
+
+def test_four_bit_frame_is_twelve_bytes_per_feature() -> None:
+    small = len(make_frame(0, kind="rootsift_pca_i4").encode())
+    big = len(make_frame(90, kind="rootsift_pca_i4").encode())
+    assert big - small == 90 * 12 + 2 and big <= 1160  # +2: both blobs need bin16 lengths
+    bad = _mutate_fields(make_frame(10, kind="rootsift_pca_i4").encode(), 12, [4, 0xBEEF, 15])
+    with pytest.raises(DecodeError) as info:
+        FeatureFrame.decode(bad)
+    assert info.value.reason == "inconsistent"  # odd dimension cannot be nibble-packed
 
 
 def test_keypoint_quantisation_is_eighth_pixel() -> None:
