@@ -22,13 +22,14 @@ from sim_bridge.simulator import SimOptions, Simulator, find_free_port_base
 class Gcs:
     """A minimal ground station: binds the port the vehicle sends to (udpin style)."""
 
-    def __init__(self, port: int, sysid: int = 255) -> None:
+    def __init__(self, port: int, vehicle_addr: tuple[str, int], sysid: int = 255) -> None:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", port))
         self.sock.setblocking(False)
         self.mav = mav.MAVLink(self, srcSystem=sysid, srcComponent=190)
         self.mav.robust_parsing = True
-        self.vehicle_addr = None
+        self.vehicle_addr = vehicle_addr
+        self.strangers = 0
         self.inbox: list = []
 
     def write(self, buf: bytes) -> None:
@@ -44,7 +45,9 @@ class Gcs:
                 data, addr = self.sock.recvfrom(65535)
             except BlockingIOError:
                 break
-            self.vehicle_addr = addr
+            if addr != self.vehicle_addr:
+                self.strangers += 1  # another process on this shared machine: not ours
+                continue
             out += [m for m in self.mav.parse_buffer(data) or [] if m.get_type() != "BAD_DATA"]
         self.inbox += out
         return out
@@ -63,12 +66,11 @@ def rig():
     mission = load_mission("triangle3")
     mission = replace(mission, sim=replace(mission.sim, position_drift_mps=0.5,
                                            position_offset_m=(3.0, -2.0)))
-    gcs = Gcs(base)
     sim = Simulator(mission, SimOptions(render="off", port_base=base))
+    gcs = Gcs(base, sim.endpoints[0].local_address)
     try:
         sim.advance(1.5)
-        gcs.pump()
-        assert gcs.vehicle_addr is not None, "vehicle never sent anything"
+        assert gcs.pump(), "vehicle never sent anything"
         yield sim, gcs
     finally:
         sim.close()
