@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import socket
+import time
 from dataclasses import replace
 
 import numpy as np
@@ -78,11 +79,15 @@ def rig():
 
 
 def _step(sim: Simulator, gcs: Gcs, seconds: float) -> list:
+    # loopback UDP is delivered in softirq context, which a loaded machine defers: give
+    # what the test just sent, and the last replies, a moment of wall time to arrive
+    time.sleep(0.003)
     out = []
     for _ in range(max(1, int(round(seconds / 0.02)))):
         sim.advance(0.02)
         out += gcs.pump()
-    return out
+    time.sleep(0.003)
+    return out + gcs.pump()
 
 
 def _cmd(gcs: Gcs, command: int, *params: float, target: int = 1) -> None:
