@@ -78,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"{summary['achieved_rtf']}", flush=True)
             print(json.dumps({"achieved_rtf": summary["achieved_rtf"],
                               "counters": summary["counters"]}), flush=True)
-    except ValueError as exc:
+    except (ValueError, OSError) as exc:  # bad faults/options, ports in use
         print(f"swarmsight sim: {exc}", file=sys.stderr)
         return 2
     finally:
