@@ -53,6 +53,22 @@ def test_control_is_invariant_to_each_agents_heading(grid9) -> None:
             assert np.allclose(R @ u_local, world[i], atol=1e-9)
 
 
+def test_3d_control_is_invariant_to_heading_about_up() -> None:
+    prism = np.array([[0, 0, 0], [6, 0, 0], [3, 5, 0], [3, -2, 3], [0, 4, 3], [6, 4, 3]],
+                     dtype=float)
+    d = design_gains(prism, complete_graph(6))
+    rng = np.random.default_rng(4)
+    q = rng.uniform(0, 10, (6, 3))
+    world = (d.A @ q.reshape(-1)).reshape(6, 3)
+    for i in range(6):
+        g = d.agent_gains(i)
+        yaw = rng.uniform(-np.pi, np.pi)
+        R = np.eye(3)
+        R[:2, :2] = _rot(yaw)
+        u = formation_control({j: R.T @ (q[j] - q[i]) for j in g.neighbours}, g)
+        assert np.allclose(R @ u, world[i], atol=1e-9)
+
+
 def test_law_inputs_array_dict_missing_and_errors(grid9) -> None:
     g = grid9.agent_gains(0)
     rel = np.array([[6.0, 0.0], [0.0, 6.0], [6.0, 6.0]])
