@@ -270,7 +270,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if cv2 is not None:
         cv2.setNumThreads(1)
-    n_sweep = args.problems or (20 if args.quick else 100)
+    n_sweep = args.problems or (10 if args.quick else 100)
     n_ref = 100 if args.quick else max(300, args.problems or 0)
     n_min = 500 if args.quick else 5000
     base = {"n_points": 200, "outlier_ratio": 0.3, "noise_px": 1.0, "f_px": 300.0,
