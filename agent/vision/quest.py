@@ -604,5 +604,11 @@ def hypotheses(m: np.ndarray, n: np.ndarray, *, keep_complex: bool = True,
     xs, si, real = _vectors_from_eig(nulls, lam.astype(np.complex128),
                                      vec.astype(np.complex128), ok, keep_complex,
                                      complex_ratio_max, _READ_ROWS)
-    return candidates_from_vectors(xs, si, real, m, n, _READ_COMPACT, twisted,
-                                   polish_iterations)
+    R, t, s = candidates_from_vectors(xs, si, m, n, _READ_COMPACT, twisted)
+    if polish_iterations > 0 and not np.all(real):
+        from agent.vision.ransac_kernels import polished_candidates
+
+        Rp, tp, sp = polished_candidates(xs, si, real, m, n, _READ_COMPACT, twisted,
+                                         polish_iterations)
+        R, t, s = np.concatenate([R, Rp]), np.concatenate([t, tp]), np.concatenate([s, sp])
+    return R, t, s

@@ -508,9 +508,26 @@ def _emit(Rs: np.ndarray, ts: np.ndarray, si: np.ndarray, k: int, R: np.ndarray,
 
 
 @nb.njit(**_NB)
-def candidates_from_vectors(x: np.ndarray, sample: np.ndarray, real: np.ndarray,
-                            ms: np.ndarray, ns: np.ndarray, read: np.ndarray, twisted: bool,
-                            polish_iterations: int
+def _read_quaternion(x: np.ndarray, j: int, read: np.ndarray, q: np.ndarray) -> bool:
+    """Unit quaternion of vector ``x[j]`` from its read-off group of largest norm."""
+    best = -1.0
+    for v in range(read.shape[0]):
+        s = 0.0
+        for c in range(read.shape[1]):
+            s += x[j, read[v, c]] ** 2
+        if s > best:
+            best = s
+            for c in range(read.shape[1]):
+                q[c] = x[j, read[v, c]]
+    if not best > 0.0:
+        return False
+    q /= math.sqrt(best)
+    return True
+
+
+@nb.njit(**_NB)
+def candidates_from_vectors(x: np.ndarray, sample: np.ndarray, ms: np.ndarray, ns: np.ndarray,
+                            read: np.ndarray, twisted: bool
                             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Cheiral poses from real solution vectors ``x`` ``(M, D)`` (degree-5 monomials, or
     just the read-off entries).
@@ -518,42 +535,54 @@ def candidates_from_vectors(x: np.ndarray, sample: np.ndarray, real: np.ndarray,
     The quaternion is read off the group ``v^4 (w, x, y, z)`` of largest norm (``read``
     ``(4, 4)`` column indices into ``x``), then R, t and cheirality on sample
     ``sample[k]`` of unit rays ``ms``, ``ns`` ``(B, 5, 3)``. With ``twisted`` the twisted
-    pair ``(2tt^T - I) R`` is tried too. Candidates from complex eigenvalues
-    (``real[k]`` False) are also polished by ``polish_iterations`` LM steps on the
-    sample's own 5 Sampson errors (the nearest real near-solution), and the polished pose
-    is added. Returns ``(K, 3, 3)`` R, ``(K, 3)`` t, ``(K,)`` sample index (cheiral only).
+    pair ``(2tt^T - I) R`` is tried too. Returns ``(K, 3, 3)`` R, ``(K, 3)`` t, ``(K,)``
+    sample index (cheiral only).
     """
     M = x.shape[0]
-    cap = 4 * M
-    Rs = np.empty((cap, 3, 3))
-    ts = np.empty((cap, 3))
-    si = np.empty(cap, dtype=np.int64)
+    Rs = np.empty((2 * M, 3, 3))
+    ts = np.empty((2 * M, 3))
+    si = np.empty(2 * M, dtype=np.int64)
+    q = np.empty(4)
+    R = np.empty((3, 3))
+    t = np.empty(3)
+    k = 0
+    for j in range(M):
+        if not _read_quaternion(x, j, read, q):
+            continue
+        b = sample[j]
+        ok = _pose_from_quaternion(q, ms[b], ns[b], R, t)
+        k = _emit(Rs, ts, si, k, R, t, ok, b, twisted, ms[b], ns[b])
+    return Rs[:k].copy(), ts[:k].copy(), si[:k].copy()
+
+
+@nb.njit(**_NB)
+def polished_candidates(x: np.ndarray, sample: np.ndarray, real: np.ndarray,
+                        ms: np.ndarray, ns: np.ndarray, read: np.ndarray, twisted: bool,
+                        iterations: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Polished poses for the complex-eigenvalue vectors (``real[k]`` False) of ``x``.
+
+    The real part of a complex solution is no exact solution; ``iterations`` LM steps on
+    the sample's own 5 Sampson errors (unit rays, tangent-plane error) move it to the
+    nearest real near-solution. Same outputs as :func:`candidates_from_vectors`.
+    """
+    M = x.shape[0]
+    Rs = np.empty((2 * M, 3, 3))
+    ts = np.empty((2 * M, 3))
+    si = np.empty(2 * M, dtype=np.int64)
     q = np.empty(4)
     R = np.empty((3, 3))
     t = np.empty(3)
     tp = np.empty(3)
+    mask = np.ones(ms.shape[1], dtype=np.bool_)
     k = 0
     for j in range(M):
-        best = -1.0
-        for v in range(4):
-            s = 0.0
-            for c in range(4):
-                s += x[j, read[v, c]] ** 2
-            if s > best:
-                best = s
-                for c in range(4):
-                    q[c] = x[j, read[v, c]]
-        if not best > 0.0:
+        if real[j] or not _read_quaternion(x, j, read, q):
             continue
-        q /= math.sqrt(best)
         b = sample[j]
-        ok = _pose_from_quaternion(q, ms[b], ns[b], R, t)
-        k = _emit(Rs, ts, si, k, R, t, ok, b, twisted, ms[b], ns[b])
-        if polish_iterations > 0 and not real[j]:
-            mask = np.ones(ms.shape[1], dtype=np.bool_)
-            Rp, _, _ = refine_pose(R, t, ms[b], ns[b], mask, True, polish_iterations, 0.0)
-            okp = translation_cheirality(Rp, ms[b], ns[b], tp)
-            k = _emit(Rs, ts, si, k, Rp, tp, okp, b, twisted, ms[b], ns[b])
+        _pose_from_quaternion(q, ms[b], ns[b], R, t)
+        Rp, _, _ = refine_pose(R, t, ms[b], ns[b], mask, True, iterations, 0.0)
+        okp = translation_cheirality(Rp, ms[b], ns[b], tp)
+        k = _emit(Rs, ts, si, k, Rp, tp, okp, b, twisted, ms[b], ns[b])
     return Rs[:k].copy(), ts[:k].copy(), si[:k].copy()
 
 
