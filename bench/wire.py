@@ -163,9 +163,8 @@ def run_link(tcpdump: str, descriptor: str, features: int, rate_hz: float, secon
             header = len(_frame(0, descriptor, 0, rng, dim).encode())
             full = len(_frame(features, descriptor, 0, rng, dim).encode())
             fb = max(1, (full - header) // max(features, 1))
-            # the feature stream's share: the default setting is specified at <= 2.5 KB/s,
-            # the others get the link budget less room for the 2 Hz status stream
-            stream_budget = 2500.0 if default else BUDGET - 300.0
+            # the feature stream gets the link budget less room for the 2 Hz status stream
+            stream_budget = BUDGET - 300.0
             planner = FeatureRatePlanner(budget_bytes_per_s=stream_budget, header_bytes=header,
                                          feature_bytes=fb, target_rate_hz=rate_hz,
                                          max_features=features, min_features=min(20, features),

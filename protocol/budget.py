@@ -53,16 +53,21 @@ def ack_bytes(payload_len: int, *, key_suffix_len: int = 0, mss: int = DEFAULT_M
 class TokenBucket:
     """At most ``capacity`` bytes in any window of ``window_s`` seconds.
 
+    ``guard_s`` makes tokens come back that much later: the send times are then at most
+    ``capacity`` per ``window_s + guard_s``, so transmit jitter up to ``guard_s`` (messages
+    leaving the host later than they were handed to Zenoh, bunching on the wire) still keeps
+    every ``window_s`` window on the wire within ``capacity``.
+
     Time is passed in explicitly (seconds, any monotonic origin) so the policy is pure and
     testable. ``try_spend`` either records the spend and returns True, or leaves the state
     unchanged and returns False.
     """
 
-    def __init__(self, capacity: float, window_s: float = 1.0) -> None:
-        if capacity <= 0 or window_s <= 0:
-            raise ValueError("capacity and window_s must be > 0")
+    def __init__(self, capacity: float, window_s: float = 1.0, guard_s: float = 0.0) -> None:
+        if capacity <= 0 or window_s <= 0 or guard_s < 0:
+            raise ValueError("capacity and window_s must be > 0, guard_s >= 0")
         self.capacity = float(capacity)
-        self.window_s = float(window_s)
+        self.window_s = float(window_s) + float(guard_s)
         self._spent: deque[tuple[float, int]] = deque()
         self._in_window = 0
         self._last = -math.inf
@@ -120,12 +125,14 @@ class FeatureRatePlanner:
 
     header_bytes: encoded size of a frame with zero features (bytes);
     feature_bytes: bytes each feature adds (keypoint 4 B + descriptor dim B);
-    budget_bytes_per_s: the stream's share of the link, in estimated wire bytes per second.
+    budget_bytes_per_s: the stream's share of the link, in estimated wire bytes per second;
+    guard_s: transmit-jitter guard of the bucket (see :class:`TokenBucket`); the plan keeps
+    the mean rate within ``budget * window / (window + guard)`` so the guard never throttles.
     """
 
     def __init__(self, *, budget_bytes_per_s: float, header_bytes: int, feature_bytes: int,
                  target_rate_hz: float = 2.0, max_features: int = 60, min_features: int = 20,
-                 mss: int = DEFAULT_MSS, window_s: float = 1.0) -> None:
+                 mss: int = DEFAULT_MSS, window_s: float = 1.0, guard_s: float = 0.1) -> None:
         if min_features < 1 or max_features < min_features:
             raise ValueError("need 1 <= min_features <= max_features")
         if target_rate_hz <= 0:
@@ -137,7 +144,9 @@ class FeatureRatePlanner:
         self.max_features = int(max_features)
         self.min_features = int(min_features)
         self.mss = int(mss)
-        self.bucket = TokenBucket(self.budget * window_s, window_s)
+        self.bucket = TokenBucket(self.budget * window_s, window_s, guard_s)
+        #: what the send times may average so that the guarded bucket never throttles
+        self.effective_budget = self.budget * window_s / (window_s + guard_s)
         self._plan = self.plan()
 
     def frame_wire(self, n: int) -> int:
@@ -148,13 +157,13 @@ class FeatureRatePlanner:
     def plan(self) -> FramePlan:
         """Most features (<= max) at the target rate; if even ``min_features`` do not fit at
         the target rate, ``min_features`` at the highest rate that fits."""
-        per_frame = self.budget / self.target_rate_hz
+        per_frame = self.effective_budget / self.target_rate_hz
         n = self.max_features
         while n > self.min_features and self.frame_wire(n) > per_frame:
             n -= 1
         rate = self.target_rate_hz
         if self.frame_wire(n) > per_frame:
-            rate = self.budget / self.frame_wire(n)
+            rate = self.effective_budget / self.frame_wire(n)
         w = self.frame_wire(n)
         return FramePlan(features=n, rate_hz=rate, frame_wire_bytes=w, wire_bytes_per_s=w * rate)
 

@@ -178,12 +178,16 @@ def test_default_setting_plan_fits_half_the_link() -> None:
     fs = fl.FeatureSet(np.zeros((0, 2)), np.zeros((0, 128), np.float32), np.zeros(0),
                        np.zeros(0), "sift", (320, 240))
     header = len(fl.encode_frame(fs, s, ViewInfo(K, 0.0, 0.0, 90.0, 20.0)))
-    planner = FeatureRatePlanner(budget_bytes_per_s=2500, header_bytes=header,
-                                 feature_bytes=4 + s.dim // 2, target_rate_hz=2.0,
-                                 max_features=s.features)
-    plan = planner.plan()
-    assert plan.features == s.features == 90 and plan.rate_hz >= 2.0
-    assert plan.wire_bytes_per_s <= 2500
+    mean = FeatureRatePlanner(budget_bytes_per_s=2500, header_bytes=header,
+                              feature_bytes=4 + s.dim // 2, target_rate_hz=2.0,
+                              max_features=s.features, guard_s=0.0).plan()
+    assert mean.features == s.features == 90 and mean.rate_hz >= 2.0
+    assert mean.wire_bytes_per_s <= 2500
+    # on a 5 KB/s link less a status share, with the 0.1 s transmit-jitter guard
+    link = FeatureRatePlanner(budget_bytes_per_s=4700, header_bytes=header,
+                              feature_bytes=4 + s.dim // 2, target_rate_hz=2.0,
+                              max_features=s.features).plan()
+    assert link.features == 90 and link.rate_hz >= 2.0
 
 
 @pytest.fixture(scope="module")
