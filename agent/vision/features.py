@@ -80,11 +80,12 @@ class ExtractorOptions:
 @functools.lru_cache(maxsize=8)
 def _detector(opts: ExtractorOptions) -> cv2.Feature2D:
     if opts.method == "sift":
-        return cv2.SIFT_create(nfeatures=opts.max_features, nOctaveLayers=opts.n_octave_layers,
-                               contrastThreshold=opts.contrast_threshold,
-                               edgeThreshold=opts.edge_threshold)
+        return cv2.SIFT_create(  # type: ignore[attr-defined]
+            nfeatures=opts.max_features, nOctaveLayers=opts.n_octave_layers,
+            contrastThreshold=opts.contrast_threshold, edgeThreshold=opts.edge_threshold)
     if opts.method == "orb":
-        return cv2.ORB_create(nfeatures=opts.max_features, fastThreshold=opts.fast_threshold)
+        return cv2.ORB_create(  # type: ignore[attr-defined]
+            nfeatures=opts.max_features, fastThreshold=opts.fast_threshold)
     raise ValueError(f"unknown feature method {opts.method!r} (sift | orb)")
 
 
@@ -152,12 +153,12 @@ def grid_select(keypoints: np.ndarray, responses: np.ndarray, n: int,
     queues: list[list[int]] = []
     for c in range(gx * gy):
         members = np.flatnonzero(cell == c)
-        queues.append(list(members[np.argsort(-r[members], kind="stable")]))
+        queues.append([int(i) for i in members[np.argsort(-r[members], kind="stable")]])
     chosen: list[int] = []
     chosen_pts = np.zeros((0, 2))
     sep2 = min_sep_px**2
-    outside = np.flatnonzero(cell == gx * gy)
-    outside = list(outside[np.argsort(-r[outside], kind="stable")])
+    out_idx = np.flatnonzero(cell == gx * gy)
+    outside: list[int] = [int(i) for i in out_idx[np.argsort(-r[out_idx], kind="stable")]]
     while len(chosen) < n and (any(queues) or outside):
         if not any(queues):
             queues = [outside]
