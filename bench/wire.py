@@ -30,7 +30,11 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
+# one BLAS thread per process (set before numpy loads): on 2 shared cores OpenBLAS' thread
+# pool turns a 90x800 matrix product from 0.1 ms into ~20 ms of spinning
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 

@@ -153,6 +153,17 @@ def test_planar_prefilter_finds_ground_inliers_among_outliers() -> None:
     assert abs(abs(fit.a) - 1.0) < 0.05
 
 
+def test_upright_ransac_finds_few_inliers_among_many_outliers() -> None:
+    x1, x2, own, nbr, _, _ = synth_pair(0.4, 6.0, 4.0, 0.5, 0.8, outliers=0.75, seed=6, n=60)
+    from agent.vision.neighbor_pose import _rays, upright_ransac
+
+    mask = upright_ransac(_rays(x1, own.K), _rays(x2, nbr.K), own, nbr, 3.0,
+                          rng=np.random.default_rng(1))
+    assert mask is not None
+    k = int(0.75 * len(x1))
+    assert mask[k:].mean() > 0.9 and mask[:k].mean() < 0.1
+
+
 def test_bad_input_is_reported_not_raised() -> None:
     x1, x2, own, nbr, _, _ = synth_pair(0.0, 5.0, 0.0, 0.0, 0.0)
     assert estimate_neighbor(x1[:5], x2[:5], own, nbr).reason == "too_few_matches"

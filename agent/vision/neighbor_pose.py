@@ -390,34 +390,49 @@ def upright_ransac(m: np.ndarray, n: np.ndarray, own: ViewInfo, nbr: ViewInfo,
     samples = np.array([rng.choice(N, 3, replace=False) for _ in range(iterations)])
     svals = np.linspace(-1.5, 1.5, 7)
     f = float(own.K[0, 0])
-    best_count, best_mask = 0, None
     # det of the 3 columns at the 7 sample values of s, all samples at once
     cols = (svals[None, :, None, None] ** 2 * q2[samples][:, None]
             + svals[None, :, None, None] * q1[samples][:, None] + q0[samples][:, None])
     dets = np.linalg.det(cols)  # (iterations, 7)
     V = np.vander(svals, 7)
     coefs = np.linalg.solve(V, dets.T).T  # (iterations, 7) highest power first
+    thetas, owners = [], []
     for it in range(iterations):
         roots = np.roots(coefs[it])
-        roots = roots[np.abs(roots.imag) < 1e-6].real
-        for sr in roots:
-            th = 2.0 * math.atan(sr)
-            c, s_ = math.cos(th), math.sin(th)
-            Q = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
-            k0, k1 = samples[it, 0], samples[it, 1]
-            ck0 = np.cross(Q @ u[k0], v[k0])
-            ck1 = np.cross(Q @ u[k1], v[k1])
-            t = np.cross(ck0, ck1)
-            tn = np.linalg.norm(t)
-            if tn < 1e-12:
-                continue
-            R_cam = Aj.T @ Q @ Ai
-            t_cam = Aj.T @ (t / tn)
-            err = _sampson_px(R_cam, t_cam, m, n, f)
-            mask = err < threshold_px
-            cnt = int(mask.sum())
-            if cnt > best_count:
-                best_count, best_mask = cnt, mask
+        for sr in roots[np.abs(roots.imag) < 1e-6].real:
+            thetas.append(2.0 * math.atan(sr))
+            owners.append(it)
+    if not thetas:
+        return None
+    th = np.asarray(thetas)
+    ow = np.asarray(owners)
+    c, s_ = np.cos(th), np.sin(th)
+    Qs = np.zeros((len(th), 3, 3))
+    Qs[:, 0, 0], Qs[:, 0, 1], Qs[:, 1, 0], Qs[:, 1, 1], Qs[:, 2, 2] = c, -s_, s_, c, 1.0
+    k0, k1 = samples[ow, 0], samples[ow, 1]
+    ck0 = np.cross(np.einsum("hij,hj->hi", Qs, u[k0]), v[k0])
+    ck1 = np.cross(np.einsum("hij,hj->hi", Qs, u[k1]), v[k1])
+    t = np.cross(ck0, ck1)
+    tn = np.linalg.norm(t, axis=1)
+    good = tn > 1e-12
+    if not good.any():
+        return None
+    Qs, t = Qs[good], t[good] / tn[good, None]
+    # batch Sampson errors in the horizontal frames' rays (same geometry as the cameras')
+    tx = np.zeros((len(t), 3, 3))
+    tx[:, 0, 1], tx[:, 0, 2], tx[:, 1, 2] = -t[:, 2], t[:, 1], -t[:, 0]
+    tx[:, 1, 0], tx[:, 2, 0], tx[:, 2, 1] = t[:, 2], -t[:, 1], t[:, 0]
+    E_h = tx @ Qs  # (H, 3, 3) in level coordinates: v^T E_h u = 0
+    E = np.einsum("ji,hjk,kl->hil", Aj, E_h, Ai)  # camera frames: Aj^T E_h Ai
+    Em = np.einsum("hij,nj->hni", E, m)
+    Etn = np.einsum("nj,hji->hni", n, E)
+    num = np.einsum("nj,hnj->hn", n, Em)
+    den = Em[..., 0] ** 2 + Em[..., 1] ** 2 + Etn[..., 0] ** 2 + Etn[..., 1] ** 2
+    err = np.abs(num) / np.sqrt(np.maximum(den, 1e-30)) * f
+    inl = err < threshold_px
+    counts = inl.sum(axis=1)
+    k = int(np.argmax(counts))
+    best_count, best_mask = int(counts[k]), inl[k]
     if best_mask is None or best_count < 6:
         return None
     return best_mask
