@@ -178,16 +178,15 @@ class SwapCoordinator:
     ``agent_id``: this vehicle; ``slots``: initial slot of every agent (index = agent id);
     ``design``: the full gain set; ``period_s``: round period; ``margin``: minimum ``-dV``
     for a swap; ``range_m``: partners must be estimated closer than this (or be graph
-    neighbours); ``bid_timeout_s``: a round's bids older than this are ignored.
+    neighbours). Bids and proposals of other rounds than the current one are ignored.
     """
 
     agent_id: int
     slots: list[int]
     design: GainDesign
     period_s: float = 1.0
-    margin: float = 0.05
+    margin: float = 0.002
     range_m: float = 4.0
-    bid_timeout_s: float = 0.6
     epoch: int = 0
     round: int = -1
     swaps: int = 0

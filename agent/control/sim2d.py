@@ -51,7 +51,7 @@ class SimParams:
     rotation_max_rad: float = 0.0  # forced per-agent command rotation, uniform in +-this
     random_heading: bool = True
     swap_period_s: float = 1.0
-    swap_margin: float = 0.02
+    swap_margin: float = 0.002  # minimum V decrease (m^2 in normalised gain units) per swap
     prefer_right_rad: float = 0.15
     conv_error: float = 0.05
     conv_hold_s: float = 1.0
