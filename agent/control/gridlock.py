@@ -173,7 +173,7 @@ class GridlockMonitor:
 @dataclass
 class SwapCoordinator:
     """One agent's side of the slot-swap protocol. Feed it messages and measurements; it
-    returns the messages to publish. Time is passed in (seconds, any monotonic origin).
+    returns the messages to publish. Time is passed in (seconds on a clock the team shares).
 
     ``agent_id``: this vehicle; ``slots``: initial slot of every agent (index = agent id);
     ``design``: the full gain set; ``period_s``: round period; ``margin``: minimum ``-dV``
