@@ -184,6 +184,7 @@ class NeighbourView:
     age_s: float
     quality: float
     position_m: tuple[float, float]
+    relative_yaw_rad: float = float("nan")
 
 
 @dataclass(frozen=True)
@@ -684,7 +685,8 @@ class AgentCore:
         views = []
         for j, fx in sorted(self._fixes.items()):
             views.append(NeighbourView(j, round(self._t - fx.stamp_s, 3), float(fx.quality),
-                                       (float(fx.position_m[0]), float(fx.position_m[1]))))
+                                       (float(fx.position_m[0]), float(fx.position_m[1])),
+                                       float(fx.relative_yaw_rad)))
         u = self._last_ctrl.u_mps
         return AgentSnapshot(
             vehicle_id=self.vehicle_id, phase=self.phase.value,
@@ -707,7 +709,9 @@ class AgentReport:
 
     Carries the :class:`AgentSnapshot` plus link usage: ``tx_bps``/``rx_bps`` wire bytes/s
     this agent sends/receives on the inter-agent streams, and its decoder reject count.
-    Neighbour entries are ``(id, age_ms, quality_permille, x_cm, y_cm)`` (level frame).
+    Neighbour entries are ``(id, age_ms, quality_permille, x_cm, y_cm, yaw_mrad)``: the
+    estimate in the sender's level frame and the neighbour's heading relative to the
+    sender's (milliradians, clockwise; 32767 = unknown).
     """
 
     sender: int
@@ -722,7 +726,7 @@ class AgentReport:
     stopped: bool
     gridlock: str
     speed_mps: float
-    neighbours: tuple[tuple[int, int, int, int, int], ...]
+    neighbours: tuple[tuple[int, int, int, int, int, int], ...]
     tx_bps: float = 0.0
     rx_bps: float = 0.0
     rejects: int = 0
@@ -738,7 +742,8 @@ class AgentReport:
 
         nb = tuple((v.vehicle_id, clip(v.age_s * 1000, 0, 10**7), clip(v.quality * 1000, 0, 1000),
                     clip(v.position_m[0] * 100, -10**7, 10**7),
-                    clip(v.position_m[1] * 100, -10**7, 10**7)) for v in snap.neighbours)
+                    clip(v.position_m[1] * 100, -10**7, 10**7),
+                    clip(v.relative_yaw_rad * 1000, -3142, 32767)) for v in snap.neighbours)
         return cls(snap.vehicle_id, sequence, stamp_us, snap.phase, snap.failsafes,
                    snap.altitude_m if math.isfinite(snap.altitude_m) else -1.0,
                    snap.gains_version, snap.local_error, snap.avoidance_rad, snap.stopped,
@@ -776,13 +781,14 @@ class AgentReport:
                 raise DecodeError("schema", "neighbours must be a list of <= 64 entries")
             nbs = []
             for e in f[12]:
-                if type(e) is not list or len(e) != 5:
-                    raise DecodeError("schema", "neighbour entry must have 5 integers")
+                if type(e) is not list or len(e) != 6:
+                    raise DecodeError("schema", "neighbour entry must have 6 integers")
                 nbs.append((check_int(e[0], "neighbour id", 0, 65535),
                             check_int(e[1], "age_ms", 0, 10**7),
                             check_int(e[2], "quality", 0, 1000),
                             check_int(e[3], "x_cm", -10**7, 10**7),
-                            check_int(e[4], "y_cm", -10**7, 10**7)))
+                            check_int(e[4], "y_cm", -10**7, 10**7),
+                            check_int(e[5], "yaw_mrad", -3142, 32767)))
             err = check_float(f[7], "local_error", -1.0, 1e6)
             return cls(
                 sender=check_int(f[0], "sender", 0, 65535),
@@ -1108,6 +1114,26 @@ class AgentShell:
         self._nb_status = {j: tr.subscribe(k.status(j), maxsize=4)
                            for j in self.graph_neighbours}
 
+    #: use a neighbour's estimate of us (inverted) when our own estimate of it is older
+    RECIPROCAL_AFTER_S = 1.0
+
+    def _reciprocal(self, j: int, stamp: float, x_cm: int, y_cm: int, yaw_mrad: int,
+                    q_pm: int) -> None:
+        """Neighbour j's estimate of us, inverted into our frame: the two images give the
+        same relative pose to both ends, and pose estimation often succeeds only one way
+        (forward cameras: the one behind sees what the one ahead sees). With
+        ``psi = yaw_us - yaw_j`` as j measured it, j is at ``-rot2(-psi) p_us^j`` here."""
+        if yaw_mrad == 32767 or j not in self.graph_neighbours:
+            return
+        own = self.core._fixes.get(j)
+        if own is not None and stamp - own.stamp_s < self.RECIPROCAL_AFTER_S:
+            return
+        psi = yaw_mrad * 1e-3
+        p = -(rot2(-psi) @ np.array([x_cm, y_cm], float)) * 0.01
+        self.push_fix(NeighbourFix(j, (float(p[0]), float(p[1])), stamp, q_pm * 1e-3 * 0.8,
+                                   -psi))
+        self.vision_stats["reciprocal"] = self.vision_stats.get("reciprocal", 0) + 1
+
     def _take_close_calls(self) -> tuple[tuple[int, float, float], ...]:
         out, self._close = tuple(self._close), []
         return out
@@ -1129,14 +1155,16 @@ class AgentShell:
             if rep.sender != j:
                 self.rejects.add("status", "sender")
                 continue
-            for k, age_ms, _q, x_cm, y_cm in rep.neighbours:
+            for k, age_ms, q_pm, x_cm, y_cm, yaw_mrad in rep.neighbours:
                 if k == self.vid:
-                    self._close.append((j, math.hypot(x_cm, y_cm) * 0.01, now - age_ms * 1e-3))
+                    stamp = now - age_ms * 1e-3
+                    self._close.append((j, math.hypot(x_cm, y_cm) * 0.01, stamp))
+                    self._reciprocal(j, stamp, x_cm, y_cm, yaw_mrad, q_pm)
             fj = self.core._fixes.get(j)
             if fj is None or not math.isfinite(fj.relative_yaw_rad) or \
                     now - fj.stamp_s > self.flight.estimate_max_age_s:
                 continue
-            for k, age_ms, _q, x_cm, y_cm in rep.neighbours:
+            for k, age_ms, _q, x_cm, y_cm, _yaw in rep.neighbours:
                 if k in (self.vid, j) or k in self.graph_neighbours:
                     continue
                 stamp = now - age_ms * 1e-3
@@ -1185,7 +1213,7 @@ class AgentShell:
                     self.log(e)
                 self._publish_acks(out.acks)
                 await self.autopilot.apply(out.setpoint)
-                if t - last_status >= 1.0:
+                if t - last_status >= 0.5:
                     last_status = t
                     self._publish_status()
                     snap = self.core.snapshot()

@@ -364,3 +364,24 @@ def test_proximity_stops_when_a_close_agent_cannot_be_placed() -> None:
                                    alive=frozenset({1, 2}), ground_alive=True,
                                    close_calls=((2, 0.8, s2.t - 0.3),)))
     assert "proximity:2" in s2.core.failsafes and out.setpoint.forward_mps == 0.0
+
+
+def test_reciprocal_estimate_inverts_a_neighbours_view_of_us() -> None:
+    from agent.runtime import AgentShell
+    from deploy.mission import load_mission
+    from ground.report import true_relative_level
+
+    m = load_mission("triangle3")
+    shell = AgentShell(m, 0, transport=None, autopilot=None, camera=None)
+    rng = np.random.default_rng(5)
+    for _ in range(10):
+        p0, p1 = rng.uniform(-10, 10, 3), rng.uniform(-10, 10, 3)
+        y0, y1 = rng.uniform(-3, 3, 2)
+        # what agent 1 reports: agent 0 in 1's level frame, and 0's heading relative to 1
+        q = true_relative_level(p1, y1, p0)
+        psi = math.remainder(y0 - y1, 2 * math.pi)
+        shell._reciprocal(1, 5.0, round(q[0] * 100), round(q[1] * 100), round(psi * 1000), 900)
+        fx = shell._take_fixes()[-1]
+        truth = true_relative_level(p0, y0, p1)
+        assert fx.vehicle_id == 1 and np.allclose(fx.position_m, truth, atol=0.05)
+        assert abs(math.remainder(fx.relative_yaw_rad - (y1 - y0), 2 * math.pi)) < 2e-3
