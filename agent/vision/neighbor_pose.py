@@ -86,6 +86,11 @@ class PoseOptions:
     use_homography: bool = True
     use_essential: bool = True
     upright: bool = True  # gravity-aware 3-point fallback when the 5-point RANSAC fails
+    # oblique views (both optical axes less than ``oblique_axis_deg`` below the horizon): the
+    # metric scale is the ``oblique_scale_quantile`` quantile of per-point scale ratios
+    # (altitude / triangulated depth below the camera, both cameras) instead of a plane fit
+    oblique_axis_deg: float = 45.0
+    oblique_scale_quantile: float = 0.2
 
 
 @dataclass(frozen=True)
@@ -318,6 +323,45 @@ def _metric_scale(n_i: np.ndarray, d_unit: float, R: np.ndarray, t_unit: np.ndar
     return (a1 * b1 + a2 * b2) / den if den > 1e-12 else math.nan
 
 
+def triangulate_depths(m: np.ndarray, n: np.ndarray, R: np.ndarray, t: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Midpoint triangulation of rays ``m`` (cam i), ``n`` (cam j), ``(N, 3)``, with
+    ``X_j = R X_i + t``: the depths ``(lam, mu)`` (``(N,)`` each, units of ``|t|``) along
+    ``m`` and ``n`` minimising ``|lam R m + t - mu n|``; NaN for parallel rays."""
+    a = m @ R.T
+    aa = np.einsum("ij,ij->i", a, a)
+    nn = np.einsum("ij,ij->i", n, n)
+    an = np.einsum("ij,ij->i", a, n)
+    at, nt = a @ t, n @ t
+    det = aa * nn - an * an
+    det = np.where(np.abs(det) > 1e-15 * aa * nn, det, np.nan)
+    return (an * nt - at * nn) / det, (aa * nt - an * at) / det
+
+
+def nadir_quantile_scale(m: np.ndarray, n: np.ndarray, R: np.ndarray, t_unit: np.ndarray,
+                         own: ViewInfo, nbr: ViewInfo, quantile: float) -> float:
+    """Baseline length (m) from matched rays without a plane model (oblique views).
+
+    Each triangulated point's depth below each camera (baseline units) against that
+    vehicle's altitude above ground gives one scale ratio per point and camera; points on
+    trees (above the ground) give too large ratios, so a low ``quantile`` of all ratios is
+    taken (the ground points lowest below the cameras). NaN with fewer than 4 points."""
+    lam, mu = triangulate_depths(m, n, R, t_unit)
+    hi = lam * (m @ (own.R_H_cam().T @ E3))
+    hj = mu * (n @ (nbr.R_H_cam().T @ E3))
+    ok = np.isfinite(hi) & np.isfinite(hj) & (lam > 0) & (mu > 0) & (hi > 0) & (hj > 0)
+    if ok.sum() < 4:
+        return math.nan
+    ratios = np.concatenate([own.altitude_m / hi[ok], nbr.altitude_m / hj[ok]])
+    return float(np.quantile(ratios, quantile))
+
+
+def _axis_depression_deg(view: ViewInfo) -> float:
+    """Angle (deg) of the optical axis below the horizon."""
+    z = view.R_H_cam()[:, 2]
+    return math.degrees(math.asin(float(np.clip(z[2], -1.0, 1.0))))
+
+
 @dataclass(frozen=True)
 class _Candidate:
     model: str
@@ -545,6 +589,11 @@ def estimate_neighbor(x_own: np.ndarray, x_nbr: np.ndarray, own: ViewInfo, nbr: 
     best = min(plausible, key=lambda c: c.cost)
     assert best.plane is not None
     s = _metric_scale(best.plane[0], best.plane[1], best.R, best.t, own, nbr)
+    if max(_axis_depression_deg(own), _axis_depression_deg(nbr)) < opts.oblique_axis_deg:
+        s_obl = nadir_quantile_scale(m[best.inliers], n[best.inliers], best.R, best.t, own, nbr,
+                                     opts.oblique_scale_quantile)
+        if math.isfinite(s_obl) and s_obl > 0:
+            s = s_obl
     if not (math.isfinite(s) and s > 0):
         return _fail("no_scale", nm, own, nbr, int(best.inliers.sum()), best.model)
     C_i = -best.R.T @ best.t * s  # neighbour camera centre in cam i (m)
