@@ -76,6 +76,8 @@ class Setting:
 
 
 SETTINGS: dict[str, Setting] = {
+    "sift_pca8x4b_135_2hz": Setting("rootsift_pca_i4", 135, 2.0, 8),
+    "sift_pca8x4b_290_2hz": Setting("rootsift_pca_i4", 290, 2.0, 8),
     "sift_pca16x4b_90_2hz": Setting("rootsift_pca_i4", 90, 2.0, 16),
     "sift_pca16x4b_60_3hz": Setting("rootsift_pca_i4", 60, 3.0, 16),
     "sift_pca16x4b_190_2hz": Setting("rootsift_pca_i4", 190, 2.0, 16),
@@ -85,7 +87,7 @@ SETTINGS: dict[str, Setting] = {
     "sift_u8_16_2hz": Setting("sift_u8", 16, 2.0),
     "orb_120_1hz": Setting("orb", 120, 1.0),
 }
-DEFAULT = "sift_pca16x4b_90_2hz"
+DEFAULT = "sift_pca8x4b_135_2hz"
 
 
 @dataclass(frozen=True)

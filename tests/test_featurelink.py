@@ -192,13 +192,13 @@ def test_default_setting_plan_fits_half_the_link() -> None:
     mean = FeatureRatePlanner(budget_bytes_per_s=2500, header_bytes=header,
                               feature_bytes=4 + s.dim // 2, target_rate_hz=2.0,
                               max_features=s.features, guard_s=0.0).plan()
-    assert mean.features == s.features == 90 and mean.rate_hz >= 2.0
+    assert mean.features == s.features == 135 and mean.rate_hz >= 2.0
     assert mean.wire_bytes_per_s <= 2500
     # on a 5 KB/s link less a status share, with the 0.1 s transmit-jitter guard
     link = FeatureRatePlanner(budget_bytes_per_s=4700, header_bytes=header,
                               feature_bytes=4 + s.dim // 2, target_rate_hz=2.0,
                               max_features=s.features).plan()
-    assert link.features == 90 and link.rate_hz >= 2.0
+    assert link.features == s.features and link.rate_hz >= 2.0
 
 
 @pytest.fixture(scope="module")

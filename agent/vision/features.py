@@ -29,10 +29,11 @@ DEFAULT_BASIS = DATA_DIR / "rootsift_pca32.npz"
 #: PCA dimensions sent by default (int8 each): 12 -> 16 B per feature with the keypoint; at a
 #: fixed budget more, shorter codes match better than fewer long ones (bench/featurelink.py)
 DEFAULT_CODE_DIM = 12
-#: the default link setting sends 16 PCA dimensions at 4 bits (8 B + 4 B keypoint per
-#: feature), 90 features per frame, 2 Hz: <= 2.5 KB/s per link (bench/featurelink.py)
-DEFAULT_I4_DIM = 16
-DEFAULT_FEATURES_PER_FRAME = 90
+#: the default link setting sends 8 PCA dimensions at 4 bits (4 B + 4 B keypoint per
+#: feature), 135 features per frame, 2 Hz: <= 2.5 KB/s per link (bench/featurelink.py; at
+#: the same bytes, 135 x 8 dims beat 90 x 16 dims and 108 x 12 on both camera setups)
+DEFAULT_I4_DIM = 8
+DEFAULT_FEATURES_PER_FRAME = 135
 #: 4-bit code step in standard deviations of each PCA output (+-7 levels cover +-2 sigma)
 I4_STEP_SIGMA = 2.0 / 7.0
 
@@ -272,7 +273,7 @@ def make_feature_frame(fs: FeatureSet, n: int, *, sender: int, sequence: int, st
                        roi: tuple[float, float, float, float] = (0.0, 0.0, 1.0, 1.0)) -> object:
     """The sender's side of the link: pick ``n`` spread features of ``fs`` and build a
     :class:`protocol.messages.FeatureFrame` (default: the benchmark's default setting,
-    16 PCA dimensions at 4 bits). ``K`` (3, 3) px; attitude/altitude as in the frame."""
+    8 PCA dimensions at 4 bits). ``K`` (3, 3) px; attitude/altitude as in the frame."""
     from protocol.messages import FeatureFrame
 
     idx = grid_select(fs.keypoints, fs.responses, n, fs.image_size, roi=roi)
