@@ -25,6 +25,8 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from deploy.mission import Mission
 from protocol.errors import DecodeError, RejectCounter
 from protocol.keys import FleetKeys
@@ -197,6 +199,7 @@ class MissionCore:
         self.lost: set[int] = set()
         self._phase_since = 0.0
         self._below_since: float | None = None
+        self._err_hist: dict[int, list[tuple[float, float]]] = {}
         self._start_requested = self.cfg.auto_start
         self._redesign_pending = False
         self._t = 0.0
@@ -339,21 +342,34 @@ class MissionCore:
                 # new gains are out: agents that hover after a loss start again
                 self._issue("start", t, out, alive)
                 events.append(f"restart formation with gains v{self.gains_version}")
-            ok = (not self._redesign_pending and self._all(
-                views, lambda v: v.phase == "formation" and math.isfinite(v.local_error)
-                and v.local_error <= cfg.converge_error
-                and v.gains_version == self.gains_version
-                and t - v.seen_s <= cfg.report_timeout_s))
-            if ok:
-                if self._below_since is None:
-                    self._below_since = t
-                if t - self._below_since >= cfg.converge_hold_s:
-                    self.converged = True
-                    self.converged_at_s = self._below_since
-                    self._issue("hold", t, out, alive)
-                    self._goto(MissionPhase.HOLD, t, events, "converged")
-            else:
-                self._below_since = None
+            # Each agent's own error figure is noisy (it comes from its vision estimates):
+            # converged when, for every participant, the median of the figures it reported
+            # over the last converge_hold_s is below the threshold (>= 2 reports, all in
+            # formation with the current gains).
+            hold = cfg.converge_hold_s
+            for i, v in views.items():
+                hist = self._err_hist.setdefault(i, [])
+                if not hist or hist[-1][0] != v.seen_s:
+                    ok_v = v.phase == "formation" and v.gains_version == self.gains_version
+                    hist.append((v.seen_s, v.local_error if ok_v else math.inf))
+                while hist and hist[0][0] < t - hold:
+                    hist.pop(0)
+
+            def settled(i: int) -> bool:
+                errs = [e for ts, e in self._err_hist.get(i, []) if ts >= t - hold]
+                if len(errs) < 2 or t - views[i].seen_s > cfg.report_timeout_s:
+                    return False
+                errs = [e if math.isfinite(e) else math.inf for e in errs]
+                return float(np.median(errs)) <= cfg.converge_error
+
+            ids = [i for i in self.active if i not in self.lost]
+            started = t - self._phase_since >= hold
+            if (not self._redesign_pending and ids and started
+                    and all(i in views and settled(i) for i in ids)):
+                self.converged = True
+                self.converged_at_s = t - hold
+                self._issue("hold", t, out, alive)
+                self._goto(MissionPhase.HOLD, t, events, "converged")
             if self.phase == MissionPhase.FORMATION and \
                     t - self._phase_since > cfg.formation_timeout_s:
                 self._issue("land", t, out, alive)

@@ -43,13 +43,15 @@ def test_nominal_mission() -> None:
     out = run_to(core, 10.0, "hover")
     assert [c.name for c in out.commands] == ["start"] and core.altitude_at_s == 10.0
     run_to(core, 11.0, "formation", 0.2)
-    run_to(core, 12.0, "formation", 0.04)
-    run_to(core, 13.0, "formation", 0.2)  # not held long enough
+    run_to(core, 12.0, "formation", 0.2)
+    run_to(core, 13.0, "formation", 0.04)
+    assert core.phase == MissionPhase.FORMATION  # median of the last 2 s still 0.2
+    out = run_to(core, 14.0, "formation", 0.3)  # one noisy figure does not matter ...
     assert core.phase == MissionPhase.FORMATION
-    for t in (14.0, 15.0, 16.5):
-        out = run_to(core, t, "formation", 0.03)
-    assert core.phase == MissionPhase.HOLD and core.converged and core.converged_at_s == 14.0
-    out = run_to(core, 18.0, "hover")
+    out = run_to(core, 15.0, "formation", 0.03)  # ... the median of the window does
+    assert core.phase == MissionPhase.HOLD and core.converged and core.converged_at_s == 13.0
+    assert "hold" in [c.name for c in out.commands]
+    out = run_to(core, 16.5, "hover")
     assert "land" in [c.name for c in out.commands]
     run_to(core, 30.0, "landed")
     assert core.phase == MissionPhase.DONE and core.success
