@@ -72,12 +72,13 @@ class Setting:
     features: int
     rate_hz: float
     dim: int = 32  # PCA dimensions sent (nested basis: any leading subset)
-    roi: tuple[float, float, float, float] = (0.0, 0.0, 1.0, 1.0)  # selection priority region
+    # selection priority region; None = agent.vision.features.default_roi (per camera)
+    roi: tuple[float, float, float, float] | None = None
 
 
 SETTINGS: dict[str, Setting] = {
     "sift_pca8x4b_135_2hz": Setting("rootsift_pca_i4", 135, 2.0, 8),
-    "sift_pca8x4b_290_2hz": Setting("rootsift_pca_i4", 290, 2.0, 8),
+    "sift_pca8x4b_285_2hz": Setting("rootsift_pca_i4", 285, 2.0, 8),
     "sift_pca16x4b_90_2hz": Setting("rootsift_pca_i4", 90, 2.0, 16),
     "sift_pca16x4b_60_3hz": Setting("rootsift_pca_i4", 60, 3.0, 16),
     "sift_pca16x4b_190_2hz": Setting("rootsift_pca_i4", 190, 2.0, 16),

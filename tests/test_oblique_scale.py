@@ -64,3 +64,16 @@ def test_too_few_points_is_nan() -> None:
     m, n, R, t, own, nbr, _ = _scene(np.random.default_rng(6), 0.0)
     assert math.isnan(nadir_quantile_scale(m[:1], n[:1], R, t / np.linalg.norm(t), own, nbr,
                                            0.2))
+
+
+def test_default_roi_puts_the_ground_first_for_forward_cameras() -> None:
+    from agent.vision.features import default_roi
+
+    assert default_roi(K, (320, 240), 90.0, 0.0) == (0.0, 0.0, 1.0, 1.0)
+    level = default_roi(K, (320, 240), 0.0, 0.0)
+    assert level == (0.0, 0.5, 1.0, 1.0)  # horizon through the principal point
+    # nose up 5 deg: the horizon moves down in the image
+    up = default_roi(K, (320, 240), 0.0, math.radians(5.0))
+    assert abs(up[1] * 240 - (120 + 160 * math.tan(math.radians(5.0)))) < 1e-9
+    # camera 20 deg down: the horizon above the centre
+    assert default_roi(K, (320, 240), 20.0, 0.0)[1] < 0.5

@@ -17,6 +17,7 @@ not use.
 from __future__ import annotations
 
 import functools
+import math
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -265,17 +266,40 @@ def load_basis(path: str | None = None) -> PcaBasis:
     return PcaBasis.load(Path(path) if path else DEFAULT_BASIS)
 
 
+def default_roi(K: np.ndarray, image_size: tuple[int, int], mount_pitch_deg: float,
+                pitch_rad: float, max_axis_deg: float = 45.0
+                ) -> tuple[float, float, float, float]:
+    """Selection priority region (fractions x0, y0, x1, y1) for a camera.
+
+    A camera whose optical axis is less than ``max_axis_deg`` below the horizon (forward
+    camera) gets the image below the horizon row ``cy - fy tan(axis depression)`` first:
+    those ground points are the nearest, their parallax fixes the translation direction
+    and scale, while features near the horizon only constrain rotation (bench/featurelink:
+    forward relative-position error 10.7 -> 7.7 % on tuning seeds). Others: whole image.
+    ``K`` (3, 3) px; ``image_size`` (w, h) px; pitch: FRD nose-up positive (rad)."""
+    depression = math.radians(mount_pitch_deg) - pitch_rad
+    if math.degrees(depression) >= max_axis_deg:
+        return (0.0, 0.0, 1.0, 1.0)
+    Km = np.asarray(K, dtype=np.float64)
+    v_h = Km[1, 2] - Km[1, 1] * math.tan(depression)
+    return (0.0, float(np.clip(v_h / image_size[1], 0.0, 0.9)), 1.0, 1.0)
+
+
 def make_feature_frame(fs: FeatureSet, n: int, *, sender: int, sequence: int, stamp_us: int,
                        K: np.ndarray, mount_pitch_deg: float, altitude_m: float,
                        roll_rad: float, pitch_rad: float, camera_id: int = 0,
                        descriptor: str = "rootsift_pca_i4", dim: int = DEFAULT_I4_DIM,
                        basis: PcaBasis | None = None,
-                       roi: tuple[float, float, float, float] = (0.0, 0.0, 1.0, 1.0)) -> object:
+                       roi: tuple[float, float, float, float] | None = None) -> object:
     """The sender's side of the link: pick ``n`` spread features of ``fs`` and build a
     :class:`protocol.messages.FeatureFrame` (default: the benchmark's default setting,
-    8 PCA dimensions at 4 bits). ``K`` (3, 3) px; attitude/altitude as in the frame."""
+    8 PCA dimensions at 4 bits). ``K`` (3, 3) px; attitude/altitude as in the frame.
+    ``roi`` (see :func:`grid_select`); None = :func:`default_roi` (ground below the
+    horizon first for a forward camera, the whole image for a downward one)."""
     from protocol.messages import FeatureFrame
 
+    if roi is None:
+        roi = default_roi(K, fs.image_size, mount_pitch_deg, pitch_rad)
     idx = grid_select(fs.keypoints, fs.responses, n, fs.image_size, roi=roi)
     basis_id = 0
     if descriptor in ("rootsift_pca_i4", "rootsift_pca_i8"):
