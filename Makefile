@@ -6,10 +6,22 @@ STAMP := $(VENV)/.installed
 
 .PHONY: setup demo test lint typecheck bench-quick clean
 
+# One estimator call compiles and caches the numba kernels, so agents start in about 1 s.
+define WARMUP
+import numpy as np
+from agent.vision.relpose import estimate_relative_pose
+from agent.vision.synthetic import make_problem
+p = make_problem(np.random.default_rng(0), 100, outlier_ratio=0.2, noise_px=0.5)
+print("estimator ok:", estimate_relative_pose(p.x1, p.x2, p.K1, p.K2).ok)
+endef
+export WARMUP
+
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q -e '.[dev,bench]'
+	@echo "warming the numba cache of the estimator (compiled once per checkout)..."
+	$(BIN)/python -c "$$WARMUP"
 	touch $(STAMP)
 
 setup: $(STAMP)
