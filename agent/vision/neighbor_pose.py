@@ -26,6 +26,9 @@ candidate with the lowest robust epipolar cost over all matches wins.
 Metric scale: the ground plane (from the homography, or robustly fitted to the E model's
 triangulated inliers) at a distance from each camera fixed by that vehicle's altitude above
 ground: two equations (one per vehicle) solved in least squares for the baseline length.
+Oblique (forward) views instead take a low quantile of per-point ratios altitude /
+triangulated depth below the camera (:func:`nadir_quantile_scale`): the ground they see is
+50-200 m away and mostly under trees, where a plane fit lands on the canopy.
 """
 
 from __future__ import annotations
