@@ -1277,7 +1277,12 @@ class VisionLink:
     MIN_NEIGHBOUR_INTERVAL_S = 0.4
 
     def __init__(self, shell: AgentShell) -> None:
-        from agent.vision.features import ExtractorOptions, load_basis
+        from agent.vision.features import (
+            DEFAULT_FEATURES_PER_FRAME,
+            DEFAULT_I4_DIM,
+            ExtractorOptions,
+            load_basis,
+        )
         from protocol.budget import FeatureRatePlanner
         from protocol.transport import FaultSpec
 
@@ -1288,12 +1293,17 @@ class VisionLink:
         # 500 own features: matching and pose cost grow with it; 300+ survive on these views
         self.options = ExtractorOptions(max_features=500)
         self._last_nb: dict[int, float] = {}
+        #: newest unprocessed feature frame per neighbour (held while rate-limited)
+        self._pending: dict[int, bytes] = {}
         cam = self.vehicle.camera
         probe = self._encode_probe()
         self.planner = FeatureRatePlanner(
             budget_bytes_per_s=m.link.budget_bytes_per_s * self.FEATURE_SHARE,
-            header_bytes=probe, feature_bytes=4 + self.basis.dim,
-            target_rate_hz=cam.rate_hz, max_features=60, min_features=20)
+            # the benchmarked default setting: 1/8-px uint16 coordinates (4 B) + 8 PCA dims
+            # at 4 bits (4 B) per feature (bench/featurelink.py `sift_pca8x4b_135_2hz`)
+            header_bytes=probe, feature_bytes=4 + DEFAULT_I4_DIM // 2,
+            target_rate_hz=cam.rate_hz, max_features=DEFAULT_FEATURES_PER_FRAME,
+            min_features=20)
         self.own: deque[_OwnFrame] = deque(maxlen=6)
         self.seq = 0
         self.seed = 1000 * shell.vid
@@ -1343,14 +1353,15 @@ class VisionLink:
 
     def _encode_probe(self) -> int:
         """Encoded size of a zero-feature frame (the planner's header cost)."""
+        from agent.vision.features import DEFAULT_I4_DIM
         from protocol.messages import FeatureFrame
 
         f = FeatureFrame(sender=self.shell.vid, sequence=2**31, stamp_us=2**50, camera_id=0,
                          intrinsics=(160.0, 160.0, 160.0, 120.0), width=320, height=240,
                          mount_pitch_deg=90.0, altitude_m=20.0, roll_rad=0.01, pitch_rad=0.01,
-                         descriptor_kind="rootsift_pca_i8", basis_id=self.basis.basis_id,
+                         descriptor_kind="rootsift_pca_i4", basis_id=self.basis.basis_id,
                          keypoints_q=np.zeros((0, 2), np.uint16),
-                         descriptors=np.zeros((0, self.basis.dim), np.int8))
+                         descriptors=np.zeros((0, DEFAULT_I4_DIM), np.int8))
         return len(f.encode())
 
     def step(self) -> bool:
@@ -1365,26 +1376,29 @@ class VisionLink:
                                                        for ib in self.inboxes.values())
         for j, inbox in self.inboxes.items():
             items = inbox.drain()
-            if not items:
-                continue
-            self.shell.vision_stats["received"] += len(items)
             now = self.shell.now()
-            for it in items:
-                self.shell._rx_window.append((now, len(it.payload) + 63))
-            if now - self._last_nb.get(j, -1e9) < self.MIN_NEIGHBOUR_INTERVAL_S:
+            if items:
+                self.shell.vision_stats["received"] += len(items)
+                for it in items:
+                    self.shell._rx_window.append((now, len(it.payload) + 63))
+                if j in self._pending:
+                    items = [None, *items]  # the older pending frame is superseded too
                 self.shell.vision_stats["superseded"] = \
-                    self.shell.vision_stats.get("superseded", 0) + len(items)
+                    self.shell.vision_stats.get("superseded", 0) + len(items) - 1
+                self._pending[j] = items[-1].payload
+            if j not in self._pending:
                 continue
+            if now - self._last_nb.get(j, -1e9) < self.MIN_NEIGHBOUR_INTERVAL_S:
+                continue  # the newest frame waits for its turn instead of being lost
             self._last_nb[j] = now
             t0 = time.perf_counter()
-            self._neighbour_frame(j, items[-1].payload)
+            self._neighbour_frame(j, self._pending.pop(j))
             self._timing("pose_ms", t0)
             busy = True
         return busy
 
     def _own_frame(self, frame: Any) -> None:
-        from agent.vision.features import extract, grid_select
-        from protocol.messages import FeatureFrame
+        from agent.vision.features import extract, make_feature_frame
 
         sh = self.shell
         t = sh.now()
@@ -1405,17 +1419,12 @@ class VisionLink:
         if n == 0:
             sh.vision_stats["skipped"] += 1
             return
-        idx = grid_select(feats.keypoints, feats.responses, n, feats.image_size)
-        K = np.asarray(frame.K, float)
         self.seq += 1
-        msg = FeatureFrame(
-            sender=sh.vid, sequence=self.seq, stamp_us=int(frame.stamp_us),
-            camera_id=int(frame.camera_id), intrinsics=(K[0, 0], K[1, 1], K[0, 2], K[1, 2]),
-            width=frame.width, height=frame.height, mount_pitch_deg=float(frame.mount_pitch_deg),
-            altitude_m=float(alt), roll_rad=float(frame.roll_rad), pitch_rad=float(frame.pitch_rad),
-            descriptor_kind="rootsift_pca_i8", basis_id=self.basis.basis_id,
-            keypoints_q=FeatureFrame.quantize_keypoints(feats.keypoints[idx]),
-            descriptors=self.basis.quantize(feats.descriptors[idx]))
+        msg = make_feature_frame(
+            feats, n, sender=sh.vid, sequence=self.seq, stamp_us=int(frame.stamp_us),
+            K=np.asarray(frame.K, float), mount_pitch_deg=float(frame.mount_pitch_deg),
+            altitude_m=float(alt), roll_rad=float(frame.roll_rad),
+            pitch_rad=float(frame.pitch_rad), camera_id=int(frame.camera_id), basis=self.basis)
         data = msg.encode()
         if not self.planner.commit(now, len(data)):
             sh.vision_stats["skipped"] += 1

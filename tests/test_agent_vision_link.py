@@ -92,8 +92,10 @@ def test_vision_link_estimates_neighbour_from_rendered_frames() -> None:
         assert sa.vision_stats["sent"] >= 3
         # a rogue frame on the feature key is rejected and counted, nothing escapes
         ta.publish(sa.keys.features(0), b"\x9f\x01\x01garbage")
-        time.sleep(0.3)
-        lb.step()
+        deadline = time.time() + 3
+        while time.time() < deadline and sb.rejects.total == 0:
+            lb.step()
+            time.sleep(0.05)
         assert sb.rejects.total >= 1
     finally:
         ta.close()
