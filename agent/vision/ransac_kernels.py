@@ -91,8 +91,10 @@ def msac_costs(Rs: np.ndarray, ts: np.ndarray, m: np.ndarray, n: np.ndarray, th2
 
 
 @nb.njit(**_NB)
-def _in_front(R: np.ndarray, t: np.ndarray, m: np.ndarray, n: np.ndarray, i: int) -> bool:
-    """True if point ``i`` triangulates (least squares) in front of both cameras."""
+def _depth_terms(R: np.ndarray, t: np.ndarray, m: np.ndarray, n: np.ndarray,
+                 i: int) -> tuple[float, float, float]:
+    """Least-squares depths of point ``i`` from ``z1 R m_i + t = z2 n_i`` as
+    ``(num1, num2, det)``: ``z1 = num1 / det``, ``z2 = num2 / det`` (``det >= 0``)."""
     m0, m1, m2 = m[i, 0], m[i, 1], m[i, 2]
     u0 = R[0, 0] * m0 + R[0, 1] * m1 + R[0, 2] * m2
     u1 = R[1, 0] * m0 + R[1, 1] * m1 + R[1, 2] * m2
@@ -103,10 +105,14 @@ def _in_front(R: np.ndarray, t: np.ndarray, m: np.ndarray, n: np.ndarray, i: int
     a12 = -(u0 * n0 + u1 * n1 + u2 * n2)
     b1 = -(u0 * t[0] + u1 * t[1] + u2 * t[2])
     b2 = n0 * t[0] + n1 * t[1] + n2 * t[2]
-    det = a11 * a22 - a12 * a12
-    z1 = (a22 * b1 - a12 * b2) * det
-    z2 = (a11 * b2 - a12 * b1) * det
-    return z1 > 0.0 and z2 > 0.0
+    return a22 * b1 - a12 * b2, a11 * b2 - a12 * b1, a11 * a22 - a12 * a12
+
+
+@nb.njit(**_NB)
+def _in_front(R: np.ndarray, t: np.ndarray, m: np.ndarray, n: np.ndarray, i: int) -> bool:
+    """True if point ``i`` triangulates (least squares) in front of both cameras."""
+    num1, num2, det = _depth_terms(R, t, m, n, i)
+    return num1 * det > 0.0 and num2 * det > 0.0
 
 
 @nb.njit(**_NB)
@@ -457,23 +463,12 @@ def translation_cheirality(R: np.ndarray, ms: np.ndarray, ns: np.ndarray,
         C[2, 2] += c2 * c2
     C[1, 0], C[2, 0], C[2, 1] = C[0, 1], C[0, 2], C[1, 2]
     smallest_eigvec_sym3(C, t)
-    t0, t1, t2 = t[0], t[1], t[2]
     npos = 0
     nneg = 0
     for i in range(P):
-        m0, m1, m2 = ms[i, 0], ms[i, 1], ms[i, 2]
-        u0 = R[0, 0] * m0 + R[0, 1] * m1 + R[0, 2] * m2
-        u1 = R[1, 0] * m0 + R[1, 1] * m1 + R[1, 2] * m2
-        u2 = R[2, 0] * m0 + R[2, 1] * m1 + R[2, 2] * m2
-        n0, n1, n2 = ns[i, 0], ns[i, 1], ns[i, 2]
-        a11 = u0 * u0 + u1 * u1 + u2 * u2
-        a22 = n0 * n0 + n1 * n1 + n2 * n2
-        a12 = -(u0 * n0 + u1 * n1 + u2 * n2)
-        b1 = -(u0 * t0 + u1 * t1 + u2 * t2)
-        b2 = n0 * t0 + n1 * t1 + n2 * t2
-        det = a11 * a22 - a12 * a12
-        z1 = (a22 * b1 - a12 * b2) / det
-        z2 = (a11 * b2 - a12 * b1) / det
+        num1, num2, det = _depth_terms(R, t, ms, ns, i)
+        z1 = num1 / det
+        z2 = num2 / det
         npos += (z1 > 0) + (z2 > 0)
         nneg += (z1 < 0) + (z2 < 0)
     if npos < nneg:
