@@ -94,6 +94,12 @@ class PoseOptions:
     # (altitude / triangulated depth below the camera, both cameras) instead of a plane fit
     oblique_axis_deg: float = 45.0
     oblique_scale_quantile: float = 0.2
+    # oblique views: gravity-aware refinement (yaw + tilt with an IMU prior + direction with
+    # a vertical prior from both altitudes) on inliers of decreasing thresholds
+    upright_refine: bool = False
+    upright_refine_rounds: int = 2
+    upright_thresholds_px: tuple[float, ...] = (1.5, 1.0, 0.7, 0.5)
+    imu_tilt_sigma_deg: float = 0.3
 
 
 @dataclass(frozen=True)
@@ -485,6 +491,134 @@ def upright_ransac(m: np.ndarray, n: np.ndarray, own: ViewInfo, nbr: ViewInfo,
     return best_mask
 
 
+def _rz(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _signed_sampson(E: np.ndarray, m: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """``(H, N)`` signed Sampson errors (normalised units) of ``(H, 3, 3)`` essentials."""
+    Em = np.einsum("hij,nj->hni", E, m)
+    Etn = np.einsum("nj,hji->hni", n, E)
+    num = np.einsum("nj,hnj->hn", n, Em)
+    den = Em[..., 0] ** 2 + Em[..., 1] ** 2 + Etn[..., 0] ** 2 + Etn[..., 1] ** 2
+    return num / np.sqrt(np.maximum(den, 1e-30))
+
+
+@dataclass(frozen=True)
+class UprightRefinement:
+    """Result of :func:`upright_refine`: ``R`` (3, 3), unit ``t`` (3,) in the estimator's
+    convention (``X_cam_j = R X_cam_i + t``), ``inliers`` ``(N,)`` bool of the last stage,
+    ``sigma_px`` robust residual spread (px) of those inliers."""
+
+    R: np.ndarray
+    t: np.ndarray
+    inliers: np.ndarray
+    sigma_px: float
+
+
+def upright_refine(m: np.ndarray, n: np.ndarray, own: ViewInfo, nbr: ViewInfo,
+                   R: np.ndarray, t: np.ndarray, *, scale_m: float,
+                   thresholds_px: tuple[float, ...] = (1.5, 1.0, 0.7, 0.5),
+                   sigma_tilt_rad: float = math.radians(0.3),
+                   sigma_vertical_m: tuple[float, float] = (0.15, 0.05),
+                   iterations: int = 8) -> UprightRefinement | None:
+    """Gravity-aware refinement of a relative pose over yaw, tilt and translation direction.
+
+    Parameters: the relative rotation of the two horizontal frames ``Q = R_Hj_Hi`` as yaw
+    times a small tilt, the tilt with an IMU prior of ``sigma_tilt_rad`` per axis (both
+    vehicles' roll/pitch errors combined), and the neighbour's unit direction in ``H_i``
+    (azimuth, elevation) with a prior on its vertical part: the neighbour is
+    ``alt_i - alt_j`` (+ the unknown terrain difference between the two nadirs) below,
+    ``sigma = hypot(sigma_vertical_m[0], sigma_vertical_m[1] * scale_m)`` metres, divided
+    by the current baseline estimate ``scale_m`` (m). Gauss-Newton/LM on the signed Sampson
+    errors of the matches within each of the decreasing ``thresholds_px`` in turn (the
+    inlier set is re-selected from the refined model at each stage), which removes the few
+    wrong matches near the epipolar lines that a far-looking camera's flat cost valley is
+    so sensitive to. Rays ``m``, ``n`` ``(N, 3)`` (cam i / cam j). None when a stage keeps
+    fewer than 6 matches.
+    """
+    Ai, Aj = own.R_H_cam(), nbr.R_H_cam()
+    f = float(own.K[0, 0])
+    Q0 = Aj @ R @ Ai.T
+    p0 = -Q0.T @ (Aj @ t)
+    p0 = p0 / np.linalg.norm(p0)
+    psi0 = math.atan2(Q0[1, 0], Q0[0, 0])
+    T0 = _rz(-psi0) @ Q0
+    x = np.array([psi0, 0.0, 0.0, math.atan2(p0[1], p0[0]),
+                  math.asin(float(np.clip(p0[2], -1.0, 1.0)))])
+    s = max(scale_m, 1e-3) if math.isfinite(scale_m) else 10.0
+    z0 = (own.altitude_m - nbr.altitude_m) / s
+    sz = math.hypot(sigma_vertical_m[0], sigma_vertical_m[1] * s) / s
+
+    def models(X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(H, 5)`` parameters -> (Q (H,3,3), p (H,3), E_cam (H,3,3))."""
+        h = len(X)
+        c, sn = np.cos(X[:, 0]), np.sin(X[:, 0])
+        Rz = np.zeros((h, 3, 3))
+        Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1], Rz[:, 2, 2] = c, -sn, sn, c, 1.0
+        a, b = X[:, 1], X[:, 2]  # small tilt: rotation vector (a, b, 0), first order + ortho
+        th = np.hypot(a, b)
+        k = np.stack([a, b, np.zeros(h)], axis=1) / np.maximum(th, 1e-15)[:, None]
+        Kx = np.zeros((h, 3, 3))
+        Kx[:, 0, 2], Kx[:, 1, 2] = k[:, 1], -k[:, 0]
+        Kx[:, 2, 0], Kx[:, 2, 1] = -k[:, 1], k[:, 0]
+        Rt = (np.eye(3)[None] + np.sin(th)[:, None, None] * Kx
+              + (1.0 - np.cos(th))[:, None, None] * (Kx @ Kx))
+        Q = Rz @ Rt @ T0
+        cb = np.cos(X[:, 4])
+        p = np.stack([cb * np.cos(X[:, 3]), cb * np.sin(X[:, 3]), np.sin(X[:, 4])], axis=1)
+        tau = -np.einsum("hij,hj->hi", Q, p)
+        tx = np.zeros((h, 3, 3))
+        tx[:, 0, 1], tx[:, 0, 2], tx[:, 1, 2] = -tau[:, 2], tau[:, 1], -tau[:, 0]
+        tx[:, 1, 0], tx[:, 2, 0], tx[:, 2, 1] = tau[:, 2], -tau[:, 1], tau[:, 0]
+        E = np.einsum("ji,hjk,kl->hil", Aj, tx @ Q, Ai)
+        return Q, p, E
+
+    def residuals(X: np.ndarray, mm: np.ndarray, nn: np.ndarray, sig: float) -> np.ndarray:
+        Q, p, E = models(X)
+        r = _signed_sampson(E, mm, nn) * (f / sig)
+        pri = np.stack([Q[:, 2, 0] / sigma_tilt_rad, Q[:, 2, 1] / sigma_tilt_rad,
+                        (p[:, 2] - z0) / sz], axis=1)
+        return np.concatenate([r, pri], axis=1)
+
+    steps = np.array([1e-6, 1e-6, 1e-6, 1e-6, 1e-6])
+    inl = np.zeros(len(m), dtype=bool)
+    sig = 0.3
+    for thr in thresholds_px:
+        _, _, E = models(x[None])
+        err = np.abs(_signed_sampson(E, m, n)[0]) * f
+        inl = err < thr
+        if inl.sum() < 6:
+            return None
+        mm, nn = m[inl], n[inl]
+        sig = max(1.4826 * float(np.median(err[inl])), 0.3 * thr)
+        lam = 1e-3
+        r = residuals(x[None], mm, nn, sig)[0]
+        cost = float(r @ r)
+        for _ in range(iterations):
+            X = np.vstack([x, x + np.diag(steps)])
+            rr = residuals(X, mm, nn, sig)
+            J = (rr[1:] - rr[0]).T / steps  # (N + 3, 5)
+            g = J.T @ rr[0]
+            A = J.T @ J
+            improved = False
+            for _ in range(4):
+                dx = np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), -g)
+                r_new = residuals((x + dx)[None], mm, nn, sig)[0]
+                c_new = float(r_new @ r_new)
+                if c_new < cost:
+                    x, cost, lam, improved = x + dx, c_new, lam * 0.3, True
+                    break
+                lam *= 10.0
+            if not improved or np.max(np.abs(dx)) < 1e-9:
+                break
+    Q, p, _ = models(x[None])
+    R_new = Aj.T @ Q[0] @ Ai
+    t_new = -(Aj.T @ (Q[0] @ p[0]))
+    return UprightRefinement(R_new, t_new / np.linalg.norm(t_new), inl, sig)
+
+
 def _essential_candidate(x1: np.ndarray, x2: np.ndarray, m: np.ndarray, n: np.ndarray,
                          own: ViewInfo, nbr: ViewInfo, opts: PoseOptions,
                          rng: np.random.Generator) -> _Candidate | None:
@@ -520,6 +654,36 @@ def _essential_candidate(x1: np.ndarray, x2: np.ndarray, m: np.ndarray, n: np.nd
     tilt, yaw = _tilt_and_yaw(rp.R, own, nbr)
     return _Candidate("E", rp.R, rp.t / np.linalg.norm(rp.t), inl, (plane[0], plane[1]),
                       cost, tilt, yaw)
+
+
+def _oblique_pose(best: _Candidate, s_plane: float, m: np.ndarray, n: np.ndarray,
+                  own: ViewInfo, nbr: ViewInfo, opts: PoseOptions) -> tuple[_Candidate, float]:
+    """Forward-looking views: gravity-aware refinement (:func:`upright_refine`, alternated
+    with the scale it needs for its vertical prior) and the per-point quantile scale
+    (:func:`nadir_quantile_scale`). Returns the (possibly refined) candidate and the
+    baseline (m); the plane-fit scale ``s_plane`` is kept when no quantile scale exists."""
+    q = opts.oblique_scale_quantile
+    s = nadir_quantile_scale(m[best.inliers], n[best.inliers], best.R, best.t, own, nbr, q)
+    if not (math.isfinite(s) and s > 0):
+        s = s_plane
+    if not opts.upright_refine:
+        return best, s
+    cand = best
+    for _ in range(opts.upright_refine_rounds):
+        ref = upright_refine(m, n, own, nbr, cand.R, cand.t,
+                             scale_m=s if math.isfinite(s) else math.nan,
+                             thresholds_px=opts.upright_thresholds_px,
+                             sigma_tilt_rad=math.radians(opts.imu_tilt_sigma_deg))
+        if ref is None:
+            break
+        inl = _sampson_px(ref.R, ref.t, m, n, float(own.K[0, 0])) < opts.threshold_px
+        s_new = nadir_quantile_scale(m[inl], n[inl], ref.R, ref.t, own, nbr, q)
+        tilt, yaw = _tilt_and_yaw(ref.R, own, nbr)
+        if not (math.isfinite(s_new) and s_new > 0) or tilt > opts.max_tilt_deg:
+            break
+        cand = replace(cand, R=ref.R, t=ref.t, inliers=inl, tilt_deg=tilt, yaw_rad=yaw)
+        s = s_new
+    return cand, s
 
 
 def estimate_neighbor(x_own: np.ndarray, x_nbr: np.ndarray, own: ViewInfo, nbr: ViewInfo,
@@ -593,10 +757,7 @@ def estimate_neighbor(x_own: np.ndarray, x_nbr: np.ndarray, own: ViewInfo, nbr: 
     assert best.plane is not None
     s = _metric_scale(best.plane[0], best.plane[1], best.R, best.t, own, nbr)
     if max(_axis_depression_deg(own), _axis_depression_deg(nbr)) < opts.oblique_axis_deg:
-        s_obl = nadir_quantile_scale(m[best.inliers], n[best.inliers], best.R, best.t, own, nbr,
-                                     opts.oblique_scale_quantile)
-        if math.isfinite(s_obl) and s_obl > 0:
-            s = s_obl
+        best, s = _oblique_pose(best, s, m, n, own, nbr, opts)
     if not (math.isfinite(s) and s > 0):
         return _fail("no_scale", nm, own, nbr, int(best.inliers.sum()), best.model)
     C_i = -best.R.T @ best.t * s  # neighbour camera centre in cam i (m)

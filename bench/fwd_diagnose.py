@@ -1,0 +1,181 @@
+"""Forward-camera (fwd40) relative-position diagnosis on tuning worlds (not the benchmark's).
+
+Collects matched pixels of the default link setting on rendered fwd40 pairs of tuning world
+seeds (default 3001, 3002) once (cached in an ``.npz``), then runs the estimator on them and
+splits each pair's relative-position error into a direction part and a scale part using the
+truth: ``err_dir`` = error with the estimated direction and the true distance, ``err_scale``
+= error with the true direction and the estimated distance. Also reports where the matches
+lie (rows below / near the horizon), how many are true inliers (Sampson error under the true
+pose), and what scale a perfect-direction estimator would reach on the same inliers.
+
+    .venv/bin/python bench/fwd_diagnose.py [--pairs 60] [--cache /tmp/fwd.npz] [--json out]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from agent.vision.neighbor_pose import (  # noqa: E402
+    PoseOptions,
+    ViewInfo,
+    _rays,
+    _sampson_px,
+    estimate_neighbor,
+    nadir_quantile_scale,
+)
+
+TUNING_WORLD_SEEDS = (3001, 3002)
+
+
+def collect(setup: str, count: int, seed: int, world_seeds: tuple[int, ...]) -> dict:
+    """Rendered pairs -> default-setting matches; arrays keyed by pair index."""
+    from agent.vision.features import load_basis
+    from agent.vision.match import match_frame
+    from bench.featurelink import DEFAULT, SETTINGS, _features, encode_frame, make_pairs
+    from protocol.messages import FeatureFrame
+
+    pairs = make_pairs(setup, count, seed, world_seeds=world_seeds)
+    setting = SETTINGS[DEFAULT]
+    basis = load_basis()
+    out: dict[str, list] = {k: [] for k in ("x_own", "x_nbr", "own", "nbr", "R", "t", "pos",
+                                            "yaw")}
+    for p in pairs:
+        fs_nbr, fs_own, _ = _features(p, "sift", 800)
+        frame = FeatureFrame.decode(encode_frame(fs_nbr, setting, p.nbr))
+        x_own, x_nbr, _ = match_frame(frame, fs_own, basis,
+                                      own_projected=basis.project(fs_own.descriptors))
+        out["x_own"].append(x_own)
+        out["x_nbr"].append(x_nbr)
+        for key, v in (("own", p.own), ("nbr", ViewInfo.from_feature_frame(frame))):
+            out[key].append([v.roll_rad, v.pitch_rad, v.mount_pitch_deg, v.altitude_m])
+        out["R"].append(p.R_true)
+        out["t"].append(p.t_true)
+        out["pos"].append(p.pos_true)
+        out["yaw"].append(p.yaw_true)
+    return out
+
+
+def save(path: Path, d: dict) -> None:
+    arrays = {}
+    for i, (a, b) in enumerate(zip(d["x_own"], d["x_nbr"], strict=True)):
+        arrays[f"xo{i}"] = a
+        arrays[f"xn{i}"] = b
+    for k in ("own", "nbr", "R", "t", "pos", "yaw"):
+        arrays[k] = np.asarray(d[k])
+    np.savez(path, n=len(d["x_own"]), **arrays)
+
+
+def load(path: Path) -> dict:
+    z = np.load(path)
+    n = int(z["n"])
+    d = {k: z[k] for k in ("own", "nbr", "R", "t", "pos", "yaw")}
+    d["x_own"] = [z[f"xo{i}"] for i in range(n)]
+    d["x_nbr"] = [z[f"xn{i}"] for i in range(n)]
+    return d
+
+
+def views(d: dict, i: int) -> tuple[ViewInfo, ViewInfo]:
+    from bench.featurelink import K_DEFAULT
+
+    o, n = d["own"][i], d["nbr"][i]
+    return (ViewInfo(K_DEFAULT, o[0], o[1], o[2], o[3], 1_000_000),
+            ViewInfo(K_DEFAULT, n[0], n[1], n[2], n[3], 1_000_500))
+
+
+def analyse(d: dict, opts: PoseOptions) -> dict:
+    rows = []
+    cpu = []
+    for i in range(len(d["x_own"])):
+        own, nbr = views(d, i)
+        x1, x2 = d["x_own"][i], d["x_nbr"][i]
+        R, t, pos = d["R"][i], d["t"][i], d["pos"][i]
+        m, n = _rays(x1, own.K), _rays(x2, nbr.K)
+        true_err = _sampson_px(R, t, m, n, 160.0) if len(m) else np.zeros(0)
+        true_inl = true_err < 1.5
+        # horizon row of the own camera: rays level in H
+        v_h = own.K[1, 2] - own.K[1, 1] * math.tan(math.radians(own.mount_pitch_deg)
+                                                    - own.pitch_rad)
+        below = x1[:, 1] - v_h if len(x1) else np.zeros(0)
+        dist = float(np.linalg.norm(pos))
+        s_true = float(np.linalg.norm(pos))  # camera-centre distance = baseline (m)
+        s_perfect = math.nan
+        if true_inl.sum() >= 4:
+            s_perfect = nadir_quantile_scale(m[true_inl], n[true_inl], R, t, own, nbr,
+                                             opts.oblique_scale_quantile)
+        t0 = time.process_time()
+        pose = estimate_neighbor(x1, x2, own, nbr, opts)
+        cpu.append((time.process_time() - t0) * 1e3)
+        r = {"i": i, "n_match": len(x1), "n_true_inl": int(true_inl.sum()),
+             "true_inl_below_30px": int((true_inl & (below > 30)).sum()),
+             "true_inl_near_horizon": int((true_inl & (below <= 30)).sum()),
+             "dist_m": dist, "perfect_dir_scale_err_pct": 100 * (s_perfect / s_true - 1),
+             "ok": bool(pose.ok)}
+        if pose.ok:
+            p = pose.position_m
+            err = 100 * float(np.linalg.norm(p - pos)) / dist
+            p_dir = p / np.linalg.norm(p) * dist  # estimated direction, true distance
+            p_sc = pos / dist * float(np.linalg.norm(p))  # true direction, estimated distance
+            r.update(relpos_pct=err,
+                     dir_part_pct=100 * float(np.linalg.norm(p_dir - pos)) / dist,
+                     scale_part_pct=100 * float(np.linalg.norm(p_sc - pos)) / dist,
+                     scale_err_pct=100 * (float(np.linalg.norm(p)) / dist - 1),
+                     n_inl=pose.num_inliers, model=pose.model)
+        rows.append(r)
+    okr = [r for r in rows if r["ok"]]
+
+    def med(k: str, rr=okr) -> float:
+        v = [r[k] for r in rr if k in r and math.isfinite(r[k])]
+        return round(float(np.median(v)), 3) if v else math.nan
+
+    rel = [r.get("relpos_pct", math.inf) for r in rows]
+    return {
+        "pairs": len(rows), "ok_rate": round(len(okr) / len(rows), 3),
+        "relpos_med_pct": round(float(np.median(rel)), 3),
+        "success_lt5pct": round(float(np.mean([e < 5 for e in rel])), 3),
+        "dir_part_med_pct": med("dir_part_pct"), "scale_part_med_pct": med("scale_part_pct"),
+        "scale_err_med_pct": med("scale_err_pct"),
+        "perfect_dir_scale_abs_err_med_pct": round(float(np.nanmedian(
+            [abs(r["perfect_dir_scale_err_pct"]) for r in rows])), 3),
+        "n_match_med": med("n_match", rows), "n_true_inl_med": med("n_true_inl", rows),
+        "true_inl_below_med": med("true_inl_below_30px", rows),
+        "true_inl_near_horizon_med": med("true_inl_near_horizon", rows),
+        "cpu_ms_mean": round(float(np.mean(cpu)), 2),
+        "rows": rows,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--setup", default="fwd40")
+    ap.add_argument("--pairs", type=int, default=60)
+    ap.add_argument("--seed", type=int, default=11)
+    ap.add_argument("--cache", type=Path, default=Path("/tmp/fwd_diagnose.npz"))
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args(argv)
+    if args.cache.exists():
+        d = load(args.cache)
+    else:
+        d = collect(args.setup, args.pairs, args.seed, TUNING_WORLD_SEEDS)
+        save(args.cache, d)
+    res = analyse(d, PoseOptions())
+    summary = {k: v for k, v in res.items() if k != "rows"}
+    print(json.dumps(summary, indent=2))
+    if args.json:
+        args.json.write_text(json.dumps(res, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
