@@ -155,6 +155,9 @@ class AgentInputs:
     second_hop: tuple[NeighbourFix, ...] = ()  # non-neighbours from neighbours' reports
     #: (agent, distance_m, stamp_s): a neighbour reported seeing *this* agent that close
     close_calls: tuple[tuple[int, float, float], ...] = ()
+    #: (agent, forward_mps, right_mps, stamp_s): a neighbour's own velocity estimate in *its*
+    #: level frame, as shared in its status (fused when ``CoreConfig.fusion`` is on)
+    neighbour_velocities: tuple[tuple[int, float, float, float], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -202,6 +205,9 @@ class AgentSnapshot:
     stopped: bool
     gridlock: str
     speed_mps: float
+    #: own velocity estimate in the own level frame (forward, right) m/s, shared with the
+    #: neighbours so that their filters can predict this agent's motion
+    velocity_level_mps: tuple[float, float] = (0.0, 0.0)
 
 
 # --------------------------------------------------------------------------- pure helpers
@@ -320,6 +326,10 @@ class CoreConfig:
     #: us within the safety radius while we have no fresh estimate of it): stop
     proximity_stale_s: float = 1.0
     close_call_hold_s: float = 2.0
+    #: temporal fusion of the fixes (``agent.fusion``: a Kalman filter per neighbour in the
+    #: odometry frame); False = the older gate-and-blend filter (``gate_*``, ``smoothing``)
+    fusion: bool = True
+    fusion_config: Any = None  # agent.fusion.FusionConfig; None = defaults + speed limit
 
 
 class AgentCore:
@@ -357,6 +367,14 @@ class AgentCore:
         self._airborne_since_s: float | None = None
         self._disconnected_since_s: float | None = None
         self._odom = Odometry()
+        from agent.fusion import FusionConfig, NeighbourTrack
+
+        self._track_cls = NeighbourTrack
+        self._fusion_cfg = self.cfg.fusion_config or FusionConfig(
+            speed_limit_mps=self.cfg.flight.max_speed_mps)
+        self.tracks: dict[int, NeighbourTrack] = {}
+        #: the estimates kept at the last tick (filtered, at their fix stamps)
+        self.accepted: list[NeighbourFix] = []
         self._last_ctrl = ControlResult((0.0, 0.0))
         self._last_error = float("nan")
         self._tel = Telemetry()
@@ -461,6 +479,7 @@ class AgentCore:
     def step(self, inp: AgentInputs) -> AgentOutput:
         """Advance the state machine by one control tick."""
         events: list[str] = []
+        self.accepted = []
         t, tel = inp.t_s, inp.telemetry
         self._t, self._tel = t, tel
         self._odom.update(t, tel.velocity_ned_mps[0], tel.velocity_ned_mps[1], tel.yaw_rad)
@@ -513,10 +532,11 @@ class AgentCore:
             if pos.shape != (2,) or not np.all(np.isfinite(pos)) or not math.isfinite(fx.stamp_s):
                 events.append(f"dropped non-finite fix of {fx.vehicle_id}")
                 continue
-            fx = self._filter_fix(fx, pos)
+            fx = self._fuse_fix(fx, pos) if self.cfg.fusion else self._filter_fix(fx, pos)
             if fx is None:
                 continue
             self._fixes[fx.vehicle_id] = fx
+            self.accepted.append(fx)
             self._last_any_fix_s = max(self._last_any_fix_s or fx.stamp_s, fx.stamp_s)
 
         for fx in inp.second_hop:
@@ -525,6 +545,10 @@ class AgentCore:
                 old = self._second_hop.get(fx.vehicle_id)
                 if old is None or fx.stamp_s >= old.stamp_s:
                     self._second_hop[fx.vehicle_id] = fx
+
+        if self.cfg.fusion:
+            for j, vf, vr, stamp in inp.neighbour_velocities:
+                self._fuse_velocity(int(j), float(vf), float(vr), float(stamp))
 
         for j, dist, stamp in inp.close_calls:
             if math.isfinite(dist) and math.isfinite(stamp):
@@ -560,6 +584,52 @@ class AgentCore:
         return NeighbourFix(fx.vehicle_id, (float(blended[0]), float(blended[1])), fx.stamp_s,
                             fx.quality, fx.relative_yaw_rad)
 
+    def _fuse_fix(self, fx: NeighbourFix, pos: np.ndarray) -> NeighbourFix | None:
+        """Fuse a fix into the neighbour's Kalman track (``agent.fusion``); returns the
+        filtered estimate at the fix's stamp (level frame then), or None when gated out."""
+        j = fx.vehicle_id
+        old = self._fixes.get(j)
+        if old is not None and fx.stamp_s < old.stamp_s - self.cfg.flight.estimate_max_age_s:
+            return None  # far out of order
+        a = self._odom.at(fx.stamp_s)
+        if a is None:
+            return None
+        own, yaw = np.array(a[:2]), float(a[2])
+        trk = self.tracks.get(j)
+        if trk is None:
+            trk = self.tracks[j] = self._track_cls(j, self._fusion_cfg)
+        trk.update_yaw(fx.stamp_s, fx.relative_yaw_rad, fx.quality)
+        z = own + rot2(yaw) @ pos
+        res = trk.update_fix(fx.stamp_s, z, trk.fix_covariance(pos, yaw, fx.quality),
+                             fx.quality)
+        if not res.accepted:
+            self._outliers[j] = self._outliers.get(j, 0) + 1
+            self.outliers_total += 1
+            return None
+        self._outliers[j] = 0
+        stamp = max(fx.stamp_s, old.stamp_s) if old is not None else fx.stamp_s
+        if stamp != fx.stamp_s:
+            b = self._odom.at(stamp)
+            if b is not None:
+                own, yaw = np.array(b[:2]), float(b[2])
+        p = rot2(yaw).T @ (trk.position_at(stamp) - own)
+        return NeighbourFix(j, (float(p[0]), float(p[1])), stamp, fx.quality,
+                            trk.relative_yaw_rad)
+
+    def _fuse_velocity(self, j: int, v_fwd: float, v_right: float, stamp_s: float) -> None:
+        """A neighbour's shared velocity (its level frame) -> our odometry frame, through
+        the filtered relative yaw, into its track."""
+        trk = self.tracks.get(j)
+        if trk is None or not trk.started or not all(map(math.isfinite, (v_fwd, v_right,
+                                                                          stamp_s))):
+            return
+        psi = trk.relative_yaw_rad
+        a = self._odom.at(stamp_s)
+        if not math.isfinite(psi) or a is None:
+            return
+        v = rot2(float(a[2])) @ (rot2(psi) @ np.array([v_fwd, v_right]))
+        trk.update_velocity(stamp_s, v)
+
     def _proximity_blind(self, t: float, fresh: Mapping[int, np.ndarray]) -> set[int]:
         """Agents near us that we cannot currently place: our estimate of it puts it inside
         the safety radius but is stale, or it reported us inside the safety radius and we
@@ -590,11 +660,20 @@ class AgentCore:
         return out
 
     def _fresh_positions(self, t: float, ids: tuple[int, ...]) -> dict[int, np.ndarray]:
+        """Neighbour positions now (level frame): the fused track predicted to ``t`` (own
+        motion from odometry, the neighbour's from its estimated velocity), or the last fix
+        carried through own motion only (fusion off)."""
         out = {}
         max_age = self.cfg.flight.estimate_max_age_s
+        now = self._odom.at(t)
         for j in ids:
             fx = self._fixes.get(j)
-            if fx is not None and t - fx.stamp_s <= max_age:
+            if fx is None or t - fx.stamp_s > max_age:
+                continue
+            trk = self.tracks.get(j)
+            if self.cfg.fusion and trk is not None and trk.started and now is not None:
+                out[j] = rot2(float(now[2])).T @ (trk.position_at(t) - np.array(now[:2]))
+            else:
                 out[j] = self._odom.carry(np.asarray(fx.position_m, float), fx.stamp_s, t)
         return out
 
@@ -688,6 +767,10 @@ class AgentCore:
                                        (float(fx.position_m[0]), float(fx.position_m[1])),
                                        float(fx.relative_yaw_rad)))
         u = self._last_ctrl.u_mps
+        tel = self._tel
+        v_level = rot2(tel.yaw_rad).T @ np.array(tel.velocity_ned_mps[:2], float)
+        if not np.all(np.isfinite(v_level)):
+            v_level = np.zeros(2)
         return AgentSnapshot(
             vehicle_id=self.vehicle_id, phase=self.phase.value,
             failsafes=tuple(sorted(self.failsafes)), altitude_m=float(self._tel.altitude_m),
@@ -695,6 +778,7 @@ class AgentCore:
             local_error=float(self._last_error), avoidance_rad=float(self._last_ctrl.avoidance_rad),
             stopped=bool(self._last_ctrl.stopped), gridlock=self._last_ctrl.gridlock,
             speed_mps=float(math.hypot(*u)),
+            velocity_level_mps=(float(v_level[0]), float(v_level[1])),
         )
 
 
@@ -711,7 +795,8 @@ class AgentReport:
     this agent sends/receives on the inter-agent streams, and its decoder reject count.
     Neighbour entries are ``(id, age_ms, quality_permille, x_cm, y_cm, yaw_mrad)``: the
     estimate in the sender's level frame and the neighbour's heading relative to the
-    sender's (milliradians, clockwise; 32767 = unknown).
+    sender's (milliradians, clockwise; 32767 = unknown). ``velocity_cmps``: the sender's own
+    velocity estimate in its level frame (forward, right), cm/s.
     """
 
     sender: int
@@ -730,8 +815,9 @@ class AgentReport:
     tx_bps: float = 0.0
     rx_bps: float = 0.0
     rejects: int = 0
+    velocity_cmps: tuple[int, int] = (0, 0)
 
-    N_FIELDS = 16
+    N_FIELDS = 17
 
     @classmethod
     def from_snapshot(cls, snap: AgentSnapshot, sequence: int, stamp_us: int,
@@ -747,7 +833,9 @@ class AgentReport:
         return cls(snap.vehicle_id, sequence, stamp_us, snap.phase, snap.failsafes,
                    snap.altitude_m if math.isfinite(snap.altitude_m) else -1.0,
                    snap.gains_version, snap.local_error, snap.avoidance_rad, snap.stopped,
-                   snap.gridlock, snap.speed_mps, nb, tx_bps, rx_bps, rejects)
+                   snap.gridlock, snap.speed_mps, nb, tx_bps, rx_bps, rejects,
+                   (clip(snap.velocity_level_mps[0] * 100, -10**5, 10**5),
+                    clip(snap.velocity_level_mps[1] * 100, -10**5, 10**5)))
 
     def encode(self) -> bytes:
         from protocol.messages import pack_message
@@ -759,7 +847,7 @@ class AgentReport:
             float(min(err, 1e6)), float(self.avoidance_rad), bool(self.stopped),
             str(self.gridlock)[:32], float(self.speed_mps),
             [list(n) for n in self.neighbours][:64], float(self.tx_bps), float(self.rx_bps),
-            int(self.rejects)])
+            int(self.rejects), [int(self.velocity_cmps[0]), int(self.velocity_cmps[1])]])
 
     @classmethod
     def decode(cls, data: object) -> AgentReport:
@@ -789,6 +877,10 @@ class AgentReport:
                             check_int(e[3], "x_cm", -10**7, 10**7),
                             check_int(e[4], "y_cm", -10**7, 10**7),
                             check_int(e[5], "yaw_mrad", -3142, 32767)))
+            if type(f[16]) is not list or len(f[16]) != 2:
+                raise DecodeError("schema", "velocity must be [forward_cmps, right_cmps]")
+            vel = (check_int(f[16][0], "velocity forward_cmps", -10**5, 10**5),
+                   check_int(f[16][1], "velocity right_cmps", -10**5, 10**5))
             err = check_float(f[7], "local_error", -1.0, 1e6)
             return cls(
                 sender=check_int(f[0], "sender", 0, 65535),
@@ -807,6 +899,7 @@ class AgentReport:
                 tx_bps=check_float(f[13], "tx_bps", 0.0, 1e9),
                 rx_bps=check_float(f[14], "rx_bps", 0.0, 1e9),
                 rejects=check_int(f[15], "rejects", 0, 2**53),
+                velocity_cmps=vel,
             )
         except DecodeError:
             raise
@@ -822,7 +915,8 @@ class AgentReport:
                 "avoid": round(self.avoidance_rad, 3), "stopped": self.stopped,
                 "gridlock": self.gridlock, "speed": round(self.speed_mps, 3),
                 "nb": [list(n) for n in self.neighbours], "tx_bps": round(self.tx_bps, 1),
-                "rx_bps": round(self.rx_bps, 1), "rejects": self.rejects}
+                "rx_bps": round(self.rx_bps, 1), "rejects": self.rejects,
+                "vel": list(self.velocity_cmps)}
 
 
 # --------------------------------------------------------------------------- controller glue
@@ -946,6 +1040,7 @@ class AgentShell:
         self.vision_ready = False
         self.exit_code = 0
         self._close: list[tuple[int, float, float]] = []
+        self._nb_vel: list[tuple[int, float, float, float]] = []
         self._tx_window: deque[tuple[float, int]] = deque()
         self._rx_window: deque[tuple[float, int]] = deque()
 
@@ -1134,6 +1229,10 @@ class AgentShell:
                                    -psi))
         self.vision_stats["reciprocal"] = self.vision_stats.get("reciprocal", 0) + 1
 
+    def _take_neighbour_velocities(self) -> tuple[tuple[int, float, float, float], ...]:
+        out, self._nb_vel = tuple(self._nb_vel), []
+        return out
+
     def _take_close_calls(self) -> tuple[tuple[int, float, float], ...]:
         out, self._close = tuple(self._close), []
         return out
@@ -1155,6 +1254,9 @@ class AgentShell:
             if rep.sender != j:
                 self.rejects.add("status", "sender")
                 continue
+            # status published every 0.5 s: its velocity is on average ~0.25 s old
+            self._nb_vel.append((j, rep.velocity_cmps[0] * 0.01, rep.velocity_cmps[1] * 0.01,
+                                 now - 0.25))
             for k, age_ms, q_pm, x_cm, y_cm, yaw_mrad in rep.neighbours:
                 if k == self.vid:
                     stamp = now - age_ms * 1e-3
@@ -1207,10 +1309,14 @@ class AgentShell:
                                   ground_alive=ground_alive, commands=self._commands(),
                                   vision_ready=self.vision_ready or self.camera is None,
                                   second_hop=self._second_hop_inputs(),
-                                  close_calls=self._take_close_calls())
+                                  close_calls=self._take_close_calls(),
+                                  neighbour_velocities=self._take_neighbour_velocities())
                 out = self.core.step(inp)
                 for e in out.events:
                     self.log(e)
+                for fx in self.core.accepted:
+                    self.record("est", j=fx.vehicle_id, stamp_us=round(fx.stamp_s * 1e6),
+                                x=round(fx.position_m[0], 3), y=round(fx.position_m[1], 3))
                 self._publish_acks(out.acks)
                 await self.autopilot.apply(out.setpoint)
                 if t - last_status >= 0.5:

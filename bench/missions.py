@@ -62,6 +62,8 @@ def check(name: str, rep: dict) -> dict[str, bool | None]:
         out["others_safe"] = rep.get("collisions") == 0
         return out
     out["converged"] = bool(rep.get("converged"))
+    # the ground's own verdict (agents' figures, no truth): what the exit code follows
+    out["ground_converged"] = bool(rep.get("ground_success"))
     if "convergence_time_s" in t:
         out["convergence_time"] = le("convergence_time_s", t["convergence_time_s"])
     if "final_formation_error" in t:
@@ -105,7 +107,8 @@ def main(argv: list[str] | None = None) -> int:
         results[name] = {"exit_code": rc, "wall_s": round(wall, 1), "run": str(out),
                          "targets": check(name, rep), **rep}
         keys = ("converged", "convergence_time_s", "final_formation_error", "min_separation_m",
-                "collisions", "max_link_wire_kbps", "real_time_factor", "estimate_error_med")
+                "collisions", "max_link_wire_kbps", "real_time_factor", "estimate_error_med",
+                "fused_error_med", "ground_result")
         print(f"{name}: exit {rc}, {wall:.0f} s wall; "
               + ", ".join(f"{k}={rep.get(k)}" for k in keys), flush=True)
     doc = {"scenarios": results, "speed_factor": args.speed}

@@ -17,7 +17,9 @@ Metrics (pure functions over arrays; truth positions ENU metres, yaw NED radians
 - ``max_link_wire_kbps``: worst 1 s window of any directed link (profiler);
 - ``real_time_factor``: simulated seconds per wall second (simulator);
 - ``estimate_error_med``: median of |estimate - truth| / |truth| over every relative position
-  estimate the agents made (plus the median in metres).
+  estimate the agents made (plus the median in metres): the raw vision fixes;
+- ``fused_error_med``: the same over the agents' filtered estimates (``agent.fusion``: what
+  the control law flies on), at the same capture stamps as the fixes they were fused from.
 """
 
 from __future__ import annotations
@@ -194,7 +196,8 @@ def link_usage(bandwidth: dict[str, Any]) -> tuple[float, dict[str, float]]:
 
 def compute_report(mission: Mission, truth: Truth, ground: list[dict[str, Any]],
                    fixes: dict[int, list[dict[str, Any]]], bandwidth: dict[str, Any] | None,
-                   killed: int | None = None, kill_t_s: float | None = None
+                   killed: int | None = None, kill_t_s: float | None = None,
+                   fused: dict[int, list[dict[str, Any]]] | None = None
                    ) -> tuple[dict[str, Any], dict[str, Any]]:
     """(report dict, series for the plots)."""
     fl = mission.flight
@@ -234,6 +237,7 @@ def compute_report(mission: Mission, truth: Truth, ground: list[dict[str, Any]],
     n_close = int(np.sum(np.diff(np.concatenate([[0], (sep < 2 * body).astype(int)])) == 1))
     collisions = max(len(cols), n_close)
     rel, ab = estimate_errors(truth, fixes)
+    frel, fab = estimate_errors(truth, fused or {})
     max_kbps, link_series = (math.nan, {})
     if bandwidth:
         try:
@@ -258,6 +262,10 @@ def compute_report(mission: Mission, truth: Truth, ground: list[dict[str, Any]],
         "estimate_error_med_m": _r(float(np.median(ab)) if len(ab) else math.nan, 3),
         "estimate_error_p90": _r(float(np.quantile(rel, 0.9)) if len(rel) else math.nan, 4),
         "estimates": int(len(rel)),
+        "fused_error_med": _r(float(np.median(frel)) if len(frel) else math.nan, 4),
+        "fused_error_med_m": _r(float(np.median(fab)) if len(fab) else math.nan, 3),
+        "fused_error_p90": _r(float(np.quantile(frel, 0.9)) if len(frel) else math.nan, 4),
+        "fused_estimates": int(len(frel)),
         "altitude_reached_s": _r(t_alt, 2),
         "landing_started_s": _r(t_land, 2),
         "sim_duration_s": _r(float(t[-1] - t[0]) if len(t) else math.nan, 2),
@@ -383,6 +391,8 @@ def write_report(out_dir: Path, mission: Mission) -> dict[str, Any]:
     ground = _jsonl(out_dir / "ground.jsonl")
     fixes = {v.id: [r for r in _jsonl(out_dir / f"agent{v.id}.jsonl") if r.get("kind") == "fix"]
              for v in mission.vehicles}
+    fused = {v.id: [r for r in _jsonl(out_dir / f"agent{v.id}.jsonl") if r.get("kind") == "est"]
+             for v in mission.vehicles}
     bw_path = out_dir / "bandwidth.json"
     bandwidth = json.loads(bw_path.read_text()) if bw_path.exists() else None
     killed = kill_t = None
@@ -392,7 +402,8 @@ def write_report(out_dir: Path, mission: Mission) -> dict[str, Any]:
         # the victim's last record is the kill time (agents log simulated seconds)
         last = _jsonl(out_dir / f"agent{killed}.jsonl")
         kill_t = float(last[-1]["t"]) if last else None
-    report, series = compute_report(mission, truth, ground, fixes, bandwidth, killed, kill_t)
+    report, series = compute_report(mission, truth, ground, fixes, bandwidth, killed, kill_t,
+                                    fused=fused)
     launch = out_dir / "launch.json"
     if launch.exists():
         report["feature_drop"] = json.loads(launch.read_text()).get("drop_features")
