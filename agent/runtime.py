@@ -330,6 +330,12 @@ class CoreConfig:
     #: odometry frame); False = the older gate-and-blend filter (``gate_*``, ``smoothing``)
     fusion: bool = True
     fusion_config: Any = None  # agent.fusion.FusionConfig; None = defaults + speed limit
+    #: with fusion, a track older than ``flight.estimate_max_age_s`` is still used while its
+    #: predicted position sigma stays below max(fusion_sigma_m, fusion_sigma_frac * distance),
+    #: up to this age (s)
+    fusion_max_age_s: float = 8.0
+    fusion_sigma_m: float = 0.6
+    fusion_sigma_frac: float = 0.1
 
 
 class AgentCore:
@@ -666,14 +672,22 @@ class AgentCore:
         out = {}
         max_age = self.cfg.flight.estimate_max_age_s
         now = self._odom.at(t)
+        c = self.cfg
         for j in ids:
             fx = self._fixes.get(j)
-            if fx is None or t - fx.stamp_s > max_age:
-                continue
             trk = self.tracks.get(j)
-            if self.cfg.fusion and trk is not None and trk.started and now is not None:
-                out[j] = rot2(float(now[2])).T @ (trk.position_at(t) - np.array(now[:2]))
-            else:
+            if c.fusion and fx is not None and trk is not None and trk.started and \
+                    now is not None:
+                age = t - fx.stamp_s
+                if age > max(max_age, c.fusion_max_age_s):
+                    continue
+                q = rot2(float(now[2])).T @ (trk.position_at(t) - np.array(now[:2]))
+                if age > max_age and trk.state(t).position_sigma_m > max(
+                        c.fusion_sigma_m, c.fusion_sigma_frac * float(np.hypot(*q))):
+                    continue
+                out[j] = q
+                continue
+            if fx is not None and t - fx.stamp_s <= max_age:
                 out[j] = self._odom.carry(np.asarray(fx.position_m, float), fx.stamp_s, t)
         return out
 

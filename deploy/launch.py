@@ -202,6 +202,29 @@ class Launcher:
                     except subprocess.TimeoutExpired:
                         self.say(f"{c.name} (pid {c.proc.pid}) could not be stopped")
 
+    def _sample_cpu(self) -> None:
+        """CPU seconds (user + system) of every child and its own children (an agent's
+        mavsdk_server), kept as the latest totals per child name (psutil)."""
+        import psutil
+
+        cpu = getattr(self, "cpu_s", None)
+        if cpu is None:
+            cpu = self.cpu_s = {}
+        for c in self.children:
+            if c.proc is None or c.proc.poll() is not None:
+                continue
+            try:
+                root = psutil.Process(c.proc.pid)
+                ct = root.cpu_times()
+                own = ct.user + ct.system
+                sub = 0.0
+                for pr in root.children(recursive=True):
+                    ct = pr.cpu_times()
+                    sub += ct.user + ct.system
+                cpu[c.name] = {"self": round(own, 1), "children": round(sub, 1)}
+            except (psutil.Error, OSError):
+                continue
+
     def child(self, name: str) -> Child:
         return next(c for c in self.children if c.name == name)
 
@@ -283,9 +306,13 @@ class Launcher:
         pos = 0
         formation_seen: float | None = None
         killed = False
+        last_cpu = 0.0
         while True:
             time.sleep(0.25)
             pos = self._ground_progress(pos)
+            if time.monotonic() - last_cpu >= 5.0:
+                last_cpu = time.monotonic()
+                self._sample_cpu()
             if ground.proc is not None and ground.proc.poll() is not None:
                 rc = ground.proc.returncode
                 self.say(f"ground station finished (exit {rc})")
@@ -326,6 +353,16 @@ class Launcher:
         except Exception as exc:  # the run is over; say why there is no report
             self.say(f"report failed: {type(exc).__name__}: {exc}")
             self.failure = self.failure or f"report failed: {exc}"
+        cpu = getattr(self, "cpu_s", None)
+        if report and cpu:
+            # wall seconds of the run, and CPU seconds per child (sampled every 5 s)
+            report["cpu_s"] = cpu
+            report["cpu_total_s"] = round(sum(v["self"] + v["children"] for v in cpu.values()),
+                                          1)
+            try:
+                (self.out / "report.json").write_text(json.dumps(report, indent=2))
+            except OSError:
+                pass
         ok = (not interrupted and ground_rc == 0 and bool(report.get("converged"))
               and report.get("collisions", 1) == 0)
         if report:

@@ -120,3 +120,29 @@ def test_core_flies_on_fused_estimates() -> None:
 
     fused, blended, raw = run(True), run(False), run(None)
     assert fused < 0.7 * blended and fused < 0.5 * raw
+
+
+def test_a_confident_track_outlives_the_fix_age_limit_but_not_forever() -> None:
+    """A track with many fixes and the neighbour's shared velocity (still arriving at 2 Hz)
+    stays usable for a few seconds past ``estimate_max_age_s`` (its predicted sigma stays
+    small); a single fix of a neighbour of unknown velocity does not, and nothing is used
+    past ``fusion_max_age_s``."""
+    core = AgentCore(0, np.zeros((3, 2)), CoreConfig(flight=FlightConfig(altitude_m=20)))
+    tel = Telemetry(connected=True, healthy=True, altitude_m=20.0, in_air=True)
+    rng = np.random.default_rng(2)
+    fresh = {}
+    for k in range(300):
+        t = k * 0.1
+        fixes = ()
+        if k % 10 == 0 and k < 200:
+            z = np.array([6.0, 1.0]) + rng.normal(0, 0.3, 2)
+            fixes = (NeighbourFix(1, (float(z[0]), float(z[1])), t, 0.7, 0.0),)
+        if k == 190:
+            fixes += (NeighbourFix(2, (2.0, -5.0), t, 0.7, 0.0),)
+        vel = ((1, 0.0, 0.0, t),) if k % 5 == 0 else ()  # 2 shares no velocity
+        core.step(AgentInputs(t_s=t, telemetry=tel, fixes=fixes, ground_alive=True,
+                              neighbour_velocities=vel))
+        fresh[k] = core._fresh_positions(t, (1, 2))
+    assert set(fresh[235]) == {1}  # 4.5 s after the last fixes of both
+    assert np.allclose(fresh[235][1], [6.0, 1.0], atol=0.5)
+    assert fresh[285] == {}  # 9.5 s
