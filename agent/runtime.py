@@ -1399,8 +1399,8 @@ class VisionLink:
     def __init__(self, shell: AgentShell) -> None:
         from agent.vision.features import (
             DEFAULT_FEATURES_PER_FRAME,
-            DEFAULT_I4_DIM,
             ExtractorOptions,
+            link_feature_bytes,
             load_basis,
         )
         from protocol.budget import FeatureRatePlanner
@@ -1419,9 +1419,9 @@ class VisionLink:
         probe = self._encode_probe()
         self.planner = FeatureRatePlanner(
             budget_bytes_per_s=m.link.budget_bytes_per_s * self.FEATURE_SHARE,
-            # the benchmarked default setting: 1/8-px uint16 coordinates (4 B) + 8 PCA dims
-            # at 4 bits (4 B) per feature (bench/featurelink.py `sift_pca8x4b_135_2hz`)
-            header_bytes=probe, feature_bytes=4 + DEFAULT_I4_DIM // 2,
+            # the benchmarked default setting: bit-packed 1/4-px coordinates + 8 PCA dims at
+            # 3 bits per feature (bench/featurelink.py `sift_pca8x3b_195_2hz`)
+            header_bytes=probe, feature_bytes=link_feature_bytes(cam.width, cam.height),
             target_rate_hz=cam.rate_hz, max_features=DEFAULT_FEATURES_PER_FRAME,
             min_features=20)
         self.own: deque[_OwnFrame] = deque(maxlen=6)
@@ -1473,15 +1473,16 @@ class VisionLink:
 
     def _encode_probe(self) -> int:
         """Encoded size of a zero-feature frame (the planner's header cost)."""
-        from agent.vision.features import DEFAULT_I4_DIM
+        from agent.vision.features import DEFAULT_B3_DIM, DEFAULT_DESCRIPTOR
         from protocol.messages import FeatureFrame
 
         f = FeatureFrame(sender=self.shell.vid, sequence=2**31, stamp_us=2**50, camera_id=0,
                          intrinsics=(160.0, 160.0, 160.0, 120.0), width=320, height=240,
                          mount_pitch_deg=90.0, altitude_m=20.0, roll_rad=0.01, pitch_rad=0.01,
-                         descriptor_kind="rootsift_pca_i4", basis_id=self.basis.basis_id,
+                         descriptor_kind=DEFAULT_DESCRIPTOR, basis_id=self.basis.basis_id,
                          keypoints_q=np.zeros((0, 2), np.uint16),
-                         descriptors=np.zeros((0, DEFAULT_I4_DIM), np.int8))
+                         descriptors=np.zeros((0, DEFAULT_B3_DIM), np.int8),
+                         packed_keypoints=True)
         return len(f.encode())
 
     def step(self) -> bool:

@@ -68,7 +68,7 @@ ALT_NOISE_M = 0.1
 class Setting:
     """A link setting: descriptor kind, features per frame, frame rate (Hz)."""
 
-    descriptor: str  # rootsift_pca_i8 | sift_u8 | orb
+    descriptor: str  # rootsift_pca_b3 | rootsift_pca_i4 | rootsift_pca_i8 | sift_u8 | orb
     features: int
     rate_hz: float
     dim: int = 32  # PCA dimensions sent (nested basis: any leading subset)
@@ -77,6 +77,9 @@ class Setting:
 
 
 SETTINGS: dict[str, Setting] = {
+    # default: 8 PCA dims x 3 bits + 1/4-px bit-packed keypoints (45 bits per feature)
+    "sift_pca8x3b_195_2hz": Setting("rootsift_pca_b3", 195, 2.0, 8),
+    "sift_pca8x3b_400_2hz": Setting("rootsift_pca_b3", 400, 2.0, 8),
     "sift_pca8x4b_135_2hz": Setting("rootsift_pca_i4", 135, 2.0, 8),
     "sift_pca8x4b_285_2hz": Setting("rootsift_pca_i4", 285, 2.0, 8),
     "sift_pca16x4b_90_2hz": Setting("rootsift_pca_i4", 90, 2.0, 16),
@@ -88,7 +91,7 @@ SETTINGS: dict[str, Setting] = {
     "sift_u8_16_2hz": Setting("sift_u8", 16, 2.0),
     "orb_120_1hz": Setting("orb", 120, 1.0),
 }
-DEFAULT = "sift_pca8x4b_135_2hz"
+DEFAULT = "sift_pca8x3b_195_2hz"
 
 
 @dataclass(frozen=True)
@@ -317,7 +320,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
     n = 12 if args.quick else args.pairs
-    names = args.settings or ([DEFAULT, "sift_pca32_30_2hz"] if args.quick else list(SETTINGS))
+    names = args.settings or ([DEFAULT, "sift_pca8x4b_135_2hz"] if args.quick else list(SETTINGS))
     out: dict[str, object] = {"default": DEFAULT, "settings": {}, "pairs_per_setup": n,
                               "world_seeds": list(BENCH_WORLD_SEEDS)}
     results: dict[str, object] = {}

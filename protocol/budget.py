@@ -124,13 +124,14 @@ class FeatureRatePlanner:
     """Chooses features per frame and frame rate inside a stream budget.
 
     header_bytes: encoded size of a frame with zero features (bytes);
-    feature_bytes: bytes each feature adds (keypoint 4 B + descriptor dim B);
+    feature_bytes: bytes each feature adds (keypoint 4 B + descriptor dim B; fractional for
+    bit-packed forms, e.g. 45 bits = 5.625 B: ``agent.vision.features.link_feature_bytes``);
     budget_bytes_per_s: the stream's share of the link, in estimated wire bytes per second;
     guard_s: transmit-jitter guard of the bucket (see :class:`TokenBucket`); the plan keeps
     the mean rate within ``budget * window / (window + guard)`` so the guard never throttles.
     """
 
-    def __init__(self, *, budget_bytes_per_s: float, header_bytes: int, feature_bytes: int,
+    def __init__(self, *, budget_bytes_per_s: float, header_bytes: int, feature_bytes: float,
                  target_rate_hz: float = 2.0, max_features: int = 60, min_features: int = 20,
                  mss: int = DEFAULT_MSS, window_s: float = 1.0, guard_s: float = 0.1) -> None:
         if min_features < 1 or max_features < min_features:
@@ -139,7 +140,9 @@ class FeatureRatePlanner:
             raise ValueError("target_rate_hz must be > 0")
         self.budget = float(budget_bytes_per_s)
         self.header_bytes = int(header_bytes)
-        self.feature_bytes = int(feature_bytes)
+        if feature_bytes <= 0:
+            raise ValueError("feature_bytes must be > 0")
+        self.feature_bytes = float(feature_bytes)
         self.target_rate_hz = float(target_rate_hz)
         self.max_features = int(max_features)
         self.min_features = int(min_features)
@@ -151,8 +154,11 @@ class FeatureRatePlanner:
 
     def frame_wire(self, n: int) -> int:
         """Estimated wire bytes of one frame with ``n`` features (a few bytes of msgpack
-        length prefixes are covered by the 3-byte allowance)."""
-        return wire_bytes(self.header_bytes + n * self.feature_bytes + 3, mss=self.mss)
+        length prefixes are covered by the 3-byte allowance; bit-packed blobs pad to whole
+        bytes: one more byte when ``feature_bytes`` is fractional)."""
+        fb = self.feature_bytes
+        body = math.ceil(n * fb - 1e-9) + (0 if fb.is_integer() else 1)
+        return wire_bytes(self.header_bytes + body + 3, mss=self.mss)
 
     def plan(self) -> FramePlan:
         """Most features (<= max) at the target rate; if even ``min_features`` do not fit at

@@ -171,8 +171,14 @@ DESCRIPTOR_KINDS: dict[int, tuple[str, str, int]] = {
     2: ("orb", "u1", 32),  # raw 256-bit ORB
     3: ("sift_u8", "u1", 128),  # full RootSIFT x 255, rounded to uint8
     4: ("rootsift_pca_i4", "i1", 0),  # PCA codes in [-8, 7], two per byte (even dim)
+    5: ("rootsift_pca_b3", "i1", 0),  # PCA codes in [-4, 3], 3 bits each, bit-packed
 }
 PACKED_KINDS = {4}
+#: descriptor kinds sent as a bit stream: code -> bits per value (values offset by 2^(b-1))
+BIT_PACKED_KINDS = {5: 3}
+#: FeatureFrame flags bit: keypoints are sent at 1/4 px, bit-packed with
+#: ``bit_length(4 * width)`` bits for x and ``bit_length(4 * height)`` for y
+FLAG_PACKED_KEYPOINTS = 1
 
 
 def pack_nibbles(codes: np.ndarray) -> bytes:
@@ -193,6 +199,53 @@ def unpack_nibbles(data: bytes, n: int, dim: int) -> np.ndarray:
     out[:, 0::2] = (b & 0x0F).astype(np.int8) - 8
     out[:, 1::2] = (b >> 4).astype(np.int8) - 8
     return out
+
+
+def pack_bits(values: np.ndarray, widths: tuple[int, ...]) -> bytes:
+    """``(N, k)`` non-negative ints, column ``j`` in ``widths[j]`` bits -> a big-endian bit
+    stream of ``ceil(N * sum(widths) / 8)`` bytes (row after row, zero padding bits)."""
+    v = np.asarray(values, dtype=np.int64).reshape(-1, len(widths))
+    if v.size and (v.min() < 0 or any(int(v[:, j].max()) >> w for j, w in enumerate(widths))):
+        raise ValueError(f"values do not fit in {widths} bits")
+    cols = [(v[:, j, None] >> np.arange(w - 1, -1, -1)) & 1 for j, w in enumerate(widths)]
+    bits = np.concatenate(cols, axis=1).astype(np.uint8) if cols else np.zeros((len(v), 0))
+    return np.packbits(bits.ravel()).tobytes()
+
+
+def unpack_bits(data: bytes, n: int, widths: tuple[int, ...]) -> np.ndarray:
+    """Inverse of :func:`pack_bits`: ``(n, k)`` int64. ``data`` must be exactly
+    ``ceil(n * sum(widths) / 8)`` bytes with zero padding bits (else ValueError)."""
+    total = n * sum(widths)
+    if len(data) != (total + 7) // 8:
+        raise ValueError(f"{len(data)} bytes for {total} bits")
+    bits = np.unpackbits(np.frombuffer(data, dtype=np.uint8))
+    if bits[total:].any():
+        raise ValueError("non-zero padding bits")
+    bits = bits[:total].reshape(n, sum(widths)).astype(np.int64)
+    out = np.empty((n, len(widths)), dtype=np.int64)
+    start = 0
+    for j, w in enumerate(widths):
+        out[:, j] = bits[:, start:start + w] @ (1 << np.arange(w - 1, -1, -1))
+        start += w
+    return out
+
+
+def packed_keypoint_bits(width: int, height: int) -> tuple[int, int]:
+    """Bits of x and y of a bit-packed 1/4-px keypoint in a ``width`` x ``height`` image."""
+    return (4 * int(width)).bit_length(), (4 * int(height)).bit_length()
+
+
+def feature_bits(descriptor_kind: str, dim: int, width: int, height: int,
+                 packed_keypoints: bool) -> int:
+    """Bits one feature adds to a FeatureFrame (keypoint + descriptor), before the byte
+    padding of each blob (at most 7 bits each)."""
+    code = DESCRIPTOR_CODES[descriptor_kind]
+    kp = sum(packed_keypoint_bits(width, height)) if packed_keypoints else 32
+    if code in BIT_PACKED_KINDS:
+        return kp + BIT_PACKED_KINDS[code] * dim
+    return kp + (4 * dim if code in PACKED_KINDS else 8 * dim)
+
+
 DESCRIPTOR_CODES = {name: code for code, (name, _, _) in DESCRIPTOR_KINDS.items()}
 
 #: keypoints are sent as uint16 in 1/KP_SUBPIXEL px
@@ -216,6 +269,10 @@ class FeatureFrame:
     roll_rad, pitch_rad: the sender's IMU attitude at capture (FRD body w.r.t. level NED).
     keyframe_id: >= 0 identifies a keyframe the receiver may keep; ``basis_id`` names the
         PCA basis the descriptors were projected on (0 when not PCA).
+    packed_keypoints: keypoints go on the wire at 1/4 px, bit-packed
+        (:func:`packed_keypoint_bits`: 21 bits at 320x240 instead of 32; flag
+        :data:`FLAG_PACKED_KEYPOINTS`); ``keypoints_q`` stays in 1/8 px and must then be even.
+    ``rootsift_pca_b3`` descriptors are 3-bit codes in [-4, 3] sent as a bit stream.
     """
 
     TYPE: ClassVar[int] = TYPE_FEATURES
@@ -237,6 +294,7 @@ class FeatureFrame:
     keypoints_q: np.ndarray
     descriptors: np.ndarray
     keyframe_id: int = 0
+    packed_keypoints: bool = False
 
     @property
     def n(self) -> int:
@@ -251,9 +309,12 @@ class FeatureFrame:
         return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
     @staticmethod
-    def quantize_keypoints(kp_px: np.ndarray) -> np.ndarray:
-        """``(N, 2)`` float pixels -> uint16 1/8-px (rounded, clipped to the uint16 range)."""
-        q = np.rint(np.asarray(kp_px, dtype=np.float64) * KP_SUBPIXEL)
+    def quantize_keypoints(kp_px: np.ndarray, subpixel: int = KP_SUBPIXEL) -> np.ndarray:
+        """``(N, 2)`` float pixels -> uint16 1/8-px units (rounded to 1/``subpixel`` px:
+        8, or 4 for :attr:`packed_keypoints` frames; clipped to the uint16 range)."""
+        if subpixel not in (4, 8):
+            raise ValueError(f"subpixel must be 4 or 8, got {subpixel}")
+        q = np.rint(np.asarray(kp_px, dtype=np.float64) * subpixel) * (KP_SUBPIXEL // subpixel)
         return np.clip(q, 0, U16_MAX).astype(np.uint16).reshape(-1, 2)
 
     def encode(self) -> bytes:
@@ -275,14 +336,30 @@ class FeatureFrame:
                 self.pitch_rad]
         for i, v in enumerate(vals):
             _finite_f32(v, f"float field {i}")
+        if self.packed_keypoints:
+            if kp.size and (np.any(kp % 2) or int(kp[:, 0].max()) > 8 * self.width
+                            or int(kp[:, 1].max()) > 8 * self.height):
+                raise ValueError("packed keypoints must be even 1/8-px values inside the image")
+            kp_blob = pack_bits(kp // 2, packed_keypoint_bits(self.width, self.height))
+        else:
+            kp_blob = kp.tobytes()
+        if kind in BIT_PACKED_KINDS:
+            b = BIT_PACKED_KINDS[kind]
+            half = 1 << (b - 1)
+            if desc.size and (desc.min() < -half or desc.max() >= half):
+                raise ValueError(f"{self.descriptor_kind} codes must be in [{-half}, {half - 1}]")
+            desc_blob = pack_bits(desc.astype(np.int64) + half, (b,) * dim)
+        elif kind in PACKED_KINDS:
+            desc_blob = pack_nibbles(desc)
+        else:
+            desc_blob = desc.tobytes()
         data = pack_message(self.TYPE, [
             int(self.sender), int(self.sequence), int(self.stamp_us), int(self.camera_id),
             [float(x) for x in self.intrinsics], [int(self.width), int(self.height)],
             float(self.mount_pitch_deg), float(self.altitude_m), float(self.roll_rad),
             float(self.pitch_rad), [kind, int(self.basis_id), dim], int(self.keyframe_id),
-            int(kp.shape[0]), kp.tobytes(),
-            pack_nibbles(desc) if kind in PACKED_KINDS else desc.tobytes(),
-            0,  # reserved flags
+            int(kp.shape[0]), kp_blob, desc_blob,
+            FLAG_PACKED_KEYPOINTS if self.packed_keypoints else 0,
         ])
         if len(data) > MAX_MESSAGE_BYTES:
             raise ValueError(f"encoded frame is {len(data)} bytes > {MAX_MESSAGE_BYTES}")
@@ -323,21 +400,40 @@ class FeatureFrame:
             raise DecodeError("inconsistent", f"{kname} has dimension {fixed_dim}, got {dim}")
         keyframe = check_int(f[11], "keyframe_id", 0, U32_MAX)
         n = check_int(f[12], "feature count", 0, MAX_FEATURES)
-        kpb = check_bytes(f[13], "keypoints", length=4 * n)
+        flags = check_int(f[15], "flags", 0, FLAG_PACKED_KEYPOINTS)
+        kp_packed = bool(flags & FLAG_PACKED_KEYPOINTS)
+        kp_widths = packed_keypoint_bits(w, h)
+        kpb = check_bytes(f[13], "keypoints",
+                          length=(n * sum(kp_widths) + 7) // 8 if kp_packed else 4 * n)
         packed = kind in PACKED_KINDS
         if packed and dim % 2:
             raise DecodeError("inconsistent", f"{kname} needs an even dimension, got {dim}")
-        db = check_bytes(f[14], "descriptors", length=n * dim // 2 if packed else n * dim)
-        check_int(f[15], "flags", 0, 0)
-        kp = np.frombuffer(kpb, dtype="<u2").reshape(n, 2).astype(np.uint16)
+        bits = BIT_PACKED_KINDS.get(kind)
+        db = check_bytes(f[14], "descriptors", length=(n * dim * bits + 7) // 8 if bits else
+                         n * dim // 2 if packed else n * dim)
+        if kp_packed:
+            try:
+                kp = (unpack_bits(kpb, n, kp_widths) * 2).astype(np.uint16)
+            except ValueError as exc:
+                raise DecodeError("inconsistent", f"keypoints: {exc}") from None
+        else:
+            kp = np.frombuffer(kpb, dtype="<u2").reshape(n, 2).astype(np.uint16)
         if n and (int(kp[:, 0].max()) > w * KP_SUBPIXEL or int(kp[:, 1].max()) > h * KP_SUBPIXEL):
             raise DecodeError("inconsistent", "keypoint outside the image")
-        desc = unpack_nibbles(db, n, dim) if packed else \
-            np.frombuffer(db, dtype=dt).reshape(n, dim).copy()
+        if bits:
+            try:
+                desc = (unpack_bits(db, n, (bits,) * dim) - (1 << (bits - 1))).astype(np.int8)
+            except ValueError as exc:
+                raise DecodeError("inconsistent", f"descriptors: {exc}") from None
+        elif packed:
+            desc = unpack_nibbles(db, n, dim)
+        else:
+            desc = np.frombuffer(db, dtype=dt).reshape(n, dim).copy()
         return cls(sender=sender, sequence=seq, stamp_us=stamp, camera_id=cam,
                    intrinsics=(fx, fy, cx, cy), width=w, height=h, mount_pitch_deg=mount,
                    altitude_m=alt, roll_rad=roll, pitch_rad=pitch, descriptor_kind=kname,
-                   basis_id=basis, keypoints_q=kp, descriptors=desc, keyframe_id=keyframe)
+                   basis_id=basis, keypoints_q=kp, descriptors=desc, keyframe_id=keyframe,
+                   packed_keypoints=kp_packed)
 
     def same_as(self, other: FeatureFrame) -> bool:
         """Field-wise equality, arrays by value (floats compared at float32 precision)."""
@@ -354,6 +450,7 @@ class FeatureFrame:
                 (self.pitch_rad, other.pitch_rad)))
             and self.descriptor_kind == other.descriptor_kind
             and self.basis_id == other.basis_id and self.keyframe_id == other.keyframe_id
+            and self.packed_keypoints == other.packed_keypoints
             and np.array_equal(self.keypoints_q, other.keypoints_q)
             and np.array_equal(np.asarray(self.descriptors), np.asarray(other.descriptors))
         )

@@ -11,6 +11,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from agent.vision.features import (
+    DEFAULT_DESCRIPTOR,
+    DEFAULT_FEATURES_PER_FRAME,
+    link_feature_bytes,
+    make_feature_frame,
+)
 from agent.vision.neighbor_pose import (
     PoseOptions,
     ViewInfo,
@@ -19,7 +25,7 @@ from agent.vision.neighbor_pose import (
     planar_prefilter,
     true_relative,
 )
-from protocol.budget import FeatureRatePlanner
+from protocol.budget import FeatureRatePlanner, wire_bytes
 from sim_bridge.render import camera_pose_from_vehicle
 
 K = np.array([[160.0, 0.0, 160.0], [0.0, 160.0, 120.0], [0.0, 0.0, 1.0]])
@@ -189,14 +195,31 @@ def test_default_setting_plan_fits_half_the_link() -> None:
     fs = fl.FeatureSet(np.zeros((0, 2)), np.zeros((0, 128), np.float32), np.zeros(0),
                        np.zeros(0), "sift", (320, 240))
     header = len(fl.encode_frame(fs, s, ViewInfo(K, 0.0, 0.0, 90.0, 20.0)))
+    fb = link_feature_bytes(320, 240, s.descriptor, s.dim)
+    assert fb == 45 / 8 and s.descriptor == DEFAULT_DESCRIPTOR
+    assert s.features == DEFAULT_FEATURES_PER_FRAME == 195
     mean = FeatureRatePlanner(budget_bytes_per_s=2500, header_bytes=header,
-                              feature_bytes=4 + s.dim // 2, target_rate_hz=2.0,
+                              feature_bytes=fb, target_rate_hz=2.0,
                               max_features=s.features, guard_s=0.0).plan()
-    assert mean.features == s.features == 135 and mean.rate_hz >= 2.0
+    assert mean.features == s.features and mean.rate_hz >= 2.0
     assert mean.wire_bytes_per_s <= 2500
+    # the planner's size bound holds for real frames (worst-case header: large ids/stamps)
+    rng = np.random.default_rng(0)
+    full = fl.FeatureSet(rng.uniform(0, 319, (400, 2)), rng.random((400, 128), np.float32),
+                         rng.random(400, np.float32), np.ones(400, np.float32), "sift",
+                         (320, 240))
+    big = make_feature_frame(full, s.features, sender=65535, sequence=2**32 - 1,
+                             stamp_us=2**62, K=K, mount_pitch_deg=90.0, altitude_m=20.0,
+                             roll_rad=0.0, pitch_rad=0.0).encode()  # type: ignore[attr-defined]
+    probe = make_feature_frame(full, 0, sender=65535, sequence=2**32 - 1, stamp_us=2**62, K=K,
+                               mount_pitch_deg=90.0, altitude_m=20.0, roll_rad=0.0,
+                               pitch_rad=0.0).encode()  # type: ignore[attr-defined]
+    worst = FeatureRatePlanner(budget_bytes_per_s=2500, header_bytes=len(probe),
+                               feature_bytes=fb, max_features=400, guard_s=0.0)
+    assert wire_bytes(len(big)) <= worst.frame_wire(s.features) <= wire_bytes(len(big)) + 2
     # on a 5 KB/s link less a status share, with the 0.1 s transmit-jitter guard
     link = FeatureRatePlanner(budget_bytes_per_s=4700, header_bytes=header,
-                              feature_bytes=4 + s.dim // 2, target_rate_hz=2.0,
+                              feature_bytes=fb, target_rate_hz=2.0,
                               max_features=s.features).plan()
     assert link.features == s.features and link.rate_hz >= 2.0
 

@@ -17,42 +17,55 @@ from protocol.messages import (
     Status,
     decode,
     decode_counted,
+    feature_bits,
+    pack_bits,
     pack_message,
+    unpack_bits,
 )
 
 
-def make_frame(n: int = 50, seed: int = 0, kind: str = "rootsift_pca_i8") -> FeatureFrame:
+def make_frame(n: int = 50, seed: int = 0, kind: str = "rootsift_pca_i8",
+               packed_keypoints: bool = False) -> FeatureFrame:
     rng = np.random.default_rng(seed)
     dim, dt = {"rootsift_pca_i8": (32, np.int8), "orb": (32, np.uint8),
-               "sift_u8": (128, np.uint8), "rootsift_pca_i4": (16, np.int8)}[kind]
+               "sift_u8": (128, np.uint8), "rootsift_pca_i4": (16, np.int8),
+               "rootsift_pca_b3": (8, np.int8)}[kind]
     info = np.iinfo(dt)
-    lo, hi = (-8, 8) if kind == "rootsift_pca_i4" else (info.min, info.max + 1)
+    lo, hi = {"rootsift_pca_i4": (-8, 8), "rootsift_pca_b3": (-4, 4)}.get(
+        kind, (info.min, info.max + 1))
     return FeatureFrame(
         sender=3, sequence=12345, stamp_us=1_700_000_123_456, camera_id=0,
         intrinsics=(160.0, 160.0, 160.0, 120.0), width=320, height=240,
         mount_pitch_deg=90.0, altitude_m=20.25, roll_rad=0.0123, pitch_rad=-0.031,
         descriptor_kind=kind, basis_id=0xBEEF if kind == "rootsift_pca_i8" else 0,
         keypoints_q=FeatureFrame.quantize_keypoints(
-            np.column_stack([rng.uniform(0, 319, n), rng.uniform(0, 239, n)])),
-        descriptors=rng.integers(lo, hi, (n, dim), dtype=dt), keyframe_id=4)
+            np.column_stack([rng.uniform(0, 320, n), rng.uniform(0, 240, n)]),
+            4 if packed_keypoints else 8),
+        descriptors=rng.integers(lo, hi, (n, dim), dtype=dt), keyframe_id=4,
+        packed_keypoints=packed_keypoints)
 
 
 def valid_messages() -> list[bytes]:
     return [
         make_frame(50).encode(), make_frame(0).encode(), make_frame(20, 1, "orb").encode(),
         make_frame(10, 2, "sift_u8").encode(), make_frame(90, 3, "rootsift_pca_i4").encode(),
+        make_frame(60, 4, "rootsift_pca_b3", packed_keypoints=True).encode(),
+        make_frame(7, 5, "rootsift_pca_i4", packed_keypoints=True).encode(),
         Status(2, 7, 99, "formation", 19.5, (0, 1), 0.25, 0).encode(),
         Command(0xFFFF, 3, 123, "takeoff", -1, {"altitude_m": 20.0}).encode(),
         Ack(1, 4, 124, 3, True, "").encode(),
     ]
 
 
-@pytest.mark.parametrize("kind", ["rootsift_pca_i8", "orb", "sift_u8", "rootsift_pca_i4"])
-def test_feature_frame_round_trip(kind: str) -> None:
-    f = make_frame(60, 5, kind)
+@pytest.mark.parametrize("packed", [False, True])
+@pytest.mark.parametrize("kind", ["rootsift_pca_i8", "orb", "sift_u8", "rootsift_pca_i4",
+                                  "rootsift_pca_b3"])
+def test_feature_frame_round_trip(kind: str, packed: bool) -> None:
+    f = make_frame(60, 5, kind, packed_keypoints=packed)
     data = f.encode()
     g = FeatureFrame.decode(data)
     assert g.same_as(f) and isinstance(decode(data), FeatureFrame)
+    assert g.packed_keypoints == packed
     assert np.allclose(g.keypoints_px(), f.keypoints_q / 8.0)
     assert g.K()[0, 0] == 160.0
 
@@ -71,6 +84,52 @@ def test_four_bit_frame_is_twelve_bytes_per_feature() -> None:
     with pytest.raises(DecodeError) as info:
         FeatureFrame.decode(bad)
     assert info.value.reason == "inconsistent"  # odd dimension cannot be nibble-packed
+
+
+def test_three_bit_packed_frame_is_45_bits_per_feature() -> None:
+    """Default wire form: 8 dims x 3 bits + 11 + 10 bit 1/4-px keypoints at 320x240."""
+    assert feature_bits("rootsift_pca_b3", 8, 320, 240, True) == 45
+    small = len(make_frame(0, kind="rootsift_pca_b3", packed_keypoints=True).encode())
+    big = make_frame(195, kind="rootsift_pca_b3", packed_keypoints=True)
+    data = big.encode()
+    # +3: both blobs need bin16 lengths, the count a uint8 prefix
+    assert len(data) - small == math.ceil(195 * 21 / 8) + 195 * 3 + 3
+    back = FeatureFrame.decode(data)
+    assert np.array_equal(back.keypoints_q, big.keypoints_q)
+    assert back.descriptors.min() >= -4 and back.descriptors.max() <= 3
+    # the image corner (x = width, y = height) is representable
+    edge = FeatureFrame(**{**big.__dict__, "keypoints_q": np.array([[2560, 1920]], np.uint16),
+                           "descriptors": big.descriptors[:1]})
+    assert FeatureFrame.decode(edge.encode()).same_as(edge)
+
+
+def test_packed_forms_reject_bad_blobs_and_encoders_refuse_bad_values() -> None:
+    f = make_frame(20, kind="rootsift_pca_b3", packed_keypoints=True)
+    good = f.encode()
+    obj = msgpack.unpackb(good, raw=False)
+    for i, reason in ((15, "inconsistent"), (16, "inconsistent")):
+        blob = bytearray(obj[i])
+        blob[-1] |= 0x01  # a padding bit (20 x 21 and 20 x 24 bits leave 4 and 0 spare)
+        if i == 16:
+            blob = blob + b"\x00"  # wrong length for the descriptor blob
+        bad = _mutate_fields(good, i, bytes(blob))
+        with pytest.raises(DecodeError) as info:
+            FeatureFrame.decode(bad)
+        assert info.value.reason == reason
+    with pytest.raises(DecodeError) as info:
+        FeatureFrame.decode(_mutate_fields(good, 17, 2))  # unknown flag bit
+    assert info.value.reason == "range"
+    with pytest.raises(DecodeError) as info:  # keypoints beyond the image (all bits set)
+        FeatureFrame.decode(_mutate_fields(good, 15, b"\xff" * 52 + b"\xf0"))
+    assert info.value.reason == "inconsistent"
+    with pytest.raises(ValueError):  # odd 1/8-px value cannot be sent at 1/4 px
+        FeatureFrame(**{**f.__dict__, "keypoints_q": f.keypoints_q | 1}).encode()
+    with pytest.raises(ValueError):  # 3-bit codes are in [-4, 3]
+        FeatureFrame(**{**f.__dict__, "descriptors": f.descriptors * 0 + 4}).encode()
+    v = np.array([[5, 0], [1023, 3]])
+    assert np.array_equal(unpack_bits(pack_bits(v, (10, 2)), 2, (10, 2)), v)
+    with pytest.raises(ValueError):
+        pack_bits(np.array([[4]]), (2,))
 
 
 def test_keypoint_quantisation_is_eighth_pixel() -> None:

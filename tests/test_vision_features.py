@@ -63,6 +63,21 @@ def test_pca_basis_is_orthonormal_nested_and_quantises_finely() -> None:
         b.quantize4(d, 15)
 
 
+def test_three_bit_codes_are_midrise_cells_of_the_projection() -> None:
+    b = load_basis()
+    rng = np.random.default_rng(3)
+    d = root_sift(rng.integers(0, 100, (500, 128)).astype(np.float32))
+    y = b.project(d, 8)
+    q = b.quantize3(d, 8)
+    assert q.dtype == np.int8 and q.shape == (500, 8) and q.min() >= -4 and q.max() <= 3
+    err = np.abs(b.dequantize3(q) - y)
+    inner = (q > -4) & (q < 3)  # the two outer cells are open (clipped)
+    assert inner.mean() > 0.5
+    assert (err[inner] <= np.broadcast_to(b.steps3(8) / 2, err.shape)[inner] + 1e-6).all()
+    with pytest.raises(ValueError):
+        b.quantize3(d, 33)
+
+
 def test_match_l2_recovers_a_permutation_and_rejects_ambiguous() -> None:
     rng = np.random.default_rng(3)
     train = rng.normal(size=(300, 16)).astype(np.float32)

@@ -34,9 +34,18 @@ DEFAULT_CODE_DIM = 12
 #: feature), 135 features per frame, 2 Hz: <= 2.5 KB/s per link (bench/featurelink.py; at
 #: the same bytes, 135 x 8 dims beat 90 x 16 dims and 108 x 12 on both camera setups)
 DEFAULT_I4_DIM = 8
-DEFAULT_FEATURES_PER_FRAME = 135
+#: the default link setting (bench/featurelink.py ``sift_pca8x3b_195_2hz``): 8 PCA dimensions
+#: at 3 bits and 1/4-px bit-packed keypoints, 45 bits per feature at 320x240, 195 features
+#: per frame at 2 Hz <= 2.5 KB/s per link. At the same bytes it gives ~45 % more correct
+#: matches than 135 x 8 dims x 4 bits with 16-bit 1/8-px coordinates (tuning seeds 3001/3002)
+DEFAULT_DESCRIPTOR = "rootsift_pca_b3"
+DEFAULT_B3_DIM = 8
+DEFAULT_FEATURES_PER_FRAME = 195
 #: 4-bit code step in standard deviations of each PCA output (+-7 levels cover +-2 sigma)
 I4_STEP_SIGMA = 2.0 / 7.0
+#: 3-bit code step in standard deviations: Max's (1960) optimal uniform 8-level quantiser of
+#: a Gaussian; codes c in [-4, 3] stand for (c + 1/2) steps (mid-rise)
+B3_STEP_SIGMA = 0.586
 
 
 @dataclass(frozen=True)
@@ -235,6 +244,25 @@ class PcaBasis:
         q = np.rint(self.project(desc, dim) / self.steps4(dim))
         return np.clip(q, -7, 7).astype(np.int8)
 
+    def steps3(self, dim: int) -> np.ndarray:
+        """3-bit quantisation steps of the first ``dim`` outputs."""
+        sigma = self.steps[:dim] * 127.0 / 4.0
+        return (sigma * B3_STEP_SIGMA).astype(np.float32)
+
+    def quantize3(self, desc: np.ndarray, dim: int = DEFAULT_B3_DIM) -> np.ndarray:
+        """``(N, 128)`` RootSIFT -> ``(N, dim)`` int8 mid-rise codes in [-4, 3] (3-bit)."""
+        if not 1 <= dim <= self.dim:
+            raise ValueError(f"dim must be in [1, {self.dim}], got {dim}")
+        q = np.floor(self.project(desc, dim) / self.steps3(dim))
+        return np.clip(q, -4, 3).astype(np.int8)
+
+    def dequantize3(self, codes: np.ndarray) -> np.ndarray:
+        """``(N, d)`` 3-bit codes -> ``(N, d)`` float32 cell centres in the projected space."""
+        c = np.asarray(codes, np.float32)
+        if c.ndim != 2 or c.shape[1] > self.dim:
+            raise ValueError(f"codes must be (N, <= {self.dim}), got {c.shape}")
+        return (c + 0.5) * self.steps3(c.shape[1])
+
     def dequantize4(self, codes: np.ndarray) -> np.ndarray:
         """``(N, d)`` 4-bit codes -> ``(N, d)`` float32 in the projected space."""
         c = np.asarray(codes, np.float32)
@@ -288,24 +316,29 @@ def default_roi(K: np.ndarray, image_size: tuple[int, int], mount_pitch_deg: flo
 def make_feature_frame(fs: FeatureSet, n: int, *, sender: int, sequence: int, stamp_us: int,
                        K: np.ndarray, mount_pitch_deg: float, altitude_m: float,
                        roll_rad: float, pitch_rad: float, camera_id: int = 0,
-                       descriptor: str = "rootsift_pca_i4", dim: int = DEFAULT_I4_DIM,
+                       descriptor: str = DEFAULT_DESCRIPTOR, dim: int | None = None,
                        basis: PcaBasis | None = None,
-                       roi: tuple[float, float, float, float] | None = None) -> object:
+                       roi: tuple[float, float, float, float] | None = None,
+                       packed_keypoints: bool | None = None) -> object:
     """The sender's side of the link: pick ``n`` spread features of ``fs`` and build a
     :class:`protocol.messages.FeatureFrame` (default: the benchmark's default setting,
-    8 PCA dimensions at 4 bits). ``K`` (3, 3) px; attitude/altitude as in the frame.
+    8 PCA dimensions at 3 bits with bit-packed 1/4-px keypoints). ``K`` (3, 3) px;
+    attitude/altitude as in the frame. ``dim``: PCA dimensions sent (None = 8).
     ``roi`` (see :func:`grid_select`); None = :func:`default_roi` (ground below the
-    horizon first for a forward camera, the whole image for a downward one)."""
+    horizon first for a forward camera, the whole image for a downward one).
+    ``packed_keypoints`` None = True for ``rootsift_pca_b3`` only."""
     from protocol.messages import FeatureFrame
 
+    d = DEFAULT_B3_DIM if dim is None else int(dim)
     if roi is None:
         roi = default_roi(K, fs.image_size, mount_pitch_deg, pitch_rad)
     idx = grid_select(fs.keypoints, fs.responses, n, fs.image_size, roi=roi)
     basis_id = 0
-    if descriptor in ("rootsift_pca_i4", "rootsift_pca_i8"):
+    if descriptor in ("rootsift_pca_i4", "rootsift_pca_i8", "rootsift_pca_b3"):
         b = basis or load_basis()
-        desc = b.quantize4(fs.descriptors[idx], dim) if descriptor.endswith("i4") else \
-            b.quantize(fs.descriptors[idx], dim)
+        sel = fs.descriptors[idx]
+        desc = b.quantize4(sel, d) if descriptor.endswith("i4") else \
+            b.quantize3(sel, d) if descriptor.endswith("b3") else b.quantize(sel, d)
         basis_id = b.basis_id
     elif descriptor == "sift_u8":
         desc = np.clip(np.rint(fs.descriptors[idx] * 255.0), 0, 255).astype(np.uint8)
@@ -313,6 +346,7 @@ def make_feature_frame(fs: FeatureSet, n: int, *, sender: int, sequence: int, st
         desc = fs.descriptors[idx]
     else:
         raise ValueError(f"unknown descriptor {descriptor!r}")
+    packed = descriptor == "rootsift_pca_b3" if packed_keypoints is None else packed_keypoints
     Km = np.asarray(K, dtype=np.float64)
     return FeatureFrame(
         sender=int(sender), sequence=int(sequence), stamp_us=int(stamp_us),
@@ -320,4 +354,17 @@ def make_feature_frame(fs: FeatureSet, n: int, *, sender: int, sequence: int, st
         width=fs.image_size[0], height=fs.image_size[1], mount_pitch_deg=float(mount_pitch_deg),
         altitude_m=float(altitude_m), roll_rad=float(roll_rad), pitch_rad=float(pitch_rad),
         descriptor_kind=descriptor, basis_id=basis_id,
-        keypoints_q=FeatureFrame.quantize_keypoints(fs.keypoints[idx]), descriptors=desc)
+        keypoints_q=FeatureFrame.quantize_keypoints(fs.keypoints[idx], 4 if packed else 8),
+        descriptors=desc, packed_keypoints=packed)
+
+
+def link_feature_bytes(width: int, height: int, descriptor: str = DEFAULT_DESCRIPTOR,
+                       dim: int | None = None, packed_keypoints: bool | None = None) -> float:
+    """Bytes (fractional for bit-packed forms) one feature adds to a frame of
+    :func:`make_feature_frame` with these arguments: the planner's per-feature cost.
+    (Each bit-packed blob pads to a whole byte: budget 2 B of slack per frame.)"""
+    from protocol.messages import feature_bits
+
+    packed = descriptor == "rootsift_pca_b3" if packed_keypoints is None else packed_keypoints
+    d = DEFAULT_B3_DIM if dim is None else int(dim)
+    return feature_bits(descriptor, d, width, height, packed) / 8.0

@@ -14,6 +14,9 @@ import numpy as np
 from agent.vision.features import FeatureSet, PcaBasis
 from protocol.messages import FeatureFrame
 
+#: descriptor kinds that are codes on the shipped PCA basis
+PCA_KINDS = ("rootsift_pca_i8", "rootsift_pca_i4", "rootsift_pca_b3")
+
 
 @dataclass(frozen=True)
 class Matches:
@@ -122,7 +125,7 @@ def own_descriptors_for(frame: FeatureFrame, own: FeatureSet, basis: PcaBasis | 
                         ) -> np.ndarray:
     """The agent's own descriptors in the space of the neighbour's frame (for PCA codes: all
     D projected dimensions; :func:`match_frame` uses the leading ones the frame carries)."""
-    if frame.descriptor_kind in ("rootsift_pca_i8", "rootsift_pca_i4"):
+    if frame.descriptor_kind in PCA_KINDS:
         if basis is None or basis.basis_id != frame.basis_id:
             raise ValueError(f"frame uses PCA basis {frame.basis_id}, have "
                              f"{None if basis is None else basis.basis_id}")
@@ -156,9 +159,11 @@ def match_frame(frame: FeatureFrame, own: FeatureSet, basis: PcaBasis | None, *,
             raise ValueError("SIFT frame needs a SIFT own feature set")
         own_d = own_projected if own_projected is not None else own_descriptors_for(
             frame, own, basis)
-        if frame.descriptor_kind in ("rootsift_pca_i8", "rootsift_pca_i4"):
+        if frame.descriptor_kind in PCA_KINDS:
             assert basis is not None
-            q = (basis.dequantize(frame.descriptors) if frame.descriptor_kind.endswith("i8")
+            kind = frame.descriptor_kind
+            q = (basis.dequantize(frame.descriptors) if kind.endswith("i8")
+                 else basis.dequantize3(frame.descriptors) if kind.endswith("b3")
                  else basis.dequantize4(frame.descriptors))
             own_d = own_d[:, : q.shape[1]]  # nested PCA: a shorter code uses the leading dims
         else:
