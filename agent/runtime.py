@@ -1055,6 +1055,13 @@ class AgentShell:
         self.exit_code = 0
         self._close: list[tuple[int, float, float]] = []
         self._nb_vel: list[tuple[int, float, float, float]] = []
+        self._vision_fix_s: dict[int, float] = {}  # newest own vision fix stamp per neighbour
+        self._last_recip: dict[int, tuple[int, int, int]] = {}
+        self._recip_seen_s: dict[int, float] = {}  # newest estimate of us by each neighbour
+        #: each sensing link's pose is estimated at one end (the lower id) while that end
+        #: keeps reporting fresh estimates of the other; the other end uses the reciprocal
+        #: and estimates itself only when the primary's estimates stop
+        self.share_links = True
         self._tx_window: deque[tuple[float, int]] = deque()
         self._rx_window: deque[tuple[float, int]] = deque()
 
@@ -1234,14 +1241,36 @@ class AgentShell:
         ``psi = yaw_us - yaw_j`` as j measured it, j is at ``-rot2(-psi) p_us^j`` here."""
         if yaw_mrad == 32767 or j not in self.graph_neighbours:
             return
-        own = self.core._fixes.get(j)
-        if own is not None and stamp - own.stamp_s < self.RECIPROCAL_AFTER_S:
+        own = self._vision_fix_s.get(j)
+        if own is not None and stamp - own < self.RECIPROCAL_AFTER_S:
             return
+        key = (x_cm, y_cm, yaw_mrad)
+        if self._last_recip.get(j) == key:
+            return  # the same estimate repeated in the next status: fuse it once
+        self._last_recip[j] = key
+        self._recip_seen_s[j] = stamp
         psi = yaw_mrad * 1e-3
-        p = -(rot2(-psi) @ np.array([x_cm, y_cm], float)) * 0.01
+        # invert with the filtered relative yaw when there is one (the raw one still goes
+        # into the filter with the fix)
+        trk = self.core.tracks.get(j)
+        psi_inv = -trk.relative_yaw_rad if trk is not None and \
+            math.isfinite(trk.relative_yaw_rad) else psi
+        p = -(rot2(-psi_inv) @ np.array([x_cm, y_cm], float)) * 0.01
         self.push_fix(NeighbourFix(j, (float(p[0]), float(p[1])), stamp, q_pm * 1e-3 * 0.8,
                                    -psi))
         self.vision_stats["reciprocal"] = self.vision_stats.get("reciprocal", 0) + 1
+
+    #: the backup end of a link estimates itself when the primary's newest estimate of it
+    #: is older than this (s)
+    SHARE_STALE_S = 2.0
+
+    def estimates_link(self, j: int) -> bool:
+        """Whether this agent runs the pose estimate for neighbour j now (link work
+        sharing; see ``share_links``)."""
+        if not self.share_links or self.vid < j:
+            return True
+        seen = self._recip_seen_s.get(j)
+        return seen is None or self.now() - seen > self.SHARE_STALE_S
 
     def _take_neighbour_velocities(self) -> tuple[tuple[int, float, float, float], ...]:
         out, self._nb_vel = tuple(self._nb_vel), []
@@ -1272,6 +1301,9 @@ class AgentShell:
             self._nb_vel.append((j, rep.velocity_cmps[0] * 0.01, rep.velocity_cmps[1] * 0.01,
                                  now - 0.25))
             for k, age_ms, q_pm, x_cm, y_cm, yaw_mrad in rep.neighbours:
+                if k == self.vid and age_ms <= 2000 and yaw_mrad != 32767:
+                    self._recip_seen_s[j] = max(self._recip_seen_s.get(j, -1e9),
+                                                now - age_ms * 1e-3)
                 if k == self.vid:
                     stamp = now - age_ms * 1e-3
                     self._close.append((j, math.hypot(x_cm, y_cm) * 0.01, stamp))
@@ -1511,6 +1543,10 @@ class VisionLink:
                 continue
             if now - self._last_nb.get(j, -1e9) < self.MIN_NEIGHBOUR_INTERVAL_S:
                 continue  # the newest frame waits for its turn instead of being lost
+            if not self.shell.estimates_link(j):
+                self._pending.pop(j)  # the other end estimates this link: no work here
+                self.shell.vision_stats["shared"] = self.shell.vision_stats.get("shared", 0) + 1
+                continue
             self._last_nb[j] = now
             t0 = time.perf_counter()
             self._neighbour_frame(j, self._pending.pop(j))
@@ -1575,6 +1611,7 @@ class VisionLink:
             sh.vision_stats["no_pose"] += 1
             return
         sh.vision_stats["fixes"] += 1
+        sh._vision_fix_s[j] = max(sh._vision_fix_s.get(j, -1e9), fix.stamp_s)
         sh.push_fix(fix)
         sh.record("fix", j=j, stamp_us=own.stamp_us, nb_stamp_us=fr.stamp_us,
                   x=round(fix.position_m[0], 3), y=round(fix.position_m[1], 3),

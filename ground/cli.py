@@ -96,7 +96,8 @@ def main(argv: list[str] | None = None) -> int:
                        formation_timeout_s=fl.mission_timeout_s / speed,
                        takeoff_timeout_s=max(60.0, fl.takeoff_timeout_s) / speed,
                        landing_timeout_s=90.0 / speed, auto_start=not args.no_auto_start,
-                       reform_on_loss=args.reform_on_loss)
+                       reform_on_loss=args.reform_on_loss,
+                       shape=[list(r)[:2] for r in mission.formation.shape])
     settings = settings_from_args(args, default_mode=mission.network.mode).with_endpoints(
         listen=[mission.network.ground_endpoint])
     timeout = args.timeout or (fl.mission_timeout_s + 3 * 90.0) / speed + 60.0

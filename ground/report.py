@@ -183,6 +183,28 @@ def estimate_errors(truth: Truth, fixes: dict[int, list[dict[str, Any]]]) -> tup
     return np.asarray(rel), np.asarray(ab)
 
 
+def ground_convergence_time(ground: list[dict[str, Any]],
+                            agent_records: list[dict[str, Any]]) -> float | None:
+    """Simulated seconds from "all at altitude" to "converged" as the ground station judged
+    them (its own clock is monotonic wall time): ground times -> wall clock (offset of its
+    records) -> simulated time (the agents' records carry both their simulated ``t`` and
+    ``wall``). None when the ground did not converge or the records do not allow it."""
+    res = next((r for r in reversed(ground) if r.get("kind") == "result"), None)
+    if not res or res.get("converged_at") is None or res.get("altitude_at") is None:
+        return None
+    offs = [r["wall"] - r["t"] for r in ground if "wall" in r and "t" in r]
+    pairs = sorted((r["wall"], r["t"]) for r in agent_records if "wall" in r and "t" in r)
+    if not offs or len(pairs) < 2:
+        return None
+    off = float(np.median(offs))
+    w, ts = np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs])
+
+    def sim(t_ground: float) -> float:
+        return float(np.interp(t_ground + off, w, ts))
+
+    return sim(float(res["converged_at"])) - sim(float(res["altitude_at"]))
+
+
 def link_usage(bandwidth: dict[str, Any]) -> tuple[float, dict[str, float]]:
     """Worst 1 s window of any directed link (kB/s of estimated wire bytes) and each link's
     worst window, from the profiler's JSON (``deploy.bandwidth``)."""
@@ -270,6 +292,7 @@ def compute_report(mission: Mission, truth: Truth, ground: list[dict[str, Any]],
         "landing_started_s": _r(t_land, 2),
         "sim_duration_s": _r(float(t[-1] - t[0]) if len(t) else math.nan, 2),
         "ground_success": bool(ground_result.get("success", False)),
+        "ground_convergence_time_s": None,
         "ground_result": ground_result.get("result", "no result (ground did not finish)"),
         "killed_agent": killed,
         "kill_time_s": _r(t_kill, 2),
@@ -404,6 +427,10 @@ def write_report(out_dir: Path, mission: Mission) -> dict[str, Any]:
         kill_t = float(last[-1]["t"]) if last else None
     report, series = compute_report(mission, truth, ground, fixes, bandwidth, killed, kill_t,
                                     fused=fused)
+    alive = [v.id for v in mission.vehicles if v.id != killed]
+    if alive:
+        recs = [r for r in _jsonl(out_dir / f"agent{alive[0]}.jsonl") if r.get("kind") == "status"]
+        report["ground_convergence_time_s"] = _r(ground_convergence_time(ground, recs), 2)
     launch = out_dir / "launch.json"
     if launch.exists():
         report["feature_drop"] = json.loads(launch.read_text()).get("drop_features")

@@ -3,8 +3,18 @@
 :class:`MissionCore` is pure (time passed in): it watches which agents are alive and what
 their reports say, issues mission commands (takeoff, start, hold, land, abort) and resends
 each until every participating agent acknowledged it, decides convergence from the agents'
-own local error figures (the ground station has no ground truth), and asks for a gain
-redesign when a participant is lost in flight.
+own estimates (the ground station has no ground truth), and asks for a gain redesign when a
+participant is lost in flight.
+
+Convergence criterion. With ``GroundConfig.shape`` set (the shell sets it from the mission),
+the ground assembles the team's formation from the agents' reported relative estimates
+(:func:`team_formation_error`: headings from the reported relative yaws, positions by least
+squares over every reported edge) and applies the *same* similarity-aligned error and
+threshold the report applies to the truth; converged when its median over the hold window
+is below the threshold while every participant flies formation with the current gains.
+Without a shape (or without enough estimates) it falls back to each agent's own local error
+figure (every agent's median below the threshold), which is stricter: a neighbourhood is
+smaller than the team, so the same estimate noise is a larger fraction of it.
 
 :class:`GroundStation` is the shell: Zenoh session, liveliness, the gains queryable on
 ``FleetKeys.gains(id)``, command publisher, report/ack subscribers, the run record
@@ -140,6 +150,77 @@ class AgentView:
     gains_version: int = 0
     altitude_m: float = float("nan")
     seen_s: float = 0.0
+    #: the agent's estimates ``(id, age_s, quality, x_m, y_m, relative_yaw_rad)`` in its
+    #: level frame (x forward, y right); relative yaw NaN when unknown
+    neighbours: tuple[tuple[int, float, float, float, float, float], ...] = ()
+
+
+def team_formation_error(views: Mapping[int, AgentView], shape: np.ndarray,
+                         ids: tuple[int, ...], max_age_s: float = 3.0) -> float:
+    """The team's similarity-aligned formation error estimated from the agents' relative
+    estimates only (no positions, no truth). NaN when the estimates do not connect ``ids``.
+
+    Headings: ``yaw_j - yaw_i`` per reported edge (relative yaw), least squares on a tree
+    start (``ids[0]`` at 0). Positions: ``p_j - p_i = R(yaw_i) q_ij`` (level -> a common
+    NED-like frame) for every reported ``q_ij`` fresher than ``max_age_s``, weighted by
+    its quality, least squares with ``p[ids[0]] = 0``. The error is then
+    ``ground.report.formation_error`` of the positions (as ENU x-y) against ``shape`` rows
+    ``ids`` -- the figure the report computes from the truth.
+    """
+    from ground.report import formation_error
+
+    ids = tuple(ids)
+    idx = {v: k for k, v in enumerate(ids)}
+    n = len(ids)
+    if n < 3:
+        return float("nan")
+    edges = []  # (i, j, q(2,), psi, w)
+    for i in ids:
+        v = views.get(i)
+        if v is None:
+            continue
+        for j, age, qual, x, y, psi in v.neighbours:
+            if j in idx and j != i and age <= max_age_s and math.isfinite(x) and \
+                    math.isfinite(y):
+                edges.append((idx[i], idx[j], np.array([x, y], float), psi, max(qual, 0.05)))
+    # headings: BFS tree over edges with a relative yaw, then one least-squares polish
+    yaw = np.full(n, np.nan)
+    yaw[0] = 0.0
+    yaw_edges = [(a, b, psi, w) for a, b, _, psi, w in edges if math.isfinite(psi)]
+    for _ in range(n):
+        for a, b, psi, _w in yaw_edges:
+            if math.isfinite(yaw[a]) and not math.isfinite(yaw[b]):
+                yaw[b] = yaw[a] + psi
+            elif math.isfinite(yaw[b]) and not math.isfinite(yaw[a]):
+                yaw[a] = yaw[b] - psi
+    if not np.all(np.isfinite(yaw)):
+        return float("nan")
+    if len(yaw_edges) >= n - 1:
+        A = np.zeros((len(yaw_edges) + 1, n))
+        r = np.zeros(len(yaw_edges) + 1)
+        for k, (a, b, psi, w) in enumerate(yaw_edges):
+            A[k, a], A[k, b] = -w, w
+            r[k] = w * math.remainder(psi - (yaw[b] - yaw[a]), 2 * math.pi)
+        A[-1, 0] = 1.0
+        yaw = yaw + np.linalg.lstsq(A, r, rcond=None)[0]
+    # positions
+    if len(edges) < n - 1:
+        return float("nan")
+    A = np.zeros((2 * len(edges) + 2, 2 * n))
+    r = np.zeros(2 * len(edges) + 2)
+    for k, (a, b, q, _psi, w) in enumerate(edges):
+        c, s_ = math.cos(yaw[a]), math.sin(yaw[a])
+        d = np.array([c * q[0] - s_ * q[1], s_ * q[0] + c * q[1]])
+        for ax in (0, 1):
+            A[2 * k + ax, 2 * b + ax], A[2 * k + ax, 2 * a + ax] = w, -w
+            r[2 * k + ax] = w * d[ax]
+    A[-2, 0] = A[-1, 1] = 1.0
+    sol, _, rank, _ = np.linalg.lstsq(A, r, rcond=None)
+    if rank < 2 * n:
+        return float("nan")
+    p_ned = sol.reshape(n, 2)
+    xy_enu = p_ned[:, ::-1]  # (north, east) -> (east, north)
+    return float(formation_error(xy_enu, np.asarray(shape, float)[list(ids), :2]))
 
 
 @dataclass(frozen=True)
@@ -178,6 +259,9 @@ class GroundConfig:
     report_timeout_s: float = 5.0
     auto_start: bool = True
     reform_on_loss: bool = False  # redesign gains for the rest (>= 3) instead of holding
+    #: desired formation ``(n, 2)``: enables the team criterion (module docstring)
+    shape: Any = None
+    estimate_max_age_s: float = 5.0  # reported estimates older than this (s) are not used
 
 
 class MissionCore:
@@ -200,6 +284,8 @@ class MissionCore:
         self._phase_since = 0.0
         self._below_since: float | None = None
         self._err_hist: dict[int, list[tuple[float, float]]] = {}
+        self._team_hist: list[tuple[float, float]] = []
+        self.team_error = float("nan")  # the team criterion's latest figure
         self._start_requested = self.cfg.auto_start
         self._redesign_pending = False
         self._t = 0.0
@@ -364,8 +450,10 @@ class MissionCore:
 
             ids = [i for i in self.active if i not in self.lost]
             started = t - self._phase_since >= hold
+            team_ok = self._team_settled(t, views, ids)
             if (not self._redesign_pending and ids and started
-                    and all(i in views and settled(i) for i in ids)):
+                    and (team_ok if team_ok is not None else
+                         all(i in views and settled(i) for i in ids))):
                 self.converged = True
                 self.converged_at_s = t - hold
                 self._issue("hold", t, out, alive)
@@ -390,6 +478,30 @@ class MissionCore:
                 self._goto(MissionPhase.DONE, t, events,
                            "all landed" if down else "landing timeout")
         return GroundOutput(tuple(out), tuple(events), redesign)
+
+    def _team_settled(self, t: float, views: Mapping[int, AgentView], ids: list[int]
+                      ) -> bool | None:
+        """Team criterion (module docstring): None when it does not apply (no shape, or the
+        estimates do not connect the team), else whether it is met at ``t``."""
+        cfg = self.cfg
+        if cfg.shape is None or len(ids) < 3:
+            return None
+        hist = self._team_hist
+        flying = all(i in views and views[i].phase == "formation"
+                     and views[i].gains_version == self.gains_version
+                     and t - views[i].seen_s <= cfg.report_timeout_s for i in ids)
+        e = team_formation_error(views, cfg.shape, tuple(ids), cfg.estimate_max_age_s)
+        self.team_error = e
+        hist.append((t, e if flying and math.isfinite(e) else math.inf))
+        while hist and hist[0][0] < t - cfg.converge_hold_s:
+            hist.pop(0)
+        if not math.isfinite(e) and not flying:
+            return False
+        if not math.isfinite(e):
+            return None
+        if len(hist) < 2 or hist[-1][0] - hist[0][0] < 0.5 * cfg.converge_hold_s:
+            return False
+        return bool(flying and float(np.median([h[1] for h in hist])) <= cfg.converge_error)
 
     def _needs_restart(self, views: Mapping[int, AgentView]) -> bool:
         """After a redesign, agents hover until told to start again with the new gains."""
@@ -557,9 +669,12 @@ class GroundStation:
                     self.rejects.add("status", "sender")
                     continue
                 self.reports[rep.sender] = rep
+                nbs = tuple((k, age * 1e-3, q * 1e-3, x * 0.01, y * 0.01,
+                             yaw * 1e-3 if yaw != 32767 else float("nan"))
+                            for k, age, q, x, y, yaw in rep.neighbours)
                 self.views[rep.sender] = AgentView(
                     rep.phase, rep.local_error, rep.failsafes, rep.gains_version,
-                    rep.altitude_m, t)
+                    rep.altitude_m, t, nbs)
                 self.log("report", **rep.to_record())
             elif kind == "ack":
                 try:
@@ -602,6 +717,8 @@ class GroundStation:
 
     def status_line(self) -> str:
         parts = [f"{self.core.phase.value:<11}"]
+        if math.isfinite(self.core.team_error):
+            parts.append(f"team e={self.core.team_error:.3f}")
         for i in range(self.mission.n):
             v = self.views.get(i)
             if i not in self.alive:
@@ -643,6 +760,9 @@ class GroundStation:
             if now - last_status >= 0.5:
                 last_status = now
                 self._publish_status()
+                if self.core.phase == MissionPhase.FORMATION and \
+                        math.isfinite(self.core.team_error):
+                    self.log("team", err=round(self.core.team_error, 4))
             if self._live and now - last_line >= 2.0:
                 last_line = now
                 print(f"[ground {t:7.1f}s] {self.status_line()}", file=sys.stdout, flush=True)

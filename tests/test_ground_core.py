@@ -146,3 +146,70 @@ def test_ground_messages_round_trip_and_reject() -> None:
     for junk in (b"", b"\x93\x15\x01\x00", st.encode()[:-1], gr.encode()):
         with pytest.raises(DecodeError):
             GroundStatus.decode(junk)
+
+
+# --------------------------------------------------------------------------- team criterion
+
+GRID = [[0, 0], [6, 0], [12, 0], [0, 6], [6, 6], [12, 6], [0, 12], [6, 12], [12, 12]]
+GRID_EDGES = [(0, 1), (1, 2), (3, 4), (4, 5), (6, 7), (7, 8), (0, 3), (3, 6), (1, 4), (4, 7),
+              (2, 5), (5, 8), (0, 4), (1, 5), (3, 7), (4, 8)]
+
+
+def team_views(pos_enu, yaw_ned, noise_m=0.0, seed=0, phase="formation", t=0.0,
+               local_error=0.2, edges=GRID_EDGES) -> dict:
+    """Each agent reports its graph neighbours in its level frame, as the agents do."""
+    import numpy as np
+
+    from ground.report import true_relative_level
+
+    rng = np.random.default_rng(seed)
+    nbs: dict[int, list] = {i: [] for i in range(len(pos_enu))}
+    for a, b in edges:
+        for i, j in ((a, b), (b, a)):
+            q = true_relative_level(np.r_[pos_enu[i], 0.0], yaw_ned[i], np.r_[pos_enu[j], 0.0])
+            q = q + rng.normal(0, noise_m, 2)
+            psi = math.remainder(yaw_ned[j] - yaw_ned[i], 2 * math.pi)
+            nbs[i].append((j, 0.5, 0.8, float(q[0]), float(q[1]), psi))
+    return {i: AgentView(phase, local_error, (), 1, 40.0, t, tuple(v)) for i, v in nbs.items()}
+
+
+def test_team_error_from_relative_estimates_matches_the_truth_metric() -> None:
+    import numpy as np
+
+    from ground.report import formation_error
+    from ground.station import team_formation_error
+
+    rng = np.random.default_rng(4)
+    shape = np.array(GRID, float)
+    ids = tuple(range(9))
+    for k in range(5):
+        pos = shape * 0.9 + rng.normal(0, 1.0, shape.shape) + 30.0
+        yaw = rng.uniform(-3, 3, 9)  # headings differ: the relative yaws tie the frames
+        exact = team_formation_error(team_views(pos, yaw, seed=k), shape, ids)
+        assert abs(exact - formation_error(pos, shape)) < 1e-6
+        noisy = team_formation_error(team_views(pos, yaw, 0.3, seed=k), shape, ids)
+        assert abs(noisy - formation_error(pos, shape)) < 0.03
+    # a vehicle nobody reports: the estimates do not connect the team
+    cut = [e for e in GRID_EDGES if 8 not in e]
+    assert math.isnan(team_formation_error(team_views(shape, np.zeros(9), edges=cut), shape,
+                                           ids))
+
+
+def test_team_criterion_converges_on_the_team_figure_not_the_noisier_local_ones() -> None:
+    import numpy as np
+
+    shape = np.array(GRID, float)
+    core = MissionCore(9, GroundConfig(converge_hold_s=2.0, shape=shape))
+    core.gains_ready(1, tuple(range(9)))
+    core.phase, core.gains_version = MissionPhase.FORMATION, 1
+    alive = frozenset(range(9))
+    off = shape + np.random.default_rng(1).normal(0, 1.5, shape.shape)  # ~15 % off
+    for k in range(30):
+        core.step(k * 0.1, alive, team_views(off, np.zeros(9), 0.2, seed=k, t=k * 0.1,
+                                             local_error=0.01))
+    assert core.phase == MissionPhase.FORMATION and core.team_error > 0.05
+    # in shape, with noisy estimates whose per-agent figures (0.07) exceed the threshold
+    for k in range(30, 60):
+        core.step(k * 0.1, alive, team_views(shape, np.zeros(9), 0.2, seed=k, t=k * 0.1,
+                                             local_error=0.07))
+    assert core.phase == MissionPhase.HOLD and core.converged
