@@ -158,6 +158,8 @@ class AgentInputs:
     #: (agent, forward_mps, right_mps, stamp_s): a neighbour's own velocity estimate in *its*
     #: level frame, as shared in its status (fused when ``CoreConfig.fusion`` is on)
     neighbour_velocities: tuple[tuple[int, float, float, float], ...] = ()
+    #: decoded gridlock-coordination messages (``protocol.coord``) received since last tick
+    coord: tuple[Any, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -177,6 +179,7 @@ class AgentOutput:
     setpoint: Setpoint
     acks: tuple[Ack, ...] = ()
     events: tuple[str, ...] = ()
+    coord: tuple[Any, ...] = ()  # gridlock-coordination messages to publish
 
 
 @dataclass(frozen=True)
@@ -208,6 +211,7 @@ class AgentSnapshot:
     #: own velocity estimate in the own level frame (forward, right) m/s, shared with the
     #: neighbours so that their filters can predict this agent's motion
     velocity_level_mps: tuple[float, float] = (0.0, 0.0)
+    slot: int = -1  # formation slot flown (gains design index); -1 without gains
 
 
 # --------------------------------------------------------------------------- pure helpers
@@ -560,8 +564,9 @@ class AgentCore:
             if math.isfinite(dist) and math.isfinite(stamp):
                 self._close_calls[int(j)] = (float(dist), float(stamp))
 
+        self._coord_out: list[Any] = []
         sp = self._phase_step(inp, events)
-        return AgentOutput(sp, tuple(acks), tuple(events))
+        return AgentOutput(sp, tuple(acks), tuple(events), tuple(self._coord_out))
 
     def _filter_fix(self, fx: NeighbourFix, pos: np.ndarray) -> NeighbourFix | None:
         """Gate and smooth a new fix against the previous estimate carried to its stamp.
@@ -635,6 +640,37 @@ class AgentCore:
             return
         v = rot2(float(a[2])) @ (rot2(psi) @ np.array([v_fwd, v_right]))
         trk.update_velocity(stamp_s, v)
+
+    def _coordinate(self, t: float, inp: AgentInputs, events: list[str]) -> None:
+        """Gridlock resolution (slot swaps) when the controller takes part in it: received
+        claims are applied in any airborne phase, rounds are joined only in formation."""
+        ctrl = self.controller
+        if ctrl is None or getattr(ctrl, "swaps", None) is None:
+            return
+        known = self._fresh_positions(t, tuple(self._fixes))
+        others = self._second_hop_positions(t, tuple(known))
+        before = (ctrl.slot, ctrl.neighbours)  # type: ignore[attr-defined]
+        forming = self.phase == Phase.FORMATION and not self.failsafes
+        self._coord_out = list(ctrl.coordinate(t, inp.coord, known, others,  # type: ignore[attr-defined]
+                                               forming))
+        after = (ctrl.slot, ctrl.neighbours)  # type: ignore[attr-defined]
+        if after != before:
+            events.append(f"slot swap: slot {before[0]} -> {after[0]}, neighbours "
+                          f"{list(before[1])} -> {list(after[1])}")
+
+    def _slot_shape(self) -> np.ndarray:
+        """The desired shape indexed by vehicle id under the current slot assignment."""
+        ctrl = self.controller
+        slot_of = getattr(ctrl, "slot_of", None)
+        active = getattr(ctrl, "active", None)
+        if slot_of is None or active is None:
+            return self.shape
+        out = self.shape.copy()
+        for v in active:
+            s = slot_of(v)
+            if s is not None and 0 <= v < len(out):
+                out[v] = self.shape[active[s]]
+        return out
 
     def _proximity_blind(self, t: float, fresh: Mapping[int, np.ndarray]) -> set[int]:
         """Agents near us that we cannot currently place: our estimate of it puts it inside
@@ -733,11 +769,12 @@ class AgentCore:
 
         # HOVER or FORMATION
         ctrl = self.controller
+        self._coordinate(t, inp, events)
         ids = ctrl.neighbours if ctrl is not None else ()
         fresh = self._fresh_positions(t, ids)
         self._last_error = local_formation_error(
-            {j: q * LEVEL_TO_SHAPE for j, q in fresh.items()}, self.shape, self.vehicle_id) \
-            if len(fresh) == len(ids) else float("nan")
+            {j: q * LEVEL_TO_SHAPE for j, q in fresh.items()}, self._slot_shape(),
+            self.vehicle_id) if len(fresh) == len(ids) else float("nan")
 
         # failsafes that matter in formation
         lost = tuple(j for j in ids if j not in inp.alive)
@@ -793,6 +830,8 @@ class AgentCore:
             stopped=bool(self._last_ctrl.stopped), gridlock=self._last_ctrl.gridlock,
             speed_mps=float(math.hypot(*u)),
             velocity_level_mps=(float(v_level[0]), float(v_level[1])),
+            slot=int(getattr(self.controller, "slot", -1)) if self.controller is not None
+            else -1,
         )
 
 
@@ -830,8 +869,9 @@ class AgentReport:
     rx_bps: float = 0.0
     rejects: int = 0
     velocity_cmps: tuple[int, int] = (0, 0)
+    slot: int = -1  # formation slot flown (-1: none)
 
-    N_FIELDS = 17
+    N_FIELDS = 18
 
     @classmethod
     def from_snapshot(cls, snap: AgentSnapshot, sequence: int, stamp_us: int,
@@ -849,7 +889,7 @@ class AgentReport:
                    snap.gains_version, snap.local_error, snap.avoidance_rad, snap.stopped,
                    snap.gridlock, snap.speed_mps, nb, tx_bps, rx_bps, rejects,
                    (clip(snap.velocity_level_mps[0] * 100, -10**5, 10**5),
-                    clip(snap.velocity_level_mps[1] * 100, -10**5, 10**5)))
+                    clip(snap.velocity_level_mps[1] * 100, -10**5, 10**5)), int(snap.slot))
 
     def encode(self) -> bytes:
         from protocol.messages import pack_message
@@ -861,7 +901,8 @@ class AgentReport:
             float(min(err, 1e6)), float(self.avoidance_rad), bool(self.stopped),
             str(self.gridlock)[:32], float(self.speed_mps),
             [list(n) for n in self.neighbours][:64], float(self.tx_bps), float(self.rx_bps),
-            int(self.rejects), [int(self.velocity_cmps[0]), int(self.velocity_cmps[1])]])
+            int(self.rejects), [int(self.velocity_cmps[0]), int(self.velocity_cmps[1])],
+            int(self.slot)])
 
     @classmethod
     def decode(cls, data: object) -> AgentReport:
@@ -914,6 +955,7 @@ class AgentReport:
                 rx_bps=check_float(f[14], "rx_bps", 0.0, 1e9),
                 rejects=check_int(f[15], "rejects", 0, 2**53),
                 velocity_cmps=vel,
+                slot=check_int(f[17], "slot", -1, 65535),
             )
         except DecodeError:
             raise
@@ -930,7 +972,7 @@ class AgentReport:
                 "gridlock": self.gridlock, "speed": round(self.speed_mps, 3),
                 "nb": [list(n) for n in self.neighbours], "tx_bps": round(self.tx_bps, 1),
                 "rx_bps": round(self.rx_bps, 1), "rejects": self.rejects,
-                "vel": list(self.velocity_cmps)}
+                "vel": list(self.velocity_cmps), "slot": self.slot}
 
 
 # --------------------------------------------------------------------------- controller glue
@@ -950,7 +992,8 @@ class GainsController:
     FLIP = LEVEL_TO_SHAPE
 
     def __init__(self, gains_text: bytes, active: tuple[int, ...], vehicle_id: int,
-                 flight: FlightConfig, gain: float = 0.4, scale_gain: float = 0.15) -> None:
+                 flight: FlightConfig, gain: float = 0.4, scale_gain: float = 0.15,
+                 gridlock: bool = False, swap_period_s: float = 1.0) -> None:
         from ground.gains import loads_gains
 
         design = loads_gains(gains_text)
@@ -962,13 +1005,63 @@ class GainsController:
             raise ValueError("gains failed their eigen-checks")
         self.design = design
         self.active = tuple(active)
-        self.slot = self.active.index(vehicle_id)
-        self.gains = design.agent_gains(self.slot)
-        self.neighbours = tuple(self.active[s] for s in self.gains.neighbours)
-        self._slot_of = {v: k for k, v in enumerate(self.active)}
+        self.vehicle_id = int(vehicle_id)
         self.flight = flight
         self.gain = float(gain)
         self.scale_gain = float(scale_gain)
+        #: gridlock resolution (``agent.control.gridlock.SwapCoordinator``): coordinator
+        #: agent ``k`` is vehicle ``active[k]``, initially flying slot ``k``
+        self.swaps: Any = None
+        if gridlock:
+            from agent.control.gridlock import SwapCoordinator
+
+            self.swaps = SwapCoordinator(agent_id=self.active.index(vehicle_id),
+                                         slots=list(range(design.n)), design=design,
+                                         period_s=swap_period_s)
+        self._apply_slots(list(range(design.n)))
+
+    def _apply_slots(self, slots: list[int]) -> None:
+        """Fly the slot assignment ``slots`` (slot of ``active[k]`` at index ``k``): own
+        slot, its row of the gains, and which vehicles are the sensing neighbours."""
+        self.slots = list(slots)
+        self._slot_of = {v: self.slots[k] for k, v in enumerate(self.active)}
+        vehicle_in = {s: v for v, s in self._slot_of.items()}
+        self.slot = self._slot_of[self.vehicle_id]
+        self.gains = self.design.agent_gains(self.slot)
+        self.neighbours = tuple(vehicle_in[s] for s in self.gains.neighbours)
+
+    def slot_of(self, vehicle_id: int) -> int | None:
+        """Formation slot flown by ``vehicle_id`` under the current assignment."""
+        return self._slot_of.get(vehicle_id)
+
+    def coordinate(self, t_s: float, inbox: tuple[Any, ...], q_local: Mapping[int, np.ndarray],
+                   others: Mapping[int, np.ndarray] | None, forming: bool) -> list[Any]:
+        """Gridlock resolution step: feed the received coordination messages (already
+        decoded; senders are coordinator indices), and while ``forming`` take part in the
+        swap rounds with the unsaturated formation term and every placed vehicle (level
+        frame positions, flipped like the law). Applies any slot change; returns the
+        messages to publish."""
+        sw = self.swaps
+        if sw is None:
+            return []
+        for msg in inbox:
+            sw.on_message(msg)
+        out: list[Any] = []
+        if forming:
+            flip = self.FLIP
+            by_slot = {self._slot_of[j]: flip * np.asarray(q, float)[:2]
+                       for j, q in q_local.items() if self._slot_of.get(j) in
+                       self.gains.neighbours}
+            from agent.control.law import formation_control
+
+            u_form = formation_control(by_slot, self.gains)
+            index = {v: k for k, v in enumerate(self.active)}
+            rel = {index[j]: flip * np.asarray(q, float)[:2]
+                   for j, q in [*q_local.items(), *(others or {}).items()] if j in index}
+            out = list(sw.step(t_s, u_form, rel, phase_s=min(0.2, 0.3 * sw.period_s)))
+        if sw.slots != self.slots:
+            self._apply_slots(sw.slots)
+        return out
 
     def compute(self, t_s: float, q_local: Mapping[int, np.ndarray],
                 others: Mapping[int, np.ndarray] | None = None) -> ControlResult:
@@ -1088,7 +1181,8 @@ class AgentShell:
     # ---------------------------------------------------------------- gains
     def _make_controller(self, gains: object) -> FormationController:
         text, active = gains  # type: ignore[misc]
-        return GainsController(text, active, self.vid, self.flight)
+        return GainsController(text, active, self.vid, self.flight,
+                               gridlock=bool(getattr(self.flight, "gridlock", False)))
 
     def _fetch_gains(self) -> None:
         """Query the ground's gains queryable (blocking; runs on a worker thread)."""
@@ -1229,6 +1323,57 @@ class AgentShell:
         self._gstatus_inbox = tr.subscribe(k.ground_status, maxsize=16)
         self._nb_status = {j: tr.subscribe(k.status(j), maxsize=4)
                            for j in self.graph_neighbours}
+        self._coord_inbox = tr.subscribe(f"{k.prefix}/uav/*/coord", maxsize=256)
+
+    def neighbours_now(self) -> tuple[int, ...]:
+        """Current sensing neighbours: the controller's (gridlock swaps change them), else
+        the mission graph's."""
+        ctrl = self.core.controller
+        nb = getattr(ctrl, "neighbours", None)
+        return tuple(nb) if nb is not None else tuple(self.graph_neighbours)
+
+    def _ensure_status_subscriptions(self) -> None:
+        """Subscribe to the status of a vehicle that became a neighbour (slot swap). Old
+        subscriptions stay (the transport has no unsubscribe); they are just not read."""
+        for j in self.neighbours_now():
+            if j not in self._nb_status:
+                self._nb_status[j] = self.transport.subscribe(self.keys.status(j), maxsize=4)
+
+    def _coord_messages(self) -> tuple[Any, ...]:
+        """Decoded coordination messages; the sender index must be the vehicle on the key
+        (coordinator index k is vehicle ``active[k]`` of the gains)."""
+        from protocol import coord
+
+        items = self._coord_inbox.drain()
+        active = getattr(self.core.controller, "active", None)
+        if not items or active is None or getattr(self.core.controller, "swaps", None) is None:
+            return ()
+        out = []
+        for it in items:
+            try:
+                msg = coord.decode(it.payload)
+            except ValueError as exc:  # DecodeError
+                self.rejects.add("coord", getattr(exc, "reason", "schema"))
+                continue
+            try:
+                vid = int(it.key.rsplit("/", 2)[-2])
+            except ValueError:
+                self.rejects.add("coord", "key")
+                continue
+            if not 0 <= msg.sender < len(active) or active[msg.sender] != vid:
+                self.rejects.add("coord", "sender")
+                continue
+            if vid != self.vid:
+                out.append(msg)
+        return tuple(out)
+
+    def _publish_coord(self, msgs: tuple[Any, ...]) -> None:
+        from protocol import coord
+
+        for m in msgs:
+            data = coord.encode(m)
+            self.transport.publish(self.keys.coord(self.vid), data)
+            self._tx_window.append((self.now(), len(data) + 63))
 
     #: use a neighbour's estimate of us (inverted) when our own estimate of it is older
     RECIPROCAL_AFTER_S = 1.0
@@ -1239,7 +1384,7 @@ class AgentShell:
         same relative pose to both ends, and pose estimation often succeeds only one way
         (forward cameras: the one behind sees what the one ahead sees). With
         ``psi = yaw_us - yaw_j`` as j measured it, j is at ``-rot2(-psi) p_us^j`` here."""
-        if yaw_mrad == 32767 or j not in self.graph_neighbours:
+        if yaw_mrad == 32767 or j not in self.neighbours_now():
             return
         own = self._vision_fix_s.get(j)
         if own is not None and stamp - own < self.RECIPROCAL_AFTER_S:
@@ -1313,7 +1458,7 @@ class AgentShell:
                     now - fj.stamp_s > self.flight.estimate_max_age_s:
                 continue
             for k, age_ms, _q, x_cm, y_cm, _yaw in rep.neighbours:
-                if k in (self.vid, j) or k in self.graph_neighbours:
+                if k in (self.vid, j) or k in self.neighbours_now():
                     continue
                 stamp = now - age_ms * 1e-3
                 p_j = self.core._odom.carry(np.asarray(fj.position_m, float), fj.stamp_s, stamp)
@@ -1356,7 +1501,8 @@ class AgentShell:
                                   vision_ready=self.vision_ready or self.camera is None,
                                   second_hop=self._second_hop_inputs(),
                                   close_calls=self._take_close_calls(),
-                                  neighbour_velocities=self._take_neighbour_velocities())
+                                  neighbour_velocities=self._take_neighbour_velocities(),
+                                  coord=self._coord_messages())
                 out = self.core.step(inp)
                 for e in out.events:
                     self.log(e)
@@ -1364,6 +1510,9 @@ class AgentShell:
                     self.record("est", j=fx.vehicle_id, stamp_us=round(fx.stamp_s * 1e6),
                                 x=round(fx.position_m[0], 3), y=round(fx.position_m[1], 3))
                 self._publish_acks(out.acks)
+                if out.coord:
+                    self._publish_coord(out.coord)
+                self._ensure_status_subscriptions()
                 await self.autopilot.apply(out.setpoint)
                 if t - last_status >= 0.5:
                     last_status = t
@@ -1372,7 +1521,7 @@ class AgentShell:
                     self.record("status", phase=snap.phase, failsafes=list(snap.failsafes),
                                 err=None if math.isnan(snap.local_error) else snap.local_error,
                                 alt=snap.altitude_m, vision=dict(self.vision_stats),
-                                outliers=self.core.outliers_total,
+                                outliers=self.core.outliers_total, slot=snap.slot,
                                 rejects=self.rejects.snapshot())
                 if self.core.phase == Phase.LANDED and self._ground_phase in ("done",
                                                                               "aborted"):
@@ -1461,6 +1610,7 @@ class VisionLink:
         self.seed = 1000 * shell.vid
         drop = getattr(shell, "drop_features", 0.0)
         faults = FaultSpec(drop_prob=drop) if drop > 0 else None
+        self._faults = faults
         self.inboxes = {j: shell.transport.subscribe(shell.keys.features(j), maxsize=4,
                                                      faults=faults)
                         for j in shell.graph_neighbours}
@@ -1527,7 +1677,16 @@ class VisionLink:
             busy = True
         self.shell.vision_stats["dropped_fault"] = sum(ib.dropped_fault
                                                        for ib in self.inboxes.values())
-        for j, inbox in self.inboxes.items():
+        current = self.shell.neighbours_now()
+        for j in current:  # a slot swap made j a neighbour: start receiving its features
+            if j not in self.inboxes:
+                self.inboxes[j] = self.shell.transport.subscribe(
+                    self.shell.keys.features(j), maxsize=4, faults=self._faults)
+        for j, inbox in list(self.inboxes.items()):
+            if j not in current:
+                inbox.drain()  # no longer a neighbour: nothing to estimate
+                self._pending.pop(j, None)
+                continue
             items = inbox.drain()
             now = self.shell.now()
             if items:

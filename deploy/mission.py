@@ -119,6 +119,7 @@ class FlightConfig:
     estimate_max_age_s: float = 3.0  # older neighbour estimates are not used
     no_estimate_hover_s: float = 5.0  # no estimate of any neighbour for this long -> hover
     ground_lost_land_s: float = 30.0  # ground station silent this long -> land
+    gridlock: bool = False  # agents resolve gridlock by agreed slot swaps (agent.control.gridlock)
 
 
 @dataclass(frozen=True)
@@ -452,6 +453,7 @@ def parse_mission(doc: Any, source: str | None = None) -> Mission:
         "estimate_max_age_s": lambda v, p: _number(v, p, 0, 60, open_lo=True),
         "no_estimate_hover_s": lambda v, p: _number(v, p, 0, 600, open_lo=True),
         "ground_lost_land_s": lambda v, p: _number(v, p, 0, 3600, open_lo=True),
+        "gridlock": _bool,
     })
     sim = _fill(SimConfig, _mapping(m.get("sim", {}), "sim"), "sim", {
         "world_seed": lambda v, p: _int(v, p, 0),

@@ -94,11 +94,41 @@ def formation_error(xy: np.ndarray, shape: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.abs(zc - a * wc) ** 2)) / zs)
 
 
-def error_series(pos_enu: np.ndarray, shape: np.ndarray, ids: Sequence[int]) -> np.ndarray:
-    """Formation error over time for the vehicles ``ids``: ``(T,)``."""
+def error_series(pos_enu: np.ndarray, shape: np.ndarray, ids: Sequence[int],
+                 slots: np.ndarray | None = None) -> np.ndarray:
+    """Formation error over time for the vehicles ``ids``: ``(T,)``. ``slots`` ``(T, n)``:
+    the formation slot each vehicle flies at each time (gridlock swaps), None = its own."""
     idx = list(ids)
-    sub = shape[idx, :2]
-    return np.array([formation_error(p[idx, :2], sub) for p in pos_enu])
+    if slots is None:
+        sub = shape[idx, :2]
+        return np.array([formation_error(p[idx, :2], sub) for p in pos_enu])
+    return np.array([formation_error(p[idx, :2], shape[sl[idx], :2])
+                     for p, sl in zip(pos_enu, slots, strict=True)])
+
+
+def slot_series(t_s: np.ndarray, status: dict[int, list[dict[str, Any]]], n: int
+                ) -> np.ndarray | None:
+    """``(T, n)`` slot of each vehicle over time from the agents' status records (``slot``,
+    logged when gridlock swaps are on); None when no vehicle ever left its own slot or the
+    map is not a permutation (then the vehicle's own slot is used)."""
+    out = np.tile(np.arange(n), (len(t_s), 1))
+    moved = False
+    for i, recs in status.items():
+        pts = [(float(r["t"]), int(r["slot"])) for r in recs
+               if isinstance(r.get("slot"), int) and 0 <= r["slot"] < n]
+        if not pts:
+            continue
+        ts = np.array([p[0] for p in pts])
+        sl = np.array([p[1] for p in pts])
+        k = np.searchsorted(ts, t_s, side="right") - 1
+        col = np.where(k >= 0, sl[np.maximum(k, 0)], i)
+        moved |= bool(np.any(col != i))
+        out[:, i] = col
+    if not moved:
+        return None
+    ok = np.all(np.sort(out, axis=1) == np.arange(n), axis=1)
+    out[~ok] = out[ok][0] if ok.any() else np.arange(n)  # transient disagreements
+    return out
 
 
 def min_separation_series(pos_enu: np.ndarray, ids: Sequence[int] | None = None) -> np.ndarray:
@@ -219,7 +249,8 @@ def link_usage(bandwidth: dict[str, Any]) -> tuple[float, dict[str, float]]:
 def compute_report(mission: Mission, truth: Truth, ground: list[dict[str, Any]],
                    fixes: dict[int, list[dict[str, Any]]], bandwidth: dict[str, Any] | None,
                    killed: int | None = None, kill_t_s: float | None = None,
-                   fused: dict[int, list[dict[str, Any]]] | None = None
+                   fused: dict[int, list[dict[str, Any]]] | None = None,
+                   slots: np.ndarray | None = None
                    ) -> tuple[dict[str, Any], dict[str, Any]]:
     """(report dict, series for the plots)."""
     fl = mission.flight
@@ -237,11 +268,11 @@ def compute_report(mission: Mission, truth: Truth, ground: list[dict[str, Any]],
         after = (t > t_alt) & (np.mean(_agl(truth, alt)[:, ids], axis=1) < fl.altitude_m - 2.0)
         t_land = float(t[np.argmax(after)]) if after.any() else float(t[-1])
     t_kill = kill_t_s if killed is not None else None
-    err_all = error_series(pos, shape, range(n))
+    err_all = error_series(pos, shape, range(n), slots)
     if killed is None:
         err = err_all
     elif len(ids) >= 3:
-        err = error_series(pos, shape, ids)
+        err = error_series(pos, shape, ids, slots)
     else:  # two points always fit a similarity: no formation left to evaluate
         err = np.full(len(t), np.nan)
     hold = max(1.0, fl.converge_hold_s)
@@ -425,8 +456,13 @@ def write_report(out_dir: Path, mission: Mission) -> dict[str, Any]:
         # the victim's last record is the kill time (agents log simulated seconds)
         last = _jsonl(out_dir / f"agent{killed}.jsonl")
         kill_t = float(last[-1]["t"]) if last else None
+    status = {v.id: [r for r in _jsonl(out_dir / f"agent{v.id}.jsonl")
+                     if r.get("kind") == "status"] for v in mission.vehicles}
+    slots = slot_series(truth.t_s, status, mission.n) if killed is None else None
     report, series = compute_report(mission, truth, ground, fixes, bandwidth, killed, kill_t,
-                                    fused=fused)
+                                    fused=fused, slots=slots)
+    report["slot_swaps"] = 0 if slots is None else int(np.sum(np.any(np.diff(slots, axis=0)
+                                                                      != 0, axis=1)))
     alive = [v.id for v in mission.vehicles if v.id != killed]
     if alive:
         recs = [r for r in _jsonl(out_dir / f"agent{alive[0]}.jsonl") if r.get("kind") == "status"]

@@ -153,6 +153,7 @@ class AgentView:
     #: the agent's estimates ``(id, age_s, quality, x_m, y_m, relative_yaw_rad)`` in its
     #: level frame (x forward, y right); relative yaw NaN when unknown
     neighbours: tuple[tuple[int, float, float, float, float, float], ...] = ()
+    slot: int = -1  # formation slot the agent flies (gridlock swaps change it); -1 unknown
 
 
 def team_formation_error(views: Mapping[int, AgentView], shape: np.ndarray,
@@ -490,7 +491,14 @@ class MissionCore:
         flying = all(i in views and views[i].phase == "formation"
                      and views[i].gains_version == self.gains_version
                      and t - views[i].seen_s <= cfg.report_timeout_s for i in ids)
-        e = team_formation_error(views, cfg.shape, tuple(ids), cfg.estimate_max_age_s)
+        # the slot each agent reports it flies (gridlock swaps permute them): its shape row
+        shape = np.array(cfg.shape, float)
+        act = self.active
+        for i in ids:
+            s_i = views[i].slot if i in views else -1
+            if 0 <= s_i < len(act) and 0 <= i < len(shape):
+                shape[i] = np.asarray(cfg.shape, float)[act[s_i]]
+        e = team_formation_error(views, shape, tuple(ids), cfg.estimate_max_age_s)
         self.team_error = e
         hist.append((t, e if flying and math.isfinite(e) else math.inf))
         while hist and hist[0][0] < t - cfg.converge_hold_s:
@@ -674,7 +682,7 @@ class GroundStation:
                             for k, age, q, x, y, yaw in rep.neighbours)
                 self.views[rep.sender] = AgentView(
                     rep.phase, rep.local_error, rep.failsafes, rep.gains_version,
-                    rep.altitude_m, t, nbs)
+                    rep.altitude_m, t, nbs, rep.slot)
                 self.log("report", **rep.to_record())
             elif kind == "ack":
                 try:

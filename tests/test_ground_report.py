@@ -64,3 +64,23 @@ def test_formation_error_similarity_invariant_and_mirror_sensitive() -> None:
     assert formation_error(3.0 * shape @ R.T + 7.0, shape) < 1e-12
     mirrored = shape * [1.0, -1.0]
     assert formation_error(mirrored, shape) > 0.3
+
+
+def test_truth_error_follows_the_agents_slot_swaps() -> None:
+    import numpy as np
+
+    from ground.report import error_series, slot_series
+
+    shape = np.array([[0.0, 0.0], [6.0, 0.0], [3.0, 5.0], [3.0, 2.0]])
+    t = np.array([0.0, 1.0, 2.0, 3.0])
+    # vehicles 0 and 1 exchange places at t = 1.5, and report the swapped slots from t = 2
+    pos = np.array([np.c_[shape, np.zeros(4)]] * 4)
+    pos[2:, [0, 1]] = pos[2:, [1, 0]]
+    status = {0: [{"t": 0.0, "slot": 0}, {"t": 2.0, "slot": 1}],
+              1: [{"t": 0.0, "slot": 1}, {"t": 2.0, "slot": 0}],
+              2: [{"t": 0.0, "slot": 2}], 3: [{"t": 0.5, "slot": -1}]}
+    slots = slot_series(t, status, 4)
+    assert slots is not None and slots[3].tolist() == [1, 0, 2, 3]
+    err = error_series(pos, shape, range(4), slots)
+    assert np.all(err < 1e-9)
+    assert slot_series(t, {0: [{"t": 0.0, "slot": 0}]}, 4) is None
