@@ -57,6 +57,8 @@ BENCH_WORLD_SEEDS = (2001, 2002)
 SETUPS = {
     "down20": {"mount_pitch_deg": 90.0, "altitude_m": 20.0, "rel_yaw_deg": 180.0},
     "fwd40": {"mount_pitch_deg": 0.0, "altitude_m": 40.0, "rel_yaw_deg": 20.0},
+    # in addition to the contract's two: the forward camera pitched 30 deg down (nearer ground)
+    "fwd40p30": {"mount_pitch_deg": 30.0, "altitude_m": 40.0, "rel_yaw_deg": 20.0},
 }
 K_DEFAULT = np.array([[160.0, 0.0, 160.0], [0.0, 160.0, 120.0], [0.0, 0.0, 1.0]])
 W, H = 320, 240

@@ -19,6 +19,7 @@ import math
 import os
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -39,15 +40,17 @@ from agent.vision.neighbor_pose import (  # noqa: E402
 TUNING_WORLD_SEEDS = (3001, 3002)
 
 
-def collect(setup: str, count: int, seed: int, world_seeds: tuple[int, ...]) -> dict:
-    """Rendered pairs -> default-setting matches; arrays keyed by pair index."""
+def collect(setup: str, count: int, seed: int, world_seeds: tuple[int, ...],
+            roi: tuple[float, float, float, float] | None = None) -> dict:
+    """Rendered pairs -> default-setting matches (optionally another selection ``roi``, see
+    :func:`agent.vision.features.grid_select`); arrays keyed by pair index."""
     from agent.vision.features import load_basis
     from agent.vision.match import match_frame
     from bench.featurelink import DEFAULT, SETTINGS, _features, encode_frame, make_pairs
     from protocol.messages import FeatureFrame
 
     pairs = make_pairs(setup, count, seed, world_seeds=world_seeds)
-    setting = SETTINGS[DEFAULT]
+    setting = replace(SETTINGS[DEFAULT], roi=roi)
     basis = load_basis()
     out: dict[str, list] = {k: [] for k in ("x_own", "x_nbr", "own", "nbr", "R", "t", "pos",
                                             "yaw")}
@@ -163,11 +166,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=11)
     ap.add_argument("--cache", type=Path, default=Path("/tmp/fwd_diagnose.npz"))
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--roi", type=float, nargs=4, default=None,
+                    help="sender's selection region x0 y0 x1 y1 (fractions; default per camera)")
     args = ap.parse_args(argv)
     if args.cache.exists():
         d = load(args.cache)
     else:
-        d = collect(args.setup, args.pairs, args.seed, TUNING_WORLD_SEEDS)
+        d = collect(args.setup, args.pairs, args.seed, TUNING_WORLD_SEEDS,
+                    tuple(args.roi) if args.roi else None)
         save(args.cache, d)
     res = analyse(d, PoseOptions())
     summary = {k: v for k, v in res.items() if k != "rows"}

@@ -96,9 +96,9 @@ class PoseOptions:
     oblique_scale_quantile: float = 0.2
     # oblique views: gravity-aware refinement (yaw + tilt with an IMU prior + direction with
     # a vertical prior from both altitudes) on inliers of decreasing thresholds
-    upright_refine: bool = False
-    upright_refine_rounds: int = 2
-    upright_thresholds_px: tuple[float, ...] = (1.5, 1.0, 0.7, 0.5)
+    upright_refine: bool = True
+    upright_refine_rounds: int = 1
+    upright_thresholds_px: tuple[float, ...] = (1.0, 0.7, 0.5, 0.4)
     imu_tilt_sigma_deg: float = 0.3
 
 
@@ -519,7 +519,7 @@ class UprightRefinement:
 
 def upright_refine(m: np.ndarray, n: np.ndarray, own: ViewInfo, nbr: ViewInfo,
                    R: np.ndarray, t: np.ndarray, *, scale_m: float,
-                   thresholds_px: tuple[float, ...] = (1.5, 1.0, 0.7, 0.5),
+                   thresholds_px: tuple[float, ...] = (1.0, 0.7, 0.5, 0.4),
                    sigma_tilt_rad: float = math.radians(0.3),
                    sigma_vertical_m: tuple[float, float] = (0.15, 0.05),
                    iterations: int = 8) -> UprightRefinement | None:
@@ -533,10 +533,11 @@ def upright_refine(m: np.ndarray, n: np.ndarray, own: ViewInfo, nbr: ViewInfo,
     ``sigma = hypot(sigma_vertical_m[0], sigma_vertical_m[1] * scale_m)`` metres, divided
     by the current baseline estimate ``scale_m`` (m). Gauss-Newton/LM on the signed Sampson
     errors of the matches within each of the decreasing ``thresholds_px`` in turn (the
-    inlier set is re-selected from the refined model at each stage), which removes the few
-    wrong matches near the epipolar lines that a far-looking camera's flat cost valley is
-    so sensitive to. Rays ``m``, ``n`` ``(N, 3)`` (cam i / cam j). None when a stage keeps
-    fewer than 6 matches.
+    inlier set is re-selected from the refined model at each stage; a stage's threshold is
+    never below 2.5 robust sigmas of the previous stage's residuals, so noisier images keep
+    their inliers), which removes the few wrong matches near the epipolar lines that a
+    far-looking camera's flat cost valley is so sensitive to. Rays ``m``, ``n`` ``(N, 3)``
+    (cam i / cam j). None when a stage keeps fewer than 6 matches.
     """
     Ai, Aj = own.R_H_cam(), nbr.R_H_cam()
     f = float(own.K[0, 0])
@@ -584,15 +585,16 @@ def upright_refine(m: np.ndarray, n: np.ndarray, own: ViewInfo, nbr: ViewInfo,
 
     steps = np.array([1e-6, 1e-6, 1e-6, 1e-6, 1e-6])
     inl = np.zeros(len(m), dtype=bool)
-    sig = 0.3
+    sig = spread = 0.0
     for thr in thresholds_px:
         _, _, E = models(x[None])
         err = np.abs(_signed_sampson(E, m, n)[0]) * f
-        inl = err < thr
+        inl = err < max(thr, 2.5 * spread)
         if inl.sum() < 6:
             return None
         mm, nn = m[inl], n[inl]
-        sig = max(1.4826 * float(np.median(err[inl])), 0.3 * thr)
+        spread = 1.4826 * float(np.median(err[inl]))
+        sig = max(spread, 0.3 * thr, 1e-3)
         lam = 1e-3
         r = residuals(x[None], mm, nn, sig)[0]
         cost = float(r @ r)
@@ -602,16 +604,17 @@ def upright_refine(m: np.ndarray, n: np.ndarray, own: ViewInfo, nbr: ViewInfo,
             J = (rr[1:] - rr[0]).T / steps  # (N + 3, 5)
             g = J.T @ rr[0]
             A = J.T @ J
-            improved = False
+            improved, gain = False, 0.0
             for _ in range(4):
                 dx = np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), -g)
                 r_new = residuals((x + dx)[None], mm, nn, sig)[0]
                 c_new = float(r_new @ r_new)
                 if c_new < cost:
+                    gain = cost - c_new
                     x, cost, lam, improved = x + dx, c_new, lam * 0.3, True
                     break
                 lam *= 10.0
-            if not improved or np.max(np.abs(dx)) < 1e-9:
+            if not improved or gain < 1e-6 * cost or np.max(np.abs(dx)) < 1e-9:
                 break
     Q, p, _ = models(x[None])
     R_new = Aj.T @ Q[0] @ Ai
