@@ -115,13 +115,30 @@ def test_estimate_neighbor_forward_views_with_and_without_refinement() -> None:
     """Forward views of flat ground 50-200 m ahead are weakly conditioned even with 0.15 px
     noise (3-4 % median position error here): check the median over fixed scenes."""
     for refine in (True, False):
-        errs = []
+        errs, ratios = [], []
         for seed in range(8):
             x1, x2, own, nbr, R, t, C_j = _scene(seed, noise_px=0.15, npts=200)
             est = estimate_neighbor(x1, x2, own, nbr, PoseOptions(upright_refine=refine))
             assert est.ok, est.reason
             assert abs(est.relative_yaw_rad - math.radians(7.0)) < math.radians(0.5)
             assert est.tilt_residual_deg <= PoseOptions().max_tilt_deg
-            errs.append(float(np.linalg.norm(est.position_m - C_j) / np.linalg.norm(C_j)))
+            err_m = float(np.linalg.norm(est.position_m - C_j))
+            errs.append(err_m / float(np.linalg.norm(C_j)))
+            ratios.append(err_m / est.sigma_m)
         assert np.median(errs) < 0.05, (refine, errs)
         assert max(errs) < 0.15, (refine, errs)
+        # sigma_m of oblique views carries the direction and terrain terms: same order as
+        # the actual error (it was ~8x too small before on rendered forward pairs)
+        assert 0.2 < np.median(ratios) < 2.0, (refine, ratios)
+
+
+def test_direction_sigma_follows_the_noise() -> None:
+    sig = []
+    for noise in (0.1, 0.4):
+        x1, x2, own, nbr, R, t, C_j = _scene(9, noise_px=noise, npts=150)
+        ref = upright_refine(_rays(x1, K), _rays(x2, K), own, nbr, R, t,
+                             scale_m=float(np.linalg.norm(C_j)),
+                             thresholds_px=(3.0, 2.0, 1.5))
+        assert ref is not None and math.isfinite(ref.direction_sigma_rad)
+        sig.append(ref.direction_sigma_rad)
+    assert 2.0 < sig[1] / sig[0] < 6.0  # ~4x the pixel noise, ~4x the direction sigma

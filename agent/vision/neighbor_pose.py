@@ -100,6 +100,13 @@ class PoseOptions:
     upright_refine_rounds: int = 1
     upright_thresholds_px: tuple[float, ...] = (1.0, 0.7, 0.5, 0.4)
     imu_tilt_sigma_deg: float = 0.3
+    # oblique views' sigma_m: |p| sqrt((k sigma_dir)^2 + (terrain_m / altitude)^2), sigma_dir
+    # from the refinement's Gauss-Newton covariance, k for the scale error the direction
+    # error brings along, terrain_m the typical height difference between the ground under
+    # a vehicle and the ground its forward camera sees; calibrated on tuning worlds (not the
+    # benchmark's) so that the median error / sigma_m is ~1 as for the downward camera
+    oblique_direction_sigma_k: float = 2.0
+    oblique_terrain_m: float = 1.2
 
 
 @dataclass(frozen=True)
@@ -509,12 +516,15 @@ def _signed_sampson(E: np.ndarray, m: np.ndarray, n: np.ndarray) -> np.ndarray:
 class UprightRefinement:
     """Result of :func:`upright_refine`: ``R`` (3, 3), unit ``t`` (3,) in the estimator's
     convention (``X_cam_j = R X_cam_i + t``), ``inliers`` ``(N,)`` bool of the last stage,
-    ``sigma_px`` robust residual spread (px) of those inliers."""
+    ``sigma_px`` robust residual spread (px) of those inliers, ``direction_sigma_rad`` the
+    1-sigma angular uncertainty of the neighbour's direction from the Gauss-Newton
+    covariance (residuals scaled by ``sigma_px``, priors included)."""
 
     R: np.ndarray
     t: np.ndarray
     inliers: np.ndarray
     sigma_px: float
+    direction_sigma_rad: float = math.nan
 
 
 def upright_refine(m: np.ndarray, n: np.ndarray, own: ViewInfo, nbr: ViewInfo,
@@ -619,7 +629,15 @@ def upright_refine(m: np.ndarray, n: np.ndarray, own: ViewInfo, nbr: ViewInfo,
     Q, p, _ = models(x[None])
     R_new = Aj.T @ Q[0] @ Ai
     t_new = -(Aj.T @ (Q[0] @ p[0]))
-    return UprightRefinement(R_new, t_new / np.linalg.norm(t_new), inl, sig)
+    X = np.vstack([x, x + np.diag(steps)])
+    rr = residuals(X, m[inl], n[inl], max(spread, 1e-3))
+    J = (rr[1:] - rr[0]).T / steps
+    try:
+        cov = np.linalg.inv(J.T @ J)
+        sd = math.sqrt(max(cov[3, 3] * math.cos(x[4]) ** 2 + cov[4, 4], 0.0))
+    except np.linalg.LinAlgError:
+        sd = math.nan
+    return UprightRefinement(R_new, t_new / np.linalg.norm(t_new), inl, sig, sd)
 
 
 def _essential_candidate(x1: np.ndarray, x2: np.ndarray, m: np.ndarray, n: np.ndarray,
@@ -660,18 +678,21 @@ def _essential_candidate(x1: np.ndarray, x2: np.ndarray, m: np.ndarray, n: np.nd
 
 
 def _oblique_pose(best: _Candidate, s_plane: float, m: np.ndarray, n: np.ndarray,
-                  own: ViewInfo, nbr: ViewInfo, opts: PoseOptions) -> tuple[_Candidate, float]:
+                  own: ViewInfo, nbr: ViewInfo, opts: PoseOptions
+                  ) -> tuple[_Candidate, float, float]:
     """Forward-looking views: gravity-aware refinement (:func:`upright_refine`, alternated
     with the scale it needs for its vertical prior) and the per-point quantile scale
-    (:func:`nadir_quantile_scale`). Returns the (possibly refined) candidate and the
-    baseline (m); the plane-fit scale ``s_plane`` is kept when no quantile scale exists."""
+    (:func:`nadir_quantile_scale`). Returns the (possibly refined) candidate, the
+    baseline (m; the plane-fit scale ``s_plane`` when no quantile scale exists) and the
+    refined direction's 1-sigma (rad; NaN when not refined)."""
     q = opts.oblique_scale_quantile
     s = nadir_quantile_scale(m[best.inliers], n[best.inliers], best.R, best.t, own, nbr, q)
     if not (math.isfinite(s) and s > 0):
         s = s_plane
     if not opts.upright_refine:
-        return best, s
+        return best, s, math.nan
     cand = best
+    dir_sigma = math.nan
     for _ in range(opts.upright_refine_rounds):
         ref = upright_refine(m, n, own, nbr, cand.R, cand.t,
                              scale_m=s if math.isfinite(s) else math.nan,
@@ -685,8 +706,8 @@ def _oblique_pose(best: _Candidate, s_plane: float, m: np.ndarray, n: np.ndarray
         if not (math.isfinite(s_new) and s_new > 0) or tilt > opts.max_tilt_deg:
             break
         cand = replace(cand, R=ref.R, t=ref.t, inliers=inl, tilt_deg=tilt, yaw_rad=yaw)
-        s = s_new
-    return cand, s
+        s, dir_sigma = s_new, ref.direction_sigma_rad
+    return cand, s, dir_sigma
 
 
 def estimate_neighbor(x_own: np.ndarray, x_nbr: np.ndarray, own: ViewInfo, nbr: ViewInfo,
@@ -759,8 +780,10 @@ def estimate_neighbor(x_own: np.ndarray, x_nbr: np.ndarray, own: ViewInfo, nbr: 
     best = min(plausible, key=lambda c: c.cost)
     assert best.plane is not None
     s = _metric_scale(best.plane[0], best.plane[1], best.R, best.t, own, nbr)
-    if max(_axis_depression_deg(own), _axis_depression_deg(nbr)) < opts.oblique_axis_deg:
-        best, s = _oblique_pose(best, s, m, n, own, nbr, opts)
+    oblique = max(_axis_depression_deg(own), _axis_depression_deg(nbr)) < opts.oblique_axis_deg
+    dir_sigma = math.nan
+    if oblique:
+        best, s, dir_sigma = _oblique_pose(best, s, m, n, own, nbr, opts)
     if not (math.isfinite(s) and s > 0):
         return _fail("no_scale", nm, own, nbr, int(best.inliers.sum()), best.model)
     C_i = -best.R.T @ best.t * s  # neighbour camera centre in cam i (m)
@@ -774,6 +797,11 @@ def estimate_neighbor(x_own: np.ndarray, x_nbr: np.ndarray, own: ViewInfo, nbr: 
     depth_m = s * best.plane[1]
     sigma_dir = rms / float(own.K[0, 0]) / math.sqrt(max(n_inl, 1)) * depth_m / max(s, 1e-6)
     sigma_m = float(np.linalg.norm(p)) * math.sqrt(sigma_dir**2 + 0.01**2)
+    if oblique:
+        sd = dir_sigma if math.isfinite(dir_sigma) else sigma_dir
+        terrain = opts.oblique_terrain_m / (0.5 * (own.altitude_m + nbr.altitude_m))
+        sigma_m = float(np.linalg.norm(p)) * math.hypot(opts.oblique_direction_sigma_k * sd,
+                                                        terrain)
     quality = float(n_inl / nm) * math.exp(-best.tilt_deg / opts.max_tilt_deg)
     yaw = math.atan2(math.sin(best.yaw_rad), math.cos(best.yaw_rad))
     return NeighborPose(True, "", p, math.atan2(p[1], p[0]), yaw, dist, sigma_m, quality,
