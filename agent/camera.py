@@ -23,10 +23,9 @@ def mount_rotation(pitch_down_deg: float) -> np.ndarray:
     forward camera, 90 for a downward one (image top then points to body forward).
     """
     th = math.radians(pitch_down_deg)
-    z = np.array([math.cos(th), 0.0, math.sin(th)])
-    x = np.array([0.0, 1.0, 0.0])
-    y = np.cross(z, x)
-    return np.column_stack([x, y, z])
+    c, s = math.cos(th), math.sin(th)
+    # columns x = body right, z = (c, 0, s), y = z cross x (written out: np.cross costs ~60 us)
+    return np.array([[0.0, -s, c], [1.0, 0.0, 0.0], [0.0, c, s]])
 
 
 def euler_to_rotation(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarray:

@@ -92,6 +92,26 @@ def test_match_l2_recovers_a_permutation_and_rejects_ambiguous() -> None:
     assert (c.rank == 0).sum() >= 58 and set(c.query.tolist()) <= set(range(60))
 
 
+def test_match_l2_agrees_with_a_brute_force_reference() -> None:
+    """The compiled one-pass scan gives the textbook ratio test + mutual check."""
+    rng = np.random.default_rng(5)
+    for nq, nt, dim in ((1, 2, 8), (37, 200, 8), (195, 800, 8), (50, 3, 32)):
+        q = rng.normal(size=(nq, dim)).astype(np.float32)
+        t = rng.normal(size=(nt, dim)).astype(np.float32)
+        d = np.linalg.norm(q[:, None].astype(np.float64) - t[None], axis=2)
+        srt = np.sort(d, axis=1)
+        best = np.argmin(d, axis=1)
+        ratio = srt[:, 0] / srt[:, 1]
+        mutual = np.argmin(d, axis=0)[best] == np.arange(nq)
+        for r in (0.8, 0.95):
+            ref = np.flatnonzero((ratio < r) & mutual)
+            m = match_l2(q, t, ratio=r)
+            assert np.array_equal(m.query, ref) and np.array_equal(m.train, best[ref])
+            assert np.allclose(m.ratio, ratio[ref], atol=1e-4)
+            assert np.allclose(m.distance, srt[ref, 0], atol=1e-4)
+    assert match_l2(np.zeros((0, dim), np.float32), t).n == 0
+
+
 def test_match_hamming_on_binary_descriptors() -> None:
     rng = np.random.default_rng(4)
     train = rng.integers(0, 256, (200, 32), dtype=np.uint8)

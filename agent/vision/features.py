@@ -24,6 +24,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from scipy.spatial import cKDTree
 
 DATA_DIR = Path(__file__).resolve().parent / "data"
 DEFAULT_BASIS = DATA_DIR / "rootsift_pca32.npz"
@@ -140,13 +141,15 @@ def grid_select(keypoints: np.ndarray, responses: np.ndarray, n: int,
                 roi: tuple[float, float, float, float] = (0.0, 0.0, 1.0, 1.0)) -> np.ndarray:
     """Indices of up to ``n`` features spread over a ``grid`` = (cols, rows) of cells.
 
-    Round-robin over cells, each cell giving its next-strongest feature, cells visited in
-    order of their best remaining response; features closer than ``min_sep_px`` to an
-    already chosen one are skipped (duplicate detections at other scales). The returned
-    order is the sending priority: a budget cut keeps the prefix, which stays spread.
+    Round-robin over cells: round k takes the k-th strongest feature of every cell, cells
+    in the order of that feature's response. Features closer than ``min_sep_px`` to a
+    stronger kept one are dropped first (duplicate detections at other scales or
+    orientations; greedy in response order). The returned order is the sending priority:
+    a budget cut keeps the prefix, which stays spread.
     ``roi`` = (x0, y0, x1, y1) as fractions of the image: the grid covers that region and
-    features outside it come only after every feature inside (for a downward camera the
-    image centre is seen by any neighbour closer than half the footprint).
+    features outside it come only after every feature inside, strongest first (for a
+    forward camera: ground below the horizon first, :func:`default_roi`).
+    ``keypoints`` (N, 2) px, ``responses`` (N,): vectorised, O(N log N).
     """
     kp = np.asarray(keypoints, dtype=np.float64).reshape(-1, 2)
     r = np.asarray(responses, dtype=np.float64).reshape(-1)
@@ -155,38 +158,40 @@ def grid_select(keypoints: np.ndarray, responses: np.ndarray, n: int,
     w, h = image_size
     gx, gy = grid
     x0, y0, x1, y1 = roi
+    by_resp = np.argsort(-r, kind="stable")
+    rank = np.empty(len(r), dtype=np.int64)
+    rank[by_resp] = np.arange(len(r))
+    keep = np.ones(len(r), dtype=bool)
+    if min_sep_px > 0 and len(kp) > 1:
+        pairs = cKDTree(kp).query_pairs(np.nextafter(min_sep_px, 0.0), output_type="ndarray")
+        if len(pairs):
+            swap = rank[pairs[:, 0]] > rank[pairs[:, 1]]
+            strong = np.where(swap, pairs[:, 1], pairs[:, 0])
+            weak = np.where(swap, pairs[:, 0], pairs[:, 1])
+            order = np.argsort(rank[strong], kind="stable")
+            strong, weak = strong[order], weak[order]
+            starts = np.flatnonzero(np.r_[True, strong[1:] != strong[:-1]])
+            ends = np.r_[starts[1:], len(strong)]
+            for a, b in zip(starts.tolist(), ends.tolist(), strict=True):  # strongest first
+                if keep[strong[a]]:
+                    keep[weak[a:b]] = False
     fx = (kp[:, 0] / w - x0) / max(x1 - x0, 1e-9)
     fy = (kp[:, 1] / h - y0) / max(y1 - y0, 1e-9)
     inside = (fx >= 0) & (fx < 1) & (fy >= 0) & (fy < 1)
     cx = np.clip((fx * gx).astype(int), 0, gx - 1)
     cy = np.clip((fy * gy).astype(int), 0, gy - 1)
     cell = np.where(inside, cy * gx + cx, gx * gy)  # outside the roi: one last cell
-    queues: list[list[int]] = []
-    for c in range(gx * gy):
-        members = np.flatnonzero(cell == c)
-        queues.append([int(i) for i in members[np.argsort(-r[members], kind="stable")]])
-    chosen: list[int] = []
-    chosen_pts = np.zeros((0, 2))
-    sep2 = min_sep_px**2
-    out_idx = np.flatnonzero(cell == gx * gy)
-    outside: list[int] = [int(i) for i in out_idx[np.argsort(-r[out_idx], kind="stable")]]
-    while len(chosen) < n and (any(queues) or outside):
-        if not any(queues):
-            queues = [outside]
-            outside = []
-        live = [c for c in range(len(queues)) if queues[c]]
-        live.sort(key=lambda c: -r[queues[c][0]])
-        for c in live:
-            while queues[c]:
-                i = queues[c].pop(0)
-                if len(chosen_pts) and np.min(((chosen_pts - kp[i]) ** 2).sum(1)) < sep2:
-                    continue
-                chosen.append(i)
-                chosen_pts = np.vstack([chosen_pts, kp[i]])
-                break
-            if len(chosen) >= n:
-                break
-    return np.asarray(chosen, dtype=np.int64)
+    cand = by_resp[keep[by_resp]]  # kept features, strongest first
+    c = cell[cand]
+    o = np.argsort(c, kind="stable")  # grouped by cell, strongest first within a cell
+    first = np.flatnonzero(np.r_[True, c[o][1:] != c[o][:-1]])
+    k_in_cell = np.arange(len(o)) - np.repeat(first, np.diff(np.r_[first, len(o)]))
+    k = np.empty(len(cand), dtype=np.int64)
+    k[o] = k_in_cell
+    outside = c == gx * gy
+    k[outside] = 0
+    prio = np.lexsort((rank[cand], k, outside))
+    return cand[prio[:n]].astype(np.int64)
 
 
 @dataclass(frozen=True)

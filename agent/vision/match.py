@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba as nb
 import numpy as np
 
 from agent.vision.features import FeatureSet, PcaBasis
@@ -40,26 +41,57 @@ def _empty() -> Matches:
     return Matches(z, z, np.zeros(0), np.zeros(0))
 
 
-def _select(d: np.ndarray, ratio: float, mutual: bool) -> Matches:
-    """Ratio test + mutual check on a ``(Nq, Nt)`` distance matrix."""
+@nb.njit(cache=True, nogil=True)
+def _scan(d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One pass over a ``(Nq, Nt)`` distance matrix (Nt >= 2): per row the nearest column,
+    its distance and the second-nearest distance; per column the nearest row (first index
+    on ties, like ``argmin``)."""
+    nq, nt = d.shape
+    best = np.empty(nq, np.int64)
+    first = np.empty(nq, d.dtype)
+    second = np.empty(nq, d.dtype)
+    col_best = np.zeros(nt, np.int64)
+    col_d = np.full(nt, np.inf, d.dtype)
+    for i in range(nq):
+        b0 = np.inf
+        b1 = np.inf
+        k0 = 0
+        for j in range(nt):
+            v = d[i, j]
+            if v < b0:
+                b1 = b0
+                b0 = v
+                k0 = j
+            elif v < b1:
+                b1 = v
+            if v < col_d[j]:
+                col_d[j] = v
+                col_best[j] = i
+        best[i] = k0
+        first[i] = b0
+        second[i] = b1
+    return best, first, second, col_best
+
+
+def _select(d: np.ndarray, ratio: float, mutual: bool, squared: bool = False) -> Matches:
+    """Ratio test + mutual check on a ``(Nq, Nt)`` distance matrix (``squared``: the
+    matrix holds squared distances; the returned distances and ratios are not squared)."""
     nq, nt = d.shape
     if nq == 0 or nt < 2:
         return _empty()
-    part = np.argpartition(d, 1, axis=1)[:, :2]
-    rows = np.arange(nq)
-    d0 = d[rows, part[:, 0]]
-    d1 = d[rows, part[:, 1]]
-    swap = d1 < d0
-    best = np.where(swap, part[:, 1], part[:, 0])
-    first = np.minimum(d0, d1)
-    second = np.maximum(d0, d1)
+    dd = np.ascontiguousarray(d, dtype=np.float64 if d.dtype == np.float64 else np.float32)
+    best, first, second, back = _scan(dd)
+    first = first.astype(np.float64)
+    second = second.astype(np.float64)
+    if squared:
+        first = np.sqrt(np.maximum(first, 0.0))
+        second = np.sqrt(np.maximum(second, 0.0))
     r = first / np.maximum(second, 1e-12)
     keep = r < ratio
     if mutual:
-        back = np.argmin(d, axis=0)
-        keep &= back[best] == rows
+        keep &= back[best] == np.arange(nq)
     q = np.flatnonzero(keep)
-    return Matches(q, best[q].astype(np.int64), first[q], r[q])
+    return Matches(q, best[q], first[q], r[q])
 
 
 def match_l2(query: np.ndarray, train: np.ndarray, *, ratio: float = 0.85,
@@ -70,7 +102,7 @@ def match_l2(query: np.ndarray, train: np.ndarray, *, ratio: float = 0.85,
     if q.ndim != 2 or t.ndim != 2 or (len(q) and len(t) and q.shape[1] != t.shape[1]):
         raise ValueError(f"descriptor shapes {q.shape} and {t.shape} do not match")
     d2 = (q * q).sum(1)[:, None] + (t * t).sum(1)[None, :] - 2.0 * (q @ t.T)
-    return _select(np.sqrt(np.maximum(d2, 0.0)), ratio, mutual)
+    return _select(d2, ratio, mutual, squared=True)
 
 
 def match_l2_candidates(query: np.ndarray, train: np.ndarray, *, k: int = 3,
