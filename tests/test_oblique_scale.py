@@ -77,3 +77,28 @@ def test_default_roi_puts_the_ground_first_for_forward_cameras() -> None:
     assert abs(up[1] * 240 - (120 + 160 * math.tan(math.radians(5.0)))) < 1e-9
     # camera 20 deg down: the horizon above the centre
     assert default_roi(K, (320, 240), 20.0, 0.0)[1] < 0.5
+
+
+def test_low_parallax_points_are_left_out() -> None:
+    """Distant ground (1.5-3 km: parallax under 1 px) has noise-level depths that spread
+    the ratios into the low quantile; a parallax floor keeps them out."""
+    m, n, R, t, own, nbr, base = _scene(np.random.default_rng(7), 0.0)
+    tn = float(np.linalg.norm(t))
+    rng = np.random.default_rng(8)
+    k = 300  # as many as 5x the near ground points: a distant-horizon view
+    X = np.column_stack([rng.uniform(1500, 3000, k), rng.uniform(-800, 800, k),
+                         np.full(k, 40.0)])  # H_i, flat ground 40 m below
+    Xc = X @ own.R_H_cam()
+    far = Xc / Xc[:, 2:3]
+    Xj = Xc @ R.T + t
+    far_n = Xj / Xj[:, 2:3] + np.column_stack([rng.normal(0, 0.3 / 160, (k, 2)),
+                                               np.zeros(k)])
+    mm, nn = np.vstack([m, far]), np.vstack([n, far_n])
+    par = 3.0 / 160.0  # 3 px
+    s_all = nadir_quantile_scale(mm, nn, R, t / tn, own, nbr, 0.1)
+    s_wide = nadir_quantile_scale(mm, nn, R, t / tn, own, nbr, 0.1, min_parallax_rad=par)
+    assert abs(s_wide - base) < 1e-6 * base
+    assert abs(s_all - base) > 0.05 * base
+    # fewer than 4 points pass: all points are used (no NaN)
+    assert math.isfinite(nadir_quantile_scale(mm, nn, R, t / tn, own, nbr, 0.2,
+                                              min_parallax_rad=1.0))

@@ -94,6 +94,7 @@ class PoseOptions:
     # (altitude / triangulated depth below the camera, both cameras) instead of a plane fit
     oblique_axis_deg: float = 45.0
     oblique_scale_quantile: float = 0.2
+    oblique_min_parallax_px: float = 4.0  # scale points need this parallax (px at fx)
     # oblique views: gravity-aware refinement (yaw + tilt with an IMU prior + direction with
     # a vertical prior from both altitudes) on inliers of decreasing thresholds
     upright_refine: bool = True
@@ -355,17 +356,28 @@ def triangulate_depths(m: np.ndarray, n: np.ndarray, R: np.ndarray, t: np.ndarra
 
 
 def nadir_quantile_scale(m: np.ndarray, n: np.ndarray, R: np.ndarray, t_unit: np.ndarray,
-                         own: ViewInfo, nbr: ViewInfo, quantile: float) -> float:
+                         own: ViewInfo, nbr: ViewInfo, quantile: float, *,
+                         min_parallax_rad: float = 0.0) -> float:
     """Baseline length (m) from matched rays without a plane model (oblique views).
 
     Each triangulated point's depth below each camera (baseline units) against that
     vehicle's altitude above ground gives one scale ratio per point and camera; points on
     trees (above the ground) give too large ratios, so a low ``quantile`` of all ratios is
-    taken (the ground points lowest below the cameras). NaN with fewer than 4 points."""
+    taken (the ground points lowest below the cameras). Points whose parallax (angle
+    between ``R m`` and ``n``) is below ``min_parallax_rad`` are left out when at least 4
+    others remain: their depth is mostly pixel noise, and noise spreads the ratios into the
+    low quantile. NaN with fewer than 4 points."""
     lam, mu = triangulate_depths(m, n, R, t_unit)
     hi = lam * (m @ (own.R_H_cam().T @ E3))
     hj = mu * (n @ (nbr.R_H_cam().T @ E3))
     ok = np.isfinite(hi) & np.isfinite(hj) & (lam > 0) & (mu > 0) & (hi > 0) & (hj > 0)
+    if min_parallax_rad > 0.0:
+        a = m @ R.T
+        cos_par = np.einsum("ij,ij->i", a, n) / (np.linalg.norm(a, axis=1)
+                                                 * np.linalg.norm(n, axis=1))
+        wide = ok & (cos_par < math.cos(min_parallax_rad))
+        if wide.sum() >= 4:
+            ok = wide
     if ok.sum() < 4:
         return math.nan
     ratios = np.concatenate([own.altitude_m / hi[ok], nbr.altitude_m / hj[ok]])
@@ -686,7 +698,9 @@ def _oblique_pose(best: _Candidate, s_plane: float, m: np.ndarray, n: np.ndarray
     baseline (m; the plane-fit scale ``s_plane`` when no quantile scale exists) and the
     refined direction's 1-sigma (rad; NaN when not refined)."""
     q = opts.oblique_scale_quantile
-    s = nadir_quantile_scale(m[best.inliers], n[best.inliers], best.R, best.t, own, nbr, q)
+    par = opts.oblique_min_parallax_px / float(own.K[0, 0])
+    s = nadir_quantile_scale(m[best.inliers], n[best.inliers], best.R, best.t, own, nbr, q,
+                             min_parallax_rad=par)
     if not (math.isfinite(s) and s > 0):
         s = s_plane
     if not opts.upright_refine:
@@ -701,7 +715,8 @@ def _oblique_pose(best: _Candidate, s_plane: float, m: np.ndarray, n: np.ndarray
         if ref is None:
             break
         inl = _sampson_px(ref.R, ref.t, m, n, float(own.K[0, 0])) < opts.threshold_px
-        s_new = nadir_quantile_scale(m[inl], n[inl], ref.R, ref.t, own, nbr, q)
+        s_new = nadir_quantile_scale(m[inl], n[inl], ref.R, ref.t, own, nbr, q,
+                                     min_parallax_rad=par)
         tilt, yaw = _tilt_and_yaw(ref.R, own, nbr)
         if not (math.isfinite(s_new) and s_new > 0) or tilt > opts.max_tilt_deg:
             break
