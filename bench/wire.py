@@ -109,14 +109,17 @@ def _frame(n: int, dim_kind: str, seq: int, rng: np.random.Generator, dim: int =
     elif dim_kind == "orb":
         dim = 32
     dt = np.int8 if dim_kind.startswith("rootsift_pca") else np.uint8
-    lo, hi = (-8, 8) if dim_kind == "rootsift_pca_i4" else (np.iinfo(dt).min, np.iinfo(dt).max + 1)
+    lo, hi = {"rootsift_pca_i4": (-8, 8), "rootsift_pca_b3": (-4, 4)}.get(
+        dim_kind, (np.iinfo(dt).min, np.iinfo(dt).max + 1))
+    packed = dim_kind == "rootsift_pca_b3"  # as agent.vision.features.make_feature_frame
     return FeatureFrame(
         sender=0, sequence=seq, stamp_us=10**12 + seq * 500_000, camera_id=0,
         intrinsics=(160.0, 160.0, 160.0, 120.0), width=320, height=240, mount_pitch_deg=90.0,
         altitude_m=20.0, roll_rad=0.01, pitch_rad=0.02, descriptor_kind=dim_kind,
         basis_id=123 if dim_kind.startswith("rootsift_pca") else 0,
-        keypoints_q=FeatureFrame.quantize_keypoints(rng.uniform(0, 239, (n, 2))),
-        descriptors=rng.integers(lo, hi, (n, dim), dtype=dt))
+        keypoints_q=FeatureFrame.quantize_keypoints(rng.uniform(0, 239, (n, 2)),
+                                                    4 if packed else 8),
+        descriptors=rng.integers(lo, hi, (n, dim), dtype=dt), packed_keypoints=packed)
 
 
 def _peak_window(times: np.ndarray, sizes: np.ndarray, window: float = 1.0) -> int:
@@ -166,7 +169,9 @@ def run_link(tcpdump: str, descriptor: str, features: int, rate_hz: float, secon
             time.sleep(1.0)  # let the capture start
             header = len(_frame(0, descriptor, 0, rng, dim).encode())
             full = len(_frame(features, descriptor, 0, rng, dim).encode())
-            fb = max(1, (full - header) // max(features, 1))
+            # bytes per feature (fractional for bit-packed forms; includes the few bytes of
+            # msgpack length growth, so slightly conservative)
+            fb = max(1.0, (full - header) / max(features, 1))
             # the feature stream gets the link budget less room for the 2 Hz status stream
             stream_budget = BUDGET - 300.0
             planner = FeatureRatePlanner(budget_bytes_per_s=stream_budget, header_bytes=header,
@@ -243,7 +248,7 @@ def fuzz(cases: int, seed: int = 99) -> dict[str, object]:
     rng = np.random.default_rng(seed)
     seeds = [_frame(n, k, 1, rng, 16).encode() for n, k in
              ((60, "rootsift_pca_i8"), (0, "rootsift_pca_i8"), (30, "orb"), (10, "sift_u8"),
-              (90, "rootsift_pca_i4"))]
+              (90, "rootsift_pca_i4"), (195, "rootsift_pca_b3"))]
     seeds.append(Status(1, 2, 3, "hold", 20.0, (0, 2), 0.5).encode())
     escaped = rejected = accepted = 0
     t0 = time.process_time()
