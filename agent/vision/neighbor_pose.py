@@ -27,8 +27,20 @@ Metric scale: the ground plane (from the homography, or robustly fitted to the E
 triangulated inliers) at a distance from each camera fixed by that vehicle's altitude above
 ground: two equations (one per vehicle) solved in least squares for the baseline length.
 Oblique (forward) views instead take a low quantile of per-point ratios altitude /
-triangulated depth below the camera (:func:`nadir_quantile_scale`): the ground they see is
-50-200 m away and mostly under trees, where a plane fit lands on the canopy.
+triangulated depth below the camera (:func:`nadir_quantile_scale`, points with under 4 px
+parallax left out): the ground they see is 50-200 m away and mostly under trees, where a
+plane fit lands on the canopy.
+
+Oblique views, direction: the chosen model is refined by :func:`upright_refine` (yaw, tilt
+with the IMU prior, neighbour direction with a vertical prior from both altitudes) on
+inlier sets of tightening thresholds. ``sigma_m`` there combines the refinement's
+direction covariance with a terrain term (see :class:`PoseOptions`).
+What limits forward views at 40 m (bench/fwd_diagnose.py, tuning worlds): the scale, even
+with the true pose, is off by the terrain height between the vehicle's nadir and the
+ground 50-200 m ahead (3-3.5 % median); the direction of a 3-15 m baseline seen against
+ground that far is weakly conditioned (t-dir ~1.4 deg with only true matches, 0.15 px
+noise), and the metric error the pair of them leaves is ~7 % even from the true matches.
+A camera pitched 30 deg down sees ground from ~17 m ahead: ~3 % there.
 """
 
 from __future__ import annotations
