@@ -1582,6 +1582,7 @@ class VisionLink:
             DEFAULT_FEATURES_PER_FRAME,
             ExtractorOptions,
             link_feature_bytes,
+            link_frame_bytes,
             load_basis,
         )
         from protocol.budget import FeatureRatePlanner
@@ -1600,9 +1601,11 @@ class VisionLink:
         probe = self._encode_probe()
         self.planner = FeatureRatePlanner(
             budget_bytes_per_s=m.link.budget_bytes_per_s * self.FEATURE_SHARE,
-            # the benchmarked default setting: bit-packed 1/4-px coordinates + 8 PCA dims at
-            # 3 bits per feature (bench/featurelink.py `sift_pca8x3b_195_2hz`)
+            # the benchmarked default setting: 1/4-px keypoints (y Rice-coded) + 8 PCA dims
+            # at 3 bits per feature (bench/featurelink.py `sift_pca8x3b_225_2hz`); the frame
+            # size bound covers the variable-length keypoint code
             header_bytes=probe, feature_bytes=link_feature_bytes(cam.width, cam.height),
+            frame_bytes=lambda n: link_frame_bytes(probe, n, cam.width, cam.height),
             target_rate_hz=cam.rate_hz, max_features=DEFAULT_FEATURES_PER_FRAME,
             min_features=20)
         self.own: deque[_OwnFrame] = deque(maxlen=6)
@@ -1664,7 +1667,7 @@ class VisionLink:
                          descriptor_kind=DEFAULT_DESCRIPTOR, basis_id=self.basis.basis_id,
                          keypoints_q=np.zeros((0, 2), np.uint16),
                          descriptors=np.zeros((0, DEFAULT_B3_DIM), np.int8),
-                         packed_keypoints=True)
+                         packed_keypoints=True, delta_y=True)
         return len(f.encode())
 
     def step(self) -> bool:

@@ -76,12 +76,17 @@ class Setting:
     dim: int = 32  # PCA dimensions sent (nested basis: any leading subset)
     # selection priority region; None = agent.vision.features.default_roi (per camera)
     roi: tuple[float, float, float, float] | None = None
+    # keypoints as Rice-coded y differences (None = make_feature_frame's default: on for
+    # rootsift_pca_b3); False = fixed-width keypoints for comparison
+    delta_y: bool | None = None
 
 
 SETTINGS: dict[str, Setting] = {
-    # default: 8 PCA dims x 3 bits + 1/4-px bit-packed keypoints (45 bits per feature)
-    "sift_pca8x3b_195_2hz": Setting("rootsift_pca_b3", 195, 2.0, 8),
-    "sift_pca8x3b_400_2hz": Setting("rootsift_pca_b3", 400, 2.0, 8),
+    # default: 8 PCA dims x 3 bits + 1/4-px keypoints, y Rice-coded (~39 bits per feature)
+    "sift_pca8x3b_225_2hz": Setting("rootsift_pca_b3", 225, 2.0, 8),
+    "sift_pca8x3b_480_2hz": Setting("rootsift_pca_b3", 480, 2.0, 8),
+    # the same with fixed-width 1/4-px keypoints (11 + 10 bits, 45 bits per feature)
+    "sift_pca8x3b_fixkp_195_2hz": Setting("rootsift_pca_b3", 195, 2.0, 8, delta_y=False),
     "sift_pca8x4b_135_2hz": Setting("rootsift_pca_i4", 135, 2.0, 8),
     "sift_pca8x4b_285_2hz": Setting("rootsift_pca_i4", 285, 2.0, 8),
     "sift_pca16x4b_90_2hz": Setting("rootsift_pca_i4", 90, 2.0, 16),
@@ -93,7 +98,7 @@ SETTINGS: dict[str, Setting] = {
     "sift_u8_16_2hz": Setting("sift_u8", 16, 2.0),
     "orb_120_1hz": Setting("orb", 120, 1.0),
 }
-DEFAULT = "sift_pca8x3b_195_2hz"
+DEFAULT = "sift_pca8x3b_225_2hz"
 
 
 @dataclass(frozen=True)
@@ -174,7 +179,7 @@ def encode_frame(fs: FeatureSet, setting: Setting, view: ViewInfo, seq: int = 0)
         fs, setting.features, sender=1, sequence=seq, stamp_us=view.stamp_us, K=view.K,
         mount_pitch_deg=view.mount_pitch_deg, altitude_m=view.altitude_m,
         roll_rad=view.roll_rad, pitch_rad=view.pitch_rad, descriptor=setting.descriptor,
-        dim=setting.dim, roi=setting.roi)
+        dim=setting.dim, roi=setting.roi, delta_y=setting.delta_y)
     return frame.encode()  # type: ignore[attr-defined]
 
 

@@ -38,6 +38,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from agent.vision.features import link_frame_bytes  # noqa: E402
 from deploy.bandwidth import LinkProfiler  # noqa: E402
 from protocol.budget import LOOPBACK_MSS, FeatureRatePlanner  # noqa: E402
 from protocol.errors import DecodeError  # noqa: E402
@@ -112,14 +113,17 @@ def _frame(n: int, dim_kind: str, seq: int, rng: np.random.Generator, dim: int =
     lo, hi = {"rootsift_pca_i4": (-8, 8), "rootsift_pca_b3": (-4, 4)}.get(
         dim_kind, (np.iinfo(dt).min, np.iinfo(dt).max + 1))
     packed = dim_kind == "rootsift_pca_b3"  # as agent.vision.features.make_feature_frame
+    kp = rng.uniform(0, 239, (n, 2))
+    if packed:  # Rice-coded y: ascending y
+        kp = kp[np.argsort(kp[:, 1])]
     return FeatureFrame(
         sender=0, sequence=seq, stamp_us=10**12 + seq * 500_000, camera_id=0,
         intrinsics=(160.0, 160.0, 160.0, 120.0), width=320, height=240, mount_pitch_deg=90.0,
         altitude_m=20.0, roll_rad=0.01, pitch_rad=0.02, descriptor_kind=dim_kind,
         basis_id=123 if dim_kind.startswith("rootsift_pca") else 0,
-        keypoints_q=FeatureFrame.quantize_keypoints(rng.uniform(0, 239, (n, 2)),
-                                                    4 if packed else 8),
-        descriptors=rng.integers(lo, hi, (n, dim), dtype=dt), packed_keypoints=packed)
+        keypoints_q=FeatureFrame.quantize_keypoints(kp, 4 if packed else 8),
+        descriptors=rng.integers(lo, hi, (n, dim), dtype=dt), packed_keypoints=packed,
+        delta_y=packed)
 
 
 def _peak_window(times: np.ndarray, sizes: np.ndarray, window: float = 1.0) -> int:
@@ -177,7 +181,10 @@ def run_link(tcpdump: str, descriptor: str, features: int, rate_hz: float, secon
             planner = FeatureRatePlanner(budget_bytes_per_s=stream_budget, header_bytes=header,
                                          feature_bytes=fb, target_rate_hz=rate_hz,
                                          max_features=features, min_features=min(20, features),
-                                         mss=LOOPBACK_MSS)
+                                         mss=LOOPBACK_MSS, frame_bytes=(
+                                             (lambda k: link_frame_bytes(header, k, 320, 240,
+                                                                         descriptor, dim))
+                                             if descriptor == "rootsift_pca_b3" else None))
             t0 = time.monotonic()
             seq = 0
             next_f = t0

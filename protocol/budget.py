@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 
 ZENOH_FRAME_BYTES = 11
@@ -129,11 +130,15 @@ class FeatureRatePlanner:
     budget_bytes_per_s: the stream's share of the link, in estimated wire bytes per second;
     guard_s: transmit-jitter guard of the bucket (see :class:`TokenBucket`); the plan keeps
     the mean rate within ``budget * window / (window + guard)`` so the guard never throttles.
+    frame_bytes: optional ``n -> payload bytes`` upper bound of a frame with ``n`` features
+    (variable-length keypoint codes: ``agent.vision.features.link_frame_bytes``); when given
+    it replaces ``header_bytes + n * feature_bytes``.
     """
 
     def __init__(self, *, budget_bytes_per_s: float, header_bytes: int, feature_bytes: float,
                  target_rate_hz: float = 2.0, max_features: int = 60, min_features: int = 20,
-                 mss: int = DEFAULT_MSS, window_s: float = 1.0, guard_s: float = 0.1) -> None:
+                 mss: int = DEFAULT_MSS, window_s: float = 1.0, guard_s: float = 0.1,
+                 frame_bytes: Callable[[int], int] | None = None) -> None:
         if min_features < 1 or max_features < min_features:
             raise ValueError("need 1 <= min_features <= max_features")
         if target_rate_hz <= 0:
@@ -143,6 +148,7 @@ class FeatureRatePlanner:
         if feature_bytes <= 0:
             raise ValueError("feature_bytes must be > 0")
         self.feature_bytes = float(feature_bytes)
+        self.frame_bytes = frame_bytes
         self.target_rate_hz = float(target_rate_hz)
         self.max_features = int(max_features)
         self.min_features = int(min_features)
@@ -156,6 +162,8 @@ class FeatureRatePlanner:
         """Estimated wire bytes of one frame with ``n`` features (a few bytes of msgpack
         length prefixes are covered by the 3-byte allowance; bit-packed blobs pad to whole
         bytes: one more byte when ``feature_bytes`` is fractional)."""
+        if self.frame_bytes is not None:
+            return wire_bytes(int(self.frame_bytes(n)), mss=self.mss)
         fb = self.feature_bytes
         body = math.ceil(n * fb - 1e-9) + (0 if fb.is_integer() else 1)
         return wire_bytes(self.header_bytes + body + 3, mss=self.mss)

@@ -179,6 +179,11 @@ BIT_PACKED_KINDS = {5: 3}
 #: FeatureFrame flags bit: keypoints are sent at 1/4 px, bit-packed with
 #: ``bit_length(4 * width)`` bits for x and ``bit_length(4 * height)`` for y
 FLAG_PACKED_KEYPOINTS = 1
+#: FeatureFrame flags bit (with :data:`FLAG_PACKED_KEYPOINTS`): keypoints in ascending y,
+#: y sent as Rice-coded differences (:func:`pack_keypoints_rice`, ~15 bits per keypoint at
+#: 320x240 with ~200 features instead of 21)
+FLAG_DELTA_Y = 2
+VALID_FLAGS = (0, FLAG_PACKED_KEYPOINTS, FLAG_PACKED_KEYPOINTS | FLAG_DELTA_Y)
 
 
 def pack_nibbles(codes: np.ndarray) -> bytes:
@@ -235,15 +240,108 @@ def packed_keypoint_bits(width: int, height: int) -> tuple[int, int]:
     return (4 * int(width)).bit_length(), (4 * int(height)).bit_length()
 
 
+def rice_k(n: int, height: int) -> int:
+    """Rice parameter of the y differences of ``n`` sorted 1/4-px keypoints in an image of
+    ``height`` px: ``floor(log2(4 height / n))`` (0 when n >= 4 height), so the quotients
+    of all differences sum to at most ``4 height >> k < 2 n``."""
+    if n <= 0:
+        return 0
+    return max(0, (4 * int(height) // int(n)).bit_length() - 1)
+
+
+def rice_keypoint_bits_max(n: int, width: int, height: int) -> int:
+    """Most bits :func:`pack_keypoints_rice` can take for ``n`` keypoints (before padding)."""
+    if n <= 0:
+        return 0
+    k = rice_k(n, height)
+    return n * (packed_keypoint_bits(width, height)[0] + k + 1) + ((4 * int(height)) >> k)
+
+
+def pack_keypoints_rice(kq4: np.ndarray, width: int, height: int) -> bytes:
+    """``(N, 2)`` 1/4-px keypoints, ascending y, -> bit stream: N fixed-width records
+    (x in ``bit_length(4 width)`` bits, the low ``k`` bits of the y difference to the
+    previous keypoint (first: to 0)), then the high parts of the differences in unary
+    (that many 1 bits, then a 0), zero padding to a byte. k = :func:`rice_k`."""
+    kq = np.asarray(kq4, dtype=np.int64).reshape(-1, 2)
+    n = len(kq)
+    if n == 0:
+        return b""
+    bx = packed_keypoint_bits(width, height)[0]
+    x, y = kq[:, 0], kq[:, 1]
+    if x.min() < 0 or x.max() > 4 * width or y.min() < 0 or y.max() > 4 * height:
+        raise ValueError("keypoints outside the image")
+    d = np.diff(y, prepend=0)
+    if d.min() < 0:
+        raise ValueError("keypoints must be in ascending y order")
+    k = rice_k(n, height)
+    fixed = [(x[:, None] >> np.arange(bx - 1, -1, -1)) & 1]
+    if k:
+        fixed.append((d[:, None] >> np.arange(k - 1, -1, -1)) & 1)
+    q = d >> k
+    unary = np.ones(int(q.sum()) + n, dtype=np.uint8)
+    unary[np.cumsum(q + 1) - 1] = 0
+    bits = np.concatenate([np.concatenate(fixed, axis=1).astype(np.uint8).ravel(), unary])
+    return np.packbits(bits).tobytes()
+
+
+def unpack_keypoints_rice(data: bytes, n: int, width: int, height: int) -> np.ndarray:
+    """Inverse of :func:`pack_keypoints_rice`: ``(n, 2)`` int64 1/4-px keypoints. ValueError
+    unless ``data`` is exactly that stream (minimal length, zero padding, inside the image)."""
+    if n == 0:
+        if len(data):
+            raise ValueError("keypoint bytes for zero features")
+        return np.zeros((0, 2), dtype=np.int64)
+    if len(data) * 8 > rice_keypoint_bits_max(n, width, height) + 7:
+        raise ValueError(f"{len(data)} bytes > the most {n} keypoints can take")
+    bx = packed_keypoint_bits(width, height)[0]
+    k = rice_k(n, height)
+    bits = np.unpackbits(np.frombuffer(data, dtype=np.uint8))
+    nf = n * (bx + k)
+    if len(bits) < nf + n:
+        raise ValueError("keypoint stream too short")
+    rec = bits[:nf].reshape(n, bx + k).astype(np.int64)
+    x = rec[:, :bx] @ (1 << np.arange(bx - 1, -1, -1))
+    low = rec[:, bx:] @ (1 << np.arange(k - 1, -1, -1)) if k else np.zeros(n, np.int64)
+    zeros = np.flatnonzero(bits[nf:] == 0)
+    if len(zeros) < n:
+        raise ValueError("unterminated unary code")
+    ends = zeros[:n]
+    used = nf + int(ends[-1]) + 1
+    if len(data) != (used + 7) // 8 or bits[used:].any():
+        raise ValueError("keypoint stream length or padding is wrong")
+    q = np.diff(ends, prepend=-1) - 1
+    y = np.cumsum((q << k) + low)
+    if x.max() > 4 * width or y.max() > 4 * height:
+        raise ValueError("keypoint outside the image")
+    return np.column_stack([x, y])
+
+
 def feature_bits(descriptor_kind: str, dim: int, width: int, height: int,
                  packed_keypoints: bool) -> int:
     """Bits one feature adds to a FeatureFrame (keypoint + descriptor), before the byte
-    padding of each blob (at most 7 bits each)."""
+    padding of each blob (at most 7 bits each); fixed-width keypoint forms only (for
+    :attr:`FeatureFrame.delta_y` frames see :func:`frame_payload_bytes_max`)."""
     code = DESCRIPTOR_CODES[descriptor_kind]
     kp = sum(packed_keypoint_bits(width, height)) if packed_keypoints else 32
     if code in BIT_PACKED_KINDS:
         return kp + BIT_PACKED_KINDS[code] * dim
     return kp + (4 * dim if code in PACKED_KINDS else 8 * dim)
+
+
+def frame_payload_bytes_max(header_bytes: int, n: int, descriptor_kind: str, dim: int,
+                            width: int, height: int, packed_keypoints: bool,
+                            delta_y: bool = False) -> int:
+    """Upper bound of the encoded size of a FeatureFrame with ``n`` features whose
+    zero-feature encoding is ``header_bytes`` long: blob bits rounded up to bytes, plus 3
+    bytes of msgpack length growth (count and both blob lengths)."""
+    if n <= 0:
+        return int(header_bytes)
+    if delta_y:
+        kp_bits = rice_keypoint_bits_max(n, width, height)
+    else:
+        kp_bits = n * (sum(packed_keypoint_bits(width, height)) if packed_keypoints else 32)
+    desc_bits = n * (feature_bits(descriptor_kind, dim, width, height, False) - 32)
+    return int(header_bytes) + (kp_bits + 7) // 8 + (desc_bits + 7) // 8 + 3
 
 
 DESCRIPTOR_CODES = {name: code for code, (name, _, _) in DESCRIPTOR_KINDS.items()}
@@ -272,6 +370,8 @@ class FeatureFrame:
     packed_keypoints: keypoints go on the wire at 1/4 px, bit-packed
         (:func:`packed_keypoint_bits`: 21 bits at 320x240 instead of 32; flag
         :data:`FLAG_PACKED_KEYPOINTS`); ``keypoints_q`` stays in 1/8 px and must then be even.
+    delta_y: (with packed_keypoints) features are in ascending y and y goes on the wire
+        as Rice-coded differences (:func:`pack_keypoints_rice`; flag :data:`FLAG_DELTA_Y`).
     ``rootsift_pca_b3`` descriptors are 3-bit codes in [-4, 3] sent as a bit stream.
     """
 
@@ -295,6 +395,7 @@ class FeatureFrame:
     descriptors: np.ndarray
     keyframe_id: int = 0
     packed_keypoints: bool = False
+    delta_y: bool = False
 
     @property
     def n(self) -> int:
@@ -340,7 +441,12 @@ class FeatureFrame:
             if kp.size and (np.any(kp % 2) or int(kp[:, 0].max()) > 8 * self.width
                             or int(kp[:, 1].max()) > 8 * self.height):
                 raise ValueError("packed keypoints must be even 1/8-px values inside the image")
-            kp_blob = pack_bits(kp // 2, packed_keypoint_bits(self.width, self.height))
+            if self.delta_y:
+                kp_blob = pack_keypoints_rice(kp // 2, self.width, self.height)
+            else:
+                kp_blob = pack_bits(kp // 2, packed_keypoint_bits(self.width, self.height))
+        elif self.delta_y:
+            raise ValueError("delta_y needs packed_keypoints")
         else:
             kp_blob = kp.tobytes()
         if kind in BIT_PACKED_KINDS:
@@ -359,7 +465,8 @@ class FeatureFrame:
             float(self.mount_pitch_deg), float(self.altitude_m), float(self.roll_rad),
             float(self.pitch_rad), [kind, int(self.basis_id), dim], int(self.keyframe_id),
             int(kp.shape[0]), kp_blob, desc_blob,
-            FLAG_PACKED_KEYPOINTS if self.packed_keypoints else 0,
+            (FLAG_PACKED_KEYPOINTS if self.packed_keypoints else 0)
+            | (FLAG_DELTA_Y if self.delta_y else 0),
         ])
         if len(data) > MAX_MESSAGE_BYTES:
             raise ValueError(f"encoded frame is {len(data)} bytes > {MAX_MESSAGE_BYTES}")
@@ -400,11 +507,15 @@ class FeatureFrame:
             raise DecodeError("inconsistent", f"{kname} has dimension {fixed_dim}, got {dim}")
         keyframe = check_int(f[11], "keyframe_id", 0, U32_MAX)
         n = check_int(f[12], "feature count", 0, MAX_FEATURES)
-        flags = check_int(f[15], "flags", 0, FLAG_PACKED_KEYPOINTS)
+        flags = check_int(f[15], "flags", 0, max(VALID_FLAGS))
+        if flags not in VALID_FLAGS:
+            raise DecodeError("inconsistent", f"flags {flags}: delta_y needs packed keypoints")
         kp_packed = bool(flags & FLAG_PACKED_KEYPOINTS)
+        delta_y = bool(flags & FLAG_DELTA_Y)
         kp_widths = packed_keypoint_bits(w, h)
         kpb = check_bytes(f[13], "keypoints",
-                          length=(n * sum(kp_widths) + 7) // 8 if kp_packed else 4 * n)
+                          length=None if delta_y else
+                          (n * sum(kp_widths) + 7) // 8 if kp_packed else 4 * n)
         packed = kind in PACKED_KINDS
         if packed and dim % 2:
             raise DecodeError("inconsistent", f"{kname} needs an even dimension, got {dim}")
@@ -413,7 +524,9 @@ class FeatureFrame:
                          n * dim // 2 if packed else n * dim)
         if kp_packed:
             try:
-                kp = (unpack_bits(kpb, n, kp_widths) * 2).astype(np.uint16)
+                kp = (unpack_keypoints_rice(kpb, n, w, h) if delta_y else
+                      unpack_bits(kpb, n, kp_widths)) * 2
+                kp = kp.astype(np.uint16)
             except ValueError as exc:
                 raise DecodeError("inconsistent", f"keypoints: {exc}") from None
         else:
@@ -433,7 +546,7 @@ class FeatureFrame:
                    intrinsics=(fx, fy, cx, cy), width=w, height=h, mount_pitch_deg=mount,
                    altitude_m=alt, roll_rad=roll, pitch_rad=pitch, descriptor_kind=kname,
                    basis_id=basis, keypoints_q=kp, descriptors=desc, keyframe_id=keyframe,
-                   packed_keypoints=kp_packed)
+                   packed_keypoints=kp_packed, delta_y=delta_y)
 
     def same_as(self, other: FeatureFrame) -> bool:
         """Field-wise equality, arrays by value (floats compared at float32 precision)."""
@@ -451,6 +564,7 @@ class FeatureFrame:
             and self.descriptor_kind == other.descriptor_kind
             and self.basis_id == other.basis_id and self.keyframe_id == other.keyframe_id
             and self.packed_keypoints == other.packed_keypoints
+            and self.delta_y == other.delta_y
             and np.array_equal(self.keypoints_q, other.keypoints_q)
             and np.array_equal(np.asarray(self.descriptors), np.asarray(other.descriptors))
         )

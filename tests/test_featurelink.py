@@ -15,6 +15,7 @@ from agent.vision.features import (
     DEFAULT_DESCRIPTOR,
     DEFAULT_FEATURES_PER_FRAME,
     link_feature_bytes,
+    link_frame_bytes,
     make_feature_frame,
 )
 from agent.vision.neighbor_pose import (
@@ -195,32 +196,36 @@ def test_default_setting_plan_fits_half_the_link() -> None:
     fs = fl.FeatureSet(np.zeros((0, 2)), np.zeros((0, 128), np.float32), np.zeros(0),
                        np.zeros(0), "sift", (320, 240))
     header = len(fl.encode_frame(fs, s, ViewInfo(K, 0.0, 0.0, 90.0, 20.0)))
+    assert s.descriptor == DEFAULT_DESCRIPTOR and s.features == DEFAULT_FEATURES_PER_FRAME == 225
     fb = link_feature_bytes(320, 240, s.descriptor, s.dim)
-    assert fb == 45 / 8 and s.descriptor == DEFAULT_DESCRIPTOR
-    assert s.features == DEFAULT_FEATURES_PER_FRAME == 195
-    mean = FeatureRatePlanner(budget_bytes_per_s=2500, header_bytes=header,
-                              feature_bytes=fb, target_rate_hz=2.0,
-                              max_features=s.features, guard_s=0.0).plan()
+
+    def planner(budget: float, hdr: int, guard_s: float = 0.0) -> FeatureRatePlanner:
+        return FeatureRatePlanner(budget_bytes_per_s=budget, header_bytes=hdr, feature_bytes=fb,
+                                  target_rate_hz=2.0, max_features=s.features, guard_s=guard_s,
+                                  frame_bytes=lambda n: link_frame_bytes(hdr, n, 320, 240))
+
+    mean = planner(2500, header).plan()
     assert mean.features == s.features and mean.rate_hz >= 2.0
     assert mean.wire_bytes_per_s <= 2500
-    # the planner's size bound holds for real frames (worst-case header: large ids/stamps)
+    # the planner's size bound holds for real frames, tightly, even with the worst-case
+    # header (largest ids and stamps), and still fits 2.5 KB/s at 2 Hz
     rng = np.random.default_rng(0)
-    full = fl.FeatureSet(rng.uniform(0, 319, (400, 2)), rng.random((400, 128), np.float32),
+    kp = np.column_stack([rng.uniform(0, 320, 400), rng.uniform(0, 240, 400)])
+    full = fl.FeatureSet(kp, rng.random((400, 128), np.float32),
                          rng.random(400, np.float32), np.ones(400, np.float32), "sift",
                          (320, 240))
-    big = make_feature_frame(full, s.features, sender=65535, sequence=2**32 - 1,
-                             stamp_us=2**62, K=K, mount_pitch_deg=90.0, altitude_m=20.0,
-                             roll_rad=0.0, pitch_rad=0.0).encode()  # type: ignore[attr-defined]
-    probe = make_feature_frame(full, 0, sender=65535, sequence=2**32 - 1, stamp_us=2**62, K=K,
-                               mount_pitch_deg=90.0, altitude_m=20.0, roll_rad=0.0,
-                               pitch_rad=0.0).encode()  # type: ignore[attr-defined]
-    worst = FeatureRatePlanner(budget_bytes_per_s=2500, header_bytes=len(probe),
-                               feature_bytes=fb, max_features=400, guard_s=0.0)
-    assert wire_bytes(len(big)) <= worst.frame_wire(s.features) <= wire_bytes(len(big)) + 2
+    kw = dict(sender=65535, sequence=2**32 - 1, stamp_us=2**62, K=K, mount_pitch_deg=90.0,
+              altitude_m=20.0, roll_rad=0.0, pitch_rad=0.0)
+    big = make_feature_frame(full, s.features, **kw).encode()  # type: ignore[attr-defined]
+    probe = make_feature_frame(full, 0, **kw).encode()  # type: ignore[attr-defined]
+    worst = planner(2500, len(probe))
+    bound = worst.frame_wire(s.features)
+    assert wire_bytes(len(big)) <= bound <= wire_bytes(len(big)) + 16 and 2 * bound <= 2500
+    for n in (1, 20, 100, 400):  # the bound holds at every count
+        data = make_feature_frame(full, n, **kw).encode()  # type: ignore[attr-defined]
+        assert len(data) <= link_frame_bytes(len(probe), n, 320, 240)
     # on a 5 KB/s link less a status share, with the 0.1 s transmit-jitter guard
-    link = FeatureRatePlanner(budget_bytes_per_s=4700, header_bytes=header,
-                              feature_bytes=fb, target_rate_hz=2.0,
-                              max_features=s.features).plan()
+    link = planner(4700, header, guard_s=0.1).plan()
     assert link.features == s.features and link.rate_hz >= 2.0
 
 

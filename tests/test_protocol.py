@@ -19,13 +19,16 @@ from protocol.messages import (
     decode_counted,
     feature_bits,
     pack_bits,
+    pack_keypoints_rice,
     pack_message,
+    rice_keypoint_bits_max,
     unpack_bits,
+    unpack_keypoints_rice,
 )
 
 
 def make_frame(n: int = 50, seed: int = 0, kind: str = "rootsift_pca_i8",
-               packed_keypoints: bool = False) -> FeatureFrame:
+               packed_keypoints: bool = False, delta_y: bool = False) -> FeatureFrame:
     rng = np.random.default_rng(seed)
     dim, dt = {"rootsift_pca_i8": (32, np.int8), "orb": (32, np.uint8),
                "sift_u8": (128, np.uint8), "rootsift_pca_i4": (16, np.int8),
@@ -33,16 +36,17 @@ def make_frame(n: int = 50, seed: int = 0, kind: str = "rootsift_pca_i8",
     info = np.iinfo(dt)
     lo, hi = {"rootsift_pca_i4": (-8, 8), "rootsift_pca_b3": (-4, 4)}.get(
         kind, (info.min, info.max + 1))
+    kp = np.column_stack([rng.uniform(0, 320, n), rng.uniform(0, 240, n)])
+    if delta_y:
+        kp = kp[np.argsort(kp[:, 1])]
     return FeatureFrame(
         sender=3, sequence=12345, stamp_us=1_700_000_123_456, camera_id=0,
         intrinsics=(160.0, 160.0, 160.0, 120.0), width=320, height=240,
         mount_pitch_deg=90.0, altitude_m=20.25, roll_rad=0.0123, pitch_rad=-0.031,
         descriptor_kind=kind, basis_id=0xBEEF if kind == "rootsift_pca_i8" else 0,
-        keypoints_q=FeatureFrame.quantize_keypoints(
-            np.column_stack([rng.uniform(0, 320, n), rng.uniform(0, 240, n)]),
-            4 if packed_keypoints else 8),
+        keypoints_q=FeatureFrame.quantize_keypoints(kp, 4 if packed_keypoints else 8),
         descriptors=rng.integers(lo, hi, (n, dim), dtype=dt), keyframe_id=4,
-        packed_keypoints=packed_keypoints)
+        packed_keypoints=packed_keypoints, delta_y=delta_y)
 
 
 def valid_messages() -> list[bytes]:
@@ -51,21 +55,23 @@ def valid_messages() -> list[bytes]:
         make_frame(10, 2, "sift_u8").encode(), make_frame(90, 3, "rootsift_pca_i4").encode(),
         make_frame(60, 4, "rootsift_pca_b3", packed_keypoints=True).encode(),
         make_frame(7, 5, "rootsift_pca_i4", packed_keypoints=True).encode(),
+        make_frame(225, 6, "rootsift_pca_b3", packed_keypoints=True, delta_y=True).encode(),
+        make_frame(3, 7, "rootsift_pca_b3", packed_keypoints=True, delta_y=True).encode(),
         Status(2, 7, 99, "formation", 19.5, (0, 1), 0.25, 0).encode(),
         Command(0xFFFF, 3, 123, "takeoff", -1, {"altitude_m": 20.0}).encode(),
         Ack(1, 4, 124, 3, True, "").encode(),
     ]
 
 
-@pytest.mark.parametrize("packed", [False, True])
+@pytest.mark.parametrize("coding", ["u16", "packed", "delta_y"])
 @pytest.mark.parametrize("kind", ["rootsift_pca_i8", "orb", "sift_u8", "rootsift_pca_i4",
                                   "rootsift_pca_b3"])
-def test_feature_frame_round_trip(kind: str, packed: bool) -> None:
-    f = make_frame(60, 5, kind, packed_keypoints=packed)
+def test_feature_frame_round_trip(kind: str, coding: str) -> None:
+    f = make_frame(60, 5, kind, packed_keypoints=coding != "u16", delta_y=coding == "delta_y")
     data = f.encode()
     g = FeatureFrame.decode(data)
     assert g.same_as(f) and isinstance(decode(data), FeatureFrame)
-    assert g.packed_keypoints == packed
+    assert g.packed_keypoints == (coding != "u16") and g.delta_y == (coding == "delta_y")
     assert np.allclose(g.keypoints_px(), f.keypoints_q / 8.0)
     assert g.K()[0, 0] == 160.0
 
@@ -117,7 +123,7 @@ def test_packed_forms_reject_bad_blobs_and_encoders_refuse_bad_values() -> None:
             FeatureFrame.decode(bad)
         assert info.value.reason == reason
     with pytest.raises(DecodeError) as info:
-        FeatureFrame.decode(_mutate_fields(good, 17, 2))  # unknown flag bit
+        FeatureFrame.decode(_mutate_fields(good, 17, 4))  # unknown flag bit
     assert info.value.reason == "range"
     with pytest.raises(DecodeError) as info:  # keypoints beyond the image (all bits set)
         FeatureFrame.decode(_mutate_fields(good, 15, b"\xff" * 52 + b"\xf0"))
@@ -130,6 +136,39 @@ def test_packed_forms_reject_bad_blobs_and_encoders_refuse_bad_values() -> None:
     assert np.array_equal(unpack_bits(pack_bits(v, (10, 2)), 2, (10, 2)), v)
     with pytest.raises(ValueError):
         pack_bits(np.array([[4]]), (2,))
+
+
+@pytest.mark.parametrize("n", [1, 2, 17, 225, 960, 1024])
+def test_rice_coded_keypoints_round_trip_within_the_bound(n: int) -> None:
+    rng = np.random.default_rng(n)
+    kq = np.column_stack([rng.integers(0, 1281, n), np.sort(rng.integers(0, 961, n))])
+    if n == 2:
+        kq[:] = [[1280, 960], [0, 960]]  # corner, equal y, largest first difference
+    data = pack_keypoints_rice(kq, 320, 240)
+    assert len(data) * 8 <= rice_keypoint_bits_max(n, 320, 240) + 7
+    assert np.array_equal(unpack_keypoints_rice(data, n, 320, 240), kq)
+    if n == 225:  # ~15 bits per keypoint instead of 21 (fixed width) or 32 (uint16)
+        assert len(data) * 8 / n < 16.0
+    with pytest.raises(ValueError):
+        pack_keypoints_rice(kq[::-1] if n > 2 else kq + [0, 961], 320, 240)
+
+
+def test_rice_coded_keypoints_reject_malformed_streams() -> None:
+    f = make_frame(40, 8, "rootsift_pca_b3", packed_keypoints=True, delta_y=True)
+    good = f.encode()
+    blob = msgpack.unpackb(good, raw=False)[15]
+    for bad in (blob + b"\x00", blob[:-1], b"", b"\xff" * len(blob), blob[:-1] + bytes(
+            [blob[-1] | 1]) if blob[-1] & 1 == 0 else blob + b"\x80"):
+        with pytest.raises(DecodeError) as info:
+            FeatureFrame.decode(_mutate_fields(good, 15, bad))
+        assert info.value.reason == "inconsistent"
+    with pytest.raises(DecodeError) as info:  # delta_y without packed keypoints
+        FeatureFrame.decode(_mutate_fields(good, 17, 2))
+    assert info.value.reason == "inconsistent"
+    with pytest.raises(ValueError):  # an encoder refuses unsorted keypoints
+        FeatureFrame(**{**f.__dict__, "keypoints_q": f.keypoints_q[::-1].copy()}).encode()
+    with pytest.raises(ValueError):
+        FeatureFrame(**{**f.__dict__, "packed_keypoints": False}).encode()
 
 
 def test_keypoint_quantisation_is_eighth_pixel() -> None:

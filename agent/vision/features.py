@@ -35,13 +35,14 @@ DEFAULT_CODE_DIM = 12
 #: feature), 135 features per frame, 2 Hz: <= 2.5 KB/s per link (bench/featurelink.py; at
 #: the same bytes, 135 x 8 dims beat 90 x 16 dims and 108 x 12 on both camera setups)
 DEFAULT_I4_DIM = 8
-#: the default link setting (bench/featurelink.py ``sift_pca8x3b_195_2hz``): 8 PCA dimensions
-#: at 3 bits and 1/4-px bit-packed keypoints, 45 bits per feature at 320x240, 195 features
-#: per frame at 2 Hz <= 2.5 KB/s per link. At the same bytes it gives ~45 % more correct
-#: matches than 135 x 8 dims x 4 bits with 16-bit 1/8-px coordinates (tuning seeds 3001/3002)
+#: the default link setting (bench/featurelink.py ``sift_pca8x3b_225_2hz``): 8 PCA dimensions
+#: at 3 bits, keypoints at 1/4 px (x in 11 bits, y as Rice-coded differences in ascending y:
+#: ~39 bits per feature at 320x240), 225 features per frame at 2 Hz <= 2.5 KB/s per link.
+#: On the tuning seeds (3001-3004) it gives ~65 % more correct matches than the previous
+#: 135 x 8 dims x 4 bits with 16-bit 1/8-px coordinates at the same bytes
 DEFAULT_DESCRIPTOR = "rootsift_pca_b3"
 DEFAULT_B3_DIM = 8
-DEFAULT_FEATURES_PER_FRAME = 195
+DEFAULT_FEATURES_PER_FRAME = 225
 #: 4-bit code step in standard deviations of each PCA output (+-7 levels cover +-2 sigma)
 I4_STEP_SIGMA = 2.0 / 7.0
 #: 3-bit code step in standard deviations: Max's (1960) optimal uniform 8-level quantiser of
@@ -324,14 +325,16 @@ def make_feature_frame(fs: FeatureSet, n: int, *, sender: int, sequence: int, st
                        descriptor: str = DEFAULT_DESCRIPTOR, dim: int | None = None,
                        basis: PcaBasis | None = None,
                        roi: tuple[float, float, float, float] | None = None,
-                       packed_keypoints: bool | None = None) -> object:
+                       packed_keypoints: bool | None = None,
+                       delta_y: bool | None = None) -> object:
     """The sender's side of the link: pick ``n`` spread features of ``fs`` and build a
     :class:`protocol.messages.FeatureFrame` (default: the benchmark's default setting,
     8 PCA dimensions at 3 bits with bit-packed 1/4-px keypoints). ``K`` (3, 3) px;
     attitude/altitude as in the frame. ``dim``: PCA dimensions sent (None = 8).
     ``roi`` (see :func:`grid_select`); None = :func:`default_roi` (ground below the
     horizon first for a forward camera, the whole image for a downward one).
-    ``packed_keypoints`` None = True for ``rootsift_pca_b3`` only."""
+    ``packed_keypoints`` None = True for ``rootsift_pca_b3`` only; ``delta_y`` None = the
+    same as packed_keypoints (features then go in ascending y, Rice-coded y differences)."""
     from protocol.messages import FeatureFrame
 
     d = DEFAULT_B3_DIM if dim is None else int(dim)
@@ -352,6 +355,11 @@ def make_feature_frame(fs: FeatureSet, n: int, *, sender: int, sequence: int, st
     else:
         raise ValueError(f"unknown descriptor {descriptor!r}")
     packed = descriptor == "rootsift_pca_b3" if packed_keypoints is None else packed_keypoints
+    dy = packed if delta_y is None else bool(delta_y)
+    kq = FeatureFrame.quantize_keypoints(fs.keypoints[idx], 4 if packed else 8)
+    if dy:
+        order = np.argsort(kq[:, 1], kind="stable")
+        kq, desc = kq[order], desc[order]
     Km = np.asarray(K, dtype=np.float64)
     return FeatureFrame(
         sender=int(sender), sequence=int(sequence), stamp_us=int(stamp_us),
@@ -359,8 +367,7 @@ def make_feature_frame(fs: FeatureSet, n: int, *, sender: int, sequence: int, st
         width=fs.image_size[0], height=fs.image_size[1], mount_pitch_deg=float(mount_pitch_deg),
         altitude_m=float(altitude_m), roll_rad=float(roll_rad), pitch_rad=float(pitch_rad),
         descriptor_kind=descriptor, basis_id=basis_id,
-        keypoints_q=FeatureFrame.quantize_keypoints(fs.keypoints[idx], 4 if packed else 8),
-        descriptors=desc, packed_keypoints=packed)
+        keypoints_q=kq, descriptors=desc, packed_keypoints=packed, delta_y=dy)
 
 
 def link_feature_bytes(width: int, height: int, descriptor: str = DEFAULT_DESCRIPTOR,
@@ -373,3 +380,17 @@ def link_feature_bytes(width: int, height: int, descriptor: str = DEFAULT_DESCRI
     packed = descriptor == "rootsift_pca_b3" if packed_keypoints is None else packed_keypoints
     d = DEFAULT_B3_DIM if dim is None else int(dim)
     return feature_bits(descriptor, d, width, height, packed) / 8.0
+
+
+def link_frame_bytes(header_bytes: int, n: int, width: int, height: int,
+                     descriptor: str = DEFAULT_DESCRIPTOR, dim: int | None = None) -> int:
+    """Upper bound of the encoded size (payload bytes) of a :func:`make_feature_frame` frame
+    with ``n`` features and default keypoint coding, given the zero-feature size
+    ``header_bytes``: the planner's ``frame_bytes`` (exact for fixed-width forms; for the
+    default Rice-coded y, a bound ~10 % above typical frames)."""
+    from protocol.messages import frame_payload_bytes_max
+
+    packed = descriptor == "rootsift_pca_b3"
+    d = DEFAULT_B3_DIM if dim is None else int(dim)
+    return frame_payload_bytes_max(header_bytes, n, descriptor, d, width, height, packed,
+                                   delta_y=packed)
