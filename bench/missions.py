@@ -13,6 +13,9 @@ Scenarios:
 - ``triangle3_drift``: the simulator reports drifting, offset horizontal positions; the
   result must not change (the agents never use horizontal position).
 - ``triangle3_drop20``: 20% loss on every feature stream.
+- ``grid9_drop20`` (with ``--only``): 20% loss on every feature stream of grid9.
+- ``grid9_swap`` (with ``--only``): gridlock resolution (slot swaps) on, from a 4 m grid start
+  with permuted vehicles (``deploy/missions/grid9_swap.yaml``).
 - ``triangle3_kill`` (and ``grid9_kill`` with ``--only``): kill -9 one agent mid-formation;
   the others must stay
   collision-free and hold (default) or re-form.
@@ -38,7 +41,12 @@ SCENARIOS: dict[str, dict] = {
     "triangle3_drift": {"mission": "triangle3", "drift": True},
     "triangle3_drop20": {"mission": "triangle3", "drop_features": 0.2},
     "triangle3_kill": {"mission": "triangle3", "kill_agent": 2, "kill_at_s": 4.0},
-    "grid9_kill": {"mission": "grid9", "kill_agent": 4, "kill_at_s": 30.0, "speed": 0.25},
+    # formation converges in ~15 s now: the kill (of the centre vehicle, six neighbours)
+    # comes 8 s into the formation phase, while the team is still moving
+    "grid9_kill": {"mission": "grid9", "kill_agent": 4, "kill_at_s": 8.0, "speed": 0.25},
+    "grid9_drop20": {"mission": "grid9", "drop_features": 0.2, "speed": 0.25},
+    # gridlock resolution on, from a start that needs crossing paths (deploy/missions)
+    "grid9_swap": {"mission": "grid9_swap", "speed": 0.25},
 }
 
 TARGETS = {
@@ -89,7 +97,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="shift Zenoh/MAVLink ports (keeps clear of a swarm on the defaults)")
     args = ap.parse_args(argv)
     names = args.only or (["triangle3"] if args.quick else
-                          [k for k in SCENARIOS if k != "grid9_kill"])
+                          [k for k in SCENARIOS if k not in ("grid9_kill", "grid9_drop20",
+                                                             "grid9_swap")])
     stamp = time.strftime("%Y%m%d-%H%M%S")
     results: dict[str, dict] = {}
     for name in names:
