@@ -385,3 +385,26 @@ def test_reciprocal_estimate_inverts_a_neighbours_view_of_us() -> None:
         truth = true_relative_level(p0, y0, p1)
         assert fx.vehicle_id == 1 and np.allclose(fx.position_m, truth, atol=0.05)
         assert abs(math.remainder(fx.relative_yaw_rad - (y1 - y0), 2 * math.pi)) < 2e-3
+
+
+def test_link_work_sharing_and_reciprocal_dedup() -> None:
+    from agent.runtime import AgentShell
+    from deploy.mission import load_mission
+
+    m = load_mission("grid9")
+    shell = AgentShell(m, 4, transport=None, autopilot=None, camera=None)
+    now = shell.now()
+    assert shell.estimates_link(5) and shell.estimates_link(7)  # the lower id estimates
+    assert shell.estimates_link(1)  # 1 has not reported an estimate of us: we do it
+    shell._recip_seen_s[1] = now
+    assert not shell.estimates_link(1)  # 1 estimates this link; we use its reciprocal
+    shell._recip_seen_s[1] = now - shell.SHARE_STALE_S - 0.5
+    assert shell.estimates_link(1)  # its estimates stopped: back to estimating ourselves
+    shell.share_links = False
+    shell._recip_seen_s[3] = now
+    assert shell.estimates_link(3)
+    # the same estimate repeated in two status messages is fused once
+    shell._reciprocal(1, 5.0, 420, -310, 12, 800)
+    shell._reciprocal(1, 5.4, 420, -310, 12, 800)
+    shell._reciprocal(1, 5.6, 400, -300, 10, 800)
+    assert len(shell._take_fixes()) == 2
