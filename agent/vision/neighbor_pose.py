@@ -53,6 +53,7 @@ import cv2
 import numpy as np
 
 from agent.camera import euler_to_rotation, mount_rotation
+from agent.vision import ransac_kernels as kernels
 from agent.vision.relpose import RansacOptions, estimate_relative_pose
 
 E3 = np.array([0.0, 0.0, 1.0])
@@ -527,15 +528,6 @@ def _rz(a: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def _signed_sampson(E: np.ndarray, m: np.ndarray, n: np.ndarray) -> np.ndarray:
-    """``(H, N)`` signed Sampson errors (normalised units) of ``(H, 3, 3)`` essentials."""
-    Em = np.einsum("hij,nj->hni", E, m)
-    Etn = np.einsum("nj,hji->hni", n, E)
-    num = np.einsum("nj,hnj->hn", n, Em)
-    den = Em[..., 0] ** 2 + Em[..., 1] ** 2 + Etn[..., 0] ** 2 + Etn[..., 1] ** 2
-    return num / np.sqrt(np.maximum(den, 1e-30))
-
-
 @dataclass(frozen=True)
 class UprightRefinement:
     """Result of :func:`upright_refine`: ``R`` (3, 3), unit ``t`` (3,) in the estimator's
@@ -586,43 +578,33 @@ def upright_refine(m: np.ndarray, n: np.ndarray, own: ViewInfo, nbr: ViewInfo,
     z0 = (own.altitude_m - nbr.altitude_m) / s
     sz = math.hypot(sigma_vertical_m[0], sigma_vertical_m[1] * s) / s
 
-    def models(X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(H, 5)`` parameters -> (Q (H,3,3), p (H,3), E_cam (H,3,3))."""
-        h = len(X)
-        c, sn = np.cos(X[:, 0]), np.sin(X[:, 0])
-        Rz = np.zeros((h, 3, 3))
-        Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1], Rz[:, 2, 2] = c, -sn, sn, c, 1.0
-        a, b = X[:, 1], X[:, 2]  # small tilt: rotation vector (a, b, 0), first order + ortho
-        th = np.hypot(a, b)
-        k = np.stack([a, b, np.zeros(h)], axis=1) / np.maximum(th, 1e-15)[:, None]
-        Kx = np.zeros((h, 3, 3))
-        Kx[:, 0, 2], Kx[:, 1, 2] = k[:, 1], -k[:, 0]
-        Kx[:, 2, 0], Kx[:, 2, 1] = -k[:, 1], k[:, 0]
-        Rt = (np.eye(3)[None] + np.sin(th)[:, None, None] * Kx
-              + (1.0 - np.cos(th))[:, None, None] * (Kx @ Kx))
-        Q = Rz @ Rt @ T0
-        cb = np.cos(X[:, 4])
-        p = np.stack([cb * np.cos(X[:, 3]), cb * np.sin(X[:, 3]), np.sin(X[:, 4])], axis=1)
-        tau = -np.einsum("hij,hj->hi", Q, p)
-        tx = np.zeros((h, 3, 3))
-        tx[:, 0, 1], tx[:, 0, 2], tx[:, 1, 2] = -tau[:, 2], tau[:, 1], -tau[:, 0]
-        tx[:, 1, 0], tx[:, 2, 0], tx[:, 2, 1] = tau[:, 2], -tau[:, 1], tau[:, 0]
-        E = np.einsum("ji,hjk,kl->hil", Aj, tx @ Q, Ai)
-        return Q, p, E
+    def pose_of(xv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Parameters ``(5,)`` -> (Q = R_Hj_Hi (3, 3), unit neighbour direction p in H_i)."""
+        a, b = xv[1], xv[2]
+        th = math.hypot(a, b)
+        Kx = np.array([[0.0, 0.0, b], [0.0, 0.0, -a], [-b, a, 0.0]])
+        tilt = np.eye(3) + (math.sin(th) / th * Kx + (1.0 - math.cos(th)) / th**2 * (Kx @ Kx)
+                            if th > 1e-12 else Kx)
+        cb = math.cos(xv[4])
+        p = np.array([cb * math.cos(xv[3]), cb * math.sin(xv[3]), math.sin(xv[4])])
+        return _rz(xv[0]) @ tilt @ T0, p
+
+    T0c = np.ascontiguousarray(T0, np.float64)
+    Aic = np.ascontiguousarray(Ai, np.float64)
+    Ajc = np.ascontiguousarray(Aj, np.float64)
+    m = np.ascontiguousarray(m, np.float64)
+    n = np.ascontiguousarray(n, np.float64)
 
     def residuals(X: np.ndarray, mm: np.ndarray, nn: np.ndarray, sig: float) -> np.ndarray:
-        Q, p, E = models(X)
-        r = _signed_sampson(E, mm, nn) * (f / sig)
-        pri = np.stack([Q[:, 2, 0] / sigma_tilt_rad, Q[:, 2, 1] / sigma_tilt_rad,
-                        (p[:, 2] - z0) / sz], axis=1)
-        return np.concatenate([r, pri], axis=1)
+        """``(H, N + 3)``: Sampson errors in units of ``sig`` px, then the three priors."""
+        return kernels.upright_residuals(np.ascontiguousarray(X, np.float64), T0c, Aic, Ajc,
+                                         mm, nn, f / sig, sigma_tilt_rad, z0, sz)
 
     steps = np.array([1e-6, 1e-6, 1e-6, 1e-6, 1e-6])
     inl = np.zeros(len(m), dtype=bool)
     sig = spread = 0.0
     for thr in thresholds_px:
-        _, _, E = models(x[None])
-        err = np.abs(_signed_sampson(E, m, n)[0]) * f
+        err = np.abs(residuals(x[None], m, n, 1.0)[0, : len(m)])  # px
         inl = err < max(thr, 2.5 * spread)
         if inl.sum() < 6:
             return None
@@ -650,9 +632,9 @@ def upright_refine(m: np.ndarray, n: np.ndarray, own: ViewInfo, nbr: ViewInfo,
                 lam *= 10.0
             if not improved or gain < 1e-6 * cost or np.max(np.abs(dx)) < 1e-9:
                 break
-    Q, p, _ = models(x[None])
-    R_new = Aj.T @ Q[0] @ Ai
-    t_new = -(Aj.T @ (Q[0] @ p[0]))
+    Q, p = pose_of(x)
+    R_new = Aj.T @ Q @ Ai
+    t_new = -(Aj.T @ (Q @ p))
     X = np.vstack([x, x + np.diag(steps)])
     rr = residuals(X, m[inl], n[inl], max(spread, 1e-3))
     J = (rr[1:] - rr[0]).T / steps

@@ -604,3 +604,46 @@ def rotation_consistent(ms: np.ndarray, ns: np.ndarray, max_angle: float) -> np.
                 break
         out[b] = ok
     return out
+
+
+@nb.njit(**_NB)
+def upright_residuals(X: np.ndarray, T0: np.ndarray, Ai: np.ndarray, Aj: np.ndarray,
+                      m: np.ndarray, n: np.ndarray, scale: float, sigma_tilt: float,
+                      z0: float, sz: float) -> np.ndarray:
+    """Residuals of the gravity-aware refinement (see
+    :func:`agent.vision.neighbor_pose.upright_refine`) for a batch of parameter vectors.
+
+    ``X`` ``(H, 5)``: yaw (rad), tilt rotation vector (a, b, 0) (rad), azimuth and
+    elevation (rad) of the neighbour's direction in the own horizontal frame H_i (z down).
+    ``Q = Rz(yaw) exp([a, b, 0]x) T0`` maps H_i to H_j; ``Ai``/``Aj`` are the cameras'
+    axes in H_i / H_j; rays ``m``, ``n`` ``(N, 3)``. Returns ``(H, N + 3)``: the signed
+    Sampson errors (normalised units) times ``scale``, then ``Q[2, 0] / sigma_tilt``,
+    ``Q[2, 1] / sigma_tilt`` and ``(p_z - z0) / sz``.
+    """
+    H = X.shape[0]
+    N = m.shape[0]
+    out = np.empty((H, N + 3))
+    w = np.zeros(3)
+    for h in range(H):
+        c, s = math.cos(X[h, 0]), math.sin(X[h, 0])
+        Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        w[0] = X[h, 1]
+        w[1] = X[h, 2]
+        Q = Rz @ _rodrigues(w) @ T0
+        cb = math.cos(X[h, 4])
+        p = np.array([cb * math.cos(X[h, 3]), cb * math.sin(X[h, 3]), math.sin(X[h, 4])])
+        tau = -(Q @ p)
+        E = Aj.T @ _essential(Q, tau) @ Ai
+        for i in range(N):
+            g0 = E[0, 0] * m[i, 0] + E[0, 1] * m[i, 1] + E[0, 2] * m[i, 2]
+            g1 = E[1, 0] * m[i, 0] + E[1, 1] * m[i, 1] + E[1, 2] * m[i, 2]
+            g2 = E[2, 0] * m[i, 0] + E[2, 1] * m[i, 1] + E[2, 2] * m[i, 2]
+            k0 = E[0, 0] * n[i, 0] + E[1, 0] * n[i, 1] + E[2, 0] * n[i, 2]
+            k1 = E[0, 1] * n[i, 0] + E[1, 1] * n[i, 1] + E[2, 1] * n[i, 2]
+            num = n[i, 0] * g0 + n[i, 1] * g1 + n[i, 2] * g2
+            den = g0 * g0 + g1 * g1 + k0 * k0 + k1 * k1
+            out[h, i] = num / math.sqrt(max(den, 1e-30)) * scale
+        out[h, N] = Q[2, 0] / sigma_tilt
+        out[h, N + 1] = Q[2, 1] / sigma_tilt
+        out[h, N + 2] = (p[2] - z0) / sz
+    return out
