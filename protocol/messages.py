@@ -213,7 +213,8 @@ def pack_bits(values: np.ndarray, widths: tuple[int, ...]) -> bytes:
     if v.size and (v.min() < 0 or any(int(v[:, j].max()) >> w for j, w in enumerate(widths))):
         raise ValueError(f"values do not fit in {widths} bits")
     cols = [(v[:, j, None] >> np.arange(w - 1, -1, -1)) & 1 for j, w in enumerate(widths)]
-    bits = np.concatenate(cols, axis=1).astype(np.uint8) if cols else np.zeros((len(v), 0))
+    bits = np.concatenate(cols, axis=1).astype(np.uint8) if cols else \
+        np.zeros((len(v), 0), np.uint8)
     return np.packbits(bits.ravel()).tobytes()
 
 
@@ -223,10 +224,10 @@ def unpack_bits(data: bytes, n: int, widths: tuple[int, ...]) -> np.ndarray:
     total = n * sum(widths)
     if len(data) != (total + 7) // 8:
         raise ValueError(f"{len(data)} bytes for {total} bits")
-    bits = np.unpackbits(np.frombuffer(data, dtype=np.uint8))
-    if bits[total:].any():
+    stream = np.unpackbits(np.frombuffer(data, dtype=np.uint8))
+    if stream[total:].any():
         raise ValueError("non-zero padding bits")
-    bits = bits[:total].reshape(n, sum(widths)).astype(np.int64)
+    bits = stream[:total].reshape(n, sum(widths)).astype(np.int64)
     out = np.empty((n, len(widths)), dtype=np.int64)
     start = 0
     for j, w in enumerate(widths):
