@@ -16,6 +16,13 @@ Frames (see ``agent/camera.py``):
 
 Inputs the agent uses: camera, IMU attitude, altitude above ground, own velocity estimate,
 neighbours' messages. **Never horizontal position.**
+
+Neighbour estimates are fused over time (``agent.fusion``: a Kalman filter per neighbour in
+the odometry frame, predicted with the neighbour's own velocity shared in its status); the
+pose of each sensing link is estimated at one end while that end keeps reporting it (the
+other end inverts it: :meth:`AgentShell.estimates_link`); with ``flight.gridlock`` the
+agents resolve gridlock by agreed slot swaps (``agent.control.gridlock``), which change an
+agent's gains row and its sensing neighbours.
 """
 
 from __future__ import annotations
