@@ -6,7 +6,9 @@ splits each pair's relative-position error into a direction part and a scale par
 truth: ``err_dir`` = error with the estimated direction and the true distance, ``err_scale``
 = error with the true direction and the estimated distance. Also reports where the matches
 lie (rows below / near the horizon), how many are true inliers (Sampson error under the true
-pose), and what scale a perfect-direction estimator would reach on the same inliers.
+pose), what scale a perfect-direction estimator would reach on the same inliers (the
+terrain's share: ``perfect_dir_scale_abs_err_med_pct``), and what the estimator reaches when
+given only the true matches (``true_matches_only_*``: what the matches themselves allow).
 
     .venv/bin/python bench/fwd_diagnose.py [--pairs 60] [--cache /tmp/fwd.npz] [--json out]
 """
@@ -120,11 +122,17 @@ def analyse(d: dict, opts: PoseOptions) -> dict:
         t0 = time.process_time()
         pose = estimate_neighbor(x1, x2, own, nbr, opts)
         cpu.append((time.process_time() - t0) * 1e3)
+        # the same estimator given only the true matches: what the matches themselves allow
+        oracle = math.inf
+        if true_inl.sum() >= opts.min_inliers:
+            po = estimate_neighbor(x1[true_inl], x2[true_inl], own, nbr, opts)
+            if po.ok:
+                oracle = 100 * float(np.linalg.norm(po.position_m - pos)) / dist
         r = {"i": i, "n_match": len(x1), "n_true_inl": int(true_inl.sum()),
              "true_inl_below_30px": int((true_inl & (below > 30)).sum()),
              "true_inl_near_horizon": int((true_inl & (below <= 30)).sum()),
              "dist_m": dist, "perfect_dir_scale_err_pct": 100 * (s_perfect / s_true - 1),
-             "ok": bool(pose.ok)}
+             "true_matches_only_relpos_pct": oracle, "ok": bool(pose.ok)}
         if pose.ok:
             p = pose.position_m
             err = 100 * float(np.linalg.norm(p - pos)) / dist
@@ -151,6 +159,10 @@ def analyse(d: dict, opts: PoseOptions) -> dict:
         "scale_err_med_pct": med("scale_err_pct"),
         "perfect_dir_scale_abs_err_med_pct": round(float(np.nanmedian(
             [abs(r["perfect_dir_scale_err_pct"]) for r in rows])), 3),
+        "true_matches_only_relpos_med_pct": round(float(np.median(
+            [r["true_matches_only_relpos_pct"] for r in rows])), 3),
+        "true_matches_only_success_lt5pct": round(float(np.mean(
+            [r["true_matches_only_relpos_pct"] < 5 for r in rows])), 3),
         "n_match_med": med("n_match", rows), "n_true_inl_med": med("n_true_inl", rows),
         "true_inl_below_med": med("true_inl_below_30px", rows),
         "true_inl_near_horizon_med": med("true_inl_near_horizon", rows),
