@@ -13,6 +13,8 @@ from agent.vision.relpose import estimate_relative_pose
 from agent.vision.synthetic import make_problem
 p = make_problem(np.random.default_rng(0), 100, outlier_ratio=0.2, noise_px=0.5)
 print("estimator ok:", estimate_relative_pose(p.x1, p.x2, p.K1, p.K2).ok)
+from agent.vision.match import match_l2
+print("matcher ok:", match_l2(p.x1.astype(np.float32), p.x1.astype(np.float32)).n > 0)
 endef
 export WARMUP
 
