@@ -2,8 +2,11 @@
 
 Pipeline on the sender: :func:`extract` (SIFT by default, ORB selectable) -> RootSIFT
 (:func:`root_sift`) -> :func:`grid_select` (spread the N sent features over the image by
-response) -> :meth:`PcaBasis.quantize` (project on the shipped PCA basis, int8). The receiver
-keeps its own *full* feature set (projected, not quantised) to match against.
+response) -> :meth:`PcaBasis.quantize3` (project on the shipped PCA basis, 8 dimensions at
+3 bits; ``quantize4`` / ``quantize`` give the 4-bit and int8 forms) ->
+:func:`make_feature_frame` (keypoints at 1/4 px, ascending y, y Rice-coded on the wire:
+~39 bits per feature in all). The receiver keeps its own *full* feature set (projected, not
+quantised) to match against (:mod:`agent.vision.match`).
 
 Conventions: keypoints are ``(N, 2)`` float64 pixel coordinates (x right, y down, integer
 values at pixel centres, OpenCV's convention). Descriptors: RootSIFT ``(N, 128)`` float32
