@@ -88,8 +88,15 @@ def test_presence_reports_and_rogue_messages(pair) -> None:
     agent.publish(keys.status(1), good)  # sender 2 on vehicle 1's key: rejected
     agent.publish(keys.status(2), good)
     agent.publish(keys.ack(2), Ack(2, 1, 5, 99, True, "").encode())
-    deadline = time.time() + 5
-    while time.time() < deadline and (2 not in station.views or 2 not in station.alive):
+    def done() -> bool:  # every sample delivered and handled (a loaded machine is slow)
+        r = station.rejects.snapshot()
+        return (2 in station.views and 2 in station.alive
+                and sum(v for k, v in r.items() if k.startswith("status/")) >= len(garbage)
+                and sum(v for k, v in r.items() if k.startswith("ack/")) >= len(garbage) - 1
+                and r.get("status/sender", 0) >= 1)
+
+    deadline = time.time() + 10
+    while time.time() < deadline and not done():
         station._drain(1.0)
         time.sleep(0.05)
     assert 2 in station.alive
