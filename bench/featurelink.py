@@ -168,6 +168,17 @@ def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
     return math.degrees(math.acos(max(-1.0, min(1.0, c))))
 
 
+def _wilson95(k: int, n: int) -> list[float]:
+    """95 % Wilson score interval of a success rate k / n (100 pairs: about +-4 points)."""
+    if n == 0:
+        return [0.0, 1.0]
+    z = 1.96
+    p = k / n
+    c = (p + z * z / (2 * n)) / (1 + z * z / n)
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return [round(max(0.0, c - h), 4), round(min(1.0, c + h), 4)]
+
+
 def _rot_err_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
     c = (np.trace(Ra.T @ Rb) - 1.0) / 2.0
     return math.degrees(math.acos(max(-1.0, min(1.0, c))))
@@ -302,6 +313,7 @@ def evaluate(pairs: list[Pair], setting: Setting, opts: PoseOptions | None = Non
         "relpos_err_med_pct": round(float(np.median(rel)), 3),
         "relpos_err_p90_pct": round(float(np.percentile(rel, 90)), 3),
         "success_rate": round(float(np.mean(ok)), 4),
+        "success_ci95": _wilson95(int(np.sum(ok)), len(ok)),
         "cpu_ms_per_frame": round(float(sum(stage.values())), 2),
         "cpu_ms_stages": stage,
         "models": {m: models.count(m) for m in sorted(set(models))},
