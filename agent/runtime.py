@@ -1579,8 +1579,10 @@ class VisionLink:
     """
 
     #: share of the per-link budget given to the feature stream (status, acks and
-    #: coordination messages use the rest)
-    FEATURE_SHARE = 0.5
+    #: coordination messages use the rest): 0.55 of 5 KB/s = 2750 B/s, whose mean after the
+    #: planner's 0.1 s jitter guard (2500 B/s) carries the benchmarked default, 225 features
+    #: at 2 Hz (at 0.5 the planner could fit only 201)
+    FEATURE_SHARE = 0.55
     #: at most one pose estimate per neighbour in this many seconds (CPU: ~90 ms each)
     MIN_NEIGHBOUR_INTERVAL_S = 0.4
 
