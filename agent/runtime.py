@@ -1489,6 +1489,9 @@ class AgentShell:
         if self.camera is not None:
             vision.start()
         period = 1.0 / self.flight.control_rate_hz
+        speed = float(getattr(getattr(self.mission, "sim", None), "speed_factor", 1.0) or 1.0)
+        if self.sim_time and speed > 0:
+            period /= speed  # the control rate is in simulated time (slowed sim: fewer ticks)
         next_tick = time.monotonic()
         last_status = -1e9
         landed_done_since: float | None = None
