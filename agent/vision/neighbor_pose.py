@@ -114,6 +114,10 @@ class PoseOptions:
     upright_refine_rounds: int = 1
     upright_thresholds_px: tuple[float, ...] = (1.0, 0.7, 0.5, 0.4)
     imu_tilt_sigma_deg: float = 0.3
+    # no plausible 5-point model (missing, or failing the tilt gate): gravity-constrained
+    # model "U" (:func:`_upright_candidate`), refined on inliers of these thresholds
+    upright_fallback: bool = True
+    down_upright_thresholds_px: tuple[float, ...] = (1.0, 0.7, 0.5, 0.4)
     # oblique views' sigma_m: |p| sqrt((k sigma_dir)^2 + (terrain_m / altitude)^2), sigma_dir
     # from the refinement's Gauss-Newton covariance, k for the scale error the direction
     # error brings along, terrain_m the typical height difference between the ground under
@@ -449,6 +453,18 @@ def upright_ransac(m: np.ndarray, n: np.ndarray, own: ViewInfo, nbr: ViewInfo,
                    threshold_px: float, *, iterations: int = 300,
                    rng: np.random.Generator | None = None) -> np.ndarray | None:
     """Gravity-aware 3-point RANSAC (known vertical in both views): inlier mask or None.
+    See :func:`upright_ransac_model` (which also returns the model)."""
+    res = upright_ransac_model(m, n, own, nbr, threshold_px, iterations=iterations, rng=rng)
+    return None if res is None else res[0]
+
+
+def upright_ransac_model(m: np.ndarray, n: np.ndarray, own: ViewInfo, nbr: ViewInfo,
+                         threshold_px: float, *, iterations: int = 300,
+                         rng: np.random.Generator | None = None
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Gravity-aware 3-point RANSAC (known vertical in both views): ``(inlier mask (N,),
+    R (3, 3), unit t (3,))`` in the estimator's convention (``X_cam_j = R X_cam_i + t``,
+    the sign of ``t`` fixed by cheirality of the inliers), or None.
 
     With both views rotated to their horizontal frames (IMU roll/pitch), the relative
     rotation is a yaw ``theta`` and the epipolar constraint reads
@@ -520,7 +536,12 @@ def upright_ransac(m: np.ndarray, n: np.ndarray, own: ViewInfo, nbr: ViewInfo,
     best_count, best_mask = int(counts[k]), inl[k]
     if best_mask is None or best_count < 6:
         return None
-    return best_mask
+    R = Aj.T @ Qs[k] @ Ai  # X_Hj = Q X_Hi + t_h  ->  X_cj = Aj^T Q Ai X_ci + Aj^T t_h
+    t_c = Aj.T @ t[k]
+    lam, mu = triangulate_depths(m[best_mask], n[best_mask], R, t_c)
+    if np.sum((lam > 0) & (mu > 0)) < np.sum((lam < 0) & (mu < 0)):
+        t_c = -t_c
+    return best_mask, R, t_c
 
 
 def _rz(a: float) -> np.ndarray:
@@ -683,6 +704,46 @@ def _essential_candidate(x1: np.ndarray, x2: np.ndarray, m: np.ndarray, n: np.nd
                       cost, tilt, yaw)
 
 
+def _upright_candidate(m: np.ndarray, n: np.ndarray, own: ViewInfo, nbr: ViewInfo,
+                       opts: PoseOptions, rng: np.random.Generator) -> _Candidate | None:
+    """Gravity-constrained model ``"U"``: the 3-point upright RANSAC's inliers and model,
+    refined by :func:`upright_refine` (yaw + tilt with the IMU prior + direction), twice:
+    the second time with the vertical prior at the plane-fit scale of the first. Used when
+    the 5-point models are missing or fail the tilt gate: with 8-20 right matches on
+    near-planar ground their free rotation is off by 1-12 deg, the IMU's roll/pitch is not."""
+    res = upright_ransac_model(m, n, own, nbr, 2.0 * opts.threshold_px, rng=rng)
+    if res is None:
+        return None
+    _, R, t = res
+    f = float(own.K[0, 0])
+    g_i = own.R_H_cam().T @ E3
+    s = math.nan
+    plane = None
+    inl = np.zeros(len(m), dtype=bool)
+    for _ in range(2):
+        ref = upright_refine(m, n, own, nbr, R, t, scale_m=s,
+                             thresholds_px=opts.down_upright_thresholds_px,
+                             sigma_tilt_rad=math.radians(opts.imu_tilt_sigma_deg))
+        if ref is None:
+            break
+        inl_new = _sampson_px(ref.R, ref.t, m, n, f) < opts.threshold_px
+        lam, mu = triangulate_depths(m[inl_new], n[inl_new], ref.R, ref.t)
+        front = np.isfinite(lam) & (lam > 0) & (mu > 0)
+        pl = _fit_plane(m[inl_new][front] * lam[front, None], g_i, rng)
+        if pl is None:
+            break
+        R, t, inl, plane = ref.R, ref.t, inl_new, (pl[0], pl[1])
+        s = _metric_scale(pl[0], pl[1], R, t, own, nbr)
+        if not (math.isfinite(s) and s > 0):
+            break
+    if plane is None or inl.sum() < opts.min_inliers:
+        return None
+    err = _sampson_px(R, t, m, n, f)
+    cost = float(np.sum(np.minimum(err, 2 * opts.threshold_px) ** 2))
+    tilt, yaw = _tilt_and_yaw(R, own, nbr)
+    return _Candidate("U", R, t / np.linalg.norm(t), inl, plane, cost, tilt, yaw)
+
+
 def _oblique_pose(best: _Candidate, s_plane: float, m: np.ndarray, n: np.ndarray,
                   own: ViewInfo, nbr: ViewInfo, opts: PoseOptions
                   ) -> tuple[_Candidate, float, float]:
@@ -780,9 +841,14 @@ def estimate_neighbor(x_own: np.ndarray, x_nbr: np.ndarray, own: ViewInfo, nbr: 
         c = _homography_candidate(x1, x2, m, n, own, nbr, opts)
         if c is not None:
             cands.append(c)
+    plausible = [c for c in cands if c.tilt_deg <= opts.max_tilt_deg]
+    if not plausible and opts.upright_fallback:
+        c = _upright_candidate(m, n, own, nbr, opts, rng)
+        if c is not None:
+            cands.append(c)
+            plausible = [c] if c.tilt_deg <= opts.max_tilt_deg else []
     if not cands:
         return _fail("no_model", nm, own, nbr)
-    plausible = [c for c in cands if c.tilt_deg <= opts.max_tilt_deg]
     if not plausible:
         best = min(cands, key=lambda c: c.tilt_deg)
         return _fail("impossible_rotation", nm, own, nbr, int(best.inliers.sum()), best.model)
