@@ -118,6 +118,18 @@ class PoseOptions:
     # model "U" (:func:`_upright_candidate`), refined on inliers of these thresholds
     upright_fallback: bool = True
     down_upright_thresholds_px: tuple[float, ...] = (1.0, 0.7, 0.5, 0.4)
+    # downward (non-oblique) views: model "U" is always a candidate, and the candidates are
+    # compared on cost / down_select_sigma_px^2 + (tilt / tilt sigma)^2 (tilt sigma =
+    # sqrt(2) imu_tilt_sigma_deg: both IMUs), i.e. the truncated epipolar cost plus the
+    # IMU's prior on the relative tilt; 0 = plain cost (oblique views always use that)
+    # (always: 0.9725 on 400 tuning pairs but ~5x the estimate CPU; by default only when
+    # the best plausible 5-point model is weak: under ``down_upright_min_inliers`` inliers
+    # or more than ``down_upright_tilt_deg`` of relative tilt)
+    down_upright_always: bool = False
+    upright_min_inlier_ratio: float = 0.8  # U needs this share of the 5-point inlier count
+    down_upright_min_inliers: int = 40
+    down_upright_tilt_deg: float = 0.7
+    down_select_sigma_px: float = 1.0
     # oblique views' sigma_m: |p| sqrt((k sigma_dir)^2 + (terrain_m / altitude)^2), sigma_dir
     # from the refinement's Gauss-Newton covariance, k for the scale error the direction
     # error brings along, terrain_m the typical height difference between the ground under
@@ -530,17 +542,31 @@ def upright_ransac_model(m: np.ndarray, n: np.ndarray, own: ViewInfo, nbr: ViewI
     num = np.einsum("nj,hnj->hn", n, Em)
     den = Em[..., 0] ** 2 + Em[..., 1] ** 2 + Etn[..., 0] ** 2 + Etn[..., 1] ** 2
     err = np.abs(num) / np.sqrt(np.maximum(den, 1e-30)) * f
+    # cheirality: an inlier counts only in front of both cameras (for t or -t); on
+    # near-planar ground a wrong yaw root can fit the epipolar constraint as well
+    a_h = np.einsum("hij,nj->hni", Qs, u)  # (H, N, 3)
+    aa = np.einsum("hni,hni->hn", a_h, a_h)
+    vv = np.einsum("ni,ni->n", v, v)[None, :]
+    av = np.einsum("hni,ni->hn", a_h, v)
+    at = np.einsum("hni,hi->hn", a_h, t)
+    vt = (v @ t.T).T
+    det = aa * vv - av * av
+    det = np.where(np.abs(det) > 1e-15, det, np.nan)
+    lam = (av * vt - at * vv) / det
+    mu = (aa * vt - av * at) / det
     inl = err < threshold_px
-    counts = inl.sum(axis=1)
+    pos = inl & (lam > 0) & (mu > 0)
+    neg = inl & (lam < 0) & (mu < 0)
+    cp, cn = pos.sum(axis=1), neg.sum(axis=1)
+    counts = np.maximum(cp, cn)
     k = int(np.argmax(counts))
-    best_count, best_mask = int(counts[k]), inl[k]
-    if best_mask is None or best_count < 6:
+    best_count = int(counts[k])
+    if best_count < 6:
         return None
+    flip = bool(cn[k] > cp[k])
+    best_mask = neg[k] if flip else pos[k]
     R = Aj.T @ Qs[k] @ Ai  # X_Hj = Q X_Hi + t_h  ->  X_cj = Aj^T Q Ai X_ci + Aj^T t_h
-    t_c = Aj.T @ t[k]
-    lam, mu = triangulate_depths(m[best_mask], n[best_mask], R, t_c)
-    if np.sum((lam > 0) & (mu > 0)) < np.sum((lam < 0) & (mu < 0)):
-        t_c = -t_c
+    t_c = Aj.T @ (-t[k] if flip else t[k])
     return best_mask, R, t_c
 
 
@@ -727,12 +753,16 @@ def _upright_candidate(m: np.ndarray, n: np.ndarray, own: ViewInfo, nbr: ViewInf
         if ref is None:
             break
         inl_new = _sampson_px(ref.R, ref.t, m, n, f) < opts.threshold_px
-        lam, mu = triangulate_depths(m[inl_new], n[inl_new], ref.R, ref.t)
+        t_ref = ref.t
+        lam, mu = triangulate_depths(m[inl_new], n[inl_new], ref.R, t_ref)
+        if np.sum((lam > 0) & (mu > 0)) < np.sum((lam < 0) & (mu < 0)):
+            # the epipolar cost does not see the sign of t: keep the points in front
+            t_ref, lam, mu = -t_ref, -lam, -mu
         front = np.isfinite(lam) & (lam > 0) & (mu > 0)
         pl = _fit_plane(m[inl_new][front] * lam[front, None], g_i, rng)
         if pl is None:
             break
-        R, t, inl, plane = ref.R, ref.t, inl_new, (pl[0], pl[1])
+        R, t, inl, plane = ref.R, t_ref, inl_new, (pl[0], pl[1])
         s = _metric_scale(pl[0], pl[1], R, t, own, nbr)
         if not (math.isfinite(s) and s > 0):
             break
@@ -841,21 +871,34 @@ def estimate_neighbor(x_own: np.ndarray, x_nbr: np.ndarray, own: ViewInfo, nbr: 
         c = _homography_candidate(x1, x2, m, n, own, nbr, opts)
         if c is not None:
             cands.append(c)
+    oblique = max(_axis_depression_deg(own), _axis_depression_deg(nbr)) < opts.oblique_axis_deg
     plausible = [c for c in cands if c.tilt_deg <= opts.max_tilt_deg]
-    if not plausible and opts.upright_fallback:
-        c = _upright_candidate(m, n, own, nbr, opts, rng)
-        if c is not None:
+    weak = not plausible or all(c.inliers.sum() < opts.down_upright_min_inliers
+                                or c.tilt_deg > opts.down_upright_tilt_deg for c in plausible)
+    down_all = (opts.down_upright_always or weak) and not oblique
+    if opts.upright_fallback and (down_all or not plausible):
+        # its own sampler stream: the result does not depend on what E's path drew
+        c = _upright_candidate(m, n, own, nbr, opts, np.random.default_rng(seed + 7919))
+        # ... and only when it explains about as many matches as the 5-point models: a
+        # wrong IMU attitude (or a rotation it rules out) leaves U with far fewer inliers
+        most = max((int(c5.inliers.sum()) for c5 in cands), default=0)
+        if c is not None and c.inliers.sum() >= opts.upright_min_inlier_ratio * most:
             cands.append(c)
-            plausible = [c] if c.tilt_deg <= opts.max_tilt_deg else []
+            if c.tilt_deg <= opts.max_tilt_deg:
+                plausible.append(c)
     if not cands:
         return _fail("no_model", nm, own, nbr)
     if not plausible:
         best = min(cands, key=lambda c: c.tilt_deg)
         return _fail("impossible_rotation", nm, own, nbr, int(best.inliers.sum()), best.model)
-    best = min(plausible, key=lambda c: c.cost)
+    if not oblique and opts.down_select_sigma_px > 0:
+        st = math.sqrt(2.0) * opts.imu_tilt_sigma_deg
+        sp2 = opts.down_select_sigma_px ** 2
+        best = min(plausible, key=lambda c: c.cost / sp2 + (c.tilt_deg / st) ** 2)
+    else:
+        best = min(plausible, key=lambda c: c.cost)
     assert best.plane is not None
     s = _metric_scale(best.plane[0], best.plane[1], best.R, best.t, own, nbr)
-    oblique = max(_axis_depression_deg(own), _axis_depression_deg(nbr)) < opts.oblique_axis_deg
     dir_sigma = math.nan
     if oblique:
         best, s, dir_sigma = _oblique_pose(best, s, m, n, own, nbr, opts)
