@@ -22,6 +22,19 @@ general 3-D scenes; ``"H"`` = a plane-induced homography (``cv2.findHomography``
 here, the plane normal chosen by gravity (both IMUs' roll/pitch). Candidates whose relative
 rotation is not a pure yaw to within the IMUs' tilt accuracy are rejected; the remaining
 candidate with the lowest robust epipolar cost over all matches wins.
+``"U"`` = gravity-constrained model (:func:`_upright_candidate`): the 3-point upright RANSAC
+(:func:`upright_ransac_model`, inliers counted only in front of both cameras) refined by
+:func:`upright_refine` with the IMU tilt prior. It is tried when no 5-point model passes
+the tilt gate and, on downward views, when the best one is weak (under 40 inliers or over
+0.7 deg tilt); it must explain >= 0.8x the 5-point models' inliers (so a wrong IMU attitude
+still gives "impossible_rotation"). Downward views then pick by truncated cost / (1 px)^2 +
+(tilt / (sqrt 2 x 0.3 deg))^2: the IMU's prior on the relative tilt. Why (bench/
+down_diagnose.py, 400 pairs of tuning worlds 3001-3008): with 8-20 right matches on
+near-planar ground the free 5-point rotation is off by 1-12 deg even on the true matches
+("impossible_rotation"), or passes the gate with a few tenths of a degree of false tilt
+that the translation absorbs (relpos 5-7 %); success 0.9425 -> 0.97, estimate CPU 10.4 ->
+17.9 ms mean. Left: 7/400 "no_model" views with 2-11 right matches among 70-100 (forest),
+which only more features per frame fix, and ~3 scale errors of 5-10 % (plane fit).
 
 Metric scale: the ground plane (from the homography, or robustly fitted to the E model's
 triangulated inliers) at a distance from each camera fixed by that vehicle's altitude above
