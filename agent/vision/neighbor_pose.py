@@ -513,7 +513,7 @@ def upright_ransac_model(m: np.ndarray, n: np.ndarray, own: ViewInfo, nbr: ViewI
     C = np.cross(e, v)
     # c_k(s) (1 + s^2) = s^2 (C - A) + s (2 B) + (A + C)
     q2, q1, q0 = C - A, 2.0 * B, A + C
-    samples = np.array([rng.choice(N, 3, replace=False) for _ in range(iterations)])
+    samples = np.argpartition(rng.random((iterations, N)), 3, axis=1)[:, :3]  # distinct
     svals = np.linspace(-1.5, 1.5, 7)
     f = float(own.K[0, 0])
     # det of the 3 columns at the 7 sample values of s, all samples at once
@@ -522,16 +522,30 @@ def upright_ransac_model(m: np.ndarray, n: np.ndarray, own: ViewInfo, nbr: ViewI
     dets = np.linalg.det(cols)  # (iterations, 7)
     V = np.vander(svals, 7)
     coefs = np.linalg.solve(V, dets.T).T  # (iterations, 7) highest power first
+    # real roots of all sextics at once: eigenvalues of their companion matrices (rows with
+    # a vanishing leading coefficient, i.e. a lower degree, go through np.roots)
+    scale = np.max(np.abs(coefs), axis=1)
+    full = np.abs(coefs[:, 0]) > 1e-10 * np.maximum(scale, 1e-300)
     thetas, owners = [], []
-    for it in range(iterations):
-        roots = np.roots(coefs[it])
-        for sr in roots[np.abs(roots.imag) < 1e-6].real:
+    if full.any():
+        cf = coefs[full]
+        comp = np.zeros((len(cf), 6, 6))
+        comp[:, 0, :] = -cf[:, 1:] / cf[:, :1]
+        comp[:, np.arange(1, 6), np.arange(5)] = 1.0
+        roots = np.linalg.eigvals(comp)  # (F, 6)
+        real = np.abs(roots.imag) < 1e-6
+        rows = np.broadcast_to(np.flatnonzero(full)[:, None], roots.shape)
+        thetas.extend(2.0 * np.arctan(roots.real[real]))
+        owners.extend(rows[real])
+    for it in np.flatnonzero(~full):
+        r = np.roots(coefs[it])
+        for sr in r[np.abs(r.imag) < 1e-6].real:
             thetas.append(2.0 * math.atan(sr))
             owners.append(it)
     if not thetas:
         return None
-    th = np.asarray(thetas)
-    ow = np.asarray(owners)
+    th = np.asarray(thetas, float)
+    ow = np.asarray(owners, int)
     c, s_ = np.cos(th), np.sin(th)
     Qs = np.zeros((len(th), 3, 3))
     Qs[:, 0, 0], Qs[:, 0, 1], Qs[:, 1, 0], Qs[:, 1, 1], Qs[:, 2, 2] = c, -s_, s_, c, 1.0
@@ -549,25 +563,28 @@ def upright_ransac_model(m: np.ndarray, n: np.ndarray, own: ViewInfo, nbr: ViewI
     tx[:, 0, 1], tx[:, 0, 2], tx[:, 1, 2] = -t[:, 2], t[:, 1], -t[:, 0]
     tx[:, 1, 0], tx[:, 2, 0], tx[:, 2, 1] = t[:, 2], -t[:, 1], t[:, 0]
     E_h = tx @ Qs  # (H, 3, 3) in level coordinates: v^T E_h u = 0
-    E = np.einsum("ji,hjk,kl->hil", Aj, E_h, Ai)  # camera frames: Aj^T E_h Ai
-    Em = np.einsum("hij,nj->hni", E, m)
-    Etn = np.einsum("nj,hji->hni", n, E)
-    num = np.einsum("nj,hnj->hn", n, Em)
+    E = Aj.T @ E_h @ Ai  # camera frames: Aj^T E_h Ai
+    Em = np.matmul(m, E.transpose(0, 2, 1))  # (H, N, 3): E m
+    Etn = np.matmul(n, E)  # (H, N, 3): E^T n
+    num = np.sum(Em * n, axis=2)
     den = Em[..., 0] ** 2 + Em[..., 1] ** 2 + Etn[..., 0] ** 2 + Etn[..., 1] ** 2
     err = np.abs(num) / np.sqrt(np.maximum(den, 1e-30)) * f
     # cheirality: an inlier counts only in front of both cameras (for t or -t); on
-    # near-planar ground a wrong yaw root can fit the epipolar constraint as well
-    a_h = np.einsum("hij,nj->hni", Qs, u)  # (H, N, 3)
-    aa = np.einsum("hni,hni->hn", a_h, a_h)
-    vv = np.einsum("ni,ni->n", v, v)[None, :]
-    av = np.einsum("hni,ni->hn", a_h, v)
-    at = np.einsum("hni,hi->hn", a_h, t)
+    # near-planar ground a wrong yaw root can fit the epipolar constraint as well.
+    # Checked on the 32 hypotheses with the most epipolar inliers only (CPU).
+    inl = err < threshold_px
+    top = np.argsort(-inl.sum(axis=1), kind="stable")[:32]
+    Qs, t, err, inl = Qs[top], t[top], err[top], inl[top]
+    a_h = np.matmul(u, Qs.transpose(0, 2, 1))  # (H, N, 3): Q u
+    aa = np.sum(a_h * a_h, axis=2)
+    vv = np.sum(v * v, axis=1)[None, :]
+    av = np.sum(a_h * v, axis=2)
+    at = np.sum(a_h * t[:, None, :], axis=2)
     vt = (v @ t.T).T
     det = aa * vv - av * av
     det = np.where(np.abs(det) > 1e-15, det, np.nan)
     lam = (av * vt - at * vv) / det
     mu = (aa * vt - av * at) / det
-    inl = err < threshold_px
     pos = inl & (lam > 0) & (mu > 0)
     neg = inl & (lam < 0) & (mu < 0)
     cp, cn = pos.sum(axis=1), neg.sum(axis=1)
