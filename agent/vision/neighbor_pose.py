@@ -570,11 +570,9 @@ def upright_ransac_model(m: np.ndarray, n: np.ndarray, own: ViewInfo, nbr: ViewI
     den = Em[..., 0] ** 2 + Em[..., 1] ** 2 + Etn[..., 0] ** 2 + Etn[..., 1] ** 2
     err = np.abs(num) / np.sqrt(np.maximum(den, 1e-30)) * f
     # cheirality: an inlier counts only in front of both cameras (for t or -t); on
-    # near-planar ground a wrong yaw root can fit the epipolar constraint as well.
-    # Checked on the 32 hypotheses with the most epipolar inliers only (CPU).
+    # near-planar ground a wrong yaw root can fit the epipolar constraint as well (as many
+    # epipolar inliers, all with depths of opposite signs: checked on every hypothesis)
     inl = err < threshold_px
-    top = np.argsort(-inl.sum(axis=1), kind="stable")[:32]
-    Qs, t, err, inl = Qs[top], t[top], err[top], inl[top]
     a_h = np.matmul(u, Qs.transpose(0, 2, 1))  # (H, N, 3): Q u
     aa = np.sum(a_h * a_h, axis=2)
     vv = np.sum(v * v, axis=1)[None, :]
