@@ -32,9 +32,10 @@ still gives "impossible_rotation"). Downward views then pick by truncated cost /
 down_diagnose.py, 400 pairs of tuning worlds 3001-3008): with 8-20 right matches on
 near-planar ground the free 5-point rotation is off by 1-12 deg even on the true matches
 ("impossible_rotation"), or passes the gate with a few tenths of a degree of false tilt
-that the translation absorbs (relpos 5-7 %); success 0.9425 -> 0.97, estimate CPU 10.4 ->
-17.9 ms mean. Left: 7/400 "no_model" views with 2-11 right matches among 70-100 (forest),
-which only more features per frame fix, and ~3 scale errors of 5-10 % (plane fit).
+that the translation absorbs (relpos 5-7 %); success 0.9425 -> 0.975 (another 200 tuning
+pairs: 0.98, 0.97 without U), estimate CPU 10.4 -> 12-20 ms mean (machine load). Left:
+7/400 "no_model" views with 2-11 right matches among 70-100 (forest), which only more
+features per frame fix, and ~3 scale errors of 5-10 % (plane fit).
 
 Metric scale: the ground plane (from the homography, or robustly fitted to the E model's
 triangulated inliers) at a distance from each camera fixed by that vehicle's altitude above
