@@ -1340,11 +1340,14 @@ class AgentShell:
         return tuple(nb) if nb is not None else tuple(self.graph_neighbours)
 
     def _ensure_status_subscriptions(self) -> None:
-        """Subscribe to the status of a vehicle that became a neighbour (slot swap). Old
-        subscriptions stay (the transport has no unsubscribe); they are just not read."""
-        for j in self.neighbours_now():
+        """Follow slot swaps: subscribe to the status of a vehicle that became a neighbour,
+        unsubscribe from one that is no longer a neighbour."""
+        now = set(self.neighbours_now())
+        for j in now:
             if j not in self._nb_status:
                 self._nb_status[j] = self.transport.subscribe(self.keys.status(j), maxsize=4)
+        for j in [j for j in self._nb_status if j not in now]:
+            self.transport.unsubscribe(self._nb_status.pop(j))
 
     def _coord_messages(self) -> tuple[Any, ...]:
         """Decoded coordination messages; the sender index must be the vehicle on the key
@@ -1626,6 +1629,7 @@ class VisionLink:
         drop = getattr(shell, "drop_features", 0.0)
         faults = FaultSpec(drop_prob=drop) if drop > 0 else None
         self._faults = faults
+        self._dropped_gone = 0  # fault drops counted by inboxes since unsubscribed
         self.inboxes = {j: shell.transport.subscribe(shell.keys.features(j), maxsize=4,
                                                      faults=faults)
                         for j in shell.graph_neighbours}
@@ -1690,16 +1694,18 @@ class VisionLink:
         if frame is not None:
             self._own_frame(frame)
             busy = True
-        self.shell.vision_stats["dropped_fault"] = sum(ib.dropped_fault
-                                                       for ib in self.inboxes.values())
+        self.shell.vision_stats["dropped_fault"] = self._dropped_gone + sum(
+            ib.dropped_fault for ib in self.inboxes.values())
         current = self.shell.neighbours_now()
         for j in current:  # a slot swap made j a neighbour: start receiving its features
             if j not in self.inboxes:
                 self.inboxes[j] = self.shell.transport.subscribe(
                     self.shell.keys.features(j), maxsize=4, faults=self._faults)
         for j, inbox in list(self.inboxes.items()):
-            if j not in current:
-                inbox.drain()  # no longer a neighbour: nothing to estimate
+            if j not in current:  # no longer a neighbour (slot swap): stop the stream
+                self.shell.transport.unsubscribe(inbox)
+                self._dropped_gone += inbox.dropped_fault
+                del self.inboxes[j]
                 self._pending.pop(j, None)
                 continue
             items = inbox.drain()

@@ -97,6 +97,7 @@ class Inbox:
         self.received_bytes = 0
         self.dropped_fault = 0
         self.overflow = 0
+        self._subscriber: Any = None  # the transport's handle, for unsubscribe
 
     def _put(self, item: Received) -> None:
         with self._lock:
@@ -199,6 +200,8 @@ class Transport(Protocol):
 
     def subscribe(self, key: str, *, maxsize: int = 64,
                   faults: FaultSpec | None = None) -> Inbox: ...
+
+    def unsubscribe(self, inbox: Inbox) -> None: ...
 
     def declare_token(self, key: str) -> None: ...
 
@@ -316,8 +319,26 @@ class ZenohTransport:
             self._delay.schedule(at, lambda: inbox._put(
                 Received(item.key, item.payload, time.monotonic())))
 
-        self._subscribers.append(self._session.declare_subscriber(key, on_sample))
+        sub = self._session.declare_subscriber(key, on_sample)
+        self._subscribers.append(sub)
+        inbox._subscriber = sub
         return inbox
+
+    def unsubscribe(self, inbox: Inbox) -> None:
+        """Undeclare the subscriber behind ``inbox`` (from :meth:`subscribe`): the publisher
+        stops sending to this session and the inbox receives nothing more. Unknown or
+        already-unsubscribed inboxes are ignored."""
+        sub, inbox._subscriber = inbox._subscriber, None
+        if sub is None or self._closed:
+            return
+        try:
+            self._subscribers.remove(sub)
+        except ValueError:
+            pass
+        try:
+            sub.undeclare()
+        except Exception:  # a session closing underneath: nothing left to undeclare
+            pass
 
     # -- presence
     def declare_token(self, key: str) -> None:

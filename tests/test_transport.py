@@ -130,3 +130,19 @@ def test_token_bucket_never_overspends_any_window() -> None:
     for k in range(len(ts)):
         assert bs[(ts > ts[k] - 1.0) & (ts <= ts[k])].sum() <= 5000
     assert bs.sum() / t > 0.8 * 5000  # and it is not wasteful
+
+
+def test_unsubscribe_stops_delivery_and_tells_the_publisher(peers) -> None:
+    a, b = peers
+    key = KEYS.features(5)
+    inbox = b.subscribe(key)
+    assert _wait(lambda: a.has_subscribers(key))
+    a.publish(key, b"one")
+    assert _wait(lambda: inbox.received == 1)
+    b.unsubscribe(inbox)
+    b.unsubscribe(inbox)  # twice: ignored
+    assert _wait(lambda: not a.has_subscribers(key))
+    a.publish(key, b"two")
+    time.sleep(0.3)
+    assert inbox.received == 1
+    assert [r.payload for r in inbox.drain()] == [b"one"]
