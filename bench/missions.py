@@ -16,6 +16,7 @@ Scenarios:
 - ``grid9_drop20`` (with ``--only``): 20% loss on every feature stream of grid9.
 - ``grid9_swap`` (with ``--only``): gridlock resolution (slot swaps) on, from a 4 m grid start
   with permuted vehicles (``deploy/missions/grid9_swap.yaml``).
+- ``grid9_pitch30`` (with ``--only``): grid9 with the forward cameras pitched 30 deg down.
 - ``triangle3_kill`` (and ``grid9_kill`` with ``--only``): kill -9 one agent mid-formation;
   the others must stay
   collision-free and hold (default) or re-form.
@@ -47,6 +48,8 @@ SCENARIOS: dict[str, dict] = {
     "grid9_drop20": {"mission": "grid9", "drop_features": 0.2, "speed": 0.25},
     # gridlock resolution on, from a start that needs crossing paths (deploy/missions)
     "grid9_swap": {"mission": "grid9_swap", "speed": 0.25},
+    # the forward cameras pitched 30 deg down (deploy/missions/grid9_pitch30.yaml)
+    "grid9_pitch30": {"mission": "grid9_pitch30", "speed": 0.25},
 }
 
 TARGETS = {
@@ -98,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     names = args.only or (["triangle3"] if args.quick else
                           [k for k in SCENARIOS if k not in ("grid9_kill", "grid9_drop20",
-                                                             "grid9_swap")])
+                                                             "grid9_swap", "grid9_pitch30")])
     stamp = time.strftime("%Y%m%d-%H%M%S")
     results: dict[str, dict] = {}
     for name in names:
