@@ -38,6 +38,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from agent.fusion import rot2
 from deploy.mission import FlightConfig
 
 # --------------------------------------------------------------------------- data types
@@ -222,12 +223,6 @@ class AgentSnapshot:
 
 
 # --------------------------------------------------------------------------- pure helpers
-
-
-def rot2(yaw_rad: float) -> np.ndarray:
-    """2x2 rotation taking level-frame (forward, right) vectors to NED (north, east)."""
-    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-    return np.array([[c, -s], [s, c]])
 
 
 def wrap_pi(a: float) -> float:
