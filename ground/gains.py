@@ -32,20 +32,21 @@ because a slot swap (``agent.control.gridlock``) makes an agent use another slot
 
 from __future__ import annotations
 
-import json
 import math
 import time
 import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import scipy.linalg
-import scipy.optimize
 
-GAINS_FORMAT = "swarmsight-gains"
-GAINS_VERSION = 1
+from protocol.gains_file import (
+    AgentGains,
+    GainDesign,
+    assemble_gain_matrix,
+)
 
 
 class GainDesignError(ValueError):
@@ -53,86 +54,6 @@ class GainDesignError(ValueError):
 
 
 # --------------------------------------------------------------------------- dataclasses
-
-
-@dataclass(frozen=True, eq=False)
-class AgentGains:
-    """What one agent in formation slot ``slot`` needs for the control law.
-
-    ``neighbours``: slots of its sensing neighbours (sorted); ``blocks``: ``(k, d, d)`` gain
-    blocks ``A_slot,j`` in that order; ``desired_dist_m``: ``(k,)`` desired distances to those
-    neighbours in the units of the design's shape (for the optional fixed-scale term);
-    ``diag_re``: real part of ``-A_slot,slot`` (the sum of the horizontal gains ``a``), used by
-    the slot-swap cost.
-    """
-
-    slot: int
-    dim: int
-    neighbours: tuple[int, ...]
-    blocks: np.ndarray
-    desired_dist_m: np.ndarray
-    diag_re: float
-
-
-@dataclass(frozen=True, eq=False)
-class GainDesign:
-    """A designed gain set.
-
-    ``shape``: ``(n, d)`` desired positions (metres, any world frame); ``edges``: undirected
-    ``(i, j)`` with ``i < j``; ``edge_gains``: ``(m, 2)`` rows ``(a, b)`` or ``(m, 3)`` rows
-    ``(a, b, c)`` of the block ``A_ij`` for ``i < j`` (``A_ji = A_ij^T``); ``A``: the full
-    ``(d n, d n)`` matrix assembled from them; ``lambda_star``: normalised graph quality;
-    ``eig_kernel_residual``: ``||A N|| / ||A||`` for the similarity basis ``N``;
-    ``eig_max_nonkernel``: the largest eigenvalue of ``A`` outside the kernel (negative, in the
-    same normalisation); ``eig_ok``: both checks passed.
-    """
-
-    dim: int
-    shape: np.ndarray
-    edges: tuple[tuple[int, int], ...]
-    edge_gains: np.ndarray
-    A: np.ndarray
-    lambda_star: float
-    solver: str
-    solve_time_s: float
-    kernel_dim: int
-    eig_kernel_residual: float
-    eig_max_nonkernel: float
-    eig_ok: bool
-    info: dict = field(default_factory=dict)
-
-    @property
-    def n(self) -> int:
-        return int(self.shape.shape[0])
-
-    @property
-    def adjacency(self) -> np.ndarray:
-        """Symmetric boolean ``(n, n)`` adjacency of the sensing graph."""
-        adj = np.zeros((self.n, self.n), dtype=bool)
-        for i, j in self.edges:
-            adj[i, j] = adj[j, i] = True
-        return adj
-
-    def block(self, i: int, j: int) -> np.ndarray:
-        """The ``(d, d)`` block ``A_ij`` (zero for non-neighbours)."""
-        d = self.dim
-        return self.A[d * i:d * i + d, d * j:d * j + d].copy()
-
-    def neighbours(self, i: int) -> tuple[int, ...]:
-        return tuple(sorted({b for a, b in self.edges if a == i} | {a for a, b in self.edges
-                                                                     if b == i}))
-
-    def agent_gains(self, slot: int) -> AgentGains:
-        """Gains of formation slot ``slot`` (what the agent flying that slot applies)."""
-        if not 0 <= slot < self.n:
-            raise IndexError(f"slot {slot} out of range 0..{self.n - 1}")
-        nb = self.neighbours(slot)
-        blocks = np.stack([self.block(slot, j) for j in nb]) if nb else np.zeros((0, 2, 2))
-        dist = np.array([np.linalg.norm(self.shape[j] - self.shape[slot]) for j in nb])
-        d = self.dim
-        diag_re = float(-self.A[d * slot, d * slot])
-        return AgentGains(slot=slot, dim=d, neighbours=nb, blocks=blocks, desired_dist_m=dist,
-                          diag_re=diag_re)
 
 
 # --------------------------------------------------------------------------- input checks
@@ -579,32 +500,6 @@ def _edge_gains_from_w(prob: _Problem, w: np.ndarray) -> np.ndarray:
     return np.stack([a, b, -w[2 * m:3 * m]], axis=1)
 
 
-def assemble_gain_matrix(n: int, dim: int, edges: Sequence[tuple[int, int]],
-                         edge_gains: np.ndarray) -> np.ndarray:
-    """The full ``(d n, d n)`` gain matrix from per-edge ``(a, b[, c])`` of ``A_ij`` (i < j).
-
-    Deterministic summation order, so the same inputs always give bit-identical output
-    (which is what makes the gains file round trip exact)."""
-    d = dim
-    A = np.zeros((d * n, d * n))
-    for (i, j), g in zip(edges, np.asarray(edge_gains, dtype=float), strict=True):
-        blk = np.zeros((d, d))
-        blk[0, 0] = blk[1, 1] = g[0]
-        blk[0, 1] = -g[1]
-        blk[1, 0] = g[1]
-        if d == 3:
-            blk[2, 2] = g[2]
-        A[d * i:d * i + d, d * j:d * j + d] = blk
-        A[d * j:d * j + d, d * i:d * i + d] = blk.T
-    for i in range(n):
-        acc = np.zeros((d, d))
-        for j in range(n):
-            if j != i:
-                acc = acc + A[d * i:d * i + d, d * j:d * j + d]
-        A[d * i:d * i + d, d * i:d * i + d] = -acc
-    return A
-
-
 def similarity_basis(shape: np.ndarray, dim: int) -> np.ndarray:
     """Real ``(d n, k)`` basis of the formation's similarity directions (the desired kernel):
     translations, rotation about "up" and scale (3-D: horizontal scale and, unless flat,
@@ -804,87 +699,6 @@ def design_switching_gains(shape: object, adjacencies: Sequence[object], *,
 
 
 # --------------------------------------------------------------------------- serialisation
-
-
-def _hex(x: float) -> str:
-    return float(x).hex()
-
-
-def dumps_gains(design: GainDesign) -> str:
-    """The gains file (JSON text; every float as ``float.hex`` so the round trip is exact)."""
-    doc = {
-        "format": GAINS_FORMAT,
-        "version": GAINS_VERSION,
-        "dim": design.dim,
-        "n": design.n,
-        "shape": [[_hex(v) for v in row] for row in design.shape],
-        "edges": [[i, j, *(_hex(v) for v in g)] for (i, j), g in
-                  zip(design.edges, design.edge_gains, strict=True)],
-        "lambda_star": _hex(design.lambda_star),
-        "solver": design.solver,
-        "solve_time_s": _hex(design.solve_time_s),
-        "kernel_dim": design.kernel_dim,
-        "eig_kernel_residual": _hex(design.eig_kernel_residual),
-        "eig_max_nonkernel": _hex(design.eig_max_nonkernel),
-        "eig_ok": design.eig_ok,
-    }
-    return json.dumps(doc, separators=(",", ":"))
-
-
-def _unhex(v: object, what: str) -> float:
-    if not isinstance(v, str):
-        raise GainDesignError(f"gains file: {what} must be a float.hex string, got {v!r}")
-    try:
-        x = float.fromhex(v)
-    except ValueError:
-        raise GainDesignError(f"gains file: {what} is not a float.hex string: {v!r}") from None
-    if not math.isfinite(x):
-        raise GainDesignError(f"gains file: {what} is not finite")
-    return x
-
-
-def loads_gains(text: str | bytes) -> GainDesign:
-    """Parse a gains file written by :func:`dumps_gains` (validated; the eigen-checks are
-    recomputed and must agree with the file)."""
-    try:
-        doc = json.loads(text)
-    except (ValueError, UnicodeDecodeError) as exc:
-        raise GainDesignError(f"gains file: not JSON: {exc}") from None
-    if not isinstance(doc, dict) or doc.get("format") != GAINS_FORMAT:
-        raise GainDesignError("gains file: not a swarmsight gains file")
-    if doc.get("version") != GAINS_VERSION:
-        raise GainDesignError(f"gains file: unsupported version {doc.get('version')!r}")
-    dim, n = doc.get("dim"), doc.get("n")
-    if dim not in (2, 3) or not isinstance(n, int) or n < 3:
-        raise GainDesignError(f"gains file: bad dim/n {dim!r}/{n!r}")
-    shape_raw = doc.get("shape")
-    if not isinstance(shape_raw, list) or len(shape_raw) != n:
-        raise GainDesignError("gains file: shape must list n points")
-    shape = np.array([[_unhex(v, f"shape[{i}]") for v in row] for i, row in enumerate(shape_raw)])
-    if shape.shape != (n, dim):
-        raise GainDesignError(f"gains file: shape must be ({n}, {dim})")
-    edges = []
-    gains = []
-    for k, row in enumerate(doc.get("edges") or []):
-        if not isinstance(row, list) or len(row) != 2 + (2 if dim == 2 else 3):
-            raise GainDesignError(f"gains file: edges[{k}] has the wrong length")
-        i, j = row[0], row[1]
-        if not (isinstance(i, int) and isinstance(j, int) and 0 <= i < j < n):
-            raise GainDesignError(f"gains file: edges[{k}] bad agent ids {i!r}, {j!r}")
-        edges.append((i, j))
-        gains.append([_unhex(v, f"edges[{k}]") for v in row[2:]])
-    if len(set(edges)) != len(edges) or not edges:
-        raise GainDesignError("gains file: edges empty or duplicated")
-    eg = np.array(gains)
-    A = assemble_gain_matrix(n, dim, edges, eg)
-    return GainDesign(dim=dim, shape=shape, edges=tuple(edges), edge_gains=eg, A=A,
-                      lambda_star=_unhex(doc.get("lambda_star"), "lambda_star"),
-                      solver=str(doc.get("solver")),
-                      solve_time_s=_unhex(doc.get("solve_time_s"), "solve_time_s"),
-                      kernel_dim=int(doc.get("kernel_dim", 0)),
-                      eig_kernel_residual=_unhex(doc.get("eig_kernel_residual"), "residual"),
-                      eig_max_nonkernel=_unhex(doc.get("eig_max_nonkernel"), "max eig"),
-                      eig_ok=bool(doc.get("eig_ok")))
 
 
 def design_for_formation(formation: Any, *, solver: str = "auto") -> GainDesign:

@@ -14,7 +14,7 @@ Ground <-> agents:
     uav/<id>/ack        command acknowledgements from vehicle <id>
     ground/status       ground station mission state
 Presence (liveliness tokens):
-    alive/uav/<id>, alive/ground, alive/sim
+    alive/uav/<id>, alive/ground, alive/sim, alive/profiler
 Simulation only (loopback, never budgeted):
     sim/clock, sim/uav/<id>/camera/<cam>, sim/truth
 """
@@ -53,6 +53,12 @@ class FleetKeys:
     def ack(self, vehicle_id: int) -> str:
         return f"{self.prefix}/uav/{int(vehicle_id)}/ack"
 
+    def uav_all(self, stream: str) -> str:
+        """Wildcard over every vehicle's ``stream`` (e.g. ``uav/*/status``)."""
+        if not stream or any(c in stream for c in "/*$?#@ "):
+            raise ValueError(f"stream must be a single plain key chunk, got {stream!r}")
+        return f"{self.prefix}/uav/*/{stream}"
+
     # --- ground station
     def gains(self, vehicle_id: int) -> str:
         return f"{self.prefix}/ground/gains/{int(vehicle_id)}"
@@ -84,6 +90,10 @@ class FleetKeys:
     @property
     def alive_sim(self) -> str:
         return f"{self.prefix}/alive/sim"
+
+    @property
+    def alive_profiler(self) -> str:
+        return f"{self.prefix}/alive/profiler"
 
     # --- simulation only
     @property
@@ -120,3 +130,13 @@ class FleetKeys:
             return int(parts[k + 1]), "/".join(parts[k + 2:])
         except (ValueError, IndexError):
             return None
+
+    @staticmethod
+    def parse_trailing_id(key: str) -> int | None:
+        """The vehicle id that ends a per-vehicle key (``.../alive/uav/<id>``,
+        ``.../ground/gains/<id>``), or None when the last chunk is not a non-negative
+        integer."""
+        last = key.rsplit("/", 1)[-1]
+        if not last.isdigit():
+            return None
+        return int(last)

@@ -203,6 +203,8 @@ class Transport(Protocol):
 
     def unsubscribe(self, inbox: Inbox) -> None: ...
 
+    def query(self, key: str, *, timeout_s: float = 3.0) -> list[Received]: ...
+
     def declare_token(self, key: str) -> None: ...
 
     def watch_presence(self, key_expr: str) -> Presence: ...
@@ -339,6 +341,21 @@ class ZenohTransport:
             sub.undeclare()
         except Exception:  # a session closing underneath: nothing left to undeclare
             pass
+
+    # -- queries
+    def query(self, key: str, *, timeout_s: float = 3.0) -> list[Received]:
+        """Ask the queryables matching ``key`` and wait up to ``timeout_s`` for their
+        replies; returns the successful ones (error replies are skipped). Blocking: call it
+        from a worker thread, never from an event loop."""
+        if self._closed:
+            raise RuntimeError("transport is closed")
+        out = []
+        for reply in self._session.get(key, timeout=timeout_s):
+            ok = reply.ok
+            if ok is None:
+                continue
+            out.append(Received(str(ok.key_expr), ok.payload.to_bytes(), time.monotonic()))
+        return out
 
     # -- presence
     def declare_token(self, key: str) -> None:

@@ -1,4 +1,10 @@
-"""Wire format of simulated camera frames (sim-only Zenoh keys, loopback, not budgeted).
+"""Camera frames: what every camera (simulated or real) hands the agent, and the wire form
+of simulated frames and of the simulation clock (sim-only Zenoh keys, never budgeted).
+
+Frame metadata follows ``protocol.geometry`` (camera OpenCV, body FRD, attitude w.r.t.
+local level NED, yaw the vehicle's own drifting heading).
+
+Frame message:
 
 A small msgpack map: ``{"v": 1, "vid", "cam", "seq", "t_us", "w", "h", "ch", "K": [9 floats],
 "att": [roll, pitch, yaw], "mount": deg, "img": raw uint8 bytes (row-major H x W x ch)}``.
@@ -9,20 +15,61 @@ Never pickled objects. :func:`decode_frame` validates everything and raises
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
+from typing import Any
 
 import msgpack
 import numpy as np
 
-from agent.camera import Frame
+from protocol.envelope import guarded
 from protocol.errors import DecodeError
+from protocol.geometry import mount_rotation
 
 VERSION = 1
 MAX_SIDE = 4096
 MAX_BYTES = 3 * MAX_SIDE * MAX_SIDE + 4096
 
 
+@dataclass(frozen=True)
+class Frame:
+    """One captured image with the metadata the vision pipeline needs.
+
+    image: ``(H, W)`` uint8 grayscale (or ``(H, W, 3)`` uint8 BGR).
+    stamp_us: capture time, integer microseconds on the vehicle clock (sim clock in sim).
+    K: ``(3, 3)`` float64 pinhole intrinsics in pixels.
+    roll_rad, pitch_rad, yaw_rad: IMU attitude of the body at capture (noisy, NED/FRD).
+    mount_pitch_deg: optical axis angle below body forward
+    (:func:`protocol.geometry.mount_rotation`).
+    """
+
+    vehicle_id: int
+    camera_id: int
+    stamp_us: int
+    image: np.ndarray
+    K: np.ndarray
+    roll_rad: float
+    pitch_rad: float
+    yaw_rad: float
+    mount_pitch_deg: float
+    sequence: int = 0
+
+    @property
+    def width(self) -> int:
+        """Image width, pixels."""
+        return int(self.image.shape[1])
+
+    @property
+    def height(self) -> int:
+        """Image height, pixels."""
+        return int(self.image.shape[0])
+
+    def R_body_cam(self) -> np.ndarray:
+        """``(3, 3)`` camera axes in the FRD body frame."""
+        return mount_rotation(self.mount_pitch_deg)
+
+
 def encode_frame(frame: Frame) -> bytes:
-    """Serialise a :class:`agent.camera.Frame` (uint8 image, 1 or 3 channels)."""
+    """Serialise a :class:`Frame` (uint8 image, 1 or 3 channels)."""
     img = np.ascontiguousarray(frame.image)
     if img.dtype != np.uint8 or img.ndim not in (2, 3):
         raise ValueError("frame image must be (H, W) or (H, W, 3) uint8")
@@ -37,14 +84,14 @@ def encode_frame(frame: Frame) -> bytes:
     }, use_bin_type=True)
 
 
-def _int(d: dict, key: str, lo: int, hi: int) -> int:
+def _int(d: dict[str, Any], key: str, lo: int, hi: int) -> int:
     v = d.get(key)
     if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
         raise DecodeError("schema", f"{key} must be an integer in [{lo}, {hi}], got {v!r}")
     return v
 
 
-def _floats(d: dict, key: str, n: int) -> list[float]:
+def _floats(d: dict[str, Any], key: str, n: int) -> list[float]:
     v = d.get(key)
     if not isinstance(v, list) or len(v) != n or \
             not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
@@ -54,8 +101,11 @@ def _floats(d: dict, key: str, n: int) -> list[float]:
     return [float(x) for x in v]
 
 
+@guarded
 def decode_frame(data: bytes) -> Frame:
-    """Parse and validate one frame message; raises :class:`DecodeError`."""
+    """Parse and validate one frame message; raises :class:`DecodeError` only."""
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise DecodeError("type", f"payload must be bytes, got {type(data).__name__}")
     if len(data) > MAX_BYTES:
         raise DecodeError("oversized", f"{len(data)} bytes")
     try:
@@ -98,8 +148,9 @@ def encode_clock(t_us: int, rtf: float, speed: float) -> bytes:
                           "speed": float(speed)})
 
 
+@guarded
 def decode_clock(data: bytes) -> tuple[int, float, float]:
-    """``(t_us, rtf, speed)`` from a clock message; raises :class:`DecodeError`."""
+    """``(t_us, rtf, speed)`` from a clock message; raises :class:`DecodeError` only."""
     try:
         d = msgpack.unpackb(data, raw=False)
     except Exception as exc:
@@ -108,6 +159,7 @@ def decode_clock(data: bytes) -> tuple[int, float, float]:
         raise DecodeError("version", "not a v1 clock message")
     t_us = _int(d, "t_us", 0, 2 ** 63)
     rtf, speed = d.get("rtf"), d.get("speed")
-    if not all(isinstance(x, float) and math.isfinite(x) for x in (rtf, speed)):
+    if not (isinstance(rtf, float) and isinstance(speed, float)
+            and math.isfinite(rtf) and math.isfinite(speed)):
         raise DecodeError("schema", "rtf and speed must be finite floats")
     return t_us, rtf, speed
