@@ -10,7 +10,7 @@ STAMP := $(VENV)/.installed
 define WARMUP
 import numpy as np
 from agent.vision.relpose import estimate_relative_pose
-from agent.vision.synthetic import make_problem
+from bench.synthetic import make_problem
 p = make_problem(np.random.default_rng(0), 100, outlier_ratio=0.2, noise_px=0.5)
 print("estimator ok:", estimate_relative_pose(p.x1, p.x2, p.K1, p.K2).ok)
 from agent.vision import ransac_kernels as kn

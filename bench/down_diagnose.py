@@ -26,17 +26,16 @@ from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from agent.vision.neighbor_pose import (  # noqa: E402
+from agent.vision.neighbor_pose import (
     PoseOptions,
     _rays,
     _sampson_px,
     estimate_neighbor,
 )
-from bench.fwd_diagnose import collect, load, save, views  # noqa: E402
+from bench.fwd_diagnose import collect, load, save, views
 
 TUNING_WORLD_SEEDS = (3001, 3002, 3003, 3004, 3005, 3006, 3007, 3008)
 

@@ -31,27 +31,26 @@ from pathlib import Path
 # pool turns a 90x800 matrix product from 0.1 ms into ~20 ms of spinning
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from agent.vision.features import (  # noqa: E402
+from agent.vision.features import (
     ExtractorOptions,
     FeatureSet,
     extract,
     load_basis,
     make_feature_frame,
 )
-from agent.vision.match import match_frame  # noqa: E402
-from agent.vision.neighbor_pose import (  # noqa: E402
+from agent.vision.match import match_frame
+from agent.vision.neighbor_pose import (
     NeighborPose,
     PoseOptions,
     ViewInfo,
     estimate_neighbor,
     true_relative,
 )
-from protocol.budget import wire_bytes  # noqa: E402
-from protocol.messages import FeatureFrame  # noqa: E402
+from protocol.budget import wire_bytes
+from protocol.messages import FeatureFrame
 
 BENCH_WORLD_SEEDS = (2001, 2002)
 SETUPS = {

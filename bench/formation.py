@@ -2,7 +2,7 @@
 
     python bench/formation.py --json OUT.json [--quick] [--seeds N]
 
-Planar single-integrator teams (``agent.control.sim2d``), each agent controlling from its
+Planar single-integrator teams (``bench.sim2d``), each agent controlling from its
 own frame (random unknown heading), v_max 1 m/s at 10 Hz, safety radius 1.5 m, body radius
 0.25 m (collision: separation < 0.5 m). Success: similarity-aligned formation error < 5% of
 the formation size held 1 s, no collision, within the time limit. Gridlock: not converged,
@@ -31,11 +31,10 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from agent.control.sim2d import CONTROLLERS, SimParams, random_starts, simulate  # noqa: E402
-from deploy.mission import load_mission  # noqa: E402
-from ground.gains import GainDesign, complete_graph, design_gains, knn_graph  # noqa: E402
+from bench.sim2d import CONTROLLERS, SimParams, random_starts, simulate
+from deploy.mission import load_mission
+from ground.gains import GainDesign, complete_graph, design_gains, knn_graph
 
 
 def _stats(res, seeds: int) -> dict:

@@ -26,11 +26,10 @@ from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from agent.vision.neighbor_pose import (  # noqa: E402
+from agent.vision.neighbor_pose import (
     PoseOptions,
     ViewInfo,
     _rays,

@@ -32,9 +32,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-from deploy.launch import LaunchOptions, launch  # noqa: E402
+from deploy.launch import LaunchOptions, launch
 
 SCENARIOS: dict[str, dict] = {
     "triangle3": {"mission": "triangle3"},

@@ -2,7 +2,7 @@
 
 Usage: ``python bench/relpose.py --json OUT.json [--quick] [--problems N]``
 
-Every method sees the same generated problems (``agent.vision.synthetic``), interleaved
+Every method sees the same generated problems (``bench.synthetic``), interleaved
 per problem so machine load hits all of them alike; all run single-threaded. Times are
 reported as wall clock (``time_med_ms``) and thread CPU time (``cpu_med_ms``, which a
 loaded machine does not inflate for long-running methods more than for short ones). Output:
@@ -29,9 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from agent.vision import epipolar, quest, relpose, synthetic  # noqa: E402
+from agent.vision import epipolar, quest, relpose, synthetic
 
 try:
     import cv2

@@ -33,15 +33,14 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
-from pymavlink.dialects.v20 import common as mav  # noqa: E402
+from pymavlink.dialects.v20 import common as mav
 
-from deploy.mission import CameraConfig, load_mission  # noqa: E402
-from protocol.zenoh_config import ZenohSettings  # noqa: E402
-from sim_bridge.render import camera_pose_from_vehicle, create_renderer  # noqa: E402
-from sim_bridge.simulator import SimOptions, Simulator, find_free_port_base  # noqa: E402
-from sim_bridge.world import World  # noqa: E402
+from deploy.mission import CameraConfig, load_mission
+from protocol.zenoh_config import ZenohSettings
+from sim_bridge.render import camera_pose_from_vehicle, create_renderer
+from sim_bridge.simulator import SimOptions, Simulator, find_free_port_base
+from sim_bridge.world import World
 
 CAMERA_HZ = 2.0
 

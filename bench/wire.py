@@ -34,18 +34,17 @@ from pathlib import Path
 # pool turns a 90x800 matrix product from 0.1 ms into ~20 ms of spinning
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from agent.vision.features import link_frame_bytes  # noqa: E402
-from deploy.bandwidth import LinkProfiler  # noqa: E402
-from protocol.budget import LOOPBACK_MSS, FeatureRatePlanner  # noqa: E402
-from protocol.errors import DecodeError  # noqa: E402
-from protocol.keys import FleetKeys  # noqa: E402
-from protocol.messages import FeatureFrame, Status, decode  # noqa: E402
-from protocol.transport import ZenohTransport  # noqa: E402
-from protocol.zenoh_config import ZenohSettings  # noqa: E402
+from agent.vision.features import link_frame_bytes
+from deploy.bandwidth import LinkProfiler
+from protocol.budget import LOOPBACK_MSS, FeatureRatePlanner
+from protocol.errors import DecodeError
+from protocol.keys import FleetKeys
+from protocol.messages import FeatureFrame, Status, decode
+from protocol.transport import ZenohTransport
+from protocol.zenoh_config import ZenohSettings
 
 KEYS = FleetKeys.for_fleet("wirebench")
 BUDGET = 5000.0
@@ -288,7 +287,7 @@ def fuzz(cases: int, seed: int = 99) -> dict[str, object]:
 
 def _settings() -> list[tuple[str, str, int, float, int]]:
     """(name, descriptor, features, rate, dim) of every bench/featurelink.py setting."""
-    from featurelink import DEFAULT, SETTINGS  # bench/ is on sys.path when run as a script
+    from bench.featurelink import DEFAULT, SETTINGS
 
     names = [DEFAULT] + [n for n in SETTINGS if n != DEFAULT]
     return [(n, SETTINGS[n].descriptor, SETTINGS[n].features, SETTINGS[n].rate_hz,

@@ -13,7 +13,7 @@ values at pixel centres, OpenCV's convention). Descriptors: RootSIFT ``(N, 128)`
 with unit L2 norm; ORB ``(N, 32)`` uint8.
 
 The PCA basis (``agent/vision/data/rootsift_pca32.npz``) was made by
-``agent/vision/train_pca.py`` from simulator imagery of world seeds that the benchmark does
+``bench/train_pca.py`` from simulator imagery of world seeds that the benchmark does
 not use.
 """
 

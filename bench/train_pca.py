@@ -4,7 +4,7 @@ Imagery is rendered from the simulator's procedural world with seeds that neithe
 missions (seed 1) nor the benchmarks (``bench/featurelink.py``: 2000+) use: by default
 seeds 9001-9004, downward, forward and pitched cameras at 10-50 m, random yaw and tilt.
 
-    .venv/bin/python -m agent.vision.train_pca [--dim 32] [--images 160] [--out PATH]
+    .venv/bin/python -m bench.train_pca [--dim 32] [--images 160] [--out PATH]
 
 The quantisation step per output dimension is ``clip_sigma * std / 127``: int8 codes then
 cover +-``clip_sigma`` standard deviations of the training projections.

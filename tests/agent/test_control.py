@@ -10,7 +10,7 @@ import pytest
 from agent.control.avoidance import avoid
 from agent.control.gridlock import mutual_best, pair_cost, slot_matrices
 from agent.control.law import formation_control, saturate
-from agent.control.sim2d import (
+from bench.sim2d import (
     SimParams,
     random_starts,
     similarity_error,
