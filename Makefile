@@ -4,7 +4,10 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test lint typecheck bench-quick clean
+.PHONY: setup demo test lint layers typecheck bench-quick clean
+
+#: the five runtime packages (layers and types are checked over all of them)
+PACKAGES := agent ground protocol sim_bridge deploy
 
 # One estimator call compiles and caches the numba kernels, so agents start in about 1 s.
 define WARMUP
@@ -36,13 +39,18 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/ruff check .
+	$(BIN)/lint-imports
+	$(BIN)/mypy $(PACKAGES)
 	$(BIN)/python -m pytest -q
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
 
+layers: $(STAMP)
+	$(BIN)/lint-imports
+
 typecheck: $(STAMP)
-	$(BIN)/mypy agent/vision agent/control ground/gains.py protocol
+	$(BIN)/mypy $(PACKAGES)
 
 bench-quick: $(STAMP)
 	mkdir -p out

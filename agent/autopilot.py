@@ -1,8 +1,8 @@
 """The autopilot seam: an :class:`Autopilot` protocol and its MAVSDK 4.x implementation.
 
-The agent core decides *what* the vehicle should do (a :class:`agent.runtime.Setpoint`:
+The agent core decides *what* the vehicle should do (a :class:`agent.types.Setpoint`:
 idle, take off, body-frame velocity with altitude/heading hold, land); the autopilot shell
-makes PX4 do it and reports a :class:`agent.runtime.Telemetry` snapshot.
+makes PX4 do it and reports a :class:`agent.types.Telemetry` snapshot.
 
 MAVSDK 4.x is a native (ctypes) binding: ``Mavsdk(Configuration...)``,
 ``add_any_connection(url)``, ``first_autopilot(timeout_s)``, per-system plugins from
@@ -25,11 +25,22 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from agent.runtime import Mode, Setpoint, Telemetry
+import mavsdk
+from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+from mavsdk.asyncio.plugins.action import ActionAsync
+from mavsdk.asyncio.plugins.offboard import OffboardAsync, VelocityBodyYawspeed
+from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+
+from agent.types import Mode, Setpoint, Telemetry
 
 
 class Autopilot(Protocol):
     """What the agent shell needs from a flight controller."""
+
+    @property
+    def url(self) -> str:
+        """Where the vehicle is reached (for the logs), e.g. ``udpin://0.0.0.0:14540``."""
+        ...
 
     async def connect(self, timeout_s: float) -> None:
         """Open the link and wait for the vehicle (raises TimeoutError)."""
@@ -43,7 +54,9 @@ class Autopilot(Protocol):
         """Make the vehicle follow ``setpoint``; called at the control rate (>= 10 Hz)."""
         ...
 
-    async def close(self) -> None: ...
+    async def close(self) -> None:
+        """Stop following the vehicle and release the link."""
+        ...
 
 
 @dataclass
@@ -64,6 +77,8 @@ class TelemetryState:
     updates: int = 0
 
     def snapshot(self, now: float) -> Telemetry:
+        """The telemetry at monotonic time ``now`` (s): the rangefinder altitude while it is
+        fresh (< 1 s old), else the barometric relative altitude."""
         alt = self.range_m if now - self.range_stamp < 1.0 and math.isfinite(self.range_m) \
             else self.baro_rel_m
         return Telemetry(connected=self.connected, healthy=self.healthy, armed=self.armed,
@@ -82,11 +97,11 @@ class MavsdkAutopilot:
         self.state = TelemetryState()
         self._log = log or (lambda s: None)
         self._tasks: list[asyncio.Task[Any]] = []
-        self._mavsdk: Any = None
-        self._system: Any = None
-        self._action: Any = None
-        self._offboard: Any = None
-        self._telemetry: Any = None
+        self._mavsdk: Mavsdk | None = None
+        self._system: Any = None  # mavsdk.asyncio System, set by connect()
+        self._action: ActionAsync | None = None
+        self._offboard: OffboardAsync | None = None
+        self._telemetry: TelemetryAsync | None = None
         self._mode = Mode.IDLE
         self._offboard_on = False
         self._last_attempt = 0.0
@@ -96,11 +111,8 @@ class MavsdkAutopilot:
 
     # ---------------------------------------------------------------- connection
     async def connect(self, timeout_s: float = 30.0) -> None:
-        import mavsdk
-        from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
-        from mavsdk.asyncio.plugins.action import ActionAsync
-        from mavsdk.asyncio.plugins.offboard import OffboardAsync
-        from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+        """Open the MAVLink connection and start one task per telemetry stream; raises
+        TimeoutError when no autopilot shows up within ``timeout_s``."""
 
         def quiet(level: Any, message: str, file: Any, line: int) -> bool:
             if getattr(level, "name", "") in ("WARN", "ERR", "ERROR", "WARNING"):
@@ -109,21 +121,20 @@ class MavsdkAutopilot:
 
         with contextlib.suppress(Exception):
             mavsdk.log_subscribe(quiet)
-        self._mavsdk = Mavsdk(Configuration.create_with_component_type(
+        self._mavsdk = sdk = Mavsdk(Configuration.create_with_component_type(
             ComponentType.GROUND_STATION))
-        await self._mavsdk.add_any_connection(self.url)
-        system = await self._mavsdk.first_autopilot(timeout_s)
+        await sdk.add_any_connection(self.url)
+        system = await sdk.first_autopilot(timeout_s)
         if system is None:
             raise TimeoutError(f"no autopilot on {self.url} within {timeout_s:g} s")
         self._system = system
-        self._action = ActionAsync(system)
+        self._action = action = ActionAsync(system)
         self._offboard = OffboardAsync(system)
-        self._telemetry = TelemetryAsync(system)
+        self._telemetry = tel = TelemetryAsync(system)
         self.state.connected = True
         self._was_connected = True
         with contextlib.suppress(Exception):
-            await self._action.set_takeoff_altitude(self.takeoff_altitude_m)
-        tel = self._telemetry
+            await action.set_takeoff_altitude(self.takeoff_altitude_m)
         self._tasks = [
             asyncio.create_task(self._follow(system.is_connected_state(), self._on_connected)),
             asyncio.create_task(self._follow(tel.subscribe_attitude_euler(), self._on_att)),
@@ -194,6 +205,7 @@ class MavsdkAutopilot:
                                   and h.is_accelerometer_calibration_ok and h.is_armable)
 
     def telemetry(self) -> Telemetry:
+        """The newest telemetry snapshot (never blocks)."""
         return self.state.snapshot(time.monotonic())
 
     def _count(self, what: str) -> None:
@@ -203,9 +215,9 @@ class MavsdkAutopilot:
     async def apply(self, sp: Setpoint) -> None:
         """Follow ``sp``. Mode changes issue MAVSDK actions once (retried after 2 s if they
         failed); VELOCITY streams a body-frame setpoint and (re)enters offboard."""
-        from mavsdk.asyncio.plugins.offboard import VelocityBodyYawspeed
-
-        if self._system is None or not self.state.connected:
+        action, offboard = self._action, self._offboard
+        if self._system is None or action is None or offboard is None or \
+                not self.state.connected:
             return
         now = time.monotonic()
         changed = sp.mode != self._mode
@@ -216,19 +228,19 @@ class MavsdkAutopilot:
                     self._last_attempt = now
                     self._mode = sp.mode
                     if not self.state.armed:
-                        await self._action.arm()
+                        await action.arm()
                         self._log("armed")
-                    await self._action.takeoff()
+                    await action.takeoff()
                     self._log(f"takeoff to {self.takeoff_altitude_m:g} m")
             elif sp.mode == Mode.VELOCITY:
                 self._mode = sp.mode
                 vb = VelocityBodyYawspeed(sp.forward_mps, sp.right_mps, sp.down_mps,
                                           sp.yawspeed_dps)
-                await self._offboard.set_velocity_body(vb)
+                await offboard.set_velocity_body(vb)
                 self.setpoints_sent += 1
                 if not self._offboard_on and (changed or retry):
                     self._last_attempt = now
-                    await self._offboard.start()
+                    await offboard.start()
                     self._offboard_on = True
                     self._log("offboard started (body-frame velocity)")
             elif sp.mode == Mode.LAND:
@@ -237,9 +249,9 @@ class MavsdkAutopilot:
                     self._mode = sp.mode
                     if self._offboard_on:
                         with contextlib.suppress(Exception):
-                            await self._offboard.stop()
+                            await offboard.stop()
                         self._offboard_on = False
-                    await self._action.land()
+                    await action.land()
                     self._log("land")
             else:
                 self._mode = sp.mode
@@ -249,6 +261,7 @@ class MavsdkAutopilot:
             self._log(f"{sp.mode.value} failed: {name}: {exc}")
 
     async def close(self) -> None:
+        """Cancel the stream tasks and destroy the MAVSDK plugins and instance."""
         for t in self._tasks:
             t.cancel()
         for t in self._tasks:
@@ -256,8 +269,9 @@ class MavsdkAutopilot:
                 await t
         self._tasks.clear()
         for plugin in (self._offboard, self._action, self._telemetry):
-            with contextlib.suppress(Exception):
-                plugin._plugin.destroy()
+            if plugin is not None:
+                with contextlib.suppress(Exception):
+                    plugin._plugin.destroy()
         if self._mavsdk is not None:
             with contextlib.suppress(Exception):
                 self._mavsdk.destroy()

@@ -1,10 +1,10 @@
 """Temporal fusion of neighbour estimates: one small Kalman filter per neighbour.
 
 Pure module (numpy in, frozen dataclasses out; time passed in). The agent's vision gives
-one noisy fix of a neighbour's position per camera frame (forward cameras: ~10-20 % of the
+one noisy fix of a neighbour's position per camera frame (error growing with the
 distance, heavy-tailed); the neighbour moves at most at the mission speed limit and the
 agent knows its own motion from its velocity and IMU yaw. The filter runs in the agent's
-*odometry frame* (its own dead-reckoned, NED-aligned frame; see ``agent.runtime.Odometry``),
+*odometry frame* (its own dead-reckoned, NED-aligned frame; see ``agent.odometry.Odometry``),
 where the agent's own motion drops out exactly and only the neighbour's motion is modelled.
 
 State of each neighbour ``x = (p_north, p_east, v_north, v_east)``: its position (m) and
@@ -32,6 +32,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from protocol.geometry import rot2
 
 
 @dataclass(frozen=True)
@@ -67,15 +69,12 @@ class TrackState:
 
 @dataclass(frozen=True)
 class UpdateResult:
+    """Outcome of one fix: accepted (or gated out), whether it restarted the track, and
+    its squared Mahalanobis distance to the prediction."""
+
     accepted: bool
     restarted: bool
     mahalanobis2: float
-
-
-def rot2(yaw_rad: float) -> np.ndarray:
-    """2x2 rotation taking level-frame (forward, right) vectors to NED (north, east)."""
-    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-    return np.array([[c, -s], [s, c]])
 
 
 class NeighbourTrack:
@@ -134,6 +133,7 @@ class NeighbourTrack:
 
     @property
     def started(self) -> bool:
+        """Whether the track has had a fix (its state means something)."""
         return self.t is not None
 
     # ---------------------------------------------------------------- measurements
@@ -233,6 +233,8 @@ class NeighbourTrack:
 
     @property
     def relative_yaw_rad(self) -> float:
+        """The filtered relative yaw (rad, neighbour heading minus own, clockwise +); NaN
+        before any yaw measurement."""
         if self._yaw_w <= 0 or math.hypot(self._yaw_c, self._yaw_s) < 1e-9:
             return float("nan")
         return math.atan2(self._yaw_s, self._yaw_c)
@@ -244,6 +246,7 @@ class NeighbourTrack:
         return x[:2]
 
     def state(self, t_s: float | None = None) -> TrackState:
+        """The state predicted to ``t_s`` (default: the last update), without changing it."""
         t = self.t if t_s is None else t_s
         if t is None:
             t = 0.0

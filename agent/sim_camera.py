@@ -1,17 +1,20 @@
-"""Agent-side seam to the simulator: a :class:`agent.camera.Camera` fed over Zenoh, and the
+"""The agent's seam to the simulator: a :class:`agent.camera.Camera` fed over Zenoh, and the
 simulation clock. Both subscribe to sim-only keys (``FleetKeys.sim_camera``,
-``FleetKeys.sim_clock``); Zenoh callbacks only decode and store (they run on Zenoh threads).
+``FleetKeys.sim_clock``; wire forms in ``protocol.camera``) on a Zenoh session; the Zenoh
+callbacks only decode and store (they run on Zenoh threads).
 """
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 
-from agent.camera import Frame
+import zenoh
+
+from protocol.camera import Frame, decode_clock, decode_frame
 from protocol.errors import DecodeError, RejectCounter
 from protocol.keys import FleetKeys
-from sim_bridge.frames import decode_clock, decode_frame
 
 
 class ZenohCamera:
@@ -22,7 +25,8 @@ class ZenohCamera:
     Malformed messages are counted in ``rejects`` and ignored.
     """
 
-    def __init__(self, session, keys: FleetKeys, vehicle_id: int, camera_id: int = 0) -> None:
+    def __init__(self, session: zenoh.Session, keys: FleetKeys, vehicle_id: int,
+                 camera_id: int = 0) -> None:
         self.vehicle_id = int(vehicle_id)
         self.camera_id = int(camera_id)
         self.rejects = RejectCounter()
@@ -34,7 +38,7 @@ class ZenohCamera:
         self._sub = session.declare_subscriber(keys.sim_camera(vehicle_id, camera_id),
                                                self._on_sample)
 
-    def _on_sample(self, sample) -> None:
+    def _on_sample(self, sample: zenoh.Sample) -> None:
         try:
             frame = decode_frame(bytes(sample.payload.to_bytes()))
             if frame.vehicle_id != self.vehicle_id or frame.camera_id != self.camera_id:
@@ -68,16 +72,15 @@ class ZenohCamera:
             return f
 
     def close(self) -> None:
-        try:
+        """Undeclare the subscriber (a closing session may have done it already)."""
+        with contextlib.suppress(Exception):
             self._sub.undeclare()
-        except Exception:
-            pass
 
 
 class SimClock:
     """The simulator's clock as last published (sim microseconds, achieved RTF)."""
 
-    def __init__(self, session, keys: FleetKeys) -> None:
+    def __init__(self, session: zenoh.Session, keys: FleetKeys) -> None:
         self.rejects = RejectCounter()
         self._lock = threading.Lock()
         self._t_us: int | None = None
@@ -86,7 +89,7 @@ class SimClock:
         self._wall = 0.0
         self._sub = session.declare_subscriber(keys.sim_clock, self._on_sample)
 
-    def _on_sample(self, sample) -> None:
+    def _on_sample(self, sample: zenoh.Sample) -> None:
         try:
             t_us, rtf, speed = decode_clock(bytes(sample.payload.to_bytes()))
         except DecodeError as exc:
@@ -97,7 +100,8 @@ class SimClock:
             self._wall = time.monotonic()
 
     def now_us(self) -> int | None:
-        """Sim time extrapolated from the last tick at the nominal speed (None before one)."""
+        """Sim time (µs) extrapolated from the last tick at the nominal speed (None before
+        one)."""
         with self._lock:
             if self._t_us is None:
                 return None
@@ -105,11 +109,11 @@ class SimClock:
 
     @property
     def rtf(self) -> float:
+        """The real-time factor the simulator last reported achieving."""
         with self._lock:
             return self._rtf
 
     def close(self) -> None:
-        try:
+        """Undeclare the subscriber (a closing session may have done it already)."""
+        with contextlib.suppress(Exception):
             self._sub.undeclare()
-        except Exception:
-            pass

@@ -19,23 +19,18 @@ import argparse
 import json
 import math
 import os
-import sys
 import time
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np
 
-
-from agent.vision.neighbor_pose import (
-    PoseOptions,
-    _rays,
-    _sampson_px,
-    estimate_neighbor,
-)
-from bench.fwd_diagnose import collect, load, save, views
+from agent.vision.epipolar import rays, sampson_px
+from agent.vision.neighbour_pose import NeighbourPose, PoseOptions, estimate_neighbour
+from bench.fwd_diagnose import Matched, collect, load, save, views
 
 TUNING_WORLD_SEEDS = (3001, 3002, 3003, 3004, 3005, 3006, 3007, 3008)
 
@@ -45,7 +40,7 @@ def _rot_err_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
     return math.degrees(math.acos(max(-1.0, min(1.0, c))))
 
 
-def score(pose, R: np.ndarray, pos: np.ndarray) -> tuple[bool, float, float]:
+def score(pose: NeighbourPose, R: np.ndarray, pos: np.ndarray) -> tuple[bool, float, float]:
     """(success, rotation error deg, relative position error %) of one estimate."""
     if not pose.ok:
         return False, math.inf, math.inf
@@ -54,9 +49,9 @@ def score(pose, R: np.ndarray, pos: np.ndarray) -> tuple[bool, float, float]:
     return bool(re < 2.0 and pe < 5.0), re, pe
 
 
-def analyse(d: dict, opts: PoseOptions, variants: bool = True) -> dict:
+def analyse(d: Matched, opts: PoseOptions, variants: bool = True) -> dict[str, Any]:
     """Per-pair results of ``opts`` and (``variants``) of E-only, H-only and true matches."""
-    rows = []
+    rows: list[dict[str, Any]] = []
     cpu = []
     e_only = replace(opts, use_homography=False)
     h_only = replace(opts, use_essential=False)
@@ -65,44 +60,46 @@ def analyse(d: dict, opts: PoseOptions, variants: bool = True) -> dict:
         x1, x2 = d["x_own"][i], d["x_nbr"][i]
         R, t, pos = d["R"][i], d["t"][i], d["pos"][i]
         t0 = time.process_time()
-        pose = estimate_neighbor(x1, x2, own, nbr, opts)
+        pose = estimate_neighbour(x1, x2, own, nbr, opts)
         cpu.append((time.process_time() - t0) * 1e3)
         ok, re, pe = score(pose, R, pos)
-        r = {"i": i, "n_match": len(x1), "ok": ok, "rot": re, "rel": pe,
+        r: dict[str, Any] = {"i": i, "n_match": len(x1), "ok": ok, "rot": re, "rel": pe,
              "model": pose.model if pose.ok else "fail:" + pose.reason,
              "n_inl": pose.num_inliers, "tilt": pose.tilt_residual_deg}
         if variants:
-            m, n = _rays(x1, own.K), _rays(x2, nbr.K)
-            true_inl = (_sampson_px(R, t, m, n, float(own.K[0, 0])) < 1.5 if len(m)
+            m, n = rays(x1, own.K), rays(x2, nbr.K)
+            true_inl = (sampson_px(R, t, m, n, float(own.K[0, 0])) < 1.5 if len(m)
                         else np.zeros(0, bool))
             r["n_true_inl"] = int(true_inl.sum())
-            r["e_ok"] = score(estimate_neighbor(x1, x2, own, nbr, e_only), R, pos)[0]
-            r["h_ok"] = score(estimate_neighbor(x1, x2, own, nbr, h_only), R, pos)[0]
+            r["e_ok"] = score(estimate_neighbour(x1, x2, own, nbr, e_only), R, pos)[0]
+            r["h_ok"] = score(estimate_neighbour(x1, x2, own, nbr, h_only), R, pos)[0]
             r["true_ok"] = False
             if true_inl.sum() >= opts.min_inliers:
-                pt = estimate_neighbor(x1[true_inl], x2[true_inl], own, nbr, opts)
+                pt = estimate_neighbour(x1[true_inl], x2[true_inl], own, nbr, opts)
                 r["true_ok"] = score(pt, R, pos)[0]
                 r["true_reason"] = pt.reason
         rows.append(r)
-    n = len(rows)
-    out: dict[str, object] = {
-        "pairs": n, "success": round(sum(r["ok"] for r in rows) / n, 4),
+    count = len(rows)
+    models: dict[str, int] = {}
+    failures: dict[str, int] = {}
+    out: dict[str, Any] = {
+        "pairs": count, "success": round(sum(r["ok"] for r in rows) / count, 4),
         "rot_med_deg": round(float(np.median([r["rot"] for r in rows])), 3),
         "relpos_med_pct": round(float(np.median([r["rel"] for r in rows])), 3),
         "cpu_ms_mean": round(float(np.mean(cpu)), 2),
-        "models": {}, "failures": {},
+        "models": models, "failures": failures,
     }
     for r in rows:
-        out["models"][r["model"]] = out["models"].get(r["model"], 0) + 1
+        models[r["model"]] = models.get(r["model"], 0) + 1
         if not r["ok"]:
             k = r["model"] if r["model"].startswith("fail:") else "inaccurate_" + r["model"]
-            out["failures"][k] = out["failures"].get(k, 0) + 1
+            failures[k] = failures.get(k, 0) + 1
     if variants:
         out.update(
-            success_e_only=round(sum(r["e_ok"] for r in rows) / n, 4),
-            success_h_only=round(sum(r["h_ok"] for r in rows) / n, 4),
-            success_best_of_e_h=round(sum(r["e_ok"] or r["h_ok"] for r in rows) / n, 4),
-            success_true_matches=round(sum(r["true_ok"] for r in rows) / n, 4))
+            success_e_only=round(sum(r["e_ok"] for r in rows) / count, 4),
+            success_h_only=round(sum(r["h_ok"] for r in rows) / count, 4),
+            success_best_of_e_h=round(sum(r["e_ok"] or r["h_ok"] for r in rows) / count, 4),
+            success_true_matches=round(sum(r["true_ok"] for r in rows) / count, 4))
     out["failed_rows"] = [r for r in rows if not r["ok"]]
     return out
 

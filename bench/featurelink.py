@@ -22,17 +22,17 @@ import argparse
 import json
 import math
 import os
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 # one BLAS thread per process (set before numpy loads): on 2 shared cores OpenBLAS' thread
 # pool turns a 90x800 matrix product from 0.1 ms into ~20 ms of spinning
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
+import cv2
 import numpy as np
-
 
 from agent.vision.features import (
     ExtractorOptions,
@@ -42,15 +42,17 @@ from agent.vision.features import (
     make_feature_frame,
 )
 from agent.vision.match import match_frame
-from agent.vision.neighbor_pose import (
-    NeighborPose,
-    PoseOptions,
-    ViewInfo,
-    estimate_neighbor,
-    true_relative,
-)
+from agent.vision.neighbour_pose import NeighbourPose, PoseOptions, ViewInfo, estimate_neighbour
+from bench.synthetic import true_relative
 from protocol.budget import wire_bytes
-from protocol.messages import FeatureFrame
+from protocol.feature_frame import FeatureFrame
+from sim_bridge.render import camera_pose_from_vehicle, create_renderer
+from sim_bridge.world import World
+
+try:
+    import poselib
+except ImportError:  # pragma: no cover - optional peer (pip install '.[bench]')
+    poselib = None
 
 BENCH_WORLD_SEEDS = (2001, 2002)
 SETUPS = {
@@ -115,12 +117,10 @@ class Pair:
     yaw_true: float
 
 
-def make_pairs(setup: str, count: int, seed: int, world_seeds=BENCH_WORLD_SEEDS,
+def make_pairs(setup: str, count: int, seed: int,
+               world_seeds: tuple[int, ...] = BENCH_WORLD_SEEDS,
                backend: str = "auto") -> list[Pair]:
     """``count`` rendered pairs of camera ``setup`` (see :data:`SETUPS`)."""
-    from sim_bridge.render import camera_pose_from_vehicle, create_renderer
-    from sim_bridge.world import World
-
     cfg = SETUPS[setup]
     rng = np.random.default_rng(seed)
     pairs: list[Pair] = []
@@ -190,7 +190,7 @@ def encode_frame(fs: FeatureSet, setting: Setting, view: ViewInfo, seq: int = 0)
         mount_pitch_deg=view.mount_pitch_deg, altitude_m=view.altitude_m,
         roll_rad=view.roll_rad, pitch_rad=view.pitch_rad, descriptor=setting.descriptor,
         dim=setting.dim, roi=setting.roi, delta_y=setting.delta_y)
-    return frame.encode()  # type: ignore[attr-defined]
+    return frame.encode()
 
 
 _EXTRACT_CACHE: dict[tuple[int, str], tuple[FeatureSet, FeatureSet, float]] = {}
@@ -213,8 +213,6 @@ def peer_estimates(x_own: np.ndarray, x_nbr: np.ndarray, pair: Pair
                    ) -> dict[str, tuple[float, float, float]]:
     """Same matches through peer estimators (relative rotation and translation direction
     only: neither gives metric position): {name: (rot err deg, t-dir err deg, CPU ms)}."""
-    import cv2
-
     out: dict[str, tuple[float, float, float]] = {}
     if len(x_own) < 8:
         return {"opencv_E": (math.inf, math.inf, 0.0), "poselib": (math.inf, math.inf, 0.0)}
@@ -227,9 +225,7 @@ def peer_estimates(x_own: np.ndarray, x_nbr: np.ndarray, pair: Pair
         out["opencv_E"] = (_rot_err_deg(R, pair.R_true), _angle_deg(t.ravel(), pair.t_true), ms)
     else:
         out["opencv_E"] = (math.inf, math.inf, (time.process_time() - t0) * 1e3)
-    try:
-        import poselib
-
+    if poselib is not None:
         cam = {"model": "PINHOLE", "width": W, "height": H,
                "params": [pair.own.K[0, 0], pair.own.K[1, 1], pair.own.K[0, 2], pair.own.K[1, 2]]}
         t0 = time.process_time()
@@ -237,14 +233,12 @@ def peer_estimates(x_own: np.ndarray, x_nbr: np.ndarray, pair: Pair
                                                  {"max_epipolar_error": 1.5})
         ms = (time.process_time() - t0) * 1e3
         out["poselib"] = (_rot_err_deg(pose.R, pair.R_true), _angle_deg(pose.t, pair.t_true), ms)
-    except ImportError:
-        pass
     return out
 
 
 def run_pair(pair: Pair, setting: Setting, opts: PoseOptions, own_max: int = 800,
              peers: dict[str, list[tuple[float, float, float]]] | None = None
-             ) -> tuple[NeighborPose, dict[str, float], int]:
+             ) -> tuple[NeighbourPose, dict[str, float], int]:
     """One link update; returns (pose, cpu ms per stage, payload bytes).
 
     CPU per frame = one extraction (each vehicle extracts its own frame once) + encode +
@@ -260,7 +254,7 @@ def run_pair(pair: Pair, setting: Setting, opts: PoseOptions, own_max: int = 800
     own_proj = basis.project(fs_own.descriptors) if basis is not None else None
     x_own, x_nbr, _ = match_frame(frame, fs_own, basis, own_projected=own_proj)
     t5 = time.process_time()
-    pose = estimate_neighbor(x_own, x_nbr, pair.own, ViewInfo.from_feature_frame(frame), opts)
+    pose = estimate_neighbour(x_own, x_nbr, pair.own, ViewInfo.from_feature_frame(frame), opts)
     t6 = time.process_time()
     if peers is not None:
         for name, v in peer_estimates(x_own, x_nbr, pair).items():
@@ -271,7 +265,7 @@ def run_pair(pair: Pair, setting: Setting, opts: PoseOptions, own_max: int = 800
 
 
 def evaluate(pairs: list[Pair], setting: Setting, opts: PoseOptions | None = None,
-             with_peers: bool = False) -> dict[str, object]:
+             with_peers: bool = False) -> dict[str, Any]:
     """Metrics of one setting over ``pairs`` (all of one camera setup). CPU per frame counts
     one image extraction (each vehicle extracts its own frame once) plus one link's
     encode, decode, match and estimate."""

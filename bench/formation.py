@@ -26,18 +26,23 @@ import json
 import math
 import sys
 import time
+from collections.abc import Callable, Iterable
 from dataclasses import asdict, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
+from bench.sim2d import CONTROLLERS, SimParams, SimResult, random_starts, simulate
+from ground.gains import complete_graph, design_gains, knn_graph
+from protocol.gains_file import GainDesign
+from protocol.mission import load_mission
 
-from bench.sim2d import CONTROLLERS, SimParams, random_starts, simulate
-from deploy.mission import load_mission
-from ground.gains import GainDesign, complete_graph, design_gains, knn_graph
+Log = Callable[[str], None]
 
 
-def _stats(res, seeds: int) -> dict:
+def _stats(res: SimResult, seeds: int) -> dict[str, Any]:
+    """The benchmark's figures of one batch of runs."""
     t = res.t_conv_s[res.success]
     return {
         "seeds": int(seeds),
@@ -63,8 +68,9 @@ def _random_shape(n: int, seed: int) -> np.ndarray:
     return random_starts(rng, 1, n, 4.0 * math.sqrt(n), 2.5)[0]
 
 
-def _run(design: GainDesign, starts: np.ndarray, params: SimParams, controllers, seed: int,
-         log) -> dict:
+def _run(design: GainDesign, starts: np.ndarray, params: SimParams, controllers: Iterable[str],
+         seed: int, log: Log) -> dict[str, dict[str, Any]]:
+    """Each controller on the same starts; figures by controller."""
     out = {}
     for c in controllers:
         t0 = time.perf_counter()
@@ -77,8 +83,11 @@ def _run(design: GainDesign, starts: np.ndarray, params: SimParams, controllers,
     return out
 
 
-def gain_times(sizes, log) -> tuple[dict, dict]:
-    times, detail = {}, {}
+def gain_times(sizes: Iterable[int], log: Log
+               ) -> tuple[dict[str, float], dict[str, dict[str, Any]]]:
+    """Gain design time (s) for random shapes of each size (6-NN graphs), eig and SCS."""
+    times: dict[str, float] = {}
+    detail: dict[str, dict[str, Any]] = {}
     for n in sizes:
         shape = _random_shape(n, 1000 + n)
         adj = knn_graph(shape, 6)
@@ -109,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
         print(msg, flush=True)
 
     base = SimParams()
-    result: dict = {"scenarios": {}, "params": asdict(base), "quick": quick}
+    result: dict[str, Any] = {"scenarios": {}, "params": asdict(base), "quick": quick}
     grid = load_mission("grid9").formation
     tri = load_mission("triangle3").formation
     d_tri = design_gains(np.array(tri.shape), tri.adjacency())

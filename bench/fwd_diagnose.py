@@ -19,41 +19,39 @@ import argparse
 import json
 import math
 import os
-import sys
 import time
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np
 
-
-from agent.vision.neighbor_pose import (
-    PoseOptions,
-    ViewInfo,
-    _rays,
-    _sampson_px,
-    estimate_neighbor,
-    nadir_quantile_scale,
-)
+from agent.vision.epipolar import rays, sampson_px
+from agent.vision.features import load_basis
+from agent.vision.match import match_frame
+from agent.vision.neighbour_pose import PoseOptions, ViewInfo, estimate_neighbour
+from agent.vision.scale import nadir_quantile_scale
+from bench.featurelink import DEFAULT, K_DEFAULT, SETTINGS, _features, encode_frame, make_pairs
+from protocol.feature_frame import FeatureFrame
 
 TUNING_WORLD_SEEDS = (3001, 3002)
 
+#: matched pixels and truth of the collected pairs: lists (one entry per pair) keyed
+#: ``x_own``, ``x_nbr`` (``(N, 2)`` px), ``own``, ``nbr`` ([roll, pitch, mount, altitude]),
+#: ``R``, ``t``, ``pos``, ``yaw`` (truth; arrays once loaded from the cache)
+Matched = dict[str, Any]
+
 
 def collect(setup: str, count: int, seed: int, world_seeds: tuple[int, ...],
-            roi: tuple[float, float, float, float] | None = None) -> dict:
+            roi: tuple[float, float, float, float] | None = None) -> Matched:
     """Rendered pairs -> default-setting matches (optionally another selection ``roi``, see
     :func:`agent.vision.features.grid_select`); arrays keyed by pair index."""
-    from agent.vision.features import load_basis
-    from agent.vision.match import match_frame
-    from bench.featurelink import DEFAULT, SETTINGS, _features, encode_frame, make_pairs
-    from protocol.messages import FeatureFrame
-
     pairs = make_pairs(setup, count, seed, world_seeds=world_seeds)
     setting = replace(SETTINGS[DEFAULT], roi=roi)
     basis = load_basis()
-    out: dict[str, list] = {k: [] for k in ("x_own", "x_nbr", "own", "nbr", "R", "t", "pos",
+    out: Matched = {k: [] for k in ("x_own", "x_nbr", "own", "nbr", "R", "t", "pos",
                                             "yaw")}
     for p in pairs:
         fs_nbr, fs_own, _ = _features(p, "sift", 800)
@@ -71,7 +69,8 @@ def collect(setup: str, count: int, seed: int, world_seeds: tuple[int, ...],
     return out
 
 
-def save(path: Path, d: dict) -> None:
+def save(path: Path, d: Matched) -> None:
+    """Cache ``d`` in an ``.npz`` file."""
     arrays = {}
     for i, (a, b) in enumerate(zip(d["x_own"], d["x_nbr"], strict=True)):
         arrays[f"xo{i}"] = a
@@ -81,7 +80,8 @@ def save(path: Path, d: dict) -> None:
     np.savez(path, n=len(d["x_own"]), **arrays)
 
 
-def load(path: Path) -> dict:
+def load(path: Path) -> Matched:
+    """Read a cache written by :func:`save`."""
     z = np.load(path)
     n = int(z["n"])
     d = {k: z[k] for k in ("own", "nbr", "R", "t", "pos", "yaw")}
@@ -90,23 +90,23 @@ def load(path: Path) -> dict:
     return d
 
 
-def views(d: dict, i: int) -> tuple[ViewInfo, ViewInfo]:
-    from bench.featurelink import K_DEFAULT
-
+def views(d: Matched, i: int) -> tuple[ViewInfo, ViewInfo]:
+    """The own and neighbour views of pair ``i`` (K_DEFAULT, cached attitude/altitude)."""
     o, n = d["own"][i], d["nbr"][i]
     return (ViewInfo(K_DEFAULT, o[0], o[1], o[2], o[3], 1_000_000),
             ViewInfo(K_DEFAULT, n[0], n[1], n[2], n[3], 1_000_500))
 
 
-def analyse(d: dict, opts: PoseOptions) -> dict:
-    rows = []
+def analyse(d: Matched, opts: PoseOptions) -> dict[str, Any]:
+    """The estimator on every cached pair, its error split into direction and scale."""
+    rows: list[dict[str, Any]] = []
     cpu = []
     for i in range(len(d["x_own"])):
         own, nbr = views(d, i)
         x1, x2 = d["x_own"][i], d["x_nbr"][i]
         R, t, pos = d["R"][i], d["t"][i], d["pos"][i]
-        m, n = _rays(x1, own.K), _rays(x2, nbr.K)
-        true_err = _sampson_px(R, t, m, n, 160.0) if len(m) else np.zeros(0)
+        m, n = rays(x1, own.K), rays(x2, nbr.K)
+        true_err = sampson_px(R, t, m, n, 160.0) if len(m) else np.zeros(0)
         true_inl = true_err < 1.5
         # horizon row of the own camera: rays level in H
         v_h = own.K[1, 2] - own.K[1, 1] * math.tan(math.radians(own.mount_pitch_deg)
@@ -119,15 +119,15 @@ def analyse(d: dict, opts: PoseOptions) -> dict:
             s_perfect = nadir_quantile_scale(m[true_inl], n[true_inl], R, t, own, nbr,
                                              opts.oblique_scale_quantile)
         t0 = time.process_time()
-        pose = estimate_neighbor(x1, x2, own, nbr, opts)
+        pose = estimate_neighbour(x1, x2, own, nbr, opts)
         cpu.append((time.process_time() - t0) * 1e3)
         # the same estimator given only the true matches: what the matches themselves allow
         oracle = math.inf
         if true_inl.sum() >= opts.min_inliers:
-            po = estimate_neighbor(x1[true_inl], x2[true_inl], own, nbr, opts)
+            po = estimate_neighbour(x1[true_inl], x2[true_inl], own, nbr, opts)
             if po.ok:
                 oracle = 100 * float(np.linalg.norm(po.position_m - pos)) / dist
-        r = {"i": i, "n_match": len(x1), "n_true_inl": int(true_inl.sum()),
+        r: dict[str, Any] = {"i": i, "n_match": len(x1), "n_true_inl": int(true_inl.sum()),
              "true_inl_below_30px": int((true_inl & (below > 30)).sum()),
              "true_inl_near_horizon": int((true_inl & (below <= 30)).sum()),
              "dist_m": dist, "perfect_dir_scale_err_pct": 100 * (s_perfect / s_true - 1),
@@ -145,7 +145,7 @@ def analyse(d: dict, opts: PoseOptions) -> dict:
         rows.append(r)
     okr = [r for r in rows if r["ok"]]
 
-    def med(k: str, rr=okr) -> float:
+    def med(k: str, rr: list[dict[str, Any]] = okr) -> float:
         v = [r[k] for r in rr if k in r and math.isfinite(r[k])]
         return round(float(np.median(v)), 3) if v else math.nan
 

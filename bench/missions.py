@@ -31,9 +31,9 @@ import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-
 from deploy.launch import LaunchOptions, launch
+
+ROOT = Path(__file__).resolve().parents[1]
 
 SCENARIOS: dict[str, dict] = {
     "triangle3": {"mission": "triangle3"},

@@ -25,30 +25,36 @@ import math
 import subprocess
 import sys
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
+import cv2
 import numpy as np
 
+from agent.vision import quest, relpose
+from bench import synthetic
 
-from agent.vision import epipolar, quest, relpose, synthetic
-
-try:
-    import cv2
-except ImportError:  # pragma: no cover
-    cv2 = None
 try:
     import poselib
-except ImportError:  # pragma: no cover
-    poselib = None
+except ImportError:  # pragma: no cover - optional peer (pip install '.[bench]')
+    poselib = None  # type: ignore[assignment]
 try:
     import pycolmap
-except ImportError:  # pragma: no cover
-    pycolmap = None
+except ImportError:  # pragma: no cover - optional peer (pip install '.[bench]')
+    pycolmap = None  # type: ignore[assignment]
 
 FAIL = (synthetic.FAIL_ROT_DEG, synthetic.FAIL_TDIR_DEG)
 
+#: a method's answer: (R (3, 3), t (3,)), or None when it gives no pose
+Pose = tuple[np.ndarray, np.ndarray]
+Method = Callable[[synthetic.RelPoseProblem, float], "Pose | None"]
+#: summary figures of one method in one scenario (see the module docstring)
+Summary = dict[str, float]
 
-def _summary(rows: list[tuple]) -> dict:
+
+def _summary(rows: Sequence[tuple[float, ...]]) -> Summary:
+    """Medians, failure rate and means of per-problem rows (rot deg, tdir deg, ms[, cpu ms])."""
     a = np.array(rows, dtype=np.float64)
     rot, tdir, t_ms = a[:, 0], a[:, 1], a[:, 2]
     cpu_ms = a[:, 3] if a.shape[1] > 3 else t_ms
@@ -66,14 +72,14 @@ def _summary(rows: list[tuple]) -> dict:
 
 # --- robust estimators ------------------------------------------------------------------
 
-def _run_quest(p: synthetic.RelPoseProblem, thr: float):
+def _run_quest(p: synthetic.RelPoseProblem, thr: float) -> Pose | None:
     r = relpose.estimate_relative_pose(p.x1, p.x2, p.K1, p.K2, threshold_px=thr)
     if not r.ok:
         return None
     return r.R, r.t
 
 
-def _run_opencv(p: synthetic.RelPoseProblem, thr: float, method: int):
+def _run_opencv(p: synthetic.RelPoseProblem, thr: float, method: int) -> Pose | None:
     E, mask = cv2.findEssentialMat(p.x1, p.x2, p.K1, method=method, prob=0.999,
                                    threshold=thr, maxIters=1000)
     if E is None or E.shape[0] < 3:
@@ -82,19 +88,19 @@ def _run_opencv(p: synthetic.RelPoseProblem, thr: float, method: int):
     return R, t.ravel()
 
 
-def _cam_dict(K: np.ndarray, w: int, h: int) -> dict:
+def _cam_dict(K: np.ndarray, w: int, h: int) -> dict[str, object]:
     return {"model": "PINHOLE", "width": w, "height": h,
             "params": [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]}
 
 
-def _run_poselib(p: synthetic.RelPoseProblem, thr: float):
+def _run_poselib(p: synthetic.RelPoseProblem, thr: float) -> Pose | None:
     c1 = _cam_dict(p.K1, 640, 480)
     c2 = _cam_dict(p.K2, 640, 480)
     pose, _ = poselib.estimate_relative_pose(p.x1, p.x2, c1, c2, {"max_epipolar_error": thr})
     return pose.R, pose.t
 
 
-def _run_pycolmap(p: synthetic.RelPoseProblem, thr: float):
+def _run_pycolmap(p: synthetic.RelPoseProblem, thr: float) -> Pose | None:
     K1, K2 = p.K1, p.K2
     c1 = pycolmap.Camera(model="PINHOLE", width=640, height=480,
                          params=[K1[0, 0], K1[1, 1], K1[0, 2], K1[1, 2]])
@@ -111,7 +117,7 @@ def _run_pycolmap(p: synthetic.RelPoseProblem, thr: float):
     return pose.rotation.matrix(), np.asarray(pose.translation)
 
 
-def _run_quest_conf99(p: synthetic.RelPoseProblem, thr: float):
+def _run_quest_conf99(p: synthetic.RelPoseProblem, thr: float) -> Pose | None:
     r = relpose.estimate_relative_pose(p.x1, p.x2, p.K1, p.K2, threshold_px=thr,
                                        options=relpose.RansacOptions(confidence=0.99))
     if not r.ok:
@@ -119,13 +125,13 @@ def _run_quest_conf99(p: synthetic.RelPoseProblem, thr: float):
     return r.R, r.t
 
 
-def robust_methods(extra: bool = False) -> dict:
-    out = {"quest": _run_quest}
+def robust_methods(extra: bool = False) -> dict[str, Method]:
+    """The robust estimators compared, by name (the optional peers when installed)."""
+    out: dict[str, Method] = {"quest": _run_quest}
     if extra:
         out["quest_conf99"] = _run_quest_conf99
-    if cv2 is not None:
-        out["opencv_usac"] = lambda p, thr: _run_opencv(p, thr, cv2.USAC_DEFAULT)
-        out["opencv_ransac"] = lambda p, thr: _run_opencv(p, thr, cv2.RANSAC)
+    out["opencv_usac"] = lambda p, thr: _run_opencv(p, thr, cv2.USAC_DEFAULT)
+    out["opencv_ransac"] = lambda p, thr: _run_opencv(p, thr, cv2.RANSAC)
     if poselib is not None:
         out["poselib"] = _run_poselib
     if pycolmap is not None:
@@ -134,10 +140,12 @@ def robust_methods(extra: bool = False) -> dict:
 
 
 def run_robust(name: str, n_problems: int, seed: int, thr: float, extra: bool = False,
-               **gen) -> dict:
+               **gen: Any) -> dict[str, Summary]:
+    """Every robust method on ``n_problems`` problems of :func:`bench.synthetic.make_problem`
+    (``gen``), threshold ``thr`` px; prints one line and returns the summaries."""
     rng = np.random.default_rng(seed)
     methods = robust_methods(extra)
-    rows: dict[str, list] = {k: [] for k in methods}
+    rows: dict[str, list[tuple[float, ...]]] = {k: [] for k in methods}
     for _ in range(n_problems):
         p = synthetic.make_problem(rng, **gen)
         for key, fn in methods.items():
@@ -161,25 +169,26 @@ def run_robust(name: str, n_problems: int, seed: int, thr: float, extra: bool = 
 
 # --- minimal samples --------------------------------------------------------------------
 
-def _select(cands: list[tuple[np.ndarray, np.ndarray]], m: np.ndarray, n: np.ndarray):
+def _select(cands: list[Pose], m: np.ndarray, n: np.ndarray) -> Pose | None:
     """Candidate with the least Sampson error on the extra rays (no ground truth)."""
     if not cands:
         return None
     R = np.array([c[0] for c in cands])
     t = np.array([c[1] for c in cands])
-    e2 = epipolar.sampson_sq(R, t, m, n, spherical=False).sum(axis=1)
+    e2 = synthetic.sampson_sq(R, t, m, n, spherical=False).sum(axis=1)
     k = int(np.argmin(e2))
     return R[k], t[k]
 
 
-def run_minimal(name: str, n_samples: int, seed: int, noise_px: float) -> dict:
+def run_minimal(name: str, n_samples: int, seed: int, noise_px: float) -> dict[str, Summary]:
+    """Minimal 5-point solvers on ``n_samples`` samples (5 + 5 extra points each)."""
     rng = np.random.default_rng(seed)
     probs = [synthetic.make_problem(rng, 10, noise_px=noise_px) for _ in range(n_samples)]
     rays1 = np.array([synthetic.to_rays(p.x1, p.K1) for p in probs])
     rays2 = np.array([synthetic.to_rays(p.x2, p.K2) for p in probs])
     bear1 = rays1 / np.linalg.norm(rays1, axis=2, keepdims=True)
     bear2 = rays2 / np.linalg.norm(rays2, axis=2, keepdims=True)
-    result = {}
+    result: dict[str, Summary] = {}
     # quest: real + phase-aligned complex solutions, complex ones polished on the sample;
     # quest_no_polish: without the polish; quest_real_only: real eigenvalues only.
     variants = {"quest": (True, quest.POLISH_ITERATIONS), "quest_no_polish": (True, 0),
@@ -239,11 +248,11 @@ def run_minimal(name: str, n_samples: int, seed: int, noise_px: float) -> dict:
     return result
 
 
-def startup_cost() -> dict:
+def startup_cost() -> dict[str, float]:
     """First-call cost of the estimator in a fresh process (numba cache load included)."""
     code = (
         "import time; t0 = time.perf_counter();"
-        "import numpy as np; from agent.vision import relpose, synthetic;"
+        "import numpy as np; from agent.vision import relpose; from bench import synthetic;"
         "t1 = time.perf_counter();"
         "p = synthetic.make_problem(np.random.default_rng(0), 100, outlier_ratio=0.2);"
         "t2 = time.perf_counter();"
@@ -267,16 +276,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--problems", type=int, default=None, help="problems per sweep scenario")
     ap.add_argument("--seed", type=int, default=12345)
     args = ap.parse_args(argv)
-    if cv2 is not None:
-        cv2.setNumThreads(1)
+    cv2.setNumThreads(1)
     n_sweep = args.problems or (10 if args.quick else 100)
     n_ref = 100 if args.quick else max(300, args.problems or 0)
     n_min = 500 if args.quick else 5000
-    base = {"n_points": 200, "outlier_ratio": 0.3, "noise_px": 1.0, "f_px": 300.0,
-            "width": 640, "height": 480}
+    base: dict[str, Any] = {"n_points": 200, "outlier_ratio": 0.3, "noise_px": 1.0,
+                            "f_px": 300.0, "width": 640, "height": 480}
     startup = startup_cost()
     print("startup", startup, flush=True)
-    sc: dict[str, dict] = {}
+    sc: dict[str, dict[str, Summary]] = {}
     sc["reference"] = run_robust("reference", n_ref, args.seed, 2.0, extra=True, **base)
     sc["minimal_0px"] = run_minimal("minimal_0px", n_min, args.seed + 1, 0.0)
     sc["minimal_1px"] = run_minimal("minimal_1px", n_min, args.seed + 2, 1.0)
@@ -284,16 +292,16 @@ def main(argv: list[str] | None = None) -> int:
         sc[f"noise_{noise:g}px"] = run_robust(
             f"noise_{noise:g}px", n_sweep, args.seed + 10 + i, max(2.0, 2.0 * noise),
             **{**base, "noise_px": noise})
-    for i, out in enumerate((0.0, 0.15, 0.3, 0.45, 0.6)):
-        sc[f"outliers_{int(out * 100)}"] = run_robust(
-            f"outliers_{int(out * 100)}", n_sweep, args.seed + 20 + i, 2.0,
-            **{**base, "outlier_ratio": out})
+    for i, ratio in enumerate((0.0, 0.15, 0.3, 0.45, 0.6)):
+        sc[f"outliers_{int(ratio * 100)}"] = run_robust(
+            f"outliers_{int(ratio * 100)}", n_sweep, args.seed + 20 + i, 2.0,
+            **{**base, "outlier_ratio": ratio})
     for i, scene in enumerate(("planar", "forward", "rotation")):
         key = "near_pure_rotation" if scene == "rotation" else scene
         sc[key] = run_robust(key, n_sweep, args.seed + 30 + i, 2.0, **{**base, "scene": scene})
 
     ref, mn, m0 = sc["reference"], sc["minimal_1px"], sc["minimal_0px"]
-    targets = {"noise_free_best_within_1e-5deg": {
+    targets: dict[str, dict[str, object]] = {"noise_free_best_within_1e-5deg": {
         "value": m0["quest"]["best_frac_rot_below_1e-5deg"], "target": ">= 0.99"}}
     if "poselib_5pt" in mn:
         ratio = mn["quest"]["fail_rate"] / max(mn["poselib_5pt"]["fail_rate"], 1e-12)
@@ -312,8 +320,8 @@ def main(argv: list[str] | None = None) -> int:
         targets["reference_cpu_time_ratio_vs_opencv_usac"] = {
             "value": ref["quest"]["cpu_med_ms"] / ref["opencv_usac"]["cpu_med_ms"],
             "target": "<= 2.0", "note": "thread CPU time (robust to a loaded machine)"}
-    for v in targets.values():
-        print(v)
+    for target in targets.values():
+        print(target)
     out = {"scenarios": sc, "startup": startup, "targets": targets,
            "settings": {"quick": args.quick, "seed": args.seed, "n_reference": n_ref,
                         "n_sweep": n_sweep, "n_minimal": n_min,
@@ -325,7 +333,8 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _json_default(o):
+def _json_default(o: object) -> None:
+    """JSON for non-finite floats: null."""
     if isinstance(o, float) and not math.isfinite(o):
         return None
     raise TypeError(type(o))

@@ -29,14 +29,13 @@ import textwrap
 import time
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
+import cv2
 import numpy as np
-
-REPO = Path(__file__).resolve().parents[1]
-
 from pymavlink.dialects.v20 import common as mav
 
-from deploy.mission import CameraConfig, load_mission
+from protocol.mission import CameraConfig, load_mission
 from protocol.zenoh_config import ZenohSettings
 from sim_bridge.render import camera_pose_from_vehicle, create_renderer
 from sim_bridge.simulator import SimOptions, Simulator, find_free_port_base
@@ -64,12 +63,15 @@ SUBSCRIBER = textwrap.dedent("""
 
 
 def _free_tcp_port() -> int:
+    """A free TCP port on 127.0.0.1."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+        return int(s.getsockname()[1])
 
 
-def _subscriber_count(sub: subprocess.Popen) -> int:
+def _subscriber_count(sub: subprocess.Popen[str]) -> int:
+    """Samples the subscriber process has received so far."""
+    assert sub.stdin is not None and sub.stdout is not None
     sub.stdin.write("count\n")
     sub.stdin.flush()
     return int(sub.stdout.readline())
@@ -95,7 +97,8 @@ def _take_off(sim: Simulator, altitude_m: float) -> None:
 
 
 def bench_vehicles(mission_name: str, seconds: float, workers: int = 1,
-                   speed: float = 1.0) -> dict:
+                   speed: float = 1.0) -> dict[str, Any]:
+    """The simulator flying ``mission_name`` for ``seconds``: CPU, real-time factor, frames."""
     mission = load_mission(mission_name)
     # the benchmark's configuration: 2 Hz cameras whatever the mission file says today
     mission = replace(mission, vehicles=tuple(
@@ -104,6 +107,7 @@ def bench_vehicles(mission_name: str, seconds: float, workers: int = 1,
     key = f"swarmsight/{mission.fleet}/@v1/sim/uav/*/camera/*"
     sub = subprocess.Popen([sys.executable, "-c", SUBSCRIBER % (f"tcp/127.0.0.1:{zport}", key)],
                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    assert sub.stdin is not None and sub.stdout is not None
     opts = SimOptions(render="worker", render_workers=workers, speed_factor=speed,
                       port_base=find_free_port_base(mission.n),
                       zenoh=ZenohSettings(listen=(f"tcp/127.0.0.1:{zport}",)))
@@ -154,9 +158,13 @@ def bench_vehicles(mission_name: str, seconds: float, workers: int = 1,
     }
 
 
-def _views(world: World, n: int) -> dict[str, list]:
+Pose = tuple[np.ndarray, np.ndarray]  # camera centre (ENU, m), R_world_cam
+
+
+def _views(world: World, n: int) -> dict[str, list[Pose]]:
+    """``n`` random downward (20 m) and forward (40 m) camera poses over the world."""
     rng = np.random.default_rng(7)
-    out: dict[str, list] = {"down_20m": [], "forward_40m": []}
+    out: dict[str, list[Pose]] = {"down_20m": [], "forward_40m": []}
     for _ in range(n):
         x, y = rng.uniform(-500, 500, 2)
         yaw = rng.uniform(-np.pi, np.pi)
@@ -166,14 +174,14 @@ def _views(world: World, n: int) -> dict[str, list]:
     return out
 
 
-def bench_render(world: World, views: dict[str, list], repeats: int) -> tuple[dict, dict, dict]:
-    import cv2
-
+def bench_render(world: World, views: dict[str, list[Pose]], repeats: int
+                 ) -> tuple[dict[str, float], dict[str, Any], dict[str, dict[str, Any]]]:
+    """Render time per backend (ms per 320x240 view) and SIFT/ORB counts of the views."""
     K = CameraConfig().intrinsics()
     ms: dict[str, float] = {}
     cpu_ms: dict[str, float] = {}
-    per_view: dict[str, dict[str, float]] = {}
-    images = {}
+    per_view: dict[str, dict[str, float | str]] = {}
+    images: dict[tuple[str, str], list[np.ndarray]] = {}
     for backend in ("gl", "cv"):
         try:
             r = create_renderer(world, backend)
@@ -185,7 +193,7 @@ def bench_render(world: World, views: dict[str, list], repeats: int) -> tuple[di
         tot_wall = tot_cpu = 0.0
         count = 0
         for name, poses in views.items():
-            r.render(*poses[0], K, 320, 240)  # warm-up
+            r.render(poses[0][0], poses[0][1], K, 320, 240)  # warm-up
             w0, c0 = time.perf_counter(), time.process_time()
             for _ in range(repeats):
                 for c, R in poses:
@@ -202,9 +210,9 @@ def bench_render(world: World, views: dict[str, list], repeats: int) -> tuple[di
         ms[backend] = round(1000 * tot_wall / count, 2)
         cpu_ms[backend] = round(1000 * tot_cpu / count, 2)
         r.close()
-    sift = cv2.SIFT_create()
-    orb = cv2.ORB_create(nfeatures=5000)
-    feats: dict[str, dict] = {}
+    sift = cv2.SIFT_create()  # type: ignore[attr-defined]
+    orb = cv2.ORB_create(nfeatures=5000)  # type: ignore[attr-defined]
+    feats: dict[str, dict[str, Any]] = {}
     backend = "gl" if ("gl", "down_20m") in images else "cv"
     for name in views:
         s = [len(sift.detect(img)) for img in images[(backend, name)]]

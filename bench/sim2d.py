@@ -21,9 +21,17 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from agent.control.avoidance import choose_rotation
-from agent.control.gridlock import mutual_best, non_interfering, pair_cost, slot_matrices
-from ground.gains import GainDesign
+from agent.control.avoidance import avoid, choose_rotation
+from agent.control.gridlock import (
+    SwapCoordinator,
+    mutual_best,
+    non_interfering,
+    pair_cost,
+    slot_matrices,
+)
+from agent.control.law import formation_control
+from protocol import coord
+from protocol.gains_file import GainDesign
 
 CONTROLLERS = ("no_avoidance", "paper_rule", "resolved")
 
@@ -75,8 +83,11 @@ class SimResult:
 
 
 def similarity_error(q: np.ndarray, shape: np.ndarray) -> np.ndarray:
-    """Scale-free formation error: RMS residual of the best similarity fit of the desired
-    shape to ``q`` (``(..., n, 2)``), divided by the shape's RMS radius; 0 = exact."""
+    """The formation error of :func:`protocol.formation.formation_error` (RMS residual of
+    the best similarity fit of the desired ``(n, 2)`` shape to the measured ``q``, divided by
+    the RMS size of ``q`` about its centroid; 0 = exact, 1 when the points coincide),
+    vectorised over the leading axes of ``q`` ``(..., n, 2)`` for the batched simulator:
+    ``sqrt(1 - |<q, shape>|^2 / (|q|^2 |shape|^2))`` on the centred complex points."""
     z = q[..., 0] + 1j * q[..., 1]
     s = shape[:, 0] + 1j * shape[:, 1]
     zc = z - z.mean(axis=-1, keepdims=True)
@@ -268,6 +279,7 @@ def simulate(design: GainDesign, starts: np.ndarray, params: SimParams,
 
 
 def with_controller(params: SimParams, controller: str) -> SimParams:
+    """``params`` with another controller."""
     return replace(params, controller=controller)
 
 
@@ -280,12 +292,7 @@ def simulate_agents(design: GainDesign, start: np.ndarray, params: SimParams, se
     Slower than :func:`simulate` but exercises exactly what an agent process calls.
 
     Returns ``{"converged", "t_conv_s", "min_separation_m", "swaps", "final_error",
-    "slots"}``."""
-    from agent.control.avoidance import avoid
-    from agent.control.gridlock import SwapCoordinator
-    from agent.control.law import formation_control
-    from protocol import coord
-
+    "slots", "consistent"}``."""
     p = params
     rng = np.random.default_rng(seed)
     n = design.n

@@ -21,6 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from agent.vision.features import DEFAULT_BASIS, ExtractorOptions, PcaBasis, extract
+from sim_bridge.render import camera_pose_from_vehicle, create_renderer
+from sim_bridge.world import World
 
 TRAIN_SEEDS = (9001, 9002, 9003, 9004)
 
@@ -29,9 +31,6 @@ def training_descriptors(seeds: tuple[int, ...], images: int, rng_seed: int = 0,
                          backend: str = "auto") -> np.ndarray:
     """``(M, 128)`` float32 RootSIFT descriptors from ``images`` renders spread over
     ``seeds`` (320x240, hfov 90 deg)."""
-    from sim_bridge.render import camera_pose_from_vehicle, create_renderer
-    from sim_bridge.world import World
-
     rng = np.random.default_rng(rng_seed)
     K = np.array([[160.0, 0.0, 160.0], [0.0, 160.0, 120.0], [0.0, 0.0, 1.0]])
     out = []

@@ -5,7 +5,8 @@ publisher ``uav0``, its neighbour ``uav1`` (subscribed to the exact keys, as age
 and the bandwidth profiler (``deploy.bandwidth.LinkProfiler`` on a ``@v1/**`` subscriber).
 ``tcpdump`` (installed with apt-get if missing) captures the uav0 <-> uav1 TCP connection.
 For each link setting of ``bench/featurelink.py`` (its real encoded FeatureFrame size), the
-publisher sends feature frames through the budget planner plus a status message at 2 Hz;
+publisher sends feature frames through the budget planner plus an agent report (the
+status stream, ``protocol.messages.AgentReport``) at 2 Hz;
 we compare the profiler's estimate of uav0 -> uav1 wire bytes with the captured IP bytes
 in that direction (target within +-10 %), and check the captured peak 1 s window against
 the 5 KB/s link budget.
@@ -25,10 +26,10 @@ import signal
 import socket
 import struct
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 # one BLAS thread per process (set before numpy loads): on 2 shared cores OpenBLAS' thread
 # pool turns a 90x800 matrix product from 0.1 ms into ~20 ms of spinning
@@ -36,18 +37,28 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np
 
-
 from agent.vision.features import link_frame_bytes
+from bench.featurelink import DEFAULT, SETTINGS
 from deploy.bandwidth import LinkProfiler
-from protocol.budget import LOOPBACK_MSS, FeatureRatePlanner
+from protocol.budget import LOOPBACK_MSS, FeatureRatePlanner, wire_bytes
 from protocol.errors import DecodeError
+from protocol.feature_frame import FeatureFrame
 from protocol.keys import FleetKeys
-from protocol.messages import FeatureFrame, Status, decode
+from protocol.messages import AgentPhase, AgentReport, decode
 from protocol.transport import ZenohTransport
 from protocol.zenoh_config import ZenohSettings
 
 KEYS = FleetKeys.for_fleet("wirebench")
 BUDGET = 5000.0
+STATUS_HZ = 2.0
+
+
+def _status(sender: int, seq: int, phase: AgentPhase = AgentPhase.FORMATION) -> AgentReport:
+    """A status message as an agent in formation sends it (two neighbour entries)."""
+    return AgentReport(sender, seq, 10**12 + seq * 500_000, phase, (), 20.0, 1, 0.25, 0.0,
+                       False, "", 0.5, ((1, 120, 900, 512, -330, 120),
+                                        (2, 130, 880, -400, 250, -80)),
+                       tx_bps=2400.0, rx_bps=2400.0, velocity_cmps=(30, -12), slot=sender)
 
 
 def ensure_tcpdump() -> str:
@@ -67,6 +78,7 @@ def ensure_tcpdump() -> str:
 
 
 def free_port() -> int:
+    """A free TCP port on 127.0.0.1 (for the peers' explicit endpoints)."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
@@ -126,6 +138,7 @@ def _frame(n: int, dim_kind: str, seq: int, rng: np.random.Generator, dim: int =
 
 
 def _peak_window(times: np.ndarray, sizes: np.ndarray, window: float = 1.0) -> int:
+    """Largest byte sum of packets (``times`` s ascending, ``sizes`` B) in any window."""
     best = 0
     j = 0
     s = 0
@@ -139,7 +152,7 @@ def _peak_window(times: np.ndarray, sizes: np.ndarray, window: float = 1.0) -> i
 
 
 def run_link(tcpdump: str, descriptor: str, features: int, rate_hz: float, seconds: float,
-             seed: int = 0, dim: int = 32, default: bool = False) -> dict[str, object]:
+             seed: int = 0, dim: int = 32, default: bool = False) -> dict[str, Any]:
     """One capture run; returns estimate vs capture figures."""
     p_sub, p_prof, p_pub = free_port(), free_port(), free_port()
     sub_ep, prof_ep = f"tcp/127.0.0.1:{p_sub}", f"tcp/127.0.0.1:{p_prof}"
@@ -176,7 +189,7 @@ def run_link(tcpdump: str, descriptor: str, features: int, rate_hz: float, secon
             # msgpack length growth, so slightly conservative)
             fb = max(1.0, (full - header) / max(features, 1))
             # the feature stream gets the link budget less room for the 2 Hz status stream
-            stream_budget = BUDGET - 300.0
+            stream_budget = BUDGET - STATUS_HZ * wire_bytes(len(_status(0, 2**31).encode()))
             planner = FeatureRatePlanner(budget_bytes_per_s=stream_budget, header_bytes=header,
                                          feature_bytes=fb, target_rate_hz=rate_hz,
                                          max_features=features, min_features=min(20, features),
@@ -205,8 +218,8 @@ def run_link(tcpdump: str, descriptor: str, features: int, rate_hz: float, secon
                             sent_f += 1
                     seq += 1
                 if now >= next_s:
-                    next_s += 0.5
-                    pub.publish(ks, Status(0, seq, seq, "formation", 20.0, (1,), 0.25).encode())
+                    next_s += 1.0 / STATUS_HZ
+                    pub.publish(ks, _status(0, seq).encode())
                     sent_s += 1
                 time.sleep(0.005)
             time.sleep(1.0)  # let the last messages and their ACKs be captured
@@ -249,13 +262,13 @@ def run_link(tcpdump: str, descriptor: str, features: int, rate_hz: float, secon
                 t.close()
 
 
-def fuzz(cases: int, seed: int = 99) -> dict[str, object]:
+def fuzz(cases: int, seed: int = 99) -> dict[str, Any]:
     """Random bytes and mutated valid messages through :func:`protocol.messages.decode`."""
     rng = np.random.default_rng(seed)
     seeds = [_frame(n, k, 1, rng, 16).encode() for n, k in
              ((60, "rootsift_pca_i8"), (0, "rootsift_pca_i8"), (30, "orb"), (10, "sift_u8"),
               (90, "rootsift_pca_i4"), (195, "rootsift_pca_b3"))]
-    seeds.append(Status(1, 2, 3, "hold", 20.0, (0, 2), 0.5).encode())
+    seeds.append(_status(1, 2, AgentPhase.HOVER).encode())
     escaped = rejected = accepted = 0
     t0 = time.process_time()
     for k in range(cases):
@@ -287,8 +300,6 @@ def fuzz(cases: int, seed: int = 99) -> dict[str, object]:
 
 def _settings() -> list[tuple[str, str, int, float, int]]:
     """(name, descriptor, features, rate, dim) of every bench/featurelink.py setting."""
-    from bench.featurelink import DEFAULT, SETTINGS
-
     names = [DEFAULT] + [n for n in SETTINGS if n != DEFAULT]
     return [(n, SETTINGS[n].descriptor, SETTINGS[n].features, SETTINGS[n].rate_hz,
              SETTINGS[n].dim) for n in names]

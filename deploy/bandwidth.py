@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 import threading
 import time
 from collections import defaultdict, deque
@@ -30,9 +29,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import zenoh
 
 from protocol.budget import DEFAULT_MSS, LOOPBACK_MSS, wire_bytes
 from protocol.keys import FleetKeys
+from protocol.mission import EXIT_BAD_MISSION, Mission, load_mission_or_report
+from protocol.transport import ZenohTransport
+from protocol.zenoh_config import add_zenoh_arguments, settings_from_args
 
 STREAM_TYPES = ("features", "status", "coord", "ack", "cmd", "other")
 
@@ -49,14 +52,14 @@ def stream_of(key: str, keys: FleetKeys) -> tuple[str, str] | None:
     if parsed is not None:
         vid, stream = parsed
         return f"uav{vid}", stream if stream in STREAM_TYPES else "other"
-    if rest == "ground/cmd":
+    if key == keys.command:
         return "ground", "cmd"
     if rest.startswith("ground/"):
         return "ground", "other"
     return None
 
 
-def mission_subscribers(mission: Any) -> Callable[[str, str], list[str]]:
+def mission_subscribers(mission: Mission) -> Callable[[str, str], list[str]]:
     """``subscribers(publisher, stream) -> [subscriber names]`` from the mission's graph."""
     ids = [v.id for v in mission.vehicles]
 
@@ -135,6 +138,7 @@ class LinkProfiler:
                 self.series[link].append((t_s, s))
 
     def duration(self, now_s: float | None = None) -> float:
+        """Seconds from the first message to the last one (or to ``now_s``)."""
         if self.t0 is None:
             return 0.0
         end = now_s if now_s is not None else (self.t_last or self.t0)
@@ -172,6 +176,7 @@ class LinkProfiler:
                     "ignored_messages": self.ignored}
 
     def table(self, now_s: float | None = None) -> str:
+        """The report as a text table: one row per link and stream, plus link totals."""
         rep = self.report(now_s)
         lines = [f"{'link':<16} {'stream':<9} {'msg/s':>7} {'payload B/s':>12} "
                  f"{'wire B/s':>9} {'p95 B':>6} {'viol':>5}"]
@@ -212,16 +217,17 @@ class LinkProfiler:
 class ProfilerSession:
     """A Zenoh peer feeding a :class:`LinkProfiler` from ``<prefix>/**`` (thin I/O shell)."""
 
-    def __init__(self, transport: Any, profiler: LinkProfiler) -> None:
+    def __init__(self, transport: ZenohTransport, profiler: LinkProfiler) -> None:
         self.profiler = profiler
         self._transport = transport
         self._sub = transport.session.declare_subscriber(profiler.keys.everything,
                                                          self._on_sample)
 
-    def _on_sample(self, sample: Any) -> None:
+    def _on_sample(self, sample: zenoh.Sample) -> None:
         self.profiler.observe(time.monotonic(), str(sample.key_expr), len(sample.payload))
 
     def close(self) -> None:
+        """Stop listening."""
         try:
             self._sub.undeclare()
         except Exception:
@@ -230,10 +236,6 @@ class ProfilerSession:
 
 def main(argv: list[str] | None = None) -> int:
     """Attach to a swarm and profile its links."""
-    from deploy.mission import MissionError, load_mission
-    from protocol.transport import ZenohTransport
-    from protocol.zenoh_config import add_zenoh_arguments, settings_from_args
-
     ap = argparse.ArgumentParser(prog="swarmsight bandwidth", description=__doc__.split("\n\n")[0])
     ap.add_argument("--mission", default="triangle3", help="mission file or bundled name")
     ap.add_argument("--duration", type=float, default=0.0, help="seconds (0: until Ctrl-C)")
@@ -245,11 +247,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quiet", action="store_true", help="no live table")
     add_zenoh_arguments(ap)
     args = ap.parse_args(argv)
-    try:
-        mission = load_mission(args.mission)
-    except MissionError as exc:
-        print(f"invalid mission: {exc}", file=sys.stderr)
-        return 1
+    mission = load_mission_or_report(args.mission, "swarmsight bandwidth")
+    if mission is None:
+        return EXIT_BAD_MISSION
     net = mission.network
     settings = settings_from_args(args, default_mode=net.mode).with_endpoints(
         listen=[net.profiler_endpoint],
@@ -259,7 +259,7 @@ def main(argv: list[str] | None = None) -> int:
                         budget_bytes_per_s=mission.link.budget_bytes_per_s, mss=args.mss)
     t_start = time.monotonic()
     with ZenohTransport(settings) as transport:
-        transport.declare_token(f"{keys.prefix}/alive/profiler")
+        transport.declare_token(keys.alive_profiler)
         session = ProfilerSession(transport, prof)
         try:
             next_print = t_start + args.interval

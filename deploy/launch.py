@@ -8,7 +8,7 @@ a process holding a Zenoh session) in its own session/process group, with stdout
 Zenoh peer its own loopback endpoint and the full list of the others (a full mesh with
 multicast scouting off), shows the ground station's progress lines, and on Ctrl-C, on
 failure or at the end stops every child (SIGTERM to its group, SIGKILL after a grace period).
-At the end it writes ``DIR/report.json`` and plots (``ground.report``); the exit code is 0
+At the end it writes ``DIR/report.json`` and plots (``deploy.report``); the exit code is 0
 only if the mission succeeded (ground saw convergence, report confirms it, no collision).
 """
 
@@ -23,11 +23,14 @@ import sys
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from types import FrameType
 from typing import Any
 
+import psutil
 import yaml
 
-from deploy.mission import Mission, MissionError, load_mission, parse_mission
+from deploy.report import write_report
+from protocol.mission import EXIT_BAD_MISSION, Mission, MissionError, load_mission, parse_mission
 
 
 @dataclass
@@ -143,13 +146,17 @@ class Launcher:
         self.t0 = time.monotonic()
         self._stopping = False
         self.failure = ""
+        #: latest CPU seconds per child name: ``{"self": s, "children": s}`` (psutil)
+        self.cpu_s: dict[str, dict[str, float]] = {}
 
     def say(self, text: str) -> None:
+        """Print a progress line (unless quiet)."""
         if not self.opts.quiet:
             print(f"[launch {time.monotonic() - self.t0:7.1f}s] {text}", flush=True)
 
     # ---------------------------------------------------------------- processes
     def start(self, child: Child) -> None:
+        """Start ``child`` in its own session, output to ``DIR/logs/<name>.log``."""
         child.log_path = self.logs / f"{child.name}.log"
         fh = open(child.log_path, "wb")  # noqa: SIM115 (kept by the child)
         env = dict(os.environ)
@@ -167,6 +174,7 @@ class Launcher:
         self.say(f"started {child.name} (pid {child.proc.pid})")
 
     def signal_child(self, child: Child, sig: int) -> None:
+        """Send ``sig`` to the process group of ``child`` (if it still runs)."""
         if child.proc is None or child.proc.poll() is not None:
             return
         try:
@@ -205,11 +213,7 @@ class Launcher:
     def _sample_cpu(self) -> None:
         """CPU seconds (user + system) of every child and its own children (an agent's
         mavsdk_server), kept as the latest totals per child name (psutil)."""
-        import psutil
-
-        cpu = getattr(self, "cpu_s", None)
-        if cpu is None:
-            cpu = self.cpu_s = {}
+        cpu = self.cpu_s
         for c in self.children:
             if c.proc is None or c.proc.poll() is not None:
                 continue
@@ -226,10 +230,13 @@ class Launcher:
                 continue
 
     def child(self, name: str) -> Child:
+        """The child called ``name``."""
         return next(c for c in self.children if c.name == name)
 
     # ---------------------------------------------------------------- run
     def run(self) -> int:
+        """Start every child, watch the run, stop them all, write the report; returns the
+        exit code (0: mission succeeded, 130: interrupted)."""
         opts = self.opts
         self.logs.mkdir(parents=True, exist_ok=True)
         m = effective_mission(opts)
@@ -246,7 +253,7 @@ class Launcher:
         self.say(f"mission {m.name}: {m.n} vehicles, speed factor {speed:g}, run folder "
                  f"{self.out}")
 
-        def on_signal(signum: int, _frame: Any) -> None:
+        def on_signal(signum: int, _frame: FrameType | None) -> None:
             raise KeyboardInterrupt
 
         old = signal.signal(signal.SIGTERM, on_signal)
@@ -336,7 +343,8 @@ class Launcher:
                     victim.expected_exit = True
                     self.signal_child(victim, signal.SIGKILL)
                     killed = True
-                    self.say(f"fault: kill -9 {victim.name} (pid {victim.proc.pid})")
+                    pid = victim.proc.pid if victim.proc is not None else "?"
+                    self.say(f"fault: kill -9 {victim.name} (pid {pid})")
                     (self.out / "fault.json").write_text(json.dumps(
                         {"kill": self.opts.kill_agent, "wall": time.time()}))
             if time.monotonic() > deadline:
@@ -347,13 +355,11 @@ class Launcher:
     def _finish(self, m: Mission, ground_rc: int | None, interrupted: bool) -> int:
         report: dict[str, Any] = {}
         try:
-            from ground.report import write_report
-
             report = write_report(self.out, m)
         except Exception as exc:  # the run is over; say why there is no report
             self.say(f"report failed: {type(exc).__name__}: {exc}")
             self.failure = self.failure or f"report failed: {exc}"
-        cpu = getattr(self, "cpu_s", None)
+        cpu = self.cpu_s
         if report and cpu:
             # wall seconds of the run, and CPU seconds per child (sampled every 5 s)
             report["cpu_s"] = cpu
@@ -387,6 +393,7 @@ def _default_signals() -> None:
 
 
 def effective_speed(out: Path) -> float:
+    """The speed factor the run in ``out`` was launched with (``launch.json``; default 1)."""
     try:
         return float(json.loads((out / "launch.json").read_text())["speed_factor"])
     except (OSError, ValueError, KeyError):
@@ -431,7 +438,7 @@ def launch(opts: LaunchOptions) -> int:
         effective_mission(opts)
     except MissionError as exc:
         print(f"swarmsight launch: invalid mission: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_BAD_MISSION
     return Launcher(opts).run()
 
 

@@ -6,8 +6,8 @@ the agents' records (``agent<i>.jsonl``: their relative-position estimates) and 
 profiler's JSON.
 
 Metrics (pure functions over arrays; truth positions ENU metres, yaw NED radians):
-- formation error: similarity-aligned (translation, rotation, scale fitted by least squares
-  on the horizontal positions), RMS residual as a fraction of the formation's RMS size;
+- formation error: ``protocol.formation.formation_error`` of the true horizontal positions
+  (the same metric the agents and the ground station compute from their estimates);
 - ``converged`` / ``convergence_time_s``: the error stays below ``flight.converge_error``
   for at least ``max(1, flight.converge_hold_s)`` s; time counted from the moment every
   vehicle reached the mission altitude;
@@ -29,11 +29,17 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from deploy.mission import Mission
+from protocol.formation import formation_error
+from protocol.geometry import wrap_pi
+from protocol.mission import Mission
+from sim_bridge.truth import read_truth
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
 
 # --------------------------------------------------------------------------- truth record
 
@@ -58,9 +64,8 @@ class Truth:
 
 def load_truth(out_dir: Path, n: int) -> Truth:
     """Read the simulator's truth record (``truth.jsonl``, via ``sim_bridge.truth``) and its
-    run summary (``sim_summary.json``: achieved real-time factor) from ``out_dir``."""
-    from sim_bridge.truth import read_truth  # the simulator owns its record format
-
+    run summary (``sim_summary.json``: achieved real-time factor) from ``out_dir``; ``n``
+    vehicles. The simulator owns the record format (``sim_bridge.truth``)."""
     rec = read_truth(Path(out_dir) / "truth.jsonl")
     t = np.asarray(rec.t, float)
     pos = np.asarray(rec.pos_enu, float).reshape(len(t), n, 3)
@@ -81,23 +86,12 @@ def load_truth(out_dir: Path, n: int) -> Truth:
 # --------------------------------------------------------------------------- pure metrics
 
 
-def formation_error(xy: np.ndarray, shape: np.ndarray) -> float:
-    """Similarity-aligned error of ``(k, 2)`` horizontal positions against ``(k, 2)`` desired
-    ones: RMS residual / RMS size of the measured formation (scale-free, in [0, 1])."""
-    z = xy[:, 0] + 1j * xy[:, 1]
-    w = shape[:, 0] + 1j * shape[:, 1]
-    zc, wc = z - z.mean(), w - w.mean()
-    zs = float(np.sqrt(np.mean(np.abs(zc) ** 2)))
-    if zs < 1e-9:
-        return 1.0
-    a = np.vdot(wc, zc) / np.vdot(wc, wc)
-    return float(np.sqrt(np.mean(np.abs(zc - a * wc) ** 2)) / zs)
-
-
 def error_series(pos_enu: np.ndarray, shape: np.ndarray, ids: Sequence[int],
                  slots: np.ndarray | None = None) -> np.ndarray:
-    """Formation error over time for the vehicles ``ids``: ``(T,)``. ``slots`` ``(T, n)``:
-    the formation slot each vehicle flies at each time (gridlock swaps), None = its own."""
+    """Formation error (``protocol.formation``) over time for the vehicles ``ids``: ``(T,)``,
+    from ``(T, n, >= 2)`` ENU positions and the ``(n, >= 2)`` desired shape. ``slots``
+    ``(T, n)``: the formation slot each vehicle flies at each time (gridlock swaps), None =
+    its own."""
     idx = list(ids)
     if slots is None:
         sub = shape[idx, :2]
@@ -158,7 +152,9 @@ def convergence(t: np.ndarray, err: np.ndarray, t_start: float, threshold: float
 
 
 def true_relative_level(p_i: np.ndarray, yaw_i: float, p_j: np.ndarray) -> np.ndarray:
-    """Neighbour j in vehicle i's level frame (x forward, y right) from ENU truth."""
+    """Neighbour j in vehicle i's level frame (x forward, y right), metres, from ENU truth
+    positions ``p_i``, ``p_j`` (metres) and vehicle i's NED yaw ``yaw_i`` (rad). The
+    evaluation's reference for the agents' relative estimates: agents never see it."""
     d = np.asarray(p_j, float) - np.asarray(p_i, float)
     north, east = d[1], d[0]
     c, s = math.cos(yaw_i), math.sin(yaw_i)
@@ -169,7 +165,8 @@ def true_relative_level(p_i: np.ndarray, yaw_i: float, p_j: np.ndarray) -> np.nd
 
 
 def _jsonl(path: Path) -> list[dict[str, Any]]:
-    out = []
+    """The records of a JSON-lines file (missing file: none; a cut last line is skipped)."""
+    out: list[dict[str, Any]] = []
     if not path.exists():
         return out
     with open(path) as fh:
@@ -203,8 +200,8 @@ def estimate_errors(truth: Truth, fixes: dict[int, list[dict[str, Any]]]) -> tup
             k = int(np.clip(np.searchsorted(t, ts), 1, len(t) - 1))
             f = (ts - t[k - 1]) / max(t[k] - t[k - 1], 1e-9)
             p = truth.pos_enu[k - 1] * (1 - f) + truth.pos_enu[k] * f
-            yaw = truth.yaw_ned[k - 1, i] + f * math.remainder(
-                truth.yaw_ned[k, i] - truth.yaw_ned[k - 1, i], 2 * math.pi)
+            yaw = truth.yaw_ned[k - 1, i] + f * wrap_pi(
+                truth.yaw_ned[k, i] - truth.yaw_ned[k - 1, i])
             j = int(r["j"])
             q = true_relative_level(p[i], yaw, p[j])
             e = float(np.hypot(r["x"] - q[0], r["y"] - q[1]))
@@ -291,13 +288,15 @@ def compute_report(mission: Mission, truth: Truth, ground: list[dict[str, Any]],
     collisions = max(len(cols), n_close)
     rel, ab = estimate_errors(truth, fixes)
     frel, fab = estimate_errors(truth, fused or {})
-    max_kbps, link_series = (math.nan, {})
+    link_series: dict[str, float] = {}
+    max_kbps = math.nan
     if bandwidth:
         try:
             max_kbps, link_series = link_usage(bandwidth)
         except (KeyError, ValueError, TypeError, ImportError):
             max_kbps, link_series = math.nan, {}
-    ground_result = next((r for r in reversed(ground) if r.get("kind") == "result"), {})
+    ground_result: dict[str, Any] = next(
+        (r for r in reversed(ground) if r.get("kind") == "result"), {})
     report = {
         "mission": mission.name,
         "vehicles": n,
@@ -371,7 +370,7 @@ def plot(out_dir: Path, mission: Mission, truth: Truth, series: dict[str, Any]) 
         ax.plot(pos[: k_end + 1, i, 0], pos[: k_end + 1, i, 1], color=cmap(i % 10), lw=1.2)
         ax.plot(*pos[0, i, :2], "o", mfc="none", color=cmap(i % 10))
         ax.plot(*pos[k_end, i, :2], "^", color=cmap(i % 10), ms=9)
-        ax.annotate(str(i), pos[k_end, i, :2], textcoords="offset points", xytext=(5, 5))
+        ax.annotate(str(i), tuple(pos[k_end, i, :2]), textcoords="offset points", xytext=(5, 5))
     ax.set_aspect("equal")
     ax.set_xlabel("east (m)")
     ax.set_ylabel("north (m)")
@@ -382,7 +381,7 @@ def plot(out_dir: Path, mission: Mission, truth: Truth, series: dict[str, Any]) 
     plt.close(fig)
     files.append("trajectories.png")
 
-    def marks(ax: Any) -> None:
+    def marks(ax: Axes) -> None:
         for key, lab, c in (("t_alt", "at altitude", "g"), ("t_conv", "converged", "b"),
                             ("t_land", "landing", "k"), ("t_kill", "agent killed", "r")):
             if series.get(key) is not None:

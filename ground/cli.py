@@ -4,7 +4,8 @@ Validates the mission (errors name the bad field), designs the formation gains o
 them from the cache (keyed by the formation inputs and the active vehicle set), serves them
 through the gains queryable, runs the mission state machine with a live text status, and
 records the run in ``--out DIR`` (``ground.jsonl``). Operator commands (start, hold, land,
-abort) are read from stdin when it is a terminal. Exit code 0 only if the mission succeeded.
+abort) are read from stdin when it is a terminal. Exit code 0 only if the mission succeeded,
+``protocol.mission.EXIT_BAD_MISSION`` (2) for an invalid mission file.
 """
 
 from __future__ import annotations
@@ -14,24 +15,30 @@ import hashlib
 import os
 import sys
 import threading
+from collections.abc import Callable
 from pathlib import Path
 
-from deploy.mission import Mission, MissionError, load_mission
+import numpy as np
+
+from ground.gains import design_gains
+from ground.mission_core import GroundConfig
+from ground.station import GainsProvider, GroundStation
+from protocol.gains_file import dumps_gains, loads_gains
+from protocol.mission import EXIT_BAD_MISSION, Mission, load_mission_or_report
 from protocol.zenoh_config import add_zenoh_arguments, open_session, settings_from_args
 
 
 def default_cache_dir() -> Path:
+    """``$XDG_CACHE_HOME/swarmsight/gains`` (default ``~/.cache/swarmsight/gains``)."""
     base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
     return Path(base) / "swarmsight" / "gains"
 
 
-def gains_provider(mission: Mission, cache_dir: Path | None, log=print):
-    """A function ``active -> gains file bytes`` for ``mission``: designs the gains for the
-    sub-formation of the ``active`` vehicles, cached on disk by the inputs' hash."""
-    import numpy as np
-
-    from ground.gains import design_gains, dumps_gains, loads_gains
-
+def gains_provider(mission: Mission, cache_dir: Path | None,
+                   log: Callable[[str], object] = print) -> GainsProvider:
+    """A function ``active -> gains file bytes`` (``protocol.gains_file``) for ``mission``:
+    designs the gains for the sub-formation of the ``active`` vehicles, cached on disk in
+    ``cache_dir`` (None: no cache) by the inputs' hash; ``log`` receives progress lines."""
     shape = np.asarray(mission.formation.shape, float)
     adj = mission.formation.adjacency()
 
@@ -64,6 +71,7 @@ def gains_provider(mission: Mission, cache_dir: Path | None, log=print):
 
 
 def main(argv: list[str] | None = None) -> int:
+    """``swarmsight ground --mission FILE``; returns 0 only if the mission succeeded."""
     ap = argparse.ArgumentParser(prog="swarmsight ground", description=__doc__.split("\n\n")[0])
     ap.add_argument("--mission", required=True, help="mission file or bundled mission name")
     ap.add_argument("--out", type=Path, default=None, help="run folder (ground.jsonl)")
@@ -79,14 +87,9 @@ def main(argv: list[str] | None = None) -> int:
                          "(>= 3) and re-form, instead of holding and landing")
     add_zenoh_arguments(ap)
     args = ap.parse_args(argv)
-    try:
-        mission = load_mission(args.mission)
-    except MissionError as exc:
-        print(f"swarmsight ground: invalid mission: {exc}", file=sys.stderr)
-        return 2
-
-    from ground.station import GroundConfig, GroundStation
-
+    mission = load_mission_or_report(args.mission, "swarmsight ground")
+    if mission is None:
+        return EXIT_BAD_MISSION
     cache = None if str(args.gains_cache) == "none" else (args.gains_cache or default_cache_dir())
     fl = mission.flight
     speed = mission.sim.speed_factor

@@ -25,9 +25,10 @@ weights (soft-min of the eigenvalues, log-sum-exp with increasing sharpness, L-B
 ``(n-2)``-sized Hermitian eigendecomposition per step. ``"auto"`` picks cvxpy up to 16
 agents and ``"eig"`` above. Both are checked against each other in the tests.
 
-Gains serialise with :func:`dumps_gains` / :func:`loads_gains` (JSON, every float as
-``float.hex``: exact round trip); the ground station hands the whole file to every agent,
-because a slot swap (``agent.control.gridlock``) makes an agent use another slot's row.
+The result is a ``protocol.gains_file.GainDesign``; the gains file format (data and codec,
+``dumps_gains`` / ``loads_gains``) is a shared contract and lives in ``protocol.gains_file``.
+The ground station hands the whole file to every agent, because a slot swap
+(``agent.control.gridlock``) makes an agent use another slot's row.
 """
 
 from __future__ import annotations
@@ -35,25 +36,24 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from contextlib import AbstractContextManager
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 import scipy.linalg
+from threadpoolctl import threadpool_limits
 
 from protocol.gains_file import (
     AgentGains,
     GainDesign,
     assemble_gain_matrix,
 )
+from protocol.mission import FormationConfig
 
 
 class GainDesignError(ValueError):
     """The formation/graph cannot be given gains; the message names the agents at fault."""
-
-
-# --------------------------------------------------------------------------- dataclasses
 
 
 # --------------------------------------------------------------------------- input checks
@@ -388,13 +388,13 @@ def _softmin_value_grad(prob: _Problem, y: np.ndarray, beta: float
     return f, prob.F.T @ g_w, lmin
 
 
-def _lbfgs(fun: object, x: np.ndarray, max_iter: int = 150, memory: int = 12,
-           gtol: float = 1e-10) -> np.ndarray:
+def _lbfgs(fun: Callable[[np.ndarray], tuple[float, np.ndarray]], x: np.ndarray,
+           max_iter: int = 150, memory: int = 12, gtol: float = 1e-10) -> np.ndarray:
     """Minimise a smooth convex ``fun(x) -> (f, g)`` by L-BFGS with Armijo backtracking.
 
     (Plain numpy: for a few hundred variables scipy's L-BFGS-B wrapper cost more per
     iteration here than the eigendecomposition it drives.)"""
-    f, g = fun(x)  # type: ignore[operator]
+    f, g = fun(x)
     S: list[np.ndarray] = []
     Y: list[np.ndarray] = []
     for _ in range(max_iter):
@@ -422,7 +422,7 @@ def _lbfgs(fun: object, x: np.ndarray, max_iter: int = 150, memory: int = 12,
         step = 1.0
         for _ls in range(30):
             xn = x + step * d
-            fn, gn = fun(xn)  # type: ignore[operator]
+            fn, gn = fun(xn)
             if fn <= f + 1e-4 * step * slope:
                 break
             step *= 0.5
@@ -556,15 +556,9 @@ def _finish(prob: _Problem, w: np.ndarray, solver: str, t0: float, eps: float,
                       eig_kernel_residual=resid, eig_max_nonkernel=top, eig_ok=bool(ok))
 
 
-def _single_thread_blas():  # noqa: ANN202
-    """Small eigenproblems run fastest on one BLAS thread, and much faster than with
-    oversubscribed threads on a loaded machine (measured 4x at n = 100 on 2 busy cores)."""
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:  # optional: without it the solver is just slower
-        import contextlib
-
-        return contextlib.nullcontext()
+def _single_thread_blas() -> AbstractContextManager[object]:
+    """One BLAS thread for the duration: small eigenproblems run fastest on one thread, and
+    much faster than with oversubscribed threads on a loaded machine."""
     return threadpool_limits(limits=1, user_api="blas")
 
 
@@ -698,12 +692,12 @@ def design_switching_gains(shape: object, adjacencies: Sequence[object], *,
                                solve_time_s=time.perf_counter() - t0)
 
 
-# --------------------------------------------------------------------------- serialisation
+# --------------------------------------------------------------------------- helpers
 
 
-def design_for_formation(formation: Any, *, solver: str = "auto") -> GainDesign:
-    """Design gains for a mission's ``FormationConfig`` (``deploy.mission``): its ``dim``,
-    ``shape`` and sensing graph (``adjacency()``)."""
+def design_for_formation(formation: FormationConfig, *, solver: str = "auto") -> GainDesign:
+    """Design gains for a mission's formation (``protocol.mission.FormationConfig``): its
+    ``dim``, ``shape`` and sensing graph (``adjacency()``)."""
     shape = np.array(formation.shape, dtype=float)
     return design_gains(shape, formation.adjacency(), dim=int(formation.dim), solver=solver)
 

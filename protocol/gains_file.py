@@ -165,7 +165,7 @@ def _unhex(v: object, what: str) -> float:
         raise GainsFileError(f"gains file: {what} must be a float.hex string, got {v!r}")
     try:
         x = float.fromhex(v)
-    except ValueError:
+    except (ValueError, OverflowError):
         raise GainsFileError(f"gains file: {what} is not a float.hex string: {v!r}") from None
     if not math.isfinite(x):
         raise GainsFileError(f"gains file: {what} is not finite")
@@ -173,8 +173,10 @@ def _unhex(v: object, what: str) -> float:
 
 
 def loads_gains(text: str | bytes) -> GainDesign:
-    """Parse a gains file written by :func:`dumps_gains` (validated; the eigen-checks are
-    recomputed and must agree with the file)."""
+    """Parse a gains file written by :func:`dumps_gains`, validated: anything malformed
+    raises :class:`GainsFileError` (a ValueError), never another exception. ``A`` is
+    re-assembled from the edge gains; the eigen-check figures are the designer's, as
+    written."""
     try:
         doc = json.loads(text)
     except (ValueError, UnicodeDecodeError) as exc:
@@ -184,17 +186,23 @@ def loads_gains(text: str | bytes) -> GainDesign:
     if doc.get("version") != GAINS_VERSION:
         raise GainsFileError(f"gains file: unsupported version {doc.get('version')!r}")
     dim, n = doc.get("dim"), doc.get("n")
-    if dim not in (2, 3) or not isinstance(n, int) or n < 3:
+    if type(dim) is not int or dim not in (2, 3) or type(n) is not int or n < 3:
         raise GainsFileError(f"gains file: bad dim/n {dim!r}/{n!r}")
     shape_raw = doc.get("shape")
     if not isinstance(shape_raw, list) or len(shape_raw) != n:
         raise GainsFileError("gains file: shape must list n points")
+    for i, row in enumerate(shape_raw):
+        if not isinstance(row, list) or len(row) != dim:
+            raise GainsFileError(f"gains file: shape[{i}] must list {dim} coordinates")
     shape = np.array([[_unhex(v, f"shape[{i}]") for v in row] for i, row in enumerate(shape_raw)])
     if shape.shape != (n, dim):
         raise GainsFileError(f"gains file: shape must be ({n}, {dim})")
     edges = []
     gains = []
-    for k, row in enumerate(doc.get("edges") or []):
+    edges_raw = doc.get("edges") or []
+    if not isinstance(edges_raw, list):
+        raise GainsFileError("gains file: edges must be a list")
+    for k, row in enumerate(edges_raw):
         if not isinstance(row, list) or len(row) != 2 + (2 if dim == 2 else 3):
             raise GainsFileError(f"gains file: edges[{k}] has the wrong length")
         i, j = row[0], row[1]
@@ -204,13 +212,16 @@ def loads_gains(text: str | bytes) -> GainDesign:
         gains.append([_unhex(v, f"edges[{k}]") for v in row[2:]])
     if len(set(edges)) != len(edges) or not edges:
         raise GainsFileError("gains file: edges empty or duplicated")
+    kernel_dim, eig_ok = doc.get("kernel_dim", 0), doc.get("eig_ok")
+    if type(kernel_dim) is not int or type(eig_ok) is not bool:
+        raise GainsFileError("gains file: kernel_dim must be an integer, eig_ok a boolean")
     eg = np.array(gains)
     A = assemble_gain_matrix(n, dim, edges, eg)
     return GainDesign(dim=dim, shape=shape, edges=tuple(edges), edge_gains=eg, A=A,
                       lambda_star=_unhex(doc.get("lambda_star"), "lambda_star"),
                       solver=str(doc.get("solver")),
                       solve_time_s=_unhex(doc.get("solve_time_s"), "solve_time_s"),
-                      kernel_dim=int(doc.get("kernel_dim", 0)),
+                      kernel_dim=kernel_dim,
                       eig_kernel_residual=_unhex(doc.get("eig_kernel_residual"), "residual"),
                       eig_max_nonkernel=_unhex(doc.get("eig_max_nonkernel"), "max eig"),
-                      eig_ok=bool(doc.get("eig_ok")))
+                      eig_ok=eig_ok)

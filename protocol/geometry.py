@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import math
+from typing import overload
 
 import numpy as np
 
@@ -21,8 +22,16 @@ import numpy as np
 LEVEL_TO_SHAPE = np.array([1.0, -1.0])
 
 
-def wrap_pi(angle_rad: float) -> float:
-    """``angle_rad`` wrapped to [-pi, pi)."""
+@overload
+def wrap_pi(angle_rad: float) -> float: ...
+
+
+@overload
+def wrap_pi(angle_rad: np.ndarray) -> np.ndarray: ...
+
+
+def wrap_pi(angle_rad: float | np.ndarray) -> float | np.ndarray:
+    """``angle_rad`` wrapped to [-pi, pi) (element-wise for an array of angles)."""
     return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
 
 

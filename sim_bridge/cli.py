@@ -9,12 +9,19 @@ import sys
 import threading
 import time
 from pathlib import Path
+from types import FrameType
+from typing import Any
 
-from deploy.mission import MissionError, load_mission
+from protocol.mission import EXIT_BAD_MISSION, load_mission_or_report
 from protocol.zenoh_config import add_zenoh_arguments, settings_from_args
+from sim_bridge.simulator import SimOptions, Simulator
+
+#: exit status for bad options, faults or ports in use
+EXIT_BAD_OPTIONS = 2
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``swarmsight sim`` argument parser (zenoh-python's flags included)."""
     ap = argparse.ArgumentParser(prog="swarmsight sim", description=__doc__)
     ap.add_argument("--mission", required=True, help="mission file or bundled mission name")
     ap.add_argument("--out", default=None, metavar="DIR",
@@ -38,18 +45,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point; returns 0 on a clean shutdown, 1 on a bad mission, 2 on bad options."""
+    """Entry point; returns 0 on a clean shutdown, :data:`EXIT_BAD_MISSION` on a bad
+    mission, :data:`EXIT_BAD_OPTIONS` on bad options or ports in use."""
     args = build_parser().parse_args(argv)
-    try:
-        mission = load_mission(args.mission)
-    except MissionError as exc:
-        print(f"swarmsight sim: invalid mission: {exc}", file=sys.stderr)
-        return 1
+    mission = load_mission_or_report(args.mission, "swarmsight sim")
+    if mission is None:
+        return EXIT_BAD_MISSION
     if args.speed is not None and not 0 < args.speed <= 100:
         print("swarmsight sim: --speed must be in (0, 100]", file=sys.stderr)
-        return 2
-    from sim_bridge.simulator import SimOptions, Simulator
-
+        return EXIT_BAD_OPTIONS
     zenoh_settings = None if args.no_zenoh else settings_from_args(args, mission.network.mode)
     opts = SimOptions(out_dir=Path(args.out) if args.out else None, speed_factor=args.speed,
                       port_base=args.port_base, render=args.render,
@@ -57,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
                       render_backend=args.backend, zenoh=zenoh_settings)
     stop = threading.Event()
 
-    def _stop(signum, frame) -> None:
+    def _stop(signum: int, frame: FrameType | None) -> None:
         stop.set()
 
     old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -67,7 +71,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"swarmsight sim: {mission.name}, {mission.n} vehicles, MAVLink ports "
                   f"{ports}, render {sim.render_backend}, speed {sim.speed:g}", flush=True)
             t0 = time.monotonic()
-            def status(st: dict) -> None:
+
+            def status(st: dict[str, Any]) -> None:
                 print("swarmsight sim: " + " ".join(f"{k}={v}" for k, v in st.items()),
                       flush=True)
 
@@ -80,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
                               "counters": summary["counters"]}), flush=True)
     except (ValueError, OSError) as exc:  # bad faults/options, ports in use
         print(f"swarmsight sim: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_BAD_OPTIONS
     finally:
         for s, h in old.items():
             signal.signal(s, h)

@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from protocol.geometry import wrap_pi
+
 G = 9.80665
 
 #: control kinds per vehicle
@@ -71,6 +73,8 @@ class QuadState:
 
     @classmethod
     def at_rest(cls, p: np.ndarray, yaw: np.ndarray) -> QuadState:
+        """N vehicles resting on the ground at ``(N, 3)`` NED positions ``p`` (m) with
+        headings ``(N,)`` ``yaw`` (rad), motors off."""
         n = len(p)
         att = np.zeros((n, 3))
         att[:, 2] = yaw
@@ -94,6 +98,7 @@ class Setpoints:
 
     @classmethod
     def idle(cls, n: int) -> Setpoints:
+        """Setpoints of ``n`` vehicles with motors off (kind IDLE, everything zero)."""
         return cls(kind=np.zeros(n, int), p=np.zeros((n, 3)), v=np.zeros((n, 3)),
                    a=np.zeros((n, 3)), yaw=np.zeros(n), yaw_rate=np.zeros(n),
                    yaw_rate_mode=np.zeros(n, bool))
@@ -115,11 +120,6 @@ def rotation_ned_body(att: np.ndarray) -> np.ndarray:
     R[:, 2, 1] = cp * sr
     R[:, 2, 2] = cp * cr
     return R
-
-
-def wrap_pi(a: np.ndarray) -> np.ndarray:
-    """Angles wrapped to [-pi, pi)."""
-    return (a + np.pi) % (2 * np.pi) - np.pi
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -17,6 +17,7 @@ import socket
 import struct
 from collections import Counter
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
@@ -158,9 +159,13 @@ class MavlinkEndpoint:
 
     @property
     def local_address(self) -> tuple[str, int]:
-        return self.sock.getsockname()
+        """The bound ``(host, port)`` of this endpoint's socket."""
+        host, port = self.sock.getsockname()
+        return str(host), int(port)
 
     def write(self, buf: bytes) -> None:
+        """Send one MAVLink packet to :attr:`remote` (pymavlink's file interface); nothing
+        while the link is cut or nobody is known to send to."""
         if self.cut or self.remote is None:
             return
         try:
@@ -169,9 +174,9 @@ class MavlinkEndpoint:
         except OSError:
             pass  # nobody listening yet (ICMP unreachable) or buffer full
 
-    def poll(self, max_datagrams: int = 64) -> list:
+    def poll(self, max_datagrams: int = 64) -> list[mavlink.MAVLink_message]:
         """Decoded messages received since the last poll (bad bytes dropped and counted)."""
-        out = []
+        out: list[mavlink.MAVLink_message] = []
         for _ in range(max_datagrams):
             try:
                 data, addr = self.sock.recvfrom(65535)
@@ -200,6 +205,7 @@ class MavlinkEndpoint:
         return out
 
     def close(self) -> None:
+        """Close the socket."""
         self.sock.close()
 
 
@@ -244,7 +250,7 @@ class Px4Vehicle:
         self.next_send = {mid: 0.0 for mid in self.rates}
         self.rejects: Counter[str] = Counter()
         self.last: Reading | None = None
-        self.events: list[dict] = []  # mode/arming events for the truth record
+        self.events: list[dict[str, Any]] = []  # mode/arming events for the truth record
 
     # ------------------------------------------------------------------ state helpers
 
@@ -256,15 +262,18 @@ class Px4Vehicle:
 
     @property
     def custom_mode(self) -> int:
+        """HEARTBEAT ``custom_mode`` of the current mode (``main << 16 | sub << 24``)."""
         return (self.mode[0] << 16) | (self.mode[1] << 24)
 
     @property
     def landed(self) -> bool:
+        """On the ground for at least 0.3 s (PX4's land detector, simplified)."""
         r = self.last
         return r is not None and r.on_ground and self.ground_since is not None and \
             r.t - self.ground_since >= 0.3
 
     def landed_state(self) -> int:
+        """``MAV_LANDED_STATE_*`` for EXTENDED_SYS_STATE."""
         r = self.last
         if r is None or r.on_ground or not self.armed:
             return mavlink.MAV_LANDED_STATE_ON_GROUND
@@ -274,13 +283,13 @@ class Px4Vehicle:
             return mavlink.MAV_LANDED_STATE_LANDING
         return mavlink.MAV_LANDED_STATE_IN_AIR
 
-    def _event(self, kind: str, **kw) -> None:
+    def _event(self, kind: str, **kw: Any) -> None:
         t = self.last.t if self.last else 0.0
         self.events.append({"t": round(t, 4), "vehicle": self.index, "event": kind, **kw})
 
     def _set_mode(self, mode: tuple[int, int]) -> None:
         if mode != self.mode:
-            self._event("mode", mode=_mode_name(mode))
+            self._event("mode", mode=mode_name(mode))
             self.next_send[mavlink.MAVLINK_MSG_ID_HEARTBEAT] = 0.0  # announce it now
         self.mode = mode
 
@@ -319,7 +328,7 @@ class Px4Vehicle:
 
     # ------------------------------------------------------------------ inbound
 
-    def handle(self, msg, t: float) -> None:
+    def handle(self, msg: mavlink.MAVLink_message, t: float) -> None:
         """Process one received MAVLink message at simulation time ``t``."""
         if not self.alive:
             return
@@ -350,11 +359,11 @@ class Px4Vehicle:
     def _for_me(self, target_system: int, target_component: int) -> bool:
         return target_system in (0, self.sysid) and target_component in (0, 1)
 
-    def _ack(self, msg, command: int, result: int) -> None:
+    def _ack(self, msg: mavlink.MAVLink_message, command: int, result: int) -> None:
         self.mav.command_ack_send(command, result, 0, 0, msg.get_srcSystem(),
                                   msg.get_srcComponent())
 
-    def _on_command(self, msg, t: float) -> None:
+    def _on_command(self, msg: mavlink.MAVLink_message, t: float) -> None:
         if not self._for_me(msg.target_system, msg.target_component):
             self.rejects["not_for_me"] += 1
             return
@@ -471,7 +480,7 @@ class Px4Vehicle:
         self.next_send[mid] = 0.0
         return mavlink.MAV_RESULT_ACCEPTED
 
-    def _on_setpoint(self, msg, t: float) -> None:
+    def _on_setpoint(self, msg: mavlink.MAVLink_message, t: float) -> None:
         if not self._for_me(msg.target_system, msg.target_component):
             self.rejects["not_for_me"] += 1
             return
@@ -481,7 +490,7 @@ class Px4Vehicle:
             return
         self.offboard = sp
 
-    def _on_param(self, msg) -> None:
+    def _on_param(self, msg: mavlink.MAVLink_message) -> None:
         if not self._for_me(msg.target_system, msg.target_component):
             return
         names = list(PARAMS)
@@ -667,6 +676,7 @@ class Px4Vehicle:
         return int(lat * 1e7), int(lon * 1e7)
 
     def send_home(self) -> None:
+        """Send HOME_POSITION (reported with the simulated position report error)."""
         h = self.home_local
         if self.last is not None:  # reported like every position: with the report error
             h = h + np.array(self.last.pos) - np.array(self.last.pos_internal)
@@ -676,6 +686,7 @@ class Px4Vehicle:
                                     [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, int(t * 1e6))
 
     def send_autopilot_version(self) -> None:
+        """Send AUTOPILOT_VERSION (PX4 v1.14.0 capabilities MAVSDK checks for)."""
         caps = (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
                 | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
                 | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
@@ -691,7 +702,8 @@ class Px4Vehicle:
         self._send_once(mavlink.MAVLINK_MSG_ID_HEARTBEAT)
 
 
-def decode_setpoint(msg, t: float, r: Reading | None) -> OffboardSetpoint | str:
+def decode_setpoint(msg: mavlink.MAVLink_message, t: float, r: Reading | None
+                    ) -> OffboardSetpoint | str:
     """SET_POSITION_TARGET_LOCAL_NED -> local-NED setpoint, or a reject reason string.
 
     Frames: LOCAL_NED (absolute, local), LOCAL_OFFSET_NED (relative to the current
@@ -759,7 +771,7 @@ def decode_setpoint(msg, t: float, r: Reading | None) -> OffboardSetpoint | str:
                             yaw_rate=float(msg.yaw_rate) if use_yaw_rate else None)
 
 
-def _param_name(raw) -> str:
+def _param_name(raw: bytes | str) -> str:
     if isinstance(raw, bytes):
         raw = raw.decode("ascii", "replace")
     return str(raw).split("\x00", 1)[0]
@@ -773,7 +785,9 @@ def _quat(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, f
             cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy)
 
 
-def _mode_name(mode: tuple[int, int]) -> str:
+def mode_name(mode: tuple[int, int]) -> str:
+    """Display name of a PX4 ``(main, sub)`` custom mode (``HOLD``, ``OFFBOARD``, ...;
+    ``"main:sub"`` for modes the simulator does not name), as the truth record writes it."""
     names = {HOLD: "HOLD", TAKEOFF: "TAKEOFF", LAND: "LAND", OFFBOARD: "OFFBOARD",
              POSCTL: "POSCTL"}
     return names.get(mode, f"{mode[0]}:{mode[1]}")

@@ -16,13 +16,17 @@ exponential haze with distance):
 from __future__ import annotations
 
 import math
-from typing import Protocol
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Protocol
 
 import cv2
 import numpy as np
 
-from agent.camera import euler_to_rotation, mount_rotation
+from protocol.geometry import euler_to_rotation, mount_rotation
 from sim_bridge.world import AMBIENT, DIFFUSE, FOG_DISTANCE_M, HAZE, SUN_DIR, World
+
+if TYPE_CHECKING:  # the GL backend imports moderngl only when it is created
+    import moderngl
 
 #: ENU <-> NED axis swap (its own inverse): v_enu = R_ENU_NED @ v_ned
 R_ENU_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
@@ -41,8 +45,9 @@ def camera_pose_from_vehicle(pos_enu: np.ndarray, roll_rad: float, pitch_rad: fl
 
     ``pos_enu``: (3,) vehicle position, ENU metres (the camera sits at the body origin).
     ``roll_rad, pitch_rad, yaw_ned_rad``: body FRD attitude w.r.t. NED (ZYX Euler,
-    yaw measured from north towards east), as in :func:`agent.camera.euler_to_rotation`.
-    ``mount_pitch_deg``: optical axis below body forward (:func:`agent.camera.mount_rotation`).
+    yaw measured from north towards east), as in :func:`protocol.geometry.euler_to_rotation`.
+    ``mount_pitch_deg``: optical axis below body forward
+    (:func:`protocol.geometry.mount_rotation`).
     Returns ``(cam_pos_world (3,), R_world_cam (3, 3))``; the columns of ``R_world_cam``
     are the OpenCV camera axes expressed in ENU.
     """
@@ -62,7 +67,9 @@ class Renderer(Protocol):
         orientation ``R_world_cam`` (columns = OpenCV camera axes in ENU), intrinsics K."""
         ...
 
-    def close(self) -> None: ...
+    def close(self) -> None:
+        """Release the renderer's resources (GL context, caches)."""
+        ...
 
 
 def anisotropic_taps(R_world_cam: np.ndarray) -> int:
@@ -107,7 +114,8 @@ def _remap_points(img: np.ndarray, col: np.ndarray, row: np.ndarray) -> np.ndarr
 
 
 class CVRenderer:
-    """Pure numpy/OpenCV terrain ray caster (no trees). Deterministic, ~10-20 ms at 320x240."""
+    """Pure numpy/OpenCV terrain ray caster (no trees), deterministic: the fallback where no
+    EGL context can be created."""
 
     backend = "cv"
 
@@ -119,7 +127,7 @@ class CVRenderer:
             levels.append(cv2.resize(a, (a.shape[1] // 2, a.shape[0] // 2),
                                      interpolation=cv2.INTER_AREA))
         self._mips = levels
-        self._rays: dict[tuple, np.ndarray] = {}
+        self._rays: dict[tuple[float, ...], np.ndarray] = {}
 
     def _camera_rays(self, K: np.ndarray, width: int, height: int) -> np.ndarray:
         key = (width, height, *np.round(K.ravel(), 9))
@@ -165,6 +173,7 @@ class CVRenderer:
 
     def render(self, cam_pos_world: np.ndarray, R_world_cam: np.ndarray, K: np.ndarray,
                width: int, height: int) -> np.ndarray:
+        """See :meth:`Renderer.render`."""
         c, R, Km = _check_pose(cam_pos_world, R_world_cam, K, width, height)
         w = self.world
         H, W = int(height), int(width)
@@ -186,11 +195,11 @@ class CVRenderer:
         y = y0 + t * dg[:, 1]
         keep = t < FAR_M
         gi, x, y, t, dg = gi[keep], x[keep], y[keep], t[keep], dg[keep]
-        u = np.full(H * W, np.nan)
-        v = np.full(H * W, np.nan)
-        u[gi] = x / w.texel_m - 0.5
-        v[gi] = y / w.texel_m - 0.5
-        u, v = u.reshape(H, W), v.reshape(H, W)
+        u_flat = np.full(H * W, np.nan)
+        v_flat = np.full(H * W, np.nan)
+        u_flat[gi] = x / w.texel_m - 0.5
+        v_flat[gi] = y / w.texel_m - 0.5
+        u, v = u_flat.reshape(H, W), v_flat.reshape(H, W)
         # mip level and footprint axis from screen-space derivatives, as the GPU does
         dux, dvx = np.gradient(u, axis=1), np.gradient(v, axis=1)
         duy, dvy = np.gradient(u, axis=0), np.gradient(v, axis=0)
@@ -232,6 +241,7 @@ class CVRenderer:
         return np.clip(np.round(img), 0, 255).astype(np.uint8).reshape(H, W)
 
     def close(self) -> None:
+        """Drop the cached camera rays."""
         self._rays.clear()
 
 
@@ -299,7 +309,7 @@ in vec3 rel;
 out vec4 color;
 float hgt(vec2 xy) { return texture(heights, xy / tile_m).r; }
 void main() {
-    // manual anisotropic filtering (llvmpipe's built-in one is ~40x slower): up to
+    // manual anisotropic filtering (llvmpipe's built-in one is far slower): up to
     // MAX_ANISO trilinear taps along the footprint's major axis
     vec2 t = wxy / tile_m;
     vec2 gx = dFdx(t);
@@ -434,17 +444,34 @@ def _blob(zc: float, rz: float) -> np.ndarray:
                       1.0)
 
 
+@dataclass(frozen=True)
+class _TreeMesh:
+    """One tree mesh on the GPU: its vertex buffer, a growable per-instance buffer and the
+    vertex array drawing ``n_vertices`` vertices per instance."""
+
+    vertices: moderngl.Buffer
+    instances: moderngl.Buffer
+    vao: moderngl.VertexArray
+    n_vertices: int
+
+
 class GLRenderer:
-    """moderngl renderer on a headless EGL context (relief + instanced 3-D trees)."""
+    """moderngl renderer on a headless EGL context (relief + instanced 3-D trees).
+
+    Raises on creation where no EGL context can be made (:func:`create_renderer` then falls
+    back to :class:`CVRenderer`).
+    """
 
     backend = "gl"
 
     def __init__(self, world: World) -> None:
-        import moderngl
+        import moderngl  # optional at run time: only the GL backend needs it
 
         self.world = world
-        self.ctx = moderngl.create_context(standalone=True, backend="egl")
-        ctx = self.ctx
+        # the stubs type **settings as dicts; moderngl takes backend="egl" as a keyword
+        settings: dict[str, Any] = {"backend": "egl"}
+        ctx = moderngl.create_context(standalone=True, **settings)
+        self._ctx: moderngl.Context | None = ctx
         n = world.texture_px
         self._albedo = ctx.texture((n, n), 1, np.ascontiguousarray(world.albedo).tobytes())
         self._albedo.build_mipmaps()
@@ -461,8 +488,8 @@ class GLRenderer:
         self._zmin = float(world.heights.min())
         self._tvbo = ctx.buffer(xy.tobytes())
         self._tibo = ctx.buffer(idx.tobytes())
-        self._tprogs = {}
-        self._tvaos = {}
+        self._tprogs: dict[int, moderngl.Program] = {}
+        self._tvaos: dict[int, moderngl.VertexArray] = {}
         for taps in sorted({1, MAX_ANISO}):
             fs = _TERRAIN_FS.replace("#version 330", f"#version 330\nconst int TAPS = {taps};", 1)
             prog = ctx.program(vertex_shader=_TERRAIN_VS, fragment_shader=fs)
@@ -483,7 +510,7 @@ class GLRenderer:
         conifer_far = _cone(0.2, 1.0, 1.0, 4, 1.0)
         broad_far = np.concatenate([_cone(0.68, 1.0, 1.0, 4, 1.0), _cone(0.68, 0.36, 1.0, 4,
                                                                           1.0)])
-        self._meshes = []
+        self._meshes: list[_TreeMesh] = []
         for mesh in (conifer, broad, conifer_far, broad_far):
             vbo = ctx.buffer(mesh.tobytes())
             ibuf = ctx.buffer(reserve=16, dynamic=True)
@@ -491,11 +518,11 @@ class GLRenderer:
                 (vbo, "3f 3f 1f", "vpos", "vnorm", "vpart"),
                 (ibuf, "3f 3f/i", "ioff", "iparam"),
             ])
-            self._meshes.append([vbo, ibuf, vao, len(mesh)])
+            self._meshes.append(_TreeMesh(vbo, ibuf, vao, len(mesh)))
         t = world.trees
         rng = np.random.default_rng(world.seed + 12345)
         self._tree_alb = (rng.uniform(0.14, 0.32, len(t)) if len(t) else np.zeros(0))
-        self._rep = None
+        self._rep: tuple[np.ndarray, np.ndarray] | None = None
         if len(t):
             k = int(math.ceil(TREE_RADIUS_M / world.tile_m)) + 1
             offs = np.array([(i, j) for i in range(-k, k + 1) for j in range(-k, k + 1)],
@@ -503,14 +530,20 @@ class GLRenderer:
             rep_xy = (t[None, :, :2].astype(np.float64) + offs[:, None, :]).reshape(-1, 2)
             attr = np.column_stack([t[:, 2], t[:, 3], t[:, 4], t[:, 5], self._tree_alb])
             self._rep = (rep_xy, np.tile(attr, (len(offs), 1)))
-        self._fbo = None
+        self._fbo: moderngl.Framebuffer | None = None
         self._fbo_size = (0, 0)
 
-    def _framebuffer(self, width: int, height: int):
-        if self._fbo_size != (width, height):
+    def _context(self) -> moderngl.Context:
+        if self._ctx is None:
+            raise RuntimeError("the GL renderer is closed")
+        return self._ctx
+
+    def _framebuffer(self, width: int, height: int) -> moderngl.Framebuffer:
+        """The one-channel framebuffer of this size (re-created when the size changes)."""
+        if self._fbo is None or self._fbo_size != (width, height):
             if self._fbo is not None:
                 self._fbo.release()
-            self._fbo = self.ctx.simple_framebuffer((width, height), components=1)
+            self._fbo = self._context().simple_framebuffer((width, height), components=1)
             self._fbo_size = (width, height)
         return self._fbo
 
@@ -565,13 +598,14 @@ class GLRenderer:
 
     def render(self, cam_pos_world: np.ndarray, R_world_cam: np.ndarray, K: np.ndarray,
                width: int, height: int) -> np.ndarray:
-        import moderngl
+        """See :meth:`Renderer.render`."""
+        import moderngl  # already loaded by __init__; only the GL backend needs it
 
         c, R, Km = _check_pose(cam_pos_world, R_world_cam, K, width, height)
         width, height = int(width), int(height)
+        ctx = self._context()
         fbo = self._framebuffer(width, height)
         fbo.use()
-        ctx = self.ctx
         ctx.enable(moderngl.DEPTH_TEST)
         ctx.disable(moderngl.CULL_FACE)
         fbo.clear(HAZE / 255.0, 0.0, 0.0, 1.0, depth=1.0)
@@ -581,8 +615,11 @@ class GLRenderer:
         taps = anisotropic_taps(R)
         tprog = self._tprogs[taps]
         for prog in (tprog, self._rprog):
+            rot = prog["R_cam_world"]
+            if not isinstance(rot, moderngl.Uniform):
+                raise TypeError("R_cam_world is not a uniform of the shader program")
             # GLSL mat3 is column-major: pass the transpose's bytes
-            prog["R_cam_world"].write(np.ascontiguousarray(Rcw.T).tobytes())
+            rot.write(np.ascontiguousarray(Rcw.T).tobytes())
             prog["kvec"] = kvec
             prog["size"] = (float(width), float(height))
         tprog["cam_xy_mod"] = (float(np.mod(c[0], tile)), float(np.mod(c[1], tile)))
@@ -594,20 +631,21 @@ class GLRenderer:
         for q, inst in enumerate(self._visible_trees(c, R, Km, width, height)):
             if len(inst) == 0:
                 continue
-            vbo, ibuf, vao, nverts = self._meshes[q]
+            mesh = self._meshes[q]
             data = inst.tobytes()
-            if ibuf.size < len(data):
-                ibuf.orphan(len(data))
-            ibuf.write(data)
-            vao.render(moderngl.TRIANGLES, vertices=nverts, instances=len(inst))
+            if mesh.instances.size < len(data):
+                mesh.instances.orphan(len(data))
+            mesh.instances.write(data)
+            mesh.vao.render(moderngl.TRIANGLES, vertices=mesh.n_vertices, instances=len(inst))
         raw = fbo.read(components=1, alignment=1)
         img = np.frombuffer(raw, np.uint8).reshape(height, width)
         return np.ascontiguousarray(img[::-1])
 
     def close(self) -> None:
-        if self.ctx is not None:
-            self.ctx.release()
-            self.ctx = None
+        """Release the GL context (idempotent)."""
+        if self._ctx is not None:
+            self._ctx.release()
+            self._ctx = None
 
 
 def create_renderer(world: World, backend: str = "auto") -> Renderer:

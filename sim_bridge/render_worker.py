@@ -1,6 +1,7 @@
 """Camera rendering off the physics thread: a spawned process owning the world and renderer.
 
-The simulator sends ``RenderRequest`` tuples over a pipe and receives
+The simulator sends request tuples ``(request_id, cam_pos_world, R_world_cam, K, width,
+height)`` (see :meth:`RenderWorker.submit`) over a pipe and receives
 ``(request_id, image bytes)``; it never blocks on a render. (moderngl holds the GIL while
 drawing, so a thread would stall physics; a process also uses the second core.)
 """
@@ -9,15 +10,18 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
-from typing import Any
+from multiprocessing.connection import Connection
 
 import numpy as np
+import psutil
+
+from sim_bridge.render import create_renderer
+from sim_bridge.world import World
 
 
-def _worker(conn, world_seed: int, backend: str) -> None:
-    from sim_bridge.render import create_renderer
-    from sim_bridge.world import World
-
+def _worker(conn: Connection, world_seed: int, backend: str) -> None:
+    """Body of the render process: build the world and renderer, report ``("ready",
+    backend)``, then answer requests until ``None`` or the pipe closes."""
     renderer = create_renderer(World(world_seed), backend)
     conn.send(("ready", renderer.backend))
     try:
@@ -76,14 +80,19 @@ class RenderWorker:
 
     @property
     def alive(self) -> bool:
+        """The render process is running."""
         return self._proc.is_alive()
 
     @property
     def pid(self) -> int | None:
+        """Process id of the render process."""
         return self._proc.pid
 
-    def submit(self, rid: Any, cam_pos: np.ndarray, R: np.ndarray, K: np.ndarray, width: int,
+    def submit(self, rid: int, cam_pos: np.ndarray, R: np.ndarray, K: np.ndarray, width: int,
                height: int) -> None:
+        """Queue one render: camera position ``cam_pos`` (ENU, m), ``R`` = R_world_cam,
+        intrinsics ``K``, image size in pixels; the image comes back from :meth:`results`
+        under ``rid``."""
         try:
             self._conn.send((rid, np.asarray(cam_pos).tolist(), np.asarray(R).tolist(),
                              np.asarray(K).tolist(), int(width), int(height)))
@@ -91,8 +100,9 @@ class RenderWorker:
         except (OSError, BrokenPipeError):
             self._ready = False
 
-    def results(self) -> list[tuple[Any, bytes]]:
-        out: list[tuple[Any, bytes]] = []
+    def results(self) -> list[tuple[int, bytes]]:
+        """Rendered ``(rid, row-major uint8 image bytes)`` received so far (non-blocking)."""
+        out: list[tuple[int, bytes]] = []
         if not self.ready:
             return out
         try:
@@ -105,18 +115,19 @@ class RenderWorker:
         return out
 
     def fileno(self) -> int:
+        """The pipe's file descriptor (so the simulator can ``select`` on the worker)."""
         return self._conn.fileno()
 
     def cpu_seconds(self) -> float:
+        """User + system CPU seconds of the render process so far (0 if it is gone)."""
         try:
-            import psutil
-
             t = psutil.Process(self._proc.pid).cpu_times()
             return float(t.user + t.system)
         except Exception:
             return 0.0
 
     def close(self) -> None:
+        """Ask the process to stop, wait for it (terminate after 5 s), close the pipe."""
         try:
             self._conn.send(None)
         except (OSError, BrokenPipeError):

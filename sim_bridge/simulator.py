@@ -17,24 +17,29 @@ from __future__ import annotations
 import json
 import math
 import select
+import socket
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import zenoh
 
-from agent.camera import Frame
-from deploy.mission import Mission
+from protocol.camera import Frame, encode_clock, encode_frame
 from protocol.errors import RejectCounter
+from protocol.geometry import wrap_pi
 from protocol.keys import FleetKeys
+from protocol.mission import Mission
+from protocol.zenoh_config import ZenohSettings, open_session
 from sim_bridge import dynamics as dyn
-from sim_bridge.frames import encode_clock, encode_frame
-from sim_bridge.px4 import HOME_AMSL_M, MavlinkEndpoint, Px4Vehicle, Reading
-from sim_bridge.render import camera_pose_from_vehicle, create_renderer
+from sim_bridge.px4 import HOME_AMSL_M, MavlinkEndpoint, Px4Vehicle, Reading, mode_name
+from sim_bridge.render import Renderer, camera_pose_from_vehicle, create_renderer
+from sim_bridge.render_worker import RenderWorker
+from sim_bridge.truth import TruthRecorder
 from sim_bridge.world import World
 
 CONTROL_HZ = 50.0
@@ -56,13 +61,16 @@ class SimOptions:
     render: str = "worker"  # worker | inline | off
     render_workers: int = 1  # render processes (worker mode); frames go to the least busy
     render_backend: str | None = None  # overrides mission.sim.render_backend
-    zenoh: Any = None  # protocol.zenoh_config.ZenohSettings, or None for no Zenoh
+    zenoh: ZenohSettings | None = None  # None: no Zenoh session (no frames or clock out)
     seed: int = 0  # sensor-noise seed offset
+    #: called with every delivered frame, in the simulator's thread (tests, benchmarks)
     frame_sinks: list[Callable[[Frame], None]] = field(default_factory=list)
 
 
 @dataclass
 class _Camera:
+    """One simulated camera: intrinsics, mount, capture schedule (sim seconds) and faults."""
+
     vehicle: int
     index: int
     K: np.ndarray
@@ -81,8 +89,6 @@ class _Camera:
 def find_free_port_base(n: int, start: int = 20000, stop: int = 60000, step: int = 20) -> int:
     """A UDP port ``base`` such that ``base .. base + n - 1`` are free on loopback now
     (for running several swarms, or tests, side by side)."""
-    import socket
-
     first = start + (int(time.time() * 1000) * 7 % max(1, (stop - start) // step)) * step
     for base in list(range(first, stop, step)) + list(range(start, first, step)):
         socks = []
@@ -132,7 +138,9 @@ def _parse_url(url: str, i: int, port_base: int | None) -> tuple[tuple[str, int]
     raise ValueError(f"vehicle {i}: the simulator serves udpin/udpout URLs, got {url!r}")
 
 
-def _check_faults(faults: tuple, n: int) -> list[dict[str, Any]]:
+def _check_faults(faults: Sequence[Mapping[str, Any]], n: int) -> list[dict[str, Any]]:
+    """Validated fault dicts ``{kind, at_s, vehicle, camera, duration_s}`` sorted by time
+    (ValueError naming the bad ``sim.faults[k]`` field)."""
     out = []
     for k, f in enumerate(faults):
         where = f"sim.faults[{k}]"
@@ -225,20 +233,26 @@ class Simulator:
         self.collisions: set[tuple[int, int]] = set()
         self.truth_period = 1.0 / sim.truth_rate_hz
         self._next_truth = 0.0
-        self.recorder = None
-        self._workers: list = []
-        self._renderer = None
+        self.recorder: TruthRecorder | None = None
+        self._workers: list[RenderWorker] = []
+        self._renderer: Renderer | None = None
+        #: worker | off | the inline renderer's backend (gl/cv); a worker's once it is ready
+        self.render_backend = "off"
         self._pending: dict[int, tuple[_Camera, Frame]] = {}
         self._rid = 0
-        self._zenoh_session = None
-        self._publishers: dict[tuple[int, int], Any] = {}
-        self._clock_pub = None
-        self._control_sub = None
+        self._zenoh_session: zenoh.Session | None = None
+        self._publishers: dict[tuple[int, int], zenoh.Publisher] = {}
+        self._clock_pub: zenoh.Publisher | None = None
+        self._control_sub: zenoh.Subscriber[None] | None = None
         self._control_queue: list[bytes] = []
         self._control_lock = threading.Lock()
-        self._alive_token = None
-        self._wall0 = None
+        self._alive_token: zenoh.LivelinessToken | None = None
+        self._wall0: float | None = None
         self._t_run0 = 0.0
+        self._run_wall_s: float | None = None  # of the last run(), for summary()
+        self._run_sim_s = 0.0
+        self._sp = dyn.Setpoints.idle(n)  # replaced at every control tick (the first step)
+        self._agl = np.zeros(n)
         self._closed = False
         self.render_ms: list[float] = []
         try:
@@ -253,8 +267,6 @@ class Simulator:
     def _open_outputs(self) -> None:
         sim = self.mission.sim
         if self.opt.out_dir is not None:
-            from sim_bridge.truth import TruthRecorder
-
             spawn_enu = np.column_stack([self.origin[:, 1], self.origin[:, 0], -self.origin[:, 2]])
             self.recorder = TruthRecorder(Path(self.opt.out_dir) / "truth.jsonl", {
                 "mission": self.mission.name, "fleet": self.mission.fleet, "n": self.n,
@@ -264,8 +276,6 @@ class Simulator:
             })
         backend = self.opt.render_backend or sim.render_backend
         if self.opt.render == "worker":
-            from sim_bridge.render_worker import RenderWorker
-
             if not 1 <= self.opt.render_workers <= 8:
                 raise ValueError("render_workers must be in 1..8")
             self._workers = [RenderWorker(sim.world_seed, backend)
@@ -279,13 +289,9 @@ class Simulator:
         else:
             raise ValueError(f"render must be worker, inline or off, got {self.opt.render!r}")
         if self.opt.zenoh is not None:
-            import zenoh
-
-            from protocol.zenoh_config import open_session
-
             settings = self.opt.zenoh.with_endpoints(listen=[self.mission.network.sim_endpoint])
-            self._zenoh_session = open_session(settings)
-            s = self._zenoh_session
+            s: zenoh.Session = open_session(settings)
+            self._zenoh_session = s
             for cam in self.cameras:
                 key = self.keys.sim_camera(cam.vehicle, cam.index)
                 self._publishers[(cam.vehicle, cam.index)] = s.declare_publisher(
@@ -347,7 +353,7 @@ class Simulator:
     def __enter__(self) -> Simulator:
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()
 
     # ------------------------------------------------------------------ sensors
@@ -367,7 +373,7 @@ class Simulator:
         vel = s.v + rng.normal(0, sim.velocity_noise_mps, (n, 3))
         att_noise = np.radians(sim.attitude_noise_deg) * rng.standard_normal((n, 3))
         att = s.att + att_noise
-        att[:, 2] = dyn.wrap_pi(att[:, 2] + self.heading_bias)
+        att[:, 2] = wrap_pi(att[:, 2] + self.heading_bias)
         dt_c = self.dt * self.ctrl_every
         rates = (s.att - self.prev_att) / dt_c
         rates[:, 2] = s.yaw_rate
@@ -384,9 +390,8 @@ class Simulator:
             home_amsl = px.origin_amsl_m - px.home_local[2]
             self.readings.append(Reading(
                 t=self.t, roll=float(att[i, 0]), pitch=float(att[i, 1]), yaw=float(att[i, 2]),
-                rates=tuple(float(x) for x in rates[i]), pos=tuple(float(x) for x in rep[i]),
-                pos_internal=tuple(float(x) for x in internal[i]),
-                vel=tuple(float(x) for x in vel[i]), acc_body=tuple(float(x) for x in f_body[i]),
+                rates=_vec3(rates[i]), pos=_vec3(rep[i]), pos_internal=_vec3(internal[i]),
+                vel=_vec3(vel[i]), acc_body=_vec3(f_body[i]),
                 range_m=float(rng_m[i]), baro_amsl_m=float(baro[i]),
                 alt_rel_m=float(baro[i] - home_amsl), terrain_amsl_m=float(HOME_AMSL_M + ground[i]),
                 on_ground=bool(s.on_ground[i])))
@@ -465,7 +470,8 @@ class Simulator:
         self._t_run0 = t0 = self.t
         cpu0 = time.process_time()
         next_clock = 0.0
-        socks = [ep.sock for ep in self.endpoints]
+        # select() waits on anything with a fileno(): MAVLink sockets and render pipes
+        socks: list[socket.socket | RenderWorker] = [ep.sock for ep in self.endpoints]
         socks.extend(self._workers)
         lag_resets = 0
         while not stop.is_set():
@@ -543,7 +549,8 @@ class Simulator:
                     cam, meta = item
                     self._deliver(cam, meta, img)
 
-    def _on_control(self, sample) -> None:
+    def _on_control(self, sample: zenoh.Sample) -> None:
+        """Zenoh callback (a Zenoh thread): queue the payload for :meth:`poll_io`."""
         with self._control_lock:
             if len(self._control_queue) < 1000:
                 self._control_queue.append(bytes(sample.payload.to_bytes()))
@@ -696,7 +703,10 @@ class Simulator:
         return np.column_stack([s.p[:, 1], s.p[:, 0], -s.p[:, 2]])
 
     def summary(self) -> dict[str, Any]:
-        wall = getattr(self, "_run_wall_s", None)
+        """JSON-ready run summary (``sim_summary.json``): time, steps, speed, achieved RTF of
+        the last :meth:`run` (None before one), counters, MAVLink rejects and bytes per
+        vehicle, control rejects, frames per camera."""
+        wall = self._run_wall_s
         return {
             "sim_time_s": round(self.t, 4), "steps": self.steps, "speed_factor": self.speed,
             "achieved_rtf": round(self._run_sim_s / wall, 4) if wall else None,
@@ -711,7 +721,11 @@ class Simulator:
         }
 
 
-def _mode(px: Px4Vehicle) -> str:
-    from sim_bridge.px4 import _mode_name
+def _vec3(a: np.ndarray) -> tuple[float, float, float]:
+    """The first three entries of ``a`` as Python floats."""
+    return float(a[0]), float(a[1]), float(a[2])
 
-    return _mode_name(px.mode) if px.alive else "DEAD"
+
+def _mode(px: Px4Vehicle) -> str:
+    """The truth record's mode of a vehicle: its PX4 mode name, or ``DEAD``."""
+    return mode_name(px.mode) if px.alive else "DEAD"

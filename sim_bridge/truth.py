@@ -39,6 +39,9 @@ class TruthRecorder:
 
     def state(self, t: float, pos_enu: np.ndarray, vel_enu: np.ndarray, att: np.ndarray,
               agl: np.ndarray, armed: list[bool], alive: list[bool], mode: list[str]) -> None:
+        """One state line at sim time ``t`` (s): ``(N, 3)`` ENU positions (m) and velocities
+        (m/s), ``(N, 3)`` roll/pitch/yaw of body FRD w.r.t. NED (rad), ``(N,)`` heights above
+        the terrain (m), per-vehicle armed/alive flags and PX4 mode names."""
         self._write({"type": "state", "t": round(float(t), 6),
                      "pos_enu": np.round(pos_enu, 4).tolist(),
                      "vel_enu": np.round(vel_enu, 4).tolist(),
@@ -47,13 +50,16 @@ class TruthRecorder:
                      "mode": list(mode)})
 
     def event(self, t: float, name: str, **data: Any) -> None:
+        """One event line (``name`` plus JSON-ready ``data``) at sim time ``t`` (s)."""
         self._write({"type": "event", "t": round(float(t), 6), "event": name, **data})
 
     def flush(self) -> None:
+        """Write buffered lines to disk."""
         if not self._f.closed:
             self._f.flush()
 
     def close(self) -> None:
+        """Flush and close the file (idempotent)."""
         if not self._f.closed:
             self._f.flush()
             self._f.close()
@@ -76,6 +82,7 @@ class Truth:
     events: list[dict[str, Any]] = field(default_factory=list)
 
     def events_of(self, kind: str) -> list[dict[str, Any]]:
+        """The events named ``kind``, in record order."""
         return [e for e in self.events if e.get("event") == kind]
 
 

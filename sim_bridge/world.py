@@ -152,18 +152,18 @@ def _build_tile(seed: int, tile_m: float, texture_px: int, height_px: int, relie
                              corners[i + 1, j]])
             k += 1
             for dx, dy in _wrapped_offsets(n):
-                q = np.round(quad + (dx, dy)).astype(np.int32)
-                cv2.fillPoly(label, [q], k, cv2.LINE_8)
+                quad_px = np.round(quad + (dx, dy)).astype(np.int32)
+                cv2.fillPoly(label, [quad_px], k, cv2.LINE_8)
     field_id = label.astype(np.int32) - 1
     field_id[field_id < 0] = 0
     kinds = rng.choice(4, size=k, p=[0.45, 0.25, 0.15, 0.15])
     level = rng.uniform(-30, 30, k).astype(np.float32)
-    ang = rng.uniform(0, math.pi, k)
+    row_angle = rng.uniform(0, math.pi, k)
     pitch_m = np.where(kinds == 0, rng.uniform(0.6, 2.2, k), 0.4)
     contrast = np.select([kinds == 0, kinds == 2], [rng.uniform(18, 34, k), 16.0], 0.0)
     shift = np.select([kinds == 2, kinds == 3], [-20.0, 25.0], 0.0)
-    cos_f = (np.cos(ang) * texel / pitch_m).astype(np.float32)[field_id]
-    sin_f = (np.sin(ang) * texel / pitch_m).astype(np.float32)[field_id]
+    cos_f = (np.cos(row_angle) * texel / pitch_m).astype(np.float32)[field_id]
+    sin_f = (np.sin(row_angle) * texel / pitch_m).astype(np.float32)[field_id]
     wave = np.sin(np.float32(2 * math.pi) * (xx * cos_f + yy * sin_f))
     del cos_f, sin_f
     rows = np.where((kinds == 0)[field_id], np.tanh(2.0 * wave), wave)
@@ -225,12 +225,12 @@ def _build_tile(seed: int, tile_m: float, texture_px: int, height_px: int, relie
     shade = np.full((n, n), 255, np.uint8)
     spaint = _Painter(shade)
     sdir = -SUN_DIR[:2] / SUN_DIR[2]
-    ang = math.degrees(math.atan2(sdir[1], sdir[0]))
+    shadow_deg = math.degrees(math.atan2(sdir[1], sdir[0]))
     for x, y, hgt, cr, _k in tree_arr:
         length = 0.5 * hgt * float(np.linalg.norm(sdir))
         c = (np.array([x, y]) + 0.6 * length * sdir / np.linalg.norm(sdir)) / texel - 0.5
         spaint.ellipse((float(c[0]), float(c[1])), ((0.8 * cr + 0.4 * length) / texel,
-                                                     0.8 * cr / texel), ang, 140)
+                                                     0.8 * cr / texel), shadow_deg, 140)
 
     # ---- bushes (dark, 0.4-1.6 m) and rocks (bright, 0.15-0.7 m): many small blobs, the
     # features that survive from 20-40 m
@@ -293,8 +293,8 @@ class World:
 
     ``World(seed)`` gives the default natural world (relief and trees). ``relief_m=0`` and
     ``trees=False`` give a flat textured plane at z = 0 (used to compare renderers).
-    Heights are built at once; the albedo texture and trees on first use (~3 s, cached per
-    process), so physics-only users never pay for them.
+    Heights are built at once; the albedo texture and trees on first use (seconds; cached
+    per process and on disk), so physics-only users never pay for them.
     """
 
     def __init__(self, seed: int, *, tile_m: float = 256.0, texture_px: int = 4096,
@@ -319,7 +319,7 @@ class World:
 
     @property
     def albedo(self) -> np.ndarray:
-        """``(N, N)`` uint8 ground albedo texture (built on first use, ~3 s, cached)."""
+        """``(N, N)`` uint8 ground albedo texture (built on first use, then cached)."""
         if self._albedo is None:
             self._albedo = self._tile().albedo
         return self._albedo

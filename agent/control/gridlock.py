@@ -32,7 +32,7 @@ margin absorbs small errors); and at a finite control rate the +-90 degree argum
 ``gain * scale * lambda_max(-A) * dt`` well below ``2 cos(theta)``.
 
 Gains for a permuted assignment: the ground station hands every agent the *whole* gains
-file (``ground.gains.dumps_gains``: a few hundred bytes for nine agents), so after a swap an
+file (``protocol.gains_file.dumps_gains``: a few hundred bytes for nine agents), so after a swap an
 agent simply applies the row of its new slot, and the permutation is consistent because
 each agent announces its own slot.
 
@@ -55,8 +55,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ground.gains import GainDesign
 from protocol.coord import SlotClaim, SwapBid, SwapPropose, f32
+from protocol.gains_file import GainDesign
 
 
 def slot_matrices(design: GainDesign) -> tuple[np.ndarray, np.ndarray]:

@@ -16,7 +16,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from ground.gains import AgentGains
+from protocol.gains_file import AgentGains
 
 
 def _as_neighbour_array(q_local: Mapping[int, np.ndarray] | np.ndarray, gains: AgentGains

@@ -29,20 +29,21 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
+from protocol.feature_frame import FeatureFrame, feature_bits, frame_payload_bytes_max
+
 DATA_DIR = Path(__file__).resolve().parent / "data"
 DEFAULT_BASIS = DATA_DIR / "rootsift_pca32.npz"
-#: PCA dimensions sent by default (int8 each): 12 -> 16 B per feature with the keypoint; at a
-#: fixed budget more, shorter codes match better than fewer long ones (bench/featurelink.py)
+#: PCA dimensions :meth:`PcaBasis.quantize` sends by default (int8 each, 16 B per feature
+#: with the keypoint); at a fixed budget more, shorter codes match better than fewer long
+#: ones (bench/featurelink.py)
 DEFAULT_CODE_DIM = 12
-#: the default link setting sends 8 PCA dimensions at 4 bits (4 B + 4 B keypoint per
-#: feature), 135 features per frame, 2 Hz: <= 2.5 KB/s per link (bench/featurelink.py; at
-#: the same bytes, 135 x 8 dims beat 90 x 16 dims and 108 x 12 on both camera setups)
+#: PCA dimensions of the 4-bit form (``rootsift_pca_i4``: 4 B + 4 B keypoint per feature)
 DEFAULT_I4_DIM = 8
 #: the default link setting (bench/featurelink.py ``sift_pca8x3b_225_2hz``): 8 PCA dimensions
 #: at 3 bits, keypoints at 1/4 px (x in 11 bits, y as Rice-coded differences in ascending y:
-#: ~39 bits per feature at 320x240), 225 features per frame at 2 Hz <= 2.5 KB/s per link.
-#: On the tuning seeds (3001-3004) it gives ~65 % more correct matches than the previous
-#: 135 x 8 dims x 4 bits with 16-bit 1/8-px coordinates at the same bytes
+#: ~39 bits per feature at 320x240), 225 features per frame at 2 Hz, within 2.5 KB/s per
+#: link; at the same bytes, more features with shorter codes give more correct matches
+#: than the 4-bit and int8 forms (bench/featurelink.py compares them)
 DEFAULT_DESCRIPTOR = "rootsift_pca_b3"
 DEFAULT_B3_DIM = 8
 DEFAULT_FEATURES_PER_FRAME = 225
@@ -71,6 +72,7 @@ class FeatureSet:
 
     @property
     def n(self) -> int:
+        """Number of features."""
         return int(self.keypoints.shape[0])
 
     def subset(self, idx: np.ndarray) -> FeatureSet:
@@ -95,6 +97,7 @@ class ExtractorOptions:
 
 @functools.lru_cache(maxsize=8)
 def _detector(opts: ExtractorOptions) -> cv2.Feature2D:
+    """The OpenCV detector of ``opts`` (cached: creating SIFT costs more than a frame)."""
     if opts.method == "sift":
         return cv2.SIFT_create(  # type: ignore[attr-defined]
             nfeatures=opts.max_features, nOctaveLayers=opts.n_octave_layers,
@@ -217,10 +220,12 @@ class PcaBasis:
 
     @property
     def dim(self) -> int:
+        """D: number of PCA components (the longest code)."""
         return int(self.components.shape[0])
 
     @staticmethod
     def make(mean: np.ndarray, components: np.ndarray, steps: np.ndarray) -> PcaBasis:
+        """A basis from its arrays (cast to float32), with its CRC32 ``basis_id``."""
         m = np.asarray(mean, np.float32)
         c = np.asarray(components, np.float32)
         s = np.asarray(steps, np.float32)
@@ -288,11 +293,13 @@ class PcaBasis:
         return c * self.steps[: c.shape[1]]
 
     def save(self, path: Path) -> None:
+        """Write the ``.npz`` file :meth:`load` reads (components stored as float16)."""
         np.savez_compressed(path, mean=self.mean, components=self.components.astype(np.float16),
                             steps=self.steps)
 
     @staticmethod
     def load(path: Path) -> PcaBasis:
+        """Read a basis written by :meth:`save`."""
         with np.load(path) as z:
             return PcaBasis.make(z["mean"], z["components"].astype(np.float32), z["steps"])
 
@@ -311,8 +318,8 @@ def default_roi(K: np.ndarray, image_size: tuple[int, int], mount_pitch_deg: flo
     A camera whose optical axis is less than ``max_axis_deg`` below the horizon (forward
     camera) gets the image below the horizon row ``cy - fy tan(axis depression)`` first:
     those ground points are the nearest, their parallax fixes the translation direction
-    and scale, while features near the horizon only constrain rotation (bench/featurelink:
-    forward relative-position error 10.7 -> 7.7 % on tuning seeds). Others: whole image.
+    and scale, while features near the horizon only constrain rotation (bench/featurelink
+    measures the forward relative-position error with and without). Others: whole image.
     ``K`` (3, 3) px; ``image_size`` (w, h) px; pitch: FRD nose-up positive (rad)."""
     depression = math.radians(mount_pitch_deg) - pitch_rad
     if math.degrees(depression) >= max_axis_deg:
@@ -329,17 +336,15 @@ def make_feature_frame(fs: FeatureSet, n: int, *, sender: int, sequence: int, st
                        basis: PcaBasis | None = None,
                        roi: tuple[float, float, float, float] | None = None,
                        packed_keypoints: bool | None = None,
-                       delta_y: bool | None = None) -> object:
+                       delta_y: bool | None = None) -> FeatureFrame:
     """The sender's side of the link: pick ``n`` spread features of ``fs`` and build a
-    :class:`protocol.messages.FeatureFrame` (default: the benchmark's default setting,
+    :class:`protocol.feature_frame.FeatureFrame` (default: the benchmark's default setting,
     8 PCA dimensions at 3 bits with bit-packed 1/4-px keypoints). ``K`` (3, 3) px;
     attitude/altitude as in the frame. ``dim``: PCA dimensions sent (None = 8).
     ``roi`` (see :func:`grid_select`); None = :func:`default_roi` (ground below the
     horizon first for a forward camera, the whole image for a downward one).
     ``packed_keypoints`` None = True for ``rootsift_pca_b3`` only; ``delta_y`` None = the
     same as packed_keypoints (features then go in ascending y, Rice-coded y differences)."""
-    from protocol.messages import FeatureFrame
-
     d = DEFAULT_B3_DIM if dim is None else int(dim)
     if roi is None:
         roi = default_roi(K, fs.image_size, mount_pitch_deg, pitch_rad)
@@ -378,8 +383,6 @@ def link_feature_bytes(width: int, height: int, descriptor: str = DEFAULT_DESCRI
     """Bytes (fractional for bit-packed forms) one feature adds to a frame of
     :func:`make_feature_frame` with these arguments: the planner's per-feature cost.
     (Each bit-packed blob pads to a whole byte: budget 2 B of slack per frame.)"""
-    from protocol.messages import feature_bits
-
     packed = descriptor == "rootsift_pca_b3" if packed_keypoints is None else packed_keypoints
     d = DEFAULT_B3_DIM if dim is None else int(dim)
     return feature_bits(descriptor, d, width, height, packed) / 8.0
@@ -390,9 +393,7 @@ def link_frame_bytes(header_bytes: int, n: int, width: int, height: int,
     """Upper bound of the encoded size (payload bytes) of a :func:`make_feature_frame` frame
     with ``n`` features and default keypoint coding, given the zero-feature size
     ``header_bytes``: the planner's ``frame_bytes`` (exact for fixed-width forms; for the
-    default Rice-coded y, a bound ~10 % above typical frames)."""
-    from protocol.messages import frame_payload_bytes_max
-
+    default Rice-coded y, a bound somewhat above typical frames)."""
     packed = descriptor == "rootsift_pca_b3"
     d = DEFAULT_B3_DIM if dim is None else int(dim)
     return frame_payload_bytes_max(header_bytes, n, descriptor, d, width, height, packed,

@@ -13,7 +13,7 @@ import numba as nb
 import numpy as np
 
 from agent.vision.features import FeatureSet, PcaBasis
-from protocol.messages import FeatureFrame
+from protocol.feature_frame import FeatureFrame
 
 #: descriptor kinds that are codes on the shipped PCA basis
 PCA_KINDS = ("rootsift_pca_i8", "rootsift_pca_i4", "rootsift_pca_b3")
@@ -33,10 +33,12 @@ class Matches:
 
     @property
     def n(self) -> int:
+        """Number of correspondences (rows)."""
         return int(self.query.shape[0])
 
 
 def _empty() -> Matches:
+    """No correspondences."""
     z = np.zeros(0, dtype=np.int64)
     return Matches(z, z, np.zeros(0), np.zeros(0))
 
@@ -162,9 +164,7 @@ def own_descriptors_for(frame: FeatureFrame, own: FeatureSet, basis: PcaBasis | 
             raise ValueError(f"frame uses PCA basis {frame.basis_id}, have "
                              f"{None if basis is None else basis.basis_id}")
         return basis.project(own.descriptors)
-    if frame.descriptor_kind == "sift_u8":
-        return own.descriptors
-    return own.descriptors
+    return own.descriptors  # sift_u8 and orb frames match the full descriptors
 
 
 def match_frame(frame: FeatureFrame, own: FeatureSet, basis: PcaBasis | None, *,
@@ -174,12 +174,12 @@ def match_frame(frame: FeatureFrame, own: FeatureSet, basis: PcaBasis | None, *,
 
     Returns ``(x_own (M, 2), x_neighbour (M, 2), matches)`` pixel coordinates.
     ``ratio`` 0.9 is looser than Lowe's 0.8: the gravity-aware prefilter and RANSAC of
-    :mod:`agent.vision.neighbor_pose` remove the extra outliers, and with ~70 features per
-    frame every true match counts. ``own_projected`` may carry
+    :mod:`agent.vision.neighbour_pose` remove the extra outliers, and with a few hundred
+    features per frame every true match counts. ``own_projected`` may carry
     :func:`own_descriptors_for`'s result computed once per own frame (the same for every
     neighbour). ``candidates > 1`` (float descriptors only) returns up to that many
     candidates per neighbour feature (:func:`match_l2_candidates`): pass the returned
-    ``matches`` to :func:`agent.vision.neighbor_pose.estimate_neighbor` so that geometric
+    ``matches`` to :func:`agent.vision.neighbour_pose.estimate_neighbour` so that geometric
     verification picks one per feature.
     """
     if frame.descriptor_kind == "orb":

@@ -32,6 +32,8 @@ from typing import Any
 import numba as nb
 import numpy as np
 
+from agent.vision import ransac_kernels as kernels
+
 
 def _monomials(degree: int) -> np.ndarray:
     """Exponent rows ``(n, 4)`` of all degree-``degree`` monomials in (w, x, y, z)."""
@@ -315,14 +317,13 @@ def solve_batch(
     q, bi, real = q[good], bi[good], real[good]
     R = quat_to_rotation(q)
     if polish_iterations > 0 and np.any(~real):
-        from agent.vision.ransac_kernels import refine_pose
-
         idx = np.nonzero(~real)[0]
         t0, _, _ = translation_and_depths(R[idx], m[bi[idx]], n[bi[idx]])
         mask = np.ones(5, dtype=bool)
-        Rp = np.array([refine_pose(R[i], t0[j], np.ascontiguousarray(m[bi[i]]),
-                                   np.ascontiguousarray(n[bi[i]]), mask, True,
-                                   polish_iterations, 0.0)[0] for j, i in enumerate(idx)])
+        Rp = np.array([kernels.refine_pose(R[i], t0[j], np.ascontiguousarray(m[bi[i]]),
+                                           np.ascontiguousarray(n[bi[i]]), mask, True,
+                                           polish_iterations, 0.0)[0]
+                       for j, i in enumerate(idx)])
         R = np.concatenate([R, Rp.reshape(-1, 3, 3)])
         bi = np.concatenate([bi, bi[idx]])
         real = np.concatenate([real, real[idx]])
@@ -358,10 +359,11 @@ def rotation_only_batch(m: np.ndarray, n: np.ndarray) -> np.ndarray:
     return u @ vt
 
 
-def solve(m: np.ndarray, n: np.ndarray, **kwargs) -> list[tuple[np.ndarray, np.ndarray]]:
+def solve(m: np.ndarray, n: np.ndarray, **kwargs: Any) -> list[tuple[np.ndarray, np.ndarray]]:
     """Cheiral candidate poses ``[(R, t), ...]`` for one sample of rays ``(5, 3)``.
 
-    Real-eigenvalue candidates only unless ``keep_complex=True`` is passed.
+    Real-eigenvalue candidates only unless ``keep_complex=True`` is passed; other keyword
+    arguments go to :func:`solve_batch`.
     """
     kwargs.setdefault("keep_complex", False)
     c = solve_batch(np.asarray(m)[None], np.asarray(n)[None], **kwargs)
@@ -584,8 +586,6 @@ def hypotheses(m: np.ndarray, n: np.ndarray, *, keep_complex: bool = True,
     sample's own 5 points (0: off), see :func:`solve_batch`.
     Returns ``R (K, 3, 3)``, ``t (K, 3)``, ``sample (K,)``.
     """
-    from agent.vision.ransac_kernels import candidates_from_vectors
-
     m = np.ascontiguousarray(m / np.linalg.norm(m, axis=2, keepdims=True))
     n = np.ascontiguousarray(n / np.linalg.norm(n, axis=2, keepdims=True))
     act, nulls, ok, systems = _action_batch(m, n, R_BASIS, _PROD_INDEX, _MUL, PAIRS,
@@ -604,11 +604,9 @@ def hypotheses(m: np.ndarray, n: np.ndarray, *, keep_complex: bool = True,
     xs, si, real = _vectors_from_eig(nulls, lam.astype(np.complex128),
                                      vec.astype(np.complex128), ok, keep_complex,
                                      complex_ratio_max, _READ_ROWS)
-    R, t, s = candidates_from_vectors(xs, si, m, n, _READ_COMPACT, twisted)
+    R, t, s = kernels.candidates_from_vectors(xs, si, m, n, _READ_COMPACT, twisted)
     if polish_iterations > 0 and not np.all(real):
-        from agent.vision.ransac_kernels import polished_candidates
-
-        Rp, tp, sp = polished_candidates(xs, si, real, m, n, _READ_COMPACT, twisted,
-                                         polish_iterations)
+        Rp, tp, sp = kernels.polished_candidates(xs, si, real, m, n, _READ_COMPACT, twisted,
+                                                 polish_iterations)
         R, t, s = np.concatenate([R, Rp]), np.concatenate([t, tp]), np.concatenate([s, sp])
     return R, t, s

@@ -611,7 +611,7 @@ def upright_residuals(X: np.ndarray, T0: np.ndarray, Ai: np.ndarray, Aj: np.ndar
                       m: np.ndarray, n: np.ndarray, scale: float, sigma_tilt: float,
                       z0: float, sz: float) -> np.ndarray:
     """Residuals of the gravity-aware refinement (see
-    :func:`agent.vision.neighbor_pose.upright_refine`) for a batch of parameter vectors.
+    :func:`agent.vision.upright.upright_refine`) for a batch of parameter vectors.
 
     ``X`` ``(H, 5)``: yaw (rad), tilt rotation vector (a, b, 0) (rad), azimuth and
     elevation (rad) of the neighbour's direction in the own horizontal frame H_i (z down).

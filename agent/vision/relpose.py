@@ -50,8 +50,8 @@ class RansacOptions:
     complex_ratio_max: keep a complex solution only if ``|Im l| / |l|`` is at most this.
     polish_iterations: LM steps polishing complex-solution candidates on their own sample
     (see :func:`agent.vision.quest.solve_batch`). Off by default here: it helps a lone
-    minimal sample, but inside RANSAC the LO step does that job and polishing every
-    hypothesis cost +60% time for no accuracy gain (measured on the reference problem).
+    minimal sample, but inside RANSAC the LO step does that job, and polishing every
+    hypothesis costs time for no accuracy gain (``bench/relpose.py``).
     seed: seed of the sampler (results are deterministic for a given seed).
     """
 

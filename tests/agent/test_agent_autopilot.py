@@ -13,14 +13,12 @@ import time
 import numpy as np
 
 from agent.autopilot import MavsdkAutopilot
-from agent.runtime import Mode, Setpoint
-from deploy.mission import load_mission
+from agent.types import Mode, Setpoint
+from protocol.mission import load_mission, parse_mission
+from sim_bridge.simulator import SimOptions, Simulator
 
 
 def test_takeoff_body_velocity_and_land() -> None:
-    from deploy.mission import parse_mission
-    from sim_bridge.simulator import SimOptions, Simulator
-
     d = load_mission("triangle3").to_dict()
     # MAVLink to vehicle 0 cut for 4 s (simulated seconds 14-18): PX4 holds, MAVSDK must
     # report the loss, and the adapter must re-enter offboard when the link returns

@@ -7,40 +7,51 @@ import math
 import numpy as np
 import pytest
 
-from agent.runtime import (
-    AgentCore,
-    AgentInputs,
-    AgentReport,
-    Command,
-    ControlResult,
-    CoreConfig,
-    Mode,
-    NeighbourFix,
-    Odometry,
-    Phase,
-    Telemetry,
-    local_formation_error,
-)
-from deploy.mission import FlightConfig
+from agent.controller import GainsController
+from agent.core import AgentCore, CoreConfig, local_formation_error
+from agent.odometry import Odometry
+from agent.shell import AgentShell
+from agent.status import build_report
+from agent.types import AgentInputs, Command, ControlResult, Mode, NeighbourFix, Telemetry
+from agent.vision_link import LinkCounters
+from deploy.report import true_relative_level
+from ground.gains import design_gains
+from protocol.budget import wire_bytes
 from protocol.errors import DecodeError
+from protocol.formation import formation_error
+from protocol.gains_file import dumps_gains
+from protocol.geometry import rot2
+from protocol.messages import AgentPhase as Phase
+from protocol.messages import AgentReport
+from protocol.mission import FlightConfig, load_mission
 
 SHAPE = np.array([[0.0, 0.0], [6.0, 0.0], [3.0, 5.196]])
 
 
 class TowardsShape:
-    """Test controller for the seam: steers to the desired offsets (a known answer)."""
+    """Test controller for the seam: steers to the desired offsets (a known answer); flies
+    slot 0 of vehicles (0, 1, 2) and takes no part in gridlock resolution."""
 
     neighbours = (1, 2)
+    active = (0, 1, 2)
+    slot = 0
+    resolves_gridlock = False
 
     def __init__(self, gains: object) -> None:
         if gains != "ok":
             raise ValueError("bad gains")
         self.calls = 0
 
+    def slot_of(self, vehicle_id: int) -> int | None:
+        return vehicle_id if vehicle_id in self.active else None
+
     def compute(self, t_s, q_local, others=None):
         self.calls += 1
         u = sum(np.asarray(q) - (SHAPE[j] - SHAPE[0]) for j, q in q_local.items())
         return ControlResult((float(u[0]) * 0.2, float(u[1]) * 0.2))
+
+    def coordinate(self, t_s, inbox, q_local, others, forming):
+        return []
 
 
 def tel(alt: float = 0.0, in_air: bool = False, **kw) -> Telemetry:
@@ -51,9 +62,9 @@ def tel(alt: float = 0.0, in_air: bool = False, **kw) -> Telemetry:
 class Sim:
     """Drives an AgentCore through a scripted flight with a trivial vertical model."""
 
-    def __init__(self, flight: FlightConfig | None = None) -> None:
+    def __init__(self, flight: FlightConfig | None = None, factory=TowardsShape) -> None:
         self.core = AgentCore(0, SHAPE, CoreConfig(flight=flight or FlightConfig(altitude_m=20)),
-                              controller_factory=TowardsShape)
+                              controller_factory=factory)
         self.t = 0.0
         self.alt = 0.0
         self.seq = 0
@@ -260,7 +271,7 @@ def test_report_round_trip_and_rejects() -> None:
     s = Sim()
     s.fly_to_hover()
     s.tick(commands=[s.cmd("start")], fixes=s.fixes())
-    rep = AgentReport.from_snapshot(s.core.snapshot(), 5, 123456, 2100.0, 1800.0, 3)
+    rep = build_report(s.core.snapshot(), 5, 123456, 2100.0, 1800.0, 3)
     data = rep.encode()
     assert len(data) < 300
     back = AgentReport.decode(data)
@@ -284,10 +295,6 @@ def test_gains_controller_forms_the_shape_not_its_mirror() -> None:
     """Single integrators in an ENU world, each agent measuring its neighbours in its own
     level frame (x forward, y right, random unknown heading): the team must reach the
     mission's shape as drawn (a mirror image would be a frame bug)."""
-    from agent.runtime import GainsController, rot2
-    from ground.gains import design_gains, dumps_gains
-    from ground.report import formation_error
-
     flight = FlightConfig(max_speed_mps=1.0)
     shape = np.array([[0.0, 0.0], [6.0, 0.0], [2.0, 5.0], [7.0, 6.0]])  # chiral shape
     adj = ~np.eye(4, dtype=bool)
@@ -330,8 +337,7 @@ def test_second_hop_agents_reach_avoidance_only() -> None:
             self.last = (dict(q_local), dict(others or {}))
             return super().compute(t_s, q_local, others)
 
-    s = Sim()
-    s.core._factory = Recorder
+    s = Sim(factory=Recorder)
     s.fly_to_hover()
     s.tick(commands=[s.cmd("start")], fixes=s.fixes())
     s.tick(fixes=s.fixes(), alive=frozenset({1, 2, 3}))
@@ -367,10 +373,6 @@ def test_proximity_stops_when_a_close_agent_cannot_be_placed() -> None:
 
 
 def test_reciprocal_estimate_inverts_a_neighbours_view_of_us() -> None:
-    from agent.runtime import AgentShell
-    from deploy.mission import load_mission
-    from ground.report import true_relative_level
-
     m = load_mission("triangle3")
     shell = AgentShell(m, 0, transport=None, autopilot=None, camera=None)
     rng = np.random.default_rng(5)
@@ -380,31 +382,45 @@ def test_reciprocal_estimate_inverts_a_neighbours_view_of_us() -> None:
         # what agent 1 reports: agent 0 in 1's level frame, and 0's heading relative to 1
         q = true_relative_level(p1, y1, p0)
         psi = math.remainder(y0 - y1, 2 * math.pi)
-        shell._reciprocal(1, 5.0, round(q[0] * 100), round(q[1] * 100), round(psi * 1000), 900)
-        fx = shell._take_fixes()[-1]
+        shell.use_reciprocal(1, 5.0, round(q[0] * 100), round(q[1] * 100), round(psi * 1000),
+                             900)
+        fx = shell.take_fixes()[-1]
         truth = true_relative_level(p0, y0, p1)
         assert fx.vehicle_id == 1 and np.allclose(fx.position_m, truth, atol=0.05)
         assert abs(math.remainder(fx.relative_yaw_rad - (y1 - y0), 2 * math.pi)) < 2e-3
 
 
 def test_link_work_sharing_and_reciprocal_dedup() -> None:
-    from agent.runtime import AgentShell
-    from deploy.mission import load_mission
-
     m = load_mission("grid9")
-    shell = AgentShell(m, 4, transport=None, autopilot=None, camera=None)
+    clock_us = [10_000_000]
+    shell = AgentShell(m, 4, transport=None, autopilot=None, camera=None,
+                       clock_us=lambda: clock_us[0])
     now = shell.now()
     assert shell.estimates_link(5) and shell.estimates_link(7)  # the lower id estimates
     assert shell.estimates_link(1)  # 1 has not reported an estimate of us: we do it
-    shell._recip_seen_s[1] = now
+    shell.note_estimate_of_us(1, now)
     assert not shell.estimates_link(1)  # 1 estimates this link; we use its reciprocal
-    shell._recip_seen_s[1] = now - shell.SHARE_STALE_S - 0.5
+    clock_us[0] += round((shell.SHARE_STALE_S + 0.5) * 1e6)  # 1 reports no newer estimate
     assert shell.estimates_link(1)  # its estimates stopped: back to estimating ourselves
+    now = shell.now()
     shell.share_links = False
-    shell._recip_seen_s[3] = now
+    shell.note_estimate_of_us(3, now)
     assert shell.estimates_link(3)
     # the same estimate repeated in two status messages is fused once
-    shell._reciprocal(1, 5.0, 420, -310, 12, 800)
-    shell._reciprocal(1, 5.4, 420, -310, 12, 800)
-    shell._reciprocal(1, 5.6, 400, -300, 10, 800)
-    assert len(shell._take_fixes()) == 2
+    shell.use_reciprocal(1, 5.0, 420, -310, 12, 800)
+    shell.use_reciprocal(1, 5.4, 420, -310, 12, 800)
+    shell.use_reciprocal(1, 5.6, 400, -300, 10, 800)
+    assert len(shell.take_fixes()) == 2
+
+
+def test_link_counters_count_wire_bytes_over_the_last_second() -> None:
+    t = [0.0]
+    c = LinkCounters(lambda: t[0])
+    c.count_tx(1000)
+    c.count_rx(200)
+    t[0] = 0.6
+    c.count_tx(100)
+    assert c.tx_bps() == wire_bytes(1000) + wire_bytes(100)
+    assert c.rx_bps() == wire_bytes(200)
+    t[0] = 1.3  # the first two fell out of the window
+    assert c.tx_bps() == wire_bytes(100) and c.rx_bps() == 0.0

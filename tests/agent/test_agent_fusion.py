@@ -6,9 +6,11 @@ import math
 
 import numpy as np
 
-from agent.fusion import FusionConfig, NeighbourTrack, rot2
-from agent.runtime import AgentCore, AgentInputs, CoreConfig, NeighbourFix, Telemetry
-from deploy.mission import FlightConfig
+from agent.core import AgentCore, CoreConfig
+from agent.fusion import FusionConfig, NeighbourTrack
+from agent.types import AgentInputs, NeighbourFix, Telemetry
+from protocol.geometry import rot2
+from protocol.mission import FlightConfig
 
 
 def _scenario(seed: int, share: bool, n: int = 120, dt: float = 1.0):
@@ -142,7 +144,7 @@ def test_a_confident_track_outlives_the_fix_age_limit_but_not_forever() -> None:
         vel = ((1, 0.0, 0.0, t),) if k % 5 == 0 else ()  # 2 shares no velocity
         core.step(AgentInputs(t_s=t, telemetry=tel, fixes=fixes, ground_alive=True,
                               neighbour_velocities=vel))
-        fresh[k] = core._fresh_positions(t, (1, 2))
+        fresh[k] = core.positions_now(t, (1, 2))
     assert set(fresh[235]) == {1}  # 4.5 s after the last fixes of both
     assert np.allclose(fresh[235][1], [6.0, 1.0], atol=0.5)
     assert fresh[285] == {}  # 9.5 s

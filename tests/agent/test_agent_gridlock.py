@@ -8,22 +8,18 @@ import math
 import numpy as np
 import pytest
 
-from agent.runtime import (
-    AgentCore,
-    AgentInputs,
-    Command,
-    CoreConfig,
-    GainsController,
-    Mode,
-    NeighbourFix,
-    Phase,
-    Telemetry,
-    rot2,
-)
-from deploy.mission import FlightConfig, load_mission
-from ground.gains import design_gains, dumps_gains
-from ground.report import formation_error
+from agent.controller import GainsController
+from agent.core import AgentCore, CoreConfig
+from agent.shell import AgentShell
+from agent.types import AgentInputs, Command, Mode, NeighbourFix, Telemetry
+from ground.gains import design_gains
 from protocol import coord
+from protocol.formation import formation_error
+from protocol.gains_file import dumps_gains
+from protocol.geometry import rot2
+from protocol.messages import AgentPhase as Phase
+from protocol.mission import FlightConfig, load_mission
+from protocol.transport import Received
 
 
 @pytest.fixture(scope="module")
@@ -160,20 +156,8 @@ def test_swaps_reach_a_constructed_gridlock_and_stay_collision_free(grid9) -> No
 
 
 def test_rogue_coordination_messages_are_rejected_by_the_shell() -> None:
-    from agent.runtime import AgentShell
-    from protocol.transport import Received
-
     m = load_mission("grid9")
     shell = AgentShell(m, 4, transport=None, autopilot=None, camera=None)
-
-    class Box:
-        def __init__(self, items):
-            self.items = items
-
-        def drain(self):
-            out, self.items = self.items, []
-            return out
-
     f = load_mission("grid9").formation
     text = dumps_gains(design_gains(np.array(f.shape, float), f.adjacency())).encode()
     fl = FlightConfig(altitude_m=40, gridlock=True)
@@ -181,8 +165,7 @@ def test_rogue_coordination_messages_are_rejected_by_the_shell() -> None:
     key = shell.keys.coord(3)
     good = coord.encode(coord.SlotClaim(sender=3, epoch=1, slot=4))
     spoof = coord.encode(coord.SlotClaim(sender=5, epoch=1, slot=4))  # not the key's vehicle
-    shell._coord_inbox = Box([Received(key, good, 0.0), Received(key, spoof, 0.0),
-                              Received(key, b"\xc1junk", 0.0)])
-    msgs = shell._coord_messages()
+    msgs = shell.decode_coord([Received(key, good, 0.0), Received(key, spoof, 0.0),
+                               Received(key, b"\xc1junk", 0.0)])
     assert len(msgs) == 1 and msgs[0].sender == 3
     assert shell.rejects.total == 2

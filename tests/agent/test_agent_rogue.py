@@ -8,10 +8,10 @@ import time
 
 import numpy as np
 
-from agent.runtime import AgentShell
-from deploy.mission import load_mission
-from ground.station import GroundStatus
-from protocol.messages import Command, FeatureFrame
+from agent.shell import AgentShell
+from protocol.feature_frame import FeatureFrame
+from protocol.messages import Command, GroundStatus
+from protocol.mission import load_mission
 from protocol.transport import ZenohTransport
 from protocol.zenoh_config import ZenohSettings
 
@@ -41,12 +41,12 @@ def test_agent_inputs_survive_rogue_peer() -> None:
         rogue.publish(k.ground_status, good_status)
         deadline = time.time() + 5
         cmds: list = []
-        while time.time() < deadline and (not cmds or shell._ground_phase != "takeoff"):
-            cmds += shell._commands()
-            shell._ground_status()
+        while time.time() < deadline and (not cmds or shell.ground_phase != "takeoff"):
+            cmds += shell.poll_commands()
+            shell.poll_ground_status()
             time.sleep(0.05)
         assert [c.name for c in cmds] == ["takeoff"] and cmds[0].epoch == 3
-        assert shell._ground_phase == "takeoff" and shell._ground_active == (0, 1, 2)
+        assert shell.ground_phase == "takeoff" and shell.ground_active == (0, 1, 2)
         rej = shell.rejects.snapshot()
         assert sum(v for key, v in rej.items() if key.startswith("cmd/")) == len(junk)
         assert sum(v for key, v in rej.items() if key.startswith("ground_status/")) == len(junk)

@@ -8,12 +8,16 @@ import time
 
 import numpy as np
 
-from agent.camera import Frame
-from agent.runtime import AgentShell, Telemetry, VisionLink
-from agent.vision.neighbor_pose import true_relative
-from deploy.mission import load_mission
+from agent.shell import AgentShell
+from agent.types import Telemetry
+from agent.vision_link import VisionLink
+from deploy.report import true_relative_level
+from protocol.camera import Frame
+from protocol.mission import load_mission
 from protocol.transport import ZenohTransport
 from protocol.zenoh_config import ZenohSettings
+from sim_bridge.render import camera_pose_from_vehicle, create_renderer
+from sim_bridge.world import World
 
 
 class HoverAutopilot:
@@ -38,9 +42,6 @@ class OneShotCamera:
 
 
 def test_vision_link_estimates_neighbour_from_rendered_frames() -> None:
-    from sim_bridge.render import camera_pose_from_vehicle, create_renderer
-    from sim_bridge.world import World
-
     m = load_mission("triangle3")
     world = World(m.sim.world_seed)
     renderer = create_renderer(world, "auto")
@@ -60,7 +61,7 @@ def test_vision_link_estimates_neighbour_from_rendered_frames() -> None:
         ca, cb = OneShotCamera(), OneShotCamera()
         sa = AgentShell(m, 0, ta, HoverAutopilot(20.0), ca)
         sb = AgentShell(m, 1, tb, HoverAutopilot(20.0), cb)
-        la, lb = VisionLink(sa), VisionLink(sb)
+        la, lb = VisionLink(sa.vision_port()), VisionLink(sb.vision_port())
         time.sleep(0.5)
         rng = np.random.default_rng(4)
         errs = []
@@ -78,9 +79,9 @@ def test_vision_link_estimates_neighbour_from_rendered_frames() -> None:
             fixes = ()
             while time.time() < deadline and not fixes:
                 lb.step()
-                fixes = sb._take_fixes()
+                fixes = sb.take_fixes()
                 time.sleep(0.02)
-            q, _ = true_relative(pb, yb, pa, ya)
+            q = true_relative_level(pb, yb, pa)  # agent 0 in agent 1's level frame
             if fixes:
                 fx = fixes[-1]
                 assert fx.vehicle_id == 0 and 0 < fx.quality <= 1

@@ -17,8 +17,8 @@ from bench.sim2d import (
     simulate,
     simulate_agents,
 )
-from deploy.mission import load_mission
 from ground.gains import complete_graph, design_gains
+from protocol.mission import load_mission
 
 
 @pytest.fixture(scope="module")

@@ -3,14 +3,12 @@ gravity-aware prefilter, bad input, and the whole link on rendered pairs with kn
 
 from __future__ import annotations
 
-import importlib.util
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from agent.vision import epipolar
 from agent.vision.features import (
     DEFAULT_DESCRIPTOR,
     DEFAULT_FEATURES_PER_FRAME,
@@ -18,29 +16,15 @@ from agent.vision.features import (
     link_frame_bytes,
     make_feature_frame,
 )
-from agent.vision.neighbor_pose import (
-    PoseOptions,
-    ViewInfo,
-    decompose_homography,
-    estimate_neighbor,
-    planar_prefilter,
-    true_relative,
-)
+from agent.vision.homography import decompose_homography, planar_prefilter
+from agent.vision.neighbour_pose import PoseOptions, ViewInfo, estimate_neighbour
+from agent.vision.upright import upright_ransac
+from bench import featurelink as fl
+from bench.synthetic import true_relative
 from protocol.budget import FeatureRatePlanner, wire_bytes
 from sim_bridge.render import camera_pose_from_vehicle
 
 K = np.array([[160.0, 0.0, 160.0], [0.0, 160.0, 120.0], [0.0, 0.0, 1.0]])
-
-
-def _bench():
-    path = Path(__file__).resolve().parents[1] / "bench" / "featurelink.py"
-    spec = importlib.util.spec_from_file_location("bench_featurelink", path)
-    if spec.name in sys.modules:
-        return sys.modules[spec.name]
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # dataclasses look their module up while the class is built
-    spec.loader.exec_module(mod)  # type: ignore[union-attr]
-    return mod
 
 
 def ground(x, y):
@@ -105,14 +89,14 @@ def test_position_is_in_own_horizontal_frame(own_yaw_deg: float) -> None:
                                                 math.radians(20.0), outliers=0.3)
     assert np.allclose(truth, [8.0, 3.0, -1.0], atol=1e-9)
     assert yaw_t == pytest.approx(math.radians(20.0))
-    est = estimate_neighbor(x1, x2, own, nbr)
+    est = estimate_neighbour(x1, x2, own, nbr)
     assert est.ok, est.reason
     assert np.linalg.norm(est.position_m - truth) < 0.03 * np.linalg.norm(truth)
     assert est.bearing_rad == pytest.approx(math.atan2(3.0, 8.0), abs=math.radians(1.0))
     assert est.relative_yaw_rad == pytest.approx(math.radians(20.0), abs=math.radians(0.5))
     assert est.distance_m == pytest.approx(math.hypot(8.0, 3.0), rel=0.03)
     assert est.model in ("E", "H") and est.num_inliers >= 40
-    assert (est.stamp_own_us, est.stamp_neighbor_us) == (100, 140)
+    assert (est.stamp_own_us, est.stamp_neighbour_us) == (100, 140)
     assert 0 < est.quality <= 1 and 0 < est.sigma_m < 1.0
 
 
@@ -120,7 +104,7 @@ def test_forward_camera_behind_and_left() -> None:
     x1, x2, own, nbr, truth, _ = synth_pair(0.7, -6.0, -4.0, 0.0, math.radians(-10.0),
                                             mount=0.0, alt=40.0, n=150, att=(0.02, -0.3, 0.0,
                                                                              -0.3))
-    est = estimate_neighbor(x1, x2, own, nbr)
+    est = estimate_neighbour(x1, x2, own, nbr)
     assert est.ok, est.reason
     assert est.position_m[0] < 0 and est.position_m[1] < 0  # behind and to the left
     assert np.linalg.norm(est.position_m - truth) < 0.15 * np.linalg.norm(truth)
@@ -162,9 +146,7 @@ def test_planar_prefilter_finds_ground_inliers_among_outliers() -> None:
 
 def test_upright_ransac_finds_few_inliers_among_many_outliers() -> None:
     x1, x2, own, nbr, _, _ = synth_pair(0.4, 6.0, 4.0, 0.5, 0.8, outliers=0.75, seed=6, n=60)
-    from agent.vision.neighbor_pose import _rays, upright_ransac
-
-    mask = upright_ransac(_rays(x1, own.K), _rays(x2, nbr.K), own, nbr, 3.0,
+    mask = upright_ransac(epipolar.rays(x1, own.K), epipolar.rays(x2, nbr.K), own, nbr, 3.0,
                           rng=np.random.default_rng(1))
     assert mask is not None
     k = int(0.75 * len(x1))
@@ -173,25 +155,24 @@ def test_upright_ransac_finds_few_inliers_among_many_outliers() -> None:
 
 def test_bad_input_is_reported_not_raised() -> None:
     x1, x2, own, nbr, _, _ = synth_pair(0.0, 5.0, 0.0, 0.0, 0.0)
-    assert estimate_neighbor(x1[:5], x2[:5], own, nbr).reason == "too_few_matches"
+    assert estimate_neighbour(x1[:5], x2[:5], own, nbr).reason == "too_few_matches"
     bad = x1.copy()
     bad[3, 0] = np.nan
-    assert estimate_neighbor(bad, x2, own, nbr).reason == "non_finite"
+    assert estimate_neighbour(bad, x2, own, nbr).reason == "non_finite"
     rnd = np.random.default_rng(0).uniform(0, 240, x2.shape)
-    r = estimate_neighbor(x1, rnd, own, nbr)
+    r = estimate_neighbour(x1, rnd, own, nbr)
     assert not r.ok and np.isnan(r.position_m).all()
     no_alt = ViewInfo(K, 0.0, 0.0, 90.0, 0.0)
-    assert estimate_neighbor(x1, x2, no_alt, nbr).reason == "no_altitude"
+    assert estimate_neighbour(x1, x2, no_alt, nbr).reason == "no_altitude"
     with pytest.raises(ValueError):
-        estimate_neighbor(x1, x2[:-1], own, nbr)
+        estimate_neighbour(x1, x2[:-1], own, nbr)
     # a rotation the IMUs rule out (neighbour claims a 10 deg roll it does not have)
     lying = ViewInfo(K, nbr.roll_rad + math.radians(10), nbr.pitch_rad, 90.0, nbr.altitude_m)
-    r = estimate_neighbor(x1, x2, own, lying, PoseOptions(prefilter=False))
+    r = estimate_neighbour(x1, x2, own, lying, PoseOptions(prefilter=False))
     assert not r.ok and r.reason == "impossible_rotation"
 
 
 def test_default_setting_plan_fits_half_the_link() -> None:
-    fl = _bench()
     s = fl.SETTINGS[fl.DEFAULT]
     fs = fl.FeatureSet(np.zeros((0, 2)), np.zeros((0, 128), np.float32), np.zeros(0),
                        np.zeros(0), "sift", (320, 240))
@@ -216,13 +197,13 @@ def test_default_setting_plan_fits_half_the_link() -> None:
                          (320, 240))
     kw = dict(sender=65535, sequence=2**32 - 1, stamp_us=2**62, K=K, mount_pitch_deg=90.0,
               altitude_m=20.0, roll_rad=0.0, pitch_rad=0.0)
-    big = make_feature_frame(full, s.features, **kw).encode()  # type: ignore[attr-defined]
-    probe = make_feature_frame(full, 0, **kw).encode()  # type: ignore[attr-defined]
+    big = make_feature_frame(full, s.features, **kw).encode()
+    probe = make_feature_frame(full, 0, **kw).encode()
     worst = planner(2500, len(probe))
     bound = worst.frame_wire(s.features)
     assert wire_bytes(len(big)) <= bound <= wire_bytes(len(big)) + 16 and 2 * bound <= 2500
     for n in (1, 20, 100, 400):  # the bound holds at every count
-        data = make_feature_frame(full, n, **kw).encode()  # type: ignore[attr-defined]
+        data = make_feature_frame(full, n, **kw).encode()
         assert len(data) <= link_frame_bytes(len(probe), n, 320, 240)
     # on a 5 KB/s link less a status share, with the 0.1 s transmit-jitter guard
     link = planner(4700, header, guard_s=0.1).plan()
@@ -231,12 +212,11 @@ def test_default_setting_plan_fits_half_the_link() -> None:
 
 @pytest.fixture(scope="module")
 def down_pairs():
-    return _bench().make_pairs("down20", 8, seed=11, world_seeds=(2006,))
+    return fl.make_pairs("down20", 8, seed=11, world_seeds=(2006,))
 
 
 def test_rendered_downward_pairs_end_to_end(down_pairs) -> None:
     """Render -> extract -> select -> encode -> decode -> match -> pose, against truth."""
-    fl = _bench()
     r = fl.evaluate(down_pairs, fl.SETTINGS[fl.DEFAULT])
     assert r["bytes_per_frame_med"] <= 1200 and r["wire_kbps_max"] <= 2.5
     assert r["success_rate"] >= 0.75, r

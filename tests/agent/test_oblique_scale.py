@@ -6,12 +6,11 @@ import math
 
 import numpy as np
 
-from agent.camera import euler_to_rotation
-from agent.vision.neighbor_pose import (
-    ViewInfo,
-    nadir_quantile_scale,
-    triangulate_depths,
-)
+from agent.vision.epipolar import triangulate_depths
+from agent.vision.features import default_roi
+from agent.vision.scale import nadir_quantile_scale
+from agent.vision.view import ViewInfo
+from protocol.geometry import euler_to_rotation
 
 K = np.array([[160.0, 0.0, 160.0], [0.0, 160.0, 120.0], [0.0, 0.0, 1.0]])
 
@@ -42,7 +41,7 @@ def _scene(rng: np.random.Generator, tree_fraction: float):
 def test_triangulation_recovers_depths() -> None:
     rng = np.random.default_rng(3)
     m, n, R, t, *_ = _scene(rng, 0.0)
-    lam, mu = triangulate_depths(m, n, R, t)
+    lam, mu = triangulate_depths(R, t, m, n)
     np.testing.assert_allclose((lam[:, None] * m) @ R.T + t, mu[:, None] * n, atol=1e-6)
 
 
@@ -67,8 +66,6 @@ def test_too_few_points_is_nan() -> None:
 
 
 def test_default_roi_puts_the_ground_first_for_forward_cameras() -> None:
-    from agent.vision.features import default_roi
-
     assert default_roi(K, (320, 240), 90.0, 0.0) == (0.0, 0.0, 1.0, 1.0)
     level = default_roi(K, (320, 240), 0.0, 0.0)
     assert level == (0.0, 0.5, 1.0, 1.0)  # horizon through the principal point

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agent.vision import quest, synthetic
+from agent.vision import quest
+from bench import synthetic
 
 
 def _samples(seed: int, count: int, **gen) -> tuple[np.ndarray, np.ndarray, list]:
@@ -99,8 +100,6 @@ def test_complex_real_parts_reduce_failures_under_noise() -> None:
     probs = [synthetic.make_problem(rng, 10, noise_px=1.0) for _ in range(300)]
     m = np.array([synthetic.to_rays(p.x1, p.K1) for p in probs])
     n = np.array([synthetic.to_rays(p.x2, p.K2) for p in probs])
-    from agent.vision import epipolar
-
     fails = {}
     for keep, polish in ((False, 0), (True, 0), (True, quest.POLISH_ITERATIONS)):
         c = quest.solve_batch(m[:, :5], n[:, :5], keep_complex=keep, polish_iterations=polish)
@@ -110,7 +109,7 @@ def test_complex_real_parts_reduce_failures_under_noise() -> None:
             if len(idx) == 0:
                 bad += 1
                 continue
-            e2 = epipolar.sampson_sq(c.R[idx], c.t[idx], m[b, 5:], n[b, 5:], False).sum(1)
+            e2 = synthetic.sampson_sq(c.R[idx], c.t[idx], m[b, 5:], n[b, 5:], False).sum(1)
             k = idx[int(np.argmin(e2))]
             bad += synthetic.is_failure(*synthetic.pose_errors(c.R[k], c.t[k], p))
         fails[(keep, polish)] = bad

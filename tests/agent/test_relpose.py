@@ -7,8 +7,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from agent.vision import epipolar, ransac_kernels, relpose, synthetic
+from agent.vision import ransac_kernels, relpose
 from agent.vision.relpose import RansacOptions, estimate_relative_pose
+from bench import synthetic
 
 
 def _problem(seed: int, **kw) -> synthetic.RelPoseProblem:
@@ -119,14 +120,14 @@ def test_compiled_refinement_matches_numpy_reference() -> None:
         if spherical:
             mm = m / np.linalg.norm(m, axis=1, keepdims=True)
             nn = n / np.linalg.norm(n, axis=1, keepdims=True)
-        Ra, ta, ca = epipolar.refine_pose(R0, t0, mm, nn, spherical=spherical, iterations=30)
+        Ra, ta, ca = synthetic.refine_pose(R0, t0, mm, nn, spherical=spherical, iterations=30)
         Rb, tb, cb = ransac_kernels.refine_pose(R0, t0, mm, nn, np.ones(len(m), bool),
                                                 spherical, 30)
         assert synthetic.rotation_error_deg(Ra, Rb) < 1e-6
         assert synthetic.tdir_error_deg(ta, tb) < 1e-5
         assert abs(ca - cb) <= 1e-9 * max(ca, 1e-30)
         assert synthetic.rotation_error_deg(Rb, p.R) < 0.3
-        e_np = epipolar.sampson_sq(Rb[None], tb[None], mm, nn, spherical)[0]
+        e_np = synthetic.sampson_sq(Rb[None], tb[None], mm, nn, spherical)[0]
         e_nb = ransac_kernels.sampson_sq(Rb, tb, mm, nn, spherical)
         np.testing.assert_allclose(e_nb, e_np, rtol=1e-10, atol=1e-30)
 

@@ -14,7 +14,7 @@ from agent.vision.features import (
     root_sift,
 )
 from agent.vision.match import match_hamming, match_l2, match_l2_candidates
-from protocol.messages import pack_nibbles, unpack_nibbles
+from protocol.feature_frame import pack_nibbles, unpack_nibbles
 
 
 def test_root_sift_is_unit_and_nonnegative() -> None:

@@ -4,20 +4,29 @@ from __future__ import annotations
 
 import json
 import socket
+import threading
 import time
 
 import pytest
 import yaml
 
 from deploy.bandwidth import LinkProfiler, main, mission_subscribers, stream_of
-from deploy.mission import load_mission, resolve_mission_path
 from protocol.budget import DEFAULT_MSS, TCPIP_HEADER_BYTES, ZENOH_FRAME_BYTES, wire_bytes
 from protocol.keys import FleetKeys
-from protocol.messages import Status
+from protocol.messages import AgentPhase, AgentReport
+from protocol.mission import load_mission, resolve_mission_path
 from protocol.transport import ZenohTransport
 from protocol.zenoh_config import ZenohSettings
 
 KEYS = FleetKeys.for_fleet("demo")
+
+
+def _status(seq: int) -> bytes:
+    """A small agent status message (constant size for sequence numbers < 128)."""
+    return AgentReport(sender=0, sequence=seq, stamp_us=seq, phase=AgentPhase.HOVER,
+                       failsafes=(), altitude_m=20.0, gains_version=1, local_error=0.1,
+                       avoidance_rad=0.0, stopped=False, gridlock="", speed_mps=0.0,
+                       neighbours=()).encode()
 
 
 def test_stream_classification() -> None:
@@ -90,8 +99,6 @@ def test_profiler_cli_attached_to_real_peers(tmp_path) -> None:
     path.write_text(yaml.safe_dump(doc))
     mission = load_mission(path)
     keys = FleetKeys.for_fleet("bwtest")
-    import threading
-
     pub = ZenohTransport(ZenohSettings(listen=(mission.network.vehicle_endpoint(0),)))
     try:
         out_json, out_png = tmp_path / "bw.json", tmp_path / "bw.png"
@@ -104,7 +111,7 @@ def test_profiler_cli_attached_to_real_peers(tmp_path) -> None:
         while not pub.has_subscribers(keys.status(0)) and time.monotonic() - t0 < 10:
             time.sleep(0.05)
         for k in range(25):
-            pub.publish(keys.status(0), Status(0, k, k, "hold", 20.0).encode())
+            pub.publish(keys.status(0), _status(k))
             time.sleep(0.02)
         th.join(timeout=20)
     finally:
@@ -113,6 +120,6 @@ def test_profiler_cli_attached_to_real_peers(tmp_path) -> None:
     rep = json.loads(out_json.read_text())
     st = rep["links"]["uav0->uav1"]["streams"]["status"]
     assert st["messages"] == 25
-    size = len(Status(0, 1, 1, "hold", 20.0).encode())
+    size = len(_status(1))
     assert st["p95_message_bytes"] in (size, size + 1)
     assert out_png.stat().st_size > 1000

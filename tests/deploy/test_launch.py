@@ -9,9 +9,9 @@ from pathlib import Path
 import yaml
 
 from deploy.launch import LaunchOptions, effective_mission, plan, zenoh_flags
-from deploy.mission import load_mission, resolve_mission_path
+from protocol.mission import EXIT_BAD_MISSION, load_mission, resolve_mission_path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]  # the repository
 
 
 def test_effective_mission_overrides() -> None:
@@ -51,10 +51,12 @@ def test_commands_reject_bad_mission_naming_the_field(tmp_path) -> None:
     bad = _bad_mission(tmp_path)
     for argv in (["launch", str(bad), "--out", str(tmp_path / "run")],
                  ["ground", "--mission", str(bad)],
-                 ["agent", "--mission", str(bad), "--vehicle-id", "0"]):
+                 ["agent", "--mission", str(bad), "--vehicle-id", "0"],
+                 ["bandwidth", "--mission", str(bad), "--duration", "0.1", "--quiet"],
+                 ["mission", str(bad)]):
         r = subprocess.run([sys.executable, "-m", "deploy.cli", *argv], capture_output=True,
                            text=True, timeout=60, cwd=ROOT)
-        assert r.returncode == 2, (argv, r.stdout, r.stderr)
+        assert r.returncode == EXIT_BAD_MISSION == 2, (argv, r.stdout, r.stderr)
         assert "flight.altitude_m" in r.stderr
     r = subprocess.run([sys.executable, "-m", "deploy.cli", "agent", "--mission", "triangle3",
                         "--vehicle-id", "7"], capture_output=True, text=True, timeout=60,

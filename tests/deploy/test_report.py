@@ -6,8 +6,15 @@ import math
 
 import numpy as np
 
-from deploy.mission import load_mission
-from ground.report import Truth, compute_report, formation_error, true_relative_level
+from deploy.report import (
+    Truth,
+    compute_report,
+    error_series,
+    slot_series,
+    true_relative_level,
+)
+from protocol.formation import formation_error
+from protocol.mission import load_mission
 
 
 def _flight() -> Truth:
@@ -67,10 +74,6 @@ def test_formation_error_similarity_invariant_and_mirror_sensitive() -> None:
 
 
 def test_truth_error_follows_the_agents_slot_swaps() -> None:
-    import numpy as np
-
-    from ground.report import error_series, slot_series
-
     shape = np.array([[0.0, 0.0], [6.0, 0.0], [3.0, 5.0], [3.0, 2.0]])
     t = np.array([0.0, 1.0, 2.0, 3.0])
     # vehicles 0 and 1 exchange places at t = 1.5, and report the swapped slots from t = 2

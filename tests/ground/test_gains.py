@@ -8,17 +8,17 @@ import math
 import numpy as np
 import pytest
 
-from deploy.mission import load_mission
 from ground.gains import (
     GainDesignError,
     complete_graph,
+    design_for_formation,
     design_gains,
     design_switching_gains,
-    dumps_gains,
     knn_graph,
-    loads_gains,
     similarity_basis,
 )
+from protocol.gains_file import GainsFileError, dumps_gains, loads_gains
+from protocol.mission import load_mission
 
 
 def _grid9():
@@ -173,8 +173,6 @@ def test_bad_input_gives_clear_errors(shape, adj, match) -> None:
 
 
 def test_design_for_mission_formation() -> None:
-    from ground.gains import design_for_formation
-
     d = design_for_formation(load_mission("triangle3").formation)
     assert d.n == 3 and d.lambda_star == pytest.approx(1.0, abs=1e-4)
 
@@ -212,9 +210,9 @@ def test_gains_file_rejects_tampering() -> None:
     ):
         bad = json.loads(json.dumps(doc))
         mutate(bad)
-        with pytest.raises(GainDesignError, match=match):
+        with pytest.raises(GainsFileError, match=match):
             loads_gains(json.dumps(bad))
-    with pytest.raises(GainDesignError, match="not JSON"):
+    with pytest.raises(GainsFileError, match="not JSON"):
         loads_gains(b"\xff\x00")
 
 

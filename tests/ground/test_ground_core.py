@@ -4,17 +4,14 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
-from ground.station import (
-    AgentView,
-    GainsReply,
-    GroundConfig,
-    GroundStatus,
-    MissionCore,
-    MissionPhase,
-)
+from deploy.report import true_relative_level
+from ground.mission_core import AgentView, GroundConfig, MissionCore, team_formation_error
 from protocol.errors import DecodeError
+from protocol.formation import formation_error
+from protocol.messages import GainsReply, GroundStatus, MissionPhase
 
 ALL = frozenset({0, 1, 2})
 
@@ -158,10 +155,6 @@ GRID_EDGES = [(0, 1), (1, 2), (3, 4), (4, 5), (6, 7), (7, 8), (0, 3), (3, 6), (1
 def team_views(pos_enu, yaw_ned, noise_m=0.0, seed=0, phase="formation", t=0.0,
                local_error=0.2, edges=GRID_EDGES) -> dict:
     """Each agent reports its graph neighbours in its level frame, as the agents do."""
-    import numpy as np
-
-    from ground.report import true_relative_level
-
     rng = np.random.default_rng(seed)
     nbs: dict[int, list] = {i: [] for i in range(len(pos_enu))}
     for a, b in edges:
@@ -174,11 +167,6 @@ def team_views(pos_enu, yaw_ned, noise_m=0.0, seed=0, phase="formation", t=0.0,
 
 
 def test_team_error_from_relative_estimates_matches_the_truth_metric() -> None:
-    import numpy as np
-
-    from ground.report import formation_error
-    from ground.station import team_formation_error
-
     rng = np.random.default_rng(4)
     shape = np.array(GRID, float)
     ids = tuple(range(9))
@@ -196,8 +184,6 @@ def test_team_error_from_relative_estimates_matches_the_truth_metric() -> None:
 
 
 def test_team_criterion_converges_on_the_team_figure_not_the_noisier_local_ones() -> None:
-    import numpy as np
-
     shape = np.array(GRID, float)
     core = MissionCore(9, GroundConfig(converge_hold_s=2.0, shape=shape))
     core.gains_ready(1, tuple(range(9)))

@@ -9,13 +9,22 @@ import time
 import numpy as np
 import pytest
 
-from agent.runtime import AgentCore, AgentReport, CoreConfig, GainsController, Telemetry
-from deploy.mission import load_mission
+from agent.controller import GainsController
+from agent.core import AgentCore, CoreConfig
 from ground.cli import gains_provider
-from ground.station import GainsReply, GroundStation, GroundStatus
+from ground.mission_core import OutCommand
+from ground.station import GroundStation
 from protocol.keys import FleetKeys
-from protocol.messages import Ack, Command
-from protocol.transport import ZenohTransport
+from protocol.messages import (
+    Ack,
+    AgentPhase,
+    AgentReport,
+    Command,
+    GainsReply,
+    GroundStatus,
+)
+from protocol.mission import load_mission
+from protocol.transport import Received, ZenohTransport
 from protocol.zenoh_config import ZenohSettings, open_session
 
 
@@ -42,17 +51,17 @@ def pair(tmp_path):
             station.close()
 
 
-def _get_gains(agent: ZenohTransport, keys: FleetKeys, vid: int) -> list:
-    return [r for r in agent.session.get(keys.gains(vid), timeout=3.0)]
+def _get_gains(agent: ZenohTransport, keys: FleetKeys, vid: int) -> list[Received]:
+    """The successful replies of the gains queryable (error replies are skipped)."""
+    return agent.query(keys.gains(vid), timeout_s=3.0)
 
 
 def test_gains_queryable_hands_out_valid_gains(pair, tmp_path) -> None:
     mission, station, agent = pair
     keys = FleetKeys.for_fleet(mission.fleet)
-    replies = _get_gains(agent, keys, 1)
-    ok = [r.ok for r in replies if r.ok is not None]
+    ok = _get_gains(agent, keys, 1)
     assert len(ok) == 1
-    gr = GainsReply.decode(ok[0].payload.to_bytes())
+    gr = GainsReply.decode(ok[0].payload)
     assert gr.vehicle_id == 1 and gr.gains_version == 1 and gr.active == (0, 1, 2)
     ctrl = GainsController(gr.gains, gr.active, 1, mission.flight)
     assert ctrl.neighbours == (0, 2)
@@ -66,19 +75,18 @@ def test_gains_queryable_hands_out_valid_gains(pair, tmp_path) -> None:
     again = gains_provider(mission, tmp_path / "cache")((0, 1, 2))
     assert again == gr.gains
     # a vehicle outside the mission gets an error reply, not gains
-    bad = _get_gains(agent, keys, 7)
-    assert all(r.ok is None for r in bad)
+    assert _get_gains(agent, keys, 7) == []
 
 
 def test_presence_reports_and_rogue_messages(pair) -> None:
     mission, station, agent = pair
     keys = FleetKeys.for_fleet(mission.fleet)
     agent.declare_token(keys.alive_uav(2))
-    core = AgentCore(2, np.asarray(mission.formation.shape))
-    from agent.runtime import AgentInputs
-
-    core.step(AgentInputs(0.0, Telemetry(connected=True, healthy=True, altitude_m=0.0)))
-    good = AgentReport.from_snapshot(core.snapshot(), 1, 1).encode()
+    # what a healthy agent on the ground reports
+    good = AgentReport(sender=2, sequence=1, stamp_us=1, phase=AgentPhase.READY, failsafes=(),
+                       altitude_m=0.0, gains_version=0, local_error=float("nan"),
+                       avoidance_rad=0.0, stopped=False, gridlock="", speed_mps=0.0,
+                       neighbours=()).encode()
     garbage = [b"", b"\x00", b"\x95\x14\x01\x00\x00\x00", b"\xff" * 3000,
                Command(1, 1, 1, "land").encode(), good[:-3] + b"\xc1\xc1\xc1"]
     time.sleep(0.3)
@@ -113,8 +121,6 @@ def test_commands_and_status_reach_agents(pair) -> None:
     cmds = agent.subscribe(keys.command)
     st = agent.subscribe(keys.ground_status)
     time.sleep(0.3)
-    from ground.station import OutCommand
-
     station._send(OutCommand(3, "takeoff"))
     station._publish_status()
     deadline = time.time() + 5

@@ -1,4 +1,5 @@
-"""Coordination messages: codec round trip, strict rejects, and the swap state machine."""
+"""Coordination messages: codec round trip, strict rejects on the shared envelope
+``[type_code, WIRE_VERSION, sender, ...]`` (codes 10/11/12), and the swap state machine."""
 
 from __future__ import annotations
 
@@ -9,11 +10,15 @@ import numpy as np
 import pytest
 
 from agent.control.gridlock import SwapCoordinator
-from deploy.mission import load_mission
 from ground.gains import design_gains
 from protocol import coord
 from protocol.coord import SlotClaim, SwapBid, SwapPropose
+from protocol.envelope import WIRE_VERSION, MessageType
 from protocol.errors import DecodeError
+from protocol.mission import load_mission
+
+BID, PROPOSE, CLAIM = MessageType.SWAP_BID, MessageType.SWAP_PROPOSE, MessageType.SLOT_CLAIM
+V = WIRE_VERSION
 
 
 @pytest.fixture(scope="module")
@@ -33,6 +38,8 @@ def test_round_trip_and_size() -> None:
         assert coord.decode(data) == msg
         assert len(data) <= coord.MAX_MESSAGE_BYTES
     assert len(coord.encode(bid)) < 100  # small: counts against the link budget
+    assert [coord.encode(m)[1] for m in (bid, SlotClaim(sender=0, epoch=9, slot=8))] == \
+        [BID, CLAIM]  # the shared envelope: [type_code, version, sender, ...]
 
 
 def _raw(body) -> bytes:
@@ -42,23 +49,29 @@ def _raw(body) -> bytes:
 @pytest.mark.parametrize(
     ("data", "reason"),
     [
-        (b"\xc1", "msgpack"),
+        # the shared envelope names bytes that are not a message array "schema" (it peeks at
+        # the type code first), and truncated msgpack behind a valid header "msgpack"
+        (b"\xc1", "schema"),
+        (_raw([CLAIM, V, 0, 1, 1])[:-1], "msgpack"),
         (b"x" * 600, "oversized"),
-        (_raw({"a": 1}), "msgpack"),  # maps are refused by the unpacker
-        (_raw([2, 3, 0, 1, 1]), "version"),
-        (_raw([1, 9, 0]), "kind"),
-        (_raw([1, 3, 0, 1]), "schema"),
-        (_raw([1, 3, -1, 1, 1]), "range"),
-        (_raw([1, 3, 0, 1, "2"]), "schema"),
-        (_raw([1, 3, True, 1, 1]), "schema"),
-        (_raw([1, 2, 0, 1, 1, 0, 0.0]), "schema"),  # proposes to itself
-        (_raw([1, 2, 0, 1, 1, 1, float("nan")]), "nan"),
-        (_raw([1, 1, 0, 1, 1, 1, [[2, 0.5]]]), "schema"),
-        (_raw([1, 1, 0, 1, 1, 1, [[2, 0.5, -1.0]]]), "range"),
-        (_raw([1, 1, 0, 1, 1, 1, [[2, 0.5, 1.0], [2, 0.1, 1.0]]]), "schema"),
-        (_raw([1, 1, 0, 1, 1, 1, [[0, 0.5, 1.0]]]), "schema"),
-        (_raw([1, 1, 0, 1, 1, 1, [[2, math.inf, 1.0]]]), "nan"),
-        (_raw([1, 1, 0, 1, 1, 1, [[k + 1, 0.0, 1.0] for k in range(40)]]), "oversized"),
+        (_raw({"a": 1}), "schema"),  # a map is not a message array
+        (_raw([CLAIM, V + 1, 0, 1, 1]), "version"),
+        (_raw([9, V, 0]), "wrong_type"),  # an unknown kind
+        (_raw([MessageType.ACK, V, 0, 1, 1]), "wrong_type"),  # a registered non-coord code
+        (_raw([CLAIM, V, 0, 1]), "schema"),
+        (_raw([CLAIM, V, -1, 1, 1]), "range"),
+        (_raw([CLAIM, V, 0, 1, "2"]), "schema"),
+        (_raw([CLAIM, V, True, 1, 1]), "schema"),
+        (_raw([PROPOSE, V, 0, 1, 1, 0, 0.0]), "schema"),  # proposes to itself
+        (_raw([PROPOSE, V, 0, 1, 1, 1, float("nan")]), "nan"),
+        (_raw([BID, V, 0, 1, 1, 1, [[2, 0.5]]]), "schema"),
+        (_raw([BID, V, 0, 1, 1, 1, [[2, 0.5, -1.0]]]), "range"),
+        (_raw([BID, V, 0, 1, 1, 1, [[2, 0.5, 1.0], [2, 0.1, 1.0]]]), "schema"),
+        (_raw([BID, V, 0, 1, 1, 1, [[0, 0.5, 1.0]]]), "schema"),
+        (_raw([BID, V, 0, 1, 1, 1, [[2, math.inf, 1.0]]]), "nan"),
+        (_raw([BID, V, 0, 1, 1, 1, [[k + 1, 0.0, 1.0] for k in range(40)]]), "oversized"),
+        # 40 entries that fit the byte limit are still too many
+        (msgpack.packb([BID, V, 0, 1, 1, 1, [[k + 1, 0, 1] for k in range(40)]]), "oversized"),
     ],
 )
 def test_bad_messages_raise_decode_error(data: bytes, reason: str) -> None:
@@ -68,7 +81,8 @@ def test_bad_messages_raise_decode_error(data: bytes, reason: str) -> None:
 
 
 def test_encode_refuses_invalid_messages() -> None:
-    with pytest.raises(DecodeError):
+    # encoders raise ValueError (as every encoder on the shared envelope), naming the field
+    with pytest.raises(ValueError, match="invalid coordination message: range: epoch"):
         coord.encode(SlotClaim(sender=0, epoch=-1, slot=0))
     with pytest.raises(TypeError):
         coord.encode("hello")  # type: ignore[arg-type]

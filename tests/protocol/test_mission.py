@@ -1,17 +1,27 @@
-"""Foundation: mission file validation, key expressions, CLI dispatch, camera mounts."""
+"""Shared contracts: mission file validation and loading, key expressions, CLI dispatch,
+frame conventions (camera mounts, angle wrap) and the formation-error metric."""
 
 from __future__ import annotations
 
 import copy
+import math
 
 import numpy as np
 import pytest
 import yaml
 
-from agent.camera import euler_to_rotation, mount_rotation
 from deploy.cli import main as cli_main
-from deploy.mission import MissionError, load_mission, parse_mission, resolve_mission_path
+from protocol.formation import formation_error
+from protocol.geometry import LEVEL_TO_SHAPE, euler_to_rotation, mount_rotation, rot2, wrap_pi
 from protocol.keys import FleetKeys
+from protocol.mission import (
+    EXIT_BAD_MISSION,
+    MissionError,
+    load_mission,
+    load_mission_or_report,
+    parse_mission,
+    resolve_mission_path,
+)
 
 
 def _doc(name: str = "triangle3") -> dict:
@@ -56,6 +66,18 @@ def test_mission_not_a_mapping() -> None:
         parse_mission([1, 2, 3])
 
 
+def test_load_mission_or_report_prints_and_returns_none(tmp_path, capsys) -> None:
+    assert EXIT_BAD_MISSION == 2  # every process CLI exits with it on a bad mission
+    assert load_mission_or_report("triangle3", "prog") == load_mission("triangle3")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("name: x\nformation: {shape: [[0, 0]], graph: complete}\nvehicles: []\n")
+    assert load_mission_or_report(bad, "swarmsight sim") is None
+    err = capsys.readouterr().err
+    assert err.startswith("swarmsight sim: invalid mission: ")
+    assert load_mission_or_report(tmp_path / "missing.yaml", "p") is None
+    assert "p: invalid mission" in capsys.readouterr().err
+
+
 def test_keys_are_versioned_and_parse_back() -> None:
     k = FleetKeys.for_fleet("demo")
     assert k.features(3) == "swarmsight/demo/@v1/uav/3/features"
@@ -63,6 +85,32 @@ def test_keys_are_versioned_and_parse_back() -> None:
     assert FleetKeys.parse_uav_key(k.sim_camera(3)) is None
     with pytest.raises(ValueError):
         FleetKeys.for_fleet("bad/fleet")
+
+
+def test_key_builders_and_parsers_agree() -> None:
+    k = FleetKeys.for_fleet("demo")
+    for build, stream in ((k.features, "features"), (k.status, "status"), (k.coord, "coord"),
+                          (k.ack, "ack")):
+        for vid in (0, 7, 65535):
+            key = build(vid)
+            assert key == f"swarmsight/demo/@v1/uav/{vid}/{stream}"
+            assert FleetKeys.parse_uav_key(key) == (vid, stream)
+    for key in (k.ground_status, k.command, k.gains(3), k.alive_uav(3), k.sim_clock,
+                k.sim_camera(2, 1), "swarmsight/demo/@v1/uav/x/status",
+                "swarmsight/demo/@v1/uav/4"):
+        assert FleetKeys.parse_uav_key(key) is None, key
+    assert k.uav_all("status") == "swarmsight/demo/@v1/uav/*/status"
+    assert k.uav_all("ack") == "swarmsight/demo/@v1/uav/*/ack"
+    for bad in ("", "a/b", "*", "st atus", "@v2"):
+        with pytest.raises(ValueError):
+            k.uav_all(bad)
+    assert FleetKeys.parse_trailing_id(k.alive_uav(12)) == 12
+    assert FleetKeys.parse_trailing_id(k.gains(0)) == 0
+    assert FleetKeys.parse_trailing_id(k.alive_uav_all) is None  # the wildcard
+    assert FleetKeys.parse_trailing_id(k.alive_ground) is None
+    assert FleetKeys.parse_trailing_id("swarmsight/demo/@v1/alive/uav/-1") is None
+    assert FleetKeys.parse_trailing_id("swarmsight/demo/@v1/ground/gains/") is None
+    assert k.alive_profiler == "swarmsight/demo/@v1/alive/profiler"
 
 
 def test_cli_lists_commands(capsys) -> None:
@@ -80,3 +128,75 @@ def test_mount_rotation_axes() -> None:
     for R in (down, fwd, mount_rotation(30.0), euler_to_rotation(0.1, -0.2, 2.0)):
         np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
         assert np.linalg.det(R) == pytest.approx(1.0)
+
+
+def test_euler_rotation_and_level_rotation_known_answers() -> None:
+    # yaw 90 deg (facing east): body forward is east, body right is south
+    R = euler_to_rotation(0.0, 0.0, math.pi / 2)
+    np.testing.assert_allclose(R[:, 0], [0, 1, 0], atol=1e-12)
+    np.testing.assert_allclose(R[:, 1], [-1, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(rot2(math.pi / 2) @ [1.0, 0.0], [0, 1], atol=1e-12)
+    np.testing.assert_allclose(rot2(0.3), euler_to_rotation(0.0, 0.0, 0.3)[:2, :2], atol=1e-12)
+    assert np.array_equal(LEVEL_TO_SHAPE * LEVEL_TO_SHAPE, [1.0, 1.0])  # its own inverse
+
+
+def test_wrap_pi_half_open_interval_and_arrays() -> None:
+    assert wrap_pi(0.0) == 0.0
+    assert wrap_pi(math.pi) == -math.pi  # [-pi, pi): +pi maps to -pi
+    assert wrap_pi(-math.pi) == -math.pi
+    assert wrap_pi(1.5 * math.pi) == pytest.approx(-0.5 * math.pi)
+    assert wrap_pi(-1.5 * math.pi) == pytest.approx(0.5 * math.pi)
+    assert wrap_pi(10 * math.pi + 0.1) == pytest.approx(0.1)
+    assert wrap_pi(-7.0) == pytest.approx(-7.0 + 2 * math.pi)
+    a = np.linspace(-20.0, 20.0, 401)
+    w = wrap_pi(a)
+    assert isinstance(w, np.ndarray) and w.shape == a.shape
+    assert np.all((w >= -math.pi) & (w < math.pi))
+    np.testing.assert_allclose(np.cos(w), np.cos(a), atol=1e-12)
+    np.testing.assert_allclose(np.sin(w), np.sin(a), atol=1e-12)
+    assert [wrap_pi(float(x)) for x in a] == w.tolist()  # scalars and arrays agree exactly
+
+
+SQUARE = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+
+
+def test_formation_error_perfect_similarity_copy_is_zero() -> None:
+    th, scale, shift = 0.7, 3.5, np.array([40.0, -12.0])
+    R = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
+    rng = np.random.default_rng(3)
+    for shape in (SQUARE, rng.normal(size=(9, 2)) * 10):
+        assert formation_error(shape, shape) == pytest.approx(0.0, abs=1e-12)
+        copy_ = scale * shape @ R.T + shift
+        assert formation_error(copy_, shape) == pytest.approx(0.0, abs=1e-12)
+        # a third column (altitude) is ignored
+        assert formation_error(np.column_stack([copy_, np.arange(len(shape))]), shape) == \
+            pytest.approx(0.0, abs=1e-12)
+
+
+def test_formation_error_known_perturbations() -> None:
+    # a zero-mean perturbation orthogonal to the similarities of the shape leaves the fit at
+    # the identity: error = rms(d) / rms(shape + d) = eps / sqrt(1 + eps^2) here
+    eps = 0.1
+    d = eps * np.array([[1.0, 0.0], [1.0, 0.0], [-1.0, 0.0], [-1.0, 0.0]])
+    expected = eps / math.sqrt(1 + eps ** 2)
+    assert formation_error(SQUARE + d, SQUARE) == pytest.approx(expected, rel=1e-12)
+    # scale-, rotation- and translation-free, normalised by the *measured* points
+    th = -1.1
+    R = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
+    assert formation_error(0.2 * (SQUARE + d) @ R.T + [7.0, 3.0], SQUARE) == \
+        pytest.approx(expected, rel=1e-12)
+    assert formation_error(SQUARE + d, 5.0 * SQUARE) == pytest.approx(expected, rel=1e-12)
+    # a mirror image is not a similarity: the complex fit gives a = 0.6 + 0.4i here
+    tri = np.array([[0.0, 0.0], [2.0, 0.0], [0.0, 1.0]])
+    assert formation_error(tri * [1.0, -1.0], tri) == pytest.approx(math.sqrt(0.48), rel=1e-12)
+
+
+def test_formation_error_degenerate_inputs() -> None:
+    tri = np.array([[0.0, 0.0], [2.0, 0.0], [0.0, 1.0]])
+    assert math.isnan(formation_error(tri[:1], tri[:1]))  # fewer than 2 points
+    assert math.isnan(formation_error(tri[:2], tri))  # counts disagree
+    assert math.isnan(formation_error(np.array([[0.0, 0.0], [np.nan, 0.0], [0.0, 1.0]]), tri))
+    assert math.isnan(formation_error(np.array([[0.0, 0.0], [np.inf, 0.0], [0.0, 1.0]]), tri))
+    assert math.isnan(formation_error(tri, np.zeros((3, 2))))  # desired points coincide
+    assert formation_error(np.ones((3, 2)), tri) == 1.0  # measured points coincide
+    assert formation_error(tri[:2], tri[:2] * 3) == pytest.approx(0.0, abs=1e-12)  # any 2 fit

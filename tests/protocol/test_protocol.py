@@ -1,29 +1,45 @@
-"""Codec round trips, strict rejects and fuzzing of every decoder (>= 10^5 cases)."""
+"""Codec round trips, strict rejects and fuzzing of every decoder (>= 10^5 cases), and the
+type-code registry: every code dispatched, no two message classes on one code."""
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from typing import Any
 
 import msgpack
 import numpy as np
 import pytest
 
+from protocol import coord
+from protocol.coord import SlotClaim, SwapBid, SwapPropose
+from protocol.envelope import WIRE_VERSION, MessageType, pack_message, peek_type
 from protocol.errors import DecodeError, RejectCounter
-from protocol.messages import (
-    WIRE_VERSION,
-    Ack,
-    Command,
+from protocol.feature_frame import (
     FeatureFrame,
-    Status,
-    decode,
-    decode_counted,
     feature_bits,
     pack_bits,
     pack_keypoints_rice,
-    pack_message,
     rice_keypoint_bits_max,
     unpack_bits,
     unpack_keypoints_rice,
+)
+from protocol.messages import (
+    COMMANDS,
+    GROUND_SENDER,
+    MAX_GAINS_BYTES,
+    MESSAGE_TYPES,
+    YAW_UNKNOWN_MRAD,
+    Ack,
+    AgentPhase,
+    AgentReport,
+    Command,
+    CommandName,
+    GainsReply,
+    GroundStatus,
+    MissionPhase,
+    decode,
+    decode_counted,
 )
 
 
@@ -49,6 +65,61 @@ def make_frame(n: int = 50, seed: int = 0, kind: str = "rootsift_pca_i8",
         packed_keypoints=packed_keypoints, delta_y=delta_y)
 
 
+def make_report(**kw: Any) -> AgentReport:
+    """An agent report with float32-exact values (so it round-trips with ``==``)."""
+    base: dict[str, Any] = dict(
+        sender=2, sequence=41, stamp_us=12_345_678, phase=AgentPhase.FORMATION.value,
+        failsafes=("vision_stale",), altitude_m=19.5, gains_version=3, local_error=0.0625,
+        avoidance_rad=-0.125, stopped=False, gridlock="none", speed_mps=0.75,
+        neighbours=((0, 120, 900, 1500, -250, 31), (1, 480, 500, -800, 910, YAW_UNKNOWN_MRAD)),
+        tx_bps=2048.5, rx_bps=3072.25, rejects=4, velocity_cmps=(35, -12), slot=2)
+    base.update(kw)
+    return AgentReport(**base)
+
+
+def make_ground_status(**kw: Any) -> GroundStatus:
+    base: dict[str, Any] = dict(epoch=1_700_000_000, sequence=9, stamp_us=5_000_000,
+                                phase=MissionPhase.FORMATION.value, gains_version=2,
+                                active=(0, 1, 2))
+    base.update(kw)
+    return GroundStatus(**base)
+
+
+def make_gains_reply(**kw: Any) -> GainsReply:
+    base: dict[str, Any] = dict(vehicle_id=1, gains_version=2, active=(0, 1, 2),
+                                gains=b'{"format":"swarmsight-gains"}' + bytes(range(256)))
+    base.update(kw)
+    return GainsReply(**base)
+
+
+#: one valid message of every type code, with the class :func:`decode` must return
+SAMPLES: dict[int, tuple[Any, type]] = {
+    MessageType.FEATURES: (make_frame(3), FeatureFrame),
+    MessageType.COMMAND: (Command(GROUND_SENDER, 3, 123, "takeoff", -1, {"altitude_m": 20.0}),
+                          Command),
+    MessageType.ACK: (Ack(1, 4, 124, 3, True, ""), Ack),
+    MessageType.SWAP_BID: (SwapBid(sender=3, round=1, epoch=0, slot=3,
+                                   entries=((1, 0.5, 2.0), (4, -0.25, 8.0))), SwapBid),
+    MessageType.SWAP_PROPOSE: (SwapPropose(sender=3, round=1, epoch=0, partner=4, dv=-0.5),
+                               SwapPropose),
+    MessageType.SLOT_CLAIM: (SlotClaim(sender=3, epoch=1, slot=4), SlotClaim),
+    MessageType.AGENT_REPORT: (make_report(), AgentReport),
+    MessageType.GROUND_STATUS: (make_ground_status(), GroundStatus),
+    MessageType.GAINS_REPLY: (make_gains_reply(), GainsReply),
+}
+
+
+def _encode(msg: Any) -> bytes:
+    return coord.encode(msg) if isinstance(msg, (SwapBid, SwapPropose, SlotClaim)) \
+        else msg.encode()
+
+
+#: every decoder a receiver may run on a payload
+DECODERS: tuple[Callable[[Any], Any], ...] = (
+    decode, FeatureFrame.decode, Command.decode, Ack.decode, AgentReport.decode,
+    GroundStatus.decode, GainsReply.decode, coord.decode)
+
+
 def valid_messages() -> list[bytes]:
     return [
         make_frame(50).encode(), make_frame(0).encode(), make_frame(20, 1, "orb").encode(),
@@ -57,9 +128,13 @@ def valid_messages() -> list[bytes]:
         make_frame(7, 5, "rootsift_pca_i4", packed_keypoints=True).encode(),
         make_frame(225, 6, "rootsift_pca_b3", packed_keypoints=True, delta_y=True).encode(),
         make_frame(3, 7, "rootsift_pca_b3", packed_keypoints=True, delta_y=True).encode(),
-        Status(2, 7, 99, "formation", 19.5, (0, 1), 0.25, 0).encode(),
         Command(0xFFFF, 3, 123, "takeoff", -1, {"altitude_m": 20.0}).encode(),
         Ack(1, 4, 124, 3, True, "").encode(),
+        make_report().encode(), make_report(local_error=math.nan, neighbours=()).encode(),
+        make_ground_status().encode(), make_gains_reply().encode(),
+        *(coord.encode(m) for m, _ in (SAMPLES[MessageType.SWAP_BID],
+                                       SAMPLES[MessageType.SWAP_PROPOSE],
+                                       SAMPLES[MessageType.SLOT_CLAIM])),
     ]
 
 
@@ -178,12 +253,93 @@ def test_keypoint_quantisation_is_eighth_pixel() -> None:
 
 
 def test_small_messages_round_trip() -> None:
-    for m in (Status(2, 7, 99, "formation", 19.5, (0, 1), 0.25, 0),
-              Command(0xFFFF, 3, 123, "set_formation", 2, {"scale": 1.5}),
+    for m in (Command(0xFFFF, 3, 123, "start", 2, {"gains_version": 2.0, "scale": 1.5}),
+              Command(0xFFFF, 4, 125, "abort"),
               Ack(1, 4, 124, 3, False, "not armed")):
         back = type(m).decode(m.encode())
         assert back == m and decode(m.encode()) == m
-    assert len(Status(2, 7, 99, "formation", 19.5, (0, 1), 0.25, 0).encode()) < 40
+    assert COMMANDS == tuple(c.value for c in CommandName)
+    for name in COMMANDS:  # every command the ground may send goes through
+        assert Command.decode(Command(GROUND_SENDER, 1, 1, name).encode()).command == name
+
+
+def test_agent_report_ground_status_and_gains_reply_round_trip() -> None:
+    for m in (make_report(), make_report(phase="boot", failsafes=(), neighbours=(), slot=-1),
+              make_ground_status(), make_ground_status(phase="done", active=()),
+              make_gains_reply(), make_gains_reply(gains=b"", active=(7,))):
+        data = m.encode()
+        assert type(m).decode(data) == m and decode(data) == m
+    # an unknown local error travels as -1 and comes back as NaN
+    back = AgentReport.decode(make_report(local_error=math.nan).encode())
+    assert math.isnan(back.local_error)
+    assert math.isnan(AgentReport.decode(make_report(local_error=math.inf).encode()).local_error)
+    assert AgentReport.decode(make_report(local_error=5e6).encode()).local_error == 1e6
+    for phase in AgentPhase:
+        assert AgentReport.decode(make_report(phase=phase.value).encode()).phase == phase
+    for mphase in MissionPhase:
+        assert GroundStatus.decode(make_ground_status(phase=mphase.value).encode()).phase == \
+            mphase
+    assert len(make_report().encode()) < 200  # 1-2 Hz on every link: small
+    big = make_gains_reply(gains=bytes(MAX_GAINS_BYTES))
+    assert GainsReply.decode(big.encode()) == big  # the largest gains file still fits
+    rec = make_report().to_record()
+    assert rec["id"] == 2 and rec["nb"][1][5] == YAW_UNKNOWN_MRAD and rec["vel"] == [35, -12]
+
+
+@pytest.mark.parametrize(("msg", "index", "value", "reason"), [
+    (make_report(), 1, WIRE_VERSION + 1, "version"),
+    (make_report(), 5, "dancing", "range"),  # unknown phase
+    (make_report(), 7, float("nan"), "nan"),  # altitude
+    (make_report(), 6, [f"f{k}" for k in range(17)], "schema"),  # too many failsafes
+    (make_report(), 14, [[0, 1, 2, 3, 4]], "schema"),  # neighbour entry of 5 numbers
+    (make_report(), 14, [[0, 1, 2, 3, 4, -4000]], "range"),  # relative yaw below -pi
+    (make_report(), 14, [[0, 1, 1001, 3, 4, 5]], "range"),  # quality above 1000
+    (make_report(), 18, [1, 2, 3], "schema"),  # velocity of 3 components
+    (make_report(), 19, -2, "range"),  # slot below -1
+    (make_report(), 11, 1, "schema"),  # stopped must be a boolean
+    (make_ground_status(), 5, "dancing", "range"),
+    (make_ground_status(), 7, list(range(257)), "schema"),
+    (make_ground_status(), 7, [70000], "range"),
+    (make_gains_reply(), 3, 0, "range"),  # gains versions start at 1
+    (make_gains_reply(), 5, "not bytes", "schema"),
+    (make_gains_reply(), 5, bytes(MAX_GAINS_BYTES + 1), "range"),
+    (make_gains_reply(), 5, bytes(MAX_GAINS_BYTES + 8192), "oversized"),
+])
+def test_status_and_gains_messages_reject_with_reason(msg: Any, index: int, value: Any,
+                                                      reason: str) -> None:
+    with pytest.raises(DecodeError) as info:
+        type(msg).decode(_mutate_fields(msg.encode(), index, value))
+    assert info.value.reason == reason
+
+
+def test_every_type_code_is_dispatched_and_owned_by_one_class() -> None:
+    codes = [int(t) for t in MessageType]
+    assert len(codes) == len(set(codes)) == len(MessageType.__members__)  # no aliases
+    assert 0 not in codes and 2 not in codes  # 0 never, 2 retired: never reused
+    assert set(MESSAGE_TYPES) == set(codes) == set(SAMPLES)
+    owner: dict[int, type] = {}
+    for cls in (FeatureFrame, Command, Ack, AgentReport, GroundStatus, GainsReply):
+        code = int(cls.TYPE)
+        assert code not in owner, f"{cls.__name__} and {owner.get(code)} share code {code}"
+        owner[code] = cls
+    for code, (msg, cls) in SAMPLES.items():
+        data = _encode(msg)
+        assert peek_type(data) == code
+        assert owner.setdefault(code, cls) is cls  # coord classes take the remaining codes
+        got = decode(data)
+        assert type(got) is cls
+        for other, (_, other_cls) in SAMPLES.items():  # no other decoder accepts it
+            if other_cls in (SwapBid, SwapPropose, SlotClaim) and cls in (SwapBid, SwapPropose,
+                                                                          SlotClaim):
+                continue  # one coord decoder serves all three codes
+            if other != code:
+                with pytest.raises(DecodeError) as info:
+                    MESSAGE_TYPES[other](data)
+                assert info.value.reason == "wrong_type"
+    assert len(set(owner.values())) == len(owner) == len(codes)
+    with pytest.raises(DecodeError) as info:
+        decode(pack_message(99, [1, 2]))
+    assert info.value.reason == "wrong_type"
 
 
 def _mutate_fields(data: bytes, i: int, value) -> bytes:
@@ -243,13 +399,15 @@ def test_encoders_refuse_what_decoders_reject() -> None:
     with pytest.raises(ValueError):
         FeatureFrame(**{**f.__dict__, "altitude_m": math.nan}).encode()
     with pytest.raises(ValueError):
-        Status(1, 1, 1, "dancing", 1.0).encode()
+        Command(GROUND_SENDER, 1, 1, "set_formation").encode()  # not a command any more
+    with pytest.raises(ValueError):
+        Command(GROUND_SENDER, 1, 1, "start", -1, {"scale": math.inf}).encode()
 
 
 def _check_no_escape(data: bytes, counter: RejectCounter) -> bool:
     """Decode with every decoder; only DecodeError may come out."""
     ok = True
-    for dec in (decode, FeatureFrame.decode, Status.decode, Command.decode, Ack.decode):
+    for dec in DECODERS:
         try:
             dec(data)
         except DecodeError as exc:
@@ -294,7 +452,7 @@ def test_fuzz_random_bytes_and_mutated_frames() -> None:
                         break
             data = bytes(base)
         escaped += not _check_no_escape(data, counter)
-        cases += 5
+        cases += len(DECODERS)
         try:
             msg = decode(data)
         except DecodeError:
@@ -305,6 +463,9 @@ def test_fuzz_random_bytes_and_mutated_frames() -> None:
             assert msg.descriptors.shape[0] == msg.n
             assert np.isfinite(msg.altitude_m)
             assert msg.same_as(FeatureFrame.decode(msg.encode()))
+        else:  # whatever is accepted is re-sent unchanged by its own encoder
+            again = _encode(msg)
+            assert _encode(decode(again)) == again
     assert escaped == 0
     assert cases >= 100_000
     snap = counter.snapshot()

@@ -1,17 +1,21 @@
-"""Two real Zenoh peers on loopback (explicit endpoints, multicast off, SHM off)."""
+"""Two real Zenoh peers on loopback (explicit endpoints, multicast off, SHM off):
+publish/subscribe under the budget, faults, liveliness, unsubscribe and queries."""
 
 from __future__ import annotations
 
 import socket
+import threading
 import time
 
 import numpy as np
 import pytest
+import zenoh
 
 from protocol.budget import FeatureRatePlanner, TokenBucket, wire_bytes
+from protocol.feature_frame import FeatureFrame
 from protocol.keys import FleetKeys
-from protocol.messages import FeatureFrame, Status
-from protocol.transport import FaultSpec, ZenohTransport
+from protocol.messages import Ack, GainsReply
+from protocol.transport import FaultSpec, Transport, ZenohTransport
 from protocol.zenoh_config import ZenohSettings
 
 KEYS = FleetKeys.for_fleet("ttest")
@@ -98,7 +102,7 @@ def test_fault_injection_drops_and_delays(peers) -> None:
     assert _wait(lambda: a.has_subscribers(key))
     t_send = time.monotonic()
     for i in range(200):
-        a.publish(key, Status(1, i, i, "hold", 20.0).encode())
+        a.publish(key, Ack(1, i, i, 0, True).encode())
     assert _wait(lambda: lossy.received + lossy.dropped_fault >= 200)
     first = lossy.get(timeout=2.0)
     assert first is not None and first.recv_time_s - t_send >= 0.19
@@ -146,3 +150,48 @@ def test_unsubscribe_stops_delivery_and_tells_the_publisher(peers) -> None:
     time.sleep(0.3)
     assert inbox.received == 1
     assert [r.payload for r in inbox.drain()] == [b"one"]
+
+
+def test_query_reaches_a_queryable_on_the_other_peer(peers) -> None:
+    """``ZenohTransport.query`` against a queryable declared on the other peer's session:
+    replies come back decoded as :class:`Received`, error replies are skipped, a key nobody
+    serves gives no reply after the timeout, and a closed transport refuses to ask."""
+    a, b = peers
+    asked: list[str] = []
+    lock = threading.Lock()
+
+    def on_query(query: zenoh.Query) -> None:
+        key = str(query.key_expr)
+        with lock:
+            asked.append(key)
+        vid = FleetKeys.parse_trailing_id(key)
+        if vid is None or vid > 5:
+            query.reply_err(b"no gains for this vehicle")
+            return
+        query.reply(KEYS.gains(vid), GainsReply(vid, 3, (0, 1, 2), b"gains-%d" % vid).encode())
+
+    queryable = a.session.declare_queryable(KEYS.gains_all, on_query)
+    try:
+        transport: Transport = b  # the agent sees only the protocol
+        replies: list = []
+
+        def answered() -> bool:
+            replies[:] = transport.query(KEYS.gains(2), timeout_s=1.0)
+            return bool(replies)
+
+        assert _wait(answered, timeout=10.0)  # the queryable's declaration reaches b first
+        assert len(replies) == 1
+        r = replies[0]
+        assert r.key == KEYS.gains(2) and r.recv_time_s <= time.monotonic()
+        assert GainsReply.decode(r.payload) == GainsReply(2, 3, (0, 1, 2), b"gains-2")
+        assert b.query(KEYS.gains(9), timeout_s=1.0) == []  # an error reply is skipped
+        with lock:
+            assert KEYS.gains(9) in asked
+        t0 = time.monotonic()
+        assert b.query(KEYS.status(1), timeout_s=0.5) == []  # nobody serves it
+        assert time.monotonic() - t0 < 5.0
+    finally:
+        queryable.undeclare()
+    b.close()
+    with pytest.raises(RuntimeError):
+        b.query(KEYS.gains(2))

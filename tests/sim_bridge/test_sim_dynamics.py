@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 
+from protocol.geometry import euler_to_rotation
 from sim_bridge import dynamics as dyn
 from sim_bridge.render import camera_pose_from_vehicle
 
@@ -139,8 +140,6 @@ def test_ground_contact_idle_and_dead_vehicle_falls() -> None:
 
 
 def test_rotation_matches_camera_seam() -> None:
-    from agent.camera import euler_to_rotation
-
     att = np.array([[0.1, -0.3, 2.0], [-0.5, 0.2, -1.0]])
     R = dyn.rotation_ned_body(att)
     for k in range(2):

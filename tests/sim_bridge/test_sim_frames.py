@@ -8,10 +8,9 @@ import msgpack
 import numpy as np
 import pytest
 
-from agent.camera import Frame
-from deploy.mission import CameraConfig
+from protocol.camera import Frame, decode_clock, decode_frame, encode_clock, encode_frame
 from protocol.errors import DecodeError
-from sim_bridge.frames import decode_clock, decode_frame, encode_clock, encode_frame
+from protocol.mission import CameraConfig
 from sim_bridge.truth import TruthRecorder, read_truth
 
 

@@ -15,9 +15,10 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mav
 
-from deploy.mission import load_mission
+from protocol.mission import load_mission
 from sim_bridge import px4
 from sim_bridge.simulator import SimOptions, Simulator, find_free_port_base
+from sim_bridge.truth import read_truth
 
 
 class Gcs:
@@ -319,7 +320,6 @@ def test_vehicle_collisions_are_recorded(tmp_path) -> None:
         sim.advance(0.5)
         assert sim.counters["event:vehicle_collision"] == 1
         assert sim.collisions == {(0, 1)}
-    from sim_bridge.truth import read_truth
 
     tr = read_truth(tmp_path / "truth.jsonl")
     ev = tr.events_of("vehicle_collision")

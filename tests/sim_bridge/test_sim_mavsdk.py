@@ -19,8 +19,9 @@ from mavsdk.asyncio.plugins.action import ActionAsync
 from mavsdk.asyncio.plugins.offboard import OffboardAsync, VelocityBodyYawspeed, VelocityNedYaw
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
-from deploy.mission import load_mission
+from protocol.mission import load_mission
 from sim_bridge.simulator import SimOptions, Simulator, find_free_port_base
+from sim_bridge.truth import read_truth
 
 SPEED = 2.0  # simulated seconds per wall second (MAVSDK's timing rules still hold)
 
@@ -135,7 +136,6 @@ def test_mavsdk_examples_flow(running_sim) -> None:
     assert log["landed"]
     # the flight is in the ground-truth record, in order
     sim.recorder.flush()
-    from sim_bridge.truth import read_truth
 
     tr = read_truth(out / "truth.jsonl")
     seq = [(e["event"], e.get("mode", e.get("reason"))) for e in tr.events

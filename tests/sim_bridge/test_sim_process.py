@@ -16,14 +16,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deploy.mission import CameraConfig
+from agent.sim_camera import SimClock, ZenohCamera
 from protocol.keys import FleetKeys
+from protocol.mission import EXIT_BAD_MISSION, CameraConfig
 from protocol.zenoh_config import ZenohSettings, open_session
-from sim_bridge.camera_client import SimClock, ZenohCamera
 from sim_bridge.simulator import find_free_port_base
 from sim_bridge.truth import read_truth
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def _free_tcp_port() -> int:
@@ -157,7 +157,7 @@ def test_bad_mission_and_options_fail_cleanly(tmp_path) -> None:
     bad.write_text("name: x\nformation: {shape: [[0, 0]], graph: complete}\nvehicles: []\n")
     r = subprocess.run([sys.executable, "-m", "deploy.cli", "sim", "--mission", str(bad)],
                        cwd=REPO, capture_output=True, text=True, timeout=60)
-    assert r.returncode == 1 and "invalid mission" in r.stderr
+    assert r.returncode == EXIT_BAD_MISSION == 2 and "invalid mission" in r.stderr
     r = subprocess.run([sys.executable, "-m", "deploy.cli", "sim", "--mission", "triangle3",
                         "--speed", "0"], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2

@@ -8,9 +8,11 @@ import cv2
 import numpy as np
 import pytest
 
-from agent.camera import euler_to_rotation, mount_rotation
-from deploy.mission import CameraConfig
+import sim_bridge.render as render_mod
+from protocol.geometry import euler_to_rotation, mount_rotation
+from protocol.mission import CameraConfig, load_mission
 from sim_bridge.render import R_ENU_NED, camera_pose_from_vehicle, create_renderer
+from sim_bridge.simulator import SimOptions, Simulator, find_free_port_base
 from sim_bridge.world import World
 
 K = CameraConfig().intrinsics()
@@ -178,8 +180,6 @@ def test_rendered_pairs_give_correct_essential_matrix_poses(world: World) -> Non
 
 
 def test_auto_falls_back_to_cv_without_egl(flat: World, monkeypatch) -> None:
-    import sim_bridge.render as render_mod
-
     def no_egl(world):
         raise RuntimeError("EGL: no display, no device")
 
@@ -191,9 +191,6 @@ def test_auto_falls_back_to_cv_without_egl(flat: World, monkeypatch) -> None:
 
 
 def test_simulator_frames_with_the_cv_fallback() -> None:
-    from deploy.mission import load_mission
-    from sim_bridge.simulator import SimOptions, Simulator, find_free_port_base
-
     frames: list = []
     opts = SimOptions(render="inline", render_backend="cv", port_base=find_free_port_base(3),
                       frame_sinks=[frames.append])

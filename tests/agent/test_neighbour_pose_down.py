@@ -6,15 +6,10 @@ import math
 
 import numpy as np
 
-from agent.camera import euler_to_rotation
-from agent.vision.neighbor_pose import (
-    PoseOptions,
-    ViewInfo,
-    _rays,
-    estimate_neighbor,
-    triangulate_depths,
-    upright_ransac_model,
-)
+from agent.vision.epipolar import rays, triangulate_depths
+from agent.vision.neighbour_pose import PoseOptions, ViewInfo, estimate_neighbour
+from agent.vision.upright import upright_ransac_model
+from protocol.geometry import euler_to_rotation
 
 K = np.array([[160.0, 0.0, 160.0], [0.0, 160.0, 120.0], [0.0, 0.0, 1.0]])
 
@@ -49,7 +44,7 @@ def _rot_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
 
 def test_upright_ransac_model_finds_pose_with_points_in_front() -> None:
     x1, x2, own, nbr, R, t, _ = _scene(1)
-    m, n = _rays(x1, own.K), _rays(x2, nbr.K)
+    m, n = rays(x1, own.K), rays(x2, nbr.K)
     res = upright_ransac_model(m, n, own, nbr, 3.0, iterations=600,
                                rng=np.random.default_rng(0))
     assert res is not None
@@ -57,7 +52,7 @@ def test_upright_ransac_model_finds_pose_with_points_in_front() -> None:
     assert mask[:25].sum() >= 21 and mask[25:].sum() <= 3
     assert _rot_deg(R_est, R) < 2.0
     assert float(t_est @ t) > 0.97
-    lam, mu = triangulate_depths(m[mask], n[mask], R_est, t_est)
+    lam, mu = triangulate_depths(R_est, t_est, m[mask], n[mask])
     assert np.mean((lam > 0) & (mu > 0)) > 0.9
 
 
@@ -65,7 +60,7 @@ def test_upright_model_gives_metric_position_from_few_matches() -> None:
     for seed in (2, 3, 4):
         x1, x2, own, nbr, R, _, C_j = _scene(seed)
         opts = PoseOptions(use_essential=False, use_homography=False)
-        pose = estimate_neighbor(x1, x2, own, nbr, opts, seed=seed)
+        pose = estimate_neighbour(x1, x2, own, nbr, opts, seed=seed)
         assert pose.ok, pose.reason
         assert pose.model == "U"
         assert _rot_deg(pose.R, R) < 2.0  # the benchmark's success bound
@@ -78,6 +73,6 @@ def test_upright_model_gives_metric_position_from_few_matches() -> None:
 
 def test_default_pipeline_uses_few_matches_on_downward_view() -> None:
     x1, x2, own, nbr, _, _, C_j = _scene(5)
-    pose = estimate_neighbor(x1, x2, own, nbr, PoseOptions(), seed=0)
+    pose = estimate_neighbour(x1, x2, own, nbr, PoseOptions(), seed=0)
     assert pose.ok, pose.reason
     assert np.linalg.norm(pose.position_m - C_j) / np.linalg.norm(C_j) < 0.05

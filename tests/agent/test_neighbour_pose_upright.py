@@ -6,15 +6,10 @@ import math
 
 import numpy as np
 
-from agent.camera import euler_to_rotation
-from agent.vision.neighbor_pose import (
-    PoseOptions,
-    ViewInfo,
-    _rays,
-    _sampson_px,
-    estimate_neighbor,
-    upright_refine,
-)
+from agent.vision.epipolar import rays, sampson_px
+from agent.vision.neighbour_pose import PoseOptions, ViewInfo, estimate_neighbour
+from agent.vision.upright import upright_refine
+from protocol.geometry import euler_to_rotation
 
 K = np.array([[160.0, 0.0, 160.0], [0.0, 160.0, 120.0], [0.0, 0.0, 1.0]])
 
@@ -64,7 +59,7 @@ def _perturbed(R: np.ndarray, t: np.ndarray, own: ViewInfo) -> tuple[np.ndarray,
 
 def test_recovers_the_exact_pose_from_a_perturbed_start() -> None:
     x1, x2, own, nbr, R, t, C_j = _scene(1)
-    m, n = _rays(x1, own.K), _rays(x2, nbr.K)
+    m, n = rays(x1, own.K), rays(x2, nbr.K)
     R0, t0 = _perturbed(R, t, own)
     assert _rot_deg(R0, R) > 0.25 and _ang_deg(t0, t) > 2.5
     # the start is too far off for the tightest threshold: stages begin wide
@@ -74,7 +69,7 @@ def test_recovers_the_exact_pose_from_a_perturbed_start() -> None:
     assert _rot_deg(ref.R, R) < 0.01
     assert _ang_deg(ref.t, t) < 0.05
     assert ref.inliers.all()
-    assert np.max(_sampson_px(ref.R, ref.t, m, n, 160.0)) < 0.01
+    assert np.max(sampson_px(ref.R, ref.t, m, n, 160.0)) < 0.01
     # the estimator's convention: X_cam_j = R X_cam_i + t, neighbour centre -R^T t in cam i
     C_est = own.R_H_cam() @ (-ref.R.T @ ref.t)
     assert _ang_deg(C_est, C_j) < 0.05
@@ -82,7 +77,7 @@ def test_recovers_the_exact_pose_from_a_perturbed_start() -> None:
 
 def test_noisy_matches_and_near_epipolar_outliers() -> None:
     x1, x2, own, nbr, R, t, C_j = _scene(2, noise_px=0.15)
-    m = _rays(x1, own.K)
+    m = rays(x1, own.K)
     # 8 wrong matches: 1.8 px off their epipolar lines in view j (Sampson error 0.6-1.5 px:
     # inside the estimator's 1.5 px RANSAC threshold)
     tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
@@ -90,8 +85,8 @@ def test_noisy_matches_and_near_epipolar_outliers() -> None:
     normal = lines[:, :2] / np.linalg.norm(lines[:, :2], axis=1, keepdims=True)
     x2 = x2.copy()
     x2[:8] += 1.8 * normal
-    n = _rays(x2, nbr.K)
-    e_wrong = _sampson_px(R, t, m[:8], n[:8], 160.0)
+    n = rays(x2, nbr.K)
+    e_wrong = sampson_px(R, t, m[:8], n[:8], 160.0)
     assert np.all((e_wrong > 0.6) & (e_wrong < 1.5)), e_wrong
     ref = upright_refine(m, n, own, nbr, R, t, scale_m=float(np.linalg.norm(C_j)))
     assert ref is not None
@@ -108,17 +103,17 @@ def test_noisy_matches_and_near_epipolar_outliers() -> None:
 
 def test_too_few_matches_gives_none() -> None:
     x1, x2, own, nbr, R, t, _ = _scene(3, npts=5)
-    assert upright_refine(_rays(x1, K), _rays(x2, K), own, nbr, R, t, scale_m=8.0) is None
+    assert upright_refine(rays(x1, K), rays(x2, K), own, nbr, R, t, scale_m=8.0) is None
 
 
-def test_estimate_neighbor_forward_views_with_and_without_refinement() -> None:
+def test_estimate_neighbour_forward_views_with_and_without_refinement() -> None:
     """Forward views of flat ground 50-200 m ahead are weakly conditioned even with 0.15 px
     noise (3-4 % median position error here): check the median over fixed scenes."""
     for refine in (True, False):
         errs, ratios = [], []
         for seed in range(8):
             x1, x2, own, nbr, R, t, C_j = _scene(seed, noise_px=0.15, npts=200)
-            est = estimate_neighbor(x1, x2, own, nbr, PoseOptions(upright_refine=refine))
+            est = estimate_neighbour(x1, x2, own, nbr, PoseOptions(upright_refine=refine))
             assert est.ok, est.reason
             assert abs(est.relative_yaw_rad - math.radians(7.0)) < math.radians(0.5)
             assert est.tilt_residual_deg <= PoseOptions().max_tilt_deg
@@ -136,7 +131,7 @@ def test_direction_sigma_follows_the_noise() -> None:
     sig = []
     for noise in (0.1, 0.4):
         x1, x2, own, nbr, R, t, C_j = _scene(9, noise_px=noise, npts=150)
-        ref = upright_refine(_rays(x1, K), _rays(x2, K), own, nbr, R, t,
+        ref = upright_refine(rays(x1, K), rays(x2, K), own, nbr, R, t,
                              scale_m=float(np.linalg.norm(C_j)),
                              thresholds_px=(3.0, 2.0, 1.5))
         assert ref is not None and math.isfinite(ref.direction_sigma_rad)

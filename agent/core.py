@@ -1,0 +1,613 @@
+"""The agent's pure core: its mission state machine and failsafes (no sockets, no clocks).
+
+:class:`AgentCore` takes one :class:`agent.types.AgentInputs` per control tick and returns
+an :class:`agent.types.AgentOutput`; time is passed in. Inputs it uses: IMU attitude,
+altitude above ground, own velocity estimate, neighbour fixes from the camera, neighbours'
+messages. **Never horizontal position.**
+
+Neighbour estimates are fused over time (``agent.fusion``: a Kalman filter per neighbour in
+the odometry frame of ``agent.odometry``, predicted with the neighbour's own velocity
+shared in its status) or, with ``CoreConfig.fusion`` off, gated and blended. With
+``flight.gridlock`` the controller resolves gridlock by agreed slot swaps
+(``agent.control.gridlock``), which change the agent's gains row and its sensing
+neighbours. Frames: see ``agent.types``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Generic, TypeVar
+
+import numpy as np
+
+from agent.fusion import FusionConfig, NeighbourTrack
+from agent.odometry import Odometry
+from agent.types import (
+    Ack,
+    AgentInputs,
+    AgentOutput,
+    AgentSnapshot,
+    Command,
+    ControlResult,
+    FormationController,
+    Mode,
+    NeighbourFix,
+    NeighbourView,
+    Setpoint,
+    Telemetry,
+)
+from protocol.coord import CoordMessage
+from protocol.formation import formation_error
+from protocol.geometry import LEVEL_TO_SHAPE, rot2, wrap_pi
+from protocol.messages import COMMANDS, AgentPhase, CommandName
+from protocol.mission import FlightConfig
+
+#: what the ground hands out as gains, opaque to the core (the controller factory reads it)
+G = TypeVar("G")
+
+
+def local_formation_error(
+    positions_m: Mapping[int, np.ndarray], shape: np.ndarray, self_id: int
+) -> float:
+    """Formation error (``protocol.formation``) of an agent's neighbourhood.
+
+    ``positions_m`` maps neighbour id -> (2,) position in a frame of the same handedness as
+    ``shape`` (the agent itself at the origin; level-frame positions times
+    :data:`protocol.geometry.LEVEL_TO_SHAPE`); ``shape`` is the desired ``(n, 2)`` formation
+    indexed by vehicle id. NaN with fewer than 2 neighbours (nothing to compare).
+    """
+    ids = [self_id, *sorted(positions_m)]
+    if len(ids) < 3:
+        return float("nan")
+    xy = np.array([[0.0, 0.0]] + [np.asarray(positions_m[j], float)[:2] for j in ids[1:]])
+    return formation_error(xy, np.asarray([shape[j][:2] for j in ids], float))
+
+
+@dataclass
+class CoreConfig:
+    """Tunables of the core (mission flight limits plus shell-level gains)."""
+
+    flight: FlightConfig = field(default_factory=FlightConfig)
+    takeoff_altitude_m: float = 3.0  # PX4 takeoff height before the offboard climb
+    climb_speed_mps: float = 2.0
+    altitude_tolerance_m: float = 1.0
+    k_altitude: float = 0.8  # 1/s
+    k_yaw: float = 1.0  # 1/s
+    max_yawspeed_dps: float = 30.0
+    ground_timeout_s: float = 3.0  # ground silent this long -> lost
+    reconnect_grace_s: float = 2.0
+    gate_m: float = 1.0  # outlier gate on a new fix vs the carried previous one ...
+    gate_frac: float = 0.15  # ... or this fraction of the distance, whichever is larger
+    gate_resets: int = 3  # this many outliers in a row are accepted
+    smoothing: float = 0.4  # weight of a new fix against the prediction
+    second_hop_age_s: float = 3.0  # second-hand positions older than this are dropped
+    #: an agent within the safety radius whose estimate is older than this (or that reports
+    #: us within the safety radius while we have no fresh estimate of it): stop
+    proximity_stale_s: float = 1.0
+    close_call_hold_s: float = 2.0
+    #: temporal fusion of the fixes (``agent.fusion``: a Kalman filter per neighbour in the
+    #: odometry frame); False = the older gate-and-blend filter (``gate_*``, ``smoothing``)
+    fusion: bool = True
+    fusion_config: FusionConfig | None = None  # None = defaults + the mission speed limit
+    #: with fusion, a track older than ``flight.estimate_max_age_s`` is still used while its
+    #: predicted position sigma stays below max(fusion_sigma_m, fusion_sigma_frac * distance),
+    #: up to this age (s)
+    fusion_max_age_s: float = 8.0
+    fusion_sigma_m: float = 0.6
+    fusion_sigma_frac: float = 0.1
+
+
+class AgentCore(Generic[G]):
+    """The agent's mission state machine and failsafes (pure: time passed in).
+
+    ``shape``: the mission's desired ``(n, 2)`` formation (metres, its right-handed frame;
+    row ``k``: the slot vehicle ``k`` starts in). ``controller_factory(gains)`` builds the formation
+    controller from the gains handed out by the ground station (``G``: whatever the shell
+    passes; the core never looks inside); :meth:`set_gains` installs them (``None`` = no
+    valid gains: the agent refuses the ``start`` command).
+    """
+
+    def __init__(self, vehicle_id: int, shape: np.ndarray, config: CoreConfig | None = None,
+                 controller_factory: Callable[[G], FormationController] | None = None
+                 ) -> None:
+        self.vehicle_id = int(vehicle_id)
+        self.shape = np.asarray(shape, float)
+        self.cfg = config or CoreConfig()
+        self._factory = controller_factory
+        self.phase = AgentPhase.BOOT
+        self.controller: FormationController | None = None
+        self.gains_version = 0
+        self.failsafes: set[str] = set()
+        self._fixes: dict[int, NeighbourFix] = {}
+        self._outliers: dict[int, int] = {}
+        self._second_hop: dict[int, NeighbourFix] = {}
+        self._close_calls: dict[int, tuple[float, float]] = {}
+        self.outliers_total = 0
+        self._last_any_fix_s: float | None = None
+        self._formation_since_s: float | None = None
+        self._ground_seen_s: float | None = None
+        self._ground_lost_since_s: float | None = None
+        self._last_cmd: tuple[int, int] = (-1, -1)
+        self._last_ack: Ack | None = None
+        self._formation_pending = False
+        self._yaw_ref: float | None = None
+        self._airborne_since_s: float | None = None
+        self._disconnected_since_s: float | None = None
+        self._odom = Odometry()
+        self._fusion_cfg = self.cfg.fusion_config or FusionConfig(
+            speed_limit_mps=self.cfg.flight.max_speed_mps)
+        self.tracks: dict[int, NeighbourTrack] = {}
+        #: the estimates kept at the last tick (filtered, at their fix stamps)
+        self.accepted: list[NeighbourFix] = []
+        self._last_ctrl = ControlResult((0.0, 0.0))
+        self._last_error = float("nan")
+        self._tel = Telemetry()
+        self._t = 0.0
+        self._coord_out: list[CoordMessage] = []
+
+    # ---------------------------------------------------------------- gains
+    def set_gains(self, gains: G | None, version: int) -> str | None:
+        """Install gains (or clear them with ``None``); returns an error text or None."""
+        if gains is None:
+            self.controller = None
+            self.gains_version = 0
+            return None
+        if self._factory is None:
+            return "no controller factory"
+        try:
+            ctrl = self._factory(gains)
+        except (ValueError, KeyError, TypeError) as exc:
+            self.controller = None
+            self.gains_version = 0
+            return f"invalid gains: {exc}"
+        self.controller = ctrl
+        self.gains_version = int(version)
+        return None
+
+    # ---------------------------------------------------------------- helpers
+    def _fail_on(self, name: str, events: list[str]) -> None:
+        if name not in self.failsafes:
+            self.failsafes.add(name)
+            events.append(f"failsafe on: {name}")
+
+    def _fail_off(self, name: str, events: list[str]) -> None:
+        if name in self.failsafes:
+            self.failsafes.discard(name)
+            events.append(f"failsafe off: {name}")
+
+    def _goto(self, phase: AgentPhase, events: list[str], why: str = "") -> None:
+        if phase != self.phase:
+            events.append(f"phase {self.phase.value} -> {phase.value}" + (f" ({why})" if why
+                                                                         else ""))
+            self.phase = phase
+            if phase == AgentPhase.FORMATION:
+                self._formation_since_s = self._t
+            if phase in (AgentPhase.CLIMB, AgentPhase.HOVER) and self._yaw_ref is None:
+                self._yaw_ref = self._tel.yaw_rad
+
+    def _hold_setpoint(self, tel: Telemetry, u: tuple[float, float] = (0.0, 0.0)) -> Setpoint:
+        """Velocity setpoint with altitude and heading hold; ``u`` horizontal (level frame)."""
+        target = self.cfg.flight.altitude_m
+        down = 0.0
+        if math.isfinite(tel.altitude_m):
+            down = self.cfg.k_altitude * (tel.altitude_m - target)
+            down = max(-self.cfg.climb_speed_mps, min(self.cfg.climb_speed_mps, down))
+        yaw_ref = self._yaw_ref if self._yaw_ref is not None else tel.yaw_rad
+        yawspeed = -math.degrees(self.cfg.k_yaw * wrap_pi(tel.yaw_rad - yaw_ref))
+        lim = self.cfg.max_yawspeed_dps
+        yawspeed = max(-lim, min(lim, yawspeed))
+        return Setpoint(Mode.VELOCITY, float(u[0]), float(u[1]), down, yawspeed)
+
+    # ---------------------------------------------------------------- commands
+    def _handle_command(self, cmd: Command, events: list[str]) -> Ack:
+        def ack(ok: bool, reason: str = "") -> Ack:
+            return Ack(cmd.epoch, cmd.seq, cmd.name, ok, reason)
+
+        airborne = self.phase in (AgentPhase.TAKEOFF, AgentPhase.CLIMB, AgentPhase.HOVER,
+                                  AgentPhase.FORMATION)
+        name = cmd.name
+        if name not in COMMANDS:
+            return ack(False, f"unknown command {name!r}")
+        if name == CommandName.TAKEOFF:
+            if self.phase == AgentPhase.READY:
+                self._goto(AgentPhase.TAKEOFF, events, "command")
+                return ack(True)
+            if airborne:
+                return ack(True, "already airborne")
+            return ack(False, f"cannot take off in phase {self.phase.value}")
+        if name == CommandName.PING:
+            return ack(True, self.phase.value)
+        if name == CommandName.START:
+            if self.controller is None:
+                return ack(False, "no valid gains")
+            if cmd.gains_version and cmd.gains_version != self.gains_version:
+                return ack(False, f"gains version {self.gains_version} != {cmd.gains_version}")
+            if self.phase in (AgentPhase.HOVER, AgentPhase.FORMATION):
+                self._goto(AgentPhase.FORMATION, events, "command")
+                return ack(True)
+            if self.phase in (AgentPhase.TAKEOFF, AgentPhase.CLIMB, AgentPhase.READY):
+                self._formation_pending = True
+                return ack(True, "queued until at altitude")
+            return ack(False, f"cannot fly formation in phase {self.phase.value}")
+        if name == CommandName.HOLD:
+            self._formation_pending = False
+            if self.phase == AgentPhase.FORMATION:
+                self._goto(AgentPhase.HOVER, events, "hold command")
+            return ack(True)
+        # land / abort
+        self._formation_pending = False
+        if airborne:
+            self._goto(AgentPhase.LANDING, events, f"{name} command")
+            return ack(True)
+        return ack(True, f"not airborne ({self.phase.value})")
+
+    # ---------------------------------------------------------------- tick
+    def step(self, inp: AgentInputs) -> AgentOutput:
+        """Advance the state machine by one control tick."""
+        events: list[str] = []
+        self.accepted = []
+        t, tel = inp.t_s, inp.telemetry
+        self._t, self._tel = t, tel
+        self._odom.update(t, tel.velocity_ned_mps[0], tel.velocity_ned_mps[1], tel.yaw_rad)
+
+        # --- autopilot link
+        if not tel.connected:
+            if self._disconnected_since_s is None:
+                self._disconnected_since_s = t
+            if t - self._disconnected_since_s >= self.cfg.reconnect_grace_s or \
+                    self.phase == AgentPhase.BOOT:
+                self._fail_on("mavlink_lost", events)
+        else:
+            self._disconnected_since_s = None
+            self._fail_off("mavlink_lost", events)
+
+        if self.phase == AgentPhase.BOOT and tel.connected and tel.healthy and not tel.in_air \
+                and inp.vision_ready:
+            self._goto(AgentPhase.READY, events, "autopilot healthy, vision ready")
+
+        # --- ground liveness
+        if inp.ground_alive or inp.commands:
+            self._ground_seen_s = t
+        if self._ground_seen_s is not None and t - self._ground_seen_s > \
+                self.cfg.ground_timeout_s:
+            if self._ground_lost_since_s is None:
+                self._ground_lost_since_s = self._ground_seen_s
+            self._fail_on("ground_lost", events)
+        else:
+            self._ground_lost_since_s = None
+            self._fail_off("ground_lost", events)
+
+        # --- commands
+        acks: list[Ack] = []
+        for cmd in inp.commands:
+            key = (cmd.epoch, cmd.seq)
+            if cmd.epoch == self._last_cmd[0] and cmd.seq <= self._last_cmd[1]:
+                if cmd.seq == self._last_cmd[1] and self._last_ack is not None:
+                    acks.append(self._last_ack)  # repeated command: repeat the ack
+                continue
+            self._last_cmd = key
+            a = self._handle_command(cmd, events)
+            self._last_ack = a
+            events.append(f"command {cmd.name} #{cmd.seq}: {'ok' if a.ok else 'refused'}"
+                          + (f" ({a.reason})" if a.reason else ""))
+            acks.append(a)
+
+        # --- neighbour fixes
+        for fx in inp.fixes:
+            pos = np.asarray(fx.position_m, float)
+            if pos.shape != (2,) or not np.all(np.isfinite(pos)) or not math.isfinite(fx.stamp_s):
+                events.append(f"dropped non-finite fix of {fx.vehicle_id}")
+                continue
+            kept = self._fuse_fix(fx, pos) if self.cfg.fusion else self._filter_fix(fx, pos)
+            if kept is None:
+                continue
+            self._fixes[kept.vehicle_id] = kept
+            self.accepted.append(kept)
+            self._last_any_fix_s = max(self._last_any_fix_s or kept.stamp_s, kept.stamp_s)
+
+        for fx in inp.second_hop:
+            pos = np.asarray(fx.position_m, float)
+            if pos.shape == (2,) and np.all(np.isfinite(pos)) and math.isfinite(fx.stamp_s):
+                old = self._second_hop.get(fx.vehicle_id)
+                if old is None or fx.stamp_s >= old.stamp_s:
+                    self._second_hop[fx.vehicle_id] = fx
+
+        if self.cfg.fusion:
+            for j, vf, vr, stamp in inp.neighbour_velocities:
+                self._fuse_velocity(int(j), float(vf), float(vr), float(stamp))
+
+        for j, dist, stamp in inp.close_calls:
+            if math.isfinite(dist) and math.isfinite(stamp):
+                self._close_calls[int(j)] = (float(dist), float(stamp))
+
+        self._coord_out = []
+        sp = self._phase_step(inp, events)
+        return AgentOutput(sp, tuple(acks), tuple(events), tuple(self._coord_out))
+
+    def _filter_fix(self, fx: NeighbourFix, pos: np.ndarray) -> NeighbourFix | None:
+        """Gate and smooth a new fix against the previous estimate carried to its stamp.
+
+        A fix farther than ``max(gate_m, gate_frac * distance)`` from the prediction is an
+        outlier (a wrong pose) and dropped; ``gate_resets`` outliers in a row are accepted
+        (the prediction itself was wrong). Accepted fixes are blended with the prediction
+        (``smoothing`` = weight of the new fix). Returns the fix to keep, or None.
+        """
+        old = self._fixes.get(fx.vehicle_id)
+        if old is not None and fx.stamp_s < old.stamp_s:
+            return None  # out of order
+        if old is None or fx.stamp_s - old.stamp_s > self.cfg.flight.estimate_max_age_s:
+            self._outliers[fx.vehicle_id] = 0
+            return fx
+        pred = self._odom.carry(np.asarray(old.position_m, float), old.stamp_s, fx.stamp_s)
+        gate = max(self.cfg.gate_m, self.cfg.gate_frac * float(np.hypot(*pred)))
+        if float(np.hypot(*(pos - pred))) > gate:
+            self._outliers[fx.vehicle_id] = self._outliers.get(fx.vehicle_id, 0) + 1
+            self.outliers_total += 1
+            if self._outliers[fx.vehicle_id] < self.cfg.gate_resets:
+                return None
+        self._outliers[fx.vehicle_id] = 0
+        a = self.cfg.smoothing
+        blended = pred + a * (pos - pred)
+        return NeighbourFix(fx.vehicle_id, (float(blended[0]), float(blended[1])), fx.stamp_s,
+                            fx.quality, fx.relative_yaw_rad)
+
+    def _fuse_fix(self, fx: NeighbourFix, pos: np.ndarray) -> NeighbourFix | None:
+        """Fuse a fix into the neighbour's Kalman track (``agent.fusion``); returns the
+        filtered estimate at the fix's stamp (level frame then), or None when gated out."""
+        j = fx.vehicle_id
+        old = self._fixes.get(j)
+        if old is not None and fx.stamp_s < old.stamp_s - self.cfg.flight.estimate_max_age_s:
+            return None  # far out of order
+        a = self._odom.at(fx.stamp_s)
+        if a is None:
+            return None
+        own, yaw = np.array(a[:2]), float(a[2])
+        trk = self.tracks.get(j)
+        if trk is None:
+            trk = self.tracks[j] = NeighbourTrack(j, self._fusion_cfg)
+        trk.update_yaw(fx.stamp_s, fx.relative_yaw_rad, fx.quality)
+        z = own + rot2(yaw) @ pos
+        res = trk.update_fix(fx.stamp_s, z, trk.fix_covariance(pos, yaw, fx.quality),
+                             fx.quality)
+        if not res.accepted:
+            self._outliers[j] = self._outliers.get(j, 0) + 1
+            self.outliers_total += 1
+            return None
+        self._outliers[j] = 0
+        stamp = max(fx.stamp_s, old.stamp_s) if old is not None else fx.stamp_s
+        if stamp != fx.stamp_s:
+            b = self._odom.at(stamp)
+            if b is not None:
+                own, yaw = np.array(b[:2]), float(b[2])
+        p = rot2(yaw).T @ (trk.position_at(stamp) - own)
+        return NeighbourFix(j, (float(p[0]), float(p[1])), stamp, fx.quality,
+                            trk.relative_yaw_rad)
+
+    def _fuse_velocity(self, j: int, v_fwd: float, v_right: float, stamp_s: float) -> None:
+        """A neighbour's shared velocity (its level frame) -> our odometry frame, through
+        the filtered relative yaw, into its track."""
+        trk = self.tracks.get(j)
+        if trk is None or not trk.started or not all(map(math.isfinite, (v_fwd, v_right,
+                                                                          stamp_s))):
+            return
+        psi = trk.relative_yaw_rad
+        a = self._odom.at(stamp_s)
+        if not math.isfinite(psi) or a is None:
+            return
+        v = rot2(float(a[2])) @ (rot2(psi) @ np.array([v_fwd, v_right]))
+        trk.update_velocity(stamp_s, v)
+
+    def _coordinate(self, t: float, inp: AgentInputs, events: list[str]) -> None:
+        """Gridlock resolution (slot swaps) when the controller takes part in it: received
+        claims are applied in any airborne phase, rounds are joined only in formation."""
+        ctrl = self.controller
+        if ctrl is None or not ctrl.resolves_gridlock:
+            return
+        known = self._fresh_positions(t, tuple(self._fixes))
+        others = self._second_hop_positions(t, tuple(known))
+        before = (ctrl.slot, ctrl.neighbours)
+        forming = self.phase == AgentPhase.FORMATION and not self.failsafes
+        self._coord_out = list(ctrl.coordinate(t, inp.coord, known, others, forming))
+        after = (ctrl.slot, ctrl.neighbours)
+        if after != before:
+            events.append(f"slot swap: slot {before[0]} -> {after[0]}, neighbours "
+                          f"{list(before[1])} -> {list(after[1])}")
+
+    def _slot_shape(self) -> np.ndarray:
+        """The desired shape indexed by vehicle id under the current slot assignment."""
+        ctrl = self.controller
+        if ctrl is None:
+            return self.shape
+        active = ctrl.active
+        out = self.shape.copy()
+        for v in active:
+            s = ctrl.slot_of(v)
+            if s is not None and 0 <= v < len(out):
+                out[v] = self.shape[active[s]]
+        return out
+
+    def _proximity_blind(self, t: float, fresh: Mapping[int, np.ndarray]) -> set[int]:
+        """Agents near us that we cannot currently place: our estimate of it puts it inside
+        the safety radius but is stale, or it reported us inside the safety radius and we
+        have no recent estimate of it. Avoidance cannot steer around those: stop."""
+        radius = self.cfg.flight.safety_radius_m
+        stale = self.cfg.proximity_stale_s
+        out = set()
+        for j, q in fresh.items():
+            fx = self._fixes[j]
+            if float(np.hypot(*q)) < radius and t - fx.stamp_s > stale:
+                out.add(j)
+        for j, (dist, stamp) in self._close_calls.items():
+            if t - stamp > self.cfg.close_call_hold_s or dist >= radius:
+                continue
+            known = self._fixes.get(j)
+            if known is None or t - known.stamp_s > stale:
+                out.add(j)
+        return out
+
+    def _second_hop_positions(self, t: float, ids: tuple[int, ...]) -> dict[int, np.ndarray]:
+        """Agents that are not sensing neighbours, placed from a neighbour's report of its
+        own estimates (for avoidance only), carried to now."""
+        out = {}
+        for k, fx in self._second_hop.items():
+            if k in ids or k == self.vehicle_id or t - fx.stamp_s > self.cfg.second_hop_age_s:
+                continue
+            out[k] = self._odom.carry(np.asarray(fx.position_m, float), fx.stamp_s, t)
+        return out
+
+    def _fresh_positions(self, t: float, ids: tuple[int, ...]) -> dict[int, np.ndarray]:
+        """Neighbour positions now (level frame): the fused track predicted to ``t`` (own
+        motion from odometry, the neighbour's from its estimated velocity), or the last fix
+        carried through own motion only (fusion off)."""
+        out = {}
+        max_age = self.cfg.flight.estimate_max_age_s
+        now = self._odom.at(t)
+        c = self.cfg
+        for j in ids:
+            fx = self._fixes.get(j)
+            trk = self.tracks.get(j)
+            if c.fusion and fx is not None and trk is not None and trk.started and \
+                    now is not None:
+                age = t - fx.stamp_s
+                if age > max(max_age, c.fusion_max_age_s):
+                    continue
+                q = rot2(float(now[2])).T @ (trk.position_at(t) - np.array(now[:2]))
+                if age > max_age and trk.state(t).position_sigma_m > max(
+                        c.fusion_sigma_m, c.fusion_sigma_frac * float(np.hypot(*q))):
+                    continue
+                out[j] = q
+                continue
+            if fx is not None and t - fx.stamp_s <= max_age:
+                out[j] = self._odom.carry(np.asarray(fx.position_m, float), fx.stamp_s, t)
+        return out
+
+    def _phase_step(self, inp: AgentInputs, events: list[str]) -> Setpoint:
+        t, tel, fl = inp.t_s, inp.telemetry, self.cfg.flight
+        ph = self.phase
+        if tel.in_air and self._airborne_since_s is None:
+            self._airborne_since_s = t
+
+        # ground lost for too long while airborne -> land
+        if (self._ground_lost_since_s is not None and ph in
+                (AgentPhase.CLIMB, AgentPhase.HOVER, AgentPhase.FORMATION, AgentPhase.TAKEOFF)
+                and t - self._ground_lost_since_s >= fl.ground_lost_land_s):
+            self._goto(AgentPhase.LANDING, events, "ground lost timeout")
+        # agent-side mission timeout
+        if (self._airborne_since_s is not None and ph in (AgentPhase.HOVER, AgentPhase.FORMATION)
+                and t - self._airborne_since_s >= fl.mission_timeout_s):
+            self._goto(AgentPhase.LANDING, events, "mission timeout")
+
+        ph = self.phase
+        if ph in (AgentPhase.BOOT, AgentPhase.READY, AgentPhase.LANDED):
+            return Setpoint(Mode.IDLE)
+        if ph == AgentPhase.TAKEOFF:
+            if tel.in_air and math.isfinite(tel.altitude_m) and \
+                    tel.altitude_m >= self.cfg.takeoff_altitude_m - 0.5:
+                self._goto(AgentPhase.CLIMB, events, "takeoff done")
+            else:
+                return Setpoint(Mode.TAKEOFF)
+        if self.phase == AgentPhase.LANDING:
+            if not tel.in_air and (not math.isfinite(tel.altitude_m) or tel.altitude_m < 0.5):
+                self._goto(AgentPhase.LANDED, events, "on ground")
+                return Setpoint(Mode.IDLE)
+            return Setpoint(Mode.LAND)
+        if self.phase == AgentPhase.CLIMB:
+            if math.isfinite(tel.altitude_m) and \
+                    abs(tel.altitude_m - fl.altitude_m) <= self.cfg.altitude_tolerance_m:
+                self._goto(AgentPhase.HOVER, events, "at altitude")
+                if self._formation_pending and self.controller is not None:
+                    self._formation_pending = False
+                    self._goto(AgentPhase.FORMATION, events, "queued formation command")
+            else:
+                return self._hold_setpoint(tel)
+
+        # HOVER or FORMATION
+        ctrl = self.controller
+        self._coordinate(t, inp, events)
+        ids = ctrl.neighbours if ctrl is not None else ()
+        fresh = self._fresh_positions(t, ids)
+        self._last_error = local_formation_error(
+            {j: q * LEVEL_TO_SHAPE for j, q in fresh.items()}, self._slot_shape(),
+            self.vehicle_id) if len(fresh) == len(ids) else float("nan")
+
+        # failsafes that matter in formation
+        lost = tuple(j for j in ids if j not in inp.alive)
+        for j in ids:
+            (self._fail_on if j in lost else self._fail_off)(f"neighbour_lost:{j}", events)
+        start = self._formation_since_s if self._formation_since_s is not None else t
+        last = max(self._last_any_fix_s or -math.inf, start)
+        no_est = self.phase == AgentPhase.FORMATION and t - last > fl.no_estimate_hover_s
+        (self._fail_on if no_est else self._fail_off)("no_estimate", events)
+
+        if self.phase != AgentPhase.FORMATION or ctrl is None:
+            self._last_ctrl = ControlResult((0.0, 0.0))
+            return self._hold_setpoint(tel)
+        if lost or no_est or "ground_lost" in self.failsafes or not fresh:
+            self._last_ctrl = ControlResult((0.0, 0.0), gridlock=self._last_ctrl.gridlock)
+            return self._hold_setpoint(tel)
+        blind = self._proximity_blind(t, fresh)
+        for j in set(ids) | set(self._close_calls):
+            (self._fail_on if j in blind else self._fail_off)(f"proximity:{j}", events)
+        if blind:
+            self._last_ctrl = ControlResult((0.0, 0.0), stopped=True, gridlock="proximity")
+            return self._hold_setpoint(tel)
+        res = ctrl.compute(t, fresh, self._second_hop_positions(t, ids))
+        u = np.asarray(res.u_mps, float)
+        if u.shape != (2,) or not np.all(np.isfinite(u)):
+            events.append("controller returned non-finite command; hovering")
+            u = np.zeros(2)
+        speed = float(np.hypot(*u))
+        if speed > fl.max_speed_mps:
+            u = u * (fl.max_speed_mps / speed)
+        self._last_ctrl = ControlResult((float(u[0]), float(u[1])), res.avoidance_rad,
+                                        res.stopped, res.gridlock)
+        return self._hold_setpoint(tel, (float(u[0]), float(u[1])))
+
+    # ---------------------------------------------------------------- read-out
+    def fix(self, vehicle_id: int) -> NeighbourFix | None:
+        """The newest kept estimate of ``vehicle_id`` (filtered, level frame at its stamp)."""
+        return self._fixes.get(vehicle_id)
+
+    def filtered_relative_yaw(self, vehicle_id: int) -> float:
+        """The fused relative yaw of ``vehicle_id`` (rad, its heading minus the own,
+        clockwise +); NaN without a track or a yaw measurement."""
+        trk = self.tracks.get(vehicle_id)
+        return trk.relative_yaw_rad if trk is not None else float("nan")
+
+    def carry(self, position_m: np.ndarray, stamp_s: float, now_s: float) -> np.ndarray:
+        """A level-frame position fixed at ``stamp_s`` in the level frame at ``now_s``
+        (own motion compensated by the odometry, :meth:`agent.odometry.Odometry.carry`)."""
+        return self._odom.carry(position_m, stamp_s, now_s)
+
+    def positions_now(self, t_s: float, ids: tuple[int, ...]) -> dict[int, np.ndarray]:
+        """The usable neighbour positions at ``t_s`` (level frame, (2,) m) among ``ids``:
+        what the control law would get."""
+        return self._fresh_positions(t_s, ids)
+
+    # ---------------------------------------------------------------- status
+    def snapshot(self) -> AgentSnapshot:
+        """Status content at the last tick."""
+        views = []
+        for j, fx in sorted(self._fixes.items()):
+            views.append(NeighbourView(j, round(self._t - fx.stamp_s, 3), float(fx.quality),
+                                       (float(fx.position_m[0]), float(fx.position_m[1])),
+                                       float(fx.relative_yaw_rad)))
+        u = self._last_ctrl.u_mps
+        tel = self._tel
+        v_level = rot2(tel.yaw_rad).T @ np.array(tel.velocity_ned_mps[:2], float)
+        if not np.all(np.isfinite(v_level)):
+            v_level = np.zeros(2)
+        return AgentSnapshot(
+            vehicle_id=self.vehicle_id, phase=self.phase.value,
+            failsafes=tuple(sorted(self.failsafes)), altitude_m=float(self._tel.altitude_m),
+            gains_version=self.gains_version, neighbours=tuple(views),
+            local_error=float(self._last_error), avoidance_rad=float(self._last_ctrl.avoidance_rad),
+            stopped=bool(self._last_ctrl.stopped), gridlock=self._last_ctrl.gridlock,
+            speed_mps=float(math.hypot(*u)),
+            velocity_level_mps=(float(v_level[0]), float(v_level[1])),
+            slot=int(self.controller.slot) if self.controller is not None else -1,
+        )
+
+

@@ -1,0 +1,550 @@
+"""The agent's asyncio shell: wires camera -> vision link -> core -> autopilot, and the
+core to the swarm over the transport.
+
+:class:`AgentShell` runs the control loop on asyncio at ``flight.control_rate_hz``. Each
+tick it gathers the core's inputs (ground commands and status, liveliness, the neighbours'
+status reports, the fixes from the vision link), steps the pure :class:`agent.core.AgentCore`
+and applies its output (setpoint to the autopilot; acks, status and coordination messages
+to the transport). The vision work (``agent.vision_link``: feature extraction, matching,
+relative pose) runs on its own thread behind a :class:`agent.vision_link.VisionPort`, so
+the control loop never waits for it. Every external input is decoded strictly; rejects are
+counted and reported in status.
+
+Collaborators are typed by protocol: ``protocol.transport.Transport``,
+``agent.autopilot.Autopilot``, ``agent.camera.Camera``.
+
+Link work sharing: each sensing link's pose is estimated at one end while that end keeps
+reporting fresh estimates of the other; the other end inverts it (:meth:`use_reciprocal`)
+and estimates itself only when the primary's estimates stop (:meth:`estimates_link`).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import IO
+
+import numpy as np
+
+from agent.autopilot import Autopilot
+from agent.camera import Camera
+from agent.controller import GainsController
+from agent.core import AgentCore, CoreConfig
+from agent.status import build_report
+from agent.types import Ack, AgentInputs, Command, FormationController, NeighbourFix
+from agent.vision_link import LinkCounters, VisionLink, VisionPort, VisionStats
+from protocol import coord
+from protocol.coord import CoordMessage
+from protocol.errors import RejectCounter
+from protocol.geometry import rot2
+from protocol.keys import FleetKeys
+from protocol.messages import (
+    YAW_UNKNOWN_MRAD,
+    AgentPhase,
+    AgentReport,
+    GainsReply,
+    GroundStatus,
+    MissionPhase,
+    decode_counted,
+)
+from protocol.messages import Ack as AckMessage
+from protocol.messages import Command as CommandMessage
+from protocol.mission import Mission
+from protocol.transport import Inbox, Presence, Received, Transport
+
+#: what the ground's gains reply hands the controller factory: (gains file, active ids)
+GainsOffer = tuple[bytes, tuple[int, ...]]
+
+
+class AgentShell:
+    """One vehicle's agent process around its pure core (module docstring).
+
+    ``clock_us``: the simulator clock (µs) when flying in simulation: every time the core
+    sees is then simulated seconds, consistent with frame stamps at any speed factor.
+    ``out_dir``: where ``agent<id>.jsonl`` (events, estimates, status) is appended.
+    """
+
+    #: use a neighbour's estimate of us (inverted) when our own estimate of it is older (s)
+    RECIPROCAL_AFTER_S = 1.0
+    #: the backup end of a link estimates itself when the primary's newest estimate of it
+    #: is older than this (s)
+    SHARE_STALE_S = 2.0
+
+    def __init__(self, mission: Mission, vehicle_id: int, transport: Transport,
+                 autopilot: Autopilot, camera: Camera | None, out_dir: Path | None = None,
+                 log: Callable[[str], None] | None = None,
+                 clock_us: Callable[[], int | None] | None = None) -> None:
+        self.mission = mission
+        self.vid = int(vehicle_id)
+        self.keys = FleetKeys.for_fleet(mission.fleet)
+        self.transport = transport
+        self.autopilot = autopilot
+        self.camera = camera
+        self.flight = mission.flight
+        self.rejects = RejectCounter()
+        self._print = log or (lambda s: print(s, flush=True))
+        self._t0 = time.monotonic()
+        self._clock_us = clock_us
+        self.sim_time = clock_us is not None
+        shape = np.asarray(mission.formation.shape, float)
+        self.core: AgentCore[GainsOffer] = AgentCore(
+            self.vid, shape, CoreConfig(flight=mission.flight),
+            controller_factory=self._make_controller)
+        self.graph_neighbours = mission.formation.neighbours(self.vid)
+        self._fix_lock = threading.Lock()
+        self._fixes: list[NeighbourFix] = []
+        self._stop = threading.Event()
+        self._ground_phase = ""
+        self._ground_active: tuple[int, ...] = ()
+        self._gains_wanted = True
+        self._gains_fetching = False
+        self._last_ground_status = -1e9
+        self._ack_seq = 0
+        self._status_seq = 0
+        self._vision_stats = VisionStats()
+        self.link_counters = LinkCounters(self.now)
+        self._record: IO[str] | None = None
+        if out_dir is not None:
+            Path(out_dir).mkdir(parents=True, exist_ok=True)
+            self._record = open(Path(out_dir) / f"agent{self.vid}.jsonl", "a",  # noqa: SIM115
+                                buffering=1)
+        self.drop_features = 0.0  # receive-side loss injected on the feature streams
+        self.vision_ready = False
+        self.exit_code = 0
+        self._close: list[tuple[int, float, float]] = []
+        self._nb_vel: list[tuple[int, float, float, float]] = []
+        self._vision_fix_s: dict[int, float] = {}  # newest own vision fix stamp per neighbour
+        self._last_recip: dict[int, tuple[int, int, int]] = {}
+        self._recip_seen_s: dict[int, float] = {}  # newest estimate of us by each neighbour
+        #: link work sharing on (module docstring)
+        self.share_links = True
+        # inputs, opened by open_inputs()
+        self._presence: Presence | None = None
+        self._ground_presence: Presence | None = None
+        self._cmd_inbox: Inbox | None = None
+        self._gstatus_inbox: Inbox | None = None
+        self._coord_inbox: Inbox | None = None
+        self._nb_status: dict[int, Inbox] = {}
+
+    # ---------------------------------------------------------------- clock and logging
+    def now(self) -> float:
+        """Seconds: simulated time in simulation, else monotonic since start."""
+        if self._clock_us is not None:
+            t = self._clock_us()
+            if t is not None:
+                return t * 1e-6
+        return time.monotonic() - self._t0
+
+    def log(self, text: str) -> None:
+        """Print one event line and record it."""
+        self._print(f"[agent{self.vid} {self.now():7.1f}s] {text}")
+        self.record("event", text=text)
+
+    def record(self, kind: str, **data: object) -> None:
+        """Append one ``kind`` record with ``data`` to the run log (if there is one)."""
+        if self._record is not None:
+            self._record.write(json.dumps({"t": round(self.now(), 3), "wall": time.time(),
+                                           "kind": kind, **data}) + "\n")
+
+    @property
+    def vision_stats(self) -> dict[str, float]:
+        """A copy of the vision link's counters and timings."""
+        return self._vision_stats.snapshot()
+
+    @property
+    def ground_phase(self) -> str:
+        """The ground's mission phase from its newest status ("" before one)."""
+        return self._ground_phase
+
+    @property
+    def ground_active(self) -> tuple[int, ...]:
+        """The vehicles the ground's current gains were designed for."""
+        return self._ground_active
+
+    # ---------------------------------------------------------------- gains
+    def _make_controller(self, gains: GainsOffer) -> FormationController:
+        text, active = gains
+        return GainsController(text, active, self.vid, self.flight,
+                               gridlock=self.flight.gridlock)
+
+    def _fetch_gains(self) -> None:
+        """Query the ground's gains queryable (blocking; runs on a worker thread)."""
+        try:
+            for reply in self.transport.query(self.keys.gains(self.vid), timeout_s=3.0):
+                gr: GainsReply | None = decode_counted(reply.payload, "gains", self.rejects,
+                                                       GainsReply.decode)
+                if gr is None:
+                    continue
+                if gr.vehicle_id != self.vid:
+                    self.rejects.add("gains", "vehicle")
+                    continue
+                err = self.core.set_gains((gr.gains, gr.active), gr.gains_version)
+                ctrl = self.core.controller
+                if err or ctrl is None:
+                    self.log(f"gains v{gr.gains_version} refused: {err}")
+                else:
+                    self.log(f"gains v{gr.gains_version} installed: slot {ctrl.slot}, "
+                             f"neighbours {list(ctrl.neighbours)}")
+                    self._gains_wanted = False
+                break
+        except Exception as exc:  # ground not up yet, session closing, ...
+            self.record("gains_fetch_failed", error=f"{type(exc).__name__}: {exc}")
+        finally:
+            self._gains_fetching = False
+
+    # ---------------------------------------------------------------- inputs
+    def open_inputs(self) -> None:
+        """Presence token and watchers, ground command and status subscriptions."""
+        tr, k = self.transport, self.keys
+        tr.declare_token(k.alive_uav(self.vid))
+        self._presence = tr.watch_presence(k.alive_uav_all)
+        self._ground_presence = tr.watch_presence(k.alive_ground)
+        self._cmd_inbox = tr.subscribe(k.command, maxsize=64)
+        self._gstatus_inbox = tr.subscribe(k.ground_status, maxsize=16)
+        self._nb_status = {j: tr.subscribe(k.status(j), maxsize=4)
+                           for j in self.graph_neighbours}
+        self._coord_inbox = tr.subscribe(k.uav_all("coord"), maxsize=256)
+
+    def poll_commands(self) -> tuple[Command, ...]:
+        """The ground commands received since the last call that are for this vehicle."""
+        out = []
+        items = self._cmd_inbox.drain() if self._cmd_inbox is not None else []
+        for item in items:
+            msg: CommandMessage | None = decode_counted(item.payload, "cmd", self.rejects,
+                                                        CommandMessage.decode)
+            if msg is None:
+                continue
+            if msg.target not in (-1, self.vid):
+                continue
+            epoch = int(msg.args.get("epoch", 0))
+            out.append(Command(epoch, msg.sequence, msg.command,
+                               int(msg.args.get("gains_version", 0))))
+        return tuple(out)
+
+    def poll_ground_status(self) -> None:
+        """Take in the ground's status messages received since the last call (mission phase,
+        active set; a new gains version triggers a gains fetch)."""
+        items = self._gstatus_inbox.drain() if self._gstatus_inbox is not None else []
+        for item in items:
+            st: GroundStatus | None = decode_counted(item.payload, "ground_status",
+                                                     self.rejects, GroundStatus.decode)
+            if st is None:
+                continue
+            self._last_ground_status = self.now()
+            self._ground_phase = st.phase
+            self._ground_active = st.active
+            if st.gains_version != self.core.gains_version and self.vid in st.active:
+                self._gains_wanted = True
+
+    def _alive(self) -> frozenset[int]:
+        ids = set()
+        keys = self._presence.alive() if self._presence is not None else set()
+        for key in keys:
+            vid = FleetKeys.parse_trailing_id(key)
+            if vid is not None:
+                ids.add(vid)
+        return frozenset(ids)
+
+    def neighbours_now(self) -> tuple[int, ...]:
+        """Current sensing neighbours: the controller's (gridlock swaps change them), else
+        the mission graph's."""
+        ctrl = self.core.controller
+        return tuple(ctrl.neighbours) if ctrl is not None else tuple(self.graph_neighbours)
+
+    def _ensure_status_subscriptions(self) -> None:
+        """Follow slot swaps: subscribe to the status of a vehicle that became a neighbour,
+        unsubscribe from one that is no longer a neighbour."""
+        now = set(self.neighbours_now())
+        for j in now:
+            if j not in self._nb_status:
+                self._nb_status[j] = self.transport.subscribe(self.keys.status(j), maxsize=4)
+        for j in [j for j in self._nb_status if j not in now]:
+            self.transport.unsubscribe(self._nb_status.pop(j))
+
+    def decode_coord(self, items: list[Received]) -> tuple[CoordMessage, ...]:
+        """Decoded coordination messages of other vehicles from received ``items``; the
+        sender index must be the vehicle on the key (coordinator index k is vehicle
+        ``active[k]`` of the gains). Empty unless the controller resolves gridlock."""
+        ctrl = self.core.controller
+        if not items or ctrl is None or not ctrl.resolves_gridlock:
+            return ()
+        active = ctrl.active
+        out = []
+        for it in items:
+            msg: CoordMessage | None = decode_counted(it.payload, "coord", self.rejects,
+                                                      coord.decode)
+            if msg is None:
+                continue
+            parsed = FleetKeys.parse_uav_key(it.key)
+            if parsed is None:
+                self.rejects.add("coord", "key")
+                continue
+            vid = parsed[0]
+            if not 0 <= msg.sender < len(active) or active[msg.sender] != vid:
+                self.rejects.add("coord", "sender")
+                continue
+            if vid != self.vid:
+                out.append(msg)
+        return tuple(out)
+
+    def _coord_messages(self) -> tuple[CoordMessage, ...]:
+        items = self._coord_inbox.drain() if self._coord_inbox is not None else []
+        return self.decode_coord(items)
+
+    def _publish_coord(self, msgs: tuple[CoordMessage, ...]) -> None:
+        for m in msgs:
+            data = coord.encode(m)
+            self.transport.publish(self.keys.coord(self.vid), data)
+            self.link_counters.count_tx(len(data))
+
+    # ---------------------------------------------------------------- neighbours' status
+    def use_reciprocal(self, j: int, stamp_s: float, x_cm: int, y_cm: int, yaw_mrad: int,
+                       q_pm: int) -> None:
+        """Neighbour j's estimate of us (from its status: level-frame cm, relative yaw mrad,
+        quality ‰), inverted into our frame as a fix of j at ``stamp_s``: the two images
+        give the same relative pose to both ends, and pose estimation often succeeds only
+        one way (forward cameras: the one behind sees what the one ahead sees). With
+        ``psi = yaw_us - yaw_j`` as j measured it, j is at ``-rot2(-psi) p_us^j`` here. Used
+        only while our own vision estimate of j is older than :attr:`RECIPROCAL_AFTER_S`;
+        the same estimate repeated in the next status is fused once."""
+        if yaw_mrad == YAW_UNKNOWN_MRAD or j not in self.neighbours_now():
+            return
+        with self._fix_lock:
+            own = self._vision_fix_s.get(j)
+        if own is not None and stamp_s - own < self.RECIPROCAL_AFTER_S:
+            return
+        key = (x_cm, y_cm, yaw_mrad)
+        if self._last_recip.get(j) == key:
+            return  # the same estimate repeated in the next status: fuse it once
+        self._last_recip[j] = key
+        self._recip_seen_s[j] = stamp_s
+        psi = yaw_mrad * 1e-3
+        # invert with the filtered relative yaw when there is one (the raw one still goes
+        # into the filter with the fix)
+        filtered = self.core.filtered_relative_yaw(j)
+        psi_inv = -filtered if math.isfinite(filtered) else psi
+        p = -(rot2(-psi_inv) @ np.array([x_cm, y_cm], float)) * 0.01
+        self.push_fix(NeighbourFix(j, (float(p[0]), float(p[1])), stamp_s, q_pm * 1e-3 * 0.8,
+                                   -psi))
+        self._vision_stats.add("reciprocal")
+
+    def note_estimate_of_us(self, j: int, stamp_s: float) -> None:
+        """Neighbour j reported an estimate of this agent taken at ``stamp_s`` (our clock):
+        j is the end estimating this link (:meth:`estimates_link`)."""
+        self._recip_seen_s[j] = max(self._recip_seen_s.get(j, -1e9), stamp_s)
+
+    def estimates_link(self, j: int) -> bool:
+        """Whether this agent runs the pose estimate for neighbour j now (link work
+        sharing; see ``share_links``)."""
+        if not self.share_links or self.vid < j:
+            return True
+        seen = self._recip_seen_s.get(j)
+        return seen is None or self.now() - seen > self.SHARE_STALE_S
+
+    def _take_neighbour_velocities(self) -> tuple[tuple[int, float, float, float], ...]:
+        out, self._nb_vel = tuple(self._nb_vel), []
+        return out
+
+    def _take_close_calls(self) -> tuple[tuple[int, float, float], ...]:
+        out, self._close = tuple(self._close), []
+        return out
+
+    def _second_hop_inputs(self) -> tuple[NeighbourFix, ...]:
+        """Read the neighbours' status reports: their velocities, their estimates of us
+        (close calls, reciprocal fixes, link sharing) and agents seen by a neighbour but
+        not by us, placed from neighbour j's report of its own estimates (its level frame)
+        through our estimate of j and of j's relative yaw."""
+        out = []
+        now = self.now()
+        for j, inbox in self._nb_status.items():
+            items = inbox.drain()
+            if not items:
+                continue
+            rep: AgentReport | None = decode_counted(items[-1].payload, "status",
+                                                     self.rejects, AgentReport.decode)
+            if rep is None:
+                continue
+            if rep.sender != j:
+                self.rejects.add("status", "sender")
+                continue
+            # status published every 0.5 s: its velocity is on average ~0.25 s old
+            self._nb_vel.append((j, rep.velocity_cmps[0] * 0.01, rep.velocity_cmps[1] * 0.01,
+                                 now - 0.25))
+            for k, age_ms, q_pm, x_cm, y_cm, yaw_mrad in rep.neighbours:
+                if k == self.vid and age_ms <= 2000 and yaw_mrad != YAW_UNKNOWN_MRAD:
+                    self.note_estimate_of_us(j, now - age_ms * 1e-3)
+                if k == self.vid:
+                    stamp = now - age_ms * 1e-3
+                    self._close.append((j, math.hypot(x_cm, y_cm) * 0.01, stamp))
+                    self.use_reciprocal(j, stamp, x_cm, y_cm, yaw_mrad, q_pm)
+            fj = self.core.fix(j)
+            if fj is None or not math.isfinite(fj.relative_yaw_rad) or \
+                    now - fj.stamp_s > self.flight.estimate_max_age_s:
+                continue
+            for k, age_ms, _q, x_cm, y_cm, _yaw in rep.neighbours:
+                if k in (self.vid, j) or k in self.neighbours_now():
+                    continue
+                stamp = now - age_ms * 1e-3
+                p_j = self.core.carry(np.asarray(fj.position_m, float), fj.stamp_s, stamp)
+                p_k = p_j + rot2(fj.relative_yaw_rad) @ np.array([x_cm, y_cm]) * 0.01
+                out.append(NeighbourFix(k, (float(p_k[0]), float(p_k[1])), stamp, 0.5))
+        return tuple(out)
+
+    # ---------------------------------------------------------------- outputs
+    def _publish_status(self) -> None:
+        self._status_seq += 1
+        rep = build_report(
+            self.core.snapshot(), self._status_seq, int(time.time() * 1e6),
+            tx_bps=self.link_counters.tx_bps(), rx_bps=self.link_counters.rx_bps(),
+            rejects=self.rejects.total)
+        self.transport.publish(self.keys.status(self.vid), rep.encode())
+
+    def _publish_acks(self, acks: tuple[Ack, ...]) -> None:
+        for a in acks:
+            self._ack_seq += 1
+            msg = AckMessage(self.vid, self._ack_seq, int(time.time() * 1e6), a.seq, a.ok,
+                             a.reason)
+            self.transport.publish(self.keys.ack(self.vid), msg.encode())
+
+    # ---------------------------------------------------------------- vision thread
+    def vision_port(self) -> VisionPort:
+        """The interface the vision link gets to this shell (``agent.vision_link``)."""
+        return VisionPort(
+            mission=self.mission, vehicle_id=self.vid, keys=self.keys,
+            transport=self.transport, camera=self.camera, rejects=self.rejects,
+            counters=self.link_counters, stats=self._vision_stats, clock=self.now,
+            sim_time=self.sim_time, altitude_m=lambda: self.autopilot.telemetry().altitude_m,
+            neighbours_now=self.neighbours_now, estimates_link=self.estimates_link,
+            on_fix=self._on_vision_fix, record=self.record,
+            initial_neighbours=tuple(self.graph_neighbours),
+            drop_features=float(self.drop_features))
+
+    def _on_vision_fix(self, fix: NeighbourFix) -> None:
+        """A fix from the own vision: newest own stamp of that neighbour, then the core."""
+        with self._fix_lock:
+            j = fix.vehicle_id
+            self._vision_fix_s[j] = max(self._vision_fix_s.get(j, -1e9), fix.stamp_s)
+        self.push_fix(fix)
+
+    def _vision_loop(self) -> None:
+        t0 = time.perf_counter()
+        try:
+            link = VisionLink(self.vision_port())
+            link.warm_up()
+        except Exception as exc:  # cannot see: cannot fly formation; end the agent loudly
+            self.log(f"vision pipeline failed to start: {type(exc).__name__}: {exc}")
+            self.exit_code = 3
+            self._stop.set()
+            return
+        self.vision_ready = True
+        self.log(f"vision ready (warm-up {time.perf_counter() - t0:.1f} s)")
+        while not self._stop.is_set():
+            try:
+                busy = link.step()
+            except Exception as exc:  # keep the agent flying; the failure is logged
+                self.log(f"vision step failed: {type(exc).__name__}: {exc}")
+                busy = False
+            if not busy:
+                self._stop.wait(0.02)
+
+    def push_fix(self, fix: NeighbourFix) -> None:
+        """Queue a neighbour fix for the core's next tick (any thread)."""
+        with self._fix_lock:
+            self._fixes.append(fix)
+
+    def take_fixes(self) -> tuple[NeighbourFix, ...]:
+        """The fixes queued since the last call, oldest first."""
+        with self._fix_lock:
+            out, self._fixes = tuple(self._fixes), []
+        return out
+
+    # ---------------------------------------------------------------- main loop
+    async def run(self, max_runtime_s: float | None = None) -> int:
+        """Connect, run the control loop until the mission is over, :meth:`stop` or
+        ``max_runtime_s``; returns the exit code (3: the vision pipeline failed)."""
+        self.open_inputs()
+        self.log(f"connecting to the autopilot on {self.autopilot.url}")
+        while not self._stop.is_set():
+            try:
+                await self.autopilot.connect(timeout_s=10.0)
+                break
+            except TimeoutError as exc:
+                self.log(f"{exc}; retrying")
+        vision = threading.Thread(target=self._vision_loop, name="vision", daemon=True)
+        if self.camera is not None:
+            vision.start()
+        period = 1.0 / self.flight.control_rate_hz
+        speed = float(self.mission.sim.speed_factor or 1.0)
+        if self.sim_time and speed > 0:
+            period /= speed  # the control rate is in simulated time (slowed sim: fewer ticks)
+        next_tick = time.monotonic()
+        last_status = -1e9
+        landed_done_since: float | None = None
+        try:
+            while not self._stop.is_set():
+                next_tick += period
+                t = self.now()
+                self.poll_ground_status()
+                if self._gains_wanted and not self._gains_fetching:
+                    self._gains_fetching = True
+                    threading.Thread(target=self._fetch_gains, daemon=True).start()
+                ground_alive = self._ground_presence is not None and \
+                    bool(self._ground_presence.alive()) and \
+                    t - self._last_ground_status < 3.0
+                inp = AgentInputs(t_s=t, telemetry=self.autopilot.telemetry(),
+                                  fixes=self.take_fixes(), alive=self._alive(),
+                                  ground_alive=ground_alive, commands=self.poll_commands(),
+                                  vision_ready=self.vision_ready or self.camera is None,
+                                  second_hop=self._second_hop_inputs(),
+                                  close_calls=self._take_close_calls(),
+                                  neighbour_velocities=self._take_neighbour_velocities(),
+                                  coord=self._coord_messages())
+                out = self.core.step(inp)
+                for e in out.events:
+                    self.log(e)
+                for fx in self.core.accepted:
+                    self.record("est", j=fx.vehicle_id, stamp_us=round(fx.stamp_s * 1e6),
+                                x=round(fx.position_m[0], 3), y=round(fx.position_m[1], 3))
+                self._publish_acks(out.acks)
+                if out.coord:
+                    self._publish_coord(out.coord)
+                self._ensure_status_subscriptions()
+                await self.autopilot.apply(out.setpoint)
+                if t - last_status >= 0.5:
+                    last_status = t
+                    self._publish_status()
+                    snap = self.core.snapshot()
+                    self.record("status", phase=snap.phase, failsafes=list(snap.failsafes),
+                                err=None if math.isnan(snap.local_error) else snap.local_error,
+                                alt=snap.altitude_m, vision=self.vision_stats,
+                                outliers=self.core.outliers_total, slot=snap.slot,
+                                rejects=self.rejects.snapshot())
+                if self.core.phase == AgentPhase.LANDED and self._ground_phase in (
+                        MissionPhase.DONE, MissionPhase.ABORTED):
+                    landed_done_since = landed_done_since or t
+                    if t - landed_done_since > 2.0:
+                        self.log("mission over: exiting")
+                        break
+                if max_runtime_s is not None and t > max_runtime_s:
+                    break
+                await asyncio.sleep(max(0.0, next_tick - time.monotonic()))
+                if time.monotonic() - next_tick > 1.0:
+                    next_tick = time.monotonic()  # fell far behind: do not burst
+        finally:
+            self._stop.set()
+            if vision.is_alive():
+                vision.join(timeout=3.0)
+            await self.autopilot.close()
+            if self._record is not None:
+                self._record.close()
+                self._record = None
+        return self.exit_code
+
+    def stop(self) -> None:
+        """Ask the control loop (and the vision thread) to end."""
+        self._stop.set()

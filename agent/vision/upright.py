@@ -1,0 +1,271 @@
+"""The gravity-aware (upright) model of the neighbour pose: a 3-point minimal solver inside
+RANSAC, and a refinement over yaw, tilt and translation direction with IMU priors.
+
+With both views rotated to their horizontal frames by the IMUs' roll/pitch (frames as in
+:mod:`agent.vision.view`), the relative rotation is a yaw about gravity up to the IMUs'
+errors, so three matches fix a pose (instead of five): the solver still finds the right
+matches when only a few of them are (forests, low texture), and the refinement keeps the
+tilt near what the IMUs say where a free 5-point rotation is poorly conditioned (few
+matches on near-planar ground, or distant ground seen by a forward camera).
+
+Relative pose convention ``X_cam_j = R X_cam_i + t`` (``t`` unit); rays ``(N, 3)``
+(:func:`agent.vision.epipolar.rays`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from agent.vision import ransac_kernels as kernels
+from agent.vision.view import ViewInfo
+
+
+def upright_ransac(m: np.ndarray, n: np.ndarray, own: ViewInfo, nbr: ViewInfo,
+                   threshold_px: float, *, iterations: int = 300,
+                   rng: np.random.Generator | None = None) -> np.ndarray | None:
+    """Gravity-aware 3-point RANSAC (known vertical in both views): inlier mask or None.
+    See :func:`upright_ransac_model` (which also returns the model)."""
+    res = upright_ransac_model(m, n, own, nbr, threshold_px, iterations=iterations, rng=rng)
+    return None if res is None else res[0]
+
+
+def upright_ransac_model(m: np.ndarray, n: np.ndarray, own: ViewInfo, nbr: ViewInfo,
+                         threshold_px: float, *, iterations: int = 300,
+                         rng: np.random.Generator | None = None
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Gravity-aware 3-point RANSAC (known vertical in both views): ``(inlier mask (N,),
+    R (3, 3), unit t (3,))`` in the estimator's convention (``X_cam_j = R X_cam_i + t``,
+    the sign of ``t`` fixed by cheirality of the inliers), or None.
+
+    With both views rotated to their horizontal frames (IMU roll/pitch), the relative
+    rotation is a yaw ``theta`` and the epipolar constraint reads
+    ``t . (Rz(theta) u_k x v_k) = 0``. Three matches give ``det[c_1 c_2 c_3](theta) = 0``,
+    a degree-6 polynomial in ``tan(theta / 2)``; each real root fixes ``t`` from two of
+    them. Needs far fewer clean samples than a 5-point solver, so it still finds the
+    inliers when only a few of the matches are right (forests, low texture).
+    """
+    rng = rng or np.random.default_rng(0)
+    N = len(m)
+    if N < 5:
+        return None
+    Ai, Aj = own.R_H_cam(), nbr.R_H_cam()
+    u = m @ Ai.T
+    v = n @ Aj.T
+    a = np.column_stack([u[:, 0], u[:, 1], np.zeros(N)])
+    b = np.column_stack([-u[:, 1], u[:, 0], np.zeros(N)])
+    e = np.column_stack([np.zeros(N), np.zeros(N), u[:, 2]])
+    A = np.cross(a, v)
+    B = np.cross(b, v)
+    C = np.cross(e, v)
+    # c_k(s) (1 + s^2) = s^2 (C - A) + s (2 B) + (A + C)
+    q2, q1, q0 = C - A, 2.0 * B, A + C
+    samples = np.argpartition(rng.random((iterations, N)), 3, axis=1)[:, :3]  # distinct
+    svals = np.linspace(-1.5, 1.5, 7)
+    f = float(own.K[0, 0])
+    # det of the 3 columns at the 7 sample values of s, all samples at once
+    cols = (svals[None, :, None, None] ** 2 * q2[samples][:, None]
+            + svals[None, :, None, None] * q1[samples][:, None] + q0[samples][:, None])
+    dets = np.linalg.det(cols)  # (iterations, 7)
+    V = np.vander(svals, 7)
+    coefs = np.linalg.solve(V, dets.T).T  # (iterations, 7) highest power first
+    # real roots of all sextics at once: eigenvalues of their companion matrices (rows with
+    # a vanishing leading coefficient, i.e. a lower degree, go through np.roots)
+    scale = np.max(np.abs(coefs), axis=1)
+    full = np.abs(coefs[:, 0]) > 1e-10 * np.maximum(scale, 1e-300)
+    thetas, owners = [], []
+    if full.any():
+        cf = coefs[full]
+        comp = np.zeros((len(cf), 6, 6))
+        comp[:, 0, :] = -cf[:, 1:] / cf[:, :1]
+        comp[:, np.arange(1, 6), np.arange(5)] = 1.0
+        roots = np.linalg.eigvals(comp)  # (F, 6)
+        real = np.abs(roots.imag) < 1e-6
+        rows = np.broadcast_to(np.flatnonzero(full)[:, None], roots.shape)
+        thetas.extend(2.0 * np.arctan(roots.real[real]))
+        owners.extend(rows[real])
+    for it in np.flatnonzero(~full):
+        r = np.roots(coefs[it])
+        for sr in r[np.abs(r.imag) < 1e-6].real:
+            thetas.append(2.0 * math.atan(sr))
+            owners.append(it)
+    if not thetas:
+        return None
+    th = np.asarray(thetas, float)
+    ow = np.asarray(owners, int)
+    c, s_ = np.cos(th), np.sin(th)
+    Qs = np.zeros((len(th), 3, 3))
+    Qs[:, 0, 0], Qs[:, 0, 1], Qs[:, 1, 0], Qs[:, 1, 1], Qs[:, 2, 2] = c, -s_, s_, c, 1.0
+    k0, k1 = samples[ow, 0], samples[ow, 1]
+    ck0 = np.cross(np.einsum("hij,hj->hi", Qs, u[k0]), v[k0])
+    ck1 = np.cross(np.einsum("hij,hj->hi", Qs, u[k1]), v[k1])
+    t = np.cross(ck0, ck1)
+    tn = np.linalg.norm(t, axis=1)
+    good = tn > 1e-12
+    if not good.any():
+        return None
+    Qs, t = Qs[good], t[good] / tn[good, None]
+    # batch Sampson errors in the horizontal frames' rays (same geometry as the cameras')
+    tx = np.zeros((len(t), 3, 3))
+    tx[:, 0, 1], tx[:, 0, 2], tx[:, 1, 2] = -t[:, 2], t[:, 1], -t[:, 0]
+    tx[:, 1, 0], tx[:, 2, 0], tx[:, 2, 1] = t[:, 2], -t[:, 1], t[:, 0]
+    E_h = tx @ Qs  # (H, 3, 3) in level coordinates: v^T E_h u = 0
+    E = Aj.T @ E_h @ Ai  # camera frames: Aj^T E_h Ai
+    Em = np.matmul(m, E.transpose(0, 2, 1))  # (H, N, 3): E m
+    Etn = np.matmul(n, E)  # (H, N, 3): E^T n
+    num = np.sum(Em * n, axis=2)
+    den = Em[..., 0] ** 2 + Em[..., 1] ** 2 + Etn[..., 0] ** 2 + Etn[..., 1] ** 2
+    err = np.abs(num) / np.sqrt(np.maximum(den, 1e-30)) * f
+    # cheirality: an inlier counts only in front of both cameras (for t or -t); on
+    # near-planar ground a wrong yaw root can fit the epipolar constraint as well (as many
+    # epipolar inliers, all with depths of opposite signs: checked on every hypothesis)
+    inl = err < threshold_px
+    a_h = np.matmul(u, Qs.transpose(0, 2, 1))  # (H, N, 3): Q u
+    aa = np.sum(a_h * a_h, axis=2)
+    vv = np.sum(v * v, axis=1)[None, :]
+    av = np.sum(a_h * v, axis=2)
+    at = np.sum(a_h * t[:, None, :], axis=2)
+    vt = (v @ t.T).T
+    det = aa * vv - av * av
+    det = np.where(np.abs(det) > 1e-15, det, np.nan)
+    lam = (av * vt - at * vv) / det
+    mu = (aa * vt - av * at) / det
+    pos = inl & (lam > 0) & (mu > 0)
+    neg = inl & (lam < 0) & (mu < 0)
+    cp, cn = pos.sum(axis=1), neg.sum(axis=1)
+    counts = np.maximum(cp, cn)
+    k = int(np.argmax(counts))
+    best_count = int(counts[k])
+    if best_count < 6:
+        return None
+    flip = bool(cn[k] > cp[k])
+    best_mask = neg[k] if flip else pos[k]
+    R = Aj.T @ Qs[k] @ Ai  # X_Hj = Q X_Hi + t_h  ->  X_cj = Aj^T Q Ai X_ci + Aj^T t_h
+    t_c = Aj.T @ (-t[k] if flip else t[k])
+    return best_mask, R, t_c
+
+
+def _rz(a: float) -> np.ndarray:
+    """``(3, 3)`` rotation by ``a`` (rad) about z (a yaw in a horizontal frame)."""
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+@dataclass(frozen=True)
+class UprightRefinement:
+    """Result of :func:`upright_refine`: ``R`` (3, 3), unit ``t`` (3,) in the estimator's
+    convention (``X_cam_j = R X_cam_i + t``), ``inliers`` ``(N,)`` bool of the last stage,
+    ``sigma_px`` robust residual spread (px) of those inliers, ``direction_sigma_rad`` the
+    1-sigma angular uncertainty of the neighbour's direction from the Gauss-Newton
+    covariance (residuals scaled by ``sigma_px``, priors included)."""
+
+    R: np.ndarray
+    t: np.ndarray
+    inliers: np.ndarray
+    sigma_px: float
+    direction_sigma_rad: float = math.nan
+
+
+def upright_refine(m: np.ndarray, n: np.ndarray, own: ViewInfo, nbr: ViewInfo,
+                   R: np.ndarray, t: np.ndarray, *, scale_m: float,
+                   thresholds_px: tuple[float, ...] = (1.0, 0.7, 0.5, 0.4),
+                   sigma_tilt_rad: float = math.radians(0.3),
+                   sigma_vertical_m: tuple[float, float] = (0.15, 0.05),
+                   iterations: int = 8) -> UprightRefinement | None:
+    """Gravity-aware refinement of a relative pose over yaw, tilt and translation direction.
+
+    Parameters: the relative rotation of the two horizontal frames ``Q = R_Hj_Hi`` as yaw
+    times a small tilt, the tilt with an IMU prior of ``sigma_tilt_rad`` per axis (both
+    vehicles' roll/pitch errors combined), and the neighbour's unit direction in ``H_i``
+    (azimuth, elevation) with a prior on its vertical part: the neighbour is
+    ``alt_i - alt_j`` (+ the unknown terrain difference between the two nadirs) below,
+    ``sigma = hypot(sigma_vertical_m[0], sigma_vertical_m[1] * scale_m)`` metres, divided
+    by the current baseline estimate ``scale_m`` (m). Gauss-Newton/LM on the signed Sampson
+    errors of the matches within each of the decreasing ``thresholds_px`` in turn (the
+    inlier set is re-selected from the refined model at each stage; a stage's threshold is
+    never below 2.5 robust sigmas of the previous stage's residuals, so noisier images keep
+    their inliers), which removes the few wrong matches near the epipolar lines that a
+    far-looking camera's flat cost valley is so sensitive to. Rays ``m``, ``n`` ``(N, 3)``
+    (cam i / cam j). None when a stage keeps fewer than 6 matches.
+    """
+    Ai, Aj = own.R_H_cam(), nbr.R_H_cam()
+    f = float(own.K[0, 0])
+    Q0 = Aj @ R @ Ai.T
+    p0 = -Q0.T @ (Aj @ t)
+    p0 = p0 / np.linalg.norm(p0)
+    psi0 = math.atan2(Q0[1, 0], Q0[0, 0])
+    T0 = _rz(-psi0) @ Q0
+    x = np.array([psi0, 0.0, 0.0, math.atan2(p0[1], p0[0]),
+                  math.asin(float(np.clip(p0[2], -1.0, 1.0)))])
+    s = max(scale_m, 1e-3) if math.isfinite(scale_m) else 10.0
+    z0 = (own.altitude_m - nbr.altitude_m) / s
+    sz = math.hypot(sigma_vertical_m[0], sigma_vertical_m[1] * s) / s
+
+    def pose_of(xv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Parameters ``(5,)`` -> (Q = R_Hj_Hi (3, 3), unit neighbour direction p in H_i)."""
+        a, b = xv[1], xv[2]
+        th = math.hypot(a, b)
+        Kx = np.array([[0.0, 0.0, b], [0.0, 0.0, -a], [-b, a, 0.0]])
+        tilt = np.eye(3) + (math.sin(th) / th * Kx + (1.0 - math.cos(th)) / th**2 * (Kx @ Kx)
+                            if th > 1e-12 else Kx)
+        cb = math.cos(xv[4])
+        p = np.array([cb * math.cos(xv[3]), cb * math.sin(xv[3]), math.sin(xv[4])])
+        return _rz(xv[0]) @ tilt @ T0, p
+
+    T0c = np.ascontiguousarray(T0, np.float64)
+    Aic = np.ascontiguousarray(Ai, np.float64)
+    Ajc = np.ascontiguousarray(Aj, np.float64)
+    m = np.ascontiguousarray(m, np.float64)
+    n = np.ascontiguousarray(n, np.float64)
+
+    def residuals(X: np.ndarray, mm: np.ndarray, nn: np.ndarray, sig: float) -> np.ndarray:
+        """``(H, N + 3)``: Sampson errors in units of ``sig`` px, then the three priors."""
+        return kernels.upright_residuals(np.ascontiguousarray(X, np.float64), T0c, Aic, Ajc,
+                                         mm, nn, f / sig, sigma_tilt_rad, z0, sz)
+
+    steps = np.array([1e-6, 1e-6, 1e-6, 1e-6, 1e-6])
+    inl = np.zeros(len(m), dtype=bool)
+    sig = spread = 0.0
+    for thr in thresholds_px:
+        err = np.abs(residuals(x[None], m, n, 1.0)[0, : len(m)])  # px
+        inl = err < max(thr, 2.5 * spread)
+        if inl.sum() < 6:
+            return None
+        mm, nn = m[inl], n[inl]
+        spread = 1.4826 * float(np.median(err[inl]))
+        sig = max(spread, 0.3 * thr, 1e-3)
+        lam = 1e-3
+        r = residuals(x[None], mm, nn, sig)[0]
+        cost = float(r @ r)
+        for _ in range(iterations):
+            X = np.vstack([x, x + np.diag(steps)])
+            rr = residuals(X, mm, nn, sig)
+            J = (rr[1:] - rr[0]).T / steps  # (N + 3, 5)
+            g = J.T @ rr[0]
+            A = J.T @ J
+            improved, gain = False, 0.0
+            for _ in range(4):
+                dx = np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), -g)
+                r_new = residuals((x + dx)[None], mm, nn, sig)[0]
+                c_new = float(r_new @ r_new)
+                if c_new < cost:
+                    gain = cost - c_new
+                    x, cost, lam, improved = x + dx, c_new, lam * 0.3, True
+                    break
+                lam *= 10.0
+            if not improved or gain < 1e-6 * cost or np.max(np.abs(dx)) < 1e-9:
+                break
+    Q, p = pose_of(x)
+    R_new = Aj.T @ Q @ Ai
+    t_new = -(Aj.T @ (Q @ p))
+    X = np.vstack([x, x + np.diag(steps)])
+    rr = residuals(X, m[inl], n[inl], max(spread, 1e-3))
+    J = (rr[1:] - rr[0]).T / steps
+    try:
+        cov = np.linalg.inv(J.T @ J)
+        sd = math.sqrt(max(cov[3, 3] * math.cos(x[4]) ** 2 + cov[4, 4], 0.0))
+    except np.linalg.LinAlgError:
+        sd = math.nan
+    return UprightRefinement(R_new, t_new / np.linalg.norm(t_new), inl, sig, sd)

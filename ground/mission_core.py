@@ -1,0 +1,437 @@
+"""The ground station's mission state machine: pure (time passed in, no I/O).
+
+:class:`MissionCore` watches which agents are alive and what their reports say, issues
+mission commands (takeoff, start, hold, land, abort) and resends each until every
+participating agent acknowledged it, decides convergence from the agents' own estimates
+(the ground station has no ground truth), and asks for a gain redesign when a participant
+is lost in flight. The Zenoh shell around it is ``ground.station.GroundStation``.
+
+Convergence criterion. With ``GroundConfig.shape`` set (the shell sets it from the mission),
+the ground assembles the team's formation from the agents' reported relative estimates
+(:func:`team_formation_error`: headings from the reported relative yaws, positions by least
+squares over every reported edge) and applies the *same* metric
+(``protocol.formation.formation_error``) and threshold the evaluation applies to the truth;
+converged when its median over the hold window is below the threshold while every
+participant flies formation with the current gains. Without a shape (or without enough
+estimates) it falls back to each agent's own local error figure (every agent's median below
+the threshold), which is stricter: a neighbourhood is smaller than the team, so the same
+estimate noise is a larger fraction of it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from protocol.formation import formation_error
+from protocol.geometry import wrap_pi
+from protocol.messages import AgentPhase, CommandName, MissionPhase
+
+
+@dataclass(frozen=True)
+class AgentView:
+    """What the ground knows about one agent, from its latest report
+    (``protocol.messages.AgentReport``) received at ``seen_s`` (the core's clock, s)."""
+
+    phase: AgentPhase
+    local_error: float  # the agent's own neighbourhood formation error; NaN when unknown
+    failsafes: tuple[str, ...] = ()
+    gains_version: int = 0
+    altitude_m: float = float("nan")
+    seen_s: float = 0.0
+    #: the agent's estimates ``(id, age_s, quality, x_m, y_m, relative_yaw_rad)`` in its
+    #: level frame (x forward, y right); relative yaw NaN when unknown
+    neighbours: tuple[tuple[int, float, float, float, float, float], ...] = ()
+    slot: int = -1  # formation slot the agent flies (gridlock swaps change it); -1 unknown
+
+
+def team_formation_error(views: Mapping[int, AgentView], shape: ArrayLike,
+                         ids: tuple[int, ...], max_age_s: float = 3.0) -> float:
+    """The team's formation error (``protocol.formation``) estimated from the agents'
+    relative estimates only (no positions, no truth). NaN when the estimates do not connect
+    ``ids``.
+
+    ``shape``: ``(n, >= 2)`` desired positions (metres, the mission's right-handed x-y
+    frame), indexed by vehicle id. Headings: ``yaw_j - yaw_i`` per reported edge (relative
+    yaw), least squares on a tree start (``ids[0]`` at 0). Positions:
+    ``p_j - p_i = R(yaw_i) q_ij`` (level -> a common NED-like frame) for every reported
+    ``q_ij`` fresher than ``max_age_s`` (s), weighted by its quality, least squares with
+    ``p[ids[0]] = 0``. The error is then ``protocol.formation.formation_error`` of the
+    positions (as ENU x-y) against ``shape`` rows ``ids`` -- the figure the evaluation
+    computes from the truth.
+    """
+    ids = tuple(ids)
+    idx = {v: k for k, v in enumerate(ids)}
+    n = len(ids)
+    if n < 3:
+        return float("nan")
+    edges = []  # (i, j, q(2,), psi, w)
+    for i in ids:
+        v = views.get(i)
+        if v is None:
+            continue
+        for j, age, qual, x, y, psi in v.neighbours:
+            if j in idx and j != i and age <= max_age_s and math.isfinite(x) and \
+                    math.isfinite(y):
+                edges.append((idx[i], idx[j], np.array([x, y], float), psi, max(qual, 0.05)))
+    # headings: BFS tree over edges with a relative yaw, then one least-squares polish
+    yaw = np.full(n, np.nan)
+    yaw[0] = 0.0
+    yaw_edges = [(a, b, psi, w) for a, b, _, psi, w in edges if math.isfinite(psi)]
+    for _ in range(n):
+        for a, b, psi, _w in yaw_edges:
+            if math.isfinite(yaw[a]) and not math.isfinite(yaw[b]):
+                yaw[b] = yaw[a] + psi
+            elif math.isfinite(yaw[b]) and not math.isfinite(yaw[a]):
+                yaw[a] = yaw[b] - psi
+    if not np.all(np.isfinite(yaw)):
+        return float("nan")
+    if len(yaw_edges) >= n - 1:
+        A = np.zeros((len(yaw_edges) + 1, n))
+        r = np.zeros(len(yaw_edges) + 1)
+        for k, (a, b, psi, w) in enumerate(yaw_edges):
+            A[k, a], A[k, b] = -w, w
+            r[k] = w * wrap_pi(psi - (yaw[b] - yaw[a]))
+        A[-1, 0] = 1.0
+        yaw = yaw + np.linalg.lstsq(A, r, rcond=None)[0]
+    # positions
+    if len(edges) < n - 1:
+        return float("nan")
+    A = np.zeros((2 * len(edges) + 2, 2 * n))
+    r = np.zeros(2 * len(edges) + 2)
+    for k, (a, b, q, _psi, w) in enumerate(edges):
+        c, s_ = math.cos(yaw[a]), math.sin(yaw[a])
+        d = np.array([c * q[0] - s_ * q[1], s_ * q[0] + c * q[1]])
+        for ax in (0, 1):
+            A[2 * k + ax, 2 * b + ax], A[2 * k + ax, 2 * a + ax] = w, -w
+            r[2 * k + ax] = w * d[ax]
+    A[-2, 0] = A[-1, 1] = 1.0
+    sol, _, rank, _ = np.linalg.lstsq(A, r, rcond=None)
+    if rank < 2 * n:
+        return float("nan")
+    p_ned = sol.reshape(n, 2)
+    xy_enu = p_ned[:, ::-1]  # (north, east) -> (east, north)
+    return float(formation_error(xy_enu, np.asarray(shape, float)[list(ids), :2]))
+
+
+@dataclass(frozen=True)
+class OutCommand:
+    """A command the shell must send: sequence number, name, target vehicle (-1: all)."""
+
+    seq: int
+    name: CommandName
+    target: int = -1
+
+
+@dataclass
+class _Pending:
+    """A command still waiting for acks from ``waiting`` (first and last sent at, s)."""
+
+    cmd: OutCommand
+    waiting: set[int]
+    sent_s: float
+    first_s: float
+    acks: dict[int, tuple[bool, str]] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class GroundOutput:
+    """What one :meth:`MissionCore.step` asks of the shell: commands to send (new ones and
+    resends), human-readable events to log, and a gain redesign for a reduced team."""
+
+    commands: tuple[OutCommand, ...] = ()
+    events: tuple[str, ...] = ()
+    redesign_for: tuple[int, ...] | None = None  # ask the shell for gains for these ids
+
+
+@dataclass
+class GroundConfig:
+    """Mission thresholds and timeouts; every time is in seconds of the core's clock (the
+    shell runs on wall time and divides the mission's simulated times by the speed
+    factor). ``converge_error`` is a formation error (``protocol.formation``)."""
+
+    converge_error: float = 0.05
+    converge_hold_s: float = 3.0
+    hold_after_converged_s: float = 5.0
+    formation_timeout_s: float = 120.0
+    takeoff_timeout_s: float = 90.0
+    landing_timeout_s: float = 90.0
+    resend_s: float = 1.0
+    ack_timeout_s: float = 15.0
+    report_timeout_s: float = 5.0
+    auto_start: bool = True
+    reform_on_loss: bool = False  # redesign gains for the rest (>= 3) instead of holding
+    #: desired formation ``(n, 2)``: enables the team criterion (module docstring)
+    shape: ArrayLike | None = None
+    estimate_max_age_s: float = 5.0  # reported estimates older than this (s) are not used
+
+
+class MissionCore:
+    """Mission state machine of the ground station (pure: time passed in)."""
+
+    def __init__(self, n: int, config: GroundConfig | None = None) -> None:
+        self.n = int(n)
+        self.cfg = config or GroundConfig()
+        self.phase = MissionPhase.WAIT_AGENTS
+        self.active: tuple[int, ...] = tuple(range(self.n))
+        self.gains_version = 0
+        self.seq = 0
+        self.pending: list[_Pending] = []
+        self.converged = False
+        self.converged_at_s: float | None = None
+        self.altitude_at_s: float | None = None
+        self.success = False
+        self.result = ""
+        self.lost: set[int] = set()
+        self._phase_since = 0.0
+        self._below_since: float | None = None
+        self._err_hist: dict[int, list[tuple[float, float]]] = {}
+        self._team_hist: list[tuple[float, float]] = []
+        self.team_error = float("nan")  # the team criterion's latest figure
+        self._start_requested = self.cfg.auto_start
+        self._redesign_pending = False
+        self._t = 0.0
+
+    # ---------------------------------------------------------------- gains
+    def gains_ready(self, version: int, active: tuple[int, ...]) -> list[str]:
+        """The shell designed (or loaded) gains ``version`` for ``active``."""
+        self.gains_version = int(version)
+        self.active = tuple(sorted(active))
+        self._redesign_pending = False
+        ev = [f"gains v{version} ready for {list(self.active)}"]
+        return ev
+
+    def gains_failed(self, reason: str) -> list[str]:
+        """The shell could not design gains; the agents keep what they fly."""
+        self._redesign_pending = False
+        return [f"gain redesign failed: {reason}; agents keep holding"]
+
+    # ---------------------------------------------------------------- helpers
+    def _goto(self, phase: MissionPhase, t: float, events: list[str], why: str = "") -> None:
+        if phase != self.phase:
+            events.append(f"mission {self.phase.value} -> {phase.value}"
+                          + (f" ({why})" if why else ""))
+            self.phase = phase
+            self._phase_since = t
+
+    def _issue(self, name: CommandName, t: float, out: list[OutCommand],
+               alive: frozenset[int]) -> None:
+        self.seq += 1
+        cmd = OutCommand(self.seq, name)
+        waiting = {i for i in self.active if i in alive}
+        # a newer command supersedes older pending ones
+        self.pending = [p for p in self.pending if p.cmd.name == CommandName.PING]
+        self.pending.append(_Pending(cmd, waiting, t, t))
+        out.append(cmd)
+
+    def _all(self, views: Mapping[int, AgentView], pred: Callable[[AgentView], bool]
+             ) -> bool:
+        ids = [i for i in self.active if i not in self.lost]
+        return bool(ids) and all(i in views and pred(views[i]) for i in ids)
+
+    # ---------------------------------------------------------------- tick
+    def step(self, t: float, alive: frozenset[int], views: Mapping[int, AgentView],
+             acks: tuple[tuple[int, int, bool, str], ...] = (),
+             operator: tuple[str, ...] = ()) -> GroundOutput:
+        """One tick. ``acks``: (vehicle, command seq, ok, reason); ``operator``: commands
+        typed by the operator (start, hold, land, abort)."""
+        self._t = t
+        events: list[str] = []
+        out: list[OutCommand] = []
+        redesign: tuple[int, ...] | None = None
+
+        # acks
+        for vid, seq, ok, reason in acks:
+            for p in self.pending:
+                if p.cmd.seq == seq and vid in p.waiting:
+                    p.waiting.discard(vid)
+                    p.acks[vid] = (ok, reason)
+                    events.append(f"ack {p.cmd.name} #{seq} from {vid}: "
+                                  f"{'ok' if ok else 'refused'}" + (f" ({reason})" if reason
+                                                                     else ""))
+        # resend / expire
+        keep = []
+        for p in self.pending:
+            p.waiting &= set(alive)
+            if not p.waiting:
+                continue
+            if t - p.first_s > self.cfg.ack_timeout_s:
+                events.append(f"command {p.cmd.name} #{p.cmd.seq}: no ack from "
+                              f"{sorted(p.waiting)}")
+                continue
+            if t - p.sent_s >= self.cfg.resend_s:
+                p.sent_s = t
+                out.append(p.cmd)
+            keep.append(p)
+        self.pending = keep
+
+        airborne = self.phase in (MissionPhase.TAKEOFF, MissionPhase.FORMATION,
+                                  MissionPhase.HOLD)
+        # participants lost
+        hold_for_loss = False
+        for i in self.active:
+            if i not in alive and i not in self.lost and self.phase != MissionPhase.WAIT_AGENTS:
+                self.lost.add(i)
+                events.append(f"vehicle {i} lost")
+                rest = tuple(j for j in self.active if j not in self.lost)
+                if airborne and self.cfg.reform_on_loss and len(rest) >= 3:
+                    redesign = rest
+                    self._redesign_pending = True
+                elif airborne:
+                    hold_for_loss = True
+
+        # operator
+        for op in operator:
+            op = op.strip().lower()
+            if op == CommandName.START:
+                self._start_requested = True
+                events.append("operator: start")
+            elif op == CommandName.HOLD and self.phase == MissionPhase.FORMATION:
+                self._issue(CommandName.HOLD, t, out, alive)
+                self._goto(MissionPhase.HOLD, t, events, "operator hold")
+                self.result = "held by operator"
+            elif op == CommandName.LAND and self.phase not in (MissionPhase.DONE,
+                                                                MissionPhase.ABORTED):
+                self._issue(CommandName.LAND, t, out, alive)
+                self._goto(MissionPhase.LANDING, t, events, "operator land")
+                self.result = self.result or "landed by operator"
+            elif op == CommandName.ABORT:
+                self._issue(CommandName.ABORT, t, out, alive)
+                self.result = "aborted by operator"
+                self._goto(MissionPhase.ABORTED if self.phase == MissionPhase.WAIT_AGENTS
+                           else MissionPhase.LANDING, t, events, "operator abort")
+            elif op:
+                events.append(f"operator: unknown command {op!r} (start, hold, land, abort)")
+
+        if hold_for_loss and self.phase in (MissionPhase.TAKEOFF, MissionPhase.FORMATION):
+            # no re-formation: everybody holds where it is (the lost vehicle's autopilot
+            # holds too), then the mission lands
+            self._issue(CommandName.HOLD, t, out, alive)
+            self.result = f"vehicle {sorted(self.lost)} lost: held, then landed"
+            self._goto(MissionPhase.HOLD, t, events, "vehicle lost")
+        ph = self.phase
+        cfg = self.cfg
+        if ph == MissionPhase.WAIT_AGENTS:
+            ready = (len(alive & set(range(self.n))) == self.n and self.gains_version > 0
+                     and self._all(views, lambda v: v.phase == AgentPhase.READY
+                                   and v.gains_version == self.gains_version))
+            if ready and self._start_requested:
+                self._issue(CommandName.TAKEOFF, t, out, alive)
+                self._goto(MissionPhase.TAKEOFF, t, events, "all agents ready")
+        elif ph == MissionPhase.TAKEOFF:
+            if self._all(views, lambda v: v.phase in (AgentPhase.HOVER, AgentPhase.FORMATION)):
+                self.altitude_at_s = t
+                self._issue(CommandName.START, t, out, alive)
+                self._goto(MissionPhase.FORMATION, t, events, "all at altitude")
+            elif t - self._phase_since > cfg.takeoff_timeout_s:
+                self._issue(CommandName.LAND, t, out, alive)
+                self.result = "takeoff timeout"
+                self._goto(MissionPhase.LANDING, t, events, "takeoff timeout")
+        elif ph == MissionPhase.FORMATION:
+            if self._redesign_pending:
+                self._below_since = None
+            elif redesign is None and self._needs_restart(views):
+                # new gains are out: agents that hover after a loss start again
+                self._issue(CommandName.START, t, out, alive)
+                events.append(f"restart formation with gains v{self.gains_version}")
+            # Each agent's own error figure is noisy (it comes from its vision estimates):
+            # converged when, for every participant, the median of the figures it reported
+            # over the last converge_hold_s is below the threshold (>= 2 reports, all in
+            # formation with the current gains).
+            hold = cfg.converge_hold_s
+            for i, v in views.items():
+                hist = self._err_hist.setdefault(i, [])
+                if not hist or hist[-1][0] != v.seen_s:
+                    ok_v = v.phase == AgentPhase.FORMATION and v.gains_version == self.gains_version
+                    hist.append((v.seen_s, v.local_error if ok_v else math.inf))
+                while hist and hist[0][0] < t - hold:
+                    hist.pop(0)
+
+            def settled(i: int) -> bool:
+                errs = [e for ts, e in self._err_hist.get(i, []) if ts >= t - hold]
+                if len(errs) < 2 or t - views[i].seen_s > cfg.report_timeout_s:
+                    return False
+                errs = [e if math.isfinite(e) else math.inf for e in errs]
+                return float(np.median(errs)) <= cfg.converge_error
+
+            ids = [i for i in self.active if i not in self.lost]
+            started = t - self._phase_since >= hold
+            team_ok = self._team_settled(t, views, ids)
+            if (not self._redesign_pending and ids and started
+                    and (team_ok if team_ok is not None else
+                         all(i in views and settled(i) for i in ids))):
+                self.converged = True
+                self.converged_at_s = t - hold
+                self._issue(CommandName.HOLD, t, out, alive)
+                self._goto(MissionPhase.HOLD, t, events, "converged")
+            if self.phase == MissionPhase.FORMATION and \
+                    t - self._phase_since > cfg.formation_timeout_s:
+                self._issue(CommandName.LAND, t, out, alive)
+                self.result = "formation timeout"
+                self._goto(MissionPhase.LANDING, t, events, "formation timeout")
+        elif ph == MissionPhase.HOLD:
+            if t - self._phase_since >= cfg.hold_after_converged_s:
+                self._issue(CommandName.LAND, t, out, alive)
+                self._goto(MissionPhase.LANDING, t, events, "hold done")
+        elif ph == MissionPhase.LANDING:
+            down = all(i not in alive or (i in views and views[i].phase in (AgentPhase.LANDED,
+                                                                     AgentPhase.READY))
+                       for i in self.active)
+            if down or t - self._phase_since > cfg.landing_timeout_s:
+                self.success = self.converged and not self.result.startswith(
+                    ("aborted", "vehicle"))
+                if not self.result:
+                    self.result = "converged" if self.converged else "not converged"
+                self._goto(MissionPhase.DONE, t, events,
+                           "all landed" if down else "landing timeout")
+        return GroundOutput(tuple(out), tuple(events), redesign)
+
+    def _team_settled(self, t: float, views: Mapping[int, AgentView], ids: list[int]
+                      ) -> bool | None:
+        """Team criterion (module docstring): None when it does not apply (no shape, or the
+        estimates do not connect the team), else whether it is met at ``t``."""
+        cfg = self.cfg
+        if cfg.shape is None or len(ids) < 3:
+            return None
+        hist = self._team_hist
+        flying = all(i in views and views[i].phase == AgentPhase.FORMATION
+                     and views[i].gains_version == self.gains_version
+                     and t - views[i].seen_s <= cfg.report_timeout_s for i in ids)
+        # the slot each agent reports it flies (gridlock swaps permute them): its shape row
+        shape = np.array(cfg.shape, float)
+        act = self.active
+        for i in ids:
+            s_i = views[i].slot if i in views else -1
+            if 0 <= s_i < len(act) and 0 <= i < len(shape):
+                shape[i] = np.asarray(cfg.shape, float)[act[s_i]]
+        e = team_formation_error(views, shape, tuple(ids), cfg.estimate_max_age_s)
+        self.team_error = e
+        hist.append((t, e if flying and math.isfinite(e) else math.inf))
+        while hist and hist[0][0] < t - cfg.converge_hold_s:
+            hist.pop(0)
+        if not math.isfinite(e) and not flying:
+            return False
+        if not math.isfinite(e):
+            return None
+        if len(hist) < 2 or hist[-1][0] - hist[0][0] < 0.5 * cfg.converge_hold_s:
+            return False
+        return bool(flying and float(np.median([h[1] for h in hist])) <= cfg.converge_error)
+
+    def _needs_restart(self, views: Mapping[int, AgentView]) -> bool:
+        """After a redesign, agents hover until told to start again with the new gains."""
+        if self.gains_version <= 1 or any(p.cmd.name == CommandName.START for p in self.pending):
+            return False
+        ids = [i for i in self.active if i not in self.lost]
+        return any(i in views and views[i].phase == AgentPhase.HOVER
+                   and views[i].gains_version == self.gains_version for i in ids)
+
+    @property
+    def finished(self) -> bool:
+        """The mission is over (done or aborted)."""
+        return self.phase in (MissionPhase.DONE, MissionPhase.ABORTED)
+
+
