@@ -52,9 +52,12 @@ layers: $(STAMP)
 typecheck: $(STAMP)
 	$(BIN)/mypy $(PACKAGES)
 
+#: the benchmark scripts with a --quick mode (bench/ also holds their library modules)
+BENCHES := relpose formation sim featurelink wire missions
+
 bench-quick: $(STAMP)
 	mkdir -p out
-	for b in bench/*.py; do $(BIN)/python $$b --quick --json out/$$(basename $$b .py).json || exit 1; done
+	for b in $(BENCHES); do $(BIN)/python bench/$$b.py --quick --json out/$$b.json || exit 1; done
 
 clean:
 	rm -rf $(VENV) out .pytest_cache .ruff_cache .mypy_cache

@@ -31,6 +31,7 @@ from agent.control.gridlock import (
 )
 from agent.control.law import formation_control
 from protocol import coord
+from protocol.formation import formation_errors
 from protocol.gains_file import GainDesign
 
 CONTROLLERS = ("no_avoidance", "paper_rule", "resolved")
@@ -80,22 +81,6 @@ class SimResult:
     swaps: np.ndarray
     final_error: np.ndarray
     extra: dict = field(default_factory=dict)
-
-
-def similarity_error(q: np.ndarray, shape: np.ndarray) -> np.ndarray:
-    """The formation error of :func:`protocol.formation.formation_error` (RMS residual of
-    the best similarity fit of the desired ``(n, 2)`` shape to the measured ``q``, divided by
-    the RMS size of ``q`` about its centroid; 0 = exact, 1 when the points coincide),
-    vectorised over the leading axes of ``q`` ``(..., n, 2)`` for the batched simulator:
-    ``sqrt(1 - |<q, shape>|^2 / (|q|^2 |shape|^2))`` on the centred complex points."""
-    z = q[..., 0] + 1j * q[..., 1]
-    s = shape[:, 0] + 1j * shape[:, 1]
-    zc = z - z.mean(axis=-1, keepdims=True)
-    sc = s - s.mean()
-    num = np.abs(np.sum(np.conj(zc) * sc, axis=-1)) ** 2
-    den = np.sum(np.abs(zc) ** 2, axis=-1) * np.sum(np.abs(sc) ** 2)
-    ratio = np.where(den > 1e-300, num / np.maximum(den, 1e-300), 0.0)
-    return np.sqrt(np.clip(1.0 - ratio, 0.0, 1.0))
 
 
 def random_starts(rng: np.random.Generator, batch: int, n: int, box_m: float,
@@ -257,7 +242,7 @@ def simulate(design: GainDesign, starts: np.ndarray, params: SimParams,
         # Formation error in slot order.
         order = np.argsort(slot, axis=1)
         zs = np.take_along_axis(z, order, axis=1)
-        err = np.where(live, similarity_error(np.stack([zs.real, zs.imag], -1), shape), err)
+        err = np.where(live, formation_errors(np.stack([zs.real, zs.imag], -1), shape), err)
         ok = err < p.conv_error
         hold = np.where(ok, hold + 1, 0)
         newly = live & (hold >= hold_steps) & np.isnan(t_conv)
@@ -343,7 +328,7 @@ def simulate_agents(design: GainDesign, start: np.ndarray, params: SimParams, se
         q = q + v * p.dt_s
         slots = np.array(coords[0].slots)
         order = np.argsort(slots)
-        err = float(similarity_error(q[order], design.shape))
+        err = float(formation_errors(q[order], design.shape))
         hold = hold + 1 if err < p.conv_error else 0
         if hold >= int(round(p.conv_hold_s / p.dt_s)):
             t_conv = (k + 2 - hold) * p.dt_s

@@ -11,27 +11,38 @@ right-handed horizontal frame of consistent handedness with the shape.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
+
+
+def formation_errors(xy: np.ndarray, shape: np.ndarray) -> np.ndarray:
+    """Formation error (module docstring) of measured horizontal positions ``(..., k, 2)``
+    against the desired ``(k, 2)``, vectorised over the leading axes: returns ``(...)``.
+    NaN where a position is not finite or the desired points coincide; 1.0 where the
+    measured points coincide."""
+    xy = np.asarray(xy, float)[..., :2]
+    shape = np.asarray(shape, float)[:, :2]
+    if xy.shape[-2] != len(shape):
+        raise ValueError(f"{xy.shape[-2]} measured points for {len(shape)} desired ones")
+    z = xy[..., 0] + 1j * xy[..., 1]
+    w = shape[:, 0] + 1j * shape[:, 1]
+    wc = w - w.mean()
+    ww = float(np.sum(np.abs(wc) ** 2))
+    if len(shape) < 2 or ww <= 0.0:
+        return np.full(z.shape[:-1], np.nan)
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        zc = z - z.mean(axis=-1, keepdims=True)
+        a = np.sum(np.conj(wc) * zc, axis=-1, keepdims=True) / ww
+        zs = np.sqrt(np.mean(np.abs(zc) ** 2, axis=-1))
+        resid = np.sqrt(np.mean(np.abs(zc - a * wc) ** 2, axis=-1))
+        err = np.where(zs < 1e-9, 1.0, resid / np.where(zs < 1e-9, 1.0, zs))
+    return np.where(np.all(np.isfinite(z), axis=-1), err, np.nan)
 
 
 def formation_error(xy: np.ndarray, shape: np.ndarray) -> float:
     """Formation error (module docstring) of ``(k, 2)`` measured horizontal positions
     against ``(k, 2)`` desired ones (metres, or any common unit). NaN when a position is not
     finite, fewer than 2 points are given, or the desired points coincide."""
-    xy = np.asarray(xy, float)[:, :2]
-    shape = np.asarray(shape, float)[:, :2]
-    if len(xy) < 2 or len(xy) != len(shape) or not np.all(np.isfinite(xy)):
+    xy = np.asarray(xy, float)
+    if xy.ndim != 2 or len(xy) < 2 or len(xy) != len(shape):
         return float("nan")
-    z = xy[:, 0] + 1j * xy[:, 1]
-    w = shape[:, 0] + 1j * shape[:, 1]
-    zc, wc = z - z.mean(), w - w.mean()
-    ww = float(np.vdot(wc, wc).real)
-    if ww <= 0.0:
-        return float("nan")
-    zs = math.sqrt(float(np.mean(np.abs(zc) ** 2)))
-    if zs < 1e-9:
-        return 1.0
-    a = np.vdot(wc, zc) / ww
-    return float(math.sqrt(float(np.mean(np.abs(zc - a * wc) ** 2))) / zs)
+    return float(formation_errors(xy, shape))

@@ -132,11 +132,17 @@ class FleetKeys:
             return None
 
     @staticmethod
+    def stream_of(key: str) -> str:
+        """The last chunk of a key (``features``, ``status``, ``cmd``, ...): what selects a
+        stream's QoS and default faults."""
+        return key.rsplit("/", 1)[-1]
+
+    @staticmethod
     def parse_trailing_id(key: str) -> int | None:
         """The vehicle id that ends a per-vehicle key (``.../alive/uav/<id>``,
         ``.../ground/gains/<id>``), or None when the last chunk is not a non-negative
         integer."""
-        last = key.rsplit("/", 1)[-1]
+        last = FleetKeys.stream_of(key)
         if not last.isdigit():
             return None
         return int(last)

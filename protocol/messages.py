@@ -363,19 +363,15 @@ MESSAGE_TYPES: dict[int, Callable[[Any], Any]] = {
 }
 
 
+@guarded
 def decode(data: Any) -> Message:
     """Decode any known message type by its type code; raises :class:`DecodeError` only."""
-    try:
-        code = peek_type(data)
-        decoder = MESSAGE_TYPES.get(code)
-        if decoder is None:
-            raise DecodeError("wrong_type", f"unknown type code {code}")
-        result: Message = decoder(data)
-        return result
-    except DecodeError:
-        raise
-    except Exception as exc:  # defensive: a decoder must never leak another error type
-        raise DecodeError("internal", f"{type(exc).__name__}: {exc}") from None
+    code = peek_type(data)
+    decoder = MESSAGE_TYPES.get(code)
+    if decoder is None:
+        raise DecodeError("wrong_type", f"unknown type code {code}")
+    result: Message = decoder(data)
+    return result
 
 
 def decode_counted(data: Any, stream: str, counter: RejectCounter,

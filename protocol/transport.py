@@ -28,6 +28,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
+from protocol.keys import FleetKeys
 from protocol.zenoh_config import ZenohSettings, open_session
 
 
@@ -57,7 +58,7 @@ STREAM_QOS: dict[str, QoS] = {
 
 
 def qos_for_key(key: str) -> QoS:
-    return STREAM_QOS.get(key.rsplit("/", 1)[-1], QoS())
+    return STREAM_QOS.get(FleetKeys.stream_of(key), QoS())
 
 
 @dataclass(frozen=True)
@@ -287,7 +288,7 @@ class ZenohTransport:
     def _fault_for(self, key: str, explicit: FaultSpec | None) -> FaultSpec | None:
         if explicit is not None:
             return explicit
-        return self._faults.get(key) or self._faults.get(key.rsplit("/", 1)[-1])
+        return self._faults.get(key) or self._faults.get(FleetKeys.stream_of(key))
 
     def subscribe(self, key: str, *, maxsize: int = 64,
                   faults: FaultSpec | None = None) -> Inbox:

@@ -23,10 +23,8 @@ from protocol.transport import Received
 
 
 @pytest.fixture(scope="module")
-def grid9():
-    f = load_mission("grid9").formation
-    shape = np.array(f.shape, dtype=float)
-    return shape, dumps_gains(design_gains(shape, f.adjacency())).encode()
+def grid9(grid9_design):
+    return np.asarray(grid9_design.shape, float), dumps_gains(grid9_design).encode()
 
 
 class Team:

@@ -3,7 +3,6 @@ status and feature frames are rejected and counted; valid ones still get through
 
 from __future__ import annotations
 
-import socket
 import time
 
 import numpy as np
@@ -13,43 +12,35 @@ from protocol.feature_frame import FeatureFrame
 from protocol.messages import Command, GroundStatus
 from protocol.mission import load_mission
 from protocol.transport import ZenohTransport
-from protocol.zenoh_config import ZenohSettings
 
 
-def test_agent_inputs_survive_rogue_peer() -> None:
+def test_agent_inputs_survive_rogue_peer(zenoh_pair: tuple[ZenohTransport, ZenohTransport]
+                                         ) -> None:
     m = load_mission("triangle3")
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    agent_tr = ZenohTransport(ZenohSettings(listen=(f"tcp/127.0.0.1:{port}",)))
-    rogue = ZenohTransport(ZenohSettings(connect=(f"tcp/127.0.0.1:{port}",)))
-    try:
-        shell = AgentShell(m, 0, agent_tr, autopilot=None, camera=None)
-        shell.open_inputs()
-        time.sleep(0.5)
-        k = shell.keys
-        rng = np.random.default_rng(0)
-        good_cmd = Command(65535, 7, 1, "takeoff", -1, {"epoch": 3.0}).encode()
-        good_status = GroundStatus(3, 1, 1, "takeoff", 1, (0, 1, 2)).encode()
-        junk = [b"", b"\xc1", b"\x93\x03\x01", bytes(rng.integers(0, 256, 300, dtype=np.uint8)),
-                good_cmd[:-2], good_status + b"\x00", FeatureFrame.__name__.encode()]
-        for j in junk:
-            rogue.publish(k.command, j)
-            rogue.publish(k.ground_status, j)
-        rogue.publish(k.command, Command(65535, 8, 1, "takeoff", 5).encode())  # not for us
-        rogue.publish(k.command, good_cmd)
-        rogue.publish(k.ground_status, good_status)
-        deadline = time.time() + 5
-        cmds: list = []
-        while time.time() < deadline and (not cmds or shell.ground_phase != "takeoff"):
-            cmds += shell.poll_commands()
-            shell.poll_ground_status()
-            time.sleep(0.05)
-        assert [c.name for c in cmds] == ["takeoff"] and cmds[0].epoch == 3
-        assert shell.ground_phase == "takeoff" and shell.ground_active == (0, 1, 2)
-        rej = shell.rejects.snapshot()
-        assert sum(v for key, v in rej.items() if key.startswith("cmd/")) == len(junk)
-        assert sum(v for key, v in rej.items() if key.startswith("ground_status/")) == len(junk)
-    finally:
-        rogue.close()
-        agent_tr.close()
+    agent_tr, rogue = zenoh_pair
+    shell = AgentShell(m, 0, agent_tr, autopilot=None, camera=None)
+    shell.open_inputs()
+    time.sleep(0.5)
+    k = shell.keys
+    rng = np.random.default_rng(0)
+    good_cmd = Command(65535, 7, 1, "takeoff", -1, {"epoch": 3.0}).encode()
+    good_status = GroundStatus(3, 1, 1, "takeoff", 1, (0, 1, 2)).encode()
+    junk = [b"", b"\xc1", b"\x93\x03\x01", bytes(rng.integers(0, 256, 300, dtype=np.uint8)),
+            good_cmd[:-2], good_status + b"\x00", FeatureFrame.__name__.encode()]
+    for j in junk:
+        rogue.publish(k.command, j)
+        rogue.publish(k.ground_status, j)
+    rogue.publish(k.command, Command(65535, 8, 1, "takeoff", 5).encode())  # not for us
+    rogue.publish(k.command, good_cmd)
+    rogue.publish(k.ground_status, good_status)
+    deadline = time.time() + 5
+    cmds: list = []
+    while time.time() < deadline and (not cmds or shell.ground_phase != "takeoff"):
+        cmds += shell.poll_commands()
+        shell.poll_ground_status()
+        time.sleep(0.05)
+    assert [c.name for c in cmds] == ["takeoff"] and cmds[0].epoch == 3
+    assert shell.ground_phase == "takeoff" and shell.ground_active == (0, 1, 2)
+    rej = shell.rejects.snapshot()
+    assert sum(v for key, v in rej.items() if key.startswith("cmd/")) == len(junk)
+    assert sum(v for key, v in rej.items() if key.startswith("ground_status/")) == len(junk)

@@ -3,7 +3,6 @@ Zenoh (loopback), decode, match, neighbour pose -> NeighbourFix vs ground truth.
 
 from __future__ import annotations
 
-import socket
 import time
 
 import numpy as np
@@ -15,7 +14,6 @@ from deploy.report import true_relative_level
 from protocol.camera import Frame
 from protocol.mission import load_mission
 from protocol.transport import ZenohTransport
-from protocol.zenoh_config import ZenohSettings
 from sim_bridge.render import camera_pose_from_vehicle, create_renderer
 from sim_bridge.world import World
 
@@ -41,7 +39,8 @@ class OneShotCamera:
         return f
 
 
-def test_vision_link_estimates_neighbour_from_rendered_frames() -> None:
+def test_vision_link_estimates_neighbour_from_rendered_frames(
+        zenoh_pair: tuple[ZenohTransport, ZenohTransport]) -> None:
     m = load_mission("triangle3")
     world = World(m.sim.world_seed)
     renderer = create_renderer(world, "auto")
@@ -52,11 +51,7 @@ def test_vision_link_estimates_neighbour_from_rendered_frames() -> None:
         return Frame(vid, 0, stamp, renderer.render(cp, R, K, 320, 240), K, 0.02, -0.01, yaw,
                      90.0)
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    ta = ZenohTransport(ZenohSettings(listen=(f"tcp/127.0.0.1:{port}",)))
-    tb = ZenohTransport(ZenohSettings(connect=(f"tcp/127.0.0.1:{port}",)))
+    ta, tb = zenoh_pair
     try:
         ca, cb = OneShotCamera(), OneShotCamera()
         sa = AgentShell(m, 0, ta, HoverAutopilot(20.0), ca)
@@ -99,6 +94,4 @@ def test_vision_link_estimates_neighbour_from_rendered_frames() -> None:
             time.sleep(0.05)
         assert sb.rejects.total >= 1
     finally:
-        ta.close()
-        tb.close()
         renderer.close()

@@ -13,18 +13,12 @@ from agent.control.law import formation_control, saturate
 from bench.sim2d import (
     SimParams,
     random_starts,
-    similarity_error,
     simulate,
     simulate_agents,
 )
 from ground.gains import complete_graph, design_gains
+from protocol.formation import formation_errors
 from protocol.mission import load_mission
-
-
-@pytest.fixture(scope="module")
-def grid9():
-    f = load_mission("grid9").formation
-    return design_gains(np.array(f.shape, dtype=float), f.adjacency())
 
 
 @pytest.fixture(scope="module")
@@ -40,12 +34,12 @@ def _rot(a: float) -> np.ndarray:
 # --------------------------------------------------------------------------- control law
 
 
-def test_control_is_invariant_to_each_agents_heading(grid9) -> None:
+def test_control_is_invariant_to_each_agents_heading(grid9_design) -> None:
     rng = np.random.default_rng(0)
     q = rng.uniform(0, 10, (9, 2))
-    world = (grid9.A @ q.reshape(-1)).reshape(9, 2)  # u_i = sum_j A_ij (q_j - q_i)
+    world = (grid9_design.A @ q.reshape(-1)).reshape(9, 2)  # u_i = sum_j A_ij (q_j - q_i)
     for i in range(9):
-        g = grid9.agent_gains(i)
+        g = grid9_design.agent_gains(i)
         for yaw in rng.uniform(-np.pi, np.pi, 5):
             R = _rot(yaw)  # agent frame -> world
             local = {j: R.T @ (q[j] - q[i]) for j in g.neighbours}
@@ -69,8 +63,8 @@ def test_3d_control_is_invariant_to_heading_about_up() -> None:
         assert np.allclose(R @ u, world[i], atol=1e-9)
 
 
-def test_law_inputs_array_dict_missing_and_errors(grid9) -> None:
-    g = grid9.agent_gains(0)
+def test_law_inputs_array_dict_missing_and_errors(grid9_design) -> None:
+    g = grid9_design.agent_gains(0)
     rel = np.array([[6.0, 0.0], [0.0, 6.0], [6.0, 6.0]])
     as_dict = dict(zip(g.neighbours, rel, strict=True))
     assert np.allclose(formation_control(rel, g), formation_control(as_dict, g))
@@ -99,7 +93,7 @@ def test_saturation_keeps_direction() -> None:
     assert np.allclose(s[0], [0.6, 0.8]) and np.allclose(s[1], u[1])
 
 
-@pytest.mark.parametrize("name", ["tri", "grid9"])
+@pytest.mark.parametrize("name", ["tri", "grid9_design"])
 def test_converges_under_rotated_and_scaled_controls(name, request) -> None:
     """Forced per-agent rotations up to 85 deg and scale errors in [0.5, 2]: all converge."""
     design = request.getfixturevalue(name)
@@ -110,18 +104,18 @@ def test_converges_under_rotated_and_scaled_controls(name, request) -> None:
     assert res.converged.all(), res.final_error[~res.converged]
 
 
-def test_rotations_beyond_90_degrees_can_fail(grid9) -> None:
+def test_rotations_beyond_90_degrees_can_fail(grid9_design) -> None:
     starts = random_starts(np.random.default_rng(8), 40, 9, 10.0, 1.0)
     p = SimParams(controller="no_avoidance", scale_gain=0.0, gain=0.5, dt_s=0.05,
                   rotation_max_rad=math.radians(150), scale_err=(0.5, 2.0), t_max_s=60.0)
-    assert simulate(grid9, starts, p, seed=1).converged.mean() < 0.9
+    assert simulate(grid9_design, starts, p, seed=1).converged.mean() < 0.9
 
 
 def test_similarity_error_is_scale_and_rotation_free() -> None:
     s = np.array([[0.0, 0.0], [6.0, 0.0], [3.0, 5.0], [1.0, 1.0]])
     q = 0.2 * s @ _rot(2.0).T + np.array([5.0, -3.0])
-    assert similarity_error(q, s) < 1e-6  # sqrt(1 - cos^2) of rounding
-    assert similarity_error(q[[1, 0, 2, 3]], s) > 0.1
+    assert formation_errors(q, s) < 1e-6  # sqrt(1 - cos^2) of rounding
+    assert formation_errors(q[[1, 0, 2, 3]], s) > 0.1
 
 
 # --------------------------------------------------------------------------- avoidance
@@ -198,10 +192,10 @@ def test_avoidance_bad_input() -> None:
 # --------------------------------------------------------------------------- gridlock
 
 
-def test_swap_cost_is_the_exact_change_of_V(grid9) -> None:
+def test_swap_cost_is_the_exact_change_of_V(grid9_design) -> None:
     rng = np.random.default_rng(5)
-    Ac, abar = slot_matrices(grid9)
-    A = grid9.A
+    Ac, abar = slot_matrices(grid9_design)
+    A = grid9_design.A
     for _ in range(20):
         q = rng.uniform(0, 10, (9, 2))
         slots = rng.permutation(9)  # agent -> slot
@@ -236,12 +230,12 @@ def test_mutual_best_pairs_are_disjoint() -> None:
                 assert part[j] == i and dv[i, j] < -0.1 and cand[i, j]
 
 
-def test_concurrent_swaps_do_not_interfere_and_lower_V(grid9) -> None:
+def test_concurrent_swaps_do_not_interfere_and_lower_V(grid9_design) -> None:
     from agent.control.gridlock import non_interfering
 
     rng = np.random.default_rng(9)
-    Ac, abar = slot_matrices(grid9)
-    A, adj = grid9.A, grid9.adjacency
+    Ac, abar = slot_matrices(grid9_design)
+    A, adj = grid9_design.A, grid9_design.adjacency
     went = 0
     for _ in range(100):
         q = rng.uniform(0, 10, (9, 2))
@@ -295,13 +289,13 @@ def _gridlock_case(design):
     return starts[idx[:2]]
 
 
-def test_constructed_gridlock_is_broken_by_slot_swaps(grid9) -> None:
-    cases = _gridlock_case(grid9)
+def test_constructed_gridlock_is_broken_by_slot_swaps(grid9_design) -> None:
+    cases = _gridlock_case(grid9_design)
     for k, start in enumerate(cases):
-        paper = simulate_agents(grid9, start, SimParams(controller="paper_rule", t_max_s=40),
+        paper = simulate_agents(grid9_design, start, SimParams(controller="paper_rule", t_max_s=40),
                                 seed=k)
         assert not paper["converged"]
-        fixed = simulate_agents(grid9, start, SimParams(controller="resolved", t_max_s=60),
+        fixed = simulate_agents(grid9_design, start, SimParams(controller="resolved", t_max_s=60),
                                 seed=k)
         assert fixed["converged"] and fixed["consistent"], fixed
         assert fixed["swaps"] > 0
@@ -317,9 +311,9 @@ def test_head_on_pair_does_not_collide(tri) -> None:
         assert out["min_separation_m"] > 0.5
 
 
-def test_resolved_beats_paper_rule_on_grid9(grid9) -> None:
+def test_resolved_beats_paper_rule_on_grid9(grid9_design) -> None:
     starts = random_starts(np.random.default_rng(21), 80, 9, 10.0, 1.0)
-    res = {c: simulate(grid9, starts, SimParams(controller=c, t_max_s=80.0), seed=3)
+    res = {c: simulate(grid9_design, starts, SimParams(controller=c, t_max_s=80.0), seed=3)
            for c in ("no_avoidance", "paper_rule", "resolved")}
     assert res["resolved"].success.all()
     assert not res["resolved"].collision.any()
@@ -328,8 +322,8 @@ def test_resolved_beats_paper_rule_on_grid9(grid9) -> None:
     assert res["resolved"].min_separation_m.min() > 0.5
 
 
-def test_sim_rejects_bad_arguments(grid9, tri) -> None:
+def test_sim_rejects_bad_arguments(grid9_design, tri) -> None:
     with pytest.raises(ValueError, match="controller"):
-        simulate(grid9, np.zeros((1, 9, 2)), SimParams(controller="magic"))
+        simulate(grid9_design, np.zeros((1, 9, 2)), SimParams(controller="magic"))
     with pytest.raises(ValueError, match="agents"):
-        simulate(grid9, np.zeros((1, 3, 2)), SimParams())
+        simulate(grid9_design, np.zeros((1, 3, 2)), SimParams())

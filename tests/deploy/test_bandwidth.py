@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import socket
 import threading
 import time
 
@@ -82,16 +81,10 @@ def test_budget_violations_counted() -> None:
     assert rep["links"]["uav1->uav2"]["total"]["budget_violations"] == 3
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def test_profiler_cli_attached_to_real_peers(tmp_path) -> None:
+def test_profiler_cli_attached_to_real_peers(tmp_path, free_port) -> None:
     """A publisher peer at the mission's vehicle-0 endpoint; `swarmsight bandwidth` attaches
     as a peer (listen on the profiler endpoint) and counts exactly what was sent."""
-    base = _free_port()
+    base = free_port()
     doc = yaml.safe_load(resolve_mission_path("triangle3").read_text())
     doc["network"]["listen_base"] = f"tcp/127.0.0.1:{base}"
     doc["fleet"] = "bwtest"

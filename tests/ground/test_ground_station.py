@@ -3,7 +3,6 @@ peers (two sessions, explicit endpoints, multicast scouting off)."""
 
 from __future__ import annotations
 
-import socket
 import time
 
 import numpy as np
@@ -28,14 +27,8 @@ from protocol.transport import Received, ZenohTransport
 from protocol.zenoh_config import ZenohSettings, open_session
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture()
-def pair(tmp_path):
+def pair(tmp_path, free_port):
     mission = load_mission("triangle3")
     port = free_port()
     gs = ZenohSettings(listen=(f"tcp/127.0.0.1:{port}",))

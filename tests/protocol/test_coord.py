@@ -10,21 +10,13 @@ import numpy as np
 import pytest
 
 from agent.control.gridlock import SwapCoordinator
-from ground.gains import design_gains
 from protocol import coord
 from protocol.coord import SlotClaim, SwapBid, SwapPropose
 from protocol.envelope import WIRE_VERSION, MessageType
 from protocol.errors import DecodeError
-from protocol.mission import load_mission
 
 BID, PROPOSE, CLAIM = MessageType.SWAP_BID, MessageType.SWAP_PROPOSE, MessageType.SLOT_CLAIM
 V = WIRE_VERSION
-
-
-@pytest.fixture(scope="module")
-def grid9():
-    f = load_mission("grid9").formation
-    return design_gains(np.array(f.shape, dtype=float), f.adjacency())
 
 
 def test_round_trip_and_size() -> None:
@@ -96,14 +88,14 @@ def _exchange(coords, msgs):
             c.on_message(decoded)
 
 
-def test_two_agents_agree_on_a_beneficial_swap(grid9) -> None:
+def test_two_agents_agree_on_a_beneficial_swap(grid9_design) -> None:
     # Agents 0 and 8 sit in each other's corners; everyone else is in place.
-    shape = grid9.shape
+    shape = grid9_design.shape
     q = shape.copy()
     q[0], q[8] = shape[8] + [0.5, 0.0], shape[0] + [-0.5, 0.0]
-    coords = [SwapCoordinator(agent_id=i, slots=list(range(9)), design=grid9, range_m=30.0)
+    coords = [SwapCoordinator(agent_id=i, slots=list(range(9)), design=grid9_design, range_m=30.0)
               for i in range(9)]
-    A = grid9.A
+    A = grid9_design.A
     u = (A @ q.reshape(-1)).reshape(9, 2)  # headings all zero: local frame = world
     bids = []
     for i, c in enumerate(coords):
@@ -120,7 +112,7 @@ def test_two_agents_agree_on_a_beneficial_swap(grid9) -> None:
     for c in coords:
         assert c.slots == [8, 1, 2, 3, 4, 5, 6, 7, 0]
     assert coords[0].slot == 8 and coords[0].neighbour_agents() == tuple(
-        coords[0].agent_in_slot(s) for s in grid9.neighbours(8))
+        coords[0].agent_in_slot(s) for s in grid9_design.neighbours(8))
     # Nothing more to gain next round (the team is at the formation): no proposals.
     u2 = np.zeros((9, 2))
     bids = [c.make_bid(1.0, u2[i], {j: q[j] - q[i] for j in range(9) if j != i})
@@ -129,9 +121,9 @@ def test_two_agents_agree_on_a_beneficial_swap(grid9) -> None:
     assert all(c.make_proposal().partner == -1 for c in coords)
 
 
-def test_rounds_are_numbered_from_the_shared_clock(grid9) -> None:
-    a = SwapCoordinator(agent_id=0, slots=list(range(9)), design=grid9)
-    b = SwapCoordinator(agent_id=8, slots=list(range(9)), design=grid9)
+def test_rounds_are_numbered_from_the_shared_clock(grid9_design) -> None:
+    a = SwapCoordinator(agent_id=0, slots=list(range(9)), design=grid9_design)
+    b = SwapCoordinator(agent_id=8, slots=list(range(9)), design=grid9_design)
     bid_a = a.make_bid(10.05, np.zeros(2), {8: np.array([1.0, 0.0])})
     bid_b = b.make_bid(10.31, np.zeros(2), {0: np.array([-1.0, 0.0])})  # joined later
     assert bid_a.round == bid_b.round == 10
@@ -139,8 +131,8 @@ def test_rounds_are_numbered_from_the_shared_clock(grid9) -> None:
     assert a.make_bid(11.0, np.zeros(2), {}).round == 11
 
 
-def test_coordinator_ignores_stale_and_foreign_messages(grid9) -> None:
-    c = SwapCoordinator(agent_id=0, slots=list(range(9)), design=grid9)
+def test_coordinator_ignores_stale_and_foreign_messages(grid9_design) -> None:
+    c = SwapCoordinator(agent_id=0, slots=list(range(9)), design=grid9_design)
     c.on_message(SlotClaim(sender=3, epoch=2, slot=5))
     assert c.slots[3] == 5 and c.slots[5] == 3
     c.on_message(SlotClaim(sender=3, epoch=1, slot=7))  # older epoch: ignored
@@ -152,4 +144,4 @@ def test_coordinator_ignores_stale_and_foreign_messages(grid9) -> None:
     assert c.make_proposal() is None
     assert c.make_claim() is None
     with pytest.raises(ValueError, match="permutation"):
-        SwapCoordinator(agent_id=0, slots=[0, 0, 1, 2, 3, 4, 5, 6, 7], design=grid9)
+        SwapCoordinator(agent_id=0, slots=[0, 0, 1, 2, 3, 4, 5, 6, 7], design=grid9_design)

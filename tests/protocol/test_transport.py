@@ -3,7 +3,6 @@ publish/subscribe under the budget, faults, liveliness, unsubscribe and queries.
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 
@@ -15,28 +14,14 @@ from protocol.budget import FeatureRatePlanner, TokenBucket, wire_bytes
 from protocol.feature_frame import FeatureFrame
 from protocol.keys import FleetKeys
 from protocol.messages import Ack, GainsReply
-from protocol.transport import FaultSpec, Transport, ZenohTransport
-from protocol.zenoh_config import ZenohSettings
+from protocol.transport import FaultSpec, Transport
 
 KEYS = FleetKeys.for_fleet("ttest")
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @pytest.fixture()
-def peers():
-    port = free_port()
-    a = ZenohTransport(ZenohSettings(listen=(f"tcp/127.0.0.1:{port}",)))
-    b = ZenohTransport(ZenohSettings(connect=(f"tcp/127.0.0.1:{port}",)), seed=3)
-    try:
-        yield a, b
-    finally:
-        b.close()
-        a.close()
+def peers(zenoh_pair):
+    return zenoh_pair
 
 
 def _wait(pred, timeout=5.0) -> bool:

@@ -26,16 +26,10 @@ from sim_bridge.truth import read_truth
 REPO = Path(__file__).resolve().parents[2]
 
 
-def _free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture()
-def sim_process(tmp_path):
+def sim_process(tmp_path, free_port):
     base = find_free_port_base(3)
-    zport = _free_tcp_port()
+    zport = free_port()
     out = tmp_path / "run"
     gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     gcs.bind(("127.0.0.1", base))  # vehicle 0's MAVSDK-side port: we listen like MAVSDK

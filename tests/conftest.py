@@ -1,0 +1,58 @@
+"""Fixtures shared by the tests of every package.
+
+- ``free_port``: a function returning a free TCP port on loopback (tests send traffic only
+  to 127.0.0.1 or to namespaces they create themselves);
+- ``zenoh_pair``: two real Zenoh peers on loopback (``listener``, ``connector``) with
+  explicit endpoints, multicast scouting and shared memory off, closed afterwards;
+- ``grid9_design``: the SDP gains of the bundled ``grid9`` mission (designed once per run).
+"""
+
+from __future__ import annotations
+
+import socket
+from collections.abc import Callable, Iterator
+
+import numpy as np
+import pytest
+
+from ground.gains import design_gains
+from protocol.gains_file import GainDesign
+from protocol.mission import load_mission
+from protocol.transport import ZenohTransport
+from protocol.zenoh_config import ZenohSettings
+
+
+def _free_tcp_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture()
+def free_port() -> Callable[[], int]:
+    """Call it for a free loopback TCP port (a new one per call)."""
+    return _free_tcp_port
+
+
+@pytest.fixture()
+def zenoh_pair() -> Iterator[tuple[ZenohTransport, ZenohTransport]]:
+    """``(listener, connector)``: two real Zenoh sessions connected over loopback TCP."""
+    endpoint = f"tcp/127.0.0.1:{_free_tcp_port()}"
+    a = ZenohTransport(ZenohSettings(listen=(endpoint,)))
+    try:
+        b = ZenohTransport(ZenohSettings(connect=(endpoint,)), seed=3)
+    except Exception:
+        a.close()
+        raise
+    try:
+        yield a, b
+    finally:
+        b.close()
+        a.close()
+
+
+@pytest.fixture(scope="session")
+def grid9_design() -> GainDesign:
+    """Gains of the bundled grid9 mission (its shape and sensing graph)."""
+    f = load_mission("grid9").formation
+    return design_gains(np.array(f.shape, dtype=float), f.adjacency())
