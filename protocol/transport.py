@@ -28,6 +28,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
+import zenoh
+
 from protocol.keys import FleetKeys
 from protocol.zenoh_config import ZenohSettings, open_session
 
@@ -98,7 +100,7 @@ class Inbox:
         self.received_bytes = 0
         self.dropped_fault = 0
         self.overflow = 0
-        self._subscriber: Any = None  # the transport's handle, for unsubscribe
+        self._subscriber: zenoh.Subscriber[None] | None = None  # for unsubscribe
 
     def _put(self, item: Received) -> None:
         with self._lock:
@@ -220,17 +222,15 @@ class ZenohTransport:
 
     def __init__(self, settings: ZenohSettings | None = None, *,
                  faults: dict[str, FaultSpec] | None = None, seed: int = 0) -> None:
-        import zenoh
-
         self._zenoh = zenoh
         self.settings = settings or ZenohSettings()
         self._faults = dict(faults or {})
         self._rng = random.Random(seed)
         self._rng_lock = threading.Lock()
         self._session = open_session(self.settings)
-        self._publishers: dict[str, Any] = {}
-        self._subscribers: list[Any] = []
-        self._tokens: list[Any] = []
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._subscribers: list[zenoh.Subscriber[None]] = []
+        self._tokens: list[zenoh.LivelinessToken] = []
         self._delay: _DelayLine | None = None
         self._lock = threading.Lock()
         self.sent_messages: dict[str, int] = {}
@@ -245,7 +245,7 @@ class ZenohTransport:
         self.close()
 
     @property
-    def session(self) -> Any:
+    def session(self) -> zenoh.Session:
         """The underlying ``zenoh.Session`` (for the profiler's wildcard subscriptions)."""
         return self._session
 
@@ -253,7 +253,7 @@ class ZenohTransport:
         return str(self._session.zid())
 
     # -- publishing
-    def _publisher(self, key: str) -> Any:
+    def _publisher(self, key: str) -> zenoh.Publisher:
         pub = self._publishers.get(key)
         if pub is None:
             z = self._zenoh
@@ -280,7 +280,9 @@ class ZenohTransport:
     def has_subscribers(self, key: str) -> bool:
         """True when some subscriber currently matches ``key`` (nothing is sent otherwise)."""
         try:
-            return bool(self._publisher(key).matching_status.matching)
+            # zenoh-python's stub types matching_status as bool; it is a MatchingStatus
+            status: Any = self._publisher(key).matching_status
+            return bool(status.matching)
         except Exception:
             return True
 
@@ -300,7 +302,7 @@ class ZenohTransport:
             self._delay = _DelayLine()
         put_kind = self._zenoh.SampleKind.PUT
 
-        def on_sample(sample: Any) -> None:
+        def on_sample(sample: zenoh.Sample) -> None:
             if sample.kind != put_kind:
                 return
             item = Received(str(sample.key_expr), sample.payload.to_bytes(), time.monotonic())
@@ -368,7 +370,7 @@ class ZenohTransport:
         presence = Presence()
         put_kind = self._zenoh.SampleKind.PUT
 
-        def on_token(sample: Any) -> None:
+        def on_token(sample: zenoh.Sample) -> None:
             presence._update(str(sample.key_expr), sample.kind == put_kind)
 
         self._subscribers.append(
@@ -381,10 +383,12 @@ class ZenohTransport:
         if self._closed:
             return
         self._closed = True
-        for ent in [*self._tokens, *self._subscribers, *self._publishers.values()]:
+        entities: list[zenoh.LivelinessToken | zenoh.Subscriber[None] | zenoh.Publisher] = [
+            *self._tokens, *self._subscribers, *self._publishers.values()]
+        for ent in entities:
             try:
                 ent.undeclare()
-            except Exception:
+            except Exception:  # already gone with a closing session
                 pass
         self._tokens.clear()
         self._subscribers.clear()

@@ -12,7 +12,8 @@ import argparse
 import json
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+
+import zenoh
 
 
 @dataclass(frozen=True)
@@ -78,10 +79,8 @@ def settings_from_args(args: argparse.Namespace, default_mode: str = "peer") -> 
     )
 
 
-def build_config(settings: ZenohSettings) -> Any:
-    """A ``zenoh.Config`` for ``settings`` (imports zenoh lazily)."""
-    import zenoh
-
+def build_config(settings: ZenohSettings) -> zenoh.Config:
+    """A ``zenoh.Config`` for ``settings``."""
     conf = zenoh.Config.from_file(settings.config_file) if settings.config_file else zenoh.Config()
     conf.insert_json5("mode", json.dumps(settings.mode))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
@@ -95,8 +94,6 @@ def build_config(settings: ZenohSettings) -> Any:
     return conf
 
 
-def open_session(settings: ZenohSettings) -> Any:
+def open_session(settings: ZenohSettings) -> zenoh.Session:
     """Open a zenoh session; use as ``with open_session(s) as session:`` (always closed)."""
-    import zenoh
-
     return zenoh.open(build_config(settings))
