@@ -40,6 +40,7 @@ from sim_bridge.truth import read_truth
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
 
 # --------------------------------------------------------------------------- truth record
 
@@ -355,7 +356,14 @@ def plot(out_dir: Path, mission: Mission, truth: Truth, series: dict[str, Any]) 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    files = []
+    files: list[str] = []
+
+    def save(fig: Figure, name: str) -> None:
+        fig.tight_layout()
+        fig.savefig(out_dir / name, dpi=120)
+        plt.close(fig)
+        files.append(name)
+
     pos, t = truth.pos_enu, truth.t_s
     n = mission.n
     # 1. top view with the sensing graph at the final formation (seed Fig. 4)
@@ -376,10 +384,7 @@ def plot(out_dir: Path, mission: Mission, truth: Truth, series: dict[str, Any]) 
     ax.set_ylabel("north (m)")
     ax.set_title(f"{mission.name}: trajectories (o start, ^ end), sensing graph in grey")
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(out_dir / "trajectories.png", dpi=120)
-    plt.close(fig)
-    files.append("trajectories.png")
+    save(fig, "trajectories.png")
 
     def marks(ax: Axes) -> None:
         for key, lab, c in (("t_alt", "at altitude", "g"), ("t_conv", "converged", "b"),
@@ -398,10 +403,7 @@ def plot(out_dir: Path, mission: Mission, truth: Truth, series: dict[str, Any]) 
     ax.set_ylabel("formation error (% of size)")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(out_dir / "formation_error.png", dpi=120)
-    plt.close(fig)
-    files.append("formation_error.png")
+    save(fig, "formation_error.png")
 
     fig, ax = plt.subplots(figsize=(7, 3.5))
     ax.plot(t, series["sep"])
@@ -412,10 +414,7 @@ def plot(out_dir: Path, mission: Mission, truth: Truth, series: dict[str, Any]) 
     ax.set_ylabel("minimum separation (m)")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(out_dir / "min_separation.png", dpi=120)
-    plt.close(fig)
-    files.append("min_separation.png")
+    save(fig, "min_separation.png")
 
     peaks = series.get("links", {})
     if peaks:
@@ -427,10 +426,7 @@ def plot(out_dir: Path, mission: Mission, truth: Truth, series: dict[str, Any]) 
         ax.set_ylabel("worst 1 s window (wire kB/s)")
         ax.set_title("per directed link (time series: bandwidth_links.png)")
         ax.legend(fontsize=8)
-        fig.tight_layout()
-        fig.savefig(out_dir / "bandwidth_peaks.png", dpi=120)
-        plt.close(fig)
-        files.append("bandwidth_peaks.png")
+        save(fig, "bandwidth_peaks.png")
     if (out_dir / "bandwidth_links.png").exists():
         files.append("bandwidth_links.png")
     return files
