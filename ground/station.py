@@ -228,7 +228,7 @@ class GroundStation:
         self._operator.put(command)
 
     # ---------------------------------------------------------------- loop
-    def _drain(self, t: float) -> list[tuple[int, int, bool, str]]:
+    def poll_inputs(self, t: float) -> list[tuple[int, int, bool, str]]:
         """Handle everything the callbacks queued (at core time ``t``): decode reports
         into :class:`AgentView` s, acks into ``(vehicle, seq, ok, reason)``, presence into
         :attr:`alive`. Returns the acks for the core's next step."""
@@ -269,9 +269,10 @@ class GroundStation:
                 self.log("gains_served", vehicle=item.vehicle_id, version=item.version)
         return acks
 
-    def _send(self, cmd: OutCommand) -> None:
+    def send_command(self, cmd: OutCommand) -> None:
         """Publish ``cmd`` with the run epoch and the current gains version as arguments."""
-        assert self._cmd_pub is not None, "open() first"
+        if self._cmd_pub is None:
+            raise RuntimeError("GroundStation.open() must be called before sending commands")
         msg = Command(sender=GROUND_SENDER, sequence=cmd.seq, stamp_us=_now_us(),
                       command=str(cmd.name), target=cmd.target,
                       args={"epoch": float(self.epoch % 2**24),
@@ -279,9 +280,10 @@ class GroundStation:
         self._cmd_pub.put(msg.encode())
         self.log("command", seq=cmd.seq, name=str(cmd.name))
 
-    def _publish_status(self) -> None:
+    def publish_status(self) -> None:
         """Publish one ground heartbeat."""
-        assert self._status_pub is not None, "open() first"
+        if self._status_pub is None:
+            raise RuntimeError("GroundStation.open() must be called before publishing status")
         self._status_seq += 1
         st = GroundStatus(self.epoch % 2**24, self._status_seq, _now_us(), self.core.phase.value,
                           self.core.gains_version, self.core.active)
@@ -317,7 +319,7 @@ class GroundStation:
                 self.core.step(t, frozenset(self.alive), self.views, (), (CommandName.LAND,))
                 self.core.result = "ground timeout"
                 break
-            acks = self._drain(t)
+            acks = self.poll_inputs(t)
             ops = []
             while not self._operator.empty():
                 ops.append(self._operator.get_nowait())
@@ -326,13 +328,13 @@ class GroundStation:
             for e in out.events:
                 self.say(e)
             for c in out.commands:
-                self._send(c)
+                self.send_command(c)
             if out.redesign_for is not None:
                 self.say(f"redesigning gains for {list(out.redesign_for)}")
                 self.design(out.redesign_for)
             if now - last_status >= 0.5:
                 last_status = now
-                self._publish_status()
+                self.publish_status()
                 if self.core.phase == MissionPhase.FORMATION and \
                         math.isfinite(self.core.team_error):
                     self.log("team", err=round(self.core.team_error, 4))
@@ -342,7 +344,7 @@ class GroundStation:
             time.sleep(tick_s)
         # a few more status beats so agents see the final phase
         for _ in range(3):
-            self._publish_status()
+            self.publish_status()
             time.sleep(0.1)
         self.log("result", success=self.core.success, converged=self.core.converged,
                  result=self.core.result, converged_at=self.core.converged_at_s,

@@ -192,7 +192,8 @@ def match_frame(frame: FeatureFrame, own: FeatureSet, basis: PcaBasis | None, *,
         own_d = own_projected if own_projected is not None else own_descriptors_for(
             frame, own, basis)
         if frame.descriptor_kind in PCA_KINDS:
-            assert basis is not None
+            if basis is None:
+                raise ValueError("PCA descriptors need the PCA basis")
             kind = frame.descriptor_kind
             q = (basis.dequantize(frame.descriptors) if kind.endswith("i8")
                  else basis.dequantize3(frame.descriptors) if kind.endswith("b3")

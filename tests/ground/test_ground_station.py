@@ -98,7 +98,7 @@ def test_presence_reports_and_rogue_messages(pair) -> None:
 
     deadline = time.time() + 10
     while time.time() < deadline and not done():
-        station._drain(1.0)
+        station.poll_inputs(1.0)
         time.sleep(0.05)
     assert 2 in station.alive
     assert station.views[2].phase == "ready"
@@ -114,8 +114,8 @@ def test_commands_and_status_reach_agents(pair) -> None:
     cmds = agent.subscribe(keys.command)
     st = agent.subscribe(keys.ground_status)
     time.sleep(0.3)
-    station._send(OutCommand(3, "takeoff"))
-    station._publish_status()
+    station.send_command(OutCommand(3, "takeoff"))
+    station.publish_status()
     deadline = time.time() + 5
     got_c = got_s = None
     while time.time() < deadline and (got_c is None or got_s is None):
