@@ -14,16 +14,12 @@ import numpy as np
 
 from agent.autopilot import MavsdkAutopilot
 from agent.types import Mode, Setpoint
-from protocol.mission import load_mission, parse_mission
+from protocol.mission import load_mission
 from sim_bridge.simulator import SimOptions, Simulator
 
 
 def test_takeoff_body_velocity_and_land() -> None:
-    d = load_mission("triangle3").to_dict()
-    # MAVLink to vehicle 0 cut for 4 s (simulated seconds 14-18): PX4 holds, MAVSDK must
-    # report the loss, and the adapter must re-enter offboard when the link returns
-    d["sim"]["faults"] = [{"kind": "cut_link", "at_s": 14.0, "vehicle": 0, "duration_s": 4.0}]
-    m = parse_mission(d)
+    m = load_mission("triangle3")
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
@@ -63,9 +59,14 @@ def test_takeoff_body_velocity_and_land() -> None:
             out["moved"] = sim.truth_positions_enu()[0] - p0
             out["yaw0"] = yaw0
             out["rate_hz"] = ap.setpoints_sent / 6.0
-            # across the link cut: keep commanding; see the loss and the recovery
+            # MAVLink to vehicle 0 cut for 4 s from now (the simulator's own fault, applied
+            # when the test reaches this point: start-up time varies on a loaded machine):
+            # PX4 holds, MAVSDK must report the loss, and the adapter must re-enter offboard
+            # when the link returns. Keep commanding; see the loss and the recovery.
+            t_cut = sim.t
+            sim.apply_fault({"kind": "cut_link", "vehicle": 0, "camera": 0, "duration_s": 4.0})
             states = []
-            while sim.t < 24.0:
+            while sim.t < t_cut + 10.0:
                 tel = ap.telemetry()
                 states.append(tel.connected)
                 down = max(-2.0, min(2.0, 0.8 * (tel.altitude_m - 6.0)))
