@@ -15,6 +15,7 @@ exception of a decoder into a ``DecodeError`` (reason ``internal``).
 from __future__ import annotations
 
 import math
+import struct
 from collections.abc import Callable
 from enum import IntEnum
 from typing import Any, TypeVar, cast
@@ -31,6 +32,8 @@ WIRE_VERSION = 1
 MAX_MESSAGE_BYTES = 16 * 1024
 
 U16_MAX = 0xFFFF
+F32_MAX = 3.4028234663852886e38  # largest finite float32
+_F32 = struct.Struct("<f")
 U32_MAX = 0xFFFF_FFFF
 I64_MAX = 2**63 - 1
 
@@ -106,12 +109,21 @@ def check_int(v: Any, name: str, lo: int, hi: int) -> int:
 
 
 def check_float(v: Any, name: str, lo: float, hi: float) -> float:
-    """``v`` must be a finite float/int in ``[lo, hi]`` (NaN/inf -> reason ``nan``)."""
+    """``v`` must be a finite float/int in ``[lo, hi]`` (NaN/inf -> reason ``nan``).
+
+    The wire carries float32 (:func:`pack_message`); a sender may still pack an int or a
+    float64, so the value is rounded to the nearest float32 before the range check: what a
+    receiver accepts is exactly what it would send on again."""
     if type(v) is not float and type(v) is not int:
         raise DecodeError("schema", f"{name} must be a number, got {type(v).__name__}")
+    if type(v) is int and not -F32_MAX <= v <= F32_MAX:
+        raise DecodeError("range", f"{name}={v} outside the float32 range")
     x = float(v)
     if not math.isfinite(x):
         raise DecodeError("nan", f"{name} is not finite")
+    x = _F32.unpack(_F32.pack(x))[0] if abs(x) <= F32_MAX else math.inf
+    if not math.isfinite(x):
+        raise DecodeError("range", f"{name}={v!r} outside the float32 range")
     if not lo <= x <= hi:
         raise DecodeError("range", f"{name}={x:g} outside [{lo:g}, {hi:g}]")
     return x

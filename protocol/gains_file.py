@@ -181,6 +181,8 @@ def loads_gains(text: str | bytes) -> GainDesign:
         doc = json.loads(text)
     except (ValueError, UnicodeDecodeError) as exc:
         raise GainsFileError(f"gains file: not JSON: {exc}") from None
+    except RecursionError:  # hostile nesting depth
+        raise GainsFileError("gains file: nested too deeply") from None
     if not isinstance(doc, dict) or doc.get("format") != GAINS_FORMAT:
         raise GainsFileError("gains file: not a swarmsight gains file")
     if doc.get("version") != GAINS_VERSION:
