@@ -4,11 +4,15 @@
   to 127.0.0.1 or to namespaces they create themselves);
 - ``zenoh_pair``: two real Zenoh peers on loopback (``listener``, ``connector``) with
   explicit endpoints, multicast scouting and shared memory off, closed afterwards;
-- ``grid9_design``: the SDP gains of the bundled ``grid9`` mission (designed once per run).
+- ``grid9_design``: the SDP gains of the bundled ``grid9`` mission (designed once per run);
+- ``gl_reason`` (``gl_capability()``): why this machine cannot make an OpenGL context (None
+  when it can). GL tests skip naming that missing capability, and only then: once a
+  context can be made, a GL renderer failure is a test failure.
 """
 
 from __future__ import annotations
 
+import functools
 import socket
 from collections.abc import Callable, Iterator
 
@@ -20,6 +24,28 @@ from protocol.gains_file import GainDesign
 from protocol.mission import load_mission
 from protocol.transport import ZenohTransport
 from protocol.zenoh_config import ZenohSettings
+
+
+@functools.cache
+def gl_capability() -> str | None:
+    """None if a headless OpenGL 3.3 context (moderngl over EGL) can be created here, else the
+    reason it cannot (the capability a GL test needs)."""
+    try:
+        import moderngl
+    except ImportError as exc:
+        return f"moderngl not importable: {exc}"
+    try:
+        ctx = moderngl.create_context(standalone=True, backend="egl", require=330)
+    except Exception as exc:  # the probe's only job: no EGL device, no driver
+        return f"no EGL/OpenGL 3.3 context: {type(exc).__name__}: {exc}"
+    ctx.release()
+    return None
+
+
+@pytest.fixture(scope="session")
+def gl_reason() -> str | None:
+    """:func:`gl_capability` as a fixture (None: GL contexts can be made here)."""
+    return gl_capability()
 
 
 def _free_tcp_port() -> int:

@@ -332,13 +332,10 @@ def test_mission_fault_schedule_and_validation() -> None:
               {"kind": "kill", "at_s": 1.0, "vehicle": 2})
     m = replace(m, sim=replace(m.sim, faults=faults, gust_mps=1.0))
     frames: list = []
-    opts = SimOptions(render="inline", render_backend="gl", port_base=find_free_port_base(3),
+    # the schedule needs frames, not a particular renderer: the CV one runs everywhere
+    opts = SimOptions(render="inline", render_backend="cv", port_base=find_free_port_base(3),
                       frame_sinks=[frames.append])
-    try:
-        sim = Simulator(m, opts)
-    except Exception as exc:  # EGL unavailable: the CV fallback is tested elsewhere
-        pytest.skip(f"no GL renderer: {exc}")
-    with sim:
+    with Simulator(m, opts) as sim:
         sim.advance(3.0)
         assert not sim.alive[2] and sim.alive[:2].all()
         stamps = {i: [f.stamp_us for f in frames if f.vehicle_id == i] for i in range(3)}

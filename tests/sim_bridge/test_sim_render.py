@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 
 import cv2
 import numpy as np
@@ -11,18 +12,28 @@ import pytest
 import sim_bridge.render as render_mod
 from protocol.geometry import euler_to_rotation, mount_rotation
 from protocol.mission import CameraConfig, load_mission
-from sim_bridge.render import R_ENU_NED, camera_pose_from_vehicle, create_renderer
+from sim_bridge.render import R_ENU_NED, Renderer, camera_pose_from_vehicle, create_renderer
 from sim_bridge.simulator import SimOptions, Simulator, find_free_port_base
 from sim_bridge.world import World
 
 K = CameraConfig().intrinsics()
 
 
-def _gl_or_skip(world: World):
-    try:
-        return create_renderer(world, "gl")
-    except Exception as exc:  # EGL missing on this machine
-        pytest.skip(f"EGL unavailable: {exc}")
+def _gl(world: World, reason: str | None) -> Renderer:
+    """The GL renderer; skips (naming the capability) only where no GL context exists
+    (``reason``: the ``gl_reason`` fixture)."""
+    if reason is not None:
+        pytest.skip(f"capability missing: {reason}")
+    return create_renderer(world, "gl")
+
+
+def _auto(world: World, reason: str | None) -> Renderer:
+    """The "auto" renderer, which must be GL wherever a GL context can be made (a silent
+    fallback to the CV renderer would hide the GL path from every test)."""
+    r = create_renderer(world, "auto")
+    assert r.backend == ("gl" if reason is None else "cv"), reason
+    print(f"renderer backend: {r.backend}")
+    return r
 
 
 @pytest.fixture(scope="module")
@@ -81,9 +92,10 @@ def _shift_px(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
 
 
 @pytest.mark.parametrize("backend", ["cv", "gl"])
-def test_pinhole_geometry_on_flat_ground(flat: World, backend: str) -> None:
+def test_pinhole_geometry_on_flat_ground(flat: World, backend: str, gl_reason: str | None
+                                        ) -> None:
     """Moving a downward camera 1 m east at 20 m shifts the image fx/20 px to the left."""
-    r = create_renderer(flat, "cv") if backend == "cv" else _gl_or_skip(flat)
+    r = create_renderer(flat, "cv") if backend == "cv" else _gl(flat, gl_reason)
     try:
         c, R = camera_pose_from_vehicle(np.array([10.0, 10.0, 20.0]), 0, 0, 0, 90)
         a = r.render(c, R, K, 320, 240)
@@ -98,8 +110,8 @@ def test_pinhole_geometry_on_flat_ground(flat: World, backend: str) -> None:
     assert dy == pytest.approx(K[1, 1] / 20.0, abs=0.15) and abs(dx) < 0.15
 
 
-def test_cv_and_gl_agree_on_flat_ground(flat: World) -> None:
-    gl = _gl_or_skip(flat)
+def test_cv_and_gl_agree_on_flat_ground(flat: World, gl_reason: str | None) -> None:
+    gl = _gl(flat, gl_reason)
     cv = create_renderer(flat, "cv")
     assert (gl.backend, cv.backend) == ("gl", "cv")
     poses = [((10, 20, 20), 0.0, 0.0, 0.0, 90.0), ((10, 20, 20), 0.1, -0.15, 1.0, 90.0),
@@ -126,9 +138,9 @@ def test_bad_pose_is_refused(flat: World) -> None:
         create_renderer(flat, "vulkan")
 
 
-def test_world_is_matchable_down_and_forward(world: World) -> None:
+def test_world_is_matchable_down_and_forward(world: World, gl_reason: str | None) -> None:
     """300+ SIFT features per 320x240 view, downward from 20 m and forward from 40 m."""
-    r = create_renderer(world, "auto")
+    r = _auto(world, gl_reason)
     sift = cv2.SIFT_create()
     try:
         for alt, mount in ((20.0, 90.0), (40.0, 0.0)):
@@ -162,9 +174,10 @@ def _relative_pose_errors(r, c1, R1, c2, R2) -> tuple[int, float, float]:
     return int(mask.sum()), rot, tdir
 
 
-def test_rendered_pairs_give_correct_essential_matrix_poses(world: World) -> None:
+def test_rendered_pairs_give_correct_essential_matrix_poses(world: World,
+                                                          gl_reason: str | None) -> None:
     """Relief and trees make the 5-point method work on rendered pairs (6-10 m baselines)."""
-    r = create_renderer(world, "auto")
+    r = _auto(world, gl_reason)
     try:
         for x, y in ((37.0, 55.0), (-410.0, 230.0)):
             g = world.ground_height(x, y)
@@ -177,6 +190,15 @@ def test_rendered_pairs_give_correct_essential_matrix_poses(world: World) -> Non
                 assert rot < 1.0 and tdir < 3.0, (x, y, mount, rot, tdir)
     finally:
         r.close()
+
+
+def test_gl_is_covered_where_required(gl_reason: str | None) -> None:
+    """CI sets ``SWARMSIGHT_REQUIRE_GL=1`` after installing Mesa: there a missing GL context is
+    a failure, not a skip, so the GL renderer cannot drop out of coverage unnoticed."""
+    if os.environ.get("SWARMSIGHT_REQUIRE_GL") == "1":
+        assert gl_reason is None, f"GL required but unavailable: {gl_reason}"
+    elif gl_reason is not None:
+        pytest.skip(f"capability missing: {gl_reason}")
 
 
 def test_auto_falls_back_to_cv_without_egl(flat: World, monkeypatch) -> None:
