@@ -177,12 +177,17 @@ def test_stale_estimates_are_not_used() -> None:
     s.tick(commands=[s.cmd("start")], fixes=s.fixes())
     ctrl = s.core.controller
     calls = ctrl.calls
-    for _ in range(15):
+    for _ in range(5):  # fixes 0.5 s old: still fresh, the law runs on every tick
+        s.tick()
+    assert ctrl.calls >= calls + 5
+    for _ in range(10):
         s.tick()
     # fixes are 1.5 s old now: the controller is no longer called, the agent hovers
-    out = s.tick()
-    assert ctrl.calls <= calls + 10
-    assert out.setpoint.forward_mps == 0.0
+    calls = ctrl.calls
+    for _ in range(5):
+        out = s.tick()
+        assert out.setpoint.forward_mps == 0.0 and out.setpoint.right_mps == 0.0
+    assert ctrl.calls == calls
 
 
 def test_neighbour_lost_hovers() -> None:

@@ -37,11 +37,20 @@ def pair(tmp_path, free_port):
         station = GroundStation(mission, session, gains_provider(mission, tmp_path / "cache"),
                                 out_dir=tmp_path, live=False)
         station.open()
-        time.sleep(0.3)
         try:
             yield mission, station, agent
         finally:
             station.close()
+
+
+def _wait(cond, timeout_s: float = 10.0) -> bool:
+    """Poll ``cond`` until true or the ceiling passes (only a ceiling: never a fixed wait)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(0.02)
+    return bool(cond())
 
 
 def _get_gains(agent: ZenohTransport, keys: FleetKeys, vid: int) -> list[Received]:
@@ -52,7 +61,13 @@ def _get_gains(agent: ZenohTransport, keys: FleetKeys, vid: int) -> list[Receive
 def test_gains_queryable_hands_out_valid_gains(pair, tmp_path) -> None:
     mission, station, agent = pair
     keys = FleetKeys.for_fleet(mission.fleet)
-    ok = _get_gains(agent, keys, 1)
+    ok: list[Received] = []
+
+    def answered() -> bool:  # the queryable's declaration may still be on its way
+        ok[:] = _get_gains(agent, keys, 1)
+        return bool(ok)
+
+    assert _wait(answered)
     assert len(ok) == 1
     gr = GainsReply.decode(ok[0].payload)
     assert gr.vehicle_id == 1 and gr.gains_version == 1 and gr.active == (0, 1, 2)
@@ -67,7 +82,10 @@ def test_gains_queryable_hands_out_valid_gains(pair, tmp_path) -> None:
     assert list((tmp_path / "cache").glob("*.json"))
     again = gains_provider(mission, tmp_path / "cache")((0, 1, 2))
     assert again == gr.gains
-    # a vehicle outside the mission gets an error reply, not gains
+    # a vehicle outside the mission gets an error reply (seen as such), not gains
+    replies = list(agent.session.get(keys.gains(7), timeout=3.0))
+    assert len(replies) == 1 and replies[0].ok is None
+    assert replies[0].err is not None and b"no gains" in replies[0].err.payload.to_bytes()
     assert _get_gains(agent, keys, 7) == []
 
 
@@ -82,7 +100,10 @@ def test_presence_reports_and_rogue_messages(pair) -> None:
                        neighbours=()).encode()
     garbage = [b"", b"\x00", b"\x95\x14\x01\x00\x00\x00", b"\xff" * 3000,
                Command(1, 1, 1, "land").encode(), good[:-3] + b"\xc1\xc1\xc1"]
-    time.sleep(0.3)
+    # publish only once the station's subscriptions have reached this peer (an event, not
+    # a fixed sleep): the exact reject counts below need every sample delivered
+    assert _wait(lambda: agent.has_subscribers(keys.status(2))
+                 and agent.has_subscribers(keys.status(1)) and agent.has_subscribers(keys.ack(2)))
     for g in garbage:
         agent.publish(keys.status(2), g)
         agent.publish(keys.ack(2), g)
@@ -113,14 +134,16 @@ def test_commands_and_status_reach_agents(pair) -> None:
     keys = FleetKeys.for_fleet(mission.fleet)
     cmds = agent.subscribe(keys.command)
     st = agent.subscribe(keys.ground_status)
-    time.sleep(0.3)
-    station.send_command(OutCommand(3, "takeoff"))
-    station.publish_status()
-    deadline = time.time() + 5
+    # the station cannot see this subscription, so it repeats (as it does in flight) until
+    # both have arrived: delivery is the event waited for, with a generous ceiling
+    deadline = time.time() + 10
     got_c = got_s = None
     while time.time() < deadline and (got_c is None or got_s is None):
-        got_c = got_c or cmds.get(0.05)
+        station.send_command(OutCommand(3, "takeoff"))
+        station.publish_status()
+        got_c = got_c or cmds.get(0.2)
         got_s = got_s or st.get(0.05)
+    assert got_c is not None and got_s is not None
     c = Command.decode(got_c.payload)
     assert c.command == "takeoff" and c.sequence == 3 and c.args["gains_version"] == 1
     s = GroundStatus.decode(got_s.payload)

@@ -131,8 +131,14 @@ def test_unsubscribe_stops_delivery_and_tells_the_publisher(peers) -> None:
     b.unsubscribe(inbox)
     b.unsubscribe(inbox)  # twice: ignored
     assert _wait(lambda: not a.has_subscribers(key))
+    # absence is shown by a later sample on a key still subscribed (same stream, so the
+    # same priority and in-order delivery on the one link): once it is in, "two" would be
+    key2 = KEYS.features(6)
+    marker = b.subscribe(key2)
+    assert _wait(lambda: a.has_subscribers(key2))
     a.publish(key, b"two")
-    time.sleep(0.3)
+    a.publish(key2, b"after")
+    assert _wait(lambda: marker.received == 1)
     assert inbox.received == 1
     assert [r.payload for r in inbox.drain()] == [b"one"]
 
