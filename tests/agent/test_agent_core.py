@@ -429,3 +429,51 @@ def test_link_counters_count_wire_bytes_over_the_last_second() -> None:
     assert c.rx_bps() == wire_bytes(200)
     t[0] = 1.3  # the first two fell out of the window
     assert c.tx_bps() == wire_bytes(100) and c.rx_bps() == 0.0
+
+
+def test_mission_timeout_lands_after_the_stated_airborne_time() -> None:
+    s = Sim(FlightConfig(altitude_m=20, mission_timeout_s=30.0))
+    s.fly_to_hover()
+    s.tick(commands=[s.cmd("start")], fixes=s.fixes())
+    phases = []
+    for _ in range(400):  # 40 s of simulated time, fixes kept fresh
+        s.tick(fixes=s.fixes())
+        phases.append((s.t, s.core.phase))
+        if s.core.phase == Phase.LANDING:
+            break
+    t_land = next(t for t, p in phases if p == Phase.LANDING)
+    assert any("mission timeout" in e for e in s.events)
+    # airborne from the takeoff command (~t 0.2 s) plus 30 s, within one tick of climb detail
+    assert 29.0 <= t_land <= 31.5
+    assert all(p == Phase.FORMATION for t, p in phases if t < 29.0)
+
+
+class NonFinite(TowardsShape):
+    """A controller whose output goes NaN after a few calls (a law bug or a bad input)."""
+
+    def compute(self, t_s, q_local, others=None):
+        self.calls += 1
+        return ControlResult((math.nan, 0.0) if self.calls > 3 else (0.5, 0.0))
+
+
+def test_non_finite_controller_output_hovers_and_says_so() -> None:
+    s = Sim(factory=NonFinite)
+    s.fly_to_hover()
+    s.tick(commands=[s.cmd("start")], fixes=s.fixes())
+    outs = [s.tick(fixes=s.fixes()) for _ in range(8)]
+    assert outs[0].setpoint.forward_mps != 0.0  # finite output is flown
+    for out in outs[4:]:
+        assert (out.setpoint.forward_mps, out.setpoint.right_mps) == (0.0, 0.0)
+        assert math.isfinite(out.setpoint.down_mps)
+    assert any("non-finite" in e for e in s.events)
+    assert s.core.phase == Phase.FORMATION  # it hovers in place, it does not crash or land
+
+
+def test_start_with_another_gains_version_is_refused() -> None:
+    s = Sim()
+    s.fly_to_hover()  # gains version 1
+    out = s.tick(commands=[Command(epoch=7, seq=99, name="start", gains_version=2)])
+    assert not out.acks[0].ok and "gains version 1 != 2" in out.acks[0].reason
+    assert s.core.phase == Phase.HOVER
+    out = s.tick(commands=[Command(epoch=7, seq=100, name="start", gains_version=1)])
+    assert out.acks[0].ok and s.core.phase == Phase.FORMATION

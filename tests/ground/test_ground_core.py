@@ -199,3 +199,68 @@ def test_team_criterion_converges_on_the_team_figure_not_the_noisier_local_ones(
         core.step(k * 0.1, alive, team_views(shape, np.zeros(9), 0.2, seed=k, t=k * 0.1,
                                              local_error=0.07))
     assert core.phase == MissionPhase.HOLD and core.converged
+
+
+def test_takeoff_timeout_lands_with_the_reason() -> None:
+    core = MissionCore(3, GroundConfig(takeoff_timeout_s=20.0))
+    core.gains_ready(1, (0, 1, 2))
+    run_to(core, 0.0, "ready")
+    assert core.phase == MissionPhase.TAKEOFF
+    out = run_to(core, 19.9, "climb")  # still inside the window
+    assert core.phase == MissionPhase.TAKEOFF and "land" not in [c.name for c in out.commands]
+    out = run_to(core, 20.1, "climb")
+    assert "land" in [c.name for c in out.commands] and core.phase == MissionPhase.LANDING
+    assert core.result == "takeoff timeout"
+    run_to(core, 30.0, "landed")
+    assert core.phase == MissionPhase.DONE and not core.success
+
+
+def test_landing_timeout_ends_the_mission_when_vehicles_never_report_landed() -> None:
+    core = MissionCore(3, GroundConfig(formation_timeout_s=5.0, landing_timeout_s=30.0))
+    core.gains_ready(1, (0, 1, 2))
+    run_to(core, 0.0, "ready")
+    run_to(core, 1.0, "hover")
+    run_to(core, 7.0, "formation", 0.5)  # formation timeout: land
+    assert core.phase == MissionPhase.LANDING
+    out = run_to(core, 36.9, "landing")
+    assert core.phase == MissionPhase.LANDING
+    out = run_to(core, 37.1, "landing")
+    assert core.phase == MissionPhase.DONE and not core.success
+    assert any("landing timeout" in e for e in out.events)
+
+
+def test_unacked_command_is_resent_until_the_ack_timeout_then_dropped() -> None:
+    core = MissionCore(3, GroundConfig(resend_s=1.0, ack_timeout_s=4.0))
+    core.gains_ready(1, (0, 1, 2))
+    out = run_to(core, 0.0, "ready")
+    seq = out.commands[0].seq
+    acks = ((0, seq, True, ""), (1, seq, True, ""))  # vehicle 2 never answers
+    resent = []
+    for k in range(1, 8):
+        out = run_to(core, float(k), "climb", acks=acks if k == 1 else ())
+        resent.append([c.seq for c in out.commands if c.seq == seq])
+        if any("no ack" in e for e in out.events):
+            assert "[2]" in next(e for e in out.events if "no ack" in e)
+            assert k == 5  # first step past 4 s after the first send
+            break
+    else:
+        raise AssertionError("the ack timeout never fired")
+    assert resent[:4] == [[seq]] * 4 and resent[4] == []
+    out = run_to(core, 6.0, "climb")
+    assert not [c for c in out.commands if c.seq == seq]  # dropped for good
+
+
+def test_stale_reports_do_not_count_towards_convergence() -> None:
+    core = MissionCore(3, GroundConfig(converge_hold_s=5.0, report_timeout_s=1.0))
+    core.gains_ready(1, (0, 1, 2))
+    run_to(core, 0.0, "ready")
+    run_to(core, 1.0, "hover")
+    for t in (2.0, 3.0):
+        core.step(t, ALL, views("formation", 0.01, t, 1))
+    # reports stop arriving (last seen at 3.0 s): two good figures inside the 5 s window,
+    # but older than the report timeout, must not converge the mission
+    for t in (6.5, 7.0):
+        core.step(t, ALL, views("formation", 0.01, 3.0, 1))
+    assert core.phase == MissionPhase.FORMATION and not core.converged
+    core.step(7.2, ALL, views("formation", 0.01, 7.2, 1))  # fresh again
+    assert core.converged and core.phase == MissionPhase.HOLD
