@@ -49,16 +49,21 @@ def test_takeoff_body_velocity_and_land() -> None:
             out["airborne"] = ap.telemetry().in_air
             p0 = sim.truth_positions_enu()[0].copy()
             yaw0 = ap.telemetry().yaw_rad
-            t0 = time.monotonic()
-            while time.monotonic() - t0 < 6:
+            sent0, applied = ap.setpoints_sent, 0
+            t_start = sim.t  # simulated time: the test's length does not depend on load
+            while sim.t < t_start + 6.0:
                 tel = ap.telemetry()
                 down = max(-2.0, min(2.0, 0.8 * (tel.altitude_m - 6.0)))
                 await ap.apply(Setpoint(Mode.VELOCITY, 0.0, 1.0, down, 0.0))  # 1 m/s right
+                applied += 1
                 await asyncio.sleep(0.1)
             out["tel"] = ap.telemetry()
             out["moved"] = sim.truth_positions_enu()[0] - p0
             out["yaw0"] = yaw0
-            out["rate_hz"] = ap.setpoints_sent / 6.0
+            # the caller sets the stream's rate (the agent's 10 Hz loop): every velocity
+            # setpoint it applies must go out as one MAVLink setpoint
+            out["sent_per_apply"] = (ap.setpoints_sent - sent0) / max(applied, 1)
+            out["offboard_starts_before_cut"] = sum("offboard started" in x for x in log)
             # MAVLink to vehicle 0 cut for 4 s from now (the simulator's own fault, applied
             # when the test reaches this point: start-up time varies on a loaded machine):
             # PX4 holds, MAVSDK must report the loss, and the adapter must re-enter offboard
@@ -93,7 +98,8 @@ def test_takeoff_body_velocity_and_land() -> None:
         th.join(5)
         sim.close()
     assert out["healthy"] and out["airborne"] and out["landed"], (out, log)
-    assert out["rate_hz"] >= 9.0
+    assert out["sent_per_apply"] == 1.0
+    assert out["offboard_starts_before_cut"] == 1, log  # the stream never starved offboard
     assert not all(out["states"]) and out["states"][-1], "link loss not seen or not recovered"
     assert any("lost" in x for x in log) and any("reconnected" in x for x in log), log
     assert out["offboard_starts"] == 2, log

@@ -20,8 +20,13 @@ def test_agent_inputs_survive_rogue_peer(zenoh_pair: tuple[ZenohTransport, Zenoh
     agent_tr, rogue = zenoh_pair
     shell = AgentShell(m, 0, agent_tr, autopilot=None, camera=None)
     shell.open_inputs()
-    time.sleep(0.5)
     k = shell.keys
+    # publish once the agent's subscriptions have reached the rogue (an event, not a fixed
+    # sleep): the exact reject counts below need every sample delivered
+    deadline = time.monotonic() + 10
+    while not (rogue.has_subscribers(k.command) and rogue.has_subscribers(k.ground_status)):
+        assert time.monotonic() < deadline, "the agent's subscriptions never arrived"
+        time.sleep(0.02)
     rng = np.random.default_rng(0)
     good_cmd = Command(65535, 7, 1, "takeoff", -1, {"epoch": 3.0}).encode()
     good_status = GroundStatus(3, 1, 1, "takeoff", 1, (0, 1, 2)).encode()

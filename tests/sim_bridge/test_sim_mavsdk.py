@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import math
 import threading
+import time
 
 import mavsdk
 import numpy as np
@@ -59,8 +60,15 @@ async def _until(agen, pred, timeout_s: float):
     return await asyncio.wait_for(first(), timeout_s)
 
 
-async def _sleep_sim(seconds: float) -> None:
-    await asyncio.sleep(seconds / SPEED)
+async def _sleep_sim(sim: Simulator, seconds: float) -> None:
+    """Wait until ``seconds`` of *simulated* time have passed (distances flown then depend
+    on the simulation, not on how loaded the machine is)."""
+    t0 = sim.t
+    deadline = time.monotonic() + 10.0 * seconds / SPEED + 10.0  # a ceiling, never the wait
+    while sim.t < t0 + seconds:
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"simulation stalled at t={sim.t:.2f} s")
+        await asyncio.sleep(0.01)
 
 
 def test_mavsdk_examples_flow(running_sim) -> None:
@@ -96,7 +104,7 @@ def test_mavsdk_examples_flow(running_sim) -> None:
             log["offboard_active"] = await off.is_active()
             p0 = sim.truth_positions_enu()[0].copy()
             await off.set_velocity_ned(VelocityNedYaw(1.0, 0.0, 0.0, 90.0))  # north, face east
-            await _sleep_sim(4.0)
+            await _sleep_sim(sim, 4.0)
             log["ned_move"] = sim.truth_positions_enu()[0] - p0
             att = await _until(tel.subscribe_attitude_euler(), lambda a: True, 3)
             log["yaw_deg"] = att.yaw_deg
@@ -104,10 +112,10 @@ def test_mavsdk_examples_flow(running_sim) -> None:
             # offboard, velocity in body frame (offboard_velocity_body.py): forward = east
             p1 = sim.truth_positions_enu()[0].copy()
             await off.set_velocity_body(VelocityBodyYawspeed(1.0, 0.0, 0.0, 0.0))
-            await _sleep_sim(4.0)
+            await _sleep_sim(sim, 4.0)
             log["body_move"] = sim.truth_positions_enu()[0] - p1
             await off.set_velocity_body(VelocityBodyYawspeed(0.0, 0.0, 0.0, 0.0))
-            await _sleep_sim(1.0)
+            await _sleep_sim(sim, 1.0)
             await off.stop()
             mode = await _until(tel.subscribe_flight_mode(), lambda f: True, 3)
             log["after_stop"] = mode.name
