@@ -35,13 +35,36 @@ def _flight() -> Truth:
     return Truth(t, pos, yaw, agl, ({"event": "vehicle_collision", "t": 1.0},), 0.97)
 
 
+def _level_by_axes(p_i: np.ndarray, yaw_ned: float, p_j: np.ndarray) -> np.ndarray:
+    """Independent oracle for the level-frame offset: project the ENU offset on the body's
+    forward and right axes, written as ENU vectors (yaw is measured from north to east)."""
+    forward = np.array([math.sin(yaw_ned), math.cos(yaw_ned)])  # (east, north)
+    right = np.array([math.cos(yaw_ned), -math.sin(yaw_ned)])
+    d = (np.asarray(p_j, float) - np.asarray(p_i, float))[:2]
+    return np.array([d @ forward, d @ right])
+
+
+def test_true_relative_level_known_answers() -> None:
+    o = np.zeros(3)
+    north5, east3 = np.array([0.0, 5.0, 0.0]), np.array([3.0, 0.0, 0.0])
+    assert np.allclose(true_relative_level(o, 0.0, north5), [5.0, 0.0])  # ahead
+    assert np.allclose(true_relative_level(o, 0.0, east3), [0.0, 3.0])  # to the right
+    assert np.allclose(true_relative_level(o, math.pi / 2, east3), [3.0, 0.0])  # facing east
+    assert np.allclose(true_relative_level(o, math.pi / 2, north5), [0.0, -5.0])  # left
+    assert np.allclose(true_relative_level(o, math.pi, north5), [-5.0, 0.0])  # behind
+    rng = np.random.default_rng(5)
+    for _ in range(50):
+        a, b, yaw = rng.normal(size=3) * 20, rng.normal(size=3) * 20, rng.uniform(-4, 4)
+        assert np.allclose(true_relative_level(a, yaw, b), _level_by_axes(a, yaw, b))
+
+
 def test_report_metrics_known_answers() -> None:
     m = load_mission("triangle3")
     truth = _flight()
-    # two exact estimates and one 10% off
+    # two exact estimates and one 10% off (made with the independent oracle)
     k = 300  # t = 30 s
-    q01 = true_relative_level(truth.pos_enu[k, 0], truth.yaw_ned[k, 0], truth.pos_enu[k, 1])
-    q02 = true_relative_level(truth.pos_enu[k, 0], truth.yaw_ned[k, 0], truth.pos_enu[k, 2])
+    q01 = _level_by_axes(truth.pos_enu[k, 0], truth.yaw_ned[k, 0], truth.pos_enu[k, 1])
+    q02 = _level_by_axes(truth.pos_enu[k, 0], truth.yaw_ned[k, 0], truth.pos_enu[k, 2])
     fixes = {0: [{"j": 1, "stamp_us": 30_000_000, "x": q01[0], "y": q01[1]},
                  {"j": 2, "stamp_us": 30_000_000, "x": q02[0], "y": q02[1]},
                  {"j": 2, "stamp_us": 30_000_000, "x": 1.1 * q02[0], "y": 1.1 * q02[1]}]}
