@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ground.consistency import ConsistencyConfig
 from ground.gains import design_gains
 from ground.mission_core import GroundConfig
 from ground.station import GainsProvider, GroundStation
@@ -100,7 +101,9 @@ def main(argv: list[str] | None = None) -> int:
                        takeoff_timeout_s=max(60.0, fl.takeoff_timeout_s) / speed,
                        landing_timeout_s=90.0 / speed, auto_start=not args.no_auto_start,
                        reform_on_loss=args.reform_on_loss,
-                       shape=[list(r)[:2] for r in mission.formation.shape])
+                       shape=[list(r)[:2] for r in mission.formation.shape],
+                       consistency=ConsistencyConfig(grace_s=2.0 / speed, silent_s=3.0 / speed,
+                                                     stuck_takeoff_s=20.0 / speed))
     settings = settings_from_args(args, default_mode=mission.network.mode).with_endpoints(
         listen=[mission.network.ground_endpoint])
     timeout = args.timeout or (fl.mission_timeout_s + 3 * 90.0) / speed + 60.0

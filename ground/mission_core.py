@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike
 
+from ground.consistency import ConsistencyConfig, ConsistencyMonitor, Mismatch
 from protocol.formation import formation_error
 from protocol.geometry import wrap_pi
 from protocol.messages import AgentPhase, CommandName, MissionPhase
@@ -168,6 +169,9 @@ class GroundConfig:
     #: desired formation ``(n, 2)``: enables the team criterion (module docstring)
     shape: ArrayLike | None = None
     estimate_max_age_s: float = 5.0  # reported estimates older than this (s) are not used
+    #: grace times of the report/mission consistency checks (``ground.consistency``)
+    consistency: ConsistencyConfig = field(default_factory=ConsistencyConfig)
+    idle_restarts: int = 3  # re-sent starts to a hovering participant before it is dropped
 
 
 class MissionCore:
@@ -195,6 +199,11 @@ class MissionCore:
         self._start_requested = self.cfg.auto_start
         self._redesign_pending = False
         self._t = 0.0
+        self.monitor = ConsistencyMonitor(self.cfg.consistency)
+        self.mismatches: list[Mismatch] = []  # the latest persistent ones (for the log)
+        self.resumed = False  # took over a mission already in flight (a restarted ground)
+        self._land_sent = False
+        self._idle_restarts: dict[int, int] = {}
 
     # ---------------------------------------------------------------- gains
     def gains_ready(self, version: int, active: tuple[int, ...]) -> list[str]:
@@ -222,6 +231,8 @@ class MissionCore:
                alive: frozenset[int]) -> None:
         self.seq += 1
         cmd = OutCommand(self.seq, name)
+        if name in (CommandName.LAND, CommandName.ABORT):
+            self._land_sent = True
         waiting = {i for i in self.active if i in alive}
         # a newer command supersedes older pending ones
         self.pending = [p for p in self.pending if p.cmd.name == CommandName.PING]
@@ -232,6 +243,86 @@ class MissionCore:
              ) -> bool:
         ids = [i for i in self.active if i not in self.lost]
         return bool(ids) and all(i in views and pred(views[i]) for i in ids)
+
+    # ---------------------------------------------------------------- consistency
+    def _consistency(self, t: float, alive: frozenset[int], views: Mapping[int, AgentView]
+                     ) -> list[Mismatch]:
+        """Persistent report/mission mismatches of the participants (``ground.consistency``)."""
+        start_acked = (self.phase == MissionPhase.FORMATION and not self._redesign_pending
+                       and not any(p.cmd.name == CommandName.START for p in self.pending))
+        participants = tuple(i for i in self.active if i not in self.lost)
+        return self.monitor.check(t, self.phase, participants, alive, views,
+                                  self.gains_version, self._land_sent, start_acked,
+                                  len(self.active))
+
+    def _idle_dropouts(self, t: float, out: list[OutCommand], alive: frozenset[int],
+                       events: list[str]) -> list[tuple[int, str]]:
+        """Hovering participants during formation: ``start`` again (up to ``idle_restarts``
+        times each), then drop them as lost."""
+        idle = [m for m in self.mismatches if m.kind == "idle" and m.vehicle not in self.lost]
+        dropped = []
+        resend = False
+        for m in idle:
+            n = self._idle_restarts.get(m.vehicle, 0)
+            if n >= self.cfg.idle_restarts:
+                dropped.append((m.vehicle, f"lost: idle after {n} starts ({m.detail})"))
+            else:
+                self._idle_restarts[m.vehicle] = n + 1
+                self.monitor.reset(m.vehicle)
+                resend = True
+                events.append(f"vehicle {m.vehicle} {m.detail}: start again ({n + 1})")
+        if resend:
+            self._issue(CommandName.START, t, out, alive)
+        return dropped
+
+    def _act_on_mismatches(self, t: float, out: list[OutCommand], alive: frozenset[int],
+                           views: Mapping[int, AgentView], events: list[str]) -> None:
+        """The mission's answer to a stalled takeoff, a slot-map conflict, and vehicles found
+        in the air by a (restarted) ground that waits for agents on the ground."""
+        kinds: dict[str, list[Mismatch]] = {}
+        for m in self.mismatches:
+            kinds.setdefault(m.kind, []).append(m)
+        if self.phase == MissionPhase.TAKEOFF and "stuck_takeoff" in kinds:
+            ids = sorted(m.vehicle for m in kinds["stuck_takeoff"])
+            self.result = f"vehicle {ids} stuck in takeoff"
+            self._issue(CommandName.LAND, t, out, alive)
+            self._goto(MissionPhase.LANDING, t, events, self.result)
+        elif self.phase == MissionPhase.FORMATION and "slot_map" in kinds:
+            self.result = "slot map conflict: " + "; ".join(
+                f"{m.vehicle}: {m.detail}" for m in kinds["slot_map"])
+            self._issue(CommandName.HOLD, t, out, alive)
+            self._goto(MissionPhase.HOLD, t, events, "slot map conflict")
+        elif self.phase == MissionPhase.WAIT_AGENTS and "airborne_unexpected" in kinds:
+            self._resume(t, out, alive, views, events)
+
+    def _resume(self, t: float, out: list[OutCommand], alive: frozenset[int],
+                views: Mapping[int, AgentView], events: list[str]) -> None:
+        """A ground (re)started while its vehicles fly: take the mission over from what they
+        report -- no new takeoff, the same gains -- or, when the reports do not fit one
+        mission, bring everybody down."""
+        ids = [i for i in self.active if i in alive and i in views]
+        if self.gains_version <= 0 or len(ids) < len(self.active):
+            return  # wait for the gains and for every participant's report
+        phases = {views[i].phase for i in ids}
+        versions = {views[i].gains_version for i in ids}
+        self.monitor.reset()
+        if not phases <= {AgentPhase.HOVER, AgentPhase.FORMATION, AgentPhase.CLIMB,
+                          AgentPhase.TAKEOFF}:
+            self.result = "restart found a partly airborne team"
+            self._issue(CommandName.LAND, t, out, alive)
+            self._goto(MissionPhase.LANDING, t, events, self.result)
+            return
+        self.resumed = True
+        if versions != {self.gains_version}:
+            self.result = (f"resumed in flight on gains {sorted(versions)}, ground has "
+                           f"v{self.gains_version}: held, then landed")
+            self._issue(CommandName.HOLD, t, out, alive)
+            self._goto(MissionPhase.HOLD, t, events, "resumed with other gains")
+        elif phases == {AgentPhase.FORMATION}:
+            self.altitude_at_s = t
+            self._goto(MissionPhase.FORMATION, t, events, "resumed in flight")
+        else:  # the takeoff phase starts the formation once every vehicle hovers
+            self._goto(MissionPhase.TAKEOFF, t, events, "resumed in flight")
 
     # ---------------------------------------------------------------- tick
     def step(self, t: float, alive: frozenset[int], views: Mapping[int, AgentView],
@@ -271,18 +362,34 @@ class MissionCore:
 
         airborne = self.phase in (MissionPhase.TAKEOFF, MissionPhase.FORMATION,
                                   MissionPhase.HOLD)
-        # participants lost
+        # participants lost: token gone, or (consistency) down, silent, on other gains
         hold_for_loss = False
-        for i in self.active:
-            if i not in alive and i not in self.lost and self.phase != MissionPhase.WAIT_AGENTS:
-                self.lost.add(i)
-                events.append(f"vehicle {i} lost")
-                rest = tuple(j for j in self.active if j not in self.lost)
-                if airborne and self.cfg.reform_on_loss and len(rest) >= 3:
-                    redesign = rest
-                    self._redesign_pending = True
-                elif airborne:
-                    hold_for_loss = True
+        gone = [(i, "lost") for i in self.active
+                if i not in alive and i not in self.lost and self.phase != MissionPhase.WAIT_AGENTS]
+        self.mismatches = self._consistency(t, alive, views)
+        gone += [(m.vehicle, f"lost: {m.kind} ({m.detail})") for m in self.mismatches
+                 if m.kind in ("landed", "silent", "gains_version") and m.vehicle not in
+                 self.lost and all(g[0] != m.vehicle for g in gone)]
+        gone += self._idle_dropouts(t, out, alive, events)
+        for i, why in gone:
+            self.lost.add(i)
+            self.monitor.reset(i)
+            events.append(f"vehicle {i} {why}")
+            rest = tuple(j for j in self.active if j not in self.lost)
+            if airborne and self.cfg.reform_on_loss and len(rest) >= 3:
+                redesign = rest
+                self._redesign_pending = True
+            elif airborne:
+                hold_for_loss = True
+        if airborne and self.active and all(i in self.lost for i in self.active):
+            # nobody left flying the mission: end it now, not at a timeout
+            self.result = self.result or "every vehicle lost or down without a ground command"
+            self._issue(CommandName.LAND, t, out, alive)
+            self._goto(MissionPhase.LANDING, t, events, "no participant left")
+            hold_for_loss = False
+            redesign = None
+            airborne = False
+        self._act_on_mismatches(t, out, alive, views, events)
 
         # operator
         for op in operator:

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from deploy.report import true_relative_level
+from ground.consistency import ConsistencyConfig
 from ground.mission_core import AgentView, GroundConfig, MissionCore, team_formation_error
 from protocol.errors import DecodeError
 from protocol.formation import formation_error
@@ -99,7 +100,7 @@ def test_lost_agent_triggers_redesign_and_restart() -> None:
         return {i: AgentView(phase, err, (), gains, 20.0, t) for i in ids}
 
     core.step(0.0, every, v4("ready"))
-    core.step(5.0, every, v4("hover"))
+    core.step(5.0, every, v4("hover", t=5.0))
     assert core.phase == MissionPhase.FORMATION
     out = core.step(6.0, frozenset({0, 1, 2}), v4("formation", 0.3, 6.0))
     assert out.redesign_for == (0, 1, 2) and any("vehicle 3 lost" in e for e in out.events)
@@ -251,7 +252,8 @@ def test_unacked_command_is_resent_until_the_ack_timeout_then_dropped() -> None:
 
 
 def test_stale_reports_do_not_count_towards_convergence() -> None:
-    core = MissionCore(3, GroundConfig(converge_hold_s=5.0, report_timeout_s=1.0))
+    core = MissionCore(3, GroundConfig(converge_hold_s=5.0, report_timeout_s=1.0,
+                                       consistency=ConsistencyConfig(silent_s=10.0)))
     core.gains_ready(1, (0, 1, 2))
     run_to(core, 0.0, "ready")
     run_to(core, 1.0, "hover")

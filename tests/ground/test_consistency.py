@@ -1,0 +1,194 @@
+"""The ground's consistency rules (pure cores): what the vehicles report against the mission
+the ground runs, and what the mission does about each mismatch, within seconds."""
+
+from __future__ import annotations
+
+import math
+
+from ground.consistency import ConsistencyConfig, ConsistencyMonitor
+from ground.mission_core import AgentView, GroundConfig, MissionCore
+from protocol.messages import AgentPhase, CommandName, MissionPhase
+
+ALL = frozenset({0, 1, 2})
+
+
+def view(phase: str, t: float, gains: int = 1, alt: float = 20.0, slot: int = -1,
+         err: float = math.nan) -> AgentView:
+    return AgentView(AgentPhase(phase), err, (), gains, alt, t, (), slot)
+
+
+def team(phases: dict[int, str] | str, t: float, **kw) -> dict[int, AgentView]:
+    if isinstance(phases, str):
+        phases = {i: phases for i in range(3)}
+    return {i: view(p, t, **kw) for i, p in phases.items()}
+
+
+def in_formation(n: int = 3, **cfg) -> tuple[MissionCore, float]:
+    """A core in the formation phase at t = 2 s (start sent and acknowledged)."""
+    core = MissionCore(n, GroundConfig(**cfg))
+    core.gains_ready(1, tuple(range(n)))
+    every = frozenset(range(n))
+    out = core.step(0.0, every, {i: view("ready", 0.0) for i in range(n)})
+    acks = tuple((i, out.commands[0].seq, True, "") for i in range(n))
+    out = core.step(1.0, every, {i: view("hover", 1.0) for i in range(n)}, acks)
+    assert core.phase == MissionPhase.FORMATION
+    start = next(c for c in out.commands if c.name == CommandName.START)
+    acks = tuple((i, start.seq, True, "") for i in range(n))
+    core.step(2.0, every, {i: view("formation", 2.0) for i in range(n)}, acks)
+    return core, 2.0
+
+
+def names(out) -> list[str]:
+    return [c.name for c in out.commands]
+
+
+def test_every_vehicle_landing_without_a_command_ends_the_mission_within_5_s() -> None:
+    """The case found by a user: a replayed land put all three down while the ground stayed
+    in formation until its 240 s timeout."""
+    core, t0 = in_formation()
+    t = t0
+    while not core.finished and t < t0 + 10.0:
+        t += 0.5
+        core.step(t, ALL, team("landed", t, alt=0.0))
+    assert core.finished and t - t0 <= 5.0, (t, core.phase)
+    assert not core.success
+    assert "without a ground command" in core.result
+
+
+def test_one_vehicle_down_holds_the_rest_or_reforms_without_it() -> None:
+    core, t = in_formation()
+    out = None
+    for k in range(1, 8):
+        out = core.step(t + 0.5 * k, ALL, team({0: "formation", 1: "landed", 2: "formation"},
+                                               t + 0.5 * k))
+        if core.phase != MissionPhase.FORMATION:
+            break
+    assert core.phase == MissionPhase.HOLD and 1 in core.lost
+    assert "hold" in names(out) and 0.5 * k <= 3.0
+    # with re-formation allowed (4 vehicles: 3 remain) the ground asks for new gains instead
+    core, t = in_formation(4, reform_on_loss=True)
+    every = frozenset(range(4))
+    redesign = None
+    for k in range(1, 8):
+        views = {i: view("landed" if i == 3 else "formation", t + 0.5 * k) for i in range(4)}
+        out = core.step(t + 0.5 * k, every, views)
+        redesign = redesign or out.redesign_for
+    assert redesign == (0, 1, 2) and core.phase == MissionPhase.FORMATION
+
+
+def test_a_silent_vehicle_with_a_live_token_is_lost_after_silent_s() -> None:
+    core, t = in_formation(consistency=ConsistencyConfig(silent_s=3.0))
+    lost_at = None
+    for k in range(1, 20):
+        tk = t + 0.5 * k
+        views = team("formation", tk)
+        views[2] = view("formation", t)  # vehicle 2 hung at t: token alive, no report
+        core.step(tk, ALL, views)
+        if 2 in core.lost:
+            lost_at = tk
+            break
+    assert lost_at is not None and 3.0 < lost_at - t <= 3.6
+    assert core.phase == MissionPhase.HOLD
+
+
+def test_a_late_report_inside_the_grace_time_changes_nothing() -> None:
+    core, t = in_formation()
+    core.step(t + 0.5, ALL, team({0: "formation", 1: "hover", 2: "formation"}, t + 0.5))
+    core.step(t + 1.0, ALL, team({0: "formation", 1: "landing", 2: "formation"}, t + 1.0))
+    out = core.step(t + 1.5, ALL, team("formation", t + 1.5))
+    assert core.phase == MissionPhase.FORMATION and not core.lost and not out.commands
+
+
+def test_stuck_in_takeoff_lands_with_the_reason() -> None:
+    core = MissionCore(3, GroundConfig(consistency=ConsistencyConfig(stuck_takeoff_s=10.0)))
+    core.gains_ready(1, (0, 1, 2))
+    core.step(0.0, ALL, team("ready", 0.0, alt=0.0))
+    assert core.phase == MissionPhase.TAKEOFF
+    t = 0.0
+    out = None
+    while core.phase == MissionPhase.TAKEOFF and t < 30:
+        t += 1.0
+        alts = {0: min(t, 20.0), 1: min(t, 20.0), 2: 1.2}  # vehicle 2 stays at 1.2 m
+        views = {i: view("climb", t, alt=a) for i, a in alts.items()}
+        out = core.step(t, ALL, views)
+    assert core.phase == MissionPhase.LANDING and "land" in names(out)
+    assert core.result == "vehicle [2] stuck in takeoff" and 10.0 <= t <= 12.0
+
+
+def test_a_hovering_vehicle_gets_start_again_then_is_dropped() -> None:
+    core, t = in_formation(idle_restarts=2)
+    starts = 0
+    for k in range(1, 40):
+        tk = t + 0.5 * k
+        out = core.step(tk, ALL, team({0: "formation", 1: "formation", 2: "hover"}, tk))
+        acks = tuple((i, c.seq, True, "") for c in out.commands for i in range(3))
+        if acks:
+            core.step(tk + 0.01, ALL, team({0: "formation", 1: "formation", 2: "hover"}, tk),
+                      acks)
+        starts += names(out).count(CommandName.START)
+        if 2 in core.lost:
+            break
+    assert starts >= 2 and 2 in core.lost
+    assert core.phase == MissionPhase.HOLD
+
+
+def test_other_gains_version_and_slot_conflicts() -> None:
+    core, t = in_formation()
+    for k in range(1, 8):
+        tk = t + 0.5 * k
+        views = team("formation", tk)
+        views[0] = view("formation", tk, gains=7)
+        core.step(tk, ALL, views)
+    assert 0 in core.lost and core.phase == MissionPhase.HOLD
+    core, t = in_formation()
+    for k in range(1, 8):
+        tk = t + 0.5 * k
+        views = {0: view("formation", tk, slot=0), 1: view("formation", tk, slot=2),
+                 2: view("formation", tk, slot=2)}
+        core.step(tk, ALL, views)
+    assert core.phase == MissionPhase.HOLD and core.result.startswith("slot map conflict")
+
+
+def test_restarted_ground_resumes_a_mission_in_flight() -> None:
+    # every vehicle flies formation on the gains the (re)started ground designs again
+    core = MissionCore(3)
+    core.gains_ready(1, (0, 1, 2))
+    outs = [core.step(t, ALL, team("formation", t)) for t in (0.0, 1.0, 2.0, 2.5)]
+    assert core.phase == MissionPhase.FORMATION and core.resumed
+    assert all(CommandName.TAKEOFF not in names(o) for o in outs)
+    # hovering vehicles: no takeoff again, the formation is started
+    core = MissionCore(3)
+    core.gains_ready(1, (0, 1, 2))
+    outs = [core.step(t, ALL, team("hover", t)) for t in (0.0, 1.0, 2.0, 2.5, 3.0)]
+    sent = [n for o in outs for n in names(o)]
+    assert CommandName.TAKEOFF not in sent and CommandName.START in sent
+    # another gains version in the air: hold, do not fly gains the ground does not have
+    core = MissionCore(3)
+    core.gains_ready(1, (0, 1, 2))
+    outs = [core.step(t, ALL, team("formation", t, gains=4)) for t in (0.0, 1.0, 2.0, 2.5)]
+    assert core.phase == MissionPhase.HOLD and any(CommandName.HOLD in names(o) for o in outs)
+    # part of the team on the ground, part in the air: bring everybody down
+    core = MissionCore(3)
+    core.gains_ready(1, (0, 1, 2))
+    mixed = {0: "formation", 1: "ready", 2: "formation"}
+    outs = [core.step(t, ALL, team(mixed, t)) for t in (0.0, 1.0, 2.0, 2.5)]
+    assert core.phase == MissionPhase.LANDING and "partly airborne" in core.result
+
+
+def test_monitor_reports_only_after_grace_and_forgets_resolved_mismatches() -> None:
+    mon = ConsistencyMonitor(ConsistencyConfig(grace_s=2.0))
+    args = dict(participants=(0, 1, 2), alive=ALL, gains_version=1, land_commanded=False,
+                start_acked=True, team_size=3)
+    views = team({0: "formation", 1: "landed", 2: "formation"}, 0.0)
+    assert mon.check(0.0, MissionPhase.FORMATION, views=views, **args) == []
+    views = team({0: "formation", 1: "landed", 2: "formation"}, 1.9)
+    assert mon.check(1.9, MissionPhase.FORMATION, views=views, **args) == []
+    views = team({0: "formation", 1: "landed", 2: "formation"}, 2.0)
+    (m,) = mon.check(2.0, MissionPhase.FORMATION, views=views, **args)
+    assert (m.vehicle, m.kind, m.since_s) == (1, "landed", 0.0)
+    assert mon.check(2.5, MissionPhase.FORMATION, views=team("formation", 2.5), **args) == []
+    assert not mon.first_seen
+    # a commanded landing is not a mismatch
+    views = team("landing", 3.0)
+    assert mon.check(9.0, MissionPhase.HOLD, views=views,
+                     **{**args, "land_commanded": True, "alive": frozenset()}) == []
