@@ -477,3 +477,23 @@ def test_start_with_another_gains_version_is_refused() -> None:
     assert s.core.phase == Phase.HOVER
     out = s.tick(commands=[Command(epoch=7, seq=100, name="start", gains_version=1)])
     assert out.acks[0].ok and s.core.phase == Phase.FORMATION
+
+
+def test_mavlink_reconnect_window_tolerates_short_gaps_only() -> None:
+    """A MAVLink gap shorter than ``reconnect_grace_s`` is not a failsafe; one that lasts it
+    is (and clears on reconnection). Ticks are 0.1 s."""
+    s = Sim()
+    s.core.cfg = CoreConfig(flight=s.core.cfg.flight, reconnect_grace_s=2.0)
+    s.fly_to_hover()
+    for _ in range(19):  # 1.9 s without the link
+        s.tick(connected=False)
+    assert "mavlink_lost" not in s.core.failsafes
+    s.tick()  # link back before the window closed: nothing happened
+    assert not any("mavlink_lost" in e for e in s.events)
+    for k in range(25):
+        s.tick(connected=False)
+        if "mavlink_lost" in s.core.failsafes:
+            break
+    assert 19 <= k <= 21  # the window is 2.0 s of lost link, counted from the first tick
+    s.tick()
+    assert "mavlink_lost" not in s.core.failsafes
