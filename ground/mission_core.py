@@ -51,24 +51,33 @@ class AgentView:
 
 def team_formation_error(views: Mapping[int, AgentView], shape: ArrayLike,
                          ids: tuple[int, ...], max_age_s: float = 3.0) -> float:
-    """The team's formation error (``protocol.formation``) estimated from the agents'
-    relative estimates only (no positions, no truth). NaN when the estimates do not connect
-    ``ids``.
+    """The team's formation error (``protocol.formation``) of :func:`team_layout`'s
+    positions against ``shape`` rows ``ids``; NaN when the estimates do not connect ``ids``
+    (details: :func:`team_layout`)."""
+    xy_enu = team_layout(views, ids, max_age_s)
+    if xy_enu is None:
+        return float("nan")
+    return float(formation_error(xy_enu, np.asarray(shape, float)[list(ids), :2]))
 
-    ``shape``: ``(n, >= 2)`` desired positions (metres, the mission's right-handed x-y
-    frame), indexed by vehicle id. Headings: ``yaw_j - yaw_i`` per reported edge (relative
+
+def team_layout(views: Mapping[int, AgentView], ids: tuple[int, ...], max_age_s: float = 3.0
+                ) -> np.ndarray | None:
+    """``(len(ids), 2)`` horizontal positions (metres, ENU-like x-y, ``ids[0]`` at the
+    origin and heading 0) of the team solved from the agents' relative estimates only (no
+    positions, no truth); None when the estimates do not connect ``ids``.
+
+    Headings: ``yaw_j - yaw_i`` per reported edge (relative
     yaw), least squares on a tree start (``ids[0]`` at 0). Positions:
     ``p_j - p_i = R(yaw_i) q_ij`` (level -> a common NED-like frame) for every reported
     ``q_ij`` fresher than ``max_age_s`` (s), weighted by its quality, least squares with
-    ``p[ids[0]] = 0``. The error is then ``protocol.formation.formation_error`` of the
-    positions (as ENU x-y) against ``shape`` rows ``ids`` -- the figure the evaluation
-    computes from the truth.
+    ``p[ids[0]] = 0``. :func:`team_formation_error` compares them (as ENU x-y) with the
+    desired shape: the figure the evaluation computes from the truth.
     """
     ids = tuple(ids)
     idx = {v: k for k, v in enumerate(ids)}
     n = len(ids)
     if n < 3:
-        return float("nan")
+        return None
     edges = []  # (i, j, q(2,), psi, w)
     for i in ids:
         v = views.get(i)
@@ -89,7 +98,7 @@ def team_formation_error(views: Mapping[int, AgentView], shape: ArrayLike,
             elif math.isfinite(yaw[b]) and not math.isfinite(yaw[a]):
                 yaw[a] = yaw[b] - psi
     if not np.all(np.isfinite(yaw)):
-        return float("nan")
+        return None
     if len(yaw_edges) >= n - 1:
         A = np.zeros((len(yaw_edges) + 1, n))
         r = np.zeros(len(yaw_edges) + 1)
@@ -100,7 +109,7 @@ def team_formation_error(views: Mapping[int, AgentView], shape: ArrayLike,
         yaw = yaw + np.linalg.lstsq(A, r, rcond=None)[0]
     # positions
     if len(edges) < n - 1:
-        return float("nan")
+        return None
     A = np.zeros((2 * len(edges) + 2, 2 * n))
     r = np.zeros(2 * len(edges) + 2)
     for k, (a, b, q, _psi, w) in enumerate(edges):
@@ -112,10 +121,9 @@ def team_formation_error(views: Mapping[int, AgentView], shape: ArrayLike,
     A[-2, 0] = A[-1, 1] = 1.0
     sol, _, rank, _ = np.linalg.lstsq(A, r, rcond=None)
     if rank < 2 * n:
-        return float("nan")
+        return None
     p_ned = sol.reshape(n, 2)
-    xy_enu = p_ned[:, ::-1]  # (north, east) -> (east, north)
-    return float(formation_error(xy_enu, np.asarray(shape, float)[list(ids), :2]))
+    return np.asarray(p_ned[:, ::-1])  # (north, east) -> (east, north)
 
 
 @dataclass(frozen=True)

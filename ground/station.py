@@ -50,11 +50,27 @@ from protocol.messages import (
 )
 from protocol.mission import Mission
 
-__all__ = ["GainsProvider", "GroundStation", "team_formation_error"]
+__all__ = ["GainsProvider", "GroundStation", "StationObserver", "team_formation_error"]
 
 #: ``provider(active) -> gains file bytes`` (``protocol.gains_file``) for the vehicle ids
 #: ``active``: designs the gains (or loads them from a cache); raises when it cannot
 GainsProvider = Callable[[tuple[int, ...]], bytes]
+
+
+class StationObserver(Protocol):
+    """Sees what the station sees (the dashboard, the live Foxglove server): called from
+    the mission loop's thread; ``t`` is the station's mission clock (s)."""
+
+    def on_report(self, record: dict[str, object], view: AgentView, t: float) -> None: ...
+
+    def on_command(self, seq: int, name: str, t: float) -> None: ...
+
+    def on_ack(self, vehicle: int, seq: int, ok: bool, reason: str, t: float) -> None: ...
+
+    def on_event(self, text: str, t: float) -> None: ...
+
+    def on_status(self, phase: str, team_error: float, alive: frozenset[int], t: float
+                  ) -> None: ...
 
 
 class _Declaration(Protocol):
@@ -135,6 +151,15 @@ class GroundStation:
         self._cmd_pub: zenoh.Publisher | None = None
         self._status_pub: zenoh.Publisher | None = None
         self._operator: queue.Queue[str] = queue.Queue()
+        #: dashboards and live views; an observer's error is counted, never fatal
+        self.observers: list[StationObserver] = []
+
+    def _notify(self, method: str, *args: object) -> None:
+        for obs in self.observers:
+            try:
+                getattr(obs, method)(*args)
+            except Exception as exc:  # a view must never stop the mission
+                self.rejects.add("observer", type(exc).__name__)
 
     # ---------------------------------------------------------------- recording
     def log(self, kind: str, **data: object) -> None:
@@ -147,6 +172,7 @@ class GroundStation:
     def say(self, text: str) -> None:
         """Log an event and print it."""
         self.log("event", text=text)
+        self._notify("on_event", text, time.monotonic() - self._t0)
         print(f"[ground {time.monotonic() - self._t0:7.1f}s] {text}", flush=True)
 
     # ---------------------------------------------------------------- zenoh callbacks
@@ -248,13 +274,15 @@ class GroundStation:
                     self.rejects.add("status", "sender")
                     continue
                 self.reports[rep.sender] = rep
-                self.views[rep.sender] = _view_of(rep, t)
+                self.views[rep.sender] = view_of(rep, t)
                 self.log("report", **rep.to_record())
+                self._notify("on_report", rep.to_record(), self.views[rep.sender], t)
             elif isinstance(item, _AckIn):
                 a: Ack | None = decode_counted(item.data, "ack", self.rejects, Ack.decode)
                 if a is None:
                     continue
                 acks.append((a.sender, a.command_sequence, a.ok, a.reason))
+                self._notify("on_ack", a.sender, a.command_sequence, a.ok, a.reason, t)
             elif isinstance(item, _AliveIn):
                 vid = FleetKeys.parse_trailing_id(item.key)
                 if vid is None:
@@ -279,6 +307,7 @@ class GroundStation:
                             "gains_version": float(self.core.gains_version)})
         self._cmd_pub.put(msg.encode())
         self.log("command", seq=cmd.seq, name=str(cmd.name))
+        self._notify("on_command", cmd.seq, str(cmd.name), time.monotonic() - self._t0)
 
     def publish_status(self) -> None:
         """Publish one ground heartbeat."""
@@ -329,6 +358,8 @@ class GroundStation:
                 self.say(e)
             for c in out.commands:
                 self.send_command(c)
+            self._notify("on_status", self.core.phase.value, self.core.team_error,
+                         frozenset(self.alive), t)
             if out.redesign_for is not None:
                 self.say(f"redesigning gains for {list(out.redesign_for)}")
                 self.design(out.redesign_for)
@@ -346,6 +377,8 @@ class GroundStation:
         for _ in range(3):
             self.publish_status()
             time.sleep(0.1)
+        self._notify("on_status", self.core.phase.value, self.core.team_error,
+                     frozenset(self.alive), time.monotonic() - self._t0)
         self.log("result", success=self.core.success, converged=self.core.converged,
                  result=self.core.result, converged_at=self.core.converged_at_s,
                  altitude_at=self.core.altitude_at_s, rejects=self.rejects.snapshot())
@@ -354,7 +387,7 @@ class GroundStation:
         return self.core.success
 
 
-def _view_of(report: AgentReport, seen_s: float) -> AgentView:
+def view_of(report: AgentReport, seen_s: float) -> AgentView:
     """The core's view of an agent from its report (wire units -> s, m, rad)."""
     nbs = tuple((k, age * 1e-3, q * 1e-3, x * 0.01, y * 0.01,
                  yaw * 1e-3 if yaw != YAW_UNKNOWN_MRAD else float("nan"))

@@ -46,3 +46,23 @@ def formation_error(xy: np.ndarray, shape: np.ndarray) -> float:
     if xy.ndim != 2 or len(xy) < 2 or len(xy) != len(shape):
         return float("nan")
     return float(formation_errors(xy, shape))
+
+
+def placed_formation(xy: np.ndarray, shape: np.ndarray) -> np.ndarray:
+    """The desired ``(k, 2)`` shape placed on measured ``(k, 2)`` horizontal positions ``xy``
+    by the metric's least-squares similarity (module docstring: ``a w + b``), in the frame
+    and unit of ``xy``: where each vehicle should be for a zero error. NaN when a position
+    is not finite or the desired points coincide."""
+    xy = np.asarray(xy, float)[:, :2]
+    shape = np.asarray(shape, float)[:, :2]
+    if len(xy) != len(shape):
+        raise ValueError(f"{len(xy)} measured points for {len(shape)} desired ones")
+    z = xy[:, 0] + 1j * xy[:, 1]
+    w = shape[:, 0] + 1j * shape[:, 1]
+    wc = w - w.mean()
+    ww = float(np.sum(np.abs(wc) ** 2))
+    if len(shape) < 2 or ww <= 0.0 or not np.all(np.isfinite(z)):
+        return np.full((len(shape), 2), np.nan)
+    a = np.sum(np.conj(wc) * (z - z.mean())) / ww
+    p = a * wc + z.mean()
+    return np.column_stack([p.real, p.imag])
