@@ -523,7 +523,10 @@ class AgentShell:
                                 err=None if math.isnan(snap.local_error) else snap.local_error,
                                 alt=snap.altitude_m, vision=self.vision_stats,
                                 outliers=self.core.outliers_total, slot=snap.slot,
-                                rejects=self.rejects.snapshot())
+                                rejects=self.rejects.snapshot(), sp=[
+                                    str(out.setpoint.mode), round(out.setpoint.forward_mps, 3),
+                                    round(out.setpoint.right_mps, 3),
+                                    round(out.setpoint.down_mps, 3)])
                 if self.core.phase == AgentPhase.LANDED and self._ground_phase in (
                         MissionPhase.DONE, MissionPhase.ABORTED):
                     landed_done_since = landed_done_since or t

@@ -29,6 +29,8 @@ from typing import Any
 import psutil
 import yaml
 
+from deploy.progress import Progress
+from deploy.recording import DEFAULT_DASHBOARD_PORT, record_run
 from deploy.report import write_report
 from protocol.mission import EXIT_BAD_MISSION, Mission, MissionError, load_mission, parse_mission
 
@@ -64,6 +66,27 @@ class LaunchOptions:
     quiet: bool = False
     port_offset: int = 0  # shift every Zenoh and MAVLink port (several swarms on one host)
     agent_args: tuple[str, ...] = ()
+    dashboard: bool = True  # the ground serves the browser dashboard on 127.0.0.1 ...
+    dashboard_port: int | None = None  # ... on this port (None: 8600 + port_offset)
+    foxglove_port: int | None = None  # the ground serves live Foxglove channels (None: off)
+    record: bool = True  # write DIR/run.mcap at the end (deploy.recording)
+
+    def dashboard_url(self) -> str | None:
+        """The dashboard's URL (None when it is off)."""
+        if not self.dashboard:
+            return None
+        return f"http://127.0.0.1:{self.ground_view_args()[1]}/"
+
+    def ground_view_args(self) -> list[str]:
+        """The ground's ``--dashboard PORT`` / ``--foxglove PORT`` flags."""
+        out = []
+        if self.dashboard:
+            port = self.dashboard_port
+            out += ["--dashboard", str(DEFAULT_DASHBOARD_PORT + self.port_offset
+                                       if port is None else port)]
+        if self.foxglove_port is not None:
+            out += ["--foxglove", str(self.foxglove_port)]
+        return out
 
 
 def effective_mission(opts: LaunchOptions) -> Mission:
@@ -123,6 +146,7 @@ def plan(m: Mission, opts: LaunchOptions, mission_file: Path, out: Path) -> list
                                        "--png", str(out / "bandwidth_links.png"), "--quiet",
                                        *zenoh_flags(m, "profiler", names)], "profiler"))
     kids.append(Child("ground", [*py, "ground", "--mission", mf, "--out", str(out),
+                                 *opts.ground_view_args(),
                                  *zenoh_flags(m, "ground", names)], "ground"))
     for v in m.vehicles:
         extra = list(opts.agent_args)
@@ -148,10 +172,12 @@ class Launcher:
         self.failure = ""
         #: latest CPU seconds per child name: ``{"self": s, "children": s}`` (psutil)
         self.cpu_s: dict[str, dict[str, float]] = {}
+        self.progress = Progress(self.out)
 
     def say(self, text: str) -> None:
         """Print a progress line (unless quiet)."""
         if not self.opts.quiet:
+            self.progress.clear()
             print(f"[launch {time.monotonic() - self.t0:7.1f}s] {text}", flush=True)
 
     # ---------------------------------------------------------------- processes
@@ -252,6 +278,8 @@ class Launcher:
             "children": {c.name: c.argv for c in self.children}}, indent=2))
         self.say(f"mission {m.name}: {m.n} vehicles, speed factor {speed:g}, run folder "
                  f"{self.out}")
+        if opts.dashboard_url():
+            self.say(f"dashboard: {opts.dashboard_url()}")
 
         def on_signal(signum: int, _frame: FrameType | None) -> None:
             raise KeyboardInterrupt
@@ -294,7 +322,7 @@ class Launcher:
         cut = data.rfind(b"\n") + 1
         for line in data[:cut].decode(errors="replace").splitlines():
             if line.startswith("[ground") and not self.opts.quiet:
-                print(line, flush=True)
+                self.progress.line(line)
         return pos + cut
 
     def _formation_started_s(self) -> float | None:
@@ -369,6 +397,8 @@ class Launcher:
                 (self.out / "report.json").write_text(json.dumps(report, indent=2))
             except OSError:
                 pass
+        if self.opts.record:
+            record_run(self.out, m, self.say)
         ok = (not interrupted and ground_rc == 0 and bool(report.get("converged"))
               and report.get("collisions", 1) == 0)
         if report:
@@ -417,6 +447,13 @@ def _parser(prog: str) -> argparse.ArgumentParser:
     ap.add_argument("--no-profiler", action="store_true", help="do not start the profiler")
     ap.add_argument("--port-offset", type=int, default=0, metavar="N",
                     help="shift every Zenoh and MAVLink port by N (run several swarms)")
+    ap.add_argument("--no-dashboard", action="store_true",
+                    help="do not serve the browser dashboard (default: on, 127.0.0.1)")
+    ap.add_argument("--dashboard-port", type=int, default=None, metavar="PORT",
+                    help="dashboard port (default 8600 + the port offset)")
+    ap.add_argument("--foxglove", type=int, nargs="?", const=8765, default=None,
+                    metavar="PORT", help="the ground also serves live Foxglove channels")
+    ap.add_argument("--no-record", action="store_true", help="do not write run.mcap")
     ap.add_argument("--quiet", action="store_true")
     return ap
 
@@ -426,7 +463,9 @@ def _options(args: argparse.Namespace, mission: str) -> LaunchOptions:
                          timeout_s=args.timeout, kill_agent=args.kill_agent,
                          kill_at_s=args.kill_at, drop_features=args.drop_features,
                          drift=args.drift, profiler=not args.no_profiler, quiet=args.quiet,
-                         port_offset=args.port_offset)
+                         port_offset=args.port_offset, dashboard=not args.no_dashboard,
+                         dashboard_port=args.dashboard_port, foxglove_port=args.foxglove,
+                         record=not args.no_record)
     if args.out is not None:
         opts = replace(opts, out=args.out)
     return opts

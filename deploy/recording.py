@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -50,6 +50,7 @@ import numpy as np
 from ground.live import (
     color,
     estimates_scene,
+    json_channel,
     layout_scene,
     log_message,
     pose,
@@ -78,6 +79,8 @@ VIEW_SCHEMAS: dict[str, str] = {
     "/uav{i}/camera/features": "foxglove.ImageAnnotations",
     "/log": "foxglove.Log",
 }
+#: the launcher's dashboard port before its ``--port-offset`` (``ground --dashboard``)
+DEFAULT_DASHBOARD_PORT = 8600
 SNAPSHOT_DIR = "snapshots"  # DIR/snapshots/uav<i>/<stamp_us>.jpg (sim_bridge.snapshots)
 
 
@@ -195,11 +198,8 @@ class _Channels:
 
     def json(self, topic: str) -> Any:
         """A schemaless JSON channel on ``topic`` (created on first use)."""
-        import foxglove
-
         if topic not in self._json:
-            self._json[topic] = foxglove.Channel(topic, message_encoding="json",
-                                                 context=self.ctx)
+            self._json[topic] = json_channel(topic, self.ctx)
         return self._json[topic]
 
 
@@ -215,7 +215,8 @@ def _truth_views(ch: _Channels, clock: SimClock, mission: Mission, rec: dict[str
     ts = timestamp(ns)
     quats = [yaw_quaternion(y) for y in yaw]
     ch.poses.log(PosesInFrame(timestamp=ts, frame_id="world",
-                              poses=[pose(*p, q) for p, q in zip(pos, quats, strict=True)]),
+                              poses=[pose(p[0], p[1], p[2], q)
+                                     for p, q in zip(pos, quats, strict=True)]),
                  log_time=ns)
     ch.tf.log(FrameTransforms(transforms=[
         FrameTransform(timestamp=ts, parent_frame_id="world", child_frame_id=f"uav{i}",
@@ -274,8 +275,8 @@ def _camera_views(ch: _Channels, clock: SimClock, run_dir: Path, i: int,
                                         format="jpeg"), log_time=clock.ns(t))
         stats.count(f"/uav{i}/camera/image")
         img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
-        pts = [] if img is None else cv2.goodFeaturesToTrack(img, 150, 0.01, 6)
-        pts = [] if pts is None else pts.reshape(-1, 2)
+        corners = None if img is None else cv2.goodFeaturesToTrack(img, 150, 0.01, 6)
+        pts = np.zeros((0, 2)) if corners is None else np.asarray(corners).reshape(-1, 2)
         ch.features[i].log(ImageAnnotations(timestamp=ts, points=[PointsAnnotation(
             timestamp=ts, type=PointsAnnotationType.Points,
             points=[Point2(x=float(x), y=float(y)) for x, y in pts],
@@ -418,6 +419,21 @@ def _views(ch: _Channels, clock: SimClock, run_dir: Path, mission: Mission,
                 _log(ch, clock, t, f"agent{i}", str(rec.get("text", "")), stats)
     if t_first is not None and t_last is not None:
         stats.sim_duration_s = float(t_last - t_first)
+
+
+def record_run(run_dir: Path, mission: Mission, say: Callable[[str], object] = print
+               ) -> RecordingStats | None:
+    """:func:`write_run_mcap` for the launcher: says what was written, or why not (a failed
+    recording never fails the run: the JSON-lines records stay)."""
+    try:
+        st = write_run_mcap(run_dir, mission)
+    except Exception as exc:
+        say(f"recording failed: {type(exc).__name__}: {exc}")
+        return None
+    size = st.path.stat().st_size / 1e6
+    say(f"recording: {st.path} ({sum(st.messages.values())} messages on "
+        f"{len(st.messages)} channels, {size:.1f} MB)")
+    return st
 
 
 def read_recording(path: Path) -> tuple[dict[str, list[bytes]], dict[str, bytes]]:

@@ -17,6 +17,7 @@ import sys
 import threading
 from collections.abc import Callable
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 
@@ -70,6 +71,50 @@ def gains_provider(mission: Mission, cache_dir: Path | None,
     return provide
 
 
+DEFAULT_DASHBOARD_PORT = 8600
+DEFAULT_FOXGLOVE_PORT = 8765
+
+
+class _Closable(Protocol):
+    def close(self) -> None: ...
+
+
+def start_views(station: GroundStation, dashboard_port: int | None,
+                foxglove_port: int | None) -> list[_Closable]:
+    """Start the dashboard and/or the live Foxglove server on 127.0.0.1 as observers of
+    ``station`` (None: not wanted), print their URLs; returns them (close at the end)."""
+    views: list[_Closable] = []
+    if dashboard_port is not None:
+        from ground.dashboard import DashboardServer, DashboardState
+
+        state = DashboardState(station.mission)
+        station.observers.append(state)
+
+        def command(cmd: str) -> str:
+            station.operator(cmd)
+            return "queued for the station"
+
+        try:
+            srv = DashboardServer(state, port=dashboard_port, command_sink=command).start()
+        except OSError as exc:  # port taken: the mission goes on without a dashboard
+            print(f"dashboard: cannot listen on 127.0.0.1:{dashboard_port}: {exc}", flush=True)
+        else:
+            views.append(srv)
+            print(f"dashboard: {srv.url}", flush=True)
+    if foxglove_port is not None:
+        from ground.live import LiveFoxglove
+
+        try:
+            live = LiveFoxglove(station.mission, port=foxglove_port)
+        except Exception as exc:  # foxglove-sdk raises its own error type for a taken port
+            print(f"foxglove: cannot listen on 127.0.0.1:{foxglove_port}: {exc}", flush=True)
+        else:
+            station.observers.append(live)
+            views.append(live)
+            print(f"foxglove: ws://127.0.0.1:{live.port}", flush=True)
+    return views
+
+
 def main(argv: list[str] | None = None) -> int:
     """``swarmsight ground --mission FILE``; returns 0 only if the mission succeeded."""
     ap = argparse.ArgumentParser(prog="swarmsight ground", description=__doc__.split("\n\n")[0])
@@ -85,6 +130,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reform-on-loss", action="store_true",
                     help="when a vehicle is lost in flight, redesign the gains for the rest "
                          "(>= 3) and re-form, instead of holding and landing")
+    ap.add_argument("--dashboard", type=int, nargs="?", const=DEFAULT_DASHBOARD_PORT,
+                    default=None, metavar="PORT",
+                    help=f"serve the browser dashboard on 127.0.0.1:PORT "
+                         f"(default {DEFAULT_DASHBOARD_PORT}; 0: any free port)")
+    ap.add_argument("--foxglove", type=int, nargs="?", const=DEFAULT_FOXGLOVE_PORT,
+                    default=None, metavar="PORT",
+                    help=f"serve the live channels to Foxglove (WebSocket) on 127.0.0.1:PORT "
+                         f"(default {DEFAULT_FOXGLOVE_PORT})")
     add_zenoh_arguments(ap)
     args = ap.parse_args(argv)
     mission = load_mission_or_report(args.mission, "swarmsight ground")
@@ -107,6 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     with open_session(settings) as session:
         station = GroundStation(mission, session, gains_provider(mission, cache),
                                 out_dir=args.out, config=cfg, live=not args.quiet)
+        views = start_views(station, args.dashboard, args.foxglove)
         try:
             station.open()
             if sys.stdin is not None and sys.stdin.isatty():
@@ -122,6 +176,8 @@ def main(argv: list[str] | None = None) -> int:
             ok = False
         finally:
             station.close()
+            for v in views:
+                v.close()
     return 0 if ok else 1
 
 

@@ -147,6 +147,25 @@ def log_message(text: str, name: str, ns: int) -> Any:
                message=text, name=name)
 
 
+#: the named JSON schema of each JSON channel kind (topic suffix -> schema name)
+JSON_SCHEMAS = {"status": "swarmsight.AgentStatus", "phase": "swarmsight.MissionPhase",
+                "commands": "swarmsight.Command", "acks": "swarmsight.Ack",
+                "team_error": "swarmsight.TeamError", "wire": "swarmsight.LinkWire"}
+
+
+def json_channel(topic: str, context: Any) -> Any:
+    """A JSON ``foxglove.Channel`` on ``topic`` with a named, permissive JSON schema
+    (``swarmsight.<Kind>``: :data:`JSON_SCHEMAS`; ``/records/...``: ``swarmsight.Record``)."""
+    import foxglove
+
+    kind = topic.rsplit("/", 1)[-1]
+    name = "swarmsight.Record" if topic.startswith("/records/") else \
+        JSON_SCHEMAS.get(kind, "swarmsight.Json")
+    schema = foxglove.Schema(name=name, encoding="jsonschema",
+                             data=json.dumps({"title": name, "type": "object"}).encode())
+    return foxglove.Channel(topic, schema=schema, message_encoding="json", context=context)
+
+
 def strict_json(x: Any) -> bytes:
     """``x`` as strict JSON bytes (non-finite floats become null)."""
     def clean(v: Any) -> Any:
@@ -191,11 +210,8 @@ class LiveFoxglove:
 
     def json_channel(self, topic: str) -> Any:
         """The schemaless JSON channel on ``topic`` (created on first use)."""
-        import foxglove
-
         if topic not in self._json:
-            self._json[topic] = foxglove.Channel(topic, message_encoding="json",
-                                                 context=self.ctx)
+            self._json[topic] = json_channel(topic, self.ctx)
         return self._json[topic]
 
     def _put(self, topic: str, doc: Any) -> None:

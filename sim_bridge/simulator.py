@@ -39,6 +39,7 @@ from sim_bridge import dynamics as dyn
 from sim_bridge.px4 import HOME_AMSL_M, MavlinkEndpoint, Px4Vehicle, Reading, mode_name
 from sim_bridge.render import Renderer, camera_pose_from_vehicle, create_renderer
 from sim_bridge.render_worker import RenderWorker
+from sim_bridge.snapshots import SnapshotSink
 from sim_bridge.truth import TruthRecorder
 from sim_bridge.world import World
 
@@ -275,6 +276,8 @@ class Simulator:
                 "body_radius_m": self.body_radius, "frame": "ENU metres, att = FRD/NED rad",
             })
         backend = self.opt.render_backend or sim.render_backend
+        if self.opt.out_dir is not None and backend != "off" and self.opt.render != "off":
+            self.opt.frame_sinks.append(SnapshotSink(Path(self.opt.out_dir)))  # recording
         if self.opt.render == "worker":
             if not 1 <= self.opt.render_workers <= 8:
                 raise ValueError("render_workers must be in 1..8")
