@@ -114,3 +114,19 @@ def test_replay_rejects_a_folder_without_recording(tmp_path: Path) -> None:
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2
     assert "no recording" in out.stderr
+
+
+def test_shipped_foxglove_layout_is_current_and_names_recorded_topics(synthetic_run) -> None:
+    from deploy.foxglove_layout import LAYOUT_FILE, build_layout
+
+    shipped = json.loads(LAYOUT_FILE.read_text())
+    assert shipped == json.loads(build_layout(3))
+    run = synthetic_run
+    write_run_mcap(run.path, run.mission)
+    schemas, _enc, _counts = _summary(run.path / "run.mcap")
+    text = LAYOUT_FILE.read_text()
+    for topic in ("/eval/truth/scene", "/eval/truth/poses", "/uav0/estimates",
+                  "/uav1/camera/image", "/uav1/camera/features", "/log", "/ground/phase",
+                  "/ground/team_error", "/links/wire", "/uav2/status"):
+        assert f'"{topic}' in text, topic
+        assert topic in schemas, topic
