@@ -20,12 +20,16 @@ import argparse
 import json
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from deploy.recording import read_recording
 from deploy.report import write_report
 from protocol.mission import MissionError, load_mission
+
+if TYPE_CHECKING:
+    from ground.dashboard import DashboardState
 
 #: report keys the launcher adds from its own measurements of the live processes
 LAUNCHER_KEYS = ("cpu_s", "cpu_total_s")
@@ -86,9 +90,12 @@ def replay(source: Path, out: Path | None = None) -> tuple[dict[str, Any], list[
     return report, diff
 
 
-def serve_foxglove(path: Path, port: int, speed: float) -> None:
-    """Play every channel of the recording on a Foxglove WebSocket server at ``speed``
-    times the recorded clock (127.0.0.1:``port``), until the end or Ctrl-C."""
+def serve_foxglove(path: Path, port: int, speed: float,
+                   on_ready: Callable[[int], object] | None = None) -> int:
+    """Play every channel of the recording (but the source records) on a Foxglove
+    WebSocket server at ``speed`` times the recorded clock (127.0.0.1:``port``), until the
+    end or Ctrl-C; returns the number of messages played. ``on_ready`` receives the bound
+    port once the server listens."""
     import foxglove
     from mcap.reader import make_reader
 
@@ -96,7 +103,10 @@ def serve_foxglove(path: Path, port: int, speed: float) -> None:
     server = foxglove.start_server(name=f"swarmsight replay {path.name}", host="127.0.0.1",
                                    port=port, context=ctx)
     print(f"foxglove: ws://127.0.0.1:{server.port} (replay at {speed:g}x)", flush=True)
+    if on_ready is not None:
+        on_ready(int(server.port))
     chans: dict[int, foxglove.Channel] = {}
+    played = 0
     try:
         with open(path, "rb") as fh:
             t_rec0 = None
@@ -116,13 +126,18 @@ def serve_foxglove(path: Path, port: int, speed: float) -> None:
                 if wait > 0:
                     time.sleep(wait)
                 chans[channel.id].log(message.data, log_time=message.log_time)
+                played += 1
     finally:
         server.stop()
+    return played
 
 
-def serve_dashboard(run: Path, port: int, speed: float) -> None:
+def serve_dashboard(run: Path, port: int, speed: float, linger: bool = True,
+                    on_ready: Callable[[str], object] | None = None) -> DashboardState:
     """Feed the ground's recorded view of the run in ``run`` (a restored run folder) to a
-    read-only dashboard on 127.0.0.1:``port`` at ``speed`` times the ground's clock."""
+    read-only dashboard on 127.0.0.1:``port`` at ``speed`` times the ground's clock; at the
+    end keep serving until Ctrl-C (``linger``) or return the final state. ``on_ready``
+    receives the URL once the server listens."""
     from deploy.recording import parse_lines, read_lines
     from ground.dashboard import DashboardServer, DashboardState, report_from_record
     from ground.station import view_of
@@ -131,6 +146,8 @@ def serve_dashboard(run: Path, port: int, speed: float) -> None:
     state = DashboardState(mission, replay=True)
     with DashboardServer(state, port=port) as srv:
         print(f"dashboard: {srv.url} (replay at {speed:g}x)", flush=True)
+        if on_ready is not None:
+            on_ready(srv.url)
         recs = parse_lines(read_lines(run / "ground.jsonl"))
         t0 = time.monotonic()
         alive: set[int] = set()
@@ -161,9 +178,11 @@ def serve_dashboard(run: Path, port: int, speed: float) -> None:
                 state.on_status(phase, team, frozenset(alive), t)
             except (KeyError, TypeError, ValueError, IndexError):
                 continue  # a record of another shape: skipped
-        print("dashboard: end of the recording (Ctrl-C to stop)", flush=True)
-        while True:
+        print("dashboard: end of the recording" + (" (Ctrl-C to stop)" if linger else ""),
+              flush=True)
+        while linger:
             time.sleep(1.0)
+    return state
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -130,3 +130,65 @@ def test_shipped_foxglove_layout_is_current_and_names_recorded_topics(synthetic_
                   "/ground/team_error", "/links/wire", "/uav2/status"):
         assert f'"{topic}' in text, topic
         assert topic in schemas, topic
+
+
+def test_replay_serves_the_dashboard_read_only(synthetic_run) -> None:
+    import urllib.request
+
+    from deploy.replay import restore_run_folder, serve_dashboard
+
+    run = synthetic_run
+    write_run_mcap(run.path, run.mission)
+    restore_run_folder(run.path / "run.mcap", run.path / "replay")
+    served = []
+
+    def ready(url: str) -> None:
+        with urllib.request.urlopen(url + "api/state", timeout=5) as r:
+            served.append(json.loads(r.read())["replay"])
+
+    state = serve_dashboard(run.path / "replay", port=0, speed=200.0, linger=False,
+                            on_ready=ready)
+    assert served == [True]
+    snap = state.snapshot()
+    assert snap["phase"] == "landing"
+    assert [c["name"] for c in snap["commands"]] == ["takeoff", "start", "land"]
+    assert [v["altitude_m"] for v in snap["vehicles"]] == [20.0, 20.0, 20.0]
+    assert snap["error_history"] and snap["top"]["positions"] is not None
+
+
+def test_replay_serves_foxglove_at_speed(synthetic_run, free_port) -> None:
+    import threading
+
+    websocket = pytest.importorskip("websocket", reason="websocket-client is not installed")
+    from deploy.replay import serve_foxglove
+
+    run = synthetic_run
+    write_run_mcap(run.path, run.mission)
+    port = free_port()
+    ready = threading.Event()
+    result: list[int] = []
+    th = threading.Thread(target=lambda: result.append(serve_foxglove(
+        run.path / "run.mcap", port, speed=3.0, on_ready=lambda _p: ready.set())), daemon=True)
+    th.start()
+    assert ready.wait(30)
+    ws = websocket.create_connection(f"ws://127.0.0.1:{port}",
+                                     subprotocols=["foxglove.sdk.v1"], timeout=10)
+    chans: dict[str, dict] = {}
+    got = b""
+    while not got:
+        msg = ws.recv()
+        if isinstance(msg, bytes):
+            got = msg
+            continue
+        doc = json.loads(msg)
+        if doc.get("op") == "advertise":
+            chans.update({c["topic"]: c for c in doc["channels"]})
+            if "/eval/truth/poses" in chans:
+                ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+                    {"id": 1, "channelId": chans["/eval/truth/poses"]["id"]}]}))
+    assert chans["/eval/truth/poses"]["schemaName"] == "foxglove.PosesInFrame"
+    assert not any(t.startswith("/records/") for t in chans)
+    assert got[0] == 1  # message data
+    ws.close()
+    th.join(60)
+    assert result and result[0] > 1000
