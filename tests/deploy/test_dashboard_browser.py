@@ -183,8 +183,24 @@ def test_dashboard_in_headless_chromium(tmp_path: Path, free_port) -> None:
     from deploy.replay import replay
 
     with open(run / "run.mcap", "rb") as fh:
-        cmds = [json.loads(m.data)["name"] for _s, _c, m in make_reader(fh).iter_messages(
+        reader = make_reader(fh)
+        summ = reader.get_summary()
+        cmds = [json.loads(m.data)["name"] for _s, _c, m in reader.iter_messages(
             topics=["/ground/commands"])]
     assert "hold" in cmds
+    assert summ is not None and summ.statistics is not None
+    counts = {summ.channels[c].topic: n for c, n in summ.statistics.channel_message_counts.items()}
+    names = {c.topic: summ.schemas[c.schema_id].name for c in summ.channels.values()}
+    states = [json.loads(ln) for ln in (run / "truth.jsonl").read_text().splitlines()
+              if '"type":"state"' in ln]
+    dur = states[-1]["t"] - states[0]["t"]
+    rate = 20.0  # triangle3: sim.truth_rate_hz
+    assert counts["/eval/truth/poses"] == len(states)
+    assert abs(counts["/eval/truth/poses"] - (dur * rate + 1)) <= 0.02 * dur * rate
+    for i in range(3):
+        assert names[f"/uav{i}/estimates"] == "foxglove.SceneUpdate"
+        assert 1 <= counts.get(f"/uav{i}/camera/image", 0) <= dur / 2 + 1
+        assert abs(counts[f"/uav{i}/status"] - 2 * dur) <= 0.3 * 2 * dur  # 2 Hz status
+    assert names["/eval/truth/tf"] == "foxglove.FrameTransforms"
     _report, diff = replay(run)
     assert diff == []
