@@ -19,11 +19,13 @@ of channel:
   /eval/truth/scene          SceneUpdate       vehicles, sensing graph, desired formation
                                                placed on the team (similarity fit)
   /uav<i>/estimates          SceneUpdate       agent i's fused neighbour estimates, frame
-                                               ``uav<i>``, sphere size = uncertainty
+                                               ``uav<i>``, sphere size = uncertainty, and
+                                               its velocity setpoint (arrow)
   /uav<i>/status             JSON              phase, altitude, local error, setpoint
   /uav<i>/camera/image       CompressedImage   low-rate JPEG snapshots (simulator)
-  /uav<i>/camera/features    ImageAnnotations  corner features of each snapshot (toggle in
-                                               the image panel: drawn on demand)
+  /uav<i>/camera/features    ImageAnnotations  features the snapshot shares with each
+                                               neighbour's (ORB + RANSAC; toggled in the
+                                               image panel: drawn on demand)
   /ground/phase              JSON              mission phase on every transition
   /ground/commands           JSON              every command the ground sent (seq, name)
   /ground/team_error         JSON              the ground's team formation error (2 Hz)
@@ -255,9 +257,36 @@ def snapshot_files(run_dir: Path, vehicle_id: int) -> list[tuple[int, Path]]:
     return sorted(out)
 
 
-def _camera_views(ch: _Channels, clock: SimClock, run_dir: Path, i: int,
+def matched_features(img: np.ndarray, other: np.ndarray, max_features: int = 500
+                     ) -> np.ndarray:
+    """``(k, 2)`` pixel coordinates in ``img`` of the ORB features that match ``other``
+    (mutual nearest neighbours, then the inliers of a RANSAC fundamental matrix): what two
+    vehicles' cameras see in common. Both ``(H, W)`` uint8 grayscale; empty when fewer than
+    8 matches survive."""
+    import cv2
+
+    orb = cv2.ORB.create(max_features)
+    k1, d1 = orb.detectAndCompute(img, None)
+    k2, d2 = orb.detectAndCompute(other, None)
+    if d1 is None or d2 is None or len(k1) < 8 or len(k2) < 8:
+        return np.zeros((0, 2))
+    matches = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True).match(d1, d2)
+    if len(matches) < 8:
+        return np.zeros((0, 2))
+    p1 = np.array([k1[m.queryIdx].pt for m in matches], dtype=np.float32)
+    p2 = np.array([k2[m.trainIdx].pt for m in matches], dtype=np.float32)
+    _f, mask = cv2.findFundamentalMat(p1, p2, cv2.FM_RANSAC, 2.0, 0.99)
+    if mask is None:
+        return np.zeros((0, 2))
+    inl = p1[mask.ravel().astype(bool)]
+    return inl.astype(float) if len(inl) >= 8 else np.zeros((0, 2))
+
+
+def _camera_views(ch: _Channels, clock: SimClock, run_dir: Path, mission: Mission,
                   stats: RecordingStats) -> None:
-    """Snapshots as CompressedImage and their corner features as ImageAnnotations."""
+    """Snapshots as CompressedImage; per snapshot, the features it shares with each
+    sensing-graph neighbour's snapshot of the same slot as ImageAnnotations (one points
+    annotation per neighbour, in the neighbour's colour)."""
     import cv2
     from foxglove.messages import (
         CompressedImage,
@@ -267,21 +296,34 @@ def _camera_views(ch: _Channels, clock: SimClock, run_dir: Path, i: int,
         PointsAnnotationType,
     )
 
-    for stamp_us, path in snapshot_files(run_dir, i):
-        data = path.read_bytes()
-        t = stamp_us * 1e-6
-        ts = timestamp(clock.ns(t))
-        ch.image[i].log(CompressedImage(timestamp=ts, frame_id=f"uav{i}_camera", data=data,
-                                        format="jpeg"), log_time=clock.ns(t))
-        stats.count(f"/uav{i}/camera/image")
-        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
-        corners = None if img is None else cv2.goodFeaturesToTrack(img, 150, 0.01, 6)
-        pts = np.zeros((0, 2)) if corners is None else np.asarray(corners).reshape(-1, 2)
-        ch.features[i].log(ImageAnnotations(timestamp=ts, points=[PointsAnnotation(
-            timestamp=ts, type=PointsAnnotationType.Points,
-            points=[Point2(x=float(x), y=float(y)) for x, y in pts],
-            outline_color=color(1), thickness=3.0)]), log_time=clock.ns(t))
-        stats.count(f"/uav{i}/camera/features")
+    period_us = 2_000_000  # sim_bridge.snapshots.SnapshotSink default slot
+    snaps = {v.id: {stamp // period_us: (stamp, path) for stamp, path in
+                    snapshot_files(run_dir, v.id)} for v in mission.vehicles}
+    for slot in sorted({s for per in snaps.values() for s in per}):
+        here = {i: per[slot] for i, per in snaps.items() if slot in per}
+        data = {i: path.read_bytes() for i, (_stamp, path) in here.items()}
+        gray = {i: cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_GRAYSCALE)
+                for i, b in data.items()}
+        for i, (stamp_us, _path) in sorted(here.items()):
+            t = stamp_us * 1e-6
+            ts = timestamp(clock.ns(t))
+            ch.image[i].log(CompressedImage(timestamp=ts, frame_id=f"uav{i}_camera",
+                                            data=data[i], format="jpeg"), log_time=clock.ns(t))
+            stats.count(f"/uav{i}/camera/image")
+            notes = []
+            own = gray[i]
+            for j in mission.formation.neighbours(i):
+                other = gray.get(j)
+                if own is None or other is None:
+                    continue
+                pts = matched_features(own, other)
+                notes.append(PointsAnnotation(
+                    timestamp=ts, type=PointsAnnotationType.Points,
+                    points=[Point2(x=float(x), y=float(y)) for x, y in pts],
+                    outline_color=color(j), thickness=4.0))
+            ch.features[i].log(ImageAnnotations(timestamp=ts, points=notes),
+                               log_time=clock.ns(t))
+            stats.count(f"/uav{i}/camera/features")
 
 
 def _records(run_dir: Path, mission: Mission) -> dict[str, list[str]]:
@@ -358,8 +400,7 @@ def write_run_mcap(run_dir: Path, mission: Mission, path: Path | None = None
                 chan.log(ln.encode(), log_time=clock.ns(t))
                 stats.count(topic)
         _views(ch, clock, run_dir, mission, lines, stats)
-        for v in mission.vehicles:
-            _camera_views(ch, clock, run_dir, v.id, stats)
+        _camera_views(ch, clock, run_dir, mission, stats)
     finally:
         writer.close()
     tmp.replace(path)
@@ -373,6 +414,7 @@ def _views(ch: _Channels, clock: SimClock, run_dir: Path, mission: Mission,
     est: dict[int, dict[int, tuple[float, float]]] = {v.id: {} for v in mission.vehicles}
     quality: dict[int, dict[int, float]] = {v.id: {} for v in mission.vehicles}
     links: dict[str, float] = {}
+    setpoint: dict[int, tuple[float, float]] = {}  # latest (forward, right) m/s per agent
     t_first = t_last = None
     for t, name, rec in _merged_events(run_dir, mission, lines, clock):
         t_first = t if t_first is None else t_first
@@ -405,12 +447,15 @@ def _views(ch: _Channels, clock: SimClock, run_dir: Path, mission: Mission,
             if kind == "est":
                 j = int(rec["j"])
                 est[i][j] = (float(rec["x"]), float(rec["y"]))
-                ch.est[i].log(estimates_scene(i, est[i], quality[i], clock.ns(t)),
-                              log_time=clock.ns(t))
+                ch.est[i].log(estimates_scene(i, est[i], quality[i], clock.ns(t),
+                                              setpoint.get(i)), log_time=clock.ns(t))
                 stats.count(f"/uav{i}/estimates")
             elif kind == "fix":
                 quality[i][int(rec["j"])] = float(rec.get("q", 0.5))
             elif kind == "status":
+                sp = rec.get("sp")
+                if isinstance(sp, list) and len(sp) >= 3:
+                    setpoint[i] = (float(sp[1]), float(sp[2]))
                 _json(ch, clock, f"/uav{i}/status", t, {
                     "phase": rec.get("phase"), "altitude_m": rec.get("alt"),
                     "local_error": rec.get("err"), "failsafes": rec.get("failsafes"),

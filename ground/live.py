@@ -65,11 +65,14 @@ def pose(x: float, y: float, z: float, q: tuple[float, float, float, float] = (0
 
 
 def estimates_scene(i: int, est: dict[int, tuple[float, float]], quality: dict[int, float],
-                    ns: int) -> Any:
+                    ns: int, setpoint_mps: tuple[float, float] | None = None) -> Any:
     """``foxglove.SceneUpdate`` of agent ``i``'s estimates ``{j: (forward_m, right_m)}``
     (its level frame) in frame ``uav<i>`` (FLU: drawn at (forward, -right, 0)); sphere
-    diameter ``0.2 + 1.5 (1 - quality)`` metres (``quality`` in [0, 1], default 0.5)."""
+    diameter ``0.2 + 1.5 (1 - quality)`` metres (``quality`` in [0, 1], default 0.5).
+    ``setpoint_mps``: its horizontal velocity setpoint (forward, right; m/s), drawn as an
+    arrow 2 s of travel long."""
     from foxglove.messages import (
+        ArrowPrimitive,
         LinePrimitive,
         LinePrimitiveLineType,
         Point3,
@@ -91,6 +94,16 @@ def estimates_scene(i: int, est: dict[int, tuple[float, float]], quality: dict[i
             lines=[LinePrimitive(type=LinePrimitiveLineType.LineStrip, thickness=0.03,
                                  points=[Point3(x=0, y=0, z=0), Point3(x=fwd, y=-right, z=0)],
                                  color=color(i, 0.6))]))
+    if setpoint_mps is not None and math.hypot(*setpoint_mps) > 1e-3:
+        fwd, right = setpoint_mps
+        h = math.atan2(-right, fwd)
+        ents.append(SceneEntity(
+            timestamp=ts, frame_id=f"uav{i}", id=f"uav{i}/setpoint", frame_locked=True,
+            arrows=[ArrowPrimitive(pose=pose(0.0, 0.0, 0.0, (0.0, 0.0, math.sin(h / 2),
+                                                            math.cos(h / 2))),
+                                   shaft_length=2.0 * math.hypot(fwd, right),
+                                   shaft_diameter=0.06, head_length=0.25, head_diameter=0.18,
+                                   color=color(i))]))
     return SceneUpdate(entities=ents)
 
 

@@ -192,3 +192,19 @@ def test_replay_serves_foxglove_at_speed(synthetic_run, free_port) -> None:
     ws.close()
     th.join(60)
     assert result and result[0] > 1000
+
+
+def test_matched_features_find_the_shared_view() -> None:
+    import cv2
+    import numpy as np
+
+    from deploy.recording import matched_features
+
+    rng = np.random.default_rng(0)
+    g = cv2.GaussianBlur(rng.random((300, 400)), (0, 0), 3)
+    ground = ((g - g.min()) / (g.max() - g.min()) * 255).astype(np.uint8)
+    a, b = ground[:240, :320], ground[30:270, 60:380]  # two views, 60 x 30 px apart
+    shared = matched_features(a, b)
+    unrelated = matched_features(a, (rng.random((240, 320)) * 255).astype(np.uint8))
+    assert len(shared) > 50 and len(shared) > 3 * len(unrelated)
+    assert shared.shape[1] == 2 and np.all(shared[:, 0] >= 50)  # the overlap: x >= 60 in a
