@@ -262,6 +262,7 @@ def _make_handler(server: DashboardServer) -> type[BaseHTTPRequestHandler]:
     class Handler(BaseHTTPRequestHandler):
         server_version = "swarmsight-dashboard"
         protocol_version = "HTTP/1.1"
+        timeout = 15.0  # s: a client that stalls mid-request loses its connection
 
         def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 (stdlib name)
             return  # quiet: the ground's terminal shows the mission, not HTTP requests
