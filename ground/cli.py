@@ -4,7 +4,9 @@ Validates the mission (errors name the bad field), designs the formation gains o
 them from the cache (keyed by the formation inputs and the active vehicle set), serves them
 through the gains queryable, runs the mission state machine with a live text status, and
 records the run in ``--out DIR`` (``ground.jsonl``). Operator commands (start, hold, land,
-abort) are read from stdin when it is a terminal. Exit code 0 only if the mission succeeded,
+abort) are read from stdin when it is a terminal, and come from the browser dashboard's
+buttons with ``--dashboard [PORT]`` (``ground.dashboard``, 127.0.0.1); ``--foxglove [PORT]``
+serves the live channels to Foxglove (``ground.live``). Exit code 0 only if the mission succeeded,
 ``protocol.mission.EXIT_BAD_MISSION`` (2) for an invalid mission file.
 """
 

@@ -22,7 +22,7 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -277,7 +277,8 @@ class Simulator:
             })
         backend = self.opt.render_backend or sim.render_backend
         if self.opt.out_dir is not None and backend != "off" and self.opt.render != "off":
-            self.opt.frame_sinks.append(SnapshotSink(Path(self.opt.out_dir)))  # recording
+            self.opt = replace(self.opt, frame_sinks=[*self.opt.frame_sinks,  # recording
+                                                      SnapshotSink(Path(self.opt.out_dir))])
         if self.opt.render == "worker":
             if not 1 <= self.opt.render_workers <= 8:
                 raise ValueError("render_workers must be in 1..8")
