@@ -257,29 +257,41 @@ def snapshot_files(run_dir: Path, vehicle_id: int) -> list[tuple[int, Path]]:
     return sorted(out)
 
 
-def matched_features(img: np.ndarray, other: np.ndarray, max_features: int = 500
-                     ) -> np.ndarray:
-    """``(k, 2)`` pixel coordinates in ``img`` of the ORB features that match ``other``
-    (mutual nearest neighbours, then the inliers of a RANSAC fundamental matrix): what two
-    vehicles' cameras see in common. Both ``(H, W)`` uint8 grayscale; empty when fewer than
-    8 matches survive."""
+def orb_features(img: np.ndarray, max_features: int = 400) -> tuple[np.ndarray, Any]:
+    """ORB keypoints of a ``(H, W)`` uint8 grayscale image: ``(k, 2)`` float32 pixel
+    coordinates and their ``(k, 32)`` uint8 descriptors (None when there are none)."""
     import cv2
 
-    orb = cv2.ORB.create(max_features)
-    k1, d1 = orb.detectAndCompute(img, None)
-    k2, d2 = orb.detectAndCompute(other, None)
-    if d1 is None or d2 is None or len(k1) < 8 or len(k2) < 8:
+    kps, desc = cv2.ORB.create(max_features).detectAndCompute(img, None)
+    return np.array([k.pt for k in kps], dtype=np.float32).reshape(-1, 2), desc
+
+
+def match_orb(a: tuple[np.ndarray, Any], b: tuple[np.ndarray, Any]) -> np.ndarray:
+    """``(k, 2)`` coordinates of the features of ``a`` (:func:`orb_features`) that match
+    ``b``: mutual nearest neighbours, then the inliers of a RANSAC fundamental matrix;
+    empty when fewer than 8 survive."""
+    import cv2
+
+    (p1, d1), (p2, d2) = a, b
+    if d1 is None or d2 is None or len(p1) < 8 or len(p2) < 8:
         return np.zeros((0, 2))
     matches = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True).match(d1, d2)
     if len(matches) < 8:
         return np.zeros((0, 2))
-    p1 = np.array([k1[m.queryIdx].pt for m in matches], dtype=np.float32)
-    p2 = np.array([k2[m.trainIdx].pt for m in matches], dtype=np.float32)
-    _f, mask = cv2.findFundamentalMat(p1, p2, cv2.FM_RANSAC, 2.0, 0.99)
+    q1 = p1[[m.queryIdx for m in matches]]
+    q2 = p2[[m.trainIdx for m in matches]]
+    _f, mask = cv2.findFundamentalMat(q1, q2, cv2.FM_RANSAC, 2.0, 0.99)
     if mask is None:
         return np.zeros((0, 2))
-    inl = p1[mask.ravel().astype(bool)]
+    inl = q1[mask.ravel().astype(bool)]
     return inl.astype(float) if len(inl) >= 8 else np.zeros((0, 2))
+
+
+def matched_features(img: np.ndarray, other: np.ndarray) -> np.ndarray:
+    """``(k, 2)`` pixel coordinates in ``img`` of the features it shares with ``other`` (both
+    ``(H, W)`` uint8 grayscale; :func:`match_orb`): what two vehicles' cameras see in
+    common."""
+    return match_orb(orb_features(img), orb_features(other))
 
 
 def _camera_views(ch: _Channels, clock: SimClock, run_dir: Path, mission: Mission,
@@ -304,6 +316,7 @@ def _camera_views(ch: _Channels, clock: SimClock, run_dir: Path, mission: Missio
         data = {i: path.read_bytes() for i, (_stamp, path) in here.items()}
         gray = {i: cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_GRAYSCALE)
                 for i, b in data.items()}
+        feats = {i: orb_features(g) for i, g in gray.items() if g is not None}
         for i, (stamp_us, _path) in sorted(here.items()):
             t = stamp_us * 1e-6
             ts = timestamp(clock.ns(t))
@@ -311,12 +324,10 @@ def _camera_views(ch: _Channels, clock: SimClock, run_dir: Path, mission: Missio
                                             data=data[i], format="jpeg"), log_time=clock.ns(t))
             stats.count(f"/uav{i}/camera/image")
             notes = []
-            own = gray[i]
             for j in mission.formation.neighbours(i):
-                other = gray.get(j)
-                if own is None or other is None:
+                if i not in feats or j not in feats:
                     continue
-                pts = matched_features(own, other)
+                pts = match_orb(feats[i], feats[j])
                 notes.append(PointsAnnotation(
                     timestamp=ts, type=PointsAnnotationType.Points,
                     points=[Point2(x=float(x), y=float(y)) for x, y in pts],

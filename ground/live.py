@@ -24,6 +24,24 @@ import time
 from typing import Any
 
 import numpy as np
+from foxglove.messages import (
+    ArrowPrimitive,
+    Color,
+    CubePrimitive,
+    LinePrimitive,
+    LinePrimitiveLineType,
+    Log,
+    LogLevel,
+    Point3,
+    Pose,
+    Quaternion,
+    SceneEntity,
+    SceneUpdate,
+    SpherePrimitive,
+    TextPrimitive,
+    Timestamp,
+    Vector3,
+)
 
 from ground.mission_core import AgentView, team_layout
 from protocol.formation import placed_formation
@@ -34,53 +52,40 @@ PALETTE = ((0.12, 0.47, 0.71), (1.0, 0.5, 0.05), (0.17, 0.63, 0.17), (0.84, 0.15
 WARN_WORDS = ("lost", "fail", "timeout", "abort", "refused", "no ack")
 
 
-def color(i: int, alpha: float = 1.0) -> Any:
+def color(i: int, alpha: float = 1.0) -> Color:
     """A ``foxglove.Color`` of vehicle ``i``'s palette entry."""
-    from foxglove.messages import Color
 
     r, g, b = PALETTE[i % len(PALETTE)]
     return Color(r=r, g=g, b=b, a=alpha)
 
 
-def timestamp(ns: int) -> Any:
+def timestamp(ns: int) -> Timestamp:
     """A ``foxglove.Timestamp`` of ``ns`` nanoseconds since the epoch."""
-    from foxglove.messages import Timestamp
 
     return Timestamp(sec=ns // 1_000_000_000, nsec=ns % 1_000_000_000)
 
 
-def quaternion(q: tuple[float, float, float, float]) -> Any:
+def quaternion(q: tuple[float, float, float, float]) -> Quaternion:
     """A ``foxglove.Quaternion`` of ``(x, y, z, w)``."""
-    from foxglove.messages import Quaternion
 
     return Quaternion(x=q[0], y=q[1], z=q[2], w=q[3])
 
 
 def pose(x: float, y: float, z: float, q: tuple[float, float, float, float] = (0, 0, 0, 1)
-         ) -> Any:
+         ) -> Pose:
     """A ``foxglove.Pose`` at ``(x, y, z)`` metres with orientation ``q`` (x, y, z, w)."""
-    from foxglove.messages import Pose, Vector3
 
     return Pose(position=Vector3(x=x, y=y, z=z), orientation=quaternion(q))
 
 
 def estimates_scene(i: int, est: dict[int, tuple[float, float]], quality: dict[int, float],
-                    ns: int, setpoint_mps: tuple[float, float] | None = None) -> Any:
+                    ns: int, setpoint_mps: tuple[float, float] | None = None
+                    ) -> SceneUpdate:
     """``foxglove.SceneUpdate`` of agent ``i``'s estimates ``{j: (forward_m, right_m)}``
     (its level frame) in frame ``uav<i>`` (FLU: drawn at (forward, -right, 0)); sphere
     diameter ``0.2 + 1.5 (1 - quality)`` metres (``quality`` in [0, 1], default 0.5).
     ``setpoint_mps``: its horizontal velocity setpoint (forward, right; m/s), drawn as an
     arrow 2 s of travel long."""
-    from foxglove.messages import (
-        ArrowPrimitive,
-        LinePrimitive,
-        LinePrimitiveLineType,
-        Point3,
-        SceneEntity,
-        SceneUpdate,
-        SpherePrimitive,
-        Vector3,
-    )
 
     ts = timestamp(ns)
     ents = []
@@ -108,21 +113,10 @@ def estimates_scene(i: int, est: dict[int, tuple[float, float]], quality: dict[i
 
 
 def layout_scene(frame: str, ids: list[int], xy: np.ndarray, edges: list[tuple[int, int]],
-                 shape: np.ndarray, z_m: float, ns: int) -> Any:
+                 shape: np.ndarray, z_m: float, ns: int) -> SceneUpdate:
     """``foxglove.SceneUpdate`` in ``frame``: vehicles ``ids`` at ``(k, 2)`` positions ``xy``
     (metres, height ``z_m``), the sensing ``edges`` between them and the desired ``(k, 2)``
     ``shape`` placed on them (``protocol.formation.placed_formation``)."""
-    from foxglove.messages import (
-        CubePrimitive,
-        LinePrimitive,
-        LinePrimitiveLineType,
-        Point3,
-        SceneEntity,
-        SceneUpdate,
-        SpherePrimitive,
-        TextPrimitive,
-        Vector3,
-    )
 
     ts = timestamp(ns)
     at = {vid: (float(p[0]), float(p[1])) for vid, p in zip(ids, xy, strict=True)}
@@ -150,10 +144,9 @@ def layout_scene(frame: str, ids: list[int], xy: np.ndarray, edges: list[tuple[i
     return SceneUpdate(entities=ents)
 
 
-def log_message(text: str, name: str, ns: int) -> Any:
+def log_message(text: str, name: str, ns: int) -> Log:
     """``foxglove.Log`` of event ``text`` from process ``name`` (warning for losses,
     failures, timeouts, aborts, refusals)."""
-    from foxglove.messages import Log, LogLevel
 
     bad = any(w in text for w in WARN_WORDS)
     return Log(timestamp=timestamp(ns), level=LogLevel.Warning if bad else LogLevel.Info,
