@@ -200,7 +200,11 @@ def test_dashboard_in_headless_chromium(tmp_path: Path, free_port) -> None:
     for i in range(3):
         assert names[f"/uav{i}/estimates"] == "foxglove.SceneUpdate"
         assert 1 <= counts.get(f"/uav{i}/camera/image", 0) <= dur / 2 + 1
-        assert abs(counts[f"/uav{i}/status"] - 2 * dur) <= 0.3 * 2 * dur  # 2 Hz status
+        st = [json.loads(ln)["t"] for ln in (run / f"agent{i}.jsonl").read_text().splitlines()
+              if '"kind": "status"' in ln]
+        span = st[-1] - st[0]  # the agent's status records: 2 Hz of its (simulated) clock
+        assert counts[f"/uav{i}/status"] == len(st)
+        assert abs(len(st) - (2 * span + 1)) <= 0.25 * 2 * span  # loop ticks under load
     assert names["/eval/truth/tf"] == "foxglove.FrameTransforms"
     _report, diff = replay(run)
     assert diff == []
