@@ -490,10 +490,10 @@ def test_mavlink_reconnect_window_tolerates_short_gaps_only() -> None:
     assert "mavlink_lost" not in s.core.failsafes
     s.tick()  # link back before the window closed: nothing happened
     assert not any("mavlink_lost" in e for e in s.events)
-    for k in range(25):
+    ticks = 0
+    while "mavlink_lost" not in s.core.failsafes and ticks < 25:
         s.tick(connected=False)
-        if "mavlink_lost" in s.core.failsafes:
-            break
-    assert 19 <= k <= 21  # the window is 2.0 s of lost link, counted from the first tick
+        ticks += 1
+    assert 20 <= ticks <= 22  # the window is 2.0 s of lost link, counted from the first tick
     s.tick()
     assert "mavlink_lost" not in s.core.failsafes
