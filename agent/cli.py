@@ -3,7 +3,8 @@
 Connects to its vehicle over MAVLink (the URL from the mission's vehicle entry), to the
 swarm over Zenoh (default endpoints: listen on the mission's port for this vehicle, connect
 to the ground station's), takes frames from its camera (``--camera sim``: the simulator's
-frames over Zenoh sim keys), and runs :class:`agent.shell.AgentShell` until the mission
+frames over Zenoh sim keys; the vision engine runs in a worker process of its own unless
+``--vision thread``), and runs :class:`agent.shell.AgentShell` until the mission
 is over or SIGINT/SIGTERM.
 """
 
@@ -37,6 +38,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--drop-features", type=float, default=0.0, metavar="P",
                     help="fault injection: drop this fraction of received feature messages")
     ap.add_argument("--max-runtime", type=float, default=None, metavar="S")
+    ap.add_argument("--vision", choices=["process", "thread"], default="process",
+                    help="run the vision engine in a worker process (default) or on a thread "
+                         "of the agent")
     add_zenoh_arguments(ap)
     args = ap.parse_args(argv)
     mission = load_mission_or_report(args.mission, PROG)
@@ -69,6 +73,7 @@ def main(argv: list[str] | None = None) -> int:
             shell = AgentShell(mission, vehicle.id, transport, autopilot, camera, args.out,
                                clock_us=clock_us)
             shell.drop_features = float(args.drop_features)
+            shell.vision_process = args.vision == "process"
 
             async def run() -> int:
                 loop = asyncio.get_running_loop()

@@ -540,11 +540,14 @@ class AgentCore(Generic[G]):
         last = max(self._last_any_fix_s or -math.inf, start)
         no_est = self.phase == AgentPhase.FORMATION and t - last > fl.no_estimate_hover_s
         (self._fail_on if no_est else self._fail_off)("no_estimate", events)
+        # the vision pipeline restarts (its worker crashed): hold until it is back
+        (self._fail_off if inp.vision_ready else self._fail_on)("vision_down", events)
 
         if self.phase != AgentPhase.FORMATION or ctrl is None:
             self._last_ctrl = ControlResult((0.0, 0.0))
             return self._hold_setpoint(tel)
-        if lost or no_est or "ground_lost" in self.failsafes or not fresh:
+        if lost or no_est or not inp.vision_ready or "ground_lost" in self.failsafes or \
+                not fresh:
             self._last_ctrl = ControlResult((0.0, 0.0), gridlock=self._last_ctrl.gridlock)
             return self._hold_setpoint(tel)
         blind = self._proximity_blind(t, fresh)

@@ -6,9 +6,18 @@ tick it gathers the core's inputs (ground commands and status, liveliness, the n
 status reports, the fixes from the vision link), steps the pure :class:`agent.core.AgentCore`
 and applies its output (setpoint to the autopilot; acks, status and coordination messages
 to the transport). The vision work (``agent.vision_link``: feature extraction, matching,
-relative pose) runs on its own thread behind a :class:`agent.vision_link.VisionPort`, so
-the control loop never waits for it. Every external input is decoded strictly; rejects are
-counted and reported in status.
+relative pose) runs behind a :class:`agent.vision_link.VisionPort`: a thin pump thread here
+keeps its networking, the compute runs in a worker process of its own
+(``agent.vision_worker``; ``vision_process = False`` runs it on the pump thread), so the
+control loop never waits for it and never shares a GIL with it. While a crashed worker
+restarts, the core sees ``vision_ready`` False and holds. Every external input is decoded
+strictly; rejects are counted and reported in status.
+
+CPU accounting: thread CPU seconds per stage (``core``: fusion and control;
+``autopilot``: the MAVSDK link, its Python side and native threads; ``shell``: the rest of
+the tick; ``transport``: Zenoh's threads, camera frames included; ``vision_pump`` and the
+worker's ``extract``, ``encode``, ``match``, ``estimate``, ``vision_other``) are summed
+since start and written with every status record (``cpu``).
 
 Collaborators are typed by protocol: ``protocol.transport.Transport``,
 ``agent.autopilot.Autopilot``, ``agent.camera.Camera``.
@@ -35,9 +44,12 @@ from agent.autopilot import Autopilot
 from agent.camera import Camera
 from agent.controller import GainsController
 from agent.core import AgentCore, CoreConfig
+from agent.cpu_stages import thread_cpu_groups
 from agent.status import build_report
 from agent.types import Ack, AgentInputs, Command, FormationController, NeighbourFix
-from agent.vision_link import LinkCounters, VisionLink, VisionPort, VisionStats
+from agent.vision_engine import EngineConfig, StageCpu
+from agent.vision_link import LinkCounters, VisionExecutor, VisionLink, VisionPort, VisionStats
+from agent.vision_worker import ProcessVision
 from protocol import coord
 from protocol.coord import CoordMessage
 from protocol.errors import RejectCounter
@@ -115,6 +127,12 @@ class AgentShell:
                                 buffering=1)
         self.drop_features = 0.0  # receive-side loss injected on the feature streams
         self.vision_ready = False
+        #: run the vision engine in a worker process (else on the pump thread)
+        self.vision_process = True
+        self.cpu = StageCpu()
+        self._main_tid: int | None = None
+        self._pump_tid: int | None = None
+        self._vision_link: VisionLink | None = None
         self.exit_code = 0
         self._close: list[tuple[int, float, float]] = []
         self._nb_vel: list[tuple[int, float, float, float]] = []
@@ -422,7 +440,28 @@ class AgentShell:
             neighbours_now=self.neighbours_now, estimates_link=self.estimates_link,
             on_fix=self._on_vision_fix, record=self.record,
             initial_neighbours=tuple(self.graph_neighbours),
-            drop_features=float(self.drop_features))
+            drop_features=float(self.drop_features), cpu=self.cpu, log=self.log)
+
+    def _executor(self, cfg: EngineConfig) -> VisionExecutor:
+        return ProcessVision(cfg, self._vision_stats, self.cpu)
+
+    def cpu_table(self) -> dict[str, float]:
+        """CPU seconds per stage since start (module docstring), rounded to ms."""
+        out = self.cpu.snapshot()
+        named = {}
+        if self._main_tid is not None:
+            named[self._main_tid] = "main"
+        if self._pump_tid is not None:
+            named[self._pump_tid] = "pump"
+        groups = thread_cpu_groups(named)
+        # the main thread outside the measured tick parts runs the asyncio loop: MAVSDK's
+        # telemetry tasks; native threads other than Zenoh's are MAVSDK's
+        ticked = sum(out.get(k, 0.0) for k in ("core", "autopilot", "shell"))
+        out["autopilot"] = out.get("autopilot", 0.0) + max(0.0, groups.get("main", 0.0) - ticked) \
+            + groups.get("native_other", 0.0)
+        out["transport"] = groups.get("transport", 0.0)
+        out["process"] = time.process_time()
+        return {k: round(v, 3) for k, v in sorted(out.items())}
 
     def _on_vision_fix(self, fix: NeighbourFix) -> None:
         """A fix from the own vision: newest own stamp of that neighbour, then the core."""
@@ -432,25 +471,31 @@ class AgentShell:
         self.push_fix(fix)
 
     def _vision_loop(self) -> None:
-        t0 = time.perf_counter()
+        self._pump_tid = threading.get_native_id()
         try:
-            link = VisionLink(self.vision_port())
-            link.warm_up()
+            link = VisionLink(self.vision_port(),
+                              self._executor if self.vision_process else None)
+            link.start()
         except Exception as exc:  # cannot see: cannot fly formation; end the agent loudly
             self.log(f"vision pipeline failed to start: {type(exc).__name__}: {exc}")
             self.exit_code = 3
             self._stop.set()
             return
-        self.vision_ready = True
-        self.log(f"vision ready (warm-up {time.perf_counter() - t0:.1f} s)")
-        while not self._stop.is_set():
-            try:
-                busy = link.step()
-            except Exception as exc:  # keep the agent flying; the failure is logged
-                self.log(f"vision step failed: {type(exc).__name__}: {exc}")
-                busy = False
-            if not busy:
-                self._stop.wait(0.02)
+        self._vision_link = link
+        try:
+            while not self._stop.is_set():
+                try:
+                    link.step(wait_s=0.02)
+                except Exception as exc:  # keep the agent flying; the failure is logged
+                    self.log(f"vision step failed: {type(exc).__name__}: {exc}")
+                    self._stop.wait(0.02)
+                self.vision_ready = link.up
+                if link.failed_starts >= link.MAX_FAILED_STARTS:
+                    self.log("vision pipeline failed to start: worker never became ready")
+                    self.exit_code = 3
+                    self._stop.set()
+        finally:
+            link.stop()
 
     def push_fix(self, fix: NeighbourFix) -> None:
         """Queue a neighbour fix for the core's next tick (any thread)."""
@@ -485,9 +530,13 @@ class AgentShell:
         next_tick = time.monotonic()
         last_status = -1e9
         landed_done_since: float | None = None
+        self._main_tid = threading.get_native_id()
+        cpu = self.cpu
         try:
             while not self._stop.is_set():
                 next_tick += period
+                tick0 = time.thread_time()
+                before = cpu.snapshot()
                 t = self.now()
                 self.poll_ground_status()
                 if self._gains_wanted and not self._gains_fetching:
@@ -496,7 +545,9 @@ class AgentShell:
                 ground_alive = self._ground_presence is not None and \
                     bool(self._ground_presence.alive()) and \
                     t - self._last_ground_status < 3.0
-                inp = AgentInputs(t_s=t, telemetry=self.autopilot.telemetry(),
+                with cpu.measure("autopilot"):
+                    tel = self.autopilot.telemetry()
+                inp = AgentInputs(t_s=t, telemetry=tel,
                                   fixes=self.take_fixes(), alive=self._alive(),
                                   ground_alive=ground_alive, commands=self.poll_commands(),
                                   vision_ready=self.vision_ready or self.camera is None,
@@ -504,7 +555,8 @@ class AgentShell:
                                   close_calls=self._take_close_calls(),
                                   neighbour_velocities=self._take_neighbour_velocities(),
                                   coord=self._coord_messages())
-                out = self.core.step(inp)
+                with cpu.measure("core"):
+                    out = self.core.step(inp)
                 for e in out.events:
                     self.log(e)
                 for fx in self.core.accepted:
@@ -514,7 +566,9 @@ class AgentShell:
                 if out.coord:
                     self._publish_coord(out.coord)
                 self._ensure_status_subscriptions()
+                a0 = time.thread_time()
                 await self.autopilot.apply(out.setpoint)
+                cpu.add("autopilot", time.thread_time() - a0)
                 if t - last_status >= 0.5:
                     last_status = t
                     self._publish_status()
@@ -523,7 +577,7 @@ class AgentShell:
                                 err=None if math.isnan(snap.local_error) else snap.local_error,
                                 alt=snap.altitude_m, vision=self.vision_stats,
                                 outliers=self.core.outliers_total, slot=snap.slot,
-                                rejects=self.rejects.snapshot())
+                                rejects=self.rejects.snapshot(), cpu=self.cpu_table())
                 if self.core.phase == AgentPhase.LANDED and self._ground_phase in (
                         MissionPhase.DONE, MissionPhase.ABORTED):
                     landed_done_since = landed_done_since or t
@@ -532,6 +586,9 @@ class AgentShell:
                         break
                 if max_runtime_s is not None and t > max_runtime_s:
                     break
+                snap_cpu = self.cpu.snapshot()
+                cpu.add("shell", max(0.0, time.thread_time() - tick0 - sum(
+                    snap_cpu.get(k, 0.0) - before.get(k, 0.0) for k in ("core", "autopilot"))))
                 await asyncio.sleep(max(0.0, next_tick - time.monotonic()))
                 if time.monotonic() - next_tick > 1.0:
                     next_tick = time.monotonic()  # fell far behind: do not burst

@@ -9,10 +9,17 @@ capture time, estimate the neighbour's metric position in this agent's level fra
 
 The link touches nothing of its host but a :class:`VisionPort`: the transport and keys to
 publish and subscribe the feature streams, the camera (frames in), the fix sink (fixes
-out), the :class:`LinkCounters` and :class:`VisionStats` it adds to, and the providers it
-reads (clock, altitude, current neighbours, link work sharing). The shell
-(``agent.shell.AgentShell.vision_port``) builds it; the link can therefore later run in a
-process of its own behind the same interface.
+out), the :class:`LinkCounters`, :class:`VisionStats` and :class:`StageCpu` it adds to, and
+the providers it reads (clock, altitude, current neighbours, link work sharing). The shell
+(``agent.shell.AgentShell.vision_port``) builds it.
+
+Split: :class:`VisionLink` is the pump (transport, budget planner, latest-value slots: the
+newest own frame and the newest feature frame per neighbour, one job in flight); the
+compute is ``agent.vision_engine.VisionEngine``, run by an executor: inline
+(:class:`InlineVision`) or in a worker process per agent
+(``agent.vision_worker.ProcessVision``, the agent's default), which never touches the
+network. A dead worker is restarted; :attr:`VisionLink.up` is False meanwhile and the
+agent holds.
 """
 
 from __future__ import annotations
@@ -22,7 +29,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
@@ -30,19 +37,22 @@ import numpy as np
 from agent.camera import Camera
 from agent.types import NeighbourFix
 from agent.vision.features import (
-    DEFAULT_B3_DIM,
-    DEFAULT_DESCRIPTOR,
     DEFAULT_FEATURES_PER_FRAME,
-    ExtractorOptions,
-    FeatureSet,
-    extract,
     link_feature_bytes,
     link_frame_bytes,
     load_basis,
-    make_feature_frame,
 )
-from agent.vision.match import match_frame
-from agent.vision.neighbour_pose import ViewInfo, estimate_neighbour
+from agent.vision_engine import (
+    EngineConfig,
+    FrameJob,
+    FrameResult,
+    NeighbourJob,
+    StageCpu,
+    VisionEngine,
+    VisionStats,
+    encode_probe_bytes,
+)
+from agent.vision_worker import WorkerReport
 from protocol.budget import FeatureRatePlanner, wire_bytes
 from protocol.camera import Frame
 from protocol.errors import RejectCounter
@@ -96,38 +106,6 @@ class LinkCounters:
             return float(sum(b for _, b in win))
 
 
-class VisionStats:
-    """Counters (``frames``, ``sent``, ``skipped``, ``received``, ``fixes``, ``no_pose``,
-    ``fail_<reason>``, ...) and stage timings (``*_ms``: exponential averages of wall
-    milliseconds) of the vision link, recorded in the agent's status log. Thread-safe."""
-
-    def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self._values: dict[str, float] = {"frames": 0, "sent": 0, "skipped": 0,
-                                          "received": 0, "fixes": 0, "no_pose": 0}
-
-    def add(self, name: str, n: float = 1) -> None:
-        """Add ``n`` to counter ``name`` (created at 0)."""
-        with self._lock:
-            self._values[name] = self._values.get(name, 0) + n
-
-    def set(self, name: str, value: float) -> None:
-        """Set ``name`` to ``value``."""
-        with self._lock:
-            self._values[name] = value
-
-    def average(self, name: str, value: float) -> None:
-        """Fold ``value`` into the exponential average ``name`` (weight 0.1; 1 dp)."""
-        with self._lock:
-            old = self._values.get(name)
-            self._values[name] = round(value if old is None else 0.9 * old + 0.1 * value, 1)
-
-    def snapshot(self) -> dict[str, float]:
-        """A copy of every value."""
-        with self._lock:
-            return dict(self._values)
-
-
 class EventRecorder(Protocol):
     """Writes one record of ``kind`` with ``data`` fields to the host's run log."""
 
@@ -144,7 +122,9 @@ class VisionPort:
     ``neighbours_now``: the current sensing neighbours (slot swaps change them);
     ``estimates_link(j)``: whether this end runs the pose estimate of neighbour ``j`` now;
     ``on_fix``: where fixes go; ``initial_neighbours``: the feature streams subscribed at
-    start; ``drop_features``: receive-side loss injected on them (fault injection).
+    start; ``drop_features``: receive-side loss injected on them (fault injection);
+    ``cpu``: where CPU seconds per stage go; ``log``: one event line for the host's log
+    (worker restarts; default: a record of kind "event").
     """
 
     mission: Mission
@@ -164,23 +144,116 @@ class VisionPort:
     record: EventRecorder
     initial_neighbours: tuple[int, ...]
     drop_features: float = 0.0
+    cpu: StageCpu = field(default_factory=StageCpu)
+    log: Callable[[str], None] | None = None
 
 
-# --------------------------------------------------------------------------- the link
 
 
-@dataclass
-class _OwnFrame:
-    t_s: float  # host clock when the frame was taken (its stamp in simulation)
-    stamp_us: int  # camera (sim) clock
-    features: FeatureSet
-    projected: np.ndarray  # (N, D) float32 descriptors in the PCA space (for matching)
-    frame: Frame
-    altitude_m: float
+# --------------------------------------------------------------------------- executors
+
+
+class VisionExecutor(Protocol):
+    """Where the :class:`agent.vision_engine.VisionEngine` runs: inline
+    (:class:`InlineVision`) or in a worker process (``agent.vision_worker.ProcessVision``).
+    At most one job is in flight."""
+
+    @property
+    def ready(self) -> bool:
+        """Warmed up and able to take jobs."""
+        ...
+
+    @property
+    def idle(self) -> bool:
+        """Ready with no job in flight."""
+        ...
+
+    @property
+    def restarts(self) -> int:
+        """Restarts so far."""
+        ...
+
+    def start(self) -> None:
+        """Start (and, inline, warm up)."""
+        ...
+
+    def restart(self) -> None:
+        """Start afresh after a failure."""
+        ...
+
+    def stop(self, timeout_s: float = 3.0) -> None:
+        """End."""
+        ...
+
+    def submit(self, job: FrameJob | NeighbourJob) -> None:
+        """Hand over one job (only when :attr:`idle`)."""
+        ...
+
+    def poll(self, timeout_s: float) -> WorkerReport:
+        """Results and state changes since the last call, waiting up to ``timeout_s``."""
+        ...
+
+
+class InlineVision:
+    """The engine on the calling thread: :meth:`submit` runs the job at once and
+    :meth:`poll` hands back its result (tests, and ``--vision thread``)."""
+
+    def __init__(self, cfg: EngineConfig, stats: VisionStats, cpu: StageCpu) -> None:
+        self.engine = VisionEngine(cfg, stats, cpu)
+        self._report = WorkerReport()
+        self._started = False
+        self.restarts = 0
+
+    @property
+    def ready(self) -> bool:
+        """Always ready once started."""
+        return self._started
+
+    @property
+    def idle(self) -> bool:
+        """Nothing runs behind the caller's back: idle once started."""
+        return self._started
+
+    def start(self) -> None:
+        """Warm the engine up (on this thread)."""
+        t0 = time.perf_counter()
+        self.engine.warm_up()
+        self._started = True
+        self._report.ready_s = time.perf_counter() - t0
+
+    def restart(self) -> None:
+        """Nothing to restart inline: start again."""
+        self.restarts += 1
+        self.start()
+
+    def stop(self, timeout_s: float = 3.0) -> None:
+        """Nothing to end."""
+        self._started = False
+
+    def submit(self, job: FrameJob | NeighbourJob) -> None:
+        """Run ``job`` now; its result comes with the next :meth:`poll`."""
+        try:
+            res = (self.engine.own_frame(job) if isinstance(job, FrameJob)
+                   else self.engine.neighbour_frame(job))
+            self._report.results.append(res)
+        except Exception as exc:  # the same contract as the worker: logged, not fatal
+            self._report.errors.append(f"{type(exc).__name__}: {exc}")
+
+    def poll(self, timeout_s: float) -> WorkerReport:
+        """What the last jobs produced; sleeps ``timeout_s`` when there is nothing."""
+        rep, self._report = self._report, WorkerReport()
+        if not rep.results and not rep.errors and rep.ready_s is None and timeout_s > 0:
+            time.sleep(timeout_s)
+        return rep
+
+
+# --------------------------------------------------------------------------- the pump
 
 
 class VisionLink:
-    """The agent's vision loop (runs on the shell's vision thread; module docstring)."""
+    """The agent's vision loop (runs on the shell's vision thread; module docstring): own
+    frames and neighbour feature frames in through latest-value slots, one job at a time to
+    the executor, feature frames and fixes out."""
 
     #: share of the per-link budget given to the feature stream (status, acks and
     #: coordination messages use the rest); after the planner's 0.1 s jitter guard it
@@ -188,19 +261,34 @@ class VisionLink:
     FEATURE_SHARE = 0.55
     #: at most one pose estimate per neighbour in this many seconds (CPU)
     MIN_NEIGHBOUR_INTERVAL_S = 0.4
+    #: workers that died before becoming ready, in a row, before the host gives up
+    MAX_FAILED_STARTS = 3
 
-    def __init__(self, port: VisionPort) -> None:
+    def __init__(self, port: VisionPort,
+                 executor: Callable[[EngineConfig], VisionExecutor] | None = None) -> None:
         self.port = port
         m = port.mission
         self.vehicle = m.vehicle(port.vehicle_id)
-        self.basis = load_basis()
-        # 500 own features: matching and pose cost grow with it; 300+ survive on these views
-        self.options = ExtractorOptions(max_features=500)
+        cam = self.vehicle.camera
+        self.engine_config = EngineConfig(
+            vehicle_id=port.vehicle_id,
+            K=tuple(float(x) for x in np.asarray(cam.intrinsics(), float).ravel()),
+            mount_pitch_deg=float(cam.effective_pitch_deg),
+            flight_altitude_m=float(m.flight.altitude_m))
+        self.executor: VisionExecutor = (
+            executor(self.engine_config) if executor is not None
+            else InlineVision(self.engine_config, port.stats, port.cpu))
+        #: the executor is warmed up and alive (False while a crashed worker restarts)
+        self.up = False
+        #: workers in a row that died before they became ready
+        self.failed_starts = 0
+        self._started = False
         self._last_nb: dict[int, float] = {}
         #: newest unprocessed feature frame per neighbour (held while rate-limited)
         self._pending: dict[int, bytes] = {}
-        cam = self.vehicle.camera
-        probe = self._encode_probe()
+        #: newest own frame not yet extracted: (frame, host time of capture, altitude)
+        self._frame_slot: tuple[Frame, float, float] | None = None
+        probe = encode_probe_bytes(port.vehicle_id, load_basis().basis_id)
         self.planner = FeatureRatePlanner(
             budget_bytes_per_s=m.link.budget_bytes_per_s * self.FEATURE_SHARE,
             # the benchmarked default setting: 1/4-px keypoints (y Rice-coded) + 8 PCA dims
@@ -210,9 +298,7 @@ class VisionLink:
             frame_bytes=lambda n: link_frame_bytes(probe, n, cam.width, cam.height),
             target_rate_hz=cam.rate_hz, max_features=DEFAULT_FEATURES_PER_FRAME,
             min_features=20)
-        self.own: deque[_OwnFrame] = deque(maxlen=6)
         self.seq = 0
-        self.seed = 1000 * port.vehicle_id
         drop = port.drop_features
         self._faults = FaultSpec(drop_prob=drop) if drop > 0 else None
         self._dropped_gone = 0  # fault drops counted by inboxes since unsubscribed
@@ -220,61 +306,53 @@ class VisionLink:
             j: port.transport.subscribe(port.keys.features(j), maxsize=4, faults=self._faults)
             for j in port.initial_neighbours}
 
+    def _log(self, text: str) -> None:
+        if self.port.log is not None:
+            self.port.log(text)
+        else:
+            self.port.record("event", text=text)
+
+    # ---------------------------------------------------------------- lifecycle
+    def start(self) -> None:
+        """Start the executor (inline: warm up now; a worker reports ready later).
+        :meth:`step` starts it if nobody did."""
+        self._started = True
+        self.executor.start()
+        self._collect(0.0)  # inline: ready now
+
     def warm_up(self) -> None:
-        """Run the relative-pose estimator once on a synthetic two-view problem so that its
-        compiled kernels are loaded (or compiled) on the ground, not in the first second
-        of formation flight."""
-        rng = np.random.default_rng(7)
-        cam = self.vehicle.camera
-        K = cam.intrinsics()
-        mount = cam.effective_pitch_deg
-        alt = self.port.mission.flight.altitude_m
-        a = ViewInfo(K, 0.01, -0.01, mount, alt, 1)
-        b = ViewInfo(K, -0.01, 0.02, mount, alt, 1)
-        # ground points seen by both cameras (camera i at the origin, j 5 m to its right)
-        R_i = a.R_H_cam()
-        R_j = b.R_H_cam()
-        pts_h = np.column_stack([rng.uniform(-12, 12, 150), rng.uniform(-12, 12, 150),
-                                 np.full(150, alt) + rng.uniform(-1.5, 1.5, 150)])
-        if mount < 45:  # forward camera: points ahead
-            pts_h[:, 0] += 60.0
-            pts_h[:, 2] = alt
-        c_j = np.array([0.0, 5.0, 0.0])
+        """Start the executor and wait until it is ready (at most 120 s)."""
+        self.start()
+        deadline = time.monotonic() + 120.0
+        while not self.up and time.monotonic() < deadline:
+            self._collect(0.05)
+        if not self.up:
+            raise RuntimeError("vision executor did not become ready")
 
-        def project(R: np.ndarray, c: np.ndarray) -> np.ndarray:
-            xc = (pts_h - c) @ R  # camera coordinates
-            uv = xc @ K.T
-            return uv[:, :2] / uv[:, 2:3]
+    def stop(self) -> None:
+        """End the executor."""
+        self.executor.stop()
 
-        x_i, x_j = project(R_i, np.zeros(3)), project(R_j, c_j)
-        for seed in range(2):
-            estimate_neighbour(x_i, x_j, a, b, seed=seed)
+    # ---------------------------------------------------------------- one pass
+    def step(self, wait_s: float = 0.0) -> bool:
+        """Take in frames, hand out at most one job, collect results waiting up to
+        ``wait_s`` for them; True if any work was done or came back."""
+        if not self._started:
+            self.start()
+        with self.port.cpu.measure("vision_pump"):
+            self._take_inputs()
+        busy = self._dispatch()
+        return self._collect(wait_s) or busy
 
-    def _timing(self, name: str, t0: float) -> None:
-        """Exponential average of a stage's wall time (ms) in the vision stats."""
-        self.port.stats.average(name, (time.perf_counter() - t0) * 1e3)
-
-    def _encode_probe(self) -> int:
-        """Encoded size of a zero-feature frame (the planner's header cost)."""
-        f = FeatureFrame(sender=self.port.vehicle_id, sequence=2**31, stamp_us=2**50,
-                         camera_id=0, intrinsics=(160.0, 160.0, 160.0, 120.0), width=320,
-                         height=240, mount_pitch_deg=90.0, altitude_m=20.0, roll_rad=0.01,
-                         pitch_rad=0.01, descriptor_kind=DEFAULT_DESCRIPTOR,
-                         basis_id=self.basis.basis_id,
-                         keypoints_q=np.zeros((0, 2), np.uint16),
-                         descriptors=np.zeros((0, DEFAULT_B3_DIM), np.int8),
-                         packed_keypoints=True, delta_y=True)
-        return len(f.encode())
-
-    def step(self) -> bool:
-        """One pass; True if it did any work."""
+    def _take_inputs(self) -> None:
         port = self.port
-        busy = False
         cam = port.camera
         frame = cam.latest() if cam is not None else None
         if frame is not None:
-            self._own_frame(frame)
-            busy = True
+            if self._frame_slot is not None:
+                port.stats.add("frames_superseded")
+            t_cap = frame.stamp_us * 1e-6 if port.sim_time else port.clock()
+            self._frame_slot = (frame, t_cap, port.altitude_m())
         port.stats.set("dropped_fault", self._dropped_gone + sum(
             ib.dropped_fault for ib in self.inboxes.values()))
         current = port.neighbours_now()
@@ -290,7 +368,6 @@ class VisionLink:
                 self._pending.pop(j, None)
                 continue
             items = inbox.drain()
-            now = port.clock()
             if items:
                 port.stats.add("received", len(items))
                 for it in items:
@@ -299,8 +376,23 @@ class VisionLink:
                 superseded = len(items) - (0 if j in self._pending else 1)
                 port.stats.add("superseded", superseded)
                 self._pending[j] = items[-1].payload
-            if j not in self._pending:
-                continue
+
+    def _dispatch(self) -> bool:
+        """Hand the executor the next job when it is idle: the own frame first, then the
+        neighbour frame that waited longest for its turn."""
+        ex, port = self.executor, self.port
+        if not self.up or not ex.idle:
+            return False
+        if self._frame_slot is not None:
+            frame, t_cap, alt = self._frame_slot
+            self._frame_slot = None
+            airborne = math.isfinite(alt) and alt >= 2.0
+            n = self.planner.features_now(time.monotonic(), DEFAULT_FEATURES_PER_FRAME) \
+                if airborne else 0
+            ex.submit(FrameJob(frame, t_cap, alt, n, self.seq + 1))
+            return True
+        now = port.clock()
+        for j in sorted(self._pending, key=lambda k: self._last_nb.get(k, -1e9)):
             if now - self._last_nb.get(j, -1e9) < self.MIN_NEIGHBOUR_INTERVAL_S:
                 continue  # the newest frame waits for its turn instead of being lost
             if not port.estimates_link(j):
@@ -308,87 +400,60 @@ class VisionLink:
                 port.stats.add("shared")
                 continue
             self._last_nb[j] = now
-            t0 = time.perf_counter()
-            self._neighbour_frame(j, self._pending.pop(j))
-            self._timing("pose_ms", t0)
-            busy = True
-        return busy
+            with port.cpu.measure("vision_pump"):
+                fr = self._decode(j, self._pending.pop(j))
+            if fr is None:
+                continue
+            ex.submit(NeighbourJob(j, fr))
+            return True
+        return False
 
-    def _own_frame(self, frame: Frame) -> None:
-        port = self.port
-        t = port.clock()
-        alt = port.altitude_m()
-        t0 = time.perf_counter()
-        feats = extract(frame.image, self.options)
-        self._timing("extract_ms", t0)
-        port.stats.add("frames")
-        projected = self.basis.project(feats.descriptors) if feats.n else \
-            np.zeros((0, self.basis.dim), np.float32)
-        t_cap = frame.stamp_us * 1e-6 if port.sim_time else t
-        self.own.append(_OwnFrame(t_cap, int(frame.stamp_us), feats, projected, frame, alt))
-        if not math.isfinite(alt) or alt < 2.0 or feats.n == 0:
-            return  # on the ground: nothing worth sending
-        now = time.monotonic()
-        n = self.planner.features_now(now, feats.n)
-        if n == 0:
-            port.stats.add("skipped")
-            return
-        self.seq += 1
-        msg = make_feature_frame(
-            feats, n, sender=port.vehicle_id, sequence=self.seq, stamp_us=int(frame.stamp_us),
-            K=np.asarray(frame.K, float), mount_pitch_deg=float(frame.mount_pitch_deg),
-            altitude_m=float(alt), roll_rad=float(frame.roll_rad),
-            pitch_rad=float(frame.pitch_rad), camera_id=int(frame.camera_id), basis=self.basis)
-        data = msg.encode()
-        if not self.planner.commit(now, len(data)):
-            port.stats.add("skipped")
-            return
-        port.transport.publish(port.keys.features(port.vehicle_id), data)
-        port.stats.add("sent")
-        port.counters.count_tx(len(data))
-
-    def _neighbour_frame(self, j: int, payload: bytes) -> None:
-        port = self.port
-        fr: FeatureFrame | None = decode_counted(payload, "features", port.rejects,
+    def _decode(self, j: int, payload: bytes) -> FeatureFrame | None:
+        """The feature frame of neighbour ``j`` (None: rejected and counted)."""
+        fr: FeatureFrame | None = decode_counted(payload, "features", self.port.rejects,
                                                  FeatureFrame.decode)
-        if fr is None:
-            return
-        if fr.sender != j:
-            port.rejects.add("features", "sender")
-            return
-        if not self.own:
-            return
-        own = min(self.own, key=lambda o: abs(o.stamp_us - fr.stamp_us))
-        if abs(own.stamp_us - fr.stamp_us) > 600_000:
-            port.stats.add("no_pose")
-            return
-        fix = self._estimate(j, fr, own)
-        if fix is None:
-            port.stats.add("no_pose")
-            return
-        port.stats.add("fixes")
-        port.on_fix(fix)
-        port.record("fix", j=j, stamp_us=own.stamp_us, nb_stamp_us=fr.stamp_us,
-                    x=round(fix.position_m[0], 3), y=round(fix.position_m[1], 3),
-                    q=round(fix.quality, 3))
+        if fr is not None and fr.sender != j:
+            self.port.rejects.add("features", "sender")
+            return None
+        return fr
 
-    def _estimate(self, j: int, fr: FeatureFrame, own: _OwnFrame) -> NeighbourFix | None:
-        """Match and estimate; None when there is no trustworthy pose."""
-        x_own, x_nb, _ = match_frame(fr, own.features, self.basis, own_projected=own.projected)
-        if len(x_own) < 8:
-            return None
-        f = own.frame
-        mine = ViewInfo(K=np.asarray(f.K, float), roll_rad=float(f.roll_rad),
-                        pitch_rad=float(f.pitch_rad), mount_pitch_deg=float(f.mount_pitch_deg),
-                        altitude_m=float(own.altitude_m), stamp_us=int(own.stamp_us))
-        self.seed += 1
-        est = estimate_neighbour(x_own, x_nb, mine, ViewInfo.from_feature_frame(fr),
-                                 seed=self.seed)
-        if not est.ok:
-            self.port.stats.add(f"fail_{est.reason}")
-            return None
-        pos = np.asarray(est.position_m, float)[:2]
-        if not np.all(np.isfinite(pos)):
-            return None
-        return NeighbourFix(j, (float(pos[0]), float(pos[1])), own.t_s, float(est.quality),
-                            float(est.relative_yaw_rad))
+    def _collect(self, wait_s: float) -> bool:
+        """Results of the executor; restarts a dead worker. True if anything came."""
+        rep = self.executor.poll(wait_s)
+        port = self.port
+        with port.cpu.measure("vision_pump"):
+            if rep.ready_s is not None:
+                self.up = True
+                self.failed_starts = 0
+                self._log(f"vision ready (warm-up {rep.ready_s:.1f} s)")
+            for text in rep.errors:
+                self._log(f"vision step failed: {text}")
+            for res in rep.results:
+                if isinstance(res, FrameResult):
+                    self._send(res)
+                elif res.fix is not None:
+                    fix = res.fix
+                    port.on_fix(fix)
+                    port.record("fix", j=res.j, stamp_us=res.own_stamp_us,
+                                nb_stamp_us=res.nb_stamp_us, x=round(fix.position_m[0], 3),
+                                y=round(fix.position_m[1], 3), q=round(fix.quality, 3))
+            if rep.died is not None:
+                if not self.up:
+                    self.failed_starts += 1
+                self.up = False
+                port.stats.add("worker_restarts")
+                self._log(f"vision worker failed ({rep.died}): restarting; holding meanwhile")
+                self.executor.restart()
+        return bool(rep.results or rep.errors or rep.ready_s is not None or rep.died)
+
+    def _send(self, res: FrameResult) -> None:
+        port = self.port
+        if res.payload is None:
+            return
+        if not self.planner.commit(time.monotonic(), len(res.payload)):
+            port.stats.add("skipped")
+            return
+        self.seq = res.sequence
+        port.transport.publish(port.keys.features(port.vehicle_id), res.payload)
+        port.stats.add("sent")
+        port.counters.count_tx(len(res.payload))
