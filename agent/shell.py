@@ -132,7 +132,11 @@ class AgentShell:
         self.cpu = StageCpu()
         self._main_tid: int | None = None
         self._pump_tid: int | None = None
-        self._vision_link: VisionLink | None = None
+        #: the vision pump, once the vision thread made it
+        self.vision_link: VisionLink | None = None
+        #: control ticks run, and those that started more than one period late
+        self.ticks = 0
+        self.ticks_late = 0
         self.exit_code = 0
         self._close: list[tuple[int, float, float]] = []
         self._nb_vel: list[tuple[int, float, float, float]] = []
@@ -442,7 +446,8 @@ class AgentShell:
             initial_neighbours=tuple(self.graph_neighbours),
             drop_features=float(self.drop_features), cpu=self.cpu, log=self.log)
 
-    def _executor(self, cfg: EngineConfig) -> VisionExecutor:
+    def vision_executor(self, cfg: EngineConfig) -> VisionExecutor:
+        """The vision worker process of this agent (``agent.vision_worker``)."""
         return ProcessVision(cfg, self._vision_stats, self.cpu)
 
     def cpu_table(self) -> dict[str, float]:
@@ -474,14 +479,14 @@ class AgentShell:
         self._pump_tid = threading.get_native_id()
         try:
             link = VisionLink(self.vision_port(),
-                              self._executor if self.vision_process else None)
+                              self.vision_executor if self.vision_process else None)
             link.start()
         except Exception as exc:  # cannot see: cannot fly formation; end the agent loudly
             self.log(f"vision pipeline failed to start: {type(exc).__name__}: {exc}")
             self.exit_code = 3
             self._stop.set()
             return
-        self._vision_link = link
+        self.vision_link = link
         try:
             while not self._stop.is_set():
                 try:
@@ -536,6 +541,9 @@ class AgentShell:
             while not self._stop.is_set():
                 next_tick += period
                 tick0 = time.thread_time()
+                self.ticks += 1
+                if time.monotonic() - (next_tick - period) > period:
+                    self.ticks_late += 1
                 before = cpu.snapshot()
                 t = self.now()
                 self.poll_ground_status()
@@ -577,7 +585,8 @@ class AgentShell:
                                 err=None if math.isnan(snap.local_error) else snap.local_error,
                                 alt=snap.altitude_m, vision=self.vision_stats,
                                 outliers=self.core.outliers_total, slot=snap.slot,
-                                rejects=self.rejects.snapshot(), cpu=self.cpu_table())
+                                rejects=self.rejects.snapshot(), cpu=self.cpu_table(),
+                                loop={"ticks": self.ticks, "late": self.ticks_late})
                 if self.core.phase == AgentPhase.LANDED and self._ground_phase in (
                         MissionPhase.DONE, MissionPhase.ABORTED):
                     landed_done_since = landed_done_since or t

@@ -173,6 +173,11 @@ class VisionExecutor(Protocol):
         """Restarts so far."""
         ...
 
+    @property
+    def pid(self) -> int | None:
+        """The worker's process id (None inline)."""
+        ...
+
     def start(self) -> None:
         """Start (and, inline, warm up)."""
         ...
@@ -203,6 +208,11 @@ class InlineVision:
         self._report = WorkerReport()
         self._started = False
         self.restarts = 0
+
+    @property
+    def pid(self) -> int | None:
+        """No process of its own."""
+        return None
 
     @property
     def ready(self) -> bool:

@@ -75,11 +75,12 @@ class Sim:
         return Command(epoch=7, seq=self.seq, name=name)
 
     def tick(self, *, commands=(), fixes=(), alive=frozenset({1, 2}), ground=True,
-             connected=True, dt=0.1):
+             connected=True, dt=0.1, vision_ready=True):
         self.t += dt
         out = self.core.step(AgentInputs(
             t_s=self.t, telemetry=tel(self.alt, self.alt > 0.2, connected=connected),
-            fixes=tuple(fixes), alive=alive, ground_alive=ground, commands=tuple(commands)))
+            fixes=tuple(fixes), alive=alive, ground_alive=ground, commands=tuple(commands),
+            vision_ready=vision_ready))
         sp = out.setpoint
         if sp.mode == Mode.TAKEOFF:
             self.alt = min(self.alt + 0.5, 3.0)
@@ -168,6 +169,21 @@ def test_no_estimate_failsafe_hovers_then_recovers() -> None:
     assert s.core.snapshot().failsafes == ("no_estimate",)
     out = s.tick(fixes=s.fixes())
     assert "no_estimate" not in s.core.failsafes
+    assert out.setpoint.forward_mps != 0.0
+
+
+def test_vision_restart_holds_then_resumes() -> None:
+    """While the vision worker restarts (vision not ready) the agent holds in formation, with
+    fresh fixes still queued; it moves again once vision is back."""
+    s = Sim()
+    s.fly_to_hover()
+    s.tick(commands=[s.cmd("start")], fixes=s.fixes())
+    out = s.tick(fixes=s.fixes(), vision_ready=False)
+    assert "vision_down" in s.core.failsafes
+    assert (out.setpoint.forward_mps, out.setpoint.right_mps) == (0.0, 0.0)
+    assert s.core.phase == Phase.FORMATION
+    out = s.tick(fixes=s.fixes())
+    assert "vision_down" not in s.core.failsafes
     assert out.setpoint.forward_mps != 0.0
 
 
