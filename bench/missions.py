@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -110,16 +111,21 @@ def main(argv: list[str] | None = None) -> int:
         spec.pop("speed", None)
         opts = LaunchOptions(mission=spec.pop("mission"), out=out, speed=speed,
                              headless=True, quiet=True, port_offset=args.port_offset, **spec)
+        load0 = round(os.getloadavg()[0], 2)  # the machine may be shared: say how busy
         t0 = time.monotonic()
         rc = launch(opts)
         wall = time.monotonic() - t0
         rep_path = out / "report.json"
         rep = json.loads(rep_path.read_text()) if rep_path.exists() else {}
+        dur = rep.get("sim_duration_s")
+        if rep.get("cpu_total_s") is not None and dur:
+            # the whole run's CPU (every process the launcher started) per simulated second
+            rep["cpu_per_sim_s"] = round(float(rep["cpu_total_s"]) / float(dur), 3)
         results[name] = {"exit_code": rc, "wall_s": round(wall, 1), "run": str(out),
-                         "targets": check(name, rep), **rep}
+                         "load_avg_1min_start": load0, "targets": check(name, rep), **rep}
         keys = ("converged", "convergence_time_s", "final_formation_error", "min_separation_m",
                 "collisions", "max_link_wire_kbps", "real_time_factor", "estimate_error_med",
-                "fused_error_med", "ground_result")
+                "fused_error_med", "ground_result", "cpu_per_sim_s")
         print(f"{name}: exit {rc}, {wall:.0f} s wall; "
               + ", ".join(f"{k}={rep.get(k)}" for k in keys), flush=True)
     doc = {"scenarios": results, "speed_factor": args.speed}

@@ -432,6 +432,55 @@ def plot(out_dir: Path, mission: Mission, truth: Truth, series: dict[str, Any]) 
     return files
 
 
+#: the agents' CPU stages (``agent.shell`` status records, ``cpu``) in table order
+AGENT_STAGES = ("extract", "encode", "match", "estimate", "vision_other", "vision_pump",
+                "core", "autopilot", "shell", "transport")
+
+
+def cpu_stage_table(status: dict[int, list[dict[str, Any]]], sim_summary: dict[str, Any],
+                    sim_duration_s: float) -> dict[str, Any]:
+    """The per-stage CPU table of a run: CPU seconds per stage summed over the agents (their
+    last status record's cumulative ``cpu``; ``core`` is fusion + control, ``autopilot`` the
+    MAVSDK link, ``transport`` Zenoh's threads) and of the simulator (``sim_summary.json``:
+    ``dynamics``, ``mavlink``, ``render`` main-thread shares, ``render_workers``, ``other``:
+    the rest of its process), and the same per simulated second (``per_sim_s``: agent
+    stages by name, simulator stages as ``sim_<stage>``). Missing records give empty parts."""
+    agents: dict[str, float] = {}
+    agent_process = 0.0
+    for recs in status.values():
+        last = next((r["cpu"] for r in reversed(recs) if isinstance(r.get("cpu"), dict)), None)
+        if not last:
+            continue
+        for k, v in last.items():
+            if k == "process":
+                agent_process += float(v)
+            elif isinstance(v, (int, float)):
+                agents[k] = agents.get(k, 0.0) + float(v)
+    worker = sum(agents.get(k, 0.0) for k in ("extract", "encode", "match", "estimate",
+                                               "vision_other"))
+    if agents:
+        # the agent process (all threads) minus what the stages hold
+        agents["agent_other"] = max(0.0, agent_process - sum(
+            v for k, v in agents.items() if k not in ("extract", "encode", "match", "estimate",
+                                                      "vision_other")))
+    sim: dict[str, float] = {k: float(v) for k, v in
+                             (sim_summary.get("cpu_stages_s") or {}).items()}
+    if sim:
+        proc = float(sim_summary.get("cpu_process_s") or 0.0)
+        sim["other"] = max(0.0, proc - sum(sim.values()))
+        sim["render_workers"] = float(sim_summary.get("render_worker_cpu_s") or 0.0)
+    per: dict[str, float] = {}
+    if sim_duration_s and math.isfinite(sim_duration_s) and sim_duration_s > 0:
+        order = [k for k in AGENT_STAGES if k in agents] + \
+            sorted(k for k in agents if k not in AGENT_STAGES)
+        per = {k: round(agents[k] / sim_duration_s, 4) for k in order}
+        per.update({f"sim_{k}": round(v / sim_duration_s, 4) for k, v in sim.items()})
+        per["total"] = round(sum(per.values()), 4)
+    return {"agents_s": {k: round(v, 2) for k, v in agents.items()},
+            "agents_worker_s": round(worker, 2),
+            "sim_s": {k: round(v, 2) for k, v in sim.items()}, "per_sim_s": per}
+
+
 def write_report(out_dir: Path, mission: Mission) -> dict[str, Any]:
     """Join the records in ``out_dir``, write ``report.json`` and the plots; return the
     report."""
@@ -456,6 +505,13 @@ def write_report(out_dir: Path, mission: Mission) -> dict[str, Any]:
     slots = slot_series(truth.t_s, status, mission.n) if killed is None else None
     report, series = compute_report(mission, truth, ground, fixes, bandwidth, killed, kill_t,
                                     fused=fused, slots=slots)
+    summ_path = out_dir / "sim_summary.json"
+    try:
+        summ = json.loads(summ_path.read_text()) if summ_path.exists() else {}
+    except ValueError:
+        summ = {}
+    report["cpu_stages"] = cpu_stage_table(status, summ, float(report.get("sim_duration_s")
+                                                              or math.nan))
     report["slot_swaps"] = 0 if slots is None else int(np.sum(np.any(np.diff(slots, axis=0)
                                                                       != 0, axis=1)))
     alive = [v.id for v in mission.vehicles if v.id != killed]

@@ -20,7 +20,7 @@ import select
 import socket
 import threading
 import time
-from collections import Counter
+from collections import Counter, defaultdict
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -184,6 +184,11 @@ class Simulator:
         self.t = 0.0
         self.steps = 0
         self.counters: Counter[str] = Counter()
+        #: CPU seconds of this process's main thread per stage (``time.thread_time``):
+        #: dynamics (physics, sensors), mavlink (PX4 emulation: receive, handle, stream),
+        #: render (camera poses, render submission, frame delivery and publishing), truth
+        #: (truth record, collision checks, events); render workers: render_worker_cpu_s()
+        self.cpu_stages: dict[str, float] = defaultdict(float)
         self.control_rejects = RejectCounter()
 
         spawn = _spawn_points(mission)
@@ -400,7 +405,11 @@ class Simulator:
     # ------------------------------------------------------------------ stepping
 
     def _control_tick(self) -> None:
+        cpu = self.cpu_stages
+        c0 = time.thread_time()
         self._read_sensors()
+        c1 = time.thread_time()
+        cpu["dynamics"] += c1 - c0
         n = self.n
         sp = dyn.Setpoints.idle(n)
         for i, px in enumerate(self.vehicles):
@@ -414,23 +423,32 @@ class Simulator:
             sp.yaw_rate[i] = yaw_rate
             sp.yaw_rate_mode[i] = rate_mode
         self._sp = sp
+        c2 = time.thread_time()
         self._check_collisions()
         self._run_faults()
+        c3 = time.thread_time()
         for i, px in enumerate(self.vehicles):
             if px.alive and not self.endpoints[i].cut:
                 px.stream(self.t)
+        c4 = time.thread_time()
+        cpu["mavlink"] += (c2 - c1) + (c4 - c3)
         self._flush_events()
+        c5 = time.thread_time()
         self._capture_cameras()
+        c6 = time.thread_time()
+        cpu["render"] += c6 - c5
         if self.t >= self._next_truth:
             self._next_truth += self.truth_period
             if self._next_truth <= self.t:
                 self._next_truth = self.t + self.truth_period
             self._record_truth()
+        cpu["truth"] += (c3 - c2) + (c5 - c4) + (time.thread_time() - c6)
 
     def _physics_step(self) -> None:
         s = self.state
         if self.steps % self.ctrl_every == 0:
             self._control_tick()
+        c0 = time.thread_time()
         sim = self.mission.sim
         if sim.gust_mps > 0:
             tau = 2.0
@@ -446,6 +464,7 @@ class Simulator:
         hit = s.on_ground & ~was_ground & (vz_before > IMPACT_MPS)
         for i in np.nonzero(hit)[0]:
             self._event("ground_collision", vehicle=int(i), speed_mps=round(float(vz_before[i]), 3))
+        self.cpu_stages["dynamics"] += time.thread_time() - c0
 
     def advance(self, sim_seconds: float, poll: bool = True) -> None:
         """Step ``sim_seconds`` of simulation as fast as possible, polling I/O between
@@ -529,6 +548,7 @@ class Simulator:
 
     def poll_io(self) -> None:
         """Receive MAVLink, apply control messages, collect rendered frames."""
+        c0 = time.thread_time()
         for i, ep in enumerate(self.endpoints):
             msgs = ep.poll()
             px = self.vehicles[i]
@@ -542,12 +562,15 @@ class Simulator:
                 queue, self._control_queue = self._control_queue, []
             for raw in queue:
                 self._apply_control(raw)
+        c1 = time.thread_time()
+        self.cpu_stages["mavlink"] += c1 - c0
         for w in self._workers:
             for rid, img in w.results():
                 item = self._pending.pop(rid, None)
                 if item is not None:
                     cam, meta = item
                     self._deliver(cam, meta, img)
+        self.cpu_stages["render"] += time.thread_time() - c1
 
     def _on_control(self, sample: zenoh.Sample) -> None:
         """Zenoh callback (a Zenoh thread): queue the payload for :meth:`poll_io`."""
@@ -718,6 +741,8 @@ class Simulator:
                         for i, px in enumerate(self.vehicles)],
             "control_rejects": self.control_rejects.snapshot(),
             "frames_per_camera": [c.published for c in self.cameras],
+            "cpu_stages_s": {k: round(v, 3) for k, v in sorted(self.cpu_stages.items())},
+            "cpu_process_s": round(time.process_time(), 3),
         }
 
 
