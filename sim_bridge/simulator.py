@@ -390,16 +390,23 @@ class Simulator:
         rng_m = np.where((rng_m > RANGE_MAX_M) | (tilt < 0.5), np.inf, np.maximum(rng_m, 0.0))
         baro = HOME_AMSL_M - s.p[:, 2] + self.baro_bias + rng.normal(0, sim.baro_noise_m, n)
         self.readings = []
+        # Python floats once per array (tolist), not per element
+        att_l, rates_l, rep_l, int_l = att.tolist(), rates.tolist(), rep.tolist(), \
+            internal.tolist()
+        vel_l, fb_l, rng_l, baro_l = vel.tolist(), f_body.tolist(), rng_m.tolist(), \
+            baro.tolist()
+        ground_l, og_l = np.asarray(ground, float).tolist(), s.on_ground.tolist()
         for i in range(n):
             px = self.vehicles[i]
             home_amsl = px.origin_amsl_m - px.home_local[2]
+            a_i = att_l[i]
             self.readings.append(Reading(
-                t=self.t, roll=float(att[i, 0]), pitch=float(att[i, 1]), yaw=float(att[i, 2]),
-                rates=_vec3(rates[i]), pos=_vec3(rep[i]), pos_internal=_vec3(internal[i]),
-                vel=_vec3(vel[i]), acc_body=_vec3(f_body[i]),
-                range_m=float(rng_m[i]), baro_amsl_m=float(baro[i]),
-                alt_rel_m=float(baro[i] - home_amsl), terrain_amsl_m=float(HOME_AMSL_M + ground[i]),
-                on_ground=bool(s.on_ground[i])))
+                t=self.t, roll=a_i[0], pitch=a_i[1], yaw=a_i[2],
+                rates=tuple(rates_l[i][:3]), pos=tuple(rep_l[i][:3]),
+                pos_internal=tuple(int_l[i][:3]), vel=tuple(vel_l[i][:3]),
+                acc_body=tuple(fb_l[i][:3]), range_m=rng_l[i], baro_amsl_m=baro_l[i],
+                alt_rel_m=float(baro_l[i] - home_amsl),
+                terrain_amsl_m=float(HOME_AMSL_M + ground_l[i]), on_ground=bool(og_l[i])))
         self._agl = agl
 
     # ------------------------------------------------------------------ stepping

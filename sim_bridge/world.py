@@ -28,6 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
+import numba as nb
 import numpy as np
 
 #: bump when the generator changes (invalidates the on-disk tile cache)
@@ -351,23 +352,14 @@ class World:
         matching shape. Bilinear in the periodic height grid (grid point ``[r, c]`` at
         ``((c + 0.5) * s, (r + 0.5) * s)``)."""
         scalar = np.isscalar(x) and np.isscalar(y)
-        xa = np.asarray(x, dtype=np.float64)
-        ya = np.asarray(y, dtype=np.float64)
-        s = self.height_spacing_m
-        m = self.height_px
-        u = xa / s - 0.5
-        v = ya / s - 0.5
-        c0 = np.floor(u)
-        r0 = np.floor(v)
-        fu = u - c0
-        fv = v - r0
-        c0 = c0.astype(np.int64) % m
-        r0 = r0.astype(np.int64) % m
-        c1 = (c0 + 1) % m
-        r1 = (r0 + 1) % m
+        xa, ya = np.broadcast_arrays(np.asarray(x, dtype=np.float64),
+                                     np.asarray(y, dtype=np.float64))
         h = self.heights
-        z = ((h[r0, c0] * (1 - fu) + h[r0, c1] * fu) * (1 - fv)
-             + (h[r1, c0] * (1 - fu) + h[r1, c1] * fu) * fv)
+        if not h.flags.c_contiguous:
+            h = np.ascontiguousarray(h)
+        z = _bilinear_periodic(h, float(self.height_spacing_m),
+                               np.ascontiguousarray(xa).ravel(),
+                               np.ascontiguousarray(ya).ravel()).reshape(xa.shape)
         return float(z) if scalar else z
 
     def ground_normal(self, x: np.ndarray, y: np.ndarray, eps_m: float = 1.0) -> np.ndarray:
@@ -376,3 +368,27 @@ class World:
         dzdy = (self.ground_height(x, y + eps_m) - self.ground_height(x, y - eps_m)) / (2 * eps_m)
         nrm = np.stack([-np.asarray(dzdx), -np.asarray(dzdy), np.ones_like(dzdx)], axis=-1)
         return nrm / np.linalg.norm(nrm, axis=-1, keepdims=True)
+
+
+@nb.njit(cache=True)
+def _bilinear_periodic(h: np.ndarray, spacing_m: float, x: np.ndarray,
+                       y: np.ndarray) -> np.ndarray:  # pragma: no cover - compiled
+    """Bilinear samples of the periodic ``(m, m)`` grid ``h`` (point ``[r, c]`` at
+    ``((c + 0.5) * s, (r + 0.5) * s)``) at flat ``x, y`` metres (compiled: called at the
+    physics rate, where numpy's per-call overhead dominated)."""
+    m = h.shape[0]
+    out = np.empty(x.shape[0])
+    for k in range(x.shape[0]):
+        u = x[k] / spacing_m - 0.5
+        v = y[k] / spacing_m - 0.5
+        c0f = np.floor(u)
+        r0f = np.floor(v)
+        fu = u - c0f
+        fv = v - r0f
+        c0 = int(c0f) % m
+        r0 = int(r0f) % m
+        c1 = (c0 + 1) % m
+        r1 = (r0 + 1) % m
+        out[k] = ((h[r0, c0] * (1 - fu) + h[r0, c1] * fu) * (1 - fv)
+                  + (h[r1, c0] * (1 - fu) + h[r1, c1] * fu) * fv)
+    return out
