@@ -17,6 +17,8 @@ Scenarios:
 - ``grid9_swap`` (with ``--only``): gridlock resolution (slot swaps) on, from a 4 m grid start
   with permuted vehicles (``deploy/missions/grid9_swap.yaml``).
 - ``grid9_pitch30`` (with ``--only``): grid9 with the forward cameras pitched 30 deg down.
+- ``grid25`` (with ``--only``): 25 UAVs, 5x5 grid, forward cameras
+  (``deploy/missions/grid25.yaml``), default speed factor 0.1.
 - ``triangle3_kill`` (and ``grid9_kill`` with ``--only``): kill -9 one agent mid-formation;
   the others must stay
   collision-free and hold (default) or re-form.
@@ -50,17 +52,26 @@ SCENARIOS: dict[str, dict] = {
     "grid9_swap": {"mission": "grid9_swap", "speed": 0.25},
     # the forward cameras pitched 30 deg down (deploy/missions/grid9_pitch30.yaml)
     "grid9_pitch30": {"mission": "grid9_pitch30", "speed": 0.25},
+    # 25 UAVs, 5x5 grid (deploy/missions/grid25.yaml); 50 processes on two cores
+    "grid25": {"mission": "grid25", "speed": 0.1},
 }
+#: run only when named with --only (long)
+ONLY_NAMED = ("grid9_kill", "grid9_drop20", "grid9_swap", "grid9_pitch30", "grid25")
 
 TARGETS = {
     "triangle3": {"convergence_time_s": 60.0, "final_formation_error": 0.05,
                   "max_link_wire_kbps": 5.0, "real_time_factor": 1.0},
-    "grid9": {"convergence_time_s": 120.0, "max_link_wire_kbps": 5.0},
+    "grid9": {"convergence_time_s": 120.0, "max_link_wire_kbps": 5.0,
+              # issue 11: the whole run at most 1.8 CPU-s per simulated second, and the
+              # simulator holding 0.95 of the speed factor asked for (at --speed 1.0)
+              "cpu_per_sim_s": 1.8, "speed_held": 0.95},
+    "grid25": {"max_link_wire_kbps": 5.0},
 }
 
 
-def check(name: str, rep: dict) -> dict[str, bool | None]:
-    """Target checks for one scenario's report (None when the figure is missing)."""
+def check(name: str, rep: dict, speed: float = 1.0) -> dict[str, bool | None]:
+    """Target checks for one scenario's report (None when the figure is missing); ``speed``:
+    the speed factor the run asked for."""
     base = name.split("_")[0]
     t = TARGETS.get(base, {})
     out: dict[str, bool | None] = {"collision_free": rep.get("collisions") == 0}
@@ -81,6 +92,11 @@ def check(name: str, rep: dict) -> dict[str, bool | None]:
         out["final_error"] = le("final_formation_error", t["final_formation_error"])
     if "max_link_wire_kbps" in t:
         out["link_budget"] = le("max_link_wire_kbps", t["max_link_wire_kbps"])
+    if "cpu_per_sim_s" in t:
+        out["cpu_per_sim_s"] = le("cpu_per_sim_s", t["cpu_per_sim_s"])
+    if "speed_held" in t:
+        v = rep.get("real_time_factor")
+        out["speed_held"] = None if v is None else bool(v >= t["speed_held"] * speed)
     if "real_time_factor" in t:
         v = rep.get("real_time_factor")
         out["real_time"] = None if v is None else bool(v >= t["real_time_factor"])
@@ -100,8 +116,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="shift Zenoh/MAVLink ports (keeps clear of a swarm on the defaults)")
     args = ap.parse_args(argv)
     names = args.only or (["triangle3"] if args.quick else
-                          [k for k in SCENARIOS if k not in ("grid9_kill", "grid9_drop20",
-                                                             "grid9_swap", "grid9_pitch30")])
+                          [k for k in SCENARIOS if k not in ONLY_NAMED])
     stamp = time.strftime("%Y%m%d-%H%M%S")
     results: dict[str, dict] = {}
     for name in names:
@@ -122,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
             # the whole run's CPU (every process the launcher started) per simulated second
             rep["cpu_per_sim_s"] = round(float(rep["cpu_total_s"]) / float(dur), 3)
         results[name] = {"exit_code": rc, "wall_s": round(wall, 1), "run": str(out),
-                         "load_avg_1min_start": load0, "targets": check(name, rep), **rep}
+                         "load_avg_1min_start": load0, "targets": check(name, rep, speed or 1.0), **rep}
         keys = ("converged", "convergence_time_s", "final_formation_error", "min_separation_m",
                 "collisions", "max_link_wire_kbps", "real_time_factor", "estimate_error_med",
                 "fused_error_med", "ground_result", "cpu_per_sim_s")
