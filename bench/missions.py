@@ -137,7 +137,8 @@ def main(argv: list[str] | None = None) -> int:
             # the whole run's CPU (every process the launcher started) per simulated second
             rep["cpu_per_sim_s"] = round(float(rep["cpu_total_s"]) / float(dur), 3)
         results[name] = {"exit_code": rc, "wall_s": round(wall, 1), "run": str(out),
-                         "load_avg_1min_start": load0, "targets": check(name, rep, speed or 1.0), **rep}
+                         "load_avg_1min_start": load0,
+                         "targets": check(name, rep, speed or 1.0), **rep}
         keys = ("converged", "convergence_time_s", "final_formation_error", "min_separation_m",
                 "collisions", "max_link_wire_kbps", "real_time_factor", "estimate_error_med",
                 "fused_error_med", "ground_result", "cpu_per_sim_s")
