@@ -135,6 +135,7 @@ class MavsdkAutopilot:
         self._was_connected = True
         with contextlib.suppress(Exception):
             await action.set_takeoff_altitude(self.takeoff_altitude_m)
+        await self._set_stream_rates(tel)
         self._tasks = [
             asyncio.create_task(self._follow(system.is_connected_state(), self._on_connected)),
             asyncio.create_task(self._follow(tel.subscribe_attitude_euler(), self._on_att)),
@@ -146,6 +147,22 @@ class MavsdkAutopilot:
             asyncio.create_task(self._follow(tel.subscribe_health(), self._on_health)),
         ]
         self._log(f"autopilot connected on {self.url}")
+
+    #: stream rates asked of the vehicle (Hz): the control loop runs at 10 Hz, PX4 streams
+    #: attitude and local position at 30-50 Hz by default, and every message costs MAVSDK
+    #: parsing and a coroutine wake-up here (issue 11's CPU table: the autopilot link was the
+    #: agent's largest stage after vision)
+    STREAM_RATES_HZ = {"attitude_euler": 10.0, "attitude_quaternion": 2.0,
+                       "position_velocity_ned": 5.0}
+
+    async def _set_stream_rates(self, tel: TelemetryAsync) -> None:
+        """Ask for :attr:`STREAM_RATES_HZ` (SET_MESSAGE_INTERVAL); a vehicle that refuses
+        keeps its defaults (counted in ``errors``)."""
+        for name, hz in self.STREAM_RATES_HZ.items():
+            try:
+                await asyncio.wait_for(getattr(tel, f"set_rate_{name}")(hz), 3.0)
+            except Exception:  # an old or refusing autopilot: its own rates stay
+                self._count(f"set_rate:{name}")
 
     async def _follow(self, gen: Any, handler: Callable[[Any], None]) -> None:
         """Consume one telemetry stream (the only subscription to it) into the state."""

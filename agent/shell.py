@@ -47,7 +47,7 @@ from agent.core import AgentCore, CoreConfig
 from agent.cpu_stages import thread_cpu_groups
 from agent.status import build_report
 from agent.types import Ack, AgentInputs, Command, FormationController, NeighbourFix
-from agent.vision_engine import EngineConfig, StageCpu
+from agent.vision_jobs import EngineConfig, StageCpu
 from agent.vision_link import LinkCounters, VisionExecutor, VisionLink, VisionPort, VisionStats
 from agent.vision_worker import ProcessVision
 from protocol import coord

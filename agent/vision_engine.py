@@ -5,25 +5,21 @@ to neighbour fixes. No sockets, no transport, no host clock: jobs in, results ou
 (``agent.vision_link.InlineVision``) or in a process of its own
 (``agent.vision_worker.ProcessVision``); the pump in ``agent.vision_link.VisionLink`` keeps
 the networking, the budget planner and the latest-value slots in either case. Its counters
-and timings go to a :class:`VisionStats`, its CPU seconds per stage (``extract``,
-``encode``, ``match``, ``estimate``: thread CPU time of the stage) to a :class:`StageCpu`.
+and timings go to a ``agent.vision_jobs.VisionStats``, its CPU seconds per stage
+(``extract``, ``encode``, ``match``, ``estimate``: thread CPU time of the stage) to a
+``agent.vision_jobs.StageCpu``.
 """
 
 from __future__ import annotations
 
-import threading
 import time
 from collections import deque
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
 
 from agent.types import NeighbourFix
 from agent.vision.features import (
-    DEFAULT_B3_DIM,
-    DEFAULT_DESCRIPTOR,
     ExtractorOptions,
     FeatureSet,
     extract,
@@ -32,148 +28,20 @@ from agent.vision.features import (
 )
 from agent.vision.match import match_frame
 from agent.vision.neighbour_pose import ViewInfo, estimate_neighbour
+from agent.vision_jobs import (
+    EngineConfig,
+    FixResult,
+    FrameJob,
+    FrameResult,
+    NeighbourJob,
+    StageCpu,
+    VisionStats,
+)
 from protocol.camera import Frame
 from protocol.feature_frame import FeatureFrame
 
 #: a neighbour frame is matched only against an own frame captured within this much (µs)
 MAX_STAMP_GAP_US = 600_000
-
-
-class VisionStats:
-    """Counters (``frames``, ``sent``, ``skipped``, ``received``, ``fixes``, ``no_pose``,
-    ``fail_<reason>``, ...) and stage timings (``*_ms``: exponential averages of wall
-    milliseconds) of the vision link, recorded in the agent's status log. Thread-safe."""
-
-    def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self._values: dict[str, float] = {"frames": 0, "sent": 0, "skipped": 0,
-                                          "received": 0, "fixes": 0, "no_pose": 0}
-
-    def add(self, name: str, n: float = 1) -> None:
-        """Add ``n`` to counter ``name`` (created at 0)."""
-        with self._lock:
-            self._values[name] = self._values.get(name, 0) + n
-
-    def set(self, name: str, value: float) -> None:
-        """Set ``name`` to ``value``."""
-        with self._lock:
-            self._values[name] = value
-
-    def average(self, name: str, value: float) -> None:
-        """Fold ``value`` into the exponential average ``name`` (weight 0.1; 1 dp)."""
-        with self._lock:
-            old = self._values.get(name)
-            self._values[name] = round(value if old is None else 0.9 * old + 0.1 * value, 1)
-
-    def snapshot(self) -> dict[str, float]:
-        """A copy of every value."""
-        with self._lock:
-            return dict(self._values)
-
-    @staticmethod
-    def delta(new: dict[str, float], old: dict[str, float]) -> dict[str, float]:
-        """What changed from snapshot ``old`` to ``new``: counters as increments, ``*_ms``
-        averages as their new values (the form :meth:`merge` takes)."""
-        out: dict[str, float] = {}
-        for k, v in new.items():
-            if k.endswith("_ms"):
-                if old.get(k) != v:
-                    out[k] = v
-            elif v != old.get(k, 0):
-                out[k] = v - old.get(k, 0)
-        return out
-
-    def merge(self, delta: dict[str, float]) -> None:
-        """Apply a :meth:`delta` taken elsewhere (another process's stats)."""
-        with self._lock:
-            for k, v in delta.items():
-                if k.endswith("_ms"):
-                    self._values[k] = v
-                else:
-                    self._values[k] = self._values.get(k, 0) + v
-
-
-class StageCpu:
-    """CPU seconds spent per named stage (thread CPU time, ``time.thread_time``), summed
-    since start. Thread-safe."""
-
-    def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self._s: dict[str, float] = {}
-
-    def add(self, name: str, seconds: float) -> None:
-        """Add ``seconds`` of CPU time to stage ``name``."""
-        with self._lock:
-            self._s[name] = self._s.get(name, 0.0) + seconds
-
-    @contextmanager
-    def measure(self, name: str) -> Iterator[None]:
-        """Count the calling thread's CPU time inside the block as stage ``name``."""
-        t0 = time.thread_time()
-        try:
-            yield
-        finally:
-            self.add(name, time.thread_time() - t0)
-
-    def snapshot(self) -> dict[str, float]:
-        """Seconds per stage (copy)."""
-        with self._lock:
-            return dict(self._s)
-
-
-@dataclass(frozen=True)
-class EngineConfig:
-    """What the engine needs of the mission: this vehicle's id and camera (``K`` (3, 3) px
-    row-major as 9 floats, ``mount_pitch_deg``), the flight altitude (m, for the warm-up
-    problem) and the size of the own feature set kept for matching."""
-
-    vehicle_id: int
-    K: tuple[float, ...]
-    mount_pitch_deg: float
-    flight_altitude_m: float
-    max_features: int = 500
-
-
-@dataclass(frozen=True)
-class FrameJob:
-    """An own frame to extract: ``t_s`` its capture time on the host clock, ``altitude_m``
-    the altitude above ground then (NaN unknown), ``send_features`` how many features the
-    budget lets the frame carry (0: extract for matching only; fewer than ``send_min``
-    available: nothing sent), ``sequence`` the number the feature frame gets if sent."""
-
-    frame: Frame
-    t_s: float
-    altitude_m: float
-    send_features: int
-    sequence: int
-    send_min: int = 20
-
-
-@dataclass(frozen=True)
-class NeighbourJob:
-    """A decoded, sender-checked feature frame of neighbour ``j``."""
-
-    j: int
-    frame: FeatureFrame
-
-
-@dataclass(frozen=True)
-class FrameResult:
-    """The encoded feature frame to publish (None: nothing to send) and its sequence."""
-
-    payload: bytes | None
-    sequence: int
-
-
-@dataclass(frozen=True)
-class FixResult:
-    """A neighbour fix (None: no trustworthy pose) with the own and neighbour frame stamps
-    (µs) it came from."""
-
-    j: int
-    fix: NeighbourFix | None
-    own_stamp_us: int
-    nb_stamp_us: int
 
 
 @dataclass
@@ -184,19 +52,6 @@ class _OwnFrame:
     projected: np.ndarray  # (N, D) float32 descriptors in the PCA space (for matching)
     frame: Frame
     altitude_m: float
-
-
-def encode_probe_bytes(vehicle_id: int, basis_id: int) -> int:
-    """Encoded size (bytes) of a zero-feature frame of the default link setting (the budget
-    planner's header cost)."""
-    f = FeatureFrame(sender=vehicle_id, sequence=2**31, stamp_us=2**50,
-                     camera_id=0, intrinsics=(160.0, 160.0, 160.0, 120.0), width=320,
-                     height=240, mount_pitch_deg=90.0, altitude_m=20.0, roll_rad=0.01,
-                     pitch_rad=0.01, descriptor_kind=DEFAULT_DESCRIPTOR,
-                     basis_id=basis_id, keypoints_q=np.zeros((0, 2), np.uint16),
-                     descriptors=np.zeros((0, DEFAULT_B3_DIM), np.int8),
-                     packed_keypoints=True, delta_y=True)
-    return len(f.encode())
 
 
 class VisionEngine:

@@ -1,11 +1,13 @@
 """The agent's vision link: own frames out to the neighbours, neighbour frames in, neighbour
 fixes out; and the explicit interface through which it talks to its host.
 
-Own frame: extract RootSIFT, send the budgeted, grid-spread, PCA-compressed subset to the
-neighbours (``protocol.budget.FeatureRatePlanner`` keeps every 1 s window inside the
-stream's share of the link budget). Neighbour frames: match against the own frame closest in
-capture time, estimate the neighbour's metric position in this agent's level frame
-(``agent.vision.neighbour_pose``), hand a :class:`agent.types.NeighbourFix` to the host.
+Vision works from :attr:`VisionLink.WORKING_ALTITUDE_FRACTION` of the flight altitude up
+(not during take-off and climb). Own frame: extract RootSIFT, send the budgeted,
+grid-spread, PCA-compressed subset to the neighbours (``protocol.budget.FeatureRatePlanner``
+keeps every 1 s window inside the stream's share of the link budget). Neighbour frames:
+match against the own frame closest in capture time, estimate the neighbour's metric
+position in this agent's level frame (``agent.vision.neighbour_pose``), hand a
+:class:`agent.types.NeighbourFix` to the host.
 
 The link touches nothing of its host but a :class:`VisionPort`: the transport and keys to
 publish and subscribe the feature streams, the camera (frames in), the fix sink (fixes
@@ -37,20 +39,20 @@ import numpy as np
 from agent.camera import Camera
 from agent.types import NeighbourFix
 from agent.vision.features import (
+    DEFAULT_B3_DIM,
+    DEFAULT_DESCRIPTOR,
     DEFAULT_FEATURES_PER_FRAME,
     link_feature_bytes,
     link_frame_bytes,
     load_basis,
 )
-from agent.vision_engine import (
+from agent.vision_jobs import (
     EngineConfig,
     FrameJob,
     FrameResult,
     NeighbourJob,
     StageCpu,
-    VisionEngine,
     VisionStats,
-    encode_probe_bytes,
 )
 from agent.vision_worker import WorkerReport
 from protocol.budget import FeatureRatePlanner, wire_bytes
@@ -150,6 +152,19 @@ class VisionPort:
 
 
 
+def encode_probe_bytes(vehicle_id: int, basis_id: int) -> int:
+    """Encoded size (bytes) of a zero-feature frame of the default link setting (the budget
+    planner's header cost)."""
+    f = FeatureFrame(sender=vehicle_id, sequence=2**31, stamp_us=2**50,
+                     camera_id=0, intrinsics=(160.0, 160.0, 160.0, 120.0), width=320,
+                     height=240, mount_pitch_deg=90.0, altitude_m=20.0, roll_rad=0.01,
+                     pitch_rad=0.01, descriptor_kind=DEFAULT_DESCRIPTOR,
+                     basis_id=basis_id, keypoints_q=np.zeros((0, 2), np.uint16),
+                     descriptors=np.zeros((0, DEFAULT_B3_DIM), np.int8),
+                     packed_keypoints=True, delta_y=True)
+    return len(f.encode())
+
+
 # --------------------------------------------------------------------------- executors
 
 
@@ -204,6 +219,9 @@ class InlineVision:
     :meth:`poll` hands back its result (tests, and ``--vision thread``)."""
 
     def __init__(self, cfg: EngineConfig, stats: VisionStats, cpu: StageCpu) -> None:
+        # the engine loads OpenCV and the compiled kernels: only where it runs
+        from agent.vision_engine import VisionEngine  # noqa: PLC0415
+
         self.engine = VisionEngine(cfg, stats, cpu)
         self._report = WorkerReport()
         self._started = False
@@ -273,6 +291,10 @@ class VisionLink:
     MIN_NEIGHBOUR_INTERVAL_S = 0.4
     #: workers that died before becoming ready, in a row, before the host gives up
     MAX_FAILED_STARTS = 3
+    #: vision works (extracts, sends, estimates) only from this fraction of the flight
+    #: altitude up: during take-off and climb the views change too fast to be of use and
+    #: nobody uses the fixes (the core flies formation at altitude), so the CPU is saved
+    WORKING_ALTITUDE_FRACTION = 0.75
 
     def __init__(self, port: VisionPort,
                  executor: Callable[[EngineConfig], VisionExecutor] | None = None) -> None:
@@ -309,6 +331,8 @@ class VisionLink:
             target_rate_hz=cam.rate_hz, max_features=DEFAULT_FEATURES_PER_FRAME,
             min_features=20)
         self.seq = 0
+        #: altitude above ground (m) from which vision works (WORKING_ALTITUDE_FRACTION)
+        self.working_altitude_m = max(2.0, self.WORKING_ALTITUDE_FRACTION * m.flight.altitude_m)
         drop = port.drop_features
         self._faults = FaultSpec(drop_prob=drop) if drop > 0 else None
         self._dropped_gone = 0  # fault drops counted by inboxes since unsubscribed
@@ -358,11 +382,15 @@ class VisionLink:
         port = self.port
         cam = port.camera
         frame = cam.latest() if cam is not None else None
-        if frame is not None:
+        alt = port.altitude_m()
+        working = math.isfinite(alt) and alt >= self.working_altitude_m
+        if frame is not None and not working:
+            port.stats.add("frames_idle")  # below the working altitude: not extracted
+        elif frame is not None:
             if self._frame_slot is not None:
                 port.stats.add("frames_superseded")
             t_cap = frame.stamp_us * 1e-6 if port.sim_time else port.clock()
-            self._frame_slot = (frame, t_cap, port.altitude_m())
+            self._frame_slot = (frame, t_cap, alt)
         port.stats.set("dropped_fault", self._dropped_gone + sum(
             ib.dropped_fault for ib in self.inboxes.values()))
         current = port.neighbours_now()
@@ -386,6 +414,9 @@ class VisionLink:
                 superseded = len(items) - (0 if j in self._pending else 1)
                 port.stats.add("superseded", superseded)
                 self._pending[j] = items[-1].payload
+            if not working and j in self._pending:
+                self._pending.pop(j)  # no own frames to match against below it
+                port.stats.add("idle_dropped")
 
     def _dispatch(self) -> bool:
         """Hand the executor the next job when it is idle: the own frame first, then the

@@ -27,14 +27,13 @@ from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
 from multiprocessing.process import BaseProcess
 
-from agent.vision_engine import (
+from agent.vision_jobs import (
     EngineConfig,
     FixResult,
     FrameJob,
     FrameResult,
     NeighbourJob,
     StageCpu,
-    VisionEngine,
     VisionStats,
 )
 
@@ -59,7 +58,10 @@ class WorkerReport:
 def _worker_main(conn: Connection, cfg: EngineConfig) -> None:
     """The worker process: warm up, then serve jobs until "stop" or the pipe closes."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the agent stops us (Ctrl-C reaches both)
-    import cv2  # noqa: PLC0415 - only the worker sets OpenCV's thread count
+    # OpenCV and the compiled kernels load here, in the worker, never in the agent
+    import cv2  # noqa: PLC0415
+
+    from agent.vision_engine import VisionEngine  # noqa: PLC0415
 
     cv2.setNumThreads(1)
     t0 = time.perf_counter()

@@ -24,10 +24,12 @@ import math
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import cv2
 import numpy as np
-from scipy.spatial import cKDTree
+
+if TYPE_CHECKING:
+    import cv2
 
 from protocol.feature_frame import FeatureFrame, feature_bits, frame_payload_bytes_max
 
@@ -98,6 +100,10 @@ class ExtractorOptions:
 @functools.lru_cache(maxsize=8)
 def _detector(opts: ExtractorOptions) -> cv2.Feature2D:
     """The OpenCV detector of ``opts`` (cached: creating SIFT costs more than a frame)."""
+    # OpenCV loads where features are extracted, not where feature frames are only
+    # budgeted (the agent process that pumps frames to its vision worker)
+    import cv2  # noqa: PLC0415
+
     if opts.method == "sift":
         return cv2.SIFT_create(  # type: ignore[attr-defined]
             nfeatures=opts.max_features, nOctaveLayers=opts.n_octave_layers,
@@ -124,6 +130,8 @@ def extract(image: np.ndarray, options: ExtractorOptions | None = None) -> Featu
     opts = options or ExtractorOptions()
     img = np.asarray(image)
     if img.ndim == 3:
+        import cv2  # noqa: PLC0415 - see _detector
+
         img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
     if img.dtype != np.uint8 or img.ndim != 2:
         raise ValueError(f"image must be (H, W) uint8, got {img.shape} {img.dtype}")
@@ -170,6 +178,8 @@ def grid_select(keypoints: np.ndarray, responses: np.ndarray, n: int,
     rank[by_resp] = np.arange(len(r))
     keep = np.ones(len(r), dtype=bool)
     if min_sep_px > 0 and len(kp) > 1:
+        from scipy.spatial import cKDTree  # noqa: PLC0415 - see _detector
+
         pairs = cKDTree(kp).query_pairs(np.nextafter(min_sep_px, 0.0), output_type="ndarray")
         if len(pairs):
             swap = rank[pairs[:, 0]] > rank[pairs[:, 1]]
