@@ -20,7 +20,7 @@ import select
 import socket
 import threading
 import time
-from collections import Counter
+from collections import Counter, defaultdict
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -185,6 +185,11 @@ class Simulator:
         self.t = 0.0
         self.steps = 0
         self.counters: Counter[str] = Counter()
+        #: CPU seconds of this process's main thread per stage (``time.thread_time``):
+        #: dynamics (physics, sensors), mavlink (PX4 emulation: receive, handle, stream),
+        #: render (camera poses, render submission, frame delivery and publishing), truth
+        #: (truth record, collision checks, events); render workers: render_worker_cpu_s()
+        self.cpu_stages: dict[str, float] = defaultdict(float)
         self.control_rejects = RejectCounter()
 
         spawn = _spawn_points(mission)
@@ -389,22 +394,33 @@ class Simulator:
         rng_m = np.where((rng_m > RANGE_MAX_M) | (tilt < 0.5), np.inf, np.maximum(rng_m, 0.0))
         baro = HOME_AMSL_M - s.p[:, 2] + self.baro_bias + rng.normal(0, sim.baro_noise_m, n)
         self.readings = []
+        # Python floats once per array (tolist), not per element
+        att_l, rates_l, rep_l, int_l = att.tolist(), rates.tolist(), rep.tolist(), \
+            internal.tolist()
+        vel_l, fb_l, rng_l, baro_l = vel.tolist(), f_body.tolist(), rng_m.tolist(), \
+            baro.tolist()
+        ground_l, og_l = np.asarray(ground, float).tolist(), s.on_ground.tolist()
         for i in range(n):
             px = self.vehicles[i]
             home_amsl = px.origin_amsl_m - px.home_local[2]
+            a_i = att_l[i]
             self.readings.append(Reading(
-                t=self.t, roll=float(att[i, 0]), pitch=float(att[i, 1]), yaw=float(att[i, 2]),
-                rates=_vec3(rates[i]), pos=_vec3(rep[i]), pos_internal=_vec3(internal[i]),
-                vel=_vec3(vel[i]), acc_body=_vec3(f_body[i]),
-                range_m=float(rng_m[i]), baro_amsl_m=float(baro[i]),
-                alt_rel_m=float(baro[i] - home_amsl), terrain_amsl_m=float(HOME_AMSL_M + ground[i]),
-                on_ground=bool(s.on_ground[i])))
+                t=self.t, roll=a_i[0], pitch=a_i[1], yaw=a_i[2],
+                rates=tuple(rates_l[i][:3]), pos=tuple(rep_l[i][:3]),
+                pos_internal=tuple(int_l[i][:3]), vel=tuple(vel_l[i][:3]),
+                acc_body=tuple(fb_l[i][:3]), range_m=rng_l[i], baro_amsl_m=baro_l[i],
+                alt_rel_m=float(baro_l[i] - home_amsl),
+                terrain_amsl_m=float(HOME_AMSL_M + ground_l[i]), on_ground=bool(og_l[i])))
         self._agl = agl
 
     # ------------------------------------------------------------------ stepping
 
     def _control_tick(self) -> None:
+        cpu = self.cpu_stages
+        c0 = time.thread_time()
         self._read_sensors()
+        c1 = time.thread_time()
+        cpu["dynamics"] += c1 - c0
         n = self.n
         sp = dyn.Setpoints.idle(n)
         for i, px in enumerate(self.vehicles):
@@ -418,23 +434,32 @@ class Simulator:
             sp.yaw_rate[i] = yaw_rate
             sp.yaw_rate_mode[i] = rate_mode
         self._sp = sp
+        c2 = time.thread_time()
         self._check_collisions()
         self._run_faults()
+        c3 = time.thread_time()
         for i, px in enumerate(self.vehicles):
             if px.alive and not self.endpoints[i].cut:
                 px.stream(self.t)
+        c4 = time.thread_time()
+        cpu["mavlink"] += (c2 - c1) + (c4 - c3)
         self._flush_events()
+        c5 = time.thread_time()
         self._capture_cameras()
+        c6 = time.thread_time()
+        cpu["render"] += c6 - c5
         if self.t >= self._next_truth:
             self._next_truth += self.truth_period
             if self._next_truth <= self.t:
                 self._next_truth = self.t + self.truth_period
             self._record_truth()
+        cpu["truth"] += (c3 - c2) + (c5 - c4) + (time.thread_time() - c6)
 
     def _physics_step(self) -> None:
         s = self.state
         if self.steps % self.ctrl_every == 0:
             self._control_tick()
+        c0 = time.thread_time()
         sim = self.mission.sim
         if sim.gust_mps > 0:
             tau = 2.0
@@ -450,6 +475,7 @@ class Simulator:
         hit = s.on_ground & ~was_ground & (vz_before > IMPACT_MPS)
         for i in np.nonzero(hit)[0]:
             self._event("ground_collision", vehicle=int(i), speed_mps=round(float(vz_before[i]), 3))
+        self.cpu_stages["dynamics"] += time.thread_time() - c0
 
     def advance(self, sim_seconds: float, poll: bool = True) -> None:
         """Step ``sim_seconds`` of simulation as fast as possible, polling I/O between
@@ -533,6 +559,7 @@ class Simulator:
 
     def poll_io(self) -> None:
         """Receive MAVLink, apply control messages, collect rendered frames."""
+        c0 = time.thread_time()
         for i, ep in enumerate(self.endpoints):
             msgs = ep.poll()
             px = self.vehicles[i]
@@ -546,12 +573,15 @@ class Simulator:
                 queue, self._control_queue = self._control_queue, []
             for raw in queue:
                 self._apply_control(raw)
+        c1 = time.thread_time()
+        self.cpu_stages["mavlink"] += c1 - c0
         for w in self._workers:
             for rid, img in w.results():
                 item = self._pending.pop(rid, None)
                 if item is not None:
                     cam, meta = item
                     self._deliver(cam, meta, img)
+        self.cpu_stages["render"] += time.thread_time() - c1
 
     def _on_control(self, sample: zenoh.Sample) -> None:
         """Zenoh callback (a Zenoh thread): queue the payload for :meth:`poll_io`."""
@@ -722,6 +752,8 @@ class Simulator:
                         for i, px in enumerate(self.vehicles)],
             "control_rejects": self.control_rejects.snapshot(),
             "frames_per_camera": [c.published for c in self.cameras],
+            "cpu_stages_s": {k: round(v, 3) for k, v in sorted(self.cpu_stages.items())},
+            "cpu_process_s": round(time.process_time(), 3),
         }
 
 
