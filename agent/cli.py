@@ -20,6 +20,7 @@ from agent.shell import AgentShell
 from agent.sim_camera import SimClock, ZenohCamera
 from protocol.keys import FleetKeys
 from protocol.mission import EXIT_BAD_MISSION, MissionError, load_mission_or_report
+from protocol.security import SecurityError, add_security_arguments, apply_security, vehicle_role
 from protocol.transport import ZenohTransport
 from protocol.zenoh_config import add_zenoh_arguments, settings_from_args
 
@@ -38,6 +39,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="fault injection: drop this fraction of received feature messages")
     ap.add_argument("--max-runtime", type=float, default=None, metavar="S")
     add_zenoh_arguments(ap)
+    add_security_arguments(ap)
     args = ap.parse_args(argv)
     mission = load_mission_or_report(args.mission, PROG)
     if mission is None:
@@ -51,9 +53,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{PROG}: --drop-features must be in [0, 1]", file=sys.stderr)
         return 2
 
-    settings = settings_from_args(args, default_mode=mission.network.mode).with_endpoints(
-        listen=[mission.network.vehicle_endpoint(vehicle.id)],
-        connect=[mission.network.ground_endpoint])
+    try:
+        settings, security = apply_security(
+            settings_from_args(args, default_mode=mission.network.mode), mission,
+            vehicle_role(vehicle.id), args.keys, args.insecure,
+            log=lambda s: print(f"{PROG}: {s}", flush=True))
+    except SecurityError as exc:
+        print(f"{PROG}: {exc}", file=sys.stderr)
+        return 2
+    settings = settings.with_endpoints(listen=[mission.network.vehicle_endpoint(vehicle.id)],
+                                       connect=[mission.network.ground_endpoint])
     url = args.mavlink or vehicle.mavlink
     keys = FleetKeys.for_fleet(mission.fleet)
     with ZenohTransport(settings, seed=1000 + vehicle.id) as transport:

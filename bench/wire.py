@@ -13,7 +13,10 @@ the 5 KB/s link budget.
 
 Also fuzzes every decoder with random and mutated messages (more cases than the tests).
 
-    .venv/bin/python bench/wire.py [--quick] [--json out.json]
+    .venv/bin/python bench/wire.py [--quick] [--secure] [--json out.json]
+
+``--secure``: every peer runs mutual TLS with its own access control (a fresh key set of a
+two-vehicle fleet); the model then counts TLS records (``protocol.budget.tls_bytes``).
 """
 
 from __future__ import annotations
@@ -40,11 +43,14 @@ import numpy as np
 from agent.vision.features import link_frame_bytes
 from bench.featurelink import DEFAULT, SETTINGS
 from deploy.bandwidth import LinkProfiler
+from deploy.keys import make_key_set
 from protocol.budget import LOOPBACK_MSS, FeatureRatePlanner, wire_bytes
 from protocol.errors import DecodeError
 from protocol.feature_frame import FeatureFrame
 from protocol.keys import FleetKeys
 from protocol.messages import AgentPhase, AgentReport, decode
+from protocol.mission import Mission, parse_mission
+from protocol.security import load_profile, profiler_subscriptions
 from protocol.transport import ZenohTransport
 from protocol.zenoh_config import ZenohSettings
 
@@ -151,24 +157,45 @@ def _peak_window(times: np.ndarray, sizes: np.ndarray, window: float = 1.0) -> i
     return best
 
 
+def bench_mission() -> Mission:
+    """The two-vehicle mission of fleet ``wirebench`` (uav0 and uav1 neighbours) whose key
+    set the secure runs use."""
+    return parse_mission({
+        "name": "wirebench", "fleet": KEYS.fleet,
+        "formation": {"shape": [[0, 0], [5, 0]], "graph": "complete"},
+        "vehicles": [{"id": 0}, {"id": 1}]})
+
+
+def _settings_for(role: str, keys_dir: Path | None, listen: str, connect: tuple[str, ...]
+                  ) -> ZenohSettings:
+    """Plain TCP settings, or the key set's process config of ``role`` over tls/."""
+    s = ZenohSettings(listen=(listen,), connect=connect)
+    if keys_dir is None:
+        return s
+    return s.secured(str(load_profile(keys_dir, role).config_file))
+
+
 def run_link(tcpdump: str, descriptor: str, features: int, rate_hz: float, seconds: float,
-             seed: int = 0, dim: int = 32, default: bool = False) -> dict[str, Any]:
-    """One capture run; returns estimate vs capture figures."""
+             seed: int = 0, dim: int = 32, default: bool = False,
+             keys_dir: Path | None = None) -> dict[str, Any]:
+    """One capture run; returns estimate vs capture figures. ``keys_dir``: a key set of
+    :func:`bench_mission` (mutual TLS + access control; the model counts TLS records)."""
     p_sub, p_prof, p_pub = free_port(), free_port(), free_port()
     sub_ep, prof_ep = f"tcp/127.0.0.1:{p_sub}", f"tcp/127.0.0.1:{p_prof}"
+    tls = keys_dir is not None
     rng = np.random.default_rng(seed)
-    pub = ZenohTransport(ZenohSettings(listen=(f"tcp/127.0.0.1:{p_pub}",),
-                                       connect=(sub_ep, prof_ep)))
+    pub = ZenohTransport(_settings_for("vehicle-0", keys_dir, f"tcp/127.0.0.1:{p_pub}",
+                                       (sub_ep, prof_ep)))
     sub = prof_t = None
     proc = None
     try:
-        sub = ZenohTransport(ZenohSettings(listen=(sub_ep,)))
-        prof_t = ZenohTransport(ZenohSettings(listen=(prof_ep,)))
+        sub = ZenohTransport(_settings_for("vehicle-1", keys_dir, sub_ep, ()))
+        prof_t = ZenohTransport(_settings_for("profiler", keys_dir, prof_ep, ()))
         prof = LinkProfiler(KEYS, lambda p, s: ["uav1"] if p == "uav0" else [],
-                            budget_bytes_per_s=BUDGET, mss=LOOPBACK_MSS)
-        prof_sub = prof_t.session.declare_subscriber(
-            KEYS.everything, lambda s: prof.observe(time.monotonic(), str(s.key_expr),
-                                                    len(s.payload)))
+                            budget_bytes_per_s=BUDGET, mss=LOOPBACK_MSS, tls=tls)
+        prof_subs = [prof_t.session.declare_subscriber(
+            ke, lambda s: prof.observe(time.monotonic(), str(s.key_expr), len(s.payload)))
+            for ke in profiler_subscriptions(KEYS)]
         kf, ks = KEYS.features(0), KEYS.status(0)
         in_f, in_s = sub.subscribe(kf, maxsize=1000), sub.subscribe(ks, maxsize=1000)
         t_wait = time.monotonic()
@@ -189,11 +216,12 @@ def run_link(tcpdump: str, descriptor: str, features: int, rate_hz: float, secon
             # msgpack length growth, so slightly conservative)
             fb = max(1.0, (full - header) / max(features, 1))
             # the feature stream gets the link budget less room for the 2 Hz status stream
-            stream_budget = BUDGET - STATUS_HZ * wire_bytes(len(_status(0, 2**31).encode()))
+            stream_budget = BUDGET - STATUS_HZ * wire_bytes(len(_status(0, 2**31).encode()),
+                                                            tls=tls)
             planner = FeatureRatePlanner(budget_bytes_per_s=stream_budget, header_bytes=header,
                                          feature_bytes=fb, target_rate_hz=rate_hz,
                                          max_features=features, min_features=min(20, features),
-                                         mss=LOOPBACK_MSS, frame_bytes=(
+                                         mss=LOOPBACK_MSS, tls=tls, frame_bytes=(
                                              (lambda k: link_frame_bytes(header, k, 320, 240,
                                                                          descriptor, dim))
                                              if descriptor == "rootsift_pca_b3" else None))
@@ -227,7 +255,8 @@ def run_link(tcpdump: str, descriptor: str, features: int, rate_hz: float, secon
             proc.wait(timeout=10)
             proc = None
             pkts = read_pcap(pcap)
-        prof_sub.undeclare()
+        for ps in prof_subs:
+            ps.undeclare()
         fwd = [(t, n) for t, n, sp, dp in pkts if dp == p_sub]
         rev = [(t, n) for t, n, sp, dp in pkts if sp == p_sub]
         cap_fwd = sum(n for _, n in fwd)
@@ -252,7 +281,7 @@ def run_link(tcpdump: str, descriptor: str, features: int, rate_hz: float, secon
             "estimate_error_pct": round(100.0 * (est_fwd - cap_fwd) / max(cap_fwd, 1), 2),
             "captured_peak_1s_bytes": _peak_window(tf, sf) if len(tf) else 0,
             "profiler_peak_1s_bytes": link["total"].get("peak_wire_bytes_1s", 0),
-            "budget_bytes_per_s": BUDGET,
+            "budget_bytes_per_s": BUDGET, "security": "mtls" if tls else "insecure",
         }
     finally:
         if proc is not None:
@@ -298,6 +327,12 @@ def fuzz(cases: int, seed: int = 99) -> dict[str, Any]:
             "us_per_case": round(dt / cases * 1e6, 2)}
 
 
+def _print_run(name: str, n: int, r: float, res: dict[str, Any]) -> None:
+    print(f"{name:22s} n={n:3d} {r:.1f} Hz: estimate {res['estimated_fwd_bytes']:7d} B, "
+          f"captured {res['captured_fwd_bytes']:7d} B ({res['estimate_error_pct']:+.1f} %), "
+          f"captured peak 1 s {res['captured_peak_1s_bytes']} B", flush=True)
+
+
 def _settings() -> list[tuple[str, str, int, float, int]]:
     """(name, descriptor, features, rate, dim) of every bench/featurelink.py setting."""
     names = [DEFAULT] + [n for n in SETTINGS if n != DEFAULT]
@@ -311,19 +346,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--fuzz", type=int, default=1_000_000)
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--secure", action="store_true",
+                    help="mutual TLS + access control (a fresh key set); the model counts TLS")
     args = ap.parse_args(argv)
     seconds = 4.0 if args.quick else args.seconds
     settings = _settings()[:2] if args.quick else _settings()
     tcpdump = ensure_tcpdump()
     runs = []
-    for i, (name, d, n, r, dim) in enumerate(settings):
-        res = run_link(tcpdump, d, n, r, seconds, seed=i, dim=dim, default=i == 0)
-        res["setting"] = name
-        runs.append(res)
-        print(f"{name:22s} n={n:3d} {r:.1f} Hz: estimate {res['estimated_fwd_bytes']:7d} B, "
-              f"captured {res['captured_fwd_bytes']:7d} B ({res['estimate_error_pct']:+.1f} %), "
-              f"captured peak 1 s {res['captured_peak_1s_bytes']} B", flush=True)
+    with tempfile.TemporaryDirectory() as kd:
+        keys_dir = make_key_set(bench_mission(), Path(kd) / "keys").path if args.secure \
+            else None
+        for i, (name, d, n, r, dim) in enumerate(settings):
+            res = run_link(tcpdump, d, n, r, seconds, seed=i, dim=dim, default=i == 0,
+                           keys_dir=keys_dir)
+            res["setting"] = name
+            runs.append(res)
+            _print_run(name, n, r, res)
     fz = fuzz(200_000 if args.quick else args.fuzz)
+
     print(f"fuzz: {fz}")
     out = {
         "runs": runs,
@@ -331,6 +371,7 @@ def main(argv: list[str] | None = None) -> int:
         "max_captured_peak_1s_bytes": max(r["captured_peak_1s_bytes"] for r in runs),
         "all_within_budget": all(r["captured_peak_1s_bytes"] <= BUDGET for r in runs),
         "budget_bytes_per_s": BUDGET,
+        "security": "mtls" if args.secure else "insecure",
         "fuzz": fz,
     }
     text = json.dumps(out, indent=2)

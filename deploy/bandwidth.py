@@ -11,6 +11,13 @@ Who subscribes to what is taken from the mission: a vehicle's inter-agent stream
 (``uav/<j>/features|status|coord``) go to its sensing-graph neighbours; ``uav/<j>/ack`` goes
 to the ground station. (Zenoh does not announce remote subscribers to a passive peer.)
 
+Mission vs foreign traffic: a message counts on a link only if it is the mission's own
+(:func:`is_mission_message`: a key of a mission vehicle or the ground, and a payload that
+decodes strictly with the sender the key names); anything else (a peer outside the fleet
+publishing on fleet keys, mutated copies, unknown vehicle ids) is reported apart under
+``"foreign"`` and never enters the link figures. In secure mode (``--keys``) only fleet
+certificates can deliver at all; the wire model then counts TLS records.
+
 Live: a table every ``--interval`` seconds. At the end: JSON (``--json``) and a PNG plot
 (``--png``) of estimated wire bytes/s per link over time with the budget line.
 """
@@ -20,10 +27,11 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 import threading
 import time
 from collections import defaultdict, deque
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -31,9 +39,20 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from protocol import coord
 from protocol.budget import DEFAULT_MSS, LOOPBACK_MSS, wire_bytes
+from protocol.errors import DecodeError
+from protocol.feature_frame import FeatureFrame
 from protocol.keys import FleetKeys
+from protocol.messages import GROUND_SENDER, Ack, AgentReport, Command, GroundStatus
 from protocol.mission import EXIT_BAD_MISSION, Mission, load_mission_or_report
+from protocol.security import (
+    PROFILER,
+    SecurityError,
+    add_security_arguments,
+    apply_security,
+    profiler_subscriptions,
+)
 from protocol.transport import ZenohTransport
 from protocol.zenoh_config import add_zenoh_arguments, settings_from_args
 
@@ -57,6 +76,46 @@ def stream_of(key: str, keys: FleetKeys) -> tuple[str, str] | None:
     if rest.startswith("ground/"):
         return "ground", "other"
     return None
+
+
+def _sender_of(stream: str, payload: bytes, key: str, keys: FleetKeys) -> int | None:
+    """The sender a payload names (ground: :data:`GROUND_SENDER`), or None when it does
+    not decode strictly; raises nothing."""
+    try:
+        if stream == "features":
+            return FeatureFrame.decode(payload).sender
+        if stream == "status":
+            return AgentReport.decode(payload).sender
+        if stream == "ack":
+            return Ack.decode(payload).sender
+        if stream == "coord":
+            coord.decode(payload)
+            parsed = FleetKeys.parse_uav_key(key)
+            return parsed[0] if parsed else None  # sender index is a slot, not an id
+        if key == keys.command:
+            return Command.decode(payload).sender
+        if key == keys.ground_status:
+            GroundStatus.decode(payload)
+            return GROUND_SENDER
+    except DecodeError:
+        return None
+    return None
+
+
+def is_mission_message(keys: FleetKeys, vehicle_ids: Collection[int], key: str,
+                       payload: bytes) -> bool:
+    """Whether a message on ``key`` is the mission's own traffic: the key belongs to a
+    mission vehicle (or the ground) and ``payload`` decodes strictly with the sender the
+    key names. Mutated copies, unknown ids and other keys are foreign."""
+    who = stream_of(key, keys)
+    if who is None:
+        return False
+    pub, stream = who
+    sender = _sender_of(stream, payload, key, keys)
+    if pub == "ground":
+        return sender == GROUND_SENDER
+    vid = int(pub[3:])
+    return vid in vehicle_ids and sender == vid
 
 
 def mission_subscribers(mission: Mission) -> Callable[[str, str], list[str]]:
@@ -86,16 +145,23 @@ class LinkProfiler:
     """Pure accounting core: feed ``observe(t_s, key, payload_len)``; read ``report()``.
 
     budget_bytes_per_s: per directed link, estimated wire bytes; mss: TCP segment size of
-    the modelled link (1448 for a real radio/Ethernet link, 65483 on loopback).
+    the modelled link (1448 for a real radio/Ethernet link, 65483 on loopback); tls: count
+    TLS records (secure mode); vehicle_ids: the mission's vehicles (with a payload given to
+    :meth:`observe`, messages that are not the mission's own go to ``foreign``).
     """
 
     def __init__(self, keys: FleetKeys, subscribers: Callable[[str, str], list[str]], *,
                  budget_bytes_per_s: float = 5000.0, mss: int = DEFAULT_MSS,
-                 window_s: float = 1.0) -> None:
+                 window_s: float = 1.0, tls: bool = True,
+                 vehicle_ids: Collection[int] | None = None) -> None:
         self.keys = keys
         self.subscribers = subscribers
         self.budget = float(budget_bytes_per_s)
         self.mss = int(mss)
+        self.tls = bool(tls)
+        self.vehicle_ids = None if vehicle_ids is None else frozenset(vehicle_ids)
+        #: traffic that is not the mission's own: messages, payload and wire bytes, per key
+        self.foreign: dict[str, list[int]] = defaultdict(lambda: [0, 0, 0])
         self.window_s = float(window_s)
         self._lock = threading.Lock()
         self.t0: float | None = None
@@ -108,14 +174,24 @@ class LinkProfiler:
         self.series: dict[tuple[str, str], list[tuple[float, int]]] = defaultdict(list)
         self.ignored = 0
 
-    def observe(self, t_s: float, key: str, payload_len: int) -> None:
-        """One message on ``key`` of ``payload_len`` bytes seen at ``t_s`` (seconds)."""
+    def observe(self, t_s: float, key: str, payload_len: int,
+                payload: bytes | None = None) -> None:
+        """One message on ``key`` of ``payload_len`` bytes seen at ``t_s`` (seconds);
+        with ``payload`` (and ``vehicle_ids``) foreign traffic is kept apart."""
         who = stream_of(key, self.keys)
         if who is None:
             self.ignored += 1
             return
         pub, stream = who
-        w = wire_bytes(payload_len, mss=self.mss)
+        w = wire_bytes(payload_len, mss=self.mss, tls=self.tls)
+        if payload is not None and self.vehicle_ids is not None and \
+                not is_mission_message(self.keys, self.vehicle_ids, key, payload):
+            with self._lock:
+                f = self.foreign[key]
+                f[0] += 1
+                f[1] += payload_len
+                f[2] += w
+            return
         with self._lock:
             self.t0 = t_s if self.t0 is None else min(self.t0, t_s)
             self.t_last = t_s if self.t_last is None else max(self.t_last, t_s)
@@ -171,9 +247,16 @@ class LinkProfiler:
                     "peak_wire_bytes_1s": self.peak[(pub, sub)],
                     "budget_violations": self.violations[(pub, sub)],
                 }
-            return {"budget_bytes_per_s": self.budget, "mss": self.mss,
+            top = sorted(self.foreign.items(), key=lambda kv: -kv[1][0])
+            foreign = {
+                "messages": sum(v[0] for v in self.foreign.values()),
+                "payload_bytes": sum(v[1] for v in self.foreign.values()),
+                "wire_bytes_per_s": round(sum(v[2] for v in self.foreign.values()) / dur, 1),
+                "keys": {k: v[0] for k, v in top[:20]},
+            }
+            return {"budget_bytes_per_s": self.budget, "mss": self.mss, "tls": self.tls,
                     "duration_s": round(dur, 3), "links": links,
-                    "ignored_messages": self.ignored}
+                    "ignored_messages": self.ignored, "foreign": foreign}
 
     def table(self, now_s: float | None = None) -> str:
         """The report as a text table: one row per link and stream, plus link totals."""
@@ -220,18 +303,20 @@ class ProfilerSession:
     def __init__(self, transport: ZenohTransport, profiler: LinkProfiler) -> None:
         self.profiler = profiler
         self._transport = transport
-        self._sub = transport.session.declare_subscriber(profiler.keys.everything,
-                                                         self._on_sample)
+        self._subs = [transport.session.declare_subscriber(ke, self._on_sample)
+                      for ke in profiler_subscriptions(profiler.keys)]
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        self.profiler.observe(time.monotonic(), str(sample.key_expr), len(sample.payload))
+        data = sample.payload.to_bytes()
+        self.profiler.observe(time.monotonic(), str(sample.key_expr), len(data), data)
 
     def close(self) -> None:
         """Stop listening."""
-        try:
-            self._sub.undeclare()
-        except Exception:
-            pass
+        for sub in self._subs:
+            try:
+                sub.undeclare()
+            except Exception:
+                pass
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -246,17 +331,26 @@ def main(argv: list[str] | None = None) -> int:
                     help=f"modelled TCP MSS ({DEFAULT_MSS} radio link, {LOOPBACK_MSS} loopback)")
     ap.add_argument("--quiet", action="store_true", help="no live table")
     add_zenoh_arguments(ap)
+    add_security_arguments(ap)
     args = ap.parse_args(argv)
     mission = load_mission_or_report(args.mission, "swarmsight bandwidth")
     if mission is None:
         return EXIT_BAD_MISSION
     net = mission.network
-    settings = settings_from_args(args, default_mode=net.mode).with_endpoints(
+    try:
+        settings, security = apply_security(
+            settings_from_args(args, default_mode=net.mode), mission, PROFILER, args.keys,
+            args.insecure, log=lambda s: print(f"swarmsight bandwidth: {s}", flush=True))
+    except SecurityError as exc:
+        print(f"swarmsight bandwidth: {exc}", file=sys.stderr)
+        return 2
+    settings = settings.with_endpoints(
         listen=[net.profiler_endpoint],
         connect=[net.vehicle_endpoint(v.id) for v in mission.vehicles] + [net.ground_endpoint])
     keys = FleetKeys.for_fleet(mission.fleet)
     prof = LinkProfiler(keys, mission_subscribers(mission),
-                        budget_bytes_per_s=mission.link.budget_bytes_per_s, mss=args.mss)
+                        budget_bytes_per_s=mission.link.budget_bytes_per_s, mss=args.mss,
+                        tls=security == "mtls", vehicle_ids=[v.id for v in mission.vehicles])
     t_start = time.monotonic()
     with ZenohTransport(settings) as transport:
         transport.declare_token(keys.alive_profiler)
@@ -276,6 +370,7 @@ def main(argv: list[str] | None = None) -> int:
     dur = time.monotonic() - t_start
     report = prof.report(duration_s=dur)
     report["mission"] = mission.name
+    report["security"] = security
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(report, indent=2) + "\n")

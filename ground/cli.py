@@ -25,6 +25,7 @@ from ground.mission_core import GroundConfig
 from ground.station import GainsProvider, GroundStation
 from protocol.gains_file import dumps_gains, loads_gains
 from protocol.mission import EXIT_BAD_MISSION, Mission, load_mission_or_report
+from protocol.security import GROUND, SecurityError, add_security_arguments, apply_security
 from protocol.zenoh_config import add_zenoh_arguments, open_session, settings_from_args
 
 
@@ -86,6 +87,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="when a vehicle is lost in flight, redesign the gains for the rest "
                          "(>= 3) and re-form, instead of holding and landing")
     add_zenoh_arguments(ap)
+    add_security_arguments(ap)
     args = ap.parse_args(argv)
     mission = load_mission_or_report(args.mission, "swarmsight ground")
     if mission is None:
@@ -101,8 +103,14 @@ def main(argv: list[str] | None = None) -> int:
                        landing_timeout_s=90.0 / speed, auto_start=not args.no_auto_start,
                        reform_on_loss=args.reform_on_loss,
                        shape=[list(r)[:2] for r in mission.formation.shape])
-    settings = settings_from_args(args, default_mode=mission.network.mode).with_endpoints(
-        listen=[mission.network.ground_endpoint])
+    try:
+        settings, _ = apply_security(
+            settings_from_args(args, default_mode=mission.network.mode), mission, GROUND,
+            args.keys, args.insecure, log=lambda s: print(f"swarmsight ground: {s}", flush=True))
+    except SecurityError as exc:
+        print(f"swarmsight ground: {exc}", file=sys.stderr)
+        return 2
+    settings = settings.with_endpoints(listen=[mission.network.ground_endpoint])
     timeout = args.timeout or (fl.mission_timeout_s + 3 * 90.0) / speed + 60.0
     with open_session(settings) as session:
         station = GroundStation(mission, session, gains_provider(mission, cache),

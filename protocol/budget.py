@@ -1,13 +1,22 @@
 """Link budget: a wire-cost model and a per-stream token bucket that never overspends.
 
-Wire-cost model (Zenoh 1.10 over TCP, shared memory off; see docs STACK.md, checked by
-``bench/wire.py`` against a loopback capture):
+Wire-cost model (Zenoh 1.10 over TCP or mutual TLS, shared memory off; see docs STACK.md,
+checked by ``bench/wire.py`` against a loopback capture, ``--secure`` for TLS):
 
-    wire(payload) = payload + ZENOH_FRAME_BYTES (+ key suffix when the subscriber used a
-                    wildcard) + TCPIP_HEADER_BYTES per TCP segment (MSS ``mss``)
+    body(payload) = payload + ZENOH_FRAME_BYTES (+ key suffix when the subscriber used a
+                    wildcard)
+    tls(body)     = body + TLS_RECORD_BYTES per TLS record of <= TLS_RECORD_PLAINTEXT bytes
+                    (TLS 1.3: 5 B header + 1 B inner content type + 16 B AEAD tag)
+    wire(payload) = tls(body) (body without TLS) + TCPIP_HEADER_BYTES per TCP segment
+
+``tls=True`` is the default: swarms run secure by default (``protocol.security``); a run
+with ``--insecure`` passes ``tls=False`` where it counts exactly (the profiler, the wire
+bench) and otherwise over-counts by one record header per message (conservative).
 
 plus, on the reverse direction, one TCP ACK per segment (``TCPIP_HEADER_BYTES``) and
-Zenoh keep-alives (``KEEPALIVE_BYTES_PER_S`` each way, per session pair) when idle.
+Zenoh keep-alives (``KEEPALIVE_BYTES_PER_S`` each way, per session pair, more over TLS:
+``keepalive_bytes_per_s``) when idle. The TLS handshake (a few KB once per link,
+``TLS_HANDSHAKE_BYTES``) is a start-up cost, not a rate.
 
 :class:`TokenBucket` is a token bucket whose tokens come back exactly ``window_s`` after
 they were spent ("sliding-window" bucket): the bytes sent in *any* window of length
@@ -32,23 +41,47 @@ TCPIP_HEADER_BYTES = 52  # IPv4 20 + TCP 20 + timestamp option 12
 DEFAULT_MSS = 1448  # Ethernet MTU 1500; loopback has MTU 65536 (one segment per message)
 LOOPBACK_MSS = 65483
 KEEPALIVE_BYTES_PER_S = 45.0
+TLS_RECORD_BYTES = 22  # TLS 1.3 record: 5 B header + 1 B content type + 16 B AEAD tag
+TLS_RECORD_PLAINTEXT = 16384  # largest TLS record payload
+TLS_HANDSHAKE_BYTES = 4000  # mutual TLS 1.3 handshake, EC P-256 certificates (both ways)
 
 
-def wire_bytes(payload_len: int, *, key_suffix_len: int = 0, mss: int = DEFAULT_MSS) -> int:
+def tls_bytes(body_len: int) -> int:
+    """Bytes of ``body_len`` plaintext bytes once in TLS 1.3 records."""
+    return body_len + max(1, math.ceil(body_len / TLS_RECORD_PLAINTEXT)) * TLS_RECORD_BYTES
+
+
+def wire_bytes(payload_len: int, *, key_suffix_len: int = 0, mss: int = DEFAULT_MSS,
+               tls: bool = True) -> int:
     """Estimated bytes on the wire (forward direction) for one Zenoh put of
-    ``payload_len`` bytes: payload + Zenoh framing + TCP/IP headers per segment."""
+    ``payload_len`` bytes: payload + Zenoh framing (+ TLS records when ``tls``) + TCP/IP
+    headers per segment."""
     if payload_len < 0:
         raise ValueError("payload_len must be >= 0")
     body = payload_len + ZENOH_FRAME_BYTES + key_suffix_len
+    if tls:
+        body = tls_bytes(body)
     segments = max(1, math.ceil(body / mss))
     return body + segments * TCPIP_HEADER_BYTES
 
 
-def ack_bytes(payload_len: int, *, key_suffix_len: int = 0, mss: int = DEFAULT_MSS) -> int:
+def ack_bytes(payload_len: int, *, key_suffix_len: int = 0, mss: int = DEFAULT_MSS,
+              tls: bool = True) -> int:
     """Estimated reverse-direction bytes (TCP ACKs) caused by one put (upper bound: one
     ACK per segment; delayed ACKs often halve it)."""
     body = payload_len + ZENOH_FRAME_BYTES + key_suffix_len
+    if tls:
+        body = tls_bytes(body)
     return max(1, math.ceil(body / mss)) * TCPIP_HEADER_BYTES
+
+
+def keepalive_bytes_per_s(tls: bool = True) -> float:
+    """Idle keep-alive bytes per second, each way, per session pair (a keep-alive is one
+    small Zenoh message; over TLS it travels in its own record)."""
+    if not tls:
+        return KEEPALIVE_BYTES_PER_S
+    # zenoh sends keep_alive=4 per lease of 10 s: 0.4 /s, each ~5 B + framing
+    return KEEPALIVE_BYTES_PER_S + 0.4 * TLS_RECORD_BYTES
 
 
 class TokenBucket:
@@ -133,12 +166,13 @@ class FeatureRatePlanner:
     frame_bytes: optional ``n -> payload bytes`` upper bound of a frame with ``n`` features
     (variable-length keypoint codes: ``agent.vision.features.link_frame_bytes``); when given
     it replaces ``header_bytes + n * feature_bytes``.
+    tls: count TLS record overhead (:func:`wire_bytes`; default True, the secure default).
     """
 
     def __init__(self, *, budget_bytes_per_s: float, header_bytes: int, feature_bytes: float,
                  target_rate_hz: float = 2.0, max_features: int = 60, min_features: int = 20,
                  mss: int = DEFAULT_MSS, window_s: float = 1.0, guard_s: float = 0.1,
-                 frame_bytes: Callable[[int], int] | None = None) -> None:
+                 frame_bytes: Callable[[int], int] | None = None, tls: bool = True) -> None:
         if min_features < 1 or max_features < min_features:
             raise ValueError("need 1 <= min_features <= max_features")
         if target_rate_hz <= 0:
@@ -153,6 +187,7 @@ class FeatureRatePlanner:
         self.max_features = int(max_features)
         self.min_features = int(min_features)
         self.mss = int(mss)
+        self.tls = bool(tls)
         self.bucket = TokenBucket(self.budget * window_s, window_s, guard_s)
         #: what the send times may average so that the guarded bucket never throttles
         self.effective_budget = self.budget * window_s / (window_s + guard_s)
@@ -163,10 +198,10 @@ class FeatureRatePlanner:
         length prefixes are covered by the 3-byte allowance; bit-packed blobs pad to whole
         bytes: one more byte when ``feature_bytes`` is fractional)."""
         if self.frame_bytes is not None:
-            return wire_bytes(int(self.frame_bytes(n)), mss=self.mss)
+            return wire_bytes(int(self.frame_bytes(n)), mss=self.mss, tls=self.tls)
         fb = self.feature_bytes
         body = math.ceil(n * fb - 1e-9) + (0 if fb.is_integer() else 1)
-        return wire_bytes(self.header_bytes + body + 3, mss=self.mss)
+        return wire_bytes(self.header_bytes + body + 3, mss=self.mss, tls=self.tls)
 
     def plan(self) -> FramePlan:
         """Most features (<= max) at the target rate; if even ``min_features`` do not fit at
@@ -202,4 +237,4 @@ class FeatureRatePlanner:
     def commit(self, now_s: float, payload_len: int) -> bool:
         """Spend the wire cost of an encoded payload; False (send nothing) if it does not
         fit — the caller must then drop the frame."""
-        return self.bucket.try_spend(now_s, wire_bytes(payload_len, mss=self.mss))
+        return self.bucket.try_spend(now_s, wire_bytes(payload_len, mss=self.mss, tls=self.tls))

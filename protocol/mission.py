@@ -184,6 +184,18 @@ class SimConfig:
 
 
 @dataclass(frozen=True)
+class SecurityConfig:
+    """Fleet security (``protocol.security``): ``keys`` is the key set folder made by
+    ``swarmsight keys`` (relative to the mission file) or None (the launcher makes a fresh
+    one per run); ``insecure`` runs plain TCP without rules; an agent refuses commands
+    older than ``command_window_s`` seconds."""
+
+    keys: str | None = None
+    insecure: bool = False
+    command_window_s: float = 5.0
+
+
+@dataclass(frozen=True)
 class Mission:
     """A validated mission. ``source`` is the file it came from (or None)."""
 
@@ -195,6 +207,7 @@ class Mission:
     flight: FlightConfig
     vehicles: tuple[VehicleConfig, ...]
     sim: SimConfig = field(default_factory=SimConfig)
+    security: SecurityConfig = field(default_factory=SecurityConfig)
     fileversion: int = FILEVERSION
     source: str | None = None
 
@@ -417,7 +430,7 @@ def parse_mission(doc: Any, source: str | None = None) -> Mission:
     """
     m = _mapping(doc, "")
     top = ["fileversion", "name", "fleet", "network", "link", "formation", "flight",
-           "vehicles", "sim"]
+           "vehicles", "sim", "security"]
     _no_unknown(m, top, "")
     for req in ("name", "formation", "vehicles"):
         if req not in m:
@@ -477,12 +490,18 @@ def parse_mission(doc: Any, source: str | None = None) -> Mission:
         "truth_rate_hz": lambda v, p: _number(v, p, 0, 1000, open_lo=True),
     })
     vehicles = _parse_vehicles(m["vehicles"], "vehicles", formation.n, sim.mavlink_port_base)
+    security = _fill(SecurityConfig, _mapping(m.get("security") or {}, "security"), "security", {
+        "keys": lambda v, p: None if v is None else _str(v, p),
+        "insecure": _bool,
+        "command_window_s": lambda v, p: _number(v, p, 0, 3600, open_lo=True),
+    })
     if isinstance(sim.spawn, tuple) and len(sim.spawn) != formation.n:
         raise _fail("sim.spawn", f"has {len(sim.spawn)} points for {formation.n} vehicles")
     if flight.safety_radius_m <= 2 * flight.body_radius_m:
         raise _fail("flight.safety_radius_m", "must exceed twice flight.body_radius_m")
     return Mission(name=name, fleet=fleet, network=net, link=link, formation=formation,
-                   flight=flight, vehicles=vehicles, sim=sim, fileversion=version,
+                   flight=flight, vehicles=vehicles, sim=sim, security=security,
+                   fileversion=version,
                    source=source)
 
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import zenoh
 
@@ -27,12 +27,17 @@ class ZenohSettings:
     multicast_scouting: bool = False
     shared_memory: bool = False
     cfg: tuple[tuple[str, str], ...] = field(default_factory=tuple)
+    #: secure mode: ``config_file`` is the process's config of a key set (mutual TLS and
+    #: access control, ``protocol.security``) and every endpoint must be ``tls/``
+    secure: bool = False
 
     def with_endpoints(
         self, listen: Sequence[str] = (), connect: Sequence[str] = ()
     ) -> ZenohSettings:
         """Copy with default endpoints: ``listen`` used only if none was given, ``connect``
         appended to the user's."""
+        if self.secure:
+            listen, connect = [_tls(e) for e in listen], [_tls(e) for e in connect]
         return ZenohSettings(
             mode=self.mode,
             connect=tuple(dict.fromkeys([*self.connect, *connect])),
@@ -41,7 +46,24 @@ class ZenohSettings:
             multicast_scouting=self.multicast_scouting,
             shared_memory=self.shared_memory,
             cfg=self.cfg,
+            secure=self.secure,
         )
+
+    def secured(self, config_file: str) -> ZenohSettings:
+        """Copy in secure mode with the key set's process config ``config_file``: every
+        endpoint (given or added later) is rewritten ``tcp/`` -> ``tls/``."""
+        return replace(self, config_file=str(config_file), secure=True,
+                       connect=tuple(_tls(e) for e in self.connect),
+                       listen=tuple(_tls(e) for e in self.listen))
+
+
+def _tls(endpoint: str) -> str:
+    """``tcp/...`` -> ``tls/...``; ``tls/`` kept; any other scheme refused (ValueError)."""
+    proto, sep, rest = endpoint.partition("/")
+    if not sep or proto not in ("tcp", "tls"):
+        raise ValueError(f"secure mode runs only over tls/: cannot secure endpoint "
+                         f"{endpoint!r}")
+    return f"tls/{rest}"
 
 
 def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
@@ -80,7 +102,18 @@ def settings_from_args(args: argparse.Namespace, default_mode: str = "peer") -> 
 
 
 def build_config(settings: ZenohSettings) -> zenoh.Config:
-    """A ``zenoh.Config`` for ``settings``."""
+    """A ``zenoh.Config`` for ``settings``. In secure mode every endpoint must be ``tls/``
+    (ValueError otherwise) and a ``--cfg`` entry may not touch the TLS or access-control
+    settings of the key set."""
+    if settings.secure:
+        for e in (*settings.connect, *settings.listen):
+            _tls(e)
+            if not e.startswith("tls/"):
+                raise ValueError(f"secure mode: endpoint {e!r} is not tls/")
+        for key, _ in settings.cfg:
+            if key.strip("/").startswith(("access_control", "transport/link/tls")):
+                raise ValueError(f"secure mode: --cfg may not change {key!r} (the key "
+                                 f"set's config fixes it)")
     conf = zenoh.Config.from_file(settings.config_file) if settings.config_file else zenoh.Config()
     conf.insert_json5("mode", json.dumps(settings.mode))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))

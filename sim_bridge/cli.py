@@ -13,6 +13,7 @@ from types import FrameType
 from typing import Any
 
 from protocol.mission import EXIT_BAD_MISSION, load_mission_or_report
+from protocol.security import SIM, SecurityError, add_security_arguments, apply_security
 from protocol.zenoh_config import add_zenoh_arguments, settings_from_args
 from sim_bridge.simulator import SimOptions, Simulator
 
@@ -41,6 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--no-zenoh", action="store_true",
                     help="do not open a Zenoh session (no cameras or clock published)")
     add_zenoh_arguments(ap)
+    add_security_arguments(ap)
     return ap
 
 
@@ -54,7 +56,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.speed is not None and not 0 < args.speed <= 100:
         print("swarmsight sim: --speed must be in (0, 100]", file=sys.stderr)
         return EXIT_BAD_OPTIONS
-    zenoh_settings = None if args.no_zenoh else settings_from_args(args, mission.network.mode)
+    zenoh_settings = None
+    if not args.no_zenoh:
+        try:
+            zenoh_settings, _ = apply_security(
+                settings_from_args(args, mission.network.mode), mission, SIM, args.keys,
+                args.insecure, log=lambda s: print(f"swarmsight sim: {s}", flush=True))
+        except SecurityError as exc:
+            print(f"swarmsight sim: {exc}", file=sys.stderr)
+            return EXIT_BAD_OPTIONS
     opts = SimOptions(out_dir=Path(args.out) if args.out else None, speed_factor=args.speed,
                       port_base=args.port_base, render=args.render,
                       render_workers=args.render_workers,

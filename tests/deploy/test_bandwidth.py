@@ -10,7 +10,13 @@ import pytest
 import yaml
 
 from deploy.bandwidth import LinkProfiler, main, mission_subscribers, stream_of
-from protocol.budget import DEFAULT_MSS, TCPIP_HEADER_BYTES, ZENOH_FRAME_BYTES, wire_bytes
+from protocol.budget import (
+    DEFAULT_MSS,
+    TCPIP_HEADER_BYTES,
+    TLS_RECORD_BYTES,
+    ZENOH_FRAME_BYTES,
+    wire_bytes,
+)
 from protocol.keys import FleetKeys
 from protocol.messages import AgentPhase, AgentReport
 from protocol.mission import load_mission, resolve_mission_path
@@ -38,10 +44,18 @@ def test_stream_classification() -> None:
 
 
 def test_wire_model_segments() -> None:
-    assert wire_bytes(1000) == 1000 + ZENOH_FRAME_BYTES + TCPIP_HEADER_BYTES
-    two = wire_bytes(2000)  # > MSS: two TCP segments
+    # plain TCP (--insecure)
+    assert wire_bytes(1000, tls=False) == 1000 + ZENOH_FRAME_BYTES + TCPIP_HEADER_BYTES
+    two = wire_bytes(2000, tls=False)  # > MSS: two TCP segments
     assert two == 2000 + ZENOH_FRAME_BYTES + 2 * TCPIP_HEADER_BYTES
-    assert wire_bytes(DEFAULT_MSS - ZENOH_FRAME_BYTES) < wire_bytes(DEFAULT_MSS)
+    assert wire_bytes(DEFAULT_MSS - ZENOH_FRAME_BYTES, tls=False) < wire_bytes(DEFAULT_MSS,
+                                                                               tls=False)
+    # mutual TLS (the default): one TLS 1.3 record per put of up to 16 KB
+    assert wire_bytes(1000) == 1000 + ZENOH_FRAME_BYTES + TLS_RECORD_BYTES + \
+        TCPIP_HEADER_BYTES
+    big = 20_000  # two records, 14 segments of 1448 B
+    body = big + ZENOH_FRAME_BYTES + 2 * TLS_RECORD_BYTES
+    assert wire_bytes(big) == body + -(-body // DEFAULT_MSS) * TCPIP_HEADER_BYTES
 
 
 def test_known_pattern_per_link_and_type() -> None:
