@@ -21,18 +21,17 @@ and estimates itself only when the primary's estimates stop (:meth:`estimates_li
 from __future__ import annotations
 
 import asyncio
-import json
 import math
 import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import IO
 
 import numpy as np
 
 from agent.autopilot import Autopilot
 from agent.camera import Camera
+from agent.command_gate import CommandGate, GateConfig
 from agent.controller import GainsController
 from agent.core import AgentCore, CoreConfig
 from agent.status import build_report
@@ -55,10 +54,16 @@ from protocol.messages import (
 from protocol.messages import Ack as AckMessage
 from protocol.messages import Command as CommandMessage
 from protocol.mission import Mission
+from protocol.records import JsonlWriter
 from protocol.transport import Inbox, Presence, Received, Transport
 
 #: what the ground's gains reply hands the controller factory: (gains file, active ids)
 GainsOffer = tuple[bytes, tuple[int, ...]]
+
+
+def _wall_us(monotonic_s: float) -> int:
+    """Wall-clock microseconds of an instant given on ``time.monotonic()``."""
+    return int((time.time() - (time.monotonic() - monotonic_s)) * 1e6)
 
 
 class AgentShell:
@@ -87,6 +92,8 @@ class AgentShell:
         self.camera = camera
         self.flight = mission.flight
         self.rejects = RejectCounter()
+        #: identity, sequence and freshness of ground commands (agent.command_gate)
+        self.command_gate = CommandGate(GateConfig(window_s=mission.security.command_window_s))
         self._print = log or (lambda s: print(s, flush=True))
         self._t0 = time.monotonic()
         self._clock_us = clock_us
@@ -108,11 +115,9 @@ class AgentShell:
         self._status_seq = 0
         self._vision_stats = VisionStats()
         self.link_counters = LinkCounters(self.now)
-        self._record: IO[str] | None = None
-        if out_dir is not None:
-            Path(out_dir).mkdir(parents=True, exist_ok=True)
-            self._record = open(Path(out_dir) / f"agent{self.vid}.jsonl", "a",  # noqa: SIM115
-                                buffering=1)
+        self._record: JsonlWriter | None = None
+        if out_dir is not None:  # one write per line: a kill -9 leaves whole lines only
+            self._record = JsonlWriter(Path(out_dir) / f"agent{self.vid}.jsonl")
         self.drop_features = 0.0  # receive-side loss injected on the feature streams
         self.vision_ready = False
         self.exit_code = 0
@@ -148,8 +153,8 @@ class AgentShell:
     def record(self, kind: str, **data: object) -> None:
         """Append one ``kind`` record with ``data`` to the run log (if there is one)."""
         if self._record is not None:
-            self._record.write(json.dumps({"t": round(self.now(), 3), "wall": time.time(),
-                                           "kind": kind, **data}) + "\n")
+            self._record.write({"t": round(self.now(), 3), "wall": time.time(),
+                                "kind": kind, **data})
 
     @property
     def vision_stats(self) -> dict[str, float]:
@@ -221,6 +226,13 @@ class AgentShell:
                 continue
             if msg.target not in (-1, self.vid):
                 continue
+            verdict = self.command_gate.check(msg.sender, msg.sequence, msg.stamp_us,
+                                              _wall_us(item.recv_time_s))
+            if not verdict.passes:
+                self.rejects.add("cmd", verdict.value)
+                self.record("cmd_refused", seq=msg.sequence, command=msg.command,
+                            reason=verdict.value)
+                continue
             epoch = int(msg.args.get("epoch", 0))
             out.append(Command(epoch, msg.sequence, msg.command,
                                int(msg.args.get("gains_version", 0))))
@@ -235,6 +247,8 @@ class AgentShell:
                                                      self.rejects, GroundStatus.decode)
             if st is None:
                 continue
+            self.command_gate.observe_ground_clock(st.epoch, st.stamp_us,
+                                                   _wall_us(item.recv_time_s))
             self._last_ground_status = self.now()
             self._ground_phase = st.phase
             self._ground_active = st.active

@@ -257,8 +257,15 @@ def run_link(tcpdump: str, descriptor: str, features: int, rate_hz: float, secon
             pkts = read_pcap(pcap)
         for ps in prof_subs:
             ps.undeclare()
-        fwd = [(t, n) for t, n, sp, dp in pkts if dp == p_sub]
-        rev = [(t, n) for t, n, sp, dp in pkts if sp == p_sub]
+        # the uav0 -> uav1 connection is the one that carries the most bytes into uav1's
+        # port (gossip may also connect the profiler to uav1: keep-alives only)
+        into: dict[int, int] = {}
+        for _, n, sp, dp in pkts:
+            if dp == p_sub:
+                into[sp] = into.get(sp, 0) + n
+        link_port = max(into, key=lambda k: into[k]) if into else -1
+        fwd = [(t, n) for t, n, sp, dp in pkts if dp == p_sub and sp == link_port]
+        rev = [(t, n) for t, n, sp, dp in pkts if sp == p_sub and dp == link_port]
         cap_fwd = sum(n for _, n in fwd)
         cap_rev = sum(n for _, n in rev)
         rep = prof.report()
@@ -278,6 +285,7 @@ def run_link(tcpdump: str, descriptor: str, features: int, rate_hz: float, secon
             "frame_payload_bytes": len(_frame(features, descriptor, 0, rng, dim).encode()),
             "estimated_fwd_bytes": int(round(est_fwd)), "captured_fwd_bytes": int(cap_fwd),
             "captured_fwd_packets": len(fwd), "captured_rev_bytes": int(cap_rev),
+            "connections_into_uav1": len(into),
             "estimate_error_pct": round(100.0 * (est_fwd - cap_fwd) / max(cap_fwd, 1), 2),
             "captured_peak_1s_bytes": _peak_window(tf, sf) if len(tf) else 0,
             "profiler_peak_1s_bytes": link["total"].get("peak_wire_bytes_1s", 0),

@@ -13,7 +13,6 @@ lock).
 
 from __future__ import annotations
 
-import json
 import math
 import queue
 import sys
@@ -22,7 +21,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Protocol
+from typing import Protocol
 
 import zenoh
 
@@ -49,6 +48,7 @@ from protocol.messages import (
     decode_counted,
 )
 from protocol.mission import Mission
+from protocol.records import JsonlWriter
 
 __all__ = ["GainsProvider", "GroundStation", "team_formation_error"]
 
@@ -92,6 +92,19 @@ class _GainsServed:
 _Inbound = _ReportIn | _AckIn | _AliveIn | _GainsServed
 
 
+#: command sequence numbers on the wire follow the wall clock: SEQ_PER_S per second since
+#: SEQ_ORIGIN_S (2024-01-01 UTC), so a restarted ground continues above every number the
+#: previous run used (agents refuse numbers older than the last they acted on) unless it
+#: sent more than SEQ_PER_S new commands per second on average; u32 lasts until 2057
+SEQ_ORIGIN_S = 1_704_067_200
+SEQ_PER_S = 4
+
+
+def clock_sequence(wall_s: float) -> int:
+    """The smallest command sequence number the ground may use at wall time ``wall_s``."""
+    return max(1, int((wall_s - SEQ_ORIGIN_S) * SEQ_PER_S))
+
+
 def _now_us() -> int:
     """Wall-clock microseconds (message stamps)."""
     return int(time.time() * 1e6)
@@ -126,15 +139,18 @@ class GroundStation:
         self._status_seq = 0
         self._t0 = time.monotonic()
         self.out_dir = Path(out_dir) if out_dir else None
-        self._record: IO[str] | None = None
-        if self.out_dir:
-            self.out_dir.mkdir(parents=True, exist_ok=True)
-            self._record = open(self.out_dir / "ground.jsonl", "a", buffering=1)  # noqa: SIM115
+        self._record: JsonlWriter | None = None
+        if self.out_dir:  # one write per line: a kill -9 leaves whole lines only
+            self._record = JsonlWriter(self.out_dir / "ground.jsonl")
         self._decls: list[_Declaration] = []
         self._token: zenoh.LivelinessToken | None = None
         self._cmd_pub: zenoh.Publisher | None = None
         self._status_pub: zenoh.Publisher | None = None
         self._operator: queue.Queue[str] = queue.Queue()
+        # the core numbers commands 1, 2, ...; the wire numbers follow the clock
+        self._wire_seq: dict[int, int] = {}
+        self._core_seq: dict[int, int] = {}
+        self._last_wire_seq = 0
 
     # ---------------------------------------------------------------- recording
     def log(self, kind: str, **data: object) -> None:
@@ -142,7 +158,7 @@ class GroundStation:
         rec = {"t": round(time.monotonic() - self._t0, 3), "wall": round(time.time(), 3),
                "kind": kind, **data}
         if self._record:
-            self._record.write(json.dumps(rec, default=str) + "\n")
+            self._record.write(rec, default=str)
 
     def say(self, text: str) -> None:
         """Log an event and print it."""
@@ -254,7 +270,11 @@ class GroundStation:
                 a: Ack | None = decode_counted(item.data, "ack", self.rejects, Ack.decode)
                 if a is None:
                     continue
-                acks.append((a.sender, a.command_sequence, a.ok, a.reason))
+                core_seq = self._core_seq.get(a.command_sequence)
+                if core_seq is None:
+                    self.rejects.add("ack", "unknown_command")
+                    continue
+                acks.append((a.sender, core_seq, a.ok, a.reason))
             elif isinstance(item, _AliveIn):
                 vid = FleetKeys.parse_trailing_id(item.key)
                 if vid is None:
@@ -269,16 +289,31 @@ class GroundStation:
                 self.log("gains_served", vehicle=item.vehicle_id, version=item.version)
         return acks
 
+    def wire_sequence(self, core_seq: int) -> int:
+        """The wire sequence number of the core's command ``core_seq`` (assigned on first
+        send from the clock, :func:`clock_sequence`; resends keep it)."""
+        wire = self._wire_seq.get(core_seq)
+        if wire is None:
+            wire = max(self._last_wire_seq + 1, clock_sequence(time.time()))
+            self._last_wire_seq = wire
+            self._wire_seq[core_seq] = wire
+            self._core_seq[wire] = core_seq
+        return wire
+
     def send_command(self, cmd: OutCommand) -> None:
-        """Publish ``cmd`` with the run epoch and the current gains version as arguments."""
+        """Publish ``cmd`` with its wire sequence number (:meth:`wire_sequence`), the time
+        of this transmission (``stamp_us``, ground wall clock: agents refuse copies older
+        than the mission's ``security.command_window_s``), the run epoch and the current
+        gains version as arguments."""
         if self._cmd_pub is None:
             raise RuntimeError("GroundStation.open() must be called before sending commands")
-        msg = Command(sender=GROUND_SENDER, sequence=cmd.seq, stamp_us=_now_us(),
+        msg = Command(sender=GROUND_SENDER, sequence=self.wire_sequence(cmd.seq),
+                      stamp_us=_now_us(),
                       command=str(cmd.name), target=cmd.target,
                       args={"epoch": float(self.epoch % 2**24),
                             "gains_version": float(self.core.gains_version)})
         self._cmd_pub.put(msg.encode())
-        self.log("command", seq=cmd.seq, name=str(cmd.name))
+        self.log("command", seq=cmd.seq, wire_seq=msg.sequence, name=str(cmd.name))
 
     def publish_status(self) -> None:
         """Publish one ground heartbeat."""

@@ -18,24 +18,24 @@ from typing import Any
 
 import numpy as np
 
+from protocol.records import JsonlWriter
+
 
 class TruthRecorder:
-    """Appends truth lines to ``path``; flushes every ``flush_every`` lines and on close."""
+    """Writes truth lines to ``path`` (a new file), each in one system call
+    (``protocol.records.JsonlWriter``: a kill -9 leaves whole lines only).
+    ``flush_every`` is kept for callers; nothing is buffered."""
 
     def __init__(self, path: str | Path, meta: dict[str, Any], flush_every: int = 50) -> None:
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._f = self.path.open("w", encoding="utf-8")
+        self._f = JsonlWriter(self.path, truncate=True)
         self._n = 0
         self._flush_every = flush_every
         self._write({"type": "meta", **meta})
-        self.flush()
 
     def _write(self, obj: dict[str, Any]) -> None:
-        self._f.write(json.dumps(obj, separators=(",", ":")) + "\n")
+        self._f.write(obj, separators=(",", ":"))
         self._n += 1
-        if self._n % self._flush_every == 0:
-            self._f.flush()
 
     def state(self, t: float, pos_enu: np.ndarray, vel_enu: np.ndarray, att: np.ndarray,
               agl: np.ndarray, armed: list[bool], alive: list[bool], mode: list[str]) -> None:
@@ -54,15 +54,11 @@ class TruthRecorder:
         self._write({"type": "event", "t": round(float(t), 6), "event": name, **data})
 
     def flush(self) -> None:
-        """Write buffered lines to disk."""
-        if not self._f.closed:
-            self._f.flush()
+        """Nothing to do: every line is written when recorded."""
 
     def close(self) -> None:
-        """Flush and close the file (idempotent)."""
-        if not self._f.closed:
-            self._f.flush()
-            self._f.close()
+        """Close the file (idempotent)."""
+        self._f.close()
 
 
 @dataclass

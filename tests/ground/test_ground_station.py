@@ -12,7 +12,7 @@ from agent.controller import GainsController
 from agent.core import AgentCore, CoreConfig
 from ground.cli import gains_provider
 from ground.mission_core import OutCommand
-from ground.station import GroundStation
+from ground.station import GroundStation, clock_sequence
 from protocol.keys import FleetKeys
 from protocol.messages import (
     Ack,
@@ -122,6 +122,8 @@ def test_commands_and_status_reach_agents(pair) -> None:
         got_c = got_c or cmds.get(0.05)
         got_s = got_s or st.get(0.05)
     c = Command.decode(got_c.payload)
-    assert c.command == "takeoff" and c.sequence == 3 and c.args["gains_version"] == 1
+    # the wire number follows the clock (increases across a ground restart)
+    assert c.command == "takeoff" and c.sequence == station.wire_sequence(3)
+    assert c.sequence >= clock_sequence(time.time() - 60) and c.args["gains_version"] == 1
     s = GroundStatus.decode(got_s.payload)
     assert s.phase == "wait_agents" and s.active == (0, 1, 2)
