@@ -19,6 +19,7 @@ SUBCOMMANDS: dict[str, tuple[str, str, str]] = {
     "ground": ("ground.cli", "main", "run the ground station"),
     "bandwidth": ("deploy.bandwidth", "main", "attach to a swarm and profile link usage"),
     "mission": ("deploy.mission", "main", "validate a mission file and print its summary"),
+    "keys": ("deploy.keys", "main", "make a fleet's certificates, keys and Zenoh configs"),
 }
 
 

@@ -37,6 +37,8 @@ from protocol.security import (
     SIM,
     fleet_role_names,
     fleet_roles,
+    keys_dir_of,
+    load_profile,
     process_config,
     vehicle_role,
 )
@@ -203,3 +205,21 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+def launch_security(mission: Mission, run_dir: Path, keys: Path | None = None,
+                    insecure: bool = False) -> tuple[list[str], str, Path | None]:
+    """How a launcher secures the processes of one run: ``(flags for every child,
+    "mtls" | "insecure", key set folder)``. Secure by default: the key set ``keys``, else
+    the mission's ``security.keys``, else a fresh set made in ``run_dir/keys``;
+    ``insecure`` (or the mission's ``security.insecure`` without ``keys``) runs plain TCP.
+    The key set is checked for every role first (a bad one fails here, naming why)."""
+    if insecure or (keys is None and mission.security.insecure):
+        return ["--insecure"], "insecure", None
+    d = keys or keys_dir_of(mission)
+    if d is None:
+        d = make_key_set(mission, Path(run_dir) / "keys").path
+    d = Path(d).resolve()
+    for role in fleet_role_names(mission):
+        load_profile(d, role, mission.fleet)
+    return ["--keys", str(d)], "mtls", d

@@ -10,6 +10,12 @@ multicast scouting off), shows the ground station's progress lines, and on Ctrl-
 failure or at the end stops every child (SIGTERM to its group, SIGKILL after a grace period).
 At the end it writes ``DIR/report.json`` and plots (``deploy.report``); the exit code is 0
 only if the mission succeeded (ground saw convergence, report confirms it, no collision).
+
+Secure by default (``deploy.keys.launch_security``): every child gets ``--keys DIR`` (the
+``--keys`` key set, else the mission's ``security.keys``, else a fresh set made in
+``DIR/keys``) and so runs mutual TLS with its own access control; ``--insecure`` runs plain
+TCP and says so in the log and the report. ``DIR/processes.json`` records every child's
+exit and whether it died, so the report of a run in which a process died marks it.
 """
 
 from __future__ import annotations
@@ -29,8 +35,10 @@ from typing import Any
 import psutil
 import yaml
 
+from deploy.keys import launch_security
 from deploy.report import write_report
 from protocol.mission import EXIT_BAD_MISSION, Mission, MissionError, load_mission, parse_mission
+from protocol.security import SecurityError
 
 
 @dataclass
@@ -45,6 +53,7 @@ class Child:
     log_path: Path | None = None
     expected_exit: bool = False  # killed on purpose (fault injection)
     started_s: float = 0.0
+    died: bool = False  # exited on its own while the run went on
 
 
 @dataclass
@@ -64,6 +73,8 @@ class LaunchOptions:
     quiet: bool = False
     port_offset: int = 0  # shift every Zenoh and MAVLink port (several swarms on one host)
     agent_args: tuple[str, ...] = ()
+    keys: Path | None = None  # key set (swarmsight keys); None: the mission's, else fresh
+    insecure: bool = False  # plain TCP, no certificates, no access control
 
 
 def effective_mission(opts: LaunchOptions) -> Mission:
@@ -148,6 +159,7 @@ class Launcher:
         self.failure = ""
         #: latest CPU seconds per child name: ``{"self": s, "children": s}`` (psutil)
         self.cpu_s: dict[str, dict[str, float]] = {}
+        self.security = "insecure"  # mtls | insecure (set by run)
 
     def say(self, text: str) -> None:
         """Print a progress line (unless quiet)."""
@@ -245,7 +257,20 @@ class Launcher:
         speed = m.sim.speed_factor
         timeout = opts.timeout_s or (m.flight.mission_timeout_s + 120.0) / speed
         self.children = plan(m, opts, mission_file, self.out)
+        # security (deploy.keys): the same --keys DIR / --insecure for every child
+        try:
+            sec_flags, security, keys_dir = launch_security(m, self.out, opts.keys,
+                                                            opts.insecure)
+        except SecurityError as exc:
+            self.say(f"security: {exc}")
+            return EXIT_BAD_MISSION
+        for c in self.children:
+            c.argv += sec_flags
+        self.security = security
+        self.say(f"security: {security}" + (f" (key set {keys_dir})" if keys_dir else
+                                            ": plain TCP, no certificates, no access control"))
         (self.out / "launch.json").write_text(json.dumps({
+            "security": security, "keys": str(keys_dir) if keys_dir else None,
             "mission": m.name, "speed_factor": speed, "timeout_s": timeout,
             "kill_agent": opts.kill_agent, "kill_at_s": opts.kill_at_s,
             "drop_features": opts.drop_features, "drift": opts.drift,
@@ -328,6 +353,7 @@ class Launcher:
                 if c is ground or c.proc is None or c.expected_exit:
                     continue
                 if c.proc.poll() is not None:
+                    c.died = True
                     self.failure = f"{c.name} exited unexpectedly (exit {c.proc.returncode}); " \
                                    f"see {c.log_path}"
                     self.say(self.failure)
@@ -354,6 +380,7 @@ class Launcher:
 
     def _finish(self, m: Mission, ground_rc: int | None, interrupted: bool) -> int:
         report: dict[str, Any] = {}
+        write_process_exits(self.out, self.children)
         try:
             report = write_report(self.out, m)
         except Exception as exc:  # the run is over; say why there is no report
@@ -374,7 +401,7 @@ class Launcher:
         if report:
             keys = ("converged", "convergence_time_s", "final_formation_error",
                     "min_separation_m", "collisions", "max_link_wire_kbps", "real_time_factor",
-                    "estimate_error_med")
+                    "estimate_error_med", "security", "refused_messages_total", "died")
             self.say("report: " + ", ".join(f"{k}={report.get(k)}" for k in keys))
         self.say(f"mission {'SUCCEEDED' if ok else 'FAILED'}"
                  + ("" if ok else f" ({self.failure or 'see report.json'})")
@@ -382,6 +409,21 @@ class Launcher:
         if interrupted:
             return 130
         return 0 if ok else 1
+
+
+def write_process_exits(out: Path, children: list[Child]) -> None:
+    """``DIR/processes.json``: per child its exit code and whether it died (exited before
+    the launcher stopped it and not killed on purpose), for the report."""
+    exits = {}
+    for c in children:
+        rc = c.proc.returncode if c.proc is not None else None
+        died = c.proc is not None and c.died
+        exits[c.name] = {"exit": rc, "died": died, "killed_on_purpose": c.expected_exit
+                         and c.role == "agent"}
+    try:
+        (out / "processes.json").write_text(json.dumps(exits, indent=2))
+    except OSError:
+        pass
 
 
 def _default_signals() -> None:
@@ -417,6 +459,11 @@ def _parser(prog: str) -> argparse.ArgumentParser:
     ap.add_argument("--no-profiler", action="store_true", help="do not start the profiler")
     ap.add_argument("--port-offset", type=int, default=0, metavar="N",
                     help="shift every Zenoh and MAVLink port by N (run several swarms)")
+    ap.add_argument("--keys", type=Path, default=None, metavar="DIR",
+                    help="key set made by `swarmsight keys` (default: the mission's "
+                         "security.keys, else a fresh set in the run folder)")
+    ap.add_argument("--insecure", action="store_true",
+                    help="plain TCP without certificates or access control (not secure)")
     ap.add_argument("--quiet", action="store_true")
     return ap
 
@@ -426,7 +473,8 @@ def _options(args: argparse.Namespace, mission: str) -> LaunchOptions:
                          timeout_s=args.timeout, kill_agent=args.kill_agent,
                          kill_at_s=args.kill_at, drop_features=args.drop_features,
                          drift=args.drift, profiler=not args.no_profiler, quiet=args.quiet,
-                         port_offset=args.port_offset)
+                         port_offset=args.port_offset, keys=args.keys,
+                         insecure=args.insecure)
     if args.out is not None:
         opts = replace(opts, out=args.out)
     return opts

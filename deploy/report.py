@@ -19,7 +19,12 @@ Metrics (pure functions over arrays; truth positions ENU metres, yaw NED radians
 - ``estimate_error_med``: median of |estimate - truth| / |truth| over every relative position
   estimate the agents made (plus the median in metres): the raw vision fixes;
 - ``fused_error_med``: the same over the agents' filtered estimates (``agent.fusion``: what
-  the control law flies on), at the same capture stamps as the fixes they were fused from.
+  the control law flies on), at the same capture stamps as the fixes they were fused from;
+- ``security`` (``mtls`` or ``insecure``), ``processes`` (per process: exit code, ``died``
+  when it exited unexpectedly, refused connections with reasons and refused messages from
+  its log, rejected decodes and refused commands from its record), ``died``, and the
+  traffic the profiler saw that was not the mission's own (``foreign_messages``,
+  ``foreign_wire_kbps``; never part of ``max_link_wire_kbps``).
 """
 
 from __future__ import annotations
@@ -36,6 +41,7 @@ import numpy as np
 from protocol.formation import formation_error
 from protocol.geometry import wrap_pi
 from protocol.mission import Mission
+from protocol.security import count_refusals
 from sim_bridge.truth import read_truth
 
 if TYPE_CHECKING:
@@ -432,6 +438,59 @@ def plot(out_dir: Path, mission: Mission, truth: Truth, series: dict[str, Any]) 
     return files
 
 
+def process_summary(out_dir: Path, mission: Mission) -> dict[str, dict[str, Any]]:
+    """Per process of the run: exit code and whether it died unexpectedly
+    (``processes.json`` from the launcher), refused connections (with reasons) and refused
+    messages counted in its log (``protocol.security.count_refusals``), and its rejected
+    decodes (agents: last status record; ground: result record; profiler: foreign
+    messages)."""
+    exits_path = out_dir / "processes.json"
+    exits = json.loads(exits_path.read_text()) if exits_path.exists() else {}
+    names = ["sim", "ground", "profiler", *(f"agent{v.id}" for v in mission.vehicles)]
+    out: dict[str, dict[str, Any]] = {}
+    for name in names:
+        log = out_dir / "logs" / f"{name}.log"
+        if not log.exists() and name not in exits:
+            continue
+        ref = count_refusals(log.read_text(errors="replace") if log.exists() else "")
+        entry: dict[str, Any] = {**exits.get(name, {}), "refused_connections": ref.connections,
+                                 "refused_connection_reasons": ref.connection_reasons,
+                                 "refused_messages": ref.messages}
+        rejects: dict[str, int] | None = None
+        if name.startswith("agent"):
+            st = [r for r in _jsonl(out_dir / f"{name}.jsonl") if r.get("kind") == "status"]
+            rejects = st[-1].get("rejects") if st else None
+        elif name == "ground":
+            res = [r for r in _jsonl(out_dir / "ground.jsonl") if r.get("kind") == "result"]
+            rejects = res[-1].get("rejects") if res else None
+        if isinstance(rejects, dict):
+            entry["rejected_decodes"] = int(sum(v for k, v in rejects.items()
+                                                if not k.startswith("cmd/")))
+            entry["refused_commands"] = int(sum(v for k, v in rejects.items()
+                                                if k.startswith("cmd/")))
+        out[name] = entry
+    return out
+
+
+def _security_fields(out_dir: Path, mission: Mission, bandwidth: dict[str, Any] | None
+                     ) -> dict[str, Any]:
+    """``security`` (mtls | insecure), per-process refusals, and the traffic seen by the
+    profiler that was not the mission's own (``foreign_*``)."""
+    launch = out_dir / "launch.json"
+    sec = json.loads(launch.read_text()).get("security") if launch.exists() else None
+    procs = process_summary(out_dir, mission)
+    foreign = (bandwidth or {}).get("foreign") or {}
+    return {
+        "security": sec or "insecure",
+        "processes": procs,
+        "died": sorted(n for n, p in procs.items() if p.get("died")),
+        "refused_connections_total": sum(p["refused_connections"] for p in procs.values()),
+        "refused_messages_total": sum(p["refused_messages"] for p in procs.values()),
+        "foreign_messages": int(foreign.get("messages", 0)),
+        "foreign_wire_kbps": _r(float(foreign.get("wire_bytes_per_s", 0.0)) / 1000.0, 3),
+    }
+
+
 def write_report(out_dir: Path, mission: Mission) -> dict[str, Any]:
     """Join the records in ``out_dir``, write ``report.json`` and the plots; return the
     report."""
@@ -465,6 +524,7 @@ def write_report(out_dir: Path, mission: Mission) -> dict[str, Any]:
     launch = out_dir / "launch.json"
     if launch.exists():
         report["feature_drop"] = json.loads(launch.read_text()).get("drop_features")
+    report.update(_security_fields(out_dir, mission, bandwidth))
     try:
         report["plots"] = plot(out_dir, mission, truth, series)
     except Exception as exc:  # a plot must not lose the figures
