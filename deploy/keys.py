@@ -18,6 +18,7 @@ import datetime as dt
 import ipaddress
 import json
 import os
+import secrets
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -152,7 +153,9 @@ def make_key_set(mission: Mission, out: Path, *, days: float = DEFAULT_DAYS,
     t = now or dt.datetime.now(dt.UTC)
     nb = t - dt.timedelta(minutes=5) if days > 0 else t - dt.timedelta(days=-days + 1)
     na = t + dt.timedelta(days=days)
-    ca_key, ca_cert = make_ca(f"swarmsight fleet {mission.fleet} CA", nb, na)
+    # a CA name of its own: another key set's certificates then name an unknown issuer
+    ca_key, ca_cert = make_ca(f"swarmsight fleet {mission.fleet} CA {secrets.token_hex(4)}",
+                              nb, na)
     (out / CA_CERT).write_bytes(_pem_cert(ca_cert))
     if keep_ca_key:
         _write_private(out / "ca.key", _pem_key(ca_key))
