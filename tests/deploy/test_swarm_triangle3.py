@@ -1,11 +1,14 @@
 """End to end: the paper's first run (triangle3) as separate processes — simulator, ground
 station, three agents, bandwidth profiler — started by the launcher, stopped by process
-group, judged from the report (truth joined after the run). Logs stay in the run folder."""
+group, judged from the report (truth joined after the run). Logs stay in the run folder.
+Secure, as launched by default: a fresh key set in the run folder, mutual TLS and every
+process's own access control; a legit run refuses nothing."""
 
 from __future__ import annotations
 
 import json
 import os
+import stat
 from pathlib import Path
 
 import pytest
@@ -19,13 +22,23 @@ pytestmark = pytest.mark.slow
 def test_triangle3_end_to_end(tmp_path: Path) -> None:
     out = Path(os.environ.get("SWARMSIGHT_E2E_OUT", tmp_path / "triangle3"))
     speed = float(os.environ.get("SWARMSIGHT_E2E_SPEED", "1.0"))
+    offset = int(os.environ.get("SWARMSIGHT_E2E_PORT_OFFSET", "3000"))
     rc = launch(LaunchOptions(mission="triangle3", out=out, speed=speed, quiet=True,
-                              port_offset=3000))
+                              port_offset=offset))
     report = json.loads((out / "report.json").read_text())
     logs = sorted(p.name for p in (out / "logs").iterdir())
+    for log in ("agent0.log", "ground.log", "sim.log", "profiler.log"):
+        assert "security: mutual TLS + access control" in (out / "logs" / log).read_text()
     assert logs == ["agent0.log", "agent1.log", "agent2.log", "ground.log", "profiler.log",
                     "sim.log"]
     assert rc == 0, report
+    assert report["security"] == "mtls"
+    assert report["died"] == []
+    assert report["refused_connections_total"] == 0 and report["refused_messages_total"] == 0
+    assert report["foreign_messages"] == 0
+    assert all(p.get("refused_commands", 0) == 0 for p in report["processes"].values())
+    keys = sorted((out / "keys").glob("*.key"))
+    assert len(keys) == 6 and all(stat.S_IMODE(k.stat().st_mode) == 0o600 for k in keys)
     assert report["converged"] and report["ground_success"]
     assert report["collisions"] == 0
     assert report["final_formation_error"] <= 0.05
