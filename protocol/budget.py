@@ -43,7 +43,7 @@ LOOPBACK_MSS = 65483
 KEEPALIVE_BYTES_PER_S = 45.0
 TLS_RECORD_BYTES = 22  # TLS 1.3 record: 5 B header + 1 B content type + 16 B AEAD tag
 TLS_RECORD_PLAINTEXT = 16384  # largest TLS record payload
-TLS_HANDSHAKE_BYTES = 4000  # mutual TLS 1.3 handshake, EC P-256 certificates (both ways)
+TLS_HANDSHAKE_BYTES = 3500  # mutual TLS 1.3 + zenoh open, EC P-256 (both ways; ~3.4 KB measured)
 
 
 def tls_bytes(body_len: int) -> int:

@@ -130,3 +130,28 @@ def test_profiler_cli_attached_to_real_peers(tmp_path, free_port) -> None:
     size = len(_status(1))
     assert st["p95_message_bytes"] in (size, size + 1)
     assert out_png.stat().st_size > 1000
+
+
+def test_foreign_traffic_is_kept_out_of_the_link_figures() -> None:
+    """Only the mission's own messages count on links: a payload that does not decode, a
+    sender that is not the key's vehicle, or a vehicle outside the mission is foreign."""
+    from protocol.messages import GROUND_SENDER, Command
+
+    mission = load_mission("triangle3")
+    prof = LinkProfiler(KEYS, mission_subscribers(mission), budget_bytes_per_s=5000,
+                        vehicle_ids=[0, 1, 2], tls=True)
+    good = _status(1)
+    prof.observe(0.0, KEYS.status(0), len(good), good)
+    prof.observe(0.1, KEYS.command, 30, Command(GROUND_SENDER, 9, 1, "land").encode())
+    mutated = bytearray(good)
+    mutated[3] ^= 0xFF
+    for t, key, data in [(0.2, KEYS.status(0), bytes(mutated)), (0.3, KEYS.status(1), good),
+                         (0.4, KEYS.status(7), good), (0.5, KEYS.command, b"land"),
+                         (0.6, KEYS.command, Command(3, 9, 1, "land").encode())]:
+        prof.observe(t, key, len(data), data)
+    rep = prof.report(duration_s=1.0)
+    assert rep["links"]["uav0->uav1"]["streams"]["status"]["messages"] == 1
+    assert rep["links"]["ground->uav1"]["streams"]["cmd"]["messages"] == 1
+    assert "uav1->uav0" not in rep["links"] and "uav7->uav0" not in rep["links"]
+    assert rep["foreign"]["messages"] == 5 and rep["tls"] is True
+    assert rep["foreign"]["keys"][KEYS.command] == 2

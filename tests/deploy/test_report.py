@@ -87,3 +87,39 @@ def test_truth_error_follows_the_agents_slot_swaps() -> None:
     err = error_series(pos, shape, range(4), slots)
     assert np.all(err < 1e-9)
     assert slot_series(t, {0: [{"t": 0.0, "slot": 0}]}, 4) is None
+
+
+def test_report_marks_dead_processes_and_counts_refusals(tmp_path) -> None:
+    """Per-process figures of a run folder: a process that died is marked; refused
+    connections (with the reason) and refused messages come from the zenoh lines of its
+    log, rejected decodes and refused commands from its record."""
+    import json as _json
+
+    from deploy.report import _security_fields, process_summary
+    from protocol.mission import load_mission
+
+    m = load_mission("triangle3")
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    warn = ("2026-12-17T19:43:09Z  WARN acc-0 ThreadId(05) zenoh_link_tls::unicast: invalid "
+            "peer certificate: UnknownIssuer. Hint: increase the system open file limit.\n")
+    drop = "2026-12-17T19:43:17Z TRACE rx-1 ThreadId(13) zenoh::net::routing::interceptor: " \
+           "Msg intercepted!\n"
+    (logs / "agent0.log").write_text("[agent0 0.0s] hello\n" + warn * 2 + drop * 3)
+    (logs / "agent1.log").write_text("")
+    (logs / "ground.log").write_text(drop)
+    (tmp_path / "agent0.jsonl").write_text(_json.dumps(
+        {"kind": "status", "rejects": {"status/schema": 4, "cmd/stale": 1}}) + "\n")
+    (tmp_path / "processes.json").write_text(_json.dumps(
+        {"agent0": {"exit": 0, "died": False}, "agent1": {"exit": -9, "died": True},
+         "ground": {"exit": 0, "died": False}}))
+    (tmp_path / "launch.json").write_text(_json.dumps({"security": "mtls"}))
+    procs = process_summary(tmp_path, m)
+    a0 = procs["agent0"]
+    assert a0["refused_connections"] == 2 and a0["refused_messages"] == 3
+    assert a0["refused_connection_reasons"] == {"invalid peer certificate: UnknownIssuer": 2}
+    assert a0["rejected_decodes"] == 4 and a0["refused_commands"] == 1
+    sec = _security_fields(tmp_path, m, {"foreign": {"messages": 12, "wire_bytes_per_s": 1500}})
+    assert sec["security"] == "mtls" and sec["died"] == ["agent1"]
+    assert sec["refused_messages_total"] == 4 and sec["refused_connections_total"] == 2
+    assert sec["foreign_messages"] == 12 and sec["foreign_wire_kbps"] == 1.5
