@@ -146,10 +146,11 @@ def _intersects(a: str, b: str) -> bool:
 def _match(a: list[str], b: list[str]) -> bool:
     if not a or not b:
         return (not a or a == ["**"]) and (not b or b == ["**"])
+    # wildcards never match a verbatim chunk (``@v1``)
     if a[0] == "**":
-        return _match(a[1:], b) or _match(a, b[1:])
+        return _match(a[1:], b) or (not b[0].startswith("@") and _match(a, b[1:]))
     if b[0] == "**":
-        return _match(a, b[1:]) or _match(a[1:], b)
+        return _match(a, b[1:]) or (not a[0].startswith("@") and _match(a[1:], b))
     if a[0] == b[0] or (a[0] == "*" and not b[0].startswith("@")) or \
             (b[0] == "*" and not a[0].startswith("@")):
         return _match(a[1:], b[1:])
