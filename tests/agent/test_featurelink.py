@@ -21,7 +21,7 @@ from agent.vision.neighbour_pose import PoseOptions, ViewInfo, estimate_neighbou
 from agent.vision.upright import upright_ransac
 from bench import featurelink as fl
 from bench.synthetic import true_relative
-from protocol.budget import FeatureRatePlanner, wire_bytes
+from protocol.budget import TLS_RECORD_BYTES, FeatureRatePlanner, wire_bytes
 from sim_bridge.render import camera_pose_from_vehicle
 
 K = np.array([[160.0, 0.0, 160.0], [0.0, 160.0, 120.0], [0.0, 0.0, 1.0]])
@@ -180,14 +180,21 @@ def test_default_setting_plan_fits_half_the_link() -> None:
     assert s.descriptor == DEFAULT_DESCRIPTOR and s.features == DEFAULT_FEATURES_PER_FRAME == 225
     fb = link_feature_bytes(320, 240, s.descriptor, s.dim)
 
-    def planner(budget: float, hdr: int, guard_s: float = 0.0) -> FeatureRatePlanner:
+    # the half-link figure is the plain-TCP one (tls=False); over mutual TLS (the default)
+    # each frame carries one 22 B TLS record more: checked below
+    def planner(budget: float, hdr: int, guard_s: float = 0.0,
+                tls: bool = False) -> FeatureRatePlanner:
         return FeatureRatePlanner(budget_bytes_per_s=budget, header_bytes=hdr, feature_bytes=fb,
                                   target_rate_hz=2.0, max_features=s.features, guard_s=guard_s,
-                                  frame_bytes=lambda n: link_frame_bytes(hdr, n, 320, 240))
+                                  frame_bytes=lambda n: link_frame_bytes(hdr, n, 320, 240),
+                                  tls=tls)
 
     mean = planner(2500, header).plan()
     assert mean.features == s.features and mean.rate_hz >= 2.0
     assert mean.wire_bytes_per_s <= 2500
+    secure = planner(2500, header, tls=True).plan()  # TLS records: 2 features fewer
+    assert secure.features >= s.features - 2 and secure.rate_hz >= 2.0
+    assert secure.wire_bytes_per_s <= 2500
     # the planner's size bound holds for real frames, tightly, even with the worst-case
     # header (largest ids and stamps), and still fits 2.5 KB/s at 2 Hz
     rng = np.random.default_rng(0)
@@ -201,12 +208,15 @@ def test_default_setting_plan_fits_half_the_link() -> None:
     probe = make_feature_frame(full, 0, **kw).encode()
     worst = planner(2500, len(probe))
     bound = worst.frame_wire(s.features)
-    assert wire_bytes(len(big)) <= bound <= wire_bytes(len(big)) + 16 and 2 * bound <= 2500
+    assert wire_bytes(len(big), tls=False) <= bound <= wire_bytes(len(big), tls=False) + 16
+    assert 2 * bound <= 2500
     for n in (1, 20, 100, 400):  # the bound holds at every count
         data = make_feature_frame(full, n, **kw).encode()
         assert len(data) <= link_frame_bytes(len(probe), n, 320, 240)
     # on a 5 KB/s link less a status share, with the 0.1 s transmit-jitter guard
     link = planner(4700, header, guard_s=0.1).plan()
+    assert link.features == s.features and link.rate_hz >= 2.0
+    link = planner(4700, header, guard_s=0.1, tls=True).plan()
     assert link.features == s.features and link.rate_hz >= 2.0
 
 
@@ -218,6 +228,9 @@ def down_pairs():
 def test_rendered_downward_pairs_end_to_end(down_pairs) -> None:
     """Render -> extract -> select -> encode -> decode -> match -> pose, against truth."""
     r = fl.evaluate(down_pairs, fl.SETTINGS[fl.DEFAULT])
-    assert r["bytes_per_frame_med"] <= 1200 and r["wire_kbps_max"] <= 2.5
+    # half the link on the plain-TCP model; the wire figure now counts the one TLS record
+    # per frame of the secure default (protocol.budget.TLS_RECORD_BYTES, 2 frames/s)
+    assert r["bytes_per_frame_med"] <= 1200
+    assert r["wire_kbps_max"] <= 2.5 + 2 * TLS_RECORD_BYTES / 1000.0
     assert r["success_rate"] >= 0.75, r
     assert r["rot_err_med_deg"] <= 0.5 and r["relpos_err_med_pct"] <= 3.0, r
