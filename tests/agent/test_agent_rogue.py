@@ -31,13 +31,19 @@ def test_agent_inputs_survive_rogue_peer(zenoh_pair: tuple[ZenohTransport, Zenoh
         rogue.publish(k.command, j)
         rogue.publish(k.ground_status, j)
     rogue.publish(k.command, Command(65535, 8, 1, "takeoff", 5).encode())  # not for us
-    rogue.publish(k.command, good_cmd)
     rogue.publish(k.ground_status, good_status)
+    # the agent judges a command's age against the ground's clock seen in its status
+    # (agent.command_gate): the status comes first, as the ground's 2 Hz beat does
     deadline = time.time() + 5
     cmds: list = []
-    while time.time() < deadline and (not cmds or shell.ground_phase != "takeoff"):
-        cmds += shell.poll_commands()
+    while time.time() < deadline and shell.ground_phase != "takeoff":
         shell.poll_ground_status()
+        cmds += shell.poll_commands()
+        time.sleep(0.05)
+    rogue.publish(k.command, good_cmd)
+    while time.time() < deadline and not cmds:
+        shell.poll_ground_status()
+        cmds += shell.poll_commands()
         time.sleep(0.05)
     assert [c.name for c in cmds] == ["takeoff"] and cmds[0].epoch == 3
     assert shell.ground_phase == "takeoff" and shell.ground_active == (0, 1, 2)
