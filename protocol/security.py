@@ -329,7 +329,7 @@ def check_certificate(ca: Path, cert: Path, key: Path, role: str,
 
     try:
         leaf.verify_directly_issued_by(ca_cert)
-    except (ValueError, TypeError, Exception) as exc:
+    except Exception as exc:  # InvalidSignature, or a key type that cannot have signed it
         issuer = leaf.issuer.get_attributes_for_oid(NameOID.COMMON_NAME)
         iname = str(issuer[0].value) if issuer else "?"
         raise SecurityError(
