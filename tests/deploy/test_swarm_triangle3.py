@@ -31,7 +31,6 @@ def test_triangle3_end_to_end(tmp_path: Path) -> None:
         assert "security: mutual TLS + access control" in (out / "logs" / log).read_text()
     assert logs == ["agent0.log", "agent1.log", "agent2.log", "ground.log", "profiler.log",
                     "sim.log"]
-    assert rc == 0, report
     assert report["security"] == "mtls"
     assert report["died"] == []
     assert report["refused_connections_total"] == 0
@@ -42,6 +41,7 @@ def test_triangle3_end_to_end(tmp_path: Path) -> None:
     assert all(p.get("refused_commands", 0) == 0 for p in report["processes"].values())
     keys = sorted((out / "keys").glob("*.key"))
     assert len(keys) == 6 and all(stat.S_IMODE(k.stat().st_mode) == 0o600 for k in keys)
+    assert rc == 0, report
     assert report["converged"] and report["ground_success"]
     assert report["collisions"] == 0
     assert report["final_formation_error"] <= 0.05
