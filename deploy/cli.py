@@ -20,6 +20,7 @@ SUBCOMMANDS: dict[str, tuple[str, str, str]] = {
     "bandwidth": ("deploy.bandwidth", "main", "attach to a swarm and profile link usage"),
     "mission": ("deploy.mission", "main", "validate a mission file and print its summary"),
     "replay": ("deploy.replay", "main", "rebuild a run's report from its run.mcap; serve it"),
+    "keys": ("deploy.keys", "main", "make a fleet's certificates, keys and Zenoh configs"),
 }
 
 

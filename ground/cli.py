@@ -29,6 +29,7 @@ from ground.mission_core import GroundConfig
 from ground.station import GainsProvider, GroundStation
 from protocol.gains_file import dumps_gains, loads_gains
 from protocol.mission import EXIT_BAD_MISSION, Mission, load_mission_or_report
+from protocol.security import GROUND, SecurityError, add_security_arguments, apply_security
 from protocol.zenoh_config import add_zenoh_arguments, open_session, settings_from_args
 
 
@@ -142,6 +143,7 @@ def main(argv: list[str] | None = None) -> int:
                     help=f"serve the live channels to Foxglove (WebSocket) on 127.0.0.1:PORT "
                          f"(default {DEFAULT_FOXGLOVE_PORT})")
     add_zenoh_arguments(ap)
+    add_security_arguments(ap)
     args = ap.parse_args(argv)
     mission = load_mission_or_report(args.mission, "swarmsight ground")
     if mission is None:
@@ -159,8 +161,14 @@ def main(argv: list[str] | None = None) -> int:
                        shape=[list(r)[:2] for r in mission.formation.shape],
                        consistency=ConsistencyConfig(grace_s=2.0 / speed, silent_s=3.0 / speed,
                                                      stuck_takeoff_s=20.0 / speed))
-    settings = settings_from_args(args, default_mode=mission.network.mode).with_endpoints(
-        listen=[mission.network.ground_endpoint])
+    try:
+        settings, _ = apply_security(
+            settings_from_args(args, default_mode=mission.network.mode), mission, GROUND,
+            args.keys, args.insecure, log=lambda s: print(f"swarmsight ground: {s}", flush=True))
+    except SecurityError as exc:
+        print(f"swarmsight ground: {exc}", file=sys.stderr)
+        return 2
+    settings = settings.with_endpoints(listen=[mission.network.ground_endpoint])
     timeout = args.timeout or (fl.mission_timeout_s + 3 * 90.0) / speed + 60.0
     with open_session(settings) as session:
         station = GroundStation(mission, session, gains_provider(mission, cache),
