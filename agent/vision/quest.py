@@ -29,9 +29,9 @@ from dataclasses import dataclass
 from itertools import combinations, combinations_with_replacement
 from typing import Any
 
-import numba as nb
 import numpy as np
 
+from agent.vision import quest_kernels as qk
 from agent.vision import ransac_kernels as kernels
 
 
@@ -370,202 +370,33 @@ def solve(m: np.ndarray, n: np.ndarray, **kwargs: Any) -> list[tuple[np.ndarray,
     return [(c.R[i], c.t[i]) for i in np.nonzero(c.cheiral)[0]]
 
 
-# --- compiled fast path (numba) ---------------------------------------------------------
+# --- compiled fast path (numba, agent.vision.quest_kernels) ------------------------------
 
-_NB: dict[str, Any] = {"cache": True, "nogil": True, "error_model": "numpy"}
 #: Elimination template: the 20 degree-5 monomials divisible by w^2 form the basis; the
 #: 36 with w-degree <= 1 are eliminated. The action of x/w on a basis monomial w^2 mu
-#: is w x mu: a basis monomial again, or an eliminated one expressed in the basis.
+#: is w x mu: a basis monomial again (a shift row), or one of 10 eliminated monomials
+#: of w-degree 1 expressed in the basis (a dense row).
 _BASIS = np.nonzero(MONO5[:, 0] >= 2)[0]
-_ELIM = np.nonzero(MONO5[:, 0] <= 1)[0]
 _ACTION_TARGET = np.array([_INDEX5[tuple(e + np.array([-1, 1, 0, 0]))] for e in MONO5[_BASIS]])
+_IS_BASIS = MONO5[:, 0] >= 2
 _POS = np.full(56, -1)
 _POS[_BASIS] = np.arange(20)
-_POS[_ELIM] = np.arange(36)
-_IS_BASIS = MONO5[:, 0] >= 2
+_DENSE_ROWS = np.nonzero(~_IS_BASIS[_ACTION_TARGET])[0]  # basis rows with w-degree 2
+_NEEDED = _ACTION_TARGET[_DENSE_ROWS]
+_OTHER_ELIM = np.array([i for i in np.nonzero(~_IS_BASIS)[0] if i not in set(_NEEDED)])
+#: columns in elimination order: other eliminated, the 10 needed ones, then the basis
+_COLS = np.concatenate([_OTHER_ELIM, _NEEDED, _BASIS])
+_N_ELIM = len(_OTHER_ELIM) + len(_NEEDED)
+_SHIFT_TO = np.where(_IS_BASIS[_ACTION_TARGET], _POS[_ACTION_TARGET], -1)
+_DENSE_FROM = np.full(20, -1)
+_DENSE_FROM[_DENSE_ROWS] = np.arange(len(_DENSE_ROWS))
+_AX = MONO5[_BASIS, 1].copy()
+_AW = MONO5[_BASIS, 0].copy()
+#: index of a basis monomial's (y, z) exponents: 0 for 1, 1 for y, 2 for z, then the rest
+_YZ = [(0, 0), (1, 0), (0, 1)] + sorted({(int(e[2]), int(e[3])) for e in MONO5[_BASIS]}
+                                        - {(0, 0), (1, 0), (0, 1)})
+_NU = np.array([_YZ.index((int(e[2]), int(e[3]))) for e in MONO5[_BASIS]])
 _PROD_INDEX = np.array([[_INDEX4[tuple(ea + eb)] for eb in MONO2] for ea in MONO2])
-
-
-@nb.njit(**_NB)
-def _system_one(m: np.ndarray, n: np.ndarray, rk: np.ndarray, prod: np.ndarray,
-                mul: np.ndarray, pairs: np.ndarray, tri: np.ndarray, a: np.ndarray) -> None:
-    """Fill ``a`` (36, 56) with the degree-5 system of one sample of unit rays (5, 3).
-
-    Loop bounds come from the array shapes on purpose: constant trip counts make LLVM
-    unroll these nests completely and compilation then takes tens of seconds.
-    """
-    npair, nmono, dim = pairs.shape[0], rk.shape[0], m.shape[1]
-    num = np.zeros((npair, nmono))
-    den = np.zeros((npair, nmono))
-    c = np.empty(dim)
-    d = np.empty(dim)
-    for p in range(npair):
-        i, j = pairs[p, 0], pairs[p, 1]
-        c[0] = m[i, 1] * m[j, 2] - m[i, 2] * m[j, 1]
-        c[1] = m[i, 2] * m[j, 0] - m[i, 0] * m[j, 2]
-        c[2] = m[i, 0] * m[j, 1] - m[i, 1] * m[j, 0]
-        d[0] = n[j, 1] * n[i, 2] - n[j, 2] * n[i, 1]
-        d[1] = n[j, 2] * n[i, 0] - n[j, 0] * n[i, 2]
-        d[2] = n[j, 0] * n[i, 1] - n[j, 1] * n[i, 0]
-        for k in range(nmono):
-            sn = 0.0
-            sd = 0.0
-            for r in range(dim):
-                for q in range(dim):
-                    sn += rk[k, r, q] * n[j, r] * c[q]
-                    sd += rk[k, r, q] * d[r] * m[j, q]
-            num[p, k] = sn
-            den[p, k] = sd
-    a[:, :] = 0.0
-    nq4 = mul.shape[1]
-    nvar = mul.shape[0]
-    q4 = np.zeros(nq4)
-    for r in range(a.shape[0] // nvar):
-        pij, pik = tri[r, 0], tri[r, 1]
-        q4[:] = 0.0
-        for u in range(nmono):
-            for v in range(nmono):
-                q4[prod[u, v]] += num[pij, u] * den[pik, v] - den[pij, u] * num[pik, v]
-        s = np.sqrt(np.sum(q4 * q4))
-        if s > 0:
-            q4 /= s
-        for v in range(nvar):
-            for c4 in range(nq4):
-                a[nvar * r + v, mul[v, c4]] = q4[c4]
-
-
-@nb.njit(**_NB)
-def _template_action(a: np.ndarray, basis: np.ndarray, elim: np.ndarray, target: np.ndarray,
-                     pos: np.ndarray, is_basis: np.ndarray, act: np.ndarray, null: np.ndarray,
-                     pivot_tol: float) -> bool:
-    """Action matrix by the elimination template (no least squares); False if unstable.
-
-    Gauss-Jordan with row pivoting on the 36 eliminated columns, carrying the 20 basis
-    columns along, gives ``v_elim = -F v_basis``. Fails (returns False) when a pivot falls
-    below ``pivot_tol`` times the largest entry, which signals an ill-conditioned template.
-    """
-    ne, nbas = elim.shape[0], basis.shape[0]  # 36, 20 (runtime bounds: see _system_one)
-    ncol = ne + nbas
-    w = np.empty((a.shape[0], ncol))
-    for r in range(ne):
-        for c in range(ne):
-            w[r, c] = a[r, elim[c]]
-        for c in range(nbas):
-            w[r, ne + c] = a[r, basis[c]]
-    scale = np.max(np.abs(w[:, :ne]))
-    if not scale > 0:
-        return False
-    for k in range(ne):
-        p = k
-        best = abs(w[k, k])
-        for i in range(k + 1, ne):
-            v = abs(w[i, k])
-            if v > best:
-                best = v
-                p = i
-        if best < pivot_tol * scale:
-            return False
-        if p != k:
-            for j in range(k, ncol):
-                tmp = w[k, j]
-                w[k, j] = w[p, j]
-                w[p, j] = tmp
-        inv = 1.0 / w[k, k]
-        for j in range(k + 1, ncol):
-            w[k, j] *= inv
-        for i in range(ne):
-            if i == k:
-                continue
-            f = w[i, k]
-            if f != 0.0:
-                for j in range(k + 1, ncol):
-                    w[i, j] -= f * w[k, j]
-    # Basis (56, 20): identity on basis monomials, -F on the eliminated ones.
-    null[:, :] = 0.0
-    for c in range(nbas):
-        null[basis[c], c] = 1.0
-    for r in range(ne):
-        for c in range(nbas):
-            null[elim[r], c] = -w[r, ne + c]
-    for i in range(nbas):
-        j = target[i]
-        if is_basis[j]:
-            act[i, :] = 0.0
-            act[i, pos[j]] = 1.0
-        else:
-            act[i, :] = null[j, :]
-    return True
-
-
-@nb.njit(**_NB)
-def _action_batch(m: np.ndarray, n: np.ndarray, rk: np.ndarray, prod: np.ndarray,
-                  mul: np.ndarray, pairs: np.ndarray, tri: np.ndarray, basis: np.ndarray,
-                  elim: np.ndarray, target: np.ndarray, pos: np.ndarray,
-                  is_basis: np.ndarray, pivot_tol: float
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Template action matrices ``(B, 20, 20)``, bases ``(B, 56, 20)``, ok flags ``(B,)``.
-
-    Also returns the ``(B, 36, 56)`` systems so that samples whose template is
-    ill-conditioned (ok False) can take the least-squares route in numpy.
-    """
-    B = m.shape[0]
-    act = np.zeros((B, 20, 20))
-    nulls = np.zeros((B, 56, 20))
-    systems = np.empty((B, 36, 56))
-    ok = np.zeros(B, dtype=np.bool_)
-    for b in range(B):
-        _system_one(m[b], n[b], rk, prod, mul, pairs, tri, systems[b])
-        if _template_action(systems[b], basis, elim, target, pos, is_basis, act[b],
-                            nulls[b], pivot_tol):
-            ok[b] = np.all(np.isfinite(act[b]))
-    return act, nulls, ok, systems
-
-
-@nb.njit(**_NB)
-def _vectors_from_eig(nulls: np.ndarray, lam: np.ndarray, vec: np.ndarray, ok: np.ndarray,
-                      keep_complex: bool, ratio_max: float, rows: np.ndarray
-                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Phase-aligned real read-off entries ``(M, 16)`` (rows ``rows`` of ``N c``), the
-    sample index ``(M,)`` and a real-eigenvalue flag ``(M,)`` of every kept eigenvector."""
-    B, ne = lam.shape
-    nr = rows.shape[0]
-    cap = B * ne
-    xs = np.empty((cap, nr))
-    si = np.empty(cap, dtype=np.int64)
-    isreal = np.empty(cap, dtype=np.bool_)
-    k = 0
-    xc = np.empty(nr, dtype=np.complex128)
-    for b in range(B):
-        if not ok[b]:
-            continue
-        for e in range(ne):
-            lv = lam[b, e]
-            rel = abs(lv.imag) / max(abs(lv), 1e-300)
-            real = rel <= 1e-10
-            if not real and not (keep_complex and lv.imag > 0 and rel <= ratio_max):
-                continue
-            aa = 0.0
-            bb = 0.0
-            ab = 0.0
-            for r in range(nr):
-                s = 0.0j
-                row = rows[r]
-                for c in range(20):
-                    s += nulls[b, row, c] * vec[b, c, e]
-                xc[r] = s
-                aa += s.real * s.real
-                bb += s.imag * s.imag
-                ab += s.real * s.imag
-            th = 0.5 * np.arctan2(2.0 * ab, aa - bb)
-            ct, st = np.cos(th), np.sin(th)
-            for r in range(nr):
-                xs[k, r] = ct * xc[r].real + st * xc[r].imag
-            si[k] = b
-            isreal[k] = real
-            k += 1
-    return xs[:k].copy(), si[:k].copy(), isreal[:k].copy()
-
-
 _READ_ROWS = _READ.ravel().copy()
 _READ_COMPACT = np.arange(16).reshape(4, 4)
 
@@ -578,32 +409,36 @@ def hypotheses(m: np.ndarray, n: np.ndarray, *, keep_complex: bool = True,
     """Compiled fast path: cheiral candidate poses of ``B`` samples of rays ``(B, 5, 3)``.
 
     Same candidates as :func:`solve_batch` (real and phase-aligned complex solutions,
-    twisted pairs, cheirality on the sample enforced) but with the system, the action
-    matrix (elimination template, or Gauss-Jordan null space + least squares where the
-    template pivots fall below ``template_pivot_tol``; 0 disables the template) and the
-    read-off compiled; only the batched 20x20 eigendecomposition runs in LAPACK.
-    ``polish_iterations``: LM steps that polish complex-solution candidates on the
-    sample's own 5 points (0: off), see :func:`solve_batch`.
-    Returns ``R (K, 3, 3)``, ``t (K, 3)``, ``sample (K,)``.
+    twisted pairs, cheirality on the sample enforced) computed without any eigenvector
+    decomposition: elimination template -> 20x20 action -> eigenvalues only -> each kept
+    eigenvector by a 10x10 back-substitution (:mod:`agent.vision.quest_kernels`).
+    Samples whose template pivots fall below ``template_pivot_tol`` (0 disables the
+    template) or whose eigenvalue iteration fails take the reference route (orthonormal
+    null space, least-squares action, LAPACK eigenpairs). ``polish_iterations``: LM steps
+    that polish complex-solution candidates on the sample's own 5 points (0: off), see
+    :func:`solve_batch`. Returns ``R (K, 3, 3)``, ``t (K, 3)``, ``sample (K,)``.
     """
     m = np.ascontiguousarray(m / np.linalg.norm(m, axis=2, keepdims=True))
     n = np.ascontiguousarray(n / np.linalg.norm(n, axis=2, keepdims=True))
-    act, nulls, ok, systems = _action_batch(m, n, R_BASIS, _PROD_INDEX, _MUL, PAIRS,
-                                            _TRI_PAIRS, _BASIS, _ELIM, _ACTION_TARGET, _POS,
-                                            _IS_BASIS, template_pivot_tol)
+    xs, si, real, ok, systems = qk.fast_vectors(
+        m, n, R_BASIS, _PROD_INDEX, _MUL, PAIRS, _TRI_PAIRS, _COLS, 4 * N_QUARTICS_USED,
+        _N_ELIM, _SHIFT_TO, _DENSE_FROM, _DENSE_ROWS, _AX, _AW, _NU, keep_complex,
+        complex_ratio_max, template_pivot_tol)
     bad = np.nonzero(~ok)[0]
     if len(bad):
         # Ill-conditioned template: orthonormal null space (QR) and least-squares action.
         null, rank_ratio = null_space_batch(systems[bad])
         a_ls = _least_squares_action(null)
         good = (rank_ratio > rank_tol) & np.all(np.isfinite(a_ls), axis=(1, 2))
-        act[bad[good]] = a_ls[good]
-        nulls[bad[good]] = null[good]
-        ok[bad[good]] = True
-    lam, vec = np.linalg.eig(act)
-    xs, si, real = _vectors_from_eig(nulls, lam.astype(np.complex128),
-                                     vec.astype(np.complex128), ok, keep_complex,
-                                     complex_ratio_max, _READ_ROWS)
+        if np.any(good):
+            lam, vec = np.linalg.eig(a_ls[good])
+            xb, sb, rb = qk.vectors_from_eig(null[good], lam.astype(np.complex128),
+                                             vec.astype(np.complex128),
+                                             np.ones(int(good.sum()), dtype=np.bool_),
+                                             keep_complex, complex_ratio_max, _READ_ROWS)
+            xs = np.concatenate([xs, xb])
+            si = np.concatenate([si, bad[good][sb]])
+            real = np.concatenate([real, rb])
     R, t, s = kernels.candidates_from_vectors(xs, si, m, n, _READ_COMPACT, twisted)
     if polish_iterations > 0 and not np.all(real):
         Rp, tp, sp = kernels.polished_candidates(xs, si, real, m, n, _READ_COMPACT, twisted,

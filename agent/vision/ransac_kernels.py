@@ -153,12 +153,23 @@ def _tangent_basis(t: np.ndarray) -> np.ndarray:
 
 
 @nb.njit(**_NB)
+def _matmul3(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """3x3 product in plain loops (numba's ``@`` calls BLAS, slow at this size)."""
+    C = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            C[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
+    return C
+
+
+@nb.njit(**_NB)
 def _rodrigues(w: np.ndarray) -> np.ndarray:
     th = math.sqrt(w[0] ** 2 + w[1] ** 2 + w[2] ** 2)
     K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
     if th < 1e-12:
         return np.eye(3) + K
-    return np.eye(3) + (math.sin(th) / th) * K + ((1.0 - math.cos(th)) / (th * th)) * (K @ K)
+    return (np.eye(3) + (math.sin(th) / th) * K
+            + ((1.0 - math.cos(th)) / (th * th)) * _matmul3(K, K))
 
 
 @nb.njit(**_NB)
@@ -326,7 +337,7 @@ def refine_pose(R: np.ndarray, t: np.ndarray, m: np.ndarray, n: np.ndarray,
             step = _solve_small(A, g)
             for k in range(5):
                 step[k] = -step[k]
-            R_new = _rodrigues(step[:3]) @ R
+            R_new = _matmul3(_rodrigues(step[:3]), R)
             t_new = t + step[3] * Bt[0] + step[4] * Bt[1]
             t_new /= math.sqrt(t_new[0] ** 2 + t_new[1] ** 2 + t_new[2] ** 2)
             Bt_new = _tangent_basis(t_new)
@@ -492,7 +503,7 @@ def _emit(Rs: np.ndarray, ts: np.ndarray, si: np.ndarray, k: int, R: np.ndarray,
         for r in range(3):
             for c in range(3):
                 T[r, c] = 2.0 * t[r] * t[c] - (1.0 if r == c else 0.0)
-        R2 = T @ R
+        R2 = _matmul3(T, R)
         t2 = np.empty(3)
         if translation_cheirality(R2, ms, ns, t2):
             Rs[k] = R2
