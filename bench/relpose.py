@@ -10,6 +10,10 @@ loaded machine does not inflate for long-running methods more than for short one
 "time_med_ms", ...}}}, "startup": {...}, "targets": {...}}``; failure = rotation error
 > 5 deg or translation-direction error > 20 deg.
 
+``samples_med``: minimal samples drawn per problem (QuEst, PoseLib; OpenCV does not
+report it). ``solver``: per-sample minimal-solver time (``minimal_1px``) of QuEst, PoseLib's
+and OpenCV's 5-point solvers next to the samples per problem on the reference problem.
+
 Minimal scenarios (``minimal_0px``, ``minimal_1px``) solve 5-point samples and select
 one candidate with 5 extra points by Sampson error (no ground truth); ``best`` fields
 report the candidate closest to the ground truth. QuEst runs its compiled path
@@ -22,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import subprocess
 import sys
 import time
@@ -29,8 +34,12 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-import cv2
-import numpy as np
+# one BLAS thread (set before numpy loads), as every peer runs single-threaded: on shared
+# cores OpenBLAS' thread pool spins on small matrices
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
 
 from agent.vision import quest, relpose
 from bench import synthetic
@@ -72,8 +81,13 @@ def _summary(rows: Sequence[tuple[float, ...]]) -> Summary:
 
 # --- robust estimators ------------------------------------------------------------------
 
+#: minimal samples the last call of a robust method drew (for methods that say)
+_SAMPLES: dict[str, float] = {}
+
+
 def _run_quest(p: synthetic.RelPoseProblem, thr: float) -> Pose | None:
     r = relpose.estimate_relative_pose(p.x1, p.x2, p.K1, p.K2, threshold_px=thr)
+    _SAMPLES["quest"] = r.iterations
     if not r.ok:
         return None
     return r.R, r.t
@@ -96,7 +110,9 @@ def _cam_dict(K: np.ndarray, w: int, h: int) -> dict[str, object]:
 def _run_poselib(p: synthetic.RelPoseProblem, thr: float) -> Pose | None:
     c1 = _cam_dict(p.K1, 640, 480)
     c2 = _cam_dict(p.K2, 640, 480)
-    pose, _ = poselib.estimate_relative_pose(p.x1, p.x2, c1, c2, {"max_epipolar_error": thr})
+    pose, info = poselib.estimate_relative_pose(p.x1, p.x2, c1, c2,
+                                                {"max_epipolar_error": thr})
+    _SAMPLES["poselib"] = float(info["iterations"])
     return pose.R, pose.t
 
 
@@ -146,19 +162,26 @@ def run_robust(name: str, n_problems: int, seed: int, thr: float, extra: bool = 
     rng = np.random.default_rng(seed)
     methods = robust_methods(extra)
     rows: dict[str, list[tuple[float, ...]]] = {k: [] for k in methods}
+    samples: dict[str, list[float]] = {k: [] for k in methods}
     for _ in range(n_problems):
         p = synthetic.make_problem(rng, **gen)
         for key, fn in methods.items():
+            _SAMPLES.pop(key, None)
             c0 = time.thread_time()
             t0 = time.perf_counter()
             res = fn(p, thr)
             dt = (time.perf_counter() - t0) * 1e3
             dc = (time.thread_time() - c0) * 1e3
+            if key in _SAMPLES:
+                samples[key].append(_SAMPLES[key])
             if res is None:
                 rows[key].append((180.0, 180.0, dt, dc))
             else:
                 rows[key].append(synthetic.pose_errors(res[0], res[1], p) + (dt, dc))
     result = {k: _summary(v) for k, v in rows.items()}
+    for k, v in samples.items():
+        if v:  # minimal samples drawn per problem (methods that report it)
+            result[k]["samples_med"] = float(np.median(v))
     print(f"{name:14s} " + "  ".join(
         f"{k}: {v['rot_err_med_deg']:.3f}/{v['tdir_err_med_deg']:.2f}deg "
         f"f{v['fail_rate']:.2f} {v['time_med_ms']:.1f}ms/cpu {v['cpu_med_ms']:.1f}ms"
@@ -240,12 +263,37 @@ def run_minimal(name: str, n_samples: int, seed: int, noise_px: float) -> dict[s
         result["poselib_5pt"]["best_rot_err_med_deg"] = float(np.median(best_rot))
         result["poselib_5pt"]["best_frac_rot_below_1e-5deg"] = float(
             np.mean(np.array(best_rot) < 1e-5))
+    result["opencv_5pt"] = _opencv_minimal(probs)
     print(f"{name:14s} " + "  ".join(
         f"{k}: sel {v['rot_err_med_deg']:.3g}deg fail {v['fail_rate']:.3f} "
         f"best<1e-5: {v['best_frac_rot_below_1e-5deg']:.3f} {v['time_med_ms']:.3f}ms"
         f"/cpu {v['cpu_med_ms']:.3f}ms"
         for k, v in result.items()), flush=True)
     return result
+
+
+def _opencv_minimal(probs: Sequence[synthetic.RelPoseProblem]) -> Summary:
+    """OpenCV's 5-point solver on the first 5 points of each problem: one
+    ``findEssentialMat`` call (RANSAC on exactly 5 points: one sample, one solve, the
+    candidates selected by OpenCV on those 5 points). Its time is an upper bound of the
+    per-sample solver time (call overhead included); accuracy figures are not comparable
+    with the other minimal rows (no selection on the 5 extra points)."""
+    rows = []
+    for p in probs:
+        t0 = time.perf_counter()
+        c0 = time.thread_time()
+        E, _ = cv2.findEssentialMat(p.x1[:5], p.x2[:5], p.K1, method=cv2.RANSAC, prob=0.999,
+                                    threshold=1.0, maxIters=1)
+        dc = (time.thread_time() - c0) * 1e3
+        dt = (time.perf_counter() - t0) * 1e3
+        if E is None or E.shape[0] < 3:
+            rows.append((180.0, 180.0, dt, dc))
+            continue
+        _, R, t, _ = cv2.recoverPose(E[:3], p.x1[:5], p.x2[:5], p.K1)
+        rows.append(synthetic.pose_errors(R, t.ravel(), p) + (dt, dc))
+    out = _summary(rows)
+    out["note_time_includes_call_overhead"] = 1.0
+    return out
 
 
 def startup_cost() -> dict[str, float]:
@@ -320,9 +368,34 @@ def main(argv: list[str] | None = None) -> int:
         targets["reference_cpu_time_ratio_vs_opencv_usac"] = {
             "value": ref["quest"]["cpu_med_ms"] / ref["opencv_usac"]["cpu_med_ms"],
             "target": "<= 2.0", "note": "thread CPU time (robust to a loaded machine)"}
+    # The issue-11 targets (stricter than the ones above, which are kept as they were).
+    if "poselib" in ref:
+        for key in ("rot", "tdir"):
+            targets[f"reference_{key}_ratio_vs_poselib_issue11"] = {
+                "value": ref["quest"][f"{key}_err_med_deg"] / ref["poselib"][f"{key}_err_med_deg"],
+                "target": "<= 1.0"}
+    if "opencv_usac" in ref:
+        targets["reference_time_ratio_vs_opencv_usac_issue11"] = {
+            "value": ref["quest"]["time_med_ms"] / ref["opencv_usac"]["time_med_ms"],
+            "target": "<= 1.0", "note": "wall clock"}
+        targets["reference_cpu_time_ratio_vs_opencv_usac_issue11"] = {
+            "value": ref["quest"]["cpu_med_ms"] / ref["opencv_usac"]["cpu_med_ms"],
+            "target": "<= 1.0", "note": "thread CPU time"}
+    o60 = sc["outliers_60"]
+    if "opencv_usac" in o60:
+        targets["outliers_60_time_ratio_vs_opencv_usac"] = {
+            "value": o60["quest"]["cpu_med_ms"] / o60["opencv_usac"]["cpu_med_ms"],
+            "target": "<= 2.0", "note": "thread CPU time"}
+    solver = {k: {"per_sample_solver_cpu_ms": v["cpu_med_ms"],
+                  "per_sample_solver_wall_ms": v["time_med_ms"]} for k, v in mn.items()}
+    for k, method in (("quest", "quest"), ("poselib_5pt", "poselib"),
+                      ("opencv_5pt", "opencv_usac")):
+        if k in solver and "samples_med" in ref.get(method, {}):
+            solver[k]["reference_samples_per_problem_med"] = ref[method]["samples_med"]
+    print("solver", solver)
     for target in targets.values():
         print(target)
-    out = {"scenarios": sc, "startup": startup, "targets": targets,
+    out = {"scenarios": sc, "startup": startup, "targets": targets, "solver": solver,
            "settings": {"quick": args.quick, "seed": args.seed, "n_reference": n_ref,
                         "n_sweep": n_sweep, "n_minimal": n_min,
                         "threads": "single-threaded peers (cv2.setNumThreads(1), "

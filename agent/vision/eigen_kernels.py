@@ -108,6 +108,40 @@ def hessenberg(a: np.ndarray, v: np.ndarray) -> None:
 
 
 @nb.njit(**_NB)
+def hessenberg_gauss(a: np.ndarray) -> None:
+    """Reduce the square ``a`` (n, n) in place to upper Hessenberg form by stabilised
+    elementary similarity transforms (Gaussian elimination with pivoting, EISPACK
+    ``elmhes``): half the work of :func:`hessenberg`, the same eigenvalues."""
+    n = a.shape[0]
+    for m in range(1, n - 1):
+        x = 0.0
+        i = m
+        for j in range(m, n):
+            if abs(a[j, m - 1]) > abs(x):
+                x = a[j, m - 1]
+                i = j
+        if i != m:
+            for j in range(m - 1, n):
+                tmp = a[i, j]
+                a[i, j] = a[m, j]
+                a[m, j] = tmp
+            for j in range(n):
+                tmp = a[j, i]
+                a[j, i] = a[j, m]
+                a[j, m] = tmp
+        if x != 0.0:
+            for i in range(m + 1, n):
+                y = a[i, m - 1]
+                if y != 0.0:
+                    y /= x
+                    a[i, m - 1] = 0.0
+                    for j in range(m, n):
+                        a[i, j] -= y * a[m, j]
+                    for j in range(n):
+                        a[j, m] += y * a[j, i]
+
+
+@nb.njit(**_NB)
 def hqr(h: np.ndarray, wr: np.ndarray, wi: np.ndarray, max_its: int = 60) -> bool:
     """Eigenvalues ``wr + i wi`` (n,) of the upper Hessenberg ``h`` (n, n) (destroyed).
 
@@ -247,12 +281,17 @@ def hqr(h: np.ndarray, wr: np.ndarray, wi: np.ndarray, max_its: int = 60) -> boo
 
 @nb.njit(**_NB)
 def eigenvalues(a: np.ndarray, h: np.ndarray, wr: np.ndarray, wi: np.ndarray,
-                v: np.ndarray) -> bool:
+                v: np.ndarray, gauss: bool = True) -> bool:
     """Eigenvalues ``wr + i wi`` of the square ``a`` (unchanged); ``h`` (n, n) and ``v``
-    (n,) are scratch. Returns False if the QR iteration did not converge."""
+    (n,) are scratch. ``gauss``: Hessenberg form by :func:`hessenberg_gauss` (else
+    Householder, :func:`hessenberg`). Returns False if the QR iteration did not
+    converge."""
     h[:, :] = a
     balance(h)
-    hessenberg(h, v)
+    if gauss:
+        hessenberg_gauss(h)
+    else:
+        hessenberg(h, v)
     return hqr(h, wr, wi)
 
 

@@ -60,7 +60,7 @@ import numpy as np
 from agent.vision.epipolar import rays, sampson_px, triangulate_depths
 from agent.vision.homography import decompose_homography, fit_plane, planar_prefilter
 from agent.vision.match import Matches
-from agent.vision.relpose import RansacOptions, estimate_relative_pose
+from agent.vision.relpose import GravityPrior, RansacOptions, estimate_relative_pose
 from agent.vision.scale import nadir_quantile_scale, plane_scale
 from agent.vision.upright import upright_ransac, upright_ransac_model, upright_refine
 from agent.vision.view import ViewInfo, axis_depression_deg, down_in_camera, tilt_and_yaw
@@ -79,7 +79,10 @@ class PoseOptions:
     gravity-aware planar prefilter (:func:`agent.vision.homography.planar_prefilter`);
     ``ransac`` options of the E estimator; ``use_homography`` / ``use_essential`` the
     ``"H"`` / ``"E"`` models; ``upright`` the gravity-aware 3-point search for the E
-    model's inliers when the 5-point RANSAC fails.
+    model's inliers when the 5-point RANSAC fails; ``ransac_tilt_prior_deg`` (0: off) the
+    IMU prior inside that RANSAC: hypotheses whose relative tilt exceeds it are dropped
+    before scoring (wider than ``max_tilt_deg``: a noisy minimal sample's rotation is
+    refined by the local optimisation afterwards).
 
     Oblique views (both optical axes less than ``oblique_axis_deg`` below the horizon): the
     metric scale is the ``oblique_scale_quantile`` quantile of per-point scale ratios
@@ -115,6 +118,7 @@ class PoseOptions:
     min_inliers: int = 8
     prefilter: bool = True
     ransac: RansacOptions = field(default_factory=lambda: RansacOptions(max_iterations=400))
+    ransac_tilt_prior_deg: float = 8.0
     use_homography: bool = True
     use_essential: bool = True
     upright: bool = True
@@ -236,8 +240,13 @@ def _essential_candidate(x1: np.ndarray, x2: np.ndarray, m: np.ndarray, n: np.nd
     """Model ``"E"``: the 5-point LO-RANSAC on the pixel matches (restarted on the upright
     3-point RANSAC's inliers when it fails or fails the tilt gate), with the ground plane
     fitted to its triangulated inliers; None for a pure rotation or no plane."""
+    prior = None
+    if opts.ransac_tilt_prior_deg > 0:
+        # down (H-frame z) in each camera's axes: R g_own = g_nbr for a pure yaw
+        prior = GravityPrior(own.R_H_cam()[2].copy(), nbr.R_H_cam()[2].copy(),
+                             math.radians(opts.ransac_tilt_prior_deg))
     rp = estimate_relative_pose(x1, x2, own.K, nbr.K, threshold_px=opts.threshold_px,
-                                options=opts.ransac)
+                                options=opts.ransac, gravity=prior)
     tilt_ok = rp.ok and tilt_and_yaw(rp.R, own, nbr)[0] <= opts.max_tilt_deg
     if (not rp.ok or rp.num_inliers < opts.min_inliers or not tilt_ok) and opts.upright:
         # few right matches: find them with the gravity-aware 3-point solver, then let the
@@ -246,7 +255,8 @@ def _essential_candidate(x1: np.ndarray, x2: np.ndarray, m: np.ndarray, n: np.nd
         if mask is not None and mask.sum() >= opts.min_inliers:
             idx = np.flatnonzero(mask)
             rp2 = estimate_relative_pose(x1[idx], x2[idx], own.K, nbr.K,
-                                         threshold_px=opts.threshold_px, options=opts.ransac)
+                                         threshold_px=opts.threshold_px, options=opts.ransac,
+                                         gravity=prior)
             if rp2.ok:
                 full = np.zeros(len(x1), dtype=bool)
                 full[idx[np.asarray(rp2.inliers, bool)]] = True

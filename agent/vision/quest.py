@@ -404,7 +404,7 @@ _READ_COMPACT = np.arange(16).reshape(4, 4)
 def hypotheses(m: np.ndarray, n: np.ndarray, *, keep_complex: bool = True,
                complex_ratio_max: float = 1.0, twisted: bool = True,
                rank_tol: float = 1e-10, template_pivot_tol: float = 1e-8,
-               polish_iterations: int = POLISH_ITERATIONS
+               polish_iterations: int = POLISH_ITERATIONS, twisted_real: bool = True
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Compiled fast path: cheiral candidate poses of ``B`` samples of rays ``(B, 5, 3)``.
 
@@ -416,7 +416,9 @@ def hypotheses(m: np.ndarray, n: np.ndarray, *, keep_complex: bool = True,
     template) or whose eigenvalue iteration fails take the reference route (orthonormal
     null space, least-squares action, LAPACK eigenpairs). ``polish_iterations``: LM steps
     that polish complex-solution candidates on the sample's own 5 points (0: off), see
-    :func:`solve_batch`. Returns ``R (K, 3, 3)``, ``t (K, 3)``, ``sample (K,)``.
+    :func:`solve_batch`. ``twisted_real=False``: no twisted partners for real solutions
+    (the partner is itself a real solution, so this only drops duplicates; RANSAC uses
+    it). Returns ``R (K, 3, 3)``, ``t (K, 3)``, ``sample (K,)``.
     """
     m = np.ascontiguousarray(m / np.linalg.norm(m, axis=2, keepdims=True))
     n = np.ascontiguousarray(n / np.linalg.norm(n, axis=2, keepdims=True))
@@ -439,7 +441,10 @@ def hypotheses(m: np.ndarray, n: np.ndarray, *, keep_complex: bool = True,
             xs = np.concatenate([xs, xb])
             si = np.concatenate([si, bad[good][sb]])
             real = np.concatenate([real, rb])
-    R, t, s = kernels.candidates_from_vectors(xs, si, m, n, _READ_COMPACT, twisted)
+    # Real solutions come in twisted pairs already: their twisted partners are only
+    # duplicates unless asked for (``twisted_real``).
+    tw = np.full(len(xs), twisted) & (~real | twisted_real)
+    R, t, s = kernels.candidates_from_vectors(xs, si, m, n, _READ_COMPACT, tw)
     if polish_iterations > 0 and not np.all(real):
         Rp, tp, sp = kernels.polished_candidates(xs, si, real, m, n, _READ_COMPACT, twisted,
                                                  polish_iterations)

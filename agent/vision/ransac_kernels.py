@@ -533,16 +533,16 @@ def _read_quaternion(x: np.ndarray, j: int, read: np.ndarray, q: np.ndarray) -> 
 
 @nb.njit(**_NB)
 def candidates_from_vectors(x: np.ndarray, sample: np.ndarray, ms: np.ndarray, ns: np.ndarray,
-                            read: np.ndarray, twisted: bool
+                            read: np.ndarray, twisted: np.ndarray
                             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Cheiral poses from real solution vectors ``x`` ``(M, D)`` (degree-5 monomials, or
     just the read-off entries).
 
     The quaternion is read off the group ``v^4 (w, x, y, z)`` of largest norm (``read``
     ``(4, 4)`` column indices into ``x``), then R, t and cheirality on sample
-    ``sample[k]`` of unit rays ``ms``, ``ns`` ``(B, 5, 3)``. With ``twisted`` the twisted
-    pair ``(2tt^T - I) R`` is tried too. Returns ``(K, 3, 3)`` R, ``(K, 3)`` t, ``(K,)``
-    sample index (cheiral only).
+    ``sample[k]`` of unit rays ``ms``, ``ns`` ``(B, 5, 3)``. Where ``twisted`` ``(M,)``
+    bool is set the twisted pair ``(2tt^T - I) R`` is tried too. Returns ``(K, 3, 3)`` R,
+    ``(K, 3)`` t, ``(K,)`` sample index (cheiral only).
     """
     M = x.shape[0]
     Rs = np.empty((2 * M, 3, 3))
@@ -557,7 +557,7 @@ def candidates_from_vectors(x: np.ndarray, sample: np.ndarray, ms: np.ndarray, n
             continue
         b = sample[j]
         ok = _pose_from_quaternion(q, ms[b], ns[b], R, t)
-        k = _emit(Rs, ts, si, k, R, t, ok, b, twisted, ms[b], ns[b])
+        k = _emit(Rs, ts, si, k, R, t, ok, b, twisted[j], ms[b], ns[b])
     return Rs[:k].copy(), ts[:k].copy(), si[:k].copy()
 
 

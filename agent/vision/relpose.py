@@ -52,6 +52,11 @@ class RansacOptions:
     (see :func:`agent.vision.quest.solve_batch`). Off by default here: it helps a lone
     minimal sample, but inside RANSAC the LO step does that job, and polishing every
     hypothesis costs time for no accuracy gain (``bench/relpose.py``).
+    twisted_real: also score the twisted partners of real QuEst solutions (they are
+    themselves real solutions, so off by default: duplicates only).
+    prosac_growth: PROSAC schedule length ``T_N`` used when the caller passes a
+    per-correspondence ``quality`` (samples are then drawn from the best-ranked
+    correspondences first, growing to all of them).
     seed: seed of the sampler (results are deterministic for a given seed).
     """
 
@@ -72,6 +77,8 @@ class RansacOptions:
     keep_complex: bool = True
     complex_ratio_max: float = 1.0
     polish_iterations: int = 0
+    twisted_real: bool = False
+    prosac_growth: int = 2000
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -81,6 +88,8 @@ class RansacOptions:
             raise ValueError(f"confidence must be in (0, 1), got {self.confidence}")
         if self.batch_size < 1 or self.lo_iterations < 0:
             raise ValueError("batch_size must be >= 1 and lo_iterations >= 0")
+        if self.prosac_growth < 1:
+            raise ValueError("prosac_growth must be >= 1")
 
 
 @dataclass(frozen=True)
@@ -117,6 +126,48 @@ class RelativePose:
     def depths(self) -> np.ndarray:
         """Alias of ``depths1`` (depths in view 1)."""
         return self.depths1
+
+
+@dataclass(frozen=True)
+class GravityPrior:
+    """What the IMUs say about the relative rotation: the gravity (down) direction in
+    each camera frame and how far ``R g1`` may be from ``g2``.
+
+    g1: ``(3,)`` down direction in camera-1 axes, g2: ``(3,)`` in camera-2 axes (any
+    norm); max_angle_rad: largest accepted angle between ``R g1`` and ``g2`` (the
+    relative tilt the attitude errors allow).
+    """
+
+    g1: np.ndarray
+    g2: np.ndarray
+    max_angle_rad: float
+
+    def __post_init__(self) -> None:
+        for name in ("g1", "g2"):
+            g = np.asarray(getattr(self, name), dtype=np.float64)
+            if g.shape != (3,) or not np.all(np.isfinite(g)) or np.linalg.norm(g) < 1e-12:
+                raise ValueError(f"gravity {name} must be a finite non-zero (3,) vector")
+        if not 0.0 < self.max_angle_rad <= math.pi:
+            raise ValueError(f"max_angle_rad must be in (0, pi], got {self.max_angle_rad}")
+
+    def accepts(self, R: np.ndarray) -> np.ndarray:
+        """``(M,)`` bool for rotations ``(M, 3, 3)``: angle(R g1, g2) within the bound."""
+        g1 = np.asarray(self.g1, dtype=np.float64)
+        g2 = np.asarray(self.g2, dtype=np.float64)
+        c = np.einsum("mab,b,a->m", R, g1 / np.linalg.norm(g1), g2 / np.linalg.norm(g2))
+        return c >= math.cos(self.max_angle_rad)
+
+
+def _quality_order(quality: np.ndarray | None, n: int) -> np.ndarray | None:
+    """Indices of the correspondences, best quality first (None without a quality)."""
+    if quality is None:
+        return None
+    q = np.asarray(quality, dtype=np.float64)
+    if q.shape != (n,):
+        raise ValueError(f"quality must be ({n},), got {q.shape}")
+    if not np.all(np.isfinite(q)):
+        raise ValueError("quality contains NaN or inf")
+    return np.argsort(-q, kind="stable")
 
 
 def _failure(n: int, reason: str, iterations: int = 0) -> RelativePose:
@@ -161,13 +212,18 @@ def estimate_relative_pose(
     *,
     threshold_px: float = 2.0,
     options: RansacOptions | None = None,
+    quality: np.ndarray | None = None,
+    gravity: GravityPrior | None = None,
 ) -> RelativePose:
     """Robust relative pose from pixel matches.
 
     x1, x2: ``(N, 2)`` float pixel coordinates (u right, v down) of matched points, N >= 5.
     K1, K2: ``(3, 3)`` pinhole intrinsics (pixels). threshold_px: inlier threshold on the
-    Sampson error, pixels. Returns a :class:`RelativePose` (``ok=False`` with a reason
-    when the data admit no pose). Raises ``ValueError`` on malformed input.
+    Sampson error, pixels. quality: optional ``(N,)`` per-correspondence score, higher is
+    better (e.g. the matcher's ratio-test margin): PROSAC-style sampling from the best
+    first. gravity: optional :class:`GravityPrior` (IMU): hypotheses that disagree with it
+    are dropped before scoring. Returns a :class:`RelativePose` (``ok=False`` with a
+    reason when the data admit no pose). Raises ``ValueError`` on malformed input.
     """
     x1, x2 = _check_points(x1, x2, 2)
     K1 = _check_intrinsics(K1, "K1")
@@ -178,7 +234,8 @@ def estimate_relative_pose(
     n = np.linalg.solve(K2, np.column_stack([x2, np.ones(len(x2))]).T).T
     focal = 0.25 * (K1[0, 0] + K1[1, 1] + K2[0, 0] + K2[1, 1])
     return _estimate(m, n, threshold_px / focal, spherical=False,
-                     options=options or RansacOptions())
+                     options=options or RansacOptions(),
+                     order=_quality_order(quality, len(m)), gravity=gravity)
 
 
 def estimate_relative_pose_bearings(
@@ -187,10 +244,13 @@ def estimate_relative_pose_bearings(
     *,
     threshold_rad: float = 2.0 / 300.0,
     options: RansacOptions | None = None,
+    quality: np.ndarray | None = None,
+    gravity: GravityPrior | None = None,
 ) -> RelativePose:
     """Robust relative pose from ``(N, 3)`` bearing vectors (any norm, non-zero).
 
-    threshold_rad: inlier threshold on the tangent-plane Sampson error (radians).
+    threshold_rad: inlier threshold on the tangent-plane Sampson error (radians);
+    quality, gravity: as for :func:`estimate_relative_pose`.
     """
     b1, b2 = _check_points(b1, b2, 3)
     n1 = np.linalg.norm(b1, axis=1)
@@ -200,7 +260,8 @@ def estimate_relative_pose_bearings(
     if not (threshold_rad > 0 and math.isfinite(threshold_rad)):
         raise ValueError(f"threshold_rad must be positive, got {threshold_rad}")
     return _estimate(b1 / n1[:, None], b2 / n2[:, None], threshold_rad, spherical=True,
-                     options=options or RansacOptions())
+                     options=options or RansacOptions(),
+                     order=_quality_order(quality, len(b1)), gravity=gravity)
 
 
 def _spread_ok(r: np.ndarray) -> bool:
@@ -218,9 +279,55 @@ def _required_iterations(inlier_ratio: float, confidence: float) -> float:
     return math.log(1.0 - confidence) / math.log(1.0 - p)
 
 
+def _prosac_schedule(npts: int, growth: int) -> np.ndarray:
+    """PROSAC ``T'_n`` for n = 5..N (Chum & Matas 2005): the sample count from which the
+    best ``n`` correspondences form the sampling pool; ``(N - 4,)`` int.
+    ``T_n = growth * C(n, 5) / C(N, 5)``, ``T'_{n+1} = T'_n + ceil(T_{n+1} - T_n)``."""
+    sizes = np.arange(5, npts + 1, dtype=np.float64)
+    t = np.full(len(sizes), float(growth))
+    for i in range(5):
+        t *= (sizes - i) / (npts - i)
+    return np.concatenate([[1], 1 + np.cumsum(np.ceil(np.diff(t)))]).astype(np.int64)
+
+
+def _prosac_required(inlier_ranked: np.ndarray, confidence: float,
+                     min_pool: int = 20) -> float:
+    """PROSAC stop: samples needed if sampling had stayed in the best ``n`` (the pool
+    size with the highest inlier ratio among pools of at least ``min_pool`` holding at
+    least half inliers); ``inlier_ranked`` ``(N,)`` bool in quality order."""
+    counts = np.cumsum(inlier_ranked)
+    sizes = np.arange(1, len(counts) + 1)
+    ratio = counts / sizes
+    ok = (sizes >= min_pool) & (ratio >= 0.5)
+    if not np.any(ok):
+        return math.inf
+    return _required_iterations(float(np.max(ratio[ok])), confidence)
+
+
+def _draw_samples(rng: np.random.Generator, bsz: int, npts: int, first: int,
+                  order: np.ndarray | None, schedule: np.ndarray | None) -> np.ndarray:
+    """``(bsz, 5)`` indices of minimal samples ``first .. first + bsz - 1``: uniform, or
+    PROSAC (the newest correspondence of the pool plus 4 from the better-ranked ones)."""
+    idx = np.argpartition(rng.random((bsz, npts)), 4, axis=1)[:, :5]
+    if order is None or schedule is None:
+        return idx
+    sizes = 4 + np.searchsorted(schedule, np.arange(first + 1, first + bsz + 1),
+                                side="right")
+    for b, size in enumerate(sizes):
+        if size < npts:
+            pick = np.argpartition(rng.random(size - 1), 3)[:4]
+            idx[b, :4] = order[pick]
+            idx[b, 4] = order[size - 1]
+    return idx
+
+
 def _estimate(m: np.ndarray, n: np.ndarray, thr: float, *, spherical: bool,
-              options: RansacOptions) -> RelativePose:
-    """Core LO-RANSAC on rays ``m``, ``n`` ``(N, 3)`` with threshold ``thr`` (normalised)."""
+              options: RansacOptions, order: np.ndarray | None = None,
+              gravity: GravityPrior | None = None) -> RelativePose:
+    """Core LO-RANSAC on rays ``m``, ``n`` ``(N, 3)`` with threshold ``thr`` (normalised).
+
+    order: correspondences best first (PROSAC sampling) or None (uniform); gravity: a
+    prior check on every hypothesis's rotation."""
     npts = len(m)
     if not (_spread_ok(m) and _spread_ok(n)):
         return _failure(npts, "all points identical: no geometry")
@@ -236,19 +343,23 @@ def _estimate(m: np.ndarray, n: np.ndarray, thr: float, *, spherical: bool,
     best_e2 = np.full(npts, np.inf)
     iterations = 0
     needed: float = max(options.min_iterations, 1)
+    schedule = _prosac_schedule(npts, options.prosac_growth) if order is not None else None
     while iterations < min(options.max_iterations, needed):
         bsz = min(options.batch_size, options.max_iterations - iterations)
-        idx = np.argpartition(rng.random((bsz, npts)), 4, axis=1)[:, :5]
+        idx = _draw_samples(rng, bsz, npts, iterations, order, schedule)
         iterations += bsz
-        ms, ns = m[idx], n[idx]
         ms_unit, ns_unit = mu[idx], nu[idx]
-        Rs, ts, _ = quest.hypotheses(ms, ns, keep_complex=options.keep_complex,
+        Rs, ts, _ = quest.hypotheses(ms_unit, ns_unit, keep_complex=options.keep_complex,
                                      complex_ratio_max=options.complex_ratio_max,
-                                     polish_iterations=options.polish_iterations)
+                                     polish_iterations=options.polish_iterations,
+                                     twisted_real=options.twisted_real)
         rot_R, rot_t = _rotation_hypotheses(ms_unit, ns_unit, 3.0 * thr)
         if len(rot_R):
             Rs = np.concatenate([Rs, rot_R])
             ts = np.concatenate([ts, rot_t])
+        if gravity is not None and len(Rs):
+            keep = gravity.accepts(Rs)
+            Rs, ts = Rs[keep], ts[keep]
         if len(Rs) == 0:
             continue
         costs = kernels.msac_costs(Rs, ts, m, n, th2, spherical, best_cost, True)
@@ -261,9 +372,10 @@ def _estimate(m: np.ndarray, n: np.ndarray, thr: float, *, spherical: bool,
                                                     -options.lo_truncation * thr)
             best_R, best_t, best_cost, best_e2 = R, t, cost, e2
             ratio = float(np.mean(e2 < th2))
-            needed = max(options.min_iterations,
-                         min(options.max_iterations,
-                             _required_iterations(ratio, options.confidence)))
+            req = _required_iterations(ratio, options.confidence)
+            if order is not None:
+                req = min(req, _prosac_required(e2[order] < th2, options.confidence))
+            needed = max(options.min_iterations, min(options.max_iterations, req))
     if best_R is None:
         return _failure(npts, "no hypothesis passed cheirality", iterations)
     R, t = best_R, best_t

@@ -177,3 +177,43 @@ def test_random_matches_do_not_give_a_confident_pose() -> None:
                                options=RansacOptions(max_iterations=200))
     # Pure noise: either no pose, or a pose supported by a small fraction only.
     assert (not r.ok) or r.num_inliers < 40
+
+
+def test_quality_order_prosac_finds_the_pose_faster() -> None:
+    p = _problem(90, outlier_ratio=0.6)
+    # a matcher score that ranks the inliers mostly first
+    rng = np.random.default_rng(0)
+    quality = p.inlier + 0.8 * rng.random(len(p.inlier))
+    r = estimate_relative_pose(p.x1, p.x2, p.K1, p.K2, quality=quality)
+    u = estimate_relative_pose(p.x1, p.x2, p.K1, p.K2)
+    assert r.ok and u.ok
+    rot, tdir = synthetic.pose_errors(r.R, r.t, p)
+    assert rot < 0.6 and tdir < 4.0
+    assert r.iterations < u.iterations
+    with pytest.raises(ValueError, match="quality"):
+        estimate_relative_pose(p.x1, p.x2, p.K1, p.K2, quality=np.ones(3))
+    with pytest.raises(ValueError, match="quality"):
+        estimate_relative_pose(p.x1, p.x2, p.K1, p.K2,
+                               quality=np.full(len(p.x1), np.nan))
+
+
+def test_gravity_prior_keeps_the_true_pose_and_rejects_a_wrong_one() -> None:
+    p = _problem(91)
+    g1 = np.array([0.1, 0.9, 0.3])
+    good = relpose.GravityPrior(g1, p.R @ g1, np.radians(5.0))
+    assert good.accepts(p.R[None])[0]
+    r = estimate_relative_pose(p.x1, p.x2, p.K1, p.K2, gravity=good)
+    assert r.ok
+    rot, tdir = synthetic.pose_errors(r.R, r.t, p)
+    assert rot < 0.6 and tdir < 4.0
+    # a prior that excludes the true rotation: the true pose cannot be returned
+    wrong = relpose.GravityPrior(g1, synthetic.axis_angle(np.array([1.0, 0, 0]), 0.5)
+                                 @ p.R @ g1, np.radians(2.0))
+    assert not wrong.accepts(p.R[None])[0]
+    w = estimate_relative_pose(p.x1, p.x2, p.K1, p.K2, gravity=wrong)
+    assert (not w.ok) or synthetic.pose_errors(w.R, w.t, p)[0] > 1.0 or \
+        w.num_inliers < r.num_inliers
+    with pytest.raises(ValueError):
+        relpose.GravityPrior(np.zeros(3), g1, 0.1)
+    with pytest.raises(ValueError):
+        relpose.GravityPrior(g1, g1, 0.0)
