@@ -266,7 +266,8 @@ def run_minimal(name: str, n_samples: int, seed: int, noise_px: float) -> dict[s
     result["opencv_5pt"] = _opencv_minimal(probs)
     print(f"{name:14s} " + "  ".join(
         f"{k}: sel {v['rot_err_med_deg']:.3g}deg fail {v['fail_rate']:.3f} "
-        f"best<1e-5: {v['best_frac_rot_below_1e-5deg']:.3f} {v['time_med_ms']:.3f}ms"
+        f"best<1e-5: {v.get('best_frac_rot_below_1e-5deg', math.nan):.3f} "
+        f"{v['time_med_ms']:.3f}ms"
         f"/cpu {v['cpu_med_ms']:.3f}ms"
         for k, v in result.items()), flush=True)
     return result

@@ -71,8 +71,8 @@ class RansacOptions:
     lo_truncation: float = 0.0
     refine_iterations: int = 25
     refine_inlier_factor: float = 5.0
-    refine_loss: float = 0.5
-    refine_final_factor: float = 0.0
+    refine_loss: float = 1.0
+    refine_final_factor: float = 1.0
     refine_sigma_k: float = 2.0
     keep_complex: bool = True
     complex_ratio_max: float = 1.0
