@@ -12,11 +12,12 @@ then follow in closed form.
 
 Two implementations, float64, batched (rays come in as ``(B, 5, 3)``):
 - :func:`solve_batch`: numpy reference (complete-QR null space, least-squares action);
-- :func:`hypotheses`: the fast path used by RANSAC: the system and an elimination
-  template (the 20 monomials divisible by w^2 as basis: the action matrix is read off
-  the eliminated system, no null space or least squares) compiled with numba; samples
-  whose template pivots are tiny fall back to the reference route; only the batched
-  20x20 eigendecomposition runs in LAPACK (it dominates the cost).
+- :func:`hypotheses`: the fast path used by RANSAC, compiled with numba
+  (:mod:`agent.vision.quest_kernels`): the system, an elimination template (the 20
+  monomials divisible by w^2 as basis; forward elimination only), the eigenvalues alone
+  of the 20x20 action (:mod:`agent.vision.eigen_kernels`), and each kept eigenvector by
+  back-substitution on a 10x10 system; samples whose template pivots are tiny or whose
+  eigenvalue iteration fails fall back to the reference route.
 Both keep the phase-aligned real parts of complex solutions (optionally polished on
 the sample), add twisted pairs (recovering rotations near 180 deg, where the x/w action
 degenerates) and report cheirality. Pure rotation makes the system lose rank: flagged
