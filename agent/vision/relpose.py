@@ -46,7 +46,10 @@ class RansacOptions:
     refine_final_factor: if > 0, a second LM pass on err^2 < factor * thr^2.
     refine_sigma_k: the Cauchy scale is at most ``refine_sigma_k`` times the robust
     spread (1.4826 x median) of the inlier residuals.
-    keep_complex: use real parts of complex QuEst solutions as extra hypotheses.
+    keep_complex: use real parts of complex QuEst solutions as extra hypotheses. Off by
+    default: they help a lone minimal sample (``bench/relpose.py`` minimal scenarios), but
+    inside LO-RANSAC the accuracy is the same without them and each sample costs ~1.5x
+    less (the complex eigenvectors are most of the back-substitution work).
     complex_ratio_max: keep a complex solution only if ``|Im l| / |l|`` is at most this.
     polish_iterations: LM steps polishing complex-solution candidates on their own sample
     (see :func:`agent.vision.quest.solve_batch`). Off by default here: it helps a lone
@@ -74,7 +77,7 @@ class RansacOptions:
     refine_loss: float = 1.0
     refine_final_factor: float = 1.0
     refine_sigma_k: float = 2.0
-    keep_complex: bool = True
+    keep_complex: bool = False
     complex_ratio_max: float = 1.0
     polish_iterations: int = 0
     twisted_real: bool = False
