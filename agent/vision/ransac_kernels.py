@@ -153,12 +153,23 @@ def _tangent_basis(t: np.ndarray) -> np.ndarray:
 
 
 @nb.njit(**_NB)
+def _matmul3(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """3x3 product in plain loops (numba's ``@`` calls BLAS, slow at this size)."""
+    C = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            C[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
+    return C
+
+
+@nb.njit(**_NB)
 def _rodrigues(w: np.ndarray) -> np.ndarray:
     th = math.sqrt(w[0] ** 2 + w[1] ** 2 + w[2] ** 2)
     K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
     if th < 1e-12:
         return np.eye(3) + K
-    return np.eye(3) + (math.sin(th) / th) * K + ((1.0 - math.cos(th)) / (th * th)) * (K @ K)
+    return (np.eye(3) + (math.sin(th) / th) * K
+            + ((1.0 - math.cos(th)) / (th * th)) * _matmul3(K, K))
 
 
 @nb.njit(**_NB)
@@ -326,7 +337,7 @@ def refine_pose(R: np.ndarray, t: np.ndarray, m: np.ndarray, n: np.ndarray,
             step = _solve_small(A, g)
             for k in range(5):
                 step[k] = -step[k]
-            R_new = _rodrigues(step[:3]) @ R
+            R_new = _matmul3(_rodrigues(step[:3]), R)
             t_new = t + step[3] * Bt[0] + step[4] * Bt[1]
             t_new /= math.sqrt(t_new[0] ** 2 + t_new[1] ** 2 + t_new[2] ** 2)
             Bt_new = _tangent_basis(t_new)
@@ -492,7 +503,7 @@ def _emit(Rs: np.ndarray, ts: np.ndarray, si: np.ndarray, k: int, R: np.ndarray,
         for r in range(3):
             for c in range(3):
                 T[r, c] = 2.0 * t[r] * t[c] - (1.0 if r == c else 0.0)
-        R2 = T @ R
+        R2 = _matmul3(T, R)
         t2 = np.empty(3)
         if translation_cheirality(R2, ms, ns, t2):
             Rs[k] = R2
@@ -522,16 +533,16 @@ def _read_quaternion(x: np.ndarray, j: int, read: np.ndarray, q: np.ndarray) -> 
 
 @nb.njit(**_NB)
 def candidates_from_vectors(x: np.ndarray, sample: np.ndarray, ms: np.ndarray, ns: np.ndarray,
-                            read: np.ndarray, twisted: bool
+                            read: np.ndarray, twisted: np.ndarray
                             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Cheiral poses from real solution vectors ``x`` ``(M, D)`` (degree-5 monomials, or
     just the read-off entries).
 
     The quaternion is read off the group ``v^4 (w, x, y, z)`` of largest norm (``read``
     ``(4, 4)`` column indices into ``x``), then R, t and cheirality on sample
-    ``sample[k]`` of unit rays ``ms``, ``ns`` ``(B, 5, 3)``. With ``twisted`` the twisted
-    pair ``(2tt^T - I) R`` is tried too. Returns ``(K, 3, 3)`` R, ``(K, 3)`` t, ``(K,)``
-    sample index (cheiral only).
+    ``sample[k]`` of unit rays ``ms``, ``ns`` ``(B, 5, 3)``. Where ``twisted`` ``(M,)``
+    bool is set the twisted pair ``(2tt^T - I) R`` is tried too. Returns ``(K, 3, 3)`` R,
+    ``(K, 3)`` t, ``(K,)`` sample index (cheiral only).
     """
     M = x.shape[0]
     Rs = np.empty((2 * M, 3, 3))
@@ -546,7 +557,7 @@ def candidates_from_vectors(x: np.ndarray, sample: np.ndarray, ms: np.ndarray, n
             continue
         b = sample[j]
         ok = _pose_from_quaternion(q, ms[b], ns[b], R, t)
-        k = _emit(Rs, ts, si, k, R, t, ok, b, twisted, ms[b], ns[b])
+        k = _emit(Rs, ts, si, k, R, t, ok, b, twisted[j], ms[b], ns[b])
     return Rs[:k].copy(), ts[:k].copy(), si[:k].copy()
 
 
