@@ -2,29 +2,49 @@
 
 Load with :func:`load_mission` (path) or :func:`parse_mission` (already-parsed mapping).
 Every problem raises :class:`MissionError` whose message names the offending field with a
-dotted path, e.g. ``vehicles[2].camera.hfov_deg: must be in (10, 170), got 200``.
-Unknown keys are errors too (a typo must not silently fall back to a default).
+dotted path, e.g. ``vehicles[2].camera.hfov_deg: must be <= 170, got 200``. Unknown keys
+are errors too (a typo must not silently fall back to a default).
+
+The model is declared once, as pydantic dataclasses (they stay plain frozen dataclasses:
+``dataclasses.replace``/``asdict`` work); :func:`mission_json_schema` is the JSON Schema of
+the file that editors use (``swarmsight mission --schema``, shipped as
+``deploy/missions/mission.schema.json``). Cross-field rules (vehicle count, sensing graph,
+spawn count, safety radius) are validators on the owning dataclass.
 
 Frames and units: formation shape in metres in an arbitrary world frame (only the shape
 up to translation, rotation and scale matters); altitudes in metres above ground;
 speeds in m/s; angles in degrees in the file, radians in code where the name says ``_rad``.
 The ``sim:`` section is read only by the simulator, so the same file flies hardware with
-``sim:`` ignored.
+``sim:`` ignored. The optional ``security:`` section names the key folder made by
+``swarmsight keys`` (relative to the mission file), or ``insecure: true``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
 import sys
-from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import yaml
+from pydantic import (
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    TypeAdapter,
+    ValidationError,
+    ValidationInfo,
+    WithJsonSchema,
+    field_validator,
+    model_validator,
+)
+from pydantic.dataclasses import dataclass
+from pydantic_core import ArgsKwargs, PydanticCustomError
 
 FILEVERSION = 1
 #: the example missions shipped with the project (deployment files, ``deploy/missions``);
@@ -32,26 +52,82 @@ FILEVERSION = 1
 MISSIONS_DIR = Path(__file__).resolve().parents[1] / "deploy" / "missions"
 #: exit code of every process started with a mission file that does not validate
 EXIT_BAD_MISSION = 2
+#: ``$id`` of the mission file's JSON Schema
+SCHEMA_ID = "https://swarmsight.invalid/schema/mission-v1.json"
+URL_SCHEMES = ("udpin://", "udpout://", "tcpin://", "tcpout://", "serial://")
 
 
 class MissionError(ValueError):
     """A mission file is invalid; the message names the field (dotted path)."""
 
 
+def _problem(msg: str, at: str = "", **ctx: Any) -> PydanticCustomError:
+    """A validation problem ``msg`` at sub-path ``at`` below the validator's field."""
+    return PydanticCustomError("mission", msg, {"at": at, **ctx})
+
+
+def _integral(value: Any) -> Any:
+    """Numbers only (no bool, no numeric strings); a float must be a whole number."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise _problem("must be a number, got {got}", got=repr(value))
+    if isinstance(value, float) and not value.is_integer():
+        raise _problem("must be an integer, got {got}", got=repr(value))
+    return int(value)
+
+
+def _non_empty(value: Any) -> Any:
+    if not isinstance(value, str) or not value:
+        raise _problem("must be a non-empty string, got {got}", got=repr(value))
+    return value
+
+
+_STRICT = ConfigDict(extra="forbid", strict=False, use_attribute_docstrings=True)
+Int = Annotated[int, BeforeValidator(_integral)]
+Str = Annotated[str, BeforeValidator(_non_empty)]
+Bool = Annotated[bool, Field(strict=True)]
+Point = tuple[Annotated[float, Field(strict=True, allow_inf_nan=False)], ...]
+Pair = tuple[Annotated[float, Field(strict=True, allow_inf_nan=False)],
+             Annotated[float, Field(strict=True, allow_inf_nan=False)]]
+
+
+def num(default: float, lo: float, hi: float, *, open_lo: bool = False) -> Any:
+    """A finite number field in ``[lo, hi]`` (``(lo, hi]`` with ``open_lo``)."""
+    return Field(default=default, strict=True, allow_inf_nan=False, le=hi,
+                 gt=lo if open_lo else None, ge=None if open_lo else lo)
+
+
+def integer(default: int, lo: int, hi: int | None = None) -> Any:
+    """An integer field in ``[lo, hi]``."""
+    return Field(default=default, ge=lo, le=hi)
+
+
 # --------------------------------------------------------------------------- dataclasses
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, config=_STRICT)
 class NetworkConfig:
     """Zenoh settings. Vehicle i listens on ``listen_base`` port + i (loopback in sim)."""
 
-    mode: str = "peer"
-    multicast_scouting: bool = False
-    listen_base: str = "tcp/127.0.0.1:7450"
-    connect: tuple[str, ...] = ()
-    ground_port_offset: int = 100  # ground listens on base + 100
-    profiler_port_offset: int = 101  # bandwidth profiler on base + 101
-    sim_port_offset: int = 102  # simulator on base + 102
+    mode: Literal["peer", "client", "router"] = "peer"
+    multicast_scouting: Bool = False
+    listen_base: Str = Field(default="tcp/127.0.0.1:7450",
+                             json_schema_extra={"pattern": "^[a-z0-9]+/.+:[0-9]{1,5}$"})
+    """Zenoh endpoint of vehicle 0 (vehicle i: port + i), e.g. tcp/127.0.0.1:7450"""
+    connect: tuple[Str, ...] = ()
+    ground_port_offset: Int = integer(100, 0, 10000)
+    """the ground station listens on the listen_base port + this"""
+    profiler_port_offset: Int = integer(101, 0, 10000)
+    """the bandwidth profiler listens on the listen_base port + this"""
+    sim_port_offset: Int = integer(102, 0, 10000)
+    """the simulator listens on the listen_base port + this"""
+
+    @field_validator("listen_base")
+    @classmethod
+    def _endpoint_with_port(cls, s: str) -> str:
+        proto_host, _, port = s.rpartition(":")
+        if "/" not in proto_host or not port.isdigit() or not 1 <= int(port) <= 65535:
+            raise _problem("must look like tcp/127.0.0.1:7450, got {got}", got=repr(s))
+        return s
 
     def endpoint(self, offset: int) -> str:
         """The listen endpoint ``proto/host:(base_port + offset)``."""
@@ -59,6 +135,7 @@ class NetworkConfig:
         return f"{proto_host}:{int(port) + offset}"
 
     def vehicle_endpoint(self, vehicle_id: int) -> str:
+        """Zenoh listen endpoint of vehicle ``vehicle_id``."""
         return self.endpoint(vehicle_id)
 
     @property
@@ -74,20 +151,87 @@ class NetworkConfig:
         return self.endpoint(self.sim_port_offset)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, config=_STRICT)
 class LinkConfig:
     """Per directed link budget, in wire bytes per second (payload + framing + TCP/IP)."""
 
-    budget_bytes_per_s: int = 5000
+    budget_bytes_per_s: Int = integer(5000, 200, 10_000_000)
 
 
-@dataclass(frozen=True)
+_GRAPH_SCHEMA = {"description": "sensing graph: 'complete' or undirected edges [[i, j], ...]",
+                 "oneOf": [{"const": "complete"},
+                           {"type": "array", "items": {"type": "array", "minItems": 2,
+                                                       "maxItems": 2,
+                                                       "items": {"type": "integer",
+                                                                 "minimum": 0}}}]}
+
+
+@dataclass(frozen=True, kw_only=True, config=ConfigDict(**_STRICT, populate_by_name=True))
 class FormationConfig:
-    """Desired formation: ``shape`` (n, dim) metres; ``edges`` undirected sensing graph."""
+    """Desired formation: ``shape`` (n, dim) metres; ``edges`` undirected sensing graph
+    (``graph:`` in the file)."""
 
-    dim: int
-    shape: tuple[tuple[float, ...], ...]
-    edges: tuple[tuple[int, int], ...]
+    dim: Literal[2, 3] = 2
+    shape: tuple[Point, ...] = Field(description="desired positions, metres; scale is free")
+    edges: Annotated[tuple[tuple[Int, Int], ...], WithJsonSchema(_GRAPH_SCHEMA)] = Field(
+        validation_alias="graph")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _graph_not_edges(cls, data: Any) -> Any:
+        if isinstance(data, Mapping) and "edges" in data:  # the file says graph:
+            raise _problem("unknown field (allowed: dim, graph, shape)", at="edges")
+        return data
+
+    @field_validator("shape")
+    @classmethod
+    def _shape(cls, shape: tuple[tuple[float, ...], ...], info: ValidationInfo
+               ) -> tuple[tuple[float, ...], ...]:
+        dim = info.data.get("dim", 2)
+        if len(shape) < 2:
+            raise _problem("needs at least 2 agents, got {n}", n=len(shape))
+        for i, p in enumerate(shape):
+            if len(p) != dim:
+                raise _problem("must have {dim} coordinates, got {k}", at=f"[{i}]", dim=dim,
+                               k=len(p))
+            for j in range(i):
+                if math.dist(p, shape[j]) < 1e-6:
+                    raise _problem("duplicates shape[{j}] {p}", at=f"[{i}]", j=j,
+                                   p=str(list(shape[j])))
+        return shape
+
+    @field_validator("edges", mode="before")
+    @classmethod
+    def _complete(cls, graph: Any, info: ValidationInfo) -> Any:
+        n = len(info.data.get("shape", ()))
+        if graph == "complete":
+            return [(i, j) for i in range(n) for j in range(i + 1, n)]
+        if not isinstance(graph, (list, tuple)):
+            raise _problem("must be 'complete' or a list of edges, got {got}", got=repr(graph))
+        for k, e in enumerate(graph):
+            if not isinstance(e, (list, tuple)) or len(e) != 2:
+                raise _problem("must be an edge [i, j], got {got}", at=f"[{k}]", got=repr(e))
+        return graph
+
+    @field_validator("edges")
+    @classmethod
+    def _edges(cls, graph: tuple[tuple[int, int], ...], info: ValidationInfo
+               ) -> tuple[tuple[int, int], ...]:
+        if "shape" not in info.data:
+            return graph  # the shape error is reported
+        n = len(info.data["shape"])
+        edges = set()
+        for k, (i, j) in enumerate(graph):
+            for c, x in enumerate((i, j)):
+                if not 0 <= x <= n - 1:
+                    raise _problem("must be in 0..{hi}, got {x}", at=f"[{k}][{c}]", hi=n - 1, x=x)
+            if i == j:
+                raise _problem("self-loop on agent {i}", at=f"[{k}]", i=i)
+            edges.add((min(i, j), max(i, j)))
+        for i in range(n):
+            if not any(i in e for e in edges):
+                raise _problem("agent {i} has no neighbour", i=i)
+        return tuple(sorted(edges))
 
     @property
     def n(self) -> int:
@@ -106,36 +250,42 @@ class FormationConfig:
         return tuple(sorted(out))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, config=_STRICT)
 class FlightConfig:
     """Flight limits shared by every vehicle."""
 
-    altitude_m: float = 20.0
-    max_speed_mps: float = 1.0
-    safety_radius_m: float = 1.5
-    body_radius_m: float = 0.25
-    control_rate_hz: float = 10.0
-    takeoff_timeout_s: float = 60.0
-    mission_timeout_s: float = 300.0
-    converge_error: float = 0.05  # similarity-aligned error / formation size
-    converge_hold_s: float = 3.0
-    estimate_max_age_s: float = 3.0  # older neighbour estimates are not used
-    no_estimate_hover_s: float = 5.0  # no estimate of any neighbour for this long -> hover
-    ground_lost_land_s: float = 30.0  # ground station silent this long -> land
-    gridlock: bool = False  # agents resolve gridlock by agreed slot swaps (agent.control.gridlock)
+    altitude_m: float = num(20.0, 1, 500)
+    max_speed_mps: float = num(1.0, 0, 20, open_lo=True)
+    safety_radius_m: float = num(1.5, 0, 100, open_lo=True)
+    body_radius_m: float = num(0.25, 0, 10, open_lo=True)
+    control_rate_hz: float = num(10.0, 1, 100)
+    takeoff_timeout_s: float = num(60.0, 1, 3600)
+    mission_timeout_s: float = num(300.0, 1, 36000)
+    converge_error: float = num(0.05, 0, 1, open_lo=True)
+    """similarity-aligned formation error / formation size that counts as converged"""
+    converge_hold_s: float = num(3.0, 0, 600)
+    estimate_max_age_s: float = num(3.0, 0, 60, open_lo=True)
+    """older neighbour estimates are not used"""
+    no_estimate_hover_s: float = num(5.0, 0, 600, open_lo=True)
+    """no estimate of any neighbour for this long -> hover"""
+    ground_lost_land_s: float = num(30.0, 0, 3600, open_lo=True)
+    """ground station silent this long -> land"""
+    gridlock: Bool = False
+    """agents resolve gridlock by agreed slot swaps (agent.control.gridlock)"""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, config=_STRICT)
 class CameraConfig:
     """One onboard camera. ``mount``: down | forward | pitch (forward pitched down by
     ``pitch_deg``). Pinhole with square pixels; fx from the horizontal FOV."""
 
-    mount: str = "down"
-    width: int = 320
-    height: int = 240
-    hfov_deg: float = 90.0
-    rate_hz: float = 2.0
-    pitch_deg: float = 0.0  # downward pitch for mount=pitch (0 = forward, 90 = down)
+    mount: Literal["down", "forward", "pitch"] = "down"
+    width: Int = integer(320, 16, 4096)
+    height: Int = integer(240, 16, 4096)
+    hfov_deg: float = num(90.0, 10, 170)
+    rate_hz: float = num(2.0, 0, 60, open_lo=True)
+    pitch_deg: float = num(0.0, -10, 90)
+    """downward pitch for mount=pitch (0 = forward, 90 = down)"""
 
     def intrinsics(self) -> np.ndarray:
         """3x3 float64 intrinsics K (OpenCV camera frame: x right, y down, z forward)."""
@@ -150,57 +300,158 @@ class CameraConfig:
         return {"down": 90.0, "forward": 0.0}.get(self.mount, self.pitch_deg)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, config=_STRICT)
 class VehicleConfig:
-    """One vehicle: id (0-based, sysid = id + 1), MAVLink URL, cameras."""
+    """One vehicle: id (0-based, sysid = id + 1; default: its place in the list), MAVLink
+    URL (default ``udpin://0.0.0.0:<sim.mavlink_port_base + id>``), camera."""
 
-    id: int
-    mavlink: str
-    camera: CameraConfig
+    id: Int = Field(ge=0)
+    mavlink: Str = Field(description="e.g. udpin://0.0.0.0:14540 or serial:///dev/ttyACM0:921600")
+    camera: CameraConfig = Field(default_factory=CameraConfig)
+
+    @field_validator("mavlink")
+    @classmethod
+    def _url(cls, url: str) -> str:
+        if not url.startswith(URL_SCHEMES):
+            raise _problem("unsupported MAVLink URL {got}", got=repr(url))
+        return url
 
 
-@dataclass(frozen=True)
+def _spawn(value: Any) -> Any:
+    if isinstance(value, str) and value not in ("line", "random"):
+        raise _problem("must be one of line, random, got {got}", got=repr(value))
+    return value
+
+
+@dataclass(frozen=True, config=_STRICT)
 class SimConfig:
     """Simulator-only settings (ignored on hardware)."""
 
-    world_seed: int = 1
-    spawn: str | tuple[tuple[float, float], ...] = "line"
-    spawn_spacing_m: float = 4.0
-    speed_factor: float = 1.0
-    physics_hz: float = 200.0
-    mavlink_port_base: int = 14540
-    render_backend: str = "auto"  # auto | gl | cv
-    wind_mps: tuple[float, float] = (0.0, 0.0)
-    gust_mps: float = 0.0
-    position_drift_mps: float = 0.0  # reported horizontal position drifts (proof of no use)
-    position_offset_m: tuple[float, float] = (0.0, 0.0)
-    faults: tuple[Mapping[str, Any], ...] = ()
-    attitude_noise_deg: float = 0.2  # IMU roll/pitch/yaw noise (1 sigma)
-    heading_bias_deg: float = 2.0  # per-vehicle constant IMU yaw error (1 sigma)
-    velocity_noise_mps: float = 0.02
-    range_noise_m: float = 0.02  # rangefinder noise
-    baro_noise_m: float = 0.1  # barometric altitude noise
-    truth_rate_hz: float = 20.0  # ground-truth record rate
+    world_seed: Int = integer(1, 0)
+    spawn: Annotated[Literal["line", "random"] | tuple[Pair, ...],
+                     BeforeValidator(_spawn)] = "line"
+    """line | random | explicit [[x, y], ...] ENU metres on the ground, one per vehicle"""
+    spawn_spacing_m: float = num(4.0, 0, 1000, open_lo=True)
+    speed_factor: float = num(1.0, 0, 100, open_lo=True)
+    physics_hz: float = num(200.0, 50, 5000)
+    mavlink_port_base: Int = integer(14540, 1024, 65000)
+    render_backend: Literal["auto", "gl", "cv"] = "auto"
+    wind_mps: Pair = (0.0, 0.0)
+    gust_mps: float = num(0.0, 0, 50)
+    position_drift_mps: float = num(0.0, 0, 50)
+    """reported horizontal position drifts (proof of no use)"""
+    position_offset_m: Pair = (0.0, 0.0)
+    faults: tuple[dict[str, Any], ...] = ()
+    """e.g. [{at_s: 40, kind: kill, vehicle: 1}] (checked by the simulator)"""
+    attitude_noise_deg: float = num(0.2, 0, 30)
+    """IMU roll/pitch/yaw noise (1 sigma)"""
+    heading_bias_deg: float = num(2.0, 0, 180)
+    """per-vehicle constant IMU yaw error (1 sigma)"""
+    velocity_noise_mps: float = num(0.02, 0, 10)
+    range_noise_m: float = num(0.02, 0, 10)
+    baro_noise_m: float = num(0.1, 0, 100)
+    truth_rate_hz: float = num(20.0, 0, 1000, open_lo=True)
+    """ground-truth record rate"""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, config=_STRICT)
+class SecurityConfig:
+    """Link security: ``keys`` is the folder made by ``swarmsight keys`` (relative to the
+    mission file), ``insecure`` runs without it, ``command_window_s`` is how old a ground
+    command may be and still be obeyed."""
+
+    keys: Str | None = None
+    insecure: Bool = False
+    command_window_s: float = num(5.0, 0, 600, open_lo=True)
+
+
+def _chunk(value: str) -> str:
+    bad = set(value) & set("/*$?#@ -.")
+    if bad:
+        raise _problem("must be one Zenoh key chunk without {bad}", bad=repr("".join(sorted(bad))))
+    return value
+
+
+@dataclass(frozen=True, kw_only=True, config=_STRICT)
 class Mission:
     """A validated mission. ``source`` is the file it came from (or None)."""
 
-    name: str
-    fleet: str
-    network: NetworkConfig
-    link: LinkConfig
+    fileversion: Int = FILEVERSION
+    name: Str
+    fleet: Str = Field(default="demo", description="Zenoh key chunk: swarmsight/<fleet>/@v1/...",
+                       json_schema_extra={"pattern": "^[^/*$?#@ .-]+$"})
+    network: NetworkConfig = Field(default_factory=NetworkConfig)
+    link: LinkConfig = Field(default_factory=LinkConfig)
     formation: FormationConfig
-    flight: FlightConfig
+    flight: FlightConfig = Field(default_factory=FlightConfig)
     vehicles: tuple[VehicleConfig, ...]
-    sim: SimConfig = field(default_factory=SimConfig)
-    fileversion: int = FILEVERSION
-    source: str | None = None
+    sim: SimConfig = Field(default_factory=SimConfig)
+    security: SecurityConfig = Field(default_factory=SecurityConfig)
+    source: Annotated[str | None, WithJsonSchema({})] = None
+
+    @model_validator(mode="before")
+    @classmethod
+    def _vehicle_defaults(cls, data: Any) -> Any:
+        """File form: a vehicle's id defaults to its place, its URL to the sim port."""
+        if isinstance(data, ArgsKwargs) or not isinstance(data, Mapping):
+            return data
+        vehicles = data.get("vehicles")
+        if not isinstance(vehicles, list):
+            return data
+        sim = data.get("sim")
+        base = sim.get("mavlink_port_base", 14540) if isinstance(sim, Mapping) else 14540
+        filled = []
+        for k, v in enumerate(vehicles):
+            if isinstance(v, Mapping):
+                vid = v.get("id", k)
+                v = {"id": vid, **v}
+                if "mavlink" not in v and isinstance(vid, int) and isinstance(base, int):
+                    v["mavlink"] = f"udpin://0.0.0.0:{base + vid}"
+            filled.append(v)
+        return {**data, "vehicles": filled}
+
+    @field_validator("fileversion")
+    @classmethod
+    def _version(cls, version: int) -> int:
+        if version != FILEVERSION:
+            raise _problem("unsupported version {v} (reads {r})", v=version, r=FILEVERSION)
+        return version
+
+    @field_validator("fleet")
+    @classmethod
+    def _fleet(cls, fleet: str) -> str:
+        return _chunk(fleet)
+
+    @model_validator(mode="after")
+    def _cross_checks(self) -> Mission:
+        n = self.formation.n
+        if len(self.vehicles) != n:
+            raise _problem("has {k} vehicles but formation.shape has {n} points",
+                           at="vehicles", k=len(self.vehicles), n=n)
+        for k, v in enumerate(self.vehicles):
+            if v.id != k:
+                raise _problem("vehicles must be listed in id order 0..{hi}, got {vid}",
+                               at=f"vehicles[{k}].id", hi=n - 1, vid=v.id)
+        if isinstance(self.sim.spawn, tuple) and len(self.sim.spawn) != n:
+            raise _problem("has {k} points for {n} vehicles", at="sim.spawn",
+                           k=len(self.sim.spawn), n=n)
+        if self.flight.safety_radius_m <= 2 * self.flight.body_radius_m:
+            raise _problem("must exceed twice flight.body_radius_m", at="flight.safety_radius_m")
+        return self
 
     @property
     def n(self) -> int:
         return len(self.vehicles)
+
+    @property
+    def keys_dir(self) -> Path | None:
+        """``security.keys`` resolved against the mission file's folder (None if unset)."""
+        if self.security.keys is None:
+            return None
+        p = Path(self.security.keys).expanduser()
+        if not p.is_absolute() and self.source is not None:
+            p = Path(self.source).resolve().parent / p
+        return p
 
     def vehicle(self, vehicle_id: int) -> VehicleConfig:
         for v in self.vehicles:
@@ -209,8 +460,9 @@ class Mission:
         raise MissionError(f"vehicles: no vehicle with id {vehicle_id}")
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain-data form (JSON/YAML-serialisable) that :func:`parse_mission` accepts."""
-        d = asdict(self)
+        """Plain-data form (JSON/YAML-serialisable) that :func:`parse_mission` accepts;
+        ``security.keys`` is made absolute so a copy of the file elsewhere still finds it."""
+        d = dataclasses.asdict(self)
         d.pop("source", None)
         form = d["formation"]
         form["graph"] = [list(e) for e in form.pop("edges")]
@@ -222,6 +474,8 @@ class Mission:
         sim["position_offset_m"] = list(sim["position_offset_m"])
         sim["faults"] = [dict(f) for f in sim["faults"]]
         d["network"]["connect"] = list(d["network"]["connect"])
+        keys = self.keys_dir
+        d["security"]["keys"] = None if keys is None else str(keys)
         return d
 
     def digest(self) -> str:
@@ -236,271 +490,101 @@ class Mission:
 
 # --------------------------------------------------------------------------- validation
 
-
-def _fail(path: str, msg: str) -> MissionError:
-    return MissionError(f"{path}: {msg}" if path else msg)
+_ADAPTER: TypeAdapter[Mission] = TypeAdapter(Mission)
 
 
-def _mapping(value: Any, path: str) -> Mapping[str, Any]:
-    if not isinstance(value, Mapping):
-        raise _fail(path, f"must be a mapping, got {type(value).__name__}")
-    for k in value:
-        if not isinstance(k, str):
-            raise _fail(path, f"keys must be strings, got {k!r}")
-    return value
+def mission_json_schema() -> dict[str, Any]:
+    """The JSON Schema (draft 2020-12) of a mission file, for editors and validators."""
+    schema = _ADAPTER.json_schema(by_alias=True)
+    schema["properties"].pop("source", None)
+    schema["properties"]["fileversion"]["const"] = FILEVERSION
+    schema["$defs"]["VehicleConfig"].pop("required", None)  # id, URL: defaults by position
+    return {"$schema": "https://json-schema.org/draft/2020-12/schema", "$id": SCHEMA_ID,
+            **schema, "title": "swarmsight mission file"}
 
 
-def _no_unknown(m: Mapping[str, Any], allowed: Sequence[str], path: str) -> None:
-    unknown = sorted(set(m) - set(allowed))
-    if unknown:
-        where = f"{path}." if path else ""
-        raise MissionError(
-            f"{where}{unknown[0]}: unknown field (allowed: {', '.join(sorted(allowed))})"
-        )
+def _path(loc: tuple[int | str, ...]) -> str:
+    out = ""
+    for part in loc:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out
 
 
-def _number(value: Any, path: str, lo: float | None = None, hi: float | None = None,
-            *, open_lo: bool = False, integer: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise _fail(path, f"must be a number, got {value!r}")
-    if integer and not float(value).is_integer():
-        raise _fail(path, f"must be an integer, got {value!r}")
-    x = float(value)
-    if not math.isfinite(x):
-        raise _fail(path, f"must be finite, got {value!r}")
-    if lo is not None and (x < lo or (open_lo and x <= lo)):
-        raise _fail(path, f"must be {'>' if open_lo else '>='} {lo:g}, got {value!r}")
-    if hi is not None and x > hi:
-        raise _fail(path, f"must be <= {hi:g}, got {value!r}")
-    return x
+def _allowed(loc: tuple[int | str, ...]) -> list[str]:
+    """Field names of the mapping at ``loc`` (walked through the JSON Schema)."""
+    schema = mission_json_schema()
+    node: dict[str, Any] = schema
+    for part in loc:
+        if "$ref" in node:
+            node = schema["$defs"][node["$ref"].rsplit("/", 1)[1]]
+        node = node.get("items", {}) if isinstance(part, int) else \
+            node.get("properties", {}).get(part, {})
+    if "$ref" in node:
+        node = schema["$defs"][node["$ref"].rsplit("/", 1)[1]]
+    return sorted(node.get("properties", {}))
 
 
-def _int(value: Any, path: str, lo: int | None = None, hi: int | None = None) -> int:
-    return int(_number(value, path, lo, hi, integer=True))
+_TYPE_MESSAGES = {
+    "float_type": "must be a number", "int_type": "must be an integer",
+    "finite_number": "must be finite", "bool_type": "must be true or false",
+    "string_type": "must be a non-empty string", "dict_type": "must be a mapping",
+    "dataclass_type": "must be a mapping", "tuple_type": "must be a list",
+    "list_type": "must be a list", "int_from_float": "must be an integer",
+}
 
 
-def _str(value: Any, path: str, choices: Sequence[str] | None = None) -> str:
-    if not isinstance(value, str) or not value:
-        raise _fail(path, f"must be a non-empty string, got {value!r}")
-    if choices is not None and value not in choices:
-        raise _fail(path, f"must be one of {', '.join(choices)}, got {value!r}")
-    return value
-
-
-def _bool(value: Any, path: str) -> bool:
-    if not isinstance(value, bool):
-        raise _fail(path, f"must be true or false, got {value!r}")
-    return value
-
-
-def _key_chunk(value: Any, path: str) -> str:
-    s = _str(value, path)
-    bad = set(s) & set("/*$?#@ -.")
-    if bad:
-        raise _fail(path, f"must be one Zenoh key chunk without {''.join(sorted(bad))!r}")
-    return s
-
-
-def _fill(cls: type, m: Mapping[str, Any], path: str, checks: Mapping[str, Any]) -> Any:
-    """Build dataclass ``cls`` from ``m``: every key must have a check; missing -> default."""
-    _no_unknown(m, list(checks), path)
-    kwargs = {k: checks[k](m[k], f"{path}.{k}" if path else k) for k in m}
-    return cls(**kwargs)
-
-
-def _point_list(value: Any, path: str, dim: int | None = None) -> tuple[tuple[float, ...], ...]:
-    if not isinstance(value, Sequence) or isinstance(value, str) or len(value) == 0:
-        raise _fail(path, "must be a non-empty list of points")
-    pts = []
-    for i, p in enumerate(value):
-        if not isinstance(p, Sequence) or isinstance(p, str):
-            raise _fail(f"{path}[{i}]", f"must be a list of coordinates, got {p!r}")
-        if dim is not None and len(p) != dim:
-            raise _fail(f"{path}[{i}]", f"must have {dim} coordinates, got {len(p)}")
-        pts.append(tuple(_number(c, f"{path}[{i}][{k}]") for k, c in enumerate(p)))
-    return tuple(pts)
-
-
-def _pair(value: Any, path: str) -> tuple[float, float]:
-    pts = _point_list([value], path, 2)
-    return (pts[0][0], pts[0][1])
-
-
-def _parse_formation(value: Any, path: str) -> FormationConfig:
-    m = _mapping(value, path)
-    _no_unknown(m, ["dim", "shape", "graph"], path)
-    for req in ("shape", "graph"):
-        if req not in m:
-            raise _fail(f"{path}.{req}", "is required")
-    dim = _int(m.get("dim", 2), f"{path}.dim", 2, 3)
-    if dim not in (2, 3):
-        raise _fail(f"{path}.dim", f"must be 2 or 3, got {dim}")
-    shape = _point_list(m["shape"], f"{path}.shape", dim)
-    n = len(shape)
-    if n < 2:
-        raise _fail(f"{path}.shape", f"needs at least 2 agents, got {n}")
-    for i in range(n):
-        for j in range(i):
-            if math.dist(shape[i], shape[j]) < 1e-6:
-                raise _fail(f"{path}.shape[{i}]", f"duplicates shape[{j}] {list(shape[j])}")
-    graph = m["graph"]
-    edges: set[tuple[int, int]] = set()
-    if graph == "complete":
-        edges = {(i, j) for i in range(n) for j in range(i + 1, n)}
-    elif isinstance(graph, Sequence) and not isinstance(graph, str):
-        for k, e in enumerate(graph):
-            ep = f"{path}.graph[{k}]"
-            if not isinstance(e, Sequence) or isinstance(e, str) or len(e) != 2:
-                raise _fail(ep, f"must be an edge [i, j], got {e!r}")
-            i, j = _int(e[0], f"{ep}[0]", 0, n - 1), _int(e[1], f"{ep}[1]", 0, n - 1)
-            if i == j:
-                raise _fail(ep, f"self-loop on agent {i}")
-            edges.add((min(i, j), max(i, j)))
+def _message(err: Mapping[str, Any]) -> str:
+    """One pydantic error as ``dotted.path: what is wrong, got VALUE``."""
+    loc, kind, ctx = tuple(err["loc"]), err["type"], err.get("ctx") or {}
+    got = err.get("input")
+    path = _path(loc)
+    if kind == "mission":
+        at = str(ctx.get("at", ""))
+        path = path + at if at.startswith("[") or not path or not at else f"{path}.{at}"
+        if not loc and at:
+            path = at
+        return f"{path}: {err['msg']}" if path else str(err["msg"])
+    if kind in ("extra_forbidden", "unexpected_keyword_argument"):
+        text = f"unknown field (allowed: {', '.join(_allowed(loc[:-1]))})"
+    elif kind == "missing":
+        text = "is missing (the list is too short)" if isinstance(loc[-1], int) else "is required"
+    elif kind in _TYPE_MESSAGES:
+        shown = type(got).__name__ if kind in ("dict_type", "dataclass_type") else repr(got)
+        text = f"{_TYPE_MESSAGES[kind]}, got {shown}"
+    elif kind in ("greater_than_equal", "less_than_equal", "greater_than", "less_than"):
+        op = {"greater_than_equal": ">=", "less_than_equal": "<=", "greater_than": ">",
+              "less_than": "<"}[kind]
+        bound = next(iter(ctx.values()))
+        text = f"must be {op} {bound:g}, got {got!r}"
+    elif kind == "literal_error":
+        text = f"must be one of {ctx['expected']}, got {got!r}"
+    elif kind in ("too_long", "too_short"):
+        text = f"must have {ctx.get('max_length', ctx.get('min_length'))} items, got " \
+               f"{ctx.get('actual_length')}"
     else:
-        raise _fail(f"{path}.graph", f"must be 'complete' or a list of edges, got {graph!r}")
-    for i in range(n):
-        if not any(i in e for e in edges):
-            raise _fail(f"{path}.graph", f"agent {i} has no neighbour")
-    return FormationConfig(dim=dim, shape=shape, edges=tuple(sorted(edges)))
-
-
-def _parse_camera(value: Any, path: str) -> CameraConfig:
-    m = _mapping(value, path)
-    cam = _fill(CameraConfig, m, path, {
-        "mount": lambda v, p: _str(v, p, ("down", "forward", "pitch")),
-        "width": lambda v, p: _int(v, p, 16, 4096),
-        "height": lambda v, p: _int(v, p, 16, 4096),
-        "hfov_deg": lambda v, p: _number(v, p, 10, 170),
-        "rate_hz": lambda v, p: _number(v, p, 0, 60, open_lo=True),
-        "pitch_deg": lambda v, p: _number(v, p, -10, 90),
-    })
-    return cam
-
-
-def _parse_vehicles(value: Any, path: str, n: int, port_base: int) -> tuple[VehicleConfig, ...]:
-    if not isinstance(value, Sequence) or isinstance(value, str):
-        raise _fail(path, "must be a list of vehicles")
-    if len(value) != n:
-        raise _fail(path, f"has {len(value)} vehicles but formation.shape has {n} points")
-    out = []
-    for k, v in enumerate(value):
-        vp = f"{path}[{k}]"
-        m = _mapping(v, vp)
-        _no_unknown(m, ["id", "mavlink", "camera"], vp)
-        vid = _int(m.get("id", k), f"{vp}.id", 0, n - 1)
-        if vid != k:
-            raise _fail(f"{vp}.id", f"vehicles must be listed in id order 0..{n - 1}, got {vid}")
-        url = _str(m.get("mavlink", f"udpin://0.0.0.0:{port_base + vid}"), f"{vp}.mavlink")
-        if not url.startswith(("udpin://", "udpout://", "tcpin://", "tcpout://", "serial://")):
-            raise _fail(f"{vp}.mavlink", f"unsupported MAVLink URL {url!r}")
-        cam = _parse_camera(m.get("camera", {}), f"{vp}.camera")
-        out.append(VehicleConfig(id=vid, mavlink=url, camera=cam))
-    return tuple(out)
-
-
-def _parse_faults(value: Any, path: str) -> tuple[Mapping[str, Any], ...]:
-    if not isinstance(value, Sequence) or isinstance(value, str):
-        raise _fail(path, "must be a list of fault mappings")
-    return tuple(dict(_mapping(f, f"{path}[{k}]")) for k, f in enumerate(value))
-
-
-def _parse_spawn(value: Any, path: str) -> str | tuple[tuple[float, float], ...]:
-    if isinstance(value, str):
-        return _str(value, path, ("line", "random"))
-    return tuple((p[0], p[1]) for p in _point_list(value, path, 2))
+        text = str(err["msg"])
+    return f"{path}: {text}" if path else text
 
 
 def parse_mission(doc: Any, source: str | None = None) -> Mission:
     """Validate a parsed mission document and return a :class:`Mission`.
 
-    Raises :class:`MissionError` naming the first bad field.
+    Raises :class:`MissionError` naming the first bad field (further problems follow).
     """
-    m = _mapping(doc, "")
-    top = ["fileversion", "name", "fleet", "network", "link", "formation", "flight",
-           "vehicles", "sim"]
-    _no_unknown(m, top, "")
-    for req in ("name", "formation", "vehicles"):
-        if req not in m:
-            raise _fail(req, "is required")
-    version = _int(m.get("fileversion", FILEVERSION), "fileversion")
-    if version != FILEVERSION:
-        raise _fail("fileversion", f"unsupported version {version} (reads {FILEVERSION})")
-    name = _str(m["name"], "name")
-    fleet = _key_chunk(m.get("fleet", "demo"), "fleet")
-
-    net = _fill(NetworkConfig, _mapping(m.get("network", {}), "network"), "network", {
-        "mode": lambda v, p: _str(v, p, ("peer", "client", "router")),
-        "multicast_scouting": _bool,
-        "listen_base": _endpoint_with_port,
-        "connect": lambda v, p: tuple(_str(e, f"{p}[{i}]") for i, e in enumerate(_list(v, p))),
-        "ground_port_offset": lambda v, p: _int(v, p, 0, 10000),
-        "profiler_port_offset": lambda v, p: _int(v, p, 0, 10000),
-        "sim_port_offset": lambda v, p: _int(v, p, 0, 10000),
-    })
-    link = _fill(LinkConfig, _mapping(m.get("link", {}), "link"), "link", {
-        "budget_bytes_per_s": lambda v, p: _int(v, p, 200, 10_000_000),
-    })
-    formation = _parse_formation(m["formation"], "formation")
-    flight = _fill(FlightConfig, _mapping(m.get("flight", {}), "flight"), "flight", {
-        "altitude_m": lambda v, p: _number(v, p, 1, 500),
-        "max_speed_mps": lambda v, p: _number(v, p, 0, 20, open_lo=True),
-        "safety_radius_m": lambda v, p: _number(v, p, 0, 100, open_lo=True),
-        "body_radius_m": lambda v, p: _number(v, p, 0, 10, open_lo=True),
-        "control_rate_hz": lambda v, p: _number(v, p, 1, 100),
-        "takeoff_timeout_s": lambda v, p: _number(v, p, 1, 3600),
-        "mission_timeout_s": lambda v, p: _number(v, p, 1, 36000),
-        "converge_error": lambda v, p: _number(v, p, 0, 1, open_lo=True),
-        "converge_hold_s": lambda v, p: _number(v, p, 0, 600),
-        "estimate_max_age_s": lambda v, p: _number(v, p, 0, 60, open_lo=True),
-        "no_estimate_hover_s": lambda v, p: _number(v, p, 0, 600, open_lo=True),
-        "ground_lost_land_s": lambda v, p: _number(v, p, 0, 3600, open_lo=True),
-        "gridlock": _bool,
-    })
-    sim = _fill(SimConfig, _mapping(m.get("sim", {}), "sim"), "sim", {
-        "world_seed": lambda v, p: _int(v, p, 0),
-        "spawn": _parse_spawn,
-        "spawn_spacing_m": lambda v, p: _number(v, p, 0, 1000, open_lo=True),
-        "speed_factor": lambda v, p: _number(v, p, 0, 100, open_lo=True),
-        "physics_hz": lambda v, p: _number(v, p, 50, 5000),
-        "mavlink_port_base": lambda v, p: _int(v, p, 1024, 65000),
-        "render_backend": lambda v, p: _str(v, p, ("auto", "gl", "cv")),
-        "wind_mps": _pair,
-        "gust_mps": lambda v, p: _number(v, p, 0, 50),
-        "position_drift_mps": lambda v, p: _number(v, p, 0, 50),
-        "position_offset_m": _pair,
-        "faults": _parse_faults,
-        "attitude_noise_deg": lambda v, p: _number(v, p, 0, 30),
-        "heading_bias_deg": lambda v, p: _number(v, p, 0, 180),
-        "velocity_noise_mps": lambda v, p: _number(v, p, 0, 10),
-        "range_noise_m": lambda v, p: _number(v, p, 0, 10),
-        "baro_noise_m": lambda v, p: _number(v, p, 0, 100),
-        "truth_rate_hz": lambda v, p: _number(v, p, 0, 1000, open_lo=True),
-    })
-    vehicles = _parse_vehicles(m["vehicles"], "vehicles", formation.n, sim.mavlink_port_base)
-    if isinstance(sim.spawn, tuple) and len(sim.spawn) != formation.n:
-        raise _fail("sim.spawn", f"has {len(sim.spawn)} points for {formation.n} vehicles")
-    if flight.safety_radius_m <= 2 * flight.body_radius_m:
-        raise _fail("flight.safety_radius_m", "must exceed twice flight.body_radius_m")
-    return Mission(name=name, fleet=fleet, network=net, link=link, formation=formation,
-                   flight=flight, vehicles=vehicles, sim=sim, fileversion=version,
-                   source=source)
-
-
-def _list(value: Any, path: str) -> Sequence[Any]:
-    if not isinstance(value, Sequence) or isinstance(value, str):
-        raise _fail(path, f"must be a list, got {value!r}")
-    return value
-
-
-def _endpoint_with_port(value: Any, path: str) -> str:
-    s = _str(value, path)
+    if isinstance(doc, Mapping):
+        bad = [k for k in doc if not isinstance(k, str)]
+        if bad:
+            raise MissionError(f"keys must be strings, got {bad[0]!r}")
+        if "source" in doc:
+            raise MissionError(f"source: unknown field (allowed: {', '.join(_allowed(()))})")
+        doc = {**doc, "source": source}
     try:
-        proto_host, port = s.rsplit(":", 1)
-        if "/" not in proto_host or not 1 <= int(port) <= 65535:
-            raise ValueError
-    except ValueError:
-        raise _fail(path, f"must look like tcp/127.0.0.1:7450, got {s!r}") from None
-    return s
+        return _ADAPTER.validate_python(doc)
+    except ValidationError as exc:
+        problems = [_message(e) for e in exc.errors(include_url=False)]
+        more = f" (and {len(problems) - 1} more: {'; '.join(problems[1:4])})" \
+            if len(problems) > 1 else ""
+        raise MissionError(problems[0] + more) from None
 
 
 def resolve_mission_path(name_or_path: str | Path) -> Path:

@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=mission.schema.json
 # The seed paper's second run: 9 UAVs start on a line, ascend 40 m, forward cameras only,
 # and form a 3x3 square grid. Sensing graph: the lattice plus one diagonal per cell.
 fileversion: 1

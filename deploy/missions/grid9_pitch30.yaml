@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=mission.schema.json
 # grid9 with the forward cameras pitched 30 deg down (issue 5: per-pair relative position
 # error 3.2 % instead of 5.45 % at the same bytes). Otherwise identical to grid9.yaml.
 fileversion: 1

@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=mission.schema.json
 # grid9 with gridlock resolution on (agent.control.gridlock slot swaps) and a start that
 # needs it: the vehicles spawn on a 4 m grid, but 0 -> 1 -> 2 -> 0 of the bottom row are
 # rotated and 6 <-> 7 exchanged, so reaching the drawn slots means crossing paths.

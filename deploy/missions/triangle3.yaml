@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=mission.schema.json
 # The seed paper's first run: 3 UAVs start on a line on the ground, ascend 20 m,
 # downward cameras only, and form an equilateral triangle.
 fileversion: 1

@@ -4,18 +4,24 @@ frame conventions (camera mounts, angle wrap) and the formation-error metric."""
 from __future__ import annotations
 
 import copy
+import json
 import math
+from dataclasses import replace
+from pathlib import Path
 
+import jsonschema
 import numpy as np
 import pytest
 import yaml
 
 from deploy.cli import main as cli_main
+from deploy.mission import SCHEMA_FILE, SCHEMA_MODELINE, schema_text
 from protocol.formation import formation_error
 from protocol.geometry import LEVEL_TO_SHAPE, euler_to_rotation, mount_rotation, rot2, wrap_pi
 from protocol.keys import FleetKeys
 from protocol.mission import (
     EXIT_BAD_MISSION,
+    MISSIONS_DIR,
     MissionError,
     load_mission,
     load_mission_or_report,
@@ -59,6 +65,145 @@ def test_bad_mission_names_field(mutate, needle: str) -> None:
     with pytest.raises(MissionError, match=None) as info:
         parse_mission(d)
     assert needle in str(info.value)
+
+
+def test_every_problem_is_listed_after_the_first() -> None:
+    d = copy.deepcopy(_doc())
+    d["flight"]["altitude_m"] = -1
+    d["vehicles"][2]["camera"]["mount"] = "up"
+    with pytest.raises(MissionError) as info:
+        parse_mission(d)
+    msg = str(info.value)
+    assert msg.startswith("flight.altitude_m: must be >= 1, got -1")
+    assert "vehicles[2].camera.mount: must be one of 'down', 'forward' or 'pitch', got 'up'" \
+        in msg
+
+
+@pytest.mark.parametrize(
+    ("mutate", "message"),
+    [
+        (lambda d: d["vehicles"][0]["camera"].update(width="320"),
+         "vehicles[0].camera.width: must be a number, got '320'"),
+        (lambda d: d["vehicles"][0]["camera"].update(width=True),
+         "vehicles[0].camera.width: must be a number, got True"),
+        (lambda d: d["vehicles"][0]["camera"].update(width=320.5),
+         "vehicles[0].camera.width: must be an integer, got 320.5"),
+        (lambda d: d["network"].update(multicast_scouting="yes"),
+         "network.multicast_scouting: must be true or false, got 'yes'"),
+        (lambda d: d["formation"].update(edges=[[0, 1]]),
+         "formation.edges: unknown field (allowed: dim, graph, shape)"),
+        (lambda d: d["formation"].update(graph=[[0, 0], [1, 2]]),
+         "formation.graph[0]: self-loop on agent 0"),
+        (lambda d: d["vehicles"][0].update(mavlink="http://x"),
+         "vehicles[0].mavlink: unsupported MAVLink URL 'http://x'"),
+        (lambda d: d["vehicles"][1].update(id=2),
+         "vehicles[1].id: vehicles must be listed in id order 0..2, got 2"),
+        (lambda d: d.pop("name"), "name: is required"),
+        (lambda d: d.update(source="x.yaml"), "source: unknown field (allowed: fileversion, "),
+        (lambda d: d["flight"].update(safety_radius_m=0.4),
+         "flight.safety_radius_m: must exceed twice flight.body_radius_m"),
+        (lambda d: d.update(security={"insecure": 1}),
+         "security.insecure: must be true or false, got 1"),
+        (lambda d: d.update(security={"command_window_s": 0}),
+         "security.command_window_s: must be > 0, got 0"),
+        (lambda d: d.update(security={"key": "k"}),
+         "security.key: unknown field (allowed: command_window_s, insecure, keys)"),
+    ],
+)
+def test_bad_mission_messages(mutate, message: str) -> None:
+    d = copy.deepcopy(_doc())
+    mutate(d)
+    with pytest.raises(MissionError) as info:
+        parse_mission(d)
+    assert str(info.value).startswith(message), str(info.value)
+
+
+def test_vehicle_id_and_url_default_from_position_and_port_base() -> None:
+    d = copy.deepcopy(_doc())
+    d["vehicles"] = [{}, {"camera": {"mount": "forward"}}, {"id": 2}]
+    d["sim"]["mavlink_port_base"] = 15000
+    m = parse_mission(d)
+    assert [v.id for v in m.vehicles] == [0, 1, 2]
+    assert [v.mavlink for v in m.vehicles] == [f"udpin://0.0.0.0:{15000 + i}" for i in range(3)]
+    assert m.vehicles[1].camera.mount == "forward" and m.vehicles[0].camera.mount == "down"
+
+
+def test_security_section_optional_and_keys_relative_to_the_file(tmp_path: Path) -> None:
+    m = load_mission("triangle3")
+    assert (m.security.keys, m.security.insecure, m.security.command_window_s) == \
+        (None, False, 5.0)
+    assert m.keys_dir is None
+    d = copy.deepcopy(_doc())
+    d["security"] = {"keys": "fleetkeys", "command_window_s": 2.5}
+    (tmp_path / "sub").mkdir()
+    path = tmp_path / "sub" / "m.yaml"
+    path.write_text(yaml.safe_dump(d))
+    m = load_mission(path)
+    assert m.security.keys == "fleetkeys" and m.security.command_window_s == 2.5
+    assert m.keys_dir == (tmp_path / "sub" / "fleetkeys").resolve()
+    # a copy of the file written elsewhere (the launcher's run folder) still finds the keys
+    copied = parse_mission(yaml.safe_load(yaml.safe_dump(m.to_dict())), source="/else/m.yaml")
+    assert copied.keys_dir == m.keys_dir and copied.security.command_window_s == 2.5
+    assert parse_mission(_doc() | {"security": {"insecure": True}}).security.insecure
+
+
+def test_mission_objects_stay_frozen_dataclasses() -> None:
+    m = load_mission("triangle3")
+    moved = replace(m, sim=replace(m.sim, spawn=((0.0, 0.0), (3.0, 0.0), (6.0, 0.0))))
+    assert moved.sim.spawn[1] == (3.0, 0.0) and moved.formation == m.formation
+    with pytest.raises(AttributeError):
+        m.name = "x"  # type: ignore[misc]
+    assert parse_mission(m.to_dict(), source=m.source) == m
+    assert m.to_dict() == parse_mission(json.loads(json.dumps(m.to_dict()))).to_dict()
+
+
+def _schema_validator() -> jsonschema.Draft202012Validator:
+    schema = json.loads(schema_text())
+    jsonschema.Draft202012Validator.check_schema(schema)
+    return jsonschema.Draft202012Validator(schema)
+
+
+def test_schema_validates_every_bundled_mission_and_is_shipped(capsys) -> None:
+    validator = _schema_validator()
+    bundled = sorted(MISSIONS_DIR.glob("*.yaml"))
+    assert len(bundled) >= 4
+    for path in bundled:
+        text = path.read_text()
+        assert text.splitlines()[0] == SCHEMA_MODELINE, path.name  # editors find the schema
+        errors = [e.message for e in validator.iter_errors(yaml.safe_load(text))]
+        assert errors == [], (path.name, errors)
+        validator.validate(json.loads(json.dumps(load_mission(path).to_dict())))  # normalised
+    assert SCHEMA_FILE.read_text() == schema_text(), "regenerate: swarmsight mission " \
+        "--write-schema deploy/missions/mission.schema.json"
+    assert cli_main(["mission", "--schema"]) == 0
+    assert json.loads(capsys.readouterr().out) == json.loads(schema_text())
+
+
+@pytest.mark.parametrize(
+    "mutate",
+    [
+        lambda d: d["vehicles"][1]["camera"].update(hfov_deg=200),
+        lambda d: d["flight"].update(altitde_m=3),
+        lambda d: d.update(fileversion=7),
+        lambda d: d.update(fleet="a/b"),
+        lambda d: d["network"].update(listen_base="nowhere"),
+        lambda d: d["formation"].update(graph="ring"),
+        lambda d: d["formation"].update(dim=4),
+        lambda d: d["vehicles"][0]["camera"].update(mount="up"),
+        lambda d: d["vehicles"][0]["camera"].update(width="320"),
+        lambda d: d["sim"].update(spawn="circle"),
+        lambda d: d["sim"].update(wind_mps=[1, 2, 3]),
+        lambda d: d.pop("formation"),
+        lambda d: d.update(security={"insecure": "no"}),
+        lambda d: d.update(source="x"),
+    ],
+)
+def test_schema_rejects_bad_missions_the_parser_rejects(mutate) -> None:
+    d = copy.deepcopy(_doc())
+    mutate(d)
+    with pytest.raises(MissionError):
+        parse_mission(d)
+    assert list(_schema_validator().iter_errors(d)), d
 
 
 def test_mission_not_a_mapping() -> None:
