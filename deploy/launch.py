@@ -80,6 +80,9 @@ def effective_mission(opts: LaunchOptions) -> Mission:
         host, port = d["network"]["listen_base"].rsplit(":", 1)
         d["network"]["listen_base"] = f"{host}:{int(port) + off}"
         d["sim"]["mavlink_port_base"] = int(d["sim"]["mavlink_port_base"]) + off
+        if d["sim"]["gcs_mavlink"]:  # the GCS port moves with the others (issue 17)
+            gcs_host, gcs_port = d["sim"]["gcs_mavlink"].rsplit(":", 1)
+            d["sim"]["gcs_mavlink"] = f"{gcs_host}:{int(gcs_port) + off}"
         for v in d["vehicles"]:
             scheme_host, vport = v["mavlink"].rsplit(":", 1)
             if v["mavlink"].startswith(("udpin://", "udpout://", "tcpin://", "tcpout://")):

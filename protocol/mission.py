@@ -335,6 +335,8 @@ class SimConfig:
     speed_factor: float = num(1.0, 0, 100, open_lo=True)
     physics_hz: float = num(200.0, 50, 5000)
     mavlink_port_base: Int = integer(14540, 1024, 65000)
+    gcs_mavlink: Str | None = "udpin://0.0.0.0:14550"
+    """ground-control link of every vehicle, PX4 SITL style (the GCS listens here; null: off)"""
     render_backend: Literal["auto", "gl", "cv"] = "auto"
     wind_mps: Pair = (0.0, 0.0)
     gust_mps: float = num(0.0, 0, 50)
@@ -352,6 +354,15 @@ class SimConfig:
     baro_noise_m: float = num(0.1, 0, 100)
     truth_rate_hz: float = num(20.0, 0, 1000, open_lo=True)
     """ground-truth record rate"""
+
+    @field_validator("gcs_mavlink")
+    @classmethod
+    def _gcs_url(cls, url: str | None) -> str | None:
+        if url is not None and not (url.startswith(("udpin://", "udpout://"))
+                                    and url.rpartition(":")[2].isdigit()):
+            raise _problem("must look like udpin://0.0.0.0:14550 or be null, got {got}",
+                           got=repr(url))
+        return url
 
 
 @dataclass(frozen=True, config=_STRICT)

@@ -38,6 +38,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="renderer backend (default: mission sim.render_backend)")
     ap.add_argument("--duration", type=float, default=None,
                     help="stop after this many simulated seconds")
+    ap.add_argument("--gcs", default=None, metavar="URL",
+                    help="ground-control link of every vehicle, PX4 SITL style: the GCS "
+                         "listens at udpin://HOST:PORT or sends to udpout://HOST:PORT; "
+                         "'none' turns it off (default: mission sim.gcs_mavlink, "
+                         "udpin://0.0.0.0:14550)")
     ap.add_argument("--no-zenoh", action="store_true",
                     help="do not open a Zenoh session (no cameras or clock published)")
     add_zenoh_arguments(ap)
@@ -58,7 +63,9 @@ def main(argv: list[str] | None = None) -> int:
     opts = SimOptions(out_dir=Path(args.out) if args.out else None, speed_factor=args.speed,
                       port_base=args.port_base, render=args.render,
                       render_workers=args.render_workers,
-                      render_backend=args.backend, zenoh=zenoh_settings)
+                      render_backend=args.backend, zenoh=zenoh_settings,
+                      gcs_url=None if args.gcs is None else
+                      ("" if args.gcs.lower() == "none" else args.gcs))
     stop = threading.Event()
 
     def _stop(signum: int, frame: FrameType | None) -> None:
@@ -68,8 +75,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with Simulator(mission, opts) as sim:
             ports = [ep.remote[1] if ep.remote else ep.local_address[1] for ep in sim.endpoints]
+            gcs = sim.gcs.url if sim.gcs is not None else "off"
             print(f"swarmsight sim: {mission.name}, {mission.n} vehicles, MAVLink ports "
-                  f"{ports}, render {sim.render_backend}, speed {sim.speed:g}", flush=True)
+                  f"{ports}, GCS {gcs}, render {sim.render_backend}, speed {sim.speed:g}",
+                  flush=True)
             t0 = time.monotonic()
 
             def status(st: dict[str, Any]) -> None:

@@ -23,6 +23,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from sim_bridge import dynamics as dyn
+from sim_bridge.setpoint import OffboardSetpoint, decode_setpoint
 
 # PX4 custom modes: custom_mode = main << 16 | sub << 24
 MAIN_MANUAL, MAIN_ALTCTL, MAIN_POSCTL, MAIN_AUTO, MAIN_ACRO, MAIN_OFFBOARD = 1, 2, 3, 4, 5, 6
@@ -123,19 +124,6 @@ class Reading:
     on_ground: bool
 
 
-@dataclass
-class OffboardSetpoint:
-    """A decoded setpoint already converted to the vehicle's local NED frame."""
-
-    t: float
-    kind: int  # dyn.POSITION / VELOCITY / ACCELERATION
-    p: np.ndarray
-    v: np.ndarray
-    a: np.ndarray
-    yaw: float | None
-    yaw_rate: float | None
-
-
 class MavlinkEndpoint:
     """A UDP socket carrying one vehicle's MAVLink 2 (file-like ``write`` for pymavlink).
 
@@ -229,6 +217,8 @@ class Px4Vehicle:
         self.sysid = index + 1
         self.ep = endpoint
         self.mav = endpoint.mav
+        self.out = self.mav  # the link replies go out on (a GCS link while handling its input)
+        self.via: str | None = None  # "gcs" while handling a message from a GCS link
         self.origin_ned = np.asarray(origin_ned, float)  # world NED of local origin
         self.params = {k: v for k, (v, _t) in PARAMS.items()}
         self.params["MAV_SYS_ID"] = self.sysid
@@ -285,7 +275,8 @@ class Px4Vehicle:
 
     def _event(self, kind: str, **kw: Any) -> None:
         t = self.last.t if self.last else 0.0
-        self.events.append({"t": round(t, 4), "vehicle": self.index, "event": kind, **kw})
+        via = {"via": self.via} if self.via else {}
+        self.events.append({"t": round(t, 4), "vehicle": self.index, "event": kind, **kw, **via})
 
     def _set_mode(self, mode: tuple[int, int]) -> None:
         if mode != self.mode:
@@ -328,10 +319,21 @@ class Px4Vehicle:
 
     # ------------------------------------------------------------------ inbound
 
-    def handle(self, msg: mavlink.MAVLink_message, t: float) -> None:
-        """Process one received MAVLink message at simulation time ``t``."""
+    def handle(self, msg: mavlink.MAVLink_message, t: float,
+               link: mavlink.MAVLink | None = None) -> None:
+        """Process one received MAVLink message at simulation time ``t``. ``link``: the
+        MAVLink instance of the ground-control link it came in on (None: the offboard
+        link); replies go back on it and the events it causes are marked ``via: gcs``."""
         if not self.alive:
             return
+        if link is not None:
+            self.out, self.via = link, "gcs"
+        try:
+            self._handle(msg, t)
+        finally:
+            self.out, self.via = self.mav, None
+
+    def _handle(self, msg: mavlink.MAVLink_message, t: float) -> None:
         mtype = msg.get_type()
         try:
             if mtype in ("COMMAND_LONG", "COMMAND_INT"):
@@ -342,11 +344,11 @@ class Px4Vehicle:
                 self._on_param(msg)
             elif mtype == "PING":
                 if msg.target_system == 0:
-                    self.mav.ping_send(msg.time_usec, msg.seq, msg.get_srcSystem(),
+                    self.out.ping_send(msg.time_usec, msg.seq, msg.get_srcSystem(),
                                        msg.get_srcComponent())
             elif mtype == "TIMESYNC":
                 if msg.tc1 == 0:
-                    self.mav.timesync_send(int(t * 1e9), msg.ts1)
+                    self.out.timesync_send(int(t * 1e9), msg.ts1)
             elif mtype == "SET_MODE":
                 if msg.target_system == self.sysid:
                     main = (msg.custom_mode >> 16) & 0xFF
@@ -360,7 +362,7 @@ class Px4Vehicle:
         return target_system in (0, self.sysid) and target_component in (0, 1)
 
     def _ack(self, msg: mavlink.MAVLink_message, command: int, result: int) -> None:
-        self.mav.command_ack_send(command, result, 0, 0, msg.get_srcSystem(),
+        self.out.command_ack_send(command, result, 0, 0, msg.get_srcSystem(),
                                   msg.get_srcComponent())
 
     def _on_command(self, msg: mavlink.MAVLink_message, t: float) -> None:
@@ -522,7 +524,7 @@ class Px4Vehicle:
 
     def _send_param(self, name: str, index: int) -> None:
         ptype = PARAMS[name][1]
-        self.mav.param_value_send(name.encode(), _encode_param(self.params[name], ptype),
+        self.out.param_value_send(name.encode(), _encode_param(self.params[name], ptype),
                                   ptype, len(PARAMS), index)
 
     # ------------------------------------------------------------------ mode logic
@@ -606,11 +608,16 @@ class Px4Vehicle:
             self.next_send[mid] = nxt if nxt > t else t + 1.0 / rate
             self._send_once(mid)
 
-    def _send_once(self, mid: int) -> bool:
+    def send_message(self, mid: int, mav: mavlink.MAVLink) -> bool:
+        """Send telemetry message ``mid`` now on ``mav`` (a ground-control link); False
+        for a message this vehicle does not produce."""
+        return self._send_once(mid, mav)
+
+    def _send_once(self, mid: int, out: mavlink.MAVLink | None = None) -> bool:
         r = self.last
         if r is None:
             return False
-        mav = self.mav
+        mav = out or self.out
         tb = int(r.t * 1000) & 0xFFFFFFFF
         tu = int(r.t * 1e6)
         if mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
@@ -654,7 +661,7 @@ class Px4Vehicle:
         elif mid == mavlink.MAVLINK_MSG_ID_HOME_POSITION:
             if not self.home_set:
                 return True
-            self.send_home()
+            self.send_home(mav)
         elif mid == mavlink.MAVLINK_MSG_ID_HIGHRES_IMU:
             mav.highres_imu_send(tu, *r.acc_body, *r.rates, 0.2, 0.0, 0.4,
                                  1013.0, 0.0, r.baro_amsl_m, 25.0, 0x1FFF)
@@ -663,7 +670,7 @@ class Px4Vehicle:
             mav.vfr_hud_send(speed, speed, int(math.degrees(r.yaw) % 360), 50,
                              r.baro_amsl_m, -r.vel[2])
         elif mid == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
-            self.send_autopilot_version()
+            self.send_autopilot_version(mav)
         else:
             return False
         return True
@@ -675,17 +682,17 @@ class Px4Vehicle:
         lon = HOME_LON_DEG + math.degrees(e / (EARTH_R_M * math.cos(math.radians(HOME_LAT_DEG))))
         return int(lat * 1e7), int(lon * 1e7)
 
-    def send_home(self) -> None:
+    def send_home(self, out: mavlink.MAVLink | None = None) -> None:
         """Send HOME_POSITION (reported with the simulated position report error)."""
         h = self.home_local
         if self.last is not None:  # reported like every position: with the report error
             h = h + np.array(self.last.pos) - np.array(self.last.pos_internal)
         lat, lon = self._latlon(h[0], h[1])
         t = self.last.t if self.last else 0.0
-        self.mav.home_position_send(lat, lon, int((self.origin_amsl_m - h[2]) * 1000), *h,
+        (out or self.out).home_position_send(lat, lon, int((self.origin_amsl_m - h[2]) * 1000), *h,
                                     [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, int(t * 1e6))
 
-    def send_autopilot_version(self) -> None:
+    def send_autopilot_version(self, out: mavlink.MAVLink | None = None) -> None:
         """Send AUTOPILOT_VERSION (PX4 v1.14.0 capabilities MAVSDK checks for)."""
         caps = (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
                 | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
@@ -694,81 +701,12 @@ class Px4Vehicle:
                 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
                 | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2)
         sw = (1 << 24) | (14 << 16) | (0 << 8) | 255  # PX4 v1.14.0 official
-        self.mav.autopilot_version_send(caps, sw, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0,
+        (out or self.out).autopilot_version_send(caps, sw, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0,
                                         0x5353_0000 + self.sysid)
 
     def heartbeat_now(self) -> None:
         """Send a HEARTBEAT immediately (after a mode or arming change)."""
         self._send_once(mavlink.MAVLINK_MSG_ID_HEARTBEAT)
-
-
-def decode_setpoint(msg: mavlink.MAVLink_message, t: float, r: Reading | None
-                    ) -> OffboardSetpoint | str:
-    """SET_POSITION_TARGET_LOCAL_NED -> local-NED setpoint, or a reject reason string.
-
-    Frames: LOCAL_NED (absolute, local), LOCAL_OFFSET_NED (relative to the current
-    position), BODY_NED / BODY_FRD / BODY_OFFSET_NED (velocities and offsets rotated by
-    the current heading, as PX4 does). Non-finite used fields, velocities above 100 m/s,
-    accelerations above 50 m/s^2 and positions beyond 100 km are refused.
-    """
-    mask = int(msg.type_mask)
-    frame = int(msg.coordinate_frame)
-    use_p = (mask & 0b111) != 0b111
-    use_v = (mask & 0b111000) != 0b111000
-    use_a = (mask & 0b111000000) != 0b111000000
-    if mask & 512:
-        return "force_setpoint"
-    use_yaw = not mask & 1024
-    use_yaw_rate = not mask & 2048
-    p = np.array([msg.x, msg.y, msg.z], float)
-    v = np.array([msg.vx, msg.vy, msg.vz], float)
-    a = np.array([msg.afx, msg.afy, msg.afz], float)
-    if not (use_p or use_v or use_a):
-        return "empty_setpoint"
-    for used, vec in ((use_p, p), (use_v, v), (use_a, a)):
-        if used and not np.all(np.isfinite(vec)):
-            return "nan"
-    if (use_yaw and not math.isfinite(msg.yaw)) or (use_yaw_rate and
-                                                     not math.isfinite(msg.yaw_rate)):
-        return "nan"
-    if (use_p and np.abs(p).max() > 1e5) or (use_v and np.abs(v).max() > 100.0) or \
-            (use_a and np.abs(a).max() > 50.0) or (use_yaw_rate and abs(msg.yaw_rate) > 20):
-        return "out_of_range"
-    local_frames = (mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_OFFSET_NED)
-    body_frames = (mavlink.MAV_FRAME_BODY_NED, mavlink.MAV_FRAME_BODY_FRD,
-                   mavlink.MAV_FRAME_BODY_OFFSET_NED)
-    if frame not in local_frames + body_frames:
-        return "frame"
-    if frame == mavlink.MAV_FRAME_LOCAL_NED and use_p and r is not None:
-        # absolute positions are in the frame the vehicle reports: map to its internal one
-        p = p - (np.array(r.pos) - np.array(r.pos_internal))
-    if frame != mavlink.MAV_FRAME_LOCAL_NED:
-        if r is None:
-            return "no_estimate"
-        cy, sy = math.cos(r.yaw), math.sin(r.yaw)
-        if frame in body_frames:
-            rot = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
-            p, v, a = rot @ p, rot @ v, rot @ a
-        if use_p:
-            p = p + np.array(r.pos_internal)
-    if use_p:
-        kind = dyn.POSITION
-        if not use_v:
-            v = np.zeros(3)
-        if not use_a:
-            a = np.zeros(3)
-    elif use_v:
-        kind = dyn.VELOCITY
-        p = np.zeros(3)
-        if not use_a:
-            a = np.zeros(3)
-    else:
-        kind = dyn.ACCELERATION
-        p = np.zeros(3)
-        v = np.zeros(3)
-    return OffboardSetpoint(t=t, kind=kind, p=p, v=v, a=a,
-                            yaw=float(msg.yaw) if use_yaw else None,
-                            yaw_rate=float(msg.yaw_rate) if use_yaw_rate else None)
 
 
 def _param_name(raw: bytes | str) -> str:

@@ -36,6 +36,7 @@ from protocol.keys import FleetKeys
 from protocol.mission import Mission
 from protocol.zenoh_config import ZenohSettings, open_session
 from sim_bridge import dynamics as dyn
+from sim_bridge.gcs import GcsLink
 from sim_bridge.px4 import HOME_AMSL_M, MavlinkEndpoint, Px4Vehicle, Reading, mode_name
 from sim_bridge.render import Renderer, camera_pose_from_vehicle, create_renderer
 from sim_bridge.render_worker import RenderWorker
@@ -63,6 +64,7 @@ class SimOptions:
     render_backend: str | None = None  # overrides mission.sim.render_backend
     zenoh: ZenohSettings | None = None  # None: no Zenoh session (no frames or clock out)
     seed: int = 0  # sensor-noise seed offset
+    gcs_url: str | None = None  # ground-control link; None: mission.sim.gcs_mavlink, "": off
     #: called with every delivered frame, in the simulator's thread (tests, benchmarks)
     frame_sinks: list[Callable[[Frame], None]] = field(default_factory=list)
 
@@ -207,6 +209,7 @@ class Simulator:
         self.readings: list[Reading] = []
 
         self.endpoints: list[MavlinkEndpoint] = []
+        self.gcs: GcsLink | None = None
         self.vehicles: list[Px4Vehicle] = []
         try:
             for v in mission.vehicles:
@@ -217,6 +220,8 @@ class Simulator:
                 # MAVSDK drops a vehicle silent for ~3 wall seconds: keep >= 1 Hz wall
                 px.rates[0] = max(px.rates[0], 1.0 / self.speed)
                 self.vehicles.append(px)
+            gcs_url = sim.gcs_mavlink if self.opt.gcs_url is None else self.opt.gcs_url
+            self.gcs = GcsLink(self.vehicles, gcs_url, self.speed) if gcs_url else None
         except Exception:
             self._close_endpoints()
             raise
@@ -303,6 +308,8 @@ class Simulator:
     def _close_endpoints(self) -> None:
         for ep in self.endpoints:
             ep.close()
+        if self.gcs is not None:
+            self.gcs.close()
 
     def render_worker_cpu_s(self) -> float:
         """CPU seconds used so far by the render processes."""
@@ -419,6 +426,8 @@ class Simulator:
         for i, px in enumerate(self.vehicles):
             if px.alive and not self.endpoints[i].cut:
                 px.stream(self.t)
+        if self.gcs is not None:
+            self.gcs.tick(self.t)  # reads the events: before they are flushed
         self._flush_events()
         self._capture_cameras()
         if self.t >= self._next_truth:
@@ -537,6 +546,8 @@ class Simulator:
             if msgs:
                 # answer mode/arming changes without waiting for the next control tick
                 px.stream(self.t)
+        if self.gcs is not None:
+            self.gcs.poll(self.t)
         if self._control_queue:
             with self._control_lock:
                 queue, self._control_queue = self._control_queue, []
@@ -718,6 +729,7 @@ class Simulator:
                         for i, px in enumerate(self.vehicles)],
             "control_rejects": self.control_rejects.snapshot(),
             "frames_per_camera": [c.published for c in self.cameras],
+            "gcs": self.gcs.summary() if self.gcs is not None else None,
         }
 
 
