@@ -12,7 +12,13 @@ copies the newest value into :class:`TelemetryState`, which every reader shares.
 
 Streams used: attitude (Euler), velocity NED (the autopilot's own estimate), distance sensor
 (altitude above ground; the ALTITUDE message's relative altitude as fallback), in-air,
-armed, health, connection state. **No horizontal position stream is subscribed.**
+armed, health, flight mode, connection state. **No horizontal position stream is
+subscribed.**
+
+PX4 leaving offboard for a mode the agent did not ask for (an operator's Hold or Land from a
+ground-control station, or PX4's own failsafe) is logged and counted (``px4_mode:<MODE>``);
+the agent then follows PX4: it keeps streaming setpoints (so the operator can hand back
+with OFFBOARD) but never re-enters offboard itself.
 """
 
 from __future__ import annotations
@@ -106,6 +112,8 @@ class MavsdkAutopilot:
         self._offboard_on = False
         self._last_attempt = 0.0
         self._was_connected = False
+        self.flight_mode = "UNKNOWN"  # PX4's, as MAVSDK names it (HOLD, OFFBOARD, ...)
+        self._taken_over = False  # PX4 left the agent's offboard for another mode
         self.setpoints_sent = 0
         self.errors: dict[str, int] = {}
 
@@ -144,6 +152,7 @@ class MavsdkAutopilot:
             asyncio.create_task(self._follow(tel.subscribe_in_air(), self._on_in_air)),
             asyncio.create_task(self._follow(tel.subscribe_armed(), self._on_armed)),
             asyncio.create_task(self._follow(tel.subscribe_health(), self._on_health)),
+            asyncio.create_task(self._follow(tel.subscribe_flight_mode(), self._on_flight_mode)),
         ]
         self._log(f"autopilot connected on {self.url}")
 
@@ -198,6 +207,20 @@ class MavsdkAutopilot:
 
     def _on_armed(self, b: bool) -> None:
         self.state.armed = bool(b)
+
+    def _on_flight_mode(self, m: Any) -> None:
+        name = str(getattr(m, "name", m))
+        if name == self.flight_mode:
+            return
+        if self._offboard_on and self.flight_mode == "OFFBOARD":
+            self._taken_over = True
+            self._count(f"px4_mode:{name}")
+            self._log(f"PX4 left offboard for {name} (operator or failsafe): following PX4, "
+                      "offboard is not re-entered by the agent")
+        elif name == "OFFBOARD" and self._taken_over:
+            self._taken_over = False
+            self._log("PX4 back in offboard (handed back): following the agent's setpoints")
+        self.flight_mode = name
 
     def _on_health(self, h: Any) -> None:
         # no local/global position requirement: this agent never uses position

@@ -15,7 +15,8 @@ change, arm/disarm, land or parameter read is obeyed the way PX4 obeys it and an
 this link: a HOLD (AUTO_LOITER) taken from the GCS leaves offboard and the vehicle holds
 where it is; the offboard link's HEARTBEAT shows the new mode at once, which is how the
 agent learns of it. SET_MESSAGE_INTERVAL sets this link's rates; MISSION_REQUEST_LIST is
-answered with an empty mission. Positions are what the simulated PX4 reports (with the
+answered with an empty mission; MAVFTP requests are refused (NAK), so a GCS falls back to
+PARAM_REQUEST_LIST at once. Positions are what the simulated PX4 reports (with the
 simulated report error), for display on the GCS only: agents never connect to this link.
 Times are simulation seconds.
 """
@@ -91,6 +92,16 @@ def statustext(event: dict[str, Any]) -> str | None:
     return text[:50]
 
 
+def ftp_nak(request: bytes) -> list[int]:
+    """The MAVFTP NAK payload (251 bytes) answering ``request``: sequence + 1, same
+    session, opcode NAK (129), the request's opcode, error FileNotFound (10)."""
+    req = request.ljust(12, b"\0")
+    seq = (int.from_bytes(req[0:2], "little") + 1) & 0xFFFF
+    reply = seq.to_bytes(2, "little") + req[2:3] + bytes([129, 1, req[3], 0, 0]) + req[8:12] \
+        + bytes([10])
+    return list(reply.ljust(251, b"\0"))
+
+
 class GcsLink:
     """One UDP socket speaking MAVLink 2 to a GCS for every vehicle of a simulator.
 
@@ -144,6 +155,11 @@ class GcsLink:
         if mtype == "MISSION_REQUEST_LIST":  # no missions here: PX4 answers with 0 items
             mav.mission_count_send(msg.get_srcSystem(), msg.get_srcComponent(), 0,
                                    getattr(msg, "mission_type", 0))
+            return
+        if mtype == "FILE_TRANSFER_PROTOCOL":  # no MAVFTP: refuse, so GCSs use PARAM_*
+            mav.file_transfer_protocol_send(0, msg.get_srcSystem(), msg.get_srcComponent(),
+                                            ftp_nak(bytes(msg.payload)))
+            self.counters["ftp_refused"] += 1
             return
         if mtype in ("COMMAND_LONG", "COMMAND_INT") and \
                 msg.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:

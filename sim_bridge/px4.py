@@ -228,6 +228,7 @@ class Px4Vehicle:
         self.alive = True
         self.offboard: OffboardSetpoint | None = None
         self.hold_p = np.zeros(3)
+        self.braking = False  # in HOLD: stopping before the hold point is latched
         self.hold_yaw = 0.0
         self.takeoff_z = 0.0
         self.ramp_z = 0.0
@@ -284,11 +285,14 @@ class Px4Vehicle:
             self.next_send[mavlink.MAVLINK_MSG_ID_HEARTBEAT] = 0.0  # announce it now
         self.mode = mode
 
-    def _hold_here(self) -> None:
+    def _hold_here(self, brake: bool = False) -> None:
+        """Hold the current position; ``brake``: first stop horizontally, then hold where
+        the vehicle stopped (PX4 Hold entered in motion)."""
         r = self.last
         if r is not None:
             self.hold_p = np.array(r.pos_internal, float)
             self.hold_yaw = r.yaw
+        self.braking = brake
 
     def _arm(self, t: float) -> None:
         if not self.armed:
@@ -450,7 +454,7 @@ class Px4Vehicle:
             return True
         if (main, sub) in (HOLD, POSCTL):
             if self.mode != HOLD:
-                self._hold_here()
+                self._hold_here(brake=True)
             self._set_mode(HOLD if main == MAIN_AUTO else POSCTL)
             return True
         if (main, sub) == LAND:
@@ -548,8 +552,11 @@ class Px4Vehicle:
         if self.mode == OFFBOARD and (self.offboard is None or
                                       r.t - self.offboard.t > self.params["COM_OF_LOSS_T"]):
             self._event("offboard_lost")
-            self._hold_here()
+            self._hold_here(brake=True)
             self._set_mode(HOLD)
+        if self.braking and (self.mode not in (HOLD, POSCTL) or math.hypot(*r.vel[:2]) < 0.2):
+            self.braking = False
+            self.hold_p[:2] = r.pos_internal[:2]
         if self.mode == TAKEOFF:
             climb = self.params["MPC_TKO_SPEED"]
             self.ramp_z = max(self.takeoff_z, self.ramp_z - climb * max(dt, 0.0))
@@ -593,6 +600,9 @@ class Px4Vehicle:
             vxy = 0.95 * (self.hold_p[:2] - np.array(r.pos_internal[:2]))
             return dyn.VELOCITY, z3, np.array([vxy[0], vxy[1], vz]), z3, self.hold_yaw, 0.0, \
                 False
+        if self.braking:  # no horizontal position error: the velocity loop stops it
+            return dyn.POSITION, np.array([*r.pos_internal[:2], self.hold_p[2]]), z3, z3, \
+                self.hold_yaw, 0.0, False
         return dyn.POSITION, self.hold_p, z3, z3, self.hold_yaw, 0.0, False
 
     # ------------------------------------------------------------------ outbound
