@@ -314,8 +314,8 @@ def test_agent_autopilot_follows_an_operator_hold_and_a_hand_back() -> None:
     log: list[str] = []
 
     async def fly_right(ap: MavsdkAutopilot, seconds: float) -> None:
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < seconds:
+        t0 = sim.t  # simulated seconds: a loaded machine runs the simulator slower
+        while sim.t - t0 < seconds:
             tel = ap.telemetry()
             down = max(-2.0, min(2.0, 0.8 * (tel.altitude_m - 6.0)))
             await ap.apply(Setpoint(Mode.VELOCITY, 0.0, 1.0, down, 0.0))  # 1 m/s right
@@ -360,18 +360,18 @@ def test_agent_autopilot_follows_an_operator_hold_and_a_hand_back() -> None:
         th.join(10)
         sim.close()
         gcs.close()
-    assert out["mode_flying"] == "OFFBOARD"
-    assert out["px4_mode_held"] == "HOLD" and out["mode_held"] == "HOLD"
+    assert out["mode_flying"] == "OFFBOARD", (out, log)
+    assert out["px4_mode_held"] == "HOLD" and out["mode_held"] == "HOLD", (out, log)
     assert out["held_moved_m"] < 0.5, out
-    assert out["errors"].get("px4_mode:HOLD") == 1
+    assert out["errors"].get("px4_mode:HOLD") == 1, (out, log)
     assert [x for x in log if x.startswith("PX4 ")] == [
         "PX4 left offboard for HOLD (operator or failsafe): following PX4, offboard is not "
         "re-entered by the agent",
         "PX4 back in offboard (handed back): following the agent's setpoints"]
-    assert out["offboard_starts"] == 1  # never re-entered by the agent
+    assert out["offboard_starts"] == 1, log  # never re-entered by the agent
     assert out["mode_back"] == "OFFBOARD" and out["back_moved_m"] > 1.0, out
     acks = [m.result for m in gcs.of("COMMAND_ACK", 1) if m.command == mav.MAV_CMD_DO_SET_MODE]
-    assert acks == [mav.MAV_RESULT_ACCEPTED, mav.MAV_RESULT_ACCEPTED]
+    assert acks == [mav.MAV_RESULT_ACCEPTED, mav.MAV_RESULT_ACCEPTED], acks
 
 
 # ------------------------------------------------------------------ MAVProxy, a real GCS
