@@ -81,7 +81,9 @@ def _non_empty(value: Any) -> Any:
     return value
 
 
-_STRICT = ConfigDict(extra="forbid", strict=False, use_attribute_docstrings=True)
+#: unknown keys are errors; field docstrings become schema descriptions; the validators are
+#: built once, when the mission adapter first validates (not at import)
+_STRICT = ConfigDict(extra="forbid", use_attribute_docstrings=True, defer_build=True)
 Int = Annotated[int, BeforeValidator(_integral)]
 Str = Annotated[str, BeforeValidator(_non_empty)]
 Bool = Annotated[bool, Field(strict=True)]
