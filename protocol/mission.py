@@ -552,10 +552,9 @@ def _message(err: Mapping[str, Any]) -> str:
     got = err.get("input")
     path = _path(loc)
     if kind == "mission":
-        at = str(ctx.get("at", ""))
-        path = path + at if at.startswith("[") or not path or not at else f"{path}.{at}"
-        if not loc and at:
-            path = at
+        at = str(ctx.get("at", ""))  # the validator's sub-path below its own field
+        if at:
+            path = f"{path}{at}" if at.startswith("[") or not path else f"{path}.{at}"
         return f"{path}: {err['msg']}" if path else str(err["msg"])
     if kind in ("extra_forbidden", "unexpected_keyword_argument"):
         text = f"unknown field (allowed: {', '.join(_allowed(loc[:-1]))})"
