@@ -375,12 +375,7 @@ def keys_dir_of(mission: Mission, keys: str | None = None) -> Path | None:
     (relative to the mission file), else None."""
     if keys:
         return Path(keys)
-    if mission.security.keys is None:
-        return None
-    p = Path(mission.security.keys)
-    if not p.is_absolute() and mission.source:
-        p = Path(mission.source).resolve().parent / p
-    return p
+    return mission.keys_dir
 
 
 def apply_security(settings: ZenohSettings, mission: Mission, role: str,
