@@ -165,6 +165,10 @@ class GroundStation:
         self._operator: queue.Queue[str] = queue.Queue()
         #: dashboards and live views; an observer's error is counted, never fatal
         self.observers: list[StationObserver] = []
+        # the core numbers commands 1, 2, ...; the wire numbers follow the clock
+        self._wire_seq: dict[int, int] = {}
+        self._core_seq: dict[int, int] = {}
+        self._last_wire_seq = 0
 
     def _notify(self, method: str, *args: object) -> None:
         for obs in self.observers:
@@ -172,10 +176,6 @@ class GroundStation:
                 getattr(obs, method)(*args)
             except Exception as exc:  # a view must never stop the mission
                 self.rejects.add("observer", type(exc).__name__)
-        # the core numbers commands 1, 2, ...; the wire numbers follow the clock
-        self._wire_seq: dict[int, int] = {}
-        self._core_seq: dict[int, int] = {}
-        self._last_wire_seq = 0
 
     # ---------------------------------------------------------------- recording
     def log(self, kind: str, **data: object) -> None:

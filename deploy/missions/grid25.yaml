@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=mission.schema.json
 # 25 UAVs: a 5x5 square grid, 6 m spacing, from a line start, 40 m up, forward cameras at
 # 1 Hz (as grid9: the forward view is what the feature link is tuned for at 40 m).
 # Sensing graph: the lattice (40 edges) plus the same diagonal per cell as grid9 (16),

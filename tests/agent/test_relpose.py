@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from agent.vision import ransac_kernels, relpose
+from agent.vision import quest, ransac_kernels, relpose
 from agent.vision.relpose import RansacOptions, estimate_relative_pose
 from bench import synthetic
 
@@ -36,12 +36,28 @@ def test_recovers_pose_with_outliers() -> None:
         assert r.refined and not r.pure_rotation
 
 
+def _rays(x: np.ndarray, K: np.ndarray) -> np.ndarray:
+    h = np.c_[x, np.ones(len(x))] @ np.linalg.inv(K).T
+    return h / np.linalg.norm(h, axis=1, keepdims=True)
+
+
 def test_exactly_five_points() -> None:
+    """Five noise-free points can have several exact, cheiral solutions (here the true pose
+    and one 3.6 deg away, both with zero residual): the estimate must be one of the exact
+    solutions of the reference solver, and the true one as soon as a sixth point decides."""
     p = _problem(12, n_points=5, outlier_ratio=0.0, noise_px=0.0)
     r = estimate_relative_pose(p.x1, p.x2, p.K1, p.K2)
     assert r.ok and r.num_inliers == 5
-    rot, tdir = synthetic.pose_errors(r.R, r.t, p)
-    assert rot < 1e-6 and tdir < 1e-5
+    exact = quest.solve(_rays(p.x1, p.K1), _rays(p.x2, p.K2))
+    assert any(np.allclose(r.R, R, atol=1e-7) and np.allclose(r.t, t / np.linalg.norm(t),
+                                                              atol=1e-6) for R, t in exact)
+    assert any(synthetic.pose_errors(R, t, p)[0] < 1e-6 for R, t in exact)
+    for seed in (12, 13, 14):
+        p6 = _problem(seed, n_points=6, outlier_ratio=0.0, noise_px=0.0)
+        r6 = estimate_relative_pose(p6.x1, p6.x2, p6.K1, p6.K2)
+        assert r6.ok and r6.num_inliers == 6
+        rot, tdir = synthetic.pose_errors(r6.R, r6.t, p6)
+        assert rot < 1e-6 and tdir < 1e-5, (seed, rot, tdir)
 
 
 def test_depths_give_scale() -> None:

@@ -120,7 +120,7 @@ def test_wheel_cli_runs_outside_the_checkout(venv) -> None:
     r = run(bindir, "swarmsight", "mission", "--schema", cwd=work)
     assert r.returncode == 0 and json.loads(r.stdout)["title"] == "swarmsight mission file"
     r = run(bindir, "swarmsight", "mission", "nope", cwd=work)
-    assert r.returncode == 2 and "bundled: grid9" in r.stderr
+    assert r.returncode == 2 and "bundled:" in r.stderr and "grid9" in r.stderr
     r = run(bindir, "swarmsight", "demo", "--help", cwd=work)
     assert r.returncode == 0 and "--port-offset" in r.stdout
     probe = ("import agent.vision.features as f, protocol.mission as m, deploy.cli, json;"

@@ -150,3 +150,16 @@ def test_commands_and_status_reach_agents(pair) -> None:
     assert c.sequence >= clock_sequence(time.time() - 60) and c.args["gains_version"] == 1
     s = GroundStatus.decode(got_s.payload)
     assert s.phase == "wait_agents" and s.active == (0, 1, 2)
+    # every resend of core command 3 keeps its wire number, and the agent's ack of that
+    # number comes back to the core as an ack of command 3
+    for item in cmds.drain():
+        assert Command.decode(item.payload).sequence == c.sequence
+    time.sleep(0.3)  # a later resend: the wire number must not follow the clock any more
+    station.send_command(OutCommand(3, "takeoff"))
+    again = cmds.get(5.0)
+    assert again is not None and Command.decode(again.payload).sequence == c.sequence
+    assert _wait(lambda: agent.has_subscribers(keys.ack(1)))
+    agent.publish(keys.ack(1), Ack(1, 1, 5, c.sequence, True, "").encode())
+    acks: list = []
+    assert _wait(lambda: bool(acks.extend(station.poll_inputs(0.2)) or acks))
+    assert acks == [(1, 3, True, "")]
