@@ -36,14 +36,16 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from contextlib import AbstractContextManager
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
+import scipy.sparse as sp
 from threadpoolctl import threadpool_limits
 
+from ground import sdp_eig
 from protocol.gains_file import (
     AgentGains,
     GainDesign,
@@ -343,151 +345,6 @@ def _solve_cvxpy(prob: _Problem, solvers: Sequence[str] = ("CLARABEL", "SCS")
     raise GainDesignError(f"SDP solvers failed ({last}); {_diagnose(prob, None)}")
 
 
-def _softmin_value_grad(prob: _Problem, y: np.ndarray, beta: float
-                        ) -> tuple[float, np.ndarray, float]:
-    """Soft-min of the non-kernel eigenvalues of -A (real form) and its gradient in y.
-
-    Works on the full ``n x n`` Laplacians shifted by ``mu`` on the kernel (``L + mu N N^H``)
-    so no projection is formed; the kernel eigenvalues sit at ``mu`` above the spectrum and
-    are dropped. Only eigenvectors with non-negligible soft-min weight enter the gradient."""
-    w = prob.F @ y
-    L, Lz = prob.laplacians(w)
-    m = prob.m
-    k, l_ = prob.edges[:, 0], prob.edges[:, 1]
-    mu = 2.0 * float(np.abs(w).sum()) + 1.0
-    parts = [(L + mu * prob.Nxy_proj, prob.n - prob.Qxy.shape[1], 2.0)]
-    if Lz is not None and prob.Nz_proj is not None and prob.Qz is not None:
-        parts.append((Lz + mu * prob.Nz_proj, prob.n - prob.Qz.shape[1], 1.0))
-    eig = []
-    for M, kdim, mult in parts:
-        lam, V = np.linalg.eigh(M)
-        eig.append((lam[:prob.n - kdim], V[:, :prob.n - kdim], mult))
-    lmin = min(float(e[0][0]) for e in eig)
-    Z = 0.0
-    wts = []
-    for lam, _, mult in eig:
-        e = mult * np.exp(-beta * (lam - lmin))
-        wts.append(e)
-        Z += float(e.sum())
-    f = lmin - math.log(Z) / beta
-    g_w = np.zeros_like(w)
-    for part, ((_lam, V, _), e) in enumerate(zip(eig, wts, strict=True)):
-        keep = e > 1e-14 * Z
-        Vk = V[:, keep]
-        p = e[keep] / Z / (2.0 if part == 0 else 1.0)
-        Gkl = np.einsum("er,er,r->e", Vk[k], Vk[l_].conj(), p)
-        Gkk = np.einsum("er,er,r->e", Vk[k], Vk[k].conj(), p).real
-        Gll = np.einsum("er,er,r->e", Vk[l_], Vk[l_].conj(), p).real
-        if part == 0:
-            # <G, L> = Re sum conj(G) L: L_kl = re + i im, L_lk = conj, L_kk, L_ll -= re.
-            # The real form counts each complex eigenvalue twice.
-            g_w[0:2 * m:2] = 2.0 * (2.0 * Gkl.real - Gkk - Gll)
-            g_w[1:2 * m:2] = 2.0 * (2.0 * Gkl.imag)
-        else:
-            g_w[2 * m:3 * m] = 2.0 * Gkl.real - Gkk - Gll
-    return f, prob.F.T @ g_w, lmin
-
-
-def _lbfgs(fun: Callable[[np.ndarray], tuple[float, np.ndarray]], x: np.ndarray,
-           max_iter: int = 150, memory: int = 12, gtol: float = 1e-10) -> np.ndarray:
-    """Minimise a smooth convex ``fun(x) -> (f, g)`` by L-BFGS with Armijo backtracking.
-
-    (Plain numpy: for a few hundred variables scipy's L-BFGS-B wrapper cost more per
-    iteration here than the eigendecomposition it drives.)"""
-    f, g = fun(x)
-    S: list[np.ndarray] = []
-    Y: list[np.ndarray] = []
-    for _ in range(max_iter):
-        if float(np.linalg.norm(g)) < gtol:
-            break
-        q = g.copy()
-        alphas = []
-        for s, yv in zip(reversed(S), reversed(Y), strict=True):
-            a = (s @ q) / (yv @ s)
-            alphas.append(a)
-            q -= a * yv
-        if S:
-            q *= (S[-1] @ Y[-1]) / (Y[-1] @ Y[-1])
-        else:
-            q *= 1.0 / max(float(np.linalg.norm(g)), 1e-300)
-        for (s, yv), a in zip(zip(S, Y, strict=True), reversed(alphas), strict=True):
-            b = (yv @ q) / (yv @ s)
-            q += (a - b) * s
-        d = -q
-        slope = float(g @ d)
-        if slope >= 0:
-            d, slope = -g, -float(g @ g)
-            S.clear()
-            Y.clear()
-        step = 1.0
-        for _ls in range(30):
-            xn = x + step * d
-            fn, gn = fun(xn)
-            if fn <= f + 1e-4 * step * slope:
-                break
-            step *= 0.5
-        else:
-            break
-        s, yv = xn - x, gn - g
-        if float(s @ yv) > 1e-16:
-            S.append(s)
-            Y.append(yv)
-            if len(S) > memory:
-                S.pop(0)
-                Y.pop(0)
-        converged = abs(f - fn) <= 1e-14 * max(abs(f), 1.0)
-        x, f, g = xn, fn, gn
-        if converged:
-            break
-    return x
-
-
-def _solve_eig(prob: _Problem, tol: float = 5e-3) -> tuple[np.ndarray, str]:
-    """Maximise lambda_min over the edge weights on the trace-normalised hyperplane.
-
-    Soft-min continuation: the sharpness ``beta`` grows as ``c / lambda`` so the soft-min's
-    bias ``log(D) / beta`` shrinks to a small fraction of the current ``lambda``; each stage
-    is a warm-started L-BFGS run. Stops when a stage improves ``lambda`` by less than
-    ``tol`` (relative)."""
-    p = prob.F.shape[1]
-    c = np.array([prob.real_trace(prob.F[:, j]) for j in range(p)])
-    if not np.any(np.abs(c) > 1e-12):
-        raise GainDesignError(f"no admissible gains; {_diagnose(prob, None)}")
-    m = prob.m
-    w0 = np.zeros(prob.F.shape[0])
-    w0[0:2 * m:2] = -1.0
-    if prob.dim == 3:
-        w0[2 * m:3 * m] = -1.0
-    y = prob.F.T @ w0  # F has orthonormal columns
-    if abs(c @ y) < 1e-9:
-        y = c.copy()
-    y *= prob.target_trace / (c @ y)
-    cn = c / np.linalg.norm(c)
-    y0 = y.copy()
-    scale = prob.target_trace / max(prob.n_eigs, 1)
-    lmin = prob.min_eig(prob.F @ y)
-    lam_ref = max(lmin, 0.02 * scale)
-    zvec = np.zeros(p)
-    for stage, cfac in enumerate((6.0, 25.0, 100.0, 400.0, 1600.0, 6400.0)):
-        b = cfac / lam_ref
-
-        def fun(zz: np.ndarray, b: float = b) -> tuple[float, np.ndarray]:
-            zz = zz - cn * (cn @ zz)  # stay on the trace hyperplane
-            f, g, _ = _softmin_value_grad(prob, y0 + zz, b)
-            g = g - cn * (cn @ g)
-            return -f, -g
-
-        zvec = _lbfgs(fun, zvec, max_iter=100)
-        zvec = zvec - cn * (cn @ zvec)
-        new = prob.min_eig(prob.F @ (y0 + zvec))
-        done = stage >= 1 and new - lmin < tol * max(new, 1e-12)
-        lmin = max(new, lmin)
-        lam_ref = max(lmin, 0.02 * scale)
-        if done:
-            break
-    return prob.F @ (y0 + zvec), "eig"
-
-
 # --------------------------------------------------------------------------- assembly/checks
 
 
@@ -563,40 +420,67 @@ def _single_thread_blas() -> AbstractContextManager[object]:
 
 
 def design_gains(shape: object, adjacency: object, *, dim: int | None = None,
-                 solver: str = "auto", eps: float = 1e-3) -> GainDesign:
+                 solver: str = "auto", eps: float = 1e-3, leader: int | None = None
+                 ) -> GainDesign:
     """Design formation gains.
 
     ``shape``: ``(n, 2)`` or ``(n, 3)`` desired positions in metres (any world frame; only the
     shape up to translation, rotation about "up" and scale matters). ``adjacency``: symmetric
     boolean ``(n, n)`` sensing graph. ``dim``: 2 or 3 (default: the shape's columns; a 2-D
     shape with ``dim=3`` is a flat 3-D formation). ``solver``: ``"auto"``, ``"cvxpy"``
-    (Clarabel then SCS), ``"clarabel"``, ``"scs"`` or ``"eig"``. ``eps``: smallest accepted
-    ``lambda_star``. Raises :class:`GainDesignError` for bad input or a graph that cannot
-    hold the shape (naming the agents that lack constraints).
+    (Clarabel then SCS), ``"clarabel"``, ``"scs"`` or ``"eig"`` (sparse eigenvalue
+    optimisation, :mod:`ground.sdp_eig`; scales to n = 1000 on sparse graphs). ``eps``:
+    smallest accepted ``lambda_star``. Raises :class:`GainDesignError` for bad input or a
+    graph that cannot hold the shape (naming the agents that lack constraints).
+
+    ``leader``: the slot that flies the operator's velocity instead of the law (its row of
+    ``A`` is *free*). The followers' rows still annihilate every similarity direction (so
+    the formation is an equilibrium wherever the leader is); the leader's row is not
+    constrained, and the leader's edges carry directed gains ``A_f,leader`` used only by
+    the follower ``f``. With the leader's position fixed (or moving with a velocity every
+    follower feeds forward) the followers' offsets ``e = q_F - 1 q_leader`` obey
+    ``e' = A_FF e``, and ``-A_FF`` (Hermitian in complex form) is designed as above: kernel
+    exactly rotation and scale about the leader (``q*_F - q*_leader``; 3-D: plus vertical
+    scale unless flat), every other eigenvalue negative, trace normalised to the count of
+    those eigenvalues, and ``lambda_star`` its smallest one over their mean (complete graph:
+    1). The file keeps its symmetric layout: the leader's row holds the transposes
+    ``A_leader,f = A_f,leader^T`` and its diagonal the matching sum, which the leader
+    ignores; ``info["leader"]`` names the slot; the eigen-checks are those of the
+    followers' rows (``eig_kernel_residual`` = ``||A_F N|| / ||A||``, ``eig_max_nonkernel``
+    = the largest eigenvalue of ``A_FF`` off its kernel).
     """
     with _single_thread_blas():
-        return _design(shape, adjacency, dim, solver, eps)
+        return _design(shape, adjacency, dim, solver, eps, leader)
 
 
-def _design(shape: object, adjacency: object, dim: int | None, solver: str, eps: float
-            ) -> GainDesign:
+def _design(shape: object, adjacency: object, dim: int | None, solver: str, eps: float,
+            leader: int | None) -> GainDesign:
     t0 = time.perf_counter()
     q, adj, dim = _check_inputs(shape, adjacency, dim)
+    if solver not in ("auto", "cvxpy", "clarabel", "scs", "eig"):
+        raise GainDesignError(f"unknown solver {solver!r} (auto, cvxpy, clarabel, scs, eig)")
+    if solver == "auto":
+        solver = "cvxpy" if q.shape[0] <= 16 else "eig"
+    if leader is not None or solver == "eig":
+        if solver in ("clarabel", "scs"):
+            solver = "cvxpy"
+        try:
+            return _design_family(q, [adj], dim, leader, solver, eps, t0)[0][0]
+        except GainDesignError:
+            if leader is not None or q.shape[0] > 200:
+                raise
+            # Name the agents at fault with the small-team diagnosis below.
     prob = _build_problem(q, adj, dim)
     if prob.dead_agents or np.any(adj.sum(axis=1) < 2):
         raise GainDesignError(f"infeasible: {_diagnose(prob, None)}")
     if prob.F.shape[1] == 0:
         raise GainDesignError(f"infeasible: no admissible gains; {_diagnose(prob, None)}")
-    if solver == "auto":
-        solver = "cvxpy" if q.shape[0] <= 16 else "eig"
+    if solver == "eig":
+        raise GainDesignError(f"infeasible: {_diagnose(prob, prob.F @ np.ones(prob.F.shape[1]))}")
     if solver == "cvxpy":
         w, used = _solve_cvxpy(prob)
-    elif solver in ("clarabel", "scs"):
-        w, used = _solve_cvxpy(prob, (solver.upper(),))
-    elif solver == "eig":
-        w, used = _solve_eig(prob)
     else:
-        raise GainDesignError(f"unknown solver {solver!r} (auto, cvxpy, clarabel, scs, eig)")
+        w, used = _solve_cvxpy(prob, (solver.upper(),))
     return _finish(prob, w, used, t0, eps)
 
 
@@ -625,72 +509,215 @@ class SwitchingGainDesign:
 
 
 def design_switching_gains(shape: object, adjacencies: Sequence[object], *,
-                           dim: int | None = None, eps: float = 1e-3) -> SwitchingGainDesign:
-    """Joint design over a family of graphs (cvxpy, Clarabel then SCS): maximise a common
-    ``t`` with ``Q^T (-A_s) Q >= t I`` for every graph ``s`` and ``trace(-A_s)`` normalised,
-    with agent ``i``'s row of gains equal across graphs where its neighbour set is equal."""
+                           dim: int | None = None, eps: float = 1e-3, solver: str = "auto",
+                           leader: int | None = None) -> SwitchingGainDesign:
+    """Joint design over a family of graphs: maximise a common ``t`` with
+    ``Q^T (-A_s) Q >= t I`` for every graph ``s`` and ``max_s trace(-A_s)`` normalised, with
+    agent ``i``'s row of gains equal across graphs where its neighbour set is equal.
+
+    ``solver``: ``"cvxpy"`` (Clarabel then SCS), ``"eig"`` (this project's eigenvalue
+    optimisation, :mod:`ground.sdp_eig`) or ``"auto"`` (cvxpy up to 12 agents). ``leader``:
+    design every graph with that slot's row free (see :func:`design_gains`)."""
+    with _single_thread_blas():
+        t0 = time.perf_counter()
+        if len(adjacencies) == 0:
+            raise GainDesignError("need at least one graph")
+        checked = [_check_inputs(shape, adj, dim) for adj in adjacencies]
+        q, d = checked[0][0], checked[0][2]
+        adjs = [a for _, a, _ in checked]
+        if solver == "auto":
+            solver = "cvxpy" if q.shape[0] <= 12 else "eig"
+        if solver not in ("cvxpy", "eig"):
+            raise GainDesignError(f"unknown solver {solver!r} (auto, cvxpy, eig)")
+        designs, lam = _design_family(q, adjs, d, leader, solver, eps, t0)
+        return SwitchingGainDesign(designs=tuple(designs), lambda_star=lam,
+                                   solver=designs[0].solver,
+                                   solve_time_s=time.perf_counter() - t0)
+
+
+@dataclass(frozen=True, eq=False)
+class _Family:
+    """A family of graphs as one :class:`ground.sdp_eig.EigProblem` and its layout."""
+
+    problem: sdp_eig.EigProblem
+    graphs: tuple[sdp_eig.GraphVars, ...]
+    leader: int | None
+
+
+def _family(q: np.ndarray, adjs: Sequence[np.ndarray], dim: int, leader: int | None
+            ) -> _Family:
+    n = q.shape[0]
+    if leader is not None and not (isinstance(leader, int | np.integer) and 0 <= leader < n):
+        raise GainDesignError(f"leader must be a slot in 0..{n - 1}, got {leader!r}")
+    for s, adj in enumerate(adjs):
+        deg = adj.sum(axis=1)
+        low = [k for k in range(n) if deg[k] < 2 and k != leader]
+        if low:
+            where = f"graph {s}: " if len(adjs) > 1 else ""
+            raise GainDesignError(f"infeasible: {where}" + "; ".join(
+                f"agent {k} has fewer than 2 neighbours" for k in low))
+        if leader is not None and deg[leader] < 1:
+            raise GainDesignError(f"infeasible: graph {s}: the leader {leader} has no neighbour")
+    blocks: list[sdp_eig.Block] = []
+    cons: list[sp.spmatrix] = []
+    gvs: list[sdp_eig.GraphVars] = []
+    offset = 0
+    for s, adj in enumerate(adjs):
+        bl, C, gv, _ = sdp_eig.graph_problem(q, _edge_list(adj), dim, s, offset, leader)
+        blocks += bl
+        cons.append(C)
+        gvs.append(gv)
+        offset += gv.count
+    P = offset
+    rows: list[sp.spmatrix] = sdp_eig.stack_columns(cons, P)
+    # Shared rows: an agent's edge weights equal those of the first graph with its neighbours.
+    eq_r: list[int] = []
+    eq_c: list[int] = []
+    eq_v: list[float] = []
+    n_eq = 0
+    lookup = [{(int(a), int(b)): e for e, (a, b) in enumerate(gv.edges)} for gv in gvs]
+    for i in range(n):
+        if i == leader:
+            continue
+        first: dict[tuple[int, ...], int] = {}
+        for s, adj in enumerate(adjs):
+            nb = tuple(int(j) for j in np.flatnonzero(adj[i]))
+            r = first.setdefault(nb, s)
+            if r == s:
+                continue
+            for j in nb:
+                e = (min(i, j), max(i, j))
+                for a, b in zip(gvs[s].edge_indices(lookup[s][e]),
+                                gvs[r].edge_indices(lookup[r][e]), strict=True):
+                    eq_r += [n_eq, n_eq]
+                    eq_c += [a, b]
+                    eq_v += [1.0, -1.0]
+                    n_eq += 1
+    if n_eq:
+        rows.append(sp.csr_matrix((eq_v, (eq_r, eq_c)), shape=(n_eq, P)))
+    C_all = sp.vstack(rows).tocsr()
+    blocks = [sdp_eig.pad_block(b, P) for b in blocks]
+    traces = np.zeros((len(adjs), P))
+    for blk in blocks:
+        traces[blk.graph] += blk.trace_vector()
+    target = float(sum(b.n_eigs for b in blocks if b.graph == 0))
+    return _Family(problem=sdp_eig.EigProblem(blocks, C_all, traces, target), graphs=tuple(gvs),
+                   leader=leader)
+
+
+def _family_cvxpy(fam: _Family) -> tuple[np.ndarray, str]:
+    """The same family as a cvxpy SDP (small teams): minimise ``max_s trace_s`` subject to
+    every block's non-kernel part ``>= I`` and ``C x = 0``."""
     import cvxpy as cp
 
-    t0 = time.perf_counter()
-    if len(adjacencies) == 0:
-        raise GainDesignError("need at least one graph")
-    probs = []
-    for s, adj in enumerate(adjacencies):
-        q, a, d = _check_inputs(shape, adj, dim)
-        pr = _build_problem(q, a, d)
-        if pr.dead_agents or np.any(a.sum(axis=1) < 2):
-            raise GainDesignError(f"graph {s} infeasible: {_diagnose(pr, None)}")
-        probs.append(pr)
+    pb = fam.problem
+    x = cp.Variable(pb.P)
     tau = cp.Variable()
-    ys = [cp.Variable(pr.F.shape[1]) for pr in probs]
-    cons = []
-    for pr, y in zip(probs, ys, strict=True):
-        blocks, sizes = _reduced_operators(pr)
-        c = np.array([pr.real_trace(pr.F[:, j]) for j in range(pr.F.shape[1])])
-        cons.append(c @ y <= tau)
-        for B, k in zip(blocks, sizes, strict=True):
-            S = cp.reshape(B @ y, (k, k), order="F")
-            cons.append(0.5 * (S + S.T) - np.eye(k) >> 0)
-    # Shared rows: edge (i, l) weight equal across graphs s, r where N_i^s == N_i^r.
-    for s in range(len(probs)):
-        for r in range(s + 1, len(probs)):
-            ps, pr_ = probs[s], probs[r]
-            es = {tuple(e): k for k, e in enumerate(ps.edges.tolist())}
-            er = {tuple(e): k for k, e in enumerate(pr_.edges.tolist())}
-            for i in range(ps.n):
-                ni_s = {b for a, b in es if a == i} | {a for a, b in es if b == i}
-                ni_r = {b for a, b in er if a == i} | {a for a, b in er if b == i}
-                if ni_s != ni_r:
-                    continue
-                for j in ni_s:
-                    e = (min(i, j), max(i, j))
-                    ks, kr = es[e], er[e]
-                    idx_s = [2 * ks, 2 * ks + 1] + ([2 * ps.m + ks] if ps.dim == 3 else [])
-                    idx_r = [2 * kr, 2 * kr + 1] + ([2 * pr_.m + kr] if pr_.dim == 3 else [])
-                    cons.append(ps.F[idx_s] @ ys[s] == pr_.F[idx_r] @ ys[r])
+    cons = [pb.traces @ x <= tau]
+    if pb.C.shape[0]:
+        cons.append(pb.C @ x == 0)
+    for blk in pb.blocks:
+        Qc, _ = _orth_complement(blk.kernel)
+        k = Qc.shape[1]
+        Bre = np.zeros((4 * k * k, pb.P))
+        coef = blk.coef.tocsc()
+        for t in np.unique(blk.coef.tocoo().col):
+            col = coef[:, t]
+            E = sp.csr_matrix((col.toarray().ravel(), (blk.rows, blk.cols)),
+                              shape=(blk.size, blk.size)).toarray()
+            R = Qc.conj().T @ E @ Qc
+            Bre[:, t] = np.block([[R.real, -R.imag], [R.imag, R.real]]).reshape(-1, order="F")
+        S = cp.reshape(Bre @ x, (2 * k, 2 * k), order="F")
+        cons.append(0.5 * (S + S.T) - np.eye(2 * k) >> 0)
     problem = cp.Problem(cp.Minimize(tau), cons)
-    used = None
+    last = "no solver ran"
     for name in ("CLARABEL", "SCS"):
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", UserWarning)
                 problem.solve(solver=name)
-        except cp.error.SolverError:
+        except cp.error.SolverError as exc:
+            last = f"{name}: {exc}"
             continue
-        if problem.status in ("optimal", "optimal_inaccurate"):
-            used = f"cvxpy/{name.lower()}"
-            break
-    if used is None:
-        raise GainDesignError(f"joint design failed (status {problem.status})")
-    designs = []
-    factor = probs[0].target_trace / float(np.asarray(tau.value))  # one factor: rows shared
-    for pr, y in zip(probs, ys, strict=True):
-        w = pr.F @ y.value
-        designs.append(_finish(pr, w, used, t0, eps, factor=factor))
-    lam = min(dsg.lambda_star for dsg in designs)
-    return SwitchingGainDesign(designs=tuple(designs), lambda_star=lam, solver=used,
-                               solve_time_s=time.perf_counter() - t0)
+        if problem.status in ("optimal", "optimal_inaccurate") and x.value is not None:
+            return np.asarray(x.value, dtype=float), f"cvxpy/{name.lower()}"
+        last = f"{name}: status {problem.status}"
+    raise GainDesignError(f"infeasible: joint design failed ({last})")
 
+
+def _initial_point(fam: _Family) -> np.ndarray:
+    """Laplacian-like start: every edge weight ``L_kl = -1`` (vertical too), projected."""
+    x = np.zeros(fam.problem.P)
+    for gv in fam.graphs:
+        x[gv.offset:gv.offset + 2 * gv.m:2] = -1.0
+        if gv.dim == 3:
+            x[gv.offset + 2 * gv.m:gv.offset + 3 * gv.m] = -1.0
+    return x
+
+
+def _design_family(q: np.ndarray, adjs: Sequence[np.ndarray], dim: int, leader: int | None,
+                   solver: str, eps: float, t0: float) -> tuple[list[GainDesign], float]:
+    fam = _family(q, adjs, dim, leader)
+    pb = fam.problem
+    if solver == "eig":
+        x0 = pb.project(_initial_point(fam))
+        if not float(np.max(pb.traces @ x0)) > 0:
+            x0 = pb.project(pb.traces.sum(axis=0))
+        if not float(np.max(pb.traces @ x0)) > 0:
+            raise GainDesignError("infeasible: no admissible gains (the kernel constraints "
+                                  "force every weight to zero)")
+        x, used = pb.optimise(x0), "eig"
+    else:
+        x, used = _family_cvxpy(fam)
+    tmax = float(np.max(pb.traces @ x))
+    if not tmax > 0:
+        raise GainDesignError("infeasible: no positive design found")
+    x = x * (pb.target / tmax)
+    designs = []
+    for s, gv in enumerate(fam.graphs):
+        blocks = [b for b in pb.blocks if b.graph == s]
+        lows = [sdp_eig.lowest_nonkernel_eigs(b, x, 1) for b in blocks]
+        lam = min(float(v[0]) if v.size else math.inf for v in lows)
+        if not lam > eps:
+            where = f"graph {s}: " if len(adjs) > 1 else ""
+            raise GainDesignError(f"infeasible: {where}lambda_star = {lam:.3g} <= {eps:g}: the "
+                                  f"graph{'s' if len(adjs) > 1 else ''} cannot hold the shape "
+                                  f"(a motion no neighbour constrains)")
+        designs.append(_family_design(q, dim, gv, x, lam, leader, blocks, used, t0))
+    return designs, min(d.lambda_star for d in designs)
+
+
+def _family_design(q: np.ndarray, dim: int, gv: sdp_eig.GraphVars, x: np.ndarray, lam: float,
+                   leader: int | None, blocks: Sequence[sdp_eig.Block], used: str, t0: float
+                   ) -> GainDesign:
+    """One graph's gains from the family solution ``x`` (normalised), with eigen-checks."""
+    m, o = gv.m, gv.offset
+    a = -x[o:o + 2 * m:2]
+    b = -x[o + 1:o + 2 * m:2].copy()
+    if leader is not None:
+        b[gv.edges[:, 0] == leader] *= -1.0  # weight is A_f,leader; the file holds A_leader,f
+    cols = [a, b] + ([-x[o + 2 * m:o + 3 * m]] if dim == 3 else [])
+    eg = np.stack(cols, axis=1)
+    edges = tuple((int(i), int(j)) for i, j in gv.edges)
+    A = assemble_gain_matrix(q.shape[0], dim, edges, eg)
+    N = similarity_basis(q, dim)
+    if leader is None and q.shape[0] * dim <= 600:
+        resid, top, kdim = eigen_checks(A, q, dim)
+    else:
+        rows = np.ones(A.shape[0], dtype=bool)
+        if leader is not None:
+            rows[dim * leader:dim * leader + dim] = False
+        Nq, _ = np.linalg.qr(N)
+        resid = float(np.linalg.norm(A[rows] @ Nq)) / max(float(np.linalg.norm(A)), 1e-300)
+        resid = max(resid, max(sdp_eig.kernel_residual(bk, x) for bk in blocks))
+        top, kdim = -lam, N.shape[1]
+    ok = resid < 1e-6 and top < -0.5 * lam
+    info: dict[str, object] = {} if leader is None else {"leader": int(leader)}
+    return GainDesign(dim=dim, shape=q.copy(), edges=edges, edge_gains=eg, A=A,
+                      lambda_star=float(min(lam, 1.0)), solver=used,
+                      solve_time_s=time.perf_counter() - t0, kernel_dim=kdim,
+                      eig_kernel_residual=resid, eig_max_nonkernel=top, eig_ok=bool(ok),
+                      info=info)
 
 # --------------------------------------------------------------------------- helpers
 
