@@ -542,6 +542,17 @@ class _Family:
     problem: sdp_eig.EigProblem
     graphs: tuple[sdp_eig.GraphVars, ...]
     leader: int | None
+    shared_rows: tuple[int, ...]  # agents whose row is tied across two or more graphs
+
+    def infeasible(self, detail: str) -> GainDesignError:
+        """The error for a design that found no positive certificate."""
+        if len(self.graphs) == 1:
+            return GainDesignError(f"infeasible: {detail}: the graph cannot hold the shape "
+                                   f"(a motion no neighbour constrains)")
+        return GainDesignError(
+            f"infeasible: {detail}: no gains hold every graph of the family with each "
+            f"agent's row shared where its neighbour set repeats (shared rows: agents "
+            f"{list(self.shared_rows)}); design the graphs separately or change the family")
 
 
 def _family(q: np.ndarray, adjs: Sequence[np.ndarray], dim: int, leader: int | None
@@ -575,6 +586,7 @@ def _family(q: np.ndarray, adjs: Sequence[np.ndarray], dim: int, leader: int | N
     eq_c: list[int] = []
     eq_v: list[float] = []
     n_eq = 0
+    shared: set[int] = set()
     lookup = [{(int(a), int(b)): e for e, (a, b) in enumerate(gv.edges)} for gv in gvs]
     for i in range(n):
         if i == leader:
@@ -585,6 +597,7 @@ def _family(q: np.ndarray, adjs: Sequence[np.ndarray], dim: int, leader: int | N
             r = first.setdefault(nb, s)
             if r == s:
                 continue
+            shared.add(i)
             for j in nb:
                 e = (min(i, j), max(i, j))
                 for a, b in zip(gvs[s].edge_indices(lookup[s][e]),
@@ -602,7 +615,7 @@ def _family(q: np.ndarray, adjs: Sequence[np.ndarray], dim: int, leader: int | N
         traces[blk.graph] += blk.trace_vector()
     target = float(sum(b.n_eigs for b in blocks if b.graph == 0))
     return _Family(problem=sdp_eig.EigProblem(blocks, C_all, traces, target), graphs=tuple(gvs),
-                   leader=leader)
+                   leader=leader, shared_rows=tuple(sorted(shared)))
 
 
 def _family_cvxpy(fam: _Family) -> tuple[np.ndarray, str]:
@@ -642,7 +655,7 @@ def _family_cvxpy(fam: _Family) -> tuple[np.ndarray, str]:
         if problem.status in ("optimal", "optimal_inaccurate") and x.value is not None:
             return np.asarray(x.value, dtype=float), f"cvxpy/{name.lower()}"
         last = f"{name}: status {problem.status}"
-    raise GainDesignError(f"infeasible: joint design failed ({last})")
+    raise fam.infeasible(f"the SDP solvers found no design ({last})")
 
 
 def _initial_point(fam: _Family) -> np.ndarray:
@@ -666,12 +679,16 @@ def _design_family(q: np.ndarray, adjs: Sequence[np.ndarray], dim: int, leader: 
         if not float(np.max(pb.traces @ x0)) > 0:
             raise GainDesignError("infeasible: no admissible gains (the kernel constraints "
                                   "force every weight to zero)")
-        x, used = pb.optimise(x0), "eig"
+        large = max(b.size for b in pb.blocks) > sdp_eig.DENSE_MAX
+        # Large teams: a fixed evaluation budget (the sparse eigen-solve dominates).
+        x = (pb.optimise(x0, stages=(8.0, 40.0), max_iter=12, tol=1e-2) if large
+             else pb.optimise(x0))
+        used = "eig"
     else:
         x, used = _family_cvxpy(fam)
     tmax = float(np.max(pb.traces @ x))
     if not tmax > 0:
-        raise GainDesignError("infeasible: no positive design found")
+        raise fam.infeasible("no positive design found")
     x = x * (pb.target / tmax)
     designs = []
     for s, gv in enumerate(fam.graphs):
@@ -680,9 +697,7 @@ def _design_family(q: np.ndarray, adjs: Sequence[np.ndarray], dim: int, leader: 
         lam = min(float(v[0]) if v.size else math.inf for v in lows)
         if not lam > eps:
             where = f"graph {s}: " if len(adjs) > 1 else ""
-            raise GainDesignError(f"infeasible: {where}lambda_star = {lam:.3g} <= {eps:g}: the "
-                                  f"graph{'s' if len(adjs) > 1 else ''} cannot hold the shape "
-                                  f"(a motion no neighbour constrains)")
+            raise fam.infeasible(f"{where}lambda_star = {lam:.3g} <= {eps:g}")
         designs.append(_family_design(q, dim, gv, x, lam, leader, blocks, used, t0))
     return designs, min(d.lambda_star for d in designs)
 

@@ -25,6 +25,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.linalg
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
@@ -78,16 +79,25 @@ def _project_out(X: np.ndarray, K: np.ndarray) -> np.ndarray:
     return X - K @ (K.conj().T @ X)
 
 
-def _dense_eigs(blk: Block, M: sp.csr_matrix) -> tuple[np.ndarray, np.ndarray]:
-    """All non-kernel eigenpairs (ascending) of a small block."""
-    D = M.toarray()
-    D = 0.5 * (D + D.conj().T)
+def _dense_eigs(blk: Block, x: np.ndarray, want: int | None = None
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Non-kernel eigenpairs (ascending) of a small block: all, or the lowest ``want``."""
+    n = blk.size
+    vals = blk.coef @ x
+    flat = blk.rows * n + blk.cols
+    D = (np.bincount(flat, weights=vals.real, minlength=n * n)
+         + 1j * np.bincount(flat, weights=vals.imag, minlength=n * n)).reshape(n, n)
     k = blk.kernel.shape[1]
     if k:
         mu = 2.0 * float(np.abs(D).sum(axis=1).max()) + 1.0
         D = D + mu * (blk.kernel @ blk.kernel.conj().T)
+    free = n - k
+    if want is not None and want < 0.6 * free:
+        lam, V = scipy.linalg.eigh(D, subset_by_index=[0, want - 1], driver="evr",
+                                   check_finite=False)
+        return lam, V
     lam, V = np.linalg.eigh(D)
-    return lam[:blk.size - k], V[:, :blk.size - k]
+    return lam[:free], V[:, :free]
 
 
 def _sparse_eigs(blk: Block, M: sp.csr_matrix, st: _EigState, beta: float
@@ -117,9 +127,11 @@ def _sparse_eigs(blk: Block, M: sp.csr_matrix, st: _EigState, beta: float
         lam = np.zeros(0)
         V = X
         for _it in range(40):
-            Y = lu.solve(X)
-            Y2 = lu.solve(Y / np.linalg.norm(Y, axis=0))
-            S, _ = np.linalg.qr(_project_out(np.hstack([X, Y, Y2]), K))
+            Y = _project_out(lu.solve(X), K)
+            Y /= np.linalg.norm(Y, axis=0)
+            Y2 = _project_out(lu.solve(Y), K)
+            S, _ = np.linalg.qr(np.hstack([X, Y, Y2 / np.linalg.norm(Y2, axis=0)]))
+            S, _ = np.linalg.qr(_project_out(S, K))
             H = S.conj().T @ (M @ S)
             lam_all, W = np.linalg.eigh(0.5 * (H + H.conj().T))
             lam, V = lam_all[:k], S @ W[:, :k]
@@ -147,6 +159,7 @@ class EigProblem:
                  target: float) -> None:
         self.blocks = list(blocks)
         self.C = C.tocsr()
+        self._CT = self.C.T.tocsr()
         self.traces = np.atleast_2d(traces)
         self.target = float(target)
         self.P = C.shape[1]
@@ -158,11 +171,11 @@ class EigProblem:
         self.evals = 0
 
     def project(self, v: np.ndarray) -> np.ndarray:
-        """Orthogonal projection onto ``null(C)`` (two refinement sweeps)."""
+        """Orthogonal projection onto ``null(C)`` (one refinement sweep)."""
         if self.C.shape[0] == 0:
             return v
-        for _ in range(3):
-            v = v - self.C.T @ self._lu.solve(self.C @ v)
+        for _ in range(2):
+            v = v - self._CT @ self._lu.solve(self.C @ v)
         return v
 
     def max_trace(self, x: np.ndarray) -> tuple[float, np.ndarray]:
@@ -177,25 +190,22 @@ class EigProblem:
 
     def spectra(self, x: np.ndarray, beta: float = 0.0
                 ) -> list[tuple[np.ndarray, np.ndarray]]:
-        """Non-kernel eigenpairs of every block: all of them (dense ``eigh``) while many
-        carry soft-min weight or the block is small, else the lowest few (warm-started
-        sparse subspace iteration). ``beta = 0``: exact smallest eigenvalue wanted."""
+        """Non-kernel eigenpairs of every block: dense (all of them, or the lowest that carry
+        soft-min weight) up to ``DENSE_MAX`` agents, else the lowest few by the warm-started
+        sparse subspace iteration. ``beta = 0``: the exact smallest eigenvalue is wanted."""
         out = []
         for blk, st in zip(self.blocks, self._states, strict=True):
-            M = blk.matrix(x)
             free = blk.size - blk.kernel.shape[1]
-            sparse = blk.size > DENSE_MAX
-            if sparse:
-                lam, V = _sparse_eigs(blk, M, st, beta if beta > 0 else 1e3)
+            if blk.size > DENSE_MAX:
+                lam, V = _sparse_eigs(blk, blk.matrix(x), st, beta if beta > 0 else 1e3)
             else:
-                lam, V = _dense_eigs(blk, M)
-                st.X = None
+                want = st.k if beta > 0 and st.live < free else None
+                lam, V = _dense_eigs(blk, x, want)
+                if want is not None and math.exp(-beta * float(lam[-1] - lam[0])) > 1e-14:
+                    lam, V = _dense_eigs(blk, x, None)
             if beta > 0:
-                wts = np.exp(-beta * (lam - lam[0]))
-                st.live = int(np.sum(wts > 1e-14))
-                st.k = st.live + max(10, st.live)
-                if sparse is False:
-                    st.X = V[:, :min(st.k, free - 1)].copy()
+                st.live = int(np.sum(np.exp(-beta * (lam - lam[0])) > 1e-14))
+                st.k = min(free, st.live + max(10, st.live // 2))
             out.append((lam, V))
         return out
 
@@ -492,7 +502,7 @@ def lowest_nonkernel_eigs(blk: Block, x: np.ndarray, k: int = 3) -> np.ndarray:
     shift-invert Lanczos on the kernel's complement); for the final eigen-checks."""
     M = blk.matrix(x)
     if blk.size <= DENSE_MAX:
-        return _dense_eigs(blk, M)[0][:k]
+        return _dense_eigs(blk, x)[0][:k]
     st = _EigState(k=max(k, 8))
     lam, _ = _sparse_eigs(blk, M, st, 1.0)
     return np.sort(lam)[:k]
