@@ -33,7 +33,6 @@ The ground station hands the whole file to every agent, because a slot swap
 
 from __future__ import annotations
 
-import math
 import time
 import warnings
 from collections.abc import Sequence
@@ -690,11 +689,11 @@ def _design_family(q: np.ndarray, adjs: Sequence[np.ndarray], dim: int, leader: 
     if not tmax > 0:
         raise fam.infeasible("no positive design found")
     x = x * (pb.target / tmax)
+    lows = pb.lowest(x)
     designs = []
     for s, gv in enumerate(fam.graphs):
         blocks = [b for b in pb.blocks if b.graph == s]
-        lows = [sdp_eig.lowest_nonkernel_eigs(b, x, 1) for b in blocks]
-        lam = min(float(v[0]) if v.size else math.inf for v in lows)
+        lam = min(v for b, v in zip(pb.blocks, lows, strict=True) if b.graph == s)
         if not lam > eps:
             where = f"graph {s}: " if len(adjs) > 1 else ""
             raise fam.infeasible(f"{where}lambda_star = {lam:.3g} <= {eps:g}")

@@ -126,12 +126,12 @@ def _sparse_eigs(blk: Block, M: sp.csr_matrix, st: _EigState, beta: float
         scale = max(float(abs(M).sum(axis=1).max()), 1e-300)
         lam = np.zeros(0)
         V = X
-        for _it in range(40):
+        for _it in range(40 if st.lam is None else 10):
             Y = _project_out(lu.solve(X), K)
             Y /= np.linalg.norm(Y, axis=0)
             Y2 = _project_out(lu.solve(Y), K)
             S, _ = np.linalg.qr(np.hstack([X, Y, Y2 / np.linalg.norm(Y2, axis=0)]))
-            S, _ = np.linalg.qr(_project_out(S, K))
+            S = _project_out(S, K)
             H = S.conj().T @ (M @ S)
             lam_all, W = np.linalg.eigh(0.5 * (H + H.conj().T))
             lam, V = lam_all[:k], S @ W[:, :k]
@@ -139,7 +139,7 @@ def _sparse_eigs(blk: Block, M: sp.csr_matrix, st: _EigState, beta: float
             res = np.linalg.norm(M @ V - V * lam, axis=0)
             wts = np.exp(-beta * (lam - lam[0]))
             live = wts > 1e-10
-            if np.all(res[live] <= 1e-6 * scale):
+            if np.all(res[live] <= 1e-5 * scale):
                 break
         st.X, st.lam = V, lam
         if math.exp(-beta * (float(lam[-1]) - float(lam[0]))) < 1e-12 or k >= n - K.shape[1] - 1:
@@ -208,6 +208,11 @@ class EigProblem:
                 st.k = min(free, st.live + max(10, st.live // 2))
             out.append((lam, V))
         return out
+
+    def lowest(self, x: np.ndarray) -> list[float]:
+        """Each block's smallest non-kernel eigenvalue at ``x`` (unnormalised; large blocks
+        warm-started from the optimisation)."""
+        return [float(lam[0]) for lam, _ in self.spectra(x)]
 
     def lambda_min(self, x: np.ndarray) -> float:
         """Smallest non-kernel eigenvalue over all blocks, normalised: ``lambda_star``."""
@@ -495,17 +500,6 @@ def pad_block(blk: Block, P: int) -> Block:
     coef = sp.csr_matrix((c.data, c.indices, c.indptr), shape=(c.shape[0], P))
     return Block(size=blk.size, rows=blk.rows, cols=blk.cols, coef=coef, kernel=blk.kernel,
                  mult=blk.mult, graph=blk.graph)
-
-
-def lowest_nonkernel_eigs(blk: Block, x: np.ndarray, k: int = 3) -> np.ndarray:
-    """The ``k`` lowest non-kernel eigenvalues of a block (dense up to ``DENSE_MAX``, else
-    shift-invert Lanczos on the kernel's complement); for the final eigen-checks."""
-    M = blk.matrix(x)
-    if blk.size <= DENSE_MAX:
-        return _dense_eigs(blk, x)[0][:k]
-    st = _EigState(k=max(k, 8))
-    lam, _ = _sparse_eigs(blk, M, st, 1.0)
-    return np.sort(lam)[:k]
 
 
 def kernel_residual(blk: Block, x: np.ndarray) -> float:

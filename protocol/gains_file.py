@@ -117,21 +117,31 @@ def assemble_gain_matrix(n: int, dim: int, edges: Sequence[tuple[int, int]],
     (which is what makes the gains file round trip exact)."""
     d = dim
     A = np.zeros((d * n, d * n))
-    for (i, j), g in zip(edges, np.asarray(edge_gains, dtype=float), strict=True):
-        blk = np.zeros((d, d))
-        blk[0, 0] = blk[1, 1] = g[0]
-        blk[0, 1] = -g[1]
-        blk[1, 0] = g[1]
-        if d == 3:
-            blk[2, 2] = g[2]
-        A[d * i:d * i + d, d * j:d * j + d] = blk
-        A[d * j:d * j + d, d * i:d * i + d] = blk.T
-    for i in range(n):
-        acc = np.zeros((d, d))
-        for j in range(n):
-            if j != i:
-                acc = acc + A[d * i:d * i + d, d * j:d * j + d]
-        A[d * i:d * i + d, d * i:d * i + d] = -acc
+    g = np.asarray(edge_gains, dtype=float).reshape(len(edges), -1)
+    e = np.asarray(edges, dtype=int).reshape(len(edges), 2)
+    blk = np.zeros((len(edges), d, d))
+    blk[:, 0, 0] = blk[:, 1, 1] = g[:, 0]
+    blk[:, 0, 1] = -g[:, 1]
+    blk[:, 1, 0] = g[:, 1]
+    if d == 3:
+        blk[:, 2, 2] = g[:, 2]
+    A4 = A.reshape(n, d, n, d)  # a view: A4[i, :, j, :] is the block A_ij
+    A4[e[:, 0], :, e[:, 1], :] = blk
+    A4[e[:, 1], :, e[:, 0], :] = blk.transpose(0, 2, 1)
+    # Diagonal: -(sum of row i's blocks in increasing j), the additions in the same order
+    # as a plain loop over j, so the result is bit-identical whatever the edge order.
+    rows = np.concatenate([e[:, 0], e[:, 1]])
+    cols = np.concatenate([e[:, 1], e[:, 0]])
+    blocks = np.concatenate([blk, blk.transpose(0, 2, 1)])
+    order = np.lexsort((cols, rows))
+    rows, blocks = rows[order], blocks[order]
+    start = np.searchsorted(rows, np.arange(n))
+    rank = np.arange(rows.size) - start[rows]
+    acc = np.zeros((n, d, d))
+    for r in range(int(rank.max()) + 1 if rank.size else 0):
+        sel = rank == r
+        acc[rows[sel]] = acc[rows[sel]] + blocks[sel]
+    A4[np.arange(n), :, np.arange(n), :] = -acc
     return A
 
 
