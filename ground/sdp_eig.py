@@ -128,9 +128,12 @@ def _sparse_eigs(blk: Block, M: sp.csr_matrix, st: _EigState, beta: float
         V = X
         for _it in range(40 if st.lam is None else 10):
             Y = _project_out(lu.solve(X), K)
-            Y /= np.linalg.norm(Y, axis=0)
-            Y2 = _project_out(lu.solve(Y), K)
-            S, _ = np.linalg.qr(np.hstack([X, Y, Y2 / np.linalg.norm(Y2, axis=0)]))
+            S = np.hstack([X, Y / np.linalg.norm(Y, axis=0)])
+            try:  # Cholesky QR (BLAS-3); Householder QR if the basis is near dependent
+                R = np.linalg.cholesky(S.conj().T @ S).conj().T
+                S = scipy.linalg.solve_triangular(R, S.T, trans="T", lower=False).T
+            except np.linalg.LinAlgError:
+                S, _ = np.linalg.qr(S)
             S = _project_out(S, K)
             H = S.conj().T @ (M @ S)
             lam_all, W = np.linalg.eigh(0.5 * (H + H.conj().T))
@@ -249,7 +252,7 @@ class EigProblem:
         g = s * g - (mean_lam * s / M) * gM
         return f, g
 
-    def optimise(self, x0: np.ndarray, tol: float = 2e-3,
+    def optimise(self, x0: np.ndarray, tol: float = 1e-2,
                  stages: Sequence[float] = (8.0, 40.0, 200.0, 1000.0, 5000.0),
                  max_iter: int = 60) -> np.ndarray:
         """Maximise ``lambda_star`` from ``x0`` (projected onto the constraints)."""
