@@ -252,7 +252,7 @@ class EigProblem:
         g = s * g - (mean_lam * s / M) * gM
         return f, g
 
-    def optimise(self, x0: np.ndarray, tol: float = 1e-2,
+    def optimise(self, x0: np.ndarray, tol: float = 2e-3,
                  stages: Sequence[float] = (8.0, 40.0, 200.0, 1000.0, 5000.0),
                  max_iter: int = 60) -> np.ndarray:
         """Maximise ``lambda_star`` from ``x0`` (projected onto the constraints)."""

@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 
+from bench.formation import _random_shape as bench_shape
 from ground import sdp_eig
 from ground.gains import (
     GainDesignError,
@@ -220,3 +221,14 @@ def test_projection_keeps_the_kernel_exact() -> None:
     x = pb.project(np.random.default_rng(0).standard_normal(pb.P))
     assert np.abs(pb.C @ x).max() < 1e-9 * np.abs(x).max()
     assert sdp_eig.kernel_residual(pb.blocks[0], x) < 1e-9
+
+
+@pytest.mark.parametrize("leader", [None, 0])
+def test_random_team_agrees_with_cvxpy_to_one_percent(leader: int | None) -> None:
+    """The bench's small case (12 agents, 5-nearest-neighbour graph)."""
+    shape = bench_shape(12, 1013)
+    adj = knn_graph(shape, 5)
+    a = design_gains(shape, adj, solver="cvxpy", leader=leader)
+    b = design_gains(shape, adj, solver="eig", leader=leader)
+    assert b.lambda_star == pytest.approx(a.lambda_star, rel=1e-2)
+    assert b.lambda_star <= a.lambda_star * (1 + 1e-4)
