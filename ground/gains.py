@@ -19,11 +19,18 @@ With ``Q`` an orthonormal basis of the kernel's complement,
 so ``lambda_star`` (the smallest non-kernel eigenvalue of ``-A`` divided by their mean) is a
 scale-free graph quality in (0, 1]; the complete graph gives 1.
 
-Solvers: ``"cvxpy"`` (Clarabel, falling back to SCS) for small teams, and ``"eig"``, a
-structure-exploiting solver of this module: smoothed eigenvalue optimisation over the edge
-weights (soft-min of the eigenvalues, log-sum-exp with increasing sharpness, L-BFGS), one
-``(n-2)``-sized Hermitian eigendecomposition per step. ``"auto"`` picks cvxpy up to 16
-agents and ``"eig"`` above. Both are checked against each other in the tests.
+Solvers: ``"cvxpy"`` (Clarabel, falling back to SCS) for small teams, and ``"eig"``, this
+project's structure-exploiting solver (:mod:`ground.sdp_eig`): smoothed eigenvalue
+optimisation over the edge weights (soft-min of the non-kernel eigenvalues, log-sum-exp with
+increasing sharpness, L-BFGS on the constraint subspace through a sparse projector), with a
+dense Hermitian eigendecomposition per step up to 400 agents and a warm-started sparse
+shift-invert subspace iteration for the lowest eigenvalues above. ``"auto"`` picks cvxpy up
+to 16 agents and ``"eig"`` above. Both are checked against each other in the tests.
+
+Variants (keyword arguments): ``design_gains(..., leader=k)`` designs with the leader's row
+free (the leader flies the operator's velocity; see :func:`design_gains`), and
+:func:`design_switching_gains` designs a family of graphs jointly (either solver, with or
+without a leader).
 
 The result is a ``protocol.gains_file.GainDesign``; the gains file format (data and codec,
 ``dumps_gains`` / ``loads_gains``) is a shared contract and lives in ``protocol.gains_file``.
