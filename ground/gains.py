@@ -685,7 +685,7 @@ def _design_family(q: np.ndarray, adjs: Sequence[np.ndarray], dim: int, leader: 
         if not float(np.max(pb.traces @ x0)) > 0:
             raise GainDesignError("infeasible: no admissible gains (the kernel constraints "
                                   "force every weight to zero)")
-        large = max(b.size for b in pb.blocks) > sdp_eig.DENSE_MAX
+        large = max(b.size for b in pb.blocks) > sdp_eig.BUDGET_MIN
         # Large teams: a fixed evaluation budget (the sparse eigen-solve dominates).
         x = (pb.optimise(x0, stages=(8.0, 40.0), max_iter=8, tol=1e-2) if large
              else pb.optimise(x0))

@@ -30,6 +30,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 DENSE_MAX = 400  # blocks larger than this use the sparse subspace iteration
+BUDGET_MIN = 400  # blocks larger than this get a fixed evaluation budget (ground.gains)
 
 
 @dataclass(frozen=True, eq=False)
