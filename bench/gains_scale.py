@@ -1,9 +1,9 @@
 """Gain design at scale: plain, leader-free-row and switching designs, timed, vs cvxpy.
 
-    python bench/gains_scale.py [--json OUT.json] [--quick] [--no-large]
+    python bench/gains_scale.py [--json OUT.json] [--quick] [--no-large] [--full-large]
 
 Prints one JSON object per line: ``case``, ``n``, ``graph`` (kind, edges, mean degree,
-number of graphs), ``solver``, ``seconds`` (wall), ``cpu_seconds`` (this process),
+number of graphs), ``solver``, ``effort``, ``seconds`` (wall), ``cpu_seconds`` (this process),
 ``lambda_star``, ``cvxpy_lambda_star`` and ``ratio`` (eig / cvxpy) where cvxpy ran in the
 same run, ``eig_ok``, and the machine's 1-minute load average (the timings are only
 comparable at similar load). Shapes: random points at least 2.5 m apart in a square of side
@@ -61,8 +61,9 @@ def _timed(fn: Callable[[], Any]) -> tuple[Any, float, float]:
 
 
 def run_case(case: str, n: int, k: int, with_cvxpy: bool, graphs: int = 3,
-             seed: int = 1) -> dict[str, Any]:
-    """One case: ``plain``, ``leader`` (slot 0 leads) or ``switching`` (``graphs`` graphs)."""
+             seed: int = 1, effort: str = "auto") -> dict[str, Any]:
+    """One case: ``plain``, ``leader`` (slot 0 leads) or ``switching`` (``graphs`` graphs);
+    ``effort`` is passed to ``design_gains`` (plain and leader)."""
     shape = _random_shape(n, 1000 + n + seed)
     adj = knn_graph(shape, k)
     adjs = _family(adj, graphs, max(2, n // 20), seed) if case == "switching" else [adj]
@@ -70,12 +71,14 @@ def run_case(case: str, n: int, k: int, with_cvxpy: bool, graphs: int = 3,
     def solve(solver: str) -> Any:
         if case == "switching":
             return design_switching_gains(shape, adjs, solver=solver)
-        return design_gains(shape, adj, solver=solver, leader=0 if case == "leader" else None)
+        return design_gains(shape, adj, solver=solver, leader=0 if case == "leader" else None,
+                            effort=effort)
 
     res, wall, cpu = _timed(lambda: solve("eig"))
     designs = res.designs if case == "switching" else (res,)
     row: dict[str, Any] = {
         "case": case, "n": n, "graph": _graph_info(adjs, f"knn{k}"), "solver": "eig",
+        "effort": effort,
         "seconds": round(wall, 3), "cpu_seconds": round(cpu, 3),
         "lambda_star": res.lambda_star, "eig_ok": all(d.eig_ok for d in designs),
         "cvxpy_lambda_star": None, "ratio": None, "cvxpy_seconds": None,
@@ -93,19 +96,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", help="also write all rows to this file")
     ap.add_argument("--quick", action="store_true", help="small cases only")
     ap.add_argument("--no-large", action="store_true", help="skip n = 1000")
+    ap.add_argument("--full-large", action="store_true",
+                    help="also n = 1000 with effort='full' (about a minute or more)")
     args = ap.parse_args(argv)
-    plan: list[tuple[str, int, int, bool]] = [
-        ("plain", 12, 5, True), ("leader", 12, 5, True), ("switching", 12, 5, True),
-        ("plain", 25, 6, True), ("leader", 25, 6, True),
+    plan: list[tuple[str, int, int, bool, str]] = [
+        ("plain", 12, 5, True, "auto"), ("leader", 12, 5, True, "auto"),
+        ("switching", 12, 5, True, "auto"), ("plain", 25, 6, True, "auto"),
+        ("leader", 25, 6, True, "auto"),
     ]
     if not args.quick:
-        plan += [("plain", 100, 6, False), ("leader", 100, 6, False),
-                 ("switching", 100, 6, False)]
+        plan += [("plain", 100, 6, False, "auto"), ("leader", 100, 6, False, "auto"),
+                 ("switching", 100, 6, False, "auto")]
         if not args.no_large:
-            plan += [("plain", 1000, 5, False)]
+            plan += [("plain", 1000, 5, False, "auto")]
+            if args.full_large:
+                plan += [("plain", 1000, 5, False, "full")]
     rows = []
-    for case, n, k, ref in plan:
-        row = run_case(case, n, k, ref)
+    for case, n, k, ref, effort in plan:
+        row = run_case(case, n, k, ref, effort=effort)
         rows.append(row)
         print(json.dumps(row), flush=True)
     if args.json:

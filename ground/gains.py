@@ -426,8 +426,8 @@ def _single_thread_blas() -> AbstractContextManager[object]:
 
 
 def design_gains(shape: object, adjacency: object, *, dim: int | None = None,
-                 solver: str = "auto", eps: float = 1e-3, leader: int | None = None
-                 ) -> GainDesign:
+                 solver: str = "auto", eps: float = 1e-3, leader: int | None = None,
+                 effort: str = "auto") -> GainDesign:
     """Design formation gains.
 
     ``shape``: ``(n, 2)`` or ``(n, 3)`` desired positions in metres (any world frame; only the
@@ -438,6 +438,9 @@ def design_gains(shape: object, adjacency: object, *, dim: int | None = None,
     optimisation, :mod:`ground.sdp_eig`; scales to n = 1000 on sparse graphs). ``eps``:
     smallest accepted ``lambda_star``. Raises :class:`GainDesignError` for bad input or a
     graph that cannot hold the shape (naming the agents that lack constraints).
+    ``effort`` (``"eig"`` only): ``"auto"`` runs the full continuation up to 400 agents and a
+    fixed, much smaller evaluation budget above (seconds instead of minutes at n = 1000, at a
+    lower ``lambda_star``); ``"full"`` always runs the full continuation.
 
     ``leader``: the slot that flies the operator's velocity instead of the law (its row of
     ``A`` is *free*). The followers' rows still annihilate every similarity direction (so
@@ -455,12 +458,14 @@ def design_gains(shape: object, adjacency: object, *, dim: int | None = None,
     followers' rows (``eig_kernel_residual`` = ``||A_F N|| / ||A||``, ``eig_max_nonkernel``
     = the largest eigenvalue of ``A_FF`` off its kernel).
     """
+    if effort not in ("auto", "full"):
+        raise GainDesignError(f"unknown effort {effort!r} (auto, full)")
     with _single_thread_blas():
-        return _design(shape, adjacency, dim, solver, eps, leader)
+        return _design(shape, adjacency, dim, solver, eps, leader, effort)
 
 
 def _design(shape: object, adjacency: object, dim: int | None, solver: str, eps: float,
-            leader: int | None) -> GainDesign:
+            leader: int | None, effort: str = "auto") -> GainDesign:
     t0 = time.perf_counter()
     q, adj, dim = _check_inputs(shape, adjacency, dim)
     if solver not in ("auto", "cvxpy", "clarabel", "scs", "eig"):
@@ -471,7 +476,7 @@ def _design(shape: object, adjacency: object, dim: int | None, solver: str, eps:
         if solver in ("clarabel", "scs"):
             solver = "cvxpy"
         try:
-            return _design_family(q, [adj], dim, leader, solver, eps, t0)[0][0]
+            return _design_family(q, [adj], dim, leader, solver, eps, t0, effort)[0][0]
         except GainDesignError:
             if leader is not None or q.shape[0] > 200:
                 raise
@@ -675,7 +680,8 @@ def _initial_point(fam: _Family) -> np.ndarray:
 
 
 def _design_family(q: np.ndarray, adjs: Sequence[np.ndarray], dim: int, leader: int | None,
-                   solver: str, eps: float, t0: float) -> tuple[list[GainDesign], float]:
+                   solver: str, eps: float, t0: float, effort: str = "auto"
+                   ) -> tuple[list[GainDesign], float]:
     fam = _family(q, adjs, dim, leader)
     pb = fam.problem
     if solver == "eig":
@@ -686,9 +692,10 @@ def _design_family(q: np.ndarray, adjs: Sequence[np.ndarray], dim: int, leader: 
             raise GainDesignError("infeasible: no admissible gains (the kernel constraints "
                                   "force every weight to zero)")
         large = max(b.size for b in pb.blocks) > sdp_eig.BUDGET_MIN
-        # Large teams: a fixed evaluation budget (the sparse eigen-solve dominates).
-        x = (pb.optimise(x0, stages=(8.0, 40.0), max_iter=8, tol=1e-2) if large
-             else pb.optimise(x0))
+        # Large teams: a fixed evaluation budget (the sparse eigen-solve dominates), unless
+        # the caller asks for the full continuation.
+        x = (pb.optimise(x0, stages=(8.0, 40.0), max_iter=8, tol=1e-2)
+             if large and effort == "auto" else pb.optimise(x0))
         used = "eig"
     else:
         x, used = _family_cvxpy(fam)

@@ -232,3 +232,8 @@ def test_random_team_agrees_with_cvxpy_to_one_percent(leader: int | None) -> Non
     b = design_gains(shape, adj, solver="eig", leader=leader)
     assert b.lambda_star == pytest.approx(a.lambda_star, rel=1e-2)
     assert b.lambda_star <= a.lambda_star * (1 + 1e-4)
+
+
+def test_unknown_effort_rejected() -> None:
+    with pytest.raises(GainDesignError, match="unknown effort"):
+        design_gains(PENTAGON, complete_graph(5), effort="max")
