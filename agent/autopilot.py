@@ -81,6 +81,7 @@ class TelemetryState:
     pitch_rad: float = 0.0
     yaw_rad: float = 0.0
     updates: int = 0
+    takeover: str = ""  # PX4 mode that took over from the agent's offboard ("" : none)
 
     def snapshot(self, now: float) -> Telemetry:
         """The telemetry at monotonic time ``now`` (s): the rangefinder altitude while it is
@@ -89,7 +90,8 @@ class TelemetryState:
             else self.baro_rel_m
         return Telemetry(connected=self.connected, healthy=self.healthy, armed=self.armed,
                          in_air=self.in_air, altitude_m=alt, velocity_ned_mps=self.velocity_ned,
-                         roll_rad=self.roll_rad, pitch_rad=self.pitch_rad, yaw_rad=self.yaw_rad)
+                         roll_rad=self.roll_rad, pitch_rad=self.pitch_rad, yaw_rad=self.yaw_rad,
+                         px4_takeover=self.takeover)
 
 
 class MavsdkAutopilot:
@@ -231,11 +233,13 @@ class MavsdkAutopilot:
             return
         if self._offboard_on and self.flight_mode == "OFFBOARD":
             self._taken_over = True
+            self.state.takeover = name
             self._count(f"px4_mode:{name}")
             self._log(f"PX4 left offboard for {name} (operator or failsafe): following PX4, "
                       "offboard is not re-entered by the agent")
         elif name == "OFFBOARD" and self._taken_over:
             self._taken_over = False
+            self.state.takeover = ""
             self._log("PX4 back in offboard (handed back): following the agent's setpoints")
         self.flight_mode = name
 

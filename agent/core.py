@@ -263,6 +263,12 @@ class AgentCore(Generic[G]):
             self._disconnected_since_s = None
             self._fail_off("mavlink_lost", events)
 
+        # PX4 flies another mode than the agent's offboard (an operator took over): say so
+        if tel.px4_takeover:
+            self._fail_on("px4_takeover", events)
+        else:
+            self._fail_off("px4_takeover", events)
+
         if self.phase == AgentPhase.BOOT and tel.connected and tel.healthy and not tel.in_air \
                 and inp.vision_ready:
             self._goto(AgentPhase.READY, events, "autopilot healthy, vision ready")

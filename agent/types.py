@@ -54,6 +54,10 @@ class Telemetry:
     roll_rad: float = 0.0
     pitch_rad: float = 0.0
     yaw_rad: float = 0.0
+    #: PX4's mode when it took the vehicle out of the agent's offboard control (an
+    #: operator's hold or land from a ground-control station, or a PX4 failsafe); "" while
+    #: the agent is in control. Reported as the ``px4_takeover`` failsafe.
+    px4_takeover: str = ""
 
 
 @dataclass(frozen=True)

@@ -513,3 +513,26 @@ def test_mavlink_reconnect_window_tolerates_short_gaps_only() -> None:
     assert 20 <= ticks <= 22  # the window is 2.0 s of lost link, counted from the first tick
     s.tick()
     assert "mavlink_lost" not in s.core.failsafes
+
+
+def test_px4_takeover_is_reported_while_the_operator_has_the_vehicle() -> None:
+    """An operator's hold from a ground-control station (PX4 leaves the agent's offboard):
+    the agent's report says so (``px4_takeover``) until the vehicle is handed back."""
+    s = Sim()
+    s.fly_to_hover()
+    s.tick(commands=[s.cmd("start")], fixes=s.fixes())
+    core = s.core
+
+    def step(takeover: str):
+        s.t += 0.1
+        return core.step(AgentInputs(
+            t_s=s.t, telemetry=tel(s.alt, True, px4_takeover=takeover), fixes=tuple(s.fixes()),
+            alive=frozenset({1, 2}), ground_alive=True, commands=()))
+
+    out = step("HOLD")
+    assert "px4_takeover" in core.snapshot().failsafes
+    assert any("failsafe on: px4_takeover" in e for e in out.events)
+    assert core.phase == Phase.FORMATION  # the agent keeps its mission state, PX4 flies
+    out = step("")
+    assert "px4_takeover" not in core.snapshot().failsafes
+    assert any("failsafe off: px4_takeover" in e for e in out.events)
