@@ -67,8 +67,10 @@ ATTACHED_FILES: tuple[tuple[str, str], ...] = (
     ("mission.yaml", "application/yaml"), ("launch.json", "application/json"),
     ("bandwidth.json", "application/json"), ("sim_summary.json", "application/json"),
     ("fault.json", "application/json"), ("report.json", "application/json"),
-    ("bandwidth_links.png", "image/png"),
+    ("bandwidth_links.png", "image/png"), ("processes.json", "application/json"),
 )
+#: the process logs are attached too: the report counts refusals in them (issue 12)
+LOG_GLOB = "logs/*.log"
 #: every JSON-lines record of a run folder the recording carries, besides agent<i>.jsonl
 RECORD_FILES: tuple[str, ...] = ("truth.jsonl", "ground.jsonl")
 #: the channels with Foxglove's well-known schemas: topic (``{i}``: vehicle id) -> schema
@@ -391,7 +393,9 @@ def write_run_mcap(run_dir: Path, mission: Mission, path: Path | None = None
             "clock": "log_time = epoch + simulated seconds", "epoch_s": repr(clock.epoch_s),
             "frames": "world: ENU m; uav<i>: level FLU of vehicle i (yaw only)",
             "truth": "/eval/* channels are simulation truth: evaluation only"})
-        for name, media in ATTACHED_FILES:
+        logs = [(str(f.relative_to(run_dir)), "text/plain")
+                for f in sorted(run_dir.glob(LOG_GLOB))]
+        for name, media in (*ATTACHED_FILES, *logs):
             f = run_dir / name
             if f.exists():
                 writer.attach(log_time=clock.ns(0.0), create_time=int(f.stat().st_mtime * 1e9),

@@ -58,7 +58,11 @@ def restore_run_folder(mcap_path: Path, out: Path) -> dict[str, Any] | None:
         if name == "report.json":
             recorded = json.loads(data)
             continue
-        (out / name).write_bytes(data)
+        target = (out / name).resolve()
+        if out.resolve() not in target.parents:  # a hostile attachment name: not written
+            continue
+        target.parent.mkdir(parents=True, exist_ok=True)
+        target.write_bytes(data)
     return recorded
 
 

@@ -41,6 +41,11 @@ def _browser() -> str | None:
     return next((b for b in map(shutil.which, BROWSERS) if b), None)
 
 
+def _read(path: Path) -> str:
+    """The text of ``path`` so far ("" before it exists)."""
+    return path.read_text(errors="replace") if path.exists() else ""
+
+
 def _get_json(url: str, timeout: float = 2.0) -> Any:
     with urllib.request.urlopen(url, timeout=timeout) as r:
         return json.loads(r.read())
@@ -145,7 +150,10 @@ def test_dashboard_in_headless_chromium(tmp_path: Path, free_port) -> None:
                     s["phases"].append(r["phase"])
                 if r["alt"]:
                     s["alts"].append(float(r["alt"]))
-            if page.get("phase") == "formation" and not clicked:
+            # the operator holds once the formation flies on vision: every agent has
+            # accepted estimates of its neighbours (the recording's estimate channels)
+            if page.get("phase") == "formation" and not clicked and all(
+                    '"kind": "est"' in _read(run / f"agent{i}.jsonl") for i in range(3)):
                 cdp.eval("document.querySelector('button[data-command=\"hold\"]').click()")
                 clicked = True
             if clicked and "0,1,2" in page.get("hold", []):
