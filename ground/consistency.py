@@ -10,7 +10,8 @@ fault. What the mission does about each kind is the mission core's decision; the
 ``landed``                a participant is down (``landing``/``landed``/``ready``) while
                           the mission is airborne and no land was commanded
 ``silent``                its liveliness token is alive but no report came for
-                          ``silent_s`` (a hung process, a stalled link)
+                          ``silent_s`` while the mission flies (a hung process, a
+                          stalled link)
 ``stuck_takeoff``         in ``takeoff``/``climb`` without gaining 0.5 m for
                           ``stuck_takeoff_s``
 ``idle``                  hovering while the mission flies formation, after ``start``
@@ -39,6 +40,9 @@ AIRBORNE = frozenset({AgentPhase.TAKEOFF, AgentPhase.CLIMB, AgentPhase.HOVER,
 DOWN = frozenset({AgentPhase.LANDING, AgentPhase.LANDED, AgentPhase.READY})
 #: mission phases in which every participant should be in the air
 MISSION_AIRBORNE = frozenset({MissionPhase.FORMATION, MissionPhase.HOLD})
+#: mission phases in which a silent participant matters (before takeoff an agent may be
+#: busy starting up, e.g. compiling its vision kernels, and nothing depends on its reports)
+FLYING = frozenset({MissionPhase.TAKEOFF, MissionPhase.FORMATION, MissionPhase.HOLD})
 
 
 class ReportView(Protocol):
@@ -99,7 +103,7 @@ class ConsistencyMonitor:
             v = views.get(i)
             if v is None:
                 continue
-            if i in alive and t - v.seen_s > self.cfg.silent_s:
+            if i in alive and t - v.seen_s > self.cfg.silent_s and mission in FLYING:
                 raw[(i, "silent")] = f"no report for {t - v.seen_s:.1f} s"
                 continue
             if mission in MISSION_AIRBORNE and not land_commanded and v.phase in DOWN:

@@ -376,8 +376,8 @@ class MissionCore:
                 if i not in alive and i not in self.lost and self.phase != MissionPhase.WAIT_AGENTS]
         self.mismatches = self._consistency(t, alive, views)
         gone += [(m.vehicle, f"lost: {m.kind} ({m.detail})") for m in self.mismatches
-                 if m.kind in ("landed", "silent", "gains_version") and m.vehicle not in
-                 self.lost and all(g[0] != m.vehicle for g in gone)]
+                 if airborne and m.kind in ("landed", "silent", "gains_version")
+                 and m.vehicle not in self.lost and all(g[0] != m.vehicle for g in gone)]
         gone += self._idle_dropouts(t, out, alive, events)
         for i, why in gone:
             self.lost.add(i)

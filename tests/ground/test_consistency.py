@@ -192,3 +192,15 @@ def test_monitor_reports_only_after_grace_and_forgets_resolved_mismatches() -> N
     views = team("landing", 3.0)
     assert mon.check(9.0, MissionPhase.HOLD, views=views,
                      **{**args, "land_commanded": True, "alive": frozenset()}) == []
+
+
+def test_agents_slow_to_report_before_takeoff_are_not_lost() -> None:
+    """Found by the wheel demo: agents compiling their vision kernels on a fresh install
+    report rarely during boot; the ground must wait for them, not drop them."""
+    core = MissionCore(3)
+    core.gains_ready(1, (0, 1, 2))
+    for t in (0.0, 5.0, 30.0, 120.0):
+        core.step(t, ALL, team("boot", 0.0, alt=0.0))  # last report long ago
+    assert not core.lost and core.phase == MissionPhase.WAIT_AGENTS
+    out = core.step(121.0, ALL, team("ready", 121.0, alt=0.0))
+    assert CommandName.TAKEOFF in names(out) and core.phase == MissionPhase.TAKEOFF
