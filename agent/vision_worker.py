@@ -103,10 +103,13 @@ class ProcessVision:
     """
 
     def __init__(self, cfg: EngineConfig, stats: VisionStats, cpu: StageCpu,
-                 job_timeout_s: float = 10.0) -> None:
+                 job_timeout_s: float = 60.0) -> None:
         self.cfg = cfg
         self.stats = stats
         self.cpu = cpu
+        # generous: a job may compile a kernel the warm-up did not touch (seconds with a
+        # warm cache, minutes on a fresh install under load) and a restart recompiles from
+        # scratch; meanwhile the agent holds on its own no-estimate failsafe
         self.job_timeout_s = float(job_timeout_s)
         self.restarts = 0
         self._ctx = mp.get_context("spawn")
