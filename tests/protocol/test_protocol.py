@@ -11,6 +11,7 @@ import msgpack
 import numpy as np
 import pytest
 
+from bench.fuzz import agent_report, feature_frame
 from protocol import coord
 from protocol.coord import SlotClaim, SwapBid, SwapPropose
 from protocol.envelope import WIRE_VERSION, MessageType, pack_message, peek_type
@@ -45,36 +46,12 @@ from protocol.messages import (
 
 def make_frame(n: int = 50, seed: int = 0, kind: str = "rootsift_pca_i8",
                packed_keypoints: bool = False, delta_y: bool = False) -> FeatureFrame:
-    rng = np.random.default_rng(seed)
-    dim, dt = {"rootsift_pca_i8": (32, np.int8), "orb": (32, np.uint8),
-               "sift_u8": (128, np.uint8), "rootsift_pca_i4": (16, np.int8),
-               "rootsift_pca_b3": (8, np.int8)}[kind]
-    info = np.iinfo(dt)
-    lo, hi = {"rootsift_pca_i4": (-8, 8), "rootsift_pca_b3": (-4, 4)}.get(
-        kind, (info.min, info.max + 1))
-    kp = np.column_stack([rng.uniform(0, 320, n), rng.uniform(0, 240, n)])
-    if delta_y:
-        kp = kp[np.argsort(kp[:, 1])]
-    return FeatureFrame(
-        sender=3, sequence=12345, stamp_us=1_700_000_123_456, camera_id=0,
-        intrinsics=(160.0, 160.0, 160.0, 120.0), width=320, height=240,
-        mount_pitch_deg=90.0, altitude_m=20.25, roll_rad=0.0123, pitch_rad=-0.031,
-        descriptor_kind=kind, basis_id=0xBEEF if kind == "rootsift_pca_i8" else 0,
-        keypoints_q=FeatureFrame.quantize_keypoints(kp, 4 if packed_keypoints else 8),
-        descriptors=rng.integers(lo, hi, (n, dim), dtype=dt), keyframe_id=4,
-        packed_keypoints=packed_keypoints, delta_y=delta_y)
+    return feature_frame(n, seed, kind, packed=packed_keypoints, delta_y=delta_y)
 
 
 def make_report(**kw: Any) -> AgentReport:
     """An agent report with float32-exact values (so it round-trips with ``==``)."""
-    base: dict[str, Any] = dict(
-        sender=2, sequence=41, stamp_us=12_345_678, phase=AgentPhase.FORMATION.value,
-        failsafes=("vision_stale",), altitude_m=19.5, gains_version=3, local_error=0.0625,
-        avoidance_rad=-0.125, stopped=False, gridlock="none", speed_mps=0.75,
-        neighbours=((0, 120, 900, 1500, -250, 31), (1, 480, 500, -800, 910, YAW_UNKNOWN_MRAD)),
-        tx_bps=2048.5, rx_bps=3072.25, rejects=4, velocity_cmps=(35, -12), slot=2)
-    base.update(kw)
-    return AgentReport(**base)
+    return agent_report(**kw)
 
 
 def make_ground_status(**kw: Any) -> GroundStatus:
