@@ -33,6 +33,7 @@ import asyncio
 import math
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 
@@ -44,6 +45,7 @@ from agent.command_gate import CommandGate, GateConfig
 from agent.controller import GainsController
 from agent.core import AgentCore, CoreConfig
 from agent.cpu_stages import thread_cpu_groups
+from agent.link_budget import agent_link_budget
 from agent.status import build_report
 from agent.types import Ack, AgentInputs, Command, FormationController, NeighbourFix
 from agent.vision_jobs import EngineConfig, StageCpu
@@ -127,6 +129,10 @@ class AgentShell:
         self._status_seq = 0
         self._vision_stats = VisionStats()
         self.link_counters = LinkCounters(self.now)
+        #: one budget for everything sent to the neighbours (features, status, coordination)
+        self.link_budget = agent_link_budget(mission)
+        #: coordination messages waiting for link tokens, oldest first
+        self._coord_out: deque[bytes] = deque(maxlen=32)
         self._record: JsonlWriter | None = None
         if out_dir is not None:  # one write per line: a kill -9 leaves whole lines only
             self._record = JsonlWriter(Path(out_dir) / f"agent{self.vid}.jsonl")
@@ -333,8 +339,14 @@ class AgentShell:
         return self.decode_coord(items)
 
     def _publish_coord(self, msgs: tuple[CoordMessage, ...]) -> None:
-        for m in msgs:
-            data = coord.encode(m)
+        """Queue ``msgs`` and send, in order, what the link budget lets through now (the
+        rest waits for the next tick; the queue keeps the newest 32)."""
+        self._coord_out.extend(coord.encode(m) for m in msgs)
+        while self._coord_out:
+            data = self._coord_out[0]
+            if not self.link_budget.try_send(time.monotonic(), "coord", len(data)):
+                break
+            self._coord_out.popleft()
             self.transport.publish(self.keys.coord(self.vid), data)
             self.link_counters.count_tx(len(data))
 
@@ -432,13 +444,19 @@ class AgentShell:
         return tuple(out)
 
     # ---------------------------------------------------------------- outputs
-    def _publish_status(self) -> None:
-        self._status_seq += 1
+    def _publish_status(self) -> bool:
+        """Send the status if the link budget has room now; False: try again next tick."""
         rep = build_report(
-            self.core.snapshot(), self._status_seq, int(time.time() * 1e6),
+            self.core.snapshot(), self._status_seq + 1, int(time.time() * 1e6),
             tx_bps=self.link_counters.tx_bps(), rx_bps=self.link_counters.rx_bps(),
             rejects=self.rejects.total)
-        self.transport.publish(self.keys.status(self.vid), rep.encode())
+        data = rep.encode()
+        if not self.link_budget.try_send(time.monotonic(), "status", len(data)):
+            return False
+        self._status_seq += 1
+        self.transport.publish(self.keys.status(self.vid), data)
+        self.link_counters.count_tx(len(data))
+        return True
 
     def _publish_acks(self, acks: tuple[Ack, ...]) -> None:
         for a in acks:
@@ -458,7 +476,8 @@ class AgentShell:
             neighbours_now=self.neighbours_now, estimates_link=self.estimates_link,
             on_fix=self._on_vision_fix, record=self.record,
             initial_neighbours=tuple(self.graph_neighbours),
-            drop_features=float(self.drop_features), cpu=self.cpu, log=self.log)
+            drop_features=float(self.drop_features), cpu=self.cpu, log=self.log,
+            link_budget=self.link_budget)
 
     def vision_executor(self, cfg: EngineConfig) -> VisionExecutor:
         """The vision worker process of this agent (``agent.vision_worker``)."""
@@ -585,15 +604,14 @@ class AgentShell:
                     self.record("est", j=fx.vehicle_id, stamp_us=round(fx.stamp_s * 1e6),
                                 x=round(fx.position_m[0], 3), y=round(fx.position_m[1], 3))
                 self._publish_acks(out.acks)
-                if out.coord:
+                if out.coord or self._coord_out:
                     self._publish_coord(out.coord)
                 self._ensure_status_subscriptions()
                 a0 = time.thread_time()
                 await self.autopilot.apply(out.setpoint)
                 cpu.add("autopilot", time.thread_time() - a0)
-                if t - last_status >= 0.5:
+                if t - last_status >= 0.5 and self._publish_status():
                     last_status = t
-                    self._publish_status()
                     snap = self.core.snapshot()
                     self.record("status", phase=snap.phase, failsafes=list(snap.failsafes),
                                 err=None if math.isnan(snap.local_error) else snap.local_error,

@@ -37,6 +37,7 @@ from typing import Protocol
 import numpy as np
 
 from agent.camera import Camera
+from agent.link_budget import agent_link_budget
 from agent.types import NeighbourFix
 from agent.vision.features import (
     DEFAULT_B3_DIM,
@@ -55,7 +56,7 @@ from agent.vision_jobs import (
     VisionStats,
 )
 from agent.vision_worker import WorkerReport
-from protocol.budget import FeatureRatePlanner, wire_bytes
+from protocol.budget import FeatureRatePlanner, LinkBudget, wire_bytes
 from protocol.camera import Frame
 from protocol.errors import RejectCounter
 from protocol.feature_frame import FeatureFrame
@@ -126,7 +127,9 @@ class VisionPort:
     ``on_fix``: where fixes go; ``initial_neighbours``: the feature streams subscribed at
     start; ``drop_features``: receive-side loss injected on them (fault injection);
     ``cpu``: where CPU seconds per stage go; ``log``: one event line for the host's log
-    (worker restarts; default: a record of kind "event").
+    (worker restarts; default: a record of kind "event"); ``link_budget``: the host's one
+    per-link budget shared with its status and coordination streams (default: a budget of
+    the vision link's own, :func:`agent.link_budget.agent_link_budget`).
     """
 
     mission: Mission
@@ -148,6 +151,7 @@ class VisionPort:
     drop_features: float = 0.0
     cpu: StageCpu = field(default_factory=StageCpu)
     log: Callable[[str], None] | None = None
+    link_budget: LinkBudget | None = None
 
 
 
@@ -283,10 +287,6 @@ class VisionLink:
     frames and neighbour feature frames in through latest-value slots, one job at a time to
     the executor, feature frames and fixes out."""
 
-    #: share of the per-link budget given to the feature stream (status, acks and
-    #: coordination messages use the rest); after the planner's 0.1 s jitter guard it
-    #: carries the benchmarked default, 225 features at 2 Hz
-    FEATURE_SHARE = 0.55
     #: at most one pose estimate per neighbour in this many seconds (CPU)
     MIN_NEIGHBOUR_INTERVAL_S = 0.4
     #: workers that died before becoming ready, in a row, before the host gives up
@@ -321,8 +321,10 @@ class VisionLink:
         #: newest own frame not yet extracted: (frame, host time of capture, altitude)
         self._frame_slot: tuple[Frame, float, float] | None = None
         probe = encode_probe_bytes(port.vehicle_id, load_basis().basis_id)
+        #: the one per-link budget of features, status and coordination (the shell's)
+        self.link_budget = port.link_budget or agent_link_budget(m)
         self.planner = FeatureRatePlanner(
-            budget_bytes_per_s=m.link.budget_bytes_per_s * self.FEATURE_SHARE,
+            link=self.link_budget,
             # the benchmarked default setting: 1/4-px keypoints (y Rice-coded) + 8 PCA dims
             # at 3 bits per feature (bench/featurelink.py `sift_pca8x3b_225_2hz`); the frame
             # size bound covers the variable-length keypoint code

@@ -29,8 +29,11 @@ import signal
 import socket
 import struct
 import subprocess
+import sys
 import tempfile
+import threading
 import time
+from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
@@ -40,11 +43,13 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np
 
+from agent.link_budget import agent_link_budget
 from agent.vision.features import link_frame_bytes
 from bench.featurelink import DEFAULT, SETTINGS
 from deploy.bandwidth import LinkProfiler
 from deploy.keys import make_key_set
-from protocol.budget import LOOPBACK_MSS, FeatureRatePlanner, wire_bytes
+from protocol import coord
+from protocol.budget import LOOPBACK_MSS, FeatureRatePlanner, LinkBudget, wire_bytes
 from protocol.errors import DecodeError
 from protocol.feature_frame import FeatureFrame
 from protocol.keys import FleetKeys
@@ -55,6 +60,9 @@ from protocol.transport import ZenohTransport
 from protocol.zenoh_config import ZenohSettings
 
 KEYS = FleetKeys.for_fleet("wirebench")
+#: seconds from a link's first packet counted as its opening (TLS handshake, Zenoh open and
+#: the declarations of every subscriber and token), reported apart from the steady state
+OPENING_S = 5.0
 BUDGET = 5000.0
 STATUS_HZ = 2.0
 
@@ -145,7 +153,13 @@ def _frame(n: int, dim_kind: str, seq: int, rng: np.random.Generator, dim: int =
 
 def _peak_window(times: np.ndarray, sizes: np.ndarray, window: float = 1.0) -> int:
     """Largest byte sum of packets (``times`` s ascending, ``sizes`` B) in any window."""
-    best = 0
+    return _peak_window_at(times, sizes, window)[0]
+
+
+def _peak_window_at(times: np.ndarray, sizes: np.ndarray, window: float = 1.0
+                    ) -> tuple[int, float]:
+    """(largest byte sum in any window, time of the window's last packet)."""
+    best, at = 0, float("nan")
     j = 0
     s = 0
     for i in range(len(times)):
@@ -153,8 +167,9 @@ def _peak_window(times: np.ndarray, sizes: np.ndarray, window: float = 1.0) -> i
         while times[j] <= times[i] - window:
             s -= int(sizes[j])
             j += 1
-        best = max(best, s)
-    return best
+        if s > best:
+            best, at = s, float(times[i])
+    return best, at
 
 
 def bench_mission() -> Mission:
@@ -299,6 +314,286 @@ def run_link(tcpdump: str, descriptor: str, features: int, rate_hz: float, secon
                 t.close()
 
 
+def _bid(sender: int, rnd: int) -> bytes:
+    """A gridlock bid of ``sender`` naming its one partner (as agents send each round)."""
+    partner = 1 - sender
+    return coord.encode(coord.SwapBid(sender=sender, round=rnd, epoch=1, slot=sender,
+                                      entries=((partner, -1.25, 26.0),)))
+
+
+def _agent_sender(t: ZenohTransport, vid: int, budget: LinkBudget, seconds: float,
+                  stop: threading.Event, counts: dict[str, int], seed: int,
+                  greedy: bool = False) -> None:
+    """Send as an agent in formation does, every stream through one :class:`LinkBudget`:
+    default-setting feature frames at the camera rate (frames that do not fit are skipped),
+    a status every 0.5 s (held back until it fits) and a burst of three coordination
+    messages each second (a gridlock round), queued until they fit. ``greedy``: frames of
+    up to 2000 features at 4 Hz, so the feature stream always wants more than its share."""
+    rng = np.random.default_rng(seed)
+    st = SETTINGS[DEFAULT]
+    header = len(_frame(0, st.descriptor, 0, rng, st.dim).encode())
+    rate_hz, max_n = (4.0, 2000) if greedy else (st.rate_hz, st.features)
+    planner = FeatureRatePlanner(
+        link=budget, header_bytes=header, feature_bytes=5.625, target_rate_hz=rate_hz,
+        max_features=max_n, min_features=20,
+        frame_bytes=lambda k: link_frame_bytes(header, k, 320, 240, st.descriptor, st.dim))
+    kf, ks, kc = KEYS.features(vid), KEYS.status(vid), KEYS.coord(vid)
+    t0 = time.monotonic()
+    next_f, next_s, next_c = t0, t0 + 0.1, t0 + 0.3
+    seq = rnd = 0
+    coord_q: list[bytes] = []
+    while not stop.is_set() and time.monotonic() - t0 < seconds:
+        now = time.monotonic()
+        if now >= next_f:
+            next_f += 1.0 / rate_hz
+            wait = planner.wait_s(now)
+            if 0 < wait < 0.1:
+                time.sleep(wait + 1e-4)
+                now = time.monotonic()
+            n = planner.features_now(now, max_n)
+            seq += 1
+            data = _frame(n, st.descriptor, seq, rng, st.dim).encode() if n else b""
+            if n and planner.commit(now, len(data)):
+                f = FeatureFrame.decode(data)
+                t.publish(kf, FeatureFrame(**{**f.__dict__, "sender": vid}).encode())
+                counts["features"] += 1
+            else:
+                counts["frames_skipped"] += 1
+        if now >= next_s:
+            data = _status(vid, seq).encode()
+            if budget.try_send(now, "status", len(data)):
+                t.publish(ks, data)
+                counts["status"] += 1
+                next_s += 0.5
+        if now >= next_c:
+            next_c += 1.0
+            rnd += 1
+            coord_q += [_bid(vid, rnd)] * 3
+        while coord_q and budget.try_send(now, "coord", len(coord_q[0])):
+            t.publish(kc, coord_q.pop(0))
+            counts["coord"] += 1
+        time.sleep(0.005)
+
+
+def run_agents_link(tcpdump: str, seconds: float, keys_dir: Path | None = None,
+                    greedy: bool = False) -> dict[str, Any]:
+    """Two real peers ``uav0``/``uav1``, each sending every vehicle-link stream through the
+    agent's own budget (``agent.link_budget.agent_link_budget``) to the other; the loopback
+    capture of their connection gives the bytes that crossed it in each direction (all of
+    them: data, TCP ACKs, keep-alives, TLS records). Returns per direction the captured
+    total and peak 1 s window against the link budget. ``greedy``: the feature streams
+    always want more than their share (:func:`_agent_sender`)."""
+    mission = bench_mission()
+    tls = keys_dir is not None
+    ports = (free_port(), free_port())
+    eps = tuple(f"tcp/127.0.0.1:{p}" for p in ports)
+    peers: list[ZenohTransport] = []
+    proc = None
+    stop = threading.Event()
+    try:
+        peers.append(ZenohTransport(_settings_for("vehicle-1", keys_dir, eps[1], ())))
+        peers.append(ZenohTransport(_settings_for("vehicle-0", keys_dir, eps[0], (eps[1],))))
+        peers.reverse()  # peers[i] is uav i
+        inboxes = [peers[1 - i].subscribe(k, maxsize=1000) for i in (0, 1)
+                   for k in (KEYS.features(i), KEYS.status(i), KEYS.coord(i))]
+        t_wait = time.monotonic()
+        while not all(peers[i].has_subscribers(k) for i in (0, 1)
+                      for k in (KEYS.features(i), KEYS.status(i), KEYS.coord(i))):
+            if time.monotonic() - t_wait > 10:
+                raise RuntimeError("subscribers not matched")
+            time.sleep(0.05)
+        with tempfile.TemporaryDirectory() as td:
+            pcap = Path(td) / "cap.pcap"
+            proc = subprocess.Popen([tcpdump, "-i", "lo", "-s", "128", "-U", "-w", str(pcap),
+                                     f"tcp port {ports[0]} or tcp port {ports[1]}"],
+                                    stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+            time.sleep(1.0)  # let the capture start
+            budgets = [agent_link_budget(mission, tls=tls) for _ in (0, 1)]
+            counts: list[dict[str, int]] = [defaultdict(int) for _ in (0, 1)]
+            threads = [threading.Thread(target=_agent_sender, daemon=True, args=(
+                peers[i], i, budgets[i], seconds, stop, counts[i], 10 + i, greedy))
+                for i in (0, 1)]
+            for th in threads:
+                th.start()
+            for th in threads:
+                th.join(seconds + 30)
+            time.sleep(1.0)  # the last messages and their ACKs
+            proc.send_signal(signal.SIGINT)
+            proc.wait(timeout=10)
+            proc = None
+            pkts = read_pcap(pcap)
+        # the uav0 <-> uav1 connection: the busiest pair of (port, listening port)
+        conns: dict[tuple[int, int], int] = defaultdict(int)
+        for _, n, sp, dp in pkts:
+            if dp in ports:
+                conns[(sp, dp)] += n
+            elif sp in ports:
+                conns[(dp, sp)] += n
+        (eph, listen), _ = max(conns.items(), key=lambda kv: kv[1])
+        # the side that dialled is the one that does not own the listening port
+        dialer = 1 - ports.index(listen)
+        out: dict[str, Any] = {"seconds": seconds, "greedy": greedy,
+                               "security": "mtls" if tls else "insecure",
+                               "budget_bytes_per_s": float(mission.link.budget_bytes_per_s),
+                               "links": {}}
+        for src in (0, 1):
+            fwd = (eph, listen) if src == dialer else (listen, eph)
+            sel = [(tt, n) for tt, n, sp, dp in pkts if (sp, dp) == fwd]
+            tf = np.array([tt for tt, _ in sel])
+            sf = np.array([n for _, n in sel])
+            b = budgets[src]
+            out["links"][f"uav{src}->uav{1 - src}"] = {
+                "captured_bytes": int(sf.sum()) if len(sf) else 0,
+                "captured_bytes_per_s": round(float(sf.sum()) / seconds, 1) if len(sf) else 0,
+                "captured_peak_1s_bytes": _peak_window(tf, sf) if len(tf) else 0,
+                "sent": dict(counts[src]),
+                "model_sent_bytes": dict(b.sent_bytes), "refused": dict(b.refused),
+                "feature_share_bytes_per_s": round(b.feature_bytes_per_s, 1),
+                "control_reserve_bytes_per_s": round(b.control_bytes_per_s, 1),
+                "overhead_bytes_per_s": round(b.overhead_bytes_per_s, 1),
+            }
+        out["received"] = sum(ib.received for ib in inboxes)
+        out["max_captured_peak_1s_bytes"] = max(
+            v["captured_peak_1s_bytes"] for v in out["links"].values())
+        out["within_budget"] = out["max_captured_peak_1s_bytes"] <= out["budget_bytes_per_s"]
+        return out
+    finally:
+        stop.set()
+        if proc is not None:
+            proc.kill()
+        for t in peers:
+            t.close()
+
+
+def _socket_owners() -> dict[int, int]:
+    """``{local TCP port: pid}`` of the established loopback sockets (``ss -tnpH``)."""
+    res = subprocess.run(["ss", "-tnpH", "state", "established"], capture_output=True,
+                         text=True, check=False)
+    out: dict[int, int] = {}
+    for line in res.stdout.splitlines():
+        parts = line.split()
+        if len(parts) < 4 or "pid=" not in line:
+            continue
+        try:
+            port = int(parts[2].rsplit(":", 1)[1])
+            pid = int(line.split("pid=", 1)[1].split(",", 1)[0])
+        except (IndexError, ValueError):
+            continue
+        out[port] = pid
+    return out
+
+
+def _process_name(pid: int) -> str | None:
+    """The launcher's child name of ``pid`` (``agent<i>``, ``ground``, ``sim``,
+    ``profiler``) from its command line, None if it is not one."""
+    try:
+        argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+    except OSError:
+        return None
+    args = [a.decode(errors="replace") for a in argv]
+    if "deploy.cli" not in args:
+        return None
+    sub = args[args.index("deploy.cli") + 1] if len(args) > args.index("deploy.cli") + 1 else ""
+    if sub == "agent" and "--vehicle-id" in args:
+        return f"agent{args[args.index('--vehicle-id') + 1]}"
+    return {"ground": "ground", "sim": "sim", "bandwidth": "profiler"}.get(sub)
+
+
+def run_mission_links(tcpdump: str, mission: str, speed: float | None, port_offset: int,
+                      out: Path, keep_pcap: bool = False) -> dict[str, Any]:
+    """Fly ``mission`` with ``swarmsight launch`` (secure default) while capturing loopback,
+    and measure every directed vehicle link as it really crossed: all bytes of every TCP
+    connection between the two agents' processes (data, ACKs, keep-alives, TLS records),
+    peak 1 s window and mean, against the mission's link budget. Connection ends are
+    attributed to processes by their listening ports and, for the dialling end, by
+    sampling ``ss`` while the run flies."""
+    from deploy.launch import LaunchOptions, effective_mission
+
+    m = effective_mission(LaunchOptions(mission=mission, port_offset=port_offset))
+    net = m.network
+    listen = {int(net.vehicle_endpoint(v.id).rsplit(":", 1)[1]): f"agent{v.id}"
+              for v in m.vehicles}
+    for name, ep in (("ground", net.ground_endpoint), ("profiler", net.profiler_endpoint),
+                     ("sim", net.sim_endpoint)):
+        listen[int(ep.rsplit(":", 1)[1])] = name
+    lo, hi = min(listen), max(listen)
+    out.mkdir(parents=True, exist_ok=True)
+    pcap = out / "links.pcap"
+    cap = subprocess.Popen([tcpdump, "-i", "lo", "-s", "96", "-U", "-w", str(pcap),
+                            f"tcp portrange {lo}-{hi}"], stdout=subprocess.DEVNULL,
+                           stderr=subprocess.PIPE)
+    owners: dict[int, str] = {}
+    stop = threading.Event()
+
+    def sample() -> None:
+        while not stop.wait(1.0):
+            for port, pid in _socket_owners().items():
+                name = _process_name(pid)
+                if name is not None and port not in listen:
+                    owners[port] = name
+
+    sampler = threading.Thread(target=sample, daemon=True)
+    cmd = [sys.executable, "-m", "deploy.cli", "launch", mission, "--out", str(out / "run"),
+           "--port-offset", str(port_offset), "--no-dashboard", "--no-record", "--quiet"]
+    if speed is not None:
+        cmd += ["--speed", str(speed)]
+    time.sleep(1.0)
+    sampler.start()
+    t0 = time.monotonic()
+    try:
+        rc = subprocess.run(cmd, check=False).returncode
+    finally:
+        stop.set()
+        sampler.join(5)
+        time.sleep(0.5)
+        cap.send_signal(signal.SIGINT)
+        try:
+            cap.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            cap.kill()
+    wall = time.monotonic() - t0
+    pkts = read_pcap(pcap)
+    per: dict[str, list[tuple[float, int]]] = defaultdict(list)
+    conns: dict[str, set[tuple[int, int]]] = defaultdict(set)
+    unknown = 0
+    for t, n, sp, dp in pkts:
+        src = listen.get(sp) or owners.get(sp)
+        dst = listen.get(dp) or owners.get(dp)
+        if src is None or dst is None:
+            unknown += n
+            continue
+        if src.startswith("agent") and dst.startswith("agent"):
+            per[f"uav{src[5:]}->uav{dst[5:]}"].append((t, n))
+            conns[f"uav{src[5:]}->uav{dst[5:]}"].add((min(sp, dp), max(sp, dp)))
+    budget = float(m.link.budget_bytes_per_s)
+    links = {}
+    for name, sel in sorted(per.items()):
+        tf = np.array([t for t, _ in sel])
+        sf = np.array([n for _, n in sel])
+        span = max(float(tf[-1] - tf[0]), 1.0)
+        pk, at = _peak_window_at(tf, sf)
+        late = tf >= tf[0] + OPENING_S
+        links[name] = {"captured_bytes": int(sf.sum()), "connections": len(conns[name]),
+                       "captured_bytes_per_s": round(float(sf.sum()) / span, 1),
+                       "captured_peak_1s_bytes": pk,
+                       "peak_at_s": round(at - float(tf[0]), 2),
+                       "opening_bytes": int(sf[~late].sum()),
+                       "peak_1s_after_opening_bytes": _peak_window(tf[late], sf[late])}
+    peak = max((v["captured_peak_1s_bytes"] for v in links.values()), default=0)
+    report = out / "run" / "report.json"
+    rep = json.loads(report.read_text()) if report.exists() else {}
+    if not keep_pcap:
+        pcap.unlink(missing_ok=True)
+    return {"mission": mission, "speed": speed, "launch_rc": rc, "wall_s": round(wall, 1),
+            "links": links, "vehicle_links": len(links),
+            "max_captured_peak_1s_bytes": peak, "budget_bytes_per_s": budget,
+            "within_budget": bool(links) and peak <= budget,
+            "max_peak_1s_after_opening_bytes": max(
+                (v["peak_1s_after_opening_bytes"] for v in links.values()), default=0),
+            "unattributed_bytes": unknown, "converged": rep.get("converged"),
+            "profiler_max_link_wire_kbps": rep.get("max_link_wire_kbps")}
+
+
 def fuzz(cases: int, seed: int = 99) -> dict[str, Any]:
     """Random bytes and mutated valid messages through :func:`protocol.messages.decode`."""
     rng = np.random.default_rng(seed)
@@ -356,7 +651,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--secure", action="store_true",
                     help="mutual TLS + access control (a fresh key set); the model counts TLS")
+    ap.add_argument("--mission", default=None, metavar="NAME",
+                    help="instead: fly this mission (secure default) and measure each of its "
+                         "directed vehicle links from a loopback capture")
+    ap.add_argument("--speed", type=float, default=None, help="with --mission: speed factor")
+    ap.add_argument("--port-offset", type=int, default=2700, help="with --mission")
+    ap.add_argument("--keep", type=Path, default=None, metavar="DIR",
+                    help="with --mission: keep the run folder and links.pcap in DIR")
     args = ap.parse_args(argv)
+    if args.mission:
+        with tempfile.TemporaryDirectory() as td:
+            res = run_mission_links(ensure_tcpdump(), args.mission, args.speed,
+                                    args.port_offset, args.keep or Path(td),
+                                    keep_pcap=args.keep is not None)
+        text = json.dumps(res, indent=2)
+        if args.json:
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            args.json.write_text(text + "\n")
+        print(text)
+        return 0 if res["within_budget"] and res["launch_rc"] == 0 else 1
     seconds = 4.0 if args.quick else args.seconds
     settings = _settings()[:2] if args.quick else _settings()
     tcpdump = ensure_tcpdump()
@@ -370,6 +683,9 @@ def main(argv: list[str] | None = None) -> int:
             res["setting"] = name
             runs.append(res)
             _print_run(name, n, r, res)
+        agents = run_agents_link(tcpdump, 8.0 if args.quick else 20.0, keys_dir, greedy=True)
+        print(f"agents' link, every stream, greedy frames: captured peak 1 s "
+              f"{agents['max_captured_peak_1s_bytes']} B", flush=True)
     fz = fuzz(200_000 if args.quick else args.fuzz)
 
     print(f"fuzz: {fz}")
@@ -377,7 +693,9 @@ def main(argv: list[str] | None = None) -> int:
         "runs": runs,
         "max_abs_estimate_error_pct": max(abs(r["estimate_error_pct"]) for r in runs),
         "max_captured_peak_1s_bytes": max(r["captured_peak_1s_bytes"] for r in runs),
-        "all_within_budget": all(r["captured_peak_1s_bytes"] <= BUDGET for r in runs),
+        "all_within_budget": all(r["captured_peak_1s_bytes"] <= BUDGET for r in runs)
+        and agents["within_budget"],
+        "agents_link": agents,
         "budget_bytes_per_s": BUDGET,
         "security": "mtls" if args.secure else "insecure",
         "fuzz": fz,
@@ -388,7 +706,8 @@ def main(argv: list[str] | None = None) -> int:
         args.json.write_text(text + "\n")
     else:
         print(text)
-    ok = out["max_abs_estimate_error_pct"] <= 10.0 and fz["escaped"] == 0
+    ok = out["max_abs_estimate_error_pct"] <= 10.0 and fz["escaped"] == 0 \
+        and out["all_within_budget"]
     return 0 if ok else 1
 
 

@@ -27,12 +27,23 @@ window by burst + rate, which is either loose or forbids large messages.)
 feature and per frame, it picks features per frame and frame rate, and per frame trims the
 feature count to the tokens actually available (skipping the frame if fewer than
 ``min_features`` fit).
+
+:class:`LinkBudget` is the one budget of everything an agent sends to its neighbours: the
+feature stream, its status and its coordination messages travel every directed vehicle link
+(a put on ``uav/<i>/<stream>`` reaches each subscribed neighbour over its own session), so
+one sliding-window bucket of ``budget - overhead`` bytes per window bounds them together.
+``overhead`` is what the sender emits on the link without putting anything (Zenoh
+keep-alives and the TCP ACKs of the neighbour's messages); the control streams (status,
+coordination) may spend every token, the feature stream only what leaves the control
+reserve free, so the small safety-relevant messages are never starved by frames. Acks go to
+the ground only and are not on a vehicle link.
 """
 
 from __future__ import annotations
 
 import math
-from collections import deque
+import threading
+from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -167,16 +178,27 @@ class FeatureRatePlanner:
     (variable-length keypoint codes: ``agent.vision.features.link_frame_bytes``); when given
     it replaces ``header_bytes + n * feature_bytes``.
     tls: count TLS record overhead (:func:`wire_bytes`; default True, the secure default).
+    link: the sender's :class:`LinkBudget`; when given, frames spend from it (stream
+    ``"features"``) instead of a bucket of their own, ``budget_bytes_per_s`` defaults to
+    its feature share, and ``mss``/``tls``/``window_s``/``guard_s`` are the link's.
     """
 
-    def __init__(self, *, budget_bytes_per_s: float, header_bytes: int, feature_bytes: float,
-                 target_rate_hz: float = 2.0, max_features: int = 60, min_features: int = 20,
-                 mss: int = DEFAULT_MSS, window_s: float = 1.0, guard_s: float = 0.1,
-                 frame_bytes: Callable[[int], int] | None = None, tls: bool = True) -> None:
+    def __init__(self, *, budget_bytes_per_s: float | None = None, header_bytes: int,
+                 feature_bytes: float, target_rate_hz: float = 2.0, max_features: int = 60,
+                 min_features: int = 20, mss: int = DEFAULT_MSS, window_s: float = 1.0,
+                 guard_s: float = 0.1, frame_bytes: Callable[[int], int] | None = None,
+                 tls: bool = True, link: LinkBudget | None = None) -> None:
         if min_features < 1 or max_features < min_features:
             raise ValueError("need 1 <= min_features <= max_features")
         if target_rate_hz <= 0:
             raise ValueError("target_rate_hz must be > 0")
+        self.link = link
+        if link is not None:
+            mss, tls, window_s, guard_s = link.mss, link.tls, link.window_s, link.guard_s
+            if budget_bytes_per_s is None:
+                budget_bytes_per_s = link.feature_bytes_per_s
+        if budget_bytes_per_s is None:
+            raise ValueError("budget_bytes_per_s is required without a link budget")
         self.budget = float(budget_bytes_per_s)
         self.header_bytes = int(header_bytes)
         if feature_bytes <= 0:
@@ -221,7 +243,8 @@ class FeatureRatePlanner:
         (0 = skip this frame), never more than the steady-state plan's count, so the
         frame rate, not the frame size, absorbs the pacing.
         Does not spend: call :meth:`commit` with the real size."""
-        free = self.bucket.available(now_s)
+        free = (self.link.available(now_s, "features") if self.link is not None
+                else self.bucket.available(now_s))
         n = min(wanted, self._plan.features)
         while n >= self.min_features and self.frame_wire(n) > free:
             n -= 1
@@ -231,10 +254,108 @@ class FeatureRatePlanner:
         """Seconds from ``now_s`` until a frame of the planned size fits (0: it fits now).
         A sender at exactly the planned rate sees a few ms of jitter push a third frame into
         some 1 s window; waiting this long (when short) keeps the rate instead of dropping."""
-        t = self.bucket.next_time_for(now_s, self.frame_wire(self._plan.features))
+        need = self.frame_wire(self._plan.features)
+        t = (self.link.next_time_for(now_s, "features", need) if self.link is not None
+             else self.bucket.next_time_for(now_s, need))
         return max(0.0, t - now_s)
 
     def commit(self, now_s: float, payload_len: int) -> bool:
         """Spend the wire cost of an encoded payload; False (send nothing) if it does not
         fit — the caller must then drop the frame."""
+        if self.link is not None:
+            return self.link.try_send(now_s, "features", payload_len)
         return self.bucket.try_spend(now_s, wire_bytes(payload_len, mss=self.mss, tls=self.tls))
+
+
+#: the streams that travel a vehicle-to-vehicle link (``protocol.keys.FleetKeys``)
+LINK_STREAMS = ("features", "status", "coord")
+
+
+class LinkBudget:
+    """Every stream an agent sends to its neighbours inside one per-link budget.
+
+    budget_bytes_per_s: the mission's ``link.budget_bytes_per_s`` (wire bytes per second on
+    each directed vehicle link, overhead included); overhead_bytes_per_s: what the sender
+    puts on the link without publishing (keep-alives, TCP ACKs of incoming messages:
+    :meth:`agent_overhead`); control_bytes_per_s: the reserve kept free of feature frames
+    for the status and coordination streams. The sum of everything spent in any window of
+    ``window_s`` seconds (on the wire: with jitter up to ``guard_s``) is at most
+    ``(budget - overhead) * window_s``.
+
+    Thread-safe (the agent's vision thread sends frames, its control loop status and
+    coordination). Times are seconds on one monotonic clock; a caller whose clock reading
+    raced another thread's is clamped to the newest time seen.
+    """
+
+    def __init__(self, budget_bytes_per_s: float, *, control_bytes_per_s: float,
+                 overhead_bytes_per_s: float = 0.0, window_s: float = 1.0,
+                 guard_s: float = 0.1, mss: int = DEFAULT_MSS, tls: bool = True) -> None:
+        if control_bytes_per_s < 0 or overhead_bytes_per_s < 0:
+            raise ValueError("control and overhead rates must be >= 0")
+        rate = float(budget_bytes_per_s) - float(overhead_bytes_per_s)
+        if rate <= float(control_bytes_per_s):
+            raise ValueError(
+                f"link budget {budget_bytes_per_s:.0f} B/s leaves nothing for features after "
+                f"{overhead_bytes_per_s:.0f} B/s overhead and {control_bytes_per_s:.0f} B/s "
+                "of control reserve")
+        self.budget_bytes_per_s = float(budget_bytes_per_s)
+        self.overhead_bytes_per_s = float(overhead_bytes_per_s)
+        self.control_bytes_per_s = float(control_bytes_per_s)
+        self.window_s = float(window_s)
+        self.guard_s = float(guard_s)
+        self.mss = int(mss)
+        self.tls = bool(tls)
+        self.bucket = TokenBucket(rate * window_s, window_s, guard_s)
+        self.reserve_bytes = self.control_bytes_per_s * self.window_s
+        #: the feature stream's share (B/s): what the frame planner plans with
+        self.feature_bytes_per_s = rate - self.control_bytes_per_s
+        #: estimated wire bytes spent and messages refused, per stream
+        self.sent_bytes: Counter[str] = Counter()
+        self.refused: Counter[str] = Counter()
+        self._lock = threading.Lock()
+        self._last = -math.inf
+
+    @staticmethod
+    def agent_overhead(incoming_msgs_per_s: float, tls: bool = True) -> float:
+        """Bytes/s a sender emits on a link without publishing: keep-alives and one TCP ACK
+        per message received from the neighbour (upper bound; delayed ACKs and
+        piggy-backing on data make it less)."""
+        return keepalive_bytes_per_s(tls) + float(incoming_msgs_per_s) * TCPIP_HEADER_BYTES
+
+    def _now(self, now_s: float) -> float:
+        self._last = max(self._last, float(now_s))
+        return self._last
+
+    def _free(self, now_s: float, stream: str) -> float:
+        free = self.bucket.available(now_s)
+        return free - self.reserve_bytes if stream == "features" else free
+
+    def available(self, now_s: float, stream: str) -> float:
+        """Wire bytes ``stream`` may spend at ``now_s``."""
+        with self._lock:
+            return self._free(self._now(now_s), stream)
+
+    def next_time_for(self, now_s: float, stream: str, nbytes: int) -> float:
+        """Earliest time >= now_s at which ``nbytes`` wire bytes of ``stream`` fit (inf:
+        never)."""
+        extra = self.reserve_bytes if stream == "features" else 0.0
+        with self._lock:
+            return self.bucket.next_time_for(self._now(now_s), int(math.ceil(nbytes + extra)))
+
+    def wire(self, payload_len: int) -> int:
+        """Estimated wire bytes of one put of ``payload_len`` bytes on this link."""
+        return wire_bytes(payload_len, mss=self.mss, tls=self.tls)
+
+    def try_send(self, now_s: float, stream: str, payload_len: int) -> bool:
+        """Spend the wire cost of a ``payload_len``-byte put on ``stream`` if it fits now;
+        False (send nothing now, counted in :attr:`refused`) otherwise."""
+        if stream not in LINK_STREAMS:
+            raise ValueError(f"{stream!r} is not a vehicle-link stream {LINK_STREAMS}")
+        cost = self.wire(payload_len)
+        with self._lock:
+            now = self._now(now_s)
+            if cost > self._free(now, stream) or not self.bucket.try_spend(now, cost):
+                self.refused[stream] += 1
+                return False
+            self.sent_bytes[stream] += cost
+            return True

@@ -42,6 +42,20 @@ def gl_capability() -> str | None:
     return None
 
 
+@functools.cache
+def capture_capability() -> str | None:
+    """None if loopback packets can be captured here (tcpdump installed, root), else the
+    reason they cannot (the capability a real-bytes test needs; ``.ci/run`` installs it)."""
+    import os
+    import shutil
+
+    if shutil.which("tcpdump") is None:
+        return "tcpdump is not installed"
+    if os.geteuid() != 0:
+        return "packet capture needs root"
+    return None
+
+
 @pytest.fixture(scope="session")
 def gl_reason() -> str | None:
     """:func:`gl_capability` as a fixture (None: GL contexts can be made here)."""
