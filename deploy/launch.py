@@ -134,12 +134,16 @@ def _endpoints(m: Mission) -> dict[str, str]:
 
 
 def zenoh_flags(m: Mission, name: str, names: list[str]) -> list[str]:
-    """``--mode/--listen/--connect`` flags of process ``name`` in a full mesh of ``names``."""
+    """``--mode/--listen/--connect`` flags of process ``name`` in a full mesh of ``names``
+    (in start order). Each pair is dialled once, by the process started later: two sessions
+    per pair (each end dialling the other) would each pay the TLS handshake and the
+    declarations on the vehicle links (measured: ~5 KB in the first second of a pair's
+    link instead of ~3 KB, `bench/wire.py --mission`); Zenoh re-dials a connect endpoint
+    whose process restarts, so one dialler per pair is enough."""
     eps = _endpoints(m)
     flags = ["--mode", m.network.mode, "--listen", eps[name]]
-    for other in names:
-        if other != name:
-            flags += ["--connect", eps[other]]
+    for other in names[:names.index(name)]:
+        flags += ["--connect", eps[other]]
     for e in m.network.connect:
         flags += ["--connect", e]
     return flags
@@ -148,9 +152,8 @@ def zenoh_flags(m: Mission, name: str, names: list[str]) -> list[str]:
 def plan(m: Mission, opts: LaunchOptions, mission_file: Path, out: Path) -> list[Child]:
     """The processes to start, in start order."""
     py = [sys.executable, "-m", "deploy.cli"]
-    names = ["sim", "ground"] + [f"agent{v.id}" for v in m.vehicles]
-    if opts.profiler:
-        names.append("profiler")
+    names = ["sim"] + (["profiler"] if opts.profiler else []) + ["ground"] + \
+        [f"agent{v.id}" for v in m.vehicles]  # the start order
     mf = str(mission_file)
     kids = [Child("sim", [*py, "sim", "--mission", mf, "--out", str(out),
                          *zenoh_flags(m, "sim", names)], "sim")]

@@ -35,8 +35,18 @@ def test_plan_full_mesh_and_processes(tmp_path) -> None:
     listen = flags[flags.index("--listen") + 1]
     connects = [flags[k + 1] for k, f in enumerate(flags) if f == "--connect"]
     assert listen == m.network.vehicle_endpoint(3)
-    assert len(connects) == len(names) - 1 and listen not in connects
     assert m.network.ground_endpoint in connects and m.network.sim_endpoint in connects
+    # a full mesh in which each pair is dialled exactly once, by the later-started process
+    dials = {}
+    for c in kids:
+        fl = zenoh_flags(m, c.name, names)
+        dials[c.name] = {fl[k + 1] for k, f in enumerate(fl) if f == "--connect"}
+    eps = {c.name: zenoh_flags(m, c.name, names)[3] for c in kids}
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            assert (eps[a] in dials[b]) != (eps[b] in dials[a]), (a, b)
+            assert eps[a] in dials[b], f"{b} (started later) dials {a}"
+    assert names.index("agent3") > names.index("ground") > names.index("sim")
 
 
 def _bad_mission(tmp_path: Path) -> Path:
