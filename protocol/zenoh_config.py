@@ -26,6 +26,9 @@ class ZenohSettings:
     config_file: str | None = None
     multicast_scouting: bool = False
     shared_memory: bool = False
+    #: connect to the peers and routers gossip reports (off: only the explicit endpoints,
+    #: one session per pair of a launched mesh)
+    gossip_autoconnect: bool = False
     cfg: tuple[tuple[str, str], ...] = field(default_factory=tuple)
     #: secure mode: ``config_file`` is the process's config of a key set (mutual TLS and
     #: access control, ``protocol.security``) and every endpoint must be ``tls/``
@@ -45,6 +48,7 @@ class ZenohSettings:
             config_file=self.config_file,
             multicast_scouting=self.multicast_scouting,
             shared_memory=self.shared_memory,
+            gossip_autoconnect=self.gossip_autoconnect,
             cfg=self.cfg,
             secure=self.secure,
         )
@@ -118,6 +122,10 @@ def build_config(settings: ZenohSettings) -> zenoh.Config:
     conf.insert_json5("mode", json.dumps(settings.mode))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
     conf.insert_json5("transport/shared_memory/enabled", json.dumps(settings.shared_memory))
+    if not settings.gossip_autoconnect:
+        # the launcher dials every pair once; gossip would open a second session per pair
+        # (a second TLS handshake and set of declarations on each vehicle link)
+        conf.insert_json5("scouting/gossip/autoconnect", '{"router": [], "peer": []}')
     if settings.connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
     if settings.listen:

@@ -38,11 +38,16 @@ from protocol.zenoh_config import (
 MISSIONS = Path(__file__).resolve().parents[2] / "deploy" / "missions"
 
 
-def _off(conf: zenoh.Config, where: str) -> None:
+def _off(conf: zenoh.Config, where: str, *, built: bool = True) -> None:
+    """Multicast scouting and SHM off; in a config a process opens (``built``), gossip
+    autoconnect off too (the launcher's explicit mesh dials each pair once)."""
     multicast = json.loads(conf.get_json("scouting/multicast/enabled"))
     shm = json.loads(conf.get_json("transport/shared_memory/enabled"))
     assert multicast is False, f"{where}: multicast scouting is {multicast}"
     assert shm is False, f"{where}: shared memory is {shm}"
+    if built:
+        auto = json.loads(conf.get_json("scouting/gossip/autoconnect"))
+        assert auto == {"router": [], "peer": []}, f"{where}: gossip autoconnect {auto}"
 
 
 def _role(kind: str, vid: int | None) -> str:
@@ -79,7 +84,8 @@ def test_every_launched_process_opens_without_multicast_or_shm(
         _off(build_config(settings.with_endpoints(listen=["tcp/127.0.0.1:7999"])), c.name)
     if keys_dir is not None:
         for role in fleet_role_names(m):
-            _off(zenoh.Config.from_file(str(keys_dir / f"{role}.json5")), f"{role}.json5")
+            _off(zenoh.Config.from_file(str(keys_dir / f"{role}.json5")), f"{role}.json5",
+                 built=False)
 
 
 def test_defaults_and_bundled_missions_keep_them_off(tmp_path: Path) -> None:
