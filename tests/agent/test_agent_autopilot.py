@@ -9,11 +9,12 @@ import math
 import socket
 import threading
 import time
+from collections.abc import Callable
 
 import numpy as np
 
 from agent.autopilot import MavsdkAutopilot
-from agent.types import Mode, Setpoint
+from agent.types import Mode, Setpoint, Telemetry
 from protocol.mission import load_mission
 from sim_bridge.simulator import SimOptions, Simulator
 
@@ -64,19 +65,29 @@ def test_takeoff_body_velocity_and_land() -> None:
             # setpoint it applies must go out as one MAVLink setpoint
             out["sent_per_apply"] = (ap.setpoints_sent - sent0) / max(applied, 1)
             out["offboard_starts_before_cut"] = sum("offboard started" in x for x in log)
-            # MAVLink to vehicle 0 cut for 4 s from now (the simulator's own fault, applied
-            # when the test reaches this point: start-up time varies on a loaded machine):
-            # PX4 holds, MAVSDK must report the loss, and the adapter must re-enter offboard
-            # when the link returns. Keep commanding; see the loss and the recovery.
-            t_cut = sim.t
-            sim.apply_fault({"kind": "cut_link", "vehicle": 0, "camera": 0, "duration_s": 4.0})
+            # MAVLink to vehicle 0 cut from now until MAVSDK reports the loss (its timeout is
+            # on the wall clock, the sim's on simulated time: a cut of fixed length could end
+            # before a loaded machine's MAVSDK notices), then restored: PX4 holds, the adapter
+            # must see the loss and re-enter offboard when the link returns. Keep commanding.
+            sim.apply_fault({"kind": "cut_link", "vehicle": 0, "camera": 0})
             states = []
-            while sim.t < t_cut + 10.0:
-                tel = ap.telemetry()
-                states.append(tel.connected)
-                down = max(-2.0, min(2.0, 0.8 * (tel.altitude_m - 6.0)))
-                await ap.apply(Setpoint(Mode.VELOCITY, 0.5, 0.0, down, 0.0))
-                await asyncio.sleep(0.1)
+
+            async def command_until(done: Callable[[Telemetry], bool], wall_s: float) -> None:
+                t0 = time.monotonic()
+                while time.monotonic() - t0 < wall_s:
+                    tel = ap.telemetry()
+                    states.append(tel.connected)
+                    if done(tel):
+                        return
+                    down = max(-2.0, min(2.0, 0.8 * (tel.altitude_m - 6.0)))
+                    await ap.apply(Setpoint(Mode.VELOCITY, 0.5, 0.0, down, 0.0))
+                    await asyncio.sleep(0.1)
+
+            await command_until(lambda tel: not tel.connected, 30.0)
+            sim.apply_fault({"kind": "restore_link", "vehicle": 0, "camera": 0})
+            await command_until(lambda tel: tel.connected, 30.0)
+            t_back = sim.t
+            await command_until(lambda tel: sim.t > t_back + 3.0, 30.0)
             out["offboard_starts"] = sum("offboard started" in x for x in log)
             t0 = time.monotonic()
             while time.monotonic() - t0 < 30:
