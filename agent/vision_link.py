@@ -4,7 +4,9 @@ fixes out; and the explicit interface through which it talks to its host.
 Vision works from :attr:`VisionLink.WORKING_ALTITUDE_FRACTION` of the flight altitude up
 (not during take-off and climb). Own frame: extract RootSIFT, send the budgeted,
 grid-spread, PCA-compressed subset to the neighbours (``protocol.budget.FeatureRatePlanner``
-keeps every 1 s window inside the stream's share of the link budget). Neighbour frames:
+spends from the agent's one per-link budget, ``agent.link_budget``, shared with its status
+and coordination messages: no 1 s window of all of them exceeds the link budget). Neighbour
+frames:
 match against the own frame closest in capture time, estimate the neighbour's metric
 position in this agent's level frame (``agent.vision.neighbour_pose``), hand a
 :class:`agent.types.NeighbourFix` to the host.
