@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from agent.types import NeighbourFix
+from agent.vision.epipolar import rays
 from agent.vision.features import (
     ExtractorOptions,
     FeatureSet,
@@ -27,7 +28,8 @@ from agent.vision.features import (
     make_feature_frame,
 )
 from agent.vision.match import match_frame
-from agent.vision.neighbour_pose import ViewInfo, estimate_neighbour
+from agent.vision.neighbour_pose import PoseOptions, ViewInfo, estimate_neighbour
+from agent.vision.quest import hypotheses
 from agent.vision_jobs import (
     EngineConfig,
     FixResult,
@@ -54,6 +56,74 @@ class _OwnFrame:
     altitude_m: float
 
 
+def _texture(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
+    """A ``(h, w)`` uint8 image with blobs at several scales (features at every octave)."""
+    import cv2  # noqa: PLC0415 - only the engine's process loads OpenCV
+
+    img = np.zeros((h, w), np.float32)
+    for sigma in (1.0, 2.5, 6.0):
+        img += cv2.GaussianBlur(rng.normal(0.0, 1.0, (h, w)).astype(np.float32), (0, 0),
+                                sigma) * sigma
+    img = (img - img.min()) / max(float(np.ptp(img)), 1e-6)
+    return (255.0 * img).astype(np.uint8)
+
+
+def _synthetic_matches(rng: np.random.Generator, K: np.ndarray, a: ViewInfo, b: ViewInfo,
+                       alt: float, relief_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels ``(150, 2)`` of ground points (``relief_m`` of height spread) seen by camera
+    ``a`` at the origin and ``b`` 5 m to its right, both ``alt`` m above the ground."""
+    R_i, R_j = a.R_H_cam(), b.R_H_cam()
+    pts = np.column_stack([rng.uniform(-12, 12, 150), rng.uniform(-12, 12, 150),
+                           np.full(150, alt) + rng.uniform(-relief_m, relief_m, 150)])
+    if a.mount_pitch_deg < 45:  # forward camera: points ahead
+        pts[:, 0] += 60.0
+        pts[:, 2] = alt + rng.uniform(-relief_m, relief_m, 150)
+    c_j = np.array([0.0, 5.0, 0.0])
+
+    def project(R: np.ndarray, c: np.ndarray) -> np.ndarray:
+        uv = ((pts - c) @ R) @ K.T  # camera coordinates, then pixels
+        return uv[:, :2] / uv[:, 2:3]
+
+    return project(R_i, np.zeros(3)), project(R_j, c_j)
+
+
+#: modules holding the compiled kernels a job can reach
+KERNEL_MODULES = ("agent.vision.match", "agent.vision.dog_kernels",
+                  "agent.vision.eigen_kernels", "agent.vision.quest_kernels",
+                  "agent.vision.ransac_kernels")
+
+
+def kernel_signatures() -> dict[str, int]:
+    """``{"module.function": compiled signatures}`` of every numba kernel in
+    :data:`KERNEL_MODULES` in this process (loaded from the cache or compiled). A count
+    that grows during a job means the job compiled (or loaded) a kernel itself."""
+    import importlib  # noqa: PLC0415
+
+    from numba.core.registry import CPUDispatcher  # noqa: PLC0415
+
+    out: dict[str, int] = {}
+    for name in KERNEL_MODULES:
+        mod = importlib.import_module(name)
+        for k, v in vars(mod).items():
+            if isinstance(v, CPUDispatcher):
+                out[f"{name.rsplit('.', 1)[-1]}.{k}"] = len(v.signatures)
+    return out
+
+
+def start_engine(cfg: EngineConfig, stats: VisionStats | None = None,
+                 cpu: StageCpu | None = None) -> tuple[VisionEngine, float]:
+    """The one way to bring an engine up, inline or in the worker: OpenCV on one thread
+    (on two shared cores a pool's spinning threads cost more than they save), the engine
+    built and warmed up (:meth:`VisionEngine.warm_up`). Returns it and the seconds taken."""
+    import cv2  # noqa: PLC0415
+
+    cv2.setNumThreads(1)
+    t0 = time.perf_counter()
+    engine = VisionEngine(cfg, stats, cpu)
+    engine.warm_up()
+    return engine, time.perf_counter() - t0
+
+
 class VisionEngine:
     """Extraction, encoding, matching and relative pose for one vehicle (module docstring).
     Keeps the last six own frames (features and PCA projections) to match against."""
@@ -73,34 +143,48 @@ class VisionEngine:
         self.stats.average(name, (time.perf_counter() - t0) * 1e3)
 
     def warm_up(self) -> None:
-        """Run extraction and the relative-pose estimator once on synthetic input so that
-        their compiled kernels are loaded (or compiled) on the ground, not in the first
-        second of formation flight."""
+        """Run every compiled kernel a job can reach once, on synthetic input, so that
+        they are loaded (or compiled, with a cold cache) on the ground and not in the
+        middle of a job in flight (where a compile of minutes makes the worker look stuck):
+
+        - extraction (the native SIFT detector) on two textured images, encoding, decoding
+          and matching one against the other (``match._scan``);
+        - the estimator on a 3-D and a flat scene seen by a downward and a forward camera
+          (whatever this vehicle carries: neighbours' frames reach the same code), with the
+          default options and with the upright model forced (``upright_residuals``);
+        - QuEst's reference route for ill-conditioned templates (``vectors_from_eig``),
+          which real data reaches only now and then.
+
+        ``tests/agent/test_vision_warmup.py`` checks that real jobs compile nothing more.
+        """
         rng = np.random.default_rng(7)
         K = np.asarray(self.cfg.K, float).reshape(3, 3)
-        mount = self.cfg.mount_pitch_deg
         alt = self.cfg.flight_altitude_m
-        extract(rng.integers(0, 255, (240, 320), dtype=np.uint8), self.options)
-        a = ViewInfo(K, 0.01, -0.01, mount, alt, 1)
-        b = ViewInfo(K, -0.01, 0.02, mount, alt, 1)
-        # ground points seen by both cameras (camera i at the origin, j 5 m to its right)
-        R_i = a.R_H_cam()
-        R_j = b.R_H_cam()
-        pts_h = np.column_stack([rng.uniform(-12, 12, 150), rng.uniform(-12, 12, 150),
-                                 np.full(150, alt) + rng.uniform(-1.5, 1.5, 150)])
-        if mount < 45:  # forward camera: points ahead
-            pts_h[:, 0] += 60.0
-            pts_h[:, 2] = alt
-        c_j = np.array([0.0, 5.0, 0.0])
-
-        def project(R: np.ndarray, c: np.ndarray) -> np.ndarray:
-            xc = (pts_h - c) @ R  # camera coordinates
-            uv = xc @ K.T
-            return uv[:, :2] / uv[:, 2:3]
-
-        x_i, x_j = project(R_i, np.zeros(3)), project(R_j, c_j)
-        for seed in range(2):
-            estimate_neighbour(x_i, x_j, a, b, seed=seed)
+        img = _texture(rng, 240, 320)
+        feats = extract(img, self.options)
+        other = extract(np.roll(img, (3, 5), axis=(0, 1)), self.options)
+        if feats.n:
+            msg = make_feature_frame(feats, min(feats.n, 225), sender=self.cfg.vehicle_id,
+                                     sequence=0, stamp_us=1, K=K, mount_pitch_deg=90.0,
+                                     altitude_m=alt, roll_rad=0.0, pitch_rad=0.0,
+                                     basis=self.basis)
+            if other.n:
+                match_frame(FeatureFrame.decode(msg.encode()), other, self.basis,
+                            own_projected=self.basis.project(other.descriptors))
+        forced = PoseOptions(down_upright_always=True)
+        for mount in (90.0, 0.0):
+            a = ViewInfo(K, 0.01, -0.01, mount, alt, 1)
+            b = ViewInfo(K, -0.01, 0.02, mount, alt, 1)
+            for relief in (1.5, 0.0):
+                x_i, x_j = _synthetic_matches(rng, K, a, b, alt, relief)
+                for seed, opts in ((0, None), (1, forced)):
+                    estimate_neighbour(x_i, x_j, a, b, opts, seed=seed)
+        # QuEst's fallback route: every sample's template deemed ill-conditioned
+        x_i, x_j = _synthetic_matches(rng, K, ViewInfo(K, 0, 0, 90.0, alt, 1),
+                                      ViewInfo(K, 0, 0, 90.0, alt, 1), alt, 1.5)
+        m = rays(x_i[:15], K).reshape(3, 5, 3)
+        n = rays(x_j[:15], K).reshape(3, 5, 3)
+        hypotheses(m, n, template_pivot_tol=1e300)
 
     def own_frame(self, job: FrameJob) -> FrameResult:
         """Extract the own frame, keep it for matching, encode ``job.send_features`` of its

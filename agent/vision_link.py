@@ -32,7 +32,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
@@ -63,6 +63,9 @@ from protocol.keys import FleetKeys
 from protocol.messages import decode_counted
 from protocol.mission import Mission
 from protocol.transport import FaultSpec, Inbox, Transport
+
+if TYPE_CHECKING:
+    from agent.vision_engine import VisionEngine
 
 # --------------------------------------------------------------------------- the interface
 
@@ -219,10 +222,8 @@ class InlineVision:
     :meth:`poll` hands back its result (tests, and ``--vision thread``)."""
 
     def __init__(self, cfg: EngineConfig, stats: VisionStats, cpu: StageCpu) -> None:
-        # the engine loads OpenCV and the compiled kernels: only where it runs
-        from agent.vision_engine import VisionEngine  # noqa: PLC0415
-
-        self.engine = VisionEngine(cfg, stats, cpu)
+        self.cfg, self.stats, self.cpu = cfg, stats, cpu
+        self.engine: VisionEngine | None = None
         self._report = WorkerReport()
         self._started = False
         self.restarts = 0
@@ -244,10 +245,11 @@ class InlineVision:
 
     def start(self) -> None:
         """Warm the engine up (on this thread)."""
-        t0 = time.perf_counter()
-        self.engine.warm_up()
+        # the engine loads OpenCV and the compiled kernels: only where it runs
+        from agent.vision_engine import start_engine  # noqa: PLC0415
+
+        self.engine, self._report.ready_s = start_engine(self.cfg, self.stats, self.cpu)
         self._started = True
-        self._report.ready_s = time.perf_counter() - t0
 
     def restart(self) -> None:
         """Nothing to restart inline: start again."""
@@ -260,6 +262,8 @@ class InlineVision:
 
     def submit(self, job: FrameJob | NeighbourJob) -> None:
         """Run ``job`` now; its result comes with the next :meth:`poll`."""
+        if self.engine is None:
+            raise RuntimeError("inline vision is not started")
         try:
             res = (self.engine.own_frame(job) if isinstance(job, FrameJob)
                    else self.engine.neighbour_frame(job))

@@ -59,17 +59,12 @@ def _worker_main(conn: Connection, cfg: EngineConfig) -> None:
     """The worker process: warm up, then serve jobs until "stop" or the pipe closes."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the agent stops us (Ctrl-C reaches both)
     # OpenCV and the compiled kernels load here, in the worker, never in the agent
-    import cv2  # noqa: PLC0415
+    from agent.vision_engine import start_engine  # noqa: PLC0415
 
-    from agent.vision_engine import VisionEngine  # noqa: PLC0415
-
-    cv2.setNumThreads(1)
-    t0 = time.perf_counter()
     stats, cpu = VisionStats(), StageCpu()
-    engine = VisionEngine(cfg, stats, cpu)
-    engine.warm_up()
+    engine, ready_s = start_engine(cfg, stats, cpu)
     base = stats.snapshot()
-    conn.send(("ready", time.perf_counter() - t0))
+    conn.send(("ready", ready_s))
     while True:
         try:
             msg = conn.recv()

@@ -194,13 +194,16 @@ def encode_frame(fs: FeatureSet, setting: Setting, view: ViewInfo, seq: int = 0)
 
 
 _EXTRACT_CACHE: dict[tuple[int, str], tuple[FeatureSet, FeatureSet, float]] = {}
+#: SIFT front end: False = native-resolution detector (the default), True = OpenCV's
+#: SIFT with the doubled image (``--extractor opencv``, the extractor before issue 11)
+UPSAMPLE = False
 
 
 def _features(pair: Pair, method: str, own_max: int) -> tuple[FeatureSet, FeatureSet, float]:
     """(neighbour set, own set, CPU ms of one extraction), computed once per pair/method."""
     key = (id(pair), method)
     if key not in _EXTRACT_CACHE:
-        ex = ExtractorOptions(method=method, max_features=own_max)
+        ex = ExtractorOptions(method=method, max_features=own_max, upsample=UPSAMPLE)
         t0 = time.process_time()
         fs_nbr = extract(pair.img_nbr, ex)
         t1 = time.process_time()
@@ -330,11 +333,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--settings", nargs="*", default=None)
     ap.add_argument("--setups", nargs="*", default=list(SETUPS))
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--extractor", choices=("native", "opencv"), default="native",
+                    help="SIFT front end: native grid (default) or OpenCV's doubled image")
     args = ap.parse_args(argv)
+    global UPSAMPLE
+    UPSAMPLE = args.extractor == "opencv"
     n = 12 if args.quick else args.pairs
     names = args.settings or ([DEFAULT, "sift_pca8x4b_135_2hz"] if args.quick else list(SETTINGS))
     out: dict[str, object] = {"default": DEFAULT, "settings": {}, "pairs_per_setup": n,
-                              "world_seeds": list(BENCH_WORLD_SEEDS)}
+                              "world_seeds": list(BENCH_WORLD_SEEDS),
+                              "extractor": args.extractor}
     results: dict[str, object] = {}
     t0 = time.time()
     warm = make_pairs("down20", 1, 12345, world_seeds=(BENCH_WORLD_SEEDS[0],))

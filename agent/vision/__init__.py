@@ -3,7 +3,8 @@
 One job per module, in the order a camera frame goes through them:
 
 - :mod:`~agent.vision.features`: extraction, spread selection, PCA compression, feature
-  frames (the sender's side of the link);
+  frames (the sender's side of the link), with its native-resolution SIFT detector
+  :mod:`~agent.vision.dog` and compiled loop :mod:`~agent.vision.dog_kernels`;
 - :mod:`~agent.vision.match`: a neighbour's frame against the agent's own features;
 - :mod:`~agent.vision.neighbour_pose`: the entry point :func:`estimate_neighbour` (the
   policy: which models, which candidate, which scale) and its result;

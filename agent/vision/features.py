@@ -87,7 +87,14 @@ class FeatureSet:
 class ExtractorOptions:
     """Detector settings. ``max_features`` bounds the full set kept for matching.
     ``contrast_threshold`` is SIFT's (lower than OpenCV's 0.04: rendered low-texture fields
-    need it); ``fast_threshold`` is ORB's."""
+    need it); ``fast_threshold`` is ORB's.
+
+    ``upsample`` (SIFT): True = OpenCV's SIFT as it is (the image doubled first, Lowe's
+    octave -1); False = the same scales on the native pixel grid (:mod:`agent.vision.dog`,
+    ~3-4x less CPU at 320x240, bench/extract.py; matching quality: bench/featurelink.py).
+    ``octaves``: native detector's octave count (None: down to ~20 px). ``upright``: no
+    orientation assignment (angle 0; only where the image rotation between views is
+    known, i.e. not for the swarm's cameras, whose relative yaw is what is estimated)."""
 
     method: str = "sift"
     max_features: int = 800
@@ -95,6 +102,9 @@ class ExtractorOptions:
     edge_threshold: float = 10.0
     n_octave_layers: int = 3
     fast_threshold: int = 10
+    upsample: bool = False
+    octaves: int | None = None
+    upright: bool = False
 
 
 @functools.lru_cache(maxsize=8)
@@ -136,6 +146,8 @@ def extract(image: np.ndarray, options: ExtractorOptions | None = None) -> Featu
     if img.dtype != np.uint8 or img.ndim != 2:
         raise ValueError(f"image must be (H, W) uint8, got {img.shape} {img.dtype}")
     h, w = img.shape
+    if opts.method == "sift" and not opts.upsample:
+        return _extract_native(img, opts)
     kps, desc = _detector(opts).detectAndCompute(img, None)
     dim = 128 if opts.method == "sift" else 32
     if desc is None or len(kps) == 0:
@@ -148,6 +160,25 @@ def extract(image: np.ndarray, options: ExtractorOptions | None = None) -> Featu
     order = np.argsort(-resp, kind="stable")
     d = root_sift(desc) if opts.method == "sift" else np.asarray(desc, np.uint8)
     return FeatureSet(pts[order], d[order], resp[order], size[order], opts.method, (w, h))
+
+
+def _extract_native(img: np.ndarray, opts: ExtractorOptions) -> FeatureSet:
+    """SIFT on the native pixel grid (:mod:`agent.vision.dog`): the ``max_features``
+    strongest keypoints, RootSIFT descriptors, strongest first."""
+    # compiled kernels load where features are extracted (see _detector)
+    from agent.vision import dog, dog_kernels  # noqa: PLC0415
+
+    h, w = img.shape
+    rows = dog.best(dog.detect(img, opts.n_octave_layers, opts.contrast_threshold,
+                               opts.edge_threshold, opts.octaves, opts.upright),
+                    opts.max_features)
+    if len(rows) == 0:
+        return FeatureSet(np.zeros((0, 2)), np.zeros((0, 128), np.float32),
+                          np.zeros(0, np.float32), np.zeros(0, np.float32), "sift", (w, h))
+    desc = dog.describe(img, rows, opts.n_octave_layers)
+    return FeatureSet(rows[:, :2].copy(), root_sift(desc),
+                      rows[:, dog_kernels.KP_RESPONSE].astype(np.float32),
+                      rows[:, dog_kernels.KP_SIZE].astype(np.float32), "sift", (w, h))
 
 
 def grid_select(keypoints: np.ndarray, responses: np.ndarray, n: int,
