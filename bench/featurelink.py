@@ -178,6 +178,18 @@ def _wilson95(k: int, n: int) -> list[float]:
     return [round(max(0.0, c - h), 4), round(min(1.0, c + h), 4)]
 
 
+def _median_ci95(x: list[float], n_boot: int = 2000) -> list[float]:
+    """95 % bootstrap interval (percentile, fixed seed) of the median of ``x`` (inf kept:
+    failures count as worst)."""
+    a = np.asarray(x, float)
+    if len(a) == 0:
+        return [math.nan, math.nan]
+    rng = np.random.default_rng(12345)
+    meds = np.median(a[rng.integers(0, len(a), (n_boot, len(a)))], axis=1)
+    lo, hi = np.percentile(meds, [2.5, 97.5])
+    return [round(float(lo), 3), round(float(hi), 3)]
+
+
 def _rot_err_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
     c = (np.trace(Ra.T @ Rb) - 1.0) / 2.0
     return math.degrees(math.acos(max(-1.0, min(1.0, c))))
@@ -305,8 +317,11 @@ def evaluate(pairs: list[Pair], setting: Setting, opts: PoseOptions | None = Non
         "within_5kbps": bool(wire_max <= 5000),
         "wire_kbps_mean": round(wire_bytes(med_size) * setting.rate_hz / 1000.0, 3),
         "rot_err_med_deg": round(float(np.median(rot)), 3),
+        "rot_err_med_ci95": _median_ci95(rot),
         "tdir_err_med_deg": round(float(np.median(tdir)), 3),
+        "tdir_err_med_ci95": _median_ci95(tdir),
         "relpos_err_med_pct": round(float(np.median(rel)), 3),
+        "relpos_err_med_ci95": _median_ci95(rel),
         "relpos_err_p90_pct": round(float(np.percentile(rel, 90)), 3),
         "success_rate": round(float(np.mean(ok)), 4),
         "success_ci95": _wilson95(int(np.sum(ok)), len(ok)),

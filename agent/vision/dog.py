@@ -2,8 +2,9 @@
 
 OpenCV's ``SIFT`` doubles the image first (Lowe's ``first octave = -1``): at 320x240 that
 octave holds ~80 % of the keypoints and, with the descriptors of those keypoints (sampled
-on the doubled image), most of the cost. This detector covers the same scales (Gaussian
-sigma from 0.8 native px up) on the native pixel grid instead: a difference-of-Gaussians
+on the doubled image), most of the cost. This detector covers nearly the same scales
+(Gaussian sigma from 1.0 native px up, :data:`NATIVE_SIGMA`; OpenCV's from 0.8) on the
+native pixel grid instead: a difference-of-Gaussians
 pyramid of ``octaves`` octaves built with OpenCV's separable blur, extrema, refinement and
 orientations in one compiled loop (:mod:`agent.vision.dog_kernels`); the descriptors then
 come from OpenCV's SIFT descriptor on the provided keypoints with the same base sigma, so
@@ -26,8 +27,11 @@ from agent.vision import dog_kernels
 if TYPE_CHECKING:
     import cv2
 
-#: Gaussian sigma (native px) of the first scale (OpenCV's 1.6 on the doubled image)
-NATIVE_SIGMA = 0.8
+#: Gaussian sigma (native px) of the first scale. OpenCV's 1.6 on the doubled image is 0.8
+#: native px; on the native grid a scale that fine is undersampled (the blur kernels are
+#: 3-5 taps, the quadratic sub-pixel fit is biased): 1.0 gave rotation errors nearer
+#: OpenCV's on bench/featurelink.py's pairs (0.8: about 2x OpenCV's; 1.0 and 1.2: 1.1-1.4x)
+NATIVE_SIGMA = 1.0
 #: blur the camera image is assumed to carry already (px)
 INIT_SIGMA = 0.5
 #: most keypoints one octave may yield before the cap (raw, before the best are kept)
@@ -54,9 +58,9 @@ def gaussian_sigmas(n_layers: int, sigma: float = NATIVE_SIGMA) -> list[float]:
 
 def detect(image: np.ndarray, n_layers: int = 3, contrast_threshold: float = 0.015,
            edge_threshold: float = 10.0, octaves: int | None = None,
-           upright: bool = False) -> np.ndarray:
+           upright: bool = False, sigma: float = NATIVE_SIGMA) -> np.ndarray:
     """SIFT keypoints of an ``(H, W)`` uint8 image at native resolution: ``(N, 6)`` rows
-    (module docstring), in no particular order. ``upright``: angle 0 for all (no
+    (module docstring), in no particular order; ``sigma`` the first scale (native px). ``upright``: angle 0 for all (no
     orientation assignment; only for views whose image rotation is known)."""
     import cv2  # noqa: PLC0415 - OpenCV loads where features are extracted
 
@@ -64,9 +68,9 @@ def detect(image: np.ndarray, n_layers: int = 3, contrast_threshold: float = 0.0
     if img.dtype != np.uint8 or img.ndim != 2:
         raise ValueError(f"image must be (H, W) uint8, got {img.shape} {img.dtype}")
     h, w = img.shape
-    sig = gaussian_sigmas(n_layers)
+    sig = gaussian_sigmas(n_layers, sigma)
     base = cv2.GaussianBlur(img.astype(np.float32), (0, 0),
-                            math.sqrt(max(NATIVE_SIGMA ** 2 - INIT_SIGMA ** 2, 0.01)))
+                            math.sqrt(max(sigma ** 2 - INIT_SIGMA ** 2, 0.01)))
     out = np.empty((MAX_RAW_KEYPOINTS, 6))
     count = 0
     for o in range(octave_count(w, h, octaves)):
@@ -78,7 +82,7 @@ def detect(image: np.ndarray, n_layers: int = 3, contrast_threshold: float = 0.0
             cv2.GaussianBlur(g[i - 1], (0, 0), sig[i], dst=g[i])
         d = g[1:] - g[:-1]
         count = dog_kernels.octave_keypoints(g, d, o, n_layers, contrast_threshold,
-                                             edge_threshold, NATIVE_SIGMA, upright, out, count)
+                                             edge_threshold, sigma, upright, out, count)
         base = np.ascontiguousarray(g[n_layers][::2, ::2])
     return out[:count].copy()
 
@@ -96,22 +100,24 @@ def best(kps: np.ndarray, n: int) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=4)
-def _descriptor(n_layers: int) -> cv2.SIFT:
+def _descriptor(n_layers: int, sigma: float) -> cv2.SIFT:
     import cv2  # noqa: PLC0415
 
-    return cv2.SIFT_create(nOctaveLayers=n_layers, sigma=NATIVE_SIGMA)  # type: ignore[attr-defined]
+    return cv2.SIFT_create(nOctaveLayers=n_layers, sigma=sigma)  # type: ignore[attr-defined]
 
 
-def describe(image: np.ndarray, kps: np.ndarray, n_layers: int = 3) -> np.ndarray:
+def describe(image: np.ndarray, kps: np.ndarray, n_layers: int = 3,
+             sigma: float = NATIVE_SIGMA) -> np.ndarray:
     """OpenCV SIFT descriptors ``(N, 128)`` float32 of keypoint rows ``kps`` (``(N, 6)``,
-    from :func:`detect`) on ``image``; one row per keypoint, in order."""
+    from :func:`detect` with the same ``sigma``) on ``image``; one row per keypoint, in
+    order."""
     import cv2  # noqa: PLC0415
 
     if len(kps) == 0:
         return np.zeros((0, 128), np.float32)
     cvk = [cv2.KeyPoint(float(r[0]), float(r[1]), float(r[2]), float(r[3]), float(r[4]),
                         int(r[5])) for r in kps]
-    out_k, desc = _descriptor(n_layers).compute(image, cvk)
+    out_k, desc = _descriptor(n_layers, sigma).compute(image, cvk)
     if desc is None or len(out_k) != len(kps):
         raise RuntimeError("OpenCV dropped provided keypoints")
     return np.asarray(desc, np.float32)
