@@ -60,8 +60,9 @@ def detect(image: np.ndarray, n_layers: int = 3, contrast_threshold: float = 0.0
            edge_threshold: float = 10.0, octaves: int | None = None,
            upright: bool = False, sigma: float = NATIVE_SIGMA) -> np.ndarray:
     """SIFT keypoints of an ``(H, W)`` uint8 image at native resolution: ``(N, 6)`` rows
-    (module docstring), in no particular order; ``sigma`` the first scale (native px). ``upright``: angle 0 for all (no
-    orientation assignment; only for views whose image rotation is known)."""
+    (module docstring), in no particular order; ``sigma`` the first scale (native px).
+    ``upright``: angle 0 for all (no orientation assignment; only for views whose image
+    rotation is known)."""
     import cv2  # noqa: PLC0415 - OpenCV loads where features are extracted
 
     img = np.asarray(image)
