@@ -319,7 +319,8 @@ def simulate_agents(design: GainDesign, start: np.ndarray, params: SimParams, se
             if p.controller != "no_avoidance":
                 res = avoid(u, local[others] if others else np.zeros((0, 2)),
                             p.safety_radius_m, keep_out_m=p.keep_out_m, method=method,
-                            prefer_right_rad=bias)
+                            prefer_right_rad=bias,  # the paper's rule: rotation only
+                            **({"brake_horizon_s": None} if p.controller == "paper_rule" else {}))
                 u = res.u
             if p.controller == "resolved":
                 out = cd.step(t, u_form, {j: local[j] for j in others}, phase_s=p.dt_s)

@@ -16,6 +16,15 @@ only as safe as they are, so ``keep_out`` should include a margin for the scale 
 3-D: the rule acts on the horizontal components (rotation about "up"); agents more than
 ``safety_radius`` above or below are ignored.
 
+Latency (:func:`brake`): the rotation treats the others as standing still where they were
+seen, but a vision fix is up to a second old when it arrives and two agents close at up to
+twice the speed limit; head-on at 1 m/s each, the rotation alone let them pass through each
+other with fixes 1 s late (0.04 m closest pass with 0.5 s, tests/agent/test_control.py).
+So after the rotation the speed *towards* each other agent is capped at
+``(d - keep_out) / brake_horizon_s``: an agent approaches no faster than it could close the
+gap to the keep-out disc in that horizon, which covers the age of the estimate and the
+other's own approach.
+
 The core works on complex arrays with any leading batch shape (one agent, or a simulated
 batch of teams), so the simulator and the agent run the same code.
 """
@@ -91,10 +100,36 @@ def choose_rotation(u: np.ndarray, rel: np.ndarray, valid: np.ndarray, safety_ra
     return theta, stopped & moving, active
 
 
+#: default horizon of :func:`brake` (s). Head-on at 1 m/s each, positions seen 0.5 s late
+#: (the agent's fused tracks predict the others' motion, so their error is less than the
+#: fix age of ~1 s under load): 2 s let them come to 0.59 m, 4 s to 0.96 m (keep-out 0.75 m)
+BRAKE_HORIZON_S = 4.0
+
+
+def brake(u: np.ndarray, rel: np.ndarray, valid: np.ndarray, keep_out: float,
+          horizon_s: float) -> np.ndarray:
+    """Cap the speed of the horizontal command ``u`` (complex ``()``) towards each valid
+    agent of ``rel`` (complex ``(k,)``, metres, same frame) at ``max(0, d - keep_out) /
+    horizon_s`` (m/s), d its distance; the farthest first, so the nearest agent's cap holds
+    exactly. Returns the capped command (complex); components away from or across the
+    others are kept."""
+    out = complex(u)
+    d = np.abs(rel)
+    for k in np.argsort(-d, kind="stable"):
+        if not valid[k] or d[k] <= 0:
+            continue
+        e = complex(rel[k]) / float(d[k])
+        approach = (out * e.conjugate()).real  # speed towards agent k
+        cap = max(0.0, float(d[k]) - keep_out) / horizon_s
+        if approach > cap:
+            out -= (approach - cap) * e
+    return out
+
+
 def avoid(u: np.ndarray, neighbours_rel_positions_est: np.ndarray, safety_radius: float, *,
           keep_out_m: float | None = None, method: str = "sector",
-          max_rotation_rad: float = math.pi / 2, prefer_right_rad: float = 0.0
-          ) -> AvoidanceResult:
+          max_rotation_rad: float = math.pi / 2, prefer_right_rad: float = 0.0,
+          brake_horizon_s: float | None = BRAKE_HORIZON_S) -> AvoidanceResult:
     """Rotate the command ``u`` (``(d,)``, d = 2 or 3, agent frame) clear of nearby agents.
 
     ``neighbours_rel_positions_est``: ``(k, d)`` estimated positions of the other agents in
@@ -103,7 +138,10 @@ def avoid(u: np.ndarray, neighbours_rel_positions_est: np.ndarray, safety_radius
     (metres) block headings. ``keep_out_m``: radius of the disc the sector rule keeps clear
     (default ``safety_radius / 2``). ``max_rotation_rad``: at most pi/2 (the convergence
     argument's limit). ``prefer_right_rad``: bias towards clockwise rotations, a traffic
-    rule that breaks symmetric head-on standoffs.
+    rule that breaks symmetric head-on standoffs. ``brake_horizon_s``: after the rotation,
+    :func:`brake` caps the speed towards every agent at ``(d - keep_out) / horizon`` (None:
+    off); a braked command that would turn against ``u`` (negative inner product, beyond
+    the convergence argument) stops instead.
     """
     u = np.asarray(u, dtype=float)
     rel = np.asarray(neighbours_rel_positions_est, dtype=float)
@@ -137,5 +175,13 @@ def avoid(u: np.ndarray, neighbours_rel_positions_est: np.ndarray, safety_radius
     out = u.copy()
     c, s = math.cos(th), math.sin(th)
     out[0], out[1] = c * u[0] - s * u[1], s * u[0] + c * u[1]
+    if brake_horizon_s is not None:
+        if not brake_horizon_s > 0:
+            raise ValueError(f"brake_horizon_s must be positive, got {brake_horizon_s}")
+        b = brake(complex(out[0], out[1]), rc, valid, keep, float(brake_horizon_s))
+        if b.real * u[0] + b.imag * u[1] < 0:
+            return AvoidanceResult(u=np.zeros(d), angle_rad=0.0, stopped=True, active=True,
+                                   blocking=blocking)
+        out[0], out[1] = b.real, b.imag
     return AvoidanceResult(u=out, angle_rad=th, stopped=False, active=bool(active),
                            blocking=blocking)

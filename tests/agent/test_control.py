@@ -143,7 +143,7 @@ def test_avoidance_never_rotates_more_than_90_degrees(method: str) -> None:
         u = rng.normal(size=2)
         rel = rng.uniform(-2.5, 2.5, (rng.integers(0, 7), 2))
         res = avoid(u, rel, 1.5, keep_out_m=0.8, method=method,
-                    prefer_right_rad=rng.uniform(0, 0.3))
+                    prefer_right_rad=rng.uniform(0, 0.3), brake_horizon_s=None)
         assert abs(res.angle_rad) <= math.pi / 2 + 1e-9
         if res.stopped:
             stops += 1
@@ -155,6 +155,62 @@ def test_avoidance_never_rotates_more_than_90_degrees(method: str) -> None:
         assert not _blocked(res.u, rel, 1.5, 0.8, method)
         rotations += res.angle_rad != 0
     assert stops > 0 and rotations > 0  # both branches exercised
+
+
+def test_braking_caps_only_the_approach_and_never_turns_back() -> None:
+    rng = np.random.default_rng(5)
+    for _ in range(2000):
+        u = rng.normal(size=2)
+        rel = rng.uniform(-6, 6, (rng.integers(1, 6), 2))
+        res = avoid(u, rel, 1.5, keep_out_m=0.75, brake_horizon_s=4.0)
+        rot = avoid(u, rel, 1.5, keep_out_m=0.75, brake_horizon_s=None)
+        if res.stopped:
+            assert not np.any(res.u)
+            continue
+        assert res.u @ u >= -1e-9  # within 90 degrees of the command
+        assert np.linalg.norm(res.u) <= np.linalg.norm(rot.u) + 1e-9
+        for r in rel:  # nearest cap holds exactly; with several, none is much exceeded
+            d = float(np.linalg.norm(r))
+            if d == float(np.min(np.linalg.norm(rel, axis=1))):
+                assert res.u @ (r / d) <= max(0.0, d - 0.75) / 4.0 + 1e-9
+
+
+def _head_on(latency_s: float, offset_m: float, **kw: object) -> tuple[float, float]:
+    """Two agents 10 m apart flying at 1 m/s to each other's start (``offset_m`` sideways),
+    each seeing the other where it was ``latency_s`` ago: (closest pass m, worst final
+    distance to the goal m)."""
+    dt = 0.05
+    p = [np.array([-5.0, 0.0]), np.array([5.0, offset_m])]
+    goal = [np.array([5.0, 0.0]), np.array([-5.0, offset_m])]
+    hist: list[list[np.ndarray]] = []
+    lag = round(latency_s / dt)
+    closest = math.inf
+    for _ in range(round(30 / dt)):
+        hist.append([q.copy() for q in p])
+        seen = hist[max(0, len(hist) - 1 - lag)]
+        nxt = []
+        for i in range(2):
+            u = goal[i] - p[i]
+            n = float(np.linalg.norm(u))
+            u = u / n * min(1.0, n) if n > 1e-9 else 0 * u
+            nxt.append(p[i] + dt * avoid(u, (seen[1 - i] - seen[i]).reshape(1, 2), 1.5,
+                                         **kw).u)  # type: ignore[arg-type]
+        p = nxt
+        closest = min(closest, float(np.linalg.norm(p[0] - p[1])))
+    return closest, max(float(np.linalg.norm(p[i] - goal[i])) for i in range(2))
+
+
+@pytest.mark.parametrize("offset_m", [0.0, 0.3, 1.0])
+def test_head_on_with_late_fixes_keeps_clear(offset_m: float) -> None:
+    # fixes half a second old: the rotation alone let head-on agents collide (0.04 m,
+    # grid9 at speed 1.0 had a 0.71 m pass); with braking they stay beyond the keep-out
+    # disc (safety radius / 2 = 0.75 m), far from touching (2 body radii = 0.5 m), and still
+    # get past each other
+    closest, left = _head_on(0.5, offset_m)
+    assert closest >= 0.75
+    assert left < 0.05
+    if offset_m == 0.0:
+        assert _head_on(0.5, offset_m, brake_horizon_s=None)[0] < 0.5  # the defect
 
 
 def test_avoidance_smallest_rotation_and_3d() -> None:
