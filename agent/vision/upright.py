@@ -63,8 +63,38 @@ def upright_ransac_model(m: np.ndarray, n: np.ndarray, own: ViewInfo, nbr: ViewI
     # c_k(s) (1 + s^2) = s^2 (C - A) + s (2 B) + (A + C)
     q2, q1, q0 = C - A, 2.0 * B, A + C
     samples = np.argpartition(rng.random((iterations, N)), 3, axis=1)[:, :3]  # distinct
-    svals = np.linspace(-1.5, 1.5, 7)
     f = float(own.K[0, 0])
+    # adaptive stop (standard RANSAC bound, confidence 0.999 of one clean 3-point sample
+    # at the best inlier ratio so far), chunk by chunk: with the ratios of real links the
+    # first chunk usually suffices, where all ``iterations`` samples cost ~6x more
+    best: tuple[int, np.ndarray, np.ndarray, np.ndarray] | None = None
+    done = 0
+    while done < iterations:
+        chunk = samples[done:done + UPRIGHT_CHUNK]
+        done += len(chunk)
+        res = _upright_chunk(chunk, q2, q1, q0, u, v, m, n, Ai, Aj, f, threshold_px)
+        if res is not None and (best is None or res[0] > best[0]):
+            best = res
+        if best is not None:
+            w = best[0] / N
+            if w >= 1.0 or done >= math.log(1e-3) / math.log(max(1e-12, 1.0 - w ** 3)):
+                break
+    if best is None or best[0] < 6:
+        return None
+    return best[1], best[2], best[3]
+
+
+#: samples scored per round of :func:`upright_ransac_model` before the stopping test
+UPRIGHT_CHUNK = 50
+
+
+def _upright_chunk(samples: np.ndarray, q2: np.ndarray, q1: np.ndarray, q0: np.ndarray,
+                   u: np.ndarray, v: np.ndarray, m: np.ndarray, n: np.ndarray,
+                   Ai: np.ndarray, Aj: np.ndarray, f: float, threshold_px: float
+                   ) -> tuple[int, np.ndarray, np.ndarray, np.ndarray] | None:
+    """Hypotheses of ``samples`` ``(S, 3)`` (indices into the rays) scored on all matches:
+    the best as ``(inlier count, mask, R, t)`` (camera frames), or None."""
+    svals = np.linspace(-1.5, 1.5, 7)
     # det of the 3 columns at the 7 sample values of s, all samples at once
     cols = (svals[None, :, None, None] ** 2 * q2[samples][:, None]
             + svals[None, :, None, None] * q1[samples][:, None] + q0[samples][:, None])
@@ -137,14 +167,11 @@ def upright_ransac_model(m: np.ndarray, n: np.ndarray, own: ViewInfo, nbr: ViewI
     cp, cn = pos.sum(axis=1), neg.sum(axis=1)
     counts = np.maximum(cp, cn)
     k = int(np.argmax(counts))
-    best_count = int(counts[k])
-    if best_count < 6:
-        return None
     flip = bool(cn[k] > cp[k])
     best_mask = neg[k] if flip else pos[k]
     R = Aj.T @ Qs[k] @ Ai  # X_Hj = Q X_Hi + t_h  ->  X_cj = Aj^T Q Ai X_ci + Aj^T t_h
     t_c = Aj.T @ (-t[k] if flip else t[k])
-    return best_mask, R, t_c
+    return int(counts[k]), best_mask, R, t_c
 
 
 def _rz(a: float) -> np.ndarray:
