@@ -21,9 +21,9 @@ import numpy as np
 from agent.types import NeighbourFix
 from agent.vision.epipolar import rays
 from agent.vision.features import (
-    ExtractorOptions,
     FeatureSet,
     extract,
+    extractor_for,
     load_basis,
     make_feature_frame,
 )
@@ -135,7 +135,8 @@ class VisionEngine:
         self.cpu = cpu or StageCpu()
         self.basis = load_basis()
         # 500 own features: matching and pose cost grow with it; 300+ survive on these views
-        self.options = ExtractorOptions(max_features=cfg.max_features)
+        # native-grid SIFT for downward cameras, OpenCV's for forward ones (extractor_for)
+        self.options = extractor_for(cfg.mount_pitch_deg, cfg.max_features)
         self.own: deque[_OwnFrame] = deque(maxlen=6)
         self.seed = 1000 * cfg.vehicle_id
 

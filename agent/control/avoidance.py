@@ -106,9 +106,9 @@ def choose_rotation(u: np.ndarray, rel: np.ndarray, valid: np.ndarray, safety_ra
 BRAKE_HORIZON_S = 4.0
 
 
-def brake(u: np.ndarray, rel: np.ndarray, valid: np.ndarray, keep_out: float,
-          horizon_s: float) -> np.ndarray:
-    """Cap the speed of the horizontal command ``u`` (complex ``()``) towards each valid
+def brake(u: complex, rel: np.ndarray, valid: np.ndarray, keep_out: float,
+          horizon_s: float) -> complex:
+    """Cap the speed of the horizontal command ``u`` (complex) towards each valid
     agent of ``rel`` (complex ``(k,)``, metres, same frame) at ``max(0, d - keep_out) /
     horizon_s`` (m/s), d its distance; the farthest first, so the nearest agent's cap holds
     exactly. Returns the capped command (complex); components away from or across the

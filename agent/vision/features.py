@@ -107,6 +107,25 @@ class ExtractorOptions:
     upright: bool = False
 
 
+#: cameras whose optical axis is at least this far below the horizon (deg) extract on the
+#: native grid by default (:func:`extractor_for`)
+NATIVE_MIN_DEPRESSION_DEG = 45.0
+
+
+def extractor_for(mount_pitch_deg: float, max_features: int = 800) -> ExtractorOptions:
+    """The default extractor of a camera mounted ``mount_pitch_deg`` below the horizon.
+
+    Downward cameras: the native-grid SIFT (``upsample=False``), at equal quality on
+    bench/featurelink.py's downward pairs (100 pairs, same run: success 0.96 [0.90, 0.98]
+    against OpenCV's 0.98 [0.93, 0.99]; translation direction 0.19 deg against 0.31, relative
+    position 1.02 % against 1.15 %; rotation 0.125 deg against 0.094) for ~0.4x the CPU
+    (bench/extract.py). Forward and oblique cameras keep OpenCV's SIFT on the doubled image:
+    their distant ground needs the finest scale and its sub-pixel precision (native grid:
+    success 0.25 against 0.43 on the forward pairs at 40 m)."""
+    return ExtractorOptions(max_features=int(max_features),
+                            upsample=float(mount_pitch_deg) < NATIVE_MIN_DEPRESSION_DEG)
+
+
 @functools.lru_cache(maxsize=8)
 def _detector(opts: ExtractorOptions) -> cv2.Feature2D:
     """The OpenCV detector of ``opts`` (cached: creating SIFT costs more than a frame)."""
