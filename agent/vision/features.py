@@ -108,20 +108,23 @@ class ExtractorOptions:
 
 
 #: cameras whose optical axis is at least this far below the horizon (deg) extract on the
-#: native grid by default (:func:`extractor_for`)
-NATIVE_MIN_DEPRESSION_DEG = 45.0
+#: native grid by default (:func:`extractor_for`): measured at 90 (downward) and 30 (oblique)
+NATIVE_MIN_DEPRESSION_DEG = 30.0
 
 
 def extractor_for(mount_pitch_deg: float, max_features: int = 800) -> ExtractorOptions:
     """The default extractor of a camera mounted ``mount_pitch_deg`` below the horizon.
 
-    Downward cameras: the native-grid SIFT (``upsample=False``), at equal quality on
-    bench/featurelink.py's downward pairs (100 pairs, same run: success 0.96 [0.90, 0.98]
-    against OpenCV's 0.98 [0.93, 0.99]; translation direction 0.19 deg against 0.31, relative
-    position 1.02 % against 1.15 %; rotation 0.125 deg against 0.094) for ~0.4x the CPU
-    (bench/extract.py). Forward and oblique cameras keep OpenCV's SIFT on the doubled image:
-    their distant ground needs the finest scale and its sub-pixel precision (native grid:
-    success 0.25 against 0.43 on the forward pairs at 40 m)."""
+    Cameras looking down at least :data:`NATIVE_MIN_DEPRESSION_DEG`: the native-grid SIFT
+    (``upsample=False``) for ~0.4x the CPU (bench/extract.py), at equal quality on
+    bench/featurelink.py's pairs (100 per setup, same run, native against OpenCV, 95 %
+    intervals of OpenCV's in brackets): downward at 20 m success 0.96 vs 0.98 [0.93, 0.99],
+    translation direction 0.19 vs 0.31 deg, relative position 1.02 vs 1.15 %, rotation 0.125
+    vs 0.094 deg [0.074, 0.115]; 30 deg down at 40 m success 0.71 vs 0.70 [0.60, 0.78],
+    rotation 0.115 vs 0.102 [0.090, 0.125], direction 0.71 vs 0.62 [0.53, 0.75] deg,
+    position 3.26 vs 3.21 [2.62, 3.56] %. Cameras nearer the horizon keep OpenCV's SIFT on the
+    doubled image: the distant ground needs the finest scale and its sub-pixel precision
+    (forward at 40 m, native: success 0.25 vs 0.43 [0.34, 0.53])."""
     return ExtractorOptions(max_features=int(max_features),
                             upsample=float(mount_pitch_deg) < NATIVE_MIN_DEPRESSION_DEG)
 
