@@ -38,6 +38,7 @@ from agent.vision.features import (
     ExtractorOptions,
     FeatureSet,
     extract,
+    extractor_for,
     load_basis,
     make_feature_frame,
 )
@@ -206,16 +207,19 @@ def encode_frame(fs: FeatureSet, setting: Setting, view: ViewInfo, seq: int = 0)
 
 
 _EXTRACT_CACHE: dict[tuple[int, str], tuple[FeatureSet, FeatureSet, float]] = {}
-#: SIFT front end: False = native-resolution detector (the default), True = OpenCV's
-#: SIFT with the doubled image (``--extractor opencv``, the extractor before issue 11)
-UPSAMPLE = False
+#: SIFT front end: None = the agent's per-camera default (``extractor_for``: native grid
+#: from 30 deg below the horizon), False = native grid for all (``--extractor native``),
+#: True = OpenCV's SIFT on the doubled image (``--extractor opencv``, before issue 11)
+UPSAMPLE: bool | None = None
 
 
 def _features(pair: Pair, method: str, own_max: int) -> tuple[FeatureSet, FeatureSet, float]:
     """(neighbour set, own set, CPU ms of one extraction), computed once per pair/method."""
     key = (id(pair), method)
     if key not in _EXTRACT_CACHE:
-        ex = ExtractorOptions(method=method, max_features=own_max, upsample=UPSAMPLE)
+        up = UPSAMPLE if UPSAMPLE is not None else \
+            extractor_for(float(SETUPS[pair.setup]["mount_pitch_deg"])).upsample
+        ex = ExtractorOptions(method=method, max_features=own_max, upsample=up)
         t0 = time.process_time()
         fs_nbr = extract(pair.img_nbr, ex)
         t1 = time.process_time()
@@ -348,11 +352,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--settings", nargs="*", default=None)
     ap.add_argument("--setups", nargs="*", default=list(SETUPS))
     ap.add_argument("--json", type=Path, default=None)
-    ap.add_argument("--extractor", choices=("native", "opencv"), default="native",
-                    help="SIFT front end: native grid (default) or OpenCV's doubled image")
+    ap.add_argument("--extractor", choices=("auto", "native", "opencv"), default="auto",
+                    help="SIFT front end: the agent's per-camera default, the native grid, "
+                         "or OpenCV's doubled image")
     args = ap.parse_args(argv)
     global UPSAMPLE
-    UPSAMPLE = args.extractor == "opencv"
+    UPSAMPLE = {"auto": None, "native": False, "opencv": True}[args.extractor]
     n = 12 if args.quick else args.pairs
     names = args.settings or ([DEFAULT, "sift_pca8x4b_135_2hz"] if args.quick else list(SETTINGS))
     out: dict[str, object] = {"default": DEFAULT, "settings": {}, "pairs_per_setup": n,
