@@ -38,6 +38,7 @@ from agent.vision.features import (
     ExtractorOptions,
     FeatureSet,
     extract,
+    extractor_for,
     load_basis,
     make_feature_frame,
 )
@@ -178,6 +179,18 @@ def _wilson95(k: int, n: int) -> list[float]:
     return [round(max(0.0, c - h), 4), round(min(1.0, c + h), 4)]
 
 
+def _median_ci95(x: list[float], n_boot: int = 2000) -> list[float]:
+    """95 % bootstrap interval (percentile, fixed seed) of the median of ``x`` (inf kept:
+    failures count as worst)."""
+    a = np.asarray(x, float)
+    if len(a) == 0:
+        return [math.nan, math.nan]
+    rng = np.random.default_rng(12345)
+    meds = np.median(a[rng.integers(0, len(a), (n_boot, len(a)))], axis=1)
+    lo, hi = np.percentile(meds, [2.5, 97.5])
+    return [round(float(lo), 3), round(float(hi), 3)]
+
+
 def _rot_err_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
     c = (np.trace(Ra.T @ Rb) - 1.0) / 2.0
     return math.degrees(math.acos(max(-1.0, min(1.0, c))))
@@ -194,13 +207,19 @@ def encode_frame(fs: FeatureSet, setting: Setting, view: ViewInfo, seq: int = 0)
 
 
 _EXTRACT_CACHE: dict[tuple[int, str], tuple[FeatureSet, FeatureSet, float]] = {}
+#: SIFT front end: None = the agent's per-camera default (``extractor_for``: native grid
+#: from 30 deg below the horizon), False = native grid for all (``--extractor native``),
+#: True = OpenCV's SIFT on the doubled image (``--extractor opencv``, before issue 11)
+UPSAMPLE: bool | None = None
 
 
 def _features(pair: Pair, method: str, own_max: int) -> tuple[FeatureSet, FeatureSet, float]:
     """(neighbour set, own set, CPU ms of one extraction), computed once per pair/method."""
     key = (id(pair), method)
     if key not in _EXTRACT_CACHE:
-        ex = ExtractorOptions(method=method, max_features=own_max)
+        up = UPSAMPLE if UPSAMPLE is not None else \
+            extractor_for(float(SETUPS[pair.setup]["mount_pitch_deg"])).upsample
+        ex = ExtractorOptions(method=method, max_features=own_max, upsample=up)
         t0 = time.process_time()
         fs_nbr = extract(pair.img_nbr, ex)
         t1 = time.process_time()
@@ -302,8 +321,11 @@ def evaluate(pairs: list[Pair], setting: Setting, opts: PoseOptions | None = Non
         "within_5kbps": bool(wire_max <= 5000),
         "wire_kbps_mean": round(wire_bytes(med_size) * setting.rate_hz / 1000.0, 3),
         "rot_err_med_deg": round(float(np.median(rot)), 3),
+        "rot_err_med_ci95": _median_ci95(rot),
         "tdir_err_med_deg": round(float(np.median(tdir)), 3),
+        "tdir_err_med_ci95": _median_ci95(tdir),
         "relpos_err_med_pct": round(float(np.median(rel)), 3),
+        "relpos_err_med_ci95": _median_ci95(rel),
         "relpos_err_p90_pct": round(float(np.percentile(rel, 90)), 3),
         "success_rate": round(float(np.mean(ok)), 4),
         "success_ci95": _wilson95(int(np.sum(ok)), len(ok)),
@@ -330,11 +352,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--settings", nargs="*", default=None)
     ap.add_argument("--setups", nargs="*", default=list(SETUPS))
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--extractor", choices=("auto", "native", "opencv"), default="auto",
+                    help="SIFT front end: the agent's per-camera default, the native grid, "
+                         "or OpenCV's doubled image")
     args = ap.parse_args(argv)
+    global UPSAMPLE
+    UPSAMPLE = {"auto": None, "native": False, "opencv": True}[args.extractor]
     n = 12 if args.quick else args.pairs
     names = args.settings or ([DEFAULT, "sift_pca8x4b_135_2hz"] if args.quick else list(SETTINGS))
     out: dict[str, object] = {"default": DEFAULT, "settings": {}, "pairs_per_setup": n,
-                              "world_seeds": list(BENCH_WORLD_SEEDS)}
+                              "world_seeds": list(BENCH_WORLD_SEEDS),
+                              "extractor": args.extractor}
     results: dict[str, object] = {}
     t0 = time.time()
     warm = make_pairs("down20", 1, 12345, world_seeds=(BENCH_WORLD_SEEDS[0],))
