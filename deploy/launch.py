@@ -35,6 +35,7 @@ from typing import Any
 import psutil
 import yaml
 
+from deploy.faults import FaultInjector, FaultSpec, lease_flags, parse_fault, sim_fault_entries
 from deploy.keys import launch_security
 from deploy.progress import Progress
 from deploy.recording import DEFAULT_DASHBOARD_PORT, record_run
@@ -81,6 +82,7 @@ class LaunchOptions:
     dashboard_port: int | None = None  # ... on this port (None: 8600 + port_offset)
     foxglove_port: int | None = None  # the ground serves live Foxglove channels (None: off)
     record: bool = True  # write DIR/run.mcap at the end (deploy.recording)
+    faults: tuple[FaultSpec, ...] = ()  # --fault KIND[:TARGET]@AT_S[+FOR_S] (deploy.faults)
 
     def dashboard_url(self) -> str | None:
         """The dashboard's URL (None when it is off)."""
@@ -109,6 +111,7 @@ def effective_mission(opts: LaunchOptions) -> Mission:
     if opts.drift:
         d["sim"]["position_drift_mps"] = 0.5
         d["sim"]["position_offset_m"] = [250.0, -130.0]
+    d["sim"]["faults"] = [*d["sim"]["faults"], *sim_fault_entries(list(opts.faults))]
     if opts.port_offset:
         off = int(opts.port_offset)
         host, port = d["network"]["listen_base"].rsplit(":", 1)
@@ -136,7 +139,7 @@ def _endpoints(m: Mission) -> dict[str, str]:
 def zenoh_flags(m: Mission, name: str, names: list[str]) -> list[str]:
     """``--mode/--listen/--connect`` flags of process ``name`` in a full mesh of ``names``."""
     eps = _endpoints(m)
-    flags = ["--mode", m.network.mode, "--listen", eps[name]]
+    flags = ["--mode", m.network.mode, "--listen", eps[name], *lease_flags()]
     for other in names:
         if other != name:
             flags += ["--connect", eps[other]]
@@ -188,6 +191,7 @@ class Launcher:
         self.cpu_s: dict[str, dict[str, float]] = {}
         self.progress = Progress(self.out)
         self.security = "insecure"  # mtls | insecure (set by run)
+        self.faults: FaultInjector | None = None  # --fault (deploy.faults)
 
     def say(self, text: str) -> None:
         """Print a progress line (unless quiet)."""
@@ -303,6 +307,7 @@ class Launcher:
             "mission": m.name, "speed_factor": speed, "timeout_s": timeout,
             "kill_agent": opts.kill_agent, "kill_at_s": opts.kill_at_s,
             "drop_features": opts.drop_features, "drift": opts.drift,
+            "faults": [f.text() for f in opts.faults],
             "children": {c.name: c.argv for c in self.children}}, indent=2))
         self.say(f"mission {m.name}: {m.n} vehicles, speed factor {speed:g}, run folder "
                  f"{self.out}")
@@ -316,6 +321,9 @@ class Launcher:
         signal.signal(signal.SIGINT, signal.default_int_handler)  # even when started with &
         ground_rc: int | None = None
         interrupted = False
+        if opts.faults:
+            self.faults = FaultInjector(list(opts.faults), self.out, speed)
+            self.faults.write()
         try:
             for c in self.children:
                 self.start(c)
@@ -331,6 +339,8 @@ class Launcher:
             old_int = signal.signal(signal.SIGINT, signal.SIG_IGN)
             signal.signal(signal.SIGTERM, signal.SIG_IGN)
             try:
+                if self.faults is not None:
+                    self.faults.release(self)  # SIGCONT what a fault stopped
                 self.stop_all()
             finally:
                 signal.signal(signal.SIGINT, old_int)
@@ -376,7 +386,13 @@ class Launcher:
             if time.monotonic() - last_cpu >= 5.0:
                 last_cpu = time.monotonic()
                 self._sample_cpu()
-            if ground.proc is not None and ground.proc.poll() is not None:
+            if self.faults is not None:
+                end = self.faults.tick(self)
+                if end:
+                    self.say(end)
+                    return None
+            if ground.proc is not None and ground.proc.poll() is not None and \
+                    not ground.expected_exit:
                 rc = ground.proc.returncode
                 self.say(f"ground station finished (exit {rc})")
                 return rc
@@ -489,6 +505,11 @@ def _parser(prog: str) -> argparse.ArgumentParser:
                     help="fault: drop this fraction of feature messages on every link")
     ap.add_argument("--drift", action="store_true",
                     help="simulated vehicles report drifting, offset horizontal positions")
+    ap.add_argument("--fault", action="append", default=[], metavar="KIND[:TARGET]@AT_S[+FOR_S]",
+                    help="fault injection (repeatable; deploy.faults): agent_kill, agent_hang, "
+                         "vision_crash, ground_kill, ground_restart, sim_stall, profiler_kill, "
+                         "mavlink_cut, camera_freeze, features_lost at AT_S simulated seconds "
+                         "(simulator clock), undone FOR_S later; e.g. agent_hang:1@40+10")
     ap.add_argument("--no-profiler", action="store_true", help="do not start the profiler")
     ap.add_argument("--port-offset", type=int, default=0, metavar="N",
                     help="shift every Zenoh and MAVLink port by N (run several swarms)")
@@ -515,7 +536,8 @@ def _options(args: argparse.Namespace, mission: str) -> LaunchOptions:
                          drift=args.drift, profiler=not args.no_profiler, quiet=args.quiet,
                          port_offset=args.port_offset, dashboard=not args.no_dashboard,
                          dashboard_port=args.dashboard_port, foxglove_port=args.foxglove,
-                         record=not args.no_record, keys=args.keys, insecure=args.insecure)
+                         record=not args.no_record, keys=args.keys, insecure=args.insecure,
+                         faults=tuple(parse_fault(f) for f in args.fault))
     if args.out is not None:
         opts = replace(opts, out=args.out)
     return opts
@@ -524,8 +546,10 @@ def _options(args: argparse.Namespace, mission: str) -> LaunchOptions:
 def launch(opts: LaunchOptions) -> int:
     """Run one mission; returns the exit code (0 = mission succeeded)."""
     try:
-        effective_mission(opts)
-    except MissionError as exc:
+        m = effective_mission(opts)
+        for f in opts.faults:
+            parse_fault(f.text(), m.n)  # a target outside the team
+    except (MissionError, ValueError) as exc:
         print(f"swarmsight launch: invalid mission: {exc}", file=sys.stderr)
         return EXIT_BAD_MISSION
     return Launcher(opts).run()
@@ -536,7 +560,11 @@ def main(argv: list[str] | None = None) -> int:
     ap = _parser("swarmsight launch")
     ap.add_argument("mission", help="mission file or bundled mission name (triangle3, grid9)")
     args = ap.parse_args(argv)
-    return launch(_options(args, args.mission))
+    try:
+        opts = _options(args, args.mission)
+    except ValueError as exc:  # a bad --fault
+        ap.error(str(exc))
+    return launch(opts)
 
 
 def demo_main(argv: list[str] | None = None) -> int:
@@ -546,7 +574,11 @@ def demo_main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.out is None:
         args.out = Path("runs") / f"demo-{time.strftime('%Y%m%d-%H%M%S')}"
-    return launch(_options(args, args.mission))
+    try:
+        opts = _options(args, args.mission)
+    except ValueError as exc:  # a bad --fault
+        ap.error(str(exc))
+    return launch(opts)
 
 
 if __name__ == "__main__":

@@ -579,6 +579,12 @@ def write_report(out_dir: Path, mission: Mission) -> dict[str, Any]:
     if launch.exists():
         report["feature_drop"] = json.loads(launch.read_text()).get("drop_features")
     report.update(_security_fields(out_dir, mission, bandwidth))
+    fjson = out_dir / "faults.json"  # --fault (deploy.faults): what was injected, when
+    if fjson.exists():
+        try:
+            report["faults"] = json.loads(fjson.read_text())
+        except ValueError:
+            report["faults"] = "unreadable faults.json"
     try:
         report["plots"] = plot(out_dir, mission, truth, series)
     except Exception as exc:  # a plot must not lose the figures
