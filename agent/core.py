@@ -22,6 +22,7 @@ from typing import Generic, TypeVar
 
 import numpy as np
 
+from agent.consistency import AIRBORNE, AgentConsistency
 from agent.fusion import FusionConfig, NeighbourTrack
 from agent.odometry import Odometry
 from agent.types import (
@@ -136,6 +137,7 @@ class AgentCore(Generic[G]):
         self._airborne_since_s: float | None = None
         self._disconnected_since_s: float | None = None
         self._odom = Odometry()
+        self.consistency = AgentConsistency()  # the ground's mission vs this agent's phase
         self._fusion_cfg = self.cfg.fusion_config or FusionConfig(
             speed_limit_mps=self.cfg.flight.max_speed_mps)
         self.tracks: dict[int, NeighbourTrack] = {}
@@ -300,6 +302,8 @@ class AgentCore(Generic[G]):
                           + (f" ({a.reason})" if a.reason else ""))
             acks.append(a)
 
+        self._check_consistency(inp, events)
+
         # --- neighbour fixes
         for fx in inp.fixes:
             pos = np.asarray(fx.position_m, float)
@@ -331,6 +335,20 @@ class AgentCore(Generic[G]):
         self._coord_out = []
         sp = self._phase_step(inp, events)
         return AgentOutput(sp, tuple(acks), tuple(events), tuple(self._coord_out))
+
+    def _check_consistency(self, inp: AgentInputs, events: list[str]) -> None:
+        """Act on the persistent mismatches of ``agent.consistency`` (its table)."""
+        found = self.consistency.check(inp.t_s, self.phase, inp.ground_phase,
+                                       inp.ground_alive, inp.alive, self.vehicle_id,
+                                       len(self.shape))
+        (self._fail_on if any(f.kind == "isolated" for f in found) else
+         self._fail_off)("isolated", events)
+        for f in found:
+            if f.action == "land" and self.phase in AIRBORNE:
+                self._formation_pending = False
+                self._goto(AgentPhase.LANDING, events, f"{f.kind}: {f.detail}")
+            elif f.action == "hold" and self.phase == AgentPhase.FORMATION:
+                self._goto(AgentPhase.HOVER, events, f"{f.kind}: {f.detail}")
 
     def _filter_fix(self, fx: NeighbourFix, pos: np.ndarray) -> NeighbourFix | None:
         """Gate and smooth a new fix against the previous estimate carried to its stamp.

@@ -572,6 +572,7 @@ class AgentShell:
                 inp = AgentInputs(t_s=t, telemetry=tel,
                                   fixes=self.take_fixes(), alive=self._alive(),
                                   ground_alive=ground_alive, commands=self.poll_commands(),
+                                  ground_phase=self._ground_phase,
                                   vision_ready=self.vision_ready or self.camera is None,
                                   second_hop=self._second_hop_inputs(),
                                   close_calls=self._take_close_calls(),

@@ -175,6 +175,7 @@ class AgentInputs:
     fixes: tuple[NeighbourFix, ...] = ()
     alive: frozenset[int] = frozenset()  # vehicles whose liveliness token is present
     ground_alive: bool = False
+    ground_phase: str = ""  # the ground's mission phase from its newest status ("": none)
     commands: tuple[Command, ...] = ()
     vision_ready: bool = True  # the vision pipeline is warmed up (JIT compiled)
     second_hop: tuple[NeighbourFix, ...] = ()  # non-neighbours from neighbours' reports

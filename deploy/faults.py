@@ -15,21 +15,23 @@ One flag (repeatable) for every fault of the failure table (README "Failure tabl
                              arguments ``FOR_S`` later (default 2 s)
 ``sim_stall``      -         SIGSTOP of the simulator; SIGCONT after ``FOR_S`` (default 5 s)
 ``profiler_kill``  -         SIGKILL of the bandwidth profiler
-``mavlink_cut``    vehicle   the simulator stops its MAVLink endpoint (``sim.faults``
-                             ``cut_link``), restored after ``FOR_S`` if given
+``mavlink_cut``    vehicle   the simulator stops its MAVLink endpoint (``cut_link``),
+                             restored after ``FOR_S`` if given
 ``camera_freeze``  vehicle   its camera repeats the last frame (``freeze_camera``)
 ``features_lost``  vehicle   its camera delivers nothing, so its neighbours lose its
                              features (``drop_camera``)
 =================  ========  ============================================================
 
-Times are **simulated seconds on the simulator's clock** (the launcher follows it in
-``DIR/truth.jsonl``); ``FOR_S`` is simulated seconds too (wall seconds = ``FOR_S`` / speed
-factor for the process faults, since a stalled simulator has no clock). Simulator-side
-kinds go into the effective mission's ``sim.faults`` (the simulator applies them on its own
-clock); process kinds are applied by :class:`FaultInjector` from the launcher's watch loop.
-A target left out is vehicle 0. What was done, when (simulated and wall seconds) and to
-which pid is written to ``DIR/faults.json`` (``deploy.report`` copies it into
-``report.json`` as ``faults``).
+``AT_S`` is **simulated seconds after the formation phase started** (as ``--kill-at``:
+the launcher sees the ground's ``takeoff -> formation`` record and follows the simulator's
+clock in ``DIR/truth.jsonl``); ``FOR_S`` is simulated seconds too (wall seconds =
+``FOR_S`` / speed factor for the process faults, since a stalled simulator has no clock).
+:class:`FaultInjector` applies the process kinds from the launcher's watch loop and hands
+the simulator-side kinds to the simulator as ``sim_control`` messages appended to
+``DIR/sim_control.jsonl`` (the simulator applies them on arrival and undoes them after
+``duration_s`` on its own clock). A target left out is vehicle 0. What was done, when
+(simulated and wall seconds) and to which pid is written to ``DIR/faults.json``
+(``deploy.report`` copies it into ``report.json`` as ``faults``).
 
 Every launched process also gets a short Zenoh link lease (:data:`LEASE_MS`), so a hung
 process -- alive but not running -- loses its liveliness token within the lease: that is
@@ -68,8 +70,8 @@ _SPEC = re.compile(r"^(?P<kind>[a-z_]+)(?::(?P<target>\d+))?@(?P<at>[0-9.]+)"
 @dataclass(frozen=True)
 class FaultSpec:
     """One fault: ``kind`` (module table), ``target`` vehicle id (None: untargeted),
-    ``at_s`` simulated seconds on the simulator's clock, ``for_s`` simulated seconds until it
-    is undone (None: never)."""
+    ``at_s`` simulated seconds after the formation phase started, ``for_s`` simulated
+    seconds until it is undone (None: never)."""
 
     kind: str
     target: int | None
@@ -111,17 +113,21 @@ def parse_fault(text: str, n_vehicles: int | None = None) -> FaultSpec:
     return FaultSpec(kind, target, at, dur)
 
 
-def sim_fault_entries(specs: list[FaultSpec]) -> list[dict[str, Any]]:
-    """The ``sim.faults`` entries of the simulator-side faults among ``specs``."""
-    out = []
-    for f in specs:
-        if f.kind in SIM_KINDS:
-            e: dict[str, Any] = {"kind": SIM_KINDS[f.kind], "at_s": f.at_s,
-                                 "vehicle": int(f.target or 0)}
-            if f.for_s is not None:
-                e["duration_s"] = f.for_s
-            out.append(e)
-    return out
+def sim_control_message(f: FaultSpec) -> dict[str, Any]:
+    """The ``sim_control`` message (``sim_bridge.simulator``) of a simulator-side fault."""
+    e: dict[str, Any] = {"kind": SIM_KINDS[f.kind], "vehicle": int(f.target or 0)}
+    if f.for_s is not None:
+        e["duration_s"] = f.for_s
+    return e
+
+
+def formation_started(out: Path) -> bool:
+    """The ground recorded the start of the formation phase (``DIR/ground.jsonl``)."""
+    try:
+        with open(out / "ground.jsonl", "rb") as fh:
+            return any(b'"mission takeoff -> formation' in ln for ln in fh)
+    except OSError:
+        return False
 
 
 def lease_flags() -> list[str]:
@@ -209,9 +215,11 @@ class _Applied:
 
 @dataclass
 class FaultInjector:
-    """Applies the process faults of ``specs`` when the simulator's clock reaches them,
-    undoes them after ``for_s``, and decides when a run whose ground is gone is over
-    (:meth:`tick`). ``speed``: the run's speed factor (simulated / wall seconds)."""
+    """Applies the faults of ``specs`` when the simulator's clock reaches them (``at_s``
+    after the formation phase started), undoes them after ``for_s``, and decides when a run
+    whose ground is gone is over (:meth:`tick`). ``speed``: the run's speed factor
+    (simulated / wall seconds). ``formation_sim_s``: the simulator's clock when the
+    formation phase started (None until seen)."""
 
     specs: list[FaultSpec]
     out: Path
@@ -221,12 +229,10 @@ class FaultInjector:
     _undo: list[tuple[float, _Applied, Callable[[], None]]] = field(default_factory=list)
     _stopped: list[Any] = field(default_factory=list)
     _ground_gone_since: float | None = None
+    formation_sim_s: float | None = None
 
     def __post_init__(self) -> None:
         self._todo = [_Applied(s) for s in sorted(self.specs, key=lambda s: s.at_s)]
-        self._done = [_Applied(s, detail="applied by the simulator (sim.faults)")
-                      for s in self.specs if s.kind in SIM_KINDS]
-        self._todo = [a for a in self._todo if a.spec.kind not in SIM_KINDS]
 
     # ---------------------------------------------------------------- watch loop
     def tick(self, launcher: LauncherLike) -> str | None:
@@ -237,9 +243,14 @@ class FaultInjector:
             self._undo.remove(due)
             due[2]()
             due[1].undone_wall = time.time()
-        if self._todo:
+        if self._todo and self.formation_sim_s is None and formation_started(self.out):
+            self.formation_sim_s = sim_time_s(self.out)
+            if self.formation_sim_s is not None:
+                launcher.say(f"faults: formation started at sim {self.formation_sim_s:.1f} s")
+        if self._todo and self.formation_sim_s is not None:
             t = sim_time_s(self.out)
-            while self._todo and t is not None and t >= self._todo[0].spec.at_s:
+            while self._todo and t is not None and \
+                    t >= self.formation_sim_s + self._todo[0].spec.at_s:
                 a = self._todo.pop(0)
                 self._apply(launcher, a, t)
                 self._done.append(a)
@@ -250,6 +261,13 @@ class FaultInjector:
         s = a.spec
         a.applied_sim_s, a.applied_wall = t_sim, time.time()
         wall_for = None if s.for_s is None else s.for_s / max(1e-3, self.speed)
+        if s.kind in SIM_KINDS:
+            msg = sim_control_message(s)
+            with open(self.out / "sim_control.jsonl", "a") as fh:
+                fh.write(json.dumps(msg) + "\n")
+            a.detail = f"simulator: {msg}"
+            launcher.say(f"fault {s.text()} at sim {t_sim:.1f} s: {a.detail}")
+            return
         if s.kind in ("agent_kill", "agent_hang", "vision_crash"):
             c = _find(launcher, f"agent{s.target}")
         elif s.kind in ("ground_kill", "ground_restart"):
@@ -334,7 +352,8 @@ class FaultInjector:
         rows = []
         for a in self._done + self._todo:
             d = asdict(a.spec)
-            d.update(text=a.spec.text(), applied_sim_s=a.applied_sim_s,
+            d.update(text=a.spec.text(), formation_sim_s=self.formation_sim_s,
+                 applied_sim_s=a.applied_sim_s,
                      applied_wall=a.applied_wall, pid=a.pid, undone_wall=a.undone_wall,
                      detail=a.detail or "not reached")
             rows.append(d)

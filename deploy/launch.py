@@ -35,7 +35,7 @@ from typing import Any
 import psutil
 import yaml
 
-from deploy.faults import FaultInjector, FaultSpec, lease_flags, parse_fault, sim_fault_entries
+from deploy.faults import FaultInjector, FaultSpec, lease_flags, parse_fault
 from deploy.keys import launch_security
 from deploy.progress import Progress
 from deploy.recording import DEFAULT_DASHBOARD_PORT, record_run
@@ -111,7 +111,6 @@ def effective_mission(opts: LaunchOptions) -> Mission:
     if opts.drift:
         d["sim"]["position_drift_mps"] = 0.5
         d["sim"]["position_offset_m"] = [250.0, -130.0]
-    d["sim"]["faults"] = [*d["sim"]["faults"], *sim_fault_entries(list(opts.faults))]
     if opts.port_offset:
         off = int(opts.port_offset)
         host, port = d["network"]["listen_base"].rsplit(":", 1)
@@ -508,8 +507,9 @@ def _parser(prog: str) -> argparse.ArgumentParser:
     ap.add_argument("--fault", action="append", default=[], metavar="KIND[:TARGET]@AT_S[+FOR_S]",
                     help="fault injection (repeatable; deploy.faults): agent_kill, agent_hang, "
                          "vision_crash, ground_kill, ground_restart, sim_stall, profiler_kill, "
-                         "mavlink_cut, camera_freeze, features_lost at AT_S simulated seconds "
-                         "(simulator clock), undone FOR_S later; e.g. agent_hang:1@40+10")
+                         "mavlink_cut, camera_freeze, features_lost, AT_S simulated seconds "
+                         "after the formation phase started, undone FOR_S later; e.g. "
+                         "agent_hang:1@10+5")
     ap.add_argument("--no-profiler", action="store_true", help="do not start the profiler")
     ap.add_argument("--port-offset", type=int, default=0, metavar="N",
                     help="shift every Zenoh and MAVLink port by N (run several swarms)")

@@ -256,6 +256,7 @@ class Simulator:
         self._clock_pub: zenoh.Publisher | None = None
         self._control_sub: zenoh.Subscriber[None] | None = None
         self._control_queue: list[bytes] = []
+        self._control_file_pos, self._control_file_next = 0, 0.0  # DIR/sim_control.jsonl
         self._control_lock = threading.Lock()
         self._alive_token: zenoh.LivelinessToken | None = None
         self._wall0: float | None = None
@@ -636,7 +637,27 @@ class Simulator:
             self._restores.append({"kind": undo, "vehicle": v, "camera": fault["camera"],
                                    "at_s": self.t + fault["duration_s"], "duration_s": None})
 
+    def _poll_control_file(self) -> None:
+        """Lines appended to ``DIR/sim_control.jsonl`` (the launcher's ``--fault``,
+        ``deploy.faults``): the same messages as ``sim_control``, checked and applied on
+        arrival (every 0.2 s of simulated time)."""
+        if self.opt.out_dir is None or self.t < self._control_file_next:
+            return
+        self._control_file_next = self.t + 0.2
+        try:
+            with open(Path(self.opt.out_dir) / "sim_control.jsonl", "rb") as fh:
+                fh.seek(self._control_file_pos)
+                data = fh.read()
+        except OSError:
+            return
+        cut = data.rfind(b"\n") + 1
+        self._control_file_pos += cut
+        for line in data[:cut].splitlines():
+            if line.strip():
+                self._apply_control(line)
+
     def _run_faults(self) -> None:
+        self._poll_control_file()
         while self.faults and self.faults[0]["at_s"] <= self.t:
             self.apply_fault(self.faults.pop(0))
         due = [f for f in self._restores if f["at_s"] <= self.t]
