@@ -399,6 +399,9 @@ class Launcher:
                 if c is ground or c.proc is None or c.expected_exit:
                     continue
                 if c.proc.poll() is not None:
+                    if c.role == "agent" and c.proc.returncode == 0:
+                        c.expected_exit = True  # "mission over: exiting" (before a ground
+                        continue  # slow to close its session, e.g. to a hung peer)
                     c.died = True
                     self.failure = f"{c.name} exited unexpectedly (exit {c.proc.returncode}); " \
                                    f"see {c.log_path}"
