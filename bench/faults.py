@@ -63,7 +63,7 @@ TABLE: dict[str, dict[str, Any]] = {
                        "detect": ("ground", "resumed in flight"), "detect_s": 15.0},
     "sim_stall": {"target": False, "for": 5.0, "outcome": "converges", "detect": None},
     "profiler_kill": {"target": False, "for": None, "outcome": "converges", "detect": None},
-    "mavlink_cut": {"target": True, "for": 5.0, "outcome": "safe",
+    "mavlink_cut": {"target": True, "for": 5.0, "outcome": "converges",
                     "detect": ("agent{t}", "failsafe on: mavlink_lost"), "detect_s": 3.0},
     "camera_freeze": {"target": True, "for": 5.0, "outcome": "converges", "detect": None},
     "features_lost": {"target": True, "for": 5.0, "outcome": "converges", "detect": None},
@@ -264,9 +264,11 @@ def evaluate(run: Path, kinds: list[str], faults: list[dict[str, Any]], n: int,
 
 
 def run_one(mission: str, args_f: list[str], run: Path, port_offset: int, speed: float,
-            timeout_s: float) -> tuple[int, str]:
-    """One launch; returns (exit code, the launcher's output)."""
-    cmd = [sys.executable, "-m", "deploy.cli", "launch", mission, "--out", str(run),
+            timeout_s: float, lock: str | None = None) -> tuple[int, str]:
+    """One launch (under ``flock LOCK`` when given: runs whose figures are reported must
+    not overlap other measurements); returns (exit code, the launcher's output)."""
+    cmd = [*(["flock", lock] if lock else []), sys.executable, "-m", "deploy.cli", "launch",
+           mission, "--out", str(run),
            "--port-offset", str(port_offset), "--speed", f"{speed:g}", "--no-dashboard",
            "--timeout", f"{timeout_s:g}", *args_f]
     env = dict(os.environ)
@@ -274,7 +276,7 @@ def run_one(mission: str, args_f: list[str], run: Path, port_offset: int, speed:
                                      else "")
     try:
         r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env,
-                           timeout=timeout_s + 120)
+                           timeout=timeout_s + (1800 if lock else 120))
         return r.returncode, r.stdout + r.stderr
     except subprocess.TimeoutExpired as exc:
         out = exc.stdout.decode() if isinstance(exc.stdout, bytes) else (exc.stdout or "")
@@ -328,6 +330,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--port-offset", type=int, default=2500)
     ap.add_argument("--runs-dir", type=Path, default=Path("/tmp/swarmsight-faults"))
+    ap.add_argument("--lock", default=None, metavar="FILE",
+                    help="run each launch under flock FILE (e.g. /work/cpu.lock)")
     ap.add_argument("--budget-s", type=float, default=None,
                     help="stop starting runs after this many wall seconds")
     args = ap.parse_args(argv)
@@ -367,7 +371,8 @@ def main(argv: list[str] | None = None) -> int:
         speed = SPEED.get(mission, 1.0)
         t_run = time.monotonic()
         rc, log = run_one(mission, flags, run, args.port_offset, speed,
-                          timeout_s=(420.0 if mission == "triangle3" else 900.0) / speed)
+                          timeout_s=(420.0 if mission == "triangle3" else 900.0) / speed,
+                          lock=args.lock)
         faults_path = run / "faults.json"
         faults = json.loads(faults_path.read_text()) if faults_path.exists() else []
         if not faults:  # link_loss / clock_step: not through --fault
