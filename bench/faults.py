@@ -216,7 +216,6 @@ def evaluate(run: Path, kinds: list[str], faults: list[dict[str, Any]], n: int,
         problems.append("no run.mcap")
     applied = [f for f in faults if f.get("applied_sim_s") is not None]
     t_fault = min((float(f["applied_sim_s"]) for f in applied), default=None)
-    w_fault = min((float(f["applied_wall"]) for f in applied), default=None)
     res["fault_sim_s"] = t_fault
     if faults and not applied:
         problems.append("fault never applied (formation not reached)")
@@ -252,10 +251,10 @@ def evaluate(run: Path, kinds: list[str], faults: list[dict[str, Any]], n: int,
             if outcome == "lands" and down_t is not None:
                 safe.append(round(down_t - t_fault, 2))
             elif outcome == "converges" and rep.get("convergence_time_s") is not None and \
-                    w_fault is not None:
-                t_conv = rep.get("t_converged_s") or rep.get("convergence_time_s")
-                if t_conv is not None:
-                    safe.append(round(max(0.0, float(t_conv) - t_fault), 2))
+                    rep.get("altitude_reached_s") is not None:
+                # the report's convergence time counts from the altitude reached
+                t_conv = float(rep["altitude_reached_s"]) + float(rep["convergence_time_s"])
+                safe.append(round(max(0.0, t_conv - t_fault), 2))
     res["time_to_detect_s"] = det[0] if det else None
     res["time_to_safe_s"] = safe[0] if safe else None
     res["problems"] = problems
@@ -318,6 +317,34 @@ def summarise(runs: list[dict[str, Any]], unavailable: list[str]) -> dict[str, A
     return out
 
 
+def reevaluate(inputs: list[Path], out_json: Path) -> int:
+    """Check the runs of earlier outputs again (the table or the checks changed) and
+    write one merged JSON."""
+    from protocol.mission import load_mission
+    runs, meta = [], {}
+    for p in inputs:
+        d = json.loads(p.read_text())
+        meta = {k: v for k, v in d.items() if k not in ("faults", "runs")}
+        for r in d["runs"]:
+            run = Path(r["run"])
+            fp = run / "faults.json"
+            faults = json.loads(fp.read_text()) if fp.exists() else [{"kind": k}
+                                                                     for k in r["kinds"]]
+            res = evaluate(run, r["kinds"], faults, load_mission(r["mission"]).n, r["rc"], "")
+            res["leftover_processes"] = r["leftover_processes"]  # as found right after it
+            if r["leftover_processes"]:
+                res["problems"].append(f"{r['leftover_processes']} processes left")
+            res["as_expected"] = not res["problems"]
+            for k in ("run", "mission", "kinds", "flags", "wall_s"):
+                res[k] = r[k]
+            runs.append(res)
+    out_json.write_text(json.dumps({**meta, "inputs": [str(p) for p in inputs],
+                                    "faults": summarise(runs, []), "runs": runs},
+                                   indent=2, default=str))
+    print(json.dumps(summarise(runs, [])))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the campaign and write the JSON (module docstring)."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -334,7 +361,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="run each launch under flock FILE (e.g. /work/cpu.lock)")
     ap.add_argument("--budget-s", type=float, default=None,
                     help="stop starting runs after this many wall seconds")
+    ap.add_argument("--reevaluate", type=Path, nargs="*", default=None, metavar="JSON",
+                    help="check the run folders of earlier JSON outputs again (no new runs); "
+                         "the merged result goes to --json")
     args = ap.parse_args(argv)
+    if args.reevaluate is not None:
+        return reevaluate(args.reevaluate, args.json)
     missions = args.mission or ["triangle3"]
     kinds = [k.strip() for k in args.faults.split(",") if k.strip()]
     bad = [k for k in kinds if k not in TABLE]
