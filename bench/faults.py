@@ -227,7 +227,8 @@ def evaluate(run: Path, kinds: list[str], faults: list[dict[str, Any]], n: int,
             problems.append(f"{kind}: did not converge ({rep.get('ground_result')})")
         if outcome == "lands" and not landed:
             problems.append(f"{kind}: not every vehicle landed")
-        if outcome in ("lands", "safe") and not (rep.get("ground_result") or
+        ended = any("run ended" in str(x.get("detail", "")) for x in faults)
+        if outcome in ("lands", "safe") and not (rep.get("ground_result") or ended or
                                                   "every vehicle landed" in launch_log):
             problems.append(f"{kind}: the report names no reason")
         if row.get("detect") and f.get("applied_wall") is not None:

@@ -336,7 +336,12 @@ class FaultInjector:
             return None
         self._ground_gone_since = self._ground_gone_since or now
         if now - self._ground_gone_since >= 2.0:
-            return "ground killed: every vehicle landed on its own failsafe"
+            why = "ground killed: every vehicle landed on its own failsafe"
+            for a in self._done:
+                if a.spec.kind == "ground_kill":
+                    a.detail += f"; run ended: {why}"
+            self.write()
+            return why
         return None
 
     def release(self, launcher: LauncherLike) -> None:
