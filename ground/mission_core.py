@@ -309,8 +309,10 @@ class MissionCore:
         report -- no new takeoff, the same gains -- or, when the reports do not fit one
         mission, bring everybody down."""
         ids = [i for i in self.active if i in alive and i in views]
-        if self.gains_version <= 0 or len(ids) < len(self.active):
-            return  # wait for the gains and for every participant's report
+        if self.gains_version <= 0 or not ids:
+            return  # wait for the gains and for a report
+        # the airborne reports waited their grace time: who has not reported by now is gone
+        missing = [i for i in self.active if i not in ids]
         phases = {views[i].phase for i in ids}
         versions = {views[i].gains_version for i in ids}
         self.monitor.reset()
@@ -326,6 +328,11 @@ class MissionCore:
                            f"v{self.gains_version}: held, then landed")
             self._issue(CommandName.HOLD, t, out, alive)
             self._goto(MissionPhase.HOLD, t, events, "resumed with other gains")
+        elif missing:  # a vehicle lost before the restart: as any loss in flight
+            self.lost.update(missing)
+            self.result = f"vehicle {missing} lost: held, then landed"
+            self._issue(CommandName.HOLD, t, out, alive)
+            self._goto(MissionPhase.HOLD, t, events, f"resumed in flight without {missing}")
         elif phases == {AgentPhase.FORMATION}:
             self.altitude_at_s = t
             self._goto(MissionPhase.FORMATION, t, events, "resumed in flight")

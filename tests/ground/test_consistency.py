@@ -173,6 +173,18 @@ def test_restarted_ground_resumes_a_mission_in_flight() -> None:
     mixed = {0: "formation", 1: "ready", 2: "formation"}
     outs = [core.step(t, ALL, team(mixed, t)) for t in (0.0, 1.0, 2.0, 2.5)]
     assert core.phase == MissionPhase.LANDING and "partly airborne" in core.result
+    # a vehicle gone before the restart (no token, no report): the rest hold, then land
+    core = MissionCore(3)
+    core.gains_ready(1, (0, 1, 2))
+    two = frozenset({0, 2})
+    outs = [core.step(t, two, {i: v for i, v in team("formation", t).items() if i != 1})
+            for t in (0.0, 1.0, 2.0, 2.5)]
+    assert core.phase == MissionPhase.HOLD and core.lost == {1}
+    assert "vehicle [1] lost" in core.result and any(CommandName.HOLD in names(o) for o in outs)
+    assert all(CommandName.TAKEOFF not in names(o) for o in outs)
+    for t in (3.0, 8.0, 9.0):
+        core.step(t, two, {i: v for i, v in team("landed", t).items() if i != 1})
+    assert core.finished
 
 
 def test_monitor_reports_only_after_grace_and_forgets_resolved_mismatches() -> None:
