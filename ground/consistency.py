@@ -10,8 +10,10 @@ fault. What the mission does about each kind is the mission core's decision; the
 ``landed``                a participant is down (``landing``/``landed``/``ready``) while
                           the mission is airborne and no land was commanded
 ``silent``                its liveliness token is alive but no report came for
-                          ``silent_s`` while the mission flies (a hung process, a
-                          stalled link)
+                          ``silent_s`` (or ``silent_reports`` of its own report
+                          intervals, if longer: a simulation slower than real time
+                          spaces the reports out in wall time) while the mission flies
+                          (a hung process, a stalled link)
 ``stuck_takeoff``         in ``takeoff``/``climb`` without gaining 0.5 m for
                           ``stuck_takeoff_s``
 ``idle``                  hovering while the mission flies formation, after ``start``
@@ -65,7 +67,8 @@ class ConsistencyConfig:
     """Grace times (s of the core's clock) before a mismatch counts."""
 
     grace_s: float = 2.0  # landed / idle / gains_version / slot_map / airborne_unexpected
-    silent_s: float = 3.0  # no report while the token is alive
+    silent_s: float = 3.0  # no report while the token is alive ...
+    silent_reports: float = 6.0  # ... nor for this many of its usual report intervals
     stuck_takeoff_s: float = 20.0  # no altitude gained in takeoff / climb
 
 
@@ -88,6 +91,25 @@ class ConsistencyMonitor:
     cfg: ConsistencyConfig = field(default_factory=ConsistencyConfig)
     first_seen: dict[tuple[int, str], float] = field(default_factory=dict)
     _climb: dict[int, tuple[float, float]] = field(default_factory=dict)  # vid -> (t, alt)
+    #: per vehicle: (latest report time, smoothed interval between its reports), s
+    _cadence: dict[int, tuple[float, float]] = field(default_factory=dict)
+
+    def silent_after_s(self, vid: int) -> float:
+        """How long vehicle ``vid`` may go without a report (s): ``silent_s``, or
+        ``silent_reports`` of its smoothed report interval if longer (capped at 10x)."""
+        c = self._cadence.get(vid)
+        if c is None:
+            return self.cfg.silent_s
+        return min(10.0 * self.cfg.silent_s, max(self.cfg.silent_s,
+                                                 self.cfg.silent_reports * c[1]))
+
+    def _note_report(self, vid: int, seen_s: float) -> None:
+        c = self._cadence.get(vid)
+        if c is None:
+            self._cadence[vid] = (seen_s, 0.0)
+        elif seen_s > c[0]:
+            dt = seen_s - c[0]
+            self._cadence[vid] = (seen_s, dt if c[1] == 0.0 else 0.8 * c[1] + 0.2 * dt)
 
     def check(self, t: float, mission: MissionPhase, participants: tuple[int, ...],
               alive: frozenset[int], views: Mapping[int, ReportView], gains_version: int,
@@ -103,7 +125,8 @@ class ConsistencyMonitor:
             v = views.get(i)
             if v is None:
                 continue
-            if i in alive and t - v.seen_s > self.cfg.silent_s and mission in FLYING:
+            self._note_report(i, v.seen_s)
+            if i in alive and t - v.seen_s > self.silent_after_s(i) and mission in FLYING:
                 raw[(i, "silent")] = f"no report for {t - v.seen_s:.1f} s"
                 continue
             if mission in MISSION_AIRBORNE and not land_commanded and v.phase in DOWN:

@@ -77,7 +77,8 @@ def test_one_vehicle_down_holds_the_rest_or_reforms_without_it() -> None:
 
 
 def test_a_silent_vehicle_with_a_live_token_is_lost_after_silent_s() -> None:
-    core, t = in_formation(consistency=ConsistencyConfig(silent_s=3.0))
+    # (the set-up reports once a second: 3 intervals are the 3 s)
+    core, t = in_formation(consistency=ConsistencyConfig(silent_s=3.0, silent_reports=3.0))
     lost_at = None
     for k in range(1, 20):
         tk = t + 0.5 * k
@@ -89,6 +90,24 @@ def test_a_silent_vehicle_with_a_live_token_is_lost_after_silent_s() -> None:
             break
     assert lost_at is not None and 3.0 < lost_at - t <= 3.6
     assert core.phase == MissionPhase.HOLD
+
+
+def test_silence_counts_in_report_intervals_when_they_are_spaced_out() -> None:
+    # a simulation at a third of real time: reports every 1.5 s of the ground's wall clock
+    core, t = in_formation(consistency=ConsistencyConfig(silent_s=3.0, silent_reports=6.0))
+    for k in range(1, 9):
+        tk = t + 1.5 * k
+        core.step(tk, ALL, team("formation", tk))
+    t = tk
+    assert 7.0 < core.monitor.silent_after_s(2) <= 9.0
+    for dt in (2.0, 4.0, 6.0):  # 4 s without a report: not yet silent
+        views = team("formation", t + dt)
+        views[2] = view("formation", t)
+        core.step(t + dt, ALL, views)
+    assert 2 not in core.lost
+    views[2] = view("formation", t)
+    core.step(t + 9.5, ALL, {**team("formation", t + 9.5), 2: view("formation", t)})
+    assert 2 in core.lost
 
 
 def test_a_late_report_inside_the_grace_time_changes_nothing() -> None:
