@@ -52,9 +52,9 @@ ROOT = Path(__file__).resolve().parents[1]
 #: limit (simulated s); the README's failure table states the same
 TABLE: dict[str, dict[str, Any]] = {
     "agent_kill": {"target": True, "for": None, "outcome": "lands",
-                   "detect": ("ground", "vehicle {t} lost"), "detect_s": 3.0},
+                   "detect": ("ground", "vehicle {t} liveliness lost"), "detect_s": 3.0},
     "agent_hang": {"target": True, "for": None, "outcome": "lands",
-                   "detect": ("ground", "vehicle {t} lost"), "detect_s": 3.0},
+                   "detect": ("ground", "vehicle {t} liveliness lost"), "detect_s": 3.0},
     "vision_crash": {"target": True, "for": None, "outcome": "converges",
                      "detect": ("agent{t}", "failsafe on: vision_down"), "detect_s": 3.0},
     "ground_kill": {"target": False, "for": None, "outcome": "lands",
@@ -130,12 +130,14 @@ def _wall_to_sim(run: Path, n: int) -> tuple[list[float], list[float]]:
 
 
 def _sim_of(wall: float, walls: list[float], sims: list[float]) -> float | None:
-    if not walls:
-        return None
+    """Simulated time at wall time ``wall``, interpolated between the agents' records
+    (None outside them)."""
     import bisect
     k = bisect.bisect_left(walls, wall)
-    k = min(max(k, 0), len(walls) - 1)
-    return sims[k] + (wall - walls[k]) * 0.0 if abs(walls[k] - wall) < 5 else None
+    if not walls or k == 0 or k >= len(walls):
+        return None
+    w0, w1, s0, s1 = walls[k - 1], walls[k], sims[k - 1], sims[k]
+    return s0 if w1 <= w0 else s0 + (s1 - s0) * (wall - w0) / (w1 - w0)
 
 
 def _events(run: Path, who: str, n: int) -> list[tuple[float, str, str]]:
