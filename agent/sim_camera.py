@@ -99,13 +99,19 @@ class SimClock:
             self._t_us, self._rtf, self._speed = t_us, rtf, speed
             self._wall = time.monotonic()
 
+    #: extrapolate at most this long past the last tick (wall s): a stalled simulator
+    #: stops the agent's clock too (no timer runs out while physics stands still, and the
+    #: clock never steps back when the ticks resume)
+    MAX_EXTRAPOLATION_S = 1.0
+
     def now_us(self) -> int | None:
-        """Sim time (µs) extrapolated from the last tick at the nominal speed (None before
-        one)."""
+        """Sim time (µs) extrapolated from the last tick at the nominal speed, for at most
+        :attr:`MAX_EXTRAPOLATION_S` (None before one)."""
         with self._lock:
             if self._t_us is None:
                 return None
-            return self._t_us + int((time.monotonic() - self._wall) * self._speed * 1e6)
+            dt = min(time.monotonic() - self._wall, self.MAX_EXTRAPOLATION_S)
+            return self._t_us + int(dt * self._speed * 1e6)
 
     @property
     def rtf(self) -> float:
