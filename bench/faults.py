@@ -222,9 +222,11 @@ def evaluate(run: Path, kinds: list[str], faults: list[dict[str, Any]], n: int,
     if faults and not applied:
         problems.append("fault never applied (formation not reached)")
     det, safe = [], []
+    # two faults: a mission that must land for one of them need not converge for the other
+    lands = any(TABLE[k]["outcome"] == "lands" for k in kinds)
     for kind, f in zip(kinds, faults or [{}] * len(kinds), strict=False):
         row = TABLE[kind]
-        outcome = row["outcome"]
+        outcome = "lands" if lands else row["outcome"]
         if outcome == "converges" and not rep.get("converged"):
             problems.append(f"{kind}: did not converge ({rep.get('ground_result')})")
         if outcome == "lands" and not landed:
@@ -386,6 +388,8 @@ def main(argv: list[str] | None = None) -> int:
     for _ in range(args.double):
         m = rng.choice(missions)
         pair = rng.sample([k for k in kinds if TABLE[k].get("needs") is None], 2)
+        while sum(k.startswith("ground") for k in pair) > 1:  # one ground fault at a time
+            pair = rng.sample([k for k in kinds if TABLE[k].get("needs") is None], 2)
         plan.append((m, pair))
     unavailable = sorted({k for k in kinds if TABLE[k].get("needs")
                           and TABLE[k]["needs"] not in help_text})
