@@ -219,6 +219,12 @@ def evaluate(run: Path, kinds: list[str], faults: list[dict[str, Any]], n: int,
     applied = [f for f in faults if f.get("applied_sim_s") is not None]
     t_fault = min((float(f["applied_sim_s"]) for f in applied), default=None)
     res["fault_sim_s"] = t_fault
+    # nobody is lost before the first fault (a false alarm: load, a too short lease)
+    w_first = min((float(f["applied_wall"]) for f in applied), default=None)
+    early = [e for w, _s, e in _events(run, "ground", n)
+             if (w_first is None or w < w_first) and " lost" in e and e.startswith("vehicle")]
+    if early:
+        problems.append(f"lost before the fault: {early[0]}")
     if faults and not applied:
         problems.append("fault never applied (formation not reached)")
     det, safe = [], []
