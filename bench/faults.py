@@ -73,7 +73,7 @@ TABLE: dict[str, dict[str, Any]] = {
     "clock_step": {"target": True, "for": None, "outcome": "converges", "detect": None,
                    "needs": "--clock-step"},
 }
-AT_WINDOW_S = (1.0, 15.0)  # simulated seconds after the formation phase started
+AT_WINDOW_S = (1.0, 9.0)  # simulated s after the formation phase started (converged ~10 s)
 SPEED = {"triangle3": 1.0, "grid9": 0.5}
 REPORT_KEYS = ("converged", "collisions", "min_separation_m", "ground_result", "died",
                "sim_duration_s", "processes")
