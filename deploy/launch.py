@@ -35,6 +35,7 @@ from typing import Any
 import psutil
 import yaml
 
+from deploy.faults import FaultInjector, FaultSpec, lease_flags, parse_fault
 from deploy.keys import launch_security
 from deploy.progress import Progress
 from deploy.recording import DEFAULT_DASHBOARD_PORT, record_run
@@ -81,6 +82,7 @@ class LaunchOptions:
     dashboard_port: int | None = None  # ... on this port (None: 8600 + port_offset)
     foxglove_port: int | None = None  # the ground serves live Foxglove channels (None: off)
     record: bool = True  # write DIR/run.mcap at the end (deploy.recording)
+    faults: tuple[FaultSpec, ...] = ()  # --fault KIND[:TARGET]@AT_S[+FOR_S] (deploy.faults)
 
     def dashboard_url(self) -> str | None:
         """The dashboard's URL (None when it is off)."""
@@ -141,7 +143,7 @@ def zenoh_flags(m: Mission, name: str, names: list[str]) -> list[str]:
     link instead of ~3 KB, `bench/wire.py --mission`); Zenoh re-dials a connect endpoint
     whose process restarts, so one dialler per pair is enough."""
     eps = _endpoints(m)
-    flags = ["--mode", m.network.mode, "--listen", eps[name]]
+    flags = ["--mode", m.network.mode, "--listen", eps[name], *lease_flags()]
     for other in names[:names.index(name)]:
         flags += ["--connect", eps[other]]
     for e in m.network.connect:
@@ -191,6 +193,7 @@ class Launcher:
         self.cpu_s: dict[str, dict[str, float]] = {}
         self.progress = Progress(self.out)
         self.security = "insecure"  # mtls | insecure (set by run)
+        self.faults: FaultInjector | None = None  # --fault (deploy.faults)
 
     def say(self, text: str) -> None:
         """Print a progress line (unless quiet)."""
@@ -306,6 +309,7 @@ class Launcher:
             "mission": m.name, "speed_factor": speed, "timeout_s": timeout,
             "kill_agent": opts.kill_agent, "kill_at_s": opts.kill_at_s,
             "drop_features": opts.drop_features, "drift": opts.drift,
+            "faults": [f.text() for f in opts.faults],
             "children": {c.name: c.argv for c in self.children}}, indent=2))
         self.say(f"mission {m.name}: {m.n} vehicles, speed factor {speed:g}, run folder "
                  f"{self.out}")
@@ -319,6 +323,9 @@ class Launcher:
         signal.signal(signal.SIGINT, signal.default_int_handler)  # even when started with &
         ground_rc: int | None = None
         interrupted = False
+        if opts.faults:
+            self.faults = FaultInjector(list(opts.faults), self.out, speed)
+            self.faults.write()
         try:
             for c in self.children:
                 self.start(c)
@@ -334,6 +341,8 @@ class Launcher:
             old_int = signal.signal(signal.SIGINT, signal.SIG_IGN)
             signal.signal(signal.SIGTERM, signal.SIG_IGN)
             try:
+                if self.faults is not None:
+                    self.faults.release(self)  # SIGCONT what a fault stopped
                 self.stop_all()
             finally:
                 signal.signal(signal.SIGINT, old_int)
@@ -379,7 +388,13 @@ class Launcher:
             if time.monotonic() - last_cpu >= 5.0:
                 last_cpu = time.monotonic()
                 self._sample_cpu()
-            if ground.proc is not None and ground.proc.poll() is not None:
+            if self.faults is not None:
+                end = self.faults.tick(self)
+                if end:
+                    self.say(end)
+                    return None
+            if ground.proc is not None and ground.proc.poll() is not None and \
+                    not ground.expected_exit:
                 rc = ground.proc.returncode
                 self.say(f"ground station finished (exit {rc})")
                 return rc
@@ -387,6 +402,9 @@ class Launcher:
                 if c is ground or c.proc is None or c.expected_exit:
                     continue
                 if c.proc.poll() is not None:
+                    if c.role == "agent" and c.proc.returncode == 0:
+                        c.expected_exit = True  # "mission over: exiting" (before a ground
+                        continue  # slow to close its session, e.g. to a hung peer)
                     c.died = True
                     self.failure = f"{c.name} exited unexpectedly (exit {c.proc.returncode}); " \
                                    f"see {c.log_path}"
@@ -492,6 +510,12 @@ def _parser(prog: str) -> argparse.ArgumentParser:
                     help="fault: drop this fraction of feature messages on every link")
     ap.add_argument("--drift", action="store_true",
                     help="simulated vehicles report drifting, offset horizontal positions")
+    ap.add_argument("--fault", action="append", default=[], metavar="KIND[:TARGET]@AT_S[+FOR_S]",
+                    help="fault injection (repeatable; deploy.faults): agent_kill, agent_hang, "
+                         "vision_crash, ground_kill, ground_restart, sim_stall, profiler_kill, "
+                         "mavlink_cut, camera_freeze, features_lost, AT_S simulated seconds "
+                         "after the formation phase started, undone FOR_S later; e.g. "
+                         "agent_hang:1@10+5")
     ap.add_argument("--no-profiler", action="store_true", help="do not start the profiler")
     ap.add_argument("--port-offset", type=int, default=0, metavar="N",
                     help="shift every Zenoh and MAVLink port by N (run several swarms)")
@@ -518,7 +542,8 @@ def _options(args: argparse.Namespace, mission: str) -> LaunchOptions:
                          drift=args.drift, profiler=not args.no_profiler, quiet=args.quiet,
                          port_offset=args.port_offset, dashboard=not args.no_dashboard,
                          dashboard_port=args.dashboard_port, foxglove_port=args.foxglove,
-                         record=not args.no_record, keys=args.keys, insecure=args.insecure)
+                         record=not args.no_record, keys=args.keys, insecure=args.insecure,
+                         faults=tuple(parse_fault(f) for f in args.fault))
     if args.out is not None:
         opts = replace(opts, out=args.out)
     return opts
@@ -527,8 +552,10 @@ def _options(args: argparse.Namespace, mission: str) -> LaunchOptions:
 def launch(opts: LaunchOptions) -> int:
     """Run one mission; returns the exit code (0 = mission succeeded)."""
     try:
-        effective_mission(opts)
-    except MissionError as exc:
+        m = effective_mission(opts)
+        for f in opts.faults:
+            parse_fault(f.text(), m.n)  # a target outside the team
+    except (MissionError, ValueError) as exc:
         print(f"swarmsight launch: invalid mission: {exc}", file=sys.stderr)
         return EXIT_BAD_MISSION
     return Launcher(opts).run()
@@ -539,7 +566,11 @@ def main(argv: list[str] | None = None) -> int:
     ap = _parser("swarmsight launch")
     ap.add_argument("mission", help="mission file or bundled mission name (triangle3, grid9)")
     args = ap.parse_args(argv)
-    return launch(_options(args, args.mission))
+    try:
+        opts = _options(args, args.mission)
+    except ValueError as exc:  # a bad --fault
+        ap.error(str(exc))
+    return launch(opts)
 
 
 def demo_main(argv: list[str] | None = None) -> int:
@@ -549,7 +580,11 @@ def demo_main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.out is None:
         args.out = Path("runs") / f"demo-{time.strftime('%Y%m%d-%H%M%S')}"
-    return launch(_options(args, args.mission))
+    try:
+        opts = _options(args, args.mission)
+    except ValueError as exc:  # a bad --fault
+        ap.error(str(exc))
+    return launch(opts)
 
 
 if __name__ == "__main__":
