@@ -21,6 +21,8 @@ SUBCOMMANDS: dict[str, tuple[str, str, str]] = {
     "mission": ("deploy.mission", "main", "validate a mission file and print its summary"),
     "replay": ("deploy.replay", "main", "rebuild a run's report from its run.mcap; serve it"),
     "keys": ("deploy.keys", "main", "make a fleet's certificates, keys and Zenoh configs"),
+    "router": ("deploy.router", "main", "run the fleet's Zenoh router (router topology)"),
+    "deploy": ("deploy.bundle", "main", "write one installation bundle per host of a fleet"),
 }
 
 

@@ -6,7 +6,10 @@ Made with the ``cryptography`` package (no openssl binary): an EC P-256 fleet CA
 more certificates for this fleet) and per role (``ground``, ``sim``, ``profiler``,
 ``vehicle-<id>``) a leaf certificate whose common name is the role, valid for client and
 server authentication, with subjectAltNames ``localhost``, ``127.0.0.1`` and every host of
-the mission's endpoints (``--host`` adds more: a vehicle's radio address). Private keys are
+the mission's endpoints and of the host map (``--hosts FILE``, ``deploy.hosts``; ``--host``
+adds more: a vehicle's radio address). A host map with the router topology adds the role
+``router`` and gives every other role a client's access control (``protocol.security``).
+Private keys are
 written with mode 0600 (created so, never readable by others in between). ``fleet.json``
 names the fleet, mission and roles.
 """
@@ -29,12 +32,14 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
+from deploy.hosts import HostMap, HostMapError, host_map_for
 from protocol.mission import EXIT_BAD_MISSION, Mission, load_mission_or_report
 from protocol.security import (
     CA_CERT,
     GROUND,
     MANIFEST,
     PROFILER,
+    ROUTER,
     SIM,
     fleet_role_names,
     fleet_roles,
@@ -143,10 +148,12 @@ def role_endpoints(mission: Mission) -> dict[str, str]:
 
 def make_key_set(mission: Mission, out: Path, *, days: float = DEFAULT_DAYS,
                  hosts: Sequence[str] = (), keep_ca_key: bool = False,
-                 now: dt.datetime | None = None) -> KeySet:
+                 now: dt.datetime | None = None, host_map: HostMap | None = None) -> KeySet:
     """Write a fleet CA, one certificate + key + Zenoh config per role of ``mission`` and
     ``fleet.json`` into ``out`` (module docstring). ``days``: validity (negative: already
-    expired, for tests); ``now``: the issue time (default: now)."""
+    expired, for tests); ``now``: the issue time (default: now); ``host_map``: where the
+    processes run (default: one host, ``deploy.hosts.default_host_map``)."""
+    hm = host_map_for(mission, None) if host_map is None else host_map.check(mission)
     out = Path(out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     os.chmod(out, 0o700)
@@ -160,22 +167,33 @@ def make_key_set(mission: Mission, out: Path, *, days: float = DEFAULT_DAYS,
     if keep_ca_key:
         _write_private(out / "ca.key", _pem_key(ca_key))
     eps = role_endpoints(mission)
+    roles = fleet_role_names(mission) + ((ROUTER,) if hm.topology == "router" else ())
+    for role in roles:
+        if hm.host_of(role) is not None:
+            eps[role] = hm.endpoint(mission, role)
     all_hosts = ["localhost", "127.0.0.1", *(endpoint_host(e) for e in eps.values()),
-                 *(endpoint_host(e) for e in mission.network.connect), *hosts]
+                 *(endpoint_host(e) for e in mission.network.connect), *hm.addresses(),
+                 *hosts]
     all_hosts = [h for h in all_hosts if h not in ("0.0.0.0", "::", "")]
     specs = fleet_roles(mission)
-    roles = fleet_role_names(mission)
     for role in roles:
         key, cert = make_leaf(ca_key, ca_cert, role, all_hosts, nb, na)
         _write_private(out / f"{role}.key", _pem_key(key))
         (out / f"{role}.pem").write_bytes(_pem_cert(cert))
-        others = [eps[r] for r in roles if r != role] + list(mission.network.connect)
+        if hm.topology == "router":
+            listen = [eps[role]] if role == ROUTER else []
+            others = [] if role == ROUTER else [eps[ROUTER]]
+            mode = hm.mode_of(role)
+        else:
+            listen, mode = [eps[role]], mission.network.mode
+            others = [eps[r] for r in roles if r != role] + list(mission.network.connect)
         conf = process_config(role, specs, out / CA_CERT, out / f"{role}.pem",
-                              out / f"{role}.key", [eps[role]], others, mission.network.mode)
+                              out / f"{role}.key", listen, others, mode, hm.topology)
         (out / f"{role}.json5").write_text(json.dumps(conf, indent=2) + "\n")
     (out / MANIFEST).write_text(json.dumps({
         "fleet": mission.fleet, "mission": mission.name, "roles": list(roles),
         "not_after": na.isoformat(timespec="seconds"), "hosts": all_hosts,
+        "topology": hm.topology,
         "ca_key_kept": keep_ca_key}, indent=2) + "\n")
     return KeySet(out, roles)
 
@@ -189,6 +207,8 @@ def main(argv: list[str] | None = None) -> int:
                     help=f"certificate validity in days (default {DEFAULT_DAYS})")
     ap.add_argument("--host", action="append", default=[], metavar="HOST",
                     help="extra subjectAltName (a vehicle's address; repeatable)")
+    ap.add_argument("--hosts", default=None, metavar="FILE",
+                    help="host map (deploy.hosts): addresses and topology of the fleet")
     ap.add_argument("--keep-ca-key", action="store_true",
                     help="also write the CA private key (ca.key, 0600) to issue more later")
     args = ap.parse_args(argv)
@@ -198,8 +218,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.days == 0:
         print("swarmsight keys: --days must not be 0", file=sys.stderr)
         return 2
+    try:
+        hm = host_map_for(mission, args.hosts)
+    except HostMapError as exc:
+        print(f"swarmsight keys: {exc}", file=sys.stderr)
+        return EXIT_BAD_MISSION
     ks = make_key_set(mission, args.out, days=args.days, hosts=args.host,
-                      keep_ca_key=args.keep_ca_key)
+                      keep_ca_key=args.keep_ca_key, host_map=hm)
     print(f"swarmsight keys: fleet {mission.fleet!r}, {len(ks.roles)} roles "
           f"({', '.join(ks.roles)}) in {ks.path}; private keys are mode 0600 — copy each "
           f"vehicle only its own <role>.key/.pem/.json5 and ca.pem")
@@ -211,7 +236,8 @@ if __name__ == "__main__":
 
 
 def launch_security(mission: Mission, run_dir: Path, keys: Path | None = None,
-                    insecure: bool = False) -> tuple[list[str], str, Path | None]:
+                    insecure: bool = False, host_map: HostMap | None = None,
+                    extra_hosts: Sequence[str] = ()) -> tuple[list[str], str, Path | None]:
     """How a launcher secures the processes of one run: ``(flags for every child,
     "mtls" | "insecure", key set folder)``. Secure by default: the key set ``keys``, else
     the mission's ``security.keys``, else a fresh set made in ``run_dir/keys``;
@@ -221,8 +247,10 @@ def launch_security(mission: Mission, run_dir: Path, keys: Path | None = None,
         return ["--insecure"], "insecure", None
     d = keys or keys_dir_of(mission)
     if d is None:
-        d = make_key_set(mission, Path(run_dir) / "keys").path
+        d = make_key_set(mission, Path(run_dir) / "keys", host_map=host_map,
+                         hosts=extra_hosts).path
     d = Path(d).resolve()
-    for role in fleet_role_names(mission):
+    router = host_map is not None and host_map.topology == "router"
+    for role in fleet_role_names(mission) + ((ROUTER,) if router else ()):
         load_profile(d, role, mission.fleet)
     return ["--keys", str(d)], "mtls", d

@@ -35,7 +35,18 @@ from typing import Any
 import psutil
 import yaml
 
+from deploy.hosts import (
+    Host,
+    HostMap,
+    HostMapError,
+    default_host_map,
+    host_map_for,
+    spread_host_map,
+)
 from deploy.keys import launch_security
+from deploy.multihost import HostRun, loopback_map
+from deploy.multihost import zenoh_flags as host_zenoh_flags
+from deploy.netns import NetnsError, clean_stale, netns_unavailable
 from deploy.progress import Progress
 from deploy.recording import DEFAULT_DASHBOARD_PORT, record_run
 from deploy.report import write_report
@@ -81,6 +92,15 @@ class LaunchOptions:
     dashboard_port: int | None = None  # ... on this port (None: 8600 + port_offset)
     foxglove_port: int | None = None  # the ground serves live Foxglove channels (None: off)
     record: bool = True  # write DIR/run.mcap at the end (deploy.recording)
+    # across hosts (issue 13; deploy.hosts, deploy.multihost, deploy.netns)
+    hosts: str | None = None  # host map file (None: one host, or one per vehicle w/ netns)
+    topology: str = "mesh"  # mesh | router, for the derived host map of --netns
+    netns: bool = False  # every host in its own network namespace
+    partition: int | None = None  # fault: this vehicle's radio link down ...
+    partition_at_s: float = 10.0  # ... this many simulated s after formation started ...
+    partition_for_s: float = 10.0  # ... for this many simulated s
+    link_loss: float = 0.0  # loss probability on every radio link (needs netns)
+    link_delay_ms: float = 0.0  # one-way delay on every radio link (needs netns)
 
     def dashboard_url(self) -> str | None:
         """The dashboard's URL (None when it is off)."""
@@ -145,32 +165,49 @@ def zenoh_flags(m: Mission, name: str, names: list[str]) -> list[str]:
     return flags
 
 
-def plan(m: Mission, opts: LaunchOptions, mission_file: Path, out: Path) -> list[Child]:
-    """The processes to start, in start order."""
+def plan(m: Mission, opts: LaunchOptions, mission_file: Path, out: Path,
+         hosts: HostRun | None = None) -> list[Child]:
+    """The processes to start, in start order (``hosts``: spread over a host map)."""
     py = [sys.executable, "-m", "deploy.cli"]
     names = ["sim", "ground"] + [f"agent{v.id}" for v in m.vehicles]
     if opts.profiler:
         names.append("profiler")
     mf = str(mission_file)
-    kids = [Child("sim", [*py, "sim", "--mission", mf, "--out", str(out),
-                         *zenoh_flags(m, "sim", names)], "sim")]
+    kids = []
+    flags_of = zenoh_flags
+    if hosts is not None:
+        hm = hosts.host_map
+        if hm.topology == "router":
+            names.append("router")
+            kids.append(Child("router", [*py, "router", "--mission", mf, "--interval", "0",
+                                         *host_zenoh_flags(m, hm, "router", names,
+                                                           hosts.netns)], "router"))
+
+        def flags_of(m: Mission, name: str, names: list[str]) -> list[str]:
+            return host_zenoh_flags(m, hm, name, names, hosts.netns)
+    kids += [Child("sim", [*py, "sim", "--mission", mf, "--out", str(out),
+                         *flags_of(m, "sim", names)], "sim")]
     if opts.profiler:
         kids.append(Child("profiler", [*py, "bandwidth", "--mission", mf,
                                        "--json", str(out / "bandwidth.json"),
                                        "--png", str(out / "bandwidth_links.png"), "--quiet",
-                                       *zenoh_flags(m, "profiler", names)], "profiler"))
+                                       *flags_of(m, "profiler", names)], "profiler"))
     kids.append(Child("ground", [*py, "ground", "--mission", mf, "--out", str(out),
                                  *opts.ground_view_args(),
-                                 *zenoh_flags(m, "ground", names)], "ground"))
+                                 *flags_of(m, "ground", names)], "ground"))
     for v in m.vehicles:
         extra = list(opts.agent_args)
         if opts.drop_features > 0:
             extra += ["--drop-features", str(opts.drop_features)]
         kids.append(Child(f"agent{v.id}", [*py, "agent", "--mission", mf, "--vehicle-id",
                                            str(v.id), "--out", str(out), *extra,
-                                           *zenoh_flags(m, f"agent{v.id}", names)],
+                                           *flags_of(m, f"agent{v.id}", names)],
                           "agent", v.id))
     return kids
+
+
+#: the hosts of a launcher before ``run`` has read its mission
+PLACEHOLDER_HOSTS = HostMap(hosts=(Host(name="local", address="127.0.0.1", runs=("ground",)),))
 
 
 class Launcher:
@@ -188,6 +225,7 @@ class Launcher:
         self.cpu_s: dict[str, dict[str, float]] = {}
         self.progress = Progress(self.out)
         self.security = "insecure"  # mtls | insecure (set by run)
+        self.hosts = HostRun(PLACEHOLDER_HOSTS)  # set by run
 
     def say(self, text: str) -> None:
         """Print a progress line (unless quiet)."""
@@ -224,7 +262,8 @@ class Launcher:
             pass
 
     def stop_all(self, grace_s: float = 8.0, order: tuple[str, ...] = ("agent", "ground",
-                                                                       "profiler", "sim")
+                                                                       "profiler", "sim",
+                                                                       "router")
                  ) -> None:
         """SIGINT every child (agents first, the simulator last so its record is
         complete; every child treats SIGINT as "finish and write your records"), SIGTERM
@@ -281,20 +320,31 @@ class Launcher:
         opts = self.opts
         self.logs.mkdir(parents=True, exist_ok=True)
         m = effective_mission(opts)
+        try:
+            self.hosts = self._host_run(m)
+        except (HostMapError, NetnsError) as exc:
+            self.say(f"hosts: {exc}")
+            return EXIT_BAD_MISSION
+        if self.hosts.netns:
+            d = m.to_dict()
+            self.hosts.mission_overrides(d)
+            m = parse_mission(d, source=m.source)
         mission_file = self.out / "mission.yaml"
         mission_file.write_text(yaml.safe_dump(m.to_dict(), sort_keys=False))
         speed = m.sim.speed_factor
         timeout = opts.timeout_s or (m.flight.mission_timeout_s + 120.0) / speed
-        self.children = plan(m, opts, mission_file, self.out)
+        spread = self.hosts.netns or self.hosts.host_map != default_host_map(m)
+        self.children = plan(m, opts, mission_file, self.out, self.hosts if spread else None)
         # security (deploy.keys): the same --keys DIR / --insecure for every child
         try:
-            sec_flags, security, keys_dir = launch_security(m, self.out, opts.keys,
-                                                            opts.insecure)
+            sec_flags, security, keys_dir = launch_security(
+                m, self.out, opts.keys, opts.insecure, host_map=self.hosts.host_map,
+                extra_hosts=self.hosts.extra_addresses())
         except SecurityError as exc:
             self.say(f"security: {exc}")
             return EXIT_BAD_MISSION
         for c in self.children:
-            c.argv += sec_flags
+            c.argv = self.hosts.prefix(c.name) + c.argv + sec_flags
         self.security = security
         self.say(f"security: {security}" + (f" (key set {keys_dir})" if keys_dir else
                                             ": plain TCP, no certificates, no access control"))
@@ -317,6 +367,13 @@ class Launcher:
         ground_rc: int | None = None
         interrupted = False
         try:
+            if self.hosts.netns:
+                self.say(f"netns: removed stale {clean_stale() or 'none'}")
+                self.hosts.up(self.logs)
+                self.say(f"netns: {len(self.hosts.host_map.hosts)} hosts "
+                         f"({self.hosts.host_map.topology}), impairment "
+                         f"{self.hosts.fabric.impairment if self.hosts.fabric else 'none'}")
+            self.hosts.write(self.out, [c.name for c in self.children])
             for c in self.children:
                 self.start(c)
                 if c.role == "sim":
@@ -333,9 +390,33 @@ class Launcher:
             try:
                 self.stop_all()
             finally:
+                self.hosts.write(self.out, [c.name for c in self.children])
+                self.hosts.down()
                 signal.signal(signal.SIGINT, old_int)
                 signal.signal(signal.SIGTERM, old)
         return self._finish(m, ground_rc, interrupted)
+
+    def _host_run(self, m: Mission) -> HostRun:
+        """The hosts of this run (``--hosts``, ``--netns``, the partition and link faults)."""
+        o = self.opts
+        if o.netns and (reason := netns_unavailable()) is not None:
+            raise NetnsError(f"--netns: {reason}")
+        if not o.netns and (o.partition is not None or o.link_loss or o.link_delay_ms):
+            raise NetnsError("--partition, --link-loss and --link-delay-ms need --netns")
+        if o.partition is not None and o.partition not in [v.id for v in m.vehicles]:
+            raise NetnsError(f"--partition {o.partition}: the mission has no such vehicle")
+        if o.hosts:
+            hm = host_map_for(m, o.hosts)
+        elif o.netns:
+            hm = spread_host_map(m, "router" if o.topology == "router" else "mesh").check(m)
+        else:
+            hm = default_host_map(m) if o.topology != "router" else \
+                loopback_map(spread_host_map(m, "router"), m).check(m)
+        if not o.netns:
+            hm = loopback_map(hm, m)
+        return HostRun(hm, netns=o.netns, loss=o.link_loss, delay_ms=o.link_delay_ms,
+                       partition=o.partition, partition_at_s=o.partition_at_s,
+                       partition_for_s=o.partition_for_s)
 
     def _ground_progress(self, pos: int) -> int:
         """Print new progress lines of the ground log; returns the new file offset."""
@@ -373,6 +454,7 @@ class Launcher:
         while True:
             time.sleep(0.25)
             pos = self._ground_progress(pos)
+            self.hosts.tick(self._formation_started_s, effective_speed(self.out), self.say)
             if time.monotonic() - last_cpu >= 5.0:
                 last_cpu = time.monotonic()
                 self._sample_cpu()
@@ -504,6 +586,24 @@ def _parser(prog: str) -> argparse.ArgumentParser:
                          "security.keys, else a fresh set in the run folder)")
     ap.add_argument("--insecure", action="store_true",
                     help="plain TCP without certificates or access control (not secure)")
+    g = ap.add_argument_group("across hosts (deploy.hosts, deploy.netns)")
+    g.add_argument("--hosts", default=None, metavar="FILE",
+                   help="host map: which host runs what, addresses, Zenoh topology")
+    g.add_argument("--topology", choices=["mesh", "router"], default="mesh",
+                   help="Zenoh topology when no --hosts is given (router: all clients of "
+                        "a router)")
+    g.add_argument("--netns", action="store_true",
+                   help="every host in its own network namespace (root; removed at exit)")
+    g.add_argument("--partition", type=int, default=None, metavar="VEHICLE",
+                   help="fault (--netns): take this vehicle's radio link down ...")
+    g.add_argument("--partition-at", type=float, default=10.0, metavar="S",
+                   help="... S simulated seconds after the formation phase started ...")
+    g.add_argument("--partition-for", type=float, default=10.0, metavar="S",
+                   help="... for S simulated seconds")
+    g.add_argument("--link-loss", type=float, default=0.0, metavar="P",
+                   help="fault (--netns): drop this fraction of frames on every radio link")
+    g.add_argument("--link-delay-ms", type=float, default=0.0, metavar="MS",
+                   help="fault (--netns): delay every radio link by MS milliseconds")
     ap.add_argument("--quiet", action="store_true")
     return ap
 
@@ -515,7 +615,11 @@ def _options(args: argparse.Namespace, mission: str) -> LaunchOptions:
                          drift=args.drift, profiler=not args.no_profiler, quiet=args.quiet,
                          port_offset=args.port_offset, dashboard=not args.no_dashboard,
                          dashboard_port=args.dashboard_port, foxglove_port=args.foxglove,
-                         record=not args.no_record, keys=args.keys, insecure=args.insecure)
+                         record=not args.no_record, keys=args.keys, insecure=args.insecure,
+                         hosts=args.hosts, topology=args.topology, netns=args.netns,
+                         partition=args.partition, partition_at_s=args.partition_at,
+                         partition_for_s=args.partition_for, link_loss=args.link_loss,
+                         link_delay_ms=args.link_delay_ms)
     if args.out is not None:
         opts = replace(opts, out=args.out)
     return opts

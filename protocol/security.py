@@ -4,7 +4,8 @@ enforces it (mutual TLS + ``access_control``), plus loading and checking a key s
 A **key set** (made by ``swarmsight keys MISSION --out DIR``, ``deploy.keys``) holds the
 fleet CA certificate ``ca.pem`` and, per process role, a certificate ``<role>.pem`` whose
 common name is the role, its private key ``<role>.key`` (mode 0600) and a complete Zenoh
-config ``<role>.json5``. Roles: ``ground``, ``sim``, ``profiler`` and ``vehicle-<id>``.
+config ``<role>.json5``. Roles: ``ground``, ``sim``, ``profiler`` and ``vehicle-<id>``, and
+``router`` in a key set made for the router topology (``deploy.hosts``).
 
 What each role says on the wire (:class:`RoleSpec`, built from the mission by
 :func:`fleet_roles`): vehicle N puts only on ``uav/N/...``, subscribes to its neighbours'
@@ -16,6 +17,20 @@ subscribes. :func:`access_control` turns the specs into the ``access_control`` s
 one process: default deny; per peer subject (certificate common name) exactly the puts,
 queries, replies and declarations that the two roles exchange, in both flows. In peer mode
 every process enforces its own rules, so every process carries its own section.
+
+Through a router (topology ``router``: every process a client of one router) each client
+has a single peer, the router, and the rules move there (:func:`router_access_control`).
+A Zenoh ACL is an interceptor on each *face* (one per connected session) of the instance
+that carries it: ingress filters what arrives on a face, egress what leaves on one, with
+the subject matched by the certificate common name of that face's remote end; a router
+applies them to what it forwards as to anything else (``zenoh/src/net/routing/
+interceptor/access_control.rs``; checked over namespaces in ``tests/deploy/
+test_netns.py``: the router drops ``vehicle-1``'s put on ``uav/2/...``). So the router
+carries, per role X, ingress: what X may put / query / reply / declare; egress: what
+others put that X subscribes to (and their declarations) — the same pair rules as a mesh,
+with "everyone but X" as the other side. A client's own section allows, with the subject
+``router``, the union of what it exchanges with every role (:func:`client_access_control`):
+the router is the one that tells senders apart.
 
 What refusals look like (zenoh 1.10, checked on loopback): a denied message is dropped by
 the receiver's (or sender's) ACL and logged at TRACE as ``Msg intercepted!`` by
@@ -49,6 +64,8 @@ from protocol.zenoh_config import ZenohSettings
 GROUND = "ground"
 SIM = "sim"
 PROFILER = "profiler"
+#: the Zenoh router of the ``router`` topology (``deploy.router``, issue 13)
+ROUTER = "router"
 VEHICLE_PREFIX = "vehicle-"
 #: file of a key set that names the fleet and roles it was made for
 MANIFEST = "fleet.json"
@@ -215,6 +232,54 @@ def access_control(role: str, specs: Mapping[str, RoleSpec]) -> dict[str, Any]:
             "subjects": subjects, "policies": policies}
 
 
+def _others(role: str, specs: Mapping[str, RoleSpec]) -> RoleSpec:
+    """One :class:`RoleSpec` that says everything every role but ``role`` says."""
+    others = [s for n, s in specs.items() if n != role]
+
+    def cat(attr: str) -> tuple[str, ...]:
+        return tuple(dict.fromkeys(x for s in others for x in getattr(s, attr)))
+
+    return RoleSpec(f"not-{role}", puts=cat("puts"), subs=cat("subs"), queries=cat("queries"),
+                    queryables=cat("queryables"), replies=cat("replies"),
+                    tokens=cat("tokens"), watches=cat("watches"))
+
+
+def _section(pairs: Sequence[tuple[str, list[tuple[str, str, list[str]]]]]
+             ) -> dict[str, Any]:
+    """An ``access_control`` section from ``(subject, pair rules)``: default deny."""
+    rules: list[dict[str, Any]] = []
+    subjects: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+    for name, pair in pairs:
+        ids = []
+        for flow, message, exprs in pair:
+            rid = f"{name}:{flow}:{message}"
+            rules.append({"id": rid, "messages": [message], "flows": [flow],
+                          "permission": "allow", "key_exprs": exprs})
+            ids.append(rid)
+        subjects.append({"id": name, "cert_common_names": [name]})
+        if ids:
+            policies.append({"id": f"with:{name}", "rules": ids, "subjects": [name]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules,
+            "subjects": subjects, "policies": policies}
+
+
+def router_access_control(specs: Mapping[str, RoleSpec]) -> dict[str, Any]:
+    """The router's ``access_control`` section: per role X (subject: certificate CN X)
+    exactly what X says (ingress) and what the others say to X (egress) (module
+    docstring)."""
+    return _section([(name, _pair_rules(_others(name, specs), spec))
+                     for name, spec in specs.items() if name != ROUTER])
+
+
+def client_access_control(role: str, specs: Mapping[str, RoleSpec]) -> dict[str, Any]:
+    """The ``access_control`` section of client ``role`` behind a router: one subject,
+    ``router``, with everything ``role`` exchanges with any other role."""
+    if role not in specs:
+        raise SecurityError(f"unknown role {role!r} (roles: {', '.join(specs)})")
+    return _section([(ROUTER, _pair_rules(specs[role], _others(role, specs)))])
+
+
 # --------------------------------------------------------------------------- configs
 
 
@@ -238,11 +303,17 @@ def secure_endpoint(endpoint: str) -> str:
 
 
 def process_config(role: str, specs: Mapping[str, RoleSpec], ca: Path, cert: Path, key: Path,
-                   listen: Sequence[str], connect: Sequence[str], mode: str = "peer"
-                   ) -> dict[str, Any]:
+                   listen: Sequence[str], connect: Sequence[str], mode: str = "peer",
+                   topology: str = "mesh") -> dict[str, Any]:
     """The complete Zenoh config of process ``role`` (written as ``<role>.json5``):
     ``mode``, tls-only ``listen``/``connect`` endpoints, multicast scouting and shared
-    memory off, mutual TLS and its own ``access_control``."""
+    memory off, mutual TLS and its own ``access_control`` (``topology`` ``router``: the
+    router's rules for ``role == "router"``, else a client's)."""
+    if topology == "router":
+        acl = (router_access_control({n: s for n, s in specs.items() if n != ROUTER})
+               if role == ROUTER else client_access_control(role, specs))
+    else:
+        acl = access_control(role, specs)
     return {
         "mode": mode,
         "listen": {"endpoints": [secure_endpoint(e) for e in listen]},
@@ -250,7 +321,7 @@ def process_config(role: str, specs: Mapping[str, RoleSpec], ca: Path, cert: Pat
         "scouting": {"multicast": {"enabled": False}},
         "transport": {"shared_memory": {"enabled": False},
                       "link": {"tls": tls_section(ca, cert, key)}},
-        "access_control": access_control(role, specs),
+        "access_control": acl,
     }
 
 
