@@ -344,7 +344,7 @@ class Launcher:
             self.say(f"security: {exc}")
             return EXIT_BAD_MISSION
         for c in self.children:
-            c.argv = self.hosts.prefix(c.name) + c.argv + sec_flags
+            c.argv += sec_flags
         self.security = security
         self.say(f"security: {security}" + (f" (key set {keys_dir})" if keys_dir else
                                             ": plain TCP, no certificates, no access control"))
@@ -370,6 +370,8 @@ class Launcher:
             if self.hosts.netns:
                 self.say(f"netns: removed stale {clean_stale() or 'none'}")
                 self.hosts.up(self.logs)
+                for c in self.children:  # each child on its host: ip netns exec <ns>
+                    c.argv = self.hosts.prefix(c.name) + c.argv
                 self.say(f"netns: {len(self.hosts.host_map.hosts)} hosts "
                          f"({self.hosts.host_map.topology}), impairment "
                          f"{self.hosts.fabric.impairment if self.hosts.fabric else 'none'}")

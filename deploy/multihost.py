@@ -75,8 +75,11 @@ def zenoh_flags(m: Mission, hm: HostMap, child: str, names: list[str], netns: bo
         return flags + ["--connect", hm.endpoint(m, ROUTER)]
     flags += ["--listen", ep(proc)]
     for p in procs:
-        if p != proc and p != ROUTER:
-            flags += ["--connect", ep(p)]
+        if p == proc or p == ROUTER:
+            continue
+        if sim_ep and proc == SIM and hm.host_of(p) != hm.host_of(SIM):
+            continue  # the vehicles reach the simulator on the sim network, never by radio
+        flags += ["--connect", ep(p)]
     for e in m.network.connect:
         flags += ["--connect", e]
     return flags

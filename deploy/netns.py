@@ -53,6 +53,9 @@ STATE_DIR = Path("/tmp/ssg-netns")
 SIM_SUBNET = "172.31.0.0/24"
 RADIO_IF, SIM_IF = "ssgr0", "ssgs0"
 RADIO_BR, SIM_BR = "ssgbr", "ssgbs"
+#: MTU of the sim network (what stands for on-board wiring carries whole camera frames in
+#: few segments, as loopback does; 65535 is the largest a veth takes)
+SIM_MTU = 65535
 ETH_P_ALL = 0x0003
 PACKET_OUTGOING = 4
 
@@ -222,6 +225,9 @@ class Fabric:
                         "netns", ns)
                     if not (userspace and bridge == RADIO_BR):
                         _ip("-n", br, "link", "set", outer, "master", bridge)
+                    if bridge == SIM_BR:  # on-board links: loopback-sized frames
+                        _ip("-n", br, "link", "set", outer, "mtu", str(SIM_MTU))
+                        _ip("-n", ns, "link", "set", inner, "mtu", str(SIM_MTU))
                     _ip("-n", br, "link", "set", outer, "up")
                     _ip("-n", ns, "addr", "add", f"{a}/{plen}", "dev", inner)
                     _ip("-n", ns, "link", "set", inner, "up")
