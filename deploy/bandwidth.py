@@ -18,6 +18,12 @@ publishing on fleet keys, mutated copies, unknown vehicle ids) is reported apart
 ``"foreign"`` and never enters the link figures. In secure mode (``--keys``) only fleet
 certificates can deliver at all; the wire model then counts TLS records.
 
+From any host (``--hosts FILE``, issue 13): the endpoints come from the host map — its
+``profiler`` entry, else a client of the router (router topology) or a peer connecting to
+every process (mesh). Through a router the profiler is a client like the others and sees
+every stream once (the router forwards it); the per-link figures still come from the
+mission's graph, so they read the same as in a mesh.
+
 Live: a table every ``--interval`` seconds. At the end: JSON (``--json``) and a PNG plot
 (``--png``) of estimated wire bytes/s per link over time with the budget line.
 """
@@ -330,6 +336,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--mss", type=int, default=DEFAULT_MSS,
                     help=f"modelled TCP MSS ({DEFAULT_MSS} radio link, {LOOPBACK_MSS} loopback)")
     ap.add_argument("--quiet", action="store_true", help="no live table")
+    ap.add_argument("--hosts", default=None, metavar="FILE",
+                    help="host map (deploy.hosts): attach from any host, as its `profiler` "
+                         "entry says or, without one, to the router / every peer")
     add_zenoh_arguments(ap)
     add_security_arguments(ap)
     args = ap.parse_args(argv)
@@ -337,6 +346,20 @@ def main(argv: list[str] | None = None) -> int:
     if mission is None:
         return EXIT_BAD_MISSION
     net = mission.network
+    listen, connect = ([net.profiler_endpoint], [net.vehicle_endpoint(v.id) for v in
+                                                 mission.vehicles] + [net.ground_endpoint])
+    if args.hosts:  # issue 13: defaults from the host map, through a router too
+        from deploy.hosts import HostMapError, load_host_map
+        try:
+            hm = load_host_map(args.hosts, mission)
+        except HostMapError as exc:
+            print(f"swarmsight bandwidth: {exc}", file=sys.stderr)
+            return EXIT_BAD_MISSION
+        args.mode = args.mode or hm.mode_of(PROFILER)
+        here = hm.host_of(PROFILER) is not None
+        listen = [hm.endpoint(mission, PROFILER)] if here and hm.listens(PROFILER) else []
+        connect = (hm.connect_of(mission, PROFILER) if here or hm.topology == "router" else
+                   [hm.endpoint(mission, p) for p in hm.processes()])
     try:
         settings, security = apply_security(
             settings_from_args(args, default_mode=net.mode), mission, PROFILER, args.keys,
@@ -344,9 +367,7 @@ def main(argv: list[str] | None = None) -> int:
     except SecurityError as exc:
         print(f"swarmsight bandwidth: {exc}", file=sys.stderr)
         return 2
-    settings = settings.with_endpoints(
-        listen=[net.profiler_endpoint],
-        connect=[net.vehicle_endpoint(v.id) for v in mission.vehicles] + [net.ground_endpoint])
+    settings = settings.with_endpoints(listen=listen, connect=connect)
     keys = FleetKeys.for_fleet(mission.fleet)
     prof = LinkProfiler(keys, mission_subscribers(mission),
                         budget_bytes_per_s=mission.link.budget_bytes_per_s, mss=args.mss,

@@ -24,7 +24,11 @@ Metrics (pure functions over arrays; truth positions ENU metres, yaw NED radians
   when it exited unexpectedly, refused connections with reasons and refused messages from
   its log, rejected decodes and refused commands from its record), ``died``, and the
   traffic the profiler saw that was not the mission's own (``foreign_messages``,
-  ``foreign_wire_kbps``; never part of ``max_link_wire_kbps``).
+  ``foreign_wire_kbps``; never part of ``max_link_wire_kbps``);
+- ``hosts`` (how many hosts ran the processes: 1 on loopback), ``topology`` (mesh |
+  router), ``namespaces`` (per process its network namespace, None on loopback) and
+  ``partition`` (the partition fault and its events), from ``hosts.json``
+  (``deploy.multihost``).
 """
 
 from __future__ import annotations
@@ -538,6 +542,20 @@ def _security_fields(out_dir: Path, mission: Mission, bandwidth: dict[str, Any] 
     }
 
 
+def _host_fields(out_dir: Path) -> dict[str, Any]:
+    """``hosts``, ``topology``, ``namespaces`` and ``partition`` of ``hosts.json`` (one
+    host, mesh, no namespaces when the run has none)."""
+    try:
+        h = json.loads((out_dir / "hosts.json").read_text())
+    except (OSError, ValueError):
+        return {"hosts": 1, "topology": "mesh", "namespaces": None, "partition": None}
+    procs = h.get("processes") or {}
+    return {"hosts": int(h.get("hosts", 1)), "topology": h.get("topology", "mesh"),
+            "namespaces": {n: p.get("netns") for n, p in procs.items()} if h.get("netns")
+            else None, "link_impairment": (h.get("fabric") or {}).get("impairment"),
+            "partition": h.get("partition")}
+
+
 def write_report(out_dir: Path, mission: Mission) -> dict[str, Any]:
     """Join the records in ``out_dir``, write ``report.json`` and the plots; return the
     report."""
@@ -579,6 +597,7 @@ def write_report(out_dir: Path, mission: Mission) -> dict[str, Any]:
     if launch.exists():
         report["feature_drop"] = json.loads(launch.read_text()).get("drop_features")
     report.update(_security_fields(out_dir, mission, bandwidth))
+    report.update(_host_fields(out_dir))
     try:
         report["plots"] = plot(out_dir, mission, truth, series)
     except Exception as exc:  # a plot must not lose the figures

@@ -131,6 +131,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--timeout", type=float, default=None,
                     help="wall-clock limit in seconds (default: from the mission)")
     ap.add_argument("--quiet", action="store_true", help="no live status lines")
+    ap.add_argument("--rejoin", type=float, default=0.0, metavar="S",
+                    help="held for a lost vehicle: resume when it reports again within S "
+                         "simulated seconds, else land (0: land after the hold)")
     ap.add_argument("--reform-on-loss", action="store_true",
                     help="when a vehicle is lost in flight, redesign the gains for the rest "
                          "(>= 3) and re-form, instead of holding and landing")
@@ -157,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
                        formation_timeout_s=fl.mission_timeout_s / speed,
                        takeoff_timeout_s=max(60.0, fl.takeoff_timeout_s) / speed,
                        landing_timeout_s=90.0 / speed, auto_start=not args.no_auto_start,
-                       reform_on_loss=args.reform_on_loss,
+                       reform_on_loss=args.reform_on_loss, rejoin_s=args.rejoin / speed,
                        shape=[list(r)[:2] for r in mission.formation.shape],
                        consistency=ConsistencyConfig(grace_s=2.0 / speed, silent_s=3.0 / speed,
                                                      stuck_takeoff_s=20.0 / speed))

@@ -174,6 +174,10 @@ class GroundConfig:
     report_timeout_s: float = 5.0
     auto_start: bool = True
     reform_on_loss: bool = False  # redesign gains for the rest (>= 3) instead of holding
+    #: held for a lost vehicle: resume the formation when every lost vehicle reports again
+    #: within this many seconds (a link partition healed), else land (0: land after
+    #: ``hold_after_converged_s`` as before; issue 13)
+    rejoin_s: float = 0.0
     #: desired formation ``(n, 2)``: enables the team criterion (module docstring)
     shape: ArrayLike | None = None
     estimate_max_age_s: float = 5.0  # reported estimates older than this (s) are not used
@@ -199,6 +203,7 @@ class MissionCore:
         self.success = False
         self.result = ""
         self.lost: set[int] = set()
+        self._held_for_loss = False  # in HOLD because a vehicle was lost (rejoin_s)
         self._phase_since = 0.0
         self._below_since: float | None = None
         self._err_hist: dict[int, list[tuple[float, float]]] = {}
@@ -428,6 +433,7 @@ class MissionCore:
             self._issue(CommandName.HOLD, t, out, alive)
             self.result = f"vehicle {sorted(self.lost)} lost: held, then landed"
             self._goto(MissionPhase.HOLD, t, events, "vehicle lost")
+            self._held_for_loss = True
         ph = self.phase
         cfg = self.cfg
         if ph == MissionPhase.WAIT_AGENTS:
@@ -489,7 +495,21 @@ class MissionCore:
                 self.result = "formation timeout"
                 self._goto(MissionPhase.LANDING, t, events, "formation timeout")
         elif ph == MissionPhase.HOLD:
-            if t - self._phase_since >= cfg.hold_after_converged_s:
+            back = {i for i in self.lost if i in alive and i in views
+                    and t - views[i].seen_s <= cfg.report_timeout_s
+                    and views[i].phase in (AgentPhase.HOVER, AgentPhase.FORMATION)}
+            if self._held_for_loss and cfg.rejoin_s > 0 and self.lost and back == self.lost:
+                # the lost vehicles report again (a healed partition): fly on
+                events.append(f"vehicle {sorted(back)} back: formation resumes")
+                self.lost.clear()
+                for i in back:
+                    self.monitor.reset(i)
+                self._held_for_loss = False
+                self.result = ""
+                self._issue(CommandName.START, t, out, alive)
+                self._goto(MissionPhase.FORMATION, t, events, "lost vehicles back")
+            elif t - self._phase_since >= (cfg.rejoin_s if self._held_for_loss and
+                                           cfg.rejoin_s > 0 else cfg.hold_after_converged_s):
                 self._issue(CommandName.LAND, t, out, alive)
                 self._goto(MissionPhase.LANDING, t, events, "hold done")
         elif ph == MissionPhase.LANDING:
