@@ -387,6 +387,9 @@ class Launcher:
             interrupted = True
             self.failure = self.failure or "interrupted"
             self.say("interrupted: stopping every child")
+        except NetnsError as exc:  # the namespaces could not be made (removed again)
+            self.failure = f"netns: {exc}"
+            self.say(self.failure)
         finally:
             # a second Ctrl-C (or a signal forwarded by a wrapper) must not abandon children
             old_int = signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -407,6 +410,9 @@ class Launcher:
             raise NetnsError(f"--netns: {reason}")
         if not o.netns and (o.partition is not None or o.link_loss or o.link_delay_ms):
             raise NetnsError("--partition, --link-loss and --link-delay-ms need --netns")
+        if not 0.0 <= o.link_loss < 1.0 or o.link_delay_ms < 0:
+            raise NetnsError(f"--link-loss must be in [0, 1) and --link-delay-ms >= 0, got "
+                             f"{o.link_loss:g} and {o.link_delay_ms:g}")
         if o.partition is not None and o.partition not in [v.id for v in m.vehicles]:
             raise NetnsError(f"--partition {o.partition}: the mission has no such vehicle")
         if o.hosts:

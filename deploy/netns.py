@@ -240,7 +240,7 @@ class Fabric:
                                    capture_output=True, timeout=20)
             if userspace:
                 self._start_switch()
-        except Exception:
+        except BaseException:  # also Ctrl-C while the links are being made
             self.down()
             raise
         return self
