@@ -16,6 +16,10 @@ from dataclasses import dataclass, field, replace
 import zenoh
 
 
+#: how long a client's ``zenoh.open`` keeps trying to reach its router (ms)
+CLIENT_CONNECT_TIMEOUT_MS = 60_000
+
+
 @dataclass(frozen=True)
 class ZenohSettings:
     """What a session is opened with. ``cfg`` holds extra ``(key, json5 value)`` pairs."""
@@ -118,6 +122,10 @@ def build_config(settings: ZenohSettings) -> zenoh.Config:
     conf.insert_json5("mode", json.dumps(settings.mode))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
     conf.insert_json5("transport/shared_memory/enabled", json.dumps(settings.shared_memory))
+    if settings.mode == "client":
+        # a client's default is one connection attempt, then zenoh.open fails: wait for the
+        # router instead (started later, or behind a lossy radio), retrying (issue 13)
+        conf.insert_json5("connect/timeout_ms", str(CLIENT_CONNECT_TIMEOUT_MS))
     if settings.connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
     if settings.listen:

@@ -142,3 +142,37 @@ def test_partition_stops_a_vehicles_traffic_until_the_link_returns(fleet, tmp_pa
     assert len(before) >= 4, got
     assert during == [], got
     assert len(after) >= 3, got  # traffic resumes once the link is back (no restart)
+
+
+def test_lossy_slow_links_drop_and_delay_every_frame(tmp_path: Path) -> None:
+    """The fault campaign's "30 % loss and 200 ms latency on all links": each frame is
+    dropped with p = 0.3 and delayed 200 ms per hop (kernel netem where present, else the
+    user-space link emulator). A TCP transfer between two hosts still completes (TCP
+    retransmits), its connect takes at least one 400 ms round trip, and the emulator's count
+    of dropped frames matches the loss."""
+    clean_stale()
+    with Fabric([("a", "10.213.6.1"), ("b", "10.213.6.2")], loss=0.3, delay_ms=200.0,
+                log_dir=tmp_path) as fab:
+        srv = subprocess.Popen([*fab.exec_prefix("b"), sys.executable, "-c", (
+            "import socket\n"
+            "s = socket.socket(); s.bind(('10.213.6.2', 9000)); s.listen(); s.settimeout(120)\n"
+            "c, _ = s.accept(); n = 0\n"
+            "while (d := c.recv(65536)):\n    n += len(d)\n"
+            "print(n)\n")], stdout=subprocess.PIPE, text=True)
+        cli = subprocess.run([*fab.exec_prefix("a"), sys.executable, "-c", (
+            "import socket, time\n"
+            "for _ in range(100):\n"
+            "    t = time.monotonic()\n"
+            "    try:\n"
+            "        s = socket.create_connection(('10.213.6.2', 9000), timeout=30); break\n"
+            "    except OSError:\n        time.sleep(0.2)\n"
+            "print(round(time.monotonic() - t, 3)); s.sendall(b'x' * 50_000); s.close()\n")],
+            capture_output=True, text=True, timeout=180)
+        got = srv.communicate(timeout=180)[0]
+        impairment = fab.impairment
+    assert int(got) == 50_000, (got, cli.stderr)
+    assert float(cli.stdout) >= 0.4, cli.stdout
+    if impairment == "userspace":
+        st = json.loads((tmp_path / "link_emulator.json").read_text())
+        offered = st["forwarded"] + st["dropped"] + st["errors"]
+        assert offered > 50 and 0.15 < st["dropped"] / offered < 0.45, st
