@@ -266,3 +266,27 @@ def test_stale_reports_do_not_count_towards_convergence() -> None:
     assert core.phase == MissionPhase.FORMATION and not core.converged
     core.step(7.2, ALL, views("formation", 0.01, 7.2, 1))  # fresh again
     assert core.converged and core.phase == MissionPhase.HOLD
+
+
+def test_lost_agent_back_within_the_rejoin_window_resumes_the_formation() -> None:
+    """A healed partition (issue 13): with ``rejoin_s`` the team holds while a vehicle is
+    lost and resumes the formation once it reports again; past the window it lands."""
+    core = MissionCore(3, GroundConfig(hold_after_converged_s=2.0, rejoin_s=10.0))
+    core.gains_ready(1, (0, 1, 2))
+    run_to(core, 0.0, "ready")
+    run_to(core, 5.0, "hover")
+    core.step(6.0, frozenset({0, 1}), views("formation", 0.3, 6.0))
+    assert core.phase == MissionPhase.HOLD
+    out = core.step(9.0, frozenset({0, 1}), views("hover", math.nan, 9.0))
+    assert "land" not in [c.name for c in out.commands]  # hold beyond hold_after_converged
+    out = core.step(11.0, ALL, views("hover", math.nan, 11.0))
+    assert core.phase == MissionPhase.FORMATION and core.lost == set()
+    assert "start" in [c.name for c in out.commands]
+    assert any("back" in e for e in out.events)
+    # lost again and never back: lands when the window ends
+    core.step(12.0, frozenset({0, 1}), views("formation", 0.3, 12.0))
+    assert core.phase == MissionPhase.HOLD
+    core.step(21.0, frozenset({0, 1}), views("hover", math.nan, 21.0))
+    assert core.phase == MissionPhase.HOLD
+    out = core.step(23.0, frozenset({0, 1}), views("hover", math.nan, 23.0))
+    assert "land" in [c.name for c in out.commands]
