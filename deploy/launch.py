@@ -376,7 +376,9 @@ class Launcher:
                     c.argv = self.hosts.prefix(c.name) + c.argv
                 self.say(f"netns: {len(self.hosts.host_map.hosts)} hosts "
                          f"({self.hosts.host_map.topology}), impairment "
-                         f"{self.hosts.fabric.impairment if self.hosts.fabric else 'none'}")
+                         f"{self.hosts.fabric.impairment if self.hosts.fabric else 'none'}"
+                         f"; the ground's dashboard is served inside namespace "
+                         f"{self.hosts.prefix('ground')[-1]}")
             self.hosts.write(self.out, [c.name for c in self.children])
             for c in self.children:
                 self.start(c)
