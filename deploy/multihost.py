@@ -100,6 +100,7 @@ class HostRun:
     events: list[dict[str, Any]] = field(default_factory=list)
     _cut_wall: float | None = None
     _restored: bool = False
+    _t0: float | None = None  # wall time the formation phase started (monotonic)
 
     def up(self, log_dir: Path) -> None:
         """Make the namespaces (``netns`` only)."""
@@ -147,7 +148,9 @@ class HostRun:
         """Apply the partition fault when due (called by the launcher's watch loop)."""
         if self.partition is None or self.fabric is None or self._restored:
             return
-        t0 = formation_started()
+        if self._t0 is None:
+            self._t0 = formation_started()
+        t0 = self._t0
         if t0 is None:
             return
         now = time.monotonic()
