@@ -15,6 +15,9 @@ from dataclasses import dataclass, field, replace
 
 import zenoh
 
+#: how long a client's ``zenoh.open`` keeps trying to reach its router (ms)
+CLIENT_CONNECT_TIMEOUT_MS = 60_000
+
 
 @dataclass(frozen=True)
 class ZenohSettings:
@@ -126,6 +129,10 @@ def build_config(settings: ZenohSettings) -> zenoh.Config:
         # the launcher dials every pair once; gossip would open a second session per pair
         # (a second TLS handshake and set of declarations on each vehicle link)
         conf.insert_json5("scouting/gossip/autoconnect", '{"router": [], "peer": []}')
+    if settings.mode == "client":
+        # a client's default is one connection attempt, then zenoh.open fails: wait for the
+        # router instead (started later, or behind a lossy radio), retrying (issue 13)
+        conf.insert_json5("connect/timeout_ms", str(CLIENT_CONNECT_TIMEOUT_MS))
     if settings.connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
     if settings.listen:
