@@ -76,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
             clock_us = None
             if args.camera == "sim":
                 camera = ZenohCamera(transport.session, keys, vehicle.id)
-                clock = SimClock(transport.session, keys)
+                clock = SimClock(transport.session, keys, vehicle.id)
                 clock_us = clock.now_us
             autopilot = MavsdkAutopilot(url, log=lambda s: shell.log(s))
             shell = AgentShell(mission, vehicle.id, transport, autopilot, camera, args.out,

@@ -12,7 +12,7 @@ import time
 
 import zenoh
 
-from protocol.camera import Frame, decode_clock, decode_frame
+from protocol.camera import Frame, decode_frame, decode_vehicle_clock
 from protocol.errors import DecodeError, RejectCounter
 from protocol.keys import FleetKeys
 
@@ -78,10 +78,14 @@ class ZenohCamera:
 
 
 class SimClock:
-    """The simulator's clock as last published (sim microseconds, achieved RTF)."""
+    """The simulator's clock as last published (sim microseconds, achieved RTF); with
+    ``vehicle_id``, that vehicle computer's own clock (sim time plus the clock error the
+    simulator gives it, ``sim.clock_offset_s``): what a real vehicle's clock would read."""
 
-    def __init__(self, session: zenoh.Session, keys: FleetKeys) -> None:
+    def __init__(self, session: zenoh.Session, keys: FleetKeys,
+                 vehicle_id: int | None = None) -> None:
         self.rejects = RejectCounter()
+        self.vehicle_id = vehicle_id
         self._lock = threading.Lock()
         self._t_us: int | None = None
         self._rtf = 0.0
@@ -91,7 +95,8 @@ class SimClock:
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         try:
-            t_us, rtf, speed = decode_clock(bytes(sample.payload.to_bytes()))
+            t_us, rtf, speed = decode_vehicle_clock(bytes(sample.payload.to_bytes()),
+                                                    self.vehicle_id or 0)
         except DecodeError as exc:
             self.rejects.add("sim_clock", exc.reason)
             return

@@ -15,6 +15,7 @@ Never pickled objects. :func:`decode_frame` validates everything and raises
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -142,15 +143,24 @@ def decode_frame(data: bytes) -> Frame:
                  sequence=seq)
 
 
-def encode_clock(t_us: int, rtf: float, speed: float) -> bytes:
-    """Sim clock message: ``{"v": 1, "t_us": sim time, "rtf": achieved, "speed": factor}``."""
-    return msgpack.packb({"v": VERSION, "t_us": int(t_us), "rtf": float(rtf),
-                          "speed": float(speed)})
+def encode_clock(t_us: int, rtf: float, speed: float,
+                 vehicle_clock_us: Sequence[int] = ()) -> bytes:
+    """Sim clock message: ``{"v": 1, "t_us": sim time, "rtf": achieved, "speed": factor}``,
+    plus ``"vc"``: each vehicle computer's clock minus sim time (µs, index = vehicle id)
+    when ``vehicle_clock_us`` is given (``sim.clock_offset_s``; an agent reads only its own)."""
+    d: dict[str, Any] = {"v": VERSION, "t_us": int(t_us), "rtf": float(rtf),
+                         "speed": float(speed)}
+    if len(vehicle_clock_us):
+        d["vc"] = [int(x) for x in vehicle_clock_us]
+    return msgpack.packb(d)
 
 
-@guarded
-def decode_clock(data: bytes) -> tuple[int, float, float]:
-    """``(t_us, rtf, speed)`` from a clock message; raises :class:`DecodeError` only."""
+#: most vehicles a clock message describes; largest clock error it carries (µs)
+MAX_CLOCK_VEHICLES = 1024
+MAX_CLOCK_ERROR_US = 10**12
+
+
+def _clock_fields(data: bytes) -> tuple[int, float, float, tuple[int, ...]]:
     try:
         d = msgpack.unpackb(data, raw=False)
     except Exception as exc:
@@ -162,4 +172,26 @@ def decode_clock(data: bytes) -> tuple[int, float, float]:
     if not (isinstance(rtf, float) and isinstance(speed, float)
             and math.isfinite(rtf) and math.isfinite(speed)):
         raise DecodeError("schema", "rtf and speed must be finite floats")
+    vc = d.get("vc", [])
+    if not isinstance(vc, list) or len(vc) > MAX_CLOCK_VEHICLES or not all(
+            type(x) is int and abs(x) <= MAX_CLOCK_ERROR_US for x in vc):
+        raise DecodeError("schema", f"vc must be a list of <= {MAX_CLOCK_VEHICLES} integers "
+                                    f"within +-{MAX_CLOCK_ERROR_US} us")
+    return t_us, rtf, speed, tuple(vc)
+
+
+@guarded
+def decode_clock(data: bytes) -> tuple[int, float, float]:
+    """``(t_us, rtf, speed)`` from a clock message; raises :class:`DecodeError` only."""
+    t_us, rtf, speed, _vc = _clock_fields(data)
     return t_us, rtf, speed
+
+
+@guarded
+def decode_vehicle_clock(data: bytes, vehicle_id: int) -> tuple[int, float, float]:
+    """``(t_us, rtf, speed)`` with ``t_us`` on vehicle ``vehicle_id``'s own clock (sim time
+    plus its clock error when the message carries one); raises :class:`DecodeError` only."""
+    t_us, rtf, speed, vc = _clock_fields(data)
+    if vc and not 0 <= vehicle_id < len(vc):
+        raise DecodeError("schema", f"no clock for vehicle {vehicle_id}")
+    return t_us + (vc[vehicle_id] if vc else 0), rtf, speed

@@ -325,6 +325,20 @@ def _spawn(value: Any) -> Any:
     return value
 
 
+def _random_or_numbers(value: Any) -> Any:
+    """``random``, one number, or a list of numbers (one per vehicle)."""
+    if isinstance(value, str) and value != "random":
+        raise _problem("must be random, a number or a list of numbers, got {got}",
+                       got=repr(value))
+    return value
+
+
+#: ``random`` | one value for every vehicle | one value per vehicle
+PerVehicle = Annotated[Literal["random"] | Annotated[float, Field(strict=True,
+                                                                  allow_inf_nan=False)]
+                       | Point, BeforeValidator(_random_or_numbers)]
+
+
 @dataclass(frozen=True, config=_STRICT)
 class SimConfig:
     """Simulator-only settings (ignored on hardware)."""
@@ -350,7 +364,18 @@ class SimConfig:
     attitude_noise_deg: float = num(0.2, 0, 30)
     """IMU roll/pitch/yaw noise (1 sigma)"""
     heading_bias_deg: float = num(2.0, 0, 180)
-    """per-vehicle constant IMU yaw error (1 sigma)"""
+    """per-vehicle constant heading error (1 sigma, deg): a small extra yaw of the vehicle's
+    local frame, applied like ``frame_yaw`` to everything it reports"""
+    frame_yaw: PerVehicle = 0.0
+    """yaw (deg) of each vehicle's local frame against true north (VIO without compass):
+    applied to everything its PX4 reports, undone on every setpoint; random: uniform"""
+    spawn_yaw: PerVehicle = 0.0
+    """true heading (deg, clockwise from north) each vehicle starts with; random: uniform"""
+    clock_offset_s: PerVehicle = 0.0
+    """offset (s) of each vehicle computer's clock from simulated time (camera stamps, the
+    agent's clock); random: uniform in +-0.3 s"""
+    clock_drift_ppm: PerVehicle = 0.0
+    """rate error of each vehicle's clock (parts per million); random: uniform in +-20"""
     velocity_noise_mps: float = num(0.02, 0, 10)
     range_noise_m: float = num(0.02, 0, 10)
     baro_noise_m: float = num(0.1, 0, 100)

@@ -43,9 +43,12 @@ HOME_LON_DEG = 8.545594
 HOME_AMSL_M = 488.0
 EARTH_R_M = 6378137.0
 
+#: SYS_STATUS sensors (present = enabled = healthy): as PX4 on visual-inertial odometry
+#: without magnetometer or GPS (MAVSDK then reads local position ok, global position not)
 SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
-           | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
-           | mavlink.MAV_SYS_STATUS_SENSOR_GPS | mavlink.MAV_SYS_STATUS_SENSOR_LASER_POSITION
+           | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+           | mavlink.MAV_SYS_STATUS_SENSOR_VISION_POSITION
+           | mavlink.MAV_SYS_STATUS_SENSOR_LASER_POSITION
            | mavlink.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
            | mavlink.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
            | mavlink.MAV_SYS_STATUS_SENSOR_YAW_POSITION

@@ -36,6 +36,7 @@ from protocol.keys import FleetKeys
 from protocol.mission import Mission
 from protocol.zenoh_config import ZenohSettings, open_session
 from sim_bridge import dynamics as dyn
+from sim_bridge.frames import VehicleFrames, resolve
 from sim_bridge.gcs import GcsLink
 from sim_bridge.px4 import HOME_AMSL_M, MavlinkEndpoint, Px4Vehicle, Reading, mode_name
 from sim_bridge.render import Renderer, camera_pose_from_vehicle, create_renderer
@@ -50,7 +51,7 @@ IMPACT_MPS = 1.0  # touching the ground faster than this is a collision
 RANGE_MAX_M = 100.0
 CLOCK_HZ = 10.0
 FAULT_KINDS = ("kill", "freeze_camera", "drop_camera", "cut_link", "restore_camera",
-               "restore_link")
+               "restore_link", "clock_step")
 
 
 @dataclass
@@ -160,11 +161,18 @@ def _check_faults(faults: Sequence[Mapping[str, Any]], n: int) -> list[dict[str,
         dur = f.get("duration_s")
         if dur is not None and (not isinstance(dur, (int, float)) or dur <= 0):
             raise ValueError(f"{where}.duration_s: must be > 0, got {dur!r}")
-        unknown = set(f) - {"kind", "at_s", "vehicle", "duration_s", "camera"}
+        step = f.get("step_s")
+        if (kind == "clock_step") != (step is not None) or step is not None and (
+                isinstance(step, bool) or not isinstance(step, (int, float))
+                or not math.isfinite(step) or abs(step) > 1e6):
+            raise ValueError(f"{where}.step_s: a clock_step needs step_s (s, finite), other "
+                             f"kinds none; got {step!r}")
+        unknown = set(f) - {"kind", "at_s", "vehicle", "duration_s", "camera", "step_s"}
         if unknown:
             raise ValueError(f"{where}.{sorted(unknown)[0]}: unknown field")
         out.append({"kind": kind, "at_s": float(at), "vehicle": v,
-                    "camera": int(f.get("camera", 0)), "duration_s": dur})
+                    "camera": int(f.get("camera", 0)), "duration_s": dur,
+                    **({"step_s": float(step)} if step is not None else {})})
     return sorted(out, key=lambda f: f["at_s"])
 
 
@@ -198,12 +206,13 @@ class Simulator:
         ground = np.asarray(self.world.ground_height(spawn[:, 0], spawn[:, 1]))
         p0 = np.column_stack([spawn[:, 1], spawn[:, 0], -ground])  # NED
         self.origin = p0.copy()
-        self.state = dyn.QuadState.at_rest(p0, np.zeros(n))
         self.alive = np.ones(n, bool)
 
         rng = np.random.default_rng(sim.world_seed * 7919 + 17 + self.opt.seed)
         self.rng = rng
-        self.heading_bias = np.radians(sim.heading_bias_deg) * rng.standard_normal(n)
+        #: per-vehicle local frame yaws (heading bias included), spawn headings, clocks
+        self.frames: VehicleFrames = resolve(sim, n, rng)
+        self.state = dyn.QuadState.at_rest(p0, self.frames.spawn_yaw)
         ang = rng.uniform(0, 2 * math.pi, n)
         self.drift_vel = sim.position_drift_mps * np.column_stack([np.cos(ang), np.sin(ang)])
         self.offset = np.array(sim.position_offset_m, float)
@@ -284,6 +293,7 @@ class Simulator:
                 "world_seed": sim.world_seed, "physics_hz": sim.physics_hz,
                 "speed_factor": self.speed, "spawn_enu": spawn_enu.round(4).tolist(),
                 "body_radius_m": self.body_radius, "frame": "ENU metres, att = FRD/NED rad",
+                "vehicle_frames": self.frames.record(),
             })
         backend = self.opt.render_backend or sim.render_backend
         if self.opt.out_dir is not None and backend != "off" and self.opt.render != "off":
@@ -382,14 +392,17 @@ class Simulator:
         n = self.n
         ground = np.asarray(self.world.ground_height(s.p[:, 1], s.p[:, 0]))
         agl = -s.p[:, 2] - ground
-        internal = s.p - self.origin + rng.normal(0, 0.02, (n, 3))  # PX4's own estimate
+        # PX4's own estimate: true NED from the origin (what the dynamics controls against),
+        # reported in the vehicle's local frame (turned by its frame yaw)
+        self.p_est = s.p - self.origin + rng.normal(0, 0.02, (n, 3))
+        fr = self.frames
+        internal = fr.to_local(self.p_est)
         rep = internal.copy()
         rep[:, :2] += self.offset + self.drift_vel * self.t  # the reported (faulty) one
-        self.p_est = internal
-        vel = s.v + rng.normal(0, sim.velocity_noise_mps, (n, 3))
+        vel = fr.to_local(s.v + rng.normal(0, sim.velocity_noise_mps, (n, 3)))
         att_noise = np.radians(sim.attitude_noise_deg) * rng.standard_normal((n, 3))
         att = s.att + att_noise
-        att[:, 2] = wrap_pi(att[:, 2] + self.heading_bias)
+        att[:, 2] = wrap_pi(att[:, 2] - fr.frame_yaw)
         dt_c = self.dt * self.ctrl_every
         rates = (s.att - self.prev_att) / dt_c
         rates[:, 2] = s.yaw_rate
@@ -437,9 +450,13 @@ class Simulator:
             sp.p[i] = p
             sp.v[i] = v
             sp.a[i] = a
-            sp.yaw[i] = yaw - self.heading_bias[i]  # estimate frame -> true heading
-            sp.yaw_rate[i] = yaw_rate
+            sp.yaw[i] = yaw
+            sp.yaw_rate[i] = yaw_rate  # about the vertical: the same in every frame
             sp.yaw_rate_mode[i] = rate_mode
+        # the vehicles' local frames -> true NED (positions relative to the origin)
+        fr = self.frames
+        sp.p, sp.v, sp.a = fr.to_true(sp.p), fr.to_true(sp.v), fr.to_true(sp.a)
+        sp.yaw = wrap_pi(sp.yaw + fr.frame_yaw)
         self._sp = sp
         c2 = time.thread_time()
         self._check_collisions()
@@ -630,6 +647,9 @@ class Simulator:
             self.endpoints[v].cut = True
         elif kind == "restore_link":
             self.endpoints[v].cut = False
+        elif kind == "clock_step":
+            self.frames.step_clock(v, self.t, fault["step_s"])
+            self._event("clock_step", vehicle=v, step_s=fault["step_s"])
         self._event("fault", fault=kind, vehicle=v, camera=fault["camera"])
         if fault.get("duration_s") and kind in ("freeze_camera", "drop_camera", "cut_link"):
             undo = "restore_link" if kind == "cut_link" else "restore_camera"
@@ -663,7 +683,8 @@ class Simulator:
             pos_enu = np.array([p_cam[1], p_cam[0], -p_cam[2]])
             c, R = camera_pose_from_vehicle(pos_enu, s.att[i, 0], s.att[i, 1], s.att[i, 2],
                                             cam.mount_pitch_deg)
-            meta = Frame(vehicle_id=i, camera_id=cam.index, stamp_us=int(round(self.t * 1e6)),
+            stamp_us = max(0, int(round(self.frames.vehicle_time_s(i, self.t) * 1e6)))
+            meta = Frame(vehicle_id=i, camera_id=cam.index, stamp_us=stamp_us,
                          image=np.zeros((0, 0), np.uint8), K=cam.K, roll_rad=r.roll,
                          pitch_rad=r.pitch, yaw_rad=r.yaw, mount_pitch_deg=cam.mount_pitch_deg,
                          sequence=cam.seq)
@@ -706,7 +727,10 @@ class Simulator:
 
     def _publish_clock(self, now: float) -> None:
         if self._clock_pub is not None:
-            self._clock_pub.put(encode_clock(int(self.t * 1e6), self.achieved_rtf, self.speed))
+            # each vehicle computer's clock error rides along (only its own agent reads it)
+            err_us = (self.frames.clock_error_s(self.t) * 1e6).round().astype(int).tolist()
+            self._clock_pub.put(encode_clock(int(self.t * 1e6), self.achieved_rtf, self.speed,
+                                             err_us))
 
     # ------------------------------------------------------------------ truth and events
 

@@ -128,11 +128,12 @@ def test_px4_identity_health_and_streams(rig) -> None:
     assert hb.get_srcSystem() == 1 and hb.get_srcComponent() == 1
     st = gcs.of("SYS_STATUS")[-1]
     need = (mav.MAV_SYS_STATUS_SENSOR_3D_GYRO | mav.MAV_SYS_STATUS_SENSOR_3D_ACCEL
-            | mav.MAV_SYS_STATUS_SENSOR_3D_MAG | mav.MAV_SYS_STATUS_SENSOR_GPS
-            | mav.MAV_SYS_STATUS_PREARM_CHECK)
+            | mav.MAV_SYS_STATUS_SENSOR_VISION_POSITION | mav.MAV_SYS_STATUS_PREARM_CHECK)
+    absent = mav.MAV_SYS_STATUS_SENSOR_3D_MAG | mav.MAV_SYS_STATUS_SENSOR_GPS  # VIO, no compass
     for field in ("onboard_control_sensors_present", "onboard_control_sensors_enabled",
                   "onboard_control_sensors_health"):
         assert getattr(st, field) & need == need
+        assert getattr(st, field) & absent == 0
     ds = gcs.of("DISTANCE_SENSOR")[-1]
     assert ds.orientation == mav.MAV_SENSOR_ROTATION_PITCH_270 and ds.current_distance < 20
     assert gcs.of("EXTENDED_SYS_STATE")[-1].landed_state == mav.MAV_LANDED_STATE_ON_GROUND

@@ -129,7 +129,9 @@ def test_mavsdk_examples_flow(running_sim) -> None:
     asyncio.run(asyncio.wait_for(flight(), 120))
 
     h = log["health"]
-    assert h.is_gyrometer_calibration_ok and h.is_global_position_ok
+    # PX4 on VIO without compass or GPS: local position ok, no global position, no mag
+    assert h.is_gyrometer_calibration_ok and h.is_local_position_ok
+    assert not h.is_global_position_ok and not h.is_magnetometer_calibration_ok
     assert log["takeoff_alt"] == pytest.approx(4.0)
     assert log["in_air"] is True
     assert log["distance_m"] == pytest.approx(4.0, abs=1.0)
