@@ -415,7 +415,8 @@ class AgentCore(Generic[G]):
         others = self._second_hop_positions(t, tuple(known))
         before = (ctrl.slot, ctrl.neighbours)
         forming = self.phase == AgentPhase.FORMATION and not self.failsafes
-        self._coord_out = list(ctrl.coordinate(t, inp.coord, known, others, forming))
+        self._coord_out = list(ctrl.coordinate(t + inp.team_clock_offset_s, inp.coord, known,
+                                               others, forming))
         after = (ctrl.slot, ctrl.neighbours)
         if after != before:
             events.append(f"slot swap: slot {before[0]} -> {after[0]}, neighbours "

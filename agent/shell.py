@@ -34,12 +34,14 @@ import math
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from agent.autopilot import Autopilot
 from agent.camera import Camera
+from agent.clock_sync import ClockSync
 from agent.command_gate import CommandGate, GateConfig
 from agent.controller import GainsController
 from agent.core import AgentCore, CoreConfig
@@ -110,6 +112,8 @@ class AgentShell:
         self._t0 = time.monotonic()
         self._clock_us = clock_us
         self.sim_time = clock_us is not None
+        #: neighbours' clock offsets and the team clock, from the status exchange
+        self.clock_sync = ClockSync(self.vid)
         shape = np.asarray(mission.formation.shape, float)
         self.core: AgentCore[GainsOffer] = AgentCore(
             self.vid, shape, CoreConfig(flight=mission.flight),
@@ -166,6 +170,11 @@ class AgentShell:
             if t is not None:
                 return t * 1e-6
         return time.monotonic() - self._t0
+
+    def _clock_at_us(self, monotonic_s: float) -> int:
+        """This agent's clock (µs) at an instant given on ``time.monotonic()``."""
+        speed = float(self.mission.sim.speed_factor or 1.0) if self.sim_time else 1.0
+        return int(self.now() * 1e6 - (time.monotonic() - monotonic_s) * speed * 1e6)
 
     def log(self, text: str) -> None:
         """Print one event line and record it."""
@@ -408,6 +417,9 @@ class AgentShell:
             if rep.sender != j:
                 self.rejects.add("status", "sender")
                 continue
+            if rep.clock is not None:
+                self.clock_sync.incoming(j, rep.sequence, rep.clock[0], rep.clock[2],
+                                         rep.clock[1], self._clock_at_us(items[-1].recv_time_s))
             # status published every 0.5 s: its velocity is on average ~0.25 s old
             self._nb_vel.append((j, rep.velocity_cmps[0] * 0.01, rep.velocity_cmps[1] * 0.01,
                                  now - 0.25))
@@ -438,6 +450,9 @@ class AgentShell:
             self.core.snapshot(), self._status_seq, int(time.time() * 1e6),
             tx_bps=self.link_counters.tx_bps(), rx_bps=self.link_counters.rx_bps(),
             rejects=self.rejects.total)
+        now_us = int(self.now() * 1e6)
+        rep = replace(rep, clock=(now_us, self.clock_sync.team_ms, self.clock_sync.outgoing(
+            self._status_seq, now_us, self._nb_status)))
         self.transport.publish(self.keys.status(self.vid), rep.encode())
 
     def _publish_acks(self, acks: tuple[Ack, ...]) -> None:
@@ -457,6 +472,7 @@ class AgentShell:
             sim_time=self.sim_time, altitude_m=lambda: self.autopilot.telemetry().altitude_m,
             neighbours_now=self.neighbours_now, estimates_link=self.estimates_link,
             on_fix=self._on_vision_fix, record=self.record,
+            to_own_clock_us=self.clock_sync.to_own_us,
             initial_neighbours=tuple(self.graph_neighbours),
             drop_features=float(self.drop_features), cpu=self.cpu, log=self.log)
 
@@ -576,7 +592,8 @@ class AgentShell:
                                   second_hop=self._second_hop_inputs(),
                                   close_calls=self._take_close_calls(),
                                   neighbour_velocities=self._take_neighbour_velocities(),
-                                  coord=self._coord_messages())
+                                  coord=self._coord_messages(),
+                                  team_clock_offset_s=self.clock_sync.team_offset_us * 1e-6)
                 with cpu.measure("core"):
                     out = self.core.step(inp)
                 for e in out.events:
@@ -599,6 +616,8 @@ class AgentShell:
                                 err=None if math.isnan(snap.local_error) else snap.local_error,
                                 alt=snap.altitude_m, vision=self.vision_stats,
                                 outliers=self.core.outliers_total, slot=snap.slot,
+                                clock_ms=self.clock_sync.snapshot(),
+                                team_ms=self.clock_sync.team_ms,
                                 rejects=self.rejects.snapshot(), cpu=self.cpu_table(),
                                 loop={"ticks": self.ticks, "late": self.ticks_late}, sp=[
                                     str(out.setpoint.mode), round(out.setpoint.forward_mps, 3),

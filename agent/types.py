@@ -185,6 +185,8 @@ class AgentInputs:
     neighbour_velocities: tuple[tuple[int, float, float, float], ...] = ()
     #: decoded gridlock-coordination messages (``protocol.coord``) received since last tick
     coord: tuple[CoordMessage, ...] = ()
+    #: team time minus ``t_s`` (s; ``agent.clock_sync``): gridlock rounds run on team time
+    team_clock_offset_s: float = 0.0
 
 
 @dataclass(frozen=True)

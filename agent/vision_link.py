@@ -31,7 +31,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Protocol
 
 import numpy as np
@@ -126,7 +126,8 @@ class VisionPort:
     ``on_fix``: where fixes go; ``initial_neighbours``: the feature streams subscribed at
     start; ``drop_features``: receive-side loss injected on them (fault injection);
     ``cpu``: where CPU seconds per stage go; ``log``: one event line for the host's log
-    (worker restarts; default: a record of kind "event").
+    (worker restarts; default: a record of kind "event"); ``to_own_clock_us(j, stamp)``:
+    a capture stamp on neighbour j's clock on this vehicle's (``agent.clock_sync``).
     """
 
     mission: Mission
@@ -148,6 +149,7 @@ class VisionPort:
     drop_features: float = 0.0
     cpu: StageCpu = field(default_factory=StageCpu)
     log: Callable[[str], None] | None = None
+    to_own_clock_us: Callable[[int, int], int] = lambda _j, stamp: stamp
 
 
 
@@ -456,6 +458,8 @@ class VisionLink:
         if fr is not None and fr.sender != j:
             self.port.rejects.add("features", "sender")
             return None
+        if fr is not None:  # its capture stamp on our clock: pairing compares the two
+            fr = replace(fr, stamp_us=max(0, self.port.to_own_clock_us(j, fr.stamp_us)))
         return fr
 
     def _collect(self, wait_s: float) -> bool:

@@ -39,7 +39,14 @@ import msgpack
 import numpy as np
 
 from protocol import coord
-from protocol.camera import Frame, decode_clock, decode_frame, encode_clock, encode_frame
+from protocol.camera import (
+    Frame,
+    decode_clock,
+    decode_frame,
+    decode_vehicle_clock,
+    encode_clock,
+    encode_frame,
+)
 from protocol.coord import SlotClaim, SwapBid, SwapPropose
 from protocol.errors import DecodeError
 from protocol.feature_frame import FeatureFrame
@@ -132,7 +139,9 @@ def message_seeds() -> dict[str, list[bytes]]:
                     Command(GROUND_SENDER, 10, 789, "land").encode()],
         "Ack": [Ack(1, 4, 124, 3, True, "").encode(), Ack(2, 5, 9, 7, False, "busy").encode()],
         "AgentReport": [agent_report().encode(),
-                        agent_report(local_error=math.nan, neighbours=()).encode()],
+                        agent_report(local_error=math.nan, neighbours=()).encode(),
+                        agent_report(clock=(987_654_321, -120, ((0, 65535, 4321),
+                                                                (1, 7, 0)))).encode()],
         "GroundStatus": [GroundStatus(epoch=1_700_000_000, sequence=9, stamp_us=5_000_000,
                                       phase=MissionPhase.FORMATION.value, gains_version=2,
                                       active=(0, 1, 2)).encode()],
@@ -225,6 +234,18 @@ def check_clock(value: tuple[int, float, float], _data: bytes) -> None:
         raise AssertionError("clock: round trip differs")
 
 
+def _vehicle_clock_1(data: bytes) -> tuple[int, float, float]:
+    """Vehicle 1's clock from a clock message (the fuzz target's one-argument form)."""
+    return decode_vehicle_clock(data, 1)
+
+
+def check_vehicle_clock(value: tuple[int, float, float], data: bytes) -> None:
+    """An accepted vehicle clock is sim time plus vehicle 1's clock error."""
+    t_us, rtf, speed = decode_clock(data)
+    if value[1:] != (rtf, speed) or abs(value[0] - t_us) > 10**12:
+        raise AssertionError("vehicle clock: inconsistent with the sim clock")
+
+
 def check_gains(design: GainDesign, _data: bytes) -> None:
     """An accepted gains file is finite, shaped as declared, and round-trips exactly."""
     n, d = design.shape.shape
@@ -299,6 +320,9 @@ def targets() -> list[FuzzTarget]:
     out.append(FuzzTarget("camera.decode_clock", decode_clock,
                           [encode_clock(123_456_789, 0.98, 1.0), encode_clock(0, 1.0, 0.5)],
                           check_clock))
+    out.append(FuzzTarget("camera.decode_vehicle_clock", _vehicle_clock_1,
+                          [encode_clock(123_456_789, 0.98, 1.0, [250_000, -300_000]),
+                           encode_clock(5, 1.0, 0.5, [0, 1, 2, 3])], check_vehicle_clock))
     out.append(FuzzTarget("gains_file.loads_gains", loads_gains, [gains_text()], check_gains,
                           GainsFileError))
     return out

@@ -64,10 +64,11 @@ def pack_message(type_code: int, fields: list[Any]) -> bytes:
 
 
 def unpack_envelope(data: Any, type_code: int, n_fields: int,
-                    max_bytes: int = MAX_MESSAGE_BYTES) -> list[Any]:
+                    max_bytes: int = MAX_MESSAGE_BYTES, optional: int = 0) -> list[Any]:
     """Check size, msgpack well-formedness, type code, version and field count.
 
-    Returns the ``n_fields`` fields after the ``[type_code, version]`` header.
+    Returns the fields after the ``[type_code, version]`` header: ``n_fields`` of them, or
+    up to ``optional`` more (trailing fields added later; a decoder reads what came).
     Raises :class:`DecodeError` (reasons: ``type``, ``oversized``, ``msgpack``,
     ``schema``, ``version``, ``wrong_type``).
     """
@@ -94,8 +95,9 @@ def unpack_envelope(data: Any, type_code: int, n_fields: int,
         raise DecodeError("version", f"wire version {version}, this build reads {WIRE_VERSION}")
     if code != type_code:
         raise DecodeError("wrong_type", f"type code {code}, expected {type_code}")
-    if len(obj) != 2 + n_fields:
-        raise DecodeError("schema", f"{len(obj) - 2} fields, expected {n_fields}")
+    if not 2 + n_fields <= len(obj) <= 2 + n_fields + optional:
+        raise DecodeError("schema", f"{len(obj) - 2} fields, expected {n_fields}"
+                          + (f" to {n_fields + optional}" if optional else ""))
     return obj[2:]
 
 

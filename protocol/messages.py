@@ -167,7 +167,10 @@ class AgentReport:
     the sender sends/receives on the inter-agent streams; ``rejects``: its decoder reject
     count; ``local_error``: the formation error of its neighbourhood
     (``protocol.formation``), NaN when unknown (sent as -1); ``slot``: the formation slot
-    it flies (-1: none).
+    it flies (-1: none). ``clock`` (optional, ``agent.clock_sync``): ``(send_us, team_ms,
+    echoes)`` with the send time on the sender's own clock (µs), its team-clock correction
+    (ms) and per neighbour heard from ``(id, its status sequence & 0xFFFF, hold time in
+    0.1 ms)``.
     """
 
     TYPE: ClassVar[int] = MessageType.AGENT_REPORT
@@ -191,9 +194,13 @@ class AgentReport:
     rejects: int = 0
     velocity_cmps: tuple[int, int] = (0, 0)
     slot: int = -1
+    clock: tuple[int, int, tuple[tuple[int, int, int], ...]] | None = None
 
     def encode(self) -> bytes:
         err = self.local_error if math.isfinite(self.local_error) else -1.0
+        clock = [] if self.clock is None else [[
+            int(self.clock[0]), int(self.clock[1]),
+            [[int(j), int(s), int(h)] for j, s, h in self.clock[2]][:64]]]
         return pack_message(self.TYPE, [
             int(self.sender), int(self.sequence), int(self.stamp_us), self.phase,
             list(self.failsafes)[:16], float(self.altitude_m), int(self.gains_version),
@@ -201,13 +208,13 @@ class AgentReport:
             str(self.gridlock)[:32], float(self.speed_mps),
             [list(n) for n in self.neighbours][:64], float(self.tx_bps), float(self.rx_bps),
             int(self.rejects), [int(self.velocity_cmps[0]), int(self.velocity_cmps[1])],
-            int(self.slot)])
+            int(self.slot), *clock])
 
     @classmethod
     @guarded
     def decode(cls, data: Any) -> AgentReport:
         """Strict decode; raises :class:`protocol.errors.DecodeError` only."""
-        f = unpack_envelope(data, cls.TYPE, cls.N_FIELDS, max_bytes=4096)
+        f = unpack_envelope(data, cls.TYPE, cls.N_FIELDS, max_bytes=4096, optional=1)
         if type(f[4]) is not list or len(f[4]) > 16:
             raise DecodeError("schema", "failsafes must be a list of <= 16 names")
         if type(f[12]) is not list or len(f[12]) > 64:
@@ -246,7 +253,23 @@ class AgentReport:
             rejects=check_int(f[15], "rejects", 0, 2**53),
             velocity_cmps=vel,
             slot=check_int(f[17], "slot", -1, U16_MAX),
+            clock=_decode_clock_field(f[18]) if len(f) > cls.N_FIELDS else None,
         )
+
+
+def _decode_clock_field(c: Any) -> tuple[int, int, tuple[tuple[int, int, int], ...]]:
+    """The ``clock`` field of an :class:`AgentReport` (strict)."""
+    if type(c) is not list or len(c) != 3 or type(c[2]) is not list or len(c[2]) > 64:
+        raise DecodeError("schema", "clock must be [send_us, team_ms, [<= 64 echoes]]")
+    echoes = []
+    for e in c[2]:
+        if type(e) is not list or len(e) != 3:
+            raise DecodeError("schema", "clock echo must be [id, seq16, hold]")
+        echoes.append((check_int(e[0], "echo id", 0, U16_MAX),
+                       check_int(e[1], "echo seq16", 0, U16_MAX),
+                       check_int(e[2], "echo hold", 0, U16_MAX)))
+    return (check_int(c[0], "clock send_us", -I64_MAX, I64_MAX),
+            check_int(c[1], "team_ms", -10**9, 10**9), tuple(echoes))
 
     def to_record(self) -> dict[str, object]:
         """Plain dict for the ground's run record."""

@@ -24,6 +24,7 @@ def test_every_network_and_simulator_decoder_is_a_target() -> None:
     assert set(TARGETS) == {
         "messages.decode", "FeatureFrame", "Command", "Ack", "AgentReport", "GroundStatus",
         "GainsReply", "coord", "camera.decode_frame", "camera.decode_clock",
+        "camera.decode_vehicle_clock",
         "gains_file.loads_gains"}
     for t in TARGETS.values():  # every seed is valid, so mutations start from real payloads
         for seed in t.seeds:
