@@ -22,6 +22,11 @@ Scenarios:
 - ``triangle3_kill`` (and ``grid9_kill`` with ``--only``): kill -9 one agent mid-formation;
   the others must stay
   collision-free and hold (default) or re-form.
+- ``triangle3_arb`` / ``grid9_arb`` (with ``--only``; issue 19): ``--arbitrary-frames``:
+  every vehicle with its own local frame yaw, spawn heading and clock (+-0.3 s, drift),
+  drawn from the run's seed; ``--seeds N`` runs each scenario with seeds 1..N (the figures
+  must match the runs without, within noise, and the clock offsets be estimated within
+  10 ms: ``clock_sync``).
 ``--quick`` runs ``triangle3`` only.
 """
 
@@ -54,9 +59,13 @@ SCENARIOS: dict[str, dict] = {
     "grid9_pitch30": {"mission": "grid9_pitch30", "speed": 0.25},
     # 25 UAVs, 5x5 grid (deploy/missions/grid25.yaml); 50 processes on two cores
     "grid25": {"mission": "grid25", "speed": 0.1},
+    # issue 19: arbitrary local frames, spawn headings and unsynchronised clocks
+    "triangle3_arb": {"mission": "triangle3", "arbitrary_frames": True},
+    "grid9_arb": {"mission": "grid9", "arbitrary_frames": True, "speed": 0.5},
 }
 #: run only when named with --only (long)
-ONLY_NAMED = ("grid9_kill", "grid9_drop20", "grid9_swap", "grid9_pitch30", "grid25")
+ONLY_NAMED = ("grid9_kill", "grid9_drop20", "grid9_swap", "grid9_pitch30", "grid25",
+              "triangle3_arb", "grid9_arb")
 
 TARGETS = {
     "triangle3": {"convergence_time_s": 60.0, "final_formation_error": 0.05,
@@ -83,6 +92,9 @@ def check(name: str, rep: dict, speed: float = 1.0) -> dict[str, bool | None]:
     if name.endswith("_kill"):
         out["others_safe"] = rep.get("collisions") == 0
         return out
+    cs = rep.get("clock_sync") or {}
+    if cs.get("error_max_ms") is not None:  # issue 19: neighbour clock offsets within 10 ms
+        out["clock_offsets_10ms"] = bool(cs["error_max_ms"] <= 10.0)
     out["converged"] = bool(rep.get("converged"))
     # the ground's own verdict (agents' figures, no truth): what the exit code follows
     out["ground_converged"] = bool(rep.get("ground_success"))
@@ -111,6 +123,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--speed", type=float, default=None,
                     help="simulation speed factor for every scenario (default: 1, grid9 0.25: "
                          "nine vision pipelines do not fit two cores in real time)")
+    ap.add_argument("--seeds", type=int, default=None, metavar="N",
+                    help="run every scenario once per seed 1..N (results NAME@SEED)")
     ap.add_argument("--runs", type=Path, default=ROOT / "runs" / "bench")
     ap.add_argument("--port-offset", type=int, default=2000,
                     help="shift Zenoh/MAVLink ports (keeps clear of a swarm on the defaults)")
@@ -119,9 +133,14 @@ def main(argv: list[str] | None = None) -> int:
                           [k for k in SCENARIOS if k not in ONLY_NAMED])
     stamp = time.strftime("%Y%m%d-%H%M%S")
     results: dict[str, dict] = {}
-    for name in names:
+    runs = [(n, None) for n in names] if args.seeds is None else \
+        [(n, s) for n in names for s in range(1, args.seeds + 1)]
+    for name, seed in runs:
         spec = dict(SCENARIOS[name])
-        out = args.runs / f"{stamp}-{name}"
+        if seed is not None:
+            spec["seed"] = seed
+        out = args.runs / f"{stamp}-{name}" if seed is None else \
+            args.runs / f"{stamp}-{name}-s{seed}"
         speed = args.speed if args.speed is not None else spec.pop("speed", None)
         spec.pop("speed", None)
         opts = LaunchOptions(mission=spec.pop("mission"), out=out, speed=speed,
@@ -136,13 +155,15 @@ def main(argv: list[str] | None = None) -> int:
         if rep.get("cpu_total_s") is not None and dur:
             # the whole run's CPU (every process the launcher started) per simulated second
             rep["cpu_per_sim_s"] = round(float(rep["cpu_total_s"]) / float(dur), 3)
-        results[name] = {"exit_code": rc, "wall_s": round(wall, 1), "run": str(out),
-                         "load_avg_1min_start": load0,
-                         "targets": check(name, rep, speed or 1.0), **rep}
+        key = name if seed is None else f"{name}@{seed}"
+        results[key] = {"exit_code": rc, "wall_s": round(wall, 1), "run": str(out),
+                        "load_avg_1min_start": load0,
+                        "targets": check(name, rep, speed or 1.0), **rep}
         keys = ("converged", "convergence_time_s", "final_formation_error", "min_separation_m",
                 "collisions", "max_link_wire_kbps", "real_time_factor", "estimate_error_med",
-                "fused_error_med", "ground_result", "cpu_per_sim_s")
-        print(f"{name}: exit {rc}, {wall:.0f} s wall; "
+                "fused_error_med", "ground_result", "cpu_per_sim_s", "clock_sync_max_ms")
+        rep["clock_sync_max_ms"] = (rep.get("clock_sync") or {}).get("error_max_ms")
+        print(f"{name}{'' if seed is None else f'@{seed}'}: exit {rc}, {wall:.0f} s wall; "
               + ", ".join(f"{k}={rep.get(k)}" for k in keys), flush=True)
     doc = {"scenarios": results, "speed_factor": args.speed}
     text = json.dumps(doc, indent=2)

@@ -41,6 +41,7 @@ from deploy.recording import DEFAULT_DASHBOARD_PORT, record_run
 from deploy.report import write_report
 from protocol.mission import EXIT_BAD_MISSION, Mission, MissionError, load_mission, parse_mission
 from protocol.security import SecurityError
+from sim_bridge.frames import arbitrary_settings, parse_clock_step
 
 
 @dataclass
@@ -81,6 +82,10 @@ class LaunchOptions:
     dashboard_port: int | None = None  # ... on this port (None: 8600 + port_offset)
     foxglove_port: int | None = None  # the ground serves live Foxglove channels (None: off)
     record: bool = True  # write DIR/run.mcap at the end (deploy.recording)
+    # issue 19: arbitrary local frames, spawn headings and vehicle clocks drawn from seed
+    arbitrary_frames: bool = False
+    seed: int | None = None  # the run's seed (None: drawn at launch, recorded)
+    clock_steps: tuple[str, ...] = ()  # fault: "ID:AT_S:STEP_S" vehicle clock steps
 
     def dashboard_url(self) -> str | None:
         """The dashboard's URL (None when it is off)."""
@@ -109,6 +114,14 @@ def effective_mission(opts: LaunchOptions) -> Mission:
     if opts.drift:
         d["sim"]["position_drift_mps"] = 0.5
         d["sim"]["position_offset_m"] = [250.0, -130.0]
+    if opts.arbitrary_frames:
+        d["sim"].update(arbitrary_settings(len(d["vehicles"]), opts.seed or 0))
+    if opts.clock_steps:
+        try:
+            steps = [parse_clock_step(s) for s in opts.clock_steps]
+        except ValueError as exc:
+            raise MissionError(str(exc)) from None
+        d["sim"]["faults"] = [*d["sim"]["faults"], *steps]
     if opts.port_offset:
         off = int(opts.port_offset)
         host, port = d["network"]["listen_base"].rsplit(":", 1)
@@ -303,6 +316,8 @@ class Launcher:
             "mission": m.name, "speed_factor": speed, "timeout_s": timeout,
             "kill_agent": opts.kill_agent, "kill_at_s": opts.kill_at_s,
             "drop_features": opts.drop_features, "drift": opts.drift,
+            "arbitrary_frames": opts.arbitrary_frames, "seed": opts.seed,
+            "clock_steps": list(opts.clock_steps),
             "children": {c.name: c.argv for c in self.children}}, indent=2))
         self.say(f"mission {m.name}: {m.n} vehicles, speed factor {speed:g}, run folder "
                  f"{self.out}")
@@ -504,6 +519,13 @@ def _parser(prog: str) -> argparse.ArgumentParser:
                          "security.keys, else a fresh set in the run folder)")
     ap.add_argument("--insecure", action="store_true",
                     help="plain TCP without certificates or access control (not secure)")
+    ap.add_argument("--arbitrary-frames", action="store_true",
+                    help="every vehicle with its own local frame yaw, spawn heading and clock "
+                         "(offset, drift), drawn from --seed (issue 19)")
+    ap.add_argument("--seed", type=int, default=None, metavar="N",
+                    help="the run's seed for --arbitrary-frames (default: a fresh one)")
+    ap.add_argument("--clock-step", action="append", default=[], metavar="ID:AT_S:STEP_S",
+                    help="fault: vehicle ID's clock jumps by STEP_S s at sim time AT_S")
     ap.add_argument("--quiet", action="store_true")
     return ap
 
@@ -515,7 +537,9 @@ def _options(args: argparse.Namespace, mission: str) -> LaunchOptions:
                          drift=args.drift, profiler=not args.no_profiler, quiet=args.quiet,
                          port_offset=args.port_offset, dashboard=not args.no_dashboard,
                          dashboard_port=args.dashboard_port, foxglove_port=args.foxglove,
-                         record=not args.no_record, keys=args.keys, insecure=args.insecure)
+                         record=not args.no_record, keys=args.keys, insecure=args.insecure,
+                         arbitrary_frames=args.arbitrary_frames, seed=args.seed,
+                         clock_steps=tuple(args.clock_step))
     if args.out is not None:
         opts = replace(opts, out=args.out)
     return opts
@@ -523,6 +547,8 @@ def _options(args: argparse.Namespace, mission: str) -> LaunchOptions:
 
 def launch(opts: LaunchOptions) -> int:
     """Run one mission; returns the exit code (0 = mission succeeded)."""
+    if opts.seed is None:
+        opts = replace(opts, seed=int.from_bytes(os.urandom(3), "little"))
     try:
         effective_mission(opts)
     except MissionError as exc:

@@ -38,6 +38,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from deploy.frames_report import clock_fields, load_frames, to_sim_time
 from protocol.formation import formation_error
 from protocol.geometry import wrap_pi
 from protocol.mission import Mission
@@ -550,6 +551,7 @@ def write_report(out_dir: Path, mission: Mission) -> dict[str, Any]:
              for v in mission.vehicles}
     bw_path = out_dir / "bandwidth.json"
     bandwidth = json.loads(bw_path.read_text()) if bw_path.exists() else None
+    frames = load_frames(out_dir)
     killed = kill_t = None
     fpath = out_dir / "fault.json"
     if fpath.exists():
@@ -557,8 +559,11 @@ def write_report(out_dir: Path, mission: Mission) -> dict[str, Any]:
         # the victim's last record is the kill time (agents log simulated seconds)
         last = _jsonl(out_dir / f"agent{killed}.jsonl")
         kill_t = float(last[-1]["t"]) if last else None
+        kill_t = kill_t if frames is None or kill_t is None else frames.sim_time_s(killed, kill_t)
     status = {v.id: [r for r in _jsonl(out_dir / f"agent{v.id}.jsonl")
                      if r.get("kind") == "status"] for v in mission.vehicles}
+    # the agents stamp their records on their own clocks (sim.clock_offset_s): to sim time
+    fixes, fused, status = (to_sim_time(frames, x) for x in (fixes, fused, status))
     slots = slot_series(truth.t_s, status, mission.n) if killed is None else None
     report, series = compute_report(mission, truth, ground, fixes, bandwidth, killed, kill_t,
                                     fused=fused, slots=slots)
@@ -578,6 +583,10 @@ def write_report(out_dir: Path, mission: Mission) -> dict[str, Any]:
     launch = out_dir / "launch.json"
     if launch.exists():
         report["feature_drop"] = json.loads(launch.read_text()).get("drop_features")
+        lj = json.loads(launch.read_text())
+        report["arbitrary_frames"] = bool(lj.get("arbitrary_frames", False))
+        report["seed"] = lj.get("seed")
+    report.update(clock_fields(frames, status, report.get("altitude_reached_s")))
     report.update(_security_fields(out_dir, mission, bandwidth))
     try:
         report["plots"] = plot(out_dir, mission, truth, series)

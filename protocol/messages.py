@@ -256,6 +256,18 @@ class AgentReport:
             clock=_decode_clock_field(f[18]) if len(f) > cls.N_FIELDS else None,
         )
 
+    def to_record(self) -> dict[str, object]:
+        """Plain dict for the ground's run record."""
+        return {"id": self.sender, "seq": self.sequence, "stamp_us": self.stamp_us,
+                "phase": self.phase, "failsafes": list(self.failsafes),
+                "alt": round(self.altitude_m, 2), "gains": self.gains_version,
+                "err": None if not math.isfinite(self.local_error) else round(self.local_error, 4),
+                "avoid": round(self.avoidance_rad, 3), "stopped": self.stopped,
+                "gridlock": self.gridlock, "speed": round(self.speed_mps, 3),
+                "nb": [list(n) for n in self.neighbours], "tx_bps": round(self.tx_bps, 1),
+                "rx_bps": round(self.rx_bps, 1), "rejects": self.rejects,
+                "vel": list(self.velocity_cmps), "slot": self.slot}
+
 
 def _decode_clock_field(c: Any) -> tuple[int, int, tuple[tuple[int, int, int], ...]]:
     """The ``clock`` field of an :class:`AgentReport` (strict)."""
@@ -270,18 +282,6 @@ def _decode_clock_field(c: Any) -> tuple[int, int, tuple[tuple[int, int, int], .
                        check_int(e[2], "echo hold", 0, U16_MAX)))
     return (check_int(c[0], "clock send_us", -I64_MAX, I64_MAX),
             check_int(c[1], "team_ms", -10**9, 10**9), tuple(echoes))
-
-    def to_record(self) -> dict[str, object]:
-        """Plain dict for the ground's run record."""
-        return {"id": self.sender, "seq": self.sequence, "stamp_us": self.stamp_us,
-                "phase": self.phase, "failsafes": list(self.failsafes),
-                "alt": round(self.altitude_m, 2), "gains": self.gains_version,
-                "err": None if not math.isfinite(self.local_error) else round(self.local_error, 4),
-                "avoid": round(self.avoidance_rad, 3), "stopped": self.stopped,
-                "gridlock": self.gridlock, "speed": round(self.speed_mps, 3),
-                "nb": [list(n) for n in self.neighbours], "tx_bps": round(self.tx_bps, 1),
-                "rx_bps": round(self.rx_bps, 1), "rejects": self.rejects,
-                "vel": list(self.velocity_cmps), "slot": self.slot}
 
 
 # ------------------------------------------------------------------ ground status, gains

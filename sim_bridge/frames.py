@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -139,3 +140,54 @@ def resolve(sim: object, n: int, rng: np.random.Generator) -> VehicleFrames:
                         RANDOM_CLOCK_DRIFT_PPM, "clock_drift_ppm") * 1e-6
     return VehicleFrames(frame_yaw=wrap_pi(frame + bias), spawn_yaw=wrap_pi(spawn),
                          clock_offset_s=off, clock_drift=drift)
+
+
+def from_record(meta: dict[str, Any], events: Sequence[dict[str, Any]] = ()
+                ) -> VehicleFrames | None:
+    """The frames and clocks a truth record's header (``vehicle_frames``, from
+    :meth:`VehicleFrames.record`) and its ``clock_step`` events describe; None for a
+    record without them (older runs: every frame north-aligned, clocks exact)."""
+    rec = meta.get("vehicle_frames")
+    if not isinstance(rec, dict):
+        return None
+    try:
+        fr = VehicleFrames(frame_yaw=np.radians(np.asarray(rec["frame_yaw_deg"], float)),
+                           spawn_yaw=np.radians(np.asarray(rec["spawn_yaw_deg"], float)),
+                           clock_offset_s=np.asarray(rec["clock_offset_s"], float),
+                           clock_drift=np.asarray(rec["clock_drift_ppm"], float) * 1e-6)
+        for e in events:
+            if e.get("event") == "clock_step":
+                fr.step_clock(int(e["vehicle"]), float(e["t"]), float(e["step_s"]))
+    except (KeyError, TypeError, ValueError):
+        return None
+    return fr
+
+
+def arbitrary_settings(n: int, seed: int) -> dict[str, list[float]]:
+    """``sim`` settings for ``n`` vehicles with arbitrary frames, spawn headings and clocks
+    drawn from ``seed`` (``swarmsight launch --arbitrary-frames``): frame yaws and spawn
+    headings uniform over the circle (deg), clock offsets uniform in
+    +-:data:`RANDOM_CLOCK_OFFSET_S`, drifts in +-:data:`RANDOM_CLOCK_DRIFT_PPM`."""
+    rng = np.random.default_rng([19, int(seed)])
+    return {"frame_yaw": rng.uniform(-180, 180, n).round(3).tolist(),
+            "spawn_yaw": rng.uniform(-180, 180, n).round(3).tolist(),
+            "clock_offset_s": rng.uniform(-RANDOM_CLOCK_OFFSET_S, RANDOM_CLOCK_OFFSET_S,
+                                          n).round(6).tolist(),
+            "clock_drift_ppm": rng.uniform(-RANDOM_CLOCK_DRIFT_PPM, RANDOM_CLOCK_DRIFT_PPM,
+                                           n).round(3).tolist()}
+
+
+def parse_clock_step(text: str) -> dict[str, object]:
+    """``ID:AT_S:STEP_S`` (``swarmsight launch --clock-step``) -> a ``clock_step`` fault
+    for ``sim.faults`` (ValueError with the expected form)."""
+    parts = text.split(":")
+    try:
+        if len(parts) != 3:
+            raise ValueError
+        vid, at, step = int(parts[0]), float(parts[1]), float(parts[2])
+        if vid < 0 or not (math.isfinite(at) and at >= 0 and math.isfinite(step)):
+            raise ValueError
+    except ValueError:
+        raise ValueError(f"--clock-step wants ID:AT_S:STEP_S (vehicle id, sim seconds >= 0, "
+                         f"step seconds), got {text!r}") from None
+    return {"kind": "clock_step", "at_s": at, "vehicle": vid, "step_s": step}
