@@ -382,6 +382,10 @@ def test_local_ned_position_setpoints_are_read_in_the_reported_frame(rig) -> Non
         send()
         _step(sim, gcs, 0.05)
     moved = sim.truth_positions_enu()[0] - start
-    assert moved[1] == pytest.approx(6.0, abs=0.3)  # north = ENU y
-    assert abs(moved[0]) < 0.3
+    # in the vehicle's local frame (turned by its heading error, sim.frames): 6 m along x
+    psi = sim.frames.frame_yaw[0]
+    x = moved[1] * math.cos(psi) + moved[0] * math.sin(psi)  # ENU -> local north
+    y = -moved[1] * math.sin(psi) + moved[0] * math.cos(psi)
+    assert x == pytest.approx(6.0, abs=0.3)
+    assert abs(y) < 0.3
     assert moved[2] == pytest.approx(5.0, abs=0.3)
