@@ -21,7 +21,7 @@ import socket
 import threading
 import time
 from collections import Counter, defaultdict
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -36,6 +36,7 @@ from protocol.keys import FleetKeys
 from protocol.mission import Mission
 from protocol.zenoh_config import ZenohSettings, open_session
 from sim_bridge import dynamics as dyn
+from sim_bridge.faults import check_faults
 from sim_bridge.frames import VehicleFrames, resolve
 from sim_bridge.gcs import GcsLink
 from sim_bridge.px4 import HOME_AMSL_M, MavlinkEndpoint, Px4Vehicle, Reading, mode_name
@@ -50,8 +51,6 @@ CAMERA_ABOVE_FEET_M = 0.25  # the state is the landing-gear point; cameras sit a
 IMPACT_MPS = 1.0  # touching the ground faster than this is a collision
 RANGE_MAX_M = 100.0
 CLOCK_HZ = 10.0
-FAULT_KINDS = ("kill", "freeze_camera", "drop_camera", "cut_link", "restore_camera",
-               "restore_link", "clock_step")
 
 
 @dataclass
@@ -142,40 +141,6 @@ def _parse_url(url: str, i: int, port_base: int | None) -> tuple[tuple[str, int]
     raise ValueError(f"vehicle {i}: the simulator serves udpin/udpout URLs, got {url!r}")
 
 
-def _check_faults(faults: Sequence[Mapping[str, Any]], n: int) -> list[dict[str, Any]]:
-    """Validated fault dicts ``{kind, at_s, vehicle, camera, duration_s}`` sorted by time
-    (ValueError naming the bad ``sim.faults[k]`` field)."""
-    out = []
-    for k, f in enumerate(faults):
-        where = f"sim.faults[{k}]"
-        kind = f.get("kind")
-        if kind not in FAULT_KINDS:
-            raise ValueError(f"{where}.kind: must be one of {', '.join(FAULT_KINDS)}, "
-                             f"got {kind!r}")
-        at = f.get("at_s")
-        if isinstance(at, bool) or not isinstance(at, (int, float)) or not at >= 0:
-            raise ValueError(f"{where}.at_s: must be a time >= 0 s, got {at!r}")
-        v = f.get("vehicle")
-        if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v < n:
-            raise ValueError(f"{where}.vehicle: must be an id in 0..{n - 1}, got {v!r}")
-        dur = f.get("duration_s")
-        if dur is not None and (not isinstance(dur, (int, float)) or dur <= 0):
-            raise ValueError(f"{where}.duration_s: must be > 0, got {dur!r}")
-        step = f.get("step_s")
-        if (kind == "clock_step") != (step is not None) or step is not None and (
-                isinstance(step, bool) or not isinstance(step, (int, float))
-                or not math.isfinite(step) or abs(step) > 1e6):
-            raise ValueError(f"{where}.step_s: a clock_step needs step_s (s, finite), other "
-                             f"kinds none; got {step!r}")
-        unknown = set(f) - {"kind", "at_s", "vehicle", "duration_s", "camera", "step_s"}
-        if unknown:
-            raise ValueError(f"{where}.{sorted(unknown)[0]}: unknown field")
-        out.append({"kind": kind, "at_s": float(at), "vehicle": v,
-                    "camera": int(f.get("camera", 0)), "duration_s": dur,
-                    **({"step_s": float(step)} if step is not None else {})})
-    return sorted(out, key=lambda f: f["at_s"])
-
-
 class Simulator:
     """All vehicles of one mission. Use as a context manager; :meth:`run` paces real time,
     :meth:`advance` steps as fast as possible (tests)."""
@@ -248,7 +213,7 @@ class Simulator:
             self.cameras.append(_Camera(vehicle=v.id, index=0, K=c.intrinsics(), width=c.width,
                                         height=c.height, mount_pitch_deg=c.effective_pitch_deg,
                                         period_s=period, next_t=period * (1 + v.id / n)))
-        self.faults = _check_faults(sim.faults, n)
+        self.faults = check_faults(sim.faults, n)
         self._restores: list[dict[str, Any]] = []
         self.collisions: set[tuple[int, int]] = set()
         self.truth_period = 1.0 / sim.truth_rate_hz
@@ -622,7 +587,7 @@ class Simulator:
             msg = json.loads(raw.decode("utf-8"))
             if not isinstance(msg, dict):
                 raise ValueError("not an object")
-            fault = _check_faults(({**msg, "at_s": 0.0},), self.n)[0]
+            fault = check_faults(({**msg, "at_s": 0.0},), self.n)[0]
         except (ValueError, UnicodeDecodeError) as exc:
             self.control_rejects.add("sim_control", "schema")
             self._event("control_rejected", reason=str(exc)[:200])
