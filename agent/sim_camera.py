@@ -105,12 +105,16 @@ class SimClock:
             self._wall = time.monotonic()
 
     def now_us(self) -> int | None:
-        """Sim time (µs) extrapolated from the last tick at the nominal speed (None before
-        one)."""
+        """Sim time (µs) extrapolated from the last tick at the rate the simulator achieves
+        (its reported real-time factor, at most the nominal speed; the nominal speed while
+        that is not known yet), None before a tick."""
         with self._lock:
             if self._t_us is None:
                 return None
-            return self._t_us + int((time.monotonic() - self._wall) * self._speed * 1e6)
+            rate = self._speed
+            if 0.3 * self._speed < self._rtf < self._speed:
+                rate = self._rtf  # a slowed simulator: do not run ahead between ticks
+            return self._t_us + int((time.monotonic() - self._wall) * rate * 1e6)
 
     @property
     def rtf(self) -> float:
