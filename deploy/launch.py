@@ -43,6 +43,9 @@ from protocol.mission import EXIT_BAD_MISSION, Mission, MissionError, load_missi
 from protocol.security import SecurityError
 from sim_bridge.frames import arbitrary_settings, parse_clock_step
 
+#: --arbitrary-frames: spawn heading spread (+- deg) when any camera looks forward
+FORWARD_SPAWN_SPREAD_DEG = 30.0
+
 
 @dataclass
 class Child:
@@ -115,7 +118,11 @@ def effective_mission(opts: LaunchOptions) -> Mission:
         d["sim"]["position_drift_mps"] = 0.5
         d["sim"]["position_offset_m"] = [250.0, -130.0]
     if opts.arbitrary_frames:
-        d["sim"].update(arbitrary_settings(len(d["vehicles"]), opts.seed or 0))
+        # forward cameras see each other only while they look roughly the same way: their
+        # spawn headings spread +-30 deg (downward cameras: anywhere on the circle)
+        down = all(v.camera.effective_pitch_deg >= 60.0 for v in m.vehicles)
+        d["sim"].update(arbitrary_settings(len(d["vehicles"]), opts.seed or 0,
+                                           180.0 if down else FORWARD_SPAWN_SPREAD_DEG))
     if opts.clock_steps:
         try:
             steps = [parse_clock_step(s) for s in opts.clock_steps]

@@ -163,14 +163,21 @@ def from_record(meta: dict[str, Any], events: Sequence[dict[str, Any]] = ()
     return fr
 
 
-def arbitrary_settings(n: int, seed: int) -> dict[str, list[float]]:
+def arbitrary_settings(n: int, seed: int, spawn_spread_deg: float = 180.0
+                       ) -> dict[str, list[float]]:
     """``sim`` settings for ``n`` vehicles with arbitrary frames, spawn headings and clocks
-    drawn from ``seed`` (``swarmsight launch --arbitrary-frames``): frame yaws and spawn
-    headings uniform over the circle (deg), clock offsets uniform in
-    +-:data:`RANDOM_CLOCK_OFFSET_S`, drifts in +-:data:`RANDOM_CLOCK_DRIFT_PPM`."""
+    drawn from ``seed`` (``swarmsight launch --arbitrary-frames``): frame yaws uniform over
+    the circle (deg); spawn headings uniform over the circle, or with ``spawn_spread_deg`` <
+    180 uniform within +-that around a random common heading (forward cameras must share
+    a view to see each other); clock offsets uniform in +-:data:`RANDOM_CLOCK_OFFSET_S`,
+    drifts in +-:data:`RANDOM_CLOCK_DRIFT_PPM`."""
     rng = np.random.default_rng([19, int(seed)])
-    return {"frame_yaw": rng.uniform(-180, 180, n).round(3).tolist(),
-            "spawn_yaw": rng.uniform(-180, 180, n).round(3).tolist(),
+    frame = rng.uniform(-180, 180, n).round(3).tolist()
+    spawn = rng.uniform(-180, 180, n)
+    if spawn_spread_deg < 180.0:
+        spawn = np.degrees(wrap_pi(np.radians(spawn[0] + spawn_spread_deg / 180.0 * spawn)))
+    return {"frame_yaw": frame,
+            "spawn_yaw": spawn.round(3).tolist(),
             "clock_offset_s": rng.uniform(-RANDOM_CLOCK_OFFSET_S, RANDOM_CLOCK_OFFSET_S,
                                           n).round(6).tolist(),
             "clock_drift_ppm": rng.uniform(-RANDOM_CLOCK_DRIFT_PPM, RANDOM_CLOCK_DRIFT_PPM,
