@@ -124,7 +124,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="simulation speed factor for every scenario (default: 1, grid9 0.25: "
                          "nine vision pipelines do not fit two cores in real time)")
     ap.add_argument("--seeds", type=int, default=None, metavar="N",
-                    help="run every scenario once per seed 1..N (results NAME@SEED)")
+                    help="run every scenario once per seed (1..N; results NAME@SEED)")
+    ap.add_argument("--first-seed", type=int, default=1, metavar="S",
+                    help="with --seeds: seeds S .. S+N-1")
     ap.add_argument("--runs", type=Path, default=ROOT / "runs" / "bench")
     ap.add_argument("--port-offset", type=int, default=2000,
                     help="shift Zenoh/MAVLink ports (keeps clear of a swarm on the defaults)")
@@ -134,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
     stamp = time.strftime("%Y%m%d-%H%M%S")
     results: dict[str, dict] = {}
     runs = [(n, None) for n in names] if args.seeds is None else \
-        [(n, s) for n in names for s in range(1, args.seeds + 1)]
+        [(n, s) for n in names for s in range(args.first_seed, args.first_seed + args.seeds)]
     for name, seed in runs:
         spec = dict(SCENARIOS[name])
         if seed is not None:
