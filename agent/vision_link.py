@@ -33,7 +33,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
@@ -134,7 +134,9 @@ class VisionPort:
     ``cpu``: where CPU seconds per stage go; ``log``: one event line for the host's log
     (worker restarts; default: a record of kind "event"); ``link_budget``: the host's one
     per-link budget shared with its status and coordination streams (default: a budget of
-    the vision link's own, :func:`agent.link_budget.agent_link_budget`).
+    the vision link's own, :func:`agent.link_budget.agent_link_budget`);
+    ``to_own_clock_us(j, stamp)``: a capture stamp on neighbour j's clock on this vehicle's
+    (``agent.clock_sync``).
     """
 
     mission: Mission
@@ -157,6 +159,7 @@ class VisionPort:
     cpu: StageCpu = field(default_factory=StageCpu)
     log: Callable[[str], None] | None = None
     link_budget: LinkBudget | None = None
+    to_own_clock_us: Callable[[int, int], int] = lambda _j, stamp: stamp
 
 
 
@@ -464,6 +467,8 @@ class VisionLink:
         if fr is not None and fr.sender != j:
             self.port.rejects.add("features", "sender")
             return None
+        if fr is not None:  # its capture stamp on our clock: pairing compares the two
+            fr = replace(fr, stamp_us=max(0, self.port.to_own_clock_us(j, fr.stamp_us)))
         return fr
 
     def _collect(self, wait_s: float) -> bool:

@@ -52,6 +52,8 @@ from typing import Any, Protocol
 
 import psutil
 
+from protocol.zenoh_config import LINK_LEASE_MS
+
 #: kinds applied by the launcher to processes / by the simulator (``sim.faults``)
 PROCESS_KINDS = ("agent_kill", "agent_hang", "vision_crash", "ground_kill", "ground_restart",
                  "sim_stall", "profiler_kill")
@@ -60,9 +62,8 @@ SIM_KINDS = {"mavlink_cut": "cut_link", "camera_freeze": "freeze_camera",
 KINDS = PROCESS_KINDS + tuple(SIM_KINDS)
 TARGETED = frozenset({"agent_kill", "agent_hang", "vision_crash", *SIM_KINDS})
 DEFAULT_FOR_S = {"ground_restart": 2.0, "sim_stall": 5.0}
-#: Zenoh link lease of every launched process (ms; Zenoh's default is 10 000): a process
-#: that stops running loses its links, and with them its liveliness tokens, after this
-LEASE_MS = 2000
+#: Zenoh link lease of every launched process (ms; ``protocol.zenoh_config``)
+LEASE_MS = LINK_LEASE_MS
 _SPEC = re.compile(r"^(?P<kind>[a-z_]+)(?::(?P<target>\d+))?@(?P<at>[0-9.]+)"
                    r"(?:\+(?P<for>[0-9.]+))?$")
 

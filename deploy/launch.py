@@ -53,6 +53,10 @@ from deploy.recording import DEFAULT_DASHBOARD_PORT, record_run
 from deploy.report import write_report
 from protocol.mission import EXIT_BAD_MISSION, Mission, MissionError, load_mission, parse_mission
 from protocol.security import SecurityError
+from sim_bridge.frames import arbitrary_settings, parse_clock_step
+
+#: --arbitrary-frames: spawn heading spread (+- deg) when any camera looks forward
+FORWARD_SPAWN_SPREAD_DEG = 30.0
 
 
 @dataclass
@@ -103,6 +107,10 @@ class LaunchOptions:
     partition_for_s: float = 10.0  # ... for this many simulated s
     link_loss: float = 0.0  # loss probability on every radio link (needs netns)
     link_delay_ms: float = 0.0  # one-way delay on every radio link (needs netns)
+    # issue 19: arbitrary local frames, spawn headings and vehicle clocks drawn from seed
+    arbitrary_frames: bool = False
+    seed: int | None = None  # the run's seed (None: drawn at launch, recorded)
+    clock_steps: tuple[str, ...] = ()  # fault: "ID:AT_S:STEP_S" vehicle clock steps
 
     def dashboard_url(self) -> str | None:
         """The dashboard's URL (None when it is off)."""
@@ -131,6 +139,18 @@ def effective_mission(opts: LaunchOptions) -> Mission:
     if opts.drift:
         d["sim"]["position_drift_mps"] = 0.5
         d["sim"]["position_offset_m"] = [250.0, -130.0]
+    if opts.arbitrary_frames:
+        # forward cameras see each other only while they look roughly the same way: their
+        # spawn headings spread +-30 deg (downward cameras: anywhere on the circle)
+        down = all(v.camera.effective_pitch_deg >= 60.0 for v in m.vehicles)
+        d["sim"].update(arbitrary_settings(len(d["vehicles"]), opts.seed or 0,
+                                           180.0 if down else FORWARD_SPAWN_SPREAD_DEG))
+    if opts.clock_steps:
+        try:
+            steps = [parse_clock_step(s) for s in opts.clock_steps]
+        except ValueError as exc:
+            raise MissionError(str(exc)) from None
+        d["sim"]["faults"] = [*d["sim"]["faults"], *steps]
     if opts.port_offset:
         off = int(opts.port_offset)
         host, port = d["network"]["listen_base"].rsplit(":", 1)
@@ -365,6 +385,8 @@ class Launcher:
             "kill_agent": opts.kill_agent, "kill_at_s": opts.kill_at_s,
             "drop_features": opts.drop_features, "drift": opts.drift,
             "faults": [f.text() for f in opts.faults],
+            "arbitrary_frames": opts.arbitrary_frames, "seed": opts.seed,
+            "clock_steps": list(opts.clock_steps),
             "children": {c.name: c.argv for c in self.children}}, indent=2))
         self.say(f"mission {m.name}: {m.n} vehicles, speed factor {speed:g}, run folder "
                  f"{self.out}")
@@ -646,6 +668,13 @@ def _parser(prog: str) -> argparse.ArgumentParser:
                    help="fault (--netns): drop this fraction of frames on every radio link")
     g.add_argument("--link-delay-ms", type=float, default=0.0, metavar="MS",
                    help="fault (--netns): delay every radio link by MS milliseconds")
+    ap.add_argument("--arbitrary-frames", action="store_true",
+                    help="every vehicle with its own local frame yaw, spawn heading and clock "
+                         "(offset, drift), drawn from --seed (issue 19)")
+    ap.add_argument("--seed", type=int, default=None, metavar="N",
+                    help="the run's seed for --arbitrary-frames (default: a fresh one)")
+    ap.add_argument("--clock-step", action="append", default=[], metavar="ID:AT_S:STEP_S",
+                    help="fault: vehicle ID's clock jumps by STEP_S s at sim time AT_S")
     ap.add_argument("--quiet", action="store_true")
     return ap
 
@@ -662,7 +691,9 @@ def _options(args: argparse.Namespace, mission: str) -> LaunchOptions:
                          hosts=args.hosts, topology=args.topology, netns=args.netns,
                          partition=args.partition, partition_at_s=args.partition_at,
                          partition_for_s=args.partition_for, link_loss=args.link_loss,
-                         link_delay_ms=args.link_delay_ms)
+                         link_delay_ms=args.link_delay_ms,
+                         arbitrary_frames=args.arbitrary_frames, seed=args.seed,
+                         clock_steps=tuple(args.clock_step))
     if args.out is not None:
         opts = replace(opts, out=args.out)
     return opts
@@ -670,6 +701,8 @@ def _options(args: argparse.Namespace, mission: str) -> LaunchOptions:
 
 def launch(opts: LaunchOptions) -> int:
     """Run one mission; returns the exit code (0 = mission succeeded)."""
+    if opts.seed is None:
+        opts = replace(opts, seed=int.from_bytes(os.urandom(3), "little"))
     try:
         m = effective_mission(opts)
         for f in opts.faults:

@@ -86,13 +86,14 @@ def ack_bytes(payload_len: int, *, key_suffix_len: int = 0, mss: int = DEFAULT_M
     return max(1, math.ceil(body / mss)) * TCPIP_HEADER_BYTES
 
 
-def keepalive_bytes_per_s(tls: bool = True) -> float:
+def keepalive_bytes_per_s(tls: bool = True, lease_ms: float = 10_000.0) -> float:
     """Idle keep-alive bytes per second, each way, per session pair (a keep-alive is one
-    small Zenoh message; over TLS it travels in its own record)."""
-    if not tls:
-        return KEEPALIVE_BYTES_PER_S
-    # zenoh sends keep_alive=4 per lease of 10 s: 0.4 /s, each ~5 B + framing
-    return KEEPALIVE_BYTES_PER_S + 0.4 * TLS_RECORD_BYTES
+    small Zenoh message; over TLS it travels in its own record). Zenoh sends
+    ``keep_alive = 4`` per link lease: 0.4 /s at its default 10 s lease, where
+    :data:`KEEPALIVE_BYTES_PER_S` was measured."""
+    per_s = 4.0 / (float(lease_ms) / 1000.0)
+    each = KEEPALIVE_BYTES_PER_S / 0.4 + (TLS_RECORD_BYTES if tls else 0)
+    return per_s * each
 
 
 class TokenBucket:
@@ -316,11 +317,13 @@ class LinkBudget:
         self._last = -math.inf
 
     @staticmethod
-    def agent_overhead(incoming_msgs_per_s: float, tls: bool = True) -> float:
-        """Bytes/s a sender emits on a link without publishing: keep-alives and one TCP ACK
-        per message received from the neighbour (upper bound; delayed ACKs and
-        piggy-backing on data make it less)."""
-        return keepalive_bytes_per_s(tls) + float(incoming_msgs_per_s) * TCPIP_HEADER_BYTES
+    def agent_overhead(incoming_msgs_per_s: float, tls: bool = True,
+                       lease_ms: float = 10_000.0) -> float:
+        """Bytes/s a sender emits on a link without publishing: keep-alives (at the link
+        lease ``lease_ms``) and one TCP ACK per message received from the neighbour (upper
+        bound; delayed ACKs and piggy-backing on data make it less)."""
+        return keepalive_bytes_per_s(tls, lease_ms) \
+            + float(incoming_msgs_per_s) * TCPIP_HEADER_BYTES
 
     def _now(self, now_s: float) -> float:
         self._last = max(self._last, float(now_s))

@@ -19,6 +19,12 @@ import zenoh
 CLIENT_CONNECT_TIMEOUT_MS = 60_000
 
 
+#: the Zenoh link lease every launched process runs with (ms; Zenoh's default is 10 000):
+#: a process that stops running loses its links, and with them its liveliness tokens, this
+#: long after (``deploy.faults.lease_flags``); keep-alives go out 4 times per lease
+LINK_LEASE_MS = 2000
+
+
 @dataclass(frozen=True)
 class ZenohSettings:
     """What a session is opened with. ``cfg`` holds extra ``(key, json5 value)`` pairs."""

@@ -11,6 +11,13 @@ import numpy as np
 import pytest
 
 from agent.link_budget import agent_link_budget, largest_coord_bytes, largest_status_bytes
+from agent.vision.features import (
+    DEFAULT_FEATURES_PER_FRAME,
+    link_feature_bytes,
+    link_frame_bytes,
+    load_basis,
+)
+from agent.vision_link import encode_probe_bytes
 from protocol.budget import LINK_STREAMS, FeatureRatePlanner, LinkBudget
 from protocol.mission import load_mission
 from tests.conftest import capture_capability
@@ -111,9 +118,8 @@ def test_threads_racing_clock_readings_do_not_break_the_bucket() -> None:
 @pytest.mark.parametrize("name", ["triangle3", "grid9", "grid25"])
 def test_agent_budget_of_bundled_missions(name: str) -> None:
     """Every bundled mission's agents get a control reserve for two of their largest status
-    messages and three of their largest bids per second, and the feature stream keeps
-    enough for frames of at least 150 features at 2 Hz (the triangle and grid9 carry the
-    benchmarked 225)."""
+    messages and three of their largest bids per second, and the feature stream keeps the
+    benchmarked default (225 features per frame) at the mission's camera rate."""
     m = load_mission(MISSIONS / f"{name}.yaml")
     lb = agent_link_budget(m)
     adj = m.formation.adjacency()
@@ -123,10 +129,14 @@ def test_agent_budget_of_bundled_missions(name: str) -> None:
     assert lb.overhead_bytes_per_s > 0
     assert lb.feature_bytes_per_s + lb.control_bytes_per_s + lb.overhead_bytes_per_s \
         == pytest.approx(m.link.budget_bytes_per_s)
-    need = 150 if name == "grid25" else 225
-    pl = FeatureRatePlanner(link=lb, header_bytes=70, feature_bytes=5.625,
-                            target_rate_hz=2.0, max_features=225, min_features=20)
-    assert pl.plan().features >= need and pl.plan().rate_hz == 2.0
+    cam = m.vehicles[0].camera
+    probe = encode_probe_bytes(0, load_basis().basis_id)
+    pl = FeatureRatePlanner(
+        link=lb, header_bytes=probe, feature_bytes=link_feature_bytes(cam.width, cam.height),
+        frame_bytes=lambda n: link_frame_bytes(probe, n, cam.width, cam.height),
+        target_rate_hz=cam.rate_hz, max_features=DEFAULT_FEATURES_PER_FRAME, min_features=20)
+    assert pl.plan().features == DEFAULT_FEATURES_PER_FRAME
+    assert pl.plan().rate_hz == cam.rate_hz
 
 
 def test_two_peers_real_bytes_stay_within_the_link_budget(tmp_path: Path) -> None:

@@ -128,11 +128,12 @@ def test_px4_identity_health_and_streams(rig) -> None:
     assert hb.get_srcSystem() == 1 and hb.get_srcComponent() == 1
     st = gcs.of("SYS_STATUS")[-1]
     need = (mav.MAV_SYS_STATUS_SENSOR_3D_GYRO | mav.MAV_SYS_STATUS_SENSOR_3D_ACCEL
-            | mav.MAV_SYS_STATUS_SENSOR_3D_MAG | mav.MAV_SYS_STATUS_SENSOR_GPS
-            | mav.MAV_SYS_STATUS_PREARM_CHECK)
+            | mav.MAV_SYS_STATUS_SENSOR_VISION_POSITION | mav.MAV_SYS_STATUS_PREARM_CHECK)
+    absent = mav.MAV_SYS_STATUS_SENSOR_3D_MAG | mav.MAV_SYS_STATUS_SENSOR_GPS  # VIO, no compass
     for field in ("onboard_control_sensors_present", "onboard_control_sensors_enabled",
                   "onboard_control_sensors_health"):
         assert getattr(st, field) & need == need
+        assert getattr(st, field) & absent == 0
     ds = gcs.of("DISTANCE_SENSOR")[-1]
     assert ds.orientation == mav.MAV_SENSOR_ROTATION_PITCH_270 and ds.current_distance < 20
     assert gcs.of("EXTENDED_SYS_STATE")[-1].landed_state == mav.MAV_LANDED_STATE_ON_GROUND
@@ -381,6 +382,10 @@ def test_local_ned_position_setpoints_are_read_in_the_reported_frame(rig) -> Non
         send()
         _step(sim, gcs, 0.05)
     moved = sim.truth_positions_enu()[0] - start
-    assert moved[1] == pytest.approx(6.0, abs=0.3)  # north = ENU y
-    assert abs(moved[0]) < 0.3
+    # in the vehicle's local frame (turned by its heading error, sim.frames): 6 m along x
+    psi = sim.frames.frame_yaw[0]
+    x = moved[1] * math.cos(psi) + moved[0] * math.sin(psi)  # ENU -> local north
+    y = -moved[1] * math.sin(psi) + moved[0] * math.cos(psi)
+    assert x == pytest.approx(6.0, abs=0.3)
+    assert abs(y) < 0.3
     assert moved[2] == pytest.approx(5.0, abs=0.3)
