@@ -59,7 +59,9 @@ from protocol.messages import (
     Command,
     GainsReply,
     GroundStatus,
+    LeadVelocity,
     MissionPhase,
+    Steer,
     decode,
 )
 
@@ -141,6 +143,10 @@ def message_seeds() -> dict[str, list[bytes]]:
         "coord": [coord.encode(bid),
                   coord.encode(SwapPropose(sender=3, round=1, epoch=0, partner=4, dv=-0.5)),
                   coord.encode(SlotClaim(sender=3, epoch=1, slot=4))],
+        "Steer": [Steer(GROUND_SENDER, 77, 1_700_000, 0, 1.25, -0.5, 6.0, 1.0).encode(),
+                  Steer(GROUND_SENDER, 78, 1_700_100, 2, 0.0, 0.0, 0.0, 0.5).encode()],
+        "LeadVelocity": [LeadVelocity(0, 5, 99, 1.25, 0.0, -6.0, 0).encode(),
+                         LeadVelocity(3, 6, 100, -0.75, 0.5, 0.0, 2).encode()],
     }
 
 
@@ -290,7 +296,8 @@ def targets() -> list[FuzzTarget]:
     classes: dict[str, Callable[[Any], Any]] = {
         "FeatureFrame": FeatureFrame.decode, "Command": Command.decode, "Ack": Ack.decode,
         "AgentReport": AgentReport.decode, "GroundStatus": GroundStatus.decode,
-        "GainsReply": GainsReply.decode, "coord": coord.decode}
+        "GainsReply": GainsReply.decode, "coord": coord.decode, "Steer": Steer.decode,
+        "LeadVelocity": LeadVelocity.decode}
     out = [FuzzTarget("messages.decode", decode, every, check_message(decode))]
     out += [FuzzTarget(name, dec, seeds[name], check_message(dec))
             for name, dec in classes.items()]

@@ -46,6 +46,8 @@ class MessageType(IntEnum):
     FEATURES = 1  # protocol.feature_frame.FeatureFrame, uav/<id>/features
     COMMAND = 3  # protocol.messages.Command, ground/cmd
     ACK = 4  # protocol.messages.Ack, uav/<id>/ack
+    STEER = 5  # protocol.messages.Steer, ground/steer (operator -> leader)
+    LEAD_VELOCITY = 6  # protocol.messages.LeadVelocity, uav/<id>/lead
     SWAP_BID = 10  # protocol.coord.SwapBid, uav/<id>/coord
     SWAP_PROPOSE = 11  # protocol.coord.SwapPropose
     SLOT_CLAIM = 12  # protocol.coord.SlotClaim

@@ -8,11 +8,13 @@ Inter-agent streams (counted against the per-link budget):
     uav/<id>/features   FeatureFrame from vehicle <id> to its neighbours
     uav/<id>/status     small status/heartbeat of vehicle <id>
     uav/<id>/coord      gridlock/assignment coordination messages from <id>
+    uav/<id>/lead       leader-follower velocity feed-forward from <id> (its level frame)
 Ground <-> agents:
     ground/gains/<id>   queryable: gains for vehicle <id>
     ground/cmd          mission commands from the ground station
     uav/<id>/ack        command acknowledgements from vehicle <id>
     ground/status       ground station mission state
+    ground/steer        the operator's steering of the leader (leader-follower missions)
 Presence (liveliness tokens):
     alive/uav/<id>, alive/ground, alive/sim, alive/profiler
 Simulation only (loopback, never budgeted):
@@ -50,6 +52,10 @@ class FleetKeys:
     def coord(self, vehicle_id: int) -> str:
         return f"{self.prefix}/uav/{int(vehicle_id)}/coord"
 
+    def lead(self, vehicle_id: int) -> str:
+        """Leader-follower feed-forward of vehicle ``vehicle_id`` (``LeadVelocity``)."""
+        return f"{self.prefix}/uav/{int(vehicle_id)}/lead"
+
     def ack(self, vehicle_id: int) -> str:
         return f"{self.prefix}/uav/{int(vehicle_id)}/ack"
 
@@ -74,6 +80,11 @@ class FleetKeys:
     @property
     def ground_status(self) -> str:
         return f"{self.prefix}/ground/status"
+
+    @property
+    def steer(self) -> str:
+        """The operator's steering commands to the leader (``Steer``)."""
+        return f"{self.prefix}/ground/steer"
 
     # --- presence
     def alive_uav(self, vehicle_id: int) -> str:

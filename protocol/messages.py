@@ -5,6 +5,8 @@ strict decoders; :func:`decode` dispatches on the type code (``protocol.envelope
   ``uav/<id>/ack``);
 - :class:`AgentReport` (each agent's status, ``uav/<id>/status``, read by its neighbours and
   the ground), with the agent phases :class:`AgentPhase`;
+- :class:`Steer` (the operator's steering, ground -> leader, ``ground/steer``) and
+  :class:`LeadVelocity` (leader-follower feed-forward, ``uav/<id>/lead``);
 - :class:`GroundStatus` (the ground's heartbeat, ``ground/status``) with the mission phases
   :class:`MissionPhase`, and :class:`GainsReply` (the gains queryable's answer).
 
@@ -132,6 +134,123 @@ class Ack:
             command_sequence=check_int(f[3], "command_sequence", 0, U32_MAX),
             ok=check_bool(f[4], "ok"),
             reason=check_str(f[5], "reason", 128),
+        )
+
+
+# ------------------------------------------------------------------ leader-follower
+
+#: bounds of the steering and feed-forward values (a decoder refuses anything outside)
+MAX_STEER_MPS = 50.0
+MAX_STEER_DPS = 360.0
+MAX_STEER_VALID_S = 10.0
+
+
+def _check_steer_values(forward: float, right: float, yaw_rate: float) -> None:
+    """Encoders: refuse what the decoders would refuse (ValueError)."""
+    for name, v, lim in (("forward_mps", forward, MAX_STEER_MPS),
+                         ("right_mps", right, MAX_STEER_MPS),
+                         ("yaw_rate_dps", yaw_rate, MAX_STEER_DPS)):
+        finite_f32(v, name)
+        if abs(v) > lim:
+            raise ValueError(f"{name} must be within +-{lim:g}, got {v!r}")
+
+
+@dataclass(frozen=True)
+class Steer:
+    """The operator's steering of the leader (ground -> leader, ``ground/steer``).
+
+    ``forward_mps``/``right_mps``: the velocity the leader flies in its own level frame
+    (x forward, y right of its heading, m/s); ``yaw_rate_dps``: its yaw rate (deg/s,
+    clockwise seen from above, NED); ``target``: the leader's vehicle id. A deadman: the
+    leader flies it for at most ``valid_s`` seconds after receipt, then stops unless a newer
+    one came. Numbered and stamped like :class:`Command` (the agent gates it the same way).
+    """
+
+    TYPE: ClassVar[int] = MessageType.STEER
+    N_FIELDS: ClassVar[int] = 8
+
+    sender: int
+    sequence: int
+    stamp_us: int
+    target: int
+    forward_mps: float
+    right_mps: float
+    yaw_rate_dps: float
+    valid_s: float = 1.0
+
+    def encode(self) -> bytes:
+        _check_steer_values(self.forward_mps, self.right_mps, self.yaw_rate_dps)
+        if not 0.0 < float(self.valid_s) <= MAX_STEER_VALID_S:
+            raise ValueError(f"valid_s must be in (0, {MAX_STEER_VALID_S:g}], got "
+                             f"{self.valid_s!r}")
+        return pack_message(self.TYPE, [
+            int(self.sender), int(self.sequence), int(self.stamp_us), int(self.target),
+            float(self.forward_mps), float(self.right_mps), float(self.yaw_rate_dps),
+            float(self.valid_s)])
+
+    @classmethod
+    @guarded
+    def decode(cls, data: Any) -> Steer:
+        """Strict decode; raises :class:`DecodeError` only."""
+        f = unpack_envelope(data, cls.TYPE, cls.N_FIELDS, max_bytes=256)
+        valid = check_float(f[7], "valid_s", 0.0, MAX_STEER_VALID_S)
+        if not valid > 0:
+            raise DecodeError("range", "valid_s must be > 0")
+        return cls(
+            sender=check_int(f[0], "sender", 0, U16_MAX),
+            sequence=check_int(f[1], "sequence", 0, U32_MAX),
+            stamp_us=check_int(f[2], "stamp_us", 0, I64_MAX),
+            target=check_int(f[3], "target", 0, U16_MAX),
+            forward_mps=check_float(f[4], "forward_mps", -MAX_STEER_MPS, MAX_STEER_MPS),
+            right_mps=check_float(f[5], "right_mps", -MAX_STEER_MPS, MAX_STEER_MPS),
+            yaw_rate_dps=check_float(f[6], "yaw_rate_dps", -MAX_STEER_DPS, MAX_STEER_DPS),
+            valid_s=valid,
+        )
+
+
+@dataclass(frozen=True)
+class LeadVelocity:
+    """Leader-follower feed-forward (``uav/<id>/lead``, ~4 Hz): the velocity the sender's
+    place in the formation moves with, in the *sender's* level frame (forward, right m/s),
+    and the formation's yaw rate (deg/s, clockwise +). The leader sends the operator's
+    command it flies (``hops`` 0); a follower sends its own feed-forward (``hops`` = its
+    source's + 1), so followers out of the leader's sight get it hop by hop. Receivers
+    rotate it into their frame with the relative yaw they estimate
+    (``agent.control.leader``)."""
+
+    TYPE: ClassVar[int] = MessageType.LEAD_VELOCITY
+    N_FIELDS: ClassVar[int] = 7
+
+    sender: int
+    sequence: int
+    stamp_us: int
+    forward_mps: float
+    right_mps: float
+    yaw_rate_dps: float
+    hops: int
+
+    def encode(self) -> bytes:
+        _check_steer_values(self.forward_mps, self.right_mps, self.yaw_rate_dps)
+        if not 0 <= int(self.hops) <= 255:
+            raise ValueError(f"hops must be in 0..255, got {self.hops!r}")
+        return pack_message(self.TYPE, [
+            int(self.sender), int(self.sequence), int(self.stamp_us),
+            float(self.forward_mps), float(self.right_mps), float(self.yaw_rate_dps),
+            int(self.hops)])
+
+    @classmethod
+    @guarded
+    def decode(cls, data: Any) -> LeadVelocity:
+        """Strict decode; raises :class:`DecodeError` only."""
+        f = unpack_envelope(data, cls.TYPE, cls.N_FIELDS, max_bytes=256)
+        return cls(
+            sender=check_int(f[0], "sender", 0, U16_MAX),
+            sequence=check_int(f[1], "sequence", 0, U32_MAX),
+            stamp_us=check_int(f[2], "stamp_us", 0, I64_MAX),
+            forward_mps=check_float(f[3], "forward_mps", -MAX_STEER_MPS, MAX_STEER_MPS),
+            right_mps=check_float(f[4], "right_mps", -MAX_STEER_MPS, MAX_STEER_MPS),
+            yaw_rate_dps=check_float(f[5], "yaw_rate_dps", -MAX_STEER_DPS, MAX_STEER_DPS),
+            hops=check_int(f[6], "hops", 0, 255),
         )
 
 
@@ -352,14 +471,15 @@ class GainsReply:
 # ------------------------------------------------------------------ dispatch
 
 Message = FeatureFrame | Command | Ack | AgentReport | GroundStatus | GainsReply | SwapBid | \
-    SwapPropose | SlotClaim
+    SwapPropose | SlotClaim | Steer | LeadVelocity
 
 MESSAGE_TYPES: dict[int, Callable[[Any], Any]] = {
     MessageType.FEATURES: FeatureFrame.decode, MessageType.COMMAND: Command.decode,
     MessageType.ACK: Ack.decode, MessageType.AGENT_REPORT: AgentReport.decode,
     MessageType.GROUND_STATUS: GroundStatus.decode, MessageType.GAINS_REPLY: GainsReply.decode,
     MessageType.SWAP_BID: coord.decode, MessageType.SWAP_PROPOSE: coord.decode,
-    MessageType.SLOT_CLAIM: coord.decode,
+    MessageType.SLOT_CLAIM: coord.decode, MessageType.STEER: Steer.decode,
+    MessageType.LEAD_VELOCITY: LeadVelocity.decode,
 }
 
 

@@ -90,6 +90,9 @@ Bool = Annotated[bool, Field(strict=True)]
 Point = tuple[Annotated[float, Field(strict=True, allow_inf_nan=False)], ...]
 Pair = tuple[Annotated[float, Field(strict=True, allow_inf_nan=False)],
              Annotated[float, Field(strict=True, allow_inf_nan=False)]]
+_F = Annotated[float, Field(strict=True, allow_inf_nan=False)]
+#: one point of the operator's scripted steering: (t_s, forward_mps, right_mps, yaw_rate_dps)
+SteerPoint = tuple[_F, _F, _F, _F]
 
 
 def num(default: float, lo: float, hi: float, *, open_lo: bool = False) -> Any:
@@ -177,12 +180,21 @@ class FormationConfig:
     shape: tuple[Point, ...] = Field(description="desired positions, metres; scale is free")
     edges: Annotated[tuple[tuple[Int, Int], ...], WithJsonSchema(_GRAPH_SCHEMA)] = Field(
         validation_alias="graph")
+    leader: Int | None = None
+    """leader-follower: the vehicle the operator steers (flies the operator's velocity; its
+    row of the gains is free, ``ground.gains.design_gains(leader=)``); null: no leader"""
+    steer: tuple[SteerPoint, ...] = ()
+    """the operator's scripted steering of the leader for tests: [t_s, forward_mps,
+    right_mps, yaw_rate_dps] points (leader's level frame, yaw rate clockwise +), linear
+    between points, t in seconds from the formation's first convergence, nothing after the
+    last point (make it zero); needs a leader"""
 
     @model_validator(mode="before")
     @classmethod
     def _graph_not_edges(cls, data: Any) -> Any:
         if isinstance(data, Mapping) and "edges" in data:  # the file says graph:
-            raise _problem("unknown field (allowed: dim, graph, shape)", at="edges")
+            raise _problem("unknown field (allowed: dim, graph, leader, shape, steer)",
+                           at="edges")
         return data
 
     @field_validator("shape")
@@ -234,6 +246,24 @@ class FormationConfig:
             if not any(i in e for e in edges):
                 raise _problem("agent {i} has no neighbour", i=i)
         return tuple(sorted(edges))
+
+    @model_validator(mode="after")
+    def _leader_and_steer(self) -> FormationConfig:
+        n = len(self.shape)
+        if self.leader is not None and not 0 <= self.leader < n:
+            raise _problem("must be in 0..{hi}, got {x}", at="leader", hi=n - 1, x=self.leader)
+        if self.steer and self.leader is None:
+            raise _problem("needs formation.leader (the vehicle the operator steers)",
+                           at="steer")
+        prev = -math.inf
+        for k, (t, vf, vr, yr) in enumerate(self.steer):
+            if not t > prev or t < 0:
+                raise _problem("times must be >= 0 and increasing, got {t}", at=f"steer[{k}]",
+                               t=t)
+            prev = t
+            if max(abs(vf), abs(vr)) > 20 or abs(yr) > 90:
+                raise _problem("speeds must be within 20 m/s and 90 deg/s", at=f"steer[{k}]")
+        return self
 
     @property
     def n(self) -> int:
@@ -448,6 +478,9 @@ class Mission:
         if isinstance(self.sim.spawn, tuple) and len(self.sim.spawn) != n:
             raise _problem("has {k} points for {n} vehicles", at="sim.spawn",
                            k=len(self.sim.spawn), n=n)
+        if self.formation.leader is not None and self.flight.gridlock:
+            raise _problem("slot swaps cannot move the leader: set flight.gridlock false",
+                           at="formation.leader")
         if self.flight.safety_radius_m <= 2 * self.flight.body_radius_m:
             raise _problem("must exceed twice flight.body_radius_m", at="flight.safety_radius_m")
         return self
@@ -480,6 +513,7 @@ class Mission:
         form = d["formation"]
         form["graph"] = [list(e) for e in form.pop("edges")]
         form["shape"] = [list(p) for p in form["shape"]]
+        form["steer"] = [list(p) for p in form["steer"]]
         sim = d["sim"]
         if not isinstance(sim["spawn"], str):
             sim["spawn"] = [list(p) for p in sim["spawn"]]
@@ -493,11 +527,11 @@ class Mission:
 
     def digest(self) -> str:
         """Stable hash of the formation-relevant inputs (gain cache key)."""
-        payload = json.dumps(
-            {"dim": self.formation.dim, "shape": self.formation.shape,
-             "edges": self.formation.edges},
-            sort_keys=True,
-        )
+        inputs: dict[str, Any] = {"dim": self.formation.dim, "shape": self.formation.shape,
+                                  "edges": self.formation.edges}
+        if self.formation.leader is not None:  # a leader design has other gains
+            inputs["leader"] = self.formation.leader
+        payload = json.dumps(inputs, sort_keys=True)
         return hashlib.sha256(payload.encode()).hexdigest()[:16]
 
 

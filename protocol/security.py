@@ -10,8 +10,10 @@ What each role says on the wire (:class:`RoleSpec`, built from the mission by
 :func:`fleet_roles`): vehicle N puts only on ``uav/N/...``, subscribes to its neighbours'
 features and status (every vehicle's when the mission resolves gridlock by slot swaps),
 the ground's command and status, every vehicle's coordination messages and its own camera
-and the sim clock, and queries only its own gains; only the ground puts commands and status
-and answers gains queries; only the simulator puts ``sim/...`` keys; the profiler only
+and the sim clock, and queries only its own gains; in a leader-follower mission it also puts
+its feed-forward on ``uav/N/lead`` and hears its neighbours', and only the leader hears the
+operator's ``ground/steer``; only the ground puts commands, steering and status and answers
+gains queries; only the simulator puts ``sim/...`` keys; the profiler only
 subscribes. :func:`access_control` turns the specs into the ``access_control`` section of
 one process: default deny; per peer subject (certificate common name) exactly the puts,
 queries, replies and declarations that the two roles exchange, in both flows. In peer mode
@@ -106,9 +108,11 @@ def fleet_roles(mission: Mission) -> dict[str, RoleSpec]:
     k = FleetKeys.for_fleet(mission.fleet)
     ids = [v.id for v in mission.vehicles]
     swaps = bool(mission.flight.gridlock)
+    leader = mission.formation.leader
     specs = {
         GROUND: RoleSpec(
-            GROUND, puts=(k.command, k.ground_status),
+            GROUND, puts=(k.command, k.ground_status,
+                          *((k.steer,) if leader is not None else ())),
             subs=(k.uav_all("status"), k.uav_all("ack")), queryables=(k.gains_all,),
             replies=tuple(k.gains(i) for i in ids), tokens=(k.alive_ground,),
             watches=(k.alive_uav_all,)),
@@ -121,12 +125,16 @@ def fleet_roles(mission: Mission) -> dict[str, RoleSpec]:
     }
     for i in ids:
         nbs = [j for j in ids if j != i] if swaps else list(mission.formation.neighbours(i))
+        # leader-follower: the leader hears the operator; everyone shares feed-forward
+        lead_puts = (k.lead(i),) if leader is not None else ()
+        lead_subs = (*(k.lead(j) for j in nbs), *((k.steer,) if leader == i else ())) \
+            if leader is not None else ()
         specs[vehicle_role(i)] = RoleSpec(
             vehicle_role(i),
-            puts=(k.features(i), k.status(i), k.coord(i), k.ack(i)),
+            puts=(k.features(i), k.status(i), k.coord(i), k.ack(i), *lead_puts),
             subs=(k.command, k.ground_status, *(k.status(j) for j in nbs),
                   *(k.features(j) for j in nbs), k.uav_all("coord"), k.sim_camera(i, 0),
-                  k.sim_clock),
+                  k.sim_clock, *lead_subs),
             queries=(k.gains(i),), tokens=(k.alive_uav(i),),
             watches=(k.alive_uav_all, k.alive_ground))
     return specs
