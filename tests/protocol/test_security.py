@@ -77,6 +77,29 @@ def test_rules_pair_roles_exactly() -> None:
         access_control("vehicle-9", specs)
 
 
+def test_leader_mission_rules_steer_only_ground_to_leader() -> None:
+    """Leader-follower: only the ground puts ``ground/steer`` and only the leader hears it;
+    feed-forward (``uav/<id>/lead``) flows between neighbours only."""
+    d = load_mission("triangle3").to_dict()
+    d["formation"]["leader"] = 0
+    d["formation"]["graph"] = [[0, 1], [1, 2]]
+    specs = fleet_roles(parse_mission(d))
+    p = "swarmsight/demo/@v1"
+    assert f"{p}/ground/steer" in specs["ground"].puts
+    assert f"{p}/ground/steer" in specs["vehicle-0"].subs
+    assert all(f"{p}/ground/steer" not in specs[f"vehicle-{i}"].subs for i in (1, 2))
+    assert all(f"{p}/ground/steer" not in specs[f"vehicle-{i}"].puts for i in (0, 1, 2))
+    leader_acl = {r["id"]: r for r in access_control("vehicle-0", specs)["rules"]}
+    assert f"{p}/ground/steer" in leader_acl["ground:ingress:put"]["key_exprs"]
+    other = {r["id"]: r for r in access_control("vehicle-2", specs)["rules"]}
+    assert f"{p}/ground/steer" not in other["ground:ingress:put"]["key_exprs"]
+    assert f"{p}/uav/1/lead" in other["vehicle-1:ingress:put"]["key_exprs"]
+    # 0 and 2 are not neighbours here: no feed-forward between them
+    assert f"{p}/uav/0/lead" not in other["vehicle-0:ingress:put"]["key_exprs"]
+    plain = fleet_roles(load_mission("triangle3"))
+    assert f"{p}/ground/steer" not in plain["ground"].puts
+
+
 def test_endpoints_and_refusal_lines() -> None:
     assert secure_endpoint("tcp/10.0.0.2:7450") == "tls/10.0.0.2:7450"
     with pytest.raises(SecurityError):
