@@ -11,7 +11,7 @@ import numpy as np
 
 from agent.control.avoidance import avoid
 from agent.control.gridlock import SwapCoordinator
-from agent.control.law import formation_control
+from agent.control.law import formation_control, saturate
 from agent.types import ControlResult
 from protocol.coord import CoordMessage
 from protocol.gains_file import loads_gains
@@ -109,9 +109,14 @@ class GainsController:
         return out
 
     def compute(self, t_s: float, q_local: Mapping[int, np.ndarray],
-                others: Mapping[int, np.ndarray] | None = None) -> ControlResult:
+                others: Mapping[int, np.ndarray] | None = None, *,
+                feedforward_mps: tuple[float, float] | None = None,
+                law: bool = True) -> ControlResult:
         """Velocity command (level frame, m/s) from the neighbours' level-frame positions
-        ``q_local`` and, for avoidance only, further agents ``others``."""
+        ``q_local`` and, for avoidance only, further agents ``others``.
+        ``feedforward_mps``: a velocity (level frame) added to the law before avoidance
+        and saturation (leader-follower, ``agent.control.leader``); ``law`` False: the
+        law's term is left out (the leader flies only the operator's command)."""
         # The level frame (x forward, y right) seen from above is a mirror image of the
         # mission's right-handed x-y frame (z up); the law runs in (forward, left) so the
         # formation comes out as drawn, not mirrored. FLIP maps both ways.
@@ -119,7 +124,11 @@ class GainsController:
         by_slot = {self._slot_of[j]: flip * np.asarray(q, float)[:2] for j, q in q_local.items()
                    if j in self._slot_of and self._slot_of[j] in self.gains.neighbours}
         u = formation_control(by_slot, self.gains, gain=self.gain,
-                              v_max=self.flight.max_speed_mps, scale_gain=self.scale_gain)
+                              v_max=self.flight.max_speed_mps, scale_gain=self.scale_gain) \
+            if law else np.zeros(2)
+        if feedforward_mps is not None:
+            u = saturate(u + flip * np.asarray(feedforward_mps, float)[:2],
+                         self.flight.max_speed_mps)
         seen = [*q_local.values(), *(others or {}).values()]
         rel = np.array([flip * np.asarray(q, float)[:2] for q in seen]).reshape(-1, 2)
         res = avoid(u, rel, self.flight.safety_radius_m)

@@ -22,6 +22,7 @@ from typing import Generic, TypeVar
 
 import numpy as np
 
+from agent.control.leader import LeadFollow
 from agent.fusion import FusionConfig, NeighbourTrack
 from agent.odometry import Odometry
 from agent.types import (
@@ -97,6 +98,8 @@ class CoreConfig:
     fusion_max_age_s: float = 8.0
     fusion_sigma_m: float = 0.6
     fusion_sigma_frac: float = 0.1
+    #: leader-follower (``agent.control.leader``): the leader's vehicle id (None: none)
+    leader: int | None = None
 
 
 class AgentCore(Generic[G]):
@@ -146,6 +149,11 @@ class AgentCore(Generic[G]):
         self._tel = Telemetry()
         self._t = 0.0
         self._coord_out: list[CoordMessage] = []
+        #: leader-follower part (None without a leader) and this tick's feed-forward out
+        self.lead = LeadFollow(self.vehicle_id, self.cfg.leader) \
+            if self.cfg.leader is not None else None
+        self._lead_out: tuple[float, float, float, int] | None = None
+        self._yaw_ref_t: float | None = None
 
     # ---------------------------------------------------------------- gains
     def set_gains(self, gains: G | None, version: int) -> str | None:
@@ -187,15 +195,23 @@ class AgentCore(Generic[G]):
             if phase in (AgentPhase.CLIMB, AgentPhase.HOVER) and self._yaw_ref is None:
                 self._yaw_ref = self._tel.yaw_rad
 
-    def _hold_setpoint(self, tel: Telemetry, u: tuple[float, float] = (0.0, 0.0)) -> Setpoint:
-        """Velocity setpoint with altitude and heading hold; ``u`` horizontal (level frame)."""
+    def _hold_setpoint(self, tel: Telemetry, u: tuple[float, float] = (0.0, 0.0),
+                       yaw_rate_rad_s: float = 0.0) -> Setpoint:
+        """Velocity setpoint with altitude and heading hold; ``u`` horizontal (level frame);
+        ``yaw_rate_rad_s``: the heading reference turns at this rate (leader-follower: the
+        operator's yaw rate, clockwise +) and the rate is fed forward."""
         target = self.cfg.flight.altitude_m
         down = 0.0
         if math.isfinite(tel.altitude_m):
             down = self.cfg.k_altitude * (tel.altitude_m - target)
             down = max(-self.cfg.climb_speed_mps, min(self.cfg.climb_speed_mps, down))
+        dt = 0.0 if self._yaw_ref_t is None else max(0.0, min(1.0, self._t - self._yaw_ref_t))
+        self._yaw_ref_t = self._t
+        if self._yaw_ref is not None and yaw_rate_rad_s:
+            self._yaw_ref = wrap_pi(self._yaw_ref + yaw_rate_rad_s * dt)
         yaw_ref = self._yaw_ref if self._yaw_ref is not None else tel.yaw_rad
-        yawspeed = -math.degrees(self.cfg.k_yaw * wrap_pi(tel.yaw_rad - yaw_ref))
+        yawspeed = math.degrees(yaw_rate_rad_s) \
+            - math.degrees(self.cfg.k_yaw * wrap_pi(tel.yaw_rad - yaw_ref))
         lim = self.cfg.max_yawspeed_dps
         yawspeed = max(-lim, min(lim, yawspeed))
         return Setpoint(Mode.VELOCITY, float(u[0]), float(u[1]), down, yawspeed)
@@ -328,9 +344,17 @@ class AgentCore(Generic[G]):
             if math.isfinite(dist) and math.isfinite(stamp):
                 self._close_calls[int(j)] = (float(dist), float(stamp))
 
+        if self.lead is not None:
+            for st in inp.steer:
+                self.lead.on_steer(*st)
+            for j, ts, vf, vr, yr, hops in inp.lead:
+                self.lead.on_neighbour(int(j), float(ts), float(vf), float(vr), float(yr),
+                                       int(hops))
         self._coord_out = []
+        self._lead_out = None
         sp = self._phase_step(inp, events)
-        return AgentOutput(sp, tuple(acks), tuple(events), tuple(self._coord_out))
+        return AgentOutput(sp, tuple(acks), tuple(events), tuple(self._coord_out),
+                           self._lead_out)
 
     def _filter_fix(self, fx: NeighbourFix, pos: np.ndarray) -> NeighbourFix | None:
         """Gate and smooth a new fix against the previous estimate carried to its stamp.
@@ -562,7 +586,16 @@ class AgentCore(Generic[G]):
         if blind:
             self._last_ctrl = ControlResult((0.0, 0.0), stopped=True, gridlock="proximity")
             return self._hold_setpoint(tel)
-        res = ctrl.compute(t, fresh, self._second_hop_positions(t, ids))
+        ff, yaw_rate, law = None, 0.0, True
+        if self.lead is not None:  # leader-follower: feed-forward (agent.control.leader)
+            lf = self.lead.command(t, fresh, {j: self.filtered_relative_yaw(j) for j in fresh})
+            law = not self.lead.is_leader
+            if lf is not None:
+                ff, yaw_rate = lf.v_mps, lf.yaw_rate_rad_s
+                self._lead_out = (ff[0], ff[1], math.degrees(yaw_rate), lf.hops)
+        res = ctrl.compute(t, fresh, self._second_hop_positions(t, ids), feedforward_mps=ff,
+                           law=law) if self.lead is not None else \
+            ctrl.compute(t, fresh, self._second_hop_positions(t, ids))
         u = np.asarray(res.u_mps, float)
         if u.shape != (2,) or not np.all(np.isfinite(u)):
             events.append("controller returned non-finite command; hovering")
@@ -572,7 +605,7 @@ class AgentCore(Generic[G]):
             u = u * (fl.max_speed_mps / speed)
         self._last_ctrl = ControlResult((float(u[0]), float(u[1])), res.avoidance_rad,
                                         res.stopped, res.gridlock)
-        return self._hold_setpoint(tel, (float(u[0]), float(u[1])))
+        return self._hold_setpoint(tel, (float(u[0]), float(u[1])), yaw_rate)
 
     # ---------------------------------------------------------------- read-out
     def fix(self, vehicle_id: int) -> NeighbourFix | None:

@@ -60,7 +60,9 @@ from protocol.messages import (
     AgentReport,
     GainsReply,
     GroundStatus,
+    LeadVelocity,
     MissionPhase,
+    Steer,
     decode_counted,
 )
 from protocol.messages import Ack as AckMessage
@@ -112,7 +114,7 @@ class AgentShell:
         self.sim_time = clock_us is not None
         shape = np.asarray(mission.formation.shape, float)
         self.core: AgentCore[GainsOffer] = AgentCore(
-            self.vid, shape, CoreConfig(flight=mission.flight),
+            self.vid, shape, CoreConfig(flight=mission.flight, leader=mission.formation.leader),
             controller_factory=self._make_controller)
         self.graph_neighbours = mission.formation.neighbours(self.vid)
         self._fix_lock = threading.Lock()
@@ -157,6 +159,14 @@ class AgentShell:
         self._gstatus_inbox: Inbox | None = None
         self._coord_inbox: Inbox | None = None
         self._nb_status: dict[int, Inbox] = {}
+        # leader-follower (agent.control.leader): the operator's steering (leader only,
+        # gated like commands) and the neighbours' feed-forwards
+        self.leader = mission.formation.leader
+        self.steer_gate = CommandGate(GateConfig(window_s=mission.security.command_window_s))
+        self._steer_inbox: Inbox | None = None
+        self._lead_inboxes: dict[int, Inbox] = {}
+        self._lead_seq = 0
+        self._last_lead_pub = -1e9
 
     # ---------------------------------------------------------------- clock and logging
     def now(self) -> float:
@@ -236,6 +246,11 @@ class AgentShell:
         self._nb_status = {j: tr.subscribe(k.status(j), maxsize=4)
                            for j in self.graph_neighbours}
         self._coord_inbox = tr.subscribe(k.uav_all("coord"), maxsize=256)
+        if self.leader is not None:
+            if self.leader == self.vid:
+                self._steer_inbox = tr.subscribe(k.steer, maxsize=64)
+            self._lead_inboxes = {j: tr.subscribe(k.lead(j), maxsize=16)
+                                  for j in self.graph_neighbours}
 
     def poll_commands(self) -> tuple[Command, ...]:
         """The ground commands received since the last call that are for this vehicle."""
@@ -260,6 +275,68 @@ class AgentShell:
                                int(msg.args.get("gains_version", 0))))
         return tuple(out)
 
+    # ---------------------------------------------------------------- leader-follower
+    def poll_steer(self) -> tuple[tuple[float, float, float, float, float], ...]:
+        """The operator's steering commands for this vehicle received since the last call
+        (leader only): decoded strictly, for this target, through the command gate
+        (identity, order, freshness); ``(t_s, forward, right, yaw_rate_dps, valid_s)``."""
+        out = []
+        items = self._steer_inbox.drain() if self._steer_inbox is not None else []
+        for item in items:
+            msg: Steer | None = decode_counted(item.payload, "steer", self.rejects, Steer.decode)
+            if msg is None:
+                continue
+            if msg.target != self.vid:
+                self.rejects.add("steer", "target")
+                continue
+            verdict = self.steer_gate.check(msg.sender, msg.sequence, msg.stamp_us,
+                                            _wall_us(item.recv_time_s))
+            if verdict.value != "accept":
+                if not verdict.passes:
+                    self.rejects.add("steer", verdict.value)
+                continue
+            t = self.now()
+            out.append((t, msg.forward_mps, msg.right_mps, msg.yaw_rate_dps, msg.valid_s))
+            self.record("steer", f=round(msg.forward_mps, 3), r=round(msg.right_mps, 3),
+                        w=round(msg.yaw_rate_dps, 3), valid=round(msg.valid_s, 3))
+        return tuple(out)
+
+    def poll_lead(self) -> tuple[tuple[int, float, float, float, float, int], ...]:
+        """The neighbours' feed-forwards received since the last call (newest per
+        neighbour; the sender must be the vehicle on the key)."""
+        out = []
+        t = self.now()
+        for j, inbox in self._lead_inboxes.items():
+            items = inbox.drain()
+            if not items:
+                continue
+            msg: LeadVelocity | None = decode_counted(items[-1].payload, "lead", self.rejects,
+                                                      LeadVelocity.decode)
+            if msg is None:
+                continue
+            if msg.sender != j:
+                self.rejects.add("lead", "sender")
+                continue
+            out.append((j, t, msg.forward_mps, msg.right_mps, msg.yaw_rate_dps, msg.hops))
+        return tuple(out)
+
+    def _publish_lead(self, t: float, lead: tuple[float, float, float, int] | None) -> None:
+        """Share this agent's feed-forward (at most 4 per simulated second)."""
+        if lead is None or t - self._last_lead_pub < 0.25:
+            return
+        self._last_lead_pub = t
+        self._lead_seq += 1
+        lim = 49.0
+        f, r = (max(-lim, min(lim, float(x))) for x in lead[:2])
+        w = max(-359.0, min(359.0, float(lead[2])))
+        msg = LeadVelocity(self.vid, self._lead_seq, int(time.time() * 1e6), f, r, w,
+                           min(255, int(lead[3])))
+        data = msg.encode()
+        self.transport.publish(self.keys.lead(self.vid), data)
+        self.link_counters.count_tx(len(data))
+        self.record("lead", f=round(f, 3), r=round(r, 3), w=round(w, 3), hops=msg.hops,
+                    src=self.core.lead.source if self.core.lead is not None else None)
+
     def poll_ground_status(self) -> None:
         """Take in the ground's status messages received since the last call (mission phase,
         active set; a new gains version triggers a gains fetch)."""
@@ -271,6 +348,8 @@ class AgentShell:
                 continue
             self.command_gate.observe_ground_clock(st.epoch, st.stamp_us,
                                                    _wall_us(item.recv_time_s))
+            self.steer_gate.observe_ground_clock(st.epoch, st.stamp_us,
+                                                 _wall_us(item.recv_time_s))
             self._last_ground_status = self.now()
             self._ground_phase = st.phase
             self._ground_active = st.active
@@ -576,7 +655,8 @@ class AgentShell:
                                   second_hop=self._second_hop_inputs(),
                                   close_calls=self._take_close_calls(),
                                   neighbour_velocities=self._take_neighbour_velocities(),
-                                  coord=self._coord_messages())
+                                  coord=self._coord_messages(), steer=self.poll_steer(),
+                                  lead=self.poll_lead())
                 with cpu.measure("core"):
                     out = self.core.step(inp)
                 for e in out.events:
@@ -587,6 +667,7 @@ class AgentShell:
                 self._publish_acks(out.acks)
                 if out.coord:
                     self._publish_coord(out.coord)
+                self._publish_lead(t, out.lead)
                 self._ensure_status_subscriptions()
                 a0 = time.thread_time()
                 await self.autopilot.apply(out.setpoint)

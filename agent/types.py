@@ -152,10 +152,14 @@ class FormationController(Protocol):
         ...
 
     def compute(self, t_s: float, q_local: Mapping[int, np.ndarray],
-                others: Mapping[int, np.ndarray] | None = None) -> ControlResult:
+                others: Mapping[int, np.ndarray] | None = None, *,
+                feedforward_mps: tuple[float, float] | None = None,
+                law: bool = True) -> ControlResult:
         """Velocity command from the neighbours' level-frame positions ``q_local``
         ``{vehicle: (2,)}``; ``others``: positions of further agents (not sensing
-        neighbours) known second hand, for collision avoidance only."""
+        neighbours) known second hand, for collision avoidance only;
+        ``feedforward_mps``: a level-frame velocity added before avoidance (leader-follower);
+        ``law`` False: no formation term (the leader)."""
         ...
 
     def coordinate(self, t_s: float, inbox: tuple[CoordMessage, ...],
@@ -185,6 +189,12 @@ class AgentInputs:
     neighbour_velocities: tuple[tuple[int, float, float, float], ...] = ()
     #: decoded gridlock-coordination messages (``protocol.coord``) received since last tick
     coord: tuple[CoordMessage, ...] = ()
+    #: leader-follower (``agent.control.leader``): the operator's commands to this agent
+    #: (leader only) ``(stamp_s, forward_mps, right_mps, yaw_rate_dps, valid_s)``, and the
+    #: neighbours' feed-forwards ``(agent, stamp_s, forward_mps, right_mps, yaw_rate_dps,
+    #: hops)`` in *their* level frames, received since the last tick
+    steer: tuple[tuple[float, float, float, float, float], ...] = ()
+    lead: tuple[tuple[int, float, float, float, float, int], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -196,6 +206,9 @@ class AgentOutput:
     acks: tuple[Ack, ...] = ()
     events: tuple[str, ...] = ()
     coord: tuple[CoordMessage, ...] = ()
+    #: leader-follower: this agent's feed-forward to share ``(forward_mps, right_mps,
+    #: yaw_rate_dps, hops)`` in its own level frame (None: none this tick)
+    lead: tuple[float, float, float, int] | None = None
 
 
 @dataclass(frozen=True)

@@ -27,6 +27,7 @@ from ground.consistency import ConsistencyConfig
 from ground.gains import design_gains
 from ground.mission_core import GroundConfig
 from ground.station import GainsProvider, GroundStation
+from ground.steering import script_duration_s
 from protocol.gains_file import dumps_gains, loads_gains
 from protocol.mission import EXIT_BAD_MISSION, Mission, load_mission_or_report
 from protocol.security import GROUND, SecurityError, add_security_arguments, apply_security
@@ -59,7 +60,9 @@ def gains_provider(mission: Mission, cache_dir: Path | None,
                 return text.encode()
             except ValueError as exc:
                 log(f"gains cache {path} invalid ({exc}); redesigning")
-        design = design_gains(shape[idx], adj[np.ix_(idx, idx)], dim=mission.formation.dim)
+        lead = mission.formation.leader  # leader-follower: the leader's row is free
+        design = design_gains(shape[idx], adj[np.ix_(idx, idx)], dim=mission.formation.dim,
+                              leader=idx.index(lead) if lead in idx else None)
         if not design.eig_ok:
             raise ValueError("designed gains failed the eigen-checks")
         text = dumps_gains(design)
@@ -159,6 +162,7 @@ def main(argv: list[str] | None = None) -> int:
                        landing_timeout_s=90.0 / speed, auto_start=not args.no_auto_start,
                        reform_on_loss=args.reform_on_loss,
                        shape=[list(r)[:2] for r in mission.formation.shape],
+                       steer_duration_s=script_duration_s(mission.formation.steer) / speed,
                        consistency=ConsistencyConfig(grace_s=2.0 / speed, silent_s=3.0 / speed,
                                                      stuck_takeoff_s=20.0 / speed))
     try:

@@ -180,6 +180,9 @@ class GroundConfig:
     #: grace times of the report/mission consistency checks (``ground.consistency``)
     consistency: ConsistencyConfig = field(default_factory=ConsistencyConfig)
     idle_restarts: int = 3  # re-sent starts to a hovering participant before it is dropped
+    #: leader-follower (``ground.steering``): seconds of the operator's script played after
+    #: the first convergence (0: none); the formation then has to converge again
+    steer_duration_s: float = 0.0
 
 
 class MissionCore:
@@ -212,6 +215,11 @@ class MissionCore:
         self.resumed = False  # took over a mission already in flight (a restarted ground)
         self._land_sent = False
         self._idle_restarts: dict[int, int] = {}
+        #: leader-follower: when the operator's script started / ended (core clock)
+        self.steering_since: float | None = None
+        self.steer_done_at: float | None = None
+        self.reconverged_at_s: float | None = None
+        self._settle_since = 0.0
 
     # ---------------------------------------------------------------- gains
     def gains_ready(self, version: int, active: tuple[int, ...]) -> list[str]:
@@ -474,15 +482,26 @@ class MissionCore:
                 return float(np.median(errs)) <= cfg.converge_error
 
             ids = [i for i in self.active if i not in self.lost]
-            started = t - self._phase_since >= hold
+            started = t - max(self._phase_since, self._settle_since) >= hold
             team_ok = self._team_settled(t, views, ids)
-            if (not self._redesign_pending and ids and started
+            if self._steer_step(t, events):
+                pass  # the operator steers the leader: no convergence verdict meanwhile
+            elif (not self._redesign_pending and ids and started
                     and (team_ok if team_ok is not None else
                          all(i in views and settled(i) for i in ids))):
-                self.converged = True
-                self.converged_at_s = t - hold
-                self._issue(CommandName.HOLD, t, out, alive)
-                self._goto(MissionPhase.HOLD, t, events, "converged")
+                if self.cfg.steer_duration_s > 0 and self.steering_since is None:
+                    self.converged = True
+                    self.converged_at_s = t - hold
+                    self.steering_since = t
+                    events.append("converged: the operator steers the leader")
+                else:
+                    if self.converged:
+                        self.reconverged_at_s = t - hold
+                    self.converged = True
+                    self.converged_at_s = self.converged_at_s if self.converged_at_s \
+                        is not None else t - hold
+                    self._issue(CommandName.HOLD, t, out, alive)
+                    self._goto(MissionPhase.HOLD, t, events, "converged")
             if self.phase == MissionPhase.FORMATION and \
                     t - self._phase_since > cfg.formation_timeout_s:
                 self._issue(CommandName.LAND, t, out, alive)
@@ -535,6 +554,26 @@ class MissionCore:
         if len(hist) < 2 or hist[-1][0] - hist[0][0] < 0.5 * cfg.converge_hold_s:
             return False
         return bool(flying and float(np.median([h[1] for h in hist])) <= cfg.converge_error)
+
+    def _steer_step(self, t: float, events: list[str]) -> bool:
+        """Leader-follower: whether the operator's script is playing at ``t``; at its end
+        the convergence memory restarts (the formation must settle again)."""
+        if self.steering_since is None or self.steer_done_at is not None:
+            return False
+        if t - self.steering_since < self.cfg.steer_duration_s:
+            return True
+        self.steer_done_at = t
+        self._settle_since = t
+        self._team_hist.clear()
+        self._err_hist.clear()
+        events.append("operator's path done: waiting for the formation to settle")
+        return False
+
+    @property
+    def steering(self) -> bool:
+        """The operator's script plays (leader-follower missions)."""
+        return self.steering_since is not None and self.steer_done_at is None and \
+            self.phase == MissionPhase.FORMATION
 
     def _needs_restart(self, views: Mapping[int, AgentView]) -> bool:
         """After a redesign, agents hover until told to start again with the new gains."""

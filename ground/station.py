@@ -32,6 +32,7 @@ from ground.mission_core import (
     OutCommand,
     team_formation_error,
 )
+from ground.steering import SteerSource
 from protocol.errors import RejectCounter
 from protocol.keys import FleetKeys
 from protocol.messages import (
@@ -45,6 +46,7 @@ from protocol.messages import (
     GainsReply,
     GroundStatus,
     MissionPhase,
+    Steer,
     decode_counted,
 )
 from protocol.mission import Mission
@@ -169,6 +171,14 @@ class GroundStation:
         self._wire_seq: dict[int, int] = {}
         self._core_seq: dict[int, int] = {}
         self._last_wire_seq = 0
+        # leader-follower (ground.steering): the operator's steering of the leader
+        self.leader = mission.formation.leader
+        self.steer_source = SteerSource(tuple(mission.formation.steer),
+                                        float(mission.sim.speed_factor or 1.0))
+        self._steer_pub: zenoh.Publisher | None = None
+        self._steer_seq = 0
+        self._last_steer = -1e9
+        self._steered = False
 
     def _notify(self, method: str, *args: object) -> None:
         for obs in self.observers:
@@ -229,6 +239,8 @@ class GroundStation:
         self._token = s.liveliness().declare_token(k.alive_ground)
         self._cmd_pub = s.declare_publisher(k.command)
         self._status_pub = s.declare_publisher(k.ground_status)
+        if self.leader is not None:
+            self._steer_pub = s.declare_publisher(k.steer)
         self._decls += [
             s.declare_subscriber(k.uav_all("status"), self._on_report),
             s.declare_subscriber(k.uav_all("ack"), self._on_ack),
@@ -264,6 +276,32 @@ class GroundStation:
         if self._record:
             self._record.close()
             self._record = None
+
+    def steer(self, forward_mps: float, right_mps: float, yaw_rate_dps: float) -> None:
+        """A manual steering command for the leader (dashboard, keyboard): flown for
+        ``ground.steering.MANUAL_HOLD_S`` unless repeated (any thread)."""
+        self.steer_source.manual(time.monotonic() - self._t0, forward_mps, right_mps,
+                                 yaw_rate_dps)
+
+    def send_steer(self, t: float) -> None:
+        """Leader-follower: send the operator's command to the leader (5 per second while
+        there is one, and one zero command when it ends), only while the formation flies."""
+        if self._steer_pub is None or self.leader is None or t - self._last_steer < 0.2:
+            return
+        cmd = self.steer_source.command(t, self.core.steering_since
+                                        if self.core.steering else None) \
+            if self.core.phase == MissionPhase.FORMATION else None
+        if cmd is None:
+            if not self._steered:
+                return
+            cmd, self._steered = (0.0, 0.0, 0.0), False
+        else:
+            self._steered = True
+        self._last_steer = t
+        self._steer_seq = max(self._steer_seq + 1, clock_sequence(time.time()))
+        msg = Steer(GROUND_SENDER, self._steer_seq, _now_us(), self.leader, *cmd, valid_s=1.0)
+        self._steer_pub.put(msg.encode())
+        self.log("steer", f=round(cmd[0], 3), r=round(cmd[1], 3), w=round(cmd[2], 3))
 
     def operator(self, command: str) -> None:
         """Queue an operator command (start, hold, land, abort) for the next tick."""
@@ -393,6 +431,7 @@ class GroundStation:
                 self.say(e)
             for c in out.commands:
                 self.send_command(c)
+            self.send_steer(t)
             self._notify("on_status", self.core.phase.value, self.core.team_error,
                          frozenset(self.alive), t)
             if out.redesign_for is not None:
@@ -416,7 +455,9 @@ class GroundStation:
                      frozenset(self.alive), time.monotonic() - self._t0)
         self.log("result", success=self.core.success, converged=self.core.converged,
                  result=self.core.result, converged_at=self.core.converged_at_s,
-                 altitude_at=self.core.altitude_at_s, rejects=self.rejects.snapshot())
+                 altitude_at=self.core.altitude_at_s, rejects=self.rejects.snapshot(),
+                 steer_since=self.core.steering_since, steer_done=self.core.steer_done_at,
+                 reconverged_at=self.core.reconverged_at_s)
         self.say(f"mission {self.core.phase.value}: {self.core.result} "
                  f"(success={self.core.success})")
         return self.core.success
