@@ -38,6 +38,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from deploy.lead_report import leader_figures, plot_leader
 from protocol.formation import formation_error
 from protocol.geometry import wrap_pi
 from protocol.mission import Mission
@@ -579,8 +580,18 @@ def write_report(out_dir: Path, mission: Mission) -> dict[str, Any]:
     if launch.exists():
         report["feature_drop"] = json.loads(launch.read_text()).get("drop_features")
     report.update(_security_fields(out_dir, mission, bandwidth))
+    lead_series: dict[str, Any] = {}
+    if mission.formation.leader is not None:  # leader-follower figures (deploy.lead_report)
+        steer = [r for r in _jsonl(out_dir / f"agent{mission.formation.leader}.jsonl")
+                 if r.get("kind") == "steer"]
+        lead_rep, lead_series = leader_figures(mission, truth.t_s, truth.pos_enu,
+                                               truth.yaw_ned, series["err"], steer,
+                                               series.get("t_land"), convergence)
+        report.update(lead_rep)
     try:
         report["plots"] = plot(out_dir, mission, truth, series)
+        report["plots"] += plot_leader(out_dir, mission, truth.t_s, truth.pos_enu,
+                                       series["err"], lead_series)
     except Exception as exc:  # a plot must not lose the figures
         report["plots_error"] = f"{type(exc).__name__}: {exc}"
     (out_dir / "report.json").write_text(json.dumps(report, indent=2))

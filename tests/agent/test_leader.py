@@ -175,3 +175,102 @@ def test_operator_deadman_and_bad_input() -> None:
     assert f.command(5.0, {1: np.array([1.0, 0.0])}, {1: 0.0}) is None
     ff = f.command(1.2, {1: np.array([1.0, 0.0])}, {1: 0.0})
     assert ff is not None and ff.hops == 1 and ff.v_mps == pytest.approx((1.0, 0.0))
+
+
+# ------------------------------------------------------------------ through the agent core
+
+
+def _core_team_run(gains: bytes, t_steer: float, steer: tuple[float, float, float],
+                   t_end: float) -> dict[str, object]:
+    """Four pure :class:`AgentCore` s (the flight code) on a kinematic plane, each with its
+    own heading; exact fixes of the sensing neighbours at 2 Hz with relative yaws, the
+    feed-forward through the wire codec (``LeadVelocity``), the operator's command to the
+    leader from ``t_steer`` on, at 5 Hz. NED metres."""
+    from agent.core import AgentCore, CoreConfig
+    from agent.types import AgentInputs, Command, Mode, NeighbourFix, Telemetry
+    from protocol.messages import LeadVelocity
+
+    n = len(SHAPE)
+    fl = FlightConfig(altitude_m=20, max_speed_mps=2.0, safety_radius_m=1.5)
+    active = tuple(range(n))
+    cores = [AgentCore(i, SHAPE, CoreConfig(flight=fl, leader=LEADER),
+                       controller_factory=lambda g, i=i: GainsController(g, active, i, fl))
+             for i in range(n)]
+    for c in cores:
+        assert c.set_gains(gains, 1) is None
+    rng = np.random.default_rng(2)
+    p = (1.3 * SHAPE @ rot2(0.5).T + rng.normal(0, 0.5, SHAPE.shape))[:, ::-1].copy()
+    th = np.array([0.3, -2.0, 1.1, 2.8])
+    v = np.zeros((n, 2))
+
+    def tel(i: int, air: bool = True) -> Telemetry:
+        return Telemetry(connected=True, healthy=True, armed=air, in_air=air,
+                         altitude_m=20.0 if air else 0.0,
+                         velocity_ned_mps=(float(v[i, 0]), float(v[i, 1]), 0.0),
+                         yaw_rad=float(th[i]))
+
+    for i, c in enumerate(cores):
+        c.step(AgentInputs(t_s=0.0, telemetry=tel(i, False), ground_alive=True))
+        c.step(AgentInputs(t_s=0.05, telemetry=tel(i, False), ground_alive=True,
+                           commands=(Command(1, 1, "takeoff"), Command(1, 2, "start"))))
+    t, dt, k = 0.1, 0.1, 0
+    bus: dict[int, bytes] = {}
+    errs, lead_v = [], []
+    while t < t_end:
+        wire = dict(bus)
+        bus = {}
+        w = np.zeros(n)
+        u = np.zeros((n, 2))
+        for i, c in enumerate(cores):
+            fixes = []
+            if k % 5 == 0:
+                for j in c.controller.neighbours:
+                    q = rot2(th[i]).T @ (p[j] - p[i])
+                    fixes.append(NeighbourFix(j, (float(q[0]), float(q[1])), t, 0.9,
+                                              float(wrap_pi(th[j] - th[i]))))
+            lead = tuple((j, t, m.forward_mps, m.right_mps, m.yaw_rate_dps, m.hops)
+                         for j, m in ((j, LeadVelocity.decode(b)) for j, b in wire.items())
+                         if j in c.controller.neighbours)
+            cmd = ((t, *steer, 1.0),) if i == LEADER and t >= t_steer and k % 2 == 0 \
+                else ()
+            out = c.step(AgentInputs(t_s=t, telemetry=tel(i), fixes=tuple(fixes),
+                                     alive=frozenset(active), ground_alive=True,
+                                     steer=cmd, lead=lead))
+            if out.lead is not None:
+                f, r, yr, hops = out.lead
+                bus[i] = LeadVelocity(i, k, 0, f, r, yr, hops).encode()
+            sp = out.setpoint
+            if sp.mode == Mode.VELOCITY:
+                u[i] = rot2(th[i]) @ np.array([sp.forward_mps, sp.right_mps])
+                w[i] = math.radians(sp.yawspeed_dps)
+        v = u
+        p = p + dt * u
+        th = th + dt * w
+        t += dt
+        k += 1
+        errs.append((t, _err(p)))
+        lead_v.append(rot2(th[LEADER]).T @ v[LEADER])
+    return {"errs": np.array(errs), "lead_v": np.array(lead_v), "th": th, "p": p}
+
+
+def test_core_team_follows_the_steered_leader(gains: bytes) -> None:
+    """The agent core's wiring: the team forms around the standing leader, then the
+    operator steers it ahead and into a turn; the followers keep the formation (error
+    under 2 % while moving once the steering started) and yaw with it."""
+    steer = (1.0, 0.0, 4.0)
+    r = _core_team_run(gains, 40.0, steer, 100.0)
+    errs = r["errs"]
+    assert isinstance(errs, np.ndarray)
+    formed = errs[(errs[:, 0] > 35) & (errs[:, 0] < 40), 1]
+    assert np.max(formed) < 0.01
+    moving = errs[errs[:, 0] > 50, 1]
+    assert np.median(moving) < 0.02 and np.max(moving) < 0.05
+    lv = r["lead_v"]
+    assert isinstance(lv, np.ndarray)
+    assert np.median(lv[-300:, 0]) == pytest.approx(1.0, abs=0.05)  # flies the command
+    th = r["th"]
+    assert isinstance(th, np.ndarray)
+    # every follower turned with the leader (relative headings kept within a few deg)
+    start = np.array([0.3, -2.0, 1.1, 2.8])
+    turned = th - start
+    assert np.max(np.abs(turned - turned[LEADER])) < math.radians(3.0)
