@@ -17,6 +17,9 @@ Scenarios:
 - ``grid9_swap`` (with ``--only``): gridlock resolution (slot swaps) on, from a 4 m grid start
   with permuted vehicles (``deploy/missions/grid9_swap.yaml``).
 - ``grid9_pitch30`` (with ``--only``): grid9 with the forward cameras pitched 30 deg down.
+- ``triangle3_lead`` (with ``--only``): leader-follower, the operator's scripted 165 m path
+  with two turns after forming (``deploy/missions/triangle3_lead.yaml``); also checks the
+  formation error while moving (<= 5 %) and the settling after the path (<= 10 s).
 - ``grid25`` (with ``--only``): 25 UAVs, 5x5 grid, forward cameras
   (``deploy/missions/grid25.yaml``), default speed factor 0.1.
 - ``triangle3_kill`` (and ``grid9_kill`` with ``--only``): kill -9 one agent mid-formation;
@@ -54,9 +57,12 @@ SCENARIOS: dict[str, dict] = {
     "grid9_pitch30": {"mission": "grid9_pitch30", "speed": 0.25},
     # 25 UAVs, 5x5 grid (deploy/missions/grid25.yaml); 50 processes on two cores
     "grid25": {"mission": "grid25", "speed": 0.1},
+    # issue 15: leader-follower, operator-steered (deploy/missions/triangle3_lead.yaml)
+    "triangle3_lead": {"mission": "triangle3_lead"},
 }
 #: run only when named with --only (long)
-ONLY_NAMED = ("grid9_kill", "grid9_drop20", "grid9_swap", "grid9_pitch30", "grid25")
+ONLY_NAMED = ("grid9_kill", "grid9_drop20", "grid9_swap", "grid9_pitch30", "grid25",
+              "triangle3_lead")
 
 TARGETS = {
     "triangle3": {"convergence_time_s": 60.0, "final_formation_error": 0.05,
@@ -100,6 +106,9 @@ def check(name: str, rep: dict, speed: float = 1.0) -> dict[str, bool | None]:
     if "real_time_factor" in t:
         v = rep.get("real_time_factor")
         out["real_time"] = None if v is None else bool(v >= t["real_time_factor"])
+    if "lead_moving_s" in rep:  # leader-follower (issue 15)
+        out["lead_moving_error"] = le("lead_moving_error_med", 0.05)
+        out["lead_reconverge"] = le("lead_reconverge_s", 10.0)
     return out
 
 
@@ -141,7 +150,8 @@ def main(argv: list[str] | None = None) -> int:
                          "targets": check(name, rep, speed or 1.0), **rep}
         keys = ("converged", "convergence_time_s", "final_formation_error", "min_separation_m",
                 "collisions", "max_link_wire_kbps", "real_time_factor", "estimate_error_med",
-                "fused_error_med", "ground_result", "cpu_per_sim_s")
+                "fused_error_med", "ground_result", "cpu_per_sim_s", "lead_moving_error_med",
+                "lead_reconverge_s", "lead_path_error_m", "lead_velocity_error_med_mps")
         print(f"{name}: exit {rc}, {wall:.0f} s wall; "
               + ", ".join(f"{k}={rep.get(k)}" for k in keys), flush=True)
     doc = {"scenarios": results, "speed_factor": args.speed}

@@ -101,8 +101,14 @@ def start_views(station: GroundStation, dashboard_port: int | None,
             station.operator(cmd)
             return "queued for the station"
 
+        def steer(forward: float, right: float, yaw_rate: float) -> str:
+            station.steer(forward, right, yaw_rate)
+            return f"leader {station.leader} steered"
+
         try:
-            srv = DashboardServer(state, port=dashboard_port, command_sink=command).start()
+            srv = DashboardServer(state, port=dashboard_port, command_sink=command,
+                                  steer_sink=steer if station.leader is not None else None
+                                  ).start()
         except OSError as exc:  # port taken: the mission goes on without a dashboard
             print(f"dashboard: cannot listen on 127.0.0.1:{dashboard_port}: {exc}", flush=True)
         else:
@@ -183,10 +189,20 @@ def main(argv: list[str] | None = None) -> int:
             if sys.stdin is not None and sys.stdin.isatty():
                 def read_operator() -> None:
                     for line in sys.stdin:
+                        parts = line.split()
+                        if parts[:1] == ["steer"] and len(parts) == 4:  # steer F R YAW
+                            try:
+                                f, r, w = (float(x) for x in parts[1:])
+                                station.steer(f, r, w, hold_s=3.0)
+                            except ValueError:
+                                print("steer FORWARD RIGHT YAW_RATE (m/s, m/s, deg/s)")
+                            continue
                         station.operator(line)
 
                 threading.Thread(target=read_operator, daemon=True).start()
-                print("operator commands: start, hold, land, abort", flush=True)
+                print("operator commands: start, hold, land, abort"
+                      + (", steer FORWARD RIGHT YAW_RATE (3 s)" if station.leader is not None
+                         else ""), flush=True)
             ok = station.run(timeout)
         except KeyboardInterrupt:
             station.say("interrupted: commanding land")

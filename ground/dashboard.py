@@ -11,6 +11,9 @@ CSS shipped with the package, no build step, nothing fetched from the network),
 ``GET /api/state`` the snapshot, ``POST /api/command`` ``{"command": "hold"}`` an operator
 command (start, hold, land, abort) handed to the station's operator queue, so it takes
 the station's normal command path (sequence numbers, resends, acks, authentication).
+In a leader-follower mission ``POST /api/steer`` ``{"forward": 1.0, "right": 0.0,
+"yaw_rate": 5.0}`` (m/s in the leader's frame, deg/s clockwise +) steers the leader (the
+page sends it 5 times a second while the arrow keys, or W A S D and Q E, are held).
 Malformed requests get a 4xx answer and are counted; a browser that goes away mid-answer
 is ignored.
 
@@ -187,6 +190,11 @@ class DashboardState:
 
 #: ``sink(command) -> answer``: queue an operator command; raises ValueError when refused
 CommandSink = Callable[[str], str]
+#: ``sink(forward_mps, right_mps, yaw_rate_dps) -> answer``: steer the leader
+SteerSink = Callable[[float, float, float], str]
+#: bounds of a steering request (m/s, deg/s)
+MAX_STEER_MPS = 5.0
+MAX_STEER_DPS = 30.0
 
 
 class DashboardServer:
@@ -194,9 +202,11 @@ class DashboardServer:
     thread; ``command_sink`` None makes the page read-only (replay)."""
 
     def __init__(self, state: DashboardState, port: int = 0, host: str = "127.0.0.1",
-                 command_sink: CommandSink | None = None) -> None:
+                 command_sink: CommandSink | None = None,
+                 steer_sink: SteerSink | None = None) -> None:
         self.state = state
         self.command_sink = command_sink
+        self.steer_sink = steer_sink
         self.rejects = RejectCounter()
         self._t0 = time.monotonic()
         handler = _make_handler(self)
@@ -258,6 +268,25 @@ class DashboardServer:
         return HTTPStatus.ACCEPTED, {"command": cmd, "answer": answer}
 
 
+    def steer(self, body: bytes) -> tuple[int, dict[str, Any]]:
+        """Handle a ``POST /api/steer`` body (module docstring): (HTTP status, answer)."""
+        try:
+            req = json.loads(body.decode("utf-8"))
+            vals = [float(req[k]) for k in ("forward", "right", "yaw_rate")]
+        except (ValueError, KeyError, TypeError, UnicodeDecodeError):
+            self.rejects.add("steer", "malformed")
+            return HTTPStatus.BAD_REQUEST, {
+                "error": 'expected {"forward": m/s, "right": m/s, "yaw_rate": deg/s}'}
+        if not all(map(math.isfinite, vals)) or max(abs(vals[0]), abs(vals[1])) > \
+                MAX_STEER_MPS or abs(vals[2]) > MAX_STEER_DPS:
+            self.rejects.add("steer", "range")
+            return HTTPStatus.BAD_REQUEST, {
+                "error": f"speeds within {MAX_STEER_MPS} m/s, yaw rate {MAX_STEER_DPS} deg/s"}
+        if self.steer_sink is None:
+            return HTTPStatus.CONFLICT, {"error": "no leader to steer (or read-only)"}
+        return HTTPStatus.ACCEPTED, {"answer": self.steer_sink(*vals)}
+
+
 def _make_handler(server: DashboardServer) -> type[BaseHTTPRequestHandler]:
     class Handler(BaseHTTPRequestHandler):
         server_version = "swarmsight-dashboard"
@@ -298,7 +327,8 @@ def _make_handler(server: DashboardServer) -> type[BaseHTTPRequestHandler]:
                        _CONTENT_TYPES.get(f.suffix, "application/octet-stream"))
 
         def do_POST(self) -> None:  # noqa: N802 (stdlib name)
-            if self.path.split("?", 1)[0] != "/api/command":
+            route = self.path.split("?", 1)[0]
+            if route not in ("/api/command", "/api/steer"):
                 server.rejects.add("http", "not_found")
                 self._json(HTTPStatus.NOT_FOUND, {"error": "not found"})
                 return
@@ -316,7 +346,8 @@ def _make_handler(server: DashboardServer) -> type[BaseHTTPRequestHandler]:
             except (ConnectionResetError, TimeoutError):
                 server.rejects.add("http", "client_gone")
                 return
-            status, doc = server.command(body)
+            status, doc = server.command(body) if route == "/api/command" else \
+                server.steer(body)
             self._json(status, doc)
 
     return Handler

@@ -32,7 +32,7 @@ from ground.mission_core import (
     OutCommand,
     team_formation_error,
 )
-from ground.steering import SteerSource
+from ground.steering import MANUAL_HOLD_S, SteerSource
 from protocol.errors import RejectCounter
 from protocol.keys import FleetKeys
 from protocol.messages import (
@@ -277,11 +277,12 @@ class GroundStation:
             self._record.close()
             self._record = None
 
-    def steer(self, forward_mps: float, right_mps: float, yaw_rate_dps: float) -> None:
+    def steer(self, forward_mps: float, right_mps: float, yaw_rate_dps: float,
+              hold_s: float = MANUAL_HOLD_S) -> None:
         """A manual steering command for the leader (dashboard, keyboard): flown for
-        ``ground.steering.MANUAL_HOLD_S`` unless repeated (any thread)."""
+        ``hold_s`` seconds unless repeated (any thread)."""
         self.steer_source.manual(time.monotonic() - self._t0, forward_mps, right_mps,
-                                 yaw_rate_dps)
+                                 yaw_rate_dps, hold_s)
 
     def send_steer(self, t: float) -> None:
         """Leader-follower: send the operator's command to the leader (5 per second while

@@ -58,18 +58,21 @@ class SteerSource:
     script: tuple[tuple[float, float, float, float], ...] = ()
     speed: float = 1.0
     _manual: tuple[float, float, float, float] | None = None
+    _manual_hold_s: float = MANUAL_HOLD_S
 
     def manual(self, t_s: float, forward_mps: float, right_mps: float,
-               yaw_rate_dps: float) -> None:
-        """An operator command from the dashboard or keyboard at ``t_s``."""
+               yaw_rate_dps: float, hold_s: float = MANUAL_HOLD_S) -> None:
+        """An operator command from the dashboard or keyboard at ``t_s``, flown for
+        ``hold_s`` seconds unless renewed."""
         self._manual = (float(t_s), float(forward_mps), float(right_mps), float(yaw_rate_dps))
+        self._manual_hold_s = float(hold_s)
 
     def command(self, t_s: float, script_since_s: float | None
                 ) -> tuple[float, float, float] | None:
         """The command to send at ``t_s`` (None: nothing to send): the fresh manual one,
         else the script at ``(t_s - script_since_s) * speed`` seconds when it plays."""
         m = self._manual
-        if m is not None and t_s - m[0] <= MANUAL_HOLD_S:
+        if m is not None and t_s - m[0] <= self._manual_hold_s:
             return m[1], m[2], m[3]
         if script_since_s is None:
             return None

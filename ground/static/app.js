@@ -153,6 +153,26 @@ async function send(command) {
   }
 }
 
+// leader-follower: hold the arrow keys (or W A S D) to fly the leader, Q E to yaw
+const STEER_KEYS = {ArrowUp: [1, 0, 0], w: [1, 0, 0], ArrowDown: [-1, 0, 0], s: [-1, 0, 0],
+  ArrowRight: [0, 1, 0], d: [0, 1, 0], ArrowLeft: [0, -1, 0], a: [0, -1, 0],
+  e: [0, 0, 1], q: [0, 0, -1]};
+const held = new Set();
+document.addEventListener("keydown", (ev) => { if (STEER_KEYS[ev.key]) { held.add(ev.key); ev.preventDefault(); } });
+document.addEventListener("keyup", (ev) => held.delete(ev.key));
+window.addEventListener("blur", () => held.clear());
+setInterval(async () => {
+  if (!held.size) return;
+  const v = [0, 0, 0];
+  for (const k of held) STEER_KEYS[k].forEach((x, i) => { v[i] += x; });
+  const body = {forward: 1.0 * v[0], right: 1.0 * v[1], yaw_rate: 10.0 * v[2]};
+  try {
+    const res = await fetch("/api/steer", {method: "POST", headers: {"Content-Type": "application/json"}, body: JSON.stringify(body)});
+    const doc = await res.json();
+    $("#operator-answer").textContent = res.ok ? `steer ${v.join(" ")}: ${doc.answer}` : `steer: ${doc.error}`;
+  } catch (err) { $("#operator-answer").textContent = `steer: failed (${err.message})`; }
+}, 200);
+
 for (const b of document.querySelectorAll("button[data-command]")) {
   b.addEventListener("click", () => send(b.dataset.command));
 }
