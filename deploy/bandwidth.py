@@ -44,7 +44,15 @@ from protocol.budget import DEFAULT_MSS, LOOPBACK_MSS, wire_bytes
 from protocol.errors import DecodeError
 from protocol.feature_frame import FeatureFrame
 from protocol.keys import FleetKeys
-from protocol.messages import GROUND_SENDER, Ack, AgentReport, Command, GroundStatus
+from protocol.messages import (
+    GROUND_SENDER,
+    Ack,
+    AgentReport,
+    Command,
+    GroundStatus,
+    LeadVelocity,
+    Steer,
+)
 from protocol.mission import EXIT_BAD_MISSION, Mission, load_mission_or_report
 from protocol.security import (
     PROFILER,
@@ -56,7 +64,7 @@ from protocol.security import (
 from protocol.transport import ZenohTransport
 from protocol.zenoh_config import add_zenoh_arguments, settings_from_args
 
-STREAM_TYPES = ("features", "status", "coord", "ack", "cmd", "other")
+STREAM_TYPES = ("features", "status", "coord", "ack", "cmd", "lead", "steer", "other")
 
 
 def stream_of(key: str, keys: FleetKeys) -> tuple[str, str] | None:
@@ -73,6 +81,8 @@ def stream_of(key: str, keys: FleetKeys) -> tuple[str, str] | None:
         return f"uav{vid}", stream if stream in STREAM_TYPES else "other"
     if key == keys.command:
         return "ground", "cmd"
+    if key == keys.steer:  # leader-follower: the operator's steering, to the leader only
+        return "ground", "steer"
     if rest.startswith("ground/"):
         return "ground", "other"
     return None
@@ -88,6 +98,10 @@ def _sender_of(stream: str, payload: bytes, key: str, keys: FleetKeys) -> int | 
             return AgentReport.decode(payload).sender
         if stream == "ack":
             return Ack.decode(payload).sender
+        if stream == "lead":
+            return LeadVelocity.decode(payload).sender
+        if key == keys.steer:
+            return Steer.decode(payload).sender
         if stream == "coord":
             coord.decode(payload)
             parsed = FleetKeys.parse_uav_key(key)
@@ -124,6 +138,8 @@ def mission_subscribers(mission: Mission) -> Callable[[str, str], list[str]]:
 
     def subs(pub: str, stream: str) -> list[str]:
         if pub == "ground":
+            if stream == "steer":
+                return [f"uav{mission.formation.leader}"]
             return [f"uav{i}" for i in ids]
         vid = int(pub[3:])
         if stream == "ack":
