@@ -6,8 +6,10 @@ converge with them (issue 15: a gridlock mission).
 A team of the agents' pure cores (``agent.core.AgentCore`` with
 ``agent.controller.GainsController``: the law, the sector avoidance the agents fly, and
 with ``flight.gridlock`` the slot swaps) on a kinematic plane, exact level-frame fixes of
-the sensing neighbours at 2 Hz. Candidate starts: the mission's shape with vehicles
-permuted (rows rotated, neighbours exchanged), at the mission's spacing, jittered. Prints,
+the sensing neighbours at 2 Hz and of everybody else as second-hand positions (what the
+neighbours' status reports give the agents, for avoidance). Candidate starts: the
+mission's shape with vehicles permuted (rows rotated, neighbours exchanged), at the
+mission's spacing, jittered, or (``--box``) random in a square. Prints,
 per candidate, the final formation error and how long the team was stalled, swaps off and
 on; a candidate is kept when it stalls off and converges on.
 """
@@ -26,6 +28,7 @@ import numpy as np
 from agent.controller import GainsController
 from agent.core import AgentCore, CoreConfig
 from agent.types import AgentInputs, Command, Mode, NeighbourFix, Telemetry
+from bench.sim2d import random_starts
 from ground.gains import design_gains
 from protocol import coord
 from protocol.formation import formation_error
@@ -66,14 +69,20 @@ def fly(shape: np.ndarray, gains: bytes, start: np.ndarray, flight: FlightConfig
         bus = []
         u = np.zeros_like(p)
         for i, c in enumerate(cores):
-            fixes, vel = [], []
+            fixes, vel, second = [], [], []
             if k % 5 == 0:
                 assert c.controller is not None
-                for j in c.controller.neighbours:
+                nbs = c.controller.neighbours
+                for j in range(n):
                     d = p[j] - p[i]
-                    fixes.append(NeighbourFix(j, (float(d[1]), float(d[0])), t, 0.9, 0.0))
-                    vel.append((j, float(v[j, 1]), float(v[j, 0]), t))
+                    fx = NeighbourFix(j, (float(d[1]), float(d[0])), t, 0.9, 0.0)
+                    if j in nbs:
+                        fixes.append(fx)
+                        vel.append((j, float(v[j, 1]), float(v[j, 0]), t))
+                    elif j != i:  # the others, as the neighbours' status reports place them
+                        second.append(fx)
             out = c.step(AgentInputs(t_s=t, telemetry=tel(i), fixes=tuple(fixes),
+                                     second_hop=tuple(second),
                                      alive=frozenset(active), ground_alive=True,
                                      neighbour_velocities=tuple(vel),
                                      coord=tuple(m for m in inbox if m.sender != i)))
@@ -94,7 +103,7 @@ def fly(shape: np.ndarray, gains: bytes, start: np.ndarray, flight: FlightConfig
         k += 1
     return {"final_error": round(float(err), 4), "t_conv_s": t_conv,
             "stalled_s": round(still, 1), "min_sep_m": round(min_sep, 3),
-            "swaps": sum(getattr(c.controller, "swaps").swaps for c in cores
+            "swaps": sum(c.controller.swaps.swaps for c in cores
                          if c.controller is not None and getattr(c.controller, "swaps", None))
             // 2}
 
@@ -134,6 +143,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--spacing", type=float, default=None,
                     help="start spacing in metres (default: the shape's)")
     ap.add_argument("--jitter", type=float, default=0.3)
+    ap.add_argument("--box", type=float, default=None,
+                    help="random starts in a square of this side (m, >= 1 m apart; "
+                         "bench/formation.py's grid9 case: 10) instead of permuted grids")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
@@ -147,8 +159,13 @@ def main(argv: list[str] | None = None) -> int:
     scale = 1.0 if args.spacing is None else args.spacing / float(
         np.min(np.linalg.norm(shape[1:] - shape[0], axis=1)))
     results = []
-    for perm in candidates(side, rng, args.tries):
-        start = shape[perm] * scale + rng.normal(0, args.jitter, shape.shape)
+    perms = candidates(side, rng, args.tries) if args.box is None else \
+        [list(range(n))] * args.tries
+    for perm in perms:
+        if args.box is None:
+            start = shape[perm] * scale + rng.normal(0, args.jitter, shape.shape)
+        else:
+            start = random_starts(rng, 1, n, args.box)[0] + 2.0
         off = fly(shape, gains, start, m.flight, False, args.t_end)
         on = fly(shape, gains, start, m.flight, True, args.t_end)
         keep = off["final_error"] > 0.05 and off["stalled_s"] > 10 and on["t_conv_s"] is not None
