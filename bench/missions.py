@@ -20,6 +20,9 @@ Scenarios:
 - ``triangle3_lead`` (with ``--only``): leader-follower, the operator's scripted 165 m path
   with two turns after forming (``deploy/missions/triangle3_lead.yaml``); also checks the
   formation error while moving (<= 5 %) and the settling after the path (<= 10 s).
+- ``grid9_gridlock`` / ``grid9_gridlock_off`` (with ``--only``): a start that gridlocks the
+  agents' own code (``bench/gridlock_search.py``), slot swaps on (must converge) and off
+  (must stay gridlocked).
 - ``grid25`` (with ``--only``): 25 UAVs, 5x5 grid, forward cameras
   (``deploy/missions/grid25.yaml``), default speed factor 0.1.
 - ``triangle3_kill`` (and ``grid9_kill`` with ``--only``): kill -9 one agent mid-formation;
@@ -59,10 +62,13 @@ SCENARIOS: dict[str, dict] = {
     "grid25": {"mission": "grid25", "speed": 0.1},
     # issue 15: leader-follower, operator-steered (deploy/missions/triangle3_lead.yaml)
     "triangle3_lead": {"mission": "triangle3_lead"},
+    # issue 15: a real gridlock (bench/gridlock_search.py), swaps on and off
+    "grid9_gridlock": {"mission": "grid9_gridlock", "speed": 0.25},
+    "grid9_gridlock_off": {"mission": "grid9_gridlock_off", "speed": 0.25},
 }
 #: run only when named with --only (long)
 ONLY_NAMED = ("grid9_kill", "grid9_drop20", "grid9_swap", "grid9_pitch30", "grid25",
-              "triangle3_lead")
+              "triangle3_lead", "grid9_gridlock", "grid9_gridlock_off")
 
 TARGETS = {
     "triangle3": {"convergence_time_s": 60.0, "final_formation_error": 0.05,
@@ -106,6 +112,8 @@ def check(name: str, rep: dict, speed: float = 1.0) -> dict[str, bool | None]:
     if "real_time_factor" in t:
         v = rep.get("real_time_factor")
         out["real_time"] = None if v is None else bool(v >= t["real_time_factor"])
+    if name.endswith("_gridlock_off"):  # must not converge without the swaps
+        out["stays_gridlocked"] = not rep.get("converged", False)
     if "lead_moving_s" in rep:  # leader-follower (issue 15)
         out["lead_moving_error"] = le("lead_moving_error_med", 0.05)
         out["lead_reconverge"] = le("lead_reconverge_s", 10.0)

@@ -1,0 +1,41 @@
+# yaml-language-server: $schema=mission.schema.json
+# A gridlock (issue 15): grid9's 3x3 formation from a random start in a 10 m box
+# (bench/gridlock_search.py --box 10 --seed 3, first case; bench/formation.py's grid9
+# case). Under the agents' own avoidance rule (rotate by at most 90 deg or stop) the team
+# without swaps stalls with the formation error near 0.44; the same start with slot swaps off: the team stays gridlocked.
+fileversion: 1
+name: grid9_gridlock_off
+fleet: demo
+network:
+  mode: peer
+  multicast_scouting: false
+  listen_base: tcp/127.0.0.1:7450
+link:
+  budget_bytes_per_s: 5000
+formation:
+  dim: 2
+  shape: [[0, 0], [6, 0], [12, 0], [0, 6], [6, 6], [12, 6], [0, 12], [6, 12], [12, 12]]
+  graph: [[0, 1], [1, 2], [3, 4], [4, 5], [6, 7], [7, 8],
+          [0, 3], [3, 6], [1, 4], [4, 7], [2, 5], [5, 8],
+          [0, 4], [1, 5], [3, 7], [4, 8]]
+flight:
+  altitude_m: 40
+  max_speed_mps: 1.0
+  safety_radius_m: 1.5
+  mission_timeout_s: 200
+  gridlock: false
+vehicles:
+  - {id: 0, camera: {mount: forward, rate_hz: 1}}
+  - {id: 1, camera: {mount: forward, rate_hz: 1}}
+  - {id: 2, camera: {mount: forward, rate_hz: 1}}
+  - {id: 3, camera: {mount: forward, rate_hz: 1}}
+  - {id: 4, camera: {mount: forward, rate_hz: 1}}
+  - {id: 5, camera: {mount: forward, rate_hz: 1}}
+  - {id: 6, camera: {mount: forward, rate_hz: 1}}
+  - {id: 7, camera: {mount: forward, rate_hz: 1}}
+  - {id: 8, camera: {mount: forward, rate_hz: 1}}
+sim:
+  world_seed: 2
+  spawn: [[2.86, 4.37], [10.01, 7.82], [2.94, 6.33], [6.79, 3.6], [9.35, 3.14], [5.91, 7.17], [9.38, 11.56], [4.84, 8.49], [8.96, 4.93]]
+  speed_factor: 1.0
+  faults: []

@@ -1,0 +1,38 @@
+"""The gridlock mission's start (``deploy/missions/grid9_gridlock.yaml``) is a real
+gridlock of the agents' own flight code: a team of pure agent cores (law, the avoidance
+they fly, exact fixes; ``bench.gridlock_search.fly``) stalls far from the formation with
+slot swaps off and converges with them on, without a collision (separation > 0.5 m)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bench.gridlock_search import fly
+from ground.gains import design_gains
+from protocol.gains_file import dumps_gains
+from protocol.mission import load_mission
+
+
+@pytest.fixture(scope="module")
+def case() -> tuple:
+    on, off = load_mission("grid9_gridlock"), load_mission("grid9_gridlock_off")
+    assert on.sim.spawn == off.sim.spawn and on.formation == off.formation
+    assert on.flight.gridlock and not off.flight.gridlock
+    shape = np.asarray(on.formation.shape, float)
+    gains = dumps_gains(design_gains(shape, on.formation.adjacency())).encode()
+    return on, shape, gains, np.asarray(on.sim.spawn, float)
+
+
+def test_stays_gridlocked_without_swaps(case: tuple) -> None:
+    m, shape, gains, start = case
+    r = fly(shape, gains, start, m.flight, gridlock=False, t_end=100.0)
+    assert r["t_conv_s"] is None and r["final_error"] > 0.2
+    assert r["stalled_s"] > 5.0 and r["min_sep_m"] > 0.5
+
+
+def test_converges_with_swaps(case: tuple) -> None:
+    m, shape, gains, start = case
+    r = fly(shape, gains, start, m.flight, gridlock=True, t_end=100.0)
+    assert r["t_conv_s"] is not None and r["final_error"] < 0.05
+    assert r["swaps"] > 0 and r["min_sep_m"] > 0.5
