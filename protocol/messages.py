@@ -192,7 +192,7 @@ class Steer:
     @guarded
     def decode(cls, data: Any) -> Steer:
         """Strict decode; raises :class:`DecodeError` only."""
-        f = unpack_envelope(data, cls.TYPE, cls.N_FIELDS, max_bytes=256)
+        f = unpack_envelope(data, cls.TYPE, cls.N_FIELDS, max_bytes=1024)
         valid = check_float(f[7], "valid_s", 0.0, MAX_STEER_VALID_S)
         if not valid > 0:
             raise DecodeError("range", "valid_s must be > 0")
@@ -242,7 +242,7 @@ class LeadVelocity:
     @guarded
     def decode(cls, data: Any) -> LeadVelocity:
         """Strict decode; raises :class:`DecodeError` only."""
-        f = unpack_envelope(data, cls.TYPE, cls.N_FIELDS, max_bytes=256)
+        f = unpack_envelope(data, cls.TYPE, cls.N_FIELDS, max_bytes=1024)
         return cls(
             sender=check_int(f[0], "sender", 0, U16_MAX),
             sequence=check_int(f[1], "sequence", 0, U32_MAX),

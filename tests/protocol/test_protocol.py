@@ -38,7 +38,9 @@ from protocol.messages import (
     CommandName,
     GainsReply,
     GroundStatus,
+    LeadVelocity,
     MissionPhase,
+    Steer,
     decode,
     decode_counted,
 )
@@ -83,6 +85,8 @@ SAMPLES: dict[int, tuple[Any, type]] = {
     MessageType.AGENT_REPORT: (make_report(), AgentReport),
     MessageType.GROUND_STATUS: (make_ground_status(), GroundStatus),
     MessageType.GAINS_REPLY: (make_gains_reply(), GainsReply),
+    MessageType.STEER: (Steer(GROUND_SENDER, 7, 99, 0, 1.25, -0.5, 6.0, 1.0), Steer),
+    MessageType.LEAD_VELOCITY: (LeadVelocity(2, 8, 100, 1.0, 0.25, -3.0, 1), LeadVelocity),
 }
 
 
@@ -295,7 +299,8 @@ def test_every_type_code_is_dispatched_and_owned_by_one_class() -> None:
     assert 0 not in codes and 2 not in codes  # 0 never, 2 retired: never reused
     assert set(MESSAGE_TYPES) == set(codes) == set(SAMPLES)
     owner: dict[int, type] = {}
-    for cls in (FeatureFrame, Command, Ack, AgentReport, GroundStatus, GainsReply):
+    for cls in (FeatureFrame, Command, Ack, AgentReport, GroundStatus, GainsReply, Steer,
+                LeadVelocity):
         code = int(cls.TYPE)
         assert code not in owner, f"{cls.__name__} and {owner.get(code)} share code {code}"
         owner[code] = cls
