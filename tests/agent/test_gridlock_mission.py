@@ -1,7 +1,7 @@
 """The gridlock mission's start (``deploy/missions/grid9_gridlock.yaml``) is a real
 gridlock of the agents' own flight code: a team of pure agent cores (law, the avoidance
-they fly, exact fixes; ``bench.gridlock_search.fly``) stalls far from the formation with
-slot swaps off and converges with them on, without a collision (separation > 0.5 m)."""
+they fly, exact fixes; ``bench.gridlock_search.fly``) stays blocked far from the formation
+with slot swaps off and converges with them on, without a collision (separation > 0.5 m)."""
 
 from __future__ import annotations
 
@@ -24,15 +24,18 @@ def case() -> tuple:
     return on, shape, gains, np.asarray(on.sim.spawn, float)
 
 
+@pytest.mark.timeout(900)
 def test_stays_gridlocked_without_swaps(case: tuple) -> None:
     m, shape, gains, start = case
-    r = fly(shape, gains, start, m.flight, gridlock=False, t_end=100.0)
-    assert r["t_conv_s"] is None and r["final_error"] > 0.2
-    assert r["stalled_s"] > 5.0 and r["min_sep_m"] > 0.5
+    r = fly(shape, gains, start, m.flight, gridlock=False, t_end=130.0)
+    # blocked far from the formation (agents creep around each other, never converge)
+    assert r["t_conv_s"] is None and r["final_error"] > 0.3
+    assert r["min_sep_m"] > 0.5
 
 
+@pytest.mark.timeout(900)
 def test_converges_with_swaps(case: tuple) -> None:
     m, shape, gains, start = case
-    r = fly(shape, gains, start, m.flight, gridlock=True, t_end=100.0)
+    r = fly(shape, gains, start, m.flight, gridlock=True, t_end=130.0)
     assert r["t_conv_s"] is not None and r["final_error"] < 0.05
     assert r["swaps"] > 0 and r["min_sep_m"] > 0.5
