@@ -27,6 +27,7 @@ from ground.consistency import ConsistencyConfig
 from ground.gains import design_gains
 from ground.mission_core import GroundConfig
 from ground.station import GainsProvider, GroundStation
+from ground.steering import script_duration_s
 from protocol.gains_file import dumps_gains, loads_gains
 from protocol.mission import EXIT_BAD_MISSION, Mission, load_mission_or_report
 from protocol.security import GROUND, SecurityError, add_security_arguments, apply_security
@@ -59,7 +60,9 @@ def gains_provider(mission: Mission, cache_dir: Path | None,
                 return text.encode()
             except ValueError as exc:
                 log(f"gains cache {path} invalid ({exc}); redesigning")
-        design = design_gains(shape[idx], adj[np.ix_(idx, idx)], dim=mission.formation.dim)
+        lead = mission.formation.leader  # leader-follower: the leader's row is free
+        design = design_gains(shape[idx], adj[np.ix_(idx, idx)], dim=mission.formation.dim,
+                              leader=idx.index(lead) if lead in idx else None)
         if not design.eig_ok:
             raise ValueError("designed gains failed the eigen-checks")
         text = dumps_gains(design)
@@ -98,8 +101,14 @@ def start_views(station: GroundStation, dashboard_port: int | None,
             station.operator(cmd)
             return "queued for the station"
 
+        def steer(forward: float, right: float, yaw_rate: float) -> str:
+            station.steer(forward, right, yaw_rate)
+            return f"leader {station.leader} steered"
+
         try:
-            srv = DashboardServer(state, port=dashboard_port, command_sink=command).start()
+            srv = DashboardServer(state, port=dashboard_port, command_sink=command,
+                                  steer_sink=steer if station.leader is not None else None
+                                  ).start()
         except OSError as exc:  # port taken: the mission goes on without a dashboard
             print(f"dashboard: cannot listen on 127.0.0.1:{dashboard_port}: {exc}", flush=True)
         else:
@@ -162,6 +171,7 @@ def main(argv: list[str] | None = None) -> int:
                        landing_timeout_s=90.0 / speed, auto_start=not args.no_auto_start,
                        reform_on_loss=args.reform_on_loss, rejoin_s=args.rejoin / speed,
                        shape=[list(r)[:2] for r in mission.formation.shape],
+                       steer_duration_s=script_duration_s(mission.formation.steer) / speed,
                        consistency=ConsistencyConfig(grace_s=2.0 / speed, silent_s=3.0 / speed,
                                                      stuck_takeoff_s=20.0 / speed))
     try:
@@ -182,10 +192,20 @@ def main(argv: list[str] | None = None) -> int:
             if sys.stdin is not None and sys.stdin.isatty():
                 def read_operator() -> None:
                     for line in sys.stdin:
+                        parts = line.split()
+                        if parts[:1] == ["steer"] and len(parts) == 4:  # steer F R YAW
+                            try:
+                                f, r, w = (float(x) for x in parts[1:])
+                                station.steer(f, r, w, hold_s=3.0)
+                            except ValueError:
+                                print("steer FORWARD RIGHT YAW_RATE (m/s, m/s, deg/s)")
+                            continue
                         station.operator(line)
 
                 threading.Thread(target=read_operator, daemon=True).start()
-                print("operator commands: start, hold, land, abort", flush=True)
+                print("operator commands: start, hold, land, abort"
+                      + (", steer FORWARD RIGHT YAW_RATE (3 s)" if station.leader is not None
+                         else ""), flush=True)
             ok = station.run(timeout)
         except KeyboardInterrupt:
             station.say("interrupted: commanding land")
