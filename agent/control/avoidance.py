@@ -21,9 +21,9 @@ seen, but a vision fix is up to a second old when it arrives and two agents clos
 twice the speed limit; head-on at 1 m/s each, the rotation alone let them pass through each
 other with fixes 1 s late (0.04 m closest pass with 0.5 s, tests/agent/test_control.py).
 So after the rotation the speed *towards* each other agent is capped at
-``(d - keep_out) / brake_horizon_s``: an agent approaches no faster than it could close the
-gap to the keep-out disc in that horizon, which covers the age of the estimate and the
-other's own approach.
+``(d - keep_out) / brake_horizon_s``, all caps at once: an agent approaches no faster than
+it could close the gap to the keep-out disc in that horizon, which covers the age of the
+estimate and the other's own approach.
 
 The core works on complex arrays with any leading batch shape (one agent, or a simulated
 batch of teams), so the simulator and the agent run the same code.
@@ -108,22 +108,31 @@ BRAKE_HORIZON_S = 4.0
 
 def brake(u: complex, rel: np.ndarray, valid: np.ndarray, keep_out: float,
           horizon_s: float) -> complex:
-    """Cap the speed of the horizontal command ``u`` (complex) towards each valid
-    agent of ``rel`` (complex ``(k,)``, metres, same frame) at ``max(0, d - keep_out) /
-    horizon_s`` (m/s), d its distance; the farthest first, so the nearest agent's cap holds
-    exactly. Returns the capped command (complex); components away from or across the
-    others are kept."""
+    """Cap the speed of the horizontal command ``u`` (complex) towards each valid agent of
+    ``rel`` (complex ``(k,)``, metres, same frame) at ``(d - keep_out) / horizon_s`` (m/s),
+    d its distance: negative inside the keep-out disc, where the gap must open. First the
+    excess towards each agent is removed, the farthest
+    first (the command slides along the nearest instead of stopping in front of it); that
+    can push the command towards another agent (a pure-core gridlock run closed to 0.01 m
+    that way), so the result is then scaled down until every cap holds at once. Returns
+    the capped command (complex)."""
     out = complex(u)
     d = np.abs(rel)
-    for k in np.argsort(-d, kind="stable"):
-        if not valid[k] or d[k] <= 0:
-            continue
-        e = complex(rel[k]) / float(d[k])
-        approach = (out * e.conjugate()).real  # speed towards agent k
-        cap = max(0.0, float(d[k]) - keep_out) / horizon_s
-        if approach > cap:
-            out -= (approach - cap) * e
-    return out
+    idx = [k for k in np.argsort(-d, kind="stable") if valid[k] and d[k] > 0]
+    dirs = {k: complex(rel[k]) / float(d[k]) for k in idx}
+    # inside the keep-out disc the cap is negative: the command must open the gap (a zero
+    # cap let estimation lag creep two agents together, 1 mm per fix, down to contact)
+    caps = {k: (float(d[k]) - keep_out) / horizon_s for k in idx}
+    for k in idx:
+        approach = (out * dirs[k].conjugate()).real  # speed towards agent k
+        if approach > caps[k]:
+            out -= (approach - caps[k]) * dirs[k]
+    scale = 1.0
+    for k in idx:
+        approach = (out * dirs[k].conjugate()).real
+        if approach > max(caps[k], 0.0):
+            scale = min(scale, max(caps[k], 0.0) / approach)
+    return out * scale
 
 
 def avoid(u: np.ndarray, neighbours_rel_positions_est: np.ndarray, safety_radius: float, *,

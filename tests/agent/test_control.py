@@ -157,7 +157,7 @@ def test_avoidance_never_rotates_more_than_90_degrees(method: str) -> None:
     assert stops > 0 and rotations > 0  # both branches exercised
 
 
-def test_braking_caps_only_the_approach_and_never_turns_back() -> None:
+def test_braking_holds_every_cap_and_never_turns_back() -> None:
     rng = np.random.default_rng(5)
     for _ in range(2000):
         u = rng.normal(size=2)
@@ -168,11 +168,11 @@ def test_braking_caps_only_the_approach_and_never_turns_back() -> None:
             assert not np.any(res.u)
             continue
         assert res.u @ u >= -1e-9  # within 90 degrees of the command
-        assert np.linalg.norm(res.u) <= np.linalg.norm(rot.u) + 1e-9
-        for r in rel:  # nearest cap holds exactly; with several, none is much exceeded
+        # at most the opening speed inside the keep-out disc faster than the law asked
+        assert np.linalg.norm(res.u) <= np.linalg.norm(rot.u) + 0.75 / 4.0 + 1e-9
+        for r in rel:  # every agent's cap holds at once
             d = float(np.linalg.norm(r))
-            if d == float(np.min(np.linalg.norm(rel, axis=1))):
-                assert res.u @ (r / d) <= max(0.0, d - 0.75) / 4.0 + 1e-9
+            assert res.u @ (r / d) <= max(0.0, d - 0.75) / 4.0 + 1e-9  # scaled: >= 0 caps
 
 
 def _head_on(latency_s: float, offset_m: float, **kw: object) -> tuple[float, float]:
