@@ -513,6 +513,13 @@ class MissionCore:
                 self._issue(CommandName.LAND, t, out, alive)
                 self._goto(MissionPhase.LANDING, t, events, "hold done")
         elif ph == MissionPhase.LANDING:
+            back = {i for i in self.lost if i in alive and i in views
+                    and t - views[i].seen_s <= cfg.report_timeout_s
+                    and views[i].phase in (AgentPhase.HOVER, AgentPhase.FORMATION)}
+            if back and cfg.rejoin_s > 0:  # back after the land went out: land it too
+                events.append(f"vehicle {sorted(back)} back: landing it")
+                self.lost -= back
+                self._issue(CommandName.LAND, t, out, alive)
             down = all(i not in alive or (i in views and views[i].phase in (AgentPhase.LANDED,
                                                                      AgentPhase.READY))
                        for i in self.active)

@@ -290,3 +290,15 @@ def test_lost_agent_back_within_the_rejoin_window_resumes_the_formation() -> Non
     assert core.phase == MissionPhase.HOLD
     out = core.step(23.0, frozenset({0, 1}), views("hover", math.nan, 23.0))
     assert "land" in [c.name for c in out.commands]
+
+
+def test_lost_agent_back_while_the_team_lands_is_landed_too() -> None:
+    core = MissionCore(3, GroundConfig(hold_after_converged_s=2.0, rejoin_s=10.0))
+    core.gains_ready(1, (0, 1, 2))
+    run_to(core, 0.0, "ready")
+    run_to(core, 5.0, "hover")
+    core.step(6.0, frozenset({0, 1}), views("formation", 0.3, 6.0))
+    core.step(17.0, frozenset({0, 1}), views("hover", math.nan, 17.0))
+    assert core.phase == MissionPhase.LANDING
+    out = core.step(18.0, ALL, views("hover", math.nan, 18.0))
+    assert "land" in [c.name for c in out.commands] and core.lost == set()
