@@ -82,6 +82,8 @@ def main(argv: list[str] | None = None) -> int:
             shell = AgentShell(mission, vehicle.id, transport, autopilot, camera, args.out,
                                clock_us=clock_us)
             shell.drop_features = float(args.drop_features)
+            if clock is not None:
+                shell.clock_rate = clock.rate
             shell.vision_process = args.vision == "process"
 
             async def run() -> int:

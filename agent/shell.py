@@ -114,6 +114,8 @@ class AgentShell:
         self.sim_time = clock_us is not None
         #: neighbours' clock offsets and the team clock, from the status exchange
         self.clock_sync = ClockSync(self.vid)
+        #: clock seconds per wall second (the simulator clock's rate; None: nominal speed)
+        self.clock_rate: Callable[[], float] | None = None
         shape = np.asarray(mission.formation.shape, float)
         self.core: AgentCore[GainsOffer] = AgentCore(
             self.vid, shape, CoreConfig(flight=mission.flight),
@@ -174,6 +176,8 @@ class AgentShell:
     def _clock_at_us(self, monotonic_s: float) -> int:
         """This agent's clock (µs) at an instant given on ``time.monotonic()``."""
         speed = float(self.mission.sim.speed_factor or 1.0) if self.sim_time else 1.0
+        if self.clock_rate is not None:
+            speed = self.clock_rate()
         return int(self.now() * 1e6 - (time.monotonic() - monotonic_s) * speed * 1e6)
 
     def log(self, text: str) -> None:

@@ -111,10 +111,18 @@ class SimClock:
         with self._lock:
             if self._t_us is None:
                 return None
-            rate = self._speed
-            if 0.3 * self._speed < self._rtf < self._speed:
-                rate = self._rtf  # a slowed simulator: do not run ahead between ticks
-            return self._t_us + int((time.monotonic() - self._wall) * rate * 1e6)
+            return self._t_us + int((time.monotonic() - self._wall) * self._rate() * 1e6)
+
+    def _rate(self) -> float:
+        rate = self._speed
+        if 0.3 * self._speed < self._rtf < self._speed:
+            rate = self._rtf  # a slowed simulator: do not run ahead between ticks
+        return rate
+
+    def rate(self) -> float:
+        """Simulated seconds per wall second :meth:`now_us` advances at between ticks."""
+        with self._lock:
+            return self._rate()
 
     @property
     def rtf(self) -> float:
