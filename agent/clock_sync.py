@@ -15,8 +15,8 @@ When agent i receives from j an echo of its own status ``s`` (sent at ``t1`` on 
 remembered here by sequence number), arriving at ``t4``: ``offset = ((t2 - t1) + (t3 - t4))
 / 2`` with ``t2 = t3 - hold`` estimates ``clock_j - clock_i`` free of the (symmetric part
 of the) transport delay ``delay = (t4 - t1) - hold``. :meth:`ClockSync.offset_us` takes the
-median of the lowest-delay half of the newest :attr:`ClockSync.WINDOW` samples; three
-consistent samples far from the estimate (a clock step) restart the window.
+median of the lowest-delay half of the newest :attr:`ClockSync.WINDOW` samples; four
+consistent quick samples far from the estimate (a clock step) restart the window.
 
 Team clock (gridlock rounds): each agent keeps a correction ``c`` such that ``own clock +
 c`` is a time the team agrees on: at every neighbour report, ``c`` moves halfway towards
@@ -62,6 +62,8 @@ class ClockSync:
     integer microseconds on this agent's clock unless named otherwise."""
 
     WINDOW = 16
+    #: consecutive consistent samples that make a clock step (restart the window)
+    STEP_SAMPLES = 4
     #: own sends remembered for matching echoes
     SENT = 64
 
@@ -125,11 +127,16 @@ class ClockSync:
 
     def _add(self, p: _Peer, s: OffsetSample) -> None:
         p.samples.append(s)
-        if p.estimate_us is not None and len(p.samples) >= 3:
-            last = list(p.samples)[-3:]
+        n = self.STEP_SAMPLES
+        if p.estimate_us is not None and len(p.samples) >= max(n, self.WINDOW // 2):
+            # a step: the newest samples agree with each other, far from the estimate, and
+            # came over quick exchanges (a stalled process gives slow, scattered ones)
+            quick = sorted(x.delay_us for x in p.samples)[len(p.samples) // 2] * 2 + 5_000
+            last = list(p.samples)[-n:]
             offs = [x.offset_us - p.estimate_us for x in last]
-            if all(abs(o) > STEP_US for o in offs) and max(offs) - min(offs) < STEP_US / 2 and \
-                    (min(offs) > 0 or max(offs) < 0):
+            if all(abs(o) > STEP_US for o in offs) and max(offs) - min(offs) < STEP_US \
+                    and (min(offs) > 0 or max(offs) < 0) and \
+                    all(x.delay_us <= quick for x in last):
                 self.steps_detected += 1
                 p.samples = deque(last, maxlen=self.WINDOW)
         best = sorted(p.samples, key=lambda x: x.delay_us)[:max(1, (len(p.samples) + 1) // 2)]

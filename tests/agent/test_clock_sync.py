@@ -107,3 +107,26 @@ def test_report_clock_field_round_trips_and_old_reports_still_decode() -> None:
     for bad in [(1, 2, ((0, 70000, 1),)), (1, 2, ((0, 1, -1),)), (1, 2**40, ())]:
         with pytest.raises(DecodeError):
             AgentReport.decode(_report(clock=bad).encode())
+
+
+def test_a_burst_of_slow_scattered_exchanges_is_not_taken_for_a_step() -> None:
+    """A stalled process delivers a few exchanges late and off by tens of ms: the estimate
+    stays put (the newest samples disagree with each other and came slowly)."""
+    s = ClockSync(0)
+    seq = 0
+    off = 250_000  # neighbour's clock minus ours (µs)
+
+    def exchange(t: int, d_out: int, d_back: int, extra: int = 0) -> None:
+        nonlocal seq
+        seq += 1
+        s.outgoing(seq, t, [1])
+        t2 = t + d_out + off  # neighbour clock at arrival
+        t3 = t2 + 1000 + extra
+        s.incoming(1, seq, t3, [(0, seq & 0xFFFF, 1000 // 100)], 0, t3 - off + d_back)
+
+    for k in range(16):
+        exchange(1_000_000 * k, 2000, 2000)
+    assert abs(s.offset_us(1) - off) < 500
+    for k, (a, b) in enumerate([(2000, 90_000), (2000, 70_000), (60_000, 2000), (2000, 80_000)]):
+        exchange(20_000_000 + 500_000 * k, a, b)
+    assert abs(s.offset_us(1) - off) < 1500 and s.steps_detected == 0
