@@ -52,6 +52,7 @@ from typing import Any, Protocol
 
 import psutil
 
+from deploy.progress import tail_records
 from protocol.zenoh_config import LINK_LEASE_MS
 
 #: kinds applied by the launcher to processes / by the simulator (``sim.faults``)
@@ -134,33 +135,6 @@ def formation_started(out: Path) -> bool:
 def lease_flags() -> list[str]:
     """The ``--cfg`` flags every launched Zenoh process gets (:data:`LEASE_MS`)."""
     return ["--cfg", f"transport/link/tx/lease:{LEASE_MS}"]
-
-
-def tail_records(path: Path, max_bytes: int = 32768) -> list[dict[str, Any]]:
-    """The complete JSON lines in the last ``max_bytes`` of ``path`` (oldest first; [] when
-    the file is missing). For following growing run records cheaply."""
-    try:
-        with open(path, "rb") as fh:
-            fh.seek(0, os.SEEK_END)
-            size = fh.tell()
-            fh.seek(max(0, size - max_bytes))
-            data = fh.read()
-    except OSError:
-        return []
-    lines = data.split(b"\n")
-    if size > max_bytes:
-        lines = lines[1:]  # the first one is cut
-    out = []
-    for ln in lines:
-        if not ln.strip():
-            continue
-        try:
-            rec = json.loads(ln)
-        except ValueError:
-            continue
-        if isinstance(rec, dict):
-            out.append(rec)
-    return out
 
 
 def sim_time_s(out: Path) -> float | None:

@@ -14,13 +14,15 @@ import json
 import re
 import sys
 from pathlib import Path
-from typing import TextIO
+from typing import Any, TextIO
 
 _STATUS = re.compile(r"^\[ground\s+[\d.]+s\] \S+\s*\|")
 
 
-def tail_records(path: Path, nbytes: int = 4096) -> list[dict[str, object]]:
-    """The complete JSON records among the last ``nbytes`` bytes of a JSON-lines file."""
+def tail_records(path: Path, nbytes: int = 32768) -> list[dict[str, Any]]:
+    """The complete JSON records among the last ``nbytes`` bytes of a JSON-lines file
+    (oldest first; [] when the file is missing): for following growing run records cheaply
+    (a line cut at the start of the window, or by a killed writer, is skipped)."""
     try:
         with open(path, "rb") as fh:
             fh.seek(0, 2)
@@ -44,7 +46,7 @@ def run_figures(run_dir: Path) -> str:
     """``sim 42.1 s, worst link 812 B/s (uav2)`` from the run folder's record tails ('' when
     there is nothing yet)."""
     parts = []
-    truth = [r for r in tail_records(run_dir / "truth.jsonl") if r.get("type") == "state"]
+    truth = [r for r in tail_records(run_dir / "truth.jsonl", 4096) if r.get("type") == "state"]
     if truth:
         parts.append(f"sim {float(truth[-1]['t']):.1f} s")  # type: ignore[arg-type]
     tx: dict[object, float] = {}

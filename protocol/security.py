@@ -221,23 +221,8 @@ def access_control(role: str, specs: Mapping[str, RoleSpec]) -> dict[str, Any]:
     if role not in specs:
         raise SecurityError(f"unknown role {role!r} (roles: {', '.join(specs)})")
     me = specs[role]
-    rules: list[dict[str, Any]] = []
-    subjects: list[dict[str, Any]] = []
-    policies: list[dict[str, Any]] = []
-    for name, peer in specs.items():
-        if name == role:
-            continue
-        ids = []
-        for flow, message, exprs in _pair_rules(me, peer):
-            rid = f"{name}:{flow}:{message}"
-            rules.append({"id": rid, "messages": [message], "flows": [flow],
-                          "permission": "allow", "key_exprs": exprs})
-            ids.append(rid)
-        subjects.append({"id": name, "cert_common_names": [name]})
-        if ids:
-            policies.append({"id": f"with:{name}", "rules": ids, "subjects": [name]})
-    return {"enabled": True, "default_permission": "deny", "rules": rules,
-            "subjects": subjects, "policies": policies}
+    return _section([(name, _pair_rules(me, peer)) for name, peer in specs.items()
+                     if name != role])
 
 
 def _others(role: str, specs: Mapping[str, RoleSpec]) -> RoleSpec:
