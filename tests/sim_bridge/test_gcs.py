@@ -13,7 +13,6 @@ import os
 import queue
 import re
 import shutil
-import socket
 import subprocess
 import sys
 import threading
@@ -32,45 +31,10 @@ from protocol.mission import MissionError, load_mission, parse_mission
 from sim_bridge import px4
 from sim_bridge.gcs import GCS_RATES_HZ, ftp_nak, parse_gcs_url, statustext
 from sim_bridge.simulator import SimOptions, Simulator, find_free_port_base
+from tests.sim_bridge.mav_peer import MavPeer as Client
 
 ROOT = Path(__file__).resolve().parents[2]
 HOLD_CUSTOM_MODE = (px4.MAIN_AUTO << 16) | (px4.SUB_LOITER << 24)
-
-
-class Client:
-    """A pymavlink client bound to ``port`` (the vehicle side sends to it: udpin style)."""
-
-    def __init__(self, port: int, peer: tuple[str, int], sysid: int = 255) -> None:
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", port))
-        self.sock.setblocking(False)
-        self.mav = mav.MAVLink(self, srcSystem=sysid, srcComponent=190)
-        self.mav.robust_parsing = True
-        self.peer = peer
-        self.inbox: list = []
-
-    def write(self, buf: bytes) -> None:
-        self.sock.sendto(buf, self.peer)
-
-    def pump(self) -> list:
-        out = []
-        while True:
-            try:
-                data, addr = self.sock.recvfrom(65535)
-            except BlockingIOError:
-                break
-            if addr != self.peer:
-                continue  # another process on this shared machine: not ours
-            out += [m for m in self.mav.parse_buffer(data) or [] if m.get_type() != "BAD_DATA"]
-        self.inbox += out
-        return out
-
-    def of(self, mtype: str, sysid: int | None = None) -> list:
-        return [m for m in self.inbox if m.get_type() == mtype and
-                (sysid is None or m.get_srcSystem() == sysid)]
-
-    def close(self) -> None:
-        self.sock.close()
 
 
 @pytest.fixture()

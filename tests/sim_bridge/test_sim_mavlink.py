@@ -7,7 +7,6 @@ deterministic; the real-time MAVSDK flows are in test_sim_mavsdk.py.
 from __future__ import annotations
 
 import math
-import socket
 import time
 from dataclasses import replace
 
@@ -19,46 +18,7 @@ from protocol.mission import load_mission
 from sim_bridge import px4
 from sim_bridge.simulator import SimOptions, Simulator, find_free_port_base
 from sim_bridge.truth import read_truth
-
-
-class Gcs:
-    """A minimal ground station: binds the port the vehicle sends to (udpin style)."""
-
-    def __init__(self, port: int, vehicle_addr: tuple[str, int], sysid: int = 255) -> None:
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", port))
-        self.sock.setblocking(False)
-        self.mav = mav.MAVLink(self, srcSystem=sysid, srcComponent=190)
-        self.mav.robust_parsing = True
-        self.vehicle_addr = vehicle_addr
-        self.strangers = 0
-        self.inbox: list = []
-
-    def write(self, buf: bytes) -> None:
-        self.sock.sendto(buf, self.vehicle_addr)
-
-    def raw(self, data: bytes) -> None:
-        self.sock.sendto(data, self.vehicle_addr)
-
-    def pump(self) -> list:
-        out = []
-        while True:
-            try:
-                data, addr = self.sock.recvfrom(65535)
-            except BlockingIOError:
-                break
-            if addr != self.vehicle_addr:
-                self.strangers += 1  # another process on this shared machine: not ours
-                continue
-            out += [m for m in self.mav.parse_buffer(data) or [] if m.get_type() != "BAD_DATA"]
-        self.inbox += out
-        return out
-
-    def of(self, mtype: str) -> list:
-        return [m for m in self.inbox if m.get_type() == mtype]
-
-    def close(self) -> None:
-        self.sock.close()
+from tests.sim_bridge.mav_peer import MavPeer as Gcs
 
 
 @pytest.fixture()
