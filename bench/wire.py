@@ -91,6 +91,25 @@ def ensure_tcpdump() -> str:
     return path
 
 
+def start_capture(tcpdump: str, pcap: Path, bpf: str, snaplen: int = 128
+                  ) -> subprocess.Popen[bytes]:
+    """tcpdump on loopback writing the packets matching ``bpf`` to ``pcap``, once it has
+    had a second to start."""
+    proc = subprocess.Popen([tcpdump, "-i", "lo", "-s", str(snaplen), "-U", "-w", str(pcap),
+                             bpf], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    time.sleep(1.0)
+    return proc
+
+
+def stop_capture(proc: subprocess.Popen[bytes]) -> None:
+    """Stop a :func:`start_capture` (SIGINT flushes the file; killed if it hangs)."""
+    proc.send_signal(signal.SIGINT)
+    try:
+        proc.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+
+
 def free_port() -> int:
     """A free TCP port on 127.0.0.1 (for the peers' explicit endpoints)."""
     with socket.socket() as s:
@@ -221,10 +240,7 @@ def run_link(tcpdump: str, descriptor: str, features: int, rate_hz: float, secon
         time.sleep(0.5)
         with tempfile.TemporaryDirectory() as td:
             pcap = Path(td) / "cap.pcap"
-            proc = subprocess.Popen([tcpdump, "-i", "lo", "-s", "128", "-U", "-w", str(pcap),
-                                     f"tcp port {p_sub}"], stdout=subprocess.DEVNULL,
-                                    stderr=subprocess.PIPE)
-            time.sleep(1.0)  # let the capture start
+            proc = start_capture(tcpdump, pcap, f"tcp port {p_sub}")
             header = len(_frame(0, descriptor, 0, rng, dim).encode())
             full = len(_frame(features, descriptor, 0, rng, dim).encode())
             # bytes per feature (fractional for bit-packed forms; includes the few bytes of
@@ -266,8 +282,7 @@ def run_link(tcpdump: str, descriptor: str, features: int, rate_hz: float, secon
                     sent_s += 1
                 time.sleep(0.005)
             time.sleep(1.0)  # let the last messages and their ACKs be captured
-            proc.send_signal(signal.SIGINT)
-            proc.wait(timeout=10)
+            stop_capture(proc)
             proc = None
             pkts = read_pcap(pcap)
         for ps in prof_subs:
@@ -404,10 +419,7 @@ def run_agents_link(tcpdump: str, seconds: float, keys_dir: Path | None = None,
             time.sleep(0.05)
         with tempfile.TemporaryDirectory() as td:
             pcap = Path(td) / "cap.pcap"
-            proc = subprocess.Popen([tcpdump, "-i", "lo", "-s", "128", "-U", "-w", str(pcap),
-                                     f"tcp port {ports[0]} or tcp port {ports[1]}"],
-                                    stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-            time.sleep(1.0)  # let the capture start
+            proc = start_capture(tcpdump, pcap, f"tcp port {ports[0]} or tcp port {ports[1]}")
             budgets = [agent_link_budget(mission, tls=tls) for _ in (0, 1)]
             counts: list[dict[str, int]] = [defaultdict(int) for _ in (0, 1)]
             threads = [threading.Thread(target=_agent_sender, daemon=True, args=(
@@ -418,8 +430,7 @@ def run_agents_link(tcpdump: str, seconds: float, keys_dir: Path | None = None,
             for th in threads:
                 th.join(seconds + 30)
             time.sleep(1.0)  # the last messages and their ACKs
-            proc.send_signal(signal.SIGINT)
-            proc.wait(timeout=10)
+            stop_capture(proc)
             proc = None
             pkts = read_pcap(pcap)
         # the uav0 <-> uav1 connection: the busiest pair of (port, listening port)
@@ -519,9 +530,7 @@ def run_mission_links(tcpdump: str, mission: str, speed: float | None, port_offs
     lo, hi = min(listen), max(listen)
     out.mkdir(parents=True, exist_ok=True)
     pcap = out / "links.pcap"
-    cap = subprocess.Popen([tcpdump, "-i", "lo", "-s", "96", "-U", "-w", str(pcap),
-                            f"tcp portrange {lo}-{hi}"], stdout=subprocess.DEVNULL,
-                           stderr=subprocess.PIPE)
+    cap = start_capture(tcpdump, pcap, f"tcp portrange {lo}-{hi}", snaplen=96)
     owners: dict[int, str] = {}
     stop = threading.Event()
 
@@ -537,7 +546,6 @@ def run_mission_links(tcpdump: str, mission: str, speed: float | None, port_offs
            "--port-offset", str(port_offset), "--no-dashboard", "--no-record", "--quiet"]
     if speed is not None:
         cmd += ["--speed", str(speed)]
-    time.sleep(1.0)
     sampler.start()
     t0 = time.monotonic()
     try:
@@ -546,11 +554,7 @@ def run_mission_links(tcpdump: str, mission: str, speed: float | None, port_offs
         stop.set()
         sampler.join(5)
         time.sleep(0.5)
-        cap.send_signal(signal.SIGINT)
-        try:
-            cap.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            cap.kill()
+        stop_capture(cap)
     wall = time.monotonic() - t0
     pkts = read_pcap(pcap)
     per: dict[str, list[tuple[float, int]]] = defaultdict(list)
