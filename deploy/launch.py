@@ -45,7 +45,7 @@ from deploy.hosts import (
     spread_host_map,
 )
 from deploy.keys import launch_security
-from deploy.multihost import HostRun, loopback_map
+from deploy.multihost import HostRun, dial_order, loopback_map
 from deploy.multihost import zenoh_flags as host_zenoh_flags
 from deploy.netns import NetnsError, clean_stale, netns_unavailable
 from deploy.progress import Progress
@@ -177,14 +177,14 @@ def _endpoints(m: Mission) -> dict[str, str]:
 
 def zenoh_flags(m: Mission, name: str, names: list[str]) -> list[str]:
     """``--mode/--listen/--connect`` flags of process ``name`` in a full mesh of ``names``
-    (in start order). Each pair is dialled once, by the process started later: two sessions
-    per pair (each end dialling the other) would each pay the TLS handshake and the
-    declarations on the vehicle links (measured: ~5 KB in the first second of a pair's
-    link instead of ~3 KB, `bench/wire.py --mission`); Zenoh re-dials a connect endpoint
-    whose process restarts, so one dialler per pair is enough."""
+    (in start order). Each pair is dialled once (``deploy.multihost.dial_order``: by the
+    process started earlier, the simulator by everyone): two sessions per pair (each end
+    dialling the other) would each pay the TLS handshake and the declarations on the
+    vehicle links (measured: ~5 KB in the first second of a pair's link instead of ~3 KB,
+    `bench/wire.py --mission`)."""
     eps = _endpoints(m)
     flags = ["--mode", m.network.mode, "--listen", eps[name]]
-    for other in names[:names.index(name)]:
+    for other in dial_order(name, names):
         flags += ["--connect", eps[other]]
     for e in m.network.connect:
         flags += ["--connect", e]

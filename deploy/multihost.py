@@ -54,15 +54,32 @@ def _sim_net_endpoint(m: Mission, hm: HostMap) -> str | None:
     return hm.endpoint(m, SIM).replace(f"/{host.address}:", f"/{addr}:")
 
 
+def dial_order(child: str, names: list[str]) -> list[str]:
+    """The processes of ``names`` (launcher child names, in start order) that ``child``
+    dials in a mesh, so that each pair has one session: the simulator, which every process
+    dials (it starts first; under ``--netns`` the vehicles reach it on the sim network),
+    and every other process started **after** ``child``.
+
+    The earlier process dials because it has made all its declarations by then: a
+    process's declarations made before a session opens go out in one batch when it opens,
+    while those made after go out one TLS record and TCP segment each (measured on
+    loopback, two peers with 12 subscribers each: 950 + 1400 B instead of 1700 + 1700 B
+    for the session's opening). The later process only listens, declares at once, and is
+    reached on the dialler's next retry (``protocol.zenoh_config.PEER_RETRY``); Zenoh
+    re-dials a restarted process the same way."""
+    me = names.index(child)
+    return [n for k, n in enumerate(names)
+            if n != child and n != "router" and (n == "sim" or (k > me and child != "sim"))]
+
+
 def zenoh_flags(m: Mission, hm: HostMap, child: str, names: list[str], netns: bool
                 ) -> list[str]:
     """``--mode/--listen/--connect`` flags of launcher child ``child`` among ``names`` (in
-    start order): in a mesh every peer listens on its host-map endpoint and dials every
-    process started before it, so each pair has one session (``deploy.launch.zenoh_flags``;
-    under ``--netns`` the simulator listens and is reached on the sim network); in the
-    router topology every process is a client of the router."""
+    start order): in a mesh every peer listens on its host-map endpoint and dials the
+    processes :func:`dial_order` gives, so each pair has one session (under ``--netns``
+    the simulator listens and is reached on the sim network); in the router topology
+    every process is a client of the router."""
     proc = process_of(child)
-    procs = [process_of(n) for n in names]
     mode = hm.mode_of(proc)
     flags = ["--mode", mode]
     sim_ep = _sim_net_endpoint(m, hm) if netns else None
@@ -75,12 +92,8 @@ def zenoh_flags(m: Mission, hm: HostMap, child: str, names: list[str], netns: bo
             return flags + ["--listen", hm.endpoint(m, ROUTER)]
         return flags + ["--connect", hm.endpoint(m, ROUTER)]
     flags += ["--listen", ep(proc)]
-    for p in procs[:procs.index(proc)]:
-        if p == ROUTER:
-            continue
-        if sim_ep and proc == SIM and hm.host_of(p) != hm.host_of(SIM):
-            continue  # the vehicles reach the simulator on the sim network, never by radio
-        flags += ["--connect", ep(p)]
+    for n in dial_order(child, names):
+        flags += ["--connect", ep(process_of(n))]
     for e in m.network.connect:
         flags += ["--connect", e]
     return flags

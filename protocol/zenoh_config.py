@@ -24,6 +24,12 @@ CLIENT_CONNECT_TIMEOUT_MS = 60_000
 #: long after (``deploy.faults.lease_flags``); keep-alives go out 4 times per lease
 LINK_LEASE_MS = 2000
 
+#: how a peer re-dials a connect endpoint that does not answer (Zenoh's ``connect/retry``):
+#: the launcher's earlier process dials the later ones (``deploy.multihost.dial_order``),
+#: which come up within seconds, so it retries briskly (first after 250 ms, then at most
+#: every 1 s) instead of Zenoh's default backing off to 4 s
+PEER_RETRY = '{period_init_ms: 250, period_max_ms: 1000, period_increase_factor: 2}'
+
 
 @dataclass(frozen=True)
 class ZenohSettings:
@@ -135,6 +141,8 @@ def build_config(settings: ZenohSettings) -> zenoh.Config:
         # the launcher dials every pair once; gossip would open a second session per pair
         # (a second TLS handshake and set of declarations on each vehicle link)
         conf.insert_json5("scouting/gossip/autoconnect", '{"router": [], "peer": []}')
+    if settings.mode == "peer":
+        conf.insert_json5("connect/retry", PEER_RETRY)
     if settings.mode == "client":
         # a client's default is one connection attempt, then zenoh.open fails: wait for the
         # router instead (started later, or behind a lossy radio), retrying (issue 13)

@@ -47,13 +47,14 @@ def test_flags_per_topology_over_namespaces() -> None:
     ground = zenoh_flags(m, mesh, "ground", names, netns=True)
     agent = zenoh_flags(m, mesh, "agent1", names, netns=True)
     # the simulator listens on the sim network, where every other process reaches it; it
-    # is started first, so it dials nobody (each pair is dialled once, by the later one)
+    # dials nobody; any other pair is dialled once, by the process started earlier
     assert sim[sim.index("--listen") + 1] == "tcp/172.31.0.1:7552"
     assert "--connect" not in sim
     assert [ground[i + 1] for i, f in enumerate(ground) if f == "--connect"] == [
-        "tcp/172.31.0.1:7552", "tcp/10.213.0.1:7551"]
-    assert "tcp/172.31.0.1:7552" in agent and "tcp/10.213.0.10:7450" in agent
-    assert "tcp/10.213.0.12:7452" not in agent  # agent2 dials agent1
+        "tcp/172.31.0.1:7552", "tcp/10.213.0.10:7450", "tcp/10.213.0.11:7451",
+        "tcp/10.213.0.12:7452"]
+    assert "tcp/172.31.0.1:7552" in agent and "tcp/10.213.0.12:7452" in agent
+    assert "tcp/10.213.0.10:7450" not in agent  # agent0 dials agent1
     assert agent[agent.index("--listen") + 1] == "tcp/10.213.0.11:7451"
     star = spread_host_map(m, "router").check(m)
     assert zenoh_flags(m, star, "agent1", names + ["router"], netns=True) == [

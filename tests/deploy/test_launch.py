@@ -35,8 +35,10 @@ def test_plan_full_mesh_and_processes(tmp_path) -> None:
     listen = flags[flags.index("--listen") + 1]
     connects = [flags[k + 1] for k, f in enumerate(flags) if f == "--connect"]
     assert listen == m.network.vehicle_endpoint(3)
-    assert m.network.ground_endpoint in connects and m.network.sim_endpoint in connects
-    # a full mesh in which each pair is dialled exactly once, by the later-started process
+    assert m.network.sim_endpoint in connects and m.network.ground_endpoint not in connects
+    assert m.network.vehicle_endpoint(4) in connects  # started after agent3
+    # a full mesh in which each pair is dialled exactly once: by the earlier-started
+    # process (it has declared everything by then), the simulator by everyone
     dials = {}
     for c in kids:
         fl = zenoh_flags(m, c.name, names)
@@ -45,7 +47,10 @@ def test_plan_full_mesh_and_processes(tmp_path) -> None:
     for i, a in enumerate(names):
         for b in names[i + 1:]:
             assert (eps[a] in dials[b]) != (eps[b] in dials[a]), (a, b)
-            assert eps[a] in dials[b], f"{b} (started later) dials {a}"
+            if a == "sim":
+                assert eps[a] in dials[b], f"{b} dials the simulator"
+            else:
+                assert eps[b] in dials[a], f"{a} (started earlier) dials {b}"
     assert names.index("agent3") > names.index("ground") > names.index("sim")
 
 
