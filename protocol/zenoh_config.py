@@ -52,13 +52,15 @@ class ZenohSettings:
     def with_endpoints(
         self, listen: Sequence[str] = (), connect: Sequence[str] = ()
     ) -> ZenohSettings:
-        """Copy with default endpoints: ``listen`` used only if none was given, ``connect``
-        appended to the user's."""
+        """Copy with default endpoints, each used only if none of its kind was given (a
+        process started by hand dials its defaults; the launcher gives every child its
+        whole mesh, and an appended default would open a second session to a process
+        that already dials this one)."""
         if self.secure:
             listen, connect = [_tls(e) for e in listen], [_tls(e) for e in connect]
         return ZenohSettings(
             mode=self.mode,
-            connect=tuple(dict.fromkeys([*self.connect, *connect])),
+            connect=self.connect or tuple(dict.fromkeys(connect)),
             listen=self.listen or tuple(listen),
             config_file=self.config_file,
             multicast_scouting=self.multicast_scouting,
