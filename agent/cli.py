@@ -21,9 +21,13 @@ from agent.shell import AgentShell
 from agent.sim_camera import SimClock, ZenohCamera
 from protocol.keys import FleetKeys
 from protocol.mission import EXIT_BAD_MISSION, MissionError, load_mission_or_report
-from protocol.security import SecurityError, add_security_arguments, apply_security, vehicle_role
+from protocol.security import (
+    add_security_arguments,
+    process_settings,
+    vehicle_role,
+)
 from protocol.transport import ZenohTransport
-from protocol.zenoh_config import add_zenoh_arguments, settings_from_args
+from protocol.zenoh_config import add_zenoh_arguments
 
 PROG = "swarmsight agent"
 
@@ -57,16 +61,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{PROG}: --drop-features must be in [0, 1]", file=sys.stderr)
         return 2
 
-    try:
-        settings, security = apply_security(
-            settings_from_args(args, default_mode=mission.network.mode), mission,
-            vehicle_role(vehicle.id), args.keys, args.insecure,
-            log=lambda s: print(f"{PROG}: {s}", flush=True))
-    except SecurityError as exc:
-        print(f"{PROG}: {exc}", file=sys.stderr)
+    got = process_settings(args, mission, vehicle_role(vehicle.id), PROG,
+                           listen=[mission.network.vehicle_endpoint(vehicle.id)],
+                           connect=[mission.network.ground_endpoint])
+    if got is None:
         return 2
-    settings = settings.with_endpoints(listen=[mission.network.vehicle_endpoint(vehicle.id)],
-                                       connect=[mission.network.ground_endpoint])
+    settings, security = got
     url = args.mavlink or vehicle.mavlink
     keys = FleetKeys.for_fleet(mission.fleet)
     with ZenohTransport(settings, seed=1000 + vehicle.id) as transport:

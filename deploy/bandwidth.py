@@ -62,13 +62,12 @@ from protocol.messages import (
 from protocol.mission import EXIT_BAD_MISSION, Mission, load_mission_or_report
 from protocol.security import (
     PROFILER,
-    SecurityError,
     add_security_arguments,
-    apply_security,
+    process_settings,
     profiler_subscriptions,
 )
 from protocol.transport import ZenohTransport
-from protocol.zenoh_config import add_zenoh_arguments, settings_from_args
+from protocol.zenoh_config import add_zenoh_arguments
 
 STREAM_TYPES = ("features", "status", "coord", "ack", "cmd", "lead", "steer", "other")
 
@@ -376,14 +375,11 @@ def main(argv: list[str] | None = None) -> int:
         listen = [hm.endpoint(mission, PROFILER)] if here and hm.listens(PROFILER) else []
         connect = (hm.connect_of(mission, PROFILER) if here or hm.topology == "router" else
                    [hm.endpoint(mission, p) for p in hm.processes()])
-    try:
-        settings, security = apply_security(
-            settings_from_args(args, default_mode=net.mode), mission, PROFILER, args.keys,
-            args.insecure, log=lambda s: print(f"swarmsight bandwidth: {s}", flush=True))
-    except SecurityError as exc:
-        print(f"swarmsight bandwidth: {exc}", file=sys.stderr)
+    got = process_settings(args, mission, PROFILER, "swarmsight bandwidth", listen=listen,
+                           connect=connect)
+    if got is None:
         return 2
-    settings = settings.with_endpoints(listen=listen, connect=connect)
+    settings, security = got
     keys = FleetKeys.for_fleet(mission.fleet)
     prof = LinkProfiler(keys, mission_subscribers(mission),
                         budget_bytes_per_s=mission.link.budget_bytes_per_s, mss=args.mss,

@@ -22,8 +22,11 @@ from types import FrameType
 
 from deploy.hosts import ROUTER, HostMapError, host_map_for
 from protocol.mission import EXIT_BAD_MISSION, load_mission_or_report
-from protocol.security import SecurityError, add_security_arguments, apply_security
-from protocol.zenoh_config import add_zenoh_arguments, open_session, settings_from_args
+from protocol.security import (
+    add_security_arguments,
+    process_settings,
+)
+from protocol.zenoh_config import add_zenoh_arguments, open_session
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -50,14 +53,11 @@ def main(argv: list[str] | None = None) -> int:
     default_listen = ([hm.endpoint(mission, ROUTER)] if hm.router_host is not None
                       else [mission.network.endpoint(103)])
     args.mode = "router"
-    try:
-        settings, security = apply_security(
-            settings_from_args(args, default_mode="router"), mission, ROUTER, args.keys,
-            args.insecure, log=lambda s: print(f"swarmsight router: {s}", flush=True))
-    except SecurityError as exc:
-        print(f"swarmsight router: {exc}", file=sys.stderr)
+    got = process_settings(args, mission, ROUTER, "swarmsight router", default_mode="router",
+                           listen=default_listen)
+    if got is None:
         return 2
-    settings = settings.with_endpoints(listen=default_listen)
+    settings, security = got
     stop = threading.Event()
 
     def on_signal(_signum: int, _frame: FrameType | None) -> None:

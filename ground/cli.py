@@ -30,8 +30,12 @@ from ground.station import GainsProvider, GroundStation
 from ground.steering import script_duration_s
 from protocol.gains_file import dumps_gains, loads_gains
 from protocol.mission import EXIT_BAD_MISSION, Mission, load_mission_or_report
-from protocol.security import GROUND, SecurityError, add_security_arguments, apply_security
-from protocol.zenoh_config import add_zenoh_arguments, open_session, settings_from_args
+from protocol.security import (
+    GROUND,
+    add_security_arguments,
+    process_settings,
+)
+from protocol.zenoh_config import add_zenoh_arguments, open_session
 
 
 def default_cache_dir() -> Path:
@@ -174,14 +178,11 @@ def main(argv: list[str] | None = None) -> int:
                        steer_duration_s=script_duration_s(mission.formation.steer) / speed,
                        consistency=ConsistencyConfig(grace_s=2.0 / speed, silent_s=3.0 / speed,
                                                      stuck_takeoff_s=20.0 / speed))
-    try:
-        settings, _ = apply_security(
-            settings_from_args(args, default_mode=mission.network.mode), mission, GROUND,
-            args.keys, args.insecure, log=lambda s: print(f"swarmsight ground: {s}", flush=True))
-    except SecurityError as exc:
-        print(f"swarmsight ground: {exc}", file=sys.stderr)
+    got = process_settings(args, mission, GROUND, "swarmsight ground",
+                           listen=[mission.network.ground_endpoint])
+    if got is None:
         return 2
-    settings = settings.with_endpoints(listen=[mission.network.ground_endpoint])
+    settings = got[0]
     timeout = args.timeout or (fl.mission_timeout_s + 3 * 90.0) / speed + 60.0
     with open_session(settings) as session:
         station = GroundStation(mission, session, gains_provider(mission, cache),

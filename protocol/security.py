@@ -54,6 +54,7 @@ import argparse
 import datetime as dt
 import json
 import re
+import sys
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -61,7 +62,7 @@ from typing import Any
 
 from protocol.keys import FleetKeys
 from protocol.mission import Mission
-from protocol.zenoh_config import ZenohSettings
+from protocol.zenoh_config import ZenohSettings, settings_from_args
 
 GROUND = "ground"
 SIM = "sim"
@@ -462,6 +463,26 @@ def apply_security(settings: ZenohSettings, mission: Mission, role: str,
         return settings.secured(str(prof.config_file)), "mtls"
     except ValueError as exc:
         raise SecurityError(str(exc)) from None
+
+
+def process_settings(args: argparse.Namespace, mission: Mission, role: str, prog: str, *,
+                     default_mode: str | None = None, listen: Sequence[str] = (),
+                     connect: Sequence[str] = ()) -> tuple[ZenohSettings, str] | None:
+    """The Zenoh settings a process CLI opens its session with: zenoh-python's flags
+    (``protocol.zenoh_config.add_zenoh_arguments``), secured for ``role`` by
+    :func:`apply_security` from ``--keys/--insecure``, with the process's default
+    ``listen``/``connect`` endpoints where the flags give none. Progress lines are printed
+    as ``prog: ...``; an unusable key set is printed to stderr and gives ``None`` (the CLI
+    exits with status 2)."""
+    try:
+        settings, security = apply_security(
+            settings_from_args(args, default_mode=default_mode or mission.network.mode),
+            mission, role, args.keys, args.insecure,
+            log=lambda s: print(f"{prog}: {s}", flush=True))
+    except SecurityError as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return None
+    return settings.with_endpoints(listen=listen, connect=connect), security
 
 
 # --------------------------------------------------------------------------- logs

@@ -13,8 +13,12 @@ from types import FrameType
 from typing import Any
 
 from protocol.mission import EXIT_BAD_MISSION, load_mission_or_report
-from protocol.security import SIM, SecurityError, add_security_arguments, apply_security
-from protocol.zenoh_config import add_zenoh_arguments, settings_from_args
+from protocol.security import (
+    SIM,
+    add_security_arguments,
+    process_settings,
+)
+from protocol.zenoh_config import add_zenoh_arguments
 from sim_bridge.simulator import SimOptions, Simulator
 
 #: exit status for bad options, faults or ports in use
@@ -63,13 +67,10 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_BAD_OPTIONS
     zenoh_settings = None
     if not args.no_zenoh:
-        try:
-            zenoh_settings, _ = apply_security(
-                settings_from_args(args, mission.network.mode), mission, SIM, args.keys,
-                args.insecure, log=lambda s: print(f"swarmsight sim: {s}", flush=True))
-        except SecurityError as exc:
-            print(f"swarmsight sim: {exc}", file=sys.stderr)
+        got = process_settings(args, mission, SIM, "swarmsight sim")
+        if got is None:
             return EXIT_BAD_OPTIONS
+        zenoh_settings = got[0]
     opts = SimOptions(out_dir=Path(args.out) if args.out else None, speed_factor=args.speed,
                       port_base=args.port_base, render=args.render,
                       render_workers=args.render_workers,
