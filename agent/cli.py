@@ -85,6 +85,7 @@ def main(argv: list[str] | None = None) -> int:
             if clock is not None:
                 shell.clock_rate = clock.rate
             shell.vision_process = args.vision == "process"
+            shell.open_inputs()  # every declaration before the peers that dial us connect
 
             async def run() -> int:
                 loop = asyncio.get_running_loop()

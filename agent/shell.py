@@ -255,8 +255,15 @@ class AgentShell:
 
     # ---------------------------------------------------------------- inputs
     def open_inputs(self) -> None:
-        """Presence token and watchers, ground command and status subscriptions."""
+        """Presence token and watchers, ground command and status subscriptions, and the
+        publishers of this vehicle's own streams, all at once (the agent's CLI calls this
+        right after the session opens; :meth:`run` does if nobody has)."""
+        if self._presence is not None:
+            return
         tr, k = self.transport, self.keys
+        tr.declare_publishers([k.features(self.vid), k.status(self.vid), k.coord(self.vid),
+                               k.ack(self.vid),
+                               *((k.lead(self.vid),) if self.leader is not None else ())])
         tr.declare_token(k.alive_uav(self.vid))
         self._presence = tr.watch_presence(k.alive_uav_all)
         self._ground_presence = tr.watch_presence(k.alive_ground)

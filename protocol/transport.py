@@ -24,7 +24,7 @@ import queue
 import random
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -210,6 +210,8 @@ class Transport(Protocol):
 
     def declare_token(self, key: str) -> None: ...
 
+    def declare_publishers(self, keys: Sequence[str]) -> None: ...
+
     def watch_presence(self, key_expr: str) -> Presence: ...
 
     def close(self) -> None: ...
@@ -267,6 +269,13 @@ class ZenohTransport:
             )
             self._publishers[key] = pub
         return pub
+
+    def declare_publishers(self, keys: Sequence[str]) -> None:
+        """Declare the publishers of ``keys`` now rather than on first use: declarations
+        made before a peer's session opens reach it in one batch (``dial_order`` in
+        ``deploy.multihost``), later ones one TLS record each, with the peer's replies."""
+        for key in keys:
+            self._publisher(key)
 
     def publish(self, key: str, payload: bytes) -> None:
         """Put ``payload`` on ``key`` (declares the publisher on first use)."""
