@@ -164,10 +164,12 @@ class HostMap(BaseModel):
 
     def connect_of(self, mission: Mission, process: str) -> list[str]:
         """The endpoints ``process`` connects to: the router (router topology; nothing for
-        the router itself), else every other process of the map (mesh)."""
+        the router itself), else those :func:`dial_order` gives in the map's process
+        order (mesh: one session per pair; the processes re-dial until the other is up)."""
         if self.topology == "router":
             return [] if process == ROUTER else [self.endpoint(mission, ROUTER)]
-        return [self.endpoint(mission, p) for p in self.processes() if p != process]
+        procs = list(self.processes())
+        return [self.endpoint(mission, p) for p in dial_order(process, procs)]
 
     def listens(self, process: str) -> bool:
         """Whether ``process`` listens (peers and the router; clients only connect)."""
@@ -181,6 +183,24 @@ class HostMap(BaseModel):
         """The file form (without ``source``)."""
         return yaml.safe_dump(self.model_dump(mode="json", exclude={"source"}),
                               sort_keys=False)
+
+
+def dial_order(child: str, names: list[str]) -> list[str]:
+    """The processes of ``names`` (in start order: launcher child names or host-map
+    process names) that ``child`` dials in a mesh, so that each pair has one session: the
+    simulator, which every process dials (it starts first; under ``--netns`` the vehicles
+    reach it on the sim network), and every other process started **after** ``child``.
+
+    The earlier process dials because it has made all its declarations by then: a
+    process's declarations made before a session opens go out in one batch when it opens,
+    while those made after go out one TLS record and TCP segment each (measured on
+    loopback, two peers with 12 subscribers each: 950 + 1400 B instead of 1700 + 1700 B
+    for the session's opening). The later process only listens, declares at once, and is
+    reached on the dialler's next retry (``protocol.zenoh_config.PEER_RETRY``); Zenoh
+    re-dials a restarted process the same way."""
+    me = names.index(child)
+    return [n for k, n in enumerate(names)
+            if n not in (child, ROUTER) and (n == SIM or (k > me and child != SIM))]
 
 
 def _of(hm: HostMap) -> str:

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from deploy.hosts import ROUTER, SIM, VEHICLE_PREFIX, Host, HostMap
+from deploy.hosts import ROUTER, SIM, VEHICLE_PREFIX, Host, HostMap, dial_order
 from deploy.netns import SIM_SUBNET, Fabric
 from protocol.mission import Mission
 
@@ -52,24 +52,6 @@ def _sim_net_endpoint(m: Mission, hm: HostMap) -> str | None:
     host = hm.host_of(SIM)
     assert host is not None
     return hm.endpoint(m, SIM).replace(f"/{host.address}:", f"/{addr}:")
-
-
-def dial_order(child: str, names: list[str]) -> list[str]:
-    """The processes of ``names`` (launcher child names, in start order) that ``child``
-    dials in a mesh, so that each pair has one session: the simulator, which every process
-    dials (it starts first; under ``--netns`` the vehicles reach it on the sim network),
-    and every other process started **after** ``child``.
-
-    The earlier process dials because it has made all its declarations by then: a
-    process's declarations made before a session opens go out in one batch when it opens,
-    while those made after go out one TLS record and TCP segment each (measured on
-    loopback, two peers with 12 subscribers each: 950 + 1400 B instead of 1700 + 1700 B
-    for the session's opening). The later process only listens, declares at once, and is
-    reached on the dialler's next retry (``protocol.zenoh_config.PEER_RETRY``); Zenoh
-    re-dials a restarted process the same way."""
-    me = names.index(child)
-    return [n for k, n in enumerate(names)
-            if n != child and n != "router" and (n == "sim" or (k > me and child != "sim"))]
 
 
 def zenoh_flags(m: Mission, hm: HostMap, child: str, names: list[str], netns: bool

@@ -89,3 +89,21 @@ def test_router_rules_say_who_may_say_what() -> None:
     conf = process_config("router", specs, "ca.pem", "r.pem", "r.key",  # type: ignore[arg-type]
                           ["tcp/10.0.0.1:7553"], [], "router", "router")
     assert conf["mode"] == "router" and conf["listen"]["endpoints"] == ["tls/10.0.0.1:7553"]
+
+
+def test_bundle_mesh_dials_each_pair_once() -> None:
+    """A host map's mesh (deploy bundles): every pair of processes has exactly one
+    dialler, and the simulator is dialled by everyone."""
+    m = load_mission("grid9")
+    hm = spread_host_map(m, "mesh").check(m)
+    procs = list(hm.processes())
+    dials = {p: set(hm.connect_of(m, p)) for p in procs}
+    for i, a in enumerate(procs):
+        for b in procs[i + 1:]:
+            a_dials_b = hm.endpoint(m, b) in dials[a]
+            b_dials_a = hm.endpoint(m, a) in dials[b]
+            assert a_dials_b != b_dials_a, (a, b)
+            if "sim" in (a, b):
+                other = b if a == "sim" else a
+                assert hm.endpoint(m, "sim") in dials[other], f"{other} dials the simulator"
+    assert not dials["sim"]
