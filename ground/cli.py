@@ -25,7 +25,7 @@ import numpy as np
 
 from ground.consistency import ConsistencyConfig
 from ground.gains import design_gains
-from ground.mission_core import GroundConfig
+from ground.mission_core import VERDICT_SPREAD_K, GroundConfig, camera_verdict_margin
 from ground.station import GainsProvider, GroundStation
 from ground.steering import script_duration_s
 from protocol.gains_file import dumps_gains, loads_gains
@@ -172,6 +172,9 @@ def main(argv: list[str] | None = None) -> int:
                        reform_on_loss=args.reform_on_loss, rejoin_s=args.rejoin / speed,
                        shape=[list(r)[:2] for r in mission.formation.shape],
                        steer_duration_s=script_duration_s(mission.formation.steer) / speed,
+                       converge_margin=camera_verdict_margin(any(
+                           v.camera.effective_pitch_deg < 45.0 for v in mission.vehicles)),
+                       converge_spread_k=VERDICT_SPREAD_K,
                        consistency=ConsistencyConfig(grace_s=2.0 / speed, silent_s=3.0 / speed,
                                                      stuck_takeoff_s=20.0 / speed))
     try:

@@ -11,8 +11,9 @@ the ground assembles the team's formation from the agents' reported relative est
 (:func:`team_formation_error`: headings from the reported relative yaws, positions by least
 squares over every reported edge) and applies the *same* metric
 (``protocol.formation.formation_error``) and threshold the evaluation applies to the truth;
-converged when its median over the hold window is below the threshold while every
-participant flies formation with the current gains. Without a shape (or without enough
+converged when its median over the hold window plus the verdict margin
+(:func:`verdict_margin`) is below the threshold while every participant flies formation with
+the current gains. Without a shape (or without enough
 estimates) it falls back to each agent's own local error figure (every agent's median below
 the threshold), which is stricter: a neighbourhood is smaller than the team, so the same
 estimate noise is a larger fraction of it.
@@ -187,6 +188,46 @@ class GroundConfig:
     #: leader-follower (``ground.steering``): seconds of the operator's script played after
     #: the first convergence (0: none); the formation then has to converge again
     steer_duration_s: float = 0.0
+    #: verdict margin (:func:`verdict_margin`): the estimate bias the ground cannot see
+    #: (formation-error units; the shell sets it per camera, :func:`camera_verdict_margin`)
+    #: and the factor on the standard error of the window's median
+    converge_margin: float = 0.0
+    converge_spread_k: float = 0.0
+
+
+#: verdict margins (formation-error units) of :func:`camera_verdict_margin`: the part of
+#: the true formation error the agents' estimates cannot show the ground (their shared
+#: biases: the controllers drive the *estimated* shape to the desired one), measured as the
+#: truth minus the ground's figure at its verdicts on recorded runs (``bench/verdict.py``):
+#: forward cameras (grid9) up to +3.5 points; downward cameras' estimates are ~1 % off and
+#: the recent triangle3 verdicts all had the truth below the threshold (0: the spread term)
+FORWARD_VERDICT_MARGIN = 0.02
+DOWN_VERDICT_MARGIN = 0.0
+#: the standard error of the window's median counts this many times in the margin
+VERDICT_SPREAD_K = 1.0
+
+
+def verdict_margin(figures: list[float], base: float, spread_k: float) -> float:
+    """Margin added to the median of a hold window's formation-error ``figures`` before it
+    is compared with the threshold: ``base`` (the bias the ground cannot see) plus
+    ``spread_k`` times the standard error of the median (``1.25 std / sqrt(n)`` over the
+    finite figures; none with fewer than 2)."""
+    f = np.asarray([x for x in figures if math.isfinite(x)], float)
+    se = 1.25 * float(np.std(f)) / math.sqrt(len(f)) if len(f) >= 2 else 0.0
+    return float(base) + float(spread_k) * se
+
+
+def camera_verdict_margin(oblique: bool) -> float:
+    """The ground's default bias margin: :data:`FORWARD_VERDICT_MARGIN` when any camera of
+    the mission looks less than 45 deg below the horizon (``oblique``), else
+    :data:`DOWN_VERDICT_MARGIN`."""
+    return FORWARD_VERDICT_MARGIN if oblique else DOWN_VERDICT_MARGIN
+
+
+def _median_with_margin(figures: list[float], cfg: GroundConfig) -> float:
+    """Median of ``figures`` (inf counts as worst) plus the verdict margin of ``cfg``."""
+    return float(np.median(figures)) + verdict_margin(figures, cfg.converge_margin,
+                                                      cfg.converge_spread_k)
 
 
 class MissionCore:
@@ -492,7 +533,7 @@ class MissionCore:
                 if len(errs) < 2 or t - views[i].seen_s > cfg.report_timeout_s:
                     return False
                 errs = [e if math.isfinite(e) else math.inf for e in errs]
-                return float(np.median(errs)) <= cfg.converge_error
+                return _median_with_margin(errs, cfg) <= cfg.converge_error
 
             ids = [i for i in self.active if i not in self.lost]
             started = t - max(self._phase_since, self._settle_since) >= hold
@@ -587,7 +628,8 @@ class MissionCore:
             return None
         if len(hist) < 2 or hist[-1][0] - hist[0][0] < 0.5 * cfg.converge_hold_s:
             return False
-        return bool(flying and float(np.median([h[1] for h in hist])) <= cfg.converge_error)
+        return bool(flying and _median_with_margin([h[1] for h in hist], cfg)
+                    <= cfg.converge_error)
 
     def _steer_step(self, t: float, events: list[str]) -> bool:
         """Leader-follower: whether the operator's script is playing at ``t``; at its end
@@ -621,5 +663,6 @@ class MissionCore:
     def finished(self) -> bool:
         """The mission is over (done or aborted)."""
         return self.phase in (MissionPhase.DONE, MissionPhase.ABORTED)
+
 
 

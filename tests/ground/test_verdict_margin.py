@@ -1,0 +1,82 @@
+"""The ground's convergence verdict with its margin for the estimate bias it cannot see:
+the agents' estimates are biased the same way in every report (the controllers fly the
+*estimated* shape), so the truth is further from the shape than the ground's figure."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from bench.verdict import replay
+from ground.mission_core import (
+    DOWN_VERDICT_MARGIN,
+    FORWARD_VERDICT_MARGIN,
+    GroundConfig,
+    MissionCore,
+    camera_verdict_margin,
+    verdict_margin,
+)
+from protocol.formation import formation_error
+from protocol.messages import MissionPhase
+from tests.ground.test_ground_core import GRID, team_views
+
+
+def _layout_with_error(shape: np.ndarray, err: float, seed: int) -> np.ndarray:
+    """Positions whose formation error against ``shape`` is ``err`` (a fixed distortion
+    pattern scaled to it)."""
+    d = np.random.default_rng(seed).normal(0, 1.0, shape.shape)
+    lo, hi = 0.0, 5.0
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if formation_error(shape + mid * d, shape) < err else (lo, mid)
+    return shape + lo * d
+
+
+def _verdict(margin: float, truth_err: float, seen_err: float) -> tuple[bool, float]:
+    """Fly 6 s of reports whose estimates show ``seen_err`` while the truth (what the
+    shared bias hides) is ``truth_err``; (converged, the ground's figure)."""
+    shape = np.array(GRID, float)
+    core = MissionCore(9, GroundConfig(converge_hold_s=2.0, shape=shape,
+                                       converge_margin=margin, converge_spread_k=1.0))
+    core.gains_ready(1, tuple(range(9)))
+    core.phase, core.gains_version = MissionPhase.FORMATION, 1
+    seen = _layout_with_error(shape, seen_err, 3)
+    alive = frozenset(range(9))
+    for k in range(60):
+        core.step(k * 0.1, alive, team_views(seen, np.zeros(9), 0.02, seed=k, t=k * 0.1,
+                                             local_error=0.01))
+    assert truth_err >= seen_err
+    return core.converged, core.team_error
+
+
+def test_without_margin_the_ground_declares_a_formation_the_truth_does_not_reach() -> None:
+    # the forward cameras' case measured on recorded grid9 runs: truth ~2 points above
+    converged, fig = _verdict(0.0, truth_err=0.065, seen_err=0.045)
+    assert converged and fig < 0.05  # a false verdict: truth 6.5 % > 5 %
+    converged, _ = _verdict(FORWARD_VERDICT_MARGIN, truth_err=0.065, seen_err=0.045)
+    assert not converged
+
+
+def test_with_margin_a_formation_well_inside_the_threshold_still_converges() -> None:
+    converged, _ = _verdict(FORWARD_VERDICT_MARGIN, truth_err=0.04, seen_err=0.02)
+    assert converged
+
+
+def test_margin_is_the_bias_plus_the_median_standard_error() -> None:
+    assert verdict_margin([0.03, 0.03], 0.02, 1.0) == 0.02
+    m = verdict_margin([0.02, 0.04, float("inf")], 0.0, 2.0)
+    assert abs(m - 2 * 1.25 * 0.01 / np.sqrt(2)) < 1e-12
+    assert verdict_margin([0.03], 0.01, 5.0) == 0.01
+    assert camera_verdict_margin(True) == FORWARD_VERDICT_MARGIN
+    assert camera_verdict_margin(False) == DOWN_VERDICT_MARGIN
+
+
+def test_replayed_verdict_on_a_recorded_shape_series() -> None:
+    # the bench's replay on a series shaped like recorded grid9 runs (team figure settling
+    # at 4.5 %, truth 1.5-2 points above it)
+    t = np.arange(0.0, 30.0, 0.5)
+    team = 0.045 + 0.2 * np.exp(-t / 4.0)
+    s = {"t_s": t, "team": team, "truth": team + 0.018, "threshold": 0.05, "hold_s": 3.0,
+         "base_margin": FORWARD_VERDICT_MARGIN}
+    plain = replay(s, margin=False)
+    assert plain["declared_at_s"] is not None and plain["false_verdict"]
+    assert replay(s, margin=True)["declared_at_s"] is None
