@@ -2,8 +2,8 @@
 
 For every run folder given (or found under the given roots: folders holding
 ``ground.jsonl``, ``truth.jsonl`` and ``mission.yaml``), the ground's logged team figure
-(``ground.jsonl`` records ``kind: team``, the figure :func:`ground.mission_core.team_formation_error`
-computed from the agents' estimates) is put on simulated time next to the true formation
+(``ground.jsonl`` records ``kind: team``: :func:`ground.mission_core.team_formation_error`
+of the agents' estimates) is put on simulated time next to the true formation
 error of the same vehicles, and the ground's criterion (median over the hold window
 <= threshold) is replayed with a verdict margin (:func:`ground.mission_core.verdict_margin`)
 and without. A verdict is *false* when the truth's median over the same window is above the
@@ -105,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("roots", nargs="+", type=Path)
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
-    rows = []
+    rows: list[dict[str, Any]] = []
     for run in run_folders(args.roots):
         try:
             s = series(run)
