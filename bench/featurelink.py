@@ -34,6 +34,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import cv2
 import numpy as np
 
+from agent.fusion import FusionConfig, NeighbourTrack
 from agent.vision.features import (
     ExtractorOptions,
     FeatureSet,
@@ -47,6 +48,7 @@ from agent.vision.neighbour_pose import NeighbourPose, PoseOptions, ViewInfo, es
 from bench.synthetic import true_relative
 from protocol.budget import wire_bytes
 from protocol.feature_frame import FeatureFrame
+from protocol.geometry import rot2
 from sim_bridge.render import camera_pose_from_vehicle, create_renderer
 from sim_bridge.world import World
 
@@ -116,6 +118,34 @@ class Pair:
     t_true: np.ndarray  # unit
     pos_true: np.ndarray  # neighbour in own horizontal frame (m)
     yaw_true: float
+    #: the own camera in the world (ENU m, R_world_cam) and the world's seed (diagnosis)
+    own_cam_enu: np.ndarray | None = None
+    R_world_own: np.ndarray | None = None
+    world_seed: int = -1
+
+
+def render_pair(setup: str, world: World, renderer: Any, rng: np.random.Generator,
+                p1: np.ndarray, yaw1: float, p2: np.ndarray, yaw2: float,
+                att: np.ndarray, alt1: float, alt2: float) -> Pair:
+    """Render the own (``p1``, ENU m, NED yaw ``yaw1`` rad) and neighbour (``p2``, ``yaw2``)
+    views of camera ``setup`` with roll/pitch ``att`` ``(4,)`` rad (own roll, pitch,
+    neighbour roll, pitch) and the truth; the views handed to the estimator carry IMU and
+    altitude noise drawn from ``rng`` (altitudes ``alt1``, ``alt2`` above the ground under
+    each vehicle, m)."""
+    mount = SETUPS[setup]["mount_pitch_deg"]
+    c1, Rw1 = camera_pose_from_vehicle(p1, att[0], att[1], yaw1, mount)
+    c2, Rw2 = camera_pose_from_vehicle(p2, att[2], att[3], yaw2, mount)
+    img1 = renderer.render(c1, Rw1, K_DEFAULT, W, H)
+    img2 = renderer.render(c2, Rw2, K_DEFAULT, W, H)
+    R = Rw2.T @ Rw1
+    t = Rw2.T @ (c1 - c2)
+    pos, yaw_rel = true_relative(p1, yaw1, p2, yaw2)
+    nz = rng.normal(0.0, math.radians(IMU_NOISE_DEG), 4)
+    an = rng.normal(0.0, ALT_NOISE_M, 2)
+    own = ViewInfo(K_DEFAULT, att[0] + nz[0], att[1] + nz[1], mount, alt1 + an[0], 1_000_000)
+    nbr = ViewInfo(K_DEFAULT, att[2] + nz[2], att[3] + nz[3], mount, alt2 + an[1], 1_000_500)
+    return Pair(setup, img1, img2, own, nbr, R, t / np.linalg.norm(t), pos, yaw_rel,
+                c1, Rw1, world.seed)
 
 
 def make_pairs(setup: str, count: int, seed: int,
@@ -142,22 +172,8 @@ def make_pairs(setup: str, count: int, seed: int,
                 yaw1 = rng.uniform(-math.pi, math.pi)
                 yaw2 = yaw1 + math.radians(rng.uniform(-cfg["rel_yaw_deg"], cfg["rel_yaw_deg"]))
                 att = rng.normal(0.0, math.radians(3.0), 4)
-                mount = cfg["mount_pitch_deg"]
-                c1, Rw1 = camera_pose_from_vehicle(p1, att[0], att[1], yaw1, mount)
-                c2, Rw2 = camera_pose_from_vehicle(p2, att[2], att[3], yaw2, mount)
-                img1 = renderer.render(c1, Rw1, K_DEFAULT, W, H)
-                img2 = renderer.render(c2, Rw2, K_DEFAULT, W, H)
-                R = Rw2.T @ Rw1
-                t = Rw2.T @ (c1 - c2)
-                pos, yaw_rel = true_relative(p1, yaw1, p2, yaw2)
-                nz = rng.normal(0.0, math.radians(IMU_NOISE_DEG), 4)
-                an = rng.normal(0.0, ALT_NOISE_M, 2)
-                own = ViewInfo(K_DEFAULT, att[0] + nz[0], att[1] + nz[1], mount, alt1 + an[0],
-                               1_000_000)
-                nbr = ViewInfo(K_DEFAULT, att[2] + nz[2], att[3] + nz[3], mount, alt2 + an[1],
-                               1_000_500)
-                pairs.append(Pair(setup, img1, img2, own, nbr, R, t / np.linalg.norm(t), pos,
-                                  yaw_rel))
+                pairs.append(render_pair(setup, world, renderer, rng, p1, yaw1, p2, yaw2, att,
+                                         alt1, alt2))
         finally:
             renderer.close()
     return pairs
@@ -344,6 +360,94 @@ def evaluate(pairs: list[Pair], setting: Setting, opts: PoseOptions | None = Non
     }
 
 
+#: two-vehicle sequences at :data:`SEQ_RATE_HZ`: the neighbour's start (forward, right; m)
+#: and velocity (m/s) in the own level frame, the own vehicle hovering; relative yaw 10 deg
+SEQUENCES: dict[str, tuple[tuple[float, float], tuple[float, float]]] = {
+    "approach": ((9.0, 11.0), (-0.35, -0.7)),  # 14 m -> ~6 m
+    "hover": ((3.0, 8.0), (0.0, 0.0)),  # side by side
+    "crossing": ((8.0, -3.0), (0.0, 0.6)),  # slowly across the view, 8-9 m ahead
+}
+SEQ_RATE_HZ = 2.0
+SEQ_REPORT_FRAMES = (1, 5, 20)
+
+
+def run_sequence(kind: str, setup: str, frames: int, seed: int, world_seed: int,
+                 setting: Setting, opts: PoseOptions | None = None) -> dict[str, Any]:
+    """One rendered two-vehicle sequence (:data:`SEQUENCES`) of camera ``setup``: per frame
+    the link's fix (``run_pair``) and the agent's fused estimate
+    (:class:`agent.fusion.NeighbourTrack` fed the fixes and the neighbour's shared velocity
+    with 0.1 m/s noise, as the agent does); errors as % of the true horizontal distance."""
+    opts = opts or PoseOptions()
+    rng = np.random.default_rng(seed)
+    world = World(world_seed)
+    renderer = create_renderer(world, "auto")
+    alt = float(SETUPS[setup]["altitude_m"])
+    xy = rng.uniform(0, world.tile_m, 2)
+    yaw1 = rng.uniform(-math.pi, math.pi)
+    yaw2 = yaw1 + math.radians(10.0)
+    (f0, r0), (vf, vr) = SEQUENCES[kind]
+    track = NeighbourTrack(1, FusionConfig(speed_limit_mps=1.0))
+    fix_err, fused_err = [], []
+    dt = 1.0 / SEQ_RATE_HZ
+    try:
+        for k in range(frames):
+            t = k * dt
+            rel = np.array([f0 + vf * t, r0 + vr * t])  # level frame of the own vehicle
+            ne = rot2(yaw1) @ rel  # (north, east)
+            xy2 = xy + np.array([ne[1], ne[0]])
+            p1 = np.array([*xy, float(world.ground_height(*xy)) + alt])
+            p2 = np.array([*xy2, float(world.ground_height(*xy2)) + alt])
+            att = rng.normal(0.0, math.radians(1.0), 4)  # hover wobble
+            pair = render_pair(setup, world, renderer, rng, p1, yaw1, p2, yaw2, att, alt, alt)
+            pose, _, _ = run_pair(pair, setting, opts)
+            _EXTRACT_CACHE.clear()
+            true_odom = rot2(yaw1) @ pair.pos_true[:2]
+            dist = float(np.hypot(*pair.pos_true[:2]))
+            v_nbr = rot2(yaw1) @ np.array([vf, vr]) + rng.normal(0.0, 0.1, 2)
+            if track.started:
+                track.update_velocity(t, v_nbr)
+            if pose.ok:
+                z = rot2(yaw1) @ pose.position_m[:2]
+                fix_err.append(100.0 * float(np.linalg.norm(z - true_odom)) / dist)
+                track.update_yaw(t, pose.relative_yaw_rad, pose.quality)
+                track.update_fix(t, z, track.fix_covariance(pose.position_m[:2], yaw1,
+                                                            pose.quality), pose.quality)
+            else:
+                fix_err.append(math.inf)
+            fused_err.append(100.0 * float(np.linalg.norm(track.position_at(t) - true_odom))
+                             / dist if track.started else math.inf)
+    finally:
+        renderer.close()
+    return {"kind": kind, "fix_err_pct": fix_err, "fused_err_pct": fused_err}
+
+
+def evaluate_sequences(setup: str, kinds: list[str], frames: int, seeds: int,
+                       setting: Setting) -> dict[str, Any]:
+    """Every sequence kind over ``seeds`` sequences (alternating the benchmark worlds):
+    per kind the per-pair (fix) error median and success (< 5 %) over all frames, and the
+    median over sequences of the fused error after each of :data:`SEQ_REPORT_FRAMES`."""
+    out: dict[str, Any] = {}
+    for kind in kinds:
+        runs = [run_sequence(kind, setup, frames, 100 + s, BENCH_WORLD_SEEDS[s % 2], setting)
+                for s in range(seeds)]
+        fix = [e for r in runs for e in r["fix_err_pct"]]
+        res: dict[str, Any] = {
+            "sequences": seeds, "frames": frames, "rate_hz": SEQ_RATE_HZ,
+            "fix_err_med_pct": round(float(np.median(fix)), 3),
+            "fix_success_lt5pct": round(float(np.mean([e < 5.0 for e in fix])), 3)}
+        for n in SEQ_REPORT_FRAMES:
+            if n <= frames:
+                res[f"fused_err_after_{n}_pct"] = round(float(np.median(
+                    [r["fused_err_pct"][n - 1] for r in runs])), 3)
+        res["fused_err_per_frame_pct"] = [round(float(np.median(
+            [r["fused_err_pct"][k] for r in runs])), 2) for k in range(frames)]
+        out[kind] = res
+        print(f"{setup}/{kind:9s} fix {res['fix_err_med_pct']:.2f} % succ "
+              f"{res['fix_success_lt5pct']:.2f} fused "
+              f"{[res.get(f'fused_err_after_{n}_pct') for n in SEQ_REPORT_FRAMES]}", flush=True)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer pairs and settings (< 2 min)")
@@ -355,6 +459,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--extractor", choices=("auto", "native", "opencv"), default="auto",
                     help="SIFT front end: the agent's per-camera default, the native grid, "
                          "or OpenCV's doubled image")
+    ap.add_argument("--sequences", nargs="*", default=None, choices=list(SEQUENCES),
+                    help="also run these two-vehicle sequences (none given: all) per setup")
+    ap.add_argument("--seq-frames", type=int, default=20, help="frames per sequence (2 Hz)")
+    ap.add_argument("--seq-count", type=int, default=2, help="sequences per kind and setup")
+    ap.add_argument("--no-pairs", action="store_true", help="sequences only")
     args = ap.parse_args(argv)
     global UPSAMPLE
     UPSAMPLE = {"auto": None, "native": False, "opencv": True}[args.extractor]
@@ -368,7 +477,14 @@ def main(argv: list[str] | None = None) -> int:
     warm = make_pairs("down20", 1, 12345, world_seeds=(BENCH_WORLD_SEEDS[0],))
     evaluate(warm, SETTINGS[DEFAULT])  # numba kernels loaded/compiled outside the timings
     _EXTRACT_CACHE.clear()
+    seqs: dict[str, object] = {}
     for setup in args.setups:
+        if args.sequences is not None:
+            seqs[setup] = evaluate_sequences(setup, args.sequences or list(SEQUENCES),
+                                             args.seq_frames, args.seq_count, SETTINGS[DEFAULT])
+            out["sequences"] = seqs
+        if args.no_pairs:
+            continue
         pairs = make_pairs(setup, n, args.seed + 1000 * list(SETUPS).index(setup))
         for name in names:
             r = evaluate(pairs, SETTINGS[name], with_peers=name == DEFAULT)
