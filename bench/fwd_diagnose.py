@@ -10,6 +10,14 @@ pose), what scale a perfect-direction estimator would reach on the same inliers 
 terrain's share: ``perfect_dir_scale_abs_err_med_pct``), and what the estimator reaches when
 given only the true matches (``true_matches_only_*``: what the matches themselves allow).
 
+With the world poses cached (``terrain_*``): the true inliers triangulated at the true pose
+and scale, classified against the world's terrain (on the ground: within 1.5 m of it; else
+on trees), and the scale error an altitude-based method would have *with perfect point
+selection*: the ground points' median terrain height against the height under the vehicle
+(``terrain_level_scale_err_med_pct``: the level-ground assumption), and a plane fitted to
+their exact terrain heights extrapolated back under the vehicle
+(``terrain_tilted_plane_scale_err_med_pct``).
+
     .venv/bin/python bench/fwd_diagnose.py [--pairs 60] [--cache /tmp/fwd.npz] [--json out]
 """
 
@@ -28,13 +36,14 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np
 
-from agent.vision.epipolar import rays, sampson_px
+from agent.vision.epipolar import rays, sampson_px, triangulate_depths
 from agent.vision.features import load_basis
 from agent.vision.match import match_frame
 from agent.vision.neighbour_pose import PoseOptions, ViewInfo, estimate_neighbour
 from agent.vision.scale import nadir_quantile_scale
 from bench.featurelink import DEFAULT, K_DEFAULT, SETTINGS, _features, encode_frame, make_pairs
 from protocol.feature_frame import FeatureFrame
+from sim_bridge.world import World
 
 TUNING_WORLD_SEEDS = (3001, 3002)
 
@@ -52,7 +61,7 @@ def collect(setup: str, count: int, seed: int, world_seeds: tuple[int, ...],
     setting = replace(SETTINGS[DEFAULT], roi=roi)
     basis = load_basis()
     out: Matched = {k: [] for k in ("x_own", "x_nbr", "own", "nbr", "R", "t", "pos",
-                                            "yaw")}
+                                    "yaw", "cam", "Rw", "ws")}
     for p in pairs:
         fs_nbr, fs_own, _ = _features(p, "sift", 800)
         frame = FeatureFrame.decode(encode_frame(fs_nbr, setting, p.nbr))
@@ -66,6 +75,9 @@ def collect(setup: str, count: int, seed: int, world_seeds: tuple[int, ...],
         out["t"].append(p.t_true)
         out["pos"].append(p.pos_true)
         out["yaw"].append(p.yaw_true)
+        out["cam"].append(p.own_cam_enu)
+        out["Rw"].append(p.R_world_own)
+        out["ws"].append(p.world_seed)
     return out
 
 
@@ -75,7 +87,7 @@ def save(path: Path, d: Matched) -> None:
     for i, (a, b) in enumerate(zip(d["x_own"], d["x_nbr"], strict=True)):
         arrays[f"xo{i}"] = a
         arrays[f"xn{i}"] = b
-    for k in ("own", "nbr", "R", "t", "pos", "yaw"):
+    for k in ("own", "nbr", "R", "t", "pos", "yaw", "cam", "Rw", "ws"):
         arrays[k] = np.asarray(d[k])
     np.savez(path, n=len(d["x_own"]), **arrays)
 
@@ -84,7 +96,8 @@ def load(path: Path) -> Matched:
     """Read a cache written by :func:`save`."""
     z = np.load(path)
     n = int(z["n"])
-    d = {k: z[k] for k in ("own", "nbr", "R", "t", "pos", "yaw")}
+    d = {k: z[k] for k in ("own", "nbr", "R", "t", "pos", "yaw", "cam", "Rw", "ws")
+         if k in z}
     d["x_own"] = [z[f"xo{i}"] for i in range(n)]
     d["x_nbr"] = [z[f"xn{i}"] for i in range(n)]
     return d
@@ -95,6 +108,43 @@ def views(d: Matched, i: int) -> tuple[ViewInfo, ViewInfo]:
     o, n = d["own"][i], d["nbr"][i]
     return (ViewInfo(K_DEFAULT, o[0], o[1], o[2], o[3], 1_000_000),
             ViewInfo(K_DEFAULT, n[0], n[1], n[2], n[3], 1_000_500))
+
+
+def terrain(d: Matched) -> dict[str, Any]:
+    """The terrain figures of the module docstring (empty without cached world poses)."""
+    if "cam" not in d:
+        return {}
+    worlds: dict[int, World] = {}
+    on_tree, level, tilted = [], [], []
+    for i in range(len(d["x_own"])):
+        own, nbr = views(d, i)
+        R, t, pos = d["R"][i], d["t"][i], d["pos"][i]
+        c1, Rw1, ws = d["cam"][i], d["Rw"][i], int(d["ws"][i])
+        world = worlds.setdefault(ws, World(ws))
+        m, n = rays(d["x_own"][i], own.K), rays(d["x_nbr"][i], nbr.K)
+        inl = sampson_px(R, t, m, n, 160.0) < 1.5 if len(m) else np.zeros(0, bool)
+        lam, _ = triangulate_depths(R, t, m[inl], n[inl])
+        ok = np.isfinite(lam) & (lam > 0)
+        P = c1 + (m[inl][ok] * (lam[ok] * float(np.linalg.norm(pos)))[:, None]) @ Rw1.T
+        g = np.asarray(world.ground_height(P[:, 0], P[:, 1]), float)
+        ground = np.abs(P[:, 2] - g) < 1.5
+        if len(P):
+            on_tree.append(float(np.mean(P[:, 2] - g >= 1.5)))
+        if ground.sum() < 5:
+            continue
+        g_nadir = float(world.ground_height(c1[0], c1[1]))
+        alt = float(c1[2]) - g_nadir
+        level.append(100 * (float(np.median(g[ground])) - g_nadir) / alt)
+        A = np.column_stack([np.ones(int(ground.sum())), P[ground, :2] - c1[:2]])
+        coef = np.linalg.lstsq(A, g[ground], rcond=None)[0]
+        tilted.append(100 * (float(coef[0]) - g_nadir) / alt)
+    if not level:
+        return {}
+    return {"terrain_true_inl_on_trees_med": round(float(np.median(on_tree)), 3),
+            "terrain_level_scale_err_med_pct": round(float(np.median(np.abs(level))), 3),
+            "terrain_tilted_plane_scale_err_med_pct": round(float(np.median(np.abs(tilted))),
+                                                            3),
+            "terrain_pairs": len(level)}
 
 
 def analyse(d: Matched, opts: PoseOptions) -> dict[str, Any]:
@@ -166,6 +216,7 @@ def analyse(d: Matched, opts: PoseOptions) -> dict[str, Any]:
         "true_inl_below_med": med("true_inl_below_30px", rows),
         "true_inl_near_horizon_med": med("true_inl_near_horizon", rows),
         "cpu_ms_mean": round(float(np.mean(cpu)), 2),
+        **terrain(d),
         "rows": rows,
     }
 
