@@ -6,14 +6,22 @@ makes PX4 do it and reports a :class:`agent.types.Telemetry` snapshot.
 
 MAVSDK 4.x is a native (ctypes) binding: ``Mavsdk(Configuration...)``,
 ``add_any_connection(url)``, ``first_autopilot(timeout_s)``, per-system plugins from
-``mavsdk.asyncio``. Telemetry is fanned out inside the process with **one subscription per
-stream** (a second subscription to the same stream cancels the first): one task per stream
-copies the newest value into :class:`TelemetryState`, which every reader shares.
+``mavsdk.asyncio``. **Telemetry is polled**, once per control tick: MAVSDK's native side
+keeps the newest value of every stream it parses, and the plugins' plain getters read it
+(a few microseconds each). A subscription instead costs, per message, a native thread taking
+the GIL, a ``call_soon_threadsafe`` wake-up of the loop, a queue and a generator step
+(issue 11: the autopilot link was the agent's largest CPU stage after vision). The one
+subscription left is the distance sensor's, whose messages carry no time stamp: its callback
+stamps the reading so a sensor gone silent falls back to the barometer. Setpoints and the
+other non-blocking calls go to the plugin directly (the ``mavsdk.asyncio`` wrappers send
+every call through a thread-pool executor); actions that wait for an acknowledgement
+(arm, takeoff, land, offboard start/stop) stay awaited.
 
-Streams used: attitude (Euler), velocity NED (the autopilot's own estimate), distance sensor
+Streams read: attitude (Euler), velocity NED (the autopilot's own estimate), distance sensor
 (altitude above ground; the ALTITUDE message's relative altitude as fallback), in-air,
-armed, health, flight mode, connection state. **No horizontal position stream is
-subscribed.**
+armed, health, flight mode, connection state; the vehicle is asked for those at the rates
+the agent uses and to stop the ones it never reads (:attr:`MavsdkAutopilot.STREAM_RATES_HZ`).
+**No horizontal position is read.**
 
 PX4 leaving offboard for a mode the agent did not ask for (an operator's Hold or Land from a
 ground-control station, or PX4's own failsafe) is logged and counted (``px4_mode:<MODE>``);
@@ -36,6 +44,7 @@ from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 from mavsdk.asyncio.plugins.action import ActionAsync
 from mavsdk.asyncio.plugins.offboard import OffboardAsync, VelocityBodyYawspeed
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+from mavsdk.plugins.telemetry import Telemetry as _SyncTelemetry
 
 from agent.types import Mode, Setpoint, Telemetry
 
@@ -67,7 +76,8 @@ class Autopilot(Protocol):
 
 @dataclass
 class TelemetryState:
-    """Mutable newest values written by the stream tasks (single asyncio thread)."""
+    """Mutable newest values (written by :meth:`MavsdkAutopilot.poll` on the asyncio thread;
+    the range and its stamp by the distance-sensor callback)."""
 
     connected: bool = False
     healthy: bool = False
@@ -110,6 +120,7 @@ class MavsdkAutopilot:
         self._action: ActionAsync | None = None
         self._offboard: OffboardAsync | None = None
         self._telemetry: TelemetryAsync | None = None
+        self._tel: _SyncTelemetry | None = None  # the plugin's getters (poll)
         self._mode = Mode.IDLE
         self._offboard_on = False
         self._last_attempt = 0.0
@@ -121,8 +132,8 @@ class MavsdkAutopilot:
 
     # ---------------------------------------------------------------- connection
     async def connect(self, timeout_s: float = 30.0) -> None:
-        """Open the MAVLink connection and start one task per telemetry stream; raises
-        TimeoutError when no autopilot shows up within ``timeout_s``."""
+        """Open the MAVLink connection, set the stream rates and start the distance-sensor
+        task; raises TimeoutError when no autopilot shows up within ``timeout_s``."""
 
         def quiet(level: Any, message: str, file: Any, line: int) -> bool:
             if getattr(level, "name", "") in ("WARN", "ERR", "ERROR", "WARNING"):
@@ -141,30 +152,28 @@ class MavsdkAutopilot:
         self._action = action = ActionAsync(system)
         self._offboard = OffboardAsync(system)
         self._telemetry = tel = TelemetryAsync(system)
+        self._tel = tel._plugin
         self.state.connected = True
         self._was_connected = True
         with contextlib.suppress(Exception):
             await action.set_takeoff_altitude(self.takeoff_altitude_m)
         await self._set_stream_rates(tel)
         self._tasks = [
-            asyncio.create_task(self._follow(system.is_connected_state(), self._on_connected)),
-            asyncio.create_task(self._follow(tel.subscribe_attitude_euler(), self._on_att)),
-            asyncio.create_task(self._follow(tel.subscribe_velocity_ned(), self._on_vel)),
             asyncio.create_task(self._follow(tel.subscribe_distance_sensor(), self._on_range)),
-            asyncio.create_task(self._follow(tel.subscribe_altitude(), self._on_altitude)),
-            asyncio.create_task(self._follow(tel.subscribe_in_air(), self._on_in_air)),
-            asyncio.create_task(self._follow(tel.subscribe_armed(), self._on_armed)),
-            asyncio.create_task(self._follow(tel.subscribe_health(), self._on_health)),
-            asyncio.create_task(self._follow(tel.subscribe_flight_mode(), self._on_flight_mode)),
         ]
+        self.poll()
         self._log(f"autopilot connected on {self.url}")
 
-    #: stream rates asked of the vehicle (Hz): the control loop runs at 10 Hz, PX4 streams
-    #: attitude and local position at 30-50 Hz by default, and every message costs MAVSDK
-    #: parsing and a coroutine wake-up here (issue 11's CPU table: the autopilot link was the
-    #: agent's largest stage after vision)
-    STREAM_RATES_HZ = {"attitude_euler": 10.0, "attitude_quaternion": 2.0,
-                       "position_velocity_ned": 5.0}
+    #: stream rates asked of the vehicle (Hz; -1: stop the stream): the control loop polls
+    #: at 10 Hz; PX4 streams attitude and positions at 30-50 Hz by default, and every
+    #: message costs MAVSDK parsing here and sending on the vehicle. Velocity NED comes
+    #: from GLOBAL_POSITION_INT (``position``), attitude from ATTITUDE; the quaternion, the
+    #: local position and the battery are never read; the barometric altitude is only the
+    #: rangefinder's fallback.
+    STREAM_RATES_HZ = {"attitude_euler": 10.0, "attitude_quaternion": -1.0,
+                       "position_velocity_ned": -1.0, "position": 10.0,
+                       "distance_sensor": 5.0, "altitude": 2.0, "in_air": 2.0,
+                       "battery": -1.0}
 
     async def _set_stream_rates(self, tel: TelemetryAsync) -> None:
         """Ask for :attr:`STREAM_RATES_HZ` (SET_MESSAGE_INTERVAL); a vehicle that refuses
@@ -192,6 +201,36 @@ class MavsdkAutopilot:
             with contextlib.suppress(Exception):
                 await gen.aclose()
 
+    def poll(self) -> None:
+        """Read the newest telemetry from MAVSDK's cache into :attr:`state` (a few ctypes
+        getter calls; module docstring). Never blocks; a getter that fails is counted."""
+        tel, system = self._tel, self._system
+        if tel is None or system is None:
+            return
+        try:
+            self._on_connected(system._system.is_connected())
+            e = tel.attitude_euler()
+            self.state.roll_rad = math.radians(e.roll_deg)
+            self.state.pitch_rad = math.radians(e.pitch_deg)
+            self.state.yaw_rad = math.radians(e.yaw_deg)
+            v = tel.velocity_ned()
+            vel = (float(v.north_m_s), float(v.east_m_s), float(v.down_m_s))
+            if all(math.isfinite(x) for x in vel):
+                self.state.velocity_ned = vel
+            r = float(tel.altitude().altitude_relative_m)
+            if math.isfinite(r):
+                self.state.baro_rel_m = r
+            self.state.in_air = bool(tel.in_air())
+            self.state.armed = bool(tel.armed())
+            self._on_flight_mode(tel.flight_mode())
+            h = tel.health()
+            # no local/global position requirement: this agent never uses position
+            self.state.healthy = bool(h.is_gyrometer_calibration_ok
+                                      and h.is_accelerometer_calibration_ok and h.is_armable)
+            self.state.updates += 1
+        except (TypeError, ValueError, AttributeError, OSError) as exc:
+            self._count(f"telemetry:{type(exc).__name__}")
+
     def _on_connected(self, c: bool) -> None:
         c = bool(c)
         if c != self.state.connected:
@@ -200,32 +239,11 @@ class MavsdkAutopilot:
         if not c:
             self._offboard_on = False  # PX4 left offboard when setpoints stopped
 
-    def _on_att(self, e: Any) -> None:
-        self.state.roll_rad = math.radians(e.roll_deg)
-        self.state.pitch_rad = math.radians(e.pitch_deg)
-        self.state.yaw_rad = math.radians(e.yaw_deg)
-
-    def _on_vel(self, v: Any) -> None:
-        vel = (float(v.north_m_s), float(v.east_m_s), float(v.down_m_s))
-        if all(math.isfinite(x) for x in vel):
-            self.state.velocity_ned = vel
-
     def _on_range(self, d: Any) -> None:
         r = float(d.current_distance_m)
         if math.isfinite(r):
             self.state.range_m = r
             self.state.range_stamp = time.monotonic()
-
-    def _on_altitude(self, a: Any) -> None:
-        r = float(a.altitude_relative_m)
-        if math.isfinite(r):
-            self.state.baro_rel_m = r
-
-    def _on_in_air(self, b: bool) -> None:
-        self.state.in_air = bool(b)
-
-    def _on_armed(self, b: bool) -> None:
-        self.state.armed = bool(b)
 
     def _on_flight_mode(self, m: Any) -> None:
         name = str(getattr(m, "name", m))
@@ -243,13 +261,9 @@ class MavsdkAutopilot:
             self._log("PX4 back in offboard (handed back): following the agent's setpoints")
         self.flight_mode = name
 
-    def _on_health(self, h: Any) -> None:
-        # no local/global position requirement: this agent never uses position
-        self.state.healthy = bool(h.is_gyrometer_calibration_ok
-                                  and h.is_accelerometer_calibration_ok and h.is_armable)
-
     def telemetry(self) -> Telemetry:
-        """The newest telemetry snapshot (never blocks)."""
+        """The newest telemetry snapshot, polled now (never blocks)."""
+        self.poll()
         return self.state.snapshot(time.monotonic())
 
     def _count(self, what: str) -> None:
@@ -280,7 +294,8 @@ class MavsdkAutopilot:
                 self._mode = sp.mode
                 vb = VelocityBodyYawspeed(sp.forward_mps, sp.right_mps, sp.down_mps,
                                           sp.yawspeed_dps)
-                await offboard.set_velocity_body(vb)
+                # non-blocking (MAVSDK stores it and sends one message): no executor hop
+                offboard._plugin.set_velocity_body(vb)
                 self.setpoints_sent += 1
                 if not self._offboard_on and (changed or retry):
                     self._last_attempt = now
