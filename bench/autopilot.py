@@ -3,9 +3,10 @@
     python bench/autopilot.py [--vehicles 9|3] [--seconds 20] [--impl FILE ...] [--json OUT]
 
 The simulator (grid9's vehicles, triangle3's with ``--vehicles 3``; rendering off) runs in
-a process of its own; this process holds one :class:`agent.autopilot.MavsdkAutopilot` per vehicle on one asyncio loop and does
-what the agent's shell does with it: a control tick at 10 Hz reading ``telemetry()`` and
-applying a setpoint (take off, then a slowly turning body-frame velocity with altitude hold).
+a process of its own; this process holds one :class:`agent.autopilot.MavsdkAutopilot` per
+vehicle on one asyncio loop and does what the agent's shell does with it: a control tick at
+10 Hz reading ``telemetry()`` and applying a setpoint (take off, then a slowly turning
+body-frame velocity with altitude hold).
 After every vehicle flies offboard, CPU seconds are taken over ``--seconds`` wall seconds:
 this process (the autopilot link: MAVSDK's native threads and its Python side) and the
 simulator process (its MAVLink share included), both per vehicle per second.
