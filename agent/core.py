@@ -23,6 +23,7 @@ from typing import Generic, TypeVar
 import numpy as np
 
 from agent.consistency import AIRBORNE, AgentConsistency
+from agent.control.heading import HeadingConsensus, consensus_yaw_rate
 from agent.control.leader import LeadFollow
 from agent.fusion import FusionConfig, NeighbourTrack
 from agent.odometry import Odometry
@@ -101,6 +102,8 @@ class CoreConfig:
     fusion_sigma_frac: float = 0.1
     #: leader-follower (``agent.control.leader``): the leader's vehicle id (None: none)
     leader: int | None = None
+    #: heading consensus (``agent.control.heading``; None: hold the heading)
+    heading: HeadingConsensus | None = None
 
 
 class AgentCore(Generic[G]):
@@ -141,8 +144,12 @@ class AgentCore(Generic[G]):
         self._disconnected_since_s: float | None = None
         self._odom = Odometry()
         self.consistency = AgentConsistency()  # the ground's mission vs this agent's phase
+        # heading consensus: neighbours turn (slowly), their headings tracked in the
+        # odometry frame; otherwise relative yaws held: filtered as they are, smoothly
+        self._yaw_in_odom = self.cfg.heading is not None
         self._fusion_cfg = self.cfg.fusion_config or FusionConfig(
-            speed_limit_mps=self.cfg.flight.max_speed_mps)
+            speed_limit_mps=self.cfg.flight.max_speed_mps,
+            yaw_rate_limit_dps=10.0 if self._yaw_in_odom else 0.0)
         self.tracks: dict[int, NeighbourTrack] = {}
         #: the estimates kept at the last tick (filtered, at their fix stamps)
         self.accepted: list[NeighbourFix] = []
@@ -156,6 +163,8 @@ class AgentCore(Generic[G]):
             if self.cfg.leader is not None else None
         self._lead_out: tuple[float, float, float, int] | None = None
         self._yaw_ref_t: float | None = None
+        self._heading_rate_rad_s = 0.0  # heading consensus: the last yaw rate (slewed)
+        self._heading_t: float | None = None
 
     # ---------------------------------------------------------------- gains
     def set_gains(self, gains: G | None, version: int) -> str | None:
@@ -415,7 +424,7 @@ class AgentCore(Generic[G]):
         trk = self.tracks.get(j)
         if trk is None:
             trk = self.tracks[j] = NeighbourTrack(j, self._fusion_cfg)
-        trk.update_yaw(fx.stamp_s, fx.relative_yaw_rad, fx.quality)
+        trk.update_yaw(fx.stamp_s, fx.relative_yaw_rad, fx.quality, self._track_yaw(yaw))
         z = own + rot2(yaw) @ pos
         res = trk.update_fix(fx.stamp_s, z, trk.fix_covariance(pos, yaw, fx.quality),
                              fx.quality)
@@ -431,7 +440,13 @@ class AgentCore(Generic[G]):
                 own, yaw = np.array(b[:2]), float(b[2])
         p = rot2(yaw).T @ (trk.position_at(stamp) - own)
         return NeighbourFix(j, (float(p[0]), float(p[1])), stamp, fx.quality,
-                            trk.relative_yaw_rad)
+                            trk.relative_yaw_at(stamp, self._track_yaw(yaw)))
+
+    def _track_yaw(self, odom_yaw_rad: float) -> float:
+        """The own yaw the neighbour tracks' headings are kept against (``agent.fusion``):
+        the odometry yaw with the heading consensus, else 0 (relative yaws filtered as
+        they are: a team that turns together keeps them)."""
+        return odom_yaw_rad if self._yaw_in_odom else 0.0
 
     def _fuse_velocity(self, j: int, v_fwd: float, v_right: float, stamp_s: float) -> None:
         """A neighbour's shared velocity (its level frame) -> our odometry frame, through
@@ -440,9 +455,11 @@ class AgentCore(Generic[G]):
         if trk is None or not trk.started or not all(map(math.isfinite, (v_fwd, v_right,
                                                                           stamp_s))):
             return
-        psi = trk.relative_yaw_rad
         a = self._odom.at(stamp_s)
-        if not math.isfinite(psi) or a is None:
+        if a is None:
+            return
+        psi = trk.relative_yaw_at(stamp_s, self._track_yaw(float(a[2])))
+        if not math.isfinite(psi):
             return
         v = rot2(float(a[2])) @ (rot2(psi) @ np.array([v_fwd, v_right]))
         trk.update_velocity(stamp_s, v)
@@ -570,7 +587,7 @@ class AgentCore(Generic[G]):
                     self._formation_pending = False
                     self._goto(AgentPhase.FORMATION, events, "queued formation command")
             else:
-                return self._hold_setpoint(tel)
+                return self._hold_setpoint(tel, yaw_rate_rad_s=self._heading_rate(t))
 
         # HOVER or FORMATION
         ctrl = self.controller
@@ -594,7 +611,7 @@ class AgentCore(Generic[G]):
 
         if self.phase != AgentPhase.FORMATION or ctrl is None:
             self._last_ctrl = ControlResult((0.0, 0.0))
-            return self._hold_setpoint(tel)
+            return self._hold_setpoint(tel, yaw_rate_rad_s=self._heading_rate(t))
         if lost or no_est or not inp.vision_ready or "ground_lost" in self.failsafes or \
                 not fresh:
             self._last_ctrl = ControlResult((0.0, 0.0), gridlock=self._last_ctrl.gridlock)
@@ -605,7 +622,7 @@ class AgentCore(Generic[G]):
         if blind:
             self._last_ctrl = ControlResult((0.0, 0.0), stopped=True, gridlock="proximity")
             return self._hold_setpoint(tel)
-        ff, yaw_rate, law = None, 0.0, True
+        ff, yaw_rate, law = None, self._heading_rate(t), True
         if self.lead is not None:  # leader-follower: feed-forward (agent.control.leader)
             lf = self.lead.command(t, fresh, {j: self.filtered_relative_yaw(j) for j in fresh})
             law = not self.lead.is_leader
@@ -626,16 +643,49 @@ class AgentCore(Generic[G]):
                                         res.stopped, res.gridlock)
         return self._hold_setpoint(tel, (float(u[0]), float(u[1])), yaw_rate)
 
+    def _heading_rate(self, t: float) -> float:
+        """Heading consensus (``CoreConfig.heading``): yaw rate (rad/s, clockwise +) towards
+        the sensing neighbours' mean heading, from their filtered relative yaws of the last
+        ``flight.estimate_max_age_s``; 0 when off, with a leader or without any."""
+        cfg, now = self.cfg.heading, self._odom.at(t)
+        if cfg is None or self.lead is not None or now is None:
+            return 0.0
+        ids = self.controller.neighbours if self.controller is not None else tuple(self._fixes)
+        psis = []
+        for j in ids:
+            fx, trk = self._fixes.get(j), self.tracks.get(j)
+            if fx is None or t - fx.stamp_s > self.cfg.flight.estimate_max_age_s:
+                continue
+            if trk is not None and trk.started:
+                psis.append(trk.relative_yaw_at(t, self._track_yaw(float(now[2]))))
+            else:  # fusion off: the fix's yaw, own turning since its stamp taken out
+                then = self._odom.at(fx.stamp_s)
+                if then is not None:
+                    psis.append(fx.relative_yaw_rad - wrap_pi(float(now[2]) - float(then[2])))
+        # the rate changes at most max_accel_dps2 (neighbours track it as a smooth turn)
+        dt = 0.0 if self._heading_t is None else max(0.0, min(1.0, t - self._heading_t))
+        step = math.radians(cfg.max_accel_dps2) * dt
+        r = consensus_yaw_rate(psis, cfg)
+        self._heading_rate_rad_s = max(self._heading_rate_rad_s - step,
+                                       min(self._heading_rate_rad_s + step, r))
+        self._heading_t = t
+        return self._heading_rate_rad_s
+
     # ---------------------------------------------------------------- read-out
     def fix(self, vehicle_id: int) -> NeighbourFix | None:
         """The newest kept estimate of ``vehicle_id`` (filtered, level frame at its stamp)."""
         return self._fixes.get(vehicle_id)
 
-    def filtered_relative_yaw(self, vehicle_id: int) -> float:
+    def filtered_relative_yaw(self, vehicle_id: int, at_s: float | None = None) -> float:
         """The fused relative yaw of ``vehicle_id`` (rad, its heading minus the own,
-        clockwise +); NaN without a track or a yaw measurement."""
+        clockwise +) at ``at_s`` (default: the last tick; both may have turned since an
+        older instant); NaN without a track or a yaw measurement."""
+        t = self._t if at_s is None else float(at_s)
         trk = self.tracks.get(vehicle_id)
-        return trk.relative_yaw_rad if trk is not None else float("nan")
+        own = self._odom.at(t)
+        if trk is None or own is None:
+            return float("nan")
+        return trk.relative_yaw_at(t, self._track_yaw(float(own[2])))
 
     def carry(self, position_m: np.ndarray, stamp_s: float, now_s: float) -> np.ndarray:
         """A level-frame position fixed at ``stamp_s`` in the level frame at ``now_s``

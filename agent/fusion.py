@@ -22,8 +22,12 @@ Measurements:
   status message in its level frame), turned into this agent's odometry frame with the
   filtered relative yaw.
 
-The relative yaw (neighbour heading minus own heading, clockwise +) is filtered separately
-as a quality-weighted circular mean with exponential forgetting.
+The neighbour's heading is filtered separately, as its heading ``phi = own yaw + relative
+yaw`` in the frame of the own yaw handed in (the odometry yaw: own turning drops out exactly,
+as for positions; or 0: the relative yaw itself, for teams that turn together) with a
+small Kalman filter of ``(phi, phi rate)``: the neighbour may turn (heading consensus,
+``agent.control.heading``), at most at ``yaw_rate_limit_dps``. Each vision relative yaw
+(neighbour heading minus own heading, clockwise +) is one measurement, gated like the fixes.
 """
 
 from __future__ import annotations
@@ -49,7 +53,15 @@ class FusionConfig:
     gate_chi2: float = 11.8  # 2-dof chi-square gate (p ~ 0.997)
     gate_resets: int = 3  # this many gated fixes in a row restart the track
     velocity_sigma_mps: float = 0.25  # noise of a neighbour's shared velocity (+ latency)
-    yaw_forget_s: float = 20.0  # time constant of the relative-yaw mean
+    yaw_sigma_deg: float = 1.5  # relative-yaw measurement sigma at quality 1 (deg)
+    #: white noise of the neighbour's yaw acceleration (deg/s^2), with a rate state
+    yaw_accel_sigma_dps2: float = 1.0
+    #: the neighbour turns no faster (rate estimate clamped); 0: no rate state, the
+    #: heading a random walk (a team holding its headings)
+    yaw_rate_limit_dps: float = 0.0
+    yaw_walk_deg_rt_s: float = 0.2  # heading random walk (deg / sqrt(s))
+    yaw_gate_deg: float = 10.0  # innovations beyond max(this, 4 sigma) are gated out ...
+    yaw_gate_resets: int = 3  # ... unless this many in a row: restart on the newest
     max_gap_s: float = 3.0  # no accepted fix this long: the next one restarts the track
 
 
@@ -89,10 +101,12 @@ class NeighbourTrack:
         self.fixes = 0
         self.quality = 0.0
         self.rejects_in_row = 0
-        self._yaw_c = 0.0
-        self._yaw_s = 0.0
-        self._yaw_w = 0.0
+        #: heading filter: (phi rad, rate rad/s) in the odometry frame, covariance, time
+        self._yaw_x = np.zeros(2)
+        self._yaw_P = np.eye(2)
         self._yaw_t: float | None = None
+        self._yaw_rejects = 0
+        self._own_yaw = 0.0  # own yaw (odometry frame) of the latest yaw measurement
 
     # ---------------------------------------------------------------- model
     def _F_Q(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -216,28 +230,87 @@ class NeighbourTrack:
         self._clamp_speed()
         return True
 
-    def update_yaw(self, t_s: float, relative_yaw_rad: float, quality: float) -> None:
-        """Fuse one relative-yaw measurement (rad) into the circular mean."""
-        if not math.isfinite(relative_yaw_rad):
-            return
-        w = max(float(quality) if math.isfinite(quality) else 0.0, self.cfg.min_quality)
-        if self._yaw_t is not None:
-            decay = math.exp(-max(0.0, t_s - self._yaw_t) / self.cfg.yaw_forget_s)
-            self._yaw_c *= decay
-            self._yaw_s *= decay
-            self._yaw_w *= decay
-        self._yaw_c += w * math.cos(relative_yaw_rad)
-        self._yaw_s += w * math.sin(relative_yaw_rad)
-        self._yaw_w += w
-        self._yaw_t = float(t_s) if self._yaw_t is None else max(self._yaw_t, float(t_s))
+    def update_yaw(self, t_s: float, relative_yaw_rad: float, quality: float,
+                   own_yaw_rad: float = 0.0) -> bool:
+        """Fuse one relative-yaw measurement (rad, neighbour heading minus own, clockwise +)
+        taken at ``t_s`` while the own yaw (odometry frame, rad) was ``own_yaw_rad``.
+        Returns False when gated out (or not finite)."""
+        if not (math.isfinite(relative_yaw_rad) and math.isfinite(own_yaw_rad)):
+            return False
+        c = self.cfg
+        q = max(float(quality) if math.isfinite(quality) else 0.0, c.min_quality)
+        r2 = (math.radians(c.yaw_sigma_deg) / q) ** 2
+        z = float(own_yaw_rad) + float(relative_yaw_rad)
+        if self._yaw_t is None:
+            self._yaw_restart(t_s, z, r2, own_yaw_rad)
+            return True
+        x, P = self._yaw_predicted(t_s)
+        innov = math.remainder(z - x[0], 2 * math.pi)
+        s2 = P[0, 0] + r2
+        if abs(innov) > max(math.radians(c.yaw_gate_deg), 4.0 * math.sqrt(s2)):
+            self._yaw_rejects += 1
+            if self._yaw_rejects >= c.yaw_gate_resets:
+                self._yaw_restart(t_s, z, r2, own_yaw_rad)
+                return True
+            return False
+        k = P[:, 0] / s2
+        self._yaw_x = x + k * innov
+        self._yaw_P = P - np.outer(k, P[0, :])
+        self._yaw_P = 0.5 * (self._yaw_P + self._yaw_P.T)
+        lim = math.radians(c.yaw_rate_limit_dps)
+        self._yaw_x[1] = max(-lim, min(lim, float(self._yaw_x[1])))
+        self._yaw_x[0] = math.remainder(float(self._yaw_x[0]), 2 * math.pi)
+        self._yaw_t = max(self._yaw_t, float(t_s))
+        self._yaw_rejects = 0
+        self._own_yaw = float(own_yaw_rad)
+        return True
+
+    def _yaw_restart(self, t_s: float, z: float, r2: float, own_yaw_rad: float) -> None:
+        lim = math.radians(self.cfg.yaw_rate_limit_dps)
+        self._yaw_x = np.array([math.remainder(z, 2 * math.pi), 0.0])
+        self._yaw_P = np.diag([r2, (0.5 * lim) ** 2])  # lim 0: the rate stays 0
+        self._yaw_t = float(t_s)
+        self._yaw_rejects = 0
+        self._own_yaw = float(own_yaw_rad)
+
+    def _yaw_predicted(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """Heading state and covariance at ``t_s`` (a measurement older than the state is
+        compared with the state itself)."""
+        if self._yaw_t is None:
+            return self._yaw_x.copy(), self._yaw_P.copy()
+        dt = max(0.0, float(t_s) - self._yaw_t)
+        F = np.array([[1.0, dt], [0.0, 1.0]])
+        walk = math.radians(self.cfg.yaw_walk_deg_rt_s) ** 2 * dt
+        if self.cfg.yaw_rate_limit_dps <= 0:
+            return self._yaw_x.copy(), self._yaw_P + np.diag([walk, 0.0])
+        qa = math.radians(self.cfg.yaw_accel_sigma_dps2) ** 2
+        Q = qa * np.array([[dt ** 3 / 3.0, dt ** 2 / 2.0], [dt ** 2 / 2.0, dt]])
+        Q[0, 0] += walk
+        return F @ self._yaw_x, F @ self._yaw_P @ F.T + Q
+
+    def heading_odom_rad(self, t_s: float | None = None) -> float:
+        """The neighbour's heading in the odometry frame (rad) predicted to ``t_s`` (default:
+        the latest yaw measurement); NaN before any."""
+        if self._yaw_t is None:
+            return float("nan")
+        t = self._yaw_t if t_s is None else float(t_s)
+        return math.remainder(float(self._yaw_predicted(t)[0][0]), 2 * math.pi)
+
+    def relative_yaw_at(self, t_s: float, own_yaw_rad: float) -> float:
+        """The filtered relative yaw (rad, neighbour heading minus own, clockwise +) at
+        ``t_s`` for an own yaw (odometry frame) of ``own_yaw_rad`` then; NaN before any
+        measurement."""
+        h = self.heading_odom_rad(t_s)
+        return math.remainder(h - float(own_yaw_rad), 2 * math.pi) if math.isfinite(h) \
+            else float("nan")
 
     @property
     def relative_yaw_rad(self) -> float:
-        """The filtered relative yaw (rad, neighbour heading minus own, clockwise +); NaN
-        before any yaw measurement."""
-        if self._yaw_w <= 0 or math.hypot(self._yaw_c, self._yaw_s) < 1e-9:
-            return float("nan")
-        return math.atan2(self._yaw_s, self._yaw_c)
+        """The filtered relative yaw (rad, neighbour heading minus own, clockwise +) at the
+        latest yaw measurement, against the own yaw then; NaN before any measurement
+        (:meth:`relative_yaw_at` for another instant)."""
+        return self.relative_yaw_at(self._yaw_t, self._own_yaw) if self._yaw_t is not None \
+            else float("nan")
 
     # ---------------------------------------------------------------- read-out
     def position_at(self, t_s: float) -> np.ndarray:

@@ -44,6 +44,7 @@ from agent.autopilot import Autopilot
 from agent.camera import Camera
 from agent.clock_sync import ClockSync
 from agent.command_gate import CommandGate, GateConfig
+from agent.control.heading import consensus_for
 from agent.controller import GainsController
 from agent.core import AgentCore, CoreConfig
 from agent.cpu_stages import thread_cpu_groups
@@ -122,7 +123,8 @@ class AgentShell:
         self.clock_rate: Callable[[], float] | None = None
         shape = np.asarray(mission.formation.shape, float)
         self.core: AgentCore[GainsOffer] = AgentCore(
-            self.vid, shape, CoreConfig(flight=mission.flight, leader=mission.formation.leader),
+            self.vid, shape, CoreConfig(flight=mission.flight, leader=mission.formation.leader,
+                                        heading=consensus_for(mission, self.vid)),
             controller_factory=self._make_controller)
         self.graph_neighbours = mission.formation.neighbours(self.vid)
         self._fix_lock = threading.Lock()
@@ -466,7 +468,7 @@ class AgentShell:
         psi = yaw_mrad * 1e-3
         # invert with the filtered relative yaw when there is one (the raw one still goes
         # into the filter with the fix)
-        filtered = self.core.filtered_relative_yaw(j)
+        filtered = self.core.filtered_relative_yaw(j, stamp_s)
         psi_inv = -filtered if math.isfinite(filtered) else psi
         p = -(rot2(-psi_inv) @ np.array([x_cm, y_cm], float)) * 0.01
         self.push_fix(NeighbourFix(j, (float(p[0]), float(p[1])), stamp_s, q_pm * 1e-3 * 0.8,
@@ -534,7 +536,9 @@ class AgentShell:
                     continue
                 stamp = now - age_ms * 1e-3
                 p_j = self.core.carry(np.asarray(fj.position_m, float), fj.stamp_s, stamp)
-                p_k = p_j + rot2(fj.relative_yaw_rad) @ np.array([x_cm, y_cm]) * 0.01
+                psi = self.core.filtered_relative_yaw(j, stamp)  # j's heading then
+                psi = psi if math.isfinite(psi) else fj.relative_yaw_rad
+                p_k = p_j + rot2(psi) @ np.array([x_cm, y_cm]) * 0.01
                 out.append(NeighbourFix(k, (float(p_k[0]), float(p_k[1])), stamp, 0.5))
         return tuple(out)
 

@@ -304,6 +304,9 @@ class FlightConfig:
     """ground station silent this long -> land"""
     gridlock: Bool = False
     """agents resolve gridlock by agreed slot swaps (agent.control.gridlock)"""
+    heading_consensus: Literal["auto", "on", "off"] = "auto"
+    """agents turn towards their neighbours' mean heading, from vision-measured relative
+    yaws only (agent.control.heading); auto: on for forward/oblique cameras"""
 
 
 @dataclass(frozen=True, config=_STRICT)

@@ -74,14 +74,21 @@ def test_out_of_order_fix_and_bad_velocity_do_not_break_the_track() -> None:
     assert math.hypot(*s.velocity_mps) <= 1.5 * trk.cfg.speed_limit_mps + 1e-9
 
 
-def test_relative_yaw_is_a_weighted_circular_mean() -> None:
+def test_relative_yaw_is_filtered_across_the_wrap() -> None:
     trk = NeighbourTrack(4)
     assert math.isnan(trk.relative_yaw_rad)
     rng = np.random.default_rng(3)
-    for k in range(40):  # around +-pi: a plain mean would give ~0
-        trk.update_yaw(float(k), math.remainder(math.pi + rng.normal(0, 0.05), 2 * math.pi),
-                       0.7)
-    assert abs(math.remainder(trk.relative_yaw_rad - math.pi, 2 * math.pi)) < 0.05
+    raw, filt = [], []
+    for k in range(60):  # around +-pi (a plain mean would give ~0), sigma 0.3 deg
+        z = math.remainder(math.pi + rng.normal(0, 0.005), 2 * math.pi)
+        if k in (20, 31):  # a wrong pose's yaw: gated out
+            assert not trk.update_yaw(float(k), z + 0.5, 0.7)
+            continue
+        assert trk.update_yaw(float(k), z, 0.7)
+        if k >= 10:
+            raw.append(abs(math.remainder(z - math.pi, 2 * math.pi)))
+            filt.append(abs(math.remainder(trk.relative_yaw_rad - math.pi, 2 * math.pi)))
+    assert max(filt) < 0.015 and np.median(filt) < 0.8 * np.median(raw), (filt, raw)
 
 
 def test_core_flies_on_fused_estimates() -> None:
