@@ -149,7 +149,7 @@ class AgentCore(Generic[G]):
         self._yaw_in_odom = self.cfg.heading is not None
         self._fusion_cfg = self.cfg.fusion_config or FusionConfig(
             speed_limit_mps=self.cfg.flight.max_speed_mps,
-            yaw_rate_limit_dps=10.0 if self._yaw_in_odom else 0.0)
+            yaw_rate_limit_dps=10.0 if self._yaw_in_odom else 0.0, yaw_accel_sigma_dps2=2.0)
         self.tracks: dict[int, NeighbourTrack] = {}
         #: the estimates kept at the last tick (filtered, at their fix stamps)
         self.accepted: list[NeighbourFix] = []

@@ -55,7 +55,7 @@ class FusionConfig:
     velocity_sigma_mps: float = 0.25  # noise of a neighbour's shared velocity (+ latency)
     yaw_sigma_deg: float = 1.5  # relative-yaw measurement sigma at quality 1 (deg)
     #: white noise of the neighbour's yaw acceleration (deg/s^2), with a rate state
-    yaw_accel_sigma_dps2: float = 1.0
+    yaw_accel_sigma_dps2: float = 2.0
     #: the neighbour turns no faster (rate estimate clamped); 0: no rate state, the
     #: heading a random walk (a team holding its headings)
     yaw_rate_limit_dps: float = 0.0
