@@ -12,6 +12,7 @@ import numpy as np
 from agent.control.avoidance import avoid
 from agent.control.gridlock import SwapCoordinator
 from agent.control.law import formation_control, saturate
+from agent.control.vertical import avoid_3d, layer_term, stack_3d
 from agent.types import ControlResult
 from protocol.coord import CoordMessage
 from protocol.gains_file import loads_gains
@@ -38,7 +39,8 @@ class GainsController:
 
     def __init__(self, gains_text: bytes, active: tuple[int, ...], vehicle_id: int,
                  flight: FlightConfig, gain: float = 0.4, scale_gain: float = 0.15,
-                 gridlock: bool = False, swap_period_s: float = 1.0) -> None:
+                 gridlock: bool = False, swap_period_s: float = 1.0,
+                 layer_gain: float = 0.3) -> None:
         design = loads_gains(gains_text)
         if vehicle_id not in active:
             raise ValueError(f"vehicle {vehicle_id} is not in the active set {list(active)}")
@@ -52,6 +54,8 @@ class GainsController:
         self.flight = flight
         self.gain = float(gain)
         self.scale_gain = float(scale_gain)
+        #: 3-D designs: gain of the layer term (:func:`agent.control.vertical.layer_term`)
+        self.layer_gain = float(layer_gain)
         #: gridlock resolution: coordinator agent ``k`` is vehicle ``active[k]``, initially
         #: flying slot ``k``
         self.swaps: SwapCoordinator | None = None
@@ -111,12 +115,17 @@ class GainsController:
     def compute(self, t_s: float, q_local: Mapping[int, np.ndarray],
                 others: Mapping[int, np.ndarray] | None = None, *,
                 feedforward_mps: tuple[float, float] | None = None,
-                law: bool = True) -> ControlResult:
+                law: bool = True, dz_m: Mapping[int, float] | None = None) -> ControlResult:
         """Velocity command (level frame, m/s) from the neighbours' level-frame positions
         ``q_local`` and, for avoidance only, further agents ``others``.
         ``feedforward_mps``: a velocity (level frame) added to the law before avoidance
         and saturation (leader-follower, ``agent.control.leader``); ``law`` False: the
-        law's term is left out (the leader flies only the operator's command)."""
+        law's term is left out (the leader flies only the operator's command).
+        ``dz_m``: 3-D designs, each neighbour's height above this agent (m): the law and
+        the avoidance run in 3-D (:func:`agent.control.vertical.avoid_3d`) and the result
+        carries the vertical velocity (``climb_mps``)."""
+        if self.design.dim == 3:
+            return self._compute_3d(q_local, others, dz_m or {})
         # The level frame (x forward, y right) seen from above is a mirror image of the
         # mission's right-handed x-y frame (z up); the law runs in (forward, left) so the
         # formation comes out as drawn, not mirrored. FLIP maps both ways.
@@ -136,3 +145,32 @@ class GainsController:
         return ControlResult((float(u_level[0]), float(u_level[1])), -float(res.angle_rad),
                              bool(res.stopped), "stopped" if res.stopped else
                              ("avoiding" if res.active else "none"))
+
+    def _compute_3d(self, q_local: Mapping[int, np.ndarray],
+                    others: Mapping[int, np.ndarray] | None, dz_m: Mapping[int, float]
+                    ) -> ControlResult:
+        """The 3-D path of :meth:`compute`: neighbours as ``(x, y, dz)`` (a neighbour
+        without a vertical offset is left out of the law; in the avoidance it counts as
+        level with this agent, the cautious guess), law and avoidance in (forward, left,
+        up)."""
+        flip = np.array([self.FLIP[0], self.FLIP[1], 1.0])
+        q3 = stack_3d(q_local, dz_m)
+        by_slot = {self._slot_of[j]: flip * q for j, q in q3.items()
+                   if j in self._slot_of and self._slot_of[j] in self.gains.neighbours}
+        u = formation_control(by_slot, self.gains, gain=self.gain, v_max=None,
+                              scale_gain=self.scale_gain)
+        own_z = float(self.design.shape[self.slot, 2])
+        slots = sorted(by_slot)
+        u[2] += layer_term(np.array([by_slot[k][2] for k in slots]),
+                           np.array([self.design.shape[k, 2] - own_z for k in slots]),
+                           self.layer_gain)
+        u = saturate(u, self.flight.max_speed_mps)
+        seen = [np.array([q[0], q[1], dz_m.get(j, 0.0)], float) for j, q in q_local.items()]
+        seen += [np.array([q[0], q[1], 0.0], float) for q in (others or {}).values()]
+        rel = np.array([flip * q for q in seen]).reshape(-1, 3)
+        res = avoid_3d(u, rel, self.flight.safety_radius_m)
+        out = np.asarray(res.u, float)
+        u_level = self.FLIP * out[:2]
+        return ControlResult((float(u_level[0]), float(u_level[1])), float(res.angle_rad),
+                             bool(res.stopped), "stopped" if res.stopped else
+                             ("avoiding" if res.active else "none"), climb_mps=float(out[2]))

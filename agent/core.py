@@ -24,6 +24,7 @@ import numpy as np
 
 from agent.consistency import AIRBORNE, AgentConsistency
 from agent.control.leader import LeadFollow
+from agent.control.vertical import VerticalOffsets
 from agent.fusion import FusionConfig, NeighbourTrack
 from agent.odometry import Odometry
 from agent.types import (
@@ -41,7 +42,7 @@ from agent.types import (
     Telemetry,
 )
 from protocol.coord import CoordMessage
-from protocol.formation import formation_error
+from protocol.formation import formation_error, formation_error_3d
 from protocol.geometry import LEVEL_TO_SHAPE, rot2, wrap_pi
 from protocol.messages import COMMANDS, AgentPhase, CommandName
 from protocol.mission import FlightConfig
@@ -63,6 +64,10 @@ def local_formation_error(
     ids = [self_id, *sorted(positions_m)]
     if len(ids) < 3:
         return float("nan")
+    if shape.shape[1] == 3:  # 3-D formations: positions (x, y, dz)
+        p3 = np.array([[0.0, 0.0, 0.0]] + [np.asarray(positions_m[j], float)[:3]
+                                           for j in ids[1:]])
+        return formation_error_3d(p3, np.asarray([shape[j] for j in ids], float))
     xy = np.array([[0.0, 0.0]] + [np.asarray(positions_m[j], float)[:2] for j in ids[1:]])
     return formation_error(xy, np.asarray([shape[j][:2] for j in ids], float))
 
@@ -156,6 +161,10 @@ class AgentCore(Generic[G]):
             if self.cfg.leader is not None else None
         self._lead_out: tuple[float, float, float, int] | None = None
         self._yaw_ref_t: float | None = None
+        #: 3-D formations (shape with 3 columns): neighbours' vertical offsets, and the
+        #: altitude held outside formation flight (the layer reached; None: the mission's)
+        self.vertical = VerticalOffsets() if self.shape.shape[1] == 3 else None
+        self._alt_ref: float | None = None
 
     # ---------------------------------------------------------------- gains
     def set_gains(self, gains: G | None, version: int) -> str | None:
@@ -198,13 +207,21 @@ class AgentCore(Generic[G]):
                 self._yaw_ref = self._tel.yaw_rad
 
     def _hold_setpoint(self, tel: Telemetry, u: tuple[float, float] = (0.0, 0.0),
-                       yaw_rate_rad_s: float = 0.0) -> Setpoint:
+                       yaw_rate_rad_s: float = 0.0, climb_mps: float | None = None
+                       ) -> Setpoint:
         """Velocity setpoint with altitude and heading hold; ``u`` horizontal (level frame);
         ``yaw_rate_rad_s``: the heading reference turns at this rate (leader-follower: the
-        operator's yaw rate, clockwise +) and the rate is fed forward."""
-        target = self.cfg.flight.altitude_m
+        operator's yaw rate, clockwise +) and the rate is fed forward. ``climb_mps``
+        (3-D formations): fly this vertical velocity (up +) instead of holding the
+        altitude, never below :attr:`min_altitude_m`; the altitude reached is then held."""
+        target = self.cfg.flight.altitude_m if self._alt_ref is None else self._alt_ref
         down = 0.0
-        if math.isfinite(tel.altitude_m):
+        if climb_mps is not None and math.isfinite(climb_mps) and math.isfinite(tel.altitude_m):
+            down = -max(-self.cfg.climb_speed_mps, min(self.cfg.climb_speed_mps, climb_mps))
+            if tel.altitude_m < self.min_altitude_m:
+                down = min(down, 0.0)
+            self._alt_ref = float(tel.altitude_m)
+        elif math.isfinite(tel.altitude_m):
             down = self.cfg.k_altitude * (tel.altitude_m - target)
             down = max(-self.cfg.climb_speed_mps, min(self.cfg.climb_speed_mps, down))
         dt = 0.0 if self._yaw_ref_t is None else max(0.0, min(1.0, self._t - self._yaw_ref_t))
@@ -217,6 +234,12 @@ class AgentCore(Generic[G]):
         lim = self.cfg.max_yawspeed_dps
         yawspeed = max(-lim, min(lim, yawspeed))
         return Setpoint(Mode.VELOCITY, float(u[0]), float(u[1]), down, yawspeed)
+
+    @property
+    def min_altitude_m(self) -> float:
+        """3-D formations never descend below this (m above ground): 0.8 of the mission
+        altitude, above where the vision pipeline stops working."""
+        return max(2.0, 0.8 * self.cfg.flight.altitude_m)
 
     # ---------------------------------------------------------------- commands
     def _handle_command(self, cmd: Command, events: list[str]) -> Ack:
@@ -329,6 +352,8 @@ class AgentCore(Generic[G]):
             kept = self._fuse_fix(fx, pos) if self.cfg.fusion else self._filter_fix(fx, pos)
             if kept is None:
                 continue
+            if self.vertical is not None:
+                self.vertical.on_vision(fx.vehicle_id, fx.up_m, fx.alt_diff_m, fx.stamp_s)
             self._fixes[kept.vehicle_id] = kept
             self.accepted.append(kept)
             self._last_any_fix_s = max(self._last_any_fix_s or kept.stamp_s, kept.stamp_s)
@@ -343,6 +368,10 @@ class AgentCore(Generic[G]):
         if self.cfg.fusion:
             for j, vf, vr, stamp in inp.neighbour_velocities:
                 self._fuse_velocity(int(j), float(vf), float(vr), float(stamp))
+
+        if self.vertical is not None:
+            for j, alt, stamp in inp.neighbour_altitudes:
+                self.vertical.on_altitude(int(j), float(alt), float(stamp))
 
         for j, dist, stamp in inp.close_calls:
             if math.isfinite(dist) and math.isfinite(stamp):
@@ -577,9 +606,14 @@ class AgentCore(Generic[G]):
         self._coordinate(t, inp, events)
         ids = ctrl.neighbours if ctrl is not None else ()
         fresh = self._fresh_positions(t, ids)
+        dz = self.vertical.offsets(t, tel.altitude_m, ids) if self.vertical is not None \
+            else None
+        shape_pos = {j: q * LEVEL_TO_SHAPE for j, q in fresh.items()}
+        if dz is not None:
+            shape_pos = {j: np.array([*q, dz[j]]) for j, q in shape_pos.items() if j in dz}
         self._last_error = local_formation_error(
-            {j: q * LEVEL_TO_SHAPE for j, q in fresh.items()}, self._slot_shape(),
-            self.vehicle_id) if len(fresh) == len(ids) else float("nan")
+            shape_pos, self._slot_shape(), self.vehicle_id) if len(shape_pos) == len(ids) \
+            else float("nan")
 
         # failsafes that matter in formation
         lost = tuple(j for j in ids if j not in inp.alive)
@@ -614,7 +648,8 @@ class AgentCore(Generic[G]):
                 self._lead_out = (ff[0], ff[1], math.degrees(yaw_rate), lf.hops)
         res = ctrl.compute(t, fresh, self._second_hop_positions(t, ids), feedforward_mps=ff,
                            law=law) if self.lead is not None else \
-            ctrl.compute(t, fresh, self._second_hop_positions(t, ids))
+            ctrl.compute(t, fresh, self._second_hop_positions(t, ids), dz_m=dz) \
+            if dz is not None else ctrl.compute(t, fresh, self._second_hop_positions(t, ids))
         u = np.asarray(res.u_mps, float)
         if u.shape != (2,) or not np.all(np.isfinite(u)):
             events.append("controller returned non-finite command; hovering")
@@ -623,8 +658,8 @@ class AgentCore(Generic[G]):
         if speed > fl.max_speed_mps:
             u = u * (fl.max_speed_mps / speed)
         self._last_ctrl = ControlResult((float(u[0]), float(u[1])), res.avoidance_rad,
-                                        res.stopped, res.gridlock)
-        return self._hold_setpoint(tel, (float(u[0]), float(u[1])), yaw_rate)
+                                        res.stopped, res.gridlock, res.climb_mps)
+        return self._hold_setpoint(tel, (float(u[0]), float(u[1])), yaw_rate, res.climb_mps)
 
     # ---------------------------------------------------------------- read-out
     def fix(self, vehicle_id: int) -> NeighbourFix | None:

@@ -159,6 +159,7 @@ class AgentShell:
         self.exit_code = 0
         self._close: list[tuple[int, float, float]] = []
         self._nb_vel: list[tuple[int, float, float, float]] = []
+        self._nb_alt: list[tuple[int, float, float]] = []  # 3-D formations
         self._vision_fix_s: dict[int, float] = {}  # newest own vision fix stamp per neighbour
         self._last_recip: dict[int, tuple[int, int, int]] = {}
         self._recip_seen_s: dict[int, float] = {}  # newest estimate of us by each neighbour
@@ -490,6 +491,10 @@ class AgentShell:
         out, self._nb_vel = tuple(self._nb_vel), []
         return out
 
+    def _take_neighbour_altitudes(self) -> tuple[tuple[int, float, float], ...]:
+        out, self._nb_alt = tuple(self._nb_alt), []
+        return out
+
     def _take_close_calls(self) -> tuple[tuple[int, float, float], ...]:
         out, self._close = tuple(self._close), []
         return out
@@ -518,6 +523,7 @@ class AgentShell:
             # status published every 0.5 s: its velocity is on average ~0.25 s old
             self._nb_vel.append((j, rep.velocity_cmps[0] * 0.01, rep.velocity_cmps[1] * 0.01,
                                  now - 0.25))
+            self._nb_alt.append((j, float(rep.altitude_m), now - 0.25))
             for k, age_ms, q_pm, x_cm, y_cm, yaw_mrad in rep.neighbours:
                 if k == self.vid and age_ms <= 2000 and yaw_mrad != YAW_UNKNOWN_MRAD:
                     self.note_estimate_of_us(j, now - age_ms * 1e-3)
@@ -696,6 +702,7 @@ class AgentShell:
                                   second_hop=self._second_hop_inputs(),
                                   close_calls=self._take_close_calls(),
                                   neighbour_velocities=self._take_neighbour_velocities(),
+                                  neighbour_altitudes=self._take_neighbour_altitudes(),
                                   coord=self._coord_messages(),
                                   team_clock_offset_s=self.clock_sync.team_offset_us * 1e-6,
                                   steer=self.poll_steer(), lead=self.poll_lead())

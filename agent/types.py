@@ -84,6 +84,11 @@ class NeighbourFix:
     stamp_s: float
     quality: float = 1.0
     relative_yaw_rad: float = float("nan")
+    #: 3-D formations (``agent.control.vertical``): the neighbour camera's height above the
+    #: own from the image pair (m), and the neighbour's altitude minus the own (each above
+    #: its own ground, m) at the same captures; NaN when unknown
+    up_m: float = float("nan")
+    alt_diff_m: float = float("nan")
 
 
 @dataclass(frozen=True)
@@ -119,6 +124,8 @@ class ControlResult:
     avoidance_rad: float = 0.0
     stopped: bool = False
     gridlock: str = "none"
+    #: 3-D formations: the vertical velocity to fly (m/s, up +); None: hold the altitude
+    climb_mps: float | None = None
 
 
 class FormationController(Protocol):
@@ -154,12 +161,13 @@ class FormationController(Protocol):
     def compute(self, t_s: float, q_local: Mapping[int, np.ndarray],
                 others: Mapping[int, np.ndarray] | None = None, *,
                 feedforward_mps: tuple[float, float] | None = None,
-                law: bool = True) -> ControlResult:
+                law: bool = True, dz_m: Mapping[int, float] | None = None) -> ControlResult:
         """Velocity command from the neighbours' level-frame positions ``q_local``
         ``{vehicle: (2,)}``; ``others``: positions of further agents (not sensing
         neighbours) known second hand, for collision avoidance only;
         ``feedforward_mps``: a level-frame velocity added before avoidance (leader-follower);
-        ``law`` False: no formation term (the leader)."""
+        ``law`` False: no formation term (the leader); ``dz_m``: 3-D formations, the
+        neighbours' heights above this agent (m; ``agent.control.vertical``)."""
         ...
 
     def coordinate(self, t_s: float, inbox: tuple[CoordMessage, ...],
@@ -188,6 +196,9 @@ class AgentInputs:
     #: (agent, forward_mps, right_mps, stamp_s): a neighbour's own velocity estimate in *its*
     #: level frame, as shared in its status (fused when ``CoreConfig.fusion`` is on)
     neighbour_velocities: tuple[tuple[int, float, float, float], ...] = ()
+    #: (agent, altitude_m, stamp_s): a neighbour's altitude above its ground, from its
+    #: status (3-D formations: ``agent.control.vertical``)
+    neighbour_altitudes: tuple[tuple[int, float, float], ...] = ()
     #: decoded gridlock-coordination messages (``protocol.coord``) received since last tick
     coord: tuple[CoordMessage, ...] = ()
     #: team time minus ``t_s`` (s; ``agent.clock_sync``): gridlock rounds run on team time

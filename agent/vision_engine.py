@@ -252,8 +252,10 @@ class VisionEngine:
         if not est.ok:
             self.stats.add(f"fail_{est.reason}")
             return None
-        pos = np.asarray(est.position_m, float)[:2]
-        if not np.all(np.isfinite(pos)):
+        pos = np.asarray(est.position_m, float)
+        if not np.all(np.isfinite(pos[:2])):
             return None
+        # z of H_i is down: the neighbour's height above this camera is -z (3-D formations)
         return NeighbourFix(j, (float(pos[0]), float(pos[1])), own.t_s, float(est.quality),
-                            float(est.relative_yaw_rad))
+                            float(est.relative_yaw_rad), up_m=float(-pos[2]),
+                            alt_diff_m=float(fr.altitude_m) - float(own.altitude_m))

@@ -11,6 +11,8 @@ right-handed horizontal frame of consistent handedness with the shape.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -66,3 +68,36 @@ def placed_formation(xy: np.ndarray, shape: np.ndarray) -> np.ndarray:
     a = np.sum(np.conj(wc) * (z - z.mean())) / ww
     p = a * wc + z.mean()
     return np.column_stack([p.real, p.imag])
+
+
+def formation_error_3d(p: np.ndarray, shape: np.ndarray) -> float:
+    """3-D formation error of measured positions ``(k, 3)`` (x, y horizontal in a frame of
+    the shape's handedness, z up; metres) against the desired ``(k, 3)``: the same figure
+    as :func:`formation_error` with the similarity restricted to what agents sharing
+    "up" but no heading leave free — rotation about the vertical, one scale for all
+    three axes, translation. ``p = s (R_z w) + b`` is fitted by least squares (closed
+    form: the rotation as in 2-D, then the scale over both parts); the error is
+    ``rms(p - fit) / rms(p - mean p)``. NaN when a position is not finite or the desired
+    points coincide, 1.0 when the measured points coincide."""
+    p = np.asarray(p, float)
+    w = np.asarray(shape, float)
+    if p.ndim != 2 or p.shape[1] != 3 or w.shape != p.shape or len(p) < 2:
+        return float("nan")
+    if not np.all(np.isfinite(p)):
+        return float("nan")
+    pc = p - p.mean(axis=0)
+    wc = w - w.mean(axis=0)
+    zc = pc[:, 0] + 1j * pc[:, 1]
+    vc = wc[:, 0] + 1j * wc[:, 1]
+    ww = float(np.sum(np.abs(vc) ** 2) + np.sum(wc[:, 2] ** 2))
+    if ww <= 0.0:
+        return float("nan")
+    cross = complex(np.sum(np.conj(vc) * zc))
+    rot = cross / abs(cross) if abs(cross) > 1e-300 else 1.0
+    s = max(0.0, (abs(cross) + float(np.sum(wc[:, 2] * pc[:, 2]))) / ww)
+    size = math.sqrt(float(np.mean(np.sum(pc ** 2, axis=1))))
+    if size < 1e-9:
+        return 1.0
+    rh = zc - s * rot * vc
+    rz = pc[:, 2] - s * wc[:, 2]
+    return math.sqrt(float(np.mean(np.abs(rh) ** 2 + rz ** 2))) / size

@@ -201,15 +201,15 @@ class FormationConfig:
     @classmethod
     def _shape(cls, shape: tuple[tuple[float, ...], ...], info: ValidationInfo
                ) -> tuple[tuple[float, ...], ...]:
-        dim = info.data.get("dim", 2)
+        # the coordinate count against ``dim`` is checked after the model (the fields'
+        # validation order does not give ``dim`` here)
         if len(shape) < 2:
             raise _problem("needs at least 2 agents, got {n}", n=len(shape))
         for i, p in enumerate(shape):
-            if len(p) != dim:
-                raise _problem("must have {dim} coordinates, got {k}", at=f"[{i}]", dim=dim,
-                               k=len(p))
+            if len(p) not in (2, 3):
+                raise _problem("must have 2 or 3 coordinates, got {k}", at=f"[{i}]", k=len(p))
             for j in range(i):
-                if math.dist(p, shape[j]) < 1e-6:
+                if len(p) == len(shape[j]) and math.dist(p, shape[j]) < 1e-6:
                     raise _problem("duplicates shape[{j}] {p}", at=f"[{i}]", j=j,
                                    p=str(list(shape[j])))
         return shape
@@ -250,6 +250,10 @@ class FormationConfig:
     @model_validator(mode="after")
     def _leader_and_steer(self) -> FormationConfig:
         n = len(self.shape)
+        for i, p in enumerate(self.shape):
+            if len(p) != self.dim:
+                raise _problem("must have {dim} coordinates, got {k}", at=f"shape[{i}]",
+                               dim=self.dim, k=len(p))
         if self.leader is not None and not 0 <= self.leader < n:
             raise _problem("must be in 0..{hi}, got {x}", at="leader", hi=n - 1, x=self.leader)
         if self.steer and self.leader is None:
