@@ -33,6 +33,8 @@ Scenarios:
   drawn from the run's seed; ``--seeds N`` runs each scenario with seeds 1..N (the figures
   must match the runs without, within noise, and the clock offsets be estimated within
   10 ms: ``clock_sync``).
+- ``prism6`` (with ``--only``; issue 15): 6 UAVs on two altitude layers, a triangular prism,
+  3-D formation error; speed factor 0.5 (six vision pipelines on two cores).
 ``--quick`` runs ``triangle3`` only.
 """
 
@@ -73,11 +75,13 @@ SCENARIOS: dict[str, dict] = {
     # issue 15: a real gridlock (bench/gridlock_search.py), swaps on and off
     "grid9_gridlock": {"mission": "grid9_gridlock", "speed": 0.25},
     "grid9_gridlock_off": {"mission": "grid9_gridlock_off", "speed": 0.25},
+    # issue 15: a 3-D formation, two altitude layers (deploy/missions/prism6.yaml)
+    "prism6": {"mission": "prism6", "speed": 0.5},
 }
 #: run only when named with --only (long)
 ONLY_NAMED = ("grid9_kill", "grid9_drop20", "grid9_swap", "grid9_pitch30", "grid25",
               "triangle3_arb", "grid9_arb", "triangle3_lead", "grid9_gridlock",
-              "grid9_gridlock_off")
+              "grid9_gridlock_off", "prism6")
 
 TARGETS = {
     "triangle3": {"convergence_time_s": 60.0, "final_formation_error": 0.05,
@@ -87,6 +91,8 @@ TARGETS = {
               # simulator holding 0.95 of the speed factor asked for (at --speed 1.0)
               "cpu_per_sim_s": 1.8, "speed_held": 0.95},
     "grid25": {"max_link_wire_kbps": 5.0},
+    # 3-D formation error (protocol.formation.formation_error_3d on the true ENU positions)
+    "prism6": {"final_formation_error": 0.05, "max_link_wire_kbps": 5.0},
 }
 
 

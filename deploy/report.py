@@ -44,6 +44,7 @@ import numpy as np
 
 from deploy.frames_report import clock_fields, load_frames, to_sim_time
 from deploy.lead_report import leader_figures, plot_leader
+from deploy.report3d import error_series_3d, layer_figures, plot_layers
 from protocol.formation import formation_error
 from protocol.geometry import wrap_pi
 from protocol.mission import Mission
@@ -104,8 +105,11 @@ def error_series(pos_enu: np.ndarray, shape: np.ndarray, ids: Sequence[int],
     """Formation error (``protocol.formation``) over time for the vehicles ``ids``: ``(T,)``,
     from ``(T, n, >= 2)`` ENU positions and the ``(n, >= 2)`` desired shape. ``slots``
     ``(T, n)``: the formation slot each vehicle flies at each time (gridlock swaps), None =
-    its own."""
+    its own. A 3-D shape ``(n, 3)`` gives the 3-D figure
+    (``protocol.formation.formation_error_3d`` on the ENU positions)."""
     idx = list(ids)
+    if shape.shape[1] == 3:
+        return error_series_3d(pos_enu, shape, idx, slots)
     if slots is None:
         sub = shape[idx, :2]
         return np.array([formation_error(p[idx, :2], sub) for p in pos_enu])
@@ -622,10 +626,13 @@ def write_report(out_dir: Path, mission: Mission) -> dict[str, Any]:
                                                truth.yaw_ned, series["err"], steer,
                                                series.get("t_land"), convergence)
         report.update(lead_rep)
+    report.update(layer_figures(mission, truth.t_s, truth.pos_enu, truth.agl, series))
     try:
         report["plots"] = plot(out_dir, mission, truth, series)
         report["plots"] += plot_leader(out_dir, mission, truth.t_s, truth.pos_enu,
                                        series["err"], lead_series)
+        report["plots"] += plot_layers(out_dir, mission, truth.t_s, truth.pos_enu, truth.agl,
+                                       series)
     except Exception as exc:  # a plot must not lose the figures
         report["plots_error"] = f"{type(exc).__name__}: {exc}"
     (out_dir / "report.json").write_text(json.dumps(report, indent=2))

@@ -170,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
                        takeoff_timeout_s=max(60.0, fl.takeoff_timeout_s) / speed,
                        landing_timeout_s=90.0 / speed, auto_start=not args.no_auto_start,
                        reform_on_loss=args.reform_on_loss, rejoin_s=args.rejoin / speed,
-                       shape=[list(r)[:2] for r in mission.formation.shape],
+                       shape=[list(r) for r in mission.formation.shape],
                        steer_duration_s=script_duration_s(mission.formation.steer) / speed,
                        consistency=ConsistencyConfig(grace_s=2.0 / speed, silent_s=3.0 / speed,
                                                      stuck_takeoff_s=20.0 / speed))

@@ -497,6 +497,10 @@ class MissionCore:
             ids = [i for i in self.active if i not in self.lost]
             started = t - max(self._phase_since, self._settle_since) >= hold
             team_ok = self._team_settled(t, views, ids)
+            if team_ok and cfg.shape is not None and np.asarray(cfg.shape).shape[1] == 3:
+                # 3-D: the team layout is horizontal; each agent's own figure is 3-D
+                # (its camera's and its neighbours' vertical offsets), so both must hold
+                team_ok = all(i in views and settled(i) for i in ids)
             if self._steer_step(t, events):
                 pass  # the operator steers the leader: no convergence verdict meanwhile
             elif (not self._redesign_pending and ids and started

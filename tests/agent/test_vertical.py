@@ -21,7 +21,7 @@ from ground.gains import design_gains, similarity_basis
 from protocol.formation import formation_error_3d
 from protocol.gains_file import dumps_gains, loads_gains
 from protocol.geometry import rot2, wrap_pi
-from protocol.mission import FlightConfig, load_mission
+from protocol.mission import load_mission
 
 MISSION = load_mission("prism6")
 SHAPE = np.array(MISSION.formation.shape, float)
