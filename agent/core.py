@@ -165,6 +165,12 @@ class AgentCore(Generic[G]):
         #: altitude held outside formation flight (the layer reached; None: the mission's)
         self.vertical = VerticalOffsets() if self.shape.shape[1] == 3 else None
         self._alt_ref: float | None = None
+        #: switching sensing graphs: when each vehicle last became a sensing neighbour, and
+        #: when a fix of it was last kept (a neighbour that joins is used from its first
+        #: fix after joining, not from a track carried through the time the link was down)
+        self._prev_ids: tuple[int, ...] | None = None
+        self._joined_s: dict[int, float] = {}
+        self._kept_s: dict[int, float] = {}
 
     # ---------------------------------------------------------------- gains
     def set_gains(self, gains: G | None, version: int) -> str | None:
@@ -355,6 +361,7 @@ class AgentCore(Generic[G]):
             if self.vertical is not None:
                 self.vertical.on_vision(fx.vehicle_id, fx.up_m, fx.alt_diff_m, fx.stamp_s)
             self._fixes[kept.vehicle_id] = kept
+            self._kept_s[kept.vehicle_id] = t
             self.accepted.append(kept)
             self._last_any_fix_s = max(self._last_any_fix_s or kept.stamp_s, kept.stamp_s)
 
@@ -493,6 +500,20 @@ class AgentCore(Generic[G]):
             events.append(f"slot swap: slot {before[0]} -> {after[0]}, neighbours "
                           f"{list(before[1])} -> {list(after[1])}")
 
+    def _since_joined(self, t: float, ids: tuple[int, ...], fresh: dict[int, np.ndarray],
+                      events: list[str]) -> dict[int, np.ndarray]:
+        """Switching sensing graphs (``agent.control.switching``): note neighbour-set
+        changes (logged) and keep only the neighbours with a fix kept since they last
+        joined."""
+        if self._prev_ids is not None and ids != self._prev_ids:
+            for j in set(ids) - set(self._prev_ids):
+                self._joined_s[j] = t
+            events.append(f"sensing graph switch: neighbours {list(self._prev_ids)} -> "
+                          f"{list(ids)}")
+        self._prev_ids = ids
+        return {j: q for j, q in fresh.items()
+                if j not in self._joined_s or self._kept_s.get(j, -math.inf) >= self._joined_s[j]}
+
     def _slot_shape(self) -> np.ndarray:
         """The desired shape indexed by vehicle id under the current slot assignment."""
         ctrl = self.controller
@@ -606,6 +627,8 @@ class AgentCore(Generic[G]):
         self._coordinate(t, inp, events)
         ids = ctrl.neighbours if ctrl is not None else ()
         fresh = self._fresh_positions(t, ids)
+        if ctrl is not None and not ctrl.resolves_gridlock:
+            fresh = self._since_joined(t, ids, fresh, events)
         dz = self.vertical.offsets(t, tel.altitude_m, ids) if self.vertical is not None \
             else None
         shape_pos = {j: q * LEVEL_TO_SHAPE for j, q in fresh.items()}

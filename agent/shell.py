@@ -44,6 +44,7 @@ from agent.autopilot import Autopilot
 from agent.camera import Camera
 from agent.clock_sync import ClockSync
 from agent.command_gate import CommandGate, GateConfig
+from agent.control.switching import SwitchingController
 from agent.controller import GainsController
 from agent.core import AgentCore, CoreConfig
 from agent.cpu_stages import thread_cpu_groups
@@ -226,6 +227,9 @@ class AgentShell:
     # ---------------------------------------------------------------- gains
     def _make_controller(self, gains: GainsOffer) -> FormationController:
         text, active = gains
+        sw = self.mission.formation.switching
+        if sw is not None and len(active) == self.mission.n:  # agent.control.switching
+            return SwitchingController(text, active, self.vid, self.flight, sw)
         return GainsController(text, active, self.vid, self.flight,
                                gridlock=self.flight.gridlock)
 

@@ -24,11 +24,17 @@ from typing import Protocol
 import numpy as np
 
 from ground.consistency import ConsistencyConfig
-from ground.gains import design_gains
+from ground.gains import design_gains, design_switching_gains
 from ground.mission_core import GroundConfig
 from ground.station import GainsProvider, GroundStation
 from ground.steering import script_duration_s
-from protocol.gains_file import dumps_gains, loads_gains
+from protocol.gains_file import (
+    dumps_gains,
+    dumps_gains_family,
+    is_gains_family,
+    loads_gains,
+    loads_gains_family,
+)
 from protocol.mission import EXIT_BAD_MISSION, Mission, load_mission_or_report
 from protocol.security import GROUND, SecurityError, add_security_arguments, apply_security
 from protocol.zenoh_config import add_zenoh_arguments, open_session, settings_from_args
@@ -55,11 +61,22 @@ def gains_provider(mission: Mission, cache_dir: Path | None,
         if path is not None and path.exists():
             text = path.read_text()
             try:
-                loads_gains(text)  # validated before use
+                (loads_gains_family if is_gains_family(text) else loads_gains)(text)
                 log(f"gains loaded from cache {path}")
                 return text.encode()
             except ValueError as exc:
                 log(f"gains cache {path} invalid ({exc}); redesigning")
+        sw = mission.formation.switching
+        if sw is not None and sw.gains == "joint" and len(idx) == mission.n:
+            # switching sensing graphs: the family designed jointly (one gain set per graph)
+            fam = design_switching_gains(shape, [mission.formation.adjacency(g)
+                                                 for g in range(len(sw.graphs))],
+                                         dim=mission.formation.dim)
+            text = dumps_gains_family(fam.designs)
+            log(f"switching gains designed for {len(sw.graphs)} graphs: "
+                f"lambda*={fam.lambda_star:.3f} ({fam.solver}, {fam.solve_time_s:.2f} s)")
+            _cache_write(path, text)
+            return text.encode()
         lead = mission.formation.leader  # leader-follower: the leader's row is free
         design = design_gains(shape[idx], adj[np.ix_(idx, idx)], dim=mission.formation.dim,
                               leader=idx.index(lead) if lead in idx else None)
@@ -68,14 +85,19 @@ def gains_provider(mission: Mission, cache_dir: Path | None,
         text = dumps_gains(design)
         log(f"gains designed for {idx}: lambda*={design.lambda_star:.3f} "
             f"({design.solver}, {design.solve_time_s:.2f} s)")
-        if path is not None:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(".tmp")
-            tmp.write_text(text)
-            tmp.replace(path)
+        _cache_write(path, text)
         return text.encode()
 
     return provide
+
+
+def _cache_write(path: Path | None, text: str) -> None:
+    """Write a gains file into the cache atomically (None: no cache)."""
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(text)
+        tmp.replace(path)
 
 
 DEFAULT_DASHBOARD_PORT = 8600

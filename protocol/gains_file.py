@@ -237,3 +237,49 @@ def loads_gains(text: str | bytes) -> GainDesign:
                       eig_kernel_residual=_unhex(doc.get("eig_kernel_residual"), "residual"),
                       eig_max_nonkernel=_unhex(doc.get("eig_max_nonkernel"), "max eig"),
                       eig_ok=eig_ok)
+
+
+#: a family of gain sets, one per graph of a switching sensing graph (issue 15)
+FAMILY_FORMAT = "swarmsight-gains-family"
+
+
+def dumps_gains_family(designs: Sequence[GainDesign]) -> str:
+    """The gains file of a switching family: every graph's gains file (:func:`dumps_gains`)
+    in the family's graph order, in one JSON document."""
+    if len(designs) < 2:
+        raise GainsFileError("a gains family needs at least 2 designs")
+    doc = {"format": FAMILY_FORMAT, "version": GAINS_VERSION,
+           "designs": [json.loads(dumps_gains(d)) for d in designs]}
+    return json.dumps(doc, separators=(",", ":"))
+
+
+def is_gains_family(text: str | bytes) -> bool:
+    """Whether ``text`` claims to be a gains family (cheap check; parse with
+    :func:`loads_gains_family`)."""
+    head = text[:64] if isinstance(text, str) else text[:64].decode("utf-8", "replace")
+    return FAMILY_FORMAT in head
+
+
+def loads_gains_family(text: str | bytes) -> tuple[GainDesign, ...]:
+    """Parse :func:`dumps_gains_family`'s document, validated like :func:`loads_gains`
+    (every design; all of the same team, dimension and shape); raises
+    :class:`GainsFileError` on anything malformed."""
+    try:
+        doc = json.loads(text)
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise GainsFileError(f"gains family: not JSON: {exc}") from None
+    except RecursionError:
+        raise GainsFileError("gains family: nested too deeply") from None
+    if not isinstance(doc, dict) or doc.get("format") != FAMILY_FORMAT:
+        raise GainsFileError("gains family: not a swarmsight gains family")
+    if doc.get("version") != GAINS_VERSION:
+        raise GainsFileError(f"gains family: unsupported version {doc.get('version')!r}")
+    raw = doc.get("designs")
+    if not isinstance(raw, list) or not 2 <= len(raw) <= 64:
+        raise GainsFileError("gains family: designs must list 2..64 gain sets")
+    out = tuple(loads_gains(json.dumps(d)) for d in raw)
+    first = out[0]
+    for k, d in enumerate(out[1:], 1):
+        if d.n != first.n or d.dim != first.dim or not np.array_equal(d.shape, first.shape):
+            raise GainsFileError(f"gains family: design {k} is for another team or shape")
+    return out

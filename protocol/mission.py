@@ -171,6 +171,72 @@ _GRAPH_SCHEMA = {"description": "sensing graph: 'complete' or undirected edges [
                                                                  "minimum": 0}}}]}
 
 
+@dataclass(frozen=True, kw_only=True, config=_STRICT)
+class SwitchingConfig:
+    """Switching sensing graphs (issue 15): links appear and disappear by a scripted
+    ``schedule`` of ``[t_s, graph]`` points (seconds from the start of formation flight,
+    the first at 0, increasing; ``graph`` indexes ``graphs``; each graph holds from its
+    time to the next point's, the last one to the end). ``graphs``: the family, each an
+    edge list inside ``formation.graph`` (the links that may exist). ``gains``: ``joint``
+    designs the family jointly (``ground.gains.design_switching_gains``: one Lyapunov
+    function, an agent's gains the same wherever its neighbour set is) and every agent flies
+    the row of the current graph; ``single`` designs ``formation.graph`` alone and agents
+    just leave the absent links out of the sum (the comparison)."""
+
+    graphs: tuple[tuple[tuple[Int, Int], ...], ...]
+    schedule: tuple[tuple[_F, Int], ...]
+    gains: Literal["joint", "single"] = "joint"
+
+    @field_validator("graphs")
+    @classmethod
+    def _graphs(cls, graphs: tuple[tuple[tuple[int, int], ...], ...]
+                ) -> tuple[tuple[tuple[int, int], ...], ...]:
+        if len(graphs) < 2:
+            raise _problem("needs at least 2 graphs, got {k}", k=len(graphs))
+        out = []
+        for g, edges in enumerate(graphs):
+            if not edges:
+                raise _problem("graph {g} has no edges", at=f"[{g}]", g=g)
+            seen = set()
+            for k, (i, j) in enumerate(edges):
+                if i == j:
+                    raise _problem("self-loop on agent {i}", at=f"[{g}][{k}]", i=i)
+                seen.add((min(i, j), max(i, j)))
+            out.append(tuple(sorted(seen)))
+        return tuple(out)
+
+    @field_validator("schedule")
+    @classmethod
+    def _schedule(cls, schedule: tuple[tuple[float, int], ...]
+                  ) -> tuple[tuple[float, int], ...]:
+        if not schedule:
+            raise _problem("needs at least one point [t_s, graph]")
+        prev = -math.inf
+        for k, (t, _g) in enumerate(schedule):
+            if not math.isfinite(t) or (k == 0 and t != 0) or not t > prev:
+                raise _problem("times must start at 0 and increase, got {t}", at=f"[{k}]",
+                               t=t)
+            prev = t
+        return schedule
+
+    @model_validator(mode="after")
+    def _indices(self) -> SwitchingConfig:
+        for k, (_t, g) in enumerate(self.schedule):
+            if not 0 <= g < len(self.graphs):
+                raise _problem("graph must be in 0..{hi}, got {g}", at=f"schedule[{k}]",
+                               hi=len(self.graphs) - 1, g=g)
+        return self
+
+    def graph_at(self, t_s: float) -> int:
+        """Index of the graph that holds ``t_s`` seconds into formation flight (the
+        first one before 0)."""
+        g = self.schedule[0][1]
+        for t, k in self.schedule:
+            if t_s >= t:
+                g = k
+        return int(g)
+
+
 @dataclass(frozen=True, kw_only=True, config=ConfigDict(**_STRICT, populate_by_name=True))
 class FormationConfig:
     """Desired formation: ``shape`` (n, dim) metres; ``edges`` undirected sensing graph
@@ -188,12 +254,16 @@ class FormationConfig:
     right_mps, yaw_rate_dps] points (leader's level frame, yaw rate clockwise +), linear
     between points, t in seconds from the formation's first convergence, nothing after the
     last point (make it zero); needs a leader"""
+    switching: SwitchingConfig | None = None
+    """switching sensing graphs by a scripted schedule (:class:`SwitchingConfig`); null:
+    the graph is fixed"""
 
     @model_validator(mode="before")
     @classmethod
     def _graph_not_edges(cls, data: Any) -> Any:
         if isinstance(data, Mapping) and "edges" in data:  # the file says graph:
-            raise _problem("unknown field (allowed: dim, graph, leader, shape, steer)",
+            raise _problem("unknown field (allowed: dim, graph, leader, shape, steer, "
+                           "switching)",
                            at="edges")
         return data
 
@@ -267,16 +337,38 @@ class FormationConfig:
             prev = t
             if max(abs(vf), abs(vr)) > 20 or abs(yr) > 90:
                 raise _problem("speeds must be within 20 m/s and 90 deg/s", at=f"steer[{k}]")
+        sw = self.switching
+        if sw is not None:
+            union = set(self.edges)
+            for g, edges in enumerate(sw.graphs):
+                for k, e in enumerate(edges):
+                    if not all(0 <= x < n for x in e):
+                        raise _problem("agents must be in 0..{hi}, got {e}",
+                                       at=f"switching.graphs[{g}][{k}]", hi=n - 1, e=list(e))
+                    if e not in union:
+                        raise _problem("edge {e} is not in formation.graph (the links that "
+                                       "may exist)", at=f"switching.graphs[{g}][{k}]",
+                                       e=list(e))
+            if self.leader is not None:
+                raise _problem("switching graphs with a leader are not supported",
+                               at="switching")
         return self
+
+    def graph_edges(self, g: int | None) -> tuple[tuple[int, int], ...]:
+        """Edges of switching graph ``g`` (None, or no switching: the mission's graph)."""
+        if g is None or self.switching is None:
+            return self.edges
+        return self.switching.graphs[g]
 
     @property
     def n(self) -> int:
         return len(self.shape)
 
-    def adjacency(self) -> np.ndarray:
-        """Symmetric boolean adjacency ``(n, n)`` numpy array of the sensing graph."""
+    def adjacency(self, graph: int | None = None) -> np.ndarray:
+        """Symmetric boolean adjacency ``(n, n)`` numpy array of the sensing graph (of
+        switching graph ``graph`` when given, :meth:`graph_edges`)."""
         adj = np.zeros((self.n, self.n), dtype=bool)
-        for i, j in self.edges:
+        for i, j in self.graph_edges(graph):
             adj[i, j] = adj[j, i] = True
         return adj
 
@@ -543,6 +635,10 @@ class Mission:
         form["graph"] = [list(e) for e in form.pop("edges")]
         form["shape"] = [list(p) for p in form["shape"]]
         form["steer"] = [list(p) for p in form["steer"]]
+        if form.get("switching") is not None:
+            sw = form["switching"]
+            sw["graphs"] = [[list(e) for e in g] for g in sw["graphs"]]
+            sw["schedule"] = [list(p) for p in sw["schedule"]]
         sim = d["sim"]
         if not isinstance(sim["spawn"], str):
             sim["spawn"] = [list(p) for p in sim["spawn"]]
@@ -560,6 +656,9 @@ class Mission:
                                   "edges": self.formation.edges}
         if self.formation.leader is not None:  # a leader design has other gains
             inputs["leader"] = self.formation.leader
+        sw = self.formation.switching
+        if sw is not None and sw.gains == "joint":  # a joint family design
+            inputs["switching"] = sw.graphs
         payload = json.dumps(inputs, sort_keys=True)
         return hashlib.sha256(payload.encode()).hexdigest()[:16]
 
