@@ -33,6 +33,9 @@ Scenarios:
   drawn from the run's seed; ``--seeds N`` runs each scenario with seeds 1..N (the figures
   must match the runs without, within noise, and the clock offsets be estimated within
   10 ms: ``clock_sync``).
+- ``quad4_switch`` / ``quad4_switch_single`` (with ``--only``; issue 15): switching sensing
+  graphs by the mission's schedule, gains designed jointly for the family / for the union
+  graph only; run both (same seeds) for ``switching_comparison``. Speed factor 0.5.
 - ``prism6`` (with ``--only``; issue 15): 6 UAVs on two altitude layers, a triangular prism,
   3-D formation error; speed factor 0.5 (six vision pipelines on two cores).
 ``--quick`` runs ``triangle3`` only.
@@ -77,11 +80,14 @@ SCENARIOS: dict[str, dict] = {
     "grid9_gridlock_off": {"mission": "grid9_gridlock_off", "speed": 0.25},
     # issue 15: a 3-D formation, two altitude layers (deploy/missions/prism6.yaml)
     "prism6": {"mission": "prism6", "speed": 0.5},
+    # issue 15: switching sensing graphs, joint gains and the union graph's gains only
+    "quad4_switch": {"mission": "quad4_switch", "speed": 0.5},
+    "quad4_switch_single": {"mission": "quad4_switch_single", "speed": 0.5},
 }
 #: run only when named with --only (long)
 ONLY_NAMED = ("grid9_kill", "grid9_drop20", "grid9_swap", "grid9_pitch30", "grid25",
               "triangle3_arb", "grid9_arb", "triangle3_lead", "grid9_gridlock",
-              "grid9_gridlock_off", "prism6")
+              "grid9_gridlock_off", "prism6", "quad4_switch", "quad4_switch_single")
 
 TARGETS = {
     "triangle3": {"convergence_time_s": 60.0, "final_formation_error": 0.05,
@@ -93,6 +99,7 @@ TARGETS = {
     "grid25": {"max_link_wire_kbps": 5.0},
     # 3-D formation error (protocol.formation.formation_error_3d on the true ENU positions)
     "prism6": {"final_formation_error": 0.05, "max_link_wire_kbps": 5.0},
+    "quad4": {"final_formation_error": 0.05, "max_link_wire_kbps": 5.0},
 }
 
 
@@ -132,10 +139,35 @@ def check(name: str, rep: dict, speed: float = 1.0) -> dict[str, bool | None]:
         out["real_time"] = None if v is None else bool(v >= t["real_time_factor"])
     if name.endswith("_gridlock_off"):  # must not converge without the swaps
         out["stays_gridlocked"] = not rep.get("converged", False)
+    if name == "quad4_switch":  # switching graphs: at least 5 switches while forming
+        v = rep.get("switches_to_convergence")
+        out["switches_5"] = None if v is None else bool(v >= 5)
     if "lead_moving_s" in rep:  # leader-follower (issue 15)
         out["lead_moving_error"] = le("lead_moving_error_med", 0.05)
         out["lead_reconverge"] = le("lead_reconverge_s", 10.0)
     return out
+
+
+def switching_comparison(results: dict[str, dict]) -> dict[str, object] | None:
+    """quad4_switch against quad4_switch_single on the same seeds (issue 15): the joint
+    design must do better — converged where the single one is not, or a smaller final
+    error. None unless both ran."""
+    pairs = [(k, k.replace("quad4_switch", "quad4_switch_single", 1)) for k in results
+             if k.split("@")[0] == "quad4_switch"]
+    rows = {}
+    for j, s in pairs:
+        if s not in results:
+            continue
+        a, b = results[j], results[s]
+        ea, eb = a.get("final_formation_error"), b.get("final_formation_error")
+        better = (bool(a.get("converged")) and not b.get("converged")) or (
+            ea is not None and eb is not None and ea < eb)
+        rows[j] = {"joint_converged": a.get("converged"), "single_converged": b.get("converged"),
+                   "joint_final_error": ea, "single_final_error": eb,
+                   "joint_convergence_s": a.get("convergence_time_s"),
+                   "single_convergence_s": b.get("convergence_time_s"),
+                   "joint_better": better}
+    return rows or None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -192,7 +224,8 @@ def main(argv: list[str] | None = None) -> int:
         rep["clock_sync_max_ms"] = (rep.get("clock_sync") or {}).get("error_max_ms")
         print(f"{name}{'' if seed is None else f'@{seed}'}: exit {rc}, {wall:.0f} s wall; "
               + ", ".join(f"{k}={rep.get(k)}" for k in keys), flush=True)
-    doc = {"scenarios": results, "speed_factor": args.speed}
+    doc = {"scenarios": results, "speed_factor": args.speed,
+           "switching_comparison": switching_comparison(results)}
     text = json.dumps(doc, indent=2)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)

@@ -44,7 +44,7 @@ import numpy as np
 
 from deploy.frames_report import clock_fields, load_frames, to_sim_time
 from deploy.lead_report import leader_figures, plot_leader
-from deploy.report3d import error_series_3d, layer_figures, plot_layers
+from deploy.report3d import error_series_3d, layer_figures, plot_layers, switching_figures
 from protocol.formation import formation_error
 from protocol.geometry import wrap_pi
 from protocol.mission import Mission
@@ -627,6 +627,10 @@ def write_report(out_dir: Path, mission: Mission) -> dict[str, Any]:
                                                series.get("t_land"), convergence)
         report.update(lead_rep)
     report.update(layer_figures(mission, truth.t_s, truth.pos_enu, truth.agl, series))
+    if mission.formation.switching is not None:  # switching graphs (deploy.report3d)
+        events = {v.id: [r for r in _jsonl(out_dir / f"agent{v.id}.jsonl")
+                         if r.get("kind") == "event"] for v in mission.vehicles}
+        report.update(switching_figures(mission, series, events))
     try:
         report["plots"] = plot(out_dir, mission, truth, series)
         report["plots"] += plot_leader(out_dir, mission, truth.t_s, truth.pos_enu,

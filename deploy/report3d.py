@@ -134,3 +134,48 @@ def plot_layers(out_dir: Path, mission: Mission, t: np.ndarray, pos: np.ndarray,
     fig.savefig(Path(out_dir) / name, dpi=110)
     plt.close(fig)
     return [name]
+
+
+# --------------------------------------------------------------------------- switching graphs
+
+
+def switching_figures(mission: Mission, series: dict[str, Any],
+                      events: dict[int, list[dict[str, Any]]]) -> dict[str, Any]:
+    """``report.json`` figures of a switching-graph mission (empty otherwise). The schedule
+    runs from the start of formation flight, taken as the instant every vehicle reached
+    the mission altitude (``series["t_alt"]``; the ground's ``start`` follows within a
+    report period): ``switching_gains`` (joint | single), ``switches_to_convergence``
+    (schedule changes between that start and the truth's convergence), ``switches_total``
+    (up to the landing start), ``time_per_graph_s`` (simulated seconds each graph held
+    over the same span) and, as a check on the agents, ``switch_events`` per vehicle (its
+    logged neighbour-set changes; a switch that waits for a new neighbour's first fix
+    logs two)."""
+    sw = mission.formation.switching
+    if sw is None:
+        return {}
+    out: dict[str, Any] = {"switching_gains": sw.gains, "switching_graphs": len(sw.graphs)}
+    t0, t_conv, t_land = series.get("t_alt"), series.get("t_conv"), series.get("t_land")
+    out["switch_events"] = {str(v): sum(1 for r in recs if str(r.get("text", ""))
+                                        .startswith("sensing graph switch"))
+                            for v, recs in sorted(events.items())}
+    if t0 is None:
+        return out
+
+    def changes(until: float | None) -> int | None:
+        if until is None:
+            return None
+        span = float(until) - float(t0)
+        return sum(1 for k, (t, g) in enumerate(sw.schedule)
+                   if k and 0 < t <= span and g != sw.schedule[k - 1][1])
+
+    out["switches_to_convergence"] = changes(t_conv)
+    out["switches_total"] = changes(t_land)
+    if t_land is not None:
+        span = float(t_land) - float(t0)
+        per = [0.0] * len(sw.graphs)
+        pts = [(t, g) for t, g in sw.schedule if t < span]
+        for k, (t, g) in enumerate(pts):
+            end = pts[k + 1][0] if k + 1 < len(pts) else span
+            per[g] += max(0.0, end - t)
+        out["time_per_graph_s"] = [_r(x, 1) for x in per]
+    return out

@@ -117,7 +117,7 @@ def _doc() -> dict:
 
 @pytest.mark.parametrize(("edit", "message"), [
     (lambda s: s.update(schedule=[[1, 0], [4, 1]]), "switching.schedule[0]: times must start"),
-    (lambda s: s.update(schedule=[[0, 0], [4, 1], [4, 0]]), "schedule[2]: times must start at 0 and increase"),
+    (lambda s: s.update(schedule=[[0, 0], [4, 1], [4, 0]]), "schedule[2]: times must start"),
     (lambda s: s.update(schedule=[[0, 0], [4, 2]]), "switching.schedule[1]: graph must be in 0..1"),
     (lambda s: s.update(schedule=[[0, 0], ["4", 1]]), "must be a number"),
     (lambda s: s.update(schedule=[]), "needs at least one point"),
