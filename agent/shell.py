@@ -156,6 +156,9 @@ class AgentShell:
         self._pump_tid: int | None = None
         #: the vision pump, once the vision thread made it
         self.vision_link: VisionLink | None = None
+        #: the link made by open_inputs (its feature subscriptions declared with the rest),
+        #: started by the vision thread; or why it could not be made
+        self._new_link: VisionLink | Exception | None = None
         #: control ticks run, and those that started more than one period late
         self.ticks = 0
         self.ticks_late = 0
@@ -284,6 +287,12 @@ class AgentShell:
                 self._steer_inbox = tr.subscribe(k.steer, maxsize=64)
             self._lead_inboxes = {j: tr.subscribe(k.lead(j), maxsize=16)
                                   for j in self.graph_neighbours}
+        if self.camera is not None:
+            try:  # subscribes the neighbours' feature streams; started by the vision thread
+                self._new_link = VisionLink(
+                    self.vision_port(), self.vision_executor if self.vision_process else None)
+            except Exception as exc:  # reported by the vision thread (exit 3)
+                self._new_link = exc
 
     def poll_commands(self) -> tuple[Command, ...]:
         """The ground commands received since the last call that are for this vehicle."""
@@ -632,8 +641,11 @@ class AgentShell:
     def _vision_loop(self) -> None:
         self._pump_tid = threading.get_native_id()
         try:
-            link = VisionLink(self.vision_port(),
-                              self.vision_executor if self.vision_process else None)
+            made, self._new_link = self._new_link, None
+            if isinstance(made, Exception):
+                raise made
+            link = made or VisionLink(self.vision_port(),
+                                      self.vision_executor if self.vision_process else None)
             link.start()
         except Exception as exc:  # cannot see: cannot fly formation; end the agent loudly
             self.log(f"vision pipeline failed to start: {type(exc).__name__}: {exc}")
