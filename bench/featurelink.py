@@ -35,6 +35,7 @@ import cv2
 import numpy as np
 
 from agent.fusion import FusionConfig, NeighbourTrack
+from agent.vision.epipolar import rays, sampson_px, triangulate_depths
 from agent.vision.features import (
     ExtractorOptions,
     FeatureSet,
@@ -45,6 +46,8 @@ from agent.vision.features import (
 )
 from agent.vision.match import match_frame
 from agent.vision.neighbour_pose import NeighbourPose, PoseOptions, ViewInfo, estimate_neighbour
+from agent.vision.relpose import estimate_relative_pose
+from agent.vision.scale import motion_scale, parallax_rad
 from bench.synthetic import true_relative
 from protocol.budget import wire_bytes
 from protocol.feature_frame import FeatureFrame
@@ -271,6 +274,18 @@ def peer_estimates(x_own: np.ndarray, x_nbr: np.ndarray, pair: Pair
     return out
 
 
+def _link(pair: Pair, setting: Setting, opts: PoseOptions
+          ) -> tuple[NeighbourPose, np.ndarray, np.ndarray]:
+    """One link update as :func:`run_pair` (no timings): (pose, own px, neighbour px)."""
+    fs_nbr, fs_own, _ = _features(pair, "sift", 800)
+    frame = FeatureFrame.decode(encode_frame(fs_nbr, setting, pair.nbr))
+    basis = load_basis()
+    x_own, x_nbr, _ = match_frame(frame, fs_own, basis,
+                                  own_projected=basis.project(fs_own.descriptors))
+    pose = estimate_neighbour(x_own, x_nbr, pair.own, ViewInfo.from_feature_frame(frame), opts)
+    return pose, x_own, x_nbr
+
+
 def run_pair(pair: Pair, setting: Setting, opts: PoseOptions, own_max: int = 800,
              peers: dict[str, list[tuple[float, float, float]]] | None = None
              ) -> tuple[NeighbourPose, dict[str, float], int]:
@@ -361,12 +376,68 @@ def evaluate(pairs: list[Pair], setting: Setting, opts: PoseOptions | None = Non
 
 
 #: two-vehicle sequences at :data:`SEQ_RATE_HZ`: the neighbour's start (forward, right; m)
-#: and velocity (m/s) in the own level frame, the own vehicle hovering; relative yaw 10 deg
-SEQUENCES: dict[str, tuple[tuple[float, float], tuple[float, float]]] = {
-    "approach": ((9.0, 11.0), (-0.35, -0.7)),  # 14 m -> ~6 m
-    "hover": ((3.0, 8.0), (0.0, 0.0)),  # side by side
-    "crossing": ((8.0, -3.0), (0.0, 0.6)),  # slowly across the view, 8-9 m ahead
+#: and velocity relative to the own vehicle (m/s), and the own vehicle's velocity (m/s), in
+#: the own level frame; relative yaw 10 deg
+SEQUENCES: dict[str, tuple[tuple[float, float], ...]] = {
+    "approach": ((9.0, 11.0), (-0.35, -0.7), (0.0, 0.0)),  # 14 m -> ~6 m
+    "hover": ((3.0, 8.0), (0.0, 0.0), (0.0, 0.0)),  # side by side
+    "crossing": ((8.0, -3.0), (0.0, 0.6), (0.0, 0.0)),  # slowly across the view, 8-9 m ahead
+    # side by side, the team flying forward at 1 m/s: the own-motion scale has a baseline
+    "advance": ((3.0, 8.0), (0.0, 0.0), (1.0, 0.0)),
 }
+#: own-motion scale (:func:`agent.vision.scale.motion_scale`): own frames this many frames
+#: apart, the travelled distance known to this relative accuracy (velocity integration)
+MOTION_GAP_FRAMES = 6
+MOTION_DIST_SIGMA = 0.02
+
+
+def _own_motion_depths(fs_prev: FeatureSet, fs_now: FeatureSet, dist_m: float
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Own-frame features ``fs_prev`` -> ``fs_now`` matched (L2, ratio 0.8), the own motion
+    estimated from them (5-point LO-RANSAC) with the travelled distance ``dist_m`` as its
+    metric length: per feature of ``fs_now`` its depth (m, NaN unmatched) and parallax (rad)."""
+    depth = np.full(len(fs_now.keypoints), np.nan)
+    par = np.zeros(len(fs_now.keypoints))
+    if dist_m <= 0 or len(fs_prev.keypoints) < 8 or len(fs_now.keypoints) < 8:
+        return depth, par
+    knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(fs_prev.descriptors.astype(np.float32),
+                                               fs_now.descriptors.astype(np.float32), k=2)
+    pairs = [(a.queryIdx, a.trainIdx) for a, b in (x for x in knn if len(x) == 2)
+             if a.distance < 0.8 * b.distance]
+    if len(pairs) < 8:
+        return depth, par
+    qi, ti = np.array(pairs).T
+    x1, x2 = fs_prev.keypoints[qi], fs_now.keypoints[ti]
+    rp = estimate_relative_pose(x1, x2, K_DEFAULT, K_DEFAULT, threshold_px=1.0)
+    if not rp.ok or rp.pure_rotation:
+        return depth, par
+    inl = np.asarray(rp.inliers, bool)
+    m, n = rays(x1[inl], K_DEFAULT), rays(x2[inl], K_DEFAULT)
+    _, mu = triangulate_depths(rp.R, rp.t / np.linalg.norm(rp.t) * dist_m, m, n)
+    depth[ti[inl]] = mu
+    par[ti[inl]] = parallax_rad(rp.R, m, n)
+    return depth, par
+
+
+def _motion_scaled(pose: NeighbourPose, x_own: np.ndarray, x_nbr: np.ndarray,
+                   fs_now: FeatureSet, depth_m: np.ndarray, par_m: np.ndarray
+                   ) -> np.ndarray | None:
+    """The fix's position (3,) with the own-motion scale instead of the altitude one; None
+    without one."""
+    if not pose.ok or len(x_own) < 4:
+        return None
+    m, n = rays(x_own, K_DEFAULT), rays(x_nbr, K_DEFAULT)
+    inl = sampson_px(pose.R, pose.t, m, n, float(K_DEFAULT[0, 0])) < 1.5
+    lam, _ = triangulate_depths(pose.R, pose.t, m[inl], n[inl])
+    # the own-view feature each matched pixel came from (the same keypoints)
+    d2 = np.sum((fs_now.keypoints[None, :, :] - x_own[inl][:, None, :]) ** 2, axis=2)
+    idx = np.argmin(d2, axis=1)
+    same = d2[np.arange(len(idx)), idx] < 1e-6
+    s = motion_scale(np.where(same, lam, np.nan), depth_m[idx], parallax_rad(pose.R, m[inl],
+                     n[inl]), par_m[idx], 4.0 / float(K_DEFAULT[0, 0]))
+    if not (math.isfinite(s) and s > 0):
+        return None
+    return np.asarray(pose.position_m * (s / pose.baseline_m))
 SEQ_RATE_HZ = 2.0
 SEQ_REPORT_FRAMES = (1, 5, 20)
 
@@ -385,29 +456,44 @@ def run_sequence(kind: str, setup: str, frames: int, seed: int, world_seed: int,
     xy = rng.uniform(0, world.tile_m, 2)
     yaw1 = rng.uniform(-math.pi, math.pi)
     yaw2 = yaw1 + math.radians(10.0)
-    (f0, r0), (vf, vr) = SEQUENCES[kind]
+    (f0, r0), (vf, vr), (of, orr) = SEQUENCES[kind]
     track = NeighbourTrack(1, FusionConfig(speed_limit_mps=1.0))
-    fix_err, fused_err = [], []
+    fix_err, fused_err, motion_err = [], [], []
+    own_hist: list[tuple[FeatureSet, np.ndarray]] = []
     dt = 1.0 / SEQ_RATE_HZ
     try:
         for k in range(frames):
             t = k * dt
             rel = np.array([f0 + vf * t, r0 + vr * t])  # level frame of the own vehicle
+            own_ne = rot2(yaw1) @ np.array([of * t, orr * t])
+            xy_own = xy + np.array([own_ne[1], own_ne[0]])
             ne = rot2(yaw1) @ rel  # (north, east)
-            xy2 = xy + np.array([ne[1], ne[0]])
-            p1 = np.array([*xy, float(world.ground_height(*xy)) + alt])
+            xy2 = xy_own + np.array([ne[1], ne[0]])
+            p1 = np.array([*xy_own, float(world.ground_height(*xy_own)) + alt])
             p2 = np.array([*xy2, float(world.ground_height(*xy2)) + alt])
             att = rng.normal(0.0, math.radians(1.0), 4)  # hover wobble
             pair = render_pair(setup, world, renderer, rng, p1, yaw1, p2, yaw2, att, alt, alt)
-            pose, _, _ = run_pair(pair, setting, opts)
+            pose, x_own, x_nbr = _link(pair, setting, opts)
+            fs_now = _features(pair, "sift", 800)[1]
             _EXTRACT_CACHE.clear()
-            true_odom = rot2(yaw1) @ pair.pos_true[:2]
+            # the agent's odometry frame: NED-aligned, its own start at the origin
+            true_odom = own_ne + rot2(yaw1) @ pair.pos_true[:2]
             dist = float(np.hypot(*pair.pos_true[:2]))
-            v_nbr = rot2(yaw1) @ np.array([vf, vr]) + rng.normal(0.0, 0.1, 2)
+            p_mot = None
+            if len(own_hist) >= MOTION_GAP_FRAMES:
+                fs_prev, p_prev = own_hist[-MOTION_GAP_FRAMES]
+                travelled = float(np.linalg.norm(p1 - p_prev)) * (
+                    1.0 + rng.normal(0.0, MOTION_DIST_SIGMA))
+                depth_m, par_m = _own_motion_depths(fs_prev, fs_now, travelled)
+                p_mot = _motion_scaled(pose, x_own, x_nbr, fs_now, depth_m, par_m)
+            own_hist.append((fs_now, p1))
+            motion_err.append(math.inf if p_mot is None else 100.0 * float(
+                np.linalg.norm(own_ne + rot2(yaw1) @ p_mot[:2] - true_odom)) / dist)
+            v_nbr = rot2(yaw1) @ np.array([vf + of, vr + orr]) + rng.normal(0.0, 0.1, 2)
             if track.started:
                 track.update_velocity(t, v_nbr)
             if pose.ok:
-                z = rot2(yaw1) @ pose.position_m[:2]
+                z = own_ne + rot2(yaw1) @ pose.position_m[:2]
                 fix_err.append(100.0 * float(np.linalg.norm(z - true_odom)) / dist)
                 track.update_yaw(t, pose.relative_yaw_rad, pose.quality)
                 track.update_fix(t, z, track.fix_covariance(pose.position_m[:2], yaw1,
@@ -418,7 +504,8 @@ def run_sequence(kind: str, setup: str, frames: int, seed: int, world_seed: int,
                              / dist if track.started else math.inf)
     finally:
         renderer.close()
-    return {"kind": kind, "fix_err_pct": fix_err, "fused_err_pct": fused_err}
+    return {"kind": kind, "fix_err_pct": fix_err, "fused_err_pct": fused_err,
+            "motion_fix_err_pct": motion_err}
 
 
 def evaluate_sequences(setup: str, kinds: list[str], frames: int, seeds: int,
@@ -435,6 +522,12 @@ def evaluate_sequences(setup: str, kinds: list[str], frames: int, seeds: int,
             "sequences": seeds, "frames": frames, "rate_hz": SEQ_RATE_HZ,
             "fix_err_med_pct": round(float(np.median(fix)), 3),
             "fix_success_lt5pct": round(float(np.mean([e < 5.0 for e in fix])), 3)}
+        mot = [e for r in runs for e in r["motion_fix_err_pct"][MOTION_GAP_FRAMES:]]
+        if mot:  # the own-motion scale instead of the altitude one (frames with a baseline)
+            res["motion_scale_fix_err_med_pct"] = round(float(np.median(mot)), 3)
+            res["motion_scale_available"] = round(float(np.mean(np.isfinite(mot))), 3)
+            res["altitude_scale_fix_err_med_pct_same_frames"] = round(float(np.median(
+                [e for r in runs for e in r["fix_err_pct"][MOTION_GAP_FRAMES:]])), 3)
         for n in SEQ_REPORT_FRAMES:
             if n <= frames:
                 res[f"fused_err_after_{n}_pct"] = round(float(np.median(

@@ -66,3 +66,30 @@ def nadir_quantile_scale(m: np.ndarray, n: np.ndarray, R: np.ndarray, t_unit: np
     ratios = np.concatenate([own.altitude_m / hi[ok], nbr.altitude_m / hj[ok]])
     return float(np.quantile(ratios, quantile))
 
+
+
+def parallax_rad(R: np.ndarray, m: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """``(N,)`` angle (rad) between the rays ``R m`` and ``n`` of two views related by
+    ``X_2 = R X_1 + t``: what a point's triangulated depth rests on."""
+    a = m @ R.T
+    c = np.einsum("ij,ij->i", a, n) / (np.linalg.norm(a, axis=1) * np.linalg.norm(n, axis=1))
+    return np.arccos(np.clip(c, -1.0, 1.0))
+
+
+def motion_scale(depth_unit: np.ndarray, depth_motion_m: np.ndarray, parallax_pair_rad: np.ndarray,
+                 parallax_motion_rad: np.ndarray, min_parallax_rad: float) -> float:
+    """Baseline length (m) of a neighbour pose from the agent's own motion, without any
+    assumption about the ground: the same own-camera points' depths in baseline units (the
+    neighbour pair's triangulation, ``depth_unit``) and in metres (triangulated over the
+    agent's own motion between two of its frames, whose length its velocity estimate gives:
+    ``depth_motion_m``), all ``(N,)`` along the same rays of the agent's current view. The
+    median ratio over the points with at least ``min_parallax_rad`` of parallax in both
+    triangulations; NaN with fewer than 4 such points (e.g. hovering: no own motion)."""
+    du = np.asarray(depth_unit, float)
+    dm = np.asarray(depth_motion_m, float)
+    ok = (np.isfinite(du) & np.isfinite(dm) & (du > 0) & (dm > 0)
+          & (np.asarray(parallax_pair_rad) >= min_parallax_rad)
+          & (np.asarray(parallax_motion_rad) >= min_parallax_rad))
+    if ok.sum() < 4:
+        return math.nan
+    return float(np.median(dm[ok] / du[ok]))
