@@ -389,6 +389,7 @@ SEQUENCES: dict[str, tuple[tuple[float, float], ...]] = {
 #: apart, the travelled distance known to this relative accuracy (velocity integration)
 MOTION_GAP_FRAMES = 6
 MOTION_DIST_SIGMA = 0.02
+MOTION_MIN_PARALLAX_PX = 2.0
 
 
 def _own_motion_depths(fs_prev: FeatureSet, fs_now: FeatureSet, dist_m: float
@@ -434,7 +435,7 @@ def _motion_scaled(pose: NeighbourPose, x_own: np.ndarray, x_nbr: np.ndarray,
     idx = np.argmin(d2, axis=1)
     same = d2[np.arange(len(idx)), idx] < 1e-6
     s = motion_scale(np.where(same, lam, np.nan), depth_m[idx], parallax_rad(pose.R, m[inl],
-                     n[inl]), par_m[idx], 4.0 / float(K_DEFAULT[0, 0]))
+                     n[inl]), par_m[idx], MOTION_MIN_PARALLAX_PX / float(K_DEFAULT[0, 0]))
     if not (math.isfinite(s) and s > 0):
         return None
     return np.asarray(pose.position_m * (s / pose.baseline_m))
@@ -526,6 +527,9 @@ def evaluate_sequences(setup: str, kinds: list[str], frames: int, seeds: int,
         if mot:  # the own-motion scale instead of the altitude one (frames with a baseline)
             res["motion_scale_fix_err_med_pct"] = round(float(np.median(mot)), 3)
             res["motion_scale_available"] = round(float(np.mean(np.isfinite(mot))), 3)
+            fin = [e for e in mot if math.isfinite(e)]
+            res["motion_scale_fix_err_med_pct_where_available"] = round(float(np.median(
+                fin)), 3) if fin else math.inf
             res["altitude_scale_fix_err_med_pct_same_frames"] = round(float(np.median(
                 [e for r in runs for e in r["fix_err_pct"][MOTION_GAP_FRAMES:]])), 3)
         for n in SEQ_REPORT_FRAMES:
