@@ -88,7 +88,7 @@ def _synthetic_matches(rng: np.random.Generator, K: np.ndarray, a: ViewInfo, b: 
 
 
 #: modules holding the compiled kernels a job can reach
-KERNEL_MODULES = ("agent.vision.match", "agent.vision.dog_kernels",
+KERNEL_MODULES = ("agent.vision.spread_kernels", "agent.vision.match", "agent.vision.dog_kernels",
                   "agent.vision.eigen_kernels", "agent.vision.quest_kernels",
                   "agent.vision.ransac_kernels")
 
@@ -150,9 +150,10 @@ class VisionEngine:
 
         - extraction (the native SIFT detector) on two textured images, encoding, decoding
           and matching one against the other (``match._scan``);
-        - the estimator on a 3-D and a flat scene seen by a downward and a forward camera
-          (whatever this vehicle carries: neighbours' frames reach the same code), with the
-          default options and with the upright model forced (``upright_residuals``);
+        - the estimator on a 3-D and a flat scene seen by each camera mount of the mission
+          (``cfg.mounts_deg``: neighbours' frames reach the same code; the estimator's
+          models and kernels depend on the mount), with the default options and with the
+          upright model forced (``upright_residuals``);
         - QuEst's reference route for ill-conditioned templates (``vectors_from_eig``),
           which real data reaches only now and then.
 
@@ -173,7 +174,7 @@ class VisionEngine:
                 match_frame(FeatureFrame.decode(msg.encode()), other, self.basis,
                             own_projected=self.basis.project(other.descriptors))
         forced = PoseOptions(down_upright_always=True)
-        for mount in (90.0, 0.0):
+        for mount in self.cfg.mounts_deg:
             a = ViewInfo(K, 0.01, -0.01, mount, alt, 1)
             b = ViewInfo(K, -0.01, 0.02, mount, alt, 1)
             for relief in (1.5, 0.0):

@@ -102,13 +102,16 @@ class StageCpu:
 class EngineConfig:
     """What the engine needs of the mission: this vehicle's id and camera (``K`` (3, 3) px
     row-major as 9 floats, ``mount_pitch_deg``), the flight altitude (m, for the warm-up
-    problem) and the size of the own feature set kept for matching."""
+    problem), the size of the own feature set kept for matching, and the camera mounts
+    (deg below the horizon) of every vehicle whose frames can reach this one (the warm-up
+    runs the estimator for each; default: a downward and a forward camera)."""
 
     vehicle_id: int
     K: tuple[float, ...]
     mount_pitch_deg: float
     flight_altitude_m: float
     max_features: int = 500
+    mounts_deg: tuple[float, ...] = (90.0, 0.0)
 
 
 @dataclass(frozen=True)

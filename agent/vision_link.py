@@ -315,7 +315,8 @@ class VisionLink:
             vehicle_id=port.vehicle_id,
             K=tuple(float(x) for x in np.asarray(cam.intrinsics(), float).ravel()),
             mount_pitch_deg=float(cam.effective_pitch_deg),
-            flight_altitude_m=float(m.flight.altitude_m))
+            flight_altitude_m=float(m.flight.altitude_m),
+            mounts_deg=tuple(sorted({float(v.camera.effective_pitch_deg) for v in m.vehicles})))
         self.executor: VisionExecutor = (
             executor(self.engine_config) if executor is not None
             else InlineVision(self.engine_config, port.stats, port.cpu))

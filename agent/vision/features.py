@@ -203,6 +203,22 @@ def _extract_native(img: np.ndarray, opts: ExtractorOptions) -> FeatureSet:
                       rows[:, dog_kernels.KP_SIZE].astype(np.float32), "sift", (w, h))
 
 
+def close_pairs(points: np.ndarray, sep: float) -> np.ndarray:
+    """Index pairs ``(M, 2)`` int64 (``i < j``; an unordered set) of the points ``(N, 2)``
+    closer than ``sep`` to each other (Euclidean): sort along x, then a compiled sweep
+    (``agent.vision.spread_kernels``). No SciPy: importing ``scipy.spatial`` cost the vision
+    worker about a CPU-second at every start."""
+    from agent.vision.spread_kernels import sweep_pairs  # noqa: PLC0415 - see _detector
+
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    if len(p) < 2:
+        return np.zeros((0, 2), dtype=np.int64)
+    o = np.argsort(p[:, 0], kind="stable")
+    ij = o[sweep_pairs(np.ascontiguousarray(p[o, 0]), np.ascontiguousarray(p[o, 1]),
+                       float(sep))]
+    return np.sort(ij, axis=1)
+
+
 def grid_select(keypoints: np.ndarray, responses: np.ndarray, n: int,
                 image_size: tuple[int, int], grid: tuple[int, int] = (4, 3),
                 min_sep_px: float = 4.0,
@@ -231,9 +247,7 @@ def grid_select(keypoints: np.ndarray, responses: np.ndarray, n: int,
     rank[by_resp] = np.arange(len(r))
     keep = np.ones(len(r), dtype=bool)
     if min_sep_px > 0 and len(kp) > 1:
-        from scipy.spatial import cKDTree  # noqa: PLC0415 - see _detector
-
-        pairs = cKDTree(kp).query_pairs(np.nextafter(min_sep_px, 0.0), output_type="ndarray")
+        pairs = close_pairs(kp, min_sep_px)
         if len(pairs):
             swap = rank[pairs[:, 0]] > rank[pairs[:, 1]]
             strong = np.where(swap, pairs[:, 1], pairs[:, 0])

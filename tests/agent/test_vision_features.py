@@ -8,6 +8,7 @@ import pytest
 from agent.vision.features import (
     DEFAULT_I4_DIM,
     ExtractorOptions,
+    close_pairs,
     extract,
     grid_select,
     load_basis,
@@ -42,6 +43,22 @@ def test_grid_select_spreads_and_keeps_priority_prefix() -> None:
     n_inside = int(((kp[:, 0] >= 80) & (kp[:, 0] < 240) & (kp[:, 1] >= 60)
                     & (kp[:, 1] < 180)).sum())
     assert inside[: min(n_inside, 10)].all()
+
+
+def test_close_pairs_equals_brute_force_with_ties_and_duplicates() -> None:
+    rng = np.random.default_rng(3)
+    for n in (0, 1, 2, 7, 300, 1200):
+        kp = rng.uniform(0, [320, 240], (n, 2))
+        if n > 20:  # integer positions (exact ties in x) and exact duplicates
+            m = n // 10
+            kp[:m] = np.round(kp[:m])
+            kp[m:2 * m] = kp[:m]
+        d = np.hypot(*(kp[:, None, :] - kp[None, :, :]).transpose(2, 0, 1))
+        i, j = np.nonzero(np.triu(d < 4.0, k=1))
+        want = set(zip(i.tolist(), j.tolist(), strict=True))
+        got = close_pairs(kp, 4.0)
+        assert got.shape[1] == 2 and np.all(got[:, 0] < got[:, 1])
+        assert {tuple(p) for p in got.tolist()} == want and len(got) == len(want)
 
 
 def test_pca_basis_is_orthonormal_nested_and_quantises_finely() -> None:

@@ -27,8 +27,9 @@ def probe() -> dict[str, object]:
     for setup in ("down20", "fwd40"):
         cfg = SETUPS[setup]
         mount, alt = float(cfg["mount_pitch_deg"]), float(cfg["altitude_m"])
-        engines = [start_engine(EngineConfig(v, tuple(K_DEFAULT.ravel()), mount, alt))[0]
-                   for v in (1, 2)]
+        # the agent's config in a mission of one camera mount: the warm-up covers it only
+        engines = [start_engine(EngineConfig(v, tuple(K_DEFAULT.ravel()), mount, alt,
+                                             mounts_deg=(mount,)))[0] for v in (1, 2)]
         before = kernel_signatures()
         fixes = 0
         for i, p in enumerate(make_pairs(setup, 4, 11)):
