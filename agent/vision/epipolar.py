@@ -14,6 +14,21 @@ from __future__ import annotations
 import numpy as np
 
 
+def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product over the last axis of ``(..., 3)`` arrays (broadcast), the same
+    arithmetic as ``np.cross`` (bit for bit) without its per-call overhead (~10x on the
+    small arrays of one link's estimation, where it was called about ten times per link)."""
+    a = np.asarray(a)
+    b = np.asarray(b)
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape), np.result_type(a, b))
+    np.subtract(a1 * b2, a2 * b1, out=out[..., 0])
+    np.subtract(a2 * b0, a0 * b2, out=out[..., 1])
+    np.subtract(a0 * b1, a1 * b0, out=out[..., 2])
+    return out
+
+
 def rays(x: np.ndarray, K: np.ndarray) -> np.ndarray:
     """``(N, 2)`` pixels (x right, y down) -> ``(N, 3)`` homogeneous normalised rays
     ``K^-1 [u, v, 1]`` (third component 1) for the ``(3, 3)`` intrinsics ``K`` (px)."""

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agent.vision.epipolar import rays
+from agent.vision.epipolar import cross3, rays
 from agent.vision.view import ViewInfo
 
 
@@ -54,11 +54,11 @@ def decompose_homography(G: np.ndarray, m: np.ndarray | None = None,
     den = math.sqrt(s1 - s3)
     out = []
     for u in ((a * v1 + b * v3) / den, (a * v1 - b * v3) / den):
-        U = np.column_stack([v2, u, np.cross(v2, u)])
+        U = np.column_stack([v2, u, cross3(v2, u)])
         Hv2, Hu = H @ v2, H @ u
-        W = np.column_stack([Hv2, Hu, np.cross(Hv2, Hu)])
+        W = np.column_stack([Hv2, Hu, cross3(Hv2, Hu)])
         R = W @ U.T
-        N = np.cross(v2, u)
+        N = cross3(v2, u)
         T = (H - R) @ N
         out.append((R, T, N))
         out.append((R, -T, -N))
@@ -143,6 +143,20 @@ def planar_prefilter(x_own: np.ndarray, x_nbr: np.ndarray, own: ViewInfo, nbr: V
     return PlanarFit(out, complex(sol[0]), complex(sol[1]), resid)
 
 
+def distinct_triples(rng: np.random.Generator, n: int, count: int) -> np.ndarray:
+    """``(count, 3)`` int64 index triples, each uniform over the 3-subsets of ``range(n)``
+    (``n >= 3``) in random order: three draws of decreasing range, each shifted past the
+    indices already taken (one vectorised call instead of ``count`` ``rng.choice`` calls)."""
+    i0 = rng.integers(0, n, count)
+    i1 = rng.integers(0, n - 1, count)
+    i1 += i1 >= i0
+    lo, hi = np.minimum(i0, i1), np.maximum(i0, i1)
+    i2 = rng.integers(0, n - 2, count)
+    i2 += i2 >= lo
+    i2 += i2 >= hi
+    return np.column_stack([i0, i1, i2])
+
+
 def fit_plane(P: np.ndarray, down: np.ndarray, rng: np.random.Generator, iters: int = 60
               ) -> tuple[np.ndarray, float, np.ndarray] | None:
     """Robust plane ``n^T X = d`` (n towards the plane, ``d > 0``) through ``(N, 3)`` points
@@ -151,9 +165,9 @@ def fit_plane(P: np.ndarray, down: np.ndarray, rng: np.random.Generator, iters: 
         return None
     depth = np.median(np.abs(P @ down))
     thr = 0.02 * depth
-    s = np.stack([rng.choice(len(P), 3, replace=False) for _ in range(iters)])
+    s = distinct_triples(rng, len(P), iters)
     a, b_, c = P[s[:, 0]], P[s[:, 1]], P[s[:, 2]]
-    nrm = np.cross(b_ - a, c - a)
+    nrm = cross3(b_ - a, c - a)
     nn = np.linalg.norm(nrm, axis=1)
     ok = nn > 1e-12
     nrm = nrm[ok] / nn[ok, None]

@@ -34,6 +34,7 @@ import numpy as np
 
 from agent.vision import quest_kernels as qk
 from agent.vision import ransac_kernels as kernels
+from agent.vision.epipolar import cross3
 
 
 def _monomials(degree: int) -> np.ndarray:
@@ -137,8 +138,8 @@ def quartic_coefficients(m: np.ndarray, n: np.ndarray) -> np.ndarray:
     """
     mi, mj = m[:, PAIRS[:, 0]], m[:, PAIRS[:, 1]]
     ni, nj = n[:, PAIRS[:, 0]], n[:, PAIRS[:, 1]]
-    num = np.einsum("kab,...a,...b->...k", R_BASIS, nj, np.cross(mi, mj))  # (B, 10, 10)
-    den = np.einsum("kab,...a,...b->...k", R_BASIS, np.cross(nj, ni), mj)
+    num = np.einsum("kab,...a,...b->...k", R_BASIS, nj, cross3(mi, mj))  # (B, 10, 10)
+    den = np.einsum("kab,...a,...b->...k", R_BASIS, cross3(nj, ni), mj)
     bsz = m.shape[0]
     outer = (num[:, _TRI_IJ, :, None] * den[:, _TRI_IK, None, :]
              - den[:, _TRI_IJ, :, None] * num[:, _TRI_IK, None, :])
@@ -180,7 +181,7 @@ def translation_and_depths(R: np.ndarray, m: np.ndarray, n: np.ndarray
     solve ``z R m + t = z' n`` per point in least squares.
     """
     rm = np.einsum("mab,mpb->mpa", R, m)
-    c = np.cross(rm, n)
+    c = cross3(rm, n)
     _, vec = np.linalg.eigh(np.einsum("mpa,mpb->mab", c, c))
     t = vec[:, :, 0]
     # 2x2 normal equations of [rm, -n] [z, z']^T = -t.

@@ -419,7 +419,7 @@ def _angles(R: np.ndarray, m: np.ndarray, n: np.ndarray) -> np.ndarray:
     rm = np.einsum("...ab,...pb->...pa", R, m)
     rm = rm / np.linalg.norm(rm, axis=-1, keepdims=True)
     nn = n / np.linalg.norm(n, axis=-1, keepdims=True)
-    return np.arctan2(np.linalg.norm(np.cross(rm, nn), axis=-1), np.sum(rm * nn, axis=-1))
+    return np.arctan2(np.linalg.norm(epipolar.cross3(rm, nn), axis=-1), np.sum(rm * nn, axis=-1))
 
 
 def _rotation_hypotheses(ms: np.ndarray, ns: np.ndarray, max_angle: float

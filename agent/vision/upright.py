@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from agent.vision import ransac_kernels as kernels
+from agent.vision.epipolar import cross3
 from agent.vision.view import ViewInfo
 
 
@@ -57,9 +58,9 @@ def upright_ransac_model(m: np.ndarray, n: np.ndarray, own: ViewInfo, nbr: ViewI
     a = np.column_stack([u[:, 0], u[:, 1], np.zeros(N)])
     b = np.column_stack([-u[:, 1], u[:, 0], np.zeros(N)])
     e = np.column_stack([np.zeros(N), np.zeros(N), u[:, 2]])
-    A = np.cross(a, v)
-    B = np.cross(b, v)
-    C = np.cross(e, v)
+    A = cross3(a, v)
+    B = cross3(b, v)
+    C = cross3(e, v)
     # c_k(s) (1 + s^2) = s^2 (C - A) + s (2 B) + (A + C)
     q2, q1, q0 = C - A, 2.0 * B, A + C
     samples = np.argpartition(rng.random((iterations, N)), 3, axis=1)[:, :3]  # distinct
@@ -129,9 +130,9 @@ def _upright_chunk(samples: np.ndarray, q2: np.ndarray, q1: np.ndarray, q0: np.n
     Qs = np.zeros((len(th), 3, 3))
     Qs[:, 0, 0], Qs[:, 0, 1], Qs[:, 1, 0], Qs[:, 1, 1], Qs[:, 2, 2] = c, -s_, s_, c, 1.0
     k0, k1 = samples[ow, 0], samples[ow, 1]
-    ck0 = np.cross(np.einsum("hij,hj->hi", Qs, u[k0]), v[k0])
-    ck1 = np.cross(np.einsum("hij,hj->hi", Qs, u[k1]), v[k1])
-    t = np.cross(ck0, ck1)
+    ck0 = cross3(np.einsum("hij,hj->hi", Qs, u[k0]), v[k0])
+    ck1 = cross3(np.einsum("hij,hj->hi", Qs, u[k1]), v[k1])
+    t = cross3(ck0, ck1)
     tn = np.linalg.norm(t, axis=1)
     good = tn > 1e-12
     if not good.any():
