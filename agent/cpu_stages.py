@@ -20,12 +20,6 @@ _TICK_S = 1.0 / (os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100)
 _COMM: dict[tuple[int, int], str] = {}
 
 
-def _thread_cpu_s(stat_text: str) -> float:
-    """User + system CPU seconds from one ``/proc/.../stat`` line (fields 14 and 15)."""
-    rest = stat_text.rsplit(")", 1)[1].split()  # the name field may hold spaces
-    return (int(rest[11]) + int(rest[12])) * _TICK_S
-
-
 def thread_cpu_groups(named: dict[int, str]) -> dict[str, float]:
     """CPU seconds of the live threads of this process by group: the native thread ids in
     ``named`` go to their given group, Zenoh runtime threads to ``"transport"``, every other
@@ -34,7 +28,7 @@ def thread_cpu_groups(named: dict[int, str]) -> dict[str, float]:
     out: dict[str, float] = {}
     root = Path("/proc/self/task")
     try:
-        tasks = os.listdir("/proc/self/task")
+        tasks = os.listdir(root)
     except OSError:
         return out
     live: set[tuple[int, int]] = set()
