@@ -175,9 +175,12 @@ def main(argv: list[str] | None = None) -> int:
     ratio: dict[str, float] = {}
     if first:
         base = sum(r["agent_cpu_per_vehicle_s"] for r in first) / len(first)
+        by_impl: dict[str, list[float]] = {}
         for r in runs:
-            if "error" not in r and base > 0:
-                ratio.setdefault(r["impl"], round(r["agent_cpu_per_vehicle_s"] / base, 3))
+            if "error" not in r:
+                by_impl.setdefault(r["impl"], []).append(r["agent_cpu_per_vehicle_s"])
+        if base > 0:  # mean over the repeats of each implementation
+            ratio = {k: round(sum(v) / len(v) / base, 3) for k, v in by_impl.items()}
     doc = {"runs": runs, "agent_cpu_ratio_to_current": ratio,
            "load_avg_1min": round(os.getloadavg()[0], 2)}
     text = json.dumps(doc, indent=2)
