@@ -41,8 +41,9 @@ class ZenohSettings:
     config_file: str | None = None
     multicast_scouting: bool = False
     shared_memory: bool = False
-    #: connect to the peers and routers gossip reports (off: only the explicit endpoints,
-    #: one session per pair of a launched mesh)
+    #: Zenoh's gossip scouting and its autoconnect (off: only the explicit endpoints, one
+    #: session per pair of a launched mesh, and no gossip message on every link each time
+    #: any other session opens: ~190 B per link per session, measured)
     gossip_autoconnect: bool = False
     cfg: tuple[tuple[str, str], ...] = field(default_factory=tuple)
     #: secure mode: ``config_file`` is the process's config of a key set (mutual TLS and
@@ -141,7 +142,9 @@ def build_config(settings: ZenohSettings) -> zenoh.Config:
     conf.insert_json5("transport/shared_memory/enabled", json.dumps(settings.shared_memory))
     if not settings.gossip_autoconnect:
         # the launcher dials every pair once; gossip would open a second session per pair
-        # (a second TLS handshake and set of declarations on each vehicle link)
+        # (a second TLS handshake and set of declarations on each vehicle link), and its
+        # messages cross every link whenever any session opens: both off
+        conf.insert_json5("scouting/gossip/enabled", "false")
         conf.insert_json5("scouting/gossip/autoconnect", '{"router": [], "peer": []}')
     if settings.mode == "peer":
         conf.insert_json5("connect/retry", PEER_RETRY)

@@ -40,7 +40,7 @@ MISSIONS = Path(__file__).resolve().parents[2] / "deploy" / "missions"
 
 def _off(conf: zenoh.Config, where: str, *, built: bool = True) -> None:
     """Multicast scouting and SHM off; in a config a process opens (``built``), gossip
-    autoconnect off too (the launcher's explicit mesh dials each pair once)."""
+    and its autoconnect off too (the launcher's explicit mesh dials each pair once)."""
     multicast = json.loads(conf.get_json("scouting/multicast/enabled"))
     shm = json.loads(conf.get_json("transport/shared_memory/enabled"))
     assert multicast is False, f"{where}: multicast scouting is {multicast}"
@@ -48,6 +48,7 @@ def _off(conf: zenoh.Config, where: str, *, built: bool = True) -> None:
     if built:
         auto = json.loads(conf.get_json("scouting/gossip/autoconnect"))
         assert auto == {"router": [], "peer": []}, f"{where}: gossip autoconnect {auto}"
+        assert json.loads(conf.get_json("scouting/gossip/enabled")) is False, where
 
 
 def _role(kind: str, vid: int | None) -> str:
