@@ -527,16 +527,19 @@ class AgentCore(Generic[G]):
                 out[v] = self.shape[active[s]]
         return out
 
-    def _proximity_blind(self, t: float, fresh: Mapping[int, np.ndarray]) -> set[int]:
+    def _proximity_blind(self, t: float, fresh: Mapping[int, np.ndarray],
+                         dz: Mapping[int, float] | None = None) -> set[int]:
         """Agents near us that we cannot currently place: our estimate of it puts it inside
         the safety radius but is stale, or it reported us inside the safety radius and we
-        have no recent estimate of it. Avoidance cannot steer around those: stop."""
+        have no recent estimate of it. Avoidance cannot steer around those: stop. ``dz``
+        (3-D formations): vertical offsets; the distance is then 3-D."""
         radius = self.cfg.flight.safety_radius_m
         stale = self.cfg.proximity_stale_s
         out = set()
         for j, q in fresh.items():
             fx = self._fixes[j]
-            if float(np.hypot(*q)) < radius and t - fx.stamp_s > stale:
+            d = math.hypot(float(np.hypot(*q)), (dz or {}).get(j, 0.0))
+            if d < radius and t - fx.stamp_s > stale:
                 out.add(j)
         for j, (dist, stamp) in self._close_calls.items():
             if t - stamp > self.cfg.close_call_hold_s or dist >= radius:
@@ -656,7 +659,7 @@ class AgentCore(Generic[G]):
                 not fresh:
             self._last_ctrl = ControlResult((0.0, 0.0), gridlock=self._last_ctrl.gridlock)
             return self._hold_setpoint(tel)
-        blind = self._proximity_blind(t, fresh)
+        blind = self._proximity_blind(t, fresh, dz)
         for j in set(ids) | set(self._close_calls):
             (self._fail_on if j in blind else self._fail_off)(f"proximity:{j}", events)
         if blind:

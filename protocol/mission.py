@@ -197,12 +197,14 @@ class SwitchingConfig:
         for g, edges in enumerate(graphs):
             if not edges:
                 raise _problem("graph {g} has no edges", at=f"[{g}]", g=g)
-            seen = set()
+            seen: list[tuple[int, int]] = []  # file order kept (error paths), normalised
             for k, (i, j) in enumerate(edges):
                 if i == j:
                     raise _problem("self-loop on agent {i}", at=f"[{g}][{k}]", i=i)
-                seen.add((min(i, j), max(i, j)))
-            out.append(tuple(sorted(seen)))
+                if (min(i, j), max(i, j)) in seen:
+                    raise _problem("edge {e} listed twice", at=f"[{g}][{k}]", e=[i, j])
+                seen.append((min(i, j), max(i, j)))
+            out.append(tuple(seen))
         return tuple(out)
 
     @field_validator("schedule")

@@ -69,7 +69,7 @@ class SwitchingController:
                 raise ValueError(f"gains for {len(designs)} graphs, the mission has "
                                  f"{len(switching.graphs)}")
             for g, d in enumerate(designs):
-                if tuple(d.edges) != tuple(switching.graphs[g]):
+                if sorted(d.edges) != sorted(switching.graphs[g]):
                     raise ValueError(f"gains of graph {g} are for other edges")
             self._ctrls = [GainsController(dumps_gains(d).encode(), active, vehicle_id, flight)
                            for d in designs]

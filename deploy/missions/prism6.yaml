@@ -1,10 +1,14 @@
 # yaml-language-server: $schema=mission.schema.json
 # A 3-D formation (issue 15): 6 UAVs start on a line, all climb to 20 m, then the law
-# separates them into two altitude layers 4 m apart and forms a triangular prism (side
-# 8 m): vehicles 0, 2, 4 in the lower triangle, 1, 3, 5 each right above one of them.
-# Downward cameras only; each agent's vertical offsets come from its own altitude, the
-# neighbours' reported altitudes and the camera's vertical baseline (agent.control.vertical).
-# Sensing graph: both triangles and the three vertical edges.
+# separates them into two altitude layers 4 m apart and forms a triangular antiprism (an
+# octahedron): vehicles 0, 2, 4 the lower triangle (side 8 m), 1, 3, 5 the upper one turned
+# by 60 degrees, so that seen from above the team is a regular hexagon and no vehicle is
+# right above another (a stacked prism cannot land: PX4's landing goes straight down, and
+# in a first run the upper layer landed onto the lower one). Downward cameras only; each
+# agent's vertical offsets come from its own altitude, the neighbours' reported altitudes
+# and the camera's vertical baseline (agent.control.vertical). Sensing graph: both
+# triangles and the hexagon's six edges between the layers (the octahedron; the two
+# triangles with only three vertical edges cannot hold this shape).
 fileversion: 1
 name: prism6
 fleet: demo
@@ -16,8 +20,10 @@ link:
   budget_bytes_per_s: 5000
 formation:
   dim: 3
-  shape: [[0, 0, 0], [0, 0, 4], [8, 0, 0], [8, 0, 4], [4, 6.928, 0], [4, 6.928, 4]]
-  graph: [[0, 2], [2, 4], [0, 4], [1, 3], [3, 5], [1, 5], [0, 1], [2, 3], [4, 5]]
+  shape: [[4.619, 0, 0], [2.309, 4, 4], [-2.309, 4, 0], [-4.619, 0, 4], [-2.309, -4, 0],
+          [2.309, -4, 4]]
+  graph: [[0, 2], [2, 4], [0, 4], [1, 3], [3, 5], [1, 5],
+          [0, 1], [1, 2], [2, 3], [3, 4], [4, 5], [0, 5]]
 flight:
   altitude_m: 20
   max_speed_mps: 1.0

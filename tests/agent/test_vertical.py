@@ -1,6 +1,6 @@
 """3-D formations, pure core: the 3-D gain identities, the vertical offsets from altitudes
 and camera, the 3-D collision avoidance, and a team of six agent cores flying the
-triangular prism of ``deploy/missions/prism6.yaml`` from a level line start over terrain.
+triangular antiprism of ``deploy/missions/prism6.yaml`` from a level line start over terrain.
 
 World here: ENU metres (x east, y north, z up) with a terrain ``ground(x, y)``; each agent
 has its own unknown heading and measures only its neighbours' horizontal positions in its
@@ -237,9 +237,9 @@ def _team_run(design, t_end: float, terrain: bool = True, camera_dz: bool = True
             "local": np.array([c.snapshot().local_error for c in cores])}
 
 
-def test_core_team_forms_the_prism_over_terrain(design) -> None:  # type: ignore[no-untyped-def]
+def test_core_team_forms_the_antiprism_over_terrain(design) -> None:  # type: ignore[no-untyped-def]
     """The agent core's 3-D path: from a level line the team separates into the two
-    layers and forms the prism, 3-D formation error under 2 %, no two agents closer than
+    layers and forms the antiprism, 3-D formation error under 2 %, no two agents closer than
     the keep-out distance, every agent's own 3-D figure agreeing; the layers end up at
     the designed gap (one scale for all axes, from the fixed-scale term)."""
     r = _team_run(design, 120.0)
@@ -251,6 +251,9 @@ def test_core_team_forms_the_prism_over_terrain(design) -> None:  # type: ignore
     gap = float(np.mean(z[3:]) - np.mean(z[:3]))
     want = float(np.mean(SHAPE[3:, 2]) - np.mean(SHAPE[:3, 2]))
     assert gap == pytest.approx(want, rel=0.1)
+    # seen from above no vehicle is near another (the layers can land straight down)
+    d = np.linalg.norm(r["p"][:, None, :2] - r["p"][None, :, :2], axis=2)
+    assert np.min(d[np.triu_indices(N, 1)]) > 3.0
 
 
 def test_camera_offsets_beat_altitudes_alone_over_terrain(design) -> None:  # type: ignore[no-untyped-def]
