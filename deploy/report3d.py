@@ -107,6 +107,9 @@ def plot_layers(out_dir: Path, mission: Mission, t: np.ndarray, pos: np.ndarray,
                           ("t_land", "landing", "k")):
         if series.get(key) is not None:
             ax.axvline(float(series[key]), color=col, ls=":", lw=1, label=lab)
+    up = np.flatnonzero(np.max(agl, axis=1) > 0.5)
+    if len(up):  # from the take-off on (the simulator runs while the agents start up)
+        ax.set_xlim(float(t[up[0]]) - 5.0, float(t[-1]))
     ax.set_xlabel("simulated time (s)")
     ax.set_ylabel("height (m): true ENU (solid), above ground (dashed)")
     ax.set_title(f"{mission.name}: altitude layers")

@@ -229,15 +229,6 @@ class SwitchingConfig:
                                hi=len(self.graphs) - 1, g=g)
         return self
 
-    def graph_at(self, t_s: float) -> int:
-        """Index of the graph that holds ``t_s`` seconds into formation flight (the
-        first one before 0)."""
-        g = self.schedule[0][1]
-        for t, k in self.schedule:
-            if t_s >= t:
-                g = k
-        return int(g)
-
 
 @dataclass(frozen=True, kw_only=True, config=ConfigDict(**_STRICT, populate_by_name=True))
 class FormationConfig:

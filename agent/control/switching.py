@@ -42,6 +42,16 @@ from protocol.gains_file import dumps_gains, is_gains_family, loads_gains_family
 from protocol.mission import FlightConfig, SwitchingConfig
 
 
+def scheduled_graph(switching: SwitchingConfig, t_s: float) -> int:
+    """Index of the graph the schedule holds ``t_s`` seconds into formation flight (the
+    first one before 0)."""
+    g = switching.schedule[0][1]
+    for t, k in switching.schedule:
+        if t_s >= t:
+            g = k
+    return int(g)
+
+
 def graph_neighbours(edges: tuple[tuple[int, int], ...], i: int) -> tuple[int, ...]:
     """Sorted neighbours of ``i`` in the undirected edge list ``edges``."""
     return tuple(sorted({b for a, b in edges if a == i} | {a for a, b in edges if b == i}))
@@ -82,7 +92,7 @@ class SwitchingController:
         self._origin_s: float | None = None
         #: the graph flown now (index into ``switching.graphs``), the schedule's graph at
         #: the last :meth:`compute`, and the switches made so far
-        self.graph = switching.graph_at(0.0)
+        self.graph = scheduled_graph(switching, 0.0)
         self.scheduled = self.graph
         self.switches = 0
 
@@ -119,8 +129,8 @@ class SwitchingController:
         """The schedule's graph at ``t_s`` (the agent's clock; the schedule starts at the
         first :meth:`compute`, i.e. when this agent starts flying formation)."""
         if self._origin_s is None:
-            return self.switching.graph_at(0.0)
-        return self.switching.graph_at(t_s - self._origin_s)
+            return scheduled_graph(self.switching, 0.0)
+        return scheduled_graph(self.switching, t_s - self._origin_s)
 
     def compute(self, t_s: float, q_local: Mapping[int, np.ndarray],
                 others: Mapping[int, np.ndarray] | None = None, *,

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import yaml
 
-from agent.control.switching import SwitchingController
+from agent.control.switching import SwitchingController, scheduled_graph
 from ground.gains import GainDesignError, design_gains, design_switching_gains, similarity_basis
 from protocol.formation import formation_error
 from protocol.gains_file import (
@@ -144,7 +144,7 @@ def test_schedule_edges_must_be_links_that_may_exist() -> None:
 
 
 def test_graph_at_follows_the_schedule() -> None:
-    assert [SW.graph_at(t) for t in (-1.0, 0.0, 3.9, 4.0, 7.99, 8.0, 500.0)] == \
+    assert [scheduled_graph(SW, t) for t in (-1.0, 0.0, 3.9, 4.0, 7.99, 8.0, 500.0)] == \
         [0, 0, 0, 1, 1, 0, 1]
     assert JOINT.digest() != SINGLE.digest()  # the gain cache tells them apart
 
