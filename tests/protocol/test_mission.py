@@ -91,7 +91,7 @@ def test_every_problem_is_listed_after_the_first() -> None:
         (lambda d: d["network"].update(multicast_scouting="yes"),
          "network.multicast_scouting: must be true or false, got 'yes'"),
         (lambda d: d["formation"].update(edges=[[0, 1]]),
-         "formation.edges: unknown field (allowed: dim, graph, leader, shape, steer)"),
+         "formation.edges: unknown field (allowed: dim, graph, leader, shape, steer, switching)"),
         (lambda d: d["formation"].update(graph=[[0, 0], [1, 2]]),
          "formation.graph[0]: self-loop on agent 0"),
         (lambda d: d["vehicles"][0].update(mavlink="http://x"),
