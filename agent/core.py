@@ -113,8 +113,9 @@ class AgentCore(Generic[G]):
 
     ``shape``: the mission's desired ``(n, 2)`` formation (3-D: ``(n, 3)``, z up; metres,
     its right-handed frame; row ``k``: the slot vehicle ``k`` starts in).
-    ``controller_factory(gains)`` builds the formation controller from the gains handed out by the ground station (``G``: whatever the shell
-    passes; the core never looks inside); :meth:`set_gains` installs them (``None`` = no
+    ``controller_factory(gains)`` builds the formation controller from the gains handed
+    out by the ground station (``G``: whatever the shell passes; the core never looks
+    inside); :meth:`set_gains` installs them (``None`` = no
     valid gains: the agent refuses the ``start`` command).
     """
 
