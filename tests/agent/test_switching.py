@@ -144,7 +144,7 @@ def test_schedule_edges_must_be_links_that_may_exist() -> None:
 
 
 def test_graph_at_follows_the_schedule() -> None:
-    assert [scheduled_graph(SW, t) for t in (-1.0, 0.0, 3.9, 4.0, 7.99, 8.0, 500.0)] == \
+    assert [scheduled_graph(SW, t) for t in (-1.0, 0.0, 1.49, 1.5, 2.99, 3.0, 500.0)] == \
         [0, 0, 0, 1, 1, 0, 1]
     assert JOINT.digest() != SINGLE.digest()  # the gain cache tells them apart
 
@@ -172,7 +172,7 @@ def _team_run(gains: bytes, mission: object, t_end: float, seed: int) -> dict[st
 
     def tel(i: int, air: bool = True) -> Telemetry:
         return Telemetry(connected=True, healthy=True, armed=air, in_air=air,
-                         altitude_m=20.0 if air else 0.0,
+                         altitude_m=fl.altitude_m if air else 0.0,
                          velocity_ned_mps=(float(v[i, 0]), float(v[i, 1]), 0.0),
                          yaw_rad=float(th[i]))
 
@@ -207,7 +207,7 @@ def _team_run(gains: bytes, mission: object, t_end: float, seed: int) -> dict[st
 
 def test_joint_gains_converge_through_the_switching_and_single_ones_do_not(
         family: bytes, union: bytes) -> None:
-    """Same seeds, same schedule (a switch every 4 s): the joint design converges (error
+    """Same seeds, same schedule (a switch every 1.5 s): the joint design converges (error
     under 1 % after 40 s, through every switch), the union graph's gains with links left
     out keep a larger error that jumps at each switch."""
     for seed in (1, 2, 3):
@@ -216,6 +216,6 @@ def test_joint_gains_converge_through_the_switching_and_single_ones_do_not(
         ej, es = j["errs"], s["errs"]
         assert isinstance(ej, np.ndarray) and isinstance(es, np.ndarray)
         late = ej[:, 0] > 40
-        assert j["switches"] >= 19
+        assert j["switches"] >= 50
         assert np.max(ej[late, 1]) < 0.01, seed
         assert np.median(es[late, 1]) > 3 * max(np.median(ej[late, 1]), 1e-3), seed

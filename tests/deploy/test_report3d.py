@@ -39,8 +39,8 @@ def test_switching_figures_count_the_schedule_over_the_formation() -> None:
               {"text": "vision ready"}], 1: []}
     fig = switching_figures(m, {"t_alt": 100.0, "t_conv": 121.0, "t_land": 130.0}, ev)
     assert fig["switching_gains"] == "joint" and fig["switching_graphs"] == 2
-    assert fig["switches_to_convergence"] == 5  # at 4, 8, 12, 16, 20 s
-    assert fig["switches_total"] == 7  # ... 24, 28
-    assert fig["time_per_graph_s"] == [16.0, 14.0]
+    assert fig["switches_to_convergence"] == 14  # every 1.5 s up to 21 s
+    assert fig["switches_total"] == 20
+    assert fig["time_per_graph_s"] == [15.0, 15.0]
     assert fig["switch_events"] == {"0": 1, "1": 0}
     assert switching_figures(load_mission("triangle3"), {}, {}) == {}
