@@ -628,8 +628,9 @@ def write_report(out_dir: Path, mission: Mission) -> dict[str, Any]:
         report.update(lead_rep)
     report.update(layer_figures(mission, truth.t_s, truth.pos_enu, truth.agl, series))
     if mission.formation.switching is not None:  # switching graphs (deploy.report3d)
-        events = {v.id: [r for r in _jsonl(out_dir / f"agent{v.id}.jsonl")
-                         if r.get("kind") == "event"] for v in mission.vehicles}
+        events = to_sim_time(frames, {v.id: [r for r in _jsonl(out_dir / f"agent{v.id}.jsonl")
+                                             if r.get("kind") == "event"]
+                                      for v in mission.vehicles})
         report.update(switching_figures(mission, series, events))
     try:
         report["plots"] = plot(out_dir, mission, truth, series)

@@ -151,8 +151,8 @@ def switching_figures(mission: Mission, series: dict[str, Any],
     (schedule changes between that start and the truth's convergence), ``switches_total``
     (up to the landing start), ``time_per_graph_s`` (simulated seconds each graph held
     over the same span) and, as a check on the agents, ``switch_events`` per vehicle (its
-    logged neighbour-set changes; a switch that waits for a new neighbour's first fix
-    logs two)."""
+    logged neighbour-set changes, ``events`` with ``t`` in simulated seconds) and
+    ``switch_events_to_convergence`` (those before the truth's convergence)."""
     sw = mission.formation.switching
     if sw is None:
         return {}
@@ -172,6 +172,11 @@ def switching_figures(mission: Mission, series: dict[str, Any],
                    if k and 0 < t <= span and g != sw.schedule[k - 1][1])
 
     out["switches_to_convergence"] = changes(t_conv)
+    if t_conv is not None:  # what the agents did before the truth's convergence
+        out["switch_events_to_convergence"] = {
+            str(v): sum(1 for r in recs if str(r.get("text", "")).startswith(
+                "sensing graph switch") and float(r.get("t", np.inf)) <= float(t_conv))
+            for v, recs in sorted(events.items())}
     out["switches_total"] = changes(t_land)
     if t_land is not None:
         span = float(t_land) - float(t0)

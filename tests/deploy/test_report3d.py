@@ -35,12 +35,14 @@ def test_layer_figures_of_a_flown_antiprism() -> None:
 
 def test_switching_figures_count_the_schedule_over_the_formation() -> None:
     m = load_mission("quad4_switch")
-    ev = {0: [{"text": "sensing graph switch: neighbours [1, 3] -> [1, 2, 3]"},
-              {"text": "vision ready"}], 1: []}
+    ev = {0: [{"t": 101.6, "text": "sensing graph switch: neighbours [1, 3] -> [1, 2, 3]"},
+              {"t": 125.0, "text": "sensing graph switch: neighbours [1, 2, 3] -> [1, 3]"},
+              {"t": 102.0, "text": "vision ready"}], 1: []}
     fig = switching_figures(m, {"t_alt": 100.0, "t_conv": 121.0, "t_land": 130.0}, ev)
     assert fig["switching_gains"] == "joint" and fig["switching_graphs"] == 2
     assert fig["switches_to_convergence"] == 14  # every 1.5 s up to 21 s
     assert fig["switches_total"] == 20
     assert fig["time_per_graph_s"] == [15.0, 15.0]
-    assert fig["switch_events"] == {"0": 1, "1": 0}
+    assert fig["switch_events"] == {"0": 2, "1": 0}
+    assert fig["switch_events_to_convergence"] == {"0": 1, "1": 0}
     assert switching_figures(load_mission("triangle3"), {}, {}) == {}
