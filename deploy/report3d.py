@@ -107,6 +107,9 @@ def plot_layers(out_dir: Path, mission: Mission, t: np.ndarray, pos: np.ndarray,
                           ("t_land", "landing", "k")):
         if series.get(key) is not None:
             ax.axvline(float(series[key]), color=col, ls=":", lw=1, label=lab)
+    up = np.flatnonzero(np.max(agl, axis=1) > 0.5)
+    if len(up):  # from the take-off on (the simulator runs while the agents start up)
+        ax.set_xlim(float(t[up[0]]) - 5.0, float(t[-1]))
     ax.set_xlabel("simulated time (s)")
     ax.set_ylabel("height (m): true ENU (solid), above ground (dashed)")
     ax.set_title(f"{mission.name}: altitude layers")
@@ -148,8 +151,8 @@ def switching_figures(mission: Mission, series: dict[str, Any],
     (schedule changes between that start and the truth's convergence), ``switches_total``
     (up to the landing start), ``time_per_graph_s`` (simulated seconds each graph held
     over the same span) and, as a check on the agents, ``switch_events`` per vehicle (its
-    logged neighbour-set changes; a switch that waits for a new neighbour's first fix
-    logs two)."""
+    logged neighbour-set changes, ``events`` with ``t`` in simulated seconds) and
+    ``switch_events_to_convergence`` (those before the truth's convergence)."""
     sw = mission.formation.switching
     if sw is None:
         return {}
@@ -169,6 +172,11 @@ def switching_figures(mission: Mission, series: dict[str, Any],
                    if k and 0 < t <= span and g != sw.schedule[k - 1][1])
 
     out["switches_to_convergence"] = changes(t_conv)
+    if t_conv is not None:  # what the agents did before the truth's convergence
+        out["switch_events_to_convergence"] = {
+            str(v): sum(1 for r in recs if str(r.get("text", "")).startswith(
+                "sensing graph switch") and float(r.get("t", np.inf)) <= float(t_conv))
+            for v, recs in sorted(events.items())}
     out["switches_total"] = changes(t_land)
     if t_land is not None:
         span = float(t_land) - float(t0)

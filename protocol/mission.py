@@ -197,12 +197,14 @@ class SwitchingConfig:
         for g, edges in enumerate(graphs):
             if not edges:
                 raise _problem("graph {g} has no edges", at=f"[{g}]", g=g)
-            seen = set()
+            seen: list[tuple[int, int]] = []  # file order kept (error paths), normalised
             for k, (i, j) in enumerate(edges):
                 if i == j:
                     raise _problem("self-loop on agent {i}", at=f"[{g}][{k}]", i=i)
-                seen.add((min(i, j), max(i, j)))
-            out.append(tuple(sorted(seen)))
+                if (min(i, j), max(i, j)) in seen:
+                    raise _problem("edge {e} listed twice", at=f"[{g}][{k}]", e=[i, j])
+                seen.append((min(i, j), max(i, j)))
+            out.append(tuple(seen))
         return tuple(out)
 
     @field_validator("schedule")
@@ -226,15 +228,6 @@ class SwitchingConfig:
                 raise _problem("graph must be in 0..{hi}, got {g}", at=f"schedule[{k}]",
                                hi=len(self.graphs) - 1, g=g)
         return self
-
-    def graph_at(self, t_s: float) -> int:
-        """Index of the graph that holds ``t_s`` seconds into formation flight (the
-        first one before 0)."""
-        g = self.schedule[0][1]
-        for t, k in self.schedule:
-            if t_s >= t:
-                g = k
-        return int(g)
 
 
 @dataclass(frozen=True, kw_only=True, config=ConfigDict(**_STRICT, populate_by_name=True))
