@@ -181,6 +181,7 @@ def main(argv: list[str] | None = None) -> int:
         keys = ("converged", "convergence_time_s", "final_formation_error", "min_separation_m",
                 "collisions", "max_link_wire_kbps", "real_time_factor", "estimate_error_med",
                 "fused_error_med", "ground_result", "cpu_per_sim_s", "clock_sync_max_ms",
+                "heading_spread_deg",
                 "lead_moving_error_med", "lead_reconverge_s", "lead_path_error_m",
                 "lead_velocity_error_med_mps")
         rep["clock_sync_max_ms"] = (rep.get("clock_sync") or {}).get("error_max_ms")

@@ -94,3 +94,24 @@ def clock_fields(frames: VehicleFrames | None, status: dict[int, list[dict[str, 
         "links": [last[k] for k in sorted(last)],
     }
     return out
+
+
+def heading_fields(t_s: np.ndarray, yaw_ned: np.ndarray, t_alt_s: float | None,
+                   t_land_s: float | None) -> dict[str, Any]:
+    """``heading_spread_deg``: the largest true heading difference between two vehicles
+    (deg) at the first truth sample, when every vehicle reached altitude and when the
+    landing started (the heading consensus, ``agent.control.heading``, closes it);
+    ``t_s`` ``(k,)`` sim s, ``yaw_ned`` ``(k, n)`` rad (truth, evaluation only)."""
+    yaw = np.asarray(yaw_ned, float)
+    if yaw.ndim != 2 or len(yaw) == 0 or yaw.shape[1] < 2:
+        return {}
+
+    def spread(t: float | None) -> float | None:
+        if t is None:
+            return None
+        row = yaw[int(np.clip(np.searchsorted(t_s, t), 0, len(yaw) - 1))]
+        d = np.angle(np.exp(1j * (row[:, None] - row[None, :])))
+        return round(float(np.degrees(np.abs(d).max())), 2)
+
+    return {"heading_spread_deg": {"start": spread(float(t_s[0])), "altitude": spread(t_alt_s),
+                                   "landing": spread(t_land_s)}}

@@ -42,7 +42,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from deploy.frames_report import clock_fields, load_frames, to_sim_time
+from deploy.frames_report import clock_fields, heading_fields, load_frames, to_sim_time
 from deploy.lead_report import leader_figures, plot_leader
 from protocol.formation import formation_error
 from protocol.geometry import wrap_pi
@@ -606,6 +606,8 @@ def write_report(out_dir: Path, mission: Mission) -> dict[str, Any]:
         report["arbitrary_frames"] = bool(lj.get("arbitrary_frames", False))
         report["seed"] = lj.get("seed")
     report.update(clock_fields(frames, status, report.get("altitude_reached_s")))
+    report.update(heading_fields(truth.t_s, truth.yaw_ned, report.get("altitude_reached_s"),
+                                 report.get("landing_started_s")))
     report.update(_security_fields(out_dir, mission, bandwidth))
     fjson = out_dir / "faults.json"  # --fault (deploy.faults): what was injected, when
     if fjson.exists():

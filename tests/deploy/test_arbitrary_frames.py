@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from deploy.frames_report import clock_fields, to_sim_time
+from deploy.frames_report import clock_fields, heading_fields, to_sim_time
 from deploy.launch import LaunchOptions, _options, _parser, effective_mission
 from protocol.mission import MissionError
 from sim_bridge.frames import VehicleFrames
@@ -61,3 +61,14 @@ def test_agent_records_map_to_sim_time_and_offsets_are_scored() -> None:
         pytest.approx(-300.0 + 2.0)
     assert f["vehicle_frames"]["clock_offset_s"] == [0.3, -0.2, 0.0]
     assert clock_fields(None, status, None) == {}
+
+
+def test_heading_spread_is_the_largest_pairwise_difference_across_the_wrap() -> None:
+    t = np.array([0.0, 10.0, 20.0])
+    yaw = np.radians([[170.0, -170.0, 150.0], [175.0, -178.0, 179.0], [179.0, 179.5, 179.0]])
+    out = heading_fields(t, yaw, 10.0, 20.0)["heading_spread_deg"]
+    assert out["start"] == pytest.approx(40.0)  # 150 vs -170: 40 deg, not 320
+    assert out["altitude"] == pytest.approx(7.0)
+    assert out["landing"] == pytest.approx(0.5)
+    assert heading_fields(t, yaw, None, None)["heading_spread_deg"]["landing"] is None
+    assert heading_fields(t, yaw[:, :1], 10.0, 20.0) == {}
