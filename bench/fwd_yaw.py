@@ -83,6 +83,12 @@ def pairs_at_yaws(positions: int, yaws_deg: list[float], seed: int, baseline: tu
     return out
 
 
+def _finite(x: float) -> float | None:
+    """``x`` rounded to 0.01, None when not finite (a failed pair counts as worst: a median
+    over more than half failures has no value)."""
+    return round(float(x), 2) if math.isfinite(float(x)) else None
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--positions", type=int, default=24)
@@ -109,8 +115,8 @@ def main(argv: list[str] | None = None) -> int:
                 errs.append(math.inf)
         a = np.asarray(errs)
         rows.append({"rel_yaw_deg": y, "pairs": len(a), "ok_rate": round(float(np.mean(
-            np.isfinite(a))), 3), "relpos_err_med_pct": round(float(np.median(a)), 2),
-            "relpos_err_p75_pct": round(float(np.percentile(a, 75)), 2),
+            np.isfinite(a))), 3), "relpos_err_med_pct": _finite(np.median(a)),
+            "relpos_err_p75_pct": _finite(np.percentile(a, 75)),
             "within_5pct": round(float(np.mean(a < 5.0)), 3),
             "yaw_err_med_deg": round(float(np.median(yaw_errs)), 3) if yaw_errs else None})
         print(json.dumps(rows[-1]), flush=True)
