@@ -563,7 +563,7 @@ def run_mission_links(tcpdump: str, mission: str, speed: float | None, port_offs
     for t, n, sp, dp in pkts:
         src = listen.get(sp) or owners.get(sp)
         dst = listen.get(dp) or owners.get(dp)
-        if src is None or dst is None:
+        if src is None or dst is None or src == dst:  # a reused port seen by ss: unknown
             unknown += n
             continue
         if src.startswith("agent") and dst.startswith("agent"):
