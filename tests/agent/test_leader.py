@@ -21,6 +21,7 @@ from protocol.formation import formation_error
 from protocol.gains_file import dumps_gains
 from protocol.geometry import rot2, wrap_pi
 from protocol.mission import FlightConfig
+from tests.agent.team import take_off_and_start, telemetry
 
 # a diamond: vehicle 3 does not see the leader 0 (feed-forward reaches it through 1 or 2)
 SHAPE = np.array([[0.0, 0.0], [6.0, 0.0], [3.0, 5.196], [9.0, 5.196]])
@@ -187,7 +188,7 @@ def _core_team_run(gains: bytes, t_steer: float, steer: tuple[float, float, floa
     feed-forward through the wire codec (``LeadVelocity``), the operator's command to the
     leader from ``t_steer`` on, at 5 Hz. NED metres."""
     from agent.core import AgentCore, CoreConfig
-    from agent.types import AgentInputs, Command, Mode, NeighbourFix, Telemetry
+    from agent.types import AgentInputs, Mode, NeighbourFix, Telemetry
     from protocol.messages import LeadVelocity
 
     n = len(SHAPE)
@@ -204,15 +205,9 @@ def _core_team_run(gains: bytes, t_steer: float, steer: tuple[float, float, floa
     v = np.zeros((n, 2))
 
     def tel(i: int, air: bool = True) -> Telemetry:
-        return Telemetry(connected=True, healthy=True, armed=air, in_air=air,
-                         altitude_m=20.0 if air else 0.0,
-                         velocity_ned_mps=(float(v[i, 0]), float(v[i, 1]), 0.0),
-                         yaw_rad=float(th[i]))
+        return telemetry((v[i, 0], v[i, 1], 0.0), th[i], 20.0, air)
 
-    for i, c in enumerate(cores):
-        c.step(AgentInputs(t_s=0.0, telemetry=tel(i, False), ground_alive=True))
-        c.step(AgentInputs(t_s=0.05, telemetry=tel(i, False), ground_alive=True,
-                           commands=(Command(1, 1, "takeoff"), Command(1, 2, "start"))))
+    take_off_and_start(cores, tel)
     t, dt, k = 0.1, 0.1, 0
     bus: dict[int, bytes] = {}
     errs, lead_v = [], []

@@ -27,6 +27,7 @@ from protocol.gains_file import (
 )
 from protocol.geometry import rot2, wrap_pi
 from protocol.mission import MISSIONS_DIR, MissionError, load_mission, parse_mission
+from tests.agent.team import take_off_and_start, telemetry
 
 JOINT = load_mission("quad4_switch")
 SINGLE = load_mission("quad4_switch_single")
@@ -156,7 +157,7 @@ def _team_run(gains: bytes, mission: object, t_end: float, seed: int) -> dict[st
     """Four pure :class:`AgentCore` s with :class:`SwitchingController` s on a kinematic
     plane; exact fixes of each agent's *current* neighbours at 2 Hz; NED metres."""
     from agent.core import AgentCore, CoreConfig
-    from agent.types import AgentInputs, Command, Mode, NeighbourFix, Telemetry
+    from agent.types import AgentInputs, Mode, NeighbourFix, Telemetry
 
     sw = mission.formation.switching  # type: ignore[attr-defined]
     fl = mission.flight  # type: ignore[attr-defined]
@@ -171,15 +172,9 @@ def _team_run(gains: bytes, mission: object, t_end: float, seed: int) -> dict[st
     v = np.zeros((N, 2))
 
     def tel(i: int, air: bool = True) -> Telemetry:
-        return Telemetry(connected=True, healthy=True, armed=air, in_air=air,
-                         altitude_m=fl.altitude_m if air else 0.0,
-                         velocity_ned_mps=(float(v[i, 0]), float(v[i, 1]), 0.0),
-                         yaw_rad=float(th[i]))
+        return telemetry((v[i, 0], v[i, 1], 0.0), th[i], fl.altitude_m, air)
 
-    for i, c in enumerate(cores):
-        c.step(AgentInputs(t_s=0.0, telemetry=tel(i, False), ground_alive=True))
-        c.step(AgentInputs(t_s=0.05, telemetry=tel(i, False), ground_alive=True,
-                           commands=(Command(1, 1, "takeoff"), Command(1, 2, "start"))))
+    take_off_and_start(cores, tel)
     t, dt, k = 0.1, 0.1, 0
     errs = []
     while t < t_end:

@@ -22,6 +22,7 @@ from protocol.formation import formation_error_3d
 from protocol.gains_file import dumps_gains, loads_gains
 from protocol.geometry import rot2, wrap_pi
 from protocol.mission import load_mission
+from tests.agent.team import take_off_and_start, telemetry
 
 MISSION = load_mission("prism6")
 SHAPE = np.array(MISSION.formation.shape, float)
@@ -170,7 +171,7 @@ def _team_run(design, t_end: float, terrain: bool = True, camera_dz: bool = True
     altitude difference at the capture, neighbours' altitudes every 0.5 s. Start: level on
     a line at the mission altitude above the terrain."""
     from agent.core import AgentCore, CoreConfig
-    from agent.types import AgentInputs, Command, Mode, NeighbourFix, Telemetry
+    from agent.types import AgentInputs, Mode, NeighbourFix, Telemetry
 
     gains = dumps_gains(design).encode()
     fl = MISSION.flight
@@ -191,15 +192,9 @@ def _team_run(design, t_end: float, terrain: bool = True, camera_dz: bool = True
         return float(p[i, 2] - gz(p[i, 0], p[i, 1]))
 
     def tel(i: int, air: bool = True) -> Telemetry:
-        ned = (float(v[i, 1]), float(v[i, 0]), float(-v[i, 2]))
-        return Telemetry(connected=True, healthy=True, armed=air, in_air=air,
-                         altitude_m=agl(i) if air else 0.0, velocity_ned_mps=ned,
-                         yaw_rad=float(th[i]))
+        return telemetry((v[i, 1], v[i, 0], -v[i, 2]), th[i], agl(i), air)
 
-    for i, c in enumerate(cores):
-        c.step(AgentInputs(t_s=0.0, telemetry=tel(i, False), ground_alive=True))
-        c.step(AgentInputs(t_s=0.05, telemetry=tel(i, False), ground_alive=True,
-                           commands=(Command(1, 1, "takeoff"), Command(1, 2, "start"))))
+    take_off_and_start(cores, tel)
     t, dt, k = 0.1, 0.1, 0
     errs, mins = [], []
     while t < t_end:
