@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import functools
+import os
 import socket
 from collections.abc import Callable, Iterator
 
@@ -72,6 +73,41 @@ def _free_tcp_port() -> int:
 def free_port() -> Callable[[], int]:
     """Call it for a free loopback TCP port (a new one per call)."""
     return _free_tcp_port
+
+
+def _bindable(port: int, kind: int) -> bool:
+    with socket.socket(socket.AF_INET, kind) as s:
+        try:
+            s.bind(("127.0.0.1" if kind == socket.SOCK_STREAM else "0.0.0.0", port))
+        except OSError:
+            return False
+    return True
+
+
+def free_port_offset(mission: str, default: int, env: str = "SWARMSIGHT_E2E_PORT_OFFSET"
+                     ) -> int:
+    """A ``--port-offset`` for a launched end-to-end swarm of ``mission`` under which every
+    port it will use is free now: the Zenoh endpoints (``listen_base`` + 0..110, TCP), the
+    vehicles' MAVLink ports and the GCS port (UDP) and the dashboard (TCP). Tried from
+    ``default`` upwards in steps of 150 (a mission's ports span ~110), so that a test does
+    not share ports with a swarm another run has on this host (two e2e runs collided that
+    way). With ``env`` set: that offset, as given."""
+    from deploy.launch import LaunchOptions, effective_mission
+    from deploy.recording import DEFAULT_DASHBOARD_PORT
+
+    if os.environ.get(env):
+        return int(os.environ[env])
+    for offset in range(default, default + 150 * 60, 150):
+        m = effective_mission(LaunchOptions(mission=mission, port_offset=offset))
+        base = int(m.network.listen_base.rsplit(":", 1)[1])
+        udp = [int(v.mavlink.rsplit(":", 1)[1]) for v in m.vehicles]
+        if m.sim.gcs_mavlink:
+            udp.append(int(m.sim.gcs_mavlink.rsplit(":", 1)[1]))
+        tcp = [*range(base, base + 111), DEFAULT_DASHBOARD_PORT + offset]
+        if all(_bindable(p, socket.SOCK_STREAM) for p in tcp) and \
+                all(_bindable(p, socket.SOCK_DGRAM) for p in udp):
+            return offset
+    raise RuntimeError(f"no free port offset for {mission} from {default}")
 
 
 @pytest.fixture()

@@ -5,13 +5,13 @@ the mission from what the agents report (no second takeoff, the same gains)."""
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import pytest
 
 from deploy.faults import parse_fault
 from deploy.launch import LaunchOptions, launch
+from tests.conftest import free_port_offset
 
 pytestmark = pytest.mark.slow
 
@@ -26,7 +26,7 @@ def _events(path: Path) -> list[dict]:
 
 
 def _offset(default: int) -> int:
-    return int(os.environ.get("SWARMSIGHT_E2E_PORT_OFFSET", str(default)))
+    return free_port_offset("triangle3", default)
 
 
 @pytest.mark.timeout(900)

@@ -16,6 +16,7 @@ import yaml
 
 from deploy.launch import LaunchOptions, launch
 from protocol.mission import load_mission
+from tests.conftest import free_port_offset
 
 pytestmark = pytest.mark.slow
 
@@ -27,7 +28,7 @@ SCRIPT = [[0, 0.0, 0.0, 0.0], [4, 1.0, 0.0, 0.0], [12, 1.0, 0.0, 0.0], [13, 1.0,
 def test_leader_follower_end_to_end(tmp_path: Path) -> None:
     out = Path(os.environ.get("SWARMSIGHT_E2E_OUT", tmp_path / "lead"))
     speed = float(os.environ.get("SWARMSIGHT_E2E_SPEED", "1.0"))
-    offset = int(os.environ.get("SWARMSIGHT_E2E_PORT_OFFSET", "3100"))
+    offset = free_port_offset("triangle3_lead", 3100)
     doc = load_mission("triangle3_lead").to_dict()
     doc["formation"]["steer"] = SCRIPT
     doc["flight"]["mission_timeout_s"] = 240

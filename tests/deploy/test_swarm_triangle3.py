@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 
 from deploy.launch import LaunchOptions, launch
+from tests.conftest import free_port_offset
 
 pytestmark = pytest.mark.slow
 
@@ -22,7 +23,7 @@ pytestmark = pytest.mark.slow
 def test_triangle3_end_to_end(tmp_path: Path) -> None:
     out = Path(os.environ.get("SWARMSIGHT_E2E_OUT", tmp_path / "triangle3"))
     speed = float(os.environ.get("SWARMSIGHT_E2E_SPEED", "1.0"))
-    offset = int(os.environ.get("SWARMSIGHT_E2E_PORT_OFFSET", "3000"))
+    offset = free_port_offset("triangle3", 3000)
     rc = launch(LaunchOptions(mission="triangle3", out=out, speed=speed, quiet=True,
                               port_offset=offset))
     report = json.loads((out / "report.json").read_text())
