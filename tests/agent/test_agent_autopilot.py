@@ -34,7 +34,7 @@ def test_takeoff_body_velocity_and_land() -> None:
         ap = MavsdkAutopilot(f"udpin://0.0.0.0:{port}", log=log.append)
         out: dict = {}
         try:
-            await ap.connect(10)
+            await ap.connect(60)  # an upper bound: a cold first run compiles the sim first
             for _ in range(50):
                 if ap.telemetry().healthy:
                     break
