@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from deploy.figures import save_figure
 from protocol.geometry import rot2, wrap_pi
 from protocol.mission import Mission
 
@@ -129,7 +130,7 @@ def plot_leader(out_dir: Path, mission: Mission, t: np.ndarray, pos: np.ndarray,
 
     if not series:
         return []
-    files = []
+    files: list[str] = []
     t0, t1 = series["t_steer"]
     lead = int(mission.formation.leader or 0)
     fig, ax = plt.subplots(figsize=(7, 7))
@@ -150,10 +151,7 @@ def plot_leader(out_dir: Path, mission: Mission, t: np.ndarray, pos: np.ndarray,
     ax.set_title(f"{mission.name}: tracks, the leader's commanded path, formation every 20 s")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(out_dir / "leader_path.png", dpi=120)
-    plt.close(fig)
-    files.append("leader_path.png")
+    save_figure(fig, out_dir, "leader_path.png", files)
     fig, ax = plt.subplots(figsize=(7, 3.5))
     ax.plot(t, 100 * err, lw=1)
     ax.axvspan(t0, t1, color="tab:orange", alpha=0.15, label="operator steering")
@@ -165,8 +163,5 @@ def plot_leader(out_dir: Path, mission: Mission, t: np.ndarray, pos: np.ndarray,
     ax.set_ylabel("formation error (% of size)")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(out_dir / "formation_error_moving.png", dpi=120)
-    plt.close(fig)
-    files.append("formation_error_moving.png")
+    save_figure(fig, out_dir, "formation_error_moving.png", files)
     return files

@@ -42,6 +42,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from deploy.figures import save_figure
 from deploy.frames_report import clock_fields, heading_fields, load_frames, to_sim_time
 from deploy.lead_report import leader_figures, plot_leader
 from deploy.report3d import error_series_3d, layer_figures, plot_layers, switching_figures
@@ -375,10 +376,7 @@ def plot(out_dir: Path, mission: Mission, truth: Truth, series: dict[str, Any]) 
     files: list[str] = []
 
     def save(fig: Figure, name: str) -> None:
-        fig.tight_layout()
-        fig.savefig(out_dir / name, dpi=120)
-        plt.close(fig)
-        files.append(name)
+        save_figure(fig, out_dir, name, files)
 
     pos, t = truth.pos_enu, truth.t_s
     n = mission.n

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from deploy.figures import save_figure
 from protocol.formation import formation_error, formation_error_3d
 from protocol.mission import Mission
 
@@ -132,11 +133,7 @@ def plot_layers(out_dir: Path, mission: Mission, t: np.ndarray, pos: np.ndarray,
     bx.set_xlabel("horizontal, along the largest spread (m)")
     bx.set_ylabel("true height (m)")
     bx.set_title(f"side view at t = {t[k]:.0f} s")
-    fig.tight_layout()
-    name = "altitude_layers.png"
-    fig.savefig(Path(out_dir) / name, dpi=110)
-    plt.close(fig)
-    return [name]
+    return [save_figure(fig, out_dir, "altitude_layers.png", dpi=110)]
 
 
 # --------------------------------------------------------------------------- switching graphs
