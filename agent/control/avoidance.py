@@ -174,10 +174,16 @@ def avoid(u: np.ndarray, neighbours_rel_positions_est: np.ndarray, safety_radius
         valid &= np.abs(rel[:, 2]) < safety_radius
     rc = rel[:, 0] + 1j * rel[:, 1]
     uc = complex(u[0], u[1])
-    theta, stopped, active = choose_rotation(np.array(uc), rc, valid, safety_radius, keep,
-                                             method, max_rotation_rad, prefer_right_rad)
+    dist = np.abs(rc)
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if np.any(valid & (dist < safety_radius) & (dist > 0)):
+        theta, stopped, active = choose_rotation(np.array(uc), rc, valid, safety_radius, keep,
+                                                 method, max_rotation_rad, prefer_right_rad)
+    else:  # nobody near: choose_rotation's answer is "no rotation", without its candidates
+        theta, stopped, active = np.float64(0.0), np.False_, np.False_
     th = float(theta)
-    blocking = tuple(int(k) for k in np.nonzero(valid & (np.abs(rc) < safety_radius))[0])
+    blocking = tuple(int(k) for k in np.nonzero(valid & (dist < safety_radius))[0])
     if bool(stopped):
         return AvoidanceResult(u=np.zeros(d), angle_rad=0.0, stopped=True, active=True,
                                blocking=blocking)
