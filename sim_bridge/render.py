@@ -201,8 +201,9 @@ class CVRenderer:
         v_flat[gi] = y / w.texel_m - 0.5
         u, v = u_flat.reshape(H, W), v_flat.reshape(H, W)
         # mip level and footprint axis from screen-space derivatives, as the GPU does
-        dux, dvx = np.gradient(u, axis=1), np.gradient(v, axis=1)
-        duy, dvy = np.gradient(u, axis=0), np.gradient(v, axis=0)
+        # np.gradient along one axis returns one array (numpy's stubs say a tuple may come)
+        dux, dvx = np.asarray(np.gradient(u, axis=1)), np.asarray(np.gradient(v, axis=1))
+        duy, dvy = np.asarray(np.gradient(u, axis=0)), np.asarray(np.gradient(v, axis=0))
         lx = np.hypot(dux, dvx).ravel()[gi]
         ly = np.hypot(duy, dvy).ravel()[gi]
         xmaj = lx > ly

@@ -177,14 +177,14 @@ def avoid(u: np.ndarray, neighbours_rel_positions_est: np.ndarray, safety_radius
     dist = np.abs(rc)
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    th, stopped, active = 0.0, False, False  # nobody near: choose_rotation's answer
     if np.any(valid & (dist < safety_radius) & (dist > 0)):
-        theta, stopped, active = choose_rotation(np.array(uc), rc, valid, safety_radius, keep,
-                                                 method, max_rotation_rad, prefer_right_rad)
-    else:  # nobody near: choose_rotation's answer is "no rotation", without its candidates
-        theta, stopped, active = np.float64(0.0), np.False_, np.False_
-    th = float(theta)
+        theta, stop_a, active_a = choose_rotation(np.array(uc), rc, valid, safety_radius,
+                                                  keep, method, max_rotation_rad,
+                                                  prefer_right_rad)
+        th, stopped, active = float(theta), bool(stop_a), bool(active_a)
     blocking = tuple(int(k) for k in np.nonzero(valid & (dist < safety_radius))[0])
-    if bool(stopped):
+    if stopped:
         return AvoidanceResult(u=np.zeros(d), angle_rad=0.0, stopped=True, active=True,
                                blocking=blocking)
     out = u.copy()
@@ -198,5 +198,5 @@ def avoid(u: np.ndarray, neighbours_rel_positions_est: np.ndarray, safety_radius
             return AvoidanceResult(u=np.zeros(d), angle_rad=0.0, stopped=True, active=True,
                                    blocking=blocking)
         out[0], out[1] = b.real, b.imag
-    return AvoidanceResult(u=out, angle_rad=th, stopped=False, active=bool(active),
+    return AvoidanceResult(u=out, angle_rad=th, stopped=False, active=active,
                            blocking=blocking)

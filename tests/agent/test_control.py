@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from agent.control.avoidance import avoid
+from agent.control.avoidance import avoid, choose_rotation
 from agent.control.gridlock import mutual_best, pair_cost, slot_matrices
 from agent.control.law import formation_control, saturate
 from bench.sim2d import (
@@ -383,3 +383,23 @@ def test_sim_rejects_bad_arguments(grid9_design, tri) -> None:
         simulate(grid9_design, np.zeros((1, 9, 2)), SimParams(controller="magic"))
     with pytest.raises(ValueError, match="agents"):
         simulate(grid9_design, np.zeros((1, 3, 2)), SimParams())
+
+
+def test_avoid_matches_the_vectorised_core_with_and_without_agents_near() -> None:
+    """``avoid`` skips the candidate search when nobody is inside the safety radius; on random
+    scenes (some agents near, some not) its rotation and flags equal ``choose_rotation``'s."""
+    rng = np.random.default_rng(5)
+    near_seen = far_seen = 0
+    for _ in range(2000):
+        k = int(rng.integers(0, 5))
+        rel = rng.normal(0.0, 5.0, (k, 2))
+        u = rng.normal(0.0, 1.0, 2)
+        r = avoid(u, rel, 3.0, brake_horizon_s=None)
+        rc = rel[:, 0] + 1j * rel[:, 1]
+        th, stopped, active = choose_rotation(np.array(complex(u[0], u[1])), rc,
+                                              np.ones(k, bool), 3.0, 1.5)
+        assert r.stopped == bool(stopped) and r.active == bool(active)
+        assert r.angle_rad == float(th)
+        near_seen += bool(active)
+        far_seen += not bool(active)
+    assert near_seen > 100 and far_seen > 100
