@@ -554,6 +554,12 @@ class _Family:
     graphs: tuple[sdp_eig.GraphVars, ...]
     leader: int | None
     shared_rows: tuple[int, ...]  # agents whose row is tied across two or more graphs
+    expand: sp.csr_matrix  # (P, P') the full variables x = expand @ y of the problem's y
+    reps: np.ndarray  # (P',) the index in x of each y variable's first copy
+
+    def full(self, y: np.ndarray) -> np.ndarray:
+        """The full edge-weight vector ``x`` (layout of ``graphs``) of the problem's ``y``."""
+        return np.asarray(self.expand @ y)
 
     def infeasible(self, detail: str) -> GainDesignError:
         """The error for a design that found no positive certificate."""
@@ -591,12 +597,17 @@ def _family(q: np.ndarray, adjs: Sequence[np.ndarray], dim: int, leader: int | N
         gvs.append(gv)
         offset += gv.count
     P = offset
-    rows: list[sp.spmatrix] = sdp_eig.stack_columns(cons, P)
     # Shared rows: an agent's edge weights equal those of the first graph with its neighbours.
-    eq_r: list[int] = []
-    eq_c: list[int] = []
-    eq_v: list[float] = []
-    n_eq = 0
+    # The ties are eliminated (one variable per tied class, ``x = expand @ y``) rather than
+    # kept as constraints: a tied family has far fewer variables and its rows repeat.
+    parent = np.arange(P)
+
+    def root(a: int) -> int:
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = int(parent[a])
+        return a
+
     shared: set[int] = set()
     lookup = [{(int(a), int(b)): e for e, (a, b) in enumerate(gv.edges)} for gv in gvs]
     for i in range(n):
@@ -613,20 +624,41 @@ def _family(q: np.ndarray, adjs: Sequence[np.ndarray], dim: int, leader: int | N
                 e = (min(i, j), max(i, j))
                 for a, b in zip(gvs[s].edge_indices(lookup[s][e]),
                                 gvs[r].edge_indices(lookup[r][e]), strict=True):
-                    eq_r += [n_eq, n_eq]
-                    eq_c += [a, b]
-                    eq_v += [1.0, -1.0]
-                    n_eq += 1
-    if n_eq:
-        rows.append(sp.csr_matrix((eq_v, (eq_r, eq_c)), shape=(n_eq, P)))
-    C_all = sp.vstack(rows).tocsr()
-    blocks = [sdp_eig.pad_block(b, P) for b in blocks]
-    traces = np.zeros((len(adjs), P))
+                    ra, rb = root(a), root(b)
+                    if ra != rb:
+                        parent[max(ra, rb)] = min(ra, rb)
+    roots = np.array([root(a) for a in range(P)])
+    reps, cls = np.unique(roots, return_inverse=True)
+    expand = sp.csr_matrix((np.ones(P), (np.arange(P), cls)), shape=(P, reps.size))
+    C_all = _unique_rows(sp.vstack(sdp_eig.stack_columns(cons, P)).tocsr() @ expand)
+    blocks = [sdp_eig.reduce_block(sdp_eig.pad_block(b, P), expand) for b in blocks]
+    traces = np.zeros((len(adjs), reps.size))
     for blk in blocks:
         traces[blk.graph] += blk.trace_vector()
     target = float(sum(b.n_eigs for b in blocks if b.graph == 0))
     return _Family(problem=sdp_eig.EigProblem(blocks, C_all, traces, target), graphs=tuple(gvs),
-                   leader=leader, shared_rows=tuple(sorted(shared)))
+                   leader=leader, shared_rows=tuple(sorted(shared)), expand=expand,
+                   reps=reps)
+
+
+def _unique_rows(M: sp.csr_matrix) -> sp.csr_matrix:
+    """``M`` without its all-zero rows and with each repeated row kept once (exact repeats:
+    a tied agent's kernel rows are the same in every graph that shares its row)."""
+    M = M.tocsr()
+    M.sum_duplicates()
+    M.eliminate_zeros()
+    M.sort_indices()
+    seen: set[tuple[bytes, bytes]] = set()
+    keep = []
+    for r in range(M.shape[0]):
+        lo, hi = M.indptr[r], M.indptr[r + 1]
+        if lo == hi:
+            continue
+        key = (M.indices[lo:hi].tobytes(), M.data[lo:hi].tobytes())
+        if key not in seen:
+            seen.add(key)
+            keep.append(r)
+    return M[keep]
 
 
 def _family_cvxpy(fam: _Family) -> tuple[np.ndarray, str]:
@@ -670,13 +702,14 @@ def _family_cvxpy(fam: _Family) -> tuple[np.ndarray, str]:
 
 
 def _initial_point(fam: _Family) -> np.ndarray:
-    """Laplacian-like start: every edge weight ``L_kl = -1`` (vertical too), projected."""
-    x = np.zeros(fam.problem.P)
+    """Laplacian-like start: every edge weight ``L_kl = -1`` (vertical too), in the problem's
+    variables (not projected)."""
+    x = np.zeros(fam.expand.shape[0])
     for gv in fam.graphs:
         x[gv.offset:gv.offset + 2 * gv.m:2] = -1.0
         if gv.dim == 3:
             x[gv.offset + 2 * gv.m:gv.offset + 3 * gv.m] = -1.0
-    return x
+    return x[fam.reps]
 
 
 def _design_family(q: np.ndarray, adjs: Sequence[np.ndarray], dim: int, leader: int | None,
@@ -704,6 +737,7 @@ def _design_family(q: np.ndarray, adjs: Sequence[np.ndarray], dim: int, leader: 
         raise fam.infeasible("no positive design found")
     x = x * (pb.target / tmax)
     lows = pb.lowest(x)
+    full = fam.full(x)
     designs = []
     for s, gv in enumerate(fam.graphs):
         blocks = [b for b in pb.blocks if b.graph == s]
@@ -711,14 +745,16 @@ def _design_family(q: np.ndarray, adjs: Sequence[np.ndarray], dim: int, leader: 
         if not lam > eps:
             where = f"graph {s}: " if len(adjs) > 1 else ""
             raise fam.infeasible(f"{where}lambda_star = {lam:.3g} <= {eps:g}")
-        designs.append(_family_design(q, dim, gv, x, lam, leader, blocks, used, t0))
+        designs.append(_family_design(q, dim, gv, full, lam, leader, blocks, x, used, t0))
     return designs, min(d.lambda_star for d in designs)
 
 
 def _family_design(q: np.ndarray, dim: int, gv: sdp_eig.GraphVars, x: np.ndarray, lam: float,
-                   leader: int | None, blocks: Sequence[sdp_eig.Block], used: str, t0: float
-                   ) -> GainDesign:
-    """One graph's gains from the family solution ``x`` (normalised), with eigen-checks."""
+                   leader: int | None, blocks: Sequence[sdp_eig.Block], y: np.ndarray,
+                   used: str, t0: float) -> GainDesign:
+    """One graph's gains from the family solution ``x`` (full layout, normalised), with
+    eigen-checks; ``blocks`` and ``y``: the graph's blocks and the solution in the problem's
+    (tie-reduced) variables."""
     m, o = gv.m, gv.offset
     a = -x[o:o + 2 * m:2]
     b = -x[o + 1:o + 2 * m:2].copy()
@@ -737,7 +773,7 @@ def _family_design(q: np.ndarray, dim: int, gv: sdp_eig.GraphVars, x: np.ndarray
             rows[dim * leader:dim * leader + dim] = False
         Nq, _ = np.linalg.qr(N)
         resid = float(np.linalg.norm(A[rows] @ Nq)) / max(float(np.linalg.norm(A)), 1e-300)
-        resid = max(resid, max(sdp_eig.kernel_residual(bk, x) for bk in blocks))
+        resid = max(resid, max(sdp_eig.kernel_residual(bk, y) for bk in blocks))
         top, kdim = -lam, N.shape[1]
     ok = resid < 1e-6 and top < -0.5 * lam
     info: dict[str, object] = {} if leader is None else {"leader": int(leader)}

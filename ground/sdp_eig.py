@@ -48,6 +48,16 @@ class Block:
     kernel: np.ndarray
     mult: float
     graph: int
+    _dense: tuple[np.ndarray, np.ndarray, np.ndarray] = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        # Derived once (the optimiser evaluates the block hundreds of times): the entries'
+        # flat positions (unique) in the dense matrix, the kernel's projector, coef^T.
+        flat = self.rows * self.size + self.cols
+        if np.unique(flat).size != flat.size:
+            raise ValueError("block entries must be unique (row, col) positions")
+        K = self.kernel
+        object.__setattr__(self, "_dense", (flat, K @ K.conj().T, self.coef.T.tocsr()))
 
     @property
     def n_eigs(self) -> float:
@@ -84,14 +94,14 @@ def _dense_eigs(blk: Block, x: np.ndarray, want: int | None = None
                 ) -> tuple[np.ndarray, np.ndarray]:
     """Non-kernel eigenpairs (ascending) of a small block: all, or the lowest ``want``."""
     n = blk.size
+    flat, kkh, _ = blk._dense
     vals = blk.coef @ x
-    flat = blk.rows * n + blk.cols
-    D = (np.bincount(flat, weights=vals.real, minlength=n * n)
-         + 1j * np.bincount(flat, weights=vals.imag, minlength=n * n)).reshape(n, n)
+    D = np.zeros((n, n), dtype=complex)
+    D.ravel()[flat] = vals
     k = blk.kernel.shape[1]
     if k:
         mu = 2.0 * float(np.abs(D).sum(axis=1).max()) + 1.0
-        D = D + mu * (blk.kernel @ blk.kernel.conj().T)
+        D += mu * kkh
     free = n - k
     if want is not None and want < 0.6 * free:
         lam, V = scipy.linalg.eigh(D, subset_by_index=[0, want - 1], driver="evr",
@@ -247,7 +257,7 @@ class EigProblem:
             p = e[keep] / Z
             Vk = V[:, keep]
             h = np.einsum("er,er,r->e", Vk[blk.rows].conj(), Vk[blk.cols], p)
-            g += (blk.coef.T @ h).real
+            g += (blk._dense[2] @ h).real
             mean_lam += float(p @ lam[keep])
         # d(lam * target / M) = s dlam - lam * s / M dM
         g = s * g - (mean_lam * s / M) * gM
@@ -504,6 +514,12 @@ def pad_block(blk: Block, P: int) -> Block:
     coef = sp.csr_matrix((c.data, c.indices, c.indptr), shape=(c.shape[0], P))
     return Block(size=blk.size, rows=blk.rows, cols=blk.cols, coef=coef, kernel=blk.kernel,
                  mult=blk.mult, graph=blk.graph)
+
+
+def reduce_block(blk: Block, expand: sp.csr_matrix) -> Block:
+    """The block in reduced variables ``y`` (``x = expand @ y``): same matrix, ``coef @ expand``."""
+    return Block(size=blk.size, rows=blk.rows, cols=blk.cols, coef=(blk.coef @ expand).tocsr(),
+                 kernel=blk.kernel, mult=blk.mult, graph=blk.graph)
 
 
 def kernel_residual(blk: Block, x: np.ndarray) -> float:

@@ -155,6 +155,38 @@ def test_switching_eig_matches_cvxpy_and_shares_rows() -> None:
     assert 0 < b.lambda_star <= single * 1.01
 
 
+@pytest.mark.parametrize("leader", [None, 2])
+def test_tied_rows_are_eliminated_exactly(leader: int | None) -> None:
+    """The family's shared rows are one variable per tied class (fewer variables than the
+    full layout, repeated kernel rows kept once), and any point of the reduced constraint
+    subspace is, in the full layout, a point where every graph's kernel rows hold and every
+    tied agent's weights agree across graphs."""
+    shape, adjs = _switch_family()
+    q, _, dim = _check_inputs(shape, adjs[0], None)
+    fam = _family(q, adjs, dim, leader)
+    pb = fam.problem
+    assert pb.P < fam.expand.shape[0]
+    y = pb.project(np.random.default_rng(3).standard_normal(pb.P))
+    x = fam.full(y)
+    P = x.size
+    for s, gv in enumerate(fam.graphs):
+        blocks, C, _, _ = sdp_eig.graph_problem(q, gv.edges, dim, s, gv.offset, leader)
+        C = sdp_eig.stack_columns([C], P)[0]
+        assert np.abs(C @ x).max() < 1e-9 * np.abs(x).max()
+        for blk in blocks:
+            assert sdp_eig.kernel_residual(sdp_eig.pad_block(blk, P), x) < 1e-9
+    for i in fam.shared_rows:
+        nbs = [tuple(np.flatnonzero(a[i])) for a in adjs]
+        for s in range(1, len(adjs)):
+            r = nbs.index(nbs[s])
+            for j in nbs[s]:
+                e = (min(i, j), max(i, j))
+                es = [int(np.flatnonzero((fam.graphs[t].edges == e).all(axis=1))[0])
+                      for t in (s, r)]
+                assert x[fam.graphs[s].edge_indices(es[0])] == pytest.approx(
+                    x[fam.graphs[r].edge_indices(es[1])], abs=1e-12)
+
+
 def test_switching_with_leader_and_random_family() -> None:
     shape = _random_shape(10, 5)
     base = knn_graph(shape, 4)
