@@ -195,6 +195,7 @@ class SwapCoordinator:
     _claims: dict[int, tuple[int, int]] = field(default_factory=dict)
     _my_bid: SwapBid | None = None
     _my_proposal: SwapPropose | None = None
+    _proposal_slots: tuple[int, int] = (-1, -1)  # (own, partner's) slot when proposing
     _round_t: float = -1e18
     _proposed: bool = False
     _claimed: bool = False
@@ -313,6 +314,7 @@ class SwapCoordinator:
         self._my_proposal = SwapPropose(sender=self.agent_id, round=self.round,
                                         epoch=self.epoch, partner=best,
                                         dv=float(best_dv if best >= 0 else 0.0))
+        self._proposal_slots = (self.slot, self.slots[best] if best >= 0 else -1)
         return self._my_proposal
 
     def make_claim(self) -> SlotClaim | None:
@@ -325,6 +327,19 @@ class SwapCoordinator:
         if theirs is None or theirs.round != mine.round or theirs.partner != self.agent_id:
             return None
         j = mine.partner
+        own0, theirs0 = self._proposal_slots
+        if (self.slot, self.slots[j]) == (theirs0, own0):
+            # The partner's claim of this very swap arrived first and was applied: the swap
+            # is made. Swapping again would undo it (and the claim of that would undo it for
+            # everyone): announce our side at the partner's epoch instead (for agents that
+            # missed the partner's claim; a no-op for the others).
+            epoch = self._claims[j][1]
+            self._claims[self.agent_id] = (self.slot, epoch)
+            self.swaps += 1
+            self._my_proposal = None
+            return SlotClaim(sender=self.agent_id, epoch=epoch, slot=self.slot)
+        if (self.slot, self.slots[j]) != (own0, theirs0):
+            return None  # another claim moved one of us since the proposals: not this round
         if self._beaten_by_interfering_pair(j, mine.dv):
             return None
         new_slot, their_new = self.slots[j], self.slot

@@ -121,6 +121,54 @@ def test_two_agents_agree_on_a_beneficial_swap(grid9_design) -> None:
     assert all(c.make_proposal().partner == -1 for c in coords)
 
 
+def test_partner_claim_arriving_first_is_the_swap_not_a_second_one(grid9_design) -> None:
+    """Agent 0 claims first and its claim reaches everyone, agent 8 included, before agent 8
+    makes its own claim (control ticks are not aligned): agent 8 must take that as the swap
+    made, not swap once more (which undid it, and its claim undid it for the whole team:
+    a swap attempted and reverted every round in the full swarm)."""
+    shape = grid9_design.shape
+    q = shape.copy()
+    q[0], q[8] = shape[8] + [0.5, 0.0], shape[0] + [-0.5, 0.0]
+    coords = [SwapCoordinator(agent_id=i, slots=list(range(9)), design=grid9_design, range_m=30.0)
+              for i in range(9)]
+    u = (grid9_design.A @ q.reshape(-1)).reshape(9, 2)
+    _exchange(coords, [c.make_bid(0.0, u[i], {j: q[j] - q[i] for j in range(9) if j != i})
+                       for i, c in enumerate(coords)])
+    _exchange(coords, [c.make_proposal() for c in coords])
+    first = coords[0].make_claim()
+    assert first is not None and first.slot == 8
+    _exchange(coords, [first])  # reaches agent 8 before its claim step
+    assert coords[8].slot == 0
+    second = coords[8].make_claim()
+    assert second is not None and second.slot == 0 and second.epoch == first.epoch
+    _exchange(coords, [second])
+    swapped = [8, 1, 2, 3, 4, 5, 6, 7, 0]
+    assert all(c.slots == swapped for c in coords)
+    assert coords[0].swaps == coords[8].swaps == 1
+    # An agent that missed agent 0's claim gets the swap from agent 8's alone.
+    late = SwapCoordinator(agent_id=4, slots=list(range(9)), design=grid9_design)
+    late.on_message(coord.decode(coord.encode(second)))
+    assert late.slots == swapped
+
+
+def test_no_claim_when_another_claim_moved_the_pair(grid9_design) -> None:
+    """Between the proposals and the claim, a claim of another pair displaced the partner:
+    the proposed swap is stale and is not made."""
+    shape = grid9_design.shape
+    q = shape.copy()
+    q[0], q[8] = shape[8] + [0.5, 0.0], shape[0] + [-0.5, 0.0]
+    coords = [SwapCoordinator(agent_id=i, slots=list(range(9)), design=grid9_design, range_m=30.0)
+              for i in range(9)]
+    u = (grid9_design.A @ q.reshape(-1)).reshape(9, 2)
+    _exchange(coords, [c.make_bid(0.0, u[i], {j: q[j] - q[i] for j in range(9) if j != i})
+                       for i, c in enumerate(coords)])
+    _exchange(coords, [c.make_proposal() for c in coords])
+    coords[0].on_message(SlotClaim(sender=4, epoch=5, slot=8))  # agent 8 now holds slot 4
+    assert coords[0].slots[8] == 4
+    assert coords[0].make_claim() is None
+    assert coords[0].slot == 0
+
+
 def test_rounds_are_numbered_from_the_shared_clock(grid9_design) -> None:
     a = SwapCoordinator(agent_id=0, slots=list(range(9)), design=grid9_design)
     b = SwapCoordinator(agent_id=8, slots=list(range(9)), design=grid9_design)
