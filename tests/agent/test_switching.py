@@ -145,7 +145,7 @@ def test_schedule_edges_must_be_links_that_may_exist() -> None:
 
 
 def test_graph_at_follows_the_schedule() -> None:
-    assert [scheduled_graph(SW, t) for t in (-1.0, 0.0, 1.49, 1.5, 2.99, 3.0, 500.0)] == \
+    assert [scheduled_graph(SW, t) for t in (-1.0, 0.0, 0.99, 1.0, 1.99, 2.0, 500.0)] == \
         [0, 0, 0, 1, 1, 0, 1]
     assert JOINT.digest() != SINGLE.digest()  # the gain cache tells them apart
 
@@ -202,7 +202,7 @@ def _team_run(gains: bytes, mission: object, t_end: float, seed: int) -> dict[st
 
 def test_joint_gains_converge_through_the_switching_and_single_ones_do_not(
         family: bytes, union: bytes) -> None:
-    """Same seeds, same schedule (a switch every 1.5 s): the joint design converges (error
+    """Same seeds, same schedule (a switch every 1 s): the joint design converges (error
     under 1 % after 40 s, through every switch), the union graph's gains with links left
     out keep a larger error that jumps at each switch."""
     for seed in (1, 2, 3):

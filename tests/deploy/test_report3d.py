@@ -40,8 +40,8 @@ def test_switching_figures_count_the_schedule_over_the_formation() -> None:
               {"t": 102.0, "text": "vision ready"}], 1: []}
     fig = switching_figures(m, {"t_alt": 100.0, "t_conv": 121.0, "t_land": 130.0}, ev)
     assert fig["switching_gains"] == "joint" and fig["switching_graphs"] == 2
-    assert fig["switches_to_convergence"] == 14  # every 1.5 s up to 21 s
-    assert fig["switches_total"] == 20
+    assert fig["switches_to_convergence"] == 21  # every 1 s up to 21 s
+    assert fig["switches_total"] == 30
     assert fig["time_per_graph_s"] == [15.0, 15.0]
     assert fig["switch_events"] == {"0": 2, "1": 0}
     assert fig["switch_events_to_convergence"] == {"0": 1, "1": 0}
