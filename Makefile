@@ -16,9 +16,10 @@ from agent.vision.relpose import estimate_relative_pose
 from bench.synthetic import make_problem
 p = make_problem(np.random.default_rng(0), 100, outlier_ratio=0.2, noise_px=0.5)
 print("estimator ok:", estimate_relative_pose(p.x1, p.x2, p.K1, p.K2).ok)
-from agent.vision import ransac_kernels as kn
+from agent.vision import upright_kernels as uk
 e3, r5 = np.eye(3), np.ones((5, 3))
-kn.upright_residuals(np.zeros((2, 5)), e3, e3, e3, r5, r5, 1.0, 1.0, 0.0, 1.0)
+uk.upright_residuals(np.zeros((2, 5)), e3, e3, e3, r5, r5, 1.0, 1.0, 0.0, 1.0)
+uk.upright_lm(np.zeros(5), e3, e3, e3, r5, r5, 1.0, np.ones(1), 1.0, 0.0, 1.0, 1)
 from agent.vision.match import match_l2
 print("matcher ok:", match_l2(p.x1.astype(np.float32), p.x1.astype(np.float32)).n > 0)
 endef

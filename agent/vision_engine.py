@@ -90,7 +90,7 @@ def _synthetic_matches(rng: np.random.Generator, K: np.ndarray, a: ViewInfo, b: 
 #: modules holding the compiled kernels a job can reach
 KERNEL_MODULES = ("agent.vision.spread_kernels", "agent.vision.match", "agent.vision.dog_kernels",
                   "agent.vision.eigen_kernels", "agent.vision.quest_kernels",
-                  "agent.vision.ransac_kernels")
+                  "agent.vision.ransac_kernels", "agent.vision.upright_kernels")
 
 
 def kernel_signatures() -> dict[str, int]:
@@ -153,7 +153,7 @@ class VisionEngine:
         - the estimator on a 3-D and a flat scene seen by each camera mount of the mission
           (``cfg.mounts_deg``: neighbours' frames reach the same code; the estimator's
           models and kernels depend on the mount), with the default options and with the
-          upright model forced (``upright_residuals``);
+          upright model forced (``upright_kernels``);
         - QuEst's reference route for ill-conditioned templates (``vectors_from_eig``),
           which real data reaches only now and then.
 

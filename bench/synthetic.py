@@ -5,7 +5,8 @@ y down, z forward). ``t`` is stored as a unit vector; the metric baseline is kep
 Pixel coordinates are ``(u, v)`` with the pinhole model ``x = K @ X / X_z``.
 
 Also the test oracles of the estimators: numpy reference versions of the compiled Sampson
-scoring and LM refinement (:mod:`agent.vision.ransac_kernels`), and the ground truth of a
+scoring and LM refinement (:mod:`agent.vision.ransac_kernels`) and of the upright refinement
+(:mod:`agent.vision.upright_kernels`), and the ground truth of a
 neighbour pose from simulator positions (:func:`true_relative`).
 """
 
@@ -16,6 +17,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from agent.vision import upright_kernels
+from agent.vision.upright import UprightRefinement
+from agent.vision.view import ViewInfo
 from deploy.report import true_relative_level
 from protocol.geometry import wrap_pi
 
@@ -344,3 +348,99 @@ def true_relative(pos_own_enu: np.ndarray, yaw_own_ned: float, pos_nbr_enu: np.n
     xy = true_relative_level(pos_own_enu, yaw_own_ned, pos_nbr_enu)
     up = float(np.asarray(pos_nbr_enu, float)[2] - np.asarray(pos_own_enu, float)[2])
     return np.array([xy[0], xy[1], -up]), wrap_pi(yaw_nbr_ned - yaw_own_ned)
+
+
+def _rz_yaw(a: float) -> np.ndarray:
+    """``(3, 3)`` rotation by ``a`` (rad) about z."""
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def upright_refine_reference(m: np.ndarray, n: np.ndarray, own: ViewInfo, nbr: ViewInfo,
+                             R: np.ndarray, t: np.ndarray, *, scale_m: float,
+                             thresholds_px: tuple[float, ...] = (1.0, 0.7, 0.5, 0.4),
+                             sigma_tilt_rad: float = math.radians(0.3),
+                             sigma_vertical_m: tuple[float, float] = (0.15, 0.05),
+                             iterations: int = 8) -> UprightRefinement | None:
+    """Numpy reference of :func:`agent.vision.upright.upright_refine` (its staged LM loop
+    in numpy around the compiled residuals; the agent runs the compiled loop
+    :func:`agent.vision.upright_kernels.upright_lm`). Same arguments and result."""
+    Ai, Aj = own.R_H_cam(), nbr.R_H_cam()
+    f = float(own.K[0, 0])
+    Q0 = Aj @ R @ Ai.T
+    p0 = -Q0.T @ (Aj @ t)
+    p0 = p0 / np.linalg.norm(p0)
+    psi0 = math.atan2(Q0[1, 0], Q0[0, 0])
+    T0 = _rz_yaw(-psi0) @ Q0
+    x = np.array([psi0, 0.0, 0.0, math.atan2(p0[1], p0[0]),
+                  math.asin(float(np.clip(p0[2], -1.0, 1.0)))])
+    s = max(scale_m, 1e-3) if math.isfinite(scale_m) else 10.0
+    z0 = (own.altitude_m - nbr.altitude_m) / s
+    sz = math.hypot(sigma_vertical_m[0], sigma_vertical_m[1] * s) / s
+
+    def pose_of(xv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Parameters ``(5,)`` -> (Q = R_Hj_Hi (3, 3), unit neighbour direction p in H_i)."""
+        a, b = xv[1], xv[2]
+        th = math.hypot(a, b)
+        Kx = np.array([[0.0, 0.0, b], [0.0, 0.0, -a], [-b, a, 0.0]])
+        tilt = np.eye(3) + (math.sin(th) / th * Kx + (1.0 - math.cos(th)) / th**2 * (Kx @ Kx)
+                            if th > 1e-12 else Kx)
+        cb = math.cos(xv[4])
+        p = np.array([cb * math.cos(xv[3]), cb * math.sin(xv[3]), math.sin(xv[4])])
+        return _rz_yaw(xv[0]) @ tilt @ T0, p
+
+    T0c = np.ascontiguousarray(T0, np.float64)
+    Aic = np.ascontiguousarray(Ai, np.float64)
+    Ajc = np.ascontiguousarray(Aj, np.float64)
+    m = np.ascontiguousarray(m, np.float64)
+    n = np.ascontiguousarray(n, np.float64)
+
+    def residuals(X: np.ndarray, mm: np.ndarray, nn: np.ndarray, sig: float) -> np.ndarray:
+        """``(H, N + 3)``: Sampson errors in units of ``sig`` px, then the three priors."""
+        return upright_kernels.upright_residuals(np.ascontiguousarray(X, np.float64), T0c, Aic, Ajc,
+                                         mm, nn, f / sig, sigma_tilt_rad, z0, sz)
+
+    steps = np.array([1e-6, 1e-6, 1e-6, 1e-6, 1e-6])
+    inl = np.zeros(len(m), dtype=bool)
+    sig = spread = 0.0
+    for thr in thresholds_px:
+        err = np.abs(residuals(x[None], m, n, 1.0)[0, : len(m)])  # px
+        inl = err < max(thr, 2.5 * spread)
+        if inl.sum() < 6:
+            return None
+        mm, nn = m[inl], n[inl]
+        spread = 1.4826 * float(np.median(err[inl]))
+        sig = max(spread, 0.3 * thr, 1e-3)
+        lam = 1e-3
+        r = residuals(x[None], mm, nn, sig)[0]
+        cost = float(r @ r)
+        for _ in range(iterations):
+            X = np.vstack([x, x + np.diag(steps)])
+            rr = residuals(X, mm, nn, sig)
+            J = (rr[1:] - rr[0]).T / steps  # (N + 3, 5)
+            g = J.T @ rr[0]
+            A = J.T @ J
+            improved, gain = False, 0.0
+            for _ in range(4):
+                dx = np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), -g)
+                r_new = residuals((x + dx)[None], mm, nn, sig)[0]
+                c_new = float(r_new @ r_new)
+                if c_new < cost:
+                    gain = cost - c_new
+                    x, cost, lam, improved = x + dx, c_new, lam * 0.3, True
+                    break
+                lam *= 10.0
+            if not improved or gain < 1e-6 * cost or np.max(np.abs(dx)) < 1e-9:
+                break
+    Q, p = pose_of(x)
+    R_new = Aj.T @ Q @ Ai
+    t_new = -(Aj.T @ (Q @ p))
+    X = np.vstack([x, x + np.diag(steps)])
+    rr = residuals(X, m[inl], n[inl], max(spread, 1e-3))
+    J = (rr[1:] - rr[0]).T / steps
+    try:
+        cov = np.linalg.inv(J.T @ J)
+        sd = math.sqrt(max(cov[3, 3] * math.cos(x[4]) ** 2 + cov[4, 4], 0.0))
+    except np.linalg.LinAlgError:
+        sd = math.nan
+    return UprightRefinement(R_new, t_new / np.linalg.norm(t_new), inl, sig, sd)

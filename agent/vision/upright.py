@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agent.vision import ransac_kernels as kernels
+from agent.vision import upright_kernels
 from agent.vision.epipolar import cross3
 from agent.vision.view import ViewInfo
 
@@ -242,57 +242,18 @@ def upright_refine(m: np.ndarray, n: np.ndarray, own: ViewInfo, nbr: ViewInfo,
         p = np.array([cb * math.cos(xv[3]), cb * math.sin(xv[3]), math.sin(xv[4])])
         return _rz(xv[0]) @ tilt @ T0, p
 
-    T0c = np.ascontiguousarray(T0, np.float64)
-    Aic = np.ascontiguousarray(Ai, np.float64)
-    Ajc = np.ascontiguousarray(Aj, np.float64)
-    m = np.ascontiguousarray(m, np.float64)
-    n = np.ascontiguousarray(n, np.float64)
-
-    def residuals(X: np.ndarray, mm: np.ndarray, nn: np.ndarray, sig: float) -> np.ndarray:
-        """``(H, N + 3)``: Sampson errors in units of ``sig`` px, then the three priors."""
-        return kernels.upright_residuals(np.ascontiguousarray(X, np.float64), T0c, Aic, Ajc,
-                                         mm, nn, f / sig, sigma_tilt_rad, z0, sz)
-
-    steps = np.array([1e-6, 1e-6, 1e-6, 1e-6, 1e-6])
-    inl = np.zeros(len(m), dtype=bool)
-    sig = spread = 0.0
-    for thr in thresholds_px:
-        err = np.abs(residuals(x[None], m, n, 1.0)[0, : len(m)])  # px
-        inl = err < max(thr, 2.5 * spread)
-        if inl.sum() < 6:
-            return None
-        mm, nn = m[inl], n[inl]
-        spread = 1.4826 * float(np.median(err[inl]))
-        sig = max(spread, 0.3 * thr, 1e-3)
-        lam = 1e-3
-        r = residuals(x[None], mm, nn, sig)[0]
-        cost = float(r @ r)
-        for _ in range(iterations):
-            X = np.vstack([x, x + np.diag(steps)])
-            rr = residuals(X, mm, nn, sig)
-            J = (rr[1:] - rr[0]).T / steps  # (N + 3, 5)
-            g = J.T @ rr[0]
-            A = J.T @ J
-            improved, gain = False, 0.0
-            for _ in range(4):
-                dx = np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), -g)
-                r_new = residuals((x + dx)[None], mm, nn, sig)[0]
-                c_new = float(r_new @ r_new)
-                if c_new < cost:
-                    gain = cost - c_new
-                    x, cost, lam, improved = x + dx, c_new, lam * 0.3, True
-                    break
-                lam *= 10.0
-            if not improved or gain < 1e-6 * cost or np.max(np.abs(dx)) < 1e-9:
-                break
+    ok, x, inl, sig, _spread, info = upright_kernels.upright_lm(
+        x, np.ascontiguousarray(T0, np.float64), np.ascontiguousarray(Ai, np.float64),
+        np.ascontiguousarray(Aj, np.float64), np.ascontiguousarray(m, np.float64),
+        np.ascontiguousarray(n, np.float64), f, np.asarray(thresholds_px, np.float64),
+        float(sigma_tilt_rad), float(z0), float(sz), int(iterations))
+    if not ok:
+        return None
     Q, p = pose_of(x)
     R_new = Aj.T @ Q @ Ai
     t_new = -(Aj.T @ (Q @ p))
-    X = np.vstack([x, x + np.diag(steps)])
-    rr = residuals(X, m[inl], n[inl], max(spread, 1e-3))
-    J = (rr[1:] - rr[0]).T / steps
     try:
-        cov = np.linalg.inv(J.T @ J)
+        cov = np.linalg.inv(info)
         sd = math.sqrt(max(cov[3, 3] * math.cos(x[4]) ** 2 + cov[4, 4], 0.0))
     except np.linalg.LinAlgError:
         sd = math.nan

@@ -137,3 +137,48 @@ def test_direction_sigma_follows_the_noise() -> None:
         assert ref is not None and math.isfinite(ref.direction_sigma_rad)
         sig.append(ref.direction_sigma_rad)
     assert 2.0 < sig[1] / sig[0] < 6.0  # ~4x the pixel noise, ~4x the direction sigma
+
+
+def _compare(a, b) -> None:
+    """Two refinement results the same to rounding (both None, or the same inliers, and
+    poses within 1e-8). Not 1e-9: the Jacobian is a forward difference (step 1e-6), so the
+    last-bit differences of J^T J (numpy takes BLAS syrk, the kernel gemm) grow 1e6-fold in
+    each step, and the LM stops where its tolerance says (seen: 2.4e-9 in t, 1.1e-8
+    relative in the direction sigma, which inverts J^T J)."""
+    assert (a is None) == (b is None)
+    if a is None:
+        return
+    assert np.array_equal(a.inliers, b.inliers)
+    assert np.allclose(a.R, b.R, rtol=0, atol=1e-8)
+    assert np.allclose(a.t, b.t, rtol=0, atol=1e-8)
+    assert abs(a.sigma_px - b.sigma_px) < 1e-8
+    assert abs(a.direction_sigma_rad - b.direction_sigma_rad) <= 5e-8 * b.direction_sigma_rad
+
+
+def test_compiled_refinement_matches_the_numpy_reference() -> None:
+    """The compiled staged LM loop (upright_kernels.upright_lm) against the numpy reference
+    (bench.synthetic.upright_refine_reference) on noisy scenes with outliers, perturbed
+    starts, tight and loose stages, and a scene that runs out of inliers."""
+    from bench.synthetic import upright_refine_reference
+
+    rng = np.random.default_rng(5)
+    n_cases = 0
+    for seed in range(12):
+        noise = (0.0, 0.15, 0.5)[seed % 3]
+        x1, x2, own, nbr, R, t, C_j = _scene(100 + seed, noise_px=noise, npts=60 + 10 * seed)
+        x2 = x2.copy()
+        bad = rng.choice(len(x2), size=len(x2) // 5, replace=False)
+        x2[bad] += rng.normal(0.0, 6.0, (len(bad), 2))  # 20 % outliers
+        m, n = rays(x1, own.K), rays(x2, nbr.K)
+        R0, t0 = _perturbed(R, t, own) if seed % 2 else (R, t)
+        for thr in ((1.0, 0.7, 0.5, 0.4), (20.0, 5.0, 1.0, 0.5), (0.05,)):
+            for scale in (float(np.linalg.norm(C_j)), math.nan):
+                kw = {"scale_m": scale, "thresholds_px": thr}
+                _compare(upright_refine(m, n, own, nbr, R0, t0, **kw),
+                         upright_refine_reference(m, n, own, nbr, R0, t0, **kw))
+                n_cases += 1
+    assert n_cases == 72
+    # degenerate: too few matches for any stage
+    x1, x2, own, nbr, R, t, _ = _scene(3, npts=5)
+    _compare(upright_refine(rays(x1, K), rays(x2, K), own, nbr, R, t, scale_m=8.0),
+             upright_refine_reference(rays(x1, K), rays(x2, K), own, nbr, R, t, scale_m=8.0))
