@@ -17,7 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agent.vision import upright_kernels
+from agent.vision import quest, ransac_kernels, upright_kernels
+from agent.vision.epipolar import cross3
 from agent.vision.upright import UprightRefinement
 from agent.vision.view import ViewInfo
 from deploy.report import true_relative_level
@@ -444,3 +445,33 @@ def upright_refine_reference(m: np.ndarray, n: np.ndarray, own: ViewInfo, nbr: V
     except np.linalg.LinAlgError:
         sd = math.nan
     return UprightRefinement(R_new, t_new / np.linalg.norm(t_new), inl, sig, sd)
+
+
+def ray_angles_reference(R: np.ndarray, m: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """Angles (rad) between ``R m`` and ``n`` for batched rays ``(..., P, 3)``."""
+    rm = np.einsum("...ab,...pb->...pa", R, m)
+    rm = rm / np.linalg.norm(rm, axis=-1, keepdims=True)
+    nn = n / np.linalg.norm(n, axis=-1, keepdims=True)
+    return np.arctan2(np.linalg.norm(cross3(rm, nn), axis=-1), np.sum(rm * nn, axis=-1))
+
+
+def rotation_hypotheses_reference(ms: np.ndarray, ns: np.ndarray, max_angle: float
+                                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Numpy reference of :func:`agent.vision.ransac_kernels.rotation_hypotheses`
+    (``relpose._rotation_hypotheses`` before it was compiled)."""
+    cand = ransac_kernels.rotation_consistent(ms, ns, max_angle)
+    if not np.any(cand):
+        return np.zeros((0, 3, 3)), np.zeros((0, 3))
+    Rr = quest.rotation_only_batch(ms[cand], ns[cand])
+    keep = np.max(ray_angles_reference(Rr, ms[cand], ns[cand]), axis=1) < max_angle
+    if not np.any(keep):
+        return np.zeros((0, 3, 3)), np.zeros((0, 3))
+    Rr = Rr[keep]
+    t, _, _ = quest.translation_and_depths(Rr, ms[cand][keep], ns[cand][keep])
+    return Rr, t
+
+
+def pure_rotation_median_angle_reference(m: np.ndarray, n: np.ndarray) -> float:
+    """Numpy reference of :func:`agent.vision.ransac_kernels.pure_rotation_median_angle`."""
+    Rr = quest.rotation_only_batch(m[None], n[None])[0]
+    return float(np.median(ray_angles_reference(Rr, m, n)))

@@ -615,3 +615,102 @@ def rotation_consistent(ms: np.ndarray, ns: np.ndarray, max_angle: float) -> np.
                 break
         out[b] = ok
     return out
+
+
+@nb.njit(**_NB)
+def _kabsch(m: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """Least-squares rotation ``(3, 3)`` with ``n ~ R m`` for rays ``(P, 3)`` of any scale
+    (normalised here), as :func:`agent.vision.quest.rotation_only_batch` computes it."""
+    P = m.shape[0]
+    h = np.zeros((3, 3))
+    for p in range(P):
+        mn = math.sqrt(m[p, 0] * m[p, 0] + m[p, 1] * m[p, 1] + m[p, 2] * m[p, 2])
+        nn = math.sqrt(n[p, 0] * n[p, 0] + n[p, 1] * n[p, 1] + n[p, 2] * n[p, 2])
+        for a in range(3):
+            for c in range(3):
+                h[a, c] += (n[p, a] / nn) * (m[p, c] / mn)
+    u, _, vt = np.linalg.svd(h)
+    d = np.sign(np.linalg.det(_matmul3(u, vt)))
+    for a in range(3):
+        u[a, 2] *= d
+    return _matmul3(u, vt)
+
+
+@nb.njit(**_NB)
+def _ray_angle(R: np.ndarray, m: np.ndarray, n: np.ndarray, p: int) -> float:
+    """Angle (rad) between ``R m_p`` and ``n_p``."""
+    r0 = R[0, 0] * m[p, 0] + R[0, 1] * m[p, 1] + R[0, 2] * m[p, 2]
+    r1 = R[1, 0] * m[p, 0] + R[1, 1] * m[p, 1] + R[1, 2] * m[p, 2]
+    r2 = R[2, 0] * m[p, 0] + R[2, 1] * m[p, 1] + R[2, 2] * m[p, 2]
+    rn = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+    r0, r1, r2 = r0 / rn, r1 / rn, r2 / rn
+    nn = math.sqrt(n[p, 0] * n[p, 0] + n[p, 1] * n[p, 1] + n[p, 2] * n[p, 2])
+    n0, n1, n2 = n[p, 0] / nn, n[p, 1] / nn, n[p, 2] / nn
+    c0 = r1 * n2 - r2 * n1
+    c1 = r2 * n0 - r0 * n2
+    c2 = r0 * n1 - r1 * n0
+    return math.atan2(math.sqrt(c0 * c0 + c1 * c1 + c2 * c2), r0 * n0 + r1 * n1 + r2 * n2)
+
+
+@nb.njit(**_NB)
+def rotation_hypotheses(ms: np.ndarray, ns: np.ndarray, max_angle: float
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation-only hypotheses ``(K, 3, 3)``, ``(K, 3)`` of the samples (rays
+    ``(B, P, 3)``) that look like a pure rotation (:func:`rotation_consistent`): the Kabsch
+    rotation when every ray maps within ``max_angle`` (rad), with the least-squares unit
+    ``t`` (smallest eigenvector of ``sum c c^T``, sign by the majority of positive depths)
+    of :func:`agent.vision.quest.translation_and_depths`."""
+    B, P = ms.shape[0], ms.shape[1]
+    cand = rotation_consistent(ms, ns, max_angle)
+    Rs = np.empty((B, 3, 3))
+    ts = np.empty((B, 3))
+    k = 0
+    for b in range(B):
+        if not cand[b]:
+            continue
+        m, n = ms[b], ns[b]
+        R = _kabsch(m, n)
+        worst = 0.0
+        for p in range(P):
+            worst = max(worst, _ray_angle(R, m, n, p))
+        if not worst < max_angle:
+            continue
+        C = np.zeros((3, 3))
+        rm = np.empty((P, 3))
+        for p in range(P):
+            for a in range(3):
+                rm[p, a] = R[a, 0] * m[p, 0] + R[a, 1] * m[p, 1] + R[a, 2] * m[p, 2]
+            c = _cross(rm[p], n[p])
+            for a in range(3):
+                for e in range(3):
+                    C[a, e] += c[a] * c[e]
+        _, vec = np.linalg.eigh(C)
+        t = vec[:, 0].copy()
+        npos = 0
+        for p in range(P):
+            a11 = rm[p, 0] ** 2 + rm[p, 1] ** 2 + rm[p, 2] ** 2
+            a22 = n[p, 0] ** 2 + n[p, 1] ** 2 + n[p, 2] ** 2
+            a12 = -(rm[p, 0] * n[p, 0] + rm[p, 1] * n[p, 1] + rm[p, 2] * n[p, 2])
+            b1 = -(rm[p, 0] * t[0] + rm[p, 1] * t[1] + rm[p, 2] * t[2])
+            b2 = n[p, 0] * t[0] + n[p, 1] * t[1] + n[p, 2] * t[2]
+            det = a11 * a22 - a12 * a12
+            if abs(det) < 1e-300:
+                det = 1e-300
+            npos += ((a22 * b1 - a12 * b2) / det > 0) + ((a11 * b2 - a12 * b1) / det > 0)
+        if npos < P:
+            t = -t
+        Rs[k] = R
+        ts[k] = t
+        k += 1
+    return Rs[:k].copy(), ts[:k].copy()
+
+
+@nb.njit(**_NB)
+def pure_rotation_median_angle(m: np.ndarray, n: np.ndarray) -> float:
+    """Median angle (rad) between ``R m`` and ``n`` under the Kabsch rotation of rays
+    ``(P, 3)`` (the pure-rotation test of :mod:`agent.vision.relpose`)."""
+    R = _kabsch(m, n)
+    a = np.empty(m.shape[0])
+    for p in range(m.shape[0]):
+        a[p] = _ray_angle(R, m, n, p)
+    return np.median(a)

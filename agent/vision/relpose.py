@@ -414,35 +414,23 @@ def _estimate(m: np.ndarray, n: np.ndarray, thr: float, *, spherical: bool,
                         pure_rotation=pure, refined=refined)
 
 
-def _angles(R: np.ndarray, m: np.ndarray, n: np.ndarray) -> np.ndarray:
-    """Angles (rad) between ``R m`` and ``n`` for batched rays ``(..., P, 3)``."""
-    rm = np.einsum("...ab,...pb->...pa", R, m)
-    rm = rm / np.linalg.norm(rm, axis=-1, keepdims=True)
-    nn = n / np.linalg.norm(n, axis=-1, keepdims=True)
-    return np.arctan2(np.linalg.norm(epipolar.cross3(rm, nn), axis=-1), np.sum(rm * nn, axis=-1))
-
-
 def _rotation_hypotheses(ms: np.ndarray, ns: np.ndarray, max_angle: float
                          ) -> tuple[np.ndarray, np.ndarray]:
     """Rotation-only hypotheses for samples (unit rays ``(B, 5, 3)``) without parallax.
 
     The 5-point system loses rank there; a Kabsch rotation and its least-squares ``t``
-    (unreliable by nature) are the fallback. Returns ``(K, 3, 3)``, ``(K, 3)``.
+    (unreliable by nature) are the fallback (compiled:
+    :func:`agent.vision.ransac_kernels.rotation_hypotheses`; the numpy reference is
+    ``bench.synthetic.rotation_hypotheses_reference``). Returns ``(K, 3, 3)``, ``(K, 3)``.
     """
-    cand = kernels.rotation_consistent(ms, ns, max_angle)
-    if not np.any(cand):
-        return np.zeros((0, 3, 3)), np.zeros((0, 3))
-    Rr = quest.rotation_only_batch(ms[cand], ns[cand])
-    keep = np.max(_angles(Rr, ms[cand], ns[cand]), axis=1) < max_angle
-    if not np.any(keep):
-        return np.zeros((0, 3, 3)), np.zeros((0, 3))
-    Rr = Rr[keep]
-    t, _, _ = quest.translation_and_depths(Rr, ms[cand][keep], ns[cand][keep])
-    return Rr, t
+    return kernels.rotation_hypotheses(np.ascontiguousarray(ms), np.ascontiguousarray(ns),
+                                       max_angle)
 
 
 def _is_pure_rotation(R: np.ndarray, m: np.ndarray, n: np.ndarray, thr: float) -> bool:
+    """The inliers ``m``, ``n`` ``(P, 3)`` are explained by a rotation alone: the median
+    angle under their Kabsch rotation is below ``thr`` (rad)."""
     if len(m) < 5:
         return False
-    Rr = quest.rotation_only_batch(m[None], n[None])[0]
-    return bool(np.median(_angles(Rr, m, n)) < thr)
+    return bool(kernels.pure_rotation_median_angle(np.ascontiguousarray(m),
+                                                   np.ascontiguousarray(n)) < thr)

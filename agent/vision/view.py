@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -44,9 +45,16 @@ class ViewInfo:
     stamp_us: int = 0
 
     def R_H_cam(self) -> np.ndarray:
-        """``(3, 3)``: camera axes expressed in this vehicle's horizontal frame H."""
-        return euler_to_rotation(self.roll_rad, self.pitch_rad, 0.0) @ mount_rotation(
+        """``(3, 3)``: camera axes expressed in this vehicle's horizontal frame H (computed
+        once per view: one link's estimate asks ~25 times; read-only)."""
+        return self._R_H_cam
+
+    @cached_property
+    def _R_H_cam(self) -> np.ndarray:
+        R = euler_to_rotation(self.roll_rad, self.pitch_rad, 0.0) @ mount_rotation(
             self.mount_pitch_deg)
+        R.flags.writeable = False
+        return R
 
     @staticmethod
     def from_feature_frame(f: FeatureFrame) -> ViewInfo:

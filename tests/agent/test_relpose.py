@@ -233,3 +233,31 @@ def test_gravity_prior_keeps_the_true_pose_and_rejects_a_wrong_one() -> None:
         relpose.GravityPrior(np.zeros(3), g1, 0.1)
     with pytest.raises(ValueError):
         relpose.GravityPrior(g1, g1, 0.0)
+
+
+def test_compiled_rotation_hypotheses_match_numpy_reference() -> None:
+    """The compiled rotation-only fallback (Kabsch + ray-angle gate + least-squares t) and
+    the pure-rotation test against their numpy references: pure rotations, rotations with a
+    tiny baseline, general motion (no candidates), and mixed batches."""
+    rng = np.random.default_rng(11)
+    K = synthetic.intrinsics(300.0, 640, 480)
+    seen = 0
+    for case in range(40):
+        scene = ("rotation", "forward", "random")[case % 3]
+        p = synthetic.make_problem(rng, 40, outlier_ratio=0.0, noise_px=0.3 * (case % 2),
+                                   scene=scene)
+        m = synthetic.to_bearings(p.x1, K)
+        n = synthetic.to_bearings(p.x2, K)
+        idx = np.array([rng.choice(len(m), 5, replace=False) for _ in range(8)])
+        ms, ns = np.ascontiguousarray(m[idx]), np.ascontiguousarray(n[idx])
+        for thr in (2.0 / 300, 6.0 / 300):
+            R, t = relpose._rotation_hypotheses(ms, ns, thr)
+            Rr, tr = synthetic.rotation_hypotheses_reference(ms, ns, thr)
+            assert R.shape == Rr.shape and t.shape == tr.shape
+            assert np.allclose(R, Rr, rtol=0, atol=1e-12)
+            assert np.allclose(t, tr, rtol=0, atol=1e-9)
+            seen += len(R)
+        a = ransac_kernels.pure_rotation_median_angle(np.ascontiguousarray(m),
+                                                      np.ascontiguousarray(n))
+        assert abs(a - synthetic.pure_rotation_median_angle_reference(m, n)) < 1e-12
+    assert seen > 50  # the rotation scenes gave candidates
