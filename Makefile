@@ -9,7 +9,8 @@ STAMP := $(VENV)/.installed
 #: the five runtime packages (layers and types are checked over all of them)
 PACKAGES := agent ground protocol sim_bridge deploy
 
-# One estimator call compiles and caches the numba kernels, so agents start in about 1 s.
+# The estimator and the vision engine's warm-up (every kernel a vision job reaches, for a
+# downward and a forward camera) compile and cache the numba kernels, so agents start fast.
 define WARMUP
 import numpy as np
 from agent.vision.relpose import estimate_relative_pose
@@ -22,6 +23,10 @@ uk.upright_residuals(np.zeros((2, 5)), e3, e3, e3, r5, r5, 1.0, 1.0, 0.0, 1.0)
 uk.upright_lm(np.zeros(5), e3, e3, e3, r5, r5, 1.0, np.ones(1), 1.0, 0.0, 1.0, 1)
 from agent.vision.match import match_l2
 print("matcher ok:", match_l2(p.x1.astype(np.float32), p.x1.astype(np.float32)).n > 0)
+from agent.vision_engine import start_engine
+from agent.vision_jobs import EngineConfig
+k = (160.0, 0.0, 160.0, 0.0, 160.0, 120.0, 0.0, 0.0, 1.0)
+print("vision engine warm-up s:", round(start_engine(EngineConfig(1, k, 90.0, 20.0))[1], 1))
 endef
 export WARMUP
 

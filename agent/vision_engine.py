@@ -90,7 +90,8 @@ def _synthetic_matches(rng: np.random.Generator, K: np.ndarray, a: ViewInfo, b: 
 #: modules holding the compiled kernels a job can reach
 KERNEL_MODULES = ("agent.vision.spread_kernels", "agent.vision.match", "agent.vision.dog_kernels",
                   "agent.vision.eigen_kernels", "agent.vision.quest_kernels",
-                  "agent.vision.ransac_kernels", "agent.vision.upright_kernels")
+                  "agent.vision.ransac_kernels", "agent.vision.upright_kernels",
+                  "agent.vision.plane_kernels")
 
 
 def kernel_signatures() -> dict[str, int]:

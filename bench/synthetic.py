@@ -19,6 +19,7 @@ import numpy as np
 
 from agent.vision import quest, ransac_kernels, upright_kernels
 from agent.vision.epipolar import cross3
+from agent.vision.homography import PlanarFit, distinct_triples, ground_offsets
 from agent.vision.upright import UprightRefinement
 from agent.vision.view import ViewInfo
 from deploy.report import true_relative_level
@@ -475,3 +476,88 @@ def pure_rotation_median_angle_reference(m: np.ndarray, n: np.ndarray) -> float:
     """Numpy reference of :func:`agent.vision.ransac_kernels.pure_rotation_median_angle`."""
     Rr = quest.rotation_only_batch(m[None], n[None])[0]
     return float(np.median(ray_angles_reference(Rr, m, n)))
+
+
+def planar_prefilter_reference(x_own: np.ndarray, x_nbr: np.ndarray, own: ViewInfo,
+                               nbr: ViewInfo, *, noise_rad: float = 0.01,
+                               relief_m: float = 2.0, iterations: int = 200,
+                               rng: np.random.Generator | None = None) -> PlanarFit | None:
+    """Numpy reference of :func:`agent.vision.homography.planar_prefilter` (its 2-point
+    scoring in numpy; the agent scores with :mod:`agent.vision.plane_kernels`)."""
+    rng = rng or np.random.default_rng(0)
+    gi, oki = ground_offsets(x_own, own)
+    gj, okj = ground_offsets(x_nbr, nbr)
+    ok = oki & okj
+    idx = np.flatnonzero(ok)
+    if len(idx) < 6:
+        return None
+    zi = gi[idx, 0] + 1j * gi[idx, 1]
+    zj = gj[idx, 0] + 1j * gj[idx, 1]
+    alt = 0.5 * (own.altitude_m + nbr.altitude_m)
+    tol = noise_rad * (alt * alt + np.abs(zi) ** 2) / alt + relief_m * np.abs(zi) / alt
+    k = len(idx)
+    s = rng.integers(0, k, size=(iterations, 2))
+    s = s[s[:, 0] != s[:, 1]]
+    dz = zj[s[:, 0]] - zj[s[:, 1]]
+    good = np.abs(dz) > 1e-6
+    s, dz = s[good], dz[good]
+    a = (zi[s[:, 0]] - zi[s[:, 1]]) / dz
+    b = zi[s[:, 0]] - a * zj[s[:, 0]]
+    plaus = (np.abs(a) > 0.7) & (np.abs(a) < 1.4)
+    if not plaus.any():
+        return None
+    a, b = a[plaus], b[plaus]
+    res = np.abs(zi[None, :] - (a[:, None] * zj[None, :] + b[:, None]))
+    inl = res < tol[None, :]
+    score = inl.sum(axis=1)
+    best = int(np.argmax(score))
+    if score[best] < 6:
+        return None
+    mask_k = inl[best]
+    for _ in range(2):  # least-squares similarity refit on the inliers, re-threshold
+        A = np.column_stack([zj[mask_k], np.ones(int(mask_k.sum()))])
+        sol, *_ = np.linalg.lstsq(A, zi[mask_k], rcond=None)
+        mask_k = np.abs(zi - (sol[0] * zj + sol[1])) < tol
+        if mask_k.sum() < 6:
+            return None
+    out = np.zeros(len(x_own), dtype=bool)
+    out[idx[mask_k]] = True
+    resid = np.full(len(x_own), np.inf)
+    resid[idx] = np.abs(zi - (sol[0] * zj + sol[1])) / tol
+    return PlanarFit(out, complex(sol[0]), complex(sol[1]), resid)
+
+
+def fit_plane_reference(P: np.ndarray, down: np.ndarray, rng: np.random.Generator,
+                        iters: int = 60) -> tuple[np.ndarray, float, np.ndarray] | None:
+    """Numpy reference of :func:`agent.vision.homography.fit_plane`."""
+    if len(P) < 6:
+        return None
+    depth = np.median(np.abs(P @ down))
+    thr = 0.02 * depth
+    s = distinct_triples(rng, len(P), iters)
+    a, b_, c = P[s[:, 0]], P[s[:, 1]], P[s[:, 2]]
+    nrm = cross3(b_ - a, c - a)
+    nn = np.linalg.norm(nrm, axis=1)
+    ok = nn > 1e-12
+    nrm = nrm[ok] / nn[ok, None]
+    nrm *= np.where(nrm @ down < 0, -1.0, 1.0)[:, None]
+    ok2 = nrm @ down >= math.cos(math.radians(30))
+    nrm, a = nrm[ok2], a[ok][ok2]
+    if len(nrm) == 0:
+        return None
+    dd = np.einsum("ij,ij->i", nrm, a)
+    counts = (np.abs(P @ nrm.T - dd[None, :]) < thr).sum(axis=0)
+    k = int(np.argmax(counts))
+    if counts[k] < 6:
+        return None
+    n, d = nrm[k], float(dd[k])
+    for _ in range(3):  # least-squares refit on inliers
+        inl = np.abs(P @ n - d) < thr
+        if inl.sum() < 3:
+            break
+        Q = P[inl]
+        c = Q.mean(axis=0)
+        _, _, Vt = np.linalg.svd(Q - c)
+        n = Vt[2] if Vt[2] @ down > 0 else -Vt[2]
+        d = float(n @ c)
+    return n, d, np.abs(P @ n - d) < thr

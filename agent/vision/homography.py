@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from agent.vision import plane_kernels
 from agent.vision.epipolar import cross3, rays
 from agent.vision.view import ViewInfo
 
@@ -113,23 +114,11 @@ def planar_prefilter(x_own: np.ndarray, x_nbr: np.ndarray, own: ViewInfo, nbr: V
     tol = noise_rad * (alt * alt + np.abs(zi) ** 2) / alt + relief_m * np.abs(zi) / alt
     k = len(idx)
     s = rng.integers(0, k, size=(iterations, 2))
-    s = s[s[:, 0] != s[:, 1]]
-    dz = zj[s[:, 0]] - zj[s[:, 1]]
-    good = np.abs(dz) > 1e-6
-    s, dz = s[good], dz[good]
-    a = (zi[s[:, 0]] - zi[s[:, 1]]) / dz
-    b = zi[s[:, 0]] - a * zj[s[:, 0]]
-    plaus = (np.abs(a) > 0.7) & (np.abs(a) < 1.4)
-    if not plaus.any():
+    s = np.ascontiguousarray(s[s[:, 0] != s[:, 1]])
+    score, a_best, b_best = plane_kernels.similarity_best(zi, zj, tol, s)
+    if score < 6:
         return None
-    a, b = a[plaus], b[plaus]
-    res = np.abs(zi[None, :] - (a[:, None] * zj[None, :] + b[:, None]))
-    inl = res < tol[None, :]
-    score = inl.sum(axis=1)
-    best = int(np.argmax(score))
-    if score[best] < 6:
-        return None
-    mask_k = inl[best]
+    mask_k = np.abs(zi - (a_best * zj + b_best)) < tol
     for _ in range(2):  # least-squares similarity refit on the inliers, re-threshold
         A = np.column_stack([zj[mask_k], np.ones(int(mask_k.sum()))])
         sol, *_ = np.linalg.lstsq(A, zi[mask_k], rcond=None)
@@ -177,18 +166,10 @@ def fit_plane(P: np.ndarray, down: np.ndarray, rng: np.random.Generator, iters: 
     if len(nrm) == 0:
         return None
     dd = np.einsum("ij,ij->i", nrm, a)
-    counts = (np.abs(P @ nrm.T - dd[None, :]) < thr).sum(axis=0)
-    k = int(np.argmax(counts))
-    if counts[k] < 6:
+    k, count = plane_kernels.plane_best(np.ascontiguousarray(P, np.float64),
+                                        np.ascontiguousarray(nrm), dd, thr)
+    if count < 6:
         return None
-    n, d = nrm[k], float(dd[k])
-    for _ in range(3):  # least-squares refit on inliers
-        inl = np.abs(P @ n - d) < thr
-        if inl.sum() < 3:
-            break
-        Q = P[inl]
-        c = Q.mean(axis=0)
-        _, _, Vt = np.linalg.svd(Q - c)
-        n = Vt[2] if Vt[2] @ down > 0 else -Vt[2]
-        d = float(n @ c)
+    n, d = plane_kernels.plane_refit(np.ascontiguousarray(P, np.float64), nrm[k],
+                                     float(dd[k]), np.asarray(down, np.float64), thr, 3)
     return n, d, np.abs(P @ n - d) < thr
