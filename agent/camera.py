@@ -4,7 +4,8 @@ the simulator's camera over Zenoh is ``agent.sim_camera.ZenohCamera``."""
 
 from __future__ import annotations
 
-from typing import Protocol
+from collections.abc import Callable
+from typing import Protocol, runtime_checkable
 
 from protocol.camera import Frame
 
@@ -18,4 +19,14 @@ class Camera(Protocol):
 
     def close(self) -> None:
         """Release resources (sessions, devices)."""
+        ...
+
+
+@runtime_checkable
+class NotifyingCamera(Camera, Protocol):
+    """A :class:`Camera` that tells a listener when a new frame is there, so the vision
+    pump sleeps until then instead of polling (``agent.vision_link.VisionLink``)."""
+
+    def set_listener(self, fn: Callable[[], None] | None) -> None:
+        """Call ``fn()`` (quick, thread-safe) after each new frame; None: no listener."""
         ...

@@ -656,7 +656,7 @@ class AgentShell:
         try:
             while not self._stop.is_set():
                 try:
-                    link.step(wait_s=0.02)
+                    link.step(wait_s=link.idle_wait_s)
                 except Exception as exc:  # keep the agent flying; the failure is logged
                     self.log(f"vision step failed: {type(exc).__name__}: {exc}")
                     self._stop.wait(0.02)
@@ -777,7 +777,7 @@ class AgentShell:
                 if time.monotonic() - next_tick > 1.0:
                     next_tick = time.monotonic()  # fell far behind: do not burst
         finally:
-            self._stop.set()
+            self.stop()
             if vision.is_alive():
                 vision.join(timeout=3.0)
             await self.autopilot.close()
@@ -789,3 +789,5 @@ class AgentShell:
     def stop(self) -> None:
         """Ask the control loop (and the vision thread) to end."""
         self._stop.set()
+        if self.vision_link is not None:
+            self.vision_link.wake()

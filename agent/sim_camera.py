@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import threading
 import time
+from collections.abc import Callable
 
 import zenoh
 
@@ -20,8 +21,9 @@ from protocol.keys import FleetKeys
 class ZenohCamera:
     """Frames of one simulated camera (``vehicle_id``, ``camera_id``) from a Zenoh session.
 
-    Implements :class:`agent.camera.Camera`: :meth:`latest` returns the newest frame not yet
-    returned (older undelivered frames are dropped and counted in ``dropped``).
+    Implements :class:`agent.camera.NotifyingCamera`: :meth:`latest` returns the newest
+    frame not yet returned (older undelivered frames are dropped and counted in
+    ``dropped``); a listener hears of each new frame.
     Malformed messages are counted in ``rejects`` and ignored.
     """
 
@@ -35,6 +37,7 @@ class ZenohCamera:
         self._lock = threading.Lock()
         self._cond = threading.Condition(self._lock)
         self._frame: Frame | None = None
+        self._listener: Callable[[], None] | None = None
         self._sub = session.declare_subscriber(keys.sim_camera(vehicle_id, camera_id),
                                                self._on_sample)
 
@@ -52,6 +55,14 @@ class ZenohCamera:
             self._frame = frame
             self.received += 1
             self._cond.notify_all()
+        fn = self._listener
+        if fn is not None:
+            fn()
+
+    def set_listener(self, fn: Callable[[], None] | None) -> None:
+        """Call ``fn()`` after each new frame (on the Zenoh thread; quick, thread-safe),
+        making this an ``agent.camera.NotifyingCamera``; None: no listener."""
+        self._listener = fn
 
     def latest(self) -> Frame | None:
         """The newest frame not yet returned, or None."""

@@ -24,6 +24,11 @@ compute is ``agent.vision_engine.VisionEngine``, run by an executor: inline
 (``agent.vision_worker.ProcessVision``, the agent's default), which never touches the
 network. A dead worker is restarted; :attr:`VisionLink.up` is False meanwhile and the
 agent holds.
+
+The pump is event-driven: it sleeps until a source says something is there (the camera
+when it is an :class:`agent.camera.NotifyingCamera`, the feature inboxes' listeners, the
+worker's pipe while a job is in flight) or a rate-limited neighbour frame's turn comes,
+instead of polling at 50 Hz (:attr:`VisionLink.idle_wait_s`).
 """
 
 from __future__ import annotations
@@ -38,7 +43,7 @@ from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
-from agent.camera import Camera
+from agent.camera import Camera, NotifyingCamera
 from agent.link_budget import agent_link_budget
 from agent.types import NeighbourFix
 from agent.vision.features import (
@@ -304,6 +309,11 @@ class VisionLink:
     #: altitude up: during take-off and climb the views change too fast to be of use and
     #: nobody uses the fixes (the core flies formation at altitude), so the CPU is saved
     WORKING_ALTITUDE_FRACTION = 0.75
+    #: longest sleep of an idle pump whose sources all notify (s): slot swaps, the
+    #: altitude and the stuck-worker check are looked at least this often
+    IDLE_WAIT_S = 0.5
+    #: the polling period when the camera cannot notify (s)
+    POLL_WAIT_S = 0.02
 
     def __init__(self, port: VisionPort,
                  executor: Callable[[EngineConfig], VisionExecutor] | None = None) -> None:
@@ -348,9 +358,32 @@ class VisionLink:
         drop = port.drop_features
         self._faults = FaultSpec(drop_prob=drop) if drop > 0 else None
         self._dropped_gone = 0  # fault drops counted by inboxes since unsubscribed
+        #: set by every source with news (camera, inboxes) and by :meth:`wake`
+        self._wake = threading.Event()
+        source = port.camera
+        self._camera_notifies = isinstance(source, NotifyingCamera)
+        if isinstance(source, NotifyingCamera):
+            source.set_listener(self._wake.set)
         self.inboxes: dict[int, Inbox] = {
-            j: port.transport.subscribe(port.keys.features(j), maxsize=4, faults=self._faults)
-            for j in port.initial_neighbours}
+            j: self._subscribe(j) for j in port.initial_neighbours}
+
+    def _subscribe(self, j: int) -> Inbox:
+        """Receive neighbour ``j``'s feature frames; each arrival wakes the pump."""
+        inbox = self.port.transport.subscribe(self.port.keys.features(j), maxsize=4,
+                                              faults=self._faults)
+        inbox.set_listener(self._wake.set)
+        return inbox
+
+    @property
+    def idle_wait_s(self) -> float:
+        """How long the host may let :meth:`step` sleep when nothing is due: long
+        (:attr:`IDLE_WAIT_S`: every source wakes it) when the camera notifies, else the
+        polling period :attr:`POLL_WAIT_S`."""
+        return self.IDLE_WAIT_S if self._camera_notifies else self.POLL_WAIT_S
+
+    def wake(self) -> None:
+        """End the current or next idle sleep of :meth:`step` at once (any thread)."""
+        self._wake.set()
 
     def _log(self, text: str) -> None:
         if self.port.log is not None:
@@ -381,14 +414,33 @@ class VisionLink:
 
     # ---------------------------------------------------------------- one pass
     def step(self, wait_s: float = 0.0) -> bool:
-        """Take in frames, hand out at most one job, collect results waiting up to
-        ``wait_s`` for them; True if any work was done or came back."""
+        """Take in frames, hand out at most one job, collect results; then, with a job in
+        flight (or the worker not ready yet), wait up to ``wait_s`` for the worker, else,
+        when nothing came back, sleep up to ``wait_s`` until a source has news
+        (:meth:`wake`) or a held neighbour frame's turn comes. True if any work was done
+        or came back."""
         if not self._started:
             self.start()
+        self._wake.clear()  # news from here on ends the sleep below
         with self.port.cpu.measure("vision_pump"):
             self._take_inputs()
         busy = self._dispatch()
-        return self._collect(wait_s) or busy
+        if not self.up or not self.executor.idle:
+            return self._collect(wait_s) or busy
+        if self._collect(0.0) or busy:
+            return True
+        due = self._next_turn_s()
+        self._wake.wait(min(wait_s, due) if due is not None else wait_s)
+        return False
+
+    def _next_turn_s(self) -> float | None:
+        """Seconds (host clock) until the earliest held neighbour frame may be estimated
+        (:attr:`MIN_NEIGHBOUR_INTERVAL_S`); None when none is held."""
+        if not self._pending:
+            return None
+        now = self.port.clock()
+        turn = min(self._last_nb.get(j, -1e9) for j in self._pending)
+        return max(0.001, turn + self.MIN_NEIGHBOUR_INTERVAL_S - now)
 
     def _take_inputs(self) -> None:
         port = self.port
@@ -408,10 +460,10 @@ class VisionLink:
         current = port.neighbours_now()
         for j in current:  # a slot swap made j a neighbour: start receiving its features
             if j not in self.inboxes:
-                self.inboxes[j] = port.transport.subscribe(
-                    port.keys.features(j), maxsize=4, faults=self._faults)
+                self.inboxes[j] = self._subscribe(j)
         for j, inbox in list(self.inboxes.items()):
             if j not in current:  # no longer a neighbour (slot swap): stop the stream
+                inbox.set_listener(None)
                 port.transport.unsubscribe(inbox)
                 self._dropped_gone += inbox.dropped_fault
                 del self.inboxes[j]

@@ -91,7 +91,9 @@ class Received:
 
 class Inbox:
     """Bounded queue of :class:`Received`; when full the oldest item is dropped and
-    counted in ``overflow``. Counters: ``received``, ``dropped_fault``, ``overflow``."""
+    counted in ``overflow``. Counters: ``received``, ``dropped_fault``, ``overflow``.
+    A listener (:meth:`set_listener`) is told after each item is queued, so a consumer can
+    sleep until something arrives instead of polling."""
 
     def __init__(self, maxsize: int = 64) -> None:
         self._q: queue.Queue[Received] = queue.Queue(maxsize=maxsize)
@@ -101,6 +103,13 @@ class Inbox:
         self.dropped_fault = 0
         self.overflow = 0
         self._subscriber: zenoh.Subscriber[None] | None = None  # for unsubscribe
+        self._listener: Callable[[], None] | None = None
+
+    def set_listener(self, fn: Callable[[], None] | None) -> None:
+        """Call ``fn()`` after each queued item (None: no listener). It runs on the
+        delivering thread (a Zenoh callback thread): it must be quick and thread-safe,
+        e.g. ``threading.Event.set``."""
+        self._listener = fn
 
     def _put(self, item: Received) -> None:
         with self._lock:
@@ -109,13 +118,16 @@ class Inbox:
             while True:
                 try:
                     self._q.put_nowait(item)
-                    return
+                    break
                 except queue.Full:
                     try:
                         self._q.get_nowait()
                         self.overflow += 1
                     except queue.Empty:
                         pass
+        fn = self._listener
+        if fn is not None:
+            fn()
 
     def get(self, timeout: float | None = None) -> Received | None:
         """Next item, waiting up to ``timeout`` s (None: block); None on timeout."""
