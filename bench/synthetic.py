@@ -561,3 +561,91 @@ def fit_plane_reference(P: np.ndarray, down: np.ndarray, rng: np.random.Generato
         n = Vt[2] if Vt[2] @ down > 0 else -Vt[2]
         d = float(n @ c)
     return n, d, np.abs(P @ n - d) < thr
+
+
+def upright_chunk_reference(samples: np.ndarray, q2: np.ndarray, q1: np.ndarray,
+                            q0: np.ndarray, u: np.ndarray, v: np.ndarray, m: np.ndarray,
+                            n: np.ndarray, Ai: np.ndarray, Aj: np.ndarray, f: float,
+                            threshold_px: float
+                            ) -> tuple[int, np.ndarray, np.ndarray, np.ndarray] | None:
+    """Numpy reference of ``agent.vision.upright._upright_chunk`` (whose scoring is
+    compiled: :func:`agent.vision.upright_kernels.upright_score`). Same arguments, same
+    ``(count, mask, R, t)`` or None."""
+    svals = np.linspace(-1.5, 1.5, 7)
+    # det of the 3 columns at the 7 sample values of s, all samples at once
+    cols = (svals[None, :, None, None] ** 2 * q2[samples][:, None]
+            + svals[None, :, None, None] * q1[samples][:, None] + q0[samples][:, None])
+    dets = np.linalg.det(cols)  # (iterations, 7)
+    V = np.vander(svals, 7)
+    coefs = np.linalg.solve(V, dets.T).T  # (iterations, 7) highest power first
+    # real roots of all sextics at once: eigenvalues of their companion matrices (rows with
+    # a vanishing leading coefficient, i.e. a lower degree, go through np.roots)
+    scale = np.max(np.abs(coefs), axis=1)
+    full = np.abs(coefs[:, 0]) > 1e-10 * np.maximum(scale, 1e-300)
+    thetas, owners = [], []
+    if full.any():
+        cf = coefs[full]
+        comp = np.zeros((len(cf), 6, 6))
+        comp[:, 0, :] = -cf[:, 1:] / cf[:, :1]
+        comp[:, np.arange(1, 6), np.arange(5)] = 1.0
+        roots = np.linalg.eigvals(comp)  # (F, 6)
+        real = np.abs(roots.imag) < 1e-6
+        rows = np.broadcast_to(np.flatnonzero(full)[:, None], roots.shape)
+        thetas.extend(2.0 * np.arctan(roots.real[real]))
+        owners.extend(rows[real])
+    for it in np.flatnonzero(~full):
+        r = np.roots(coefs[it])
+        for sr in r[np.abs(r.imag) < 1e-6].real:
+            thetas.append(2.0 * math.atan(sr))
+            owners.append(it)
+    if not thetas:
+        return None
+    th = np.asarray(thetas, float)
+    ow = np.asarray(owners, int)
+    c, s_ = np.cos(th), np.sin(th)
+    Qs = np.zeros((len(th), 3, 3))
+    Qs[:, 0, 0], Qs[:, 0, 1], Qs[:, 1, 0], Qs[:, 1, 1], Qs[:, 2, 2] = c, -s_, s_, c, 1.0
+    k0, k1 = samples[ow, 0], samples[ow, 1]
+    ck0 = cross3(np.einsum("hij,hj->hi", Qs, u[k0]), v[k0])
+    ck1 = cross3(np.einsum("hij,hj->hi", Qs, u[k1]), v[k1])
+    t = cross3(ck0, ck1)
+    tn = np.linalg.norm(t, axis=1)
+    good = tn > 1e-12
+    if not good.any():
+        return None
+    Qs, t = Qs[good], t[good] / tn[good, None]
+    # batch Sampson errors in the horizontal frames' rays (same geometry as the cameras')
+    tx = np.zeros((len(t), 3, 3))
+    tx[:, 0, 1], tx[:, 0, 2], tx[:, 1, 2] = -t[:, 2], t[:, 1], -t[:, 0]
+    tx[:, 1, 0], tx[:, 2, 0], tx[:, 2, 1] = t[:, 2], -t[:, 1], t[:, 0]
+    E_h = tx @ Qs  # (H, 3, 3) in level coordinates: v^T E_h u = 0
+    E = Aj.T @ E_h @ Ai  # camera frames: Aj^T E_h Ai
+    Em = np.matmul(m, E.transpose(0, 2, 1))  # (H, N, 3): E m
+    Etn = np.matmul(n, E)  # (H, N, 3): E^T n
+    num = np.sum(Em * n, axis=2)
+    den = Em[..., 0] ** 2 + Em[..., 1] ** 2 + Etn[..., 0] ** 2 + Etn[..., 1] ** 2
+    err = np.abs(num) / np.sqrt(np.maximum(den, 1e-30)) * f
+    # cheirality: an inlier counts only in front of both cameras (for t or -t); on
+    # near-planar ground a wrong yaw root can fit the epipolar constraint as well (as many
+    # epipolar inliers, all with depths of opposite signs: checked on every hypothesis)
+    inl = err < threshold_px
+    a_h = np.matmul(u, Qs.transpose(0, 2, 1))  # (H, N, 3): Q u
+    aa = np.sum(a_h * a_h, axis=2)
+    vv = np.sum(v * v, axis=1)[None, :]
+    av = np.sum(a_h * v, axis=2)
+    at = np.sum(a_h * t[:, None, :], axis=2)
+    vt = (v @ t.T).T
+    det = aa * vv - av * av
+    det = np.where(np.abs(det) > 1e-15, det, np.nan)
+    lam = (av * vt - at * vv) / det
+    mu = (aa * vt - av * at) / det
+    pos = inl & (lam > 0) & (mu > 0)
+    neg = inl & (lam < 0) & (mu < 0)
+    cp, cn = pos.sum(axis=1), neg.sum(axis=1)
+    counts = np.maximum(cp, cn)
+    k = int(np.argmax(counts))
+    flip = bool(cn[k] > cp[k])
+    best_mask = neg[k] if flip else pos[k]
+    R = Aj.T @ Qs[k] @ Ai  # X_Hj = Q X_Hi + t_h  ->  X_cj = Aj^T Q Ai X_ci + Aj^T t_h
+    t_c = Aj.T @ (-t[k] if flip else t[k])
+    return int(counts[k]), best_mask, R, t_c

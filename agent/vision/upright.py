@@ -124,55 +124,14 @@ def _upright_chunk(samples: np.ndarray, q2: np.ndarray, q1: np.ndarray, q0: np.n
             owners.append(it)
     if not thetas:
         return None
-    th = np.asarray(thetas, float)
-    ow = np.asarray(owners, int)
-    c, s_ = np.cos(th), np.sin(th)
-    Qs = np.zeros((len(th), 3, 3))
-    Qs[:, 0, 0], Qs[:, 0, 1], Qs[:, 1, 0], Qs[:, 1, 1], Qs[:, 2, 2] = c, -s_, s_, c, 1.0
-    k0, k1 = samples[ow, 0], samples[ow, 1]
-    ck0 = cross3(np.einsum("hij,hj->hi", Qs, u[k0]), v[k0])
-    ck1 = cross3(np.einsum("hij,hj->hi", Qs, u[k1]), v[k1])
-    t = cross3(ck0, ck1)
-    tn = np.linalg.norm(t, axis=1)
-    good = tn > 1e-12
-    if not good.any():
+    count, mask, R, t_c = upright_kernels.upright_score(
+        np.asarray(thetas, np.float64), np.asarray(owners, np.int64),
+        np.ascontiguousarray(samples, np.int64), u, v, np.ascontiguousarray(m, np.float64),
+        np.ascontiguousarray(n, np.float64), np.ascontiguousarray(Ai, np.float64),
+        np.ascontiguousarray(Aj, np.float64), f, threshold_px)
+    if count < 0:
         return None
-    Qs, t = Qs[good], t[good] / tn[good, None]
-    # batch Sampson errors in the horizontal frames' rays (same geometry as the cameras')
-    tx = np.zeros((len(t), 3, 3))
-    tx[:, 0, 1], tx[:, 0, 2], tx[:, 1, 2] = -t[:, 2], t[:, 1], -t[:, 0]
-    tx[:, 1, 0], tx[:, 2, 0], tx[:, 2, 1] = t[:, 2], -t[:, 1], t[:, 0]
-    E_h = tx @ Qs  # (H, 3, 3) in level coordinates: v^T E_h u = 0
-    E = Aj.T @ E_h @ Ai  # camera frames: Aj^T E_h Ai
-    Em = np.matmul(m, E.transpose(0, 2, 1))  # (H, N, 3): E m
-    Etn = np.matmul(n, E)  # (H, N, 3): E^T n
-    num = np.sum(Em * n, axis=2)
-    den = Em[..., 0] ** 2 + Em[..., 1] ** 2 + Etn[..., 0] ** 2 + Etn[..., 1] ** 2
-    err = np.abs(num) / np.sqrt(np.maximum(den, 1e-30)) * f
-    # cheirality: an inlier counts only in front of both cameras (for t or -t); on
-    # near-planar ground a wrong yaw root can fit the epipolar constraint as well (as many
-    # epipolar inliers, all with depths of opposite signs: checked on every hypothesis)
-    inl = err < threshold_px
-    a_h = np.matmul(u, Qs.transpose(0, 2, 1))  # (H, N, 3): Q u
-    aa = np.sum(a_h * a_h, axis=2)
-    vv = np.sum(v * v, axis=1)[None, :]
-    av = np.sum(a_h * v, axis=2)
-    at = np.sum(a_h * t[:, None, :], axis=2)
-    vt = (v @ t.T).T
-    det = aa * vv - av * av
-    det = np.where(np.abs(det) > 1e-15, det, np.nan)
-    lam = (av * vt - at * vv) / det
-    mu = (aa * vt - av * at) / det
-    pos = inl & (lam > 0) & (mu > 0)
-    neg = inl & (lam < 0) & (mu < 0)
-    cp, cn = pos.sum(axis=1), neg.sum(axis=1)
-    counts = np.maximum(cp, cn)
-    k = int(np.argmax(counts))
-    flip = bool(cn[k] > cp[k])
-    best_mask = neg[k] if flip else pos[k]
-    R = Aj.T @ Qs[k] @ Ai  # X_Hj = Q X_Hi + t_h  ->  X_cj = Aj^T Q Ai X_ci + Aj^T t_h
-    t_c = Aj.T @ (-t[k] if flip else t[k])
-    return int(counts[k]), best_mask, R, t_c
+    return count, mask, R, t_c
 
 
 def _rz(a: float) -> np.ndarray:

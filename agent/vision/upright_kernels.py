@@ -165,3 +165,109 @@ def upright_lm(x0: np.ndarray, T0: np.ndarray, Ai: np.ndarray, Aj: np.ndarray,
                            sigma_tilt, z0, sz)
     A, _ = _normal(rr)
     return True, x, inl, sig, spread, A
+
+
+@nb.njit(**_NB)
+def upright_score(th: np.ndarray, owner: np.ndarray, samples: np.ndarray, u: np.ndarray,
+                  v: np.ndarray, m: np.ndarray, n: np.ndarray, Ai: np.ndarray,
+                  Aj: np.ndarray, f: float, threshold_px: float
+                  ) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
+    """The upright hypotheses scored on all matches (the scoring of
+    ``agent.vision.upright._upright_chunk``; the numpy reference is
+    ``bench.synthetic.upright_chunk_reference``).
+
+    Hypothesis ``h``: yaw ``th[h]`` (rad) between the horizontal frames from sample
+    ``owner[h]`` of ``samples`` ``(S, 3)``, ``t`` from that sample's first two matches.
+    ``u``, ``v`` ``(N, 3)``: the rays in the horizontal frames, ``m``, ``n`` in the
+    cameras (``Ai``, ``Aj``: camera axes in H_i, H_j). Sampson errors (px, focal ``f``)
+    below ``threshold_px`` count when the point is in front of both cameras for ``t`` (or
+    for ``-t``, whichever holds more). Returns ``(count, inlier mask (N,), R (3, 3),
+    t (3,))`` of the first hypothesis with the most (camera frames, ``X_cj = R X_ci +
+    t``); count -1 when no hypothesis has a usable ``t``."""
+    N = u.shape[0]
+    nh = th.shape[0]
+    th_list = th
+    ow_list = owner
+    best = -1
+    best_mask = np.zeros(N, dtype=np.bool_)
+    best_R = np.zeros((3, 3))
+    best_t = np.zeros(3)
+    vv = np.empty(N)
+    for i in range(N):
+        vv[i] = v[i, 0] * v[i, 0] + v[i, 1] * v[i, 1] + v[i, 2] * v[i, 2]
+    Q = np.zeros((3, 3))
+    Q[2, 2] = 1.0
+    pos = np.empty(N, dtype=np.bool_)
+    neg = np.empty(N, dtype=np.bool_)
+    for h in range(nh):
+        c, s_ = math.cos(th_list[h]), math.sin(th_list[h])
+        Q[0, 0], Q[0, 1], Q[1, 0], Q[1, 1] = c, -s_, s_, c
+        k0, k1 = samples[ow_list[h], 0], samples[ow_list[h], 1]
+        a0 = np.array([c * u[k0, 0] - s_ * u[k0, 1], s_ * u[k0, 0] + c * u[k0, 1], u[k0, 2]])
+        a1 = np.array([c * u[k1, 0] - s_ * u[k1, 1], s_ * u[k1, 0] + c * u[k1, 1], u[k1, 2]])
+        ck0 = np.array([a0[1] * v[k0, 2] - a0[2] * v[k0, 1], a0[2] * v[k0, 0] - a0[0] * v[k0, 2],
+                        a0[0] * v[k0, 1] - a0[1] * v[k0, 0]])
+        ck1 = np.array([a1[1] * v[k1, 2] - a1[2] * v[k1, 1], a1[2] * v[k1, 0] - a1[0] * v[k1, 2],
+                        a1[0] * v[k1, 1] - a1[1] * v[k1, 0]])
+        t = np.array([ck0[1] * ck1[2] - ck0[2] * ck1[1], ck0[2] * ck1[0] - ck0[0] * ck1[2],
+                      ck0[0] * ck1[1] - ck0[1] * ck1[0]])
+        tn = math.sqrt(t[0] * t[0] + t[1] * t[1] + t[2] * t[2])
+        if not tn > 1e-12:
+            continue
+        t = t / tn
+        tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+        E = _mm3(_mm3(Aj.T.copy(), _mm3(tx, Q)), Ai)
+        cp = 0
+        cn = 0
+        for i in range(N):
+            g0 = E[0, 0] * m[i, 0] + E[0, 1] * m[i, 1] + E[0, 2] * m[i, 2]
+            g1 = E[1, 0] * m[i, 0] + E[1, 1] * m[i, 1] + E[1, 2] * m[i, 2]
+            g2 = E[2, 0] * m[i, 0] + E[2, 1] * m[i, 1] + E[2, 2] * m[i, 2]
+            e0 = n[i, 0] * E[0, 0] + n[i, 1] * E[1, 0] + n[i, 2] * E[2, 0]
+            e1 = n[i, 0] * E[0, 1] + n[i, 1] * E[1, 1] + n[i, 2] * E[2, 1]
+            num = g0 * n[i, 0] + g1 * n[i, 1] + g2 * n[i, 2]
+            den = g0 ** 2 + g1 ** 2 + e0 ** 2 + e1 ** 2
+            err = abs(num) / math.sqrt(max(den, 1e-30)) * f
+            pos[i] = False
+            neg[i] = False
+            if not err < threshold_px:
+                continue
+            ah0 = u[i, 0] * Q[0, 0] + u[i, 1] * Q[0, 1] + u[i, 2] * Q[0, 2]
+            ah1 = u[i, 0] * Q[1, 0] + u[i, 1] * Q[1, 1] + u[i, 2] * Q[1, 2]
+            ah2 = u[i, 0] * Q[2, 0] + u[i, 1] * Q[2, 1] + u[i, 2] * Q[2, 2]
+            aa = ah0 * ah0 + ah1 * ah1 + ah2 * ah2
+            av = ah0 * v[i, 0] + ah1 * v[i, 1] + ah2 * v[i, 2]
+            at = ah0 * t[0] + ah1 * t[1] + ah2 * t[2]
+            vt = v[i, 0] * t[0] + v[i, 1] * t[1] + v[i, 2] * t[2]
+            det = aa * vv[i] - av * av
+            if not abs(det) > 1e-15:
+                continue
+            lam = (av * vt - at * vv[i]) / det
+            mu = (aa * vt - av * at) / det
+            if lam > 0 and mu > 0:
+                pos[i] = True
+                cp += 1
+            elif lam < 0 and mu < 0:
+                neg[i] = True
+                cn += 1
+        cnt = max(cp, cn)
+        if cnt > best:
+            best = cnt
+            flip = cn > cp
+            best_mask[:] = neg if flip else pos
+            best_R = _mm3(_mm3(Aj.T.copy(), Q), Ai)
+            tt = -t if flip else t
+            best_t = np.array([Aj[0, 0] * tt[0] + Aj[1, 0] * tt[1] + Aj[2, 0] * tt[2],
+                               Aj[0, 1] * tt[0] + Aj[1, 1] * tt[1] + Aj[2, 1] * tt[2],
+                               Aj[0, 2] * tt[0] + Aj[1, 2] * tt[1] + Aj[2, 2] * tt[2]])
+    return best, best_mask, best_R, best_t
+
+
+@nb.njit(**_NB)
+def _mm3(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """3x3 product in plain loops."""
+    C = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            C[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
+    return C

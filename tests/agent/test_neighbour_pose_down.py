@@ -76,3 +76,40 @@ def test_default_pipeline_uses_few_matches_on_downward_view() -> None:
     pose = estimate_neighbour(x1, x2, own, nbr, PoseOptions(), seed=0)
     assert pose.ok, pose.reason
     assert np.linalg.norm(pose.position_m - C_j) / np.linalg.norm(C_j) < 0.05
+
+
+def test_compiled_upright_scoring_matches_the_numpy_reference() -> None:
+    """The upright 3-point RANSAC's hypothesis scoring (compiled:
+    upright_kernels.upright_score) against the numpy reference chunk
+    (bench.synthetic.upright_chunk_reference): same best count, inliers and pose."""
+    import agent.vision.upright as up
+    from bench.synthetic import upright_chunk_reference
+
+    compared = 0
+    for seed in range(16):
+        x1, x2, own, nbr = _scene(seed, n_true=8 + 2 * seed, n_out=30 + 5 * seed)[:4]
+        m, n = rays(x1, own.K), rays(x2, nbr.K)
+        seen: list[tuple] = []
+        orig = up._upright_chunk
+
+        def spy(*args, _orig=orig, _seen=seen):  # record each chunk's inputs and answer
+            res = _orig(*args)
+            _seen.append((args, res))
+            return res
+
+        up._upright_chunk = spy
+        try:
+            up.upright_ransac_model(m, n, own, nbr, 3.0, rng=np.random.default_rng(seed))
+        finally:
+            up._upright_chunk = orig
+        for args, res in seen:
+            ref = upright_chunk_reference(*args)
+            assert (res is None) == (ref is None)
+            if res is None or ref is None:
+                continue
+            compared += 1
+            assert res[0] == ref[0]
+            assert np.array_equal(res[1], ref[1])
+            assert np.allclose(res[2], ref[2], rtol=0, atol=1e-12)
+            assert np.allclose(res[3], ref[3], rtol=0, atol=1e-12)
+    assert compared >= 16
