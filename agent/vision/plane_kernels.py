@@ -28,6 +28,7 @@ def similarity_best(zi: np.ndarray, zj: np.ndarray, tol: np.ndarray, s: np.ndarr
     ba = 0j
     bb = 0j
     k = zi.shape[0]
+    tol2 = tol * tol
     for h in range(s.shape[0]):
         p, q = s[h, 0], s[h, 1]
         dz = zj[p] - zj[q]
@@ -38,8 +39,9 @@ def similarity_best(zi: np.ndarray, zj: np.ndarray, tol: np.ndarray, s: np.ndarr
             continue
         b = zi[p] - a * zj[p]
         c = 0
-        for i in range(k):
-            if abs(zi[i] - (a * zj[i] + b)) < tol[i]:
+        for i in range(k):  # |r| < tol as r.re^2 + r.im^2 < tol^2 (no hypot per point)
+            r = zi[i] - (a * zj[i] + b)
+            if r.real * r.real + r.imag * r.imag < tol2[i]:
                 c += 1
         if c > best:
             best, ba, bb = c, a, b
