@@ -714,3 +714,28 @@ def pure_rotation_median_angle(m: np.ndarray, n: np.ndarray) -> float:
     for p in range(m.shape[0]):
         a[p] = _ray_angle(R, m, n, p)
     return np.median(a)
+
+
+@nb.njit(**_NB)
+def spread_ok(r: np.ndarray) -> bool:
+    """Some unit ray of ``r`` ``(N, 3)`` (any scale, normalised here) lies more than 1e-9
+    from their mean: the rays are not all one direction (the numpy reference:
+    ``u = r / |r|``, ``max |u - mean(u)| > 1e-9``)."""
+    N = r.shape[0]
+    u = np.empty((N, 3))
+    mean = np.zeros(3)
+    for i in range(N):
+        nr = math.sqrt(r[i, 0] * r[i, 0] + r[i, 1] * r[i, 1] + r[i, 2] * r[i, 2])
+        for a in range(3):
+            u[i, a] = r[i, a] / nr
+            mean[a] += u[i, a]
+    for a in range(3):
+        mean[a] /= N
+    worst = 0.0
+    for i in range(N):
+        d0, d1, d2 = u[i, 0] - mean[0], u[i, 1] - mean[1], u[i, 2] - mean[2]
+        d = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        if d != d:
+            return False  # a zero or non-finite ray: numpy's max is NaN, not > 1e-9
+        worst = max(worst, d)
+    return worst > 1e-9

@@ -181,7 +181,14 @@ def _failure(n: int, reason: str, iterations: int = 0) -> RelativePose:
 
 
 def _check_intrinsics(K: np.ndarray, name: str) -> np.ndarray:
+    """``K / K[2, 2]`` of valid ``(3, 3)`` intrinsics; ValueError naming ``name``
+    otherwise. The last valid ``K`` is remembered (an agent passes the same two on every
+    link): its checks, the condition number's SVD among them, run once."""
     K = np.asarray(K, dtype=np.float64)
+    key = (K.shape, K.tobytes())
+    hit = _LAST_VALID_K.get(key)
+    if hit is not None:
+        return hit.copy()
     if K.shape != (3, 3):
         raise ValueError(f"{name} must be 3x3, got shape {K.shape}")
     if not np.all(np.isfinite(K)):
@@ -192,7 +199,15 @@ def _check_intrinsics(K: np.ndarray, name: str) -> np.ndarray:
         raise ValueError(f"{name} focal lengths must be positive, got {K[0, 0]}, {K[1, 1]}")
     if np.linalg.cond(K) > 1e12:
         raise ValueError(f"{name} is singular or degenerate")
-    return K / K[2, 2]
+    out = K / K[2, 2]
+    if len(_LAST_VALID_K) >= 8:
+        _LAST_VALID_K.clear()
+    _LAST_VALID_K[key] = out.copy()
+    return out
+
+
+#: valid intrinsics already checked (key: shape and bytes) -> ``K / K[2, 2]``
+_LAST_VALID_K: dict[tuple[tuple[int, ...], bytes], np.ndarray] = {}
 
 
 def _check_points(x1: np.ndarray, x2: np.ndarray, dim: int) -> tuple[np.ndarray, np.ndarray]:
@@ -268,9 +283,9 @@ def estimate_relative_pose_bearings(
 
 
 def _spread_ok(r: np.ndarray) -> bool:
-    u = r / np.linalg.norm(r, axis=1, keepdims=True)
-    c = u - u.mean(axis=0)
-    return float(np.max(np.linalg.norm(c, axis=1))) > 1e-9
+    """The rays ``(N, 3)`` are not all the same direction (compiled:
+    :func:`agent.vision.ransac_kernels.spread_ok`)."""
+    return bool(kernels.spread_ok(np.ascontiguousarray(r, np.float64)))
 
 
 def _required_iterations(inlier_ratio: float, confidence: float) -> float:

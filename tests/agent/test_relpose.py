@@ -261,3 +261,27 @@ def test_compiled_rotation_hypotheses_match_numpy_reference() -> None:
                                                       np.ascontiguousarray(n))
         assert abs(a - synthetic.pure_rotation_median_angle_reference(m, n)) < 1e-12
     assert seen > 50  # the rotation scenes gave candidates
+
+
+def test_compiled_spread_check_matches_numpy() -> None:
+    """ransac_kernels.spread_ok against its numpy form on spread, identical, nearly
+    identical and zero rays; and a remembered valid K still gives the same K."""
+    def ref(r: np.ndarray) -> bool:
+        with np.errstate(all="ignore"):
+            u = r / np.linalg.norm(r, axis=1, keepdims=True)
+            c = u - u.mean(axis=0)
+            return bool(float(np.max(np.linalg.norm(c, axis=1))) > 1e-9)
+
+    rng = np.random.default_rng(2)
+    one = np.array([[0.1, -0.2, 1.0]])
+    cases = [rng.normal(size=(50, 3)), np.repeat(one, 20, axis=0),
+             np.repeat(one, 20, axis=0) * rng.uniform(0.5, 2.0, (20, 1)),
+             np.repeat(one, 20, axis=0) + rng.normal(0.0, 1e-12, (20, 3)),
+             np.repeat(one, 20, axis=0) + rng.normal(0.0, 1e-6, (20, 3)),
+             np.vstack([np.zeros((1, 3)), rng.normal(size=(5, 3))])]
+    for r in cases:
+        assert ransac_kernels.spread_ok(np.ascontiguousarray(r)) == ref(r)
+    K = synthetic.intrinsics(300.0, 640, 480) * 2.0
+    a = relpose._check_intrinsics(K, "K1")
+    a[0, 0] = -1.0  # the caller's copy: the remembered one is untouched
+    assert np.array_equal(relpose._check_intrinsics(K, "K1"), K / K[2, 2])
