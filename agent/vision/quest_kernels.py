@@ -54,8 +54,10 @@ def system_one(m: np.ndarray, n: np.ndarray, rk: np.ndarray, prod: np.ndarray,
             sd = 0.0
             for r in range(dim):
                 for q in range(dim):
-                    sn += rk[k, r, q] * n[j, r] * c[q]
-                    sd += rk[k, r, q] * d[r] * m[j, q]
+                    v = rk[k, r, q]
+                    if v != 0.0:  # 3/4 of the entries: skipping adds nothing (finite rays)
+                        sn += v * n[j, r] * c[q]
+                        sd += v * d[r] * m[j, q]
             num[p, k] = sn
             den[p, k] = sd
     a[:, :] = 0.0
