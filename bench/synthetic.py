@@ -5,7 +5,8 @@ y down, z forward). ``t`` is stored as a unit vector; the metric baseline is kep
 Pixel coordinates are ``(u, v)`` with the pinhole model ``x = K @ X / X_z``.
 
 Also the test oracles of the estimators: numpy reference versions of the compiled Sampson
-scoring and LM refinement (:mod:`agent.vision.ransac_kernels`), and the ground truth of a
+scoring and LM refinement (:mod:`agent.vision.ransac_kernels`) and of the upright refinement
+(:mod:`agent.vision.upright_kernels`), and the ground truth of a
 neighbour pose from simulator positions (:func:`true_relative`).
 """
 
@@ -16,6 +17,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from agent.vision import quest, ransac_kernels, upright_kernels
+from agent.vision.epipolar import cross3
+from agent.vision.homography import PlanarFit, distinct_triples, ground_offsets
+from agent.vision.upright import UprightRefinement
+from agent.vision.view import ViewInfo
 from deploy.report import true_relative_level
 from protocol.geometry import wrap_pi
 
@@ -344,3 +350,302 @@ def true_relative(pos_own_enu: np.ndarray, yaw_own_ned: float, pos_nbr_enu: np.n
     xy = true_relative_level(pos_own_enu, yaw_own_ned, pos_nbr_enu)
     up = float(np.asarray(pos_nbr_enu, float)[2] - np.asarray(pos_own_enu, float)[2])
     return np.array([xy[0], xy[1], -up]), wrap_pi(yaw_nbr_ned - yaw_own_ned)
+
+
+def _rz_yaw(a: float) -> np.ndarray:
+    """``(3, 3)`` rotation by ``a`` (rad) about z."""
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def upright_refine_reference(m: np.ndarray, n: np.ndarray, own: ViewInfo, nbr: ViewInfo,
+                             R: np.ndarray, t: np.ndarray, *, scale_m: float,
+                             thresholds_px: tuple[float, ...] = (1.0, 0.7, 0.5, 0.4),
+                             sigma_tilt_rad: float = math.radians(0.3),
+                             sigma_vertical_m: tuple[float, float] = (0.15, 0.05),
+                             iterations: int = 8) -> UprightRefinement | None:
+    """Numpy reference of :func:`agent.vision.upright.upright_refine` (its staged LM loop
+    in numpy around the compiled residuals; the agent runs the compiled loop
+    :func:`agent.vision.upright_kernels.upright_lm`). Same arguments and result."""
+    Ai, Aj = own.R_H_cam(), nbr.R_H_cam()
+    f = float(own.K[0, 0])
+    Q0 = Aj @ R @ Ai.T
+    p0 = -Q0.T @ (Aj @ t)
+    p0 = p0 / np.linalg.norm(p0)
+    psi0 = math.atan2(Q0[1, 0], Q0[0, 0])
+    T0 = _rz_yaw(-psi0) @ Q0
+    x = np.array([psi0, 0.0, 0.0, math.atan2(p0[1], p0[0]),
+                  math.asin(float(np.clip(p0[2], -1.0, 1.0)))])
+    s = max(scale_m, 1e-3) if math.isfinite(scale_m) else 10.0
+    z0 = (own.altitude_m - nbr.altitude_m) / s
+    sz = math.hypot(sigma_vertical_m[0], sigma_vertical_m[1] * s) / s
+
+    def pose_of(xv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Parameters ``(5,)`` -> (Q = R_Hj_Hi (3, 3), unit neighbour direction p in H_i)."""
+        a, b = xv[1], xv[2]
+        th = math.hypot(a, b)
+        Kx = np.array([[0.0, 0.0, b], [0.0, 0.0, -a], [-b, a, 0.0]])
+        tilt = np.eye(3) + (math.sin(th) / th * Kx + (1.0 - math.cos(th)) / th**2 * (Kx @ Kx)
+                            if th > 1e-12 else Kx)
+        cb = math.cos(xv[4])
+        p = np.array([cb * math.cos(xv[3]), cb * math.sin(xv[3]), math.sin(xv[4])])
+        return _rz_yaw(xv[0]) @ tilt @ T0, p
+
+    T0c = np.ascontiguousarray(T0, np.float64)
+    Aic = np.ascontiguousarray(Ai, np.float64)
+    Ajc = np.ascontiguousarray(Aj, np.float64)
+    m = np.ascontiguousarray(m, np.float64)
+    n = np.ascontiguousarray(n, np.float64)
+
+    def residuals(X: np.ndarray, mm: np.ndarray, nn: np.ndarray, sig: float) -> np.ndarray:
+        """``(H, N + 3)``: Sampson errors in units of ``sig`` px, then the three priors."""
+        return upright_kernels.upright_residuals(np.ascontiguousarray(X, np.float64), T0c, Aic, Ajc,
+                                         mm, nn, f / sig, sigma_tilt_rad, z0, sz)
+
+    steps = np.array([1e-6, 1e-6, 1e-6, 1e-6, 1e-6])
+    inl = np.zeros(len(m), dtype=bool)
+    sig = spread = 0.0
+    for thr in thresholds_px:
+        err = np.abs(residuals(x[None], m, n, 1.0)[0, : len(m)])  # px
+        inl = err < max(thr, 2.5 * spread)
+        if inl.sum() < 6:
+            return None
+        mm, nn = m[inl], n[inl]
+        spread = 1.4826 * float(np.median(err[inl]))
+        sig = max(spread, 0.3 * thr, 1e-3)
+        lam = 1e-3
+        r = residuals(x[None], mm, nn, sig)[0]
+        cost = float(r @ r)
+        for _ in range(iterations):
+            X = np.vstack([x, x + np.diag(steps)])
+            rr = residuals(X, mm, nn, sig)
+            J = (rr[1:] - rr[0]).T / steps  # (N + 3, 5)
+            g = J.T @ rr[0]
+            A = J.T @ J
+            improved, gain = False, 0.0
+            for _ in range(4):
+                dx = np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), -g)
+                r_new = residuals((x + dx)[None], mm, nn, sig)[0]
+                c_new = float(r_new @ r_new)
+                if c_new < cost:
+                    gain = cost - c_new
+                    x, cost, lam, improved = x + dx, c_new, lam * 0.3, True
+                    break
+                lam *= 10.0
+            if not improved or gain < 1e-6 * cost or np.max(np.abs(dx)) < 1e-9:
+                break
+    Q, p = pose_of(x)
+    R_new = Aj.T @ Q @ Ai
+    t_new = -(Aj.T @ (Q @ p))
+    X = np.vstack([x, x + np.diag(steps)])
+    rr = residuals(X, m[inl], n[inl], max(spread, 1e-3))
+    J = (rr[1:] - rr[0]).T / steps
+    try:
+        cov = np.linalg.inv(J.T @ J)
+        sd = math.sqrt(max(cov[3, 3] * math.cos(x[4]) ** 2 + cov[4, 4], 0.0))
+    except np.linalg.LinAlgError:
+        sd = math.nan
+    return UprightRefinement(R_new, t_new / np.linalg.norm(t_new), inl, sig, sd)
+
+
+def ray_angles_reference(R: np.ndarray, m: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """Angles (rad) between ``R m`` and ``n`` for batched rays ``(..., P, 3)``."""
+    rm = np.einsum("...ab,...pb->...pa", R, m)
+    rm = rm / np.linalg.norm(rm, axis=-1, keepdims=True)
+    nn = n / np.linalg.norm(n, axis=-1, keepdims=True)
+    return np.arctan2(np.linalg.norm(cross3(rm, nn), axis=-1), np.sum(rm * nn, axis=-1))
+
+
+def rotation_hypotheses_reference(ms: np.ndarray, ns: np.ndarray, max_angle: float
+                                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Numpy reference of :func:`agent.vision.ransac_kernels.rotation_hypotheses`
+    (``relpose._rotation_hypotheses`` before it was compiled)."""
+    cand = ransac_kernels.rotation_consistent(ms, ns, max_angle)
+    if not np.any(cand):
+        return np.zeros((0, 3, 3)), np.zeros((0, 3))
+    Rr = quest.rotation_only_batch(ms[cand], ns[cand])
+    keep = np.max(ray_angles_reference(Rr, ms[cand], ns[cand]), axis=1) < max_angle
+    if not np.any(keep):
+        return np.zeros((0, 3, 3)), np.zeros((0, 3))
+    Rr = Rr[keep]
+    t, _, _ = quest.translation_and_depths(Rr, ms[cand][keep], ns[cand][keep])
+    return Rr, t
+
+
+def pure_rotation_median_angle_reference(m: np.ndarray, n: np.ndarray) -> float:
+    """Numpy reference of :func:`agent.vision.ransac_kernels.pure_rotation_median_angle`."""
+    Rr = quest.rotation_only_batch(m[None], n[None])[0]
+    return float(np.median(ray_angles_reference(Rr, m, n)))
+
+
+def planar_prefilter_reference(x_own: np.ndarray, x_nbr: np.ndarray, own: ViewInfo,
+                               nbr: ViewInfo, *, noise_rad: float = 0.01,
+                               relief_m: float = 2.0, iterations: int = 200,
+                               rng: np.random.Generator | None = None) -> PlanarFit | None:
+    """Numpy reference of :func:`agent.vision.homography.planar_prefilter` (its 2-point
+    scoring in numpy; the agent scores with :mod:`agent.vision.plane_kernels`)."""
+    rng = rng or np.random.default_rng(0)
+    gi, oki = ground_offsets(x_own, own)
+    gj, okj = ground_offsets(x_nbr, nbr)
+    ok = oki & okj
+    idx = np.flatnonzero(ok)
+    if len(idx) < 6:
+        return None
+    zi = gi[idx, 0] + 1j * gi[idx, 1]
+    zj = gj[idx, 0] + 1j * gj[idx, 1]
+    alt = 0.5 * (own.altitude_m + nbr.altitude_m)
+    tol = noise_rad * (alt * alt + np.abs(zi) ** 2) / alt + relief_m * np.abs(zi) / alt
+    k = len(idx)
+    s = rng.integers(0, k, size=(iterations, 2))
+    s = s[s[:, 0] != s[:, 1]]
+    dz = zj[s[:, 0]] - zj[s[:, 1]]
+    good = np.abs(dz) > 1e-6
+    s, dz = s[good], dz[good]
+    a = (zi[s[:, 0]] - zi[s[:, 1]]) / dz
+    b = zi[s[:, 0]] - a * zj[s[:, 0]]
+    plaus = (np.abs(a) > 0.7) & (np.abs(a) < 1.4)
+    if not plaus.any():
+        return None
+    a, b = a[plaus], b[plaus]
+    res = np.abs(zi[None, :] - (a[:, None] * zj[None, :] + b[:, None]))
+    inl = res < tol[None, :]
+    score = inl.sum(axis=1)
+    best = int(np.argmax(score))
+    if score[best] < 6:
+        return None
+    mask_k = inl[best]
+    for _ in range(2):  # least-squares similarity refit on the inliers, re-threshold
+        A = np.column_stack([zj[mask_k], np.ones(int(mask_k.sum()))])
+        sol, *_ = np.linalg.lstsq(A, zi[mask_k], rcond=None)
+        mask_k = np.abs(zi - (sol[0] * zj + sol[1])) < tol
+        if mask_k.sum() < 6:
+            return None
+    out = np.zeros(len(x_own), dtype=bool)
+    out[idx[mask_k]] = True
+    resid = np.full(len(x_own), np.inf)
+    resid[idx] = np.abs(zi - (sol[0] * zj + sol[1])) / tol
+    return PlanarFit(out, complex(sol[0]), complex(sol[1]), resid)
+
+
+def fit_plane_reference(P: np.ndarray, down: np.ndarray, rng: np.random.Generator,
+                        iters: int = 60) -> tuple[np.ndarray, float, np.ndarray] | None:
+    """Numpy reference of :func:`agent.vision.homography.fit_plane`."""
+    if len(P) < 6:
+        return None
+    depth = np.median(np.abs(P @ down))
+    thr = 0.02 * depth
+    s = distinct_triples(rng, len(P), iters)
+    a, b_, c = P[s[:, 0]], P[s[:, 1]], P[s[:, 2]]
+    nrm = cross3(b_ - a, c - a)
+    nn = np.linalg.norm(nrm, axis=1)
+    ok = nn > 1e-12
+    nrm = nrm[ok] / nn[ok, None]
+    nrm *= np.where(nrm @ down < 0, -1.0, 1.0)[:, None]
+    ok2 = nrm @ down >= math.cos(math.radians(30))
+    nrm, a = nrm[ok2], a[ok][ok2]
+    if len(nrm) == 0:
+        return None
+    dd = np.einsum("ij,ij->i", nrm, a)
+    counts = (np.abs(P @ nrm.T - dd[None, :]) < thr).sum(axis=0)
+    k = int(np.argmax(counts))
+    if counts[k] < 6:
+        return None
+    n, d = nrm[k], float(dd[k])
+    for _ in range(3):  # least-squares refit on inliers
+        inl = np.abs(P @ n - d) < thr
+        if inl.sum() < 3:
+            break
+        Q = P[inl]
+        c = Q.mean(axis=0)
+        _, _, Vt = np.linalg.svd(Q - c)
+        n = Vt[2] if Vt[2] @ down > 0 else -Vt[2]
+        d = float(n @ c)
+    return n, d, np.abs(P @ n - d) < thr
+
+
+def upright_chunk_reference(samples: np.ndarray, q2: np.ndarray, q1: np.ndarray,
+                            q0: np.ndarray, u: np.ndarray, v: np.ndarray, m: np.ndarray,
+                            n: np.ndarray, Ai: np.ndarray, Aj: np.ndarray, f: float,
+                            threshold_px: float
+                            ) -> tuple[int, np.ndarray, np.ndarray, np.ndarray] | None:
+    """Numpy reference of ``agent.vision.upright._upright_chunk`` (whose scoring is
+    compiled: :func:`agent.vision.upright_kernels.upright_score`). Same arguments, same
+    ``(count, mask, R, t)`` or None."""
+    svals = np.linspace(-1.5, 1.5, 7)
+    # det of the 3 columns at the 7 sample values of s, all samples at once
+    cols = (svals[None, :, None, None] ** 2 * q2[samples][:, None]
+            + svals[None, :, None, None] * q1[samples][:, None] + q0[samples][:, None])
+    dets = np.linalg.det(cols)  # (iterations, 7)
+    V = np.vander(svals, 7)
+    coefs = np.linalg.solve(V, dets.T).T  # (iterations, 7) highest power first
+    # real roots of all sextics at once: eigenvalues of their companion matrices (rows with
+    # a vanishing leading coefficient, i.e. a lower degree, go through np.roots)
+    scale = np.max(np.abs(coefs), axis=1)
+    full = np.abs(coefs[:, 0]) > 1e-10 * np.maximum(scale, 1e-300)
+    thetas, owners = [], []
+    if full.any():
+        cf = coefs[full]
+        comp = np.zeros((len(cf), 6, 6))
+        comp[:, 0, :] = -cf[:, 1:] / cf[:, :1]
+        comp[:, np.arange(1, 6), np.arange(5)] = 1.0
+        roots = np.linalg.eigvals(comp)  # (F, 6)
+        real = np.abs(roots.imag) < 1e-6
+        rows = np.broadcast_to(np.flatnonzero(full)[:, None], roots.shape)
+        thetas.extend(2.0 * np.arctan(roots.real[real]))
+        owners.extend(rows[real])
+    for it in np.flatnonzero(~full):
+        r = np.roots(coefs[it])
+        for sr in r[np.abs(r.imag) < 1e-6].real:
+            thetas.append(2.0 * math.atan(sr))
+            owners.append(it)
+    if not thetas:
+        return None
+    th = np.asarray(thetas, float)
+    ow = np.asarray(owners, int)
+    c, s_ = np.cos(th), np.sin(th)
+    Qs = np.zeros((len(th), 3, 3))
+    Qs[:, 0, 0], Qs[:, 0, 1], Qs[:, 1, 0], Qs[:, 1, 1], Qs[:, 2, 2] = c, -s_, s_, c, 1.0
+    k0, k1 = samples[ow, 0], samples[ow, 1]
+    ck0 = cross3(np.einsum("hij,hj->hi", Qs, u[k0]), v[k0])
+    ck1 = cross3(np.einsum("hij,hj->hi", Qs, u[k1]), v[k1])
+    t = cross3(ck0, ck1)
+    tn = np.linalg.norm(t, axis=1)
+    good = tn > 1e-12
+    if not good.any():
+        return None
+    Qs, t = Qs[good], t[good] / tn[good, None]
+    # batch Sampson errors in the horizontal frames' rays (same geometry as the cameras')
+    tx = np.zeros((len(t), 3, 3))
+    tx[:, 0, 1], tx[:, 0, 2], tx[:, 1, 2] = -t[:, 2], t[:, 1], -t[:, 0]
+    tx[:, 1, 0], tx[:, 2, 0], tx[:, 2, 1] = t[:, 2], -t[:, 1], t[:, 0]
+    E_h = tx @ Qs  # (H, 3, 3) in level coordinates: v^T E_h u = 0
+    E = Aj.T @ E_h @ Ai  # camera frames: Aj^T E_h Ai
+    Em = np.matmul(m, E.transpose(0, 2, 1))  # (H, N, 3): E m
+    Etn = np.matmul(n, E)  # (H, N, 3): E^T n
+    num = np.sum(Em * n, axis=2)
+    den = Em[..., 0] ** 2 + Em[..., 1] ** 2 + Etn[..., 0] ** 2 + Etn[..., 1] ** 2
+    err = np.abs(num) / np.sqrt(np.maximum(den, 1e-30)) * f
+    # cheirality: an inlier counts only in front of both cameras (for t or -t); on
+    # near-planar ground a wrong yaw root can fit the epipolar constraint as well (as many
+    # epipolar inliers, all with depths of opposite signs: checked on every hypothesis)
+    inl = err < threshold_px
+    a_h = np.matmul(u, Qs.transpose(0, 2, 1))  # (H, N, 3): Q u
+    aa = np.sum(a_h * a_h, axis=2)
+    vv = np.sum(v * v, axis=1)[None, :]
+    av = np.sum(a_h * v, axis=2)
+    at = np.sum(a_h * t[:, None, :], axis=2)
+    vt = (v @ t.T).T
+    det = aa * vv - av * av
+    det = np.where(np.abs(det) > 1e-15, det, np.nan)
+    lam = (av * vt - at * vv) / det
+    mu = (aa * vt - av * at) / det
+    pos = inl & (lam > 0) & (mu > 0)
+    neg = inl & (lam < 0) & (mu < 0)
+    cp, cn = pos.sum(axis=1), neg.sum(axis=1)
+    counts = np.maximum(cp, cn)
+    k = int(np.argmax(counts))
+    flip = bool(cn[k] > cp[k])
+    best_mask = neg[k] if flip else pos[k]
+    R = Aj.T @ Qs[k] @ Ai  # X_Hj = Q X_Hi + t_h  ->  X_cj = Aj^T Q Ai X_ci + Aj^T t_h
+    t_c = Aj.T @ (-t[k] if flip else t[k])
+    return int(counts[k]), best_mask, R, t_c

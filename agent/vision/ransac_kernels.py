@@ -618,43 +618,124 @@ def rotation_consistent(ms: np.ndarray, ns: np.ndarray, max_angle: float) -> np.
 
 
 @nb.njit(**_NB)
-def upright_residuals(X: np.ndarray, T0: np.ndarray, Ai: np.ndarray, Aj: np.ndarray,
-                      m: np.ndarray, n: np.ndarray, scale: float, sigma_tilt: float,
-                      z0: float, sz: float) -> np.ndarray:
-    """Residuals of the gravity-aware refinement (see
-    :func:`agent.vision.upright.upright_refine`) for a batch of parameter vectors.
+def _kabsch(m: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """Least-squares rotation ``(3, 3)`` with ``n ~ R m`` for rays ``(P, 3)`` of any scale
+    (normalised here), as :func:`agent.vision.quest.rotation_only_batch` computes it."""
+    P = m.shape[0]
+    h = np.zeros((3, 3))
+    for p in range(P):
+        mn = math.sqrt(m[p, 0] * m[p, 0] + m[p, 1] * m[p, 1] + m[p, 2] * m[p, 2])
+        nn = math.sqrt(n[p, 0] * n[p, 0] + n[p, 1] * n[p, 1] + n[p, 2] * n[p, 2])
+        for a in range(3):
+            for c in range(3):
+                h[a, c] += (n[p, a] / nn) * (m[p, c] / mn)
+    u, _, vt = np.linalg.svd(h)
+    d = np.sign(np.linalg.det(_matmul3(u, vt)))
+    for a in range(3):
+        u[a, 2] *= d
+    return _matmul3(u, vt)
 
-    ``X`` ``(H, 5)``: yaw (rad), tilt rotation vector (a, b, 0) (rad), azimuth and
-    elevation (rad) of the neighbour's direction in the own horizontal frame H_i (z down).
-    ``Q = Rz(yaw) exp([a, b, 0]x) T0`` maps H_i to H_j; ``Ai``/``Aj`` are the cameras'
-    axes in H_i / H_j; rays ``m``, ``n`` ``(N, 3)``. Returns ``(H, N + 3)``: the signed
-    Sampson errors (normalised units) times ``scale``, then ``Q[2, 0] / sigma_tilt``,
-    ``Q[2, 1] / sigma_tilt`` and ``(p_z - z0) / sz``.
-    """
-    H = X.shape[0]
-    N = m.shape[0]
-    out = np.empty((H, N + 3))
-    w = np.zeros(3)
-    for h in range(H):
-        c, s = math.cos(X[h, 0]), math.sin(X[h, 0])
-        Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-        w[0] = X[h, 1]
-        w[1] = X[h, 2]
-        Q = Rz @ _rodrigues(w) @ T0
-        cb = math.cos(X[h, 4])
-        p = np.array([cb * math.cos(X[h, 3]), cb * math.sin(X[h, 3]), math.sin(X[h, 4])])
-        tau = -(Q @ p)
-        E = Aj.T @ _essential(Q, tau) @ Ai
-        for i in range(N):
-            g0 = E[0, 0] * m[i, 0] + E[0, 1] * m[i, 1] + E[0, 2] * m[i, 2]
-            g1 = E[1, 0] * m[i, 0] + E[1, 1] * m[i, 1] + E[1, 2] * m[i, 2]
-            g2 = E[2, 0] * m[i, 0] + E[2, 1] * m[i, 1] + E[2, 2] * m[i, 2]
-            k0 = E[0, 0] * n[i, 0] + E[1, 0] * n[i, 1] + E[2, 0] * n[i, 2]
-            k1 = E[0, 1] * n[i, 0] + E[1, 1] * n[i, 1] + E[2, 1] * n[i, 2]
-            num = n[i, 0] * g0 + n[i, 1] * g1 + n[i, 2] * g2
-            den = g0 * g0 + g1 * g1 + k0 * k0 + k1 * k1
-            out[h, i] = num / math.sqrt(max(den, 1e-30)) * scale
-        out[h, N] = Q[2, 0] / sigma_tilt
-        out[h, N + 1] = Q[2, 1] / sigma_tilt
-        out[h, N + 2] = (p[2] - z0) / sz
-    return out
+
+@nb.njit(**_NB)
+def _ray_angle(R: np.ndarray, m: np.ndarray, n: np.ndarray, p: int) -> float:
+    """Angle (rad) between ``R m_p`` and ``n_p``."""
+    r0 = R[0, 0] * m[p, 0] + R[0, 1] * m[p, 1] + R[0, 2] * m[p, 2]
+    r1 = R[1, 0] * m[p, 0] + R[1, 1] * m[p, 1] + R[1, 2] * m[p, 2]
+    r2 = R[2, 0] * m[p, 0] + R[2, 1] * m[p, 1] + R[2, 2] * m[p, 2]
+    rn = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+    r0, r1, r2 = r0 / rn, r1 / rn, r2 / rn
+    nn = math.sqrt(n[p, 0] * n[p, 0] + n[p, 1] * n[p, 1] + n[p, 2] * n[p, 2])
+    n0, n1, n2 = n[p, 0] / nn, n[p, 1] / nn, n[p, 2] / nn
+    c0 = r1 * n2 - r2 * n1
+    c1 = r2 * n0 - r0 * n2
+    c2 = r0 * n1 - r1 * n0
+    return math.atan2(math.sqrt(c0 * c0 + c1 * c1 + c2 * c2), r0 * n0 + r1 * n1 + r2 * n2)
+
+
+@nb.njit(**_NB)
+def rotation_hypotheses(ms: np.ndarray, ns: np.ndarray, max_angle: float
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation-only hypotheses ``(K, 3, 3)``, ``(K, 3)`` of the samples (rays
+    ``(B, P, 3)``) that look like a pure rotation (:func:`rotation_consistent`): the Kabsch
+    rotation when every ray maps within ``max_angle`` (rad), with the least-squares unit
+    ``t`` (smallest eigenvector of ``sum c c^T``, sign by the majority of positive depths)
+    of :func:`agent.vision.quest.translation_and_depths`."""
+    B, P = ms.shape[0], ms.shape[1]
+    cand = rotation_consistent(ms, ns, max_angle)
+    Rs = np.empty((B, 3, 3))
+    ts = np.empty((B, 3))
+    k = 0
+    for b in range(B):
+        if not cand[b]:
+            continue
+        m, n = ms[b], ns[b]
+        R = _kabsch(m, n)
+        worst = 0.0
+        for p in range(P):
+            worst = max(worst, _ray_angle(R, m, n, p))
+        if not worst < max_angle:
+            continue
+        C = np.zeros((3, 3))
+        rm = np.empty((P, 3))
+        for p in range(P):
+            for a in range(3):
+                rm[p, a] = R[a, 0] * m[p, 0] + R[a, 1] * m[p, 1] + R[a, 2] * m[p, 2]
+            c = _cross(rm[p], n[p])
+            for a in range(3):
+                for e in range(3):
+                    C[a, e] += c[a] * c[e]
+        _, vec = np.linalg.eigh(C)
+        t = vec[:, 0].copy()
+        npos = 0
+        for p in range(P):
+            a11 = rm[p, 0] ** 2 + rm[p, 1] ** 2 + rm[p, 2] ** 2
+            a22 = n[p, 0] ** 2 + n[p, 1] ** 2 + n[p, 2] ** 2
+            a12 = -(rm[p, 0] * n[p, 0] + rm[p, 1] * n[p, 1] + rm[p, 2] * n[p, 2])
+            b1 = -(rm[p, 0] * t[0] + rm[p, 1] * t[1] + rm[p, 2] * t[2])
+            b2 = n[p, 0] * t[0] + n[p, 1] * t[1] + n[p, 2] * t[2]
+            det = a11 * a22 - a12 * a12
+            if abs(det) < 1e-300:
+                det = 1e-300
+            npos += ((a22 * b1 - a12 * b2) / det > 0) + ((a11 * b2 - a12 * b1) / det > 0)
+        if npos < P:
+            t = -t
+        Rs[k] = R
+        ts[k] = t
+        k += 1
+    return Rs[:k].copy(), ts[:k].copy()
+
+
+@nb.njit(**_NB)
+def pure_rotation_median_angle(m: np.ndarray, n: np.ndarray) -> float:
+    """Median angle (rad) between ``R m`` and ``n`` under the Kabsch rotation of rays
+    ``(P, 3)`` (the pure-rotation test of :mod:`agent.vision.relpose`)."""
+    R = _kabsch(m, n)
+    a = np.empty(m.shape[0])
+    for p in range(m.shape[0]):
+        a[p] = _ray_angle(R, m, n, p)
+    return np.median(a)
+
+
+@nb.njit(**_NB)
+def spread_ok(r: np.ndarray) -> bool:
+    """Some unit ray of ``r`` ``(N, 3)`` (any scale, normalised here) lies more than 1e-9
+    from their mean: the rays are not all one direction (the numpy reference:
+    ``u = r / |r|``, ``max |u - mean(u)| > 1e-9``)."""
+    N = r.shape[0]
+    u = np.empty((N, 3))
+    mean = np.zeros(3)
+    for i in range(N):
+        nr = math.sqrt(r[i, 0] * r[i, 0] + r[i, 1] * r[i, 1] + r[i, 2] * r[i, 2])
+        for a in range(3):
+            u[i, a] = r[i, a] / nr
+            mean[a] += u[i, a]
+    for a in range(3):
+        mean[a] /= N
+    worst = 0.0
+    for i in range(N):
+        d0, d1, d2 = u[i, 0] - mean[0], u[i, 1] - mean[1], u[i, 2] - mean[2]
+        d = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        if d != d:
+            return False  # a zero or non-finite ray: numpy's max is NaN, not > 1e-9
+        worst = max(worst, d)
+    return worst > 1e-9

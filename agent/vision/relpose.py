@@ -181,7 +181,14 @@ def _failure(n: int, reason: str, iterations: int = 0) -> RelativePose:
 
 
 def _check_intrinsics(K: np.ndarray, name: str) -> np.ndarray:
+    """``K / K[2, 2]`` of valid ``(3, 3)`` intrinsics; ValueError naming ``name``
+    otherwise. The last valid ``K`` is remembered (an agent passes the same two on every
+    link): its checks, the condition number's SVD among them, run once."""
     K = np.asarray(K, dtype=np.float64)
+    key = (K.shape, K.tobytes())
+    hit = _LAST_VALID_K.get(key)
+    if hit is not None:
+        return hit.copy()
     if K.shape != (3, 3):
         raise ValueError(f"{name} must be 3x3, got shape {K.shape}")
     if not np.all(np.isfinite(K)):
@@ -192,7 +199,15 @@ def _check_intrinsics(K: np.ndarray, name: str) -> np.ndarray:
         raise ValueError(f"{name} focal lengths must be positive, got {K[0, 0]}, {K[1, 1]}")
     if np.linalg.cond(K) > 1e12:
         raise ValueError(f"{name} is singular or degenerate")
-    return K / K[2, 2]
+    out = K / K[2, 2]
+    if len(_LAST_VALID_K) >= 8:
+        _LAST_VALID_K.clear()
+    _LAST_VALID_K[key] = out.copy()
+    return out
+
+
+#: valid intrinsics already checked (key: shape and bytes) -> ``K / K[2, 2]``
+_LAST_VALID_K: dict[tuple[tuple[int, ...], bytes], np.ndarray] = {}
 
 
 def _check_points(x1: np.ndarray, x2: np.ndarray, dim: int) -> tuple[np.ndarray, np.ndarray]:
@@ -268,9 +283,9 @@ def estimate_relative_pose_bearings(
 
 
 def _spread_ok(r: np.ndarray) -> bool:
-    u = r / np.linalg.norm(r, axis=1, keepdims=True)
-    c = u - u.mean(axis=0)
-    return float(np.max(np.linalg.norm(c, axis=1))) > 1e-9
+    """The rays ``(N, 3)`` are not all the same direction (compiled:
+    :func:`agent.vision.ransac_kernels.spread_ok`)."""
+    return bool(kernels.spread_ok(np.ascontiguousarray(r, np.float64)))
 
 
 def _required_iterations(inlier_ratio: float, confidence: float) -> float:
@@ -414,35 +429,23 @@ def _estimate(m: np.ndarray, n: np.ndarray, thr: float, *, spherical: bool,
                         pure_rotation=pure, refined=refined)
 
 
-def _angles(R: np.ndarray, m: np.ndarray, n: np.ndarray) -> np.ndarray:
-    """Angles (rad) between ``R m`` and ``n`` for batched rays ``(..., P, 3)``."""
-    rm = np.einsum("...ab,...pb->...pa", R, m)
-    rm = rm / np.linalg.norm(rm, axis=-1, keepdims=True)
-    nn = n / np.linalg.norm(n, axis=-1, keepdims=True)
-    return np.arctan2(np.linalg.norm(epipolar.cross3(rm, nn), axis=-1), np.sum(rm * nn, axis=-1))
-
-
 def _rotation_hypotheses(ms: np.ndarray, ns: np.ndarray, max_angle: float
                          ) -> tuple[np.ndarray, np.ndarray]:
     """Rotation-only hypotheses for samples (unit rays ``(B, 5, 3)``) without parallax.
 
     The 5-point system loses rank there; a Kabsch rotation and its least-squares ``t``
-    (unreliable by nature) are the fallback. Returns ``(K, 3, 3)``, ``(K, 3)``.
+    (unreliable by nature) are the fallback (compiled:
+    :func:`agent.vision.ransac_kernels.rotation_hypotheses`; the numpy reference is
+    ``bench.synthetic.rotation_hypotheses_reference``). Returns ``(K, 3, 3)``, ``(K, 3)``.
     """
-    cand = kernels.rotation_consistent(ms, ns, max_angle)
-    if not np.any(cand):
-        return np.zeros((0, 3, 3)), np.zeros((0, 3))
-    Rr = quest.rotation_only_batch(ms[cand], ns[cand])
-    keep = np.max(_angles(Rr, ms[cand], ns[cand]), axis=1) < max_angle
-    if not np.any(keep):
-        return np.zeros((0, 3, 3)), np.zeros((0, 3))
-    Rr = Rr[keep]
-    t, _, _ = quest.translation_and_depths(Rr, ms[cand][keep], ns[cand][keep])
-    return Rr, t
+    return kernels.rotation_hypotheses(np.ascontiguousarray(ms), np.ascontiguousarray(ns),
+                                       max_angle)
 
 
 def _is_pure_rotation(R: np.ndarray, m: np.ndarray, n: np.ndarray, thr: float) -> bool:
+    """The inliers ``m``, ``n`` ``(P, 3)`` are explained by a rotation alone: the median
+    angle under their Kabsch rotation is below ``thr`` (rad)."""
     if len(m) < 5:
         return False
-    Rr = quest.rotation_only_batch(m[None], n[None])[0]
-    return bool(np.median(_angles(Rr, m, n)) < thr)
+    return bool(kernels.pure_rotation_median_angle(np.ascontiguousarray(m),
+                                                   np.ascontiguousarray(n)) < thr)

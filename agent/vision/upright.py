@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agent.vision import ransac_kernels as kernels
+from agent.vision import upright_kernels
 from agent.vision.epipolar import cross3
 from agent.vision.view import ViewInfo
 
@@ -124,55 +124,14 @@ def _upright_chunk(samples: np.ndarray, q2: np.ndarray, q1: np.ndarray, q0: np.n
             owners.append(it)
     if not thetas:
         return None
-    th = np.asarray(thetas, float)
-    ow = np.asarray(owners, int)
-    c, s_ = np.cos(th), np.sin(th)
-    Qs = np.zeros((len(th), 3, 3))
-    Qs[:, 0, 0], Qs[:, 0, 1], Qs[:, 1, 0], Qs[:, 1, 1], Qs[:, 2, 2] = c, -s_, s_, c, 1.0
-    k0, k1 = samples[ow, 0], samples[ow, 1]
-    ck0 = cross3(np.einsum("hij,hj->hi", Qs, u[k0]), v[k0])
-    ck1 = cross3(np.einsum("hij,hj->hi", Qs, u[k1]), v[k1])
-    t = cross3(ck0, ck1)
-    tn = np.linalg.norm(t, axis=1)
-    good = tn > 1e-12
-    if not good.any():
+    count, mask, R, t_c = upright_kernels.upright_score(
+        np.asarray(thetas, np.float64), np.asarray(owners, np.int64),
+        np.ascontiguousarray(samples, np.int64), u, v, np.ascontiguousarray(m, np.float64),
+        np.ascontiguousarray(n, np.float64), np.ascontiguousarray(Ai, np.float64),
+        np.ascontiguousarray(Aj, np.float64), f, threshold_px)
+    if count < 0:
         return None
-    Qs, t = Qs[good], t[good] / tn[good, None]
-    # batch Sampson errors in the horizontal frames' rays (same geometry as the cameras')
-    tx = np.zeros((len(t), 3, 3))
-    tx[:, 0, 1], tx[:, 0, 2], tx[:, 1, 2] = -t[:, 2], t[:, 1], -t[:, 0]
-    tx[:, 1, 0], tx[:, 2, 0], tx[:, 2, 1] = t[:, 2], -t[:, 1], t[:, 0]
-    E_h = tx @ Qs  # (H, 3, 3) in level coordinates: v^T E_h u = 0
-    E = Aj.T @ E_h @ Ai  # camera frames: Aj^T E_h Ai
-    Em = np.matmul(m, E.transpose(0, 2, 1))  # (H, N, 3): E m
-    Etn = np.matmul(n, E)  # (H, N, 3): E^T n
-    num = np.sum(Em * n, axis=2)
-    den = Em[..., 0] ** 2 + Em[..., 1] ** 2 + Etn[..., 0] ** 2 + Etn[..., 1] ** 2
-    err = np.abs(num) / np.sqrt(np.maximum(den, 1e-30)) * f
-    # cheirality: an inlier counts only in front of both cameras (for t or -t); on
-    # near-planar ground a wrong yaw root can fit the epipolar constraint as well (as many
-    # epipolar inliers, all with depths of opposite signs: checked on every hypothesis)
-    inl = err < threshold_px
-    a_h = np.matmul(u, Qs.transpose(0, 2, 1))  # (H, N, 3): Q u
-    aa = np.sum(a_h * a_h, axis=2)
-    vv = np.sum(v * v, axis=1)[None, :]
-    av = np.sum(a_h * v, axis=2)
-    at = np.sum(a_h * t[:, None, :], axis=2)
-    vt = (v @ t.T).T
-    det = aa * vv - av * av
-    det = np.where(np.abs(det) > 1e-15, det, np.nan)
-    lam = (av * vt - at * vv) / det
-    mu = (aa * vt - av * at) / det
-    pos = inl & (lam > 0) & (mu > 0)
-    neg = inl & (lam < 0) & (mu < 0)
-    cp, cn = pos.sum(axis=1), neg.sum(axis=1)
-    counts = np.maximum(cp, cn)
-    k = int(np.argmax(counts))
-    flip = bool(cn[k] > cp[k])
-    best_mask = neg[k] if flip else pos[k]
-    R = Aj.T @ Qs[k] @ Ai  # X_Hj = Q X_Hi + t_h  ->  X_cj = Aj^T Q Ai X_ci + Aj^T t_h
-    t_c = Aj.T @ (-t[k] if flip else t[k])
-    return int(counts[k]), best_mask, R, t_c
+    return count, mask, R, t_c
 
 
 def _rz(a: float) -> np.ndarray:
@@ -242,57 +201,18 @@ def upright_refine(m: np.ndarray, n: np.ndarray, own: ViewInfo, nbr: ViewInfo,
         p = np.array([cb * math.cos(xv[3]), cb * math.sin(xv[3]), math.sin(xv[4])])
         return _rz(xv[0]) @ tilt @ T0, p
 
-    T0c = np.ascontiguousarray(T0, np.float64)
-    Aic = np.ascontiguousarray(Ai, np.float64)
-    Ajc = np.ascontiguousarray(Aj, np.float64)
-    m = np.ascontiguousarray(m, np.float64)
-    n = np.ascontiguousarray(n, np.float64)
-
-    def residuals(X: np.ndarray, mm: np.ndarray, nn: np.ndarray, sig: float) -> np.ndarray:
-        """``(H, N + 3)``: Sampson errors in units of ``sig`` px, then the three priors."""
-        return kernels.upright_residuals(np.ascontiguousarray(X, np.float64), T0c, Aic, Ajc,
-                                         mm, nn, f / sig, sigma_tilt_rad, z0, sz)
-
-    steps = np.array([1e-6, 1e-6, 1e-6, 1e-6, 1e-6])
-    inl = np.zeros(len(m), dtype=bool)
-    sig = spread = 0.0
-    for thr in thresholds_px:
-        err = np.abs(residuals(x[None], m, n, 1.0)[0, : len(m)])  # px
-        inl = err < max(thr, 2.5 * spread)
-        if inl.sum() < 6:
-            return None
-        mm, nn = m[inl], n[inl]
-        spread = 1.4826 * float(np.median(err[inl]))
-        sig = max(spread, 0.3 * thr, 1e-3)
-        lam = 1e-3
-        r = residuals(x[None], mm, nn, sig)[0]
-        cost = float(r @ r)
-        for _ in range(iterations):
-            X = np.vstack([x, x + np.diag(steps)])
-            rr = residuals(X, mm, nn, sig)
-            J = (rr[1:] - rr[0]).T / steps  # (N + 3, 5)
-            g = J.T @ rr[0]
-            A = J.T @ J
-            improved, gain = False, 0.0
-            for _ in range(4):
-                dx = np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), -g)
-                r_new = residuals((x + dx)[None], mm, nn, sig)[0]
-                c_new = float(r_new @ r_new)
-                if c_new < cost:
-                    gain = cost - c_new
-                    x, cost, lam, improved = x + dx, c_new, lam * 0.3, True
-                    break
-                lam *= 10.0
-            if not improved or gain < 1e-6 * cost or np.max(np.abs(dx)) < 1e-9:
-                break
+    ok, x, inl, sig, _spread, info = upright_kernels.upright_lm(
+        x, np.ascontiguousarray(T0, np.float64), np.ascontiguousarray(Ai, np.float64),
+        np.ascontiguousarray(Aj, np.float64), np.ascontiguousarray(m, np.float64),
+        np.ascontiguousarray(n, np.float64), f, np.asarray(thresholds_px, np.float64),
+        float(sigma_tilt_rad), float(z0), float(sz), int(iterations))
+    if not ok:
+        return None
     Q, p = pose_of(x)
     R_new = Aj.T @ Q @ Ai
     t_new = -(Aj.T @ (Q @ p))
-    X = np.vstack([x, x + np.diag(steps)])
-    rr = residuals(X, m[inl], n[inl], max(spread, 1e-3))
-    J = (rr[1:] - rr[0]).T / steps
     try:
-        cov = np.linalg.inv(J.T @ J)
+        cov = np.linalg.inv(info)
         sd = math.sqrt(max(cov[3, 3] * math.cos(x[4]) ** 2 + cov[4, 4], 0.0))
     except np.linalg.LinAlgError:
         sd = math.nan

@@ -233,3 +233,55 @@ def test_gravity_prior_keeps_the_true_pose_and_rejects_a_wrong_one() -> None:
         relpose.GravityPrior(np.zeros(3), g1, 0.1)
     with pytest.raises(ValueError):
         relpose.GravityPrior(g1, g1, 0.0)
+
+
+def test_compiled_rotation_hypotheses_match_numpy_reference() -> None:
+    """The compiled rotation-only fallback (Kabsch + ray-angle gate + least-squares t) and
+    the pure-rotation test against their numpy references: pure rotations, rotations with a
+    tiny baseline, general motion (no candidates), and mixed batches."""
+    rng = np.random.default_rng(11)
+    K = synthetic.intrinsics(300.0, 640, 480)
+    seen = 0
+    for case in range(40):
+        scene = ("rotation", "forward", "random")[case % 3]
+        p = synthetic.make_problem(rng, 40, outlier_ratio=0.0, noise_px=0.3 * (case % 2),
+                                   scene=scene)
+        m = synthetic.to_bearings(p.x1, K)
+        n = synthetic.to_bearings(p.x2, K)
+        idx = np.array([rng.choice(len(m), 5, replace=False) for _ in range(8)])
+        ms, ns = np.ascontiguousarray(m[idx]), np.ascontiguousarray(n[idx])
+        for thr in (2.0 / 300, 6.0 / 300):
+            R, t = relpose._rotation_hypotheses(ms, ns, thr)
+            Rr, tr = synthetic.rotation_hypotheses_reference(ms, ns, thr)
+            assert R.shape == Rr.shape and t.shape == tr.shape
+            assert np.allclose(R, Rr, rtol=0, atol=1e-12)
+            assert np.allclose(t, tr, rtol=0, atol=1e-9)
+            seen += len(R)
+        a = ransac_kernels.pure_rotation_median_angle(np.ascontiguousarray(m),
+                                                      np.ascontiguousarray(n))
+        assert abs(a - synthetic.pure_rotation_median_angle_reference(m, n)) < 1e-12
+    assert seen > 50  # the rotation scenes gave candidates
+
+
+def test_compiled_spread_check_matches_numpy() -> None:
+    """ransac_kernels.spread_ok against its numpy form on spread, identical, nearly
+    identical and zero rays; and a remembered valid K still gives the same K."""
+    def ref(r: np.ndarray) -> bool:
+        with np.errstate(all="ignore"):
+            u = r / np.linalg.norm(r, axis=1, keepdims=True)
+            c = u - u.mean(axis=0)
+            return bool(float(np.max(np.linalg.norm(c, axis=1))) > 1e-9)
+
+    rng = np.random.default_rng(2)
+    one = np.array([[0.1, -0.2, 1.0]])
+    cases = [rng.normal(size=(50, 3)), np.repeat(one, 20, axis=0),
+             np.repeat(one, 20, axis=0) * rng.uniform(0.5, 2.0, (20, 1)),
+             np.repeat(one, 20, axis=0) + rng.normal(0.0, 1e-12, (20, 3)),
+             np.repeat(one, 20, axis=0) + rng.normal(0.0, 1e-6, (20, 3)),
+             np.vstack([np.zeros((1, 3)), rng.normal(size=(5, 3))])]
+    for r in cases:
+        assert ransac_kernels.spread_ok(np.ascontiguousarray(r)) == ref(r)
+    K = synthetic.intrinsics(300.0, 640, 480) * 2.0
+    a = relpose._check_intrinsics(K, "K1")
+    a[0, 0] = -1.0  # the caller's copy: the remembered one is untouched
+    assert np.array_equal(relpose._check_intrinsics(K, "K1"), K / K[2, 2])
