@@ -48,6 +48,7 @@ class MessageType(IntEnum):
     ACK = 4  # protocol.messages.Ack, uav/<id>/ack
     STEER = 5  # protocol.messages.Steer, ground/steer (operator -> leader)
     LEAD_VELOCITY = 6  # protocol.messages.LeadVelocity, uav/<id>/lead
+    FEATURE_DELTA = 7  # protocol.feature_delta.DeltaFrame, uav/<id>/features
     SWAP_BID = 10  # protocol.coord.SwapBid, uav/<id>/coord
     SWAP_PROPOSE = 11  # protocol.coord.SwapPropose
     SLOT_CLAIM = 12  # protocol.coord.SlotClaim

@@ -211,6 +211,47 @@ def frame_payload_bytes_max(header_bytes: int, n: int, descriptor_kind: str, dim
     return int(header_bytes) + (kp_bits + 7) // 8 + (desc_bits + 7) // 8 + 3
 
 
+def descriptor_blob_len(kind: int, n: int, dim: int) -> int:
+    """Bytes of the descriptor blob of ``n`` descriptors of ``dim`` values of kind code
+    ``kind`` (:data:`DESCRIPTOR_KINDS`)."""
+    bits = BIT_PACKED_KINDS.get(kind)
+    if bits:
+        return (n * dim * bits + 7) // 8
+    return n * dim // 2 if kind in PACKED_KINDS else n * dim
+
+
+def encode_descriptors(kind: int, desc: np.ndarray) -> bytes:
+    """``(N, D)`` descriptors of kind code ``kind`` -> their wire blob (bit-packed, nibbles
+    or raw bytes). ValueError when a code is out of the kind's range."""
+    _, dt, _ = DESCRIPTOR_KINDS[kind]
+    d = np.ascontiguousarray(desc, dtype=dt)
+    if kind in BIT_PACKED_KINDS:
+        b = BIT_PACKED_KINDS[kind]
+        half = 1 << (b - 1)
+        if d.size and (d.min() < -half or d.max() >= half):
+            raise ValueError(f"{DESCRIPTOR_KINDS[kind][0]} codes must be in [{-half}, {half - 1}]")
+        return pack_bits(d.astype(np.int64) + half, (b,) * int(d.shape[1]))
+    if kind in PACKED_KINDS:
+        return pack_nibbles(d)
+    return d.tobytes()
+
+
+def decode_descriptors(kind: int, blob: bytes, n: int, dim: int) -> np.ndarray:
+    """Inverse of :func:`encode_descriptors`; ``blob`` must be exactly
+    :func:`descriptor_blob_len` bytes (the caller checked); non-zero padding bits ->
+    :class:`DecodeError` (``inconsistent``)."""
+    _, dt, _ = DESCRIPTOR_KINDS[kind]
+    bits = BIT_PACKED_KINDS.get(kind)
+    if bits:
+        try:
+            return (unpack_bits(blob, n, (bits,) * dim) - (1 << (bits - 1))).astype(np.int8)
+        except ValueError as exc:
+            raise DecodeError("inconsistent", f"descriptors: {exc}") from None
+    if kind in PACKED_KINDS:
+        return unpack_nibbles(blob, n, dim)
+    return np.frombuffer(blob, dtype=dt).reshape(n, dim).copy()
+
+
 DESCRIPTOR_CODES = {name: code for code, (name, _, _) in DESCRIPTOR_KINDS.items()}
 
 #: keypoints are sent as uint16 in 1/KP_SUBPIXEL px
@@ -316,16 +357,7 @@ class FeatureFrame:
             raise ValueError("delta_y needs packed_keypoints")
         else:
             kp_blob = kp.tobytes()
-        if kind in BIT_PACKED_KINDS:
-            b = BIT_PACKED_KINDS[kind]
-            half = 1 << (b - 1)
-            if desc.size and (desc.min() < -half or desc.max() >= half):
-                raise ValueError(f"{self.descriptor_kind} codes must be in [{-half}, {half - 1}]")
-            desc_blob = pack_bits(desc.astype(np.int64) + half, (b,) * dim)
-        elif kind in PACKED_KINDS:
-            desc_blob = pack_nibbles(desc)
-        else:
-            desc_blob = desc.tobytes()
+        desc_blob = encode_descriptors(kind, desc)
         data = pack_message(self.TYPE, [
             int(self.sender), int(self.sequence), int(self.stamp_us), int(self.camera_id),
             [float(x) for x in self.intrinsics], [int(self.width), int(self.height)],
@@ -367,7 +399,7 @@ class FeatureFrame:
         kind = check_int(f[10][0], "descriptor kind", 0, 255)
         if kind not in DESCRIPTOR_KINDS:
             raise DecodeError("range", f"unknown descriptor kind {kind}")
-        kname, dt, fixed_dim = DESCRIPTOR_KINDS[kind]
+        kname, _, fixed_dim = DESCRIPTOR_KINDS[kind]
         basis = check_int(f[10][1], "basis_id", 0, U32_MAX)
         dim = check_int(f[10][2], "descriptor dim", 1, MAX_DESC_DIM)
         if fixed_dim and dim != fixed_dim:
@@ -383,12 +415,9 @@ class FeatureFrame:
         kpb = check_bytes(f[13], "keypoints",
                           length=None if delta_y else
                           (n * sum(kp_widths) + 7) // 8 if kp_packed else 4 * n)
-        packed = kind in PACKED_KINDS
-        if packed and dim % 2:
+        if kind in PACKED_KINDS and dim % 2:
             raise DecodeError("inconsistent", f"{kname} needs an even dimension, got {dim}")
-        bits = BIT_PACKED_KINDS.get(kind)
-        db = check_bytes(f[14], "descriptors", length=(n * dim * bits + 7) // 8 if bits else
-                         n * dim // 2 if packed else n * dim)
+        db = check_bytes(f[14], "descriptors", length=descriptor_blob_len(kind, n, dim))
         if kp_packed:
             try:
                 kp = (unpack_keypoints_rice(kpb, n, w, h) if delta_y else
@@ -400,15 +429,7 @@ class FeatureFrame:
             kp = np.frombuffer(kpb, dtype="<u2").reshape(n, 2).astype(np.uint16)
         if n and (int(kp[:, 0].max()) > w * KP_SUBPIXEL or int(kp[:, 1].max()) > h * KP_SUBPIXEL):
             raise DecodeError("inconsistent", "keypoint outside the image")
-        if bits:
-            try:
-                desc = (unpack_bits(db, n, (bits,) * dim) - (1 << (bits - 1))).astype(np.int8)
-            except ValueError as exc:
-                raise DecodeError("inconsistent", f"descriptors: {exc}") from None
-        elif packed:
-            desc = unpack_nibbles(db, n, dim)
-        else:
-            desc = np.frombuffer(db, dtype=dt).reshape(n, dim).copy()
+        desc = decode_descriptors(kind, db, n, dim)
         return cls(sender=sender, sequence=seq, stamp_us=stamp, camera_id=cam,
                    intrinsics=(fx, fy, cx, cy), width=w, height=h, mount_pitch_deg=mount,
                    altitude_m=alt, roll_rad=roll, pitch_rad=pitch, descriptor_kind=kname,

@@ -43,6 +43,7 @@ from protocol.envelope import (
     unpack_envelope,
 )
 from protocol.errors import DecodeError, RejectCounter
+from protocol.feature_delta import DeltaFrame
 from protocol.feature_frame import FeatureFrame
 
 # ------------------------------------------------------------------ Command / Ack
@@ -493,12 +494,12 @@ class GainsReply:
 
 # ------------------------------------------------------------------ dispatch
 
-Message = FeatureFrame | Command | Ack | AgentReport | GroundStatus | GainsReply | SwapBid | \
-    SwapPropose | SlotClaim | Steer | LeadVelocity
+Message = FeatureFrame | DeltaFrame | Command | Ack | AgentReport | GroundStatus | GainsReply | \
+    SwapBid | SwapPropose | SlotClaim | Steer | LeadVelocity
 
 MESSAGE_TYPES: dict[int, Callable[[Any], Any]] = {
-    MessageType.FEATURES: FeatureFrame.decode, MessageType.COMMAND: Command.decode,
-    MessageType.ACK: Ack.decode, MessageType.AGENT_REPORT: AgentReport.decode,
+    MessageType.FEATURES: FeatureFrame.decode, MessageType.FEATURE_DELTA: DeltaFrame.decode,
+    MessageType.COMMAND: Command.decode, MessageType.ACK: Ack.decode, MessageType.AGENT_REPORT: AgentReport.decode,
     MessageType.GROUND_STATUS: GroundStatus.decode, MessageType.GAINS_REPLY: GainsReply.decode,
     MessageType.SWAP_BID: coord.decode, MessageType.SWAP_PROPOSE: coord.decode,
     MessageType.SLOT_CLAIM: coord.decode, MessageType.STEER: Steer.decode,
