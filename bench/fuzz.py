@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import math
 import random
@@ -49,6 +50,7 @@ from protocol.camera import (
 )
 from protocol.coord import SlotClaim, SwapBid, SwapPropose
 from protocol.errors import DecodeError
+from protocol.feature_delta import DeltaFrame, FeatureReassembler
 from protocol.feature_frame import FeatureFrame
 from protocol.gains_file import (
     GainDesign,
@@ -107,6 +109,65 @@ def feature_seeds() -> list[bytes]:
         feature_frame(80, 7, "rootsift_pca_b3", packed=True, delta_y=True))]
 
 
+@functools.lru_cache(maxsize=1)
+def delta_keyframes() -> tuple[FeatureFrame, ...]:
+    """Two keyframes (3-bit codes, Rice-y keypoints; 4-bit codes, fixed-width keypoints)."""
+    return (dataclasses.replace(feature_frame(60, 21, "rootsift_pca_b3", packed=True,
+                                              delta_y=True), keyframe_id=4),
+            dataclasses.replace(feature_frame(30, 22, "rootsift_pca_i4", packed=True),
+                                keyframe_id=9, sequence=500))
+
+
+def delta_frame(kf: FeatureFrame, seed: int, tracks: int, new: int) -> DeltaFrame:
+    """A valid delta of keyframe ``kf``: ``tracks`` of its features moved by a small
+    homography plus noise, ``new`` random new features."""
+    rng = np.random.default_rng(seed)
+    idx = rng.choice(kf.n, tracks, replace=False)
+    H = np.array([[1.01, 0.003, 2.5], [-0.002, 0.995, -1.75], [2e-5, -1e-5, 1.0]])
+    p = kf.keypoints_px()[idx]
+    w = H[2, 0] * p[:, 0] + H[2, 1] * p[:, 1] + 1.0
+    cur = np.column_stack([(H[0, 0] * p[:, 0] + H[0, 1] * p[:, 1] + H[0, 2]) / w,
+                           (H[1, 0] * p[:, 0] + H[1, 1] * p[:, 1] + H[1, 2]) / w])
+    cur = np.clip(cur + rng.normal(0.0, 0.4, cur.shape), 0.0, [kf.width, kf.height])
+    lo, hi = (-4, 4) if kf.descriptor_kind.endswith("b3") else (-8, 8)
+    return DeltaFrame.from_tracks(
+        kf, sequence=kf.sequence + 3, stamp_us=kf.stamp_us + 1_500_000,
+        previous_sequence=kf.sequence + 2, altitude_m=20.5, roll_rad=-0.02, pitch_rad=0.04,
+        motion=H, track_index=idx, track_px=cur,
+        new_px=np.column_stack([rng.uniform(0, kf.width, new),
+                                rng.uniform(0, kf.height, new)]),
+        new_descriptors=rng.integers(lo, hi, (new, kf.descriptors.shape[1])).astype(np.int8))
+
+
+def delta_seeds() -> list[bytes]:
+    """Deltas of both keyframes: typical, tracks only, new features only, empty."""
+    a, b = delta_keyframes()
+    return [d.encode() for d in (delta_frame(a, 1, 40, 20), delta_frame(a, 2, 60, 0),
+                                 delta_frame(a, 3, 0, 15), delta_frame(b, 4, 25, 5),
+                                 delta_frame(b, 5, 0, 0))]
+
+
+def reassemble(data: bytes) -> FeatureFrame:
+    """A receiver holding both seed keyframes takes ``data`` (a delta, or a full frame)."""
+    r = FeatureReassembler(sender=3)
+    for kf in delta_keyframes():
+        r.keep_keyframe(kf)
+    return r.accept(data)
+
+
+def check_reassembled(frame: FeatureFrame, data: bytes) -> None:
+    """What a receiver rebuilt is a valid feature frame (it re-encodes and decodes to
+    itself) with the delta's tracks and new features, every keypoint inside the image."""
+    check_message(FeatureFrame.decode)(frame, data)
+    kp = frame.keypoints_q.astype(np.int64)
+    if kp.size and (kp[:, 0].max() > 8 * frame.width or kp[:, 1].max() > 8 * frame.height):
+        raise AssertionError("reassembled keypoint outside the image")
+    if isinstance(decode(data), DeltaFrame):
+        d = DeltaFrame.decode(data)
+        if frame.n != d.n_tracked + d.n_new or frame.keyframe_id != 0:
+            raise AssertionError("reassembled frame does not hold the delta's features")
+
+
 def agent_report(**kw: Any) -> AgentReport:
     """A valid agent status report (float32-exact values)."""
     base: dict[str, Any] = dict(
@@ -136,6 +197,7 @@ def message_seeds() -> dict[str, list[bytes]]:
     bid = SwapBid(sender=3, round=1, epoch=0, slot=3, entries=((1, 0.5, 2.0), (4, -0.25, 8.0)))
     return {
         "FeatureFrame": feature_seeds(),
+        "DeltaFrame": delta_seeds(),
         "Command": [Command(GROUND_SENDER, 3, 123, "takeoff", -1, {"altitude_m": 20.0}).encode(),
                     Command(GROUND_SENDER, 9, 456, "start", 2, {"gains_version": 3.0}).encode(),
                     Command(GROUND_SENDER, 10, 789, "land").encode()],
@@ -182,8 +244,8 @@ def _encode_message(msg: Any) -> bytes:
 
 def _same(a: Any, b: Any) -> bool:
     """Equal values, NaN equal to NaN (a report's unknown local error is NaN)."""
-    if isinstance(a, FeatureFrame):
-        return isinstance(b, FeatureFrame) and a.same_as(b)
+    if isinstance(a, (FeatureFrame, DeltaFrame)):
+        return type(a) is type(b) and a.same_as(b)
     if dataclasses.is_dataclass(a) and not isinstance(a, type):
         return type(a) is type(b) and all(
             _same(getattr(a, f.name), getattr(b, f.name)) for f in dataclasses.fields(a))
@@ -214,6 +276,10 @@ def check_message(decoder: Callable[[Any], Any]) -> Callable[[Any, bytes], None]
                 raise AssertionError("FeatureFrame: inconsistent shapes")
             if not math.isfinite(msg.altitude_m):
                 raise AssertionError("FeatureFrame: non-finite altitude accepted")
+        if isinstance(msg, DeltaFrame):
+            if msg.residuals_q4.shape != (msg.n_tracked, 2) or \
+                    msg.new_descriptors.shape != (msg.n_new, msg.dim):
+                raise AssertionError("DeltaFrame: inconsistent shapes")
 
     return check
 
@@ -315,13 +381,17 @@ def targets() -> list[FuzzTarget]:
     seeds = message_seeds()
     every = [s for group in seeds.values() for s in group]
     classes: dict[str, Callable[[Any], Any]] = {
-        "FeatureFrame": FeatureFrame.decode, "Command": Command.decode, "Ack": Ack.decode,
+        "FeatureFrame": FeatureFrame.decode, "DeltaFrame": DeltaFrame.decode,
+        "Command": Command.decode, "Ack": Ack.decode,
         "AgentReport": AgentReport.decode, "GroundStatus": GroundStatus.decode,
         "GainsReply": GainsReply.decode, "coord": coord.decode, "Steer": Steer.decode,
         "LeadVelocity": LeadVelocity.decode}
     out = [FuzzTarget("messages.decode", decode, every, check_message(decode))]
     out += [FuzzTarget(name, dec, seeds[name], check_message(dec))
             for name, dec in classes.items()]
+    out.append(FuzzTarget("features.reassemble", reassemble,
+                          [*delta_seeds(), *[k.encode() for k in delta_keyframes()]],
+                          check_reassembled))
     out.append(FuzzTarget("camera.decode_frame", decode_frame, camera_frame_seeds(),
                           check_camera_frame))
     out.append(FuzzTarget("camera.decode_clock", decode_clock,

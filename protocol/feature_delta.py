@@ -342,9 +342,9 @@ class DeltaFrame:
         roll = check_float(f[9], "roll_rad", -math.pi, math.pi)
         pitch = check_float(f[10], "pitch_rad", -math.pi / 2, math.pi / 2)
         mb = check_bytes(f[11], "motion", length=32)
+        if np.any(np.frombuffer(mb, dtype="<u4") & 0x7F80_0000 == 0x7F80_0000):
+            raise DecodeError("nan", "motion is not finite")  # by its bits: no NaN cast
         motion = np.frombuffer(mb, dtype="<f4").astype(np.float64)
-        if not np.all(np.isfinite(motion)):
-            raise DecodeError("nan", "motion is not finite")
         try:
             check_motion(motion, w, h)
         except ValueError as exc:
@@ -493,14 +493,18 @@ class FeatureReassembler:
         frame = FeatureFrame.decode(data)
         self._check_sender(frame.sender)
         if frame.keyframe_id >= 1 and frame.packed_keypoints:
-            key = (frame.sender, frame.keyframe_id)
-            self._keyframes[key] = frame
-            self._keyframes.move_to_end(key)
-            while len(self._keyframes) > self.keep:
-                self._keyframes.popitem(last=False)
-            self._last_seq[frame.sender] = frame.sequence
-            self.stats.keyframes += 1
+            self.keep_keyframe(frame)
         return frame
+
+    def keep_keyframe(self, frame: FeatureFrame) -> None:
+        """Keep decoded keyframe ``frame`` (the oldest kept one goes beyond ``keep``)."""
+        key = (frame.sender, frame.keyframe_id)
+        self._keyframes[key] = frame
+        self._keyframes.move_to_end(key)
+        while len(self._keyframes) > self.keep:
+            self._keyframes.popitem(last=False)
+        self._last_seq[frame.sender] = frame.sequence
+        self.stats.keyframes += 1
 
     def _check_sender(self, sender: int) -> None:
         if self.sender is not None and sender != self.sender:
