@@ -499,7 +499,8 @@ Message = FeatureFrame | DeltaFrame | Command | Ack | AgentReport | GroundStatus
 
 MESSAGE_TYPES: dict[int, Callable[[Any], Any]] = {
     MessageType.FEATURES: FeatureFrame.decode, MessageType.FEATURE_DELTA: DeltaFrame.decode,
-    MessageType.COMMAND: Command.decode, MessageType.ACK: Ack.decode, MessageType.AGENT_REPORT: AgentReport.decode,
+    MessageType.COMMAND: Command.decode, MessageType.ACK: Ack.decode,
+    MessageType.AGENT_REPORT: AgentReport.decode,
     MessageType.GROUND_STATUS: GroundStatus.decode, MessageType.GAINS_REPLY: GainsReply.decode,
     MessageType.SWAP_BID: coord.decode, MessageType.SWAP_PROPOSE: coord.decode,
     MessageType.SLOT_CLAIM: coord.decode, MessageType.STEER: Steer.decode,
