@@ -23,7 +23,8 @@ TARGETS = {t.name: t for t in targets()}
 def test_every_network_and_simulator_decoder_is_a_target() -> None:
     assert set(TARGETS) == {
         "messages.decode", "FeatureFrame", "DeltaFrame", "features.reassemble", "Command",
-        "Ack", "AgentReport", "GroundStatus", "GainsReply", "coord", "Steer", "LeadVelocity", "camera.decode_frame",
+        "Ack", "AgentReport", "GroundStatus", "GainsReply", "coord", "Steer", "LeadVelocity",
+        "camera.decode_frame",
         "camera.decode_clock", "camera.decode_vehicle_clock", "gains_file.loads_gains"}
     for t in TARGETS.values():  # every seed is valid, so mutations start from real payloads
         for seed in t.seeds:
