@@ -244,8 +244,10 @@ def _encode_message(msg: Any) -> bytes:
 
 def _same(a: Any, b: Any) -> bool:
     """Equal values, NaN equal to NaN (a report's unknown local error is NaN)."""
-    if isinstance(a, (FeatureFrame, DeltaFrame)):
-        return type(a) is type(b) and a.same_as(b)
+    if isinstance(a, FeatureFrame):
+        return isinstance(b, FeatureFrame) and a.same_as(b)
+    if isinstance(a, DeltaFrame):
+        return isinstance(b, DeltaFrame) and a.same_as(b)
     if dataclasses.is_dataclass(a) and not isinstance(a, type):
         return type(a) is type(b) and all(
             _same(getattr(a, f.name), getattr(b, f.name)) for f in dataclasses.fields(a))
