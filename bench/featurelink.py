@@ -48,8 +48,10 @@ from agent.vision.match import match_frame
 from agent.vision.neighbour_pose import NeighbourPose, PoseOptions, ViewInfo, estimate_neighbour
 from agent.vision.relpose import estimate_relative_pose
 from agent.vision.scale import motion_scale, parallax_rad
+from agent.vision.tracking import DeltaEncoder, FrameMeta
 from bench.synthetic import true_relative
 from protocol.budget import wire_bytes
+from protocol.feature_delta import FeatureReassembler
 from protocol.feature_frame import FeatureFrame
 from protocol.geometry import rot2
 from sim_bridge.render import camera_pose_from_vehicle, create_renderer
@@ -86,12 +88,20 @@ class Setting:
     # keypoints as Rice-coded y differences (None = make_feature_frame's default: on for
     # rootsift_pca_b3); False = fixed-width keypoints for comparison
     delta_y: bool | None = None
+    # wire form of a sequence's frames: "full" (every frame a feature frame) or "delta"
+    # (keyframes + tracked deltas, agent.vision.tracking); pairs are always full frames
+    wire: str = "full"
 
 
 SETTINGS: dict[str, Setting] = {
     # default: 8 PCA dims x 3 bits + 1/4-px keypoints, y Rice-coded (~39 bits per feature)
     "sift_pca8x3b_225_2hz": Setting("rootsift_pca_b3", 225, 2.0, 8),
     "sift_pca8x3b_480_2hz": Setting("rootsift_pca_b3", 480, 2.0, 8),
+    # the keyframe + tracked-delta wire form (sequences): the default's features in fewer
+    # bytes, and more features per frame in about the default's bytes per link
+    "sift_pca8x3b_225_2hz_delta": Setting("rootsift_pca_b3", 225, 2.0, 8, wire="delta"),
+    "sift_pca8x3b_300_2hz_delta": Setting("rootsift_pca_b3", 300, 2.0, 8, wire="delta"),
+    "sift_pca8x3b_360_2hz_delta": Setting("rootsift_pca_b3", 360, 2.0, 8, wire="delta"),
     # the same with fixed-width 1/4-px keypoints (11 + 10 bits, 45 bits per feature)
     "sift_pca8x3b_fixkp_195_2hz": Setting("rootsift_pca_b3", 195, 2.0, 8, delta_y=False),
     "sift_pca8x4b_135_2hz": Setting("rootsift_pca_i4", 135, 2.0, 8),
@@ -274,16 +284,53 @@ def peer_estimates(x_own: np.ndarray, x_nbr: np.ndarray, pair: Pair
     return out
 
 
-def _link(pair: Pair, setting: Setting, opts: PoseOptions
-          ) -> tuple[NeighbourPose, np.ndarray, np.ndarray]:
-    """One link update as :func:`run_pair` (no timings): (pose, own px, neighbour px)."""
+@dataclass
+class DeltaLink:
+    """One sequence's delta link: the neighbour's encoder and this vehicle's reassembler
+    (no loss: every keyframe is received)."""
+
+    encoder: DeltaEncoder
+    receiver: FeatureReassembler
+    sequence: int = 0
+    keyframes: int = 0
+    tracks: int = 0
+    new: int = 0
+
+    @staticmethod
+    def make() -> DeltaLink:
+        return DeltaLink(DeltaEncoder(load_basis()), FeatureReassembler(sender=1))
+
+    def send(self, fs: FeatureSet, setting: Setting, view: ViewInfo) -> bytes:
+        """The neighbour's wire payload of its frame ``fs``."""
+        self.sequence += 1
+        meta = FrameMeta(sender=1, sequence=self.sequence, stamp_us=view.stamp_us, K=view.K,
+                         mount_pitch_deg=view.mount_pitch_deg, altitude_m=view.altitude_m,
+                         roll_rad=view.roll_rad, pitch_rad=view.pitch_rad)
+        proj = load_basis().project(fs.descriptors)
+        enc = self.encoder.encode(fs, proj, setting.features, meta,
+                                  previous_sequence=self.sequence - 1)
+        self.keyframes += int(enc.is_keyframe)
+        self.tracks += enc.tracks
+        self.new += enc.new
+        return enc.message.encode()
+
+
+def _link(pair: Pair, setting: Setting, opts: PoseOptions, delta: DeltaLink | None = None
+          ) -> tuple[NeighbourPose, np.ndarray, np.ndarray, int]:
+    """One link update as :func:`run_pair` (no timings): (pose, own px, neighbour px,
+    payload bytes); ``delta``: through the delta wire form instead of full frames."""
     fs_nbr, fs_own, _ = _features(pair, "sift", 800)
-    frame = FeatureFrame.decode(encode_frame(fs_nbr, setting, pair.nbr))
+    if delta is not None:
+        data = delta.send(fs_nbr, setting, pair.nbr)
+        frame = delta.receiver.accept(data)
+    else:
+        data = encode_frame(fs_nbr, setting, pair.nbr)
+        frame = FeatureFrame.decode(data)
     basis = load_basis()
     x_own, x_nbr, _ = match_frame(frame, fs_own, basis,
                                   own_projected=basis.project(fs_own.descriptors))
     pose = estimate_neighbour(x_own, x_nbr, pair.own, ViewInfo.from_feature_frame(frame), opts)
-    return pose, x_own, x_nbr
+    return pose, x_own, x_nbr, len(data)
 
 
 def run_pair(pair: Pair, setting: Setting, opts: PoseOptions, own_max: int = 800,
@@ -443,12 +490,30 @@ SEQ_RATE_HZ = 2.0
 SEQ_REPORT_FRAMES = (1, 5, 20)
 
 
+@dataclass
+class _SeqRun:
+    """One setting's state along a sequence: its link (delta form: encoder + receiver), its
+    fused track, its own noise of the shared velocity, its per-frame results."""
+
+    setting: Setting
+    delta: DeltaLink | None
+    track: NeighbourTrack
+    rng: np.random.Generator
+    fix_err: list[float]
+    fused_err: list[float]
+    motion_err: list[float]
+    sizes: list[int]
+
+
 def run_sequence(kind: str, setup: str, frames: int, seed: int, world_seed: int,
-                 setting: Setting, opts: PoseOptions | None = None) -> dict[str, Any]:
-    """One rendered two-vehicle sequence (:data:`SEQUENCES`) of camera ``setup``: per frame
-    the link's fix (``run_pair``) and the agent's fused estimate
-    (:class:`agent.fusion.NeighbourTrack` fed the fixes and the neighbour's shared velocity
-    with 0.1 m/s noise, as the agent does); errors as % of the true horizontal distance."""
+                 settings: list[Setting], opts: PoseOptions | None = None
+                 ) -> list[dict[str, Any]]:
+    """One rendered two-vehicle sequence (:data:`SEQUENCES`) of camera ``setup``, the same
+    images and features through every one of ``settings``: per frame the link's fix
+    (``run_pair``; a delta setting through its encoder and receiver) and the agent's fused
+    estimate (:class:`agent.fusion.NeighbourTrack` fed the fixes and the neighbour's shared
+    velocity with 0.1 m/s noise, the same noise for every setting, as the agent does);
+    errors as % of the true horizontal distance. One result per setting."""
     opts = opts or PoseOptions()
     rng = np.random.default_rng(seed)
     world = World(world_seed)
@@ -458,8 +523,9 @@ def run_sequence(kind: str, setup: str, frames: int, seed: int, world_seed: int,
     yaw1 = rng.uniform(-math.pi, math.pi)
     yaw2 = yaw1 + math.radians(10.0)
     (f0, r0), (vf, vr), (of, orr) = SEQUENCES[kind]
-    track = NeighbourTrack(1, FusionConfig(speed_limit_mps=1.0))
-    fix_err, fused_err, motion_err = [], [], []
+    runs = [_SeqRun(st, DeltaLink.make() if st.wire == "delta" else None,
+                    NeighbourTrack(1, FusionConfig(speed_limit_mps=1.0)),
+                    np.random.default_rng(seed + 7919), [], [], [], []) for st in settings]
     own_hist: list[tuple[FeatureSet, np.ndarray]] = []
     dt = 1.0 / SEQ_RATE_HZ
     try:
@@ -474,75 +540,112 @@ def run_sequence(kind: str, setup: str, frames: int, seed: int, world_seed: int,
             p2 = np.array([*xy2, float(world.ground_height(*xy2)) + alt])
             att = rng.normal(0.0, math.radians(1.0), 4)  # hover wobble
             pair = render_pair(setup, world, renderer, rng, p1, yaw1, p2, yaw2, att, alt, alt)
-            pose, x_own, x_nbr = _link(pair, setting, opts)
             fs_now = _features(pair, "sift", 800)[1]
-            _EXTRACT_CACHE.clear()
             # the agent's odometry frame: NED-aligned, its own start at the origin
             true_odom = own_ne + rot2(yaw1) @ pair.pos_true[:2]
             dist = float(np.hypot(*pair.pos_true[:2]))
-            p_mot = None
+            depth = None
             if len(own_hist) >= MOTION_GAP_FRAMES:
                 fs_prev, p_prev = own_hist[-MOTION_GAP_FRAMES]
                 travelled = float(np.linalg.norm(p1 - p_prev)) * (
                     1.0 + rng.normal(0.0, MOTION_DIST_SIGMA))
-                depth_m, par_m = _own_motion_depths(fs_prev, fs_now, travelled)
-                p_mot = _motion_scaled(pose, x_own, x_nbr, fs_now, depth_m, par_m)
+                depth = _own_motion_depths(fs_prev, fs_now, travelled)
             own_hist.append((fs_now, p1))
-            motion_err.append(math.inf if p_mot is None else 100.0 * float(
-                np.linalg.norm(own_ne + rot2(yaw1) @ p_mot[:2] - true_odom)) / dist)
-            v_nbr = rot2(yaw1) @ np.array([vf + of, vr + orr]) + rng.normal(0.0, 0.1, 2)
-            if track.started:
-                track.update_velocity(t, v_nbr)
-            if pose.ok:
-                z = own_ne + rot2(yaw1) @ pose.position_m[:2]
-                fix_err.append(100.0 * float(np.linalg.norm(z - true_odom)) / dist)
-                track.update_yaw(t, pose.relative_yaw_rad, pose.quality)
-                track.update_fix(t, z, track.fix_covariance(pose.position_m[:2], yaw1,
-                                                            pose.quality), pose.quality)
-            else:
-                fix_err.append(math.inf)
-            fused_err.append(100.0 * float(np.linalg.norm(track.position_at(t) - true_odom))
-                             / dist if track.started else math.inf)
+            for run in runs:
+                pose, x_own, x_nbr, nbytes = _link(pair, run.setting, opts, run.delta)
+                run.sizes.append(nbytes)
+                p_mot = None if depth is None else \
+                    _motion_scaled(pose, x_own, x_nbr, fs_now, depth[0], depth[1])
+                run.motion_err.append(math.inf if p_mot is None else 100.0 * float(
+                    np.linalg.norm(own_ne + rot2(yaw1) @ p_mot[:2] - true_odom)) / dist)
+                v_nbr = rot2(yaw1) @ np.array([vf + of, vr + orr]) + run.rng.normal(0.0, 0.1, 2)
+                track = run.track
+                if track.started:
+                    track.update_velocity(t, v_nbr)
+                if pose.ok:
+                    z = own_ne + rot2(yaw1) @ pose.position_m[:2]
+                    run.fix_err.append(100.0 * float(np.linalg.norm(z - true_odom)) / dist)
+                    track.update_yaw(t, pose.relative_yaw_rad, pose.quality)
+                    track.update_fix(t, z, track.fix_covariance(pose.position_m[:2], yaw1,
+                                                                pose.quality), pose.quality)
+                else:
+                    run.fix_err.append(math.inf)
+                run.fused_err.append(100.0 * float(np.linalg.norm(
+                    track.position_at(t) - true_odom)) / dist if track.started else math.inf)
+            _EXTRACT_CACHE.clear()
     finally:
         renderer.close()
-    return {"kind": kind, "fix_err_pct": fix_err, "fused_err_pct": fused_err,
-            "motion_fix_err_pct": motion_err}
+    return [{"kind": kind, "fix_err_pct": r.fix_err, "fused_err_pct": r.fused_err,
+             "motion_fix_err_pct": r.motion_err, "payload_bytes": r.sizes,
+             **({"keyframes": r.delta.keyframes, "tracks": r.delta.tracks,
+                 "new": r.delta.new} if r.delta is not None else {})} for r in runs]
+
+
+def link_rate(sizes: list[int], rate_hz: float) -> tuple[float, float]:
+    """(mean, largest 1 s window) wire bytes per second of one link sending payloads of
+    ``sizes`` bytes at ``rate_hz`` (``protocol.budget.wire_bytes``)."""
+    w = [wire_bytes(b) for b in sizes]
+    per = max(1, math.ceil(rate_hz - 1e-9))
+    windows = [sum(w[k:k + per]) for k in range(max(1, len(w) - per + 1))]
+    return float(np.mean(w)) * rate_hz, float(max(windows))
 
 
 def evaluate_sequences(setup: str, kinds: list[str], frames: int, seeds: int,
-                       setting: Setting) -> dict[str, Any]:
-    """Every sequence kind over ``seeds`` sequences (alternating the benchmark worlds):
-    per kind the per-pair (fix) error median and success (< 5 %) over all frames, and the
-    median over sequences of the fused error after each of :data:`SEQ_REPORT_FRAMES`."""
-    out: dict[str, Any] = {}
+                       settings: dict[str, Setting]) -> dict[str, dict[str, Any]]:
+    """Every sequence kind over ``seeds`` sequences (alternating the benchmark worlds),
+    every setting on the same sequences: per setting and kind the per-pair (fix) error
+    median and success (< 5 %) over all frames, the median over sequences of the fused
+    error after each of :data:`SEQ_REPORT_FRAMES`, and the link's wire bytes per second
+    (mean, and the largest 1 s window)."""
+    out: dict[str, dict[str, Any]] = {name: {} for name in settings}
     for kind in kinds:
-        runs = [run_sequence(kind, setup, frames, 100 + s, BENCH_WORLD_SEEDS[s % 2], setting)
-                for s in range(seeds)]
-        fix = [e for r in runs for e in r["fix_err_pct"]]
-        res: dict[str, Any] = {
-            "sequences": seeds, "frames": frames, "rate_hz": SEQ_RATE_HZ,
-            "fix_err_med_pct": round(float(np.median(fix)), 3),
-            "fix_success_lt5pct": round(float(np.mean([e < 5.0 for e in fix])), 3)}
-        mot = [e for r in runs for e in r["motion_fix_err_pct"][MOTION_GAP_FRAMES:]]
-        if mot:  # the own-motion scale instead of the altitude one (frames with a baseline)
-            res["motion_scale_fix_err_med_pct"] = round(float(np.median(mot)), 3)
-            res["motion_scale_available"] = round(float(np.mean(np.isfinite(mot))), 3)
-            fin = [e for e in mot if math.isfinite(e)]
-            res["motion_scale_fix_err_med_pct_where_available"] = round(float(np.median(
-                fin)), 3) if fin else math.inf
-            res["altitude_scale_fix_err_med_pct_same_frames"] = round(float(np.median(
-                [e for r in runs for e in r["fix_err_pct"][MOTION_GAP_FRAMES:]])), 3)
-        for n in SEQ_REPORT_FRAMES:
-            if n <= frames:
-                res[f"fused_err_after_{n}_pct"] = round(float(np.median(
-                    [r["fused_err_pct"][n - 1] for r in runs])), 3)
-        res["fused_err_per_frame_pct"] = [round(float(np.median(
-            [r["fused_err_pct"][k] for r in runs])), 2) for k in range(frames)]
-        out[kind] = res
-        print(f"{setup}/{kind:9s} fix {res['fix_err_med_pct']:.2f} % succ "
-              f"{res['fix_success_lt5pct']:.2f} fused "
-              f"{[res.get(f'fused_err_after_{n}_pct') for n in SEQ_REPORT_FRAMES]}", flush=True)
+        per_seq = [run_sequence(kind, setup, frames, 100 + s, BENCH_WORLD_SEEDS[s % 2],
+                                list(settings.values())) for s in range(seeds)]
+        for i, (name, setting) in enumerate(settings.items()):
+            out[name][kind] = _sequence_figures(setup, kind, [r[i] for r in per_seq], frames,
+                                                seeds, setting)
     return out
+
+
+def _sequence_figures(setup: str, kind: str, runs: list[dict[str, Any]], frames: int,
+                      seeds: int, setting: Setting) -> dict[str, Any]:
+    """One setting's figures over the sequences of one kind (:func:`evaluate_sequences`)."""
+    fix = [e for r in runs for e in r["fix_err_pct"]]
+    res: dict[str, Any] = {
+        "sequences": seeds, "frames": frames, "rate_hz": SEQ_RATE_HZ,
+        "fix_err_med_pct": round(float(np.median(fix)), 3),
+        "fix_success_lt5pct": round(float(np.mean([e < 5.0 for e in fix])), 3)}
+    rates = [link_rate(r["payload_bytes"], SEQ_RATE_HZ) for r in runs]
+    res["wire"] = setting.wire
+    res["features_per_frame"] = setting.features
+    res["wire_bytes_per_s_mean"] = round(float(np.mean([a for a, _ in rates])), 1)
+    res["wire_bytes_per_s_max_1s"] = round(float(max(b for _, b in rates)), 1)
+    if setting.wire == "delta":
+        nfr = frames * seeds
+        res["keyframe_share"] = round(sum(r["keyframes"] for r in runs) / nfr, 3)
+        res["tracks_per_frame"] = round(sum(r["tracks"] for r in runs) / nfr, 1)
+        res["new_per_frame"] = round(sum(r["new"] for r in runs) / nfr, 1)
+    mot = [e for r in runs for e in r["motion_fix_err_pct"][MOTION_GAP_FRAMES:]]
+    if mot:  # the own-motion scale instead of the altitude one (frames with a baseline)
+        res["motion_scale_fix_err_med_pct"] = round(float(np.median(mot)), 3)
+        res["motion_scale_available"] = round(float(np.mean(np.isfinite(mot))), 3)
+        fin = [e for e in mot if math.isfinite(e)]
+        res["motion_scale_fix_err_med_pct_where_available"] = round(float(np.median(
+            fin)), 3) if fin else math.inf
+        res["altitude_scale_fix_err_med_pct_same_frames"] = round(float(np.median(
+            [e for r in runs for e in r["fix_err_pct"][MOTION_GAP_FRAMES:]])), 3)
+    for n in SEQ_REPORT_FRAMES:
+        if n <= frames:
+            res[f"fused_err_after_{n}_pct"] = round(float(np.median(
+                [r["fused_err_pct"][n - 1] for r in runs])), 3)
+    res["fused_err_per_frame_pct"] = [round(float(np.median(
+        [r["fused_err_pct"][k] for r in runs])), 2) for k in range(frames)]
+    print(f"{setup}/{kind:9s} {setting.wire}/{setting.features} fix "
+          f"{res['fix_err_med_pct']:.2f} % succ {res['fix_success_lt5pct']:.2f} fused "
+          f"{[res.get(f'fused_err_after_{n}_pct') for n in SEQ_REPORT_FRAMES]} B/s "
+          f"{res['wire_bytes_per_s_mean']:.0f} (1 s max {res['wire_bytes_per_s_max_1s']:.0f})",
+          flush=True)
+    return res
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -561,6 +664,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seq-frames", type=int, default=20, help="frames per sequence (2 Hz)")
     ap.add_argument("--seq-count", type=int, default=2, help="sequences per kind and setup")
     ap.add_argument("--no-pairs", action="store_true", help="sequences only")
+    ap.add_argument("--seq-settings", nargs="*", default=None,
+                    help="settings of the sequences (default: the default setting); every one "
+                         "is reported under sequence_settings, the default also under sequences")
     args = ap.parse_args(argv)
     global UPSAMPLE
     UPSAMPLE = {"auto": None, "native": False, "opencv": True}[args.extractor]
@@ -575,11 +681,22 @@ def main(argv: list[str] | None = None) -> int:
     evaluate(warm, SETTINGS[DEFAULT])  # numba kernels loaded/compiled outside the timings
     _EXTRACT_CACHE.clear()
     seqs: dict[str, object] = {}
+    by_setting: dict[str, dict[str, object]] = {}
     for setup in args.setups:
         if args.sequences is not None:
-            seqs[setup] = evaluate_sequences(setup, args.sequences or list(SEQUENCES),
-                                             args.seq_frames, args.seq_count, SETTINGS[DEFAULT])
-            out["sequences"] = seqs
+            names_seq = args.seq_settings or [DEFAULT]
+            r_all = evaluate_sequences(setup, args.sequences or list(SEQUENCES),
+                                       args.seq_frames, args.seq_count,
+                                       {name: SETTINGS[name] for name in names_seq})
+            for name, r_seq in r_all.items():
+                by_setting.setdefault(name, {})[setup] = r_seq
+                if name == DEFAULT:
+                    seqs[setup] = r_seq
+                    out["sequences"] = seqs
+            out["sequence_settings"] = by_setting
+            if args.json:  # partial results survive an interrupted run
+                args.json.parent.mkdir(parents=True, exist_ok=True)
+                args.json.write_text(json.dumps(out, indent=2) + "\n")
         if args.no_pairs:
             continue
         pairs = make_pairs(setup, n, args.seed + 1000 * list(SETUPS).index(setup))

@@ -413,7 +413,42 @@ def make_feature_frame(fs: FeatureSet, n: int, *, sender: int, sequence: int, st
                        basis: PcaBasis | None = None,
                        roi: tuple[float, float, float, float] | None = None,
                        packed_keypoints: bool | None = None,
-                       delta_y: bool | None = None) -> FeatureFrame:
+                       delta_y: bool | None = None, keyframe_id: int = 0) -> FeatureFrame:
+    """:func:`feature_frame_and_order`'s frame (the arguments are the same)."""
+    return feature_frame_and_order(
+        fs, n, sender=sender, sequence=sequence, stamp_us=stamp_us, K=K,
+        mount_pitch_deg=mount_pitch_deg, altitude_m=altitude_m, roll_rad=roll_rad,
+        pitch_rad=pitch_rad, camera_id=camera_id, descriptor=descriptor, dim=dim, basis=basis,
+        roi=roi, packed_keypoints=packed_keypoints, delta_y=delta_y,
+        keyframe_id=keyframe_id)[0]
+
+
+def descriptor_codes(descriptors: np.ndarray, descriptor: str, dim: int,
+                     basis: PcaBasis | None = None) -> tuple[np.ndarray, int]:
+    """Wire codes of ``(N, 128)`` RootSIFT (or ``(N, 32)`` ORB) descriptors in the form
+    ``descriptor`` with ``dim`` PCA dimensions, and the basis id they refer to (0: none)."""
+    if descriptor in ("rootsift_pca_i4", "rootsift_pca_i8", "rootsift_pca_b3"):
+        b = basis or load_basis()
+        desc = b.quantize4(descriptors, dim) if descriptor.endswith("i4") else \
+            b.quantize3(descriptors, dim) if descriptor.endswith("b3") else \
+            b.quantize(descriptors, dim)
+        return desc, b.basis_id
+    if descriptor == "sift_u8":
+        return np.clip(np.rint(descriptors * 255.0), 0, 255).astype(np.uint8), 0
+    if descriptor == "orb":
+        return descriptors, 0
+    raise ValueError(f"unknown descriptor {descriptor!r}")
+
+
+def feature_frame_and_order(fs: FeatureSet, n: int, *, sender: int, sequence: int,
+                            stamp_us: int, K: np.ndarray, mount_pitch_deg: float,
+                            altitude_m: float, roll_rad: float, pitch_rad: float,
+                            camera_id: int = 0, descriptor: str = DEFAULT_DESCRIPTOR,
+                            dim: int | None = None, basis: PcaBasis | None = None,
+                            roi: tuple[float, float, float, float] | None = None,
+                            packed_keypoints: bool | None = None,
+                            delta_y: bool | None = None, keyframe_id: int = 0
+                            ) -> tuple[FeatureFrame, np.ndarray]:
     """The sender's side of the link: pick ``n`` spread features of ``fs`` and build a
     :class:`protocol.feature_frame.FeatureFrame` (default: the benchmark's default setting,
     8 PCA dimensions at 3 bits with bit-packed 1/4-px keypoints). ``K`` (3, 3) px;
@@ -421,30 +456,21 @@ def make_feature_frame(fs: FeatureSet, n: int, *, sender: int, sequence: int, st
     ``roi`` (see :func:`grid_select`); None = :func:`default_roi` (ground below the
     horizon first for a forward camera, the whole image for a downward one).
     ``packed_keypoints`` None = True for ``rootsift_pca_b3`` only; ``delta_y`` None = the
-    same as packed_keypoints (features then go in ascending y, Rice-coded y differences)."""
+    same as packed_keypoints (features then go in ascending y, Rice-coded y differences).
+    ``keyframe_id`` >= 1 makes it a keyframe of the delta wire form
+    (``agent.vision.tracking``). Returns the frame and ``(n,)`` the indices into ``fs`` of
+    its features in wire order."""
     d = DEFAULT_B3_DIM if dim is None else int(dim)
     if roi is None:
         roi = default_roi(K, fs.image_size, mount_pitch_deg, pitch_rad)
     idx = grid_select(fs.keypoints, fs.responses, n, fs.image_size, roi=roi)
-    basis_id = 0
-    if descriptor in ("rootsift_pca_i4", "rootsift_pca_i8", "rootsift_pca_b3"):
-        b = basis or load_basis()
-        sel = fs.descriptors[idx]
-        desc = b.quantize4(sel, d) if descriptor.endswith("i4") else \
-            b.quantize3(sel, d) if descriptor.endswith("b3") else b.quantize(sel, d)
-        basis_id = b.basis_id
-    elif descriptor == "sift_u8":
-        desc = np.clip(np.rint(fs.descriptors[idx] * 255.0), 0, 255).astype(np.uint8)
-    elif descriptor == "orb":
-        desc = fs.descriptors[idx]
-    else:
-        raise ValueError(f"unknown descriptor {descriptor!r}")
+    desc, basis_id = descriptor_codes(fs.descriptors[idx], descriptor, d, basis)
     packed = descriptor == "rootsift_pca_b3" if packed_keypoints is None else packed_keypoints
     dy = packed if delta_y is None else bool(delta_y)
     kq = FeatureFrame.quantize_keypoints(fs.keypoints[idx], 4 if packed else 8)
     if dy:
         order = np.argsort(kq[:, 1], kind="stable")
-        kq, desc = kq[order], desc[order]
+        kq, desc, idx = kq[order], desc[order], idx[order]
     Km = np.asarray(K, dtype=np.float64)
     return FeatureFrame(
         sender=int(sender), sequence=int(sequence), stamp_us=int(stamp_us),
@@ -452,7 +478,8 @@ def make_feature_frame(fs: FeatureSet, n: int, *, sender: int, sequence: int, st
         width=fs.image_size[0], height=fs.image_size[1], mount_pitch_deg=float(mount_pitch_deg),
         altitude_m=float(altitude_m), roll_rad=float(roll_rad), pitch_rad=float(pitch_rad),
         descriptor_kind=descriptor, basis_id=basis_id,
-        keypoints_q=kq, descriptors=desc, packed_keypoints=packed, delta_y=dy)
+        keypoints_q=kq, descriptors=desc, packed_keypoints=packed, delta_y=dy,
+        keyframe_id=int(keyframe_id)), idx
 
 
 def link_feature_bytes(width: int, height: int, descriptor: str = DEFAULT_DESCRIPTOR,
