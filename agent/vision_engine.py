@@ -30,6 +30,7 @@ from agent.vision.features import (
 from agent.vision.match import match_frame
 from agent.vision.neighbour_pose import PoseOptions, ViewInfo, estimate_neighbour
 from agent.vision.quest import hypotheses
+from agent.vision.tracking import DeltaEncoder, FrameMeta
 from agent.vision_jobs import (
     EngineConfig,
     FixResult,
@@ -139,6 +140,8 @@ class VisionEngine:
         self.options = extractor_for(cfg.mount_pitch_deg, cfg.max_features)
         self.own: deque[_OwnFrame] = deque(maxlen=6)
         self.seed = 1000 * cfg.vehicle_id
+        #: keyframes and tracked deltas of the own frames (``link.feature_wire: delta``)
+        self.delta = DeltaEncoder(self.basis) if cfg.feature_wire == "delta" else None
 
     def _timing(self, name: str, t0: float) -> None:
         self.stats.average(name, (time.perf_counter() - t0) * 1e3)
@@ -206,6 +209,8 @@ class VisionEngine:
             if not np.isfinite(alt) or alt < 2.0 or feats.n == 0:
                 return FrameResult(None, job.sequence)  # on the ground: nothing worth sending
             n = min(job.send_features, feats.n)
+            if self.delta is not None:
+                return self._delta_frame(job, feats, projected, n, alt)
             if n < max(1, job.send_min):
                 self.stats.add("skipped")  # the budget has no room for this frame now
                 return FrameResult(None, job.sequence)
@@ -216,6 +221,29 @@ class VisionEngine:
                 roll_rad=float(frame.roll_rad), pitch_rad=float(frame.pitch_rad),
                 camera_id=int(frame.camera_id), basis=self.basis)
             return FrameResult(msg.encode(), job.sequence)
+
+    def _delta_frame(self, job: FrameJob, feats: FeatureSet, projected: np.ndarray, n: int,
+                     alt: float) -> FrameResult:
+        """The own frame as a keyframe (at most ``n`` features: what fits now as a full
+        frame; none below ``job.send_min``) or a delta of ``job.delta_features``."""
+        enc = self.delta
+        assert enc is not None
+        frame = job.frame
+        meta = FrameMeta(sender=self.cfg.vehicle_id, sequence=job.sequence,
+                         stamp_us=int(frame.stamp_us), K=np.asarray(frame.K, float),
+                         mount_pitch_deg=float(frame.mount_pitch_deg), altitude_m=float(alt),
+                         roll_rad=float(frame.roll_rad), pitch_rad=float(frame.pitch_rad),
+                         camera_id=int(frame.camera_id))
+        out = enc.encode(feats, projected, max(job.delta_features, n), meta,
+                         previous_sequence=job.previous_sequence,
+                         sent_keyframe_id=job.sent_keyframe_id,
+                         keyframe_n=n if n >= max(1, job.send_min) else 0)
+        if out is None:
+            self.stats.add("skipped")  # a keyframe is due and the budget has no room now
+            return FrameResult(None, job.sequence)
+        self.stats.add("keyframes" if out.is_keyframe else "deltas")
+        return FrameResult(out.message.encode(), job.sequence,
+                           out.keyframe_id if out.is_keyframe else 0)
 
     def neighbour_frame(self, job: NeighbourJob) -> FixResult:
         """Match neighbour ``job.j``'s frame against the own frame closest in capture time

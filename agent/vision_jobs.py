@@ -104,7 +104,8 @@ class EngineConfig:
     row-major as 9 floats, ``mount_pitch_deg``), the flight altitude (m, for the warm-up
     problem), the size of the own feature set kept for matching, and the camera mounts
     (deg below the horizon) of every vehicle whose frames can reach this one (the warm-up
-    runs the estimator for each; default: a downward and a forward camera)."""
+    runs the estimator for each; default: a downward and a forward camera), and the wire
+    form of the own frames (mission ``link.feature_wire``: ``full`` | ``delta``)."""
 
     vehicle_id: int
     K: tuple[float, ...]
@@ -112,6 +113,7 @@ class EngineConfig:
     flight_altitude_m: float
     max_features: int = 500
     mounts_deg: tuple[float, ...] = (90.0, 0.0)
+    feature_wire: str = "full"
 
 
 @dataclass(frozen=True)
@@ -119,7 +121,10 @@ class FrameJob:
     """An own frame to extract: ``t_s`` its capture time on the host clock, ``altitude_m``
     the altitude above ground then (NaN unknown), ``send_features`` how many features the
     budget lets the frame carry (0: extract for matching only; fewer than ``send_min``
-    available: nothing sent), ``sequence`` the number the feature frame gets if sent."""
+    available: nothing sent), ``sequence`` the number the feature frame gets if sent.
+    Delta wire form: ``delta_features`` the features a delta may carry (its bytes are
+    checked when it is sent), ``previous_sequence`` the last frame the link sent and
+    ``sent_keyframe_id`` the newest keyframe it sent (0: none)."""
 
     frame: Frame
     t_s: float
@@ -127,6 +132,9 @@ class FrameJob:
     send_features: int
     sequence: int
     send_min: int = 20
+    delta_features: int = 0
+    previous_sequence: int = 0
+    sent_keyframe_id: int = 0
 
 
 @dataclass(frozen=True)
@@ -139,10 +147,12 @@ class NeighbourJob:
 
 @dataclass(frozen=True)
 class FrameResult:
-    """The encoded feature frame to publish (None: nothing to send) and its sequence."""
+    """The encoded feature frame to publish (None: nothing to send), its sequence, and
+    (delta wire form) the keyframe id it is (0: a delta or a plain frame)."""
 
     payload: bytes | None
     sequence: int
+    keyframe_id: int = 0
 
 
 @dataclass(frozen=True)

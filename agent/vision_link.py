@@ -61,6 +61,7 @@ from agent.vision_worker import WorkerReport
 from protocol.budget import FeatureRatePlanner, LinkBudget, wire_bytes
 from protocol.camera import Frame
 from protocol.errors import RejectCounter
+from protocol.feature_delta import FeatureReassembler
 from protocol.feature_frame import FeatureFrame
 from protocol.keys import FleetKeys
 from protocol.messages import decode_counted
@@ -316,7 +317,8 @@ class VisionLink:
             K=tuple(float(x) for x in np.asarray(cam.intrinsics(), float).ravel()),
             mount_pitch_deg=float(cam.effective_pitch_deg),
             flight_altitude_m=float(m.flight.altitude_m),
-            mounts_deg=tuple(sorted({float(v.camera.effective_pitch_deg) for v in m.vehicles})))
+            mounts_deg=tuple(sorted({float(v.camera.effective_pitch_deg) for v in m.vehicles})),
+            feature_wire=m.link.feature_wire)
         self.executor: VisionExecutor = (
             executor(self.engine_config) if executor is not None
             else InlineVision(self.engine_config, port.stats, port.cpu))
@@ -327,7 +329,13 @@ class VisionLink:
         self._started = False
         self._last_nb: dict[int, float] = {}
         #: newest unprocessed feature frame per neighbour (held while rate-limited)
-        self._pending: dict[int, bytes] = {}
+        self._pending: dict[int, FeatureFrame] = {}
+        #: per neighbour, its feature stream's receiver: full frames as they are, deltas
+        #: rebuilt against the keyframes kept (every payload goes through it on arrival, so
+        #: a superseded keyframe is still kept)
+        self._receivers: dict[int, FeatureReassembler] = {}
+        #: the newest keyframe this agent published (delta wire form; 0: none)
+        self.sent_keyframe_id = 0
         #: newest own frame not yet extracted: (frame, host time of capture, altitude)
         self._frame_slot: tuple[Frame, float, float] | None = None
         probe = encode_probe_bytes(port.vehicle_id, load_basis().basis_id)
@@ -416,16 +424,22 @@ class VisionLink:
                 self._dropped_gone += inbox.dropped_fault
                 del self.inboxes[j]
                 self._pending.pop(j, None)
+                self._receivers.pop(j, None)
                 continue
             items = inbox.drain()
             if items:
                 port.stats.add("received", len(items))
-                for it in items:
-                    port.counters.count_rx(len(it.payload))
-                # the older pending frame is superseded too
-                superseded = len(items) - (0 if j in self._pending else 1)
-                port.stats.add("superseded", superseded)
-                self._pending[j] = items[-1].payload
+                newest = None
+                with port.cpu.measure("vision_pump"):
+                    for it in items:
+                        port.counters.count_rx(len(it.payload))
+                        fr = self._decode(j, it.payload)
+                        if fr is not None:
+                            newest = fr
+                if newest is not None:
+                    # the older pending frame is superseded too
+                    port.stats.add("superseded", len(items) - (0 if j in self._pending else 1))
+                    self._pending[j] = newest
             if not working and j in self._pending:
                 self._pending.pop(j)  # no own frames to match against below it
                 port.stats.add("idle_dropped")
@@ -442,7 +456,10 @@ class VisionLink:
             airborne = math.isfinite(alt) and alt >= 2.0
             n = self.planner.features_now(time.monotonic(), DEFAULT_FEATURES_PER_FRAME) \
                 if airborne else 0
-            ex.submit(FrameJob(frame, t_cap, alt, n, self.seq + 1))
+            ex.submit(FrameJob(frame, t_cap, alt, n, self.seq + 1,
+                               delta_features=self.planner.plan().features if airborne else 0,
+                               previous_sequence=self.seq,
+                               sent_keyframe_id=self.sent_keyframe_id))
             return True
         now = port.clock()
         for j in sorted(self._pending, key=lambda k: self._last_nb.get(k, -1e9)):
@@ -453,21 +470,17 @@ class VisionLink:
                 port.stats.add("shared")
                 continue
             self._last_nb[j] = now
-            with port.cpu.measure("vision_pump"):
-                fr = self._decode(j, self._pending.pop(j))
-            if fr is None:
-                continue
-            ex.submit(NeighbourJob(j, fr))
+            ex.submit(NeighbourJob(j, self._pending.pop(j)))
             return True
         return False
 
     def _decode(self, j: int, payload: bytes) -> FeatureFrame | None:
-        """The feature frame of neighbour ``j`` (None: rejected and counted)."""
+        """The feature set of neighbour ``j``'s payload: a full frame, or a delta rebuilt
+        against its keyframe (None: rejected and counted, e.g. ``features/no_keyframe``
+        for a delta whose keyframe was lost, ``features/sender`` for another sender's)."""
+        rx = self._receivers.setdefault(j, FeatureReassembler(sender=j))
         fr: FeatureFrame | None = decode_counted(payload, "features", self.port.rejects,
-                                                 FeatureFrame.decode)
-        if fr is not None and fr.sender != j:
-            self.port.rejects.add("features", "sender")
-            return None
+                                                 rx.accept)
         if fr is not None:  # its capture stamp on our clock: pairing compares the two
             fr = replace(fr, stamp_us=max(0, self.port.to_own_clock_us(j, fr.stamp_us)))
         return fr
@@ -509,6 +522,8 @@ class VisionLink:
             port.stats.add("skipped")
             return
         self.seq = res.sequence
+        if res.keyframe_id:
+            self.sent_keyframe_id = res.keyframe_id
         port.transport.publish(port.keys.features(port.vehicle_id), res.payload)
         port.stats.add("sent")
         port.counters.count_tx(len(res.payload))

@@ -309,6 +309,7 @@ class DeltaLink:
         proj = load_basis().project(fs.descriptors)
         enc = self.encoder.encode(fs, proj, setting.features, meta,
                                   previous_sequence=self.sequence - 1)
+        assert enc is not None  # a keyframe may always carry the setting's features here
         self.keyframes += int(enc.is_keyframe)
         self.tracks += enc.tracks
         self.new += enc.new

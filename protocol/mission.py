@@ -161,6 +161,9 @@ class LinkConfig:
     """Per directed link budget, in wire bytes per second (payload + framing + TCP/IP)."""
 
     budget_bytes_per_s: Int = integer(5000, 200, 10_000_000)
+    feature_wire: Literal["full", "delta"] = "full"
+    """feature stream form: full (every frame all its features) or delta (keyframes and
+    tracked deltas in between, protocol.feature_delta)"""
 
 
 _GRAPH_SCHEMA = {"description": "sensing graph: 'complete' or undirected edges [[i, j], ...]",

@@ -113,21 +113,24 @@ class DeltaEncoder:
         return self._kf
 
     def encode(self, fs: FeatureSet, projected: np.ndarray, n: int, meta: FrameMeta, *,
-               previous_sequence: int = 0, sent_keyframe_id: int | None = None
-               ) -> EncodedFrame:
+               previous_sequence: int = 0, sent_keyframe_id: int | None = None,
+               keyframe_n: int | None = None) -> EncodedFrame | None:
         """The wire form of own frame ``fs`` (``projected``: its ``(N, D)`` float32 PCA
         projections) with at most ``n`` features. ``previous_sequence``: the sequence of
         the last frame the link sent; ``sent_keyframe_id``: the newest keyframe the link
-        sent (None: trust that every keyframe went out)."""
+        sent (None: trust that every keyframe went out); ``keyframe_n``: at most this many
+        features if it becomes a keyframe (None: ``n``; 0: no keyframe now, None is
+        returned when one is due)."""
         o = self.options
         kf = self._kf
+        kn = n if keyframe_n is None else min(n, int(keyframe_n))
         lost = sent_keyframe_id is not None and kf is not None \
             and sent_keyframe_id != kf.keyframe_id
         if kf is None or lost or self._since + 1 >= o.keyframe_every:
-            return self._keyframe(fs, projected, n, meta)
+            return self._keyframe(fs, projected, kn, meta) if kn > 0 else None
         delta = self._delta(kf, fs, projected, n, meta, previous_sequence)
         if delta is None:
-            return self._keyframe(fs, projected, n, meta)
+            return self._keyframe(fs, projected, kn, meta) if kn > 0 else None
         self._since += 1
         return delta
 

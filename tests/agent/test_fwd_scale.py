@@ -73,11 +73,11 @@ def test_motion_scale_needs_own_motion() -> None:
 
 def test_rendered_advance_sequence_has_a_motion_scale_near_the_truth() -> None:
     r = fl.run_sequence("advance", "fwd40", fl.MOTION_GAP_FRAMES + 2, 100,
-                        fl.BENCH_WORLD_SEEDS[0], fl.SETTINGS[fl.DEFAULT])
+                        fl.BENCH_WORLD_SEEDS[0], [fl.SETTINGS[fl.DEFAULT]])[0]
     mot = r["motion_fix_err_pct"][fl.MOTION_GAP_FRAMES:]
     assert all(math.isinf(e) for e in r["motion_fix_err_pct"][:fl.MOTION_GAP_FRAMES])
     assert any(math.isfinite(e) for e in mot)
     assert min(mot) < 15.0  # % of the distance (the direction error stays in it)
     h = fl.run_sequence("hover", "fwd40", fl.MOTION_GAP_FRAMES + 1, 100,
-                        fl.BENCH_WORLD_SEEDS[0], fl.SETTINGS[fl.DEFAULT])
+                        fl.BENCH_WORLD_SEEDS[0], [fl.SETTINGS[fl.DEFAULT]])[0]
     assert all(math.isinf(e) for e in h["motion_fix_err_pct"])  # no own motion: none
