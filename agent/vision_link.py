@@ -333,7 +333,7 @@ class VisionLink:
         #: per neighbour, its feature stream's receiver: full frames as they are, deltas
         #: rebuilt against the keyframes kept (every payload goes through it on arrival, so
         #: a superseded keyframe is still kept)
-        self._receivers: dict[int, FeatureReassembler] = {}
+        self.receivers: dict[int, FeatureReassembler] = {}
         #: the newest keyframe this agent published (delta wire form; 0: none)
         self.sent_keyframe_id = 0
         #: newest own frame not yet extracted: (frame, host time of capture, altitude)
@@ -424,7 +424,7 @@ class VisionLink:
                 self._dropped_gone += inbox.dropped_fault
                 del self.inboxes[j]
                 self._pending.pop(j, None)
-                self._receivers.pop(j, None)
+                self.receivers.pop(j, None)
                 continue
             items = inbox.drain()
             if items:
@@ -478,7 +478,7 @@ class VisionLink:
         """The feature set of neighbour ``j``'s payload: a full frame, or a delta rebuilt
         against its keyframe (None: rejected and counted, e.g. ``features/no_keyframe``
         for a delta whose keyframe was lost, ``features/sender`` for another sender's)."""
-        rx = self._receivers.setdefault(j, FeatureReassembler(sender=j))
+        rx = self.receivers.setdefault(j, FeatureReassembler(sender=j))
         fr: FeatureFrame | None = decode_counted(payload, "features", self.port.rejects,
                                                  rx.accept)
         if fr is not None:  # its capture stamp on our clock: pairing compares the two

@@ -3,6 +3,7 @@ Zenoh (loopback), decode, match, neighbour pose -> NeighbourFix vs ground truth.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -93,5 +94,63 @@ def test_vision_link_estimates_neighbour_from_rendered_frames(
             lb.step()
             time.sleep(0.05)
         assert sb.rejects.total >= 1
+    finally:
+        renderer.close()
+
+
+def test_delta_wire_form_end_to_end(zenoh_pair: tuple[ZenohTransport, ZenohTransport]) -> None:
+    """``link.feature_wire: delta``: the sender sends keyframes and tracked deltas over real
+    Zenoh, the receiver rebuilds every delta against its keyframe and estimates the
+    neighbour from the rebuilt frames as well as from full ones."""
+    base = load_mission("triangle3")
+    m = dataclasses.replace(base, link=dataclasses.replace(base.link, feature_wire="delta"))
+    world = World(m.sim.world_seed)
+    renderer = create_renderer(world, "auto")
+    K = m.vehicles[0].camera.intrinsics()
+    rng = np.random.default_rng(8)
+
+    def frame(vid: int, pos: np.ndarray, yaw: float, stamp: int) -> Frame:
+        roll, pitch = (float(x) for x in rng.normal(0.0, 0.015, 2))
+        cp, R = camera_pose_from_vehicle(pos, roll, pitch, yaw, 90.0)
+        return Frame(vid, 0, stamp, renderer.render(cp, R, K, 320, 240), K, roll, pitch, yaw,
+                     90.0)
+
+    ta, tb = zenoh_pair
+    try:
+        ca, cb = OneShotCamera(), OneShotCamera()
+        sa = AgentShell(m, 0, ta, HoverAutopilot(20.0), ca)
+        sb = AgentShell(m, 1, tb, HoverAutopilot(20.0), cb)
+        la, lb = VisionLink(sa.vision_port()), VisionLink(sb.vision_port())
+        time.sleep(0.5)
+        errs = []
+        ya, yb = 0.4, 0.9
+        for k in range(8):  # a hovering pair drifting apart slowly, 2 Hz
+            pa = np.array([10.0 + 0.25 * k, -5.0, 0.0])
+            pb = np.array([14.0, 1.0 - 0.1 * k, 0.0])
+            for p in (pa, pb):
+                p[2] = float(world.ground_height(p[0], p[1])) + 20.0
+            stamp = 500_000 * (k + 1)
+            ca.frame, cb.frame = frame(0, pa, ya, stamp), frame(1, pb, yb, stamp)
+            la.step()
+            lb.step()
+            time.sleep(0.5)  # the link's 1 s windows see 2 Hz, as in flight
+            la.step()
+            deadline = time.time() + 3
+            fixes = ()
+            while time.time() < deadline and not fixes:
+                lb.step()
+                fixes = sb.take_fixes()
+                time.sleep(0.02)
+            q = true_relative_level(pb, yb, pa)
+            if fixes:
+                errs.append(np.hypot(*(np.array(fixes[-1].position_m) - q[:2]))
+                            / np.hypot(*q[:2]))
+        st = sa.vision_stats
+        assert st.get("keyframes", 0) >= 2 and st.get("deltas", 0) >= 3, st
+        rx = lb.receivers[0].stats
+        assert rx.deltas >= 3 and rx.no_keyframe == 0, rx
+        assert sb.rejects.total == 0, sb.rejects.snapshot()
+        assert len(errs) >= 5, sb.vision_stats
+        assert np.median(errs) < 0.08, errs
     finally:
         renderer.close()
