@@ -11,11 +11,12 @@ import msgpack
 import numpy as np
 import pytest
 
-from bench.fuzz import agent_report, feature_frame
+from bench.fuzz import agent_report, delta_frame, delta_keyframes, feature_frame
 from protocol import coord
 from protocol.coord import SlotClaim, SwapBid, SwapPropose
 from protocol.envelope import WIRE_VERSION, MessageType, pack_message, peek_type
 from protocol.errors import DecodeError, RejectCounter
+from protocol.feature_delta import DeltaFrame
 from protocol.feature_frame import (
     FeatureFrame,
     feature_bits,
@@ -74,6 +75,7 @@ def make_gains_reply(**kw: Any) -> GainsReply:
 #: one valid message of every type code, with the class :func:`decode` must return
 SAMPLES: dict[int, tuple[Any, type]] = {
     MessageType.FEATURES: (make_frame(3), FeatureFrame),
+    MessageType.FEATURE_DELTA: (delta_frame(delta_keyframes()[0], 1, 20, 5), DeltaFrame),
     MessageType.COMMAND: (Command(GROUND_SENDER, 3, 123, "takeoff", -1, {"altitude_m": 20.0}),
                           Command),
     MessageType.ACK: (Ack(1, 4, 124, 3, True, ""), Ack),
@@ -97,8 +99,8 @@ def _encode(msg: Any) -> bytes:
 
 #: every decoder a receiver may run on a payload
 DECODERS: tuple[Callable[[Any], Any], ...] = (
-    decode, FeatureFrame.decode, Command.decode, Ack.decode, AgentReport.decode,
-    GroundStatus.decode, GainsReply.decode, coord.decode)
+    decode, FeatureFrame.decode, DeltaFrame.decode, Command.decode, Ack.decode,
+    AgentReport.decode, GroundStatus.decode, GainsReply.decode, coord.decode)
 
 
 def valid_messages() -> list[bytes]:
@@ -299,8 +301,8 @@ def test_every_type_code_is_dispatched_and_owned_by_one_class() -> None:
     assert 0 not in codes and 2 not in codes  # 0 never, 2 retired: never reused
     assert set(MESSAGE_TYPES) == set(codes) == set(SAMPLES)
     owner: dict[int, type] = {}
-    for cls in (FeatureFrame, Command, Ack, AgentReport, GroundStatus, GainsReply, Steer,
-                LeadVelocity):
+    for cls in (FeatureFrame, DeltaFrame, Command, Ack, AgentReport, GroundStatus, GainsReply,
+                Steer, LeadVelocity):
         code = int(cls.TYPE)
         assert code not in owner, f"{cls.__name__} and {owner.get(code)} share code {code}"
         owner[code] = cls
