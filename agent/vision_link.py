@@ -5,11 +5,15 @@ Vision works from :attr:`VisionLink.WORKING_ALTITUDE_FRACTION` of the flight alt
 (not during take-off and climb). Own frame: extract RootSIFT, send the budgeted,
 grid-spread, PCA-compressed subset to the neighbours (``protocol.budget.FeatureRatePlanner``
 spends from the agent's one per-link budget, ``agent.link_budget``, shared with its status
-and coordination messages: no 1 s window of all of them exceeds the link budget). Neighbour
-frames:
-match against the own frame closest in capture time, estimate the neighbour's metric
-position in this agent's level frame (``agent.vision.neighbour_pose``), hand a
-:class:`agent.types.NeighbourFix` to the host.
+and coordination messages: no 1 s window of all of them exceeds the link budget); with the
+mission's ``link.feature_wire: delta`` as keyframes and tracked deltas
+(``agent.vision.tracking``; the engine is told which keyframe the budget let out).
+Neighbour frames: decoded on arrival by one ``protocol.feature_delta.FeatureReassembler``
+per neighbour (deltas rebuilt against the keyframes kept; a delta of an unknown keyframe is
+dropped and counted as ``features/no_keyframe``), matched against the own frame closest in
+capture time, the neighbour's metric position estimated in this agent's level frame
+(``agent.vision.neighbour_pose``) and handed as a :class:`agent.types.NeighbourFix` to the
+host.
 
 The link touches nothing of its host but a :class:`VisionPort`: the transport and keys to
 publish and subscribe the feature streams, the camera (frames in), the fix sink (fixes
