@@ -94,10 +94,13 @@ class FrameMeta:
 class DeltaEncoder:
     """Keyframes and deltas of one camera's frames (module docstring). ``descriptor`` and
     ``dim`` as :func:`agent.vision.features.make_feature_frame` (a PCA form with packed
-    keypoints: the default ``rootsift_pca_b3``)."""
+    keypoints: the default ``rootsift_pca_b3``). Keyframe ids count up from ``first_id``
+    (default: random, so that a restarted sender's keyframes never take the ids of its
+    earlier ones, whose late deltas a receiver could otherwise apply to them)."""
 
     def __init__(self, basis: PcaBasis, options: DeltaOptions | None = None,
-                 descriptor: str = DEFAULT_DESCRIPTOR, dim: int = DEFAULT_B3_DIM) -> None:
+                 descriptor: str = DEFAULT_DESCRIPTOR, dim: int = DEFAULT_B3_DIM,
+                 first_id: int | None = None) -> None:
         self.basis = basis
         self.options = options or DeltaOptions()
         self.descriptor = descriptor
@@ -105,7 +108,8 @@ class DeltaEncoder:
         self._kf: FeatureFrame | None = None
         self._kf_proj = np.zeros((0, basis.dim), np.float32)
         self._since = 0
-        self._next_id = 1
+        self._next_id = int(np.random.default_rng().integers(1, 0xFFFF_FFFF)) \
+            if first_id is None else int(first_id)
 
     @property
     def keyframe(self) -> FeatureFrame | None:
