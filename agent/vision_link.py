@@ -355,6 +355,8 @@ class VisionLink:
             target_rate_hz=cam.rate_hz, max_features=DEFAULT_FEATURES_PER_FRAME,
             min_features=20)
         self.seq = 0
+        #: the wire form of the own frames (mission ``link.feature_wire``)
+        self.wire = m.link.feature_wire
         #: altitude above ground (m) from which vision works (WORKING_ALTITUDE_FRACTION)
         self.working_altitude_m = max(2.0, self.WORKING_ALTITUDE_FRACTION * m.flight.altitude_m)
         drop = port.drop_features
@@ -440,6 +442,12 @@ class VisionLink:
                         fr = self._decode(j, it.payload)
                         if fr is not None:
                             newest = fr
+                if self.wire == "delta" or any(r.stats.deltas for r in self.receivers.values()):
+                    # deltas rebuilt, and frames missed on the neighbours' chains
+                    port.stats.set("deltas_in", sum(
+                        r.stats.deltas for r in self.receivers.values()))
+                    port.stats.set("chain_missed", sum(
+                        r.stats.missed for r in self.receivers.values()))
                 if newest is not None:
                     # the older pending frame is superseded too
                     port.stats.add("superseded", len(items) - (0 if j in self._pending else 1))
