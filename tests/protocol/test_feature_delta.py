@@ -191,9 +191,10 @@ def test_decoder_rejects_inconsistent_tracks() -> None:
 
 def test_sender_side_refuses_what_the_decoder_would_reject() -> None:
     rng = np.random.default_rng(2)
-    args = dict(sequence=KF.sequence + 1, stamp_us=KF.stamp_us + 1, previous_sequence=0,
-                altitude_m=20.0, roll_rad=0.0, pitch_rad=0.0, motion=np.eye(3),
-                new_px=np.zeros((0, 2)), new_descriptors=np.zeros((0, 8), np.int8))
+    args: dict[str, Any] = dict(
+        sequence=KF.sequence + 1, stamp_us=KF.stamp_us + 1, previous_sequence=0,
+        altitude_m=20.0, roll_rad=0.0, pitch_rad=0.0, motion=np.eye(3),
+        new_px=np.zeros((0, 2)), new_descriptors=np.zeros((0, 8), np.int8))
     with pytest.raises(ValueError, match="distinct"):
         DeltaFrame.from_tracks(KF, track_index=np.array([3, 3]),
                                track_px=rng.uniform(0, 200, (2, 2)), **args)
