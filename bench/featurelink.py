@@ -51,6 +51,7 @@ from agent.vision.scale import motion_scale, parallax_rad
 from agent.vision.tracking import DeltaEncoder, FrameMeta
 from bench.synthetic import true_relative
 from protocol.budget import wire_bytes
+from protocol.errors import DecodeError
 from protocol.feature_delta import FeatureReassembler
 from protocol.feature_frame import FeatureFrame
 from protocol.geometry import rot2
@@ -295,6 +296,7 @@ class DeltaLink:
     keyframes: int = 0
     tracks: int = 0
     new: int = 0
+    rejected: int = 0
 
     @staticmethod
     def make() -> DeltaLink:
@@ -316,17 +318,27 @@ class DeltaLink:
         return enc.message.encode()
 
 
-def _link(pair: Pair, setting: Setting, opts: PoseOptions, delta: DeltaLink | None = None
-          ) -> tuple[NeighbourPose, np.ndarray, np.ndarray, int]:
+def _link(pair: Pair, setting: Setting, opts: PoseOptions, delta: DeltaLink | None = None,
+          lost: bool = False) -> tuple[NeighbourPose, np.ndarray, np.ndarray, int]:
     """One link update as :func:`run_pair` (no timings): (pose, own px, neighbour px,
-    payload bytes); ``delta``: through the delta wire form instead of full frames."""
+    payload bytes); ``delta``: through the delta wire form instead of full frames;
+    ``lost``: the payload is sent but never received (a delta whose keyframe was lost is
+    dropped by the receiver, counted in ``delta.rejected``): no pose."""
     fs_nbr, fs_own, _ = _features(pair, "sift", 800)
+    frame: FeatureFrame | None = None
     if delta is not None:
         data = delta.send(fs_nbr, setting, pair.nbr)
-        frame = delta.receiver.accept(data)
+        if not lost:
+            try:
+                frame = delta.receiver.accept(data)
+            except DecodeError:
+                delta.rejected += 1
     else:
         data = encode_frame(fs_nbr, setting, pair.nbr)
-        frame = FeatureFrame.decode(data)
+        frame = None if lost else FeatureFrame.decode(data)
+    if frame is None:
+        none = np.zeros((0, 2))
+        return estimate_neighbour(none, none, pair.own, pair.nbr, opts), none, none, len(data)
     basis = load_basis()
     x_own, x_nbr, _ = match_frame(frame, fs_own, basis,
                                   own_projected=basis.project(fs_own.descriptors))
@@ -504,17 +516,19 @@ class _SeqRun:
     fused_err: list[float]
     motion_err: list[float]
     sizes: list[int]
+    loss_rng: np.random.Generator
 
 
 def run_sequence(kind: str, setup: str, frames: int, seed: int, world_seed: int,
-                 settings: list[Setting], opts: PoseOptions | None = None
-                 ) -> list[dict[str, Any]]:
+                 settings: list[Setting], opts: PoseOptions | None = None,
+                 loss: float = 0.0) -> list[dict[str, Any]]:
     """One rendered two-vehicle sequence (:data:`SEQUENCES`) of camera ``setup``, the same
     images and features through every one of ``settings``: per frame the link's fix
     (``run_pair``; a delta setting through its encoder and receiver) and the agent's fused
     estimate (:class:`agent.fusion.NeighbourTrack` fed the fixes and the neighbour's shared
     velocity with 0.1 m/s noise, the same noise for every setting, as the agent does);
-    errors as % of the true horizontal distance. One result per setting."""
+    errors as % of the true horizontal distance. ``loss``: each payload is lost with this
+    probability (the same frames for every setting). One result per setting."""
     opts = opts or PoseOptions()
     rng = np.random.default_rng(seed)
     world = World(world_seed)
@@ -526,7 +540,8 @@ def run_sequence(kind: str, setup: str, frames: int, seed: int, world_seed: int,
     (f0, r0), (vf, vr), (of, orr) = SEQUENCES[kind]
     runs = [_SeqRun(st, DeltaLink.make() if st.wire == "delta" else None,
                     NeighbourTrack(1, FusionConfig(speed_limit_mps=1.0)),
-                    np.random.default_rng(seed + 7919), [], [], [], []) for st in settings]
+                    np.random.default_rng(seed + 7919), [], [], [], [],
+                    np.random.default_rng(seed + 31337)) for st in settings]
     own_hist: list[tuple[FeatureSet, np.ndarray]] = []
     dt = 1.0 / SEQ_RATE_HZ
     try:
@@ -553,7 +568,8 @@ def run_sequence(kind: str, setup: str, frames: int, seed: int, world_seed: int,
                 depth = _own_motion_depths(fs_prev, fs_now, travelled)
             own_hist.append((fs_now, p1))
             for run in runs:
-                pose, x_own, x_nbr, nbytes = _link(pair, run.setting, opts, run.delta)
+                lost = bool(run.loss_rng.random() < loss)
+                pose, x_own, x_nbr, nbytes = _link(pair, run.setting, opts, run.delta, lost)
                 run.sizes.append(nbytes)
                 p_mot = None if depth is None else \
                     _motion_scaled(pose, x_own, x_nbr, fs_now, depth[0], depth[1])
@@ -579,7 +595,8 @@ def run_sequence(kind: str, setup: str, frames: int, seed: int, world_seed: int,
     return [{"kind": kind, "fix_err_pct": r.fix_err, "fused_err_pct": r.fused_err,
              "motion_fix_err_pct": r.motion_err, "payload_bytes": r.sizes,
              **({"keyframes": r.delta.keyframes, "tracks": r.delta.tracks,
-                 "new": r.delta.new} if r.delta is not None else {})} for r in runs]
+                 "new": r.delta.new, "no_keyframe": r.delta.rejected}
+                if r.delta is not None else {})} for r in runs]
 
 
 def link_rate(sizes: list[int], rate_hz: float) -> tuple[float, float]:
@@ -592,16 +609,17 @@ def link_rate(sizes: list[int], rate_hz: float) -> tuple[float, float]:
 
 
 def evaluate_sequences(setup: str, kinds: list[str], frames: int, seeds: int,
-                       settings: dict[str, Setting]) -> dict[str, dict[str, Any]]:
+                       settings: dict[str, Setting], loss: float = 0.0
+                       ) -> dict[str, dict[str, Any]]:
     """Every sequence kind over ``seeds`` sequences (alternating the benchmark worlds),
     every setting on the same sequences: per setting and kind the per-pair (fix) error
     median and success (< 5 %) over all frames, the median over sequences of the fused
     error after each of :data:`SEQ_REPORT_FRAMES`, and the link's wire bytes per second
-    (mean, and the largest 1 s window)."""
+    (mean, and the largest 1 s window); ``loss``: payload loss probability."""
     out: dict[str, dict[str, Any]] = {name: {} for name in settings}
     for kind in kinds:
         per_seq = [run_sequence(kind, setup, frames, 100 + s, BENCH_WORLD_SEEDS[s % 2],
-                                list(settings.values())) for s in range(seeds)]
+                                list(settings.values()), loss=loss) for s in range(seeds)]
         for i, (name, setting) in enumerate(settings.items()):
             out[name][kind] = _sequence_figures(setup, kind, [r[i] for r in per_seq], frames,
                                                 seeds, setting)
@@ -626,6 +644,7 @@ def _sequence_figures(setup: str, kind: str, runs: list[dict[str, Any]], frames:
         res["keyframe_share"] = round(sum(r["keyframes"] for r in runs) / nfr, 3)
         res["tracks_per_frame"] = round(sum(r["tracks"] for r in runs) / nfr, 1)
         res["new_per_frame"] = round(sum(r["new"] for r in runs) / nfr, 1)
+        res["no_keyframe_drops"] = sum(r["no_keyframe"] for r in runs)
     mot = [e for r in runs for e in r["motion_fix_err_pct"][MOTION_GAP_FRAMES:]]
     if mot:  # the own-motion scale instead of the altitude one (frames with a baseline)
         res["motion_scale_fix_err_med_pct"] = round(float(np.median(mot)), 3)
@@ -665,6 +684,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seq-frames", type=int, default=20, help="frames per sequence (2 Hz)")
     ap.add_argument("--seq-count", type=int, default=2, help="sequences per kind and setup")
     ap.add_argument("--no-pairs", action="store_true", help="sequences only")
+    ap.add_argument("--seq-loss", type=float, default=0.0,
+                    help="probability that a sequence frame's payload is lost on the link")
     ap.add_argument("--seq-settings", nargs="*", default=None,
                     help="settings of the sequences (default: the default setting); every one "
                          "is reported under sequence_settings, the default also under sequences")
@@ -688,13 +709,15 @@ def main(argv: list[str] | None = None) -> int:
             names_seq = args.seq_settings or [DEFAULT]
             r_all = evaluate_sequences(setup, args.sequences or list(SEQUENCES),
                                        args.seq_frames, args.seq_count,
-                                       {name: SETTINGS[name] for name in names_seq})
+                                       {name: SETTINGS[name] for name in names_seq},
+                                       loss=args.seq_loss)
             for name, r_seq in r_all.items():
                 by_setting.setdefault(name, {})[setup] = r_seq
                 if name == DEFAULT:
                     seqs[setup] = r_seq
                     out["sequences"] = seqs
             out["sequence_settings"] = by_setting
+            out["seq_loss"] = args.seq_loss
             if args.json:  # partial results survive an interrupted run
                 args.json.parent.mkdir(parents=True, exist_ok=True)
                 args.json.write_text(json.dumps(out, indent=2) + "\n")
