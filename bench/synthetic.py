@@ -19,7 +19,7 @@ import numpy as np
 
 from agent.vision import quest, ransac_kernels, upright_kernels
 from agent.vision.epipolar import cross3
-from agent.vision.homography import PlanarFit, distinct_triples, ground_offsets
+from agent.vision.homography import PlanarFit, ground_offsets
 from agent.vision.upright import UprightRefinement
 from agent.vision.view import ViewInfo
 from deploy.report import true_relative_level
@@ -530,22 +530,11 @@ def planar_prefilter_reference(x_own: np.ndarray, x_nbr: np.ndarray, own: ViewIn
 def fit_plane_reference(P: np.ndarray, down: np.ndarray, rng: np.random.Generator,
                         iters: int = 60) -> tuple[np.ndarray, float, np.ndarray] | None:
     """Numpy reference of :func:`agent.vision.homography.fit_plane`."""
-    if len(P) < 6:
+    from agent.vision.homography import plane_hypotheses
+    hyp = plane_hypotheses(P, down, rng, iters)  # the same candidates; scoring in numpy
+    if hyp is None:
         return None
-    depth = np.median(np.abs(P @ down))
-    thr = 0.02 * depth
-    s = distinct_triples(rng, len(P), iters)
-    a, b_, c = P[s[:, 0]], P[s[:, 1]], P[s[:, 2]]
-    nrm = cross3(b_ - a, c - a)
-    nn = np.linalg.norm(nrm, axis=1)
-    ok = nn > 1e-12
-    nrm = nrm[ok] / nn[ok, None]
-    nrm *= np.where(nrm @ down < 0, -1.0, 1.0)[:, None]
-    ok2 = nrm @ down >= math.cos(math.radians(30))
-    nrm, a = nrm[ok2], a[ok][ok2]
-    if len(nrm) == 0:
-        return None
-    dd = np.einsum("ij,ij->i", nrm, a)
+    nrm, dd, thr = hyp
     counts = (np.abs(P @ nrm.T - dd[None, :]) < thr).sum(axis=0)
     k = int(np.argmax(counts))
     if counts[k] < 6:
@@ -571,37 +560,10 @@ def upright_chunk_reference(samples: np.ndarray, q2: np.ndarray, q1: np.ndarray,
     """Numpy reference of ``agent.vision.upright._upright_chunk`` (whose scoring is
     compiled: :func:`agent.vision.upright_kernels.upright_score`). Same arguments, same
     ``(count, mask, R, t)`` or None."""
-    svals = np.linspace(-1.5, 1.5, 7)
-    # det of the 3 columns at the 7 sample values of s, all samples at once
-    cols = (svals[None, :, None, None] ** 2 * q2[samples][:, None]
-            + svals[None, :, None, None] * q1[samples][:, None] + q0[samples][:, None])
-    dets = np.linalg.det(cols)  # (iterations, 7)
-    V = np.vander(svals, 7)
-    coefs = np.linalg.solve(V, dets.T).T  # (iterations, 7) highest power first
-    # real roots of all sextics at once: eigenvalues of their companion matrices (rows with
-    # a vanishing leading coefficient, i.e. a lower degree, go through np.roots)
-    scale = np.max(np.abs(coefs), axis=1)
-    full = np.abs(coefs[:, 0]) > 1e-10 * np.maximum(scale, 1e-300)
-    thetas, owners = [], []
-    if full.any():
-        cf = coefs[full]
-        comp = np.zeros((len(cf), 6, 6))
-        comp[:, 0, :] = -cf[:, 1:] / cf[:, :1]
-        comp[:, np.arange(1, 6), np.arange(5)] = 1.0
-        roots = np.linalg.eigvals(comp)  # (F, 6)
-        real = np.abs(roots.imag) < 1e-6
-        rows = np.broadcast_to(np.flatnonzero(full)[:, None], roots.shape)
-        thetas.extend(2.0 * np.arctan(roots.real[real]))
-        owners.extend(rows[real])
-    for it in np.flatnonzero(~full):
-        r = np.roots(coefs[it])
-        for sr in r[np.abs(r.imag) < 1e-6].real:
-            thetas.append(2.0 * math.atan(sr))
-            owners.append(it)
-    if not thetas:
+    from agent.vision.upright import upright_yaw_roots
+    th, ow = upright_yaw_roots(samples, q2, q1, q0)  # the roots stay numpy's in the agent
+    if len(th) == 0:
         return None
-    th = np.asarray(thetas, float)
-    ow = np.asarray(owners, int)
     c, s_ = np.cos(th), np.sin(th)
     Qs = np.zeros((len(th), 3, 3))
     Qs[:, 0, 0], Qs[:, 0, 1], Qs[:, 1, 0], Qs[:, 1, 1], Qs[:, 2, 2] = c, -s_, s_, c, 1.0

@@ -146,10 +146,12 @@ def distinct_triples(rng: np.random.Generator, n: int, count: int) -> np.ndarray
     return np.column_stack([i0, i1, i2])
 
 
-def fit_plane(P: np.ndarray, down: np.ndarray, rng: np.random.Generator, iters: int = 60
-              ) -> tuple[np.ndarray, float, np.ndarray] | None:
-    """Robust plane ``n^T X = d`` (n towards the plane, ``d > 0``) through ``(N, 3)`` points
-    seen from the origin, normal within 30 deg of ``down``. Returns (n, d, inlier mask)."""
+def plane_hypotheses(P: np.ndarray, down: np.ndarray, rng: np.random.Generator,
+                     iters: int = 60) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """Candidate planes through ``iters`` random point triples of ``(N, 3)`` points seen
+    from the origin (N >= 6), normals within 30 deg of ``down``: ``(normals (H, 3) towards
+    the plane, offsets d (H,), inlier tolerance)`` with the tolerance 2 % of the median
+    depth along ``down``; None when no triple qualifies or fewer than 6 points."""
     if len(P) < 6:
         return None
     depth = np.median(np.abs(P @ down))
@@ -165,7 +167,17 @@ def fit_plane(P: np.ndarray, down: np.ndarray, rng: np.random.Generator, iters: 
     nrm, a = nrm[ok2], a[ok][ok2]
     if len(nrm) == 0:
         return None
-    dd = np.einsum("ij,ij->i", nrm, a)
+    return nrm, np.einsum("ij,ij->i", nrm, a), float(thr)
+
+
+def fit_plane(P: np.ndarray, down: np.ndarray, rng: np.random.Generator, iters: int = 60
+              ) -> tuple[np.ndarray, float, np.ndarray] | None:
+    """Robust plane ``n^T X = d`` (n towards the plane, ``d > 0``) through ``(N, 3)`` points
+    seen from the origin, normal within 30 deg of ``down``. Returns (n, d, inlier mask)."""
+    hyp = plane_hypotheses(P, down, rng, iters)
+    if hyp is None:
+        return None
+    nrm, dd, thr = hyp
     k, count = plane_kernels.plane_best(np.ascontiguousarray(P, np.float64),
                                         np.ascontiguousarray(nrm), dd, thr)
     if count < 6:

@@ -89,12 +89,11 @@ def upright_ransac_model(m: np.ndarray, n: np.ndarray, own: ViewInfo, nbr: ViewI
 UPRIGHT_CHUNK = 50
 
 
-def _upright_chunk(samples: np.ndarray, q2: np.ndarray, q1: np.ndarray, q0: np.ndarray,
-                   u: np.ndarray, v: np.ndarray, m: np.ndarray, n: np.ndarray,
-                   Ai: np.ndarray, Aj: np.ndarray, f: float, threshold_px: float
-                   ) -> tuple[int, np.ndarray, np.ndarray, np.ndarray] | None:
-    """Hypotheses of ``samples`` ``(S, 3)`` (indices into the rays) scored on all matches:
-    the best as ``(inlier count, mask, R, t)`` (camera frames), or None."""
+def upright_yaw_roots(samples: np.ndarray, q2: np.ndarray, q1: np.ndarray, q0: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """The yaw hypotheses of the 3-point upright samples ``(S, 3)`` (indices into the rays'
+    quadratic coefficient rows ``q2, q1, q0``): the real roots of each sample's sextic in
+    ``s = tan(yaw / 2)``, as ``(thetas (H,) rad, owners (H,) sample index)``."""
     svals = np.linspace(-1.5, 1.5, 7)
     # det of the 3 columns at the 7 sample values of s, all samples at once
     cols = (svals[None, :, None, None] ** 2 * q2[samples][:, None]
@@ -122,11 +121,21 @@ def _upright_chunk(samples: np.ndarray, q2: np.ndarray, q1: np.ndarray, q0: np.n
         for sr in r[np.abs(r.imag) < 1e-6].real:
             thetas.append(2.0 * math.atan(sr))
             owners.append(it)
-    if not thetas:
+    return np.asarray(thetas, np.float64), np.asarray(owners, np.int64)
+
+
+def _upright_chunk(samples: np.ndarray, q2: np.ndarray, q1: np.ndarray, q0: np.ndarray,
+                   u: np.ndarray, v: np.ndarray, m: np.ndarray, n: np.ndarray,
+                   Ai: np.ndarray, Aj: np.ndarray, f: float, threshold_px: float
+                   ) -> tuple[int, np.ndarray, np.ndarray, np.ndarray] | None:
+    """Hypotheses of ``samples`` ``(S, 3)`` (indices into the rays) scored on all matches:
+    the best as ``(inlier count, mask, R, t)`` (camera frames), or None."""
+    thetas, owners = upright_yaw_roots(samples, q2, q1, q0)
+    if len(thetas) == 0:
         return None
     count, mask, R, t_c = upright_kernels.upright_score(
-        np.asarray(thetas, np.float64), np.asarray(owners, np.int64),
-        np.ascontiguousarray(samples, np.int64), u, v, np.ascontiguousarray(m, np.float64),
+        thetas, owners, np.ascontiguousarray(samples, np.int64), u, v,
+        np.ascontiguousarray(m, np.float64),
         np.ascontiguousarray(n, np.float64), np.ascontiguousarray(Ai, np.float64),
         np.ascontiguousarray(Aj, np.float64), f, threshold_px)
     if count < 0:
