@@ -56,7 +56,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 SCENARIOS: dict[str, dict] = {
     "triangle3": {"mission": "triangle3"},
-    "grid9": {"mission": "grid9", "speed": 0.25},
+    "grid9": {"mission": "grid9", "speed": 0.5},
     "triangle3_drift": {"mission": "triangle3", "drift": True},
     "triangle3_drop20": {"mission": "triangle3", "drop_features": 0.2},
     "triangle3_kill": {"mission": "triangle3", "kill_agent": 2, "kill_at_s": 4.0},
@@ -176,8 +176,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="triangle3 only")
     ap.add_argument("--only", nargs="*", default=None, choices=sorted(SCENARIOS))
     ap.add_argument("--speed", type=float, default=None,
-                    help="simulation speed factor for every scenario (default: 1, grid9 0.25: "
-                         "nine vision pipelines do not fit two cores in real time)")
+                    help="simulation speed factor for every scenario (default: 1; grid9 0.5, "
+                         "the check every agent or ground change gets; its fault and "
+                         "variant runs 0.25)")
     ap.add_argument("--seeds", type=int, default=None, metavar="N",
                     help="run every scenario once per seed (1..N; results NAME@SEED)")
     ap.add_argument("--first-seed", type=int, default=1, metavar="S",
