@@ -10,17 +10,16 @@ import pytest
 
 from bench.formation import _random_shape as bench_shape
 from ground import sdp_eig
+from ground.gain_problem import _check_inputs
 from ground.gains import (
     GainDesignError,
-    _check_inputs,
-    _family,
-    _initial_point,
     complete_graph,
     design_gains,
     design_switching_gains,
     knn_graph,
     similarity_basis,
 )
+from ground.gains_family import _family, _initial_point
 from protocol.gains_file import dumps_gains, loads_gains
 from protocol.mission import load_mission
 
