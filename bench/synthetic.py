@@ -352,12 +352,6 @@ def true_relative(pos_own_enu: np.ndarray, yaw_own_ned: float, pos_nbr_enu: np.n
     return np.array([xy[0], xy[1], -up]), wrap_pi(yaw_nbr_ned - yaw_own_ned)
 
 
-def _rz_yaw(a: float) -> np.ndarray:
-    """``(3, 3)`` rotation by ``a`` (rad) about z."""
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
 def upright_refine_reference(m: np.ndarray, n: np.ndarray, own: ViewInfo, nbr: ViewInfo,
                              R: np.ndarray, t: np.ndarray, *, scale_m: float,
                              thresholds_px: tuple[float, ...] = (1.0, 0.7, 0.5, 0.4),
@@ -367,29 +361,12 @@ def upright_refine_reference(m: np.ndarray, n: np.ndarray, own: ViewInfo, nbr: V
     """Numpy reference of :func:`agent.vision.upright.upright_refine` (its staged LM loop
     in numpy around the compiled residuals; the agent runs the compiled loop
     :func:`agent.vision.upright_kernels.upright_lm`). Same arguments and result."""
-    Ai, Aj = own.R_H_cam(), nbr.R_H_cam()
-    f = float(own.K[0, 0])
-    Q0 = Aj @ R @ Ai.T
-    p0 = -Q0.T @ (Aj @ t)
-    p0 = p0 / np.linalg.norm(p0)
-    psi0 = math.atan2(Q0[1, 0], Q0[0, 0])
-    T0 = _rz_yaw(-psi0) @ Q0
-    x = np.array([psi0, 0.0, 0.0, math.atan2(p0[1], p0[0]),
-                  math.asin(float(np.clip(p0[2], -1.0, 1.0)))])
-    s = max(scale_m, 1e-3) if math.isfinite(scale_m) else 10.0
-    z0 = (own.altitude_m - nbr.altitude_m) / s
-    sz = math.hypot(sigma_vertical_m[0], sigma_vertical_m[1] * s) / s
+    from agent.vision.upright import refine_pose, refine_start
+    st = refine_start(own, nbr, R, t, scale_m, sigma_vertical_m)
+    Ai, Aj, f, T0, x, z0, sz = st.Ai, st.Aj, st.f, st.T0, st.x, st.z0, st.sz
 
     def pose_of(xv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Parameters ``(5,)`` -> (Q = R_Hj_Hi (3, 3), unit neighbour direction p in H_i)."""
-        a, b = xv[1], xv[2]
-        th = math.hypot(a, b)
-        Kx = np.array([[0.0, 0.0, b], [0.0, 0.0, -a], [-b, a, 0.0]])
-        tilt = np.eye(3) + (math.sin(th) / th * Kx + (1.0 - math.cos(th)) / th**2 * (Kx @ Kx)
-                            if th > 1e-12 else Kx)
-        cb = math.cos(xv[4])
-        p = np.array([cb * math.cos(xv[3]), cb * math.sin(xv[3]), math.sin(xv[4])])
-        return _rz_yaw(xv[0]) @ tilt @ T0, p
+        return refine_pose(xv, T0)
 
     T0c = np.ascontiguousarray(T0, np.float64)
     Aic = np.ascontiguousarray(Ai, np.float64)

@@ -164,6 +164,52 @@ class UprightRefinement:
     direction_sigma_rad: float = math.nan
 
 
+@dataclass(frozen=True, eq=False)
+class RefineStart:
+    """The start of :func:`upright_refine`: the cameras' rotations into their horizontal
+    frames ``Ai``, ``Aj`` (3, 3), the focal length ``f`` (px), the yaw-free rotation ``T0``
+    (3, 3) the tilt acts on, the parameters ``x`` (5,: yaw, tilt a, tilt b rad, azimuth,
+    elevation rad), the vertical prior's mean ``z0`` and sigma ``sz`` (unit baselines)."""
+
+    Ai: np.ndarray
+    Aj: np.ndarray
+    f: float
+    T0: np.ndarray
+    x: np.ndarray
+    z0: float
+    sz: float
+
+
+def refine_start(own: ViewInfo, nbr: ViewInfo, R: np.ndarray, t: np.ndarray, scale_m: float,
+                 sigma_vertical_m: tuple[float, float]) -> RefineStart:
+    """:class:`RefineStart` of a camera-frame pose ``R``, ``t`` (module's conventions) with
+    the baseline estimate ``scale_m`` (m)."""
+    Ai, Aj = own.R_H_cam(), nbr.R_H_cam()
+    Q0 = Aj @ R @ Ai.T
+    p0 = -Q0.T @ (Aj @ t)
+    p0 = p0 / np.linalg.norm(p0)
+    psi0 = math.atan2(Q0[1, 0], Q0[0, 0])
+    x = np.array([psi0, 0.0, 0.0, math.atan2(p0[1], p0[0]),
+                  math.asin(float(np.clip(p0[2], -1.0, 1.0)))])
+    s = max(scale_m, 1e-3) if math.isfinite(scale_m) else 10.0
+    return RefineStart(Ai, Aj, float(own.K[0, 0]), _rz(-psi0) @ Q0, x,
+                       (own.altitude_m - nbr.altitude_m) / s,
+                       math.hypot(sigma_vertical_m[0], sigma_vertical_m[1] * s) / s)
+
+
+def refine_pose(xv: np.ndarray, T0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Parameters ``(5,)`` of :class:`RefineStart` -> (``Q = R_Hj_Hi`` (3, 3), the unit
+    neighbour direction ``p`` in ``H_i``)."""
+    a, b = xv[1], xv[2]
+    th = math.hypot(a, b)
+    Kx = np.array([[0.0, 0.0, b], [0.0, 0.0, -a], [-b, a, 0.0]])
+    tilt = np.eye(3) + (math.sin(th) / th * Kx + (1.0 - math.cos(th)) / th**2 * (Kx @ Kx)
+                        if th > 1e-12 else Kx)
+    cb = math.cos(xv[4])
+    p = np.array([cb * math.cos(xv[3]), cb * math.sin(xv[3]), math.sin(xv[4])])
+    return _rz(xv[0]) @ tilt @ T0, p
+
+
 def upright_refine(m: np.ndarray, n: np.ndarray, own: ViewInfo, nbr: ViewInfo,
                    R: np.ndarray, t: np.ndarray, *, scale_m: float,
                    thresholds_px: tuple[float, ...] = (1.0, 0.7, 0.5, 0.4),
@@ -186,29 +232,8 @@ def upright_refine(m: np.ndarray, n: np.ndarray, own: ViewInfo, nbr: ViewInfo,
     far-looking camera's flat cost valley is so sensitive to. Rays ``m``, ``n`` ``(N, 3)``
     (cam i / cam j). None when a stage keeps fewer than 6 matches.
     """
-    Ai, Aj = own.R_H_cam(), nbr.R_H_cam()
-    f = float(own.K[0, 0])
-    Q0 = Aj @ R @ Ai.T
-    p0 = -Q0.T @ (Aj @ t)
-    p0 = p0 / np.linalg.norm(p0)
-    psi0 = math.atan2(Q0[1, 0], Q0[0, 0])
-    T0 = _rz(-psi0) @ Q0
-    x = np.array([psi0, 0.0, 0.0, math.atan2(p0[1], p0[0]),
-                  math.asin(float(np.clip(p0[2], -1.0, 1.0)))])
-    s = max(scale_m, 1e-3) if math.isfinite(scale_m) else 10.0
-    z0 = (own.altitude_m - nbr.altitude_m) / s
-    sz = math.hypot(sigma_vertical_m[0], sigma_vertical_m[1] * s) / s
-
-    def pose_of(xv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Parameters ``(5,)`` -> (Q = R_Hj_Hi (3, 3), unit neighbour direction p in H_i)."""
-        a, b = xv[1], xv[2]
-        th = math.hypot(a, b)
-        Kx = np.array([[0.0, 0.0, b], [0.0, 0.0, -a], [-b, a, 0.0]])
-        tilt = np.eye(3) + (math.sin(th) / th * Kx + (1.0 - math.cos(th)) / th**2 * (Kx @ Kx)
-                            if th > 1e-12 else Kx)
-        cb = math.cos(xv[4])
-        p = np.array([cb * math.cos(xv[3]), cb * math.sin(xv[3]), math.sin(xv[4])])
-        return _rz(xv[0]) @ tilt @ T0, p
+    st = refine_start(own, nbr, R, t, scale_m, sigma_vertical_m)
+    Ai, Aj, f, T0, x, z0, sz = st.Ai, st.Aj, st.f, st.T0, st.x, st.z0, st.sz
 
     ok, x, inl, sig, _spread, info = upright_kernels.upright_lm(
         x, np.ascontiguousarray(T0, np.float64), np.ascontiguousarray(Ai, np.float64),
@@ -217,7 +242,7 @@ def upright_refine(m: np.ndarray, n: np.ndarray, own: ViewInfo, nbr: ViewInfo,
         float(sigma_tilt_rad), float(z0), float(sz), int(iterations))
     if not ok:
         return None
-    Q, p = pose_of(x)
+    Q, p = refine_pose(x, T0)
     R_new = Aj.T @ Q @ Ai
     t_new = -(Aj.T @ (Q @ p))
     try:
