@@ -184,6 +184,30 @@ def leftovers(run: Path) -> list[int]:
     return out
 
 
+def launcher_faults(run: Path, kinds: list[str], flags: list[str]) -> list[dict[str, Any]]:
+    """The faults the launcher applies itself rather than through ``--fault`` (no entry in
+    ``faults.json``), as ``faults.json`` entries: ``clock_step`` (``--clock-step
+    ID:AT_S:STEP_S``: applied at simulated ``AT_S`` once the simulator counted the
+    ``clock_step`` event in ``sim_summary.json``) and ``link_loss`` (the namespaces' loss and
+    delay from the start: simulated 0 s)."""
+    try:
+        counters = json.loads((run / "sim_summary.json").read_text()).get("counters", {})
+    except (OSError, ValueError):
+        counters = {}
+    out: list[dict[str, Any]] = []
+    for k in kinds:
+        f: dict[str, Any] = {"kind": k}
+        if k == "clock_step" and "--clock-step" in flags:
+            tgt, at, _step = flags[flags.index("--clock-step") + 1].split(":")
+            f["target"] = int(tgt)
+            if counters.get("event:clock_step", 0) >= 1:
+                f["applied_sim_s"] = float(at)
+        elif k == "link_loss" and "--link-loss" in flags:
+            f["applied_sim_s"] = 0.0
+        out.append(f)
+    return out
+
+
 def evaluate(run: Path, kinds: list[str], faults: list[dict[str, Any]], n: int,
              launcher_rc: int, launch_log: str) -> dict[str, Any]:
     """Check one run against :data:`TABLE` (module docstring)."""
@@ -339,8 +363,9 @@ def reevaluate(inputs: list[Path], out_json: Path) -> int:
         for r in d["runs"]:
             run = Path(r["run"])
             fp = run / "faults.json"
-            faults = json.loads(fp.read_text()) if fp.exists() else [{"kind": k}
-                                                                     for k in r["kinds"]]
+            faults = json.loads(fp.read_text()) if fp.exists() else []
+            if not faults:  # link_loss / clock_step: not through --fault
+                faults = launcher_faults(run, r["kinds"], r.get("flags") or [])
             res = evaluate(run, r["kinds"], faults, load_mission(r["mission"]).n, r["rc"], "")
             res["leftover_processes"] = r["leftover_processes"]  # as found right after it
             if r["leftover_processes"]:
@@ -421,7 +446,7 @@ def main(argv: list[str] | None = None) -> int:
         faults_path = run / "faults.json"
         faults = json.loads(faults_path.read_text()) if faults_path.exists() else []
         if not faults:  # link_loss / clock_step: not through --fault
-            faults = [{"kind": k} for k in ks]
+            faults = launcher_faults(run, ks, flags)
         res = evaluate(run, ks, faults, n, rc, log)
         res.update(run=str(run), mission=mission, kinds=ks, flags=flags,
                    wall_s=round(time.monotonic() - t_run, 1))
