@@ -140,6 +140,12 @@ def _sim_of(wall: float, walls: list[float], sims: list[float]) -> float | None:
     return s0 if w1 <= w0 else s0 + (s1 - s0) * (wall - w0) / (w1 - w0)
 
 
+def _wall_of(sim: float, walls: list[float], sims: list[float]) -> float | None:
+    """The first wall time at which an agent's record reached simulated ``sim`` (None when
+    none did)."""
+    return next((w for w, s in zip(walls, sims, strict=True) if s >= sim), None)
+
+
 def _events(run: Path, who: str, n: int) -> list[tuple[float, str, str]]:
     """(wall, source, text) of the event records of ``who`` (ground, agentK, agents)."""
     srcs = ["ground"] if who == "ground" else (
@@ -241,6 +247,10 @@ def evaluate(run: Path, kinds: list[str], faults: list[dict[str, Any]], n: int,
     if not res["record"]:
         problems.append("no run.mcap")
     applied = [f for f in faults if f.get("applied_sim_s") is not None]
+    for f in applied:  # the launcher's own faults carry only their simulated time
+        if f.get("applied_wall") is None:
+            f["applied_wall"] = _wall_of(float(f["applied_sim_s"]), walls, sims)
+    applied = [f for f in applied if f.get("applied_wall") is not None]
     t_fault = min((float(f["applied_sim_s"]) for f in applied), default=None)
     res["fault_sim_s"] = t_fault
     # nobody is lost before the first fault (a false alarm: load, a too short lease)
