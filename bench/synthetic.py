@@ -19,7 +19,7 @@ import numpy as np
 
 from agent.vision import quest, ransac_kernels, upright_kernels
 from agent.vision.epipolar import cross3
-from agent.vision.homography import PlanarFit, ground_offsets
+from agent.vision.homography import PlanarFit
 from agent.vision.upright import UprightRefinement
 from agent.vision.view import ViewInfo
 from deploy.report import true_relative_level
@@ -462,16 +462,11 @@ def planar_prefilter_reference(x_own: np.ndarray, x_nbr: np.ndarray, own: ViewIn
     """Numpy reference of :func:`agent.vision.homography.planar_prefilter` (its 2-point
     scoring in numpy; the agent scores with :mod:`agent.vision.plane_kernels`)."""
     rng = rng or np.random.default_rng(0)
-    gi, oki = ground_offsets(x_own, own)
-    gj, okj = ground_offsets(x_nbr, nbr)
-    ok = oki & okj
-    idx = np.flatnonzero(ok)
-    if len(idx) < 6:
+    from agent.vision.homography import ground_pairs
+    pairs = ground_pairs(x_own, x_nbr, own, nbr, noise_rad, relief_m)
+    if pairs is None:
         return None
-    zi = gi[idx, 0] + 1j * gi[idx, 1]
-    zj = gj[idx, 0] + 1j * gj[idx, 1]
-    alt = 0.5 * (own.altitude_m + nbr.altitude_m)
-    tol = noise_rad * (alt * alt + np.abs(zi) ** 2) / alt + relief_m * np.abs(zi) / alt
+    idx, zi, zj, tol = pairs
     k = len(idx)
     s = rng.integers(0, k, size=(iterations, 2))
     s = s[s[:, 0] != s[:, 1]]

@@ -89,6 +89,27 @@ class PlanarFit:
     residual: np.ndarray  # (N,) residual / tolerance (inf where the ray misses the ground)
 
 
+def ground_pairs(x_own: np.ndarray, x_nbr: np.ndarray, own: ViewInfo, nbr: ViewInfo,
+                 noise_rad: float, relief_m: float
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """The matches :func:`planar_prefilter` works on: the indices ``(K,)`` of the matched
+    pixels ``x_own``, ``x_nbr`` ``(N, 2)`` whose rays both hit the ground, their ground
+    offsets in each horizontal frame as complex ``(K,)`` (metres), and each match's
+    tolerance ``(K,)`` (m: ray noise ``noise_rad`` and relief parallax ``relief_m`` grow
+    with range). None with fewer than 6 such matches."""
+    gi, oki = ground_offsets(x_own, own)
+    gj, okj = ground_offsets(x_nbr, nbr)
+    ok = oki & okj
+    idx = np.flatnonzero(ok)
+    if len(idx) < 6:
+        return None
+    zi = gi[idx, 0] + 1j * gi[idx, 1]
+    zj = gj[idx, 0] + 1j * gj[idx, 1]
+    alt = 0.5 * (own.altitude_m + nbr.altitude_m)
+    tol = noise_rad * (alt * alt + np.abs(zi) ** 2) / alt + relief_m * np.abs(zi) / alt
+    return idx, zi, zj, tol
+
+
 def planar_prefilter(x_own: np.ndarray, x_nbr: np.ndarray, own: ViewInfo, nbr: ViewInfo, *,
                      noise_rad: float = 0.01, relief_m: float = 2.0, iterations: int = 200,
                      rng: np.random.Generator | None = None) -> PlanarFit | None:
@@ -102,16 +123,10 @@ def planar_prefilter(x_own: np.ndarray, x_nbr: np.ndarray, own: ViewInfo, nbr: V
     None when no similarity with a plausible scale is supported by 6+ matches.
     """
     rng = rng or np.random.default_rng(0)
-    gi, oki = ground_offsets(x_own, own)
-    gj, okj = ground_offsets(x_nbr, nbr)
-    ok = oki & okj
-    idx = np.flatnonzero(ok)
-    if len(idx) < 6:
+    pairs = ground_pairs(x_own, x_nbr, own, nbr, noise_rad, relief_m)
+    if pairs is None:
         return None
-    zi = gi[idx, 0] + 1j * gi[idx, 1]
-    zj = gj[idx, 0] + 1j * gj[idx, 1]
-    alt = 0.5 * (own.altitude_m + nbr.altitude_m)
-    tol = noise_rad * (alt * alt + np.abs(zi) ** 2) / alt + relief_m * np.abs(zi) / alt
+    idx, zi, zj, tol = pairs
     k = len(idx)
     s = rng.integers(0, k, size=(iterations, 2))
     s = np.ascontiguousarray(s[s[:, 0] != s[:, 1]])
