@@ -92,6 +92,7 @@ class TelemetryState:
     yaw_rad: float = 0.0
     updates: int = 0
     takeover: str = ""  # PX4 mode that took over from the agent's offboard ("" : none)
+    stamp_us: int = 0  # the vehicle's time stamp of the newest ATTITUDE (µs; 0: none yet)
 
     def snapshot(self, now: float) -> Telemetry:
         """The telemetry at monotonic time ``now`` (s): the rangefinder altitude while it is
@@ -101,7 +102,7 @@ class TelemetryState:
         return Telemetry(connected=self.connected, healthy=self.healthy, armed=self.armed,
                          in_air=self.in_air, altitude_m=alt, velocity_ned_mps=self.velocity_ned,
                          roll_rad=self.roll_rad, pitch_rad=self.pitch_rad, yaw_rad=self.yaw_rad,
-                         px4_takeover=self.takeover)
+                         px4_takeover=self.takeover, stamp_us=self.stamp_us)
 
 
 class MavsdkAutopilot:
@@ -213,6 +214,7 @@ class MavsdkAutopilot:
             self.state.roll_rad = math.radians(e.roll_deg)
             self.state.pitch_rad = math.radians(e.pitch_deg)
             self.state.yaw_rad = math.radians(e.yaw_deg)
+            self.state.stamp_us = int(e.timestamp_us)
             v = tel.velocity_ned()
             vel = (float(v.north_m_s), float(v.east_m_s), float(v.down_m_s))
             if all(math.isfinite(x) for x in vel):

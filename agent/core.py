@@ -27,6 +27,7 @@ from agent.control.heading import HeadingConsensus, consensus_yaw_rate
 from agent.control.leader import LeadFollow
 from agent.control.vertical import VerticalOffsets
 from agent.fusion import FusionConfig, NeighbourTrack
+from agent.link_watch import LinkWatch
 from agent.odometry import Odometry
 from agent.types import (
     Ack,
@@ -85,7 +86,10 @@ class CoreConfig:
     k_yaw: float = 1.0  # 1/s
     max_yawspeed_dps: float = 30.0
     ground_timeout_s: float = 3.0  # ground silent this long -> lost
+    #: the autopilot link counts as down this long (s) before ``mavlink_lost``, counted from
+    #: MAVSDK's disconnection or from the last fresh telemetry (``agent.link_watch``)
     reconnect_grace_s: float = 2.0
+    telemetry_stale_s: float = 1.0  # attitude stamp unchanged this long: stale telemetry
     gate_m: float = 1.0  # outlier gate on a new fix vs the carried previous one ...
     gate_frac: float = 0.15  # ... or this fraction of the distance, whichever is larger
     gate_resets: int = 3  # this many outliers in a row are accepted
@@ -147,7 +151,7 @@ class AgentCore(Generic[G]):
         self._formation_pending = False
         self._yaw_ref: float | None = None
         self._airborne_since_s: float | None = None
-        self._disconnected_since_s: float | None = None
+        self._link = LinkWatch(self.cfg.telemetry_stale_s)
         self._odom = Odometry()
         self.consistency = AgentConsistency()  # the ground's mission vs this agent's phase
         # heading consensus: neighbours turn (slowly), their headings tracked in the
@@ -307,17 +311,16 @@ class AgentCore(Generic[G]):
         self.accepted = []
         t, tel = inp.t_s, inp.telemetry
         self._t, self._tel = t, tel
-        self._odom.update(t, tel.velocity_ned_mps[0], tel.velocity_ned_mps[1], tel.yaw_rad)
-
-        # --- autopilot link
-        if not tel.connected:
-            if self._disconnected_since_s is None:
-                self._disconnected_since_s = t
-            if t - self._disconnected_since_s >= self.cfg.reconnect_grace_s or \
+        # --- autopilot link (agent.link_watch): a stale velocity is not integrated (PX4
+        # stops without setpoints)
+        link = self._link.update(t, tel.connected, tel.stamp_us)
+        vel = (0.0, 0.0) if link.stale else tel.velocity_ned_mps[:2]
+        self._odom.update(t, vel[0], vel[1], tel.yaw_rad)
+        if link.down_since_s is not None:
+            if t - link.down_since_s >= self.cfg.reconnect_grace_s or \
                     self.phase == AgentPhase.BOOT:
                 self._fail_on("mavlink_lost", events)
         else:
-            self._disconnected_since_s = None
             self._fail_off("mavlink_lost", events)
 
         # PX4 flies another mode than the agent's offboard (an operator took over): say so

@@ -58,6 +58,10 @@ class Telemetry:
     #: operator's hold or land from a ground-control station, or a PX4 failsafe); "" while
     #: the agent is in control. Reported as the ``px4_takeover`` failsafe.
     px4_takeover: str = ""
+    #: the vehicle's own time stamp of its newest attitude message (µs of its clock, e.g.
+    #: PX4's ``time_boot_ms`` of ATTITUDE); 0 when not reported. An unchanged stamp is stale
+    #: telemetry (``agent.link_watch``).
+    stamp_us: int = 0
 
 
 @dataclass(frozen=True)

@@ -193,6 +193,15 @@ class GroundConfig:
     #: and the factor on the standard error of the window's median
     converge_margin: float = 0.0
     converge_spread_k: float = 0.0
+    #: a converged verdict is judged again while the team holds: the formation counts as
+    #: disturbed (back to formation, a new verdict needed) when a participant reports a
+    #: failsafe for ``disturbed_s``, or the team figure's median over the hold window
+    #: exceeds ``hold_reform_factor`` x ``converge_error``; after ``max_reforms`` of those
+    #: the mission lands with the reason (issue 18: the team landed at a true 8.5 % after a
+    #: MAVLink cut on a verdict given before it)
+    disturbed_s: float = 1.0
+    hold_reform_factor: float = 1.5
+    max_reforms: int = 3
 
 
 #: verdict margins (formation-error units) of :func:`camera_verdict_margin`: the part of
@@ -266,6 +275,9 @@ class MissionCore:
         self.steer_done_at: float | None = None
         self.reconverged_at_s: float | None = None
         self._settle_since = 0.0
+        self.reforms = 0  # verdicts withdrawn because the formation was disturbed in hold
+        self._disturbed_since: float | None = None
+        self._hold_hist: list[tuple[float, float]] = []
 
     # ---------------------------------------------------------------- gains
     def gains_ready(self, version: int, active: tuple[int, ...]) -> list[str]:
@@ -545,6 +557,7 @@ class MissionCore:
             if self._steer_step(t, events):
                 pass  # the operator steers the leader: no convergence verdict meanwhile
             elif (not self._redesign_pending and ids and started
+                    and not self._failsafes(views, ids)
                     and (team_ok if team_ok is not None else
                          all(i in views and settled(i) for i in ids))):
                 if self.cfg.steer_duration_s > 0 and self.steering_since is None:
@@ -565,6 +578,19 @@ class MissionCore:
                 self._issue(CommandName.LAND, t, out, alive)
                 self.result = "formation timeout"
                 self._goto(MissionPhase.LANDING, t, events, "formation timeout")
+        elif ph == MissionPhase.HOLD and not self._held_for_loss and \
+                (why := self._hold_disturbed(t, views)):
+            self.reforms += 1
+            self.converged, self.converged_at_s = False, None
+            if self.reforms > cfg.max_reforms:
+                self.result = f"formation disturbed in hold ({why})"
+                self._issue(CommandName.LAND, t, out, alive)
+                self._goto(MissionPhase.LANDING, t, events, self.result)
+            else:
+                events.append(f"formation disturbed in hold ({why}): verdict withdrawn")
+                self._settle_since, self._disturbed_since = t, None
+                self._issue(CommandName.START, t, out, alive)
+                self._goto(MissionPhase.FORMATION, t, events, "formation disturbed")
         elif ph == MissionPhase.HOLD:
             back = {i for i in self.lost if i in alive and i in views
                     and t - views[i].seen_s <= cfg.report_timeout_s
@@ -603,6 +629,57 @@ class MissionCore:
                            "all landed" if down else "landing timeout")
         return GroundOutput(tuple(out), tuple(events), redesign)
 
+    def _failsafes(self, views: Mapping[int, AgentView], ids: list[int]) -> list[str]:
+        """The failsafes participants ``ids`` report that the mission has not handled
+        already (a neighbour the ground counts lost), as ``"vehicle I: NAME"``."""
+        out = []
+        for i in ids:
+            for f in views[i].failsafes if i in views else ():
+                kind, _, j = f.partition(":")
+                if kind == "neighbour_lost" and j.isdigit() and int(j) in self.lost:
+                    continue
+                out.append(f"vehicle {i}: {f}")
+        return out
+
+    def _hold_disturbed(self, t: float, views: Mapping[int, AgentView]) -> str:
+        """Why the converged team holding at ``t`` no longer is ("" while it is): a
+        failsafe reported for ``disturbed_s``, or the team figure's median over the hold
+        window above ``hold_reform_factor`` x ``converge_error`` (``GroundConfig``)."""
+        cfg = self.cfg
+        ids = [i for i in self.active if i not in self.lost]
+        fs = self._failsafes(views, ids)
+        if not fs:
+            self._disturbed_since = None
+        else:
+            since = self._disturbed_since = self._disturbed_since if \
+                self._disturbed_since is not None else t
+            if t - since >= cfg.disturbed_s:
+                return ", ".join(fs)
+        e = self._team_error(views, ids) if cfg.shape is not None and len(ids) >= 3 \
+            else float("nan")
+        hist = self._hold_hist
+        if math.isfinite(e):
+            hist.append((t, e))
+        while hist and hist[0][0] < max(t - cfg.converge_hold_s, self._phase_since):
+            hist.pop(0)  # this hold's figures only
+        if len(hist) >= 2 and hist[-1][0] - hist[0][0] >= 0.5 * cfg.converge_hold_s:
+            med = float(np.median([h[1] for h in hist]))
+            if med > cfg.hold_reform_factor * cfg.converge_error:
+                return f"team error {100 * med:.1f} %"
+        return ""
+
+    def _team_error(self, views: Mapping[int, AgentView], ids: list[int]) -> float:
+        """The team figure (:func:`team_formation_error`) of ``ids`` against the slots they
+        report they fly (gridlock swaps permute the shape's rows); NaN when unknown."""
+        cfg = self.cfg
+        shape = np.array(cfg.shape, float)
+        act = self.active
+        for i in ids:
+            s_i = views[i].slot if i in views else -1
+            if 0 <= s_i < len(act) and 0 <= i < len(shape):
+                shape[i] = np.asarray(cfg.shape, float)[act[s_i]]
+        return team_formation_error(views, shape, tuple(ids), cfg.estimate_max_age_s)
+
     def _team_settled(self, t: float, views: Mapping[int, AgentView], ids: list[int]
                       ) -> bool | None:
         """Team criterion (module docstring): None when it does not apply (no shape, or the
@@ -614,14 +691,7 @@ class MissionCore:
         flying = all(i in views and views[i].phase == AgentPhase.FORMATION
                      and views[i].gains_version == self.gains_version
                      and t - views[i].seen_s <= cfg.report_timeout_s for i in ids)
-        # the slot each agent reports it flies (gridlock swaps permute them): its shape row
-        shape = np.array(cfg.shape, float)
-        act = self.active
-        for i in ids:
-            s_i = views[i].slot if i in views else -1
-            if 0 <= s_i < len(act) and 0 <= i < len(shape):
-                shape[i] = np.asarray(cfg.shape, float)[act[s_i]]
-        e = team_formation_error(views, shape, tuple(ids), cfg.estimate_max_age_s)
+        e = self._team_error(views, ids)
         self.team_error = e
         hist.append((t, e if flying and math.isfinite(e) else math.inf))
         while hist and hist[0][0] < t - cfg.converge_hold_s:

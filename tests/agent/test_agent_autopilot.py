@@ -51,9 +51,11 @@ def test_takeoff_body_velocity_and_land() -> None:
             p0 = sim.truth_positions_enu()[0].copy()
             yaw0 = ap.telemetry().yaw_rad
             sent0, applied = ap.setpoints_sent, 0
+            stamps: list[int] = []
             t_start = sim.t  # simulated time: the test's length does not depend on load
             while sim.t < t_start + 6.0:
                 tel = ap.telemetry()
+                stamps.append(tel.stamp_us)
                 down = max(-2.0, min(2.0, 0.8 * (tel.altitude_m - 6.0)))
                 await ap.apply(Setpoint(Mode.VELOCITY, 0.0, 1.0, down, 0.0))  # 1 m/s right
                 applied += 1
@@ -61,6 +63,7 @@ def test_takeoff_body_velocity_and_land() -> None:
             out["tel"] = ap.telemetry()
             out["moved"] = sim.truth_positions_enu()[0] - p0
             out["yaw0"] = yaw0
+            out["stamps_flying"] = stamps
             # the caller sets the stream's rate (the agent's 10 Hz loop): every velocity
             # setpoint it applies must go out as one MAVLink setpoint
             out["sent_per_apply"] = (ap.setpoints_sent - sent0) / max(applied, 1)
@@ -71,12 +74,14 @@ def test_takeoff_body_velocity_and_land() -> None:
             # must see the loss and re-enter offboard when the link returns. Keep commanding.
             sim.apply_fault({"kind": "cut_link", "vehicle": 0, "camera": 0})
             states = []
+            cut_stamps: list[int] = []
 
             async def command_until(done: Callable[[Telemetry], bool], wall_s: float) -> None:
                 t0 = time.monotonic()
                 while time.monotonic() - t0 < wall_s:
                     tel = ap.telemetry()
                     states.append(tel.connected)
+                    cut_stamps.append(tel.stamp_us)
                     if done(tel):
                         return
                     down = max(-2.0, min(2.0, 0.8 * (tel.altitude_m - 6.0)))
@@ -84,6 +89,7 @@ def test_takeoff_body_velocity_and_land() -> None:
                     await asyncio.sleep(0.1)
 
             await command_until(lambda tel: not tel.connected, 30.0)
+            out["stamps_cut"] = list(cut_stamps)
             sim.apply_fault({"kind": "restore_link", "vehicle": 0, "camera": 0})
             await command_until(lambda tel: tel.connected, 30.0)
             t_back = sim.t
@@ -114,6 +120,13 @@ def test_takeoff_body_velocity_and_land() -> None:
     assert not all(out["states"]) and out["states"][-1], "link loss not seen or not recovered"
     assert any("lost" in x for x in log) and any("reconnected" in x for x in log), log
     assert out["offboard_starts"] == 2, log
+    # the attitude's own stamp (agent.link_watch): it advances while the link carries
+    # telemetry, and freezes as soon as the link is cut, long before MAVSDK's declaration
+    flying = out["stamps_flying"]
+    assert all(flying) and len(set(flying)) >= 0.8 * len(flying), flying
+    assert flying == sorted(flying)
+    cut = out["stamps_cut"]
+    assert len(cut) >= 15 and len(set(cut[-10:])) == 1, cut  # MAVSDK takes 3 s to notice
     assert abs(out["tel"].altitude_m - 6.0) < 1.5
     # 'right' in the body frame: east-north direction (yaw measured from north to east)
     true_yaw = float(sim.state.att[0, 2])

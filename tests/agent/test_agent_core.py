@@ -75,10 +75,11 @@ class Sim:
         return Command(epoch=7, seq=self.seq, name=name)
 
     def tick(self, *, commands=(), fixes=(), alive=frozenset({1, 2}), ground=True,
-             connected=True, dt=0.1, vision_ready=True):
+             connected=True, dt=0.1, vision_ready=True, stamp_us=0):
         self.t += dt
         out = self.core.step(AgentInputs(
-            t_s=self.t, telemetry=tel(self.alt, self.alt > 0.2, connected=connected),
+            t_s=self.t, telemetry=tel(self.alt, self.alt > 0.2, connected=connected,
+                                      stamp_us=stamp_us),
             fixes=tuple(fixes), alive=alive, ground_alive=ground, commands=tuple(commands),
             vision_ready=vision_ready))
         sp = out.setpoint
@@ -512,6 +513,24 @@ def test_mavlink_reconnect_window_tolerates_short_gaps_only() -> None:
         ticks += 1
     assert 20 <= ticks <= 22  # the window is 2.0 s of lost link, counted from the first tick
     s.tick()
+    assert "mavlink_lost" not in s.core.failsafes
+
+
+def test_frozen_telemetry_is_a_lost_link_counted_from_the_last_fresh_message() -> None:
+    """MAVSDK still says "connected" (its heartbeat timeout is 3 s) but the attitude stamp
+    has stopped: ``mavlink_lost`` comes ``reconnect_grace_s`` after the last fresh message,
+    not after MAVSDK's declaration (issue 18: 4.5-5.2 s after a cut before)."""
+    s = Sim()
+    s.fly_to_hover()
+    stamp = 5_000_000
+    for _ in range(10):
+        stamp += 100_000
+        s.tick(stamp_us=stamp)
+    t_fresh = s.t
+    while "mavlink_lost" not in s.core.failsafes and s.t < t_fresh + 5.0:
+        s.tick(stamp_us=stamp)  # frozen: the link is cut, MAVSDK has not noticed yet
+    assert abs((s.t - t_fresh) - s.core.cfg.reconnect_grace_s) < 0.15, s.t - t_fresh
+    s.tick(stamp_us=stamp + 100_000)  # telemetry flows again
     assert "mavlink_lost" not in s.core.failsafes
 
 

@@ -235,3 +235,98 @@ def test_agents_slow_to_report_before_takeoff_are_not_lost() -> None:
     assert not core.lost and core.phase == MissionPhase.WAIT_AGENTS
     out = core.step(121.0, ALL, team("ready", 121.0, alt=0.0))
     assert CommandName.TAKEOFF in names(out) and core.phase == MissionPhase.TAKEOFF
+
+
+def test_no_verdict_while_a_participant_reports_a_failsafe() -> None:
+    """Estimates that look converged are not trusted while a vehicle says its own flight is
+    not normal (here its MAVLink is lost: PX4 holds it wherever the cut left it)."""
+    core, t = in_formation(converge_hold_s=2.0)
+    for k in range(1, 21):
+        views = team("formation", t + 0.5 * k, err=0.01)
+        views[0] = AgentView(AgentPhase.FORMATION, 0.01, ("mavlink_lost",), 1, 20.0,
+                             t + 0.5 * k)
+        core.step(t + 0.5 * k, ALL, views)
+    assert core.phase == MissionPhase.FORMATION and not core.converged
+    t += 10.0
+    for k in range(1, 10):  # the failsafe cleared: the verdict comes after a hold window
+        core.step(t + 0.5 * k, ALL, team("formation", t + 0.5 * k, err=0.01))
+    assert core.phase == MissionPhase.HOLD and core.converged
+
+
+def hold_after_verdict(**cfg) -> tuple[MissionCore, float]:
+    core, t = in_formation(converge_hold_s=2.0, **cfg)
+    while core.phase != MissionPhase.HOLD:
+        t += 0.5
+        core.step(t, ALL, team("formation", t, err=0.01))
+        assert t < 10.0
+    return core, t
+
+
+def test_a_failsafe_in_hold_withdraws_the_verdict_and_the_team_forms_again() -> None:
+    core, t = hold_after_verdict()
+    out = None
+    for k in range(1, 5):  # 2 s of hold, vehicle 2 reports mavlink_lost from the start
+        views = team("hover", t + 0.5 * k, err=0.01)
+        views[2] = AgentView(AgentPhase.HOVER, 0.01, ("mavlink_lost",), 1, 20.0, t + 0.5 * k)
+        out = core.step(t + 0.5 * k, ALL, views)
+        if core.phase != MissionPhase.HOLD:
+            break
+    assert core.phase == MissionPhase.FORMATION and 0.5 * k <= 1.5
+    assert not core.converged and core.reforms == 1
+    assert CommandName.START in names(out)
+    assert any("vehicle 2: mavlink_lost" in e for e in out.events)
+
+
+def test_repeated_disturbances_land_the_team_with_the_reason() -> None:
+    core, t = hold_after_verdict(max_reforms=1)
+    for _ in range(2):
+        while core.phase == MissionPhase.FORMATION:
+            t += 0.5
+            core.step(t, ALL, team("formation", t, err=0.01))
+        while core.phase == MissionPhase.HOLD:
+            t += 0.5
+            views = team("hover", t, err=0.01)
+            views[1] = AgentView(AgentPhase.HOVER, 0.01, ("px4_takeover",), 1, 20.0, t)
+            core.step(t, ALL, views)
+    assert core.phase == MissionPhase.LANDING
+    assert core.result.startswith("formation disturbed in hold (vehicle 1: px4_takeover")
+
+
+def test_a_team_figure_drifting_in_hold_withdraws_the_verdict() -> None:
+    """The team's own estimates show the formation coming apart while it holds."""
+    import numpy as np
+
+    from tests.ground.test_ground_core import GRID, team_views
+    shape = np.array(GRID, float)
+    core = MissionCore(9, GroundConfig(converge_hold_s=2.0, shape=shape))
+    core.gains_ready(1, tuple(range(9)))
+    core.phase, core.gains_version = MissionPhase.FORMATION, 1
+    every = frozenset(range(9))
+    t = 0.0
+    while core.phase == MissionPhase.FORMATION and t < 10.0:
+        t += 0.1
+        core.step(t, every, team_views(shape + 30.0, np.zeros(9), 0.05, seed=int(t * 10), t=t,
+                                       local_error=0.01))
+    assert core.phase == MissionPhase.HOLD
+    t_hold = t
+    d = np.random.default_rng(1).normal(0, 1.0, shape.shape)
+    while core.phase == MissionPhase.HOLD and t < t_hold + 5.0:
+        t += 0.1
+        drift = min(1.0, (t - t_hold) / 2.0) * 1.5  # a vehicle-scale distortion over 2 s
+        core.step(t, every, team_views(shape + 30.0 + drift * d, np.zeros(9), 0.05,
+                                       seed=int(t * 10), t=t, phase="hover",
+                                       local_error=0.01))
+    assert core.phase == MissionPhase.FORMATION and core.reforms == 1
+    # a steady hold is not disturbed
+    core2 = MissionCore(9, GroundConfig(converge_hold_s=2.0, shape=shape))
+    core2.gains_ready(1, tuple(range(9)))
+    core2.phase, core2.gains_version = MissionPhase.FORMATION, 1
+    t = 0.0
+    while not core2.finished and t < 30.0:
+        t += 0.1
+        ph = "formation" if core2.phase == MissionPhase.FORMATION else "hover"
+        core2.step(t, every, team_views(shape + 30.0, np.zeros(9), 0.05, seed=int(t * 10),
+                                        t=t, phase=ph, local_error=0.01))
+        if core2.phase == MissionPhase.LANDING:
+            break
+    assert core2.phase == MissionPhase.LANDING and core2.reforms == 0
