@@ -309,9 +309,11 @@ class MavsdkAutopilot:
                     self._last_attempt = now
                     self._mode = sp.mode
                     if self._offboard_on:
+                        # cleared first: PX4 leaving offboard now is the agent's own doing,
+                        # not an operator's takeover (a poll may run while this awaits)
+                        self._offboard_on = False
                         with contextlib.suppress(Exception):
                             await offboard.stop()
-                        self._offboard_on = False
                     await action.land()
                     self._log("land")
             else:
