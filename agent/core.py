@@ -85,7 +85,10 @@ class CoreConfig:
     k_altitude: float = 0.8  # 1/s
     k_yaw: float = 1.0  # 1/s
     max_yawspeed_dps: float = 30.0
-    ground_timeout_s: float = 3.0  # ground silent this long -> lost
+    #: the ground counts as lost this long (s) after the shell last saw it alive (its
+    #: liveliness token, and a status within 3 s): a killed ground's token goes at once
+    #: (flagged after ~1 s), a hung one's with its link lease (2 s, then ~3 s)
+    ground_timeout_s: float = 1.0
     #: the autopilot link counts as down this long (s) before ``mavlink_lost``, counted from
     #: MAVSDK's disconnection or from the last fresh telemetry (``agent.link_watch``)
     reconnect_grace_s: float = 2.0

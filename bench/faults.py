@@ -58,7 +58,7 @@ TABLE: dict[str, dict[str, Any]] = {
     "vision_crash": {"target": True, "for": None, "outcome": "converges",
                      "detect": ("agent{t}", "failsafe on: vision_down"), "detect_s": 3.0},
     "ground_kill": {"target": False, "for": None, "outcome": "lands",
-                    "detect": ("agents", "failsafe on: ground_lost"), "detect_s": 5.0},
+                    "detect": ("agents", "failsafe on: ground_lost"), "detect_s": 3.0},
     "ground_restart": {"target": False, "for": 2.0, "outcome": "converges",
                        "detect": ("ground", "resumed in flight"), "detect_s": 15.0},
     "sim_stall": {"target": False, "for": 5.0, "outcome": "converges", "detect": None},

@@ -220,8 +220,12 @@ def test_ground_lost_hover_then_land() -> None:
     s = Sim(FlightConfig(altitude_m=20, ground_lost_land_s=5.0))
     s.fly_to_hover()
     s.tick(commands=[s.cmd("start")], fixes=s.fixes())
-    for _ in range(40):
+    for k in range(1, 41):
         out = s.tick(fixes=s.fixes(), ground=False)
+        if k == 10:  # 1.0 s (ground_timeout_s): not yet
+            assert "ground_lost" not in s.core.failsafes
+        if k == 12:  # a killed ground (its token gone at once) is flagged within 1.2 s
+            assert "ground_lost" in s.core.failsafes
     assert "ground_lost" in s.core.failsafes and s.core.phase == Phase.FORMATION
     assert out.setpoint.forward_mps == 0.0
     for _ in range(30):
