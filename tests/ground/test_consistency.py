@@ -296,11 +296,8 @@ def test_a_team_figure_drifting_in_hold_withdraws_the_verdict() -> None:
     """The team's own estimates show the formation coming apart while it holds."""
     import numpy as np
 
-    from tests.ground.test_ground_core import GRID, team_views
-    shape = np.array(GRID, float)
-    core = MissionCore(9, GroundConfig(converge_hold_s=2.0, shape=shape))
-    core.gains_ready(1, tuple(range(9)))
-    core.phase, core.gains_version = MissionPhase.FORMATION, 1
+    from tests.ground.test_ground_core import grid_in_formation, team_views
+    core, shape = grid_in_formation()
     every = frozenset(range(9))
     t = 0.0
     while core.phase == MissionPhase.FORMATION and t < 10.0:
@@ -318,9 +315,7 @@ def test_a_team_figure_drifting_in_hold_withdraws_the_verdict() -> None:
                                        local_error=0.01))
     assert core.phase == MissionPhase.FORMATION and core.reforms == 1
     # a steady hold is not disturbed
-    core2 = MissionCore(9, GroundConfig(converge_hold_s=2.0, shape=shape))
-    core2.gains_ready(1, tuple(range(9)))
-    core2.phase, core2.gains_version = MissionPhase.FORMATION, 1
+    core2, _ = grid_in_formation()
     t = 0.0
     while not core2.finished and t < 30.0:
         t += 0.1

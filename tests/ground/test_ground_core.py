@@ -184,11 +184,18 @@ def test_team_error_from_relative_estimates_matches_the_truth_metric() -> None:
                                            ids))
 
 
-def test_team_criterion_converges_on_the_team_figure_not_the_noisier_local_ones() -> None:
+def grid_in_formation(**cfg) -> tuple[MissionCore, np.ndarray]:
+    """A 9-vehicle core (the :data:`GRID` shape, 2 s hold window) flying formation with
+    gains v1; the shape as an array."""
     shape = np.array(GRID, float)
-    core = MissionCore(9, GroundConfig(converge_hold_s=2.0, shape=shape))
+    core = MissionCore(9, GroundConfig(**{"converge_hold_s": 2.0, "shape": shape, **cfg}))
     core.gains_ready(1, tuple(range(9)))
     core.phase, core.gains_version = MissionPhase.FORMATION, 1
+    return core, shape
+
+
+def test_team_criterion_converges_on_the_team_figure_not_the_noisier_local_ones() -> None:
+    core, shape = grid_in_formation()
     alive = frozenset(range(9))
     off = shape + np.random.default_rng(1).normal(0, 1.5, shape.shape)  # ~15 % off
     for k in range(30):

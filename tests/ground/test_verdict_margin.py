@@ -10,14 +10,11 @@ from bench.verdict import replay
 from ground.mission_core import (
     DOWN_VERDICT_MARGIN,
     FORWARD_VERDICT_MARGIN,
-    GroundConfig,
-    MissionCore,
     camera_verdict_margin,
     verdict_margin,
 )
 from protocol.formation import formation_error
-from protocol.messages import MissionPhase
-from tests.ground.test_ground_core import GRID, team_views
+from tests.ground.test_ground_core import grid_in_formation, team_views
 
 
 def _layout_with_error(shape: np.ndarray, err: float, seed: int) -> np.ndarray:
@@ -34,11 +31,7 @@ def _layout_with_error(shape: np.ndarray, err: float, seed: int) -> np.ndarray:
 def _verdict(margin: float, truth_err: float, seen_err: float) -> tuple[bool, float]:
     """Fly 6 s of reports whose estimates show ``seen_err`` while the truth (what the
     shared bias hides) is ``truth_err``; (converged, the ground's figure)."""
-    shape = np.array(GRID, float)
-    core = MissionCore(9, GroundConfig(converge_hold_s=2.0, shape=shape,
-                                       converge_margin=margin, converge_spread_k=1.0))
-    core.gains_ready(1, tuple(range(9)))
-    core.phase, core.gains_version = MissionPhase.FORMATION, 1
+    core, shape = grid_in_formation(converge_margin=margin, converge_spread_k=1.0)
     seen = _layout_with_error(shape, seen_err, 3)
     alive = frozenset(range(9))
     for k in range(60):
