@@ -24,6 +24,7 @@ from agent.vision.features import (
     FeatureSet,
     extract,
     extractor_for,
+    horizon_top_row,
     load_basis,
     make_feature_frame,
 )
@@ -92,7 +93,7 @@ def _synthetic_matches(rng: np.random.Generator, K: np.ndarray, a: ViewInfo, b: 
 KERNEL_MODULES = ("agent.vision.spread_kernels", "agent.vision.match", "agent.vision.dog_kernels",
                   "agent.vision.eigen_kernels", "agent.vision.quest_kernels",
                   "agent.vision.ransac_kernels", "agent.vision.upright_kernels",
-                  "agent.vision.plane_kernels")
+                  "agent.vision.plane_kernels", "agent.vision.sift_kernels")
 
 
 def kernel_signatures() -> dict[str, int]:
@@ -198,7 +199,12 @@ class VisionEngine:
         frame = job.frame
         t0 = time.perf_counter()
         with self.cpu.measure("extract"):
-            feats = extract(frame.image, self.options)
+            # a gravity-levelled forward camera: nothing of the ground above the horizon
+            top = horizon_top_row(np.asarray(frame.K, float),
+                                  (frame.image.shape[1], frame.image.shape[0]),
+                                  float(frame.mount_pitch_deg), float(frame.roll_rad),
+                                  float(frame.pitch_rad)) if self.options.upright else 0
+            feats = extract(frame.image, self.options, top)
         self._timing("extract_ms", t0)
         self.stats.add("frames")
         with self.cpu.measure("encode"):

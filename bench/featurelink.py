@@ -23,7 +23,7 @@ import json
 import math
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -41,6 +41,7 @@ from agent.vision.features import (
     FeatureSet,
     extract,
     extractor_for,
+    horizon_top_row,
     load_basis,
     make_feature_frame,
 )
@@ -236,24 +237,63 @@ def encode_frame(fs: FeatureSet, setting: Setting, view: ViewInfo, seq: int = 0)
     return frame.encode()
 
 
-_EXTRACT_CACHE: dict[tuple[int, str], tuple[FeatureSet, FeatureSet, float]] = {}
-#: SIFT front end: None = the agent's per-camera default (``extractor_for``: native grid
-#: from 30 deg below the horizon), False = native grid for all (``--extractor native``),
-#: True = OpenCV's SIFT on the doubled image (``--extractor opencv``, before issue 11)
-UPSAMPLE: bool | None = None
+_EXTRACT_CACHE: dict[tuple[int, str, str], tuple[FeatureSet, FeatureSet, float]] = {}
+#: SIFT front ends (``--extractor``): ``auto`` the agent's per-camera default
+#: (``extractor_for``: native grid from 30 deg below the horizon, else the doubled image,
+#: upright and below the horizon), ``reference`` the same scales by the implementation
+#: before the fast front end (OpenCV's SIFT on the doubled image, the native detector with
+#: OpenCV's descriptor), ``native`` the native grid for all, ``opencv`` OpenCV's SIFT on
+#: the doubled image for all (before issue 11); ``fwd_oriented`` the agent's doubled-image
+#: front end with orientations and the whole image (cameras that use it; others: auto)
+EXTRACTORS = ("auto", "reference", "native", "opencv", "fwd_oriented")
+#: the front end :func:`_features` uses unless told (main's first ``--extractor``)
+EXTRACTOR = "auto"
 
 
-def _features(pair: Pair, method: str, own_max: int) -> tuple[FeatureSet, FeatureSet, float]:
-    """(neighbour set, own set, CPU ms of one extraction), computed once per pair/method."""
-    key = (id(pair), method)
+def extractor_options(extractor: str, mount_pitch_deg: float, own_max: int
+                      ) -> ExtractorOptions:
+    """The SIFT options of front end ``extractor`` (:data:`EXTRACTORS`) for a camera."""
+    auto = extractor_for(float(mount_pitch_deg), own_max)
+    if extractor == "auto":
+        return auto
+    if extractor == "reference":
+        return ExtractorOptions(max_features=own_max, upsample=auto.upsample, reference=True)
+    if extractor == "native":
+        return ExtractorOptions(max_features=own_max)
+    if extractor == "opencv":
+        return ExtractorOptions(max_features=own_max, upsample=True, reference=True)
+    # variants of the doubled-image front end (for cameras that use it; others: auto)
+    if not auto.upsample:
+        return auto
+    if extractor == "fwd_oriented":  # not upright, the whole image
+        return replace(auto, upright=False)
+    raise ValueError(f"unknown extractor {extractor!r} {EXTRACTORS}")
+
+
+def _top_row(view: ViewInfo, ex: ExtractorOptions) -> int:
+    """Rows above the horizon skipped by the agent's forward front end (``auto``)."""
+    if not ex.upright or ex.reference:
+        return 0
+    return horizon_top_row(view.K, (W, H), view.mount_pitch_deg, view.roll_rad,
+                           view.pitch_rad)
+
+
+def _features(pair: Pair, method: str, own_max: int, extractor: str | None = None
+              ) -> tuple[FeatureSet, FeatureSet, float]:
+    """(neighbour set, own set, CPU ms of one extraction), computed once per pair, method
+    and front end (``extractor``; None = :data:`EXTRACTOR`). Each view's extraction gets the
+    attitude its vehicle's IMU reports (the horizon of a forward camera)."""
+    name = extractor or EXTRACTOR
+    key = (id(pair), method, name)
     if key not in _EXTRACT_CACHE:
-        up = UPSAMPLE if UPSAMPLE is not None else \
-            extractor_for(float(SETUPS[pair.setup]["mount_pitch_deg"])).upsample
-        ex = ExtractorOptions(method=method, max_features=own_max, upsample=up)
+        if method == "sift":
+            ex = extractor_options(name, float(SETUPS[pair.setup]["mount_pitch_deg"]), own_max)
+        else:
+            ex = ExtractorOptions(method=method, max_features=own_max)
         t0 = time.process_time()
-        fs_nbr = extract(pair.img_nbr, ex)
+        fs_nbr = extract(pair.img_nbr, ex, _top_row(pair.nbr, ex))
         t1 = time.process_time()
-        fs_own = extract(pair.img_own, ex)
+        fs_own = extract(pair.img_own, ex, _top_row(pair.own, ex))
         _EXTRACT_CACHE[key] = (fs_nbr, fs_own, (t1 - t0) * 1e3)
     return _EXTRACT_CACHE[key]
 
@@ -347,14 +387,14 @@ def _link(pair: Pair, setting: Setting, opts: PoseOptions, delta: DeltaLink | No
 
 
 def run_pair(pair: Pair, setting: Setting, opts: PoseOptions, own_max: int = 800,
-             peers: dict[str, list[tuple[float, float, float]]] | None = None
-             ) -> tuple[NeighbourPose, dict[str, float], int]:
+             peers: dict[str, list[tuple[float, float, float]]] | None = None,
+             extractor: str | None = None) -> tuple[NeighbourPose, dict[str, float], int]:
     """One link update; returns (pose, cpu ms per stage, payload bytes).
 
     CPU per frame = one extraction (each vehicle extracts its own frame once) + encode +
     decode + match + estimate (per neighbour link)."""
     method = "orb" if setting.descriptor == "orb" else "sift"
-    fs_nbr, fs_own, extract_ms = _features(pair, method, own_max)
+    fs_nbr, fs_own, extract_ms = _features(pair, method, own_max, extractor)
     basis = load_basis() if setting.descriptor.startswith("rootsift_pca") else None
     t1 = time.process_time()
     data = encode_frame(fs_nbr, setting, pair.nbr)
@@ -375,7 +415,7 @@ def run_pair(pair: Pair, setting: Setting, opts: PoseOptions, own_max: int = 800
 
 
 def evaluate(pairs: list[Pair], setting: Setting, opts: PoseOptions | None = None,
-             with_peers: bool = False) -> dict[str, Any]:
+             with_peers: bool = False, extractor: str | None = None) -> dict[str, Any]:
     """Metrics of one setting over ``pairs`` (all of one camera setup). CPU per frame counts
     one image extraction (each vehicle extracts its own frame once) plus one link's
     encode, decode, match and estimate."""
@@ -383,7 +423,7 @@ def evaluate(pairs: list[Pair], setting: Setting, opts: PoseOptions | None = Non
     rot, tdir, rel, ok, sizes, cpu, models = [], [], [], [], [], [], []
     peers: dict[str, list[tuple[float, float, float]]] | None = {} if with_peers else None
     for p in pairs:
-        pose, ms, nbytes = run_pair(p, setting, opts, peers=peers)
+        pose, ms, nbytes = run_pair(p, setting, opts, peers=peers, extractor=extractor)
         sizes.append(nbytes)
         cpu.append(ms)
         if pose.ok:
@@ -676,9 +716,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--settings", nargs="*", default=None)
     ap.add_argument("--setups", nargs="*", default=list(SETUPS))
     ap.add_argument("--json", type=Path, default=None)
-    ap.add_argument("--extractor", choices=("auto", "native", "opencv"), default="auto",
-                    help="SIFT front end: the agent's per-camera default, the native grid, "
-                         "or OpenCV's doubled image")
+    ap.add_argument("--extractor", nargs="+", choices=EXTRACTORS, default=["auto"],
+                    help="SIFT front ends (EXTRACTORS), each on the same pairs; results of "
+                         "all but the first are keyed setup/setting@extractor")
     ap.add_argument("--sequences", nargs="*", default=None, choices=list(SEQUENCES),
                     help="also run these two-vehicle sequences (none given: all) per setup")
     ap.add_argument("--seq-frames", type=int, default=20, help="frames per sequence (2 Hz)")
@@ -690,8 +730,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="settings of the sequences (default: the default setting); every one "
                          "is reported under sequence_settings, the default also under sequences")
     args = ap.parse_args(argv)
-    global UPSAMPLE
-    UPSAMPLE = {"auto": None, "native": False, "opencv": True}[args.extractor]
+    global EXTRACTOR
+    EXTRACTOR = args.extractor[0]
     n = 12 if args.quick else args.pairs
     names = args.settings or ([DEFAULT, "sift_pca8x4b_135_2hz"] if args.quick else list(SETTINGS))
     out: dict[str, object] = {"default": DEFAULT, "settings": {}, "pairs_per_setup": n,
@@ -724,9 +764,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.no_pairs:
             continue
         pairs = make_pairs(setup, n, args.seed + 1000 * list(SETUPS).index(setup))
-        for name in names:
-            r = evaluate(pairs, SETTINGS[name], with_peers=name == DEFAULT)
-            key = f"{setup}/{name}"
+        for name, extractor in [(n_, e_) for n_ in names for e_ in args.extractor]:
+            r = evaluate(pairs, SETTINGS[name], with_peers=name == DEFAULT,
+                         extractor=extractor)
+            key = f"{setup}/{name}" + ("" if extractor == EXTRACTOR else f"@{extractor}")
             results[key] = r
             if args.json:  # partial results survive an interrupted run
                 args.json.parent.mkdir(parents=True, exist_ok=True)

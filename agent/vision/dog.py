@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from agent.vision import dog_kernels
+from agent.vision import dog_kernels, sift_kernels
 
 if TYPE_CHECKING:
     import cv2
@@ -34,6 +34,8 @@ if TYPE_CHECKING:
 NATIVE_SIGMA = 1.0
 #: blur the camera image is assumed to carry already (px)
 INIT_SIGMA = 0.5
+#: 3x3 structuring element of the extremum scan
+_K3 = np.ones((3, 3), np.uint8)
 #: most keypoints one octave may yield before the cap (raw, before the best are kept)
 MAX_RAW_KEYPOINTS = 20000
 
@@ -122,3 +124,138 @@ def describe(image: np.ndarray, kps: np.ndarray, n_layers: int = 3,
     if desc is None or len(out_k) != len(kps):
         raise RuntimeError("OpenCV dropped provided keypoints")
     return np.asarray(desc, np.float32)
+
+
+def _extrema(d: np.ndarray, n_layers: int, threshold: float) -> np.ndarray:
+    """Scale-space extrema of one octave's DoG ``d`` ``(n_layers + 2, rows, cols)``:
+    ``(M, 3)`` int32 (layer, row, column) of the points whose |value| exceeds ``threshold``
+    and that are >= (positive) / <= (negative) their 26 neighbours, outside the border;
+    layer by layer, then row-major (the order of :func:`dog_kernels.octave_keypoints`'s
+    scan, with the same points). Vectorised: 3x3 maxima/minima per layer (``cv2.dilate`` /
+    ``cv2.erode``), then a comparison with the layers above and below."""
+    import cv2  # noqa: PLC0415
+
+    b = dog_kernels.IMG_BORDER
+    mx = [cv2.dilate(x, _K3) for x in d]
+    mn = [cv2.erode(x, _K3) for x in d]
+    out = []
+    for layer in range(1, n_layers + 1):
+        cur = d[layer]
+        hi = cv2.max(cv2.max(mx[layer - 1], mx[layer]), mx[layer + 1])
+        lo = cv2.min(cv2.min(mn[layer - 1], mn[layer]), mn[layer + 1])
+        pos = cv2.compare(cur, hi, cv2.CMP_GE) & (cur > threshold).view(np.uint8)
+        neg = cv2.compare(cur, lo, cv2.CMP_LE) & (cur < -threshold).view(np.uint8)
+        m = cv2.bitwise_or(pos, neg)
+        m[:b] = 0
+        m[-b:] = 0
+        m[:, :b] = 0
+        m[:, -b:] = 0
+        xy = cv2.findNonZero(m)  # (M, 1, 2) x, y in row-major order, or None
+        if xy is not None:
+            xy = xy.reshape(-1, 2)
+            out.append(np.stack([np.full(len(xy), layer, np.int32), xy[:, 1], xy[:, 0]],
+                                axis=1))
+    return np.concatenate(out).astype(np.int32) if out else np.zeros((0, 3), np.int32)
+
+
+def _gradients(g: np.ndarray, layers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Gradient magnitude and angle (deg, 0..360, OpenCV's fast arctangent) of the Gaussian
+    layers ``layers`` of one octave ``g`` ``(L, rows, cols)``: central differences
+    (dx right, dy up), zero on the one-pixel border (which OpenCV's windows skip). Returns
+    two ``(L, rows, cols)`` float32 arrays (layers not asked for stay zero)."""
+    import cv2  # noqa: PLC0415
+
+    mag = np.zeros_like(g)
+    ang = np.zeros_like(g)
+    dx = np.zeros(g.shape[1:], np.float32)
+    dy = np.zeros(g.shape[1:], np.float32)
+    for layer in layers.tolist():
+        x = g[layer]
+        np.subtract(x[1:-1, 2:], x[1:-1, :-2], out=dx[1:-1, 1:-1])
+        np.subtract(x[:-2, 1:-1], x[2:, 1:-1], out=dy[1:-1, 1:-1])
+        cv2.cartToPolar(dx, dy, magnitude=mag[layer], angle=ang[layer], angleInDegrees=True)
+    return mag, ang
+
+
+def sift(image: np.ndarray, max_features: int, n_layers: int = 3,
+         contrast_threshold: float = 0.015, edge_threshold: float = 10.0,
+         octaves: int | None = None, upright: bool = False, sigma: float = NATIVE_SIGMA,
+         upsample: bool = False, top_row: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """SIFT keypoints and descriptors of an ``(H, W)`` uint8 image, computed only for the
+    ``max_features`` strongest: ``(N, 6)`` rows (module docstring; native px) strongest
+    first, and ``(N, 128)`` float32 descriptors (OpenCV's, :mod:`agent.vision.sift_kernels`).
+
+    The pyramid and extrema are :func:`detect`'s (the same keypoints); orientations are
+    assigned only to the ``max_features`` strongest distinct extrema (each gives at least one
+    row, so the strongest rows are the same) and descriptors only to the rows kept.
+    ``upsample``: the image doubled first (bilinear, OpenCV's octave -1: the first scale
+    ``sigma`` native px is 2 ``sigma`` on the doubled grid). ``upright``: angle 0 (views whose
+    image rotation is known, e.g. a forward camera levelled by gravity). ``top_row``: rows
+    above it (native px) are not searched (e.g. the sky above a forward camera's horizon)."""
+    import cv2  # noqa: PLC0415
+
+    img = np.asarray(image)
+    if img.dtype != np.uint8 or img.ndim != 2:
+        raise ValueError(f"image must be (H, W) uint8, got {img.shape} {img.dtype}")
+    top = int(min(max(top_row, 0), img.shape[0]))
+    src = img[top:].astype(np.float32)
+    h, w = src.shape
+    empty = (np.zeros((0, 6)), np.zeros((0, 128), np.float32))
+    if min(h, w) <= 2 * dog_kernels.IMG_BORDER + 2:
+        return empty
+    f = 2.0 if upsample else 1.0
+    grid = cv2.resize(src, (2 * w, 2 * h), interpolation=cv2.INTER_LINEAR) if upsample \
+        else src
+    sig0 = sigma * f
+    sig = gaussian_sigmas(n_layers, sig0)
+    base = cv2.GaussianBlur(grid, (0, 0), math.sqrt(max(sig0 ** 2 - (INIT_SIGMA * f) ** 2,
+                                                        0.01)))
+    threshold = 0.5 * contrast_threshold / n_layers * 255.0
+    gauss: list[np.ndarray] = []
+    found = np.empty((MAX_RAW_KEYPOINTS, sift_kernels.ROW_WIDTH))
+    count = 0
+    for o in range(octave_count(grid.shape[1], grid.shape[0], octaves)):
+        if min(base.shape) <= 2 * dog_kernels.IMG_BORDER + 2:
+            break
+        g = np.empty((n_layers + 3, *base.shape), np.float32)
+        g[0] = base
+        for i in range(1, n_layers + 3):
+            cv2.GaussianBlur(g[i - 1], (0, 0), sig[i], dst=g[i])
+        d = g[1:] - g[:-1]
+        count = sift_kernels.refine(d, _extrema(d, n_layers, threshold), o, n_layers,
+                                    contrast_threshold, edge_threshold, sig0, found, count)
+        gauss.append(g)
+        base = np.ascontiguousarray(g[n_layers][::2, ::2])
+    rows = found[:count]
+    order = np.argsort(-rows[:, sift_kernels.R_RESPONSE], kind="stable")
+    rows = rows[order]
+    _, first = np.unique(np.round(rows[:, :3], 4), axis=0, return_index=True)
+    rows = rows[np.sort(first)][:max_features]
+    if len(rows) == 0:
+        return empty
+    grads = {}
+    for o in np.unique(rows[:, sift_kernels.R_OCTAVE]).astype(int).tolist():
+        sel = rows[:, sift_kernels.R_OCTAVE] == o
+        grads[o] = _gradients(gauss[o], np.unique(rows[sel, sift_kernels.R_LAYER]).astype(int))
+    if not upright:
+        oriented = np.empty((4 * len(rows), sift_kernels.ROW_WIDTH))
+        n = 0
+        for o, (mag, ang) in grads.items():
+            n = sift_kernels.orient(mag, ang, np.ascontiguousarray(
+                rows[rows[:, sift_kernels.R_OCTAVE] == o]), oriented, n)
+        rows = oriented[:n]
+        order = np.argsort(-rows[:, sift_kernels.R_RESPONSE], kind="stable")
+        rows = rows[order][:max_features]
+    desc = np.empty((len(rows), 128), np.float32)
+    for o, (mag, ang) in grads.items():
+        sel = np.flatnonzero(rows[:, sift_kernels.R_OCTAVE] == o)
+        if len(sel) == 0:
+            continue
+        part = np.empty((len(sel), 128), np.float32)
+        sift_kernels.describe(mag, ang, np.ascontiguousarray(rows[sel]), part)
+        desc[sel] = part
+    kp = rows[:, :6].copy()
+    kp[:, dog_kernels.KP_X] /= f
+    kp[:, dog_kernels.KP_Y] = kp[:, dog_kernels.KP_Y] / f + top
+    kp[:, dog_kernels.KP_SIZE] /= f
+    return kp, desc

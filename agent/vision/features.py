@@ -89,12 +89,17 @@ class ExtractorOptions:
     ``contrast_threshold`` is SIFT's (lower than OpenCV's 0.04: rendered low-texture fields
     need it); ``fast_threshold`` is ORB's.
 
-    ``upsample`` (SIFT): True = OpenCV's SIFT as it is (the image doubled first, Lowe's
-    octave -1); False = the same scales on the native pixel grid (:mod:`agent.vision.dog`,
-    ~3-4x less CPU at 320x240, bench/extract.py; matching quality: bench/featurelink.py).
-    ``octaves``: native detector's octave count (None: down to ~20 px). ``upright``: no
-    orientation assignment (angle 0; only where the image rotation between views is
-    known, i.e. not for the swarm's cameras, whose relative yaw is what is estimated)."""
+    ``upsample`` (SIFT): the image doubled first (Lowe's octave -1; needed by a forward
+    camera's distant ground), False = the same scales on the native pixel grid (~3-4x less
+    CPU at 320x240, bench/extract.py). ``octaves``: octave count (None: down to ~20 px).
+    ``upright``: no orientation assignment (angle 0; only where the image rotation between
+    views is known: a forward camera levelled by gravity, whose views differ in roll only,
+    not a downward one, whose image rotation is the unknown relative yaw).
+    ``reference``: the implementation before the fast front end (OpenCV's
+    ``detectAndCompute`` on the doubled image; on the native grid :func:`agent.vision.dog.
+    detect` + OpenCV's descriptor), for benchmarks and tests; the default
+    (:func:`agent.vision.dog.sift`) computes orientations and descriptors only for the
+    ``max_features`` kept, OpenCV's arithmetic (bench/extract.py, bench/featurelink.py)."""
 
     method: str = "sift"
     max_features: int = 800
@@ -105,6 +110,7 @@ class ExtractorOptions:
     upsample: bool = False
     octaves: int | None = None
     upright: bool = False
+    reference: bool = False
 
 
 #: cameras whose optical axis is at least this far below the horizon (deg) extract on the
@@ -115,18 +121,44 @@ NATIVE_MIN_DEPRESSION_DEG = 30.0
 def extractor_for(mount_pitch_deg: float, max_features: int = 800) -> ExtractorOptions:
     """The default extractor of a camera mounted ``mount_pitch_deg`` below the horizon.
 
-    Cameras looking down at least :data:`NATIVE_MIN_DEPRESSION_DEG`: the native-grid SIFT
-    (``upsample=False``) for ~0.4x the CPU (bench/extract.py), at equal quality on
-    bench/featurelink.py's pairs (100 per setup, same run, native against OpenCV, 95 %
-    intervals of OpenCV's in brackets): downward at 20 m success 0.96 vs 0.98 [0.93, 0.99],
-    translation direction 0.19 vs 0.31 deg, relative position 1.02 vs 1.15 %, rotation 0.125
-    vs 0.094 deg [0.074, 0.115]; 30 deg down at 40 m success 0.71 vs 0.70 [0.60, 0.78],
-    rotation 0.115 vs 0.102 [0.090, 0.125], direction 0.71 vs 0.62 [0.53, 0.75] deg,
-    position 3.26 vs 3.21 [2.62, 3.56] %. Cameras nearer the horizon keep OpenCV's SIFT on the
-    doubled image: the distant ground needs the finest scale and its sub-pixel precision
-    (forward at 40 m, native: success 0.25 vs 0.43 [0.34, 0.53])."""
-    return ExtractorOptions(max_features=int(max_features),
-                            upsample=float(mount_pitch_deg) < NATIVE_MIN_DEPRESSION_DEG)
+    Cameras looking down at least :data:`NATIVE_MIN_DEPRESSION_DEG`: SIFT on the native
+    grid, at equal quality with OpenCV's on the doubled image on bench/featurelink.py's
+    pairs (100 per setup, same run, 95 % intervals of OpenCV's in brackets): downward at
+    20 m success 0.96 vs 0.98 [0.93, 0.99], translation direction 0.19 vs 0.31 deg, relative
+    position 1.02 vs 1.15 %, rotation 0.125 vs 0.094 deg [0.074, 0.115]; 30 deg down at 40 m
+    success 0.71 vs 0.70 [0.60, 0.78], rotation 0.115 vs 0.102 [0.090, 0.125], direction
+    0.71 vs 0.62 [0.53, 0.75] deg, position 3.26 vs 3.21 [2.62, 3.56] %. Cameras nearer the
+    horizon extract on the doubled image (the distant ground needs the finest scale and its
+    sub-pixel precision: forward at 40 m, native: success 0.25 vs 0.43 [0.34, 0.53]), upright
+    (gravity levels them: two views differ by their roll, a few degrees; the yaw between
+    them is no image rotation), and only below the horizon (:func:`horizon_top_row`)."""
+    forward = float(mount_pitch_deg) < NATIVE_MIN_DEPRESSION_DEG
+    return ExtractorOptions(max_features=int(max_features), upsample=forward, upright=forward)
+
+
+#: rows kept above the horizon by :func:`horizon_top_row` (native px)
+HORIZON_MARGIN_PX = 12.0
+
+
+def horizon_top_row(K: np.ndarray, image_size: tuple[int, int], mount_pitch_deg: float,
+                    roll_rad: float, pitch_rad: float,
+                    margin_px: float = HORIZON_MARGIN_PX) -> int:
+    """The first image row (px) at or below which ground can be seen: the highest point of
+    the horizon line over the image width, minus ``margin_px``; 0 when the horizon is not
+    in view or the camera looks down at least 45 deg. Above it a camera at altitude sees sky
+    (nothing on the ground rises above the horizon of a vehicle flying over it).
+    ``K`` (3, 3) px; ``image_size`` (w, h) px; mount deg below the horizon; roll/pitch FRD
+    (rad, nose-up positive pitch). The horizon of a pinhole camera rolled by ``roll`` is the
+    line through ``(cx, cy - fy tan(depression))`` tilted by ``roll``: its highest point is
+    at an image edge."""
+    depression = math.radians(mount_pitch_deg) - pitch_rad
+    if math.degrees(depression) >= 45.0 or abs(roll_rad) >= math.radians(30.0):
+        return 0
+    Km = np.asarray(K, dtype=np.float64)
+    w, h = image_size
+    v_c = Km[1, 2] - Km[1, 1] * math.tan(depression)
+    reach = max(Km[0, 2], w - Km[0, 2]) * (Km[1, 1] / Km[0, 0]) * abs(math.tan(roll_rad))
+    return int(np.clip(math.floor(v_c - reach - margin_px), 0, h))
 
 
 @functools.lru_cache(maxsize=8)
@@ -154,10 +186,13 @@ def root_sift(desc: np.ndarray) -> np.ndarray:
     return np.sqrt(d)
 
 
-def extract(image: np.ndarray, options: ExtractorOptions | None = None) -> FeatureSet:
+def extract(image: np.ndarray, options: ExtractorOptions | None = None,
+            top_row: int = 0) -> FeatureSet:
     """Detect and describe features in an ``(H, W)`` uint8 gray (or BGR) image.
 
     SIFT descriptors come back as RootSIFT. Features are ordered by decreasing response.
+    ``top_row`` (px): no features above this row (the fast SIFT front end only; e.g.
+    :func:`horizon_top_row`, the sky above a forward camera's horizon).
     """
     opts = options or ExtractorOptions()
     img = np.asarray(image)
@@ -168,6 +203,8 @@ def extract(image: np.ndarray, options: ExtractorOptions | None = None) -> Featu
     if img.dtype != np.uint8 or img.ndim != 2:
         raise ValueError(f"image must be (H, W) uint8, got {img.shape} {img.dtype}")
     h, w = img.shape
+    if opts.method == "sift" and not opts.reference:
+        return _extract_fast(img, opts, top_row)
     if opts.method == "sift" and not opts.upsample:
         return _extract_native(img, opts)
     kps, desc = _detector(opts).detectAndCompute(img, None)
@@ -184,9 +221,32 @@ def extract(image: np.ndarray, options: ExtractorOptions | None = None) -> Featu
     return FeatureSet(pts[order], d[order], resp[order], size[order], opts.method, (w, h))
 
 
+#: first scale of the doubled-image front end (native px): OpenCV's 1.6 on the doubled grid
+UPSAMPLED_SIGMA = 0.8
+
+
+def _extract_fast(img: np.ndarray, opts: ExtractorOptions, top_row: int) -> FeatureSet:
+    """SIFT by :func:`agent.vision.dog.sift` (orientations and descriptors only for the
+    ``max_features`` kept): RootSIFT descriptors, strongest first."""
+    from agent.vision import dog, dog_kernels  # noqa: PLC0415 - see _detector
+
+    h, w = img.shape
+    rows, desc = dog.sift(img, opts.max_features, opts.n_octave_layers,
+                          opts.contrast_threshold, opts.edge_threshold, opts.octaves,
+                          opts.upright, UPSAMPLED_SIGMA if opts.upsample else dog.NATIVE_SIGMA,
+                          opts.upsample, top_row)
+    if len(rows) == 0:
+        return FeatureSet(np.zeros((0, 2)), np.zeros((0, 128), np.float32),
+                          np.zeros(0, np.float32), np.zeros(0, np.float32), "sift", (w, h))
+    return FeatureSet(rows[:, :2].copy(), root_sift(desc),
+                      rows[:, dog_kernels.KP_RESPONSE].astype(np.float32),
+                      rows[:, dog_kernels.KP_SIZE].astype(np.float32), "sift", (w, h))
+
+
 def _extract_native(img: np.ndarray, opts: ExtractorOptions) -> FeatureSet:
-    """SIFT on the native pixel grid (:mod:`agent.vision.dog`): the ``max_features``
-    strongest keypoints, RootSIFT descriptors, strongest first."""
+    """The reference native-grid SIFT (:func:`agent.vision.dog.detect`, then OpenCV's
+    descriptor on the kept keypoints): the ``max_features`` strongest keypoints, RootSIFT
+    descriptors, strongest first."""
     # compiled kernels load where features are extracted (see _detector)
     from agent.vision import dog, dog_kernels  # noqa: PLC0415
 
