@@ -23,8 +23,8 @@ Scenarios:
 - ``grid9_gridlock`` / ``grid9_gridlock_off`` (with ``--only``): a start that gridlocks the
   agents' own code (``bench/gridlock_search.py``), slot swaps on (must converge) and off
   (must stay gridlocked).
-- ``grid25`` (with ``--only``): 25 UAVs, 5x5 grid, forward cameras
-  (``deploy/missions/grid25.yaml``), default speed factor 0.1.
+- ``grid25`` (with ``--only``): 25 UAVs, 5x5 grid, 20 m, downward cameras at 1 Hz
+  (``deploy/missions/grid25.yaml``), default speed factor 0.3.
 - ``triangle3_kill`` (and ``grid9_kill`` with ``--only``): kill -9 one agent mid-formation;
   the others must stay
   collision-free and hold (default) or re-form.
@@ -69,7 +69,7 @@ SCENARIOS: dict[str, dict] = {
     # the forward cameras pitched 30 deg down (deploy/missions/grid9_pitch30.yaml)
     "grid9_pitch30": {"mission": "grid9_pitch30", "speed": 0.25},
     # 25 UAVs, 5x5 grid (deploy/missions/grid25.yaml); 50 processes on two cores
-    "grid25": {"mission": "grid25", "speed": 0.1},
+    "grid25": {"mission": "grid25", "speed": 0.3},
     # issue 19: arbitrary local frames, spawn headings and unsynchronised clocks
     "triangle3_arb": {"mission": "triangle3", "arbitrary_frames": True},
     "grid9_arb": {"mission": "grid9", "arbitrary_frames": True, "speed": 0.5},
@@ -96,7 +96,8 @@ TARGETS = {
               # issue 11: the whole run at most 1.8 CPU-s per simulated second, and the
               # simulator holding 0.95 of the speed factor asked for (at --speed 1.0)
               "cpu_per_sim_s": 1.8, "speed_held": 0.95},
-    "grid25": {"max_link_wire_kbps": 5.0},
+    # the speed factor asked for held (the highest one that holds is the one to report)
+    "grid25": {"max_link_wire_kbps": 5.0, "speed_held": 0.95},
     # 3-D formation error (protocol.formation.formation_error_3d on the true ENU positions)
     "prism6": {"final_formation_error": 0.05, "max_link_wire_kbps": 5.0},
     "quad4": {"final_formation_error": 0.05, "max_link_wire_kbps": 5.0},
