@@ -280,7 +280,7 @@ def _top_row(view: ViewInfo, ex: ExtractorOptions) -> int:
 
 def _features(pair: Pair, method: str, own_max: int, extractor: str | None = None
               ) -> tuple[FeatureSet, FeatureSet, float]:
-    """(neighbour set, own set, CPU ms of one extraction), computed once per pair, method
+    """(neighbour set, own set, CPU ms of both extractions), computed once per pair, method
     and front end (``extractor``; None = :data:`EXTRACTOR`). Each view's extraction gets the
     attitude its vehicle's IMU reports (the horizon of a forward camera)."""
     name = extractor or EXTRACTOR
@@ -292,9 +292,10 @@ def _features(pair: Pair, method: str, own_max: int, extractor: str | None = Non
             ex = ExtractorOptions(method=method, max_features=own_max)
         t0 = time.process_time()
         fs_nbr = extract(pair.img_nbr, ex, _top_row(pair.nbr, ex))
-        t1 = time.process_time()
         fs_own = extract(pair.img_own, ex, _top_row(pair.own, ex))
-        _EXTRACT_CACHE[key] = (fs_nbr, fs_own, (t1 - t0) * 1e3)
+        # both images (run_pair halves it): until issue 11's front end this timed the
+        # neighbour's image only and then halved it, half an extraction per frame
+        _EXTRACT_CACHE[key] = (fs_nbr, fs_own, (time.process_time() - t0) * 1e3)
     return _EXTRACT_CACHE[key]
 
 
