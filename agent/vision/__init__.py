@@ -3,8 +3,9 @@
 One job per module, in the order a camera frame goes through them:
 
 - :mod:`~agent.vision.features`: extraction, spread selection, PCA compression, feature
-  frames (the sender's side of the link), with its native-resolution SIFT detector
-  :mod:`~agent.vision.dog` and compiled loop :mod:`~agent.vision.dog_kernels`;
+  frames (the sender's side of the link), with its SIFT :mod:`~agent.vision.dog` (the fast
+  front end ``sift`` and its compiled stages :mod:`~agent.vision.sift_kernels`; the
+  reference detector's loop :mod:`~agent.vision.dog_kernels`);
 - :mod:`~agent.vision.match`: a neighbour's frame against the agent's own features;
 - :mod:`~agent.vision.neighbour_pose`: the entry point :func:`estimate_neighbour` (the
   policy: which models, which candidate, which scale) and its result;

@@ -131,7 +131,14 @@ def extractor_for(mount_pitch_deg: float, max_features: int = 800) -> ExtractorO
     horizon extract on the doubled image (the distant ground needs the finest scale and its
     sub-pixel precision: forward at 40 m, native: success 0.25 vs 0.43 [0.34, 0.53]), upright
     (gravity levels them: two views differ by their roll, a few degrees; the yaw between
-    them is no image rotation), and only below the horizon (:func:`horizon_top_row`)."""
+    them is no image rotation), and only below the horizon (:func:`horizon_top_row`).
+    This front end (:func:`agent.vision.dog.sift`) against the implementation before it
+    (``reference``), same 100 pairs per setup, same run (reference's 95 % intervals in
+    brackets): downward and 30 deg down the same figures (the same keypoints and
+    descriptors); forward success 0.44 vs 0.43 [0.34, 0.53], rotation 0.149 vs 0.145
+    [0.131, 0.197] deg, direction 1.89 vs 1.79 [1.45, 2.30] deg, position 5.70 vs 5.81
+    [4.55, 7.28] %; the forward one oriented on the whole doubled image: 0.46, 0.129,
+    1.78, 5.46 (upright and the horizon cut cost nothing measurable)."""
     forward = float(mount_pitch_deg) < NATIVE_MIN_DEPRESSION_DEG
     return ExtractorOptions(max_features=int(max_features), upsample=forward, upright=forward)
 
