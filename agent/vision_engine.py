@@ -226,7 +226,8 @@ class VisionEngine:
     def _delta_frame(self, job: FrameJob, feats: FeatureSet, projected: np.ndarray, n: int,
                      alt: float) -> FrameResult:
         """The own frame as a keyframe (at most ``n`` features: what fits now as a full
-        frame; none below ``job.send_min``) or a delta of ``job.delta_features``."""
+        frame; none below ``job.send_min``) or a delta of ``job.delta_features`` in at most
+        ``job.delta_bytes``."""
         enc = self.delta
         assert enc is not None
         frame = job.frame
@@ -238,7 +239,8 @@ class VisionEngine:
         out = enc.encode(feats, projected, max(job.delta_features, n), meta,
                          previous_sequence=job.previous_sequence,
                          sent_keyframe_id=job.sent_keyframe_id,
-                         keyframe_n=n if n >= max(1, job.send_min) else 0)
+                         keyframe_n=n if n >= max(1, job.send_min) else 0,
+                         delta_bytes=job.delta_bytes)
         if out is None:
             self.stats.add("skipped")  # a keyframe is due and the budget has no room now
             return FrameResult(None, job.sequence)

@@ -122,9 +122,10 @@ class FrameJob:
     the altitude above ground then (NaN unknown), ``send_features`` how many features the
     budget lets the frame carry (0: extract for matching only; fewer than ``send_min``
     available: nothing sent), ``sequence`` the number the feature frame gets if sent.
-    Delta wire form: ``delta_features`` the features a delta may carry (its bytes are
-    checked when it is sent), ``previous_sequence`` the last frame the link sent and
-    ``sent_keyframe_id`` the newest keyframe it sent (0: none)."""
+    Delta wire form (``send_features``: a keyframe's features): ``delta_features`` the
+    features a delta may carry, ``delta_bytes`` its payload bytes at most (None: no cap;
+    ``protocol.budget.DeltaRatePlanner``), ``previous_sequence`` the last frame the link
+    sent and ``sent_keyframe_id`` the newest keyframe it sent (0: none)."""
 
     frame: Frame
     t_s: float
@@ -135,6 +136,7 @@ class FrameJob:
     delta_features: int = 0
     previous_sequence: int = 0
     sent_keyframe_id: int = 0
+    delta_bytes: int | None = None
 
 
 @dataclass(frozen=True)

@@ -50,6 +50,7 @@ import numpy as np
 from agent.camera import Camera, NotifyingCamera
 from agent.link_budget import agent_link_budget
 from agent.types import NeighbourFix
+from agent.vision.delta_plan import delta_planner
 from agent.vision.features import (
     DEFAULT_B3_DIM,
     DEFAULT_DESCRIPTOR,
@@ -185,6 +186,20 @@ def encode_probe_bytes(vehicle_id: int, basis_id: int) -> int:
                      descriptors=np.zeros((0, DEFAULT_B3_DIM), np.int8),
                      packed_keypoints=True, delta_y=True)
     return len(f.encode())
+
+
+def feature_planner(link: LinkBudget, header_bytes: int, width: int, height: int,
+                    rate_hz: float) -> FeatureRatePlanner:
+    """The full form's frame planner on ``link`` (the benchmarked default setting: 1/4-px
+    keypoints, y Rice-coded, + 8 PCA dims at 3 bits per feature, bench/featurelink.py
+    `sift_pca8x3b_225_2hz`; the frame size bound covers the variable-length keypoint
+    code); ``header_bytes``: :func:`encode_probe_bytes`; camera ``width`` x ``height`` px
+    at ``rate_hz``. The delta form's planner (``agent.vision.delta_plan.delta_planner``)
+    plans over it."""
+    return FeatureRatePlanner(
+        link=link, header_bytes=header_bytes, feature_bytes=link_feature_bytes(width, height),
+        frame_bytes=lambda n: link_frame_bytes(header_bytes, n, width, height),
+        target_rate_hz=rate_hz, max_features=DEFAULT_FEATURES_PER_FRAME, min_features=20)
 
 
 # --------------------------------------------------------------------------- executors
@@ -355,18 +370,15 @@ class VisionLink:
         probe = encode_probe_bytes(port.vehicle_id, load_basis().basis_id)
         #: the one per-link budget of features, status and coordination (the shell's)
         self.link_budget = port.link_budget or agent_link_budget(m)
-        self.planner = FeatureRatePlanner(
-            link=self.link_budget,
-            # the benchmarked default setting: 1/4-px keypoints (y Rice-coded) + 8 PCA dims
-            # at 3 bits per feature (bench/featurelink.py `sift_pca8x3b_225_2hz`); the frame
-            # size bound covers the variable-length keypoint code
-            header_bytes=probe, feature_bytes=link_feature_bytes(cam.width, cam.height),
-            frame_bytes=lambda n: link_frame_bytes(probe, n, cam.width, cam.height),
-            target_rate_hz=cam.rate_hz, max_features=DEFAULT_FEATURES_PER_FRAME,
-            min_features=20)
+        self.planner = feature_planner(self.link_budget, probe, cam.width, cam.height,
+                                       cam.rate_hz)
         self.seq = 0
         #: the wire form of the own frames (mission ``link.feature_wire``)
         self.wire = m.link.feature_wire
+        #: delta form: keyframe and delta sizes planned together over the full form's plan
+        #: (the same budget; ``protocol.budget.DeltaRatePlanner``)
+        self.delta_planner = delta_planner(self.planner, cam.width, cam.height) \
+            if self.wire == "delta" else None
         #: altitude above ground (m) from which vision works (WORKING_ALTITUDE_FRACTION)
         self.working_altitude_m = max(2.0, self.WORKING_ALTITUDE_FRACTION * m.flight.altitude_m)
         drop = port.drop_features
@@ -518,12 +530,18 @@ class VisionLink:
             frame, t_cap, alt = self._frame_slot
             self._frame_slot = None
             airborne = math.isfinite(alt) and alt >= 2.0
-            n = self.planner.features_now(time.monotonic(), DEFAULT_FEATURES_PER_FRAME) \
-                if airborne else 0
-            ex.submit(FrameJob(frame, t_cap, alt, n, self.seq + 1,
-                               delta_features=self.planner.plan().features if airborne else 0,
-                               previous_sequence=self.seq,
-                               sent_keyframe_id=self.sent_keyframe_id))
+            now_s = time.monotonic()
+            dp = self.delta_planner
+            if dp is not None:  # a keyframe's features, or a delta's features and bytes
+                ex.submit(FrameJob(frame, t_cap, alt, dp.keyframe_now(now_s) if airborne else 0,
+                                   self.seq + 1,
+                                   delta_features=dp.plan().delta_features if airborne else 0,
+                                   previous_sequence=self.seq,
+                                   sent_keyframe_id=self.sent_keyframe_id,
+                                   delta_bytes=dp.delta_bytes_now(now_s) if airborne else 0))
+                return True
+            n = self.planner.features_now(now_s, DEFAULT_FEATURES_PER_FRAME) if airborne else 0
+            ex.submit(FrameJob(frame, t_cap, alt, n, self.seq + 1))
             return True
         now = port.clock()
         for j in sorted(self._pending, key=lambda k: self._last_nb.get(k, -1e9)):

@@ -19,6 +19,7 @@ noise; altitudes above ground carry N(0, 0.1 m).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -35,6 +36,8 @@ import cv2
 import numpy as np
 
 from agent.fusion import FusionConfig, NeighbourTrack
+from agent.link_budget import agent_link_budget
+from agent.vision.delta_plan import KEYFRAME_EVERY, delta_planner
 from agent.vision.epipolar import rays, sampson_px, triangulate_depths
 from agent.vision.features import (
     ExtractorOptions,
@@ -48,13 +51,15 @@ from agent.vision.match import match_frame
 from agent.vision.neighbour_pose import NeighbourPose, PoseOptions, ViewInfo, estimate_neighbour
 from agent.vision.relpose import estimate_relative_pose
 from agent.vision.scale import motion_scale, parallax_rad
-from agent.vision.tracking import DeltaEncoder, FrameMeta
+from agent.vision.tracking import DeltaEncoder, DeltaOptions, FrameMeta
+from agent.vision_link import encode_probe_bytes, feature_planner
 from bench.synthetic import true_relative
-from protocol.budget import wire_bytes
+from protocol.budget import DeltaRatePlanner, wire_bytes
 from protocol.errors import DecodeError
 from protocol.feature_delta import FeatureReassembler
 from protocol.feature_frame import FeatureFrame
 from protocol.geometry import rot2
+from protocol.mission import load_mission
 from sim_bridge.render import camera_pose_from_vehicle, create_renderer
 from sim_bridge.world import World
 
@@ -89,20 +94,24 @@ class Setting:
     # keypoints as Rice-coded y differences (None = make_feature_frame's default: on for
     # rootsift_pca_b3); False = fixed-width keypoints for comparison
     delta_y: bool | None = None
-    # wire form of a sequence's frames: "full" (every frame a feature frame) or "delta"
-    # (keyframes + tracked deltas, agent.vision.tracking); pairs are always full frames
+    # sequences' wire form: "full" or "delta" (agent.vision.tracking); pairs: always full
     wire: str = "full"
+    # delta form: keyframe and delta sizes by the agent's planner, not ``features``; period
+    planned: bool = False
+    keyframe_every: int = KEYFRAME_EVERY
 
 
 SETTINGS: dict[str, Setting] = {
     # default: 8 PCA dims x 3 bits + 1/4-px keypoints, y Rice-coded (~39 bits per feature)
     "sift_pca8x3b_225_2hz": Setting("rootsift_pca_b3", 225, 2.0, 8),
     "sift_pca8x3b_480_2hz": Setting("rootsift_pca_b3", 480, 2.0, 8),
-    # the keyframe + tracked-delta wire form (sequences): the default's features in fewer
-    # bytes, and more features per frame in about the default's bytes per link
+    # the keyframe + tracked-delta wire form (sequences), fixed features per frame
     "sift_pca8x3b_225_2hz_delta": Setting("rootsift_pca_b3", 225, 2.0, 8, wire="delta"),
     "sift_pca8x3b_300_2hz_delta": Setting("rootsift_pca_b3", 300, 2.0, 8, wire="delta"),
-    "sift_pca8x3b_360_2hz_delta": Setting("rootsift_pca_b3", 360, 2.0, 8, wire="delta"),
+    # keyframes and deltas sized together by the agent's planner (the full form's bytes)
+    **{f"sift_pca8x3b_planned{'' if p == 4 else f'_kf{p}'}_2hz_delta": Setting(
+        "rootsift_pca_b3", 0, 2.0, 8, wire="delta", planned=True, keyframe_every=p)
+       for p in (4, 3, 2)},
     # the same with fixed-width 1/4-px keypoints (11 + 10 bits, 45 bits per feature)
     "sift_pca8x3b_fixkp_195_2hz": Setting("rootsift_pca_b3", 195, 2.0, 8, delta_y=False),
     "sift_pca8x4b_135_2hz": Setting("rootsift_pca_i4", 135, 2.0, 8),
@@ -287,31 +296,58 @@ def peer_estimates(x_own: np.ndarray, x_nbr: np.ndarray, pair: Pair
 
 @dataclass
 class DeltaLink:
-    """One sequence's delta link: the neighbour's encoder and this vehicle's reassembler
-    (no loss: every keyframe is received)."""
+    """One sequence's delta link: the neighbour's encoder and this vehicle's reassembler;
+    with ``planner``, keyframes and deltas sized by the agent's delta planner on a vehicle
+    link budget of their own (simulated time), the frames it refuses not sent."""
 
     encoder: DeltaEncoder
     receiver: FeatureReassembler
+    planner: DeltaRatePlanner | None = None
     sequence: int = 0
     keyframes: int = 0
     tracks: int = 0
     new: int = 0
     rejected: int = 0
+    unsent: int = 0
+    sent_keyframe_id: int = 0
+    sent_sequence: int = 0
 
     @staticmethod
-    def make() -> DeltaLink:
-        return DeltaLink(DeltaEncoder(load_basis()), FeatureReassembler(sender=1))
+    def make(st: Setting) -> DeltaLink:
+        planner, basis = None, load_basis()
+        if st.planned:
+            link = agent_link_budget(load_mission(PLANNED_MISSION))
+            planner = delta_planner(feature_planner(
+                link, encode_probe_bytes(1, basis.basis_id), W, H, SEQ_RATE_HZ), W, H,
+                keyframe_every=st.keyframe_every)
+        return DeltaLink(DeltaEncoder(basis, DeltaOptions(keyframe_every=st.keyframe_every)),
+                         FeatureReassembler(sender=1), planner)
 
-    def send(self, fs: FeatureSet, setting: Setting, view: ViewInfo) -> bytes:
-        """The neighbour's wire payload of its frame ``fs``."""
+    def send(self, fs: FeatureSet, setting: Setting, view: ViewInfo, t_s: float = 0.0
+             ) -> bytes | None:
+        """The neighbour's wire payload of its frame ``fs`` at ``t_s`` (s; None: the
+        planner let nothing out)."""
         self.sequence += 1
         meta = FrameMeta(sender=1, sequence=self.sequence, stamp_us=view.stamp_us, K=view.K,
                          mount_pitch_deg=view.mount_pitch_deg, altitude_m=view.altitude_m,
                          roll_rad=view.roll_rad, pitch_rad=view.pitch_rad)
         proj = load_basis().project(fs.descriptors)
-        enc = self.encoder.encode(fs, proj, setting.features, meta,
-                                  previous_sequence=self.sequence - 1)
-        assert enc is not None  # a keyframe may always carry the setting's features here
+        p = self.planner
+        if p is None:
+            enc = self.encoder.encode(fs, proj, setting.features, meta,
+                                      previous_sequence=self.sequence - 1)
+            assert enc is not None  # a keyframe may always carry the setting's features here
+        else:  # as the agent's pump and engine do
+            enc = self.encoder.encode(
+                fs, proj, p.plan().delta_features, meta, previous_sequence=self.sent_sequence,
+                sent_keyframe_id=self.sent_keyframe_id or None, keyframe_n=p.keyframe_now(t_s),
+                delta_bytes=p.delta_bytes_now(t_s))
+            if enc is None or not p.commit(t_s, len(enc.message.encode())):
+                self.unsent += 1
+                return None
+            self.sent_sequence = self.sequence
+            if enc.is_keyframe:
+                self.sent_keyframe_id = enc.keyframe_id
         self.keyframes += int(enc.is_keyframe)
         self.tracks += enc.tracks
         self.new += enc.new
@@ -319,16 +355,17 @@ class DeltaLink:
 
 
 def _link(pair: Pair, setting: Setting, opts: PoseOptions, delta: DeltaLink | None = None,
-          lost: bool = False) -> tuple[NeighbourPose, np.ndarray, np.ndarray, int]:
+          lost: bool = False, t_s: float = 0.0
+          ) -> tuple[NeighbourPose, np.ndarray, np.ndarray, int]:
     """One link update as :func:`run_pair` (no timings): (pose, own px, neighbour px,
-    payload bytes); ``delta``: through the delta wire form instead of full frames;
-    ``lost``: the payload is sent but never received (a delta whose keyframe was lost is
-    dropped by the receiver, counted in ``delta.rejected``): no pose."""
+    payload bytes); ``delta``: through the delta wire form (at ``t_s`` s); ``lost``: sent,
+    never received (a later delta of a lost keyframe is dropped, ``delta.rejected``)."""
     fs_nbr, fs_own, _ = _features(pair, "sift", 800)
     frame: FeatureFrame | None = None
+    data: bytes | None
     if delta is not None:
-        data = delta.send(fs_nbr, setting, pair.nbr)
-        if not lost:
+        data = delta.send(fs_nbr, setting, pair.nbr, t_s)
+        if not lost and data is not None:
             try:
                 frame = delta.receiver.accept(data)
             except DecodeError:
@@ -336,14 +373,15 @@ def _link(pair: Pair, setting: Setting, opts: PoseOptions, delta: DeltaLink | No
     else:
         data = encode_frame(fs_nbr, setting, pair.nbr)
         frame = None if lost else FeatureFrame.decode(data)
+    nbytes = 0 if data is None else len(data)
     if frame is None:
         none = np.zeros((0, 2))
-        return estimate_neighbour(none, none, pair.own, pair.nbr, opts), none, none, len(data)
+        return estimate_neighbour(none, none, pair.own, pair.nbr, opts), none, none, nbytes
     basis = load_basis()
     x_own, x_nbr, _ = match_frame(frame, fs_own, basis,
                                   own_projected=basis.project(fs_own.descriptors))
     pose = estimate_neighbour(x_own, x_nbr, pair.own, ViewInfo.from_feature_frame(frame), opts)
-    return pose, x_own, x_nbr, len(data)
+    return pose, x_own, x_nbr, nbytes
 
 
 def run_pair(pair: Pair, setting: Setting, opts: PoseOptions, own_max: int = 800,
@@ -500,6 +538,8 @@ def _motion_scaled(pose: NeighbourPose, x_own: np.ndarray, x_nbr: np.ndarray,
         return None
     return np.asarray(pose.position_m * (s / pose.baseline_m))
 SEQ_RATE_HZ = 2.0
+#: the mission whose vehicle link budget the planned delta setting spends (5 KB/s link)
+PLANNED_MISSION = "triangle3"
 SEQ_REPORT_FRAMES = (1, 5, 20)
 
 
@@ -538,7 +578,7 @@ def run_sequence(kind: str, setup: str, frames: int, seed: int, world_seed: int,
     yaw1 = rng.uniform(-math.pi, math.pi)
     yaw2 = yaw1 + math.radians(10.0)
     (f0, r0), (vf, vr), (of, orr) = SEQUENCES[kind]
-    runs = [_SeqRun(st, DeltaLink.make() if st.wire == "delta" else None,
+    runs = [_SeqRun(st, DeltaLink.make(st) if st.wire == "delta" else None,
                     NeighbourTrack(1, FusionConfig(speed_limit_mps=1.0)),
                     np.random.default_rng(seed + 7919), [], [], [], [],
                     np.random.default_rng(seed + 31337)) for st in settings]
@@ -569,7 +609,7 @@ def run_sequence(kind: str, setup: str, frames: int, seed: int, world_seed: int,
             own_hist.append((fs_now, p1))
             for run in runs:
                 lost = bool(run.loss_rng.random() < loss)
-                pose, x_own, x_nbr, nbytes = _link(pair, run.setting, opts, run.delta, lost)
+                pose, x_own, x_nbr, nbytes = _link(pair, run.setting, opts, run.delta, lost, t)
                 run.sizes.append(nbytes)
                 p_mot = None if depth is None else \
                     _motion_scaled(pose, x_own, x_nbr, fs_now, depth[0], depth[1])
@@ -595,7 +635,10 @@ def run_sequence(kind: str, setup: str, frames: int, seed: int, world_seed: int,
     return [{"kind": kind, "fix_err_pct": r.fix_err, "fused_err_pct": r.fused_err,
              "motion_fix_err_pct": r.motion_err, "payload_bytes": r.sizes,
              **({"keyframes": r.delta.keyframes, "tracks": r.delta.tracks,
-                 "new": r.delta.new, "no_keyframe": r.delta.rejected}
+                 "new": r.delta.new, "no_keyframe": r.delta.rejected,
+                 "unsent": r.delta.unsent,
+                 **({"plan": dataclasses.asdict(r.delta.planner.plan())}
+                    if r.delta.planner is not None else {})}
                 if r.delta is not None else {})} for r in runs]
 
 
@@ -645,6 +688,9 @@ def _sequence_figures(setup: str, kind: str, runs: list[dict[str, Any]], frames:
         res["tracks_per_frame"] = round(sum(r["tracks"] for r in runs) / nfr, 1)
         res["new_per_frame"] = round(sum(r["new"] for r in runs) / nfr, 1)
         res["no_keyframe_drops"] = sum(r["no_keyframe"] for r in runs)
+        res["unsent"] = sum(r["unsent"] for r in runs)
+        if "plan" in runs[0]:
+            res["plan"] = runs[0]["plan"]
     mot = [e for r in runs for e in r["motion_fix_err_pct"][MOTION_GAP_FRAMES:]]
     if mot:  # the own-motion scale instead of the altitude one (frames with a baseline)
         res["motion_scale_fix_err_med_pct"] = round(float(np.median(mot)), 3)
@@ -660,7 +706,8 @@ def _sequence_figures(setup: str, kind: str, runs: list[dict[str, Any]], frames:
                 [r["fused_err_pct"][n - 1] for r in runs])), 3)
     res["fused_err_per_frame_pct"] = [round(float(np.median(
         [r["fused_err_pct"][k] for r in runs])), 2) for k in range(frames)]
-    print(f"{setup}/{kind:9s} {setting.wire}/{setting.features} fix "
+    nf = res.get("plan", {}).get("keyframe_features", setting.features)
+    print(f"{setup}/{kind:9s} {setting.wire}/{nf} fix "
           f"{res['fix_err_med_pct']:.2f} % succ {res['fix_success_lt5pct']:.2f} fused "
           f"{[res.get(f'fused_err_after_{n}_pct') for n in SEQ_REPORT_FRAMES]} B/s "
           f"{res['wire_bytes_per_s_mean']:.0f} (1 s max {res['wire_bytes_per_s_max_1s']:.0f})",

@@ -211,6 +211,8 @@ class FeatureRatePlanner:
         self.min_features = int(min_features)
         self.mss = int(mss)
         self.tls = bool(tls)
+        self.window_s = float(window_s)
+        self.guard_s = float(guard_s)
         self.bucket = TokenBucket(self.budget * window_s, window_s, guard_s)
         #: what the send times may average so that the guarded bucket never throttles
         self.effective_budget = self.budget * window_s / (window_s + guard_s)
@@ -362,3 +364,169 @@ class LinkBudget:
                 return False
             self.sent_bytes[stream] += cost
             return True
+
+
+@dataclass(frozen=True)
+class DeltaPlan:
+    """Steady-state plan of the keyframe + tracked-delta wire form: keyframes of
+    ``keyframe_features`` (``keyframe_wire_bytes`` each) every ``keyframe_every`` frames,
+    deltas of at most ``delta_features`` features and ``delta_payload_bytes`` payload bytes
+    (``delta_wire_bytes`` on the wire) between them, at ``rate_hz``. ``mean_wire_bytes_per_s``
+    (over a keyframe period) and ``window_wire_bytes`` (the worst window of each of the
+    planned windows) at those caps; ``expected_features`` the mean features per frame of
+    the planning model (:class:`DeltaRatePlanner`)."""
+
+    keyframe_features: int
+    keyframe_wire_bytes: int
+    delta_features: int
+    delta_payload_bytes: int
+    delta_wire_bytes: int
+    keyframe_every: int
+    rate_hz: float
+    mean_wire_bytes_per_s: float
+    window_wire_bytes: tuple[float, ...]
+    expected_features: float
+
+
+def frames_in_window(window_s: float, rate_hz: float) -> int:
+    """Most frames sent every ``1 / rate_hz`` s that fall in one half-open window of
+    ``window_s`` seconds (the token bucket's window: a spend leaves it exactly
+    ``window_s`` later)."""
+    return max(1, math.ceil(window_s * rate_hz - 1e-9))
+
+
+def worst_window_bytes(keyframe_b: float, delta_b: float, frames: int, every: int) -> float:
+    """Bytes of the worst run of ``frames`` consecutive frames when every ``every``-th frame
+    is a keyframe of ``keyframe_b`` bytes and the others deltas of ``delta_b`` bytes."""
+    nk = min(frames, math.ceil(frames / every))
+    return nk * keyframe_b + (frames - nk) * delta_b
+
+
+class DeltaRatePlanner:
+    """Keyframe and delta sizes planned together (the delta form's planner).
+
+    ``base``: the full form's :class:`FeatureRatePlanner` of the same stream (its bucket or
+    link budget is spent, its steady-state plan is the target, or ``target_bytes_per_s``
+    when less): the delta form may spend no more than that, as a mean over a keyframe period
+    and in the worst window of ``window_s`` (``base``'s window), **and** fit the worst window
+    of the bucket's guarded window (what the link budget enforces). All at once:
+
+        mean:   rate * (K + (P - 1) D) / P                 <= target (bytes per second)
+        window: worst_window_bytes(K, D, m, P)             <= target * window_s
+                                                              (m frames in the window)
+        link:   worst_window_bytes(K, D, m_guarded, P)     <= the bucket's capacity
+
+    (K, D: keyframe and delta wire bytes, P: ``keyframe_every``). Among the keyframe sizes
+    ``min_features..max_features`` it picks the one whose deltas carry the most features
+    per frame under the planning model: a delta tracks ``track_fraction`` of its keyframe's
+    features at ``delta_bytes(n_keyframe, tracks, 0)`` and fills the rest of its bytes
+    with new features (``delta_bytes(n_keyframe, tracks, new)``: payload bytes, an upper
+    bound), never more features than its keyframe. The sender fills each delta to the
+    planned byte cap with its real encoding, so the plan's bytes hold whatever the tracking.
+
+    Per frame, :meth:`keyframe_now` and :meth:`delta_bytes_now` trim to the tokens actually
+    available (a keyframe forced early by lost tracks, status messages of the same link).
+    """
+
+    def __init__(self, base: FeatureRatePlanner, *, keyframe_bytes: Callable[[int], int],
+                 delta_bytes: Callable[[int, int, int], int], keyframe_every: int = 4,
+                 max_features: int = 400, min_features: int | None = None,
+                 track_fraction: float = 0.6, target_bytes_per_s: float | None = None) -> None:
+        if keyframe_every < 1 or not 0.0 <= track_fraction <= 1.0:
+            raise ValueError("need keyframe_every >= 1 and 0 <= track_fraction <= 1")
+        self.base = base
+        self.keyframe_bytes = keyframe_bytes
+        self.delta_bytes = delta_bytes
+        self.keyframe_every = int(keyframe_every)
+        self.max_features = int(max_features)
+        self.min_features = base.min_features if min_features is None else int(min_features)
+        self.track_fraction = float(track_fraction)
+        full = base.plan().wire_bytes_per_s
+        #: what the stream may spend per second (mean and per window): the full form's
+        #: plan, or less (``target_bytes_per_s``)
+        self.target_bytes_per_s = full if target_bytes_per_s is None \
+            else min(full, float(target_bytes_per_s))
+        self._plan = self._compute_plan()
+
+    def plan(self) -> DeltaPlan:
+        """The plan (class docstring; computed once)."""
+        return self._plan
+
+    def wire(self, payload_len: int) -> int:
+        """Wire bytes of one put of ``payload_len`` bytes on this stream."""
+        return wire_bytes(int(payload_len), mss=self.base.mss, tls=self.base.tls)
+
+    def _payload_for(self, wire_cap: float) -> int:
+        """Largest payload whose wire bytes are <= ``wire_cap`` (0: none)."""
+        lo, hi = 0, max(0, int(wire_cap))
+        if self.wire(0) > wire_cap:
+            return 0
+        while lo < hi:  # wire() is monotonic
+            mid = (lo + hi + 1) // 2
+            lo, hi = (mid, hi) if self.wire(mid) <= wire_cap else (lo, mid - 1)
+        return lo
+
+    def _windows(self) -> list[tuple[int, float]]:
+        """(frames, byte cap) of the planned windows (class docstring)."""
+        rate, b = self.base.plan().rate_hz, self.base
+        return [(frames_in_window(b.window_s, rate), self.target_bytes_per_s * b.window_s),
+                (frames_in_window(b.window_s + b.guard_s, rate), b.budget * b.window_s)]
+
+    def _compute_plan(self) -> DeltaPlan:
+        """The plan (class docstring); the smallest keyframe when none fits."""
+        full = self.base.plan()
+        rate, P = full.rate_hz, self.keyframe_every
+        windows = self._windows()
+        best: DeltaPlan | None = None
+        for k in range(self.min_features, self.max_features + 1):
+            kw = self.wire(self.keyframe_bytes(k))
+            target = self.target_bytes_per_s
+            caps = [target * P / rate - kw if P == 1 else (target * P / rate - kw) / (P - 1)]
+            ok = P > 1 or kw * rate <= target
+            for m, cap in windows:
+                nk = min(m, math.ceil(m / P))
+                if m > nk:
+                    caps.append((cap - nk * kw) / (m - nk))
+                ok = ok and nk * kw <= cap
+            dw = min(caps)
+            db = self._payload_for(dw)
+            tracks = min(k, int(self.track_fraction * k))
+            if not ok or db <= 0 or self.delta_bytes(k, tracks, 0) > db:
+                if best is None and k == self.min_features:
+                    best = DeltaPlan(k, kw, 0, 0, 0, P, rate, kw * rate / P,
+                                     tuple(float(kw) for _ in windows), k / P)
+                continue
+            new = 0
+            while tracks + new < k and self.delta_bytes(k, tracks, new + 1) <= db:
+                new += 1
+            expected = (k + (P - 1) * (tracks + new)) / P
+            if best is None or expected > best.expected_features + 1e-9 or best.delta_features == 0:
+                best = DeltaPlan(k, kw, k, db, self.wire(db), P, rate,
+                                 rate * (kw + (P - 1) * self.wire(db)) / P,
+                                 tuple(worst_window_bytes(kw, self.wire(db), m, P)
+                                       for m, _ in windows), expected)
+        assert best is not None
+        return best
+
+    def keyframe_now(self, now_s: float) -> int:
+        """Features of a keyframe sent at ``now_s``: the plan's, fewer when the tokens
+        available are short (0: none fits; below ``min_features`` counts as none)."""
+        free = self._free(now_s)
+        n = self._plan.keyframe_features
+        while n >= self.min_features and self.wire(self.keyframe_bytes(n)) > free:
+            n -= 1
+        return n if n >= self.min_features else 0
+
+    def delta_bytes_now(self, now_s: float) -> int:
+        """Payload bytes a delta sent at ``now_s`` may take: the plan's, fewer when the
+        tokens available are short (0: none fits)."""
+        return min(self._plan.delta_payload_bytes, self._payload_for(self._free(now_s)))
+
+    def _free(self, now_s: float) -> float:
+        b = self.base
+        return b.link.available(now_s, "features") if b.link is not None \
+            else b.bucket.available(now_s)
+
+    def commit(self, now_s: float, payload_len: int) -> bool:
+        """As :meth:`FeatureRatePlanner.commit` (the same bucket or link budget)."""
+        return self.base.commit(now_s, payload_len)

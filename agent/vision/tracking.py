@@ -23,10 +23,11 @@ Pure apart from OpenCV's RANSAC homography: numpy in, messages out; no clock, no
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
+from agent.vision.delta_plan import KEYFRAME_EVERY
 from agent.vision.features import (
     DEFAULT_B3_DIM,
     DEFAULT_DESCRIPTOR,
@@ -43,13 +44,11 @@ from protocol.feature_frame import FeatureFrame
 
 #: the wire forms of the feature stream (mission ``link.feature_wire``)
 WIRE_FORMS = ("full", "delta")
-
-
 @dataclass(frozen=True)
 class DeltaOptions:
     """Keyframe policy and tracking gates (module docstring). Pixels of the 320x240 image."""
 
-    keyframe_every: int = 4
+    keyframe_every: int = KEYFRAME_EVERY
     min_track_fraction: float = 0.5
     ratio: float = 0.8
     ransac_px: float = 2.0
@@ -118,13 +117,16 @@ class DeltaEncoder:
 
     def encode(self, fs: FeatureSet, projected: np.ndarray, n: int, meta: FrameMeta, *,
                previous_sequence: int = 0, sent_keyframe_id: int | None = None,
-               keyframe_n: int | None = None) -> EncodedFrame | None:
+               keyframe_n: int | None = None, delta_bytes: int | None = None
+               ) -> EncodedFrame | None:
         """The wire form of own frame ``fs`` (``projected``: its ``(N, D)`` float32 PCA
         projections) with at most ``n`` features. ``previous_sequence``: the sequence of
         the last frame the link sent; ``sent_keyframe_id``: the newest keyframe the link
         sent (None: trust that every keyframe went out); ``keyframe_n``: at most this many
         features if it becomes a keyframe (None: ``n``; 0: no keyframe now, None is
-        returned when one is due)."""
+        returned when one is due); ``delta_bytes``: at most this many payload bytes if it
+        becomes a delta (None: no cap; the new features are cut to fit, in their sending
+        order; a delta whose tracks alone do not fit is not made, a keyframe comes instead)."""
         o = self.options
         kf = self._kf
         kn = n if keyframe_n is None else min(n, int(keyframe_n))
@@ -132,7 +134,7 @@ class DeltaEncoder:
             and sent_keyframe_id != kf.keyframe_id
         if kf is None or lost or self._since + 1 >= o.keyframe_every:
             return self._keyframe(fs, projected, kn, meta) if kn > 0 else None
-        delta = self._delta(kf, fs, projected, n, meta, previous_sequence)
+        delta = self._delta(kf, fs, projected, n, meta, previous_sequence, delta_bytes)
         if delta is None:
             return self._keyframe(fs, projected, kn, meta) if kn > 0 else None
         self._since += 1
@@ -153,8 +155,10 @@ class DeltaEncoder:
         return EncodedFrame(frame, kid, 0, frame.n)
 
     def _delta(self, kf: FeatureFrame, fs: FeatureSet, projected: np.ndarray, n: int,
-               meta: FrameMeta, previous_sequence: int) -> EncodedFrame | None:
-        """The delta of ``fs`` against ``kf``; None when a keyframe is due instead."""
+               meta: FrameMeta, previous_sequence: int, max_bytes: int | None = None
+               ) -> EncodedFrame | None:
+        """The delta of ``fs`` against ``kf`` in at most ``max_bytes`` payload bytes; None
+        when a keyframe is due instead."""
         import cv2  # noqa: PLC0415 - the engine's process loads OpenCV, the pump never
 
         o = self.options
@@ -193,12 +197,32 @@ class DeltaEncoder:
                                 fs.image_size, roi=roi)]
         codes, _ = descriptor_codes(fs.descriptors[pick], self.descriptor, self.dim,
                                     self.basis)
-        try:
-            delta = DeltaFrame.from_tracks(
-                kf, sequence=meta.sequence, stamp_us=meta.stamp_us,
-                previous_sequence=previous_sequence, altitude_m=meta.altitude_m,
-                roll_rad=meta.roll_rad, pitch_rad=meta.pitch_rad, motion=H, track_index=tq,
-                track_px=fs.keypoints[tt], new_px=fs.keypoints[pick], new_descriptors=codes)
-        except ValueError:
+        for _ in range(8):  # the new features cut to the byte cap (a few encodings at most)
+            try:
+                delta = DeltaFrame.from_tracks(
+                    kf, sequence=meta.sequence, stamp_us=meta.stamp_us,
+                    previous_sequence=previous_sequence, altitude_m=meta.altitude_m,
+                    roll_rad=meta.roll_rad, pitch_rad=meta.pitch_rad, motion=H,
+                    track_index=tq, track_px=fs.keypoints[tt], new_px=fs.keypoints[pick],
+                    new_descriptors=codes)
+            except ValueError:
+                return None
+            if max_bytes is None:
+                break
+            size = len(delta.encode())
+            if size <= max_bytes:
+                break
+            if not len(pick):
+                return None  # the tracks alone do not fit
+            per = max(1.0, (size - self._tracks_only_bytes(delta)) / len(pick))
+            n_keep = max(0, min(len(pick) - 1, len(pick) - int(np.ceil((size - max_bytes) / per))))
+            pick, codes = pick[:n_keep], codes[:n_keep]
+        else:
             return None
         return EncodedFrame(delta, kf.keyframe_id, len(tq), len(pick))
+
+    @staticmethod
+    def _tracks_only_bytes(delta: DeltaFrame) -> int:
+        """Encoded size of ``delta`` without its new features."""
+        return len(replace(delta, new_keypoints_q=delta.new_keypoints_q[:0],
+                           new_descriptors=delta.new_descriptors[:0]).encode())
