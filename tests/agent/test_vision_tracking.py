@@ -102,3 +102,31 @@ def test_a_keyframe_the_link_did_not_send_is_replaced(hover_frames) -> None:
     with pytest.raises(DecodeError) as exc:
         rx.accept(second.message.encode())
     assert exc.value.reason == "no_keyframe" and rx.stats.no_keyframe == 1
+
+
+def test_deltas_fit_their_byte_cap(hover_frames) -> None:
+    """A delta is filled to its byte cap: the new features are cut (in their sending order),
+    the tracks kept; a cap the tracks alone exceed makes no delta."""
+    basis = load_basis()
+    opts = extractor_for(90.0, 500)
+    sets = [extract(img, opts) for img, _, _ in hover_frames[:3]]
+    free, capped, tiny = (DeltaEncoder(basis, first_id=7) for _ in range(3))
+    for enc in (free, capped, tiny):
+        assert enc.encode(sets[0], basis.project(sets[0].descriptors), 300,
+                          _meta(1, 0, 0)) is not None
+    a = free.encode(sets[1], basis.project(sets[1].descriptors), 300, _meta(2, 0, 0))
+    assert a is not None and not a.is_keyframe and a.new > 20
+    full_len = len(a.message.encode())
+    cap = full_len - 60
+    b = capped.encode(sets[1], basis.project(sets[1].descriptors), 300, _meta(2, 0, 0),
+                      delta_bytes=cap)
+    assert b is not None and not b.is_keyframe
+    assert len(b.message.encode()) <= cap
+    assert b.tracks == a.tracks and a.new - 20 < b.new < a.new
+    # new features are a prefix of the uncapped delta's (the sending order)
+    assert isinstance(a.message, DeltaFrame) and isinstance(b.message, DeltaFrame)
+    na = {tuple(p) for p in a.message.new_keypoints_q.tolist()}
+    assert {tuple(p) for p in b.message.new_keypoints_q.tolist()} <= na
+    # the tracks alone exceed the cap: no delta, and no keyframe fits either
+    assert tiny.encode(sets[1], basis.project(sets[1].descriptors), 300, _meta(2, 0, 0),
+                       delta_bytes=60, keyframe_n=0) is None
