@@ -36,6 +36,8 @@ Scenarios:
 - ``quad4_switch`` / ``quad4_switch_single`` (with ``--only``; issue 15): switching sensing
   graphs by the mission's schedule, gains designed jointly for the family / for the union
   graph only; run both (same seeds) for ``switching_comparison``. Speed factor 0.5.
+- ``triangle3_delta`` / ``grid9_delta`` (with ``--only``; issue 16): the feature stream as
+  keyframes and tracked deltas (``link.feature_wire: delta``), otherwise the same missions.
 - ``prism6`` (with ``--only``; issue 15): 6 UAVs on two altitude layers, a triangular prism,
   3-D formation error; speed factor 0.5 (six vision pipelines on two cores).
 ``--quick`` runs ``triangle3`` only.
@@ -83,11 +85,15 @@ SCENARIOS: dict[str, dict] = {
     # issue 15: switching sensing graphs, joint gains and the union graph's gains only
     "quad4_switch": {"mission": "quad4_switch", "speed": 0.5},
     "quad4_switch_single": {"mission": "quad4_switch_single", "speed": 0.5},
+    # issue 16: the feature stream as keyframes and tracked deltas (link.feature_wire: delta)
+    "triangle3_delta": {"mission": "triangle3_delta"},
+    "grid9_delta": {"mission": "grid9_delta", "speed": 0.5},
 }
 #: run only when named with --only (long)
 ONLY_NAMED = ("grid9_kill", "grid9_drop20", "grid9_swap", "grid9_pitch30", "grid25",
               "triangle3_arb", "grid9_arb", "triangle3_lead", "grid9_gridlock",
-              "grid9_gridlock_off", "prism6", "quad4_switch", "quad4_switch_single")
+              "grid9_gridlock_off", "prism6", "quad4_switch", "quad4_switch_single",
+              "triangle3_delta", "grid9_delta")
 
 TARGETS = {
     "triangle3": {"convergence_time_s": 60.0, "final_formation_error": 0.05,
