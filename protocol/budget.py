@@ -425,7 +425,8 @@ class DeltaRatePlanner:
     planned byte cap with its real encoding, so the plan's bytes hold whatever the tracking.
 
     Per frame, :meth:`keyframe_now` and :meth:`delta_bytes_now` trim to the tokens actually
-    available (a keyframe forced early by lost tracks, status messages of the same link).
+    available (a keyframe forced early by lost tracks, status messages of the same link):
+    the link's, and the target's over the last ``window_s`` of this stream's own spends.
     """
 
     def __init__(self, base: FeatureRatePlanner, *, keyframe_bytes: Callable[[int], int],
@@ -446,6 +447,9 @@ class DeltaRatePlanner:
         #: plan, or less (``target_bytes_per_s``)
         self.target_bytes_per_s = full if target_bytes_per_s is None \
             else min(full, float(target_bytes_per_s))
+        #: this stream's own spends against the target window (a keyframe forced early, by
+        #: lost tracks or a lost keyframe, must not make any ``window_s`` window exceed it)
+        self.target_bucket = TokenBucket(self.target_bytes_per_s * base.window_s, base.window_s)
         self._plan = self._compute_plan()
 
     def plan(self) -> DeltaPlan:
@@ -524,9 +528,15 @@ class DeltaRatePlanner:
 
     def _free(self, now_s: float) -> float:
         b = self.base
-        return b.link.available(now_s, "features") if b.link is not None \
+        free = b.link.available(now_s, "features") if b.link is not None \
             else b.bucket.available(now_s)
+        return min(free, self.target_bucket.available(now_s))
 
     def commit(self, now_s: float, payload_len: int) -> bool:
-        """As :meth:`FeatureRatePlanner.commit` (the same bucket or link budget)."""
-        return self.base.commit(now_s, payload_len)
+        """As :meth:`FeatureRatePlanner.commit` (the same bucket or link budget), and
+        within the target window; False: send nothing."""
+        cost = self.wire(payload_len)
+        if cost > self.target_bucket.available(now_s) or not self.base.commit(now_s,
+                                                                              payload_len):
+            return False
+        return self.target_bucket.try_spend(now_s, cost)

@@ -102,3 +102,20 @@ def test_sender_at_the_plan_is_never_refused_and_trims_when_short() -> None:
     assert n < p.keyframe_features
     assert n == 0 or dp.wire(dp.keyframe_bytes(n)) <= free
     assert dp.wire(dp.delta_bytes_now(t)) <= max(free, dp.wire(0))
+
+
+def test_a_keyframe_forced_early_keeps_the_target_window() -> None:
+    """A keyframe right after a keyframe (lost tracks) is trimmed so that no 1 s window of
+    the stream exceeds the target, though the link budget would let more through."""
+    dp = _planner("triangle3")
+    p = dp.plan()
+    assert dp.commit(10.0, dp.keyframe_bytes(p.keyframe_features))
+    n = dp.keyframe_now(10.5)
+    assert 0 < n < p.keyframe_features
+    assert p.keyframe_wire_bytes + dp.wire(dp.keyframe_bytes(n)) <= TARGET_BYTES_PER_S
+    # what the link alone would allow is larger
+    link = dp.base.link
+    assert link is not None and link.available(10.5, "features") > TARGET_BYTES_PER_S \
+        - p.keyframe_wire_bytes + 100
+    assert not dp.commit(10.5, dp.keyframe_bytes(p.keyframe_features))
+    assert dp.commit(10.5, dp.keyframe_bytes(n))
