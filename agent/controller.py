@@ -9,7 +9,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from agent.control.avoidance import avoid
+from agent.control.avoidance import SECOND_HAND_MARGIN_M, avoid
 from agent.control.gridlock import SwapCoordinator
 from agent.control.law import formation_control, saturate
 from agent.control.vertical import avoid_3d, layer_term, stack_3d
@@ -140,7 +140,8 @@ class GainsController:
                          self.flight.max_speed_mps)
         seen = [*q_local.values(), *(others or {}).values()]
         rel = np.array([flip * np.asarray(q, float)[:2] for q in seen]).reshape(-1, 2)
-        res = avoid(u, rel, self.flight.safety_radius_m)
+        extra = np.r_[np.zeros(len(q_local)), np.full(len(others or {}), SECOND_HAND_MARGIN_M)]
+        res = avoid(u, rel, self.flight.safety_radius_m, extra_keep_out_m=extra)
         u_level = flip * np.asarray(res.u, float)[:2]
         return ControlResult((float(u_level[0]), float(u_level[1])), -float(res.angle_rad),
                              bool(res.stopped), "stopped" if res.stopped else

@@ -568,8 +568,8 @@ class AgentCore(Generic[G]):
         return out
 
     def _second_hop_positions(self, t: float, ids: tuple[int, ...]) -> dict[int, np.ndarray]:
-        """Agents that are not sensing neighbours, placed from a neighbour's report of its
-        own estimates (for avoidance only), carried to now."""
+        """Agents other than ``ids`` (those placed by an own estimate), placed from a
+        neighbour's report of its own estimates (for avoidance only), carried to now."""
         out = {}
         for k, fx in self._second_hop.items():
             if k in ids or k == self.vehicle_id or t - fx.stamp_s > self.cfg.second_hop_age_s:
@@ -690,10 +690,12 @@ class AgentCore(Generic[G]):
             if lf is not None:
                 ff, yaw_rate = lf.v_mps, lf.yaw_rate_rad_s
                 self._lead_out = (ff[0], ff[1], math.degrees(yaw_rate), lf.hops)
-        res = ctrl.compute(t, fresh, self._second_hop_positions(t, ids), feedforward_mps=ff,
-                           law=law) if self.lead is not None else \
-            ctrl.compute(t, fresh, self._second_hop_positions(t, ids), dz_m=dz) \
-            if dz is not None else ctrl.compute(t, fresh, self._second_hop_positions(t, ids))
+        # a neighbour without a usable estimate (just swapped in, or its fixes stopped) is
+        # still avoided where a common neighbour places it
+        others = self._second_hop_positions(t, tuple(fresh))
+        res = ctrl.compute(t, fresh, others, feedforward_mps=ff, law=law) \
+            if self.lead is not None else ctrl.compute(t, fresh, others, dz_m=dz) \
+            if dz is not None else ctrl.compute(t, fresh, others)
         u = np.asarray(res.u_mps, float)
         if u.shape != (2,) or not np.all(np.isfinite(u)):
             events.append("controller returned non-finite command; hovering")

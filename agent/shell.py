@@ -50,7 +50,7 @@ from agent.controller import GainsController
 from agent.core import AgentCore, CoreConfig
 from agent.cpu_stages import thread_cpu_groups
 from agent.link_budget import agent_link_budget
-from agent.status import build_report
+from agent.status import build_report, second_hand_fixes
 from agent.types import Ack, AgentInputs, Command, FormationController, NeighbourFix
 from agent.vision_jobs import EngineConfig, StageCpu
 from agent.vision_link import LinkCounters, VisionExecutor, VisionLink, VisionPort, VisionStats
@@ -553,19 +553,9 @@ class AgentShell:
                     stamp = now - age_ms * 1e-3
                     self._close.append((j, math.hypot(x_cm, y_cm) * 0.01, stamp))
                     self.use_reciprocal(j, stamp, x_cm, y_cm, yaw_mrad, q_pm)
-            fj = self.core.fix(j)
-            if fj is None or not math.isfinite(fj.relative_yaw_rad) or \
-                    now - fj.stamp_s > self.flight.estimate_max_age_s:
-                continue
-            for k, age_ms, _q, x_cm, y_cm, _yaw in rep.neighbours:
-                if k in (self.vid, j) or k in self.neighbours_now():
-                    continue
-                stamp = now - age_ms * 1e-3
-                p_j = self.core.carry(np.asarray(fj.position_m, float), fj.stamp_s, stamp)
-                psi = self.core.filtered_relative_yaw(j, stamp)  # j's heading then
-                psi = psi if math.isfinite(psi) else fj.relative_yaw_rad
-                p_k = p_j + rot2(psi) @ np.array([x_cm, y_cm]) * 0.01
-                out.append(NeighbourFix(k, (float(p_k[0]), float(p_k[1])), stamp, 0.5))
+            # our own neighbours too: the core uses those it has no estimate of
+            out += second_hand_fixes(self.core, j, rep.neighbours, now, {self.vid},
+                                     self.flight.estimate_max_age_s)
         return tuple(out)
 
     # ---------------------------------------------------------------- outputs

@@ -21,39 +21,88 @@ import itertools
 import json
 import math
 import sys
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from agent.controller import GainsController
 from agent.core import AgentCore, CoreConfig
+from agent.status import build_report, second_hand_fixes
 from agent.types import AgentInputs, Command, Mode, NeighbourFix, Telemetry
 from bench.sim2d import random_starts
 from ground.gains import design_gains
 from protocol import coord
 from protocol.formation import formation_error
 from protocol.gains_file import dumps_gains
+from protocol.messages import AgentReport
 from protocol.mission import FlightConfig, load_mission
 
 
+@dataclass(frozen=True)
+class Sensing:
+    """What the process swarm's estimates are like (the default ``fly`` is exact instead):
+    each agent's camera captures every ``fix_period_s`` (own phase), a fix arrives
+    ``latency_s`` later (the far end of a link, which reads it from the estimating end's
+    status, up to ``status_period_s`` later still), with Gaussian position noise of
+    ``noise_m + noise_frac * distance`` (m, per axis) and relative-yaw noise
+    ``yaw_noise_rad``; the neighbours' velocities, their estimates of us (close calls) and
+    the second-hand positions of everybody else come from their status every
+    ``status_period_s`` (own phase), composed as the shell does
+    (``agent.status.second_hand_fixes``). ``seed`` draws the noise and the phases."""
+
+    fix_period_s: float = 1.0
+    latency_s: float = 0.4
+    status_period_s: float = 0.5
+    noise_m: float = 0.05
+    noise_frac: float = 0.02
+    yaw_noise_rad: float = 0.02
+    seed: int = 0
+
+
 def fly(shape: np.ndarray, gains: bytes, start: np.ndarray, flight: FlightConfig,
-        gridlock: bool, t_end: float, dt: float = 0.1) -> dict[str, float]:
-    """One team from ``start`` (ENU x-y, all headings north) for ``t_end`` s."""
+        gridlock: bool, t_end: float, dt: float = 0.1, sensing: Sensing | None = None
+        ) -> dict[str, Any]:
+    """One team from ``start`` (ENU x-y, all headings north) for ``t_end`` s. ``sensing``
+    None: exact fixes of the sensing neighbours every 0.5 s and exact second-hand positions
+    of everybody else; else as :class:`Sensing` describes. Returns the final formation
+    error, the convergence time (s, None if never below 0.05), how long the team was stalled
+    at the end (s), the smallest separation (m) and the pair that came closest
+    (``closest``, with the time), and the swaps."""
     n = len(shape)
     fl = FlightConfig(**{**flight.__dict__, "gridlock": gridlock})
     active = tuple(range(n))
-    cores = [AgentCore(i, shape, CoreConfig(flight=fl),
-                       controller_factory=lambda g, i=i: GainsController(
-                           g, active, i, fl, gridlock=gridlock)) for i in range(n)]
+    def factory(i: int) -> Callable[[bytes], GainsController]:
+        return lambda g: GainsController(g, active, i, fl, gridlock=gridlock)
+
+    cores: list[AgentCore[bytes]] = [AgentCore(i, shape, CoreConfig(flight=fl),
+                                               controller_factory=factory(i)) for i in range(n)]
     for c in cores:
         assert c.set_gains(gains, 1) is None
     p = np.array(start, float)
     v = np.zeros_like(p)
+    sn = sensing
+    rng = np.random.default_rng(None if sn is None else sn.seed)
+    cam_phase = rng.uniform(0.0, 1.0, n)
+    st_phase = rng.uniform(0.0, 1.0, n)
+    pending: list[tuple[float, int, NeighbourFix]] = []  # (arrival s, receiver, fix)
 
     def tel(i: int, air: bool = True) -> Telemetry:
         return Telemetry(connected=True, healthy=True, armed=air, in_air=air,
                          altitude_m=fl.altitude_m if air else 0.0,
                          velocity_ned_mps=(float(v[i, 1]), float(v[i, 0]), 0.0))
+
+    def level(d: np.ndarray) -> tuple[float, float]:  # ENU offset -> (forward, right)
+        return (float(d[1]), float(d[0]))
+
+    def neighbours(i: int) -> tuple[int, ...]:
+        ctrl = cores[i].controller
+        return tuple(ctrl.neighbours) if ctrl is not None else ()
+
+    def ticks(t: float, period: float, phase: float) -> bool:  # a period boundary in (t-dt, t]
+        return math.floor(t / period - phase) != math.floor((t - dt) / period - phase)
 
     for i, c in enumerate(cores):
         c.step(AgentInputs(t_s=0.0, telemetry=tel(i, False), ground_alive=True))
@@ -61,38 +110,78 @@ def fly(shape: np.ndarray, gains: bytes, start: np.ndarray, flight: FlightConfig
                            commands=(Command(1, 1, "takeoff"), Command(1, 2, "start"))))
     t, k = 0.1, 0
     bus: list[bytes] = []
-    min_sep = math.inf
+    reports: dict[int, AgentReport] = {}  # vehicle -> its status last published
+    read: dict[tuple[int, int], int] = {}  # (reader, vehicle) -> sequence read
+    min_sep, closest = math.inf, (0, 0, 0.0)
     still = 0.0
     t_conv = None
     while t < t_end:
         inbox = [coord.decode(b) for b in bus]
         bus = []
         u = np.zeros_like(p)
-        for i, c in enumerate(cores):
-            fixes, vel, second = [], [], []
-            if k % 5 == 0:
-                assert c.controller is not None
-                nbs = c.controller.neighbours
-                for j in range(n):
+        if sn is not None:  # captures now, arriving later
+            for i in range(n):
+                if not ticks(t, sn.fix_period_s, cam_phase[i]):
+                    continue
+                for j in neighbours(i):
+                    if j > i and i in neighbours(j):
+                        continue  # the lower id estimates the link, the other reads it
                     d = p[j] - p[i]
-                    fx = NeighbourFix(j, (float(d[1]), float(d[0])), t, 0.9, 0.0)
-                    if j in nbs:
-                        fixes.append(fx)
-                        vel.append((j, float(v[j, 1]), float(v[j, 0]), t))
-                    elif j != i:  # the others, as the neighbours' status reports place them
-                        second.append(fx)
+                    sig = sn.noise_m + sn.noise_frac * float(np.hypot(*d))
+                    e = d + rng.normal(0.0, sig, 2)
+                    yaw = float(rng.normal(0.0, sn.yaw_noise_rad))
+                    pending.append((t + sn.latency_s, i, NeighbourFix(j, level(e), t, 0.9, yaw)))
+                    if i in neighbours(j):
+                        late = sn.latency_s + float(rng.uniform(0.0, sn.status_period_s))
+                        pending.append((t + late, j, NeighbourFix(i, level(-e), t, 0.9, -yaw)))
+        for i, c in enumerate(cores):
+            fixes, vel, second, close = [], [], [], []
+            if sn is None:
+                if k % 5 == 0:
+                    nbs = neighbours(i)
+                    for j in range(n):
+                        fx = NeighbourFix(j, level(p[j] - p[i]), t, 0.9, 0.0)
+                        if j in nbs:
+                            fixes.append(fx)
+                            vel.append((j, float(v[j, 1]), float(v[j, 0]), t))
+                        elif j != i:  # the others, as the neighbours' status reports place them
+                            second.append(fx)
+            else:
+                fixes = [fx for (ta, r, fx) in pending if r == i and ta <= t + 1e-9]
+                nbs = neighbours(i)
+                for j in nbs:
+                    if j not in reports or read.get((i, j)) == reports[j].sequence:
+                        continue
+                    rep = reports[j]
+                    read[(i, j)] = rep.sequence
+                    vel.append((j, rep.velocity_cmps[0] * 0.01, rep.velocity_cmps[1] * 0.01,
+                                t - 0.25))
+                    for kk, age_ms, _q, x_cm, y_cm, _yaw in rep.neighbours:
+                        if kk == i:
+                            close.append((j, math.hypot(x_cm, y_cm) * 0.01, t - age_ms * 1e-3))
+                    second += second_hand_fixes(c, j, rep.neighbours, t, {i},
+                                                fl.estimate_max_age_s)
             out = c.step(AgentInputs(t_s=t, telemetry=tel(i), fixes=tuple(fixes),
-                                     second_hop=tuple(second),
+                                     second_hop=tuple(second), close_calls=tuple(close),
                                      alive=frozenset(active), ground_alive=True,
                                      neighbour_velocities=tuple(vel),
                                      coord=tuple(m for m in inbox if m.sender != i)))
             bus += [coord.encode(m) for m in out.coord]
             if out.setpoint.mode == Mode.VELOCITY:
                 u[i] = (out.setpoint.right_mps, out.setpoint.forward_mps)
+        if sn is not None:
+            pending = [e for e in pending if e[0] > t + 1e-9]
+            for i, c in enumerate(cores):
+                if ticks(t, sn.status_period_s, st_phase[i]):
+                    seq = reports[i].sequence + 1 if i in reports else 1
+                    reports[i] = build_report(c.snapshot(), seq, 0)
         v = u
         p = p + dt * u
         d = np.linalg.norm(p[:, None] - p[None], axis=-1)
-        min_sep = min(min_sep, float(np.min(d[np.triu_indices(n, 1)])))
+        iu = np.triu_indices(n, 1)
+        m = int(np.argmin(d[iu]))
+        if float(d[iu][m]) < min_sep:
+            min_sep, closest = float(d[iu][m]), (int(iu[0][m]), int(iu[1][m]), round(t, 1))
         ctrl = cores[0].controller
         slots = ctrl.slots if ctrl is not None and hasattr(ctrl, "slots") else list(range(n))
         err = formation_error(p, shape[list(slots)])
@@ -103,16 +192,16 @@ def fly(shape: np.ndarray, gains: bytes, start: np.ndarray, flight: FlightConfig
         k += 1
     return {"final_error": round(float(err), 4), "t_conv_s": t_conv,
             "stalled_s": round(still, 1), "min_sep_m": round(min_sep, 3),
-            "swaps": sum(c.controller.swaps.swaps for c in cores
-                         if c.controller is not None and getattr(c.controller, "swaps", None))
-            // 2}
+            "closest": list(closest),
+            "swaps": sum(sw.swaps for c in cores
+                         if (sw := getattr(c.controller, "swaps", None)) is not None) // 2}
 
 
 def candidates(n_side: int, rng: np.random.Generator, tries: int) -> list[list[int]]:
     """Vehicle -> slot permutations of a ``n_side`` x ``n_side`` grid: each row rotated
     one way or the other, some neighbour pairs exchanged."""
     n = n_side * n_side
-    out = []
+    out: list[list[int]] = []
     rows = [list(range(r * n_side, (r + 1) * n_side)) for r in range(n_side)]
     for shifts in itertools.product((0, 1, -1), repeat=n_side):
         if len(out) >= tries:

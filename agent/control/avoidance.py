@@ -59,11 +59,12 @@ def _wrap(a: np.ndarray) -> np.ndarray:
 
 
 def choose_rotation(u: np.ndarray, rel: np.ndarray, valid: np.ndarray, safety_radius: float,
-                    keep_out: float, method: str = "sector",
+                    keep_out: float | np.ndarray, method: str = "sector",
                     max_rotation_rad: float = math.pi / 2, prefer_right_rad: float = 0.0
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Vectorised core. ``u``: complex ``(...)`` commands; ``rel``: complex ``(..., k)``
-    relative positions of other agents (same frame); ``valid``: bool ``(..., k)``.
+    relative positions of other agents (same frame); ``valid``: bool ``(..., k)``;
+    ``keep_out``: metres, one radius or one per agent (broadcast against ``rel``).
 
     Returns ``(theta, stopped, active)`` of shape ``(...)``: the signed rotation, whether
     the agent must stop, whether any agent was within ``safety_radius``. The chosen heading
@@ -100,17 +101,26 @@ def choose_rotation(u: np.ndarray, rel: np.ndarray, valid: np.ndarray, safety_ra
     return theta, stopped & moving, active
 
 
+#: keep-out margin (m) of an agent placed second hand (a neighbour's report of its own
+#: estimate, ``agent.status.second_hand_fixes``): two estimates composed, up to ~1.5 s
+#: old, while it moves. In bench/gridlock_search.py's model of the process swarm their
+#: error when used was 0.3-0.4 m median, 0.6-1.0 m p90 (0.2-0.3 m for the fused
+#: neighbour tracks); with the neighbours' keep-out (0.75 m at a 1.5 m safety radius)
+#: against a 0.5 m collision distance, non-neighbours came to 0.39-0.48 m.
+SECOND_HAND_MARGIN_M = 0.5
+
 #: default horizon of :func:`brake` (s). Head-on at 1 m/s each, positions seen 0.5 s late
 #: (the agent's fused tracks predict the others' motion, so their error is less than the
 #: fix age of ~1 s under load): 2 s let them come to 0.59 m, 4 s to 0.96 m (keep-out 0.75 m)
 BRAKE_HORIZON_S = 4.0
 
 
-def brake(u: complex, rel: np.ndarray, valid: np.ndarray, keep_out: float,
+def brake(u: complex, rel: np.ndarray, valid: np.ndarray, keep_out: float | np.ndarray,
           horizon_s: float) -> complex:
     """Cap the speed of the horizontal command ``u`` (complex) towards each valid agent of
     ``rel`` (complex ``(k,)``, metres, same frame) at ``(d - keep_out) / horizon_s`` (m/s),
-    d its distance: negative inside the keep-out disc, where the gap must open. First the
+    d its distance (``keep_out``: metres, one radius or one per agent): negative inside the
+    keep-out disc, where the gap must open. First the
     excess towards each agent is removed, the farthest
     first (the command slides along the nearest instead of stopping in front of it); that
     can push the command towards another agent (a pure-core gridlock run closed to 0.01 m
@@ -122,7 +132,8 @@ def brake(u: complex, rel: np.ndarray, valid: np.ndarray, keep_out: float,
     dirs = {k: complex(rel[k]) / float(d[k]) for k in idx}
     # inside the keep-out disc the cap is negative: the command must open the gap (a zero
     # cap let estimation lag creep two agents together, 1 mm per fix, down to contact)
-    caps = {k: (float(d[k]) - keep_out) / horizon_s for k in idx}
+    keep = np.broadcast_to(np.asarray(keep_out, float), d.shape)
+    caps = {k: (float(d[k]) - float(keep[k])) / horizon_s for k in idx}
     for k in idx:
         approach = (out * dirs[k].conjugate()).real  # speed towards agent k
         if approach > caps[k]:
@@ -138,7 +149,8 @@ def brake(u: complex, rel: np.ndarray, valid: np.ndarray, keep_out: float,
 def avoid(u: np.ndarray, neighbours_rel_positions_est: np.ndarray, safety_radius: float, *,
           keep_out_m: float | None = None, method: str = "sector",
           max_rotation_rad: float = math.pi / 2, prefer_right_rad: float = 0.0,
-          brake_horizon_s: float | None = BRAKE_HORIZON_S) -> AvoidanceResult:
+          brake_horizon_s: float | None = BRAKE_HORIZON_S,
+          extra_keep_out_m: np.ndarray | None = None) -> AvoidanceResult:
     """Rotate the command ``u`` (``(d,)``, d = 2 or 3, agent frame) clear of nearby agents.
 
     ``neighbours_rel_positions_est``: ``(k, d)`` estimated positions of the other agents in
@@ -150,7 +162,9 @@ def avoid(u: np.ndarray, neighbours_rel_positions_est: np.ndarray, safety_radius
     rule that breaks symmetric head-on standoffs. ``brake_horizon_s``: after the rotation,
     :func:`brake` caps the speed towards every agent at ``(d - keep_out) / horizon`` (None:
     off); a braked command that would turn against ``u`` (negative inner product, beyond
-    the convergence argument) stops instead.
+    the convergence argument) stops instead. ``extra_keep_out_m``: ``(k,)`` metres added to
+    the keep-out radius of each row (>= 0; None: none), for positions known less well
+    (second hand: :data:`SECOND_HAND_MARGIN_M`).
     """
     u = np.asarray(u, dtype=float)
     rel = np.asarray(neighbours_rel_positions_est, dtype=float)
@@ -167,7 +181,14 @@ def avoid(u: np.ndarray, neighbours_rel_positions_est: np.ndarray, safety_radius
         raise ValueError(f"max_rotation_rad must be in [0, pi/2], got {max_rotation_rad}")
     if not np.all(np.isfinite(u)):
         raise ValueError("u must be finite")
-    keep = safety_radius / 2 if keep_out_m is None else float(keep_out_m)
+    keep0 = safety_radius / 2 if keep_out_m is None else float(keep_out_m)
+    keep = np.full(rel.shape[0], keep0)
+    if extra_keep_out_m is not None:
+        extra = np.asarray(extra_keep_out_m, float)
+        if extra.shape != keep.shape or not np.all(np.isfinite(extra) & (extra >= 0)):
+            raise ValueError(f"extra_keep_out_m must be ({rel.shape[0]},) finite >= 0, got "
+                             f"{extra.shape}")
+        keep = keep + extra
     valid = np.all(np.isfinite(rel), axis=1)
     rel = np.where(valid[:, None], rel, 0.0)
     if d == 3:

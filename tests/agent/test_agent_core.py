@@ -370,6 +370,33 @@ def test_second_hop_agents_reach_avoidance_only() -> None:
     assert np.allclose(others[3], [1.0, -2.0], atol=0.05)
 
 
+def test_neighbour_without_an_estimate_is_avoided_where_a_neighbour_places_it() -> None:
+    """A sensing neighbour we have no usable estimate of (just swapped in, or its fixes
+    stopped) still reaches the avoidance, placed second hand by a common neighbour (before,
+    neighbours were never taken second hand: a pure-core team with fixes at 1 Hz closed to
+    0.44 m after a slot swap made two near vehicles neighbours without a fix of each
+    other)."""
+    class Recorder(TowardsShape):
+        def compute(self, t_s, q_local, others=None):
+            self.last = (dict(q_local), dict(others or {}))
+            return super().compute(t_s, q_local, others)
+
+    s = Sim(factory=Recorder)
+    s.fly_to_hover()
+    s.tick(commands=[s.cmd("start")], fixes=s.fixes()[:1])  # never a fix of neighbour 2
+    hop = NeighbourFix(2, (0.9, 0.3), s.t, 0.5)
+    s.core.step(AgentInputs(t_s=s.t + 0.1, telemetry=tel(20.0, True), fixes=tuple(s.fixes()[:1]),
+                            alive=frozenset({1, 2}), ground_alive=True, second_hop=(hop,)))
+    q, others = s.core.controller.last
+    assert set(q) == {1} and set(others) == {2}
+    assert np.allclose(others[2], [0.9, 0.3], atol=0.05)
+    # with an estimate of its own, the neighbour is no longer taken second hand
+    s.core.step(AgentInputs(t_s=s.t + 0.2, telemetry=tel(20.0, True), fixes=tuple(s.fixes()),
+                            alive=frozenset({1, 2}), ground_alive=True, second_hop=(hop,)))
+    q, others = s.core.controller.last
+    assert set(q) == {1, 2} and not others
+
+
 def test_proximity_stops_when_a_close_agent_cannot_be_placed() -> None:
     s = Sim(FlightConfig(altitude_m=20, safety_radius_m=1.5))
     s.fly_to_hover()

@@ -245,6 +245,36 @@ def test_avoidance_bad_input() -> None:
     assert not res.stopped and res.angle_rad == 0
 
 
+def test_extra_keep_out_for_positions_known_less_well(grid9_design) -> None:
+    """``extra_keep_out_m`` widens one row's keep-out: an agent 1.0 m ahead with the plain
+    keep-out (0.75 m) allows a slow approach, with 0.5 m more it blocks the half-plane (a
+    head-on command stops) and a sideways command is braked to open the gap. The
+    controller gives the margin to the second-hand positions only."""
+    ahead = np.array([[1.0, 0.0]])
+    plain = avoid(np.array([1.0, 0.0]), ahead, 1.5)
+    assert not plain.stopped and 0.0 < plain.u[0] <= (1.0 - 0.75) / 4.0 + 1e-9
+    wide = avoid(np.array([1.0, 0.0]), ahead, 1.5, extra_keep_out_m=np.array([0.5]))
+    assert wide.stopped and np.allclose(wide.u, 0.0)
+    side = avoid(np.array([0.3, 1.0]), ahead, 1.5, extra_keep_out_m=np.array([0.5]))
+    assert not side.stopped and side.u[0] < 0.0  # moving away from it: the gap opens
+    with pytest.raises(ValueError, match="extra_keep_out_m"):
+        avoid(np.ones(2), ahead, 1.5, extra_keep_out_m=np.array([0.5, 0.5]))
+    with pytest.raises(ValueError, match="extra_keep_out_m"):
+        avoid(np.ones(2), ahead, 1.5, extra_keep_out_m=np.array([-0.1]))
+    # the agents' controller: the same place as a neighbour or as a second-hand position
+    from agent.controller import GainsController
+    from protocol.gains_file import dumps_gains
+    from protocol.mission import FlightConfig
+    fl = FlightConfig(safety_radius_m=1.5)
+    ctrl = GainsController(dumps_gains(grid9_design).encode(), tuple(range(9)), 4, fl)
+    q = {j: np.array([6.0, 6.0]) for j in ctrl.neighbours}  # the law: forward and right
+    near = np.array([1.05, 0.0])  # level frame: 1.05 m ahead
+    u = np.asarray(ctrl.compute(0.0, q, {99: near}).u_mps)
+    assert u[0] <= 1e-9  # second hand: inside its 1.25 m keep-out, no approach
+    u_plain = np.asarray(ctrl.compute(0.0, q).u_mps)
+    assert u_plain[0] > 0.1  # without it the command heads that way
+
+
 # --------------------------------------------------------------------------- gridlock
 
 
