@@ -1,17 +1,22 @@
 """Search for starts that gridlock the agents' own flight code without slot swaps and
 converge with them (issue 15: a gridlock mission).
 
-    python bench/gridlock_search.py [--mission grid9] [--tries 12] [--json OUT.json]
+    python bench/gridlock_search.py [--mission grid9] [--tries 12] [--box 10]
+        [--noise-seeds 3] [--json OUT.json]
 
 A team of the agents' pure cores (``agent.core.AgentCore`` with
 ``agent.controller.GainsController``: the law, the sector avoidance the agents fly, and
-with ``flight.gridlock`` the slot swaps) on a kinematic plane, exact level-frame fixes of
-the sensing neighbours at 2 Hz and of everybody else as second-hand positions (what the
-neighbours' status reports give the agents, for avoidance). Candidate starts: the
+with ``flight.gridlock`` the slot swaps) on a kinematic plane. The agents see what the
+process swarm gives them (:class:`Sensing`): noisy fixes of the sensing neighbours at
+1 Hz arriving late, and everybody else second hand from the neighbours' status every
+0.5 s, composed as the shell composes them (``agent.status.second_hand_fixes``);
+``--noise-seeds 0``: the old exact model (fixes at 2 Hz, exact second-hand positions),
+which gridlocks starts that the process swarm creeps out of. Candidate starts: the
 mission's shape with vehicles permuted (rows rotated, neighbours exchanged), at the
-mission's spacing, jittered, or (``--box``) random in a square. Prints,
-per candidate, the final formation error and how long the team was stalled, swaps off and
-on; a candidate is kept when it stalls off and converges on.
+mission's spacing, jittered, or (``--box``) random in a square. Prints, per candidate and
+noise seed, the final formation error, the convergence time and the closest pass, swaps
+off and on; a candidate is kept when it does not converge with swaps off under every
+noise seed, converges with them on under every seed, and no pair comes within 0.5 m.
 """
 
 from __future__ import annotations
@@ -228,7 +233,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--mission", default="grid9")
     ap.add_argument("--tries", type=int, default=12)
-    ap.add_argument("--t-end", type=float, default=150.0)
+    ap.add_argument("--t-end", type=float, default=170.0,
+                    help="flight time (s; the gridlock missions' 200 s timeout less the climb)")
     ap.add_argument("--spacing", type=float, default=None,
                     help="start spacing in metres (default: the shape's)")
     ap.add_argument("--jitter", type=float, default=0.3)
@@ -236,6 +242,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="random starts in a square of this side (m, >= 1 m apart; "
                          "bench/formation.py's grid9 case: 10) instead of permuted grids")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--noise-seeds", type=int, default=3,
+                    help="fly each start under the process swarm's sensing (Sensing) with "
+                         "noise seeds 1..N (0: exact fixes at 2 Hz, the old model)")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
     m = load_mission(args.mission)
@@ -250,16 +259,27 @@ def main(argv: list[str] | None = None) -> int:
     results = []
     perms = candidates(side, rng, args.tries) if args.box is None else \
         [list(range(n))] * args.tries
+    seeds = list(range(1, args.noise_seeds + 1))
+    models = [Sensing(seed=k) for k in seeds] if seeds else [None]
     for perm in perms:
         if args.box is None:
             start = shape[perm] * scale + rng.normal(0, args.jitter, shape.shape)
         else:
             start = random_starts(rng, 1, n, args.box)[0] + 2.0
-        off = fly(shape, gains, start, m.flight, False, args.t_end)
-        on = fly(shape, gains, start, m.flight, True, args.t_end)
-        keep = off["final_error"] > 0.05 and off["stalled_s"] > 10 and on["t_conv_s"] is not None
-        row = {"perm": perm, "start": np.round(start, 2).tolist(), "off": off, "on": on,
-               "gridlock_case": bool(keep)}
+        off, on = [], []
+        for sn in models:  # swaps off first: most starts converge without them
+            off.append(fly(shape, gains, start, m.flight, False, args.t_end, sensing=sn))
+            if off[-1]["t_conv_s"] is not None:
+                break
+        stuck = len(off) == len(models) and all(
+            r["t_conv_s"] is None and r["final_error"] > 0.05 for r in off)
+        if stuck:
+            on = [fly(shape, gains, start, m.flight, True, args.t_end, sensing=sn)
+                  for sn in models]
+        keep = stuck and all(r["t_conv_s"] is not None and r["min_sep_m"] > 0.5 for r in on) \
+            and all(r["min_sep_m"] > 0.5 for r in off)
+        row = {"perm": perm, "start": np.round(start, 2).tolist(), "noise_seeds": seeds,
+               "off": off, "on": on, "gridlock_case": bool(keep)}
         results.append(row)
         print(json.dumps({k: row[k] for k in ("perm", "off", "on", "gridlock_case")}),
               flush=True)

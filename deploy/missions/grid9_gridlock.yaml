@@ -1,8 +1,11 @@
 # yaml-language-server: $schema=mission.schema.json
 # A gridlock (issue 15): grid9's 3x3 formation from a random start in a 10 m box
-# (bench/gridlock_search.py --box 10 --seed 3, first case; bench/formation.py's grid9
-# case). Under the agents' own avoidance rule (rotate by at most 90 deg or stop) the team
-# without swaps stalls with the formation error near 0.44; slot swaps on: the team gets out of the gridlock.
+# (bench/gridlock_search.py --mission grid9_gridlock --box 10 --seed 3 --tries 1
+# --noise-seeds 3; bench/formation.py's grid9 case). Under the agents' own avoidance rule
+# (rotate by at most 90 deg or stop) and the process swarm's sensing (noisy fixes at 1 Hz
+# arriving late, second-hand positions from the neighbours' status) the team without swaps
+# stalls with the formation error near 0.70 under every noise seed; with slot swaps on
+# (this file) it gets out of the gridlock and converges (26-29 s in that model).
 fileversion: 1
 name: grid9_gridlock
 fleet: demo
