@@ -90,7 +90,8 @@ class CoreConfig:
     gate_frac: float = 0.15  # ... or this fraction of the distance, whichever is larger
     gate_resets: int = 3  # this many outliers in a row are accepted
     smoothing: float = 0.4  # weight of a new fix against the prediction
-    second_hop_age_s: float = 3.0  # second-hand positions older than this are dropped
+    second_hop_age_s: float = 3.0  # second-hand positions older than this are dropped ...
+    second_hop_blind_s: float = 10.0  # ... but one inside the safety radius stops us this long
     #: an agent within the safety radius whose estimate is older than this (or that reports
     #: us within the safety radius while we have no fresh estimate of it): stop
     proximity_stale_s: float = 1.0
@@ -548,9 +549,10 @@ class AgentCore(Generic[G]):
     def _proximity_blind(self, t: float, fresh: Mapping[int, np.ndarray],
                          dz: Mapping[int, float] | None = None) -> set[int]:
         """Agents near us that we cannot currently place: our estimate of it puts it inside
-        the safety radius but is stale, or it reported us inside the safety radius and we
-        have no recent estimate of it. Avoidance cannot steer around those: stop. ``dz``
-        (3-D formations): vertical offsets; the distance is then 3-D."""
+        the safety radius but is stale, a second-hand position inside it expired (forgetting
+        it let a pure-core team fly into a vehicle 0.36 m away), or it reported us inside the
+        safety radius and we have no recent estimate of it. Avoidance cannot steer around
+        those: stop. ``dz`` (3-D formations): vertical offsets; the distance is then 3-D."""
         radius = self.cfg.flight.safety_radius_m
         stale = self.cfg.proximity_stale_s
         out = set()
@@ -559,6 +561,12 @@ class AgentCore(Generic[G]):
             d = math.hypot(float(np.hypot(*q)), (dz or {}).get(j, 0.0))
             if d < radius and t - fx.stamp_s > stale:
                 out.add(j)
+        for k, fx in self._second_hop.items():  # placed near us second hand, then lost
+            age, lost = t - fx.stamp_s, self.cfg.second_hop_age_s
+            q = self._odom.carry(np.asarray(fx.position_m, float), fx.stamp_s, t)
+            if k not in fresh and lost < age <= lost + self.cfg.second_hop_blind_s and \
+                    float(np.hypot(*q)) < radius:
+                out.add(k)
         for j, (dist, stamp) in self._close_calls.items():
             if t - stamp > self.cfg.close_call_hold_s or dist >= radius:
                 continue
@@ -678,7 +686,7 @@ class AgentCore(Generic[G]):
             self._last_ctrl = ControlResult((0.0, 0.0), gridlock=self._last_ctrl.gridlock)
             return self._hold_setpoint(tel)
         blind = self._proximity_blind(t, fresh, dz)
-        for j in set(ids) | set(self._close_calls):
+        for j in set(ids) | set(self._close_calls) | set(self._second_hop):
             (self._fail_on if j in blind else self._fail_off)(f"proximity:{j}", events)
         if blind:
             self._last_ctrl = ControlResult((0.0, 0.0), stopped=True, gridlock="proximity")

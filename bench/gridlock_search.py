@@ -53,7 +53,8 @@ class Sensing:
     ``latency_s`` later (the far end of a link, which reads it from the estimating end's
     status, up to ``status_period_s`` later still), with Gaussian position noise of
     ``noise_m + noise_frac * distance`` (m, per axis) and relative-yaw noise
-    ``yaw_noise_rad``; the neighbours' velocities, their estimates of us (close calls) and
+    ``yaw_noise_rad``, a capture giving no fix of a link with probability ``fix_loss``
+    (no pose found); the neighbours' velocities, their estimates of us (close calls) and
     the second-hand positions of everybody else come from their status every
     ``status_period_s`` (own phase), composed as the shell does
     (``agent.status.second_hand_fixes``). ``seed`` draws the noise and the phases."""
@@ -64,6 +65,7 @@ class Sensing:
     noise_m: float = 0.05
     noise_frac: float = 0.02
     yaw_noise_rad: float = 0.02
+    fix_loss: float = 0.0
     seed: int = 0
 
 
@@ -131,6 +133,8 @@ def fly(shape: np.ndarray, gains: bytes, start: np.ndarray, flight: FlightConfig
                 for j in neighbours(i):
                     if j > i and i in neighbours(j):
                         continue  # the lower id estimates the link, the other reads it
+                    if sn.fix_loss and rng.uniform() < sn.fix_loss:
+                        continue
                     d = p[j] - p[i]
                     sig = sn.noise_m + sn.noise_frac * float(np.hypot(*d))
                     e = d + rng.normal(0.0, sig, 2)

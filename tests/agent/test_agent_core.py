@@ -397,6 +397,40 @@ def test_neighbour_without_an_estimate_is_avoided_where_a_neighbour_places_it() 
     assert set(q) == {1, 2} and not others
 
 
+def test_second_hand_agent_lost_near_us_stops_us() -> None:
+    """An agent placed second hand inside the safety radius whose position then expires
+    (no neighbour reports it for ``second_hop_age_s``) is not forgotten: the agent stops
+    (``proximity:K``) until it is placed again or ``second_hop_blind_s`` passes (before,
+    it flew on as if the other were gone: a pure-core team with 40 % of the fixes lost
+    closed to 0.22 m that way). One lost far away does not stop it."""
+    s = Sim(FlightConfig(altitude_m=20, safety_radius_m=1.5))
+    s.fly_to_hover()
+    s.tick(commands=[s.cmd("start")], fixes=s.fixes())
+    cfg = s.core.cfg
+
+    def step(hops=()):
+        s.t += 0.1
+        return s.core.step(AgentInputs(t_s=s.t, telemetry=tel(20.0, True), fixes=tuple(s.fixes()),
+                                       alive=frozenset({1, 2}), ground_alive=True,
+                                       second_hop=tuple(hops)))
+
+    step([NeighbourFix(3, (0.8, 0.4), s.t + 0.1, 0.5), NeighbourFix(4, (4.0, 3.0), s.t + 0.1, 0.5)])
+    while s.t < 2.0 + s.core._second_hop[3].stamp_s:  # placed, not yet expired: avoidance
+        out = step()
+        assert "proximity:3" not in s.core.failsafes
+    while s.t < cfg.second_hop_age_s + 0.5 + s.core._second_hop[3].stamp_s:
+        out = step()
+    assert "proximity:3" in s.core.failsafes and "proximity:4" not in s.core.failsafes
+    assert (out.setpoint.forward_mps, out.setpoint.right_mps) == (0.0, 0.0)
+    step([NeighbourFix(3, (5.0, 0.0), s.t + 0.1, 0.5)])  # placed again, away from us
+    assert "proximity:3" not in s.core.failsafes
+    step([NeighbourFix(3, (0.8, 0.4), s.t + 0.1, 0.5)])  # near again, then lost for good
+    t_lost = s.t
+    while s.t < t_lost + cfg.second_hop_age_s + cfg.second_hop_blind_s + 0.5:
+        step()
+    assert "proximity:3" not in s.core.failsafes
+
+
 def test_proximity_stops_when_a_close_agent_cannot_be_placed() -> None:
     s = Sim(FlightConfig(altitude_m=20, safety_radius_m=1.5))
     s.fly_to_hover()
