@@ -104,9 +104,10 @@ def choose_rotation(u: np.ndarray, rel: np.ndarray, valid: np.ndarray, safety_ra
 #: keep-out margin (m) of an agent placed second hand (a neighbour's report of its own
 #: estimate, ``agent.status.second_hand_fixes``): two estimates composed, up to ~1.5 s
 #: old, while it moves. In bench/gridlock_search.py's model of the process swarm their
-#: error when used was 0.3-0.4 m median, 0.6-1.0 m p90 (0.2-0.3 m for the fused
-#: neighbour tracks); with the neighbours' keep-out (0.75 m at a 1.5 m safety radius)
-#: against a 0.5 m collision distance, non-neighbours came to 0.39-0.48 m.
+#: error when used was 0.3-0.4 m median, 0.6-1.0 m p90; with the neighbours' keep-out
+#: (0.75 m at a 1.5 m safety radius) against a 0.5 m collision distance, non-neighbours
+#: came to 0.39-0.48 m. A 1.0 m margin was worse there: the team bent into pairs that no
+#: one places (vehicles 2 and 6 of grid9 share no neighbour) and those met.
 SECOND_HAND_MARGIN_M = 0.5
 
 #: default horizon of :func:`brake` (s). Head-on at 1 m/s each, positions seen 0.5 s late
