@@ -106,8 +106,9 @@ def choose_rotation(u: np.ndarray, rel: np.ndarray, valid: np.ndarray, safety_ra
 #: old, while it moves. In bench/gridlock_search.py's model of the process swarm their
 #: error when used was 0.3-0.4 m median, 0.6-1.0 m p90; with the neighbours' keep-out
 #: (0.75 m at a 1.5 m safety radius) against a 0.5 m collision distance, non-neighbours
-#: came to 0.39-0.48 m. A 1.0 m margin was worse there: the team bent into pairs that no
-#: one places (vehicles 2 and 6 of grid9 share no neighbour) and those met.
+#: came to 0.39-0.48 m. A 1.0 m margin was no better there (40 % of the fixes lost, swaps
+#: off, 3 seeds: closest 0.19 / 0.43 / 0.67 m against 0.74 / 0.24 / 0.47 m): its close
+#: passes were all vehicles 2 and 6 of grid9, which share no neighbour (nobody places them).
 SECOND_HAND_MARGIN_M = 0.5
 
 #: default horizon of :func:`brake` (s). Head-on at 1 m/s each, positions seen 0.5 s late
