@@ -320,12 +320,9 @@ class AgentCore(Generic[G]):
         link = self._link.update(t, tel.connected, tel.stamp_us)
         vel = (0.0, 0.0) if link.stale else tel.velocity_ned_mps[:2]
         self._odom.update(t, vel[0], vel[1], tel.yaw_rad)
-        if link.down_since_s is not None:
-            if t - link.down_since_s >= self.cfg.reconnect_grace_s or \
-                    self.phase == AgentPhase.BOOT:
-                self._fail_on("mavlink_lost", events)
-        else:
-            self._fail_off("mavlink_lost", events)
+        lost = link.down_since_s is not None and (
+            t - link.down_since_s >= self.cfg.reconnect_grace_s or self.phase == AgentPhase.BOOT)
+        (self._fail_on if lost else self._fail_off)("mavlink_lost", events)
 
         # PX4 flies another mode than the agent's offboard (an operator took over): say so
         if tel.px4_takeover:

@@ -134,6 +134,73 @@ def _solve3(a00: float, a01: float, a02: float, a11: float, a12: float, a22: flo
 
 
 @nb.njit(**_NB)
+def refine_extremum(dog: np.ndarray, layer: int, r: int, c: int, n_layers: int,
+                    contrast_threshold: float, edge_threshold: float
+                    ) -> tuple[bool, int, int, int, float, float, float, float]:
+    """Sub-pixel / sub-scale refinement of the DoG extremum at ``(layer, r, c)`` of one
+    octave's ``dog`` ``(n_layers + 2, rows, cols)`` (Brown & Lowe's quadratic fit, OpenCV's
+    ``adjustLocalExtrema``), then its contrast and edge tests. Returns (passed, layer, row,
+    column it moved to, the offsets xi, xr, xc in layers / px, its contrast)."""
+    _, rows, cols = dog.shape
+    img_scale = 1.0 / 255.0
+    deriv_scale = img_scale * 0.5
+    second_scale = img_scale
+    cross_scale = img_scale * 0.25
+    border = IMG_BORDER
+    xi = xr = xc = 0.0
+    ok = False
+    dD0 = dD1 = dD2 = 0.0
+    for _it in range(MAX_INTERP_STEPS):
+        d0 = dog[layer - 1]
+        d1 = dog[layer]
+        d2 = dog[layer + 1]
+        dD0 = (float(d1[r, c + 1]) - float(d1[r, c - 1])) * deriv_scale
+        dD1 = (float(d1[r + 1, c]) - float(d1[r - 1, c])) * deriv_scale
+        dD2 = (float(d2[r, c]) - float(d0[r, c])) * deriv_scale
+        v2 = float(d1[r, c]) * 2.0
+        dxx = (float(d1[r, c + 1]) + float(d1[r, c - 1]) - v2) * second_scale
+        dyy = (float(d1[r + 1, c]) + float(d1[r - 1, c]) - v2) * second_scale
+        dss = (float(d2[r, c]) + float(d0[r, c]) - v2) * second_scale
+        dxy = (float(d1[r + 1, c + 1]) - float(d1[r + 1, c - 1])
+               - float(d1[r - 1, c + 1]) + float(d1[r - 1, c - 1])) * cross_scale
+        dxs = (float(d2[r, c + 1]) - float(d2[r, c - 1])
+               - float(d0[r, c + 1]) + float(d0[r, c - 1])) * cross_scale
+        dys = (float(d2[r + 1, c]) - float(d2[r - 1, c])
+               - float(d0[r + 1, c]) + float(d0[r - 1, c])) * cross_scale
+        x0, x1, x2, solved = _solve3(dxx, dxy, dxs, dyy, dys, dss, dD0, dD1, dD2)
+        if not solved:
+            break
+        xc, xr, xi = -x0, -x1, -x2
+        if abs(xi) < 0.5 and abs(xr) < 0.5 and abs(xc) < 0.5:
+            ok = True
+            break
+        if abs(xi) > 1e6 or abs(xr) > 1e6 or abs(xc) > 1e6:
+            break
+        c += int(round(xc))
+        r += int(round(xr))
+        layer += int(round(xi))
+        if (layer < 1 or layer > n_layers or c < border or c >= cols - border
+                or r < border or r >= rows - border):
+            break
+    if not ok:
+        return False, layer, r, c, xi, xr, xc, 0.0
+    d1 = dog[layer]
+    t = dD0 * xc + dD1 * xr + dD2 * xi
+    contr = float(d1[r, c]) * img_scale + t * 0.5
+    if abs(contr) * n_layers < contrast_threshold:
+        return False, layer, r, c, xi, xr, xc, contr
+    v2 = float(d1[r, c]) * 2.0
+    dxx = (float(d1[r, c + 1]) + float(d1[r, c - 1]) - v2) * second_scale
+    dyy = (float(d1[r + 1, c]) + float(d1[r - 1, c]) - v2) * second_scale
+    dxy = (float(d1[r + 1, c + 1]) - float(d1[r + 1, c - 1])
+           - float(d1[r - 1, c + 1]) + float(d1[r - 1, c - 1])) * cross_scale
+    tr = dxx + dyy
+    det = dxx * dyy - dxy * dxy
+    passed = not (det <= 0 or tr * tr * edge_threshold >= (edge_threshold + 1) ** 2 * det)
+    return passed, layer, r, c, xi, xr, xc, contr
+
+
+@nb.njit(**_NB)
 def octave_keypoints(gauss: np.ndarray, dog: np.ndarray, octave: int, n_layers: int,
                      contrast_threshold: float, edge_threshold: float, sigma: float,
                      upright: bool, out: np.ndarray, count: int) -> int:
@@ -148,10 +215,6 @@ def octave_keypoints(gauss: np.ndarray, dog: np.ndarray, octave: int, n_layers: 
     """
     _, rows, cols = dog.shape
     threshold = 0.5 * contrast_threshold / n_layers * 255.0
-    img_scale = 1.0 / 255.0
-    deriv_scale = img_scale * 0.5
-    second_scale = img_scale
-    cross_scale = img_scale * 0.25
     hist = np.zeros(ORI_HIST_BINS)
     cap = out.shape[0]
     border = IMG_BORDER
@@ -163,58 +226,9 @@ def octave_keypoints(gauss: np.ndarray, dog: np.ndarray, octave: int, n_layers: 
             for c0 in range(border, cols - border):
                 if abs(cur[r0, c0]) <= threshold or not _is_extremum(prv, cur, nxt, r0, c0):
                     continue
-                # sub-pixel / sub-scale refinement (Brown & Lowe quadratic fit)
-                r, c, layer = r0, c0, layer0
-                xi = xr = xc = 0.0
-                ok = False
-                dD0 = dD1 = dD2 = 0.0
-                for _it in range(MAX_INTERP_STEPS):
-                    d0 = dog[layer - 1]
-                    d1 = dog[layer]
-                    d2 = dog[layer + 1]
-                    dD0 = (float(d1[r, c + 1]) - float(d1[r, c - 1])) * deriv_scale
-                    dD1 = (float(d1[r + 1, c]) - float(d1[r - 1, c])) * deriv_scale
-                    dD2 = (float(d2[r, c]) - float(d0[r, c])) * deriv_scale
-                    v2 = float(d1[r, c]) * 2.0
-                    dxx = (float(d1[r, c + 1]) + float(d1[r, c - 1]) - v2) * second_scale
-                    dyy = (float(d1[r + 1, c]) + float(d1[r - 1, c]) - v2) * second_scale
-                    dss = (float(d2[r, c]) + float(d0[r, c]) - v2) * second_scale
-                    dxy = (float(d1[r + 1, c + 1]) - float(d1[r + 1, c - 1])
-                           - float(d1[r - 1, c + 1]) + float(d1[r - 1, c - 1])) * cross_scale
-                    dxs = (float(d2[r, c + 1]) - float(d2[r, c - 1])
-                           - float(d0[r, c + 1]) + float(d0[r, c - 1])) * cross_scale
-                    dys = (float(d2[r + 1, c]) - float(d2[r - 1, c])
-                           - float(d0[r + 1, c]) + float(d0[r - 1, c])) * cross_scale
-                    x0, x1, x2, solved = _solve3(dxx, dxy, dxs, dyy, dys, dss, dD0, dD1, dD2)
-                    if not solved:
-                        break
-                    xc, xr, xi = -x0, -x1, -x2
-                    if abs(xi) < 0.5 and abs(xr) < 0.5 and abs(xc) < 0.5:
-                        ok = True
-                        break
-                    if abs(xi) > 1e6 or abs(xr) > 1e6 or abs(xc) > 1e6:
-                        break
-                    c += int(round(xc))
-                    r += int(round(xr))
-                    layer += int(round(xi))
-                    if (layer < 1 or layer > n_layers or c < border or c >= cols - border
-                            or r < border or r >= rows - border):
-                        break
+                ok, layer, r, c, xi, xr, xc, contr = refine_extremum(
+                    dog, layer0, r0, c0, n_layers, contrast_threshold, edge_threshold)
                 if not ok:
-                    continue
-                d1 = dog[layer]
-                t = dD0 * xc + dD1 * xr + dD2 * xi
-                contr = float(d1[r, c]) * img_scale + t * 0.5
-                if abs(contr) * n_layers < contrast_threshold:
-                    continue
-                v2 = float(d1[r, c]) * 2.0
-                dxx = (float(d1[r, c + 1]) + float(d1[r, c - 1]) - v2) * second_scale
-                dyy = (float(d1[r + 1, c]) + float(d1[r - 1, c]) - v2) * second_scale
-                dxy = (float(d1[r + 1, c + 1]) - float(d1[r + 1, c - 1])
-                       - float(d1[r - 1, c + 1]) + float(d1[r - 1, c - 1])) * cross_scale
-                tr = dxx + dyy
-                det = dxx * dyy - dxy * dxy
-                if det <= 0 or tr * tr * edge_threshold >= (edge_threshold + 1) ** 2 * det:
                     continue
                 scale = float(1 << octave)
                 kx = (c + xc) * scale

@@ -23,7 +23,7 @@ from typing import Any
 import numba as nb
 import numpy as np
 
-from agent.vision.dog_kernels import IMG_BORDER, MAX_INTERP_STEPS, _solve3
+from agent.vision.dog_kernels import refine_extremum
 
 _NB: dict[str, Any] = {"cache": True, "nogil": True, "fastmath": False, "error_model": "numpy"}
 
@@ -51,65 +51,12 @@ def refine(dog: np.ndarray, cands: np.ndarray, octave: int, n_layers: int,
     ``octave``'s DoG ``dog`` ``(n_layers + 2, rows, cols)``) and append the keypoints that
     pass the contrast and edge tests to ``out`` (``(cap, ROW_WIDTH)`` float64) from row
     ``count``; the new count (stops when ``out`` is full). Angle 0 (see :func:`orient`)."""
-    _, rows, cols = dog.shape
-    img_scale = 1.0 / 255.0
-    deriv_scale = img_scale * 0.5
-    second_scale = img_scale
-    cross_scale = img_scale * 0.25
-    border = IMG_BORDER
     cap = out.shape[0]
     for k in range(cands.shape[0]):
-        layer, r, c = int(cands[k, 0]), int(cands[k, 1]), int(cands[k, 2])
-        xi = xr = xc = 0.0
-        ok = False
-        dD0 = dD1 = dD2 = 0.0
-        for _it in range(MAX_INTERP_STEPS):
-            d0 = dog[layer - 1]
-            d1 = dog[layer]
-            d2 = dog[layer + 1]
-            dD0 = (float(d1[r, c + 1]) - float(d1[r, c - 1])) * deriv_scale
-            dD1 = (float(d1[r + 1, c]) - float(d1[r - 1, c])) * deriv_scale
-            dD2 = (float(d2[r, c]) - float(d0[r, c])) * deriv_scale
-            v2 = float(d1[r, c]) * 2.0
-            dxx = (float(d1[r, c + 1]) + float(d1[r, c - 1]) - v2) * second_scale
-            dyy = (float(d1[r + 1, c]) + float(d1[r - 1, c]) - v2) * second_scale
-            dss = (float(d2[r, c]) + float(d0[r, c]) - v2) * second_scale
-            dxy = (float(d1[r + 1, c + 1]) - float(d1[r + 1, c - 1])
-                   - float(d1[r - 1, c + 1]) + float(d1[r - 1, c - 1])) * cross_scale
-            dxs = (float(d2[r, c + 1]) - float(d2[r, c - 1])
-                   - float(d0[r, c + 1]) + float(d0[r, c - 1])) * cross_scale
-            dys = (float(d2[r + 1, c]) - float(d2[r - 1, c])
-                   - float(d0[r + 1, c]) + float(d0[r - 1, c])) * cross_scale
-            x0, x1, x2, solved = _solve3(dxx, dxy, dxs, dyy, dys, dss, dD0, dD1, dD2)
-            if not solved:
-                break
-            xc, xr, xi = -x0, -x1, -x2
-            if abs(xi) < 0.5 and abs(xr) < 0.5 and abs(xc) < 0.5:
-                ok = True
-                break
-            if abs(xi) > 1e6 or abs(xr) > 1e6 or abs(xc) > 1e6:
-                break
-            c += int(round(xc))
-            r += int(round(xr))
-            layer += int(round(xi))
-            if (layer < 1 or layer > n_layers or c < border or c >= cols - border
-                    or r < border or r >= rows - border):
-                break
+        ok, layer, r, c, xi, xr, xc, contr = refine_extremum(
+            dog, int(cands[k, 0]), int(cands[k, 1]), int(cands[k, 2]), n_layers,
+            contrast_threshold, edge_threshold)
         if not ok:
-            continue
-        d1 = dog[layer]
-        t = dD0 * xc + dD1 * xr + dD2 * xi
-        contr = float(d1[r, c]) * img_scale + t * 0.5
-        if abs(contr) * n_layers < contrast_threshold:
-            continue
-        v2 = float(d1[r, c]) * 2.0
-        dxx = (float(d1[r, c + 1]) + float(d1[r, c - 1]) - v2) * second_scale
-        dyy = (float(d1[r + 1, c]) + float(d1[r - 1, c]) - v2) * second_scale
-        dxy = (float(d1[r + 1, c + 1]) - float(d1[r + 1, c - 1])
-               - float(d1[r - 1, c + 1]) + float(d1[r - 1, c - 1])) * cross_scale
-        tr = dxx + dyy
-        det = dxx * dyy - dxy * dxy
-        if det <= 0 or tr * tr * edge_threshold >= (edge_threshold + 1) ** 2 * det:
             continue
         if count >= cap:
             return count

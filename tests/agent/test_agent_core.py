@@ -357,12 +357,15 @@ def test_outlier_fix_is_gated_and_repeated_ones_accepted() -> None:
     assert s.core.snapshot().neighbours[0].position_m != good
 
 
-def test_second_hop_agents_reach_avoidance_only() -> None:
-    class Recorder(TowardsShape):
-        def compute(self, t_s, q_local, others=None):
-            self.last = (dict(q_local), dict(others or {}))
-            return super().compute(t_s, q_local, others)
+class Recorder(TowardsShape):
+    """A controller that keeps what it was last given (``q_local``, ``others``)."""
 
+    def compute(self, t_s, q_local, others=None):
+        self.last = (dict(q_local), dict(others or {}))
+        return super().compute(t_s, q_local, others)
+
+
+def test_second_hop_agents_reach_avoidance_only() -> None:
     s = Sim(factory=Recorder)
     s.fly_to_hover()
     s.tick(commands=[s.cmd("start")], fixes=s.fixes())
@@ -381,11 +384,6 @@ def test_neighbour_without_an_estimate_is_avoided_where_a_neighbour_places_it() 
     neighbours were never taken second hand: a pure-core team with fixes at 1 Hz closed to
     0.44 m after a slot swap made two near vehicles neighbours without a fix of each
     other)."""
-    class Recorder(TowardsShape):
-        def compute(self, t_s, q_local, others=None):
-            self.last = (dict(q_local), dict(others or {}))
-            return super().compute(t_s, q_local, others)
-
     s = Sim(factory=Recorder)
     s.fly_to_hover()
     s.tick(commands=[s.cmd("start")], fixes=s.fixes()[:1])  # never a fix of neighbour 2
