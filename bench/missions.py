@@ -78,8 +78,10 @@ SCENARIOS: dict[str, dict] = {
     # issue 15: leader-follower, operator-steered (deploy/missions/triangle3_lead.yaml)
     "triangle3_lead": {"mission": "triangle3_lead"},
     # issue 15: a real gridlock (bench/gridlock_search.py), swaps on and off
-    "grid9_gridlock": {"mission": "grid9_gridlock", "speed": 0.25},
-    "grid9_gridlock_off": {"mission": "grid9_gridlock_off", "speed": 0.25},
+    # speed 0.5: at 1.0 this machine held 0.87 of real time, fixes aged 1-4 s and the
+    # crowded start collided (issue 15's closing figures)
+    "grid9_gridlock": {"mission": "grid9_gridlock", "speed": 0.5},
+    "grid9_gridlock_off": {"mission": "grid9_gridlock_off", "speed": 0.5},
     # issue 15: a 3-D formation, two altitude layers (deploy/missions/prism6.yaml)
     "prism6": {"mission": "prism6", "speed": 0.5},
     # issue 15: switching sensing graphs, joint gains and the union graph's gains only
