@@ -68,7 +68,8 @@ TABLE: dict[str, dict[str, Any]] = {
     "camera_freeze": {"target": True, "for": 5.0, "outcome": "converges", "detect": None},
     "features_lost": {"target": True, "for": 5.0, "outcome": "converges", "detect": None},
     "link_loss": {"target": False, "for": None, "outcome": "converges", "detect": None,
-                  "flags": ["--netns", "--link-loss", "0.3", "--link-delay-ms", "200"],
+                  "flags": ["--netns", "--link-loss", "0.3", "--link-delay-ms", "200",
+                            "--lease-ms", "10000"],  # the lossy radio's lease (README)
                   "needs": "--link-loss"},
     "clock_step": {"target": True, "for": None, "outcome": "converges", "detect": None,
                    "needs": "--clock-step"},

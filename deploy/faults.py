@@ -132,9 +132,10 @@ def formation_started(out: Path) -> bool:
         return False
 
 
-def lease_flags() -> list[str]:
-    """The ``--cfg`` flags every launched Zenoh process gets (:data:`LEASE_MS`)."""
-    return ["--cfg", f"transport/link/tx/lease:{LEASE_MS}"]
+def lease_flags(lease_ms: int = LEASE_MS) -> list[str]:
+    """The ``--cfg`` flags every launched Zenoh process gets: its link lease (ms; default
+    :data:`LEASE_MS`, longer on lossy radios: ``swarmsight launch --lease-ms``)."""
+    return ["--cfg", f"transport/link/tx/lease:{int(lease_ms)}"]
 
 
 def sim_time_s(out: Path) -> float | None:

@@ -35,7 +35,7 @@ from typing import Any
 import psutil
 import yaml
 
-from deploy.faults import FaultInjector, FaultSpec, lease_flags, parse_fault
+from deploy.faults import LEASE_MS, FaultInjector, FaultSpec, lease_flags, parse_fault
 from deploy.hosts import (
     Host,
     HostMap,
@@ -107,6 +107,9 @@ class LaunchOptions:
     partition_for_s: float = 10.0  # ... for this many simulated s
     link_loss: float = 0.0  # loss probability on every radio link (needs netns)
     link_delay_ms: float = 0.0  # one-way delay on every radio link (needs netns)
+    #: Zenoh link lease of every process (ms): a process that stops running loses its
+    #: liveliness token this long after; a lossy radio needs more than its longest stall
+    lease_ms: int = LEASE_MS
     # issue 19: arbitrary local frames, spawn headings and vehicle clocks drawn from seed
     arbitrary_frames: bool = False
     seed: int | None = None  # the run's seed (None: drawn at launch, recorded)
@@ -201,7 +204,7 @@ def plan(m: Mission, opts: LaunchOptions, mission_file: Path, out: Path,
     kids = []
 
     def flags_of(m: Mission, name: str, names: list[str]) -> list[str]:
-        return zenoh_flags(m, name, names) + lease_flags()  # every child: the short lease
+        return zenoh_flags(m, name, names) + lease_flags(opts.lease_ms)  # every child
 
     if hosts is not None:
         hm = hosts.host_map
@@ -212,7 +215,8 @@ def plan(m: Mission, opts: LaunchOptions, mission_file: Path, out: Path,
                                                            hosts.netns)], "router"))
 
         def flags_of(m: Mission, name: str, names: list[str]) -> list[str]:
-            return host_zenoh_flags(m, hm, name, names, hosts.netns) + lease_flags()
+            return host_zenoh_flags(m, hm, name, names, hosts.netns) + \
+                lease_flags(opts.lease_ms)
     kids += [Child("sim", [*py, "sim", "--mission", mf, "--out", str(out),
                          *flags_of(m, "sim", names)], "sim")]
     if opts.profiler:
@@ -668,6 +672,9 @@ def _parser(prog: str) -> argparse.ArgumentParser:
                    help="fault (--netns): drop this fraction of frames on every radio link")
     g.add_argument("--link-delay-ms", type=float, default=0.0, metavar="MS",
                    help="fault (--netns): delay every radio link by MS milliseconds")
+    g.add_argument("--lease-ms", type=int, default=LEASE_MS, metavar="MS",
+                   help=f"Zenoh link lease of every process (default {LEASE_MS}: a hung "
+                        "process loses its tokens within it; a lossy radio needs longer)")
     ap.add_argument("--arbitrary-frames", action="store_true",
                     help="every vehicle with its own local frame yaw, spawn heading and clock "
                          "(offset, drift), drawn from --seed (issue 19)")
@@ -691,7 +698,7 @@ def _options(args: argparse.Namespace, mission: str) -> LaunchOptions:
                          hosts=args.hosts, topology=args.topology, netns=args.netns,
                          partition=args.partition, partition_at_s=args.partition_at,
                          partition_for_s=args.partition_for, link_loss=args.link_loss,
-                         link_delay_ms=args.link_delay_ms,
+                         link_delay_ms=args.link_delay_ms, lease_ms=args.lease_ms,
                          arbitrary_frames=args.arbitrary_frames, seed=args.seed,
                          clock_steps=tuple(args.clock_step))
     if args.out is not None:

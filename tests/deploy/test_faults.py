@@ -54,6 +54,10 @@ def test_cli_flag_and_lease_in_every_child(tmp_path: Path) -> None:
     for c in plan(m, opts, tmp_path / "m.yaml", tmp_path):
         i = c.argv.index("--cfg")
         assert c.argv[i + 1] == f"transport/link/tx/lease:{LEASE_MS}"
+    # a lossy radio: a longer lease for every child (--lease-ms)
+    long = _options(ap.parse_args(["triangle3", "--lease-ms", "10000"]), "triangle3")
+    for c in plan(effective_mission(long), long, tmp_path / "m.yaml", tmp_path):
+        assert c.argv[c.argv.index("--cfg") + 1] == "transport/link/tx/lease:10000"
     r = subprocess.run([sys.executable, "-m", "deploy.cli", "launch", "triangle3",
                         "--fault", "agent_nap:1@3"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "unknown kind" in r.stderr
