@@ -24,6 +24,10 @@ fault. What the mission does about each kind is the mission core's decision; the
 ``airborne_unexpected``   airborne while the ground waits for agents on the ground
                           (a restarted ground: see ``MissionCore``'s resume rule)
 ========================  ==============================================================
+
+Silence counts only while another participant still reports: every participant silent at
+once (a stalled simulator, whose clock the agents run on; the ground's own link down) is
+``all_silent``, and nobody is lost for it.
 """
 
 from __future__ import annotations
@@ -93,6 +97,8 @@ class ConsistencyMonitor:
     _climb: dict[int, tuple[float, float]] = field(default_factory=dict)  # vid -> (t, alt)
     #: per vehicle: (latest report time, smoothed interval between its reports), s
     _cadence: dict[int, tuple[float, float]] = field(default_factory=dict)
+    all_silent: bool = False  # at the last check every participant was silent (docstring)
+    _gap: set[int] = field(default_factory=set)  # next report ends an all-silent gap
 
     def silent_after_s(self, vid: int) -> float:
         """How long vehicle ``vid`` may go without a report (s): ``silent_s``, or
@@ -107,6 +113,9 @@ class ConsistencyMonitor:
         c = self._cadence.get(vid)
         if c is None:
             self._cadence[vid] = (seen_s, 0.0)
+        elif seen_s > c[0] and vid in self._gap:  # the gap of a time stop is no cadence
+            self._cadence[vid] = (seen_s, c[1])
+            self._gap.discard(vid)
         elif seen_s > c[0]:
             dt = seen_s - c[0]
             self._cadence[vid] = (seen_s, dt if c[1] == 0.0 else 0.8 * c[1] + 0.2 * dt)
@@ -149,6 +158,17 @@ class ConsistencyMonitor:
                     v.gains_version != gains_version:
                 raw[(i, "gains_version")] = (f"flies gains v{v.gains_version}, the ground's "
                                              f"are v{gains_version}")
+        # every participant silent at once is not so many hung agents but time stopped on
+        # their side (a stalled simulator: their clocks stop with it) or the ground's own
+        # link down: nothing to decide, so nobody is counted lost for it (``all_silent``)
+        silent = [k for k in raw if k[1] == "silent"]
+        reporting = [i for i in participants if i in views and i in alive
+                     and (i, "silent") not in raw]
+        self.all_silent = len(silent) >= 2 and not reporting
+        if self.all_silent:
+            for k in silent:
+                del raw[k]
+            self._gap.update(k[0] for k in silent)
         if mission in (MissionPhase.FORMATION, MissionPhase.HOLD):
             slots: dict[int, list[int]] = {}
             for i in participants:

@@ -278,6 +278,7 @@ class MissionCore:
         self.reforms = 0  # verdicts withdrawn because the formation was disturbed in hold
         self._disturbed_since: float | None = None
         self._hold_hist: list[tuple[float, float]] = []
+        self._all_silent = False
 
     # ---------------------------------------------------------------- gains
     def gains_ready(self, version: int, active: tuple[int, ...]) -> list[str]:
@@ -448,6 +449,10 @@ class MissionCore:
         gone = [(i, "lost") for i in self.active
                 if i not in alive and i not in self.lost and self.phase != MissionPhase.WAIT_AGENTS]
         self.mismatches = self._consistency(t, alive, views)
+        if self.monitor.all_silent and not self._all_silent:
+            events.append("every participant silent at once: waiting (time stopped on their "
+                          "side, or the ground's own link is down)")
+        self._all_silent = self.monitor.all_silent
         gone += [(m.vehicle, f"lost: {m.kind} ({m.detail})") for m in self.mismatches
                  if airborne and m.kind in ("landed", "silent", "gains_version")
                  and m.vehicle not in self.lost and all(g[0] != m.vehicle for g in gone)]

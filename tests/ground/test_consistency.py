@@ -325,3 +325,24 @@ def test_a_team_figure_drifting_in_hold_withdraws_the_verdict() -> None:
         if core2.phase == MissionPhase.LANDING:
             break
     assert core2.phase == MissionPhase.LANDING and core2.reforms == 0
+
+
+def test_every_participant_silent_at_once_is_not_a_loss() -> None:
+    """A stalled simulator stops the agents' clocks and with them their reports, all at
+    once: the ground waits instead of counting the whole team lost; one silent vehicle
+    among reporting ones is still lost."""
+    core, t = in_formation()
+    last = t
+    events = []
+    for k in range(1, 15):  # 7 s without any report, tokens alive
+        events += core.step(t + 0.5 * k, ALL, team("formation", last)).events
+    assert not core.lost and core.phase == MissionPhase.FORMATION
+    assert core.monitor.all_silent and any("silent at once" in e for e in events)
+    t += 7.0
+    core.step(t, ALL, team("formation", t))  # the world runs again
+    assert not core.monitor.all_silent and not core.lost
+    for k in range(1, 17):  # now only vehicle 1 goes quiet (its cadence: 1 s, so 6 s)
+        views = team("formation", t + 0.5 * k)
+        views[1] = view("formation", t)
+        core.step(t + 0.5 * k, ALL, views)
+    assert core.lost == {1}
