@@ -1,7 +1,10 @@
 """The fault campaign: one fault of the failure table per run, at a random time and target.
 
 ``python bench/faults.py --json OUT.json [--mission triangle3|grid9 ...] [--runs N]
-[--faults KIND,...] [--double K] [--seed S] [--port-offset 2500] [--budget-s S]``
+[--faults KIND,...] [--double K] [--seed S] [--port-offset 2500] [--budget-s S]``;
+``--reevaluate A.json B.json`` judges the run folders of earlier outputs again, ``--merge
+A.json B.json`` joins earlier outputs as they were judged (``bench/results/`` keeps the
+campaigns' JSON).
 
 Each run is a full launch (``python -m deploy.cli launch``, its own run folder under
 ``--runs-dir``) with one ``--fault KIND[:TARGET]@AT_S[+FOR_S]`` (``deploy.faults``) drawn
@@ -392,6 +395,22 @@ def reevaluate(inputs: list[Path], out_json: Path) -> int:
     return 0
 
 
+def merge(inputs: list[Path], out_json: Path) -> int:
+    """Join earlier outputs as they were judged (their run folders may be gone: another
+    machine, an earlier session) into one JSON, summarised again over all their runs."""
+    runs: list[dict[str, Any]] = []
+    meta: dict[str, Any] = {}
+    for p in inputs:
+        d = json.loads(p.read_text())
+        meta = {k: v for k, v in d.items() if k not in ("faults", "runs", "inputs")}
+        runs += d["runs"]
+    out_json.write_text(json.dumps({**meta, "inputs": [str(p) for p in inputs],
+                                    "faults": summarise(runs, []), "runs": runs},
+                                   indent=2, default=str))
+    print(json.dumps(summarise(runs, [])))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the campaign and write the JSON (module docstring)."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -411,9 +430,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reevaluate", type=Path, nargs="*", default=None, metavar="JSON",
                     help="check the run folders of earlier JSON outputs again (no new runs); "
                          "the merged result goes to --json")
+    ap.add_argument("--merge", type=Path, nargs="*", default=None, metavar="JSON",
+                    help="join earlier outputs as judged (no run folders needed, no new "
+                         "runs); the merged result goes to --json")
     args = ap.parse_args(argv)
     if args.reevaluate is not None:
         return reevaluate(args.reevaluate, args.json)
+    if args.merge is not None:
+        return merge(args.merge, args.json)
     missions = args.mission or ["triangle3"]
     kinds = [k.strip() for k in args.faults.split(",") if k.strip()]
     bad = [k for k in kinds if k not in TABLE]

@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from bench.faults import launcher_faults
+from bench.faults import launcher_faults, main
 
 
 def test_clock_step_applied_at_its_time_once_the_simulator_counted_it(tmp_path: Path) -> None:
@@ -24,3 +24,24 @@ def test_link_loss_applies_from_the_start(tmp_path: Path) -> None:
     assert launcher_faults(tmp_path, ["link_loss"], flags) == [
         {"kind": "link_loss", "applied_sim_s": 0.0}]
     assert launcher_faults(tmp_path, ["link_loss"], []) == [{"kind": "link_loss"}]
+
+
+def _run(name: str, kind: str, ok: bool, detect: float | None) -> dict:
+    return {"run": name, "mission": "triangle3", "kinds": [kind], "as_expected": ok,
+            "collisions": 0, "time_to_detect_s": detect, "time_to_safe_s": 5.0,
+            "problems": [] if ok else [f"{kind}: detected after 4 s > 3 s"]}
+
+
+def test_merge_joins_campaigns_as_judged_without_their_run_folders(tmp_path: Path) -> None:
+    a, b, out = tmp_path / "a.json", tmp_path / "b.json", tmp_path / "out.json"
+    a.write_text(json.dumps({"seed": 1, "runs": [_run("gone/1", "agent_kill", True, 0.1)]}))
+    b.write_text(json.dumps({"seed": 2, "runs": [_run("gone/2", "agent_kill", False, 4.0),
+                                                 _run("gone/3", "mavlink_cut", True, 2.2)]}))
+    assert main(["--json", str(out), "--merge", str(a), str(b)]) == 0
+    d = json.loads(out.read_text())
+    assert len(d["runs"]) == 3 and d["inputs"] == [str(a), str(b)]
+    kill = d["faults"]["agent_kill"]
+    assert (kill["runs"], kill["as_expected"], kill["as_expected_rate"]) == (2, 1, 0.5)
+    assert kill["time_to_detect_s"] == {"med": 2.05, "max": 4.0}
+    assert kill["failures"] == ["gone/2: agent_kill: detected after 4 s > 3 s"]
+    assert d["faults"]["mavlink_cut"]["as_expected_rate"] == 1.0
