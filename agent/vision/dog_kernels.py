@@ -56,6 +56,35 @@ def fast_atan2_deg(y: float, x: float) -> float:
 
 
 @nb.njit(**_NB)
+def gauss_row(radius: int, sigma: float) -> np.ndarray:
+    """The orientation window's Gaussian weights ``exp(-j^2 / (2 sigma^2))`` for
+    ``j = -radius..radius`` (pixels), shape ``(2 radius + 1,)``."""
+    expf_scale = -1.0 / (2.0 * sigma * sigma)
+    wrow = np.empty(2 * radius + 1)
+    for j in range(-radius, radius + 1):
+        wrow[j + radius] = math.exp(j * j * expf_scale)
+    return wrow
+
+
+@nb.njit(**_NB)
+def smooth_hist(tmp: np.ndarray, hist: np.ndarray) -> float:
+    """OpenCV's circular [1 4 6 4 1]/16 smoothing of a raw orientation histogram: ``tmp``
+    (``(n + 4,)``, bins at ``2..n+1``; its wrap-around pads are filled here) into ``hist``
+    (``(n,)``); returns the maximum."""
+    n = hist.shape[0]
+    tmp[0], tmp[1] = tmp[n], tmp[n + 1]
+    tmp[n + 2], tmp[n + 3] = tmp[2], tmp[3]
+    maxval = 0.0
+    for i in range(n):
+        h = ((tmp[i] + tmp[i + 4]) * (1.0 / 16.0) + (tmp[i + 1] + tmp[i + 3]) * (4.0 / 16.0)
+             + tmp[i + 2] * (6.0 / 16.0))
+        hist[i] = h
+        if h > maxval:
+            maxval = h
+    return maxval
+
+
+@nb.njit(**_NB)
 def _orientation_hist(img: np.ndarray, r0: int, c0: int, radius: int, sigma: float,
                       hist: np.ndarray) -> float:
     """Smoothed 36-bin gradient-orientation histogram around (r0, c0) of Gaussian layer
@@ -63,10 +92,7 @@ def _orientation_hist(img: np.ndarray, r0: int, c0: int, radius: int, sigma: flo
     n = hist.shape[0]
     tmp = np.zeros(n + 4)
     rows, cols = img.shape
-    expf_scale = -1.0 / (2.0 * sigma * sigma)
-    wrow = np.empty(2 * radius + 1)
-    for j in range(-radius, radius + 1):
-        wrow[j + radius] = math.exp(j * j * expf_scale)
+    wrow = gauss_row(radius, sigma)
     bins_per_deg = n / 360.0
     for i in range(-radius, radius + 1):
         y = r0 + i
@@ -83,16 +109,7 @@ def _orientation_hist(img: np.ndarray, r0: int, c0: int, radius: int, sigma: flo
             if b >= n:
                 b -= n
             tmp[b + 2] += wi * wrow[j + radius] * math.sqrt(dx * dx + dy * dy)
-    tmp[0], tmp[1] = tmp[n], tmp[n + 1]
-    tmp[n + 2], tmp[n + 3] = tmp[2], tmp[3]
-    maxval = 0.0
-    for i in range(n):
-        h = ((tmp[i] + tmp[i + 4]) * (1.0 / 16.0) + (tmp[i + 1] + tmp[i + 3]) * (4.0 / 16.0)
-             + tmp[i + 2] * (6.0 / 16.0))
-        hist[i] = h
-        if h > maxval:
-            maxval = h
-    return maxval
+    return smooth_hist(tmp, hist)
 
 
 @nb.njit(**_NB)

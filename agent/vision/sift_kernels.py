@@ -23,7 +23,7 @@ from typing import Any
 import numba as nb
 import numpy as np
 
-from agent.vision.dog_kernels import refine_extremum
+from agent.vision.dog_kernels import gauss_row, refine_extremum, smooth_hist
 
 _NB: dict[str, Any] = {"cache": True, "nogil": True, "fastmath": False, "error_model": "numpy"}
 
@@ -84,10 +84,7 @@ def _orientation_hist(mag: np.ndarray, ang: np.ndarray, r0: int, c0: int, radius
     n = hist.shape[0]
     tmp = np.zeros(n + 4)
     rows, cols = mag.shape
-    expf_scale = -1.0 / (2.0 * sigma * sigma)
-    wrow = np.empty(2 * radius + 1)
-    for j in range(-radius, radius + 1):
-        wrow[j + radius] = math.exp(j * j * expf_scale)
+    wrow = gauss_row(radius, sigma)
     bins_per_deg = n / 360.0
     for i in range(-radius, radius + 1):
         y = r0 + i
@@ -102,16 +99,7 @@ def _orientation_hist(mag: np.ndarray, ang: np.ndarray, r0: int, c0: int, radius
             if b >= n:
                 b -= n
             tmp[b + 2] += wi * wrow[j + radius] * mag[y, x]
-    tmp[0], tmp[1] = tmp[n], tmp[n + 1]
-    tmp[n + 2], tmp[n + 3] = tmp[2], tmp[3]
-    maxval = 0.0
-    for i in range(n):
-        h = ((tmp[i] + tmp[i + 4]) * (1.0 / 16.0) + (tmp[i + 1] + tmp[i + 3]) * (4.0 / 16.0)
-             + tmp[i + 2] * (6.0 / 16.0))
-        hist[i] = h
-        if h > maxval:
-            maxval = h
-    return maxval
+    return smooth_hist(tmp, hist)
 
 
 @nb.njit(**_NB)
