@@ -315,9 +315,10 @@ class AgentCore(Generic[G]):
         self.accepted = []
         t, tel = inp.t_s, inp.telemetry
         self._t, self._tel = t, tel
-        # --- autopilot link (agent.link_watch): a stale velocity is not integrated (PX4
-        # stops without setpoints)
+        # --- autopilot link (agent.link_watch): a stale velocity is not integrated
         link = self._link.update(t, tel.connected, tel.stamp_us)
+        for trk in self.tracks.values() if link.blind_s else ():  # own motion unmeasured
+            trk.own_motion_unknown(self._fusion_cfg.speed_limit_mps * link.blind_s)
         vel = (0.0, 0.0) if link.stale else tel.velocity_ned_mps[:2]
         self._odom.update(t, vel[0], vel[1], tel.yaw_rad)
         lost = link.down_since_s is not None and (

@@ -150,6 +150,13 @@ class NeighbourTrack:
         """Whether the track has had a fix (its state means something)."""
         return self.t is not None
 
+    def own_motion_unknown(self, sigma_m: float) -> None:
+        """The agent moved by an unmeasured amount (an autopilot link gap: its odometry
+        missed it), up to about ``sigma_m`` metres: the position covariance grows by
+        ``sigma_m^2`` in every direction, so the next fix re-anchors the track."""
+        if self.t is not None and math.isfinite(sigma_m) and sigma_m > 0.0:
+            self.P[:2, :2] += sigma_m * sigma_m * np.eye(2)
+
     # ---------------------------------------------------------------- measurements
     def fix_covariance(self, rel_level_m: np.ndarray, own_yaw_rad: float, quality: float
                        ) -> np.ndarray:

@@ -16,6 +16,12 @@ unknown (PX4 stops on its own after ``COM_OF_LOSS_T``, 1 s by default, without
 setpoints). An autopilot that never stamps its attitude (stamp 0) is judged by the
 connection flag alone. The agent's clock is the simulator's in simulation, so a stalled
 simulator stops this clock too and is not taken for a lost link.
+
+When fresh telemetry returns, ``blind_s`` says for how long the own motion went
+unmeasured: the agent widens its neighbour tracks by what it may have moved meanwhile
+(``agent.fusion.NeighbourTrack.own_motion_unknown``), so the next fixes re-anchor them
+(the campaign found a 5 s cut leaving the tracks ~0.5 m off: the team settled at 8 % true
+error while its own figure read 4.6 %).
 """
 
 from __future__ import annotations
@@ -32,6 +38,10 @@ class LinkState:
     down: bool
     down_since_s: float | None
     stale: bool
+    #: on the tick fresh telemetry returns after stale telemetry: how long (s) since the
+    #: last fresh message before the gap, the time the own motion went unmeasured (PX4
+    #: flew on, then braked and held, none of it in the odometry); else 0
+    blind_s: float = 0.0
 
 
 class LinkWatch:
@@ -42,14 +52,19 @@ class LinkWatch:
         self._stamp_us = 0
         self._fresh_s: float | None = None  # agent time the stamp last changed
         self._disconnected_since_s: float | None = None
+        self._was_stale = False
 
     def update(self, t_s: float, connected: bool, stamp_us: int = 0) -> LinkState:
         """The link at agent time ``t_s`` (s) given MAVSDK's connection flag and the
         vehicle's attitude stamp (µs of its own clock; 0: not reported)."""
+        blind = 0.0
         if stamp_us and stamp_us != self._stamp_us:
+            if self._was_stale and self._fresh_s is not None:
+                blind = t_s - self._fresh_s
             self._stamp_us, self._fresh_s = int(stamp_us), t_s
         stale = (self._stamp_us != 0 and self._fresh_s is not None
                  and t_s - self._fresh_s > self.stale_s)
+        self._was_stale = stale
         if not connected:
             if self._disconnected_since_s is None:
                 self._disconnected_since_s = t_s
@@ -58,5 +73,5 @@ class LinkWatch:
         since = [s for s in (self._disconnected_since_s, self._fresh_s if stale else None)
                  if s is not None]
         if not since:
-            return LinkState(False, None, False)
-        return LinkState(True, min(since), stale or not connected)
+            return LinkState(False, None, False, blind)
+        return LinkState(True, min(since), stale or not connected, blind)

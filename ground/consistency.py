@@ -25,9 +25,11 @@ fault. What the mission does about each kind is the mission core's decision; the
                           (a restarted ground: see ``MissionCore``'s resume rule)
 ========================  ==============================================================
 
-Silence counts only while another participant still reports: every participant silent at
-once (a stalled simulator, whose clock the agents run on; the ground's own link down) is
-``all_silent``, and nobody is lost for it.
+Silence counts only against the other participants: a vehicle is ``silent`` when the
+others' newest report came ``silent_s`` (its own limit) after its last one, so vehicles
+whose reports all stopped together (a stalled simulator, whose clock the agents run on;
+the ground's own link down), however their limits differ, are not lost for it; every
+participant past its limit at once is ``all_silent``.
 """
 
 from __future__ import annotations
@@ -130,13 +132,21 @@ class ConsistencyMonitor:
         ``start_acked``: every participant acknowledged the current ``start``;
         ``team_size``: number of formation slots (reported slots must be below it)."""
         raw: dict[tuple[int, str], str] = {}
+        seen = {i: views[i].seen_s for i in participants if i in views and i in alive}
+        quiet = {i for i, s in seen.items()
+                 if t - s > self.silent_after_s(i) and mission in FLYING}
         for i in participants:
             v = views.get(i)
             if v is None:
                 continue
             self._note_report(i, v.seen_s)
-            if i in alive and t - v.seen_s > self.silent_after_s(i) and mission in FLYING:
-                raw[(i, "silent")] = f"no report for {t - v.seen_s:.1f} s"
+            if i in quiet:
+                # silent only against the others: their newest report came this long after
+                # its last one (when every clock stops at once nobody reports after anyone)
+                others = [s for j, s in seen.items() if j != i]
+                ref = max(others) if others else t
+                if ref - v.seen_s > self.silent_after_s(i):
+                    raw[(i, "silent")] = f"no report for {t - v.seen_s:.1f} s"
                 continue
             if mission in MISSION_AIRBORNE and not land_commanded and v.phase in DOWN:
                 raw[(i, "landed")] = f"reports {v.phase.value} during {mission.value}"
@@ -161,14 +171,11 @@ class ConsistencyMonitor:
         # every participant silent at once is not so many hung agents but time stopped on
         # their side (a stalled simulator: their clocks stop with it) or the ground's own
         # link down: nothing to decide, so nobody is counted lost for it (``all_silent``)
-        silent = [k for k in raw if k[1] == "silent"]
-        reporting = [i for i in participants if i in views and i in alive
-                     and (i, "silent") not in raw]
-        self.all_silent = len(silent) >= 2 and not reporting
+        self.all_silent = len(seen) >= 2 and quiet == set(seen)
         if self.all_silent:
-            for k in silent:
-                del raw[k]
-            self._gap.update(k[0] for k in silent)
+            for i in quiet:
+                raw.pop((i, "silent"), None)
+            self._gap.update(quiet)
         if mission in (MissionPhase.FORMATION, MissionPhase.HOLD):
             slots: dict[int, list[int]] = {}
             for i in participants:

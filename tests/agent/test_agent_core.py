@@ -588,13 +588,22 @@ def test_frozen_telemetry_is_a_lost_link_counted_from_the_last_fresh_message() -
     stamp = 5_000_000
     for _ in range(10):
         stamp += 100_000
-        s.tick(stamp_us=stamp)
+        s.tick(stamp_us=stamp, fixes=s.fixes())
     t_fresh = s.t
     while "mavlink_lost" not in s.core.failsafes and s.t < t_fresh + 5.0:
         s.tick(stamp_us=stamp)  # frozen: the link is cut, MAVSDK has not noticed yet
     assert abs((s.t - t_fresh) - s.core.cfg.reconnect_grace_s) < 0.15, s.t - t_fresh
+    assert s.core.tracks, "the set-up's fixes started neighbour tracks"
+    before = {j: trk.P[:2, :2].copy() for j, trk in s.core.tracks.items()}
     s.tick(stamp_us=stamp + 100_000)  # telemetry flows again
     assert "mavlink_lost" not in s.core.failsafes
+    # the own motion over the gap went unmeasured (PX4 braked and held, the odometry saw
+    # none of it): every track widened by what the agent may have moved, so the next fixes
+    # re-anchor them
+    gap = s.t - t_fresh
+    grow = (s.core.cfg.flight.max_speed_mps * gap) ** 2
+    for j, trk in s.core.tracks.items():
+        assert np.allclose(trk.P[:2, :2] - before[j], grow * np.eye(2), rtol=0.05), j
 
 
 def test_px4_takeover_is_reported_while_the_operator_has_the_vehicle() -> None:

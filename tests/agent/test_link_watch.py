@@ -58,3 +58,17 @@ def test_disconnection_with_a_frozen_stamp_counts_from_the_earlier_instant() -> 
     run(w, 30, t_fresh, stamp, advance=False)  # stale for 3 s, then MAVSDK declares it
     st = w.update(t_fresh + 3.1, False, stamp)
     assert st.down and abs(st.down_since_s - t_fresh) < 1e-9
+
+
+def test_fresh_telemetry_after_a_gap_says_how_long_the_own_motion_went_unmeasured() -> None:
+    w = LinkWatch(1.0)
+    _, t_fresh, stamp = run(w, 20, 0.0, 1_000_000)
+    st, _, _ = run(w, 5, t_fresh, stamp, advance=False)  # 0.5 s: a late message, not stale
+    assert st.blind_s == 0.0
+    assert run(w, 1, t_fresh + 0.5, stamp)[0].blind_s == 0.0  # no gap: nothing unmeasured
+    _, t_fresh, stamp = run(w, 5, t_fresh + 0.6, stamp + 100_000)
+    st, t, _ = run(w, 40, t_fresh, stamp, advance=False)  # a 4 s cut
+    assert st.stale and st.blind_s == 0.0
+    st, _, _ = run(w, 1, t, stamp)
+    assert not st.stale and abs(st.blind_s - 4.1) < 1e-9
+    assert run(w, 1, t + 0.1, stamp + 200_000)[0].blind_s == 0.0  # once only

@@ -58,6 +58,10 @@ def test_cli_flag_and_lease_in_every_child(tmp_path: Path) -> None:
     long = _options(ap.parse_args(["triangle3", "--lease-ms", "10000"]), "triangle3")
     for c in plan(effective_mission(long), long, tmp_path / "m.yaml", tmp_path):
         assert c.argv[c.argv.index("--cfg") + 1] == "transport/link/tx/lease:10000"
+        # and a sender waits as long on a stalled link before it closes the session (µs)
+        cfgs = [c.argv[k + 1] for k, a in enumerate(c.argv) if a == "--cfg"]
+        assert "transport/link/tx/queue/congestion_control/block/wait_before_close:10000000" \
+            in cfgs, cfgs
     r = subprocess.run([sys.executable, "-m", "deploy.cli", "launch", "triangle3",
                         "--fault", "agent_nap:1@3"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "unknown kind" in r.stderr

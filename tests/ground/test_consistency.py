@@ -248,9 +248,14 @@ def test_no_verdict_while_a_participant_reports_a_failsafe() -> None:
         core.step(t + 0.5 * k, ALL, views)
     assert core.phase == MissionPhase.FORMATION and not core.converged
     t += 10.0
-    for k in range(1, 10):  # the failsafe cleared: the verdict comes after a hold window
+    held_at = None
+    for k in range(1, 10):  # the failsafe cleared: the verdict comes a hold window later
         core.step(t + 0.5 * k, ALL, team("formation", t + 0.5 * k, err=0.01))
+        if held_at is None and core.phase == MissionPhase.HOLD:
+            held_at = 0.5 * k
     assert core.phase == MissionPhase.HOLD and core.converged
+    # the window's figures all come after the failsafe (not the ones reported beside it)
+    assert held_at is not None and 2.0 <= held_at <= 3.0, held_at
 
 
 def hold_after_verdict(**cfg) -> tuple[MissionCore, float]:
@@ -346,3 +351,35 @@ def test_every_participant_silent_at_once_is_not_a_loss() -> None:
         views[1] = view("formation", t)
         core.step(t + 0.5 * k, ALL, views)
     assert core.lost == {1}
+
+
+def test_reports_stopping_together_are_no_loss_whatever_each_vehicle_s_limit() -> None:
+    """Found by the campaign (sim_stall during formation): the reports of all three stopped
+    within 0.2 s, but vehicle 1's limit (6 of its shorter report intervals) ran out first
+    and it alone was counted lost while the others were not yet past theirs."""
+    mon = ConsistencyMonitor(ConsistencyConfig(silent_s=3.0, silent_reports=6.0))
+    every = (0, 1, 2)
+    period = {0: 0.6, 1: 0.5, 2: 0.65}  # limits 3.6, 3.0, 3.9 s
+    for k in range(40):
+        t = 0.05 * k * 10
+        views = {i: view("formation", round(t / p) * p) for i, p in period.items()}
+        mon.check(t, MissionPhase.FORMATION, every, ALL, views, 1, False, True, 3)
+    assert mon.silent_after_s(1) < mon.silent_after_s(0) < mon.silent_after_s(2)
+    stop = {0: 19.8, 1: 19.9, 2: 19.7}  # the stall: last reports within 0.2 s
+    frozen = {i: view("formation", s) for i, s in stop.items()}
+    kinds = set()
+    for k in range(1, 80):  # 8 s stalled, the ground checking every 0.1 s
+        out = mon.check(20.0 + 0.1 * k, MissionPhase.FORMATION, every, ALL, frozen, 1, False,
+                        True, 3)
+        kinds |= {m.kind for m in out}
+    assert "silent" not in kinds and mon.all_silent
+    # one vehicle quiet while the others report is still silent after its own limit
+    for k in range(1, 60):
+        t = 28.0 + 0.1 * k
+        views = {i: view("formation", t) for i in (0, 2)}
+        views[1] = view("formation", 28.0)
+        out = mon.check(t, MissionPhase.FORMATION, every, ALL, views, 1, False, True, 3)
+        if any(m.kind == "silent" for m in out):
+            break
+    assert [m.vehicle for m in out if m.kind == "silent"] == [1]
+    assert 3.0 < t - 28.0 <= 3.2
