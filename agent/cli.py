@@ -27,7 +27,7 @@ from protocol.security import (
     vehicle_role,
 )
 from protocol.transport import ZenohTransport
-from protocol.zenoh_config import add_zenoh_arguments
+from protocol.zenoh_config import add_zenoh_arguments, link_lease_s
 
 PROG = "swarmsight agent"
 
@@ -82,6 +82,9 @@ def main(argv: list[str] | None = None) -> int:
             shell = AgentShell(mission, vehicle.id, transport, autopilot, camera, args.out,
                                clock_us=clock_us)
             shell.drop_features = float(args.drop_features)
+            lease = link_lease_s(settings)  # wall s; the agent's clock runs at the speed
+            if lease is not None:
+                shell.ground_status_s = max(3.0, lease * mission.sim.speed_factor)
             if clock is not None:
                 shell.clock_rate = clock.rate
             shell.vision_process = args.vision == "process"

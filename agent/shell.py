@@ -111,6 +111,9 @@ class AgentShell:
         self.autopilot = autopilot
         self.camera = camera
         self.flight = mission.flight
+        #: the ground counts as gone after this long without its status (s, the agent's
+        #: clock): 3, or the link lease on a lossy radio (``agent.cli``)
+        self.ground_status_s = 3.0
         self.rejects = RejectCounter()
         #: identity, sequence and freshness of ground commands (agent.command_gate)
         self.command_gate = CommandGate(GateConfig(window_s=mission.security.command_window_s))
@@ -708,7 +711,7 @@ class AgentShell:
                     threading.Thread(target=self._fetch_gains, daemon=True).start()
                 ground_alive = self._ground_presence is not None and \
                     bool(self._ground_presence.alive()) and \
-                    t - self._last_ground_status < 3.0
+                    t - self._last_ground_status < self.ground_status_s
                 with cpu.measure("autopilot"):
                     tel = self.autopilot.telemetry()
                 inp = AgentInputs(t_s=t, telemetry=tel,

@@ -52,6 +52,11 @@ PREFIX = "ssg"
 STATE_DIR = Path("/tmp/ssg-netns")
 SIM_SUBNET = "172.31.0.0/24"
 RADIO_IF, SIM_IF = "ssgr0", "ssgs0"
+#: TCP settings of every host of an impaired (lossy) radio, as a vehicle on such a radio
+#: would run: linear rather than exponential retransmission timeouts for thin streams
+#: (Linux's thin-stream mode). Zenoh's links carry a few KB/s, so with 30 % loss a segment
+#: lost 4 times in a row otherwise stalls the link for 15 s and more, past any lease
+RADIO_SYSCTLS = {"net.ipv4.tcp_thin_linear_timeouts": "1"}
 RADIO_BR, SIM_BR = "ssgbr", "ssgbs"
 #: MTU of the sim network (what stands for on-board wiring carries whole camera frames in
 #: few segments, as loopback does; 65535 is the largest a veth takes)
@@ -232,6 +237,11 @@ class Fabric:
                     _ip("-n", ns, "addr", "add", f"{a}/{plen}", "dev", inner)
                     _ip("-n", ns, "link", "set", inner, "up")
                 _ip("-n", ns, "link", "set", "lo", "up")
+                if self.impairment != "none":
+                    for key, value in RADIO_SYSCTLS.items():
+                        subprocess.run([*self.exec_prefix(name), "sysctl", "-q", "-w",
+                                        f"{key}={value}"], check=True, capture_output=True,
+                                       timeout=20)
                 if self.impairment == "netem":
                     args = ["delay", f"{self.delay_ms:g}ms"] if self.delay_ms > 0 else []
                     args += ["loss", f"{100 * self.loss:g}%"] if self.loss > 0 else []

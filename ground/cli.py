@@ -18,6 +18,7 @@ import os
 import sys
 import threading
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import Protocol
 
@@ -41,7 +42,7 @@ from protocol.security import (
     add_security_arguments,
     process_settings,
 )
-from protocol.zenoh_config import add_zenoh_arguments, open_session
+from protocol.zenoh_config import add_zenoh_arguments, link_lease_s, open_session
 
 
 def default_cache_dir() -> Path:
@@ -208,6 +209,9 @@ def main(argv: list[str] | None = None) -> int:
     if got is None:
         return 2
     settings = got[0]
+    lease = link_lease_s(settings)
+    if lease is not None and lease > cfg.consistency.silent_s:  # a lossy radio's lease
+        cfg = replace(cfg, consistency=replace(cfg.consistency, silent_s=lease))
     timeout = args.timeout or (fl.mission_timeout_s + 3 * 90.0) / speed + 60.0
     with open_session(settings) as session:
         station = GroundStation(mission, session, gains_provider(mission, cache),

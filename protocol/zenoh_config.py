@@ -123,6 +123,21 @@ def settings_from_args(args: argparse.Namespace, default_mode: str = "peer") -> 
     )
 
 
+def link_lease_s(settings: ZenohSettings) -> float | None:
+    """The link lease (s) that a ``transport/link/tx/lease`` ``cfg`` entry sets (the
+    launcher's ``--lease-ms``), or None when none does. A process judging its peers'
+    silence waits at least this long: on a lossy radio whose stalls the lease was raised
+    for, a shorter silence is the link's, not a hung peer's."""
+    for key, value in reversed(settings.cfg):
+        if key.strip("/") == "transport/link/tx/lease":
+            try:
+                ms = float(value)
+            except ValueError:
+                return None
+            return ms / 1000.0 if ms > 0 else None
+    return None
+
+
 def build_config(settings: ZenohSettings) -> zenoh.Config:
     """A ``zenoh.Config`` for ``settings``. In secure mode every endpoint must be ``tls/``
     (ValueError otherwise) and a ``--cfg`` entry may not touch the TLS or access-control

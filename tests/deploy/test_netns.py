@@ -170,6 +170,11 @@ def test_lossy_slow_links_drop_and_delay_every_frame(tmp_path: Path) -> None:
             capture_output=True, text=True, timeout=180)
         got = srv.communicate(timeout=180)[0]
         impairment = fab.impairment
+        # every host of a lossy radio runs TCP's thin-stream timeouts (deploy.netns)
+        thin = [subprocess.run([*fab.exec_prefix(h), "sysctl", "-n",
+                                "net.ipv4.tcp_thin_linear_timeouts"], capture_output=True,
+                               text=True, timeout=20).stdout.strip() for h in ("a", "b")]
+        assert thin == ["1", "1"], thin
     assert int(got) == 50_000, (got, cli.stderr)
     assert float(cli.stdout) >= 0.4, cli.stdout
     if impairment == "userspace":

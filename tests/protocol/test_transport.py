@@ -186,3 +186,12 @@ def test_query_reaches_a_queryable_on_the_other_peer(peers) -> None:
     b.close()
     with pytest.raises(RuntimeError):
         b.query(KEYS.gains(2))
+
+
+def test_link_lease_is_read_from_the_launchers_cfg_entry() -> None:
+    from protocol.zenoh_config import ZenohSettings, link_lease_s
+    assert link_lease_s(ZenohSettings()) is None
+    lease = ("transport/link/tx/lease", "10000")
+    assert link_lease_s(ZenohSettings(cfg=(lease,))) == 10.0
+    assert link_lease_s(ZenohSettings(cfg=(lease, ("transport/link/tx/lease", "2000")))) == 2.0
+    assert link_lease_s(ZenohSettings(cfg=(("transport/link/tx/lease", "x"),))) is None
