@@ -40,6 +40,20 @@ _K3 = np.ones((3, 3), np.uint8)
 MAX_RAW_KEYPOINTS = 20000
 
 
+def _octave_stack(base: np.ndarray, sig: list[float], n_layers: int
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """One octave from its base image ``(rows, cols)``: the Gaussian layers
+    ``(n_layers + 3, rows, cols)`` float32, each blurred from the previous by ``sig[i]``
+    (:func:`gaussian_sigmas`), and their differences ``(n_layers + 2, rows, cols)``."""
+    import cv2  # noqa: PLC0415
+
+    g = np.empty((n_layers + 3, *base.shape), np.float32)
+    g[0] = base
+    for i in range(1, n_layers + 3):
+        cv2.GaussianBlur(g[i - 1], (0, 0), sig[i], dst=g[i])
+    return g, g[1:] - g[:-1]
+
+
 def octave_count(width: int, height: int, octaves: int | None) -> int:
     """Octaves used for a ``width`` x ``height`` image: ``octaves`` or, if None, down to
     an octave at least 20 px on its short side (5 at 320x240)."""
@@ -79,11 +93,7 @@ def detect(image: np.ndarray, n_layers: int = 3, contrast_threshold: float = 0.0
     for o in range(octave_count(w, h, octaves)):
         if min(base.shape) <= 2 * dog_kernels.IMG_BORDER + 2:
             break
-        g = np.empty((n_layers + 3, *base.shape), np.float32)
-        g[0] = base
-        for i in range(1, n_layers + 3):
-            cv2.GaussianBlur(g[i - 1], (0, 0), sig[i], dst=g[i])
-        d = g[1:] - g[:-1]
+        g, d = _octave_stack(base, sig, n_layers)
         count = dog_kernels.octave_keypoints(g, d, o, n_layers, contrast_threshold,
                                              edge_threshold, sigma, upright, out, count)
         base = np.ascontiguousarray(g[n_layers][::2, ::2])
@@ -217,11 +227,7 @@ def sift(image: np.ndarray, max_features: int, n_layers: int = 3,
     for o in range(octave_count(grid.shape[1], grid.shape[0], octaves)):
         if min(base.shape) <= 2 * dog_kernels.IMG_BORDER + 2:
             break
-        g = np.empty((n_layers + 3, *base.shape), np.float32)
-        g[0] = base
-        for i in range(1, n_layers + 3):
-            cv2.GaussianBlur(g[i - 1], (0, 0), sig[i], dst=g[i])
-        d = g[1:] - g[:-1]
+        g, d = _octave_stack(base, sig, n_layers)
         count = sift_kernels.refine(d, _extrema(d, n_layers, threshold), o, n_layers,
                                     contrast_threshold, edge_threshold, sig0, found, count)
         gauss.append(g)
