@@ -55,6 +55,7 @@ class _Peer:
     team_ms: int = 0
     samples: deque[OffsetSample] = field(default_factory=lambda: deque(maxlen=ClockSync.WINDOW))
     estimate_us: float | None = None
+    steps: int = 0  # clock steps detected on this link (either side's clock)
 
 
 class ClockSync:
@@ -143,6 +144,7 @@ class ClockSync:
                     and (min(offs) > 0 or max(offs) < 0) and \
                     all(x.delay_us <= quick for x in last):
                 self.steps_detected += 1
+                p.steps += 1
                 p.samples = deque(last, maxlen=self.WINDOW)
         best = sorted(p.samples, key=lambda x: x.delay_us)[:max(1, (len(p.samples) + 1) // 2)]
         p.estimate_us = float(statistics.median(x.offset_us for x in best))
@@ -163,6 +165,11 @@ class ClockSync:
         """A stamp on neighbour ``j``'s clock on the own clock (unchanged while unknown)."""
         off = self.offset_us(j)
         return int(stamp_us) if off is None else int(round(stamp_us - off))
+
+    def steps_by_peer(self) -> dict[int, int]:
+        """``{neighbour: clock steps detected on its link so far}``: a change means the
+        offset estimate restarted, and stamps mapped before it were off by the step."""
+        return {j: p.steps for j, p in self._peers.items()}
 
     def snapshot(self) -> dict[int, float]:
         """``{neighbour: offset ms}`` of every neighbour with an estimate (0.1 ms)."""

@@ -44,34 +44,13 @@ from agent.types import (
     Telemetry,
 )
 from protocol.coord import CoordMessage
-from protocol.formation import formation_error, formation_error_3d
+from protocol.formation import local_formation_error
 from protocol.geometry import LEVEL_TO_SHAPE, rot2, wrap_pi
 from protocol.messages import COMMANDS, AgentPhase, CommandName
 from protocol.mission import FlightConfig
 
 #: what the ground hands out as gains, opaque to the core (the controller factory reads it)
 G = TypeVar("G")
-
-
-def local_formation_error(
-    positions_m: Mapping[int, np.ndarray], shape: np.ndarray, self_id: int
-) -> float:
-    """Formation error (``protocol.formation``) of an agent's neighbourhood.
-
-    ``positions_m`` maps neighbour id -> (2,) position in a frame of the same handedness as
-    ``shape`` (the agent itself at the origin; level-frame positions times
-    :data:`protocol.geometry.LEVEL_TO_SHAPE`); ``shape`` is the desired ``(n, 2)`` formation
-    indexed by vehicle id. NaN with fewer than 2 neighbours (nothing to compare).
-    """
-    ids = [self_id, *sorted(positions_m)]
-    if len(ids) < 3:
-        return float("nan")
-    if shape.shape[1] == 3:  # 3-D formations: positions (x, y, dz)
-        p3 = np.array([[0.0, 0.0, 0.0]] + [np.asarray(positions_m[j], float)[:3]
-                                           for j in ids[1:]])
-        return formation_error_3d(p3, np.asarray([shape[j] for j in ids], float))
-    xy = np.array([[0.0, 0.0]] + [np.asarray(positions_m[j], float)[:2] for j in ids[1:]])
-    return formation_error(xy, np.asarray([shape[j][:2] for j in ids], float))
 
 
 @dataclass
@@ -93,6 +72,7 @@ class CoreConfig:
     #: MAVSDK's disconnection or from the last fresh telemetry (``agent.link_watch``)
     reconnect_grace_s: float = 2.0
     telemetry_stale_s: float = 1.0  # attitude stamp unchanged this long: stale telemetry
+    clock_settle_s: float = 3.0  # hold this long after a clock step (own or a neighbour's)
     gate_m: float = 1.0  # outlier gate on a new fix vs the carried previous one ...
     gate_frac: float = 0.15  # ... or this fraction of the distance, whichever is larger
     gate_resets: int = 3  # this many outliers in a row are accepted
@@ -170,7 +150,7 @@ class AgentCore(Generic[G]):
         self._last_ctrl = ControlResult((0.0, 0.0))
         self._last_error = float("nan")
         self._tel = Telemetry()
-        self._t = 0.0
+        self._t, self._resync_s = 0.0, -math.inf
         self._coord_out: list[CoordMessage] = []
         #: leader-follower part (None without a leader) and this tick's feed-forward out
         self.lead = LeadFollow(self.vehicle_id, self.cfg.leader) \
@@ -313,7 +293,7 @@ class AgentCore(Generic[G]):
         """Advance the state machine by one control tick."""
         events: list[str] = []
         self.accepted = []
-        t, tel = inp.t_s, inp.telemetry
+        t, tel, prev_t = inp.t_s, inp.telemetry, self._t
         self._t, self._tel = t, tel
         # --- autopilot link (agent.link_watch): a stale velocity is not integrated
         link = self._link.update(t, tel.connected, tel.stamp_us)
@@ -326,10 +306,15 @@ class AgentCore(Generic[G]):
         (self._fail_on if lost else self._fail_off)("mavlink_lost", events)
 
         # PX4 flies another mode than the agent's offboard (an operator took over): say so
-        if tel.px4_takeover:
-            self._fail_on("px4_takeover", events)
-        else:
-            self._fail_off("px4_takeover", events)
+        (self._fail_on if tel.px4_takeover else self._fail_off)("px4_takeover", events)
+        # a clock step (its own: time went back > 1.5 s; a neighbour's: inp.resync): fixes
+        # made across it paired frames by stamps off by the step, so those tracks start
+        # again and the agent holds for clock_settle_s meanwhile (the ground's verdict waits)
+        for j in set(inp.resync) | (set(self.tracks) if t < prev_t - 1.5 else set()):
+            self.tracks.pop(j, None)
+            self._resync_s = t
+        (self._fail_on if 0.0 <= t - self._resync_s < self.cfg.clock_settle_s else
+         self._fail_off)("clock_step", events)
 
         if self.phase == AgentPhase.BOOT and tel.connected and tel.healthy and not tel.in_air \
                 and inp.vision_ready:
@@ -685,8 +670,8 @@ class AgentCore(Generic[G]):
         if self.phase != AgentPhase.FORMATION or ctrl is None:
             self._last_ctrl = ControlResult((0.0, 0.0))
             return self._hold_setpoint(tel, yaw_rate_rad_s=self._heading_rate(t))
-        if lost or no_est or not inp.vision_ready or "ground_lost" in self.failsafes or \
-                not fresh:
+        if lost or no_est or not inp.vision_ready or not fresh or \
+                not self.failsafes.isdisjoint(("ground_lost", "clock_step")):
             self._last_ctrl = ControlResult((0.0, 0.0), gridlock=self._last_ctrl.gridlock)
             return self._hold_setpoint(tel)
         blind = self._proximity_blind(t, fresh, dz)

@@ -123,6 +123,7 @@ class AgentShell:
         self.sim_time = clock_us is not None
         #: neighbours' clock offsets and the team clock, from the status exchange
         self.clock_sync = ClockSync(self.vid)
+        self._clock_steps: dict[int, int] = {}  # steps per neighbour as of the last tick
         #: clock seconds per wall second (the simulator clock's rate; None: nominal speed)
         self.clock_rate: Callable[[], float] | None = None
         shape = np.asarray(mission.formation.shape, float)
@@ -452,6 +453,15 @@ class AgentShell:
                 out.append(msg)
         return tuple(out)
 
+    def _clock_resync(self) -> frozenset[int]:
+        """Neighbours whose clock offset estimate restarted since the last tick (a clock
+        step on either side: ``agent.clock_sync``), for the core to start their tracks
+        again (``AgentInputs.resync``)."""
+        steps = self.clock_sync.steps_by_peer()
+        out = frozenset(j for j, n in steps.items() if n != self._clock_steps.get(j, 0))
+        self._clock_steps = steps
+        return out
+
     def _coord_messages(self) -> tuple[CoordMessage, ...]:
         items = self._coord_inbox.drain() if self._coord_inbox is not None else []
         return self.decode_coord(items)
@@ -725,6 +735,7 @@ class AgentShell:
                                   neighbour_altitudes=self._take_neighbour_altitudes(),
                                   coord=self._coord_messages(),
                                   team_clock_offset_s=self.clock_sync.team_offset_us * 1e-6,
+                                  resync=self._clock_resync(),
                                   steer=self.poll_steer(), lead=self.poll_lead())
                 with cpu.measure("core"):
                     out = self.core.step(inp)

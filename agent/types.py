@@ -207,6 +207,9 @@ class AgentInputs:
     coord: tuple[CoordMessage, ...] = ()
     #: team time minus ``t_s`` (s; ``agent.clock_sync``): gridlock rounds run on team time
     team_clock_offset_s: float = 0.0
+    #: neighbours whose clock offset estimate restarted since the last tick (a clock step
+    #: on either side, ``agent.clock_sync``): their stamps were mapped off by the step
+    resync: frozenset[int] = frozenset()
     #: leader-follower (``agent.control.leader``): the operator's commands to this agent
     #: (leader only) ``(stamp_s, forward_mps, right_mps, yaw_rate_dps, valid_s)``, and the
     #: neighbours' feed-forwards ``(agent, stamp_s, forward_mps, right_mps, yaw_rate_dps,

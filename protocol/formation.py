@@ -12,6 +12,7 @@ right-handed horizontal frame of consistent handedness with the shape.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 
 import numpy as np
 
@@ -101,3 +102,25 @@ def formation_error_3d(p: np.ndarray, shape: np.ndarray) -> float:
     rh = zc - s * rot * vc
     rz = pc[:, 2] - s * wc[:, 2]
     return math.sqrt(float(np.mean(np.abs(rh) ** 2 + rz ** 2))) / size
+
+
+def local_formation_error(
+    positions_m: Mapping[int, np.ndarray], shape: np.ndarray, self_id: int
+) -> float:
+    """Formation error (:func:`formation_error`, 3-D: :func:`formation_error_3d`) of an agent's
+    neighbourhood, as the agent sees it.
+
+    ``positions_m`` maps neighbour id -> (2,) position in a frame of the same handedness as
+    ``shape`` (the agent itself at the origin; level-frame positions times
+    :data:`protocol.geometry.LEVEL_TO_SHAPE`); ``shape`` is the desired ``(n, 2)`` formation
+    indexed by vehicle id. NaN with fewer than 2 neighbours (nothing to compare).
+    """
+    ids = [self_id, *sorted(positions_m)]
+    if len(ids) < 3:
+        return float("nan")
+    if shape.shape[1] == 3:  # 3-D formations: positions (x, y, dz)
+        p3 = np.array([[0.0, 0.0, 0.0]] + [np.asarray(positions_m[j], float)[:3]
+                                           for j in ids[1:]])
+        return formation_error_3d(p3, np.asarray([shape[j] for j in ids], float))
+    xy = np.array([[0.0, 0.0]] + [np.asarray(positions_m[j], float)[:2] for j in ids[1:]])
+    return formation_error(xy, np.asarray([shape[j][:2] for j in ids], float))

@@ -75,13 +75,13 @@ class Sim:
         return Command(epoch=7, seq=self.seq, name=name)
 
     def tick(self, *, commands=(), fixes=(), alive=frozenset({1, 2}), ground=True,
-             connected=True, dt=0.1, vision_ready=True, stamp_us=0):
+             connected=True, dt=0.1, vision_ready=True, stamp_us=0, resync=frozenset()):
         self.t += dt
         out = self.core.step(AgentInputs(
             t_s=self.t, telemetry=tel(self.alt, self.alt > 0.2, connected=connected,
                                       stamp_us=stamp_us),
             fixes=tuple(fixes), alive=alive, ground_alive=ground, commands=tuple(commands),
-            vision_ready=vision_ready))
+            vision_ready=vision_ready, resync=resync))
         sp = out.setpoint
         if sp.mode == Mode.TAKEOFF:
             self.alt = min(self.alt + 0.5, 3.0)
@@ -627,3 +627,31 @@ def test_px4_takeover_is_reported_while_the_operator_has_the_vehicle() -> None:
     out = step("")
     assert "px4_takeover" not in core.snapshot().failsafes
     assert any("failsafe off: px4_takeover" in e for e in out.events)
+
+
+def test_a_clock_step_restarts_the_tracks_it_skewed_and_holds_meanwhile() -> None:
+    """Found by the campaign: a neighbour's clock stepped 2 s back just as the team
+    converged; until the offset estimates restarted, its frames were paired with frames 2 s
+    apart, the tracks took those fixes, and the team drifted to 8 % true error in its hold.
+    Now a restarted offset (``AgentInputs.resync``) restarts that track and the agent holds
+    for ``clock_settle_s``; its own clock going back restarts every track."""
+    s = Sim()
+    s.fly_to_hover()
+    s.tick(commands=[s.cmd("start")], fixes=s.fixes())
+    for _ in range(5):
+        s.tick(fixes=s.fixes())
+    assert set(s.core.tracks) == {1, 2} and s.core.tracks[2].fixes > 1
+    out = s.tick(resync=frozenset({2}))  # neighbour 2's offset estimate restarted
+    assert set(s.core.tracks) == {1} and "clock_step" in s.core.failsafes
+    assert (out.setpoint.forward_mps, out.setpoint.right_mps) == (0.0, 0.0)
+    t0 = s.t
+    while "clock_step" in s.core.failsafes and s.t < t0 + 10.0:
+        out = s.tick(fixes=s.fixes())
+        if "clock_step" in s.core.failsafes:
+            assert (out.setpoint.forward_mps, out.setpoint.right_mps) == (0.0, 0.0)
+    assert abs(s.t - t0 - s.core.cfg.clock_settle_s) < 0.15
+    assert math.hypot(out.setpoint.forward_mps, out.setpoint.right_mps) > 0  # flies again
+    assert s.core.tracks[1].fixes > 5
+    s.tick(fixes=s.fixes(), dt=-2.0)  # the own clock stepped 2 s back
+    assert "clock_step" in s.core.failsafes
+    assert {j: trk.fixes for j, trk in s.core.tracks.items()} == {1: 1, 2: 1}

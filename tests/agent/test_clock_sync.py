@@ -68,6 +68,7 @@ def test_a_clock_step_is_followed_within_a_few_exchanges() -> None:
     offsets = [0.0, 0.2]
     syncs = _exchange(offsets, [(0, 1)], 20.0, steps=((1, 10.0, 0.5),))
     assert syncs[0].steps_detected >= 1
+    assert syncs[0].steps_by_peer() == {1: syncs[0].steps_detected}  # the agent's resync
     assert abs(syncs[0].offset_us(1) - 700_000) < 5_000
     assert abs(syncs[1].offset_us(0) + 700_000) < 5_000
 
