@@ -224,8 +224,10 @@ def plan(m: Mission, opts: LaunchOptions, mission_file: Path, out: Path,
                                        "--json", str(out / "bandwidth.json"),
                                        "--png", str(out / "bandwidth_links.png"), "--quiet",
                                        *flags_of(m, "profiler", names)], "profiler"))
-    rejoin = ["--rejoin", str(m.flight.ground_lost_land_s)] if opts.partition is not None \
-        else []  # a healed partition resumes the formation (issue 13)
+    # a healed partition resumes the formation (issue 13), and so does a vehicle whose
+    # session a lossy radio dropped and reopened within the failsafe time
+    rejoin = ["--rejoin", str(m.flight.ground_lost_land_s)] if (
+        opts.partition is not None or opts.link_loss > 0) else []
     kids.append(Child("ground", [*py, "ground", "--mission", mf, "--out", str(out),
                                  *opts.ground_view_args(), *rejoin,
                                  *flags_of(m, "ground", names)], "ground"))

@@ -62,6 +62,14 @@ def test_cli_flag_and_lease_in_every_child(tmp_path: Path) -> None:
         cfgs = [c.argv[k + 1] for k, a in enumerate(c.argv) if a == "--cfg"]
         assert "transport/link/tx/queue/congestion_control/block/wait_before_close:10000000" \
             in cfgs, cfgs
+    # a lossy radio drops sessions: the ground lets a lost vehicle that is back rejoin
+    lossy = _options(ap.parse_args(["triangle3", "--netns", "--link-loss", "0.3"]), "triangle3")
+    ground = next(c for c in plan(effective_mission(lossy), lossy, tmp_path / "m.yaml", tmp_path)
+                  if c.name == "ground")
+    assert ground.argv[ground.argv.index("--rejoin") + 1] == "30.0"
+    assert "--rejoin" not in next(c for c in plan(effective_mission(long), long,
+                                                  tmp_path / "m.yaml", tmp_path)
+                                  if c.name == "ground").argv
     r = subprocess.run([sys.executable, "-m", "deploy.cli", "launch", "triangle3",
                         "--fault", "agent_nap:1@3"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "unknown kind" in r.stderr
