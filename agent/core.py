@@ -293,8 +293,15 @@ class AgentCore(Generic[G]):
         """Advance the state machine by one control tick."""
         events: list[str] = []
         self.accepted = []
-        t, tel, prev_t = inp.t_s, inp.telemetry, self._t
+        t, tel, jump = inp.t_s, inp.telemetry, inp.t_s - self._t
         self._t, self._tel = t, tel
+        stepped = abs(jump) > 1.5 and self._link.started  # the own clock stepped (0.1 s ticks)
+        if stepped:  # the timers of silences keep their age (a +30 s step is no 30 s silence)
+            self._link.shift(jump)
+            for name in ("_ground_seen_s", "_ground_lost_since_s", "_last_any_fix_s",
+                         "_formation_since_s"):
+                if (v := getattr(self, name)) is not None:
+                    setattr(self, name, v + jump)
         # --- autopilot link (agent.link_watch): a stale velocity is not integrated
         link = self._link.update(t, tel.connected, tel.stamp_us)
         for trk in self.tracks.values() if link.blind_s else ():  # own motion unmeasured
@@ -307,10 +314,10 @@ class AgentCore(Generic[G]):
 
         # PX4 flies another mode than the agent's offboard (an operator took over): say so
         (self._fail_on if tel.px4_takeover else self._fail_off)("px4_takeover", events)
-        # a clock step (its own: time went back > 1.5 s; a neighbour's: inp.resync): fixes
-        # made across it paired frames by stamps off by the step, so those tracks start
-        # again and the agent holds for clock_settle_s meanwhile (the ground's verdict waits)
-        for j in set(inp.resync) | (set(self.tracks) if t < prev_t - 1.5 else set()):
+        # a clock step (its own: above; a neighbour's: inp.resync): fixes made across it
+        # paired frames by stamps off by the step, so those tracks start again and the
+        # agent holds for clock_settle_s meanwhile (the ground's verdict waits)
+        for j in set(inp.resync) | (set(self.tracks) if stepped else set()):
             self.tracks.pop(j, None)
             self._resync_s = t
         (self._fail_on if 0.0 <= t - self._resync_s < self.cfg.clock_settle_s else

@@ -53,11 +53,24 @@ class LinkWatch:
         self._fresh_s: float | None = None  # agent time the stamp last changed
         self._disconnected_since_s: float | None = None
         self._was_stale = False
+        self._updated = False
+
+    @property
+    def started(self) -> bool:
+        """Whether any update came yet."""
+        return self._updated
+
+    def shift(self, dt_s: float) -> None:
+        """The agent's clock stepped by ``dt_s`` (s): the times kept move with it."""
+        if self._fresh_s is not None:
+            self._fresh_s += dt_s
+        if self._disconnected_since_s is not None:
+            self._disconnected_since_s += dt_s
 
     def update(self, t_s: float, connected: bool, stamp_us: int = 0) -> LinkState:
         """The link at agent time ``t_s`` (s) given MAVSDK's connection flag and the
         vehicle's attitude stamp (µs of its own clock; 0: not reported)."""
-        blind = 0.0
+        blind, self._updated = 0.0, True
         if stamp_us and stamp_us != self._stamp_us:
             if self._was_stale and self._fresh_s is not None:
                 blind = t_s - self._fresh_s

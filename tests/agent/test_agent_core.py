@@ -449,7 +449,9 @@ def test_proximity_stops_when_a_close_agent_cannot_be_placed() -> None:
     s2 = Sim()
     s2.fly_to_hover()
     s2.tick(commands=[s2.cmd("start")], fixes=s2.fixes())
-    s2.t += 2.0
+    for _ in range(20):  # 2 s with fixes of 1 only
+        s2.tick(fixes=(NeighbourFix(1, (5.0, 1.0), s2.t, 0.9),))
+    s2.t += 0.1
     out = s2.core.step(AgentInputs(t_s=s2.t, telemetry=tel(20.0, True),
                                    fixes=(NeighbourFix(1, (5.0, 1.0), s2.t, 0.9),),
                                    alive=frozenset({1, 2}), ground_alive=True,
@@ -655,3 +657,14 @@ def test_a_clock_step_restarts_the_tracks_it_skewed_and_holds_meanwhile() -> Non
     s.tick(fixes=s.fixes(), dt=-2.0)  # the own clock stepped 2 s back
     assert "clock_step" in s.core.failsafes
     assert {j: trk.fixes for j, trk in s.core.tracks.items()} == {1: 1, 2: 1}
+    for _ in range(40):
+        s.tick(fixes=s.fixes())
+    assert not s.core.failsafes and s.core.phase == Phase.FORMATION
+    # 30 s ahead (a clock set at last): no 30 s silence of the ground, no landing
+    s.tick(fixes=s.fixes(), dt=30.0)
+    for _ in range(20):
+        s.tick(fixes=s.fixes())
+    assert s.core.phase == Phase.FORMATION, s.events[-5:]
+    assert not any("ground_lost" in e or "mavlink_lost" in e or "no_estimate" in e
+                   for e in s.events), s.events[-8:]
+    assert "clock_step" in s.core.failsafes
