@@ -101,6 +101,7 @@ class ConsistencyMonitor:
     _cadence: dict[int, tuple[float, float]] = field(default_factory=dict)
     all_silent: bool = False  # at the last check every participant was silent (docstring)
     _gap: set[int] = field(default_factory=set)  # next report ends an all-silent gap
+    _resumed_s: dict[int, float] = field(default_factory=dict)  # when that gap ended
 
     def silent_after_s(self, vid: int) -> float:
         """How long vehicle ``vid`` may go without a report (s): ``silent_s``, or
@@ -110,6 +111,16 @@ class ConsistencyMonitor:
             return self.cfg.silent_s
         return min(10.0 * self.cfg.silent_s, max(self.cfg.silent_s,
                                                  self.cfg.silent_reports * c[1]))
+
+    def _quiet(self, t: float, mission: MissionPhase, participants: tuple[int, ...],
+               alive: frozenset[int], views: Mapping[int, ReportView]
+               ) -> tuple[dict[int, float], set[int]]:
+        """Each live participant's last report time (s; at least the end of the last
+        all-silent gap) and those past their silence limit at ``t``."""
+        seen = {i: max(views[i].seen_s, self._resumed_s.get(i, -math.inf))
+                for i in participants if i in views and i in alive}
+        return seen, {i for i, s in seen.items()
+                      if t - s > self.silent_after_s(i) and mission in FLYING}
 
     def _note_report(self, vid: int, seen_s: float) -> None:
         c = self._cadence.get(vid)
@@ -132,9 +143,14 @@ class ConsistencyMonitor:
         ``start_acked``: every participant acknowledged the current ``start``;
         ``team_size``: number of formation slots (reported slots must be below it)."""
         raw: dict[tuple[int, str], str] = {}
-        seen = {i: views[i].seen_s for i in participants if i in views and i in alive}
-        quiet = {i for i, s in seen.items()
-                 if t - s > self.silent_after_s(i) and mission in FLYING}
+        # a vehicle's silence restarts when the world does (the end of an all-silent gap:
+        # the first to report again must not make the others' stop look like theirs)
+        seen, quiet = self._quiet(t, mission, participants, alive, views)
+        now_silent = len(seen) >= 2 and quiet == set(seen)
+        if self.all_silent and not now_silent:
+            self._resumed_s.update({i: t for i in seen})
+            seen, quiet = self._quiet(t, mission, participants, alive, views)
+        self.all_silent = now_silent
         for i in participants:
             v = views.get(i)
             if v is None:
@@ -145,7 +161,7 @@ class ConsistencyMonitor:
                 # its last one (when every clock stops at once nobody reports after anyone)
                 others = [s for j, s in seen.items() if j != i]
                 ref = max(others) if others else t
-                if ref - v.seen_s > self.silent_after_s(i):
+                if ref - seen[i] > self.silent_after_s(i):
                     raw[(i, "silent")] = f"no report for {t - v.seen_s:.1f} s"
                 continue
             if mission in MISSION_AIRBORNE and not land_commanded and v.phase in DOWN:
@@ -171,7 +187,6 @@ class ConsistencyMonitor:
         # every participant silent at once is not so many hung agents but time stopped on
         # their side (a stalled simulator: their clocks stop with it) or the ground's own
         # link down: nothing to decide, so nobody is counted lost for it (``all_silent``)
-        self.all_silent = len(seen) >= 2 and quiet == set(seen)
         if self.all_silent:
             for i in quiet:
                 raw.pop((i, "silent"), None)

@@ -373,13 +373,20 @@ def test_reports_stopping_together_are_no_loss_whatever_each_vehicle_s_limit() -
                         True, 3)
         kinds |= {m.kind for m in out}
     assert "silent" not in kinds and mon.all_silent
+    # the world runs again: vehicle 0 reports first; the others' first reports come a
+    # report interval later, which is no silence of theirs (found by the campaign too)
+    for k in range(1, 8):
+        t = 28.0 + 0.1 * k
+        views = {**frozen, 0: view("formation", t)}
+        out = mon.check(t, MissionPhase.FORMATION, every, ALL, views, 1, False, True, 3)
+        assert not any(m.kind == "silent" for m in out), (t, out)
     # one vehicle quiet while the others report is still silent after its own limit
     for k in range(1, 60):
-        t = 28.0 + 0.1 * k
+        t = 28.7 + 0.1 * k
         views = {i: view("formation", t) for i in (0, 2)}
-        views[1] = view("formation", 28.0)
+        views[1] = view("formation", 28.7)
         out = mon.check(t, MissionPhase.FORMATION, every, ALL, views, 1, False, True, 3)
         if any(m.kind == "silent" for m in out):
             break
     assert [m.vehicle for m in out if m.kind == "silent"] == [1]
-    assert 3.0 < t - 28.0 <= 3.2
+    assert 3.0 < t - 28.7 <= 3.2
