@@ -553,10 +553,11 @@ class MissionCore:
                 return _median_with_margin(errs, cfg) <= cfg.converge_error
 
             ids = [i for i in self.active if i not in self.lost]
-            if self._failsafes(views, ids):
+            if self._failsafes(views, ids) or self.monitor.all_silent:
                 # a disturbed team settles again before a verdict: the figures of the hold
-                # window must all come after the last failsafe (a campaign run declared a
-                # team converged 1.4 s after a MAVLink cut ended, at 8 % true error)
+                # window must all come after the last failsafe or all-silent gap (campaign
+                # runs declared teams converged 1.4 s after a MAVLink cut ended, at 8 % true
+                # error, and 1 s after a stalled simulator resumed, at 6 %)
                 self._settle_since = t
             started = t - max(self._phase_since, self._settle_since) >= hold
             team_ok = self._team_settled(t, views, ids)

@@ -344,9 +344,16 @@ def test_every_participant_silent_at_once_is_not_a_loss() -> None:
     assert not core.lost and core.phase == MissionPhase.FORMATION
     assert core.monitor.all_silent and any("silent at once" in e for e in events)
     t += 7.0
-    core.step(t, ALL, team("formation", t))  # the world runs again
+    core.step(t, ALL, team("formation", t, err=0.01))  # the world runs again, converged
     assert not core.monitor.all_silent and not core.lost
-    for k in range(1, 17):  # now only vehicle 1 goes quiet (its cadence: 1 s, so 6 s)
+    t0 = t
+    while core.phase == MissionPhase.FORMATION and t < t0 + 10.0:
+        t += 0.5
+        core.step(t, ALL, team("formation", t, err=0.01))
+    # the verdict waits a full settle window after the gap (its figures all after it)
+    assert core.phase == MissionPhase.HOLD and t - t0 >= core.cfg.converge_hold_s, t - t0
+    core, t = in_formation()
+    for k in range(1, 17):  # later, only vehicle 1 goes quiet (its cadence: 1 s, so 6 s)
         views = team("formation", t + 0.5 * k)
         views[1] = view("formation", t)
         core.step(t + 0.5 * k, ALL, views)
