@@ -132,23 +132,13 @@ def formation_started(out: Path) -> bool:
         return False
 
 
-#: Zenoh's own limit (ms) on how long a reliable message may wait for a stalled link
-#: before the sender closes the session (``.../congestion_control/block/wait_before_close``)
-WAIT_BEFORE_CLOSE_MS = 5000
-
-
 def lease_flags(lease_ms: int = LEASE_MS) -> list[str]:
-    """The ``--cfg`` flags every launched Zenoh process gets: its link lease (ms; default
+    """The ``--cfg`` flag every launched Zenoh process gets: its link lease (ms; default
     :data:`LEASE_MS`, longer on lossy radios: ``swarmsight launch --lease-ms``). A lease
-    longer than Zenoh's 5 s ``wait_before_close`` raises that too: a sender whose reliable
-    message waits on a link stalled in TCP's retransmissions would otherwise close the
-    session itself before the lease runs out (the campaign's 30 % loss runs lost a vehicle
-    that way, 2.5 s after takeoff, with a 10 s lease)."""
-    flags = ["--cfg", f"transport/link/tx/lease:{int(lease_ms)}"]
-    if lease_ms > WAIT_BEFORE_CLOSE_MS:
-        flags += ["--cfg", "transport/link/tx/queue/congestion_control/block/"
-                  f"wait_before_close:{int(lease_ms) * 1000}"]  # µs
-    return flags
+    over 5 s raises Zenoh's stall and handshake limits with it in every process
+    (``protocol.zenoh_config.radio_limits``), also in one started by hand with the same
+    ``--cfg``."""
+    return ["--cfg", f"transport/link/tx/lease:{int(lease_ms)}"]
 
 
 def sim_time_s(out: Path) -> float | None:

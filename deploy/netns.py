@@ -53,16 +53,28 @@ STATE_DIR = Path("/tmp/ssg-netns")
 SIM_SUBNET = "172.31.0.0/24"
 RADIO_IF, SIM_IF = "ssgr0", "ssgs0"
 #: TCP settings of every host of an impaired (lossy) radio, as a vehicle on such a radio
-#: would run: linear rather than exponential retransmission timeouts for thin streams
-#: (Linux's thin-stream mode). Zenoh's links carry a few KB/s, so with 30 % loss a segment
-#: lost 4 times in a row otherwise stalls the link for 15 s and more, past any lease
-RADIO_SYSCTLS = {"net.ipv4.tcp_thin_linear_timeouts": "1"}
+#: would run them. Zenoh's links carry a few KB/s, and with 30 % loss a segment lost 4
+#: times in a row otherwise stalls its link for 15 s and more (each retransmission timeout
+#: doubling the last), past any lease, and a TLS handshake past its 10 s limit:
+#: - ``tcp_thin_linear_timeouts``: linear, not doubling, timeouts for streams with few
+#:   segments in flight (Linux's thin-stream mode);
+#: - ``tcp_rto_max_ms`` (Linux 6.15+; 1000 is its floor): no timeout above 1 s at all,
+#:   whatever is in flight: handshakes and backlogged links too.
+#: A key the kernel lacks is skipped (:meth:`Fabric.describe` lists what was set).
+RADIO_SYSCTLS = {"net.ipv4.tcp_thin_linear_timeouts": "1", "net.ipv4.tcp_rto_max_ms": "1000"}
 RADIO_BR, SIM_BR = "ssgbr", "ssgbs"
 #: MTU of the sim network (what stands for on-board wiring carries whole camera frames in
 #: few segments, as loopback does; 65535 is the largest a veth takes)
 SIM_MTU = 65535
 ETH_P_ALL = 0x0003
 PACKET_OUTGOING = 4
+
+
+def radio_sysctls() -> dict[str, str]:
+    """The :data:`RADIO_SYSCTLS` this kernel has (``/proc/sys`` lists them; both are
+    per network namespace, so the host's listing holds for every namespace)."""
+    return {k: v for k, v in RADIO_SYSCTLS.items()
+            if Path("/proc/sys", *k.split(".")).exists()}
 
 
 class NetnsError(RuntimeError):
@@ -187,6 +199,8 @@ class Fabric:
     tag: str = field(default_factory=lambda: _new_tag())
     net: dict[str, NetHost] = field(default_factory=dict)
     impairment: str = "none"  # none | netem | userspace
+    #: the :data:`RADIO_SYSCTLS` set on every host (those this kernel has)
+    sysctls: dict[str, str] = field(default_factory=dict)
     _switch: subprocess.Popen[bytes] | None = None
     _made: list[str] = field(default_factory=list)
 
@@ -238,7 +252,8 @@ class Fabric:
                     _ip("-n", ns, "link", "set", inner, "up")
                 _ip("-n", ns, "link", "set", "lo", "up")
                 if self.impairment != "none":
-                    for key, value in RADIO_SYSCTLS.items():
+                    self.sysctls = radio_sysctls()
+                    for key, value in self.sysctls.items():
                         subprocess.run([*self.exec_prefix(name), "sysctl", "-q", "-w",
                                         f"{key}={value}"], check=True, capture_output=True,
                                        timeout=20)
@@ -317,7 +332,7 @@ class Fabric:
         """What the run report records: hosts, their namespaces and addresses, the
         impairment."""
         return {"bridge_netns": self.bridge_ns, "impairment": self.impairment,
-                "loss": self.loss, "delay_ms": self.delay_ms,
+                "loss": self.loss, "delay_ms": self.delay_ms, "sysctls": dict(self.sysctls),
                 "hosts": {h.name: {"netns": h.netns, "address": h.address,
                                    "sim_address": h.sim_address} for h in self.net.values()}}
 

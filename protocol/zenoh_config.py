@@ -21,7 +21,8 @@ CLIENT_CONNECT_TIMEOUT_MS = 60_000
 
 #: the Zenoh link lease every launched process runs with (ms; Zenoh's default is 10 000):
 #: a process that stops running loses its links, and with them its liveliness tokens, this
-#: long after (``deploy.faults.lease_flags``); keep-alives go out 4 times per lease
+#: long after (``deploy.faults.lease_flags``); keep-alives go out 4 times per lease. A
+#: longer lease raises Zenoh's stall and handshake limits with it (:func:`radio_limits`)
 LINK_LEASE_MS = 2000
 
 #: how a peer re-dials a connect endpoint that does not answer (Zenoh's ``connect/retry``):
@@ -29,6 +30,40 @@ LINK_LEASE_MS = 2000
 #: which come up within seconds, so it retries briskly (first after 250 ms, then at most
 #: every 1 s) instead of Zenoh's default backing off to 4 s
 PEER_RETRY = '{period_init_ms: 250, period_max_ms: 1000, period_increase_factor: 2}'
+
+
+#: Zenoh's own limits (ms) that a link stalled in TCP's retransmissions can outlast: how
+#: long a reliable message waits on a blocked link before its sender closes the session
+#: (``transport/link/tx/queue/congestion_control/block/wait_before_close``), and how long
+#: opening or accepting a session, and a TLS handshake, may take
+#: (``transport/unicast/open_timeout``/``accept_timeout``, a TLS listener's
+#: ``tls_handshake_timeout_ms``)
+WAIT_BEFORE_CLOSE_MS = 5000
+HANDSHAKE_TIMEOUT_MS = 10_000
+
+
+def radio_limits(lease_ms: float) -> dict[str, int]:
+    """What a link lease longer than Zenoh's 5 s ``wait_before_close`` (a lossy radio's,
+    ``swarmsight launch --lease-ms``) raises with it (ms): ``wait_before_close`` to the
+    lease, else a sender whose reliable message waits on a stalled link closes the session
+    itself before the lease runs out (the campaign's 30 % loss runs lost a vehicle that way,
+    2.5 s after takeoff, with a 10 s lease); and the handshake limits to twice the lease,
+    since at 30 % loss a TLS handshake takes 5 s in the median and past 10 s in one of
+    eight (``bench/radio.py``), and an aborted handshake starts again from nothing. Empty
+    for a shorter lease (Zenoh's defaults stand)."""
+    if lease_ms <= WAIT_BEFORE_CLOSE_MS:
+        return {}
+    return {"wait_before_close": int(lease_ms),
+            "handshake": max(HANDSHAKE_TIMEOUT_MS, int(2 * lease_ms))}
+
+
+def _with_handshake_timeout(endpoint: str, ms: int) -> str:
+    """A ``tls/`` listen endpoint with its TLS handshake limit ``ms`` in its config part
+    (``#k=v;...``), unless it sets one; other endpoints unchanged."""
+    if not endpoint.startswith("tls/") or "tls_handshake_timeout_ms" in endpoint:
+        return endpoint
+    sep = ";" if "#" in endpoint else "#"
+    return f"{endpoint}{sep}tls_handshake_timeout_ms={ms}"
 
 
 @dataclass(frozen=True)
@@ -171,8 +206,21 @@ def build_config(settings: ZenohSettings) -> zenoh.Config:
         conf.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
     if settings.listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
+    lease_s = link_lease_s(settings)
+    limits = radio_limits(1000.0 * lease_s) if lease_s is not None else {}
+    if limits:  # before --cfg: an explicit entry still wins
+        conf.insert_json5("transport/link/tx/queue/congestion_control/block/wait_before_close",
+                          str(1000 * limits["wait_before_close"]))  # µs
+        conf.insert_json5("transport/unicast/open_timeout", str(limits["handshake"]))
+        conf.insert_json5("transport/unicast/accept_timeout", str(limits["handshake"]))
     for key, value in settings.cfg:
         conf.insert_json5(key, value)
+    if limits:  # the listeners given here or by the config file (a key set's)
+        eps = json.loads(conf.get_json("listen/endpoints"))
+        ms = limits["handshake"]
+        eps = ({k: [_with_handshake_timeout(e, ms) for e in v] for k, v in eps.items()}
+               if isinstance(eps, dict) else [_with_handshake_timeout(e, ms) for e in eps])
+        conf.insert_json5("listen/endpoints", json.dumps(eps))
     return conf
 
 

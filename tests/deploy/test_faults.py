@@ -57,11 +57,8 @@ def test_cli_flag_and_lease_in_every_child(tmp_path: Path) -> None:
     # a lossy radio: a longer lease for every child (--lease-ms)
     long = _options(ap.parse_args(["triangle3", "--lease-ms", "10000"]), "triangle3")
     for c in plan(effective_mission(long), long, tmp_path / "m.yaml", tmp_path):
+        # (what it raises with it, each process's build_config does: test_zenoh_configs)
         assert c.argv[c.argv.index("--cfg") + 1] == "transport/link/tx/lease:10000"
-        # and a sender waits as long on a stalled link before it closes the session (µs)
-        cfgs = [c.argv[k + 1] for k, a in enumerate(c.argv) if a == "--cfg"]
-        assert "transport/link/tx/queue/congestion_control/block/wait_before_close:10000000" \
-            in cfgs, cfgs
     # a lossy radio drops sessions: the ground lets a lost vehicle that is back rejoin
     lossy = _options(ap.parse_args(["triangle3", "--netns", "--link-loss", "0.3"]), "triangle3")
     ground = next(c for c in plan(effective_mission(lossy), lossy, tmp_path / "m.yaml", tmp_path)

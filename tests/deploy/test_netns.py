@@ -18,7 +18,7 @@ import pytest
 
 from deploy.hosts import spread_host_map
 from deploy.keys import make_key_set
-from deploy.netns import Fabric, clean_stale, netns_unavailable
+from deploy.netns import Fabric, clean_stale, netns_unavailable, radio_sysctls
 from protocol.mission import load_mission
 from protocol.security import count_refusals
 
@@ -170,11 +170,16 @@ def test_lossy_slow_links_drop_and_delay_every_frame(tmp_path: Path) -> None:
             capture_output=True, text=True, timeout=180)
         got = srv.communicate(timeout=180)[0]
         impairment = fab.impairment
-        # every host of a lossy radio runs TCP's thin-stream timeouts (deploy.netns)
-        thin = [subprocess.run([*fab.exec_prefix(h), "sysctl", "-n",
-                                "net.ipv4.tcp_thin_linear_timeouts"], capture_output=True,
-                               text=True, timeout=20).stdout.strip() for h in ("a", "b")]
-        assert thin == ["1", "1"], thin
+        # every host of a lossy radio runs TCP's thin-stream timeouts and, where the kernel
+        # has it, a 1 s ceiling on retransmission timeouts (deploy.netns.RADIO_SYSCTLS)
+        want = radio_sysctls()
+        assert "net.ipv4.tcp_thin_linear_timeouts" in want
+        assert fab.describe()["sysctls"] == want
+        for key, value in want.items():
+            got_v = [subprocess.run([*fab.exec_prefix(h), "sysctl", "-n", key],
+                                    capture_output=True, text=True,
+                                    timeout=20).stdout.strip() for h in ("a", "b")]
+            assert got_v == [value, value], (key, got_v)
     assert int(got) == 50_000, (got, cli.stderr)
     assert float(cli.stdout) >= 0.4, cli.stdout
     if impairment == "userspace":

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -18,6 +20,7 @@ import zenoh
 
 from deploy.keys import launch_security, make_key_set
 from deploy.launch import LaunchOptions, effective_mission, plan
+from protocol.keys import FleetKeys
 from protocol.mission import load_mission
 from protocol.security import (
     GROUND,
@@ -32,6 +35,8 @@ from protocol.zenoh_config import (
     ZenohSettings,
     add_zenoh_arguments,
     build_config,
+    open_session,
+    radio_limits,
     settings_from_args,
 )
 
@@ -102,3 +107,48 @@ def test_defaults_and_bundled_missions_keep_them_off(tmp_path: Path) -> None:
     # opting in is explicit, and only multicast: SHM has no switch at all
     assert json.loads(build_config(ZenohSettings(multicast_scouting=True)).get_json(
         "scouting/multicast/enabled")) is True
+
+
+def test_a_lossy_radios_lease_raises_zenohs_limits_and_tls_sessions_still_open(
+        tmp_path: Path, free_port: Callable[[], int]) -> None:
+    """A lease over 5 s (``--lease-ms`` of a lossy radio) raises Zenoh's stall limit to the
+    lease and its handshake limits to twice the lease, on the TLS listeners of the key
+    set's config too (``radio_limits``); a default lease leaves Zenoh's defaults. A ground
+    and a vehicle so configured still open a mutual-TLS session and carry data."""
+    m = load_mission(MISSIONS / "triangle3.yaml")
+    keys = make_key_set(m, tmp_path / "keys").path
+    lease = (("transport/link/tx/lease", "10000"),)
+    pg, pv = free_port(), free_port()
+    ground = ZenohSettings(listen=(f"tcp/127.0.0.1:{pg}",), cfg=lease).secured(
+        str(keys / f"{GROUND}.json5"))
+    vehicle = ZenohSettings(connect=(f"tcp/127.0.0.1:{pg}",), listen=(f"tcp/127.0.0.1:{pv}",),
+                            cfg=lease).secured(str(keys / f"{vehicle_role(0)}.json5"))
+
+    def got(conf: zenoh.Config, key: str) -> object:
+        return json.loads(conf.get_json(key))
+
+    conf = build_config(ground)
+    assert got(conf, "listen/endpoints") == [f"tls/127.0.0.1:{pg}#tls_handshake_timeout_ms=20000"]
+    assert got(conf, "transport/unicast/open_timeout") == 20000
+    assert got(conf, "transport/unicast/accept_timeout") == 20000
+    assert got(conf, "transport/link/tx/queue/congestion_control/block/wait_before_close") \
+        == 10_000_000  # µs
+    # the key set's own listeners, when none is given, get the limit too
+    by_file = build_config(ZenohSettings(cfg=lease).secured(str(keys / f"{GROUND}.json5")))
+    eps = got(by_file, "listen/endpoints")
+    assert eps and all("#tls_handshake_timeout_ms=20000" in e for e in eps), eps
+    assert radio_limits(2000) == {} and radio_limits(30_000)["handshake"] == 60_000
+    default = build_config(ZenohSettings(listen=("tls/127.0.0.1:7001",)))
+    assert got(default, "listen/endpoints") == ["tls/127.0.0.1:7001"]
+    assert got(default, "transport/unicast/open_timeout") == 10000
+    assert got(default, "transport/link/tx/queue/congestion_control/block/wait_before_close") \
+        == 5_000_000
+    k = FleetKeys.for_fleet(m.fleet)
+    seen: list[bytes] = []
+    with open_session(ground) as sg, open_session(vehicle) as sv:
+        sv.declare_subscriber(k.ground_status, lambda s: seen.append(s.payload.to_bytes()))
+        deadline = time.monotonic() + 20
+        while not seen and time.monotonic() < deadline:
+            sg.put(k.ground_status, b"gs")
+            time.sleep(0.1)
+    assert seen and seen[0] == b"gs"

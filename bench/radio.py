@@ -1,0 +1,216 @@
+"""The lossy radio's TCP stalls, with and without the radio's TCP settings.
+
+``python bench/radio.py --json OUT.json [--loss 0.3] [--delay-ms 200] [--stream-s 90]
+[--handshakes 20] [--quick]``
+
+Zenoh's links are TCP (TLS on top in secure mode). On a radio that drops 30 % of the
+frames each way, a segment lost several times in a row stalls its link for as long as the
+retransmission timeouts add up; the stall, not the loss, is what closes sessions (a link
+lease runs out) and aborts handshakes (their 10 s limits). This benchmark measures those
+stalls on the same impaired fabric (:class:`deploy.netns.Fabric`, two hosts) for three TCP
+settings side by side, in the same run (one fabric each, at once):
+
+- ``default``: the kernel's defaults (doubling timeouts, up to 120 s);
+- ``thin``: ``tcp_thin_linear_timeouts=1`` only;
+- ``radio``: every :data:`deploy.netns.RADIO_SYSCTLS` this kernel has (what the launcher
+  sets on an impaired fabric).
+
+Per setting, two loads stand for a Zenoh link:
+
+- a **stream**: 300 B every 100 ms (3 KB/s, a feature link's rate) over one connection for
+  ``--stream-s`` seconds; the receiver's gaps between arrivals give the stalls
+  (``gap_max_s``, ``gap_p99_s``, ``gaps_over_lease_s``: gaps longer than the 10 s lease of a
+  lossy radio, ``stalled_frac``: share of the time inside gaps over 2.5 s, the keep-alive
+  period);
+- **handshakes**: connect, then a TLS 1.3-sized exchange (300 B up, 4 KB down, 1.5 KB up,
+  100 B down) on a fresh connection, ``--handshakes`` times (``handshake_s``: med, p90,
+  max; ``over_10s``: how many would have hit Zenoh's 10 s open/TLS-handshake limits).
+
+JSON: ``{"loss", "delay_ms", "settings": {name: {"sysctls", "stream": {...},
+"handshake_s": {...}}}, "ratios": {"gap_max_default_over_radio", ...}}``. Needs root and
+network namespaces (the fabric's own; nothing else on the machine is touched).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from deploy.netns import RADIO_SYSCTLS, Fabric, clean_stale, netns_unavailable  # noqa: E402
+
+#: what each setting writes on both hosts (the kernel's defaults for ``default``)
+DEFAULTS = {"net.ipv4.tcp_thin_linear_timeouts": "0", "net.ipv4.tcp_rto_max_ms": "120000"}
+PORT = 9100
+
+SERVER = r"""
+import json, socket, sys, time
+mode, addr, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
+s = socket.socket(); s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+s.bind((addr, %d)); s.listen(); s.settimeout(600)
+if mode == "stream":
+    c, _ = s.accept(); c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    buf, stamps = b"", []
+    while (d := c.recv(65536)):
+        buf += d
+        while len(buf) >= 300:
+            buf = buf[300:]; stamps.append(time.monotonic())
+    print(json.dumps(stamps))
+else:
+    for _ in range(n):
+        c, _ = s.accept(); c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        def need(k):
+            got = 0
+            while got < k:
+                d = c.recv(65536)
+                if not d: return
+                got += len(d)
+        need(300); c.sendall(b"s" * 4000); need(1500); c.sendall(b"f" * 100); c.close()
+""" % PORT
+
+CLIENT = r"""
+import json, socket, sys, time
+mode, addr, arg = sys.argv[1], sys.argv[2], float(sys.argv[3])
+def connect():
+    for _ in range(600):
+        try:
+            c = socket.create_connection((addr, %d), timeout=120)
+            c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1); return c
+        except OSError:
+            time.sleep(0.1)
+    raise SystemExit("no server")
+if mode == "stream":
+    c = connect(); t_end = time.monotonic() + arg; nxt = time.monotonic()
+    while nxt < t_end:
+        c.sendall(b"x" * 300); nxt += 0.1; time.sleep(max(0.0, nxt - time.monotonic()))
+    c.shutdown(socket.SHUT_WR); c.settimeout(600); c.recv(1); c.close()
+else:
+    out = []
+    for _ in range(int(arg)):
+        time.sleep(0.3)  # the server re-accepts
+        t = time.monotonic(); c = connect()
+        def need(k):
+            got = 0
+            while got < k:
+                d = c.recv(65536)
+                if not d: return
+                got += len(d)
+        c.sendall(b"h" * 300); need(4000); c.sendall(b"c" * 1500); need(100); c.close()
+        out.append(time.monotonic() - t)
+    print(json.dumps(out))
+""" % PORT
+
+
+def _stats(xs: list[float]) -> dict[str, float | int | None]:
+    if not xs:
+        return {"n": 0, "med": None, "p90": None, "max": None}
+    s = sorted(xs)
+    return {"n": len(s), "med": round(statistics.median(s), 3),
+            "p90": round(s[int(0.9 * (len(s) - 1))], 3), "max": round(s[-1], 3)}
+
+
+def stream_figures(stamps: list[float], lease_s: float = 10.0,
+                   keepalive_s: float = 2.5) -> dict[str, Any]:
+    """Gaps between arrivals (s) of a 10 Hz stream: how long and how often it stalled."""
+    gaps = [b - a for a, b in zip(stamps, stamps[1:], strict=False)]
+    span = stamps[-1] - stamps[0] if len(stamps) > 1 else 0.0
+    long = [g for g in gaps if g > keepalive_s]
+    s = sorted(gaps)
+    return {"messages": len(stamps), "gap_max_s": round(max(gaps), 3) if gaps else None,
+            "gap_p99_s": round(s[int(0.99 * (len(s) - 1))], 3) if s else None,
+            "gaps_over_keepalive": len(long),
+            "gaps_over_lease_s": sum(g > lease_s for g in gaps),
+            "stalled_frac": round(sum(long) / span, 4) if span > 0 else None}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--json", type=Path, required=True)
+    ap.add_argument("--loss", type=float, default=0.3)
+    ap.add_argument("--delay-ms", type=float, default=200.0)
+    ap.add_argument("--stream-s", type=float, default=90.0)
+    ap.add_argument("--handshakes", type=int, default=20)
+    ap.add_argument("--quick", action="store_true", help="30 s stream, 8 handshakes")
+    args = ap.parse_args()
+    if args.quick:
+        args.stream_s, args.handshakes = 30.0, 8
+    why = netns_unavailable()
+    if why:
+        print(json.dumps({"skipped": why}))
+        return 0
+    clean_stale()
+    have = {k for k in RADIO_SYSCTLS if Path("/proc/sys", *k.split(".")).exists()}
+    settings = {
+        "default": {k: DEFAULTS[k] for k in have},
+        "thin": {k: (RADIO_SYSCTLS[k] if "thin" in k else DEFAULTS[k]) for k in have},
+        "radio": {k: RADIO_SYSCTLS[k] for k in have},
+    }
+    fabrics: dict[str, Fabric] = {}
+    procs: dict[str, list[subprocess.Popen[str]]] = {}
+    out: dict[str, Any] = {"loss": args.loss, "delay_ms": args.delay_ms,
+                           "stream_s": args.stream_s, "settings": {}}
+    try:
+        for k, name in enumerate(settings):
+            net = f"10.213.{17 + k}"
+            fab = Fabric([("a", f"{net}.1"), ("b", f"{net}.2")], loss=args.loss,
+                         delay_ms=args.delay_ms, seed=7 + k).up()
+            fabrics[name] = fab
+            for key, value in settings[name].items():
+                for h in ("a", "b"):
+                    subprocess.run([*fab.exec_prefix(h), "sysctl", "-q", "-w",
+                                    f"{key}={value}"], check=True, capture_output=True,
+                                   timeout=20)
+        for mode, arg in (("stream", args.stream_s), ("hs", float(args.handshakes))):
+            for k, (name, fab) in enumerate(fabrics.items()):
+                b = f"10.213.{17 + k}.2"
+                srv = subprocess.Popen([*fab.exec_prefix("b"), sys.executable, "-c", SERVER,
+                                        mode, b, str(args.handshakes)],
+                                       stdout=subprocess.PIPE, text=True)
+                cli = subprocess.Popen([*fab.exec_prefix("a"), sys.executable, "-c", CLIENT,
+                                        mode, b, f"{arg:g}"], stdout=subprocess.PIPE,
+                                       text=True)
+                procs[name] = [srv, cli]
+            for name, (srv, cli) in procs.items():
+                s_out = srv.communicate(timeout=1800)[0]
+                c_out = cli.communicate(timeout=1800)[0]
+                res = out["settings"].setdefault(name, {"sysctls": settings[name]})
+                if mode == "stream":
+                    res["stream"] = stream_figures(json.loads(s_out or "[]"))
+                else:
+                    hs = json.loads(c_out or "[]")
+                    res["handshake_s"] = {**_stats(hs), "over_10s": sum(h > 10 for h in hs)}
+            procs.clear()
+    finally:
+        for ps in procs.values():
+            for p in ps:
+                p.kill()
+        for fab in fabrics.values():
+            fab.down()
+    st = out["settings"]
+
+    def ratio(a: float | None, b: float | None) -> float | None:
+        return round(a / b, 2) if a is not None and b else None
+
+    out["ratios"] = {
+        "gap_max_default_over_radio": ratio(st["default"]["stream"]["gap_max_s"],
+                                            st["radio"]["stream"]["gap_max_s"]),
+        "gap_max_thin_over_radio": ratio(st["thin"]["stream"]["gap_max_s"],
+                                         st["radio"]["stream"]["gap_max_s"]),
+        "handshake_p90_default_over_radio": ratio(st["default"]["handshake_s"]["p90"],
+                                                  st["radio"]["handshake_s"]["p90"]),
+    }
+    args.json.write_text(json.dumps(out, indent=2))
+    print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
