@@ -38,7 +38,6 @@ import json
 import statistics
 import subprocess
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
@@ -53,9 +52,9 @@ PORT = 9100
 
 SERVER = r"""
 import json, socket, sys, time
-mode, addr, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
+mode, addr, n, port = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
 s = socket.socket(); s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-s.bind((addr, %d)); s.listen(); s.settimeout(600)
+s.bind((addr, port)); s.listen(); s.settimeout(600)
 if mode == "stream":
     c, _ = s.accept(); c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
     buf, stamps = b"", []
@@ -74,15 +73,15 @@ else:
                 if not d: return
                 got += len(d)
         need(300); c.sendall(b"s" * 4000); need(1500); c.sendall(b"f" * 100); c.close()
-""" % PORT
+"""
 
 CLIENT = r"""
 import json, socket, sys, time
-mode, addr, arg = sys.argv[1], sys.argv[2], float(sys.argv[3])
+mode, addr, arg, port = sys.argv[1], sys.argv[2], float(sys.argv[3]), int(sys.argv[4])
 def connect():
     for _ in range(600):
         try:
-            c = socket.create_connection((addr, %d), timeout=120)
+            c = socket.create_connection((addr, port), timeout=120)
             c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1); return c
         except OSError:
             time.sleep(0.1)
@@ -106,7 +105,7 @@ else:
         c.sendall(b"h" * 300); need(4000); c.sendall(b"c" * 1500); need(100); c.close()
         out.append(time.monotonic() - t)
     print(json.dumps(out))
-""" % PORT
+"""
 
 
 def _stats(xs: list[float]) -> dict[str, float | int | None]:
@@ -172,10 +171,10 @@ def main() -> int:
             for k, (name, fab) in enumerate(fabrics.items()):
                 b = f"10.213.{17 + k}.2"
                 srv = subprocess.Popen([*fab.exec_prefix("b"), sys.executable, "-c", SERVER,
-                                        mode, b, str(args.handshakes)],
+                                        mode, b, str(args.handshakes), str(PORT)],
                                        stdout=subprocess.PIPE, text=True)
                 cli = subprocess.Popen([*fab.exec_prefix("a"), sys.executable, "-c", CLIENT,
-                                        mode, b, f"{arg:g}"], stdout=subprocess.PIPE,
+                                        mode, b, f"{arg:g}", str(PORT)], stdout=subprocess.PIPE,
                                        text=True)
                 procs[name] = [srv, cli]
             for name, (srv, cli) in procs.items():
