@@ -74,7 +74,6 @@ class ClockSync:
         self._peers: dict[int, _Peer] = {}
         #: team-clock correction (µs): own clock + this = team time
         self.team_offset_us = 0.0
-        self.steps_detected = 0
         self.bad_echoes = 0
 
     # ------------------------------------------------------------------ outgoing
@@ -143,7 +142,6 @@ class ClockSync:
             if all(abs(o) > STEP_US for o in offs) and max(offs) - min(offs) < STEP_US \
                     and (min(offs) > 0 or max(offs) < 0) and \
                     all(x.delay_us <= quick for x in last):
-                self.steps_detected += 1
                 p.steps += 1
                 p.samples = deque(last, maxlen=self.WINDOW)
         best = sorted(p.samples, key=lambda x: x.delay_us)[:max(1, (len(p.samples) + 1) // 2)]
@@ -165,6 +163,11 @@ class ClockSync:
         """A stamp on neighbour ``j``'s clock on the own clock (unchanged while unknown)."""
         off = self.offset_us(j)
         return int(stamp_us) if off is None else int(round(stamp_us - off))
+
+    @property
+    def steps_detected(self) -> int:
+        """Clock steps detected on all links so far (peers are never forgotten)."""
+        return sum(p.steps for p in self._peers.values())
 
     def steps_by_peer(self) -> dict[int, int]:
         """``{neighbour: clock steps detected on its link so far}``: a change means the
