@@ -24,7 +24,8 @@ Per setting, two loads stand for a Zenoh link:
   period);
 - **handshakes**: connect, then a TLS 1.3-sized exchange (300 B up, 4 KB down, 1.5 KB up,
   100 B down) on a fresh connection, ``--handshakes`` times (``handshake_s``: med, p90,
-  max; ``over_10s``: how many would have hit Zenoh's 10 s open/TLS-handshake limits).
+  max; ``over_10s``: how many would have hit Zenoh's 10 s open/TLS-handshake limits;
+  ``failed``: given up after 60 s).
 
 JSON: ``{"loss", "delay_ms", "settings": {name: {"sysctls", "stream": {...},
 "handshake_s": {...}}}, "ratios": {"gap_max_default_over_radio", ...}}``. Needs root and
@@ -35,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import statistics
 import subprocess
 import sys
@@ -50,11 +52,14 @@ from deploy.netns import RADIO_SYSCTLS, Fabric, clean_stale, netns_unavailable  
 DEFAULTS = {"net.ipv4.tcp_thin_linear_timeouts": "0", "net.ipv4.tcp_rto_max_ms": "120000"}
 PORT = 9100
 
+#: a handshake still unfinished after this long is given up and counted as failed (s)
+GIVE_UP_S = 60.0
+
 SERVER = r"""
-import json, socket, sys, time
-mode, addr, n, port = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
+import json, socket, sys, threading, time
+mode, addr, port = sys.argv[1], sys.argv[2], int(sys.argv[3])
 s = socket.socket(); s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-s.bind((addr, port)); s.listen(); s.settimeout(600)
+s.bind((addr, port)); s.listen()
 if mode == "stream":
     c, _ = s.accept(); c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
     buf, stamps = b"", []
@@ -62,50 +67,72 @@ if mode == "stream":
         buf += d
         while len(buf) >= 300:
             buf = buf[300:]; stamps.append(time.monotonic())
-    print(json.dumps(stamps))
-else:
-    for _ in range(n):
-        c, _ = s.accept(); c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    print(json.dumps(stamps), flush=True)
+else:  # answer every connection in its own thread until killed
+    def serve(c):
+        c.settimeout(120)
         def need(k):
             got = 0
             while got < k:
                 d = c.recv(65536)
-                if not d: return
+                if not d: raise OSError("closed")
                 got += len(d)
-        need(300); c.sendall(b"s" * 4000); need(1500); c.sendall(b"f" * 100); c.close()
+        try:
+            need(300); c.sendall(b"s" * 4000); need(1500); c.sendall(b"f" * 100)
+            c.recv(1)  # the client closes first
+        except OSError:
+            pass
+        c.close()
+    while True:
+        c, _ = s.accept(); c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        threading.Thread(target=serve, args=(c,), daemon=True).start()
 """
 
 CLIENT = r"""
 import json, socket, sys, time
-mode, addr, arg, port = sys.argv[1], sys.argv[2], float(sys.argv[3]), int(sys.argv[4])
-def connect():
+mode, addr, arg, port, give_up = (sys.argv[1], sys.argv[2], float(sys.argv[3]),
+                                  int(sys.argv[4]), float(sys.argv[5]))
+def connect(timeout):
+    c = socket.create_connection((addr, port), timeout=timeout)
+    c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1); return c
+if mode == "stream":
     for _ in range(600):
         try:
-            c = socket.create_connection((addr, port), timeout=120)
-            c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1); return c
+            c = connect(give_up); break
         except OSError:
             time.sleep(0.1)
-    raise SystemExit("no server")
-if mode == "stream":
-    c = connect(); t_end = time.monotonic() + arg; nxt = time.monotonic()
+    c.settimeout(None)
+    t_end = time.monotonic() + arg; nxt = time.monotonic()
     while nxt < t_end:
         c.sendall(b"x" * 300); nxt += 0.1; time.sleep(max(0.0, nxt - time.monotonic()))
-    c.shutdown(socket.SHUT_WR); c.settimeout(600); c.recv(1); c.close()
+    c.close()
 else:
+    time.sleep(1.0)  # the server is up
     out = []
     for _ in range(int(arg)):
-        time.sleep(0.3)  # the server re-accepts
-        t = time.monotonic(); c = connect()
-        def need(k):
-            got = 0
-            while got < k:
-                d = c.recv(65536)
-                if not d: return
-                got += len(d)
-        c.sendall(b"h" * 300); need(4000); c.sendall(b"c" * 1500); need(100); c.close()
-        out.append(time.monotonic() - t)
-    print(json.dumps(out))
+        t = time.monotonic(); c = None
+        try:
+            c = connect(give_up)
+            def need(k):
+                got = 0
+                while got < k:
+                    c.settimeout(max(0.01, give_up - (time.monotonic() - t)))
+                    d = c.recv(65536)
+                    if not d: raise OSError("closed")
+                    got += len(d)
+            c.sendall(b"h" * 300); need(4000); c.sendall(b"c" * 1500); need(100)
+            out.append(time.monotonic() - t)
+        except OSError:
+            out.append(None)  # given up (or refused): a failed handshake
+        if c is not None:
+            c.close()
+    print(json.dumps(out), flush=True)
 """
+
+
+def _rank(sorted_xs: list[float], q: float) -> float:
+    """The nearest-rank ``q`` quantile of a sorted, non-empty list."""
+    return sorted_xs[max(0, math.ceil(q * len(sorted_xs)) - 1)]
 
 
 def _stats(xs: list[float]) -> dict[str, float | int | None]:
@@ -113,7 +140,7 @@ def _stats(xs: list[float]) -> dict[str, float | int | None]:
         return {"n": 0, "med": None, "p90": None, "max": None}
     s = sorted(xs)
     return {"n": len(s), "med": round(statistics.median(s), 3),
-            "p90": round(s[int(0.9 * (len(s) - 1))], 3), "max": round(s[-1], 3)}
+            "p90": round(_rank(s, 0.9), 3), "max": round(s[-1], 3)}
 
 
 def stream_figures(stamps: list[float], lease_s: float = 10.0,
@@ -124,7 +151,7 @@ def stream_figures(stamps: list[float], lease_s: float = 10.0,
     long = [g for g in gaps if g > keepalive_s]
     s = sorted(gaps)
     return {"messages": len(stamps), "gap_max_s": round(max(gaps), 3) if gaps else None,
-            "gap_p99_s": round(s[int(0.99 * (len(s) - 1))], 3) if s else None,
+            "gap_p99_s": round(_rank(s, 0.99), 3) if s else None,
             "gaps_over_keepalive": len(long),
             "gaps_over_lease_s": sum(g > lease_s for g in gaps),
             "stalled_frac": round(sum(long) / span, 4) if span > 0 else None}
@@ -171,21 +198,26 @@ def main() -> int:
             for k, (name, fab) in enumerate(fabrics.items()):
                 b = f"10.213.{17 + k}.2"
                 srv = subprocess.Popen([*fab.exec_prefix("b"), sys.executable, "-c", SERVER,
-                                        mode, b, str(args.handshakes), str(PORT)],
-                                       stdout=subprocess.PIPE, text=True)
+                                        mode, b, str(PORT)], stdout=subprocess.PIPE, text=True)
                 cli = subprocess.Popen([*fab.exec_prefix("a"), sys.executable, "-c", CLIENT,
-                                        mode, b, f"{arg:g}", str(PORT)], stdout=subprocess.PIPE,
-                                       text=True)
+                                        mode, b, f"{arg:g}", str(PORT), f"{GIVE_UP_S:g}"],
+                                       stdout=subprocess.PIPE, text=True)
                 procs[name] = [srv, cli]
             for name, (srv, cli) in procs.items():
-                s_out = srv.communicate(timeout=1800)[0]
-                c_out = cli.communicate(timeout=1800)[0]
+                c_out = cli.communicate(timeout=3600)[0]
+                if mode == "stream":
+                    s_out = srv.communicate(timeout=600)[0]  # ends with the client's close
+                else:
+                    srv.kill()
+                    srv.wait()
                 res = out["settings"].setdefault(name, {"sysctls": settings[name]})
                 if mode == "stream":
                     res["stream"] = stream_figures(json.loads(s_out or "[]"))
                 else:
                     hs = json.loads(c_out or "[]")
-                    res["handshake_s"] = {**_stats(hs), "over_10s": sum(h > 10 for h in hs)}
+                    done = [h for h in hs if h is not None]
+                    res["handshake_s"] = {**_stats(done), "failed": len(hs) - len(done),
+                                          "over_10s": len(hs) - sum(h <= 10 for h in done)}
             procs.clear()
     finally:
         for ps in procs.values():
