@@ -13,6 +13,9 @@ installation folder (``--install-dir``, default ``/opt/swarmsight/<host>``):
   local PX4: the mission's, e.g. ``udpin://0.0.0.0:14540`` where PX4 sends on the companion
   computer, or ``serial:///dev/ttyACM0:921600``) — ordered after the network and the
   host's router; ``commands.json``: the same command lines in start order;
+- ``sysctl.d/90-swarmsight-radio.conf``: the TCP settings of a host on a lossy radio
+  (``deploy.netns.RADIO_SYSCTLS``, what the campaign's impaired fabrics run; each line
+  ``-``-prefixed, so a kernel without one of them skips it);
 - ``README.md``: installation and the fleet's start-up order (router, simulator, ground,
   profiler, then the vehicles).
 
@@ -47,6 +50,7 @@ from deploy.hosts import (
     host_map_for,
 )
 from deploy.keys import make_key_set
+from deploy.netns import RADIO_SYSCTLS
 from protocol.mission import EXIT_BAD_MISSION, Mission, load_mission_or_report
 from protocol.security import CA_CERT, SecurityError, fleet_roles, load_profile, process_config
 
@@ -165,6 +169,16 @@ def check_unit(text: str) -> dict[str, dict[str, str]]:
     return out
 
 
+RADIO_CONF = "90-swarmsight-radio.conf"
+
+
+def radio_conf_text() -> str:
+    """``/etc/sysctl.d/`` lines of :data:`deploy.netns.RADIO_SYSCTLS` (``-``: a key the
+    kernel lacks is skipped, ``tcp_rto_max_ms`` needs Linux 6.15)."""
+    return "".join(["# swarmsight: TCP on a lossy radio (linear retransmission timeouts, "
+                    "none above 1 s)\n"] + [f"-{k} = {v}\n" for k, v in RADIO_SYSCTLS.items()])
+
+
 def _readme(mission: Mission, hm: HostMap, host: str, procs: Sequence[str], inst: Path
             ) -> str:
     order = [p for p in sorted(hm.processes(), key=_rank)]
@@ -177,6 +191,11 @@ def _readme(mission: Mission, hm: HostMap, host: str, procs: Sequence[str], inst
              f"sudo cp {inst}/units/*.service /etc/systemd/system/",
              "sudo systemctl daemon-reload",
              *(f"sudo systemctl enable --now {unit_name(p)}.service" for p in procs),
+             "```", "",
+             "On a lossy radio also install its TCP settings (linear retransmission "
+             "timeouts at most 1 s apart, so a lost segment stalls a link for seconds, "
+             "not the tens of seconds that close Zenoh sessions):", "", "```",
+             f"sudo cp {inst}/sysctl.d/{RADIO_CONF} /etc/sysctl.d/ && sudo sysctl --system",
              "```", "",
              "swarmsight must be installed for the interpreter the units name "
              "(`ExecStart`); `commands.json` has the same command lines to run by hand.", "",
@@ -213,6 +232,8 @@ def write_bundles(mission: Mission, hm: HostMap, out: Path, *, keys: Path | None
             if d.exists():
                 shutil.rmtree(d)
             (d / "units").mkdir(parents=True)
+            (d / "sysctl.d").mkdir()
+            (d / "sysctl.d" / RADIO_CONF).write_text(radio_conf_text())
             inst = Path(install_dir.format(host=h.name))
             (d / "mission.yaml").write_text(yaml.safe_dump(mission.to_dict(), sort_keys=False))
             (d / "hosts.yaml").write_text(hm.to_yaml())

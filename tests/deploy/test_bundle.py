@@ -18,10 +18,10 @@ from pathlib import Path
 import pytest
 import yaml
 
-from deploy.bundle import check_unit, unit_name, write_bundles
+from deploy.bundle import RADIO_CONF, check_unit, unit_name, write_bundles
 from deploy.hosts import HostMapError, load_host_map, parse_host_map, spread_host_map
 from deploy.multihost import sim_address
-from deploy.netns import Fabric, clean_stale, netns_unavailable
+from deploy.netns import RADIO_SYSCTLS, Fabric, clean_stale, netns_unavailable
 from protocol.mission import load_mission, parse_mission
 from protocol.security import load_profile
 
@@ -44,6 +44,11 @@ def test_bundle_round_trip(tmp_path: Path) -> None:
             == m.to_dict()
         cmds = json.loads((d / "commands.json").read_text())
         assert cmds["order"] == list(b.processes)
+        # the lossy radio's TCP settings, as sysctl.d lines the README installs
+        conf_lines = (d / "sysctl.d" / RADIO_CONF).read_text().splitlines()
+        assert {ln.lstrip("-").split(" = ")[0]: ln.split(" = ")[1] for ln in conf_lines
+                if not ln.startswith("#")} == RADIO_SYSCTLS
+        assert f"sysctl.d/{RADIO_CONF} /etc/sysctl.d/" in (d / "README.md").read_text()
         for p in b.processes:
             unit = check_unit((d / "units" / f"{unit_name(p)}.service").read_text())
             assert unit["Service"]["KillSignal"] == "SIGINT"
