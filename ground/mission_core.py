@@ -257,6 +257,7 @@ class MissionCore:
         self.result = ""
         self.lost: set[int] = set()
         self._held_for_loss = False  # in HOLD because a vehicle was lost (rejoin_s)
+        self._phase_why = ""  # why the mission entered its current phase (_goto)
         self._phase_since = 0.0
         self._below_since: float | None = None
         self._err_hist: dict[int, list[tuple[float, float]]] = {}
@@ -301,6 +302,7 @@ class MissionCore:
                           + (f" ({why})" if why else ""))
             self.phase = phase
             self._phase_since = t
+            self._phase_why = why
 
     def _issue(self, name: CommandName, t: float, out: list[OutCommand],
                alive: frozenset[int]) -> None:
@@ -589,8 +591,10 @@ class MissionCore:
                 self._issue(CommandName.LAND, t, out, alive)
                 self.result = "formation timeout"
                 self._goto(MissionPhase.LANDING, t, events, "formation timeout")
-        elif ph == MissionPhase.HOLD and not self._held_for_loss and \
-                (why := self._hold_disturbed(t, views)):
+        elif ph == MissionPhase.HOLD and self._phase_why == "converged" and \
+                not self._held_for_loss and (why := self._hold_disturbed(t, views)):
+            # only the verdict's own hold is judged again: one the operator asked for (or
+            # a loss, a resume on other gains) is kept whatever the team's figure
             self.reforms += 1
             self.converged, self.converged_at_s = False, None
             if self.reforms > cfg.max_reforms:

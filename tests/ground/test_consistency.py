@@ -282,6 +282,22 @@ def test_a_failsafe_in_hold_withdraws_the_verdict_and_the_team_forms_again() -> 
     assert any("vehicle 2: mavlink_lost" in e for e in out.events)
 
 
+def test_an_operator_hold_is_kept_however_far_the_team_is_from_its_shape() -> None:
+    """Found by the dashboard test: the operator's hold, given before the team converged
+    (team error 70 %), was read as a verdict's hold gone bad and the team formed again."""
+    core, t = in_formation(converge_hold_s=2.0, hold_after_converged_s=60.0)
+    core.step(t + 0.5, ALL, team("formation", t + 0.5, err=0.7), operator=("hold",))
+    assert core.phase == MissionPhase.HOLD and core.result == "held by operator"
+    for k in range(2, 12):  # 5 s far from the shape, and a 2 s failsafe in the middle
+        views = team("hover", t + 0.5 * k, err=0.7)
+        if 6 <= k < 10:
+            views[1] = AgentView(AgentPhase.HOVER, 0.7, ("mavlink_lost",), 1, 20.0,
+                                 t + 0.5 * k)
+        out = core.step(t + 0.5 * k, ALL, views)
+        assert CommandName.START not in names(out)
+    assert core.phase == MissionPhase.HOLD and core.reforms == 0 and not core.converged
+
+
 def test_repeated_disturbances_land_the_team_with_the_reason() -> None:
     core, t = hold_after_verdict(max_reforms=1)
     for _ in range(2):
