@@ -18,7 +18,8 @@ settings side by side, in the same run (one fabric each, at once):
 Per setting, two loads stand for a Zenoh link:
 
 - a **stream**: 300 B every 100 ms (3 KB/s, a feature link's rate) over one connection for
-  ``--stream-s`` seconds; the receiver's gaps between arrivals give the stalls
+  ``--stream-s`` seconds; the receiver's gaps between arrivals (and ``messages``: how
+  many arrived within 60 s after the last was sent, of 10 per second) give the stalls
   (``gap_max_s``, ``gap_p99_s``, ``gaps_over_lease_s``: gaps longer than the 10 s lease of a
   lossy radio, ``stalled_frac``: share of the time inside gaps over 2.5 s, the keep-alive
   period);
@@ -57,16 +58,24 @@ GIVE_UP_S = 60.0
 
 SERVER = r"""
 import json, socket, sys, threading, time
-mode, addr, port = sys.argv[1], sys.argv[2], int(sys.argv[3])
+mode, addr, port, span = sys.argv[1], sys.argv[2], int(sys.argv[3]), float(sys.argv[4])
 s = socket.socket(); s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
 s.bind((addr, port)); s.listen()
-if mode == "stream":
+if mode == "stream":  # until the sender closes, or span s after the connection opened
     c, _ = s.accept(); c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    end = time.monotonic() + span
     buf, stamps = b"", []
-    while (d := c.recv(65536)):
-        buf += d
-        while len(buf) >= 300:
-            buf = buf[300:]; stamps.append(time.monotonic())
+    try:
+        while (left := end - time.monotonic()) > 0:
+            c.settimeout(left)
+            d = c.recv(65536)
+            if not d:
+                break
+            buf += d
+            while len(buf) >= 300:
+                buf = buf[300:]; stamps.append(time.monotonic())
+    except OSError:
+        pass
     print(json.dumps(stamps), flush=True)
 else:  # answer every connection in its own thread until killed
     def serve(c):
@@ -198,7 +207,8 @@ def main() -> int:
             for k, (name, fab) in enumerate(fabrics.items()):
                 b = f"10.213.{17 + k}.2"
                 srv = subprocess.Popen([*fab.exec_prefix("b"), sys.executable, "-c", SERVER,
-                                        mode, b, str(PORT)], stdout=subprocess.PIPE, text=True)
+                                        mode, b, str(PORT), f"{args.stream_s + GIVE_UP_S:g}"],
+                                       stdout=subprocess.PIPE, text=True)
                 cli = subprocess.Popen([*fab.exec_prefix("a"), sys.executable, "-c", CLIENT,
                                         mode, b, f"{arg:g}", str(PORT), f"{GIVE_UP_S:g}"],
                                        stdout=subprocess.PIPE, text=True)
@@ -206,7 +216,7 @@ def main() -> int:
             for name, (srv, cli) in procs.items():
                 c_out = cli.communicate(timeout=3600)[0]
                 if mode == "stream":
-                    s_out = srv.communicate(timeout=600)[0]  # ends with the client's close
+                    s_out = srv.communicate(timeout=GIVE_UP_S + 600)[0]  # by its span
                 else:
                     srv.kill()
                     srv.wait()
