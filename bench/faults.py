@@ -395,18 +395,41 @@ def reevaluate(inputs: list[Path], out_json: Path) -> int:
     return 0
 
 
-def merge(inputs: list[Path], out_json: Path) -> int:
+def merge(inputs: list[Path], out_json: Path, retire: list[str] | None = None) -> int:
     """Join earlier outputs as they were judged (their run folders may be gone: another
-    machine, an earlier session) into one JSON, summarised again over all their runs."""
+    machine, an earlier session) into one JSON, summarised again over all their runs.
+    ``retire``: ``FILE:KIND`` entries, runs of KIND from input FILE (its path as given, or
+    its name) left out: that kind's behaviour changed after FILE's tree, so those runs no
+    longer say what the landed tree does (they are counted in ``"retired"``)."""
+    drop: dict[str, set[str]] = {}
+    for item in retire or []:
+        f, sep, kind = item.rpartition(":")
+        if not sep or kind not in TABLE:
+            raise SystemExit(f"--retire expects FILE:KIND with a known kind, got {item!r}")
+        drop.setdefault(f, set()).add(kind)
     runs: list[dict[str, Any]] = []
     meta: dict[str, Any] = {}
+    sources: list[str] = []
+    retired: dict[str, dict[str, int]] = {}
     for p in inputs:
         d = json.loads(p.read_text())
-        meta = {k: v for k, v in d.items() if k not in ("faults", "runs", "inputs")}
-        runs += d["runs"]
-    out_json.write_text(json.dumps({**meta, "inputs": [str(p) for p in inputs],
-                                    "faults": summarise(runs, []), "runs": runs},
-                                   indent=2, default=str))
+        meta = {k: v for k, v in d.items() if k not in ("faults", "runs", "inputs", "retired")}
+        sources += [str(x) for x in d.get("inputs", [])] or [str(p)]
+        for f, kinds in (d.get("retired") or {}).items():
+            for k, c in kinds.items():
+                retired.setdefault(f, {})[k] = retired.get(f, {}).get(k, 0) + c
+        gone = drop.get(str(p), set()) | drop.get(p.name, set())
+        for r in d["runs"]:
+            hit = [k for k in r["kinds"] if k in gone]
+            if hit:
+                retired.setdefault(str(p), {})[hit[0]] = \
+                    retired.get(str(p), {}).get(hit[0], 0) + 1
+                continue
+            runs.append(r)
+    out = {**meta, "inputs": sources, "faults": summarise(runs, []), "runs": runs}
+    if retired:
+        out["retired"] = retired
+    out_json.write_text(json.dumps(out, indent=2, default=str))
     print(json.dumps(summarise(runs, [])))
     return 0
 
@@ -433,11 +456,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--merge", type=Path, nargs="*", default=None, metavar="JSON",
                     help="join earlier outputs as judged (no run folders needed, no new "
                          "runs); the merged result goes to --json")
+    ap.add_argument("--retire", action="append", default=[], metavar="FILE:KIND",
+                    help="with --merge: leave out FILE's runs of KIND (that kind's behaviour "
+                         "changed since; repeatable)")
     args = ap.parse_args(argv)
     if args.reevaluate is not None:
         return reevaluate(args.reevaluate, args.json)
     if args.merge is not None:
-        return merge(args.merge, args.json)
+        return merge(args.merge, args.json, args.retire)
     missions = args.mission or ["triangle3"]
     kinds = [k.strip() for k in args.faults.split(",") if k.strip()]
     bad = [k for k in kinds if k not in TABLE]

@@ -45,3 +45,14 @@ def test_merge_joins_campaigns_as_judged_without_their_run_folders(tmp_path: Pat
     assert kill["time_to_detect_s"] == {"med": 2.05, "max": 4.0}
     assert kill["failures"] == ["gone/2: agent_kill: detected after 4 s > 3 s"]
     assert d["faults"]["mavlink_cut"]["as_expected_rate"] == 1.0
+    # a kind whose behaviour changed since b's tree: b's runs of it retired, counted
+    again = tmp_path / "again.json"
+    c = tmp_path / "c.json"
+    c.write_text(json.dumps({"seed": 3, "runs": [_run("new/4", "agent_kill", True, 0.2)]}))
+    assert main(["--json", str(again), "--merge", str(out), str(c),
+                 "--retire", f"{out}:agent_kill"]) == 0
+    d = json.loads(again.read_text())
+    assert d["inputs"] == [str(a), str(b), str(c)]  # the merged file's own inputs kept
+    assert [r["run"] for r in d["runs"]] == ["gone/3", "new/4"]
+    assert d["retired"] == {str(out): {"agent_kill": 2}}
+    assert d["faults"]["agent_kill"]["runs"] == 1
