@@ -112,8 +112,11 @@ if mode == "stream":
             time.sleep(0.1)
     c.settimeout(None)
     t_end = time.monotonic() + arg; nxt = time.monotonic()
-    while nxt < t_end:
-        c.sendall(b"x" * 300); nxt += 0.1; time.sleep(max(0.0, nxt - time.monotonic()))
+    try:  # a send blocked in a stall can outlast the receiver's span: it then resets
+        while nxt < t_end:
+            c.sendall(b"x" * 300); nxt += 0.1; time.sleep(max(0.0, nxt - time.monotonic()))
+    except OSError:
+        pass
     c.close()
 else:
     time.sleep(1.0)  # the server is up
