@@ -267,8 +267,7 @@ class Launcher:
     def say(self, text: str) -> None:
         """Print a progress line (unless quiet)."""
         if not self.opts.quiet:
-            self.progress.clear()
-            print(f"[launch {time.monotonic() - self.t0:7.1f}s] {text}", flush=True)
+            self.progress.say(f"[launch {time.monotonic() - self.t0:7.1f}s] {text}")
 
     # ---------------------------------------------------------------- processes
     def start(self, child: Child) -> None:

@@ -10,7 +10,9 @@ status on one line, rewritten in place, extended with the simulated time (last l
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import re
 import sys
 from pathlib import Path
@@ -69,25 +71,43 @@ class Progress:
         self.stream = stream or sys.stdout
         self.in_place = self.stream.isatty() if in_place is None else in_place
         self._shown = False
+        self.gone = False  # the stream failed once: nothing more is written
+
+    def _write(self, text: str) -> None:
+        """Write and flush; a stream that is gone (a closed pipe, a lost terminal) is
+        dropped for good: the run goes on without output (its records do not depend on
+        it), rather than dying half-way with its children left running."""
+        if self.gone:
+            return
+        try:
+            self.stream.write(text)
+            self.stream.flush()
+        except (OSError, ValueError):  # EPIPE, EIO; ValueError: the stream was closed
+            self.gone = True
+            if self.stream is sys.stdout:  # and what is left in its buffer: flushed at exit,
+                with contextlib.suppress(OSError, ValueError):  # it would fail again (rc 120)
+                    os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+
+    def say(self, text: str) -> None:
+        """One line of the launcher's own (after ending an in-place line)."""
+        self.clear()
+        self._write(text + "\n")
 
     def line(self, text: str) -> None:
         """One line of the ground's output."""
         if not self.in_place:
-            print(text, file=self.stream, flush=True)
+            self._write(text + "\n")
             return
         if _STATUS.match(text):
             extra = run_figures(self.run_dir)
             full = text + (f" | {extra}" if extra else "")
-            self.stream.write("\r\x1b[2K" + full)
-            self.stream.flush()
+            self._write("\r\x1b[2K" + full)
             self._shown = True
             return
-        self.clear()
-        print(text, file=self.stream, flush=True)
+        self.say(text)
 
     def clear(self) -> None:
         """End the in-place line (before other output)."""
         if self._shown:
-            self.stream.write("\r\x1b[2K")
-            self.stream.flush()
+            self._write("\r\x1b[2K")
             self._shown = False

@@ -73,3 +73,38 @@ def test_restarted_ground_resumes_without_a_new_takeoff(tmp_path: Path) -> None:
     assert report["collisions"] == 0
     assert report["converged"], report.get("ground_result")
     assert rc == 0
+
+
+@pytest.mark.timeout(300)
+def test_interrupted_launcher_whose_output_is_gone_leaves_no_process(tmp_path: Path) -> None:
+    """The launcher's output pipe closed (its reader died, ``| head``), then Ctrl-C: every
+    child stops and the run folder is complete. Before, the launcher's next line raised
+    ``BrokenPipeError`` half-way through stopping its children: the simulator and the
+    profiler went on running."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    import psutil
+
+    out = tmp_path / "gone"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "deploy.cli", "launch", "triangle3", "--out", str(out),
+         "--no-dashboard", "--port-offset", str(_offset(3400))],
+        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+    assert proc.stdout is not None
+    proc.stdout.close()  # nobody reads the launcher's lines any more
+    deadline = time.monotonic() + 120
+    while not (out / "agent2.jsonl").exists():  # every child is up
+        assert proc.poll() is None and time.monotonic() < deadline
+        time.sleep(0.5)
+    kids = [c.pid for c in psutil.Process(proc.pid).children(recursive=True)]
+    assert len(kids) >= 6  # sim, profiler, ground, three agents (and mavsdk servers)
+    proc.send_signal(signal.SIGINT)
+    proc.wait(timeout=120)
+    time.sleep(1.0)
+    left = [p for p in kids if psutil.pid_exists(p) and
+            psutil.Process(p).status() != psutil.STATUS_ZOMBIE]
+    assert left == [], [psutil.Process(p).cmdline()[:4] for p in left]
+    assert (out / "report.json").exists() and (out / "processes.json").exists()

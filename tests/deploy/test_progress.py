@@ -46,3 +46,19 @@ def test_one_line_updated_in_place_on_a_terminal(tmp_path: Path) -> None:
     assert text.count("\r\x1b[2K") == 3  # two rewrites and one clear before the event
     assert "team e=0.080 | 0:form 20.0m e=0.100 | sim 41.2 s, worst link 300 B/s" in text
     assert text.endswith(EVENT + "\n")
+
+
+class _ClosedPipe(io.StringIO):
+    def write(self, _s: str) -> int:
+        raise BrokenPipeError(32, "Broken pipe")
+
+
+def test_a_stream_that_is_gone_is_dropped_not_raised(tmp_path: Path) -> None:
+    """A launcher whose output pipe closed (``| head``, a lost terminal) died at its next
+    line, half-way through stopping its children, and left the simulator running."""
+    p = Progress(_run(tmp_path), _ClosedPipe(), in_place=True)
+    p.line(STATUS)
+    assert p.gone
+    p.say("[launch    1.0s] interrupted: stopping every child")  # no exception
+    p.line(EVENT)
+    p.clear()
