@@ -402,6 +402,9 @@ class Launcher:
             raise KeyboardInterrupt
 
         old = signal.signal(signal.SIGTERM, on_signal)
+        # a lost terminal (SIGHUP) stops the run as Ctrl-C does: the children run in their
+        # own sessions and would not see it
+        old_hup = signal.signal(signal.SIGHUP, on_signal)
         signal.signal(signal.SIGINT, signal.default_int_handler)  # even when started with &
         ground_rc: int | None = None
         interrupted = False
@@ -436,6 +439,7 @@ class Launcher:
             # a second Ctrl-C (or a signal forwarded by a wrapper) must not abandon children
             old_int = signal.signal(signal.SIGINT, signal.SIG_IGN)
             signal.signal(signal.SIGTERM, signal.SIG_IGN)
+            signal.signal(signal.SIGHUP, signal.SIG_IGN)
             try:
                 if self.faults is not None:
                     self.faults.release(self)  # SIGCONT what a fault stopped
@@ -445,6 +449,7 @@ class Launcher:
                 self.hosts.down()
                 signal.signal(signal.SIGINT, old_int)
                 signal.signal(signal.SIGTERM, old)
+                signal.signal(signal.SIGHUP, old_hup)
         return self._finish(m, ground_rc, interrupted)
 
     def _host_run(self, m: Mission) -> HostRun:

@@ -76,11 +76,14 @@ def test_restarted_ground_resumes_without_a_new_takeoff(tmp_path: Path) -> None:
 
 
 @pytest.mark.timeout(300)
-def test_interrupted_launcher_whose_output_is_gone_leaves_no_process(tmp_path: Path) -> None:
-    """The launcher's output pipe closed (its reader died, ``| head``), then Ctrl-C: every
-    child stops and the run folder is complete. Before, the launcher's next line raised
-    ``BrokenPipeError`` half-way through stopping its children: the simulator and the
-    profiler went on running."""
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGHUP"])
+def test_interrupted_launcher_whose_output_is_gone_leaves_no_process(tmp_path: Path,
+                                                                     sig: str) -> None:
+    """The launcher's output pipe closed (its reader died, ``| head``), then Ctrl-C or a
+    lost terminal (SIGHUP): every child stops and the run folder is complete. Before, the
+    launcher died at its first line under a closed pipe (and, when the pipe closed later,
+    half-way through stopping its children: the simulator and profiler went on running),
+    and a SIGHUP ended the launcher alone."""
     import signal
     import subprocess
     import sys
@@ -101,7 +104,7 @@ def test_interrupted_launcher_whose_output_is_gone_leaves_no_process(tmp_path: P
         time.sleep(0.5)
     kids = [c.pid for c in psutil.Process(proc.pid).children(recursive=True)]
     assert len(kids) >= 6  # sim, profiler, ground, three agents (and mavsdk servers)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(getattr(signal, sig))
     proc.wait(timeout=120)
     time.sleep(1.0)
     left = [p for p in kids if psutil.pid_exists(p) and
