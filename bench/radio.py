@@ -104,10 +104,10 @@ mode, addr, arg, port, give_up = (sys.argv[1], sys.argv[2], float(sys.argv[3]),
 def connect(timeout):
     c = socket.create_connection((addr, port), timeout=timeout)
     c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1); return c
-if mode == "stream":
-    for _ in range(600):
+if mode == "stream":  # one connection, however long its handshake takes (the server
+    for _ in range(600):  # accepts one): until the server listens, then the kernel's retries
         try:
-            c = connect(give_up); break
+            c = connect(None); break
         except OSError:
             time.sleep(0.1)
     c.settimeout(None)
