@@ -29,7 +29,8 @@ Every run is checked against the table (README "Failure table"):
   vehicle landed (``lands``) or -> the mission converged (``converges``).
 
 JSON: ``{"faults": {kind: {"runs", "as_expected", "as_expected_rate", "collisions",
-"time_to_detect_s": {"med", "max"}, "time_to_safe_s": {"med", "max"}, "failures": [...]}},
+"time_to_detect_s": {"med", "max"}, "time_to_safe_s": {"med", "max"}, "failures": [...],
+"by_mission": {mission: {"runs", "as_expected", "collisions", "time_to_detect_s"}}}},
 "runs": [...], "missions", "load_avg_1min_start"}``; kinds not available are listed with
 ``"available": false``.
 """
@@ -331,6 +332,14 @@ def run_one(mission: str, args_f: list[str], run: Path, port_offset: int, speed:
         return -1, out + "\nbench: launcher timed out"
 
 
+def _per_mission(rs: list[dict[str, Any]]) -> dict[str, Any]:
+    """One mission's share of a kind: runs, as expected, collisions, detection times."""
+    det = [r["time_to_detect_s"] for r in rs if r["time_to_detect_s"] is not None]
+    return {"runs": len(rs), "as_expected": sum(1 for r in rs if r["as_expected"]),
+            "collisions": sum(int(r["collisions"] or 0) for r in rs),
+            "time_to_detect_s": {"min": min(det), "max": max(det)} if det else None}
+
+
 def summarise(runs: list[dict[str, Any]], unavailable: list[str]) -> dict[str, Any]:
     """Per fault kind: runs, as expected (count, rate), collisions, detect / safe times."""
     out: dict[str, Any] = {}
@@ -348,7 +357,7 @@ def summarise(runs: list[dict[str, Any]], unavailable: list[str]) -> dict[str, A
             "runs": len(rs), "as_expected": ok, "as_expected_rate": round(ok / len(rs), 3),
             "collisions": sum(int(r["collisions"] or 0) for r in rs),
             "outcome": TABLE[kind]["outcome"],
-            "by_mission": {m: sum(1 for r in rs if r["mission"] == m)
+            "by_mission": {m: _per_mission([r for r in rs if r["mission"] == m])
                            for m in sorted({r["mission"] for r in rs})},
             "time_to_detect_s": {"med": statistics.median(det), "max": max(det)} if det else None,
             "time_to_safe_s": {"med": statistics.median(safe), "max": max(safe)} if safe else None,

@@ -56,3 +56,6 @@ def test_merge_joins_campaigns_as_judged_without_their_run_folders(tmp_path: Pat
     assert [r["run"] for r in d["runs"]] == ["gone/3", "new/4"]
     assert d["retired"] == {str(out): {"agent_kill": 2}}
     assert d["faults"]["agent_kill"]["runs"] == 1
+    assert d["faults"]["mavlink_cut"]["by_mission"] == {
+        "triangle3": {"runs": 1, "as_expected": 1, "collisions": 0,
+                      "time_to_detect_s": {"min": 2.2, "max": 2.2}}}
