@@ -1,7 +1,7 @@
 """The lossy radio's TCP stalls, with and without the radio's TCP settings.
 
 ``python bench/radio.py --json OUT.json [--loss 0.3] [--delay-ms 200] [--stream-s 90]
-[--handshakes 20] [--quick]``
+[--handshakes 20] [--rto-max-ms MS ...] [--quick]``
 
 Zenoh's links are TCP (TLS on top in secure mode). On a radio that drops 30 % of the
 frames each way, a segment lost several times in a row stalls its link for as long as the
@@ -13,7 +13,8 @@ settings side by side, in the same run (one fabric each, at once):
 - ``default``: the kernel's defaults (doubling timeouts, up to 120 s);
 - ``thin``: ``tcp_thin_linear_timeouts=1`` only;
 - ``radio``: every :data:`deploy.netns.RADIO_SYSCTLS` this kernel has (what the launcher
-  sets on an impaired fabric).
+  sets on an impaired fabric);
+- ``radio_rtoMS`` per ``--rto-max-ms MS``: the same with another retransmission ceiling.
 
 Per setting, two loads stand for a Zenoh link:
 
@@ -22,7 +23,8 @@ Per setting, two loads stand for a Zenoh link:
   many arrived within 60 s after the last was sent, of 10 per second) give the stalls
   (``gap_max_s``, ``gap_p99_s``, ``gaps_over_lease_s``: gaps longer than the 10 s lease of a
   lossy radio, ``stalled_frac``: share of the time inside gaps over 2.5 s, the keep-alive
-  period);
+  period) and how late the messages came (``latency_s``: med, p90, max; the payload
+  carries its send time);
 - **handshakes**: connect, then a TLS 1.3-sized exchange (300 B up, 4 KB down, 1.5 KB up,
   100 B down) on a fresh connection, ``--handshakes`` times (``handshake_s``: med, p90,
   max; ``over_10s``: how many would have hit Zenoh's 10 s open/TLS-handshake limits;
@@ -57,7 +59,7 @@ PORT = 9100
 GIVE_UP_S = 60.0
 
 SERVER = r"""
-import json, socket, sys, threading, time
+import json, socket, struct, sys, threading, time
 mode, addr, port, span = sys.argv[1], sys.argv[2], int(sys.argv[3]), float(sys.argv[4])
 s = socket.socket(); s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
 s.bind((addr, port)); s.listen()
@@ -73,7 +75,8 @@ if mode == "stream":  # until the sender closes, or span s after the connection 
                 break
             buf += d
             while len(buf) >= 300:
-                buf = buf[300:]; stamps.append(time.monotonic())
+                sent = struct.unpack("d", buf[:8])[0]  # CLOCK_MONOTONIC: one machine
+                buf = buf[300:]; stamps.append((time.monotonic(), sent))
     except OSError:
         pass
     print(json.dumps(stamps), flush=True)
@@ -98,7 +101,7 @@ else:  # answer every connection in its own thread until killed
 """
 
 CLIENT = r"""
-import json, socket, sys, time
+import json, socket, struct, sys, time
 mode, addr, arg, port, give_up = (sys.argv[1], sys.argv[2], float(sys.argv[3]),
                                   int(sys.argv[4]), float(sys.argv[5]))
 def connect(timeout):
@@ -114,7 +117,8 @@ if mode == "stream":  # one connection, however long its handshake takes (the se
     t_end = time.monotonic() + arg; nxt = time.monotonic()
     try:  # a send blocked in a stall can outlast the receiver's span: it then resets
         while nxt < t_end:
-            c.sendall(b"x" * 300); nxt += 0.1; time.sleep(max(0.0, nxt - time.monotonic()))
+            c.sendall(struct.pack("d", time.monotonic()) + b"x" * 292)
+            nxt += 0.1; time.sleep(max(0.0, nxt - time.monotonic()))
     except OSError:
         pass
     c.close()
@@ -155,18 +159,27 @@ def _stats(xs: list[float]) -> dict[str, float | int | None]:
             "p90": round(_rank(s, 0.9), 3), "max": round(s[-1], 3)}
 
 
-def stream_figures(stamps: list[float], lease_s: float = 10.0,
-                   keepalive_s: float = 2.5) -> dict[str, Any]:
-    """Gaps between arrivals (s) of a 10 Hz stream: how long and how often it stalled."""
+def stream_figures(arrivals: list[list[float]], lease_s: float = 10.0,
+                   keepalive_s: float = 2.5, sent: int = 0) -> dict[str, Any]:
+    """A 10 Hz stream's ``[arrival, send]`` times (s, one monotonic clock): how long and how
+    often it stalled (gaps between arrivals) and how late its messages came (latency);
+    ``sent``: messages the sender was due to send (``delivered`` is the share that came)."""
+    stamps = [a for a, _ in arrivals]
+    lat = sorted(a - s for a, s in arrivals)
     gaps = [b - a for a, b in zip(stamps, stamps[1:], strict=False)]
     span = stamps[-1] - stamps[0] if len(stamps) > 1 else 0.0
     long = [g for g in gaps if g > keepalive_s]
     s = sorted(gaps)
-    return {"messages": len(stamps), "gap_max_s": round(max(gaps), 3) if gaps else None,
+    return {"messages": len(stamps),
+            "delivered": round(len(stamps) / sent, 3) if sent else None,
+            "gap_max_s": round(max(gaps), 3) if gaps else None,
             "gap_p99_s": round(_rank(s, 0.99), 3) if s else None,
             "gaps_over_keepalive": len(long),
             "gaps_over_lease_s": sum(g > lease_s for g in gaps),
-            "stalled_frac": round(sum(long) / span, 4) if span > 0 else None}
+            "stalled_frac": round(sum(long) / span, 4) if span > 0 else None,
+            "latency_s": {"med": round(statistics.median(lat), 3),
+                          "p90": round(_rank(lat, 0.9), 3), "max": round(lat[-1], 3)}
+            if lat else None}
 
 
 def main() -> int:
@@ -177,6 +190,8 @@ def main() -> int:
     ap.add_argument("--stream-s", type=float, default=90.0)
     ap.add_argument("--handshakes", type=int, default=20)
     ap.add_argument("--quick", action="store_true", help="30 s stream, 8 handshakes")
+    ap.add_argument("--rto-max-ms", type=int, action="append", default=[], metavar="MS",
+                    help="also the radio's settings with this tcp_rto_max_ms (repeatable)")
     args = ap.parse_args()
     if args.quick:
         args.stream_s, args.handshakes = 30.0, 8
@@ -191,6 +206,9 @@ def main() -> int:
         "thin": {k: (RADIO_SYSCTLS[k] if "thin" in k else DEFAULTS[k]) for k in have},
         "radio": {k: RADIO_SYSCTLS[k] for k in have},
     }
+    rto = "net.ipv4.tcp_rto_max_ms"
+    for ms in args.rto_max_ms if rto in have else []:  # other ceilings, to compare
+        settings[f"radio_rto{ms}"] = {**settings["radio"], rto: str(ms)}
     fabrics: dict[str, Fabric] = {}
     procs: dict[str, list[subprocess.Popen[str]]] = {}
     out: dict[str, Any] = {"loss": args.loss, "delay_ms": args.delay_ms,
@@ -225,7 +243,8 @@ def main() -> int:
                     srv.wait()
                 res = out["settings"].setdefault(name, {"sysctls": settings[name]})
                 if mode == "stream":
-                    res["stream"] = stream_figures(json.loads(s_out or "[]"))
+                    res["stream"] = stream_figures(json.loads(s_out or "[]"),
+                                                   sent=int(round(10 * args.stream_s)))
                 else:
                     hs = json.loads(c_out or "[]")
                     done = [h for h in hs if h is not None]
