@@ -170,6 +170,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rejoin", type=float, default=0.0, metavar="S",
                     help="held for a lost vehicle: resume when it reports again within S "
                          "simulated seconds, else land (0: land after the hold)")
+    ap.add_argument("--ready-timeout", type=float, default=180.0, metavar="S",
+                    help="end the mission when not every vehicle is ready S wall seconds "
+                         "after the start was asked for, naming who and why (0: wait)")
     ap.add_argument("--reform-on-loss", action="store_true",
                     help="when a vehicle is lost in flight, redesign the gains for the rest "
                          "(>= 3) and re-form, instead of holding and landing")
@@ -196,6 +199,7 @@ def main(argv: list[str] | None = None) -> int:
                        formation_timeout_s=fl.mission_timeout_s / speed,
                        takeoff_timeout_s=max(60.0, fl.takeoff_timeout_s) / speed,
                        landing_timeout_s=90.0 / speed, auto_start=not args.no_auto_start,
+                       ready_timeout_s=args.ready_timeout,
                        reform_on_loss=args.reform_on_loss, rejoin_s=args.rejoin / speed,
                        shape=[list(r) for r in mission.formation.shape],
                        steer_duration_s=script_duration_s(mission.formation.steer) / speed,

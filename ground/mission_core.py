@@ -169,6 +169,10 @@ class GroundConfig:
     hold_after_converged_s: float = 5.0
     formation_timeout_s: float = 120.0
     takeoff_timeout_s: float = 90.0
+    #: every participant ready (gains taken) within this long after the start was asked
+    #: for, else the mission ends with who is not ready and why (0: wait for ever; a
+    #: vehicle whose autopilot never answered kept a grid9 run waiting 1000 s)
+    ready_timeout_s: float = 180.0
     landing_timeout_s: float = 90.0
     resend_s: float = 1.0
     ack_timeout_s: float = 15.0
@@ -258,6 +262,7 @@ class MissionCore:
         self.lost: set[int] = set()
         self._held_for_loss = False  # in HOLD because a vehicle was lost (rejoin_s)
         self._phase_why = ""  # why the mission entered its current phase (_goto)
+        self._start_asked_s: float | None = None  # when the start was first asked for
         self._phase_since = 0.0
         self._below_since: float | None = None
         self._err_hist: dict[int, list[tuple[float, float]]] = {}
@@ -515,9 +520,26 @@ class MissionCore:
             ready = (len(alive & set(range(self.n))) == self.n and self.gains_version > 0
                      and self._all(views, lambda v: v.phase == AgentPhase.READY
                                    and v.gains_version == self.gains_version))
+            if self._start_requested and self._start_asked_s is None:
+                self._start_asked_s = t
             if ready and self._start_requested:
                 self._issue(CommandName.TAKEOFF, t, out, alive)
                 self._goto(MissionPhase.TAKEOFF, t, events, "all agents ready")
+            elif self._start_asked_s is not None and cfg.ready_timeout_s > 0 and \
+                    t - self._start_asked_s >= cfg.ready_timeout_s:
+                not_ready = {i: ("no report" if i not in views else "not alive" if i not in alive
+                           else f"gains v{views[i].gains_version}"
+                           if views[i].phase == AgentPhase.READY else views[i].phase.value)
+                       for i in self.active if not (
+                           i in alive and i in views and views[i].phase == AgentPhase.READY
+                           and views[i].gains_version == self.gains_version)}
+                self.result = (f"no gains after {cfg.ready_timeout_s:.0f} s"
+                               if self.gains_version <= 0 else
+                               f"vehicle {sorted(not_ready)} not ready after "
+                               f"{cfg.ready_timeout_s:.0f} s ("
+                               + ", ".join(f"{i}: {w}" for i, w in sorted(not_ready.items())) + ")")
+                self._issue(CommandName.ABORT, t, out, alive)
+                self._goto(MissionPhase.ABORTED, t, events, self.result)
         elif ph == MissionPhase.TAKEOFF:
             if self._all(views, lambda v: v.phase in (AgentPhase.HOVER, AgentPhase.FORMATION)):
                 self.altitude_at_s = t

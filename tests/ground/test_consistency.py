@@ -55,6 +55,31 @@ def test_every_vehicle_landing_without_a_command_ends_the_mission_within_5_s() -
     assert "without a ground command" in core.result
 
 
+def test_a_vehicle_that_never_gets_ready_ends_the_mission_with_the_reason() -> None:
+    """Found in the grid9 campaign: vehicle 2's autopilot never answered (its MAVLink port
+    got another swarm's traffic), it never reported, and the ground waited 1000 s."""
+    core = MissionCore(3, GroundConfig(ready_timeout_s=60.0))
+    core.gains_ready(1, (0, 1, 2))
+    t = 0.0
+    while t < 59.0:
+        t += 0.5
+        core.step(t, ALL, {0: view("ready", t), 1: view("boot", t)})
+    assert core.phase == MissionPhase.WAIT_AGENTS  # still waiting within the limit
+    out = core.step(60.5, ALL, {0: view("ready", 60.5), 1: view("boot", 60.5)})
+    assert core.finished and core.phase == MissionPhase.ABORTED and not core.success
+    assert core.result == "vehicle [1, 2] not ready after 60 s (1: boot, 2: no report)"
+    assert CommandName.ABORT in names(out)
+    # waiting for the operator's start: the limit counts from the start
+    core = MissionCore(3, GroundConfig(ready_timeout_s=60.0, auto_start=False))
+    core.gains_ready(1, (0, 1, 2))
+    for k in range(1, 400):
+        core.step(0.5 * k, ALL, {0: view("ready", 0.5 * k)})
+    assert core.phase == MissionPhase.WAIT_AGENTS
+    core.step(200.0, ALL, {0: view("ready", 200.0)}, operator=("start",))
+    core.step(261.0, ALL, {0: view("ready", 261.0)})
+    assert core.phase == MissionPhase.ABORTED
+
+
 def test_one_vehicle_down_holds_the_rest_or_reforms_without_it() -> None:
     core, t = in_formation()
     out = None
