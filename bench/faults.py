@@ -404,12 +404,14 @@ def reevaluate(inputs: list[Path], out_json: Path) -> int:
     return 0
 
 
-def merge(inputs: list[Path], out_json: Path, retire: list[str] | None = None) -> int:
+def merge(inputs: list[Path], out_json: Path, retire: list[str] | None = None,
+          missions: list[str] | None = None) -> int:
     """Join earlier outputs as they were judged (their run folders may be gone: another
     machine, an earlier session) into one JSON, summarised again over all their runs.
     ``retire``: ``FILE:KIND`` entries, runs of KIND from input FILE (its path as given, or
     its name) left out: that kind's behaviour changed after FILE's tree, so those runs no
-    longer say what the landed tree does (they are counted in ``"retired"``)."""
+    longer say what the landed tree does (they are counted in ``"retired"``); ``missions``:
+    only the runs of these missions."""
     drop: dict[str, set[str]] = {}
     for item in retire or []:
         f, sep, kind = item.rpartition(":")
@@ -429,6 +431,8 @@ def merge(inputs: list[Path], out_json: Path, retire: list[str] | None = None) -
                 retired.setdefault(f, {})[k] = retired.get(f, {}).get(k, 0) + c
         gone = drop.get(str(p), set()) | drop.get(p.name, set())
         for r in d["runs"]:
+            if missions and r.get("mission") not in missions:
+                continue
             hit = [k for k in r["kinds"] if k in gone]
             if hit:
                 retired.setdefault(str(p), {})[hit[0]] = \
@@ -448,7 +452,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--json", type=Path, required=True)
     ap.add_argument("--mission", action="append", default=None,
-                    help="triangle3 and/or grid9 (repeatable; default triangle3)")
+                    help="triangle3 and/or grid9 (repeatable; default triangle3; with "
+                         "--merge: only their runs)")
     ap.add_argument("--runs", type=int, default=1, help="runs per fault kind and mission")
     ap.add_argument("--faults", default=",".join(TABLE), help="comma-separated kinds")
     ap.add_argument("--double", type=int, default=0, help="extra runs with two faults")
@@ -472,7 +477,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.reevaluate is not None:
         return reevaluate(args.reevaluate, args.json)
     if args.merge is not None:
-        return merge(args.merge, args.json, args.retire)
+        return merge(args.merge, args.json, args.retire, args.mission)
     missions = args.mission or ["triangle3"]
     kinds = [k.strip() for k in args.faults.split(",") if k.strip()]
     bad = [k for k in kinds if k not in TABLE]

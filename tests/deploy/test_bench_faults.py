@@ -59,3 +59,10 @@ def test_merge_joins_campaigns_as_judged_without_their_run_folders(tmp_path: Pat
     assert d["faults"]["mavlink_cut"]["by_mission"] == {
         "triangle3": {"runs": 1, "as_expected": 1, "collisions": 0,
                       "time_to_detect_s": {"min": 2.2, "max": 2.2}}}
+    # one mission's runs only
+    g = tmp_path / "g.json"
+    c.write_text(json.dumps({"seed": 3, "runs": [
+        _run("new/4", "agent_kill", True, 0.2),
+        {**_run("new/5", "agent_kill", True, 0.3), "mission": "grid9"}]}))
+    assert main(["--json", str(g), "--merge", str(c), "--mission", "grid9"]) == 0
+    assert [r["run"] for r in json.loads(g.read_text())["runs"]] == ["new/5"]
