@@ -52,7 +52,8 @@ sys.path.insert(0, str(ROOT))
 from deploy.netns import RADIO_SYSCTLS, Fabric, clean_stale, netns_unavailable  # noqa: E402
 
 #: what each setting writes on both hosts (the kernel's defaults for ``default``)
-DEFAULTS = {"net.ipv4.tcp_thin_linear_timeouts": "0", "net.ipv4.tcp_rto_max_ms": "120000"}
+DEFAULTS = {"net.ipv4.tcp_thin_linear_timeouts": "0", "net.ipv4.tcp_rto_max_ms": "120000",
+            "net.ipv4.tcp_retries2": "15"}
 PORT = 9100
 
 #: a handshake still unfinished after this long is given up and counted as failed (s)

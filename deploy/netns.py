@@ -59,9 +59,13 @@ RADIO_IF, SIM_IF = "ssgr0", "ssgs0"
 #: - ``tcp_thin_linear_timeouts``: linear, not doubling, timeouts for streams with few
 #:   segments in flight (Linux's thin-stream mode);
 #: - ``tcp_rto_max_ms`` (Linux 6.15+; 1000 is its floor): no timeout above 1 s at all,
-#:   whatever is in flight: handshakes and backlogged links too.
+#:   whatever is in flight: handshakes and backlogged links too;
+#: - ``tcp_retries2``: TCP's give-up, modelled on that ceiling, would come after ~13 s
+#:   without an acknowledgement (15 retries) and reset a connection in a fade the lease
+#:   outlives; at 100 it comes after ~100 s, so Zenoh's lease decides, not TCP.
 #: A key the kernel lacks is skipped (:meth:`Fabric.describe` lists what was set).
-RADIO_SYSCTLS = {"net.ipv4.tcp_thin_linear_timeouts": "1", "net.ipv4.tcp_rto_max_ms": "1000"}
+RADIO_SYSCTLS = {"net.ipv4.tcp_thin_linear_timeouts": "1", "net.ipv4.tcp_rto_max_ms": "1000",
+                 "net.ipv4.tcp_retries2": "100"}
 RADIO_BR, SIM_BR = "ssgbr", "ssgbs"
 #: MTU of the sim network (what stands for on-board wiring carries whole camera frames in
 #: few segments, as loopback does; 65535 is the largest a veth takes)
