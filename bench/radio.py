@@ -49,7 +49,12 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from deploy.netns import RADIO_SYSCTLS, Fabric, clean_stale, netns_unavailable  # noqa: E402
+from deploy.netns import (  # noqa: E402
+    Fabric,
+    clean_stale,
+    netns_unavailable,
+    radio_sysctls,
+)
 
 #: what each setting writes on both hosts (the kernel's defaults for ``default``)
 DEFAULTS = {"net.ipv4.tcp_thin_linear_timeouts": "0", "net.ipv4.tcp_rto_max_ms": "120000",
@@ -201,14 +206,14 @@ def main() -> int:
         print(json.dumps({"skipped": why}))
         return 0
     clean_stale()
-    have = {k for k in RADIO_SYSCTLS if Path("/proc/sys", *k.split(".")).exists()}
+    radio = radio_sysctls()  # the launcher's, those this kernel has
     settings = {
-        "default": {k: DEFAULTS[k] for k in have},
-        "thin": {k: (RADIO_SYSCTLS[k] if "thin" in k else DEFAULTS[k]) for k in have},
-        "radio": {k: RADIO_SYSCTLS[k] for k in have},
+        "default": {k: DEFAULTS[k] for k in radio},
+        "thin": {k: (v if "thin" in k else DEFAULTS[k]) for k, v in radio.items()},
+        "radio": radio,
     }
     rto = "net.ipv4.tcp_rto_max_ms"
-    for ms in args.rto_max_ms if rto in have else []:  # other ceilings, to compare
+    for ms in args.rto_max_ms if rto in radio else []:  # other ceilings, to compare
         settings[f"radio_rto{ms}"] = {**settings["radio"], rto: str(ms)}
     fabrics: dict[str, Fabric] = {}
     procs: dict[str, list[subprocess.Popen[str]]] = {}

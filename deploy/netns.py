@@ -236,6 +236,7 @@ class Fabric:
             userspace = (self.loss > 0 or self.delay_ms > 0) and not netem_available()
             self.impairment = ("userspace" if userspace else "netem") if (
                 self.loss > 0 or self.delay_ms > 0) else "none"
+            self.sysctls = radio_sysctls() if self.impairment != "none" else {}
             for k, (name, addr) in enumerate(self.hosts):
                 ns = f"{PREFIX}{self.tag}h{k}"
                 self._add_ns(ns)
@@ -256,7 +257,6 @@ class Fabric:
                     _ip("-n", ns, "link", "set", inner, "up")
                 _ip("-n", ns, "link", "set", "lo", "up")
                 if self.impairment != "none":
-                    self.sysctls = radio_sysctls()
                     for key, value in self.sysctls.items():
                         subprocess.run([*self.exec_prefix(name), "sysctl", "-q", "-w",
                                         f"{key}={value}"], check=True, capture_output=True,

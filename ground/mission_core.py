@@ -321,6 +321,22 @@ class MissionCore:
         self.pending.append(_Pending(cmd, waiting, t, t))
         out.append(cmd)
 
+    def _not_ready(self, alive: frozenset[int], views: Mapping[int, AgentView]
+                   ) -> dict[int, str]:
+        """``{vehicle: why}`` of the participants not ready on the current gains."""
+        out = {}
+        for i in self.active:
+            v = views.get(i)
+            if v is None:
+                out[i] = "no report"
+            elif i not in alive:
+                out[i] = "not alive"
+            elif v.phase != AgentPhase.READY:
+                out[i] = v.phase.value
+            elif v.gains_version != self.gains_version:
+                out[i] = f"gains v{v.gains_version}"
+        return out
+
     def _all(self, views: Mapping[int, AgentView], pred: Callable[[AgentView], bool]
              ) -> bool:
         ids = [i for i in self.active if i not in self.lost]
@@ -527,12 +543,7 @@ class MissionCore:
                 self._goto(MissionPhase.TAKEOFF, t, events, "all agents ready")
             elif self._start_asked_s is not None and cfg.ready_timeout_s > 0 and \
                     t - self._start_asked_s >= cfg.ready_timeout_s:
-                not_ready = {i: ("no report" if i not in views else "not alive" if i not in alive
-                           else f"gains v{views[i].gains_version}"
-                           if views[i].phase == AgentPhase.READY else views[i].phase.value)
-                       for i in self.active if not (
-                           i in alive and i in views and views[i].phase == AgentPhase.READY
-                           and views[i].gains_version == self.gains_version)}
+                not_ready = self._not_ready(alive, views)
                 self.result = (f"no gains after {cfg.ready_timeout_s:.0f} s"
                                if self.gains_version <= 0 else
                                f"vehicle {sorted(not_ready)} not ready after "
