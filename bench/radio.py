@@ -58,7 +58,7 @@ from deploy.netns import (  # noqa: E402
 
 #: what each setting writes on both hosts (the kernel's defaults for ``default``)
 DEFAULTS = {"net.ipv4.tcp_thin_linear_timeouts": "0", "net.ipv4.tcp_rto_max_ms": "120000",
-            "net.ipv4.tcp_retries2": "15"}
+            "net.ipv4.tcp_retries2": "15", "net.ipv4.tcp_orphan_retries": "0"}
 PORT = 9100
 
 #: a handshake still unfinished after this long is given up and counted as failed (s)

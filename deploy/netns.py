@@ -62,10 +62,12 @@ RADIO_IF, SIM_IF = "ssgr0", "ssgs0"
 #:   whatever is in flight: handshakes and backlogged links too;
 #: - ``tcp_retries2``: TCP's give-up, modelled on that ceiling, would come after ~13 s
 #:   without an acknowledgement (15 retries) and reset a connection in a fade the lease
-#:   outlives; at 100 it comes after ~100 s, so Zenoh's lease decides, not TCP.
+#:   outlives; at 100 it comes after ~100 s, so Zenoh's lease decides, not TCP;
+#: - ``tcp_orphan_retries``: the same for a closed socket still sending its last bytes
+#:   (8 retries by default: ~8 s at the ceiling, and a transfer's tail was lost).
 #: A key the kernel lacks is skipped (:meth:`Fabric.describe` lists what was set).
 RADIO_SYSCTLS = {"net.ipv4.tcp_thin_linear_timeouts": "1", "net.ipv4.tcp_rto_max_ms": "1000",
-                 "net.ipv4.tcp_retries2": "100"}
+                 "net.ipv4.tcp_retries2": "100", "net.ipv4.tcp_orphan_retries": "100"}
 RADIO_BR, SIM_BR = "ssgbr", "ssgbs"
 #: MTU of the sim network (what stands for on-board wiring carries whole camera frames in
 #: few segments, as loopback does; 65535 is the largest a veth takes)
