@@ -12,8 +12,9 @@ the ground assembles the team's formation from the agents' reported relative est
 squares over every reported edge) and applies the *same* metric
 (``protocol.formation.formation_error``) and threshold the evaluation applies to the truth;
 converged when its median over the hold window plus the verdict margin
-(:func:`verdict_margin`) is below the threshold while every participant flies formation with
-the current gains. Without a shape (or without enough
+(:func:`verdict_margin`) is below the threshold, and so is the window's robust trend line
+at both ends (:func:`window_settled`: settled, not still falling through it), while every
+participant flies formation with the current gains. Without a shape (or without enough
 estimates) it falls back to each agent's own local error figure (every agent's median below
 the threshold), which is stricter: a neighbourhood is smaller than the team, so the same
 estimate noise is a larger fraction of it.
@@ -241,6 +242,45 @@ def _median_with_margin(figures: list[float], cfg: GroundConfig) -> float:
     """Median of ``figures`` (inf counts as worst) plus the verdict margin of ``cfg``."""
     return float(np.median(figures)) + verdict_margin(figures, cfg.converge_margin,
                                                       cfg.converge_spread_k)
+
+
+def window_trend_ends(samples: list[tuple[float, float]]) -> tuple[float, float]:
+    """Theil-Sen line (the median of the pairwise slopes, robust to a few outliers) through
+    the finite ``(t_s, figure)`` ``samples``: its values at the window's first and last
+    sample times (formation-error units); NaN for both with fewer than 2 finite samples."""
+    pts = np.asarray([(t, e) for t, e in samples if math.isfinite(e)], float)
+    if len(pts) < 2:
+        return math.nan, math.nan
+    t, e = pts[:, 0] - pts[0, 0], pts[:, 1]
+    a, b = np.triu_indices(len(t), 1)
+    dt = t[b] - t[a]
+    ok = dt > 0
+    slope = float(np.median((e[b] - e[a])[ok] / dt[ok])) if ok.any() else 0.0
+    at0 = float(np.median(e - slope * t))
+    return at0, at0 + slope * float(t[-1])
+
+
+def window_settled(samples: list[tuple[float, float]], threshold: float,
+                   cfg: GroundConfig) -> bool:
+    """Whether a hold window's time-ordered ``(t_s, figure)`` ``samples`` (formation-error
+    units; inf counts as worst) show a formation settled within ``threshold``: the median
+    plus the verdict margin (:func:`verdict_margin`) is at or below it, and so is the
+    window's robust trend line (:func:`window_trend_ends`) at both ends, plus the same
+    margin: within the threshold for the whole window, not on average.
+
+    The trend test is what makes the window a hold. A figure still falling through the
+    threshold passes the median halfway down, while the formation is still converging and
+    the truth lags the agents' estimates (issue 18's campaign: a team held at a true
+    5.2-5.6 % after a stalled simulator, on a verdict whose window started at 12 %). A
+    flat noisy figure passes both tests alike; a rising one fails at the window's end."""
+    if len(samples) < 2:
+        return False
+    figs = [e if math.isfinite(e) else math.inf for _, e in samples]
+    med = _median_with_margin(figs, cfg)
+    if not med <= threshold:
+        return False
+    lo, hi = window_trend_ends(samples)
+    return bool(max(lo, hi) + (med - float(np.median(figs))) <= threshold)
 
 
 class MissionCore:
@@ -581,11 +621,10 @@ class MissionCore:
                     hist.pop(0)
 
             def settled(i: int) -> bool:
-                errs = [e for ts, e in self._err_hist.get(i, []) if ts >= t - hold]
+                errs = [(ts, e) for ts, e in self._err_hist.get(i, []) if ts >= t - hold]
                 if len(errs) < 2 or t - views[i].seen_s > cfg.report_timeout_s:
                     return False
-                errs = [e if math.isfinite(e) else math.inf for e in errs]
-                return _median_with_margin(errs, cfg) <= cfg.converge_error
+                return window_settled(errs, cfg.converge_error, cfg)
 
             ids = [i for i in self.active if i not in self.lost]
             if self._failsafes(views, ids) or self.monitor.all_silent:
@@ -750,8 +789,7 @@ class MissionCore:
             return None
         if len(hist) < 2 or hist[-1][0] - hist[0][0] < 0.5 * cfg.converge_hold_s:
             return False
-        return bool(flying and _median_with_margin([h[1] for h in hist], cfg)
-                    <= cfg.converge_error)
+        return bool(flying and window_settled(hist, cfg.converge_error, cfg))
 
     def _steer_step(self, t: float, events: list[str]) -> bool:
         """Leader-follower: whether the operator's script is playing at ``t``; at its end

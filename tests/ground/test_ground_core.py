@@ -40,14 +40,15 @@ def test_nominal_mission() -> None:
     assert not out.commands and core.phase == MissionPhase.TAKEOFF
     out = run_to(core, 10.0, "hover")
     assert [c.name for c in out.commands] == ["start"] and core.altitude_at_s == 10.0
-    run_to(core, 11.0, "formation", 0.2)
-    run_to(core, 12.0, "formation", 0.2)
-    run_to(core, 13.0, "formation", 0.04)
+    for k, e in enumerate((0.2, 0.2, 0.2, 0.04)):  # reports every 0.5 s
+        run_to(core, 10.5 + 0.5 * k, "formation", e)
     assert core.phase == MissionPhase.FORMATION  # median of the last 2 s still 0.2
-    out = run_to(core, 14.0, "formation", 0.3)  # one noisy figure does not matter ...
+    run_to(core, 12.5, "formation", 0.04)
+    run_to(core, 13.0, "formation", 0.04)
+    # the window's median passes, but its older half is still falling: not settled yet
     assert core.phase == MissionPhase.FORMATION
-    out = run_to(core, 15.0, "formation", 0.03)  # ... the median of the window does
-    assert core.phase == MissionPhase.HOLD and core.converged and core.converged_at_s == 13.0
+    out = run_to(core, 13.5, "formation", 0.3)  # one noisy figure does not matter
+    assert core.phase == MissionPhase.HOLD and core.converged and core.converged_at_s == 11.5
     assert "hold" in [c.name for c in out.commands]
     out = run_to(core, 16.5, "hover")
     assert "land" in [c.name for c in out.commands]

@@ -10,10 +10,14 @@ from bench.verdict import replay
 from ground.mission_core import (
     DOWN_VERDICT_MARGIN,
     FORWARD_VERDICT_MARGIN,
+    GroundConfig,
     camera_verdict_margin,
     verdict_margin,
+    window_settled,
+    window_trend_ends,
 )
 from protocol.formation import formation_error
+from protocol.messages import MissionPhase
 from tests.ground.test_ground_core import grid_in_formation, team_views
 
 
@@ -73,3 +77,55 @@ def test_replayed_verdict_on_a_recorded_shape_series() -> None:
     plain = replay(s, margin=False)
     assert plain["declared_at_s"] is not None and plain["false_verdict"]
     assert replay(s, margin=True)["declared_at_s"] is None
+
+
+def test_a_window_still_falling_through_the_threshold_is_not_settled() -> None:
+    # the stalled-simulator miss: the figure fell from 14 % to 3.3 % over the window;
+    # its median passed the threshold while the formation was still converging
+    cfg = GroundConfig(converge_spread_k=0.0)
+    t = np.arange(0.0, 3.01, 0.1)
+    falling = list(zip(t, 0.12 * np.exp(-t / 0.8) + 0.025, strict=True))
+    assert float(np.median([e for _, e in falling])) < 0.05  # the old rule's verdict
+    assert not window_settled(falling, 0.05, cfg)
+    # a flat noisy figure under the threshold settles; one over it does not
+    rng = np.random.default_rng(2)
+    flat = [(float(x), 0.035 + float(rng.normal(0, 0.008))) for x in t]
+    assert window_settled(flat, 0.05, cfg)
+    assert not window_settled([(x, e + 0.03) for x, e in flat], 0.05, cfg)
+    # a rising figure whose median still passes fails at the window's end
+    rising = [(x, 0.03 + 0.012 * x) for x in t]
+    assert float(np.median([e for _, e in rising])) < 0.05
+    assert not window_settled(rising, 0.05, cfg)
+    # one wild figure does not move the robust trend
+    assert window_settled([*flat[:10], (flat[10][0], 0.4), *flat[11:]], 0.05, cfg)
+    lo, hi = window_trend_ends([(0.0, 0.1), (1.0, 0.08), (2.0, 0.06), (3.0, 0.04)])
+    assert abs(lo - 0.1) < 1e-12 and abs(hi - 0.04) < 1e-12
+    # inf (a participant not in formation) counts as worst; too few samples never settle
+    assert not window_settled([(0.0, 0.01), (1.0, float("inf")), (2.0, float("inf"))],
+                              0.05, cfg)
+    assert not window_settled([(0.0, 0.01)], 0.05, cfg)
+
+
+def _fly(core, shape: np.ndarray, errs: list[float]) -> float | None:
+    """Feed the 9-vehicle core 0.1 s ticks of estimates showing the formation errors
+    ``errs`` in turn; the time of its verdict (None: none)."""
+    alive = frozenset(range(9))
+    for k, e in enumerate(errs):
+        seen = _layout_with_error(shape, e, 3)
+        core.step(k * 0.1, alive, team_views(seen, np.zeros(9), 0.0, seed=k, t=k * 0.1,
+                                             local_error=0.01))
+        if core.converged:
+            return k * 0.1
+    return None
+
+
+def test_the_core_gives_its_verdict_once_the_whole_window_has_settled() -> None:
+    # hold window 2 s: the figure falls from 30 % to 2 % by t = 3 s, then stays
+    ramp = [max(0.02, 0.30 - 0.1 * k * 0.1) for k in range(80)]
+    below = next(k * 0.1 for k, e in enumerate(ramp) if e <= 0.05)  # 2.5 s
+    core, shape = grid_in_formation()
+    t_verdict = _fly(core, shape, ramp)
+    assert t_verdict is not None and core.phase == MissionPhase.HOLD
+    # about a whole hold window after the crossing (the median alone allowed half of one)
+    assert t_verdict >= below + 0.75 * 2.0, t_verdict
+    assert t_verdict <= below + 2.0 + 0.5, t_verdict
