@@ -2,12 +2,12 @@
 
 For every run folder given (or found under the given roots: folders holding
 ``ground.jsonl``, ``truth.jsonl`` and ``mission.yaml``), the ground's logged team figure
-(``ground.jsonl`` records ``kind: team``: :func:`ground.mission_core.team_formation_error`
-of the agents' estimates) is put on simulated time next to the true formation
-error of the same vehicles, and the ground's criterion (median over the hold window
-<= threshold) is replayed with a verdict margin (:func:`ground.mission_core.verdict_margin`)
-and without. A verdict is *false* when the truth's median over the same window is above the
-threshold.
+(``ground.jsonl`` records ``kind: team``:
+:func:`ground.mission_core.team_formation_error` of the agents' estimates) is put on
+simulated time next to the true formation error of the same vehicles, and the ground's
+criterion (``window_settled``: median and trend line over the hold window <= threshold) is
+replayed with a verdict margin (:func:`ground.mission_core.verdict_margin`) and without. A
+verdict is *false* when the truth's median over the same window is above the threshold.
 
     .venv/bin/python bench/verdict.py ROOT_OR_RUN ... [--margin 0.015] [--json out.json]
 """
@@ -24,7 +24,13 @@ import numpy as np
 
 from deploy.frames_report import load_frames, to_sim_time
 from deploy.report import _jsonl, error_series, load_truth
-from ground.mission_core import VERDICT_SPREAD_K, camera_verdict_margin, verdict_margin
+from ground.mission_core import (
+    VERDICT_SPREAD_K,
+    GroundConfig,
+    camera_verdict_margin,
+    verdict_margin,
+    window_settled,
+)
 from protocol.mission import load_mission
 
 
@@ -80,9 +86,10 @@ def series(run: Path) -> dict[str, Any] | None:
 
 
 def replay(s: dict[str, Any], margin: bool) -> dict[str, Any]:
-    """The ground's criterion on the logged team figures: the first time the median over
-    the hold window (+ the verdict margin of the run's cameras when ``margin``) is at or
-    below the threshold, and the truth's median over that window."""
+    """The ground's criterion (:func:`ground.mission_core.window_settled`) on the logged
+    team figures: the first time the hold window's median and trend line (+ the verdict
+    margin of the run's cameras when ``margin``) are at or below the threshold, and the
+    truth's median over that window."""
     t, team, truth = s["t_s"], s["team"], s["truth"]
     thr, hold = s["threshold"], s["hold_s"]
     for k in range(len(t)):
@@ -92,7 +99,9 @@ def replay(s: dict[str, Any], margin: bool) -> dict[str, Any]:
         med = float(np.median(team[win]))
         fig = med + (verdict_margin(list(team[win]), s["base_margin"], VERDICT_SPREAD_K)
                      if margin else 0.0)
-        if fig <= thr:
+        cfg = GroundConfig(converge_margin=s["base_margin"] if margin else 0.0,
+                           converge_spread_k=VERDICT_SPREAD_K if margin else 0.0)
+        if window_settled(list(zip(t[win], team[win], strict=True)), thr, cfg):
             tr = float(np.median(truth[win]))
             return {"declared_at_s": round(float(t[k]), 2), "ground_fig": round(fig, 4),
                     "team_med": round(med, 4), "truth_med": round(tr, 4),
