@@ -244,6 +244,10 @@ def _median_with_margin(figures: list[float], cfg: GroundConfig) -> float:
                                                       cfg.converge_spread_k)
 
 
+#: the trend line of a hold window uses at most this many of its samples (pairs ~ n^2 / 2)
+TREND_MAX_SAMPLES = 120
+
+
 def window_trend_ends(samples: list[tuple[float, float]]) -> tuple[float, float]:
     """Theil-Sen line (the median of the pairwise slopes, robust to a few outliers) through
     the finite ``(t_s, figure)`` ``samples``: its values at the window's first and last
@@ -251,6 +255,8 @@ def window_trend_ends(samples: list[tuple[float, float]]) -> tuple[float, float]
     pts = np.asarray([(t, e) for t, e in samples if math.isfinite(e)], float)
     if len(pts) < 2:
         return math.nan, math.nan
+    if len(pts) > TREND_MAX_SAMPLES:  # a long hold window: evenly spaced samples of it
+        pts = pts[np.linspace(0, len(pts) - 1, TREND_MAX_SAMPLES).round().astype(int)]
     t, e = pts[:, 0] - pts[0, 0], pts[:, 1]
     a, b = np.triu_indices(len(t), 1)
     dt = t[b] - t[a]

@@ -129,3 +129,10 @@ def test_the_core_gives_its_verdict_once_the_whole_window_has_settled() -> None:
     # about a whole hold window after the crossing (the median alone allowed half of one)
     assert t_verdict >= below + 0.75 * 2.0, t_verdict
     assert t_verdict <= below + 2.0 + 0.5, t_verdict
+
+
+def test_a_long_hold_window_trend_uses_a_bounded_sample() -> None:
+    # 600 s at 10 Hz: a straight line is still found exactly from the evenly spaced subset
+    samples = [(0.1 * k, 0.08 - 0.00005 * k) for k in range(6000)]
+    lo, hi = window_trend_ends(samples)
+    assert abs(lo - 0.08) < 1e-9 and abs(hi - (0.08 - 0.00005 * 5999)) < 1e-9
