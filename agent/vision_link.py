@@ -47,7 +47,7 @@ from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
-from agent.camera import Camera, NotifyingCamera
+from agent.camera import Camera, FrozenFrameCheck, NotifyingCamera
 from agent.link_budget import agent_link_budget
 from agent.types import NeighbourFix
 from agent.vision.delta_plan import delta_planner
@@ -367,6 +367,8 @@ class VisionLink:
         self.sent_keyframe_id = 0
         #: newest own frame not yet extracted: (frame, host time of capture, altitude)
         self._frame_slot: tuple[Frame, float, float] | None = None
+        #: own frames that repeat the last one's pixels though the vehicle moved
+        self.frozen_check = FrozenFrameCheck()
         probe = encode_probe_bytes(port.vehicle_id, load_basis().basis_id)
         #: the one per-link budget of features, status and coordination (the shell's)
         self.link_budget = port.link_budget or agent_link_budget(m)
@@ -474,7 +476,12 @@ class VisionLink:
         frame = cam.latest() if cam is not None else None
         alt = port.altitude_m()
         working = math.isfinite(alt) and alt >= self.working_altitude_m
-        if frame is not None and not working:
+        if frame is not None and self.frozen_check.frozen(frame) and working:
+            # a frozen camera's repeated view: neither extracted nor sent (matched against
+            # live views it gives wrong fixes here and at the neighbours); the tracks coast
+            # on, as with no frames (agent.fusion), until the camera is live again
+            port.stats.add("frames_frozen")
+        elif frame is not None and not working:
             port.stats.add("frames_idle")  # below the working altitude: not extracted
         elif frame is not None:
             if self._frame_slot is not None:

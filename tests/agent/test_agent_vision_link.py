@@ -87,6 +87,20 @@ def test_vision_link_estimates_neighbour_from_rendered_frames(
         # frames in quick succession: the budget skips some rather than overspend
         assert sa.vision_stats["sent"] + sa.vision_stats["skipped"] == 6
         assert sa.vision_stats["sent"] >= 3
+        # a frozen camera hands out its last picture again while the IMU's attitude moved
+        # on: neither extracted nor sent, counted; the next live frame is taken again
+        last = frame(0, pa, ya, stamp)
+        ca.frame = last
+        la.step()
+        for k in range(2):
+            ca.frame = dataclasses.replace(last, stamp_us=stamp + 500_000 * (k + 1),
+                                           yaw_rad=ya + 0.01 * (k + 1))
+            la.step()
+        assert sa.vision_stats.get("frames_frozen") == 2
+        assert sa.vision_stats["sent"] + sa.vision_stats["skipped"] == 7
+        ca.frame = frame(0, pa + np.array([0.5, 0.0, 0.0]), ya + 0.02, stamp + 2_000_000)
+        la.step()
+        assert sa.vision_stats["sent"] + sa.vision_stats["skipped"] == 8
         # a rogue frame on the feature key is rejected and counted, nothing escapes
         ta.publish(sa.keys.features(0), b"\x9f\x01\x01garbage")
         deadline = time.time() + 3
