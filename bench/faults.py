@@ -53,12 +53,16 @@ import psutil
 ROOT = Path(__file__).resolve().parents[1]
 
 #: per fault: targeted?, FOR_S (None: permanent), outcome, the detection event and its
-#: limit (simulated s); the README's failure table states the same
+#: limit (simulated s); the README's failure table states the same. ``detect_no_ground``:
+#: the detection looked for when the same run kills or restarts the ground (a double
+#: fault: no ground, or a new one, to record the loss; the agents' failsafe says it)
 TABLE: dict[str, dict[str, Any]] = {
     "agent_kill": {"target": True, "for": None, "outcome": "lands",
-                   "detect": ("ground", "vehicle {t} liveliness lost"), "detect_s": 3.0},
+                   "detect": ("ground", "vehicle {t} liveliness lost"), "detect_s": 3.0,
+                   "detect_no_ground": ("agents", "failsafe on: neighbour_lost:{t}")},
     "agent_hang": {"target": True, "for": None, "outcome": "lands",
-                   "detect": ("ground", "vehicle {t} liveliness lost"), "detect_s": 3.0},
+                   "detect": ("ground", "vehicle {t} liveliness lost"), "detect_s": 3.0,
+                   "detect_no_ground": ("agents", "failsafe on: neighbour_lost:{t}")},
     "vision_crash": {"target": True, "for": None, "outcome": "converges",
                      "detect": ("agent{t}", "failsafe on: vision_down"), "detect_s": 3.0},
     "ground_kill": {"target": False, "for": None, "outcome": "lands",
@@ -195,6 +199,31 @@ def leftovers(run: Path) -> list[int]:
     return out
 
 
+def detection(kind: str, kinds: list[str], target: int | None) -> tuple[str, str]:
+    """Where (``ground``, ``agentK``, ``agents``) and which event text shows that fault
+    ``kind`` of a run with faults ``kinds`` on vehicle ``target`` was detected: the
+    table's ``detect``, or its ``detect_no_ground`` when the run also kills or restarts the
+    ground."""
+    row = TABLE[kind]
+    alt = row.get("detect_no_ground")
+    who, text = alt if alt and any(k.startswith("ground_") for k in kinds) else row["detect"]
+    return who.format(t=target), text.format(t=target)
+
+
+def run_faults(run: Path, kinds: list[str], flags: list[str]) -> list[dict[str, Any]]:
+    """Every fault of one run: ``DIR/faults.json`` (the ``--fault`` ones, in the order they
+    were applied) and the launcher's own (:func:`launcher_faults`) for the kinds it holds
+    none of (a double fault mixes both)."""
+    fp = run / "faults.json"
+    try:
+        faults = json.loads(fp.read_text()) if fp.exists() else []
+    except ValueError:
+        faults = []
+    have = {f.get("kind") for f in faults}
+    own = [k for k in kinds if k not in have and k in ("clock_step", "link_loss")]
+    return faults + (launcher_faults(run, own, flags) if own else [])
+
+
 def launcher_faults(run: Path, kinds: list[str], flags: list[str]) -> list[dict[str, Any]]:
     """The faults the launcher applies itself rather than through ``--fault`` (no entry in
     ``faults.json``), as ``faults.json`` entries: ``clock_step`` (``--clock-step
@@ -269,7 +298,9 @@ def evaluate(run: Path, kinds: list[str], faults: list[dict[str, Any]], n: int,
     det, safe = [], []
     # two faults: a mission that must land for one of them need not converge for the other
     lands = any(TABLE[k]["outcome"] == "lands" for k in kinds)
-    for kind, f in zip(kinds, faults or [{}] * len(kinds), strict=False):
+    for kind in kinds:
+        # each kind with its own record (faults.json is in the order they were applied)
+        f = next((x for x in faults if x.get("kind") == kind), {})
         row = TABLE[kind]
         outcome = "lands" if lands else row["outcome"]
         if outcome == "converges" and not rep.get("converged"):
@@ -281,10 +312,7 @@ def evaluate(run: Path, kinds: list[str], faults: list[dict[str, Any]], n: int,
                                                   "every vehicle landed" in launch_log):
             problems.append(f"{kind}: the report names no reason")
         if row.get("detect") and f.get("applied_wall") is not None:
-            who, text = row["detect"]
-            tgt = f.get("target")
-            who = who.format(t=tgt)
-            text = text.format(t=tgt)
+            who, text = detection(kind, kinds, f.get("target"))
             hit = next(((w, s) for w, s, e in _events(run, who, n)
                         if w >= float(f["applied_wall"]) - 0.5 and text in e), None)
             if hit is None:
@@ -385,10 +413,7 @@ def reevaluate(inputs: list[Path], out_json: Path) -> int:
         meta = {k: v for k, v in d.items() if k not in ("faults", "runs")}
         for r in d["runs"]:
             run = Path(r["run"])
-            fp = run / "faults.json"
-            faults = json.loads(fp.read_text()) if fp.exists() else []
-            if not faults:  # link_loss / clock_step: not through --fault
-                faults = launcher_faults(run, r["kinds"], r.get("flags") or [])
+            faults = run_faults(run, r["kinds"], r.get("flags") or [])
             res = evaluate(run, r["kinds"], faults, load_mission(r["mission"]).n, r["rc"], "")
             res["leftover_processes"] = r["leftover_processes"]  # as found right after it
             if r["leftover_processes"]:
@@ -518,10 +543,7 @@ def main(argv: list[str] | None = None) -> int:
         rc, log = run_one(mission, flags, run, args.port_offset, speed,
                           timeout_s=(420.0 if mission == "triangle3" else 900.0) / speed,
                           lock=args.lock)
-        faults_path = run / "faults.json"
-        faults = json.loads(faults_path.read_text()) if faults_path.exists() else []
-        if not faults:  # link_loss / clock_step: not through --fault
-            faults = launcher_faults(run, ks, flags)
+        faults = run_faults(run, ks, flags)
         res = evaluate(run, ks, faults, n, rc, log)
         res.update(run=str(run), mission=mission, kinds=ks, flags=flags,
                    wall_s=round(time.monotonic() - t_run, 1))

@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from bench.faults import launcher_faults, main
+from bench.faults import detection, launcher_faults, main, run_faults
 
 
 def test_clock_step_applied_at_its_time_once_the_simulator_counted_it(tmp_path: Path) -> None:
@@ -24,6 +24,26 @@ def test_link_loss_applies_from_the_start(tmp_path: Path) -> None:
     assert launcher_faults(tmp_path, ["link_loss"], flags) == [
         {"kind": "link_loss", "applied_sim_s": 0.0}]
     assert launcher_faults(tmp_path, ["link_loss"], []) == [{"kind": "link_loss"}]
+
+
+def test_a_double_fault_pairs_each_kind_with_its_own_record(tmp_path: Path) -> None:
+    # faults.json holds the --fault ones in the order applied; the launcher's own join them
+    (tmp_path / "faults.json").write_text(json.dumps(
+        [{"kind": "sim_stall", "target": None}, {"kind": "agent_hang", "target": 0}]))
+    (tmp_path / "sim_summary.json").write_text(json.dumps(
+        {"counters": {"event:clock_step": 1}}))
+    got = run_faults(tmp_path, ["agent_hang", "clock_step"], ["--clock-step", "1:20:-2"])
+    assert [f["kind"] for f in got] == ["sim_stall", "agent_hang", "clock_step"]
+    assert got[2] == {"kind": "clock_step", "target": 1, "applied_sim_s": 20.0}
+
+
+def test_a_loss_with_the_ground_gone_is_detected_by_the_agents() -> None:
+    assert detection("agent_kill", ["agent_kill"], 2) == ("ground", "vehicle 2 liveliness lost")
+    assert detection("agent_kill", ["agent_kill", "ground_kill"], 2) == (
+        "agents", "failsafe on: neighbour_lost:2")
+    assert detection("agent_hang", ["ground_restart", "agent_hang"], 0)[0] == "agents"
+    assert detection("mavlink_cut", ["mavlink_cut", "ground_kill"], 1) == (
+        "agent1", "failsafe on: mavlink_lost")
 
 
 def _run(name: str, kind: str, ok: bool, detect: float | None) -> dict:
