@@ -6,7 +6,7 @@ For every run folder given (or found under the given roots: folders holding
 :func:`ground.mission_core.team_formation_error` of the agents' estimates) is put on
 simulated time next to the true formation error of the same vehicles, and the ground's
 criterion (``window_settled``: median and trend line over the hold window <= threshold) is
-replayed with a verdict margin (:func:`ground.mission_core.verdict_margin`) and without. A
+replayed with a verdict margin (:func:`ground.verdict.verdict_margin`) and without. A
 verdict is *false* when the truth's median over the same window is above the threshold.
 
     .venv/bin/python bench/verdict.py ROOT_OR_RUN ... [--margin 0.015] [--json out.json]
@@ -24,9 +24,9 @@ import numpy as np
 
 from deploy.frames_report import load_frames, to_sim_time
 from deploy.report import _jsonl, error_series, load_truth
-from ground.mission_core import (
+from ground.mission_core import GroundConfig
+from ground.verdict import (
     VERDICT_SPREAD_K,
-    GroundConfig,
     camera_verdict_margin,
     verdict_margin,
     window_settled,
@@ -86,7 +86,7 @@ def series(run: Path) -> dict[str, Any] | None:
 
 
 def replay(s: dict[str, Any], margin: bool) -> dict[str, Any]:
-    """The ground's criterion (:func:`ground.mission_core.window_settled`) on the logged
+    """The ground's criterion (:func:`ground.verdict.window_settled`) on the logged
     team figures: the first time the hold window's median and trend line (+ the verdict
     margin of the run's cameras when ``margin``) are at or below the threshold, and the
     truth's median over that window."""

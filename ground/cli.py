@@ -26,9 +26,10 @@ import numpy as np
 
 from ground.consistency import ConsistencyConfig
 from ground.gains import design_gains, design_switching_gains
-from ground.mission_core import VERDICT_SPREAD_K, GroundConfig, camera_verdict_margin
+from ground.mission_core import GroundConfig
 from ground.station import GainsProvider, GroundStation
 from ground.steering import script_duration_s
+from ground.verdict import VERDICT_SPREAD_K, camera_verdict_margin
 from protocol.gains_file import (
     dumps_gains,
     dumps_gains_family,

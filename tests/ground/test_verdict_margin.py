@@ -7,10 +7,10 @@ from __future__ import annotations
 import numpy as np
 
 from bench.verdict import replay
-from ground.mission_core import (
+from ground.mission_core import GroundConfig
+from ground.verdict import (
     DOWN_VERDICT_MARGIN,
     FORWARD_VERDICT_MARGIN,
-    GroundConfig,
     camera_verdict_margin,
     verdict_margin,
     window_settled,
