@@ -47,12 +47,6 @@ def camera_verdict_margin(oblique: bool) -> float:
     return FORWARD_VERDICT_MARGIN if oblique else DOWN_VERDICT_MARGIN
 
 
-def _median_with_margin(figures: list[float], cfg: MarginConfig) -> float:
-    """Median of ``figures`` (inf counts as worst) plus the verdict margin of ``cfg``."""
-    return float(np.median(figures)) + verdict_margin(figures, cfg.converge_margin,
-                                                      cfg.converge_spread_k)
-
-
 #: the trend line of a hold window uses at most this many of its samples (pairs ~ n^2 / 2)
 TREND_MAX_SAMPLES = 120
 
@@ -91,8 +85,8 @@ def window_settled(samples: list[tuple[float, float]], threshold: float,
     if len(samples) < 2:
         return False
     figs = [e if math.isfinite(e) else math.inf for _, e in samples]
-    med = _median_with_margin(figs, cfg)
-    if not med <= threshold:
+    margin = verdict_margin(figs, cfg.converge_margin, cfg.converge_spread_k)
+    if not float(np.median(figs)) + margin <= threshold:
         return False
     lo, hi = window_trend_ends(samples)
-    return bool(max(lo, hi) + (med - float(np.median(figs))) <= threshold)
+    return bool(max(lo, hi) + margin <= threshold)
