@@ -120,12 +120,13 @@ class GainsController:
         ``q_local`` and, for avoidance only, further agents ``others``.
         ``feedforward_mps``: a velocity (level frame) added to the law before avoidance
         and saturation (leader-follower, ``agent.control.leader``); ``law`` False: the
-        law's term is left out (the leader flies only the operator's command).
+        law's term is left out (the leader flies only the operator's command; the core
+        while a sensing neighbour has no usable estimate).
         ``dz_m``: 3-D designs, each neighbour's height above this agent (m): the law and
         the avoidance run in 3-D (:func:`agent.control.vertical.avoid_3d`) and the result
         carries the vertical velocity (``climb_mps``)."""
         if self.design.dim == 3:
-            return self._compute_3d(q_local, others, dz_m or {})
+            return self._compute_3d(q_local, others, dz_m or {}, law)
         # The level frame (x forward, y right) seen from above is a mirror image of the
         # mission's right-handed x-y frame (z up); the law runs in (forward, left) so the
         # formation comes out as drawn, not mirrored. FLIP maps both ways.
@@ -148,12 +149,13 @@ class GainsController:
                              ("avoiding" if res.active else "none"))
 
     def _compute_3d(self, q_local: Mapping[int, np.ndarray],
-                    others: Mapping[int, np.ndarray] | None, dz_m: Mapping[int, float]
-                    ) -> ControlResult:
+                    others: Mapping[int, np.ndarray] | None, dz_m: Mapping[int, float],
+                    law: bool = True) -> ControlResult:
         """The 3-D path of :meth:`compute`: neighbours as ``(x, y, dz)`` (a neighbour
         without a vertical offset is left out of the law; in the avoidance it counts as
         level with this agent, the cautious guess), law and avoidance in (forward, left,
-        up)."""
+        up); ``law`` False: no law or layer term, only the avoidance (which then
+        has nothing to turn)."""
         flip = np.array([self.FLIP[0], self.FLIP[1], 1.0])
         q3 = stack_3d(q_local, dz_m)
         by_slot = {self._slot_of[j]: flip * q for j, q in q3.items()
@@ -165,7 +167,7 @@ class GainsController:
         u[2] += layer_term(np.array([by_slot[k][2] for k in slots]),
                            np.array([self.design.shape[k, 2] - own_z for k in slots]),
                            self.layer_gain)
-        u = saturate(u, self.flight.max_speed_mps)
+        u = saturate(u, self.flight.max_speed_mps) if law else np.zeros(3)
         seen = [np.array([q[0], q[1], dz_m.get(j, 0.0)], float) for j, q in q_local.items()]
         seen += [np.array([q[0], q[1], 0.0], float) for q in (others or {}).values()]
         rel = np.array([flip * q for q in seen]).reshape(-1, 3)

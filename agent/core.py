@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Generic, TypeVar
+from typing import Any, Generic, TypeVar
 
 import numpy as np
 
@@ -93,6 +93,11 @@ class CoreConfig:
     fusion_max_age_s: float = 8.0
     fusion_sigma_m: float = 0.6
     fusion_sigma_frac: float = 0.1
+    #: the law needs every sensing neighbour: while one of them (alive) has no usable
+    #: estimate, the law's term is withheld (the agent holds, avoidance stays on) instead
+    #: of flying the partial sum, which is not zero at the formation (a lossy radio's late
+    #: fixes made vehicles dart off at up to the speed limit). False: the partial sum.
+    law_needs_all: bool = True
     #: leader-follower (``agent.control.leader``): the leader's vehicle id (None: none)
     leader: int | None = None
     #: heading consensus (``agent.control.heading``; None: hold the heading)
@@ -126,6 +131,9 @@ class AgentCore(Generic[G]):
         self._second_hop: dict[int, NeighbourFix] = {}
         self._close_calls: dict[int, tuple[float, float]] = {}
         self.outliers_total = 0
+        #: control ticks in formation whose law term was withheld: a sensing neighbour had
+        #: no usable estimate (``CoreConfig.law_needs_all``)
+        self.law_waits_total = 0
         self._last_any_fix_s: float | None = None
         self._formation_since_s: float | None = None
         self._ground_seen_s: float | None = None
@@ -687,19 +695,24 @@ class AgentCore(Generic[G]):
         if blind:
             self._last_ctrl = ControlResult((0.0, 0.0), stopped=True, gridlock="proximity")
             return self._hold_setpoint(tel)
-        ff, yaw_rate, law = None, self._heading_rate(t), True
+        ff, yaw_rate = None, self._heading_rate(t)
+        law = not (self.cfg.law_needs_all and any(j not in fresh for j in ids))
+        if not law:
+            self.law_waits_total += 1
         if self.lead is not None:  # leader-follower: feed-forward (agent.control.leader)
             lf = self.lead.command(t, fresh, {j: self.filtered_relative_yaw(j) for j in fresh})
-            law = not self.lead.is_leader
+            law = law and not self.lead.is_leader
             if lf is not None:
                 ff, yaw_rate = lf.v_mps, lf.yaw_rate_rad_s
                 self._lead_out = (ff[0], ff[1], math.degrees(yaw_rate), lf.hops)
         # a neighbour without a usable estimate (just swapped in, or its fixes stopped) is
         # still avoided where a common neighbour places it
         others = self._second_hop_positions(t, tuple(fresh))
-        res = ctrl.compute(t, fresh, others, feedforward_mps=ff, law=law) \
-            if self.lead is not None else ctrl.compute(t, fresh, others, dz_m=dz) \
-            if dz is not None else ctrl.compute(t, fresh, others)
+        kw: dict[str, Any] = {"feedforward_mps": ff} if self.lead is not None else \
+            {"dz_m": dz} if dz is not None else {}
+        if not law or self.lead is not None:
+            kw["law"] = law
+        res = ctrl.compute(t, fresh, others, **kw)
         u = np.asarray(res.u_mps, float)
         if u.shape != (2,) or not np.all(np.isfinite(u)):
             events.append("controller returned non-finite command; hovering")

@@ -67,8 +67,8 @@ class Towards:
     def slot_of(self, vehicle_id: int) -> int | None:
         return vehicle_id
 
-    def compute(self, t_s, q_local, others=None):
-        return ControlResult((0.3, 0.0))
+    def compute(self, t_s, q_local, others=None, *, law=True):
+        return ControlResult((0.3, 0.0) if law else (0.0, 0.0))
 
     def coordinate(self, t_s, inbox, q_local, others, forming):
         return []

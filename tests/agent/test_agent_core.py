@@ -45,8 +45,10 @@ class TowardsShape:
     def slot_of(self, vehicle_id: int) -> int | None:
         return vehicle_id if vehicle_id in self.active else None
 
-    def compute(self, t_s, q_local, others=None):
+    def compute(self, t_s, q_local, others=None, *, law=True):
         self.calls += 1
+        if not law:  # the core withholds the law (a neighbour without an estimate)
+            return ControlResult((0.0, 0.0))
         u = sum(np.asarray(q) - (SHAPE[j] - SHAPE[0]) for j, q in q_local.items())
         return ControlResult((float(u[0]) * 0.2, float(u[1]) * 0.2))
 
@@ -344,6 +346,41 @@ def test_gains_controller_forms_the_shape_not_its_mirror() -> None:
     assert formation_error(p, shape) < 0.01
 
 
+def test_law_is_withheld_while_a_neighbour_has_no_estimate() -> None:
+    """The formation law needs every sensing neighbour: its partial sum is not zero at the
+    formation (on a lossy radio, a neighbour whose fixes ran late dropped out and the
+    vehicle darted off at 0.8 m/s). The core holds instead (avoidance still on) and counts
+    the tick; with both neighbours back it flies the law again."""
+    flight = FlightConfig(altitude_m=20, max_speed_mps=1.0)
+    text = dumps_gains(design_gains(SHAPE, ~np.eye(3, dtype=bool))).encode()
+    s = Sim(flight, factory=lambda g: GainsController(text, (0, 1, 2), 0, flight))
+    s.fly_to_hover()
+    flip = np.array([1.0, -1.0])  # mission (x, y) -> level (forward, right), heading 0
+    at = {j: tuple(flip * (SHAPE[j] - SHAPE[0])) for j in (1, 2)}
+
+    def fixes(ids):
+        return [NeighbourFix(j, at[j], s.t, 0.9) for j in ids]
+
+    out = s.tick(commands=[s.cmd("start")], fixes=fixes((1, 2)))
+    assert s.core.phase == Phase.FORMATION
+    out = s.tick(fixes=fixes((1, 2)))
+    assert math.hypot(out.setpoint.forward_mps, out.setpoint.right_mps) < 0.05  # at the shape
+    # what the partial sum would fly with neighbour 1 alone, at the formation
+    partial = s.core.controller.compute(s.t, {1: np.array(at[1])})
+    assert math.hypot(*partial.u_mps) > 0.3
+    t_last = s.t  # neighbour 2 (alive) sends no more fixes: its track coasts, then expires
+    while s.core.law_waits_total == 0 and s.t < t_last + 10.0:
+        out = s.tick(fixes=fixes((1,)))
+    assert s.t - t_last >= flight.estimate_max_age_s - 0.05
+    for _ in range(5):
+        assert (out.setpoint.forward_mps, out.setpoint.right_mps) == (0.0, 0.0)
+        out = s.tick(fixes=fixes((1,)))
+    assert s.core.law_waits_total == 6 and not s.core.failsafes
+    out = s.tick(fixes=fixes((1, 2)))
+    assert s.core.law_waits_total == 6
+    assert math.hypot(out.setpoint.forward_mps, out.setpoint.right_mps) < 0.05
+
+
 def test_outlier_fix_is_gated_and_repeated_ones_accepted() -> None:
     s = Sim()
     s.fly_to_hover()
@@ -360,9 +397,10 @@ def test_outlier_fix_is_gated_and_repeated_ones_accepted() -> None:
 class Recorder(TowardsShape):
     """A controller that keeps what it was last given (``q_local``, ``others``)."""
 
-    def compute(self, t_s, q_local, others=None):
+    def compute(self, t_s, q_local, others=None, *, law=True):
         self.last = (dict(q_local), dict(others or {}))
-        return super().compute(t_s, q_local, others)
+        self.law = law
+        return super().compute(t_s, q_local, others, law=law)
 
 
 def test_second_hop_agents_reach_avoidance_only() -> None:
@@ -393,11 +431,12 @@ def test_neighbour_without_an_estimate_is_avoided_where_a_neighbour_places_it() 
     q, others = s.core.controller.last
     assert set(q) == {1} and set(others) == {2}
     assert np.allclose(others[2], [0.9, 0.3], atol=0.05)
+    assert s.core.controller.law is False  # no partial law: neighbour 2 has no estimate
     # with an estimate of its own, the neighbour is no longer taken second hand
     s.core.step(AgentInputs(t_s=s.t + 0.2, telemetry=tel(20.0, True), fixes=tuple(s.fixes()),
                             alive=frozenset({1, 2}), ground_alive=True, second_hop=(hop,)))
     q, others = s.core.controller.last
-    assert set(q) == {1, 2} and not others
+    assert set(q) == {1, 2} and not others and s.core.controller.law
 
 
 def test_second_hand_agent_lost_near_us_stops_us() -> None:
