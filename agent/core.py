@@ -696,7 +696,8 @@ class AgentCore(Generic[G]):
             self._last_ctrl = ControlResult((0.0, 0.0), stopped=True, gridlock="proximity")
             return self._hold_setpoint(tel)
         ff, yaw_rate = None, self._heading_rate(t)
-        law = not (self.cfg.law_needs_all and any(j not in fresh for j in ids))
+        law = not (self.cfg.law_needs_all and any(
+            j not in fresh or (dz is not None and j not in dz) for j in ids))
         if not law:
             self.law_waits_total += 1
         if self.lead is not None:  # leader-follower: feed-forward (agent.control.leader)
