@@ -38,6 +38,14 @@ MAX_HOLD_US = HOLD_UNIT_US * 0xFFFF
 STEP_US = 20_000
 
 
+def due(now_s: float, last_s: float, period_s: float) -> bool:
+    """True when ``period_s`` seconds have passed since ``last_s`` on a clock that may step
+    (this vehicle's clock, ``agent.shell.AgentShell.now``). A clock that went back
+    (``now_s < last_s``: a backwards step) counts as due: without that a step of -2 s
+    silenced the agent's status for 2.5 s and the ground counted the vehicle lost."""
+    return now_s - last_s >= period_s or now_s < last_s
+
+
 @dataclass(frozen=True)
 class OffsetSample:
     """One exchange: at ``t_us`` (own clock) neighbour's clock minus ours ``offset_us``,

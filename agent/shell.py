@@ -42,7 +42,7 @@ import numpy as np
 
 from agent.autopilot import Autopilot
 from agent.camera import Camera
-from agent.clock_sync import ClockSync
+from agent.clock_sync import ClockSync, due
 from agent.command_gate import CommandGate, GateConfig
 from agent.control.heading import consensus_for
 from agent.control.switching import SwitchingController
@@ -368,7 +368,7 @@ class AgentShell:
 
     def _publish_lead(self, t: float, lead: tuple[float, float, float, int] | None) -> None:
         """Share this agent's feed-forward (at most 4 per simulated second)."""
-        if lead is None or t - self._last_lead_pub < 0.25:
+        if lead is None or not due(t, self._last_lead_pub, 0.25):
             return
         self._last_lead_pub = t
         self._lead_seq += 1
@@ -752,7 +752,7 @@ class AgentShell:
                 a0 = time.thread_time()
                 await self.autopilot.apply(out.setpoint)
                 cpu.add("autopilot", time.thread_time() - a0)
-                if t - last_status >= 0.5 and self._publish_status():
+                if due(t, last_status, 0.5) and self._publish_status():
                     last_status = t
                     snap = self.core.snapshot()
                     self.record("status", phase=snap.phase, failsafes=list(snap.failsafes),

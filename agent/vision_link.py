@@ -48,6 +48,7 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 
 from agent.camera import Camera, FrozenFrameCheck, NotifyingCamera
+from agent.clock_sync import due
 from agent.link_budget import agent_link_budget
 from agent.types import NeighbourFix
 from agent.vision.delta_plan import delta_planner
@@ -457,8 +458,8 @@ class VisionLink:
             return self._collect(wait_s) or busy
         if self._collect(0.0) or busy:
             return True
-        due = self._next_turn_s()
-        self._wake.wait(min(wait_s, due) if due is not None else wait_s)
+        turn_s = self._next_turn_s()
+        self._wake.wait(min(wait_s, turn_s) if turn_s is not None else wait_s)
         return False
 
     def _next_turn_s(self) -> float | None:
@@ -468,6 +469,8 @@ class VisionLink:
             return None
         now = self.port.clock()
         turn = min(self._last_nb.get(j, -1e9) for j in self._pending)
+        if now < turn:  # the clock stepped back: the turn is due (agent.clock_sync.due)
+            return 0.001
         return max(0.001, turn + self.MIN_NEIGHBOUR_INTERVAL_S - now)
 
     def _take_inputs(self) -> None:
@@ -552,7 +555,7 @@ class VisionLink:
             return True
         now = port.clock()
         for j in sorted(self._pending, key=lambda k: self._last_nb.get(k, -1e9)):
-            if now - self._last_nb.get(j, -1e9) < self.MIN_NEIGHBOUR_INTERVAL_S:
+            if not due(now, self._last_nb.get(j, -1e9), self.MIN_NEIGHBOUR_INTERVAL_S):
                 continue  # the newest frame waits for its turn instead of being lost
             if not port.estimates_link(j):
                 self._pending.pop(j)  # the other end estimates this link: no work here

@@ -57,7 +57,10 @@ def test_vision_link_estimates_neighbour_from_rendered_frames(
         ca, cb = OneShotCamera(), OneShotCamera()
         sa = AgentShell(m, 0, ta, HoverAutopilot(20.0), ca)
         sb = AgentShell(m, 1, tb, HoverAutopilot(20.0), cb)
-        la, lb = VisionLink(sa.vision_port()), VisionLink(sb.vision_port())
+        back_s = [0.0]  # b's clock, stepped back below (a clock step)
+        la = VisionLink(sa.vision_port())
+        lb = VisionLink(dataclasses.replace(sb.vision_port(),
+                                            clock=lambda: sb.now() - back_s[0]))
         time.sleep(0.5)
         rng = np.random.default_rng(4)
         errs = []
@@ -108,6 +111,19 @@ def test_vision_link_estimates_neighbour_from_rendered_frames(
             lb.step()
             time.sleep(0.05)
         assert sb.rejects.total >= 1
+        # b's clock steps back 30 s: the next neighbour frame is still estimated at once
+        # (before, the per-neighbour interval waited out the step: 30 s without fixes)
+        back_s[0] = 30.0
+        ca.frame, cb.frame = frame(0, pa, ya, stamp + 3_000_000), frame(1, pb, yb,
+                                                               stamp + 3_000_000)
+        la.step()
+        lb.step()
+        t0, fixes = time.time(), ()
+        while time.time() < t0 + 3 and not fixes:
+            lb.step()
+            fixes = sb.take_fixes()
+            time.sleep(0.02)
+        assert fixes and time.time() - t0 < 1.2, (time.time() - t0, sb.vision_stats)
     finally:
         renderer.close()
 

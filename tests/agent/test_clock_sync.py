@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agent.clock_sync import ClockSync
+from agent.clock_sync import ClockSync, due
 from protocol.errors import DecodeError
 from protocol.messages import AgentReport
 
@@ -131,3 +131,12 @@ def test_a_burst_of_slow_scattered_exchanges_is_not_taken_for_a_step() -> None:
     for k, (a, b) in enumerate([(2000, 90_000), (2000, 70_000), (60_000, 2000), (2000, 80_000)]):
         exchange(20_000_000 + 500_000 * k, a, b)
     assert abs(s.offset_us(1) - off) < 1500 and s.steps_detected == 0
+
+
+def test_due_counts_a_clock_that_stepped_back_as_due() -> None:
+    """Periodic messages on this vehicle's clock (status, feed-forward, the per-neighbour
+    estimate interval): a backwards step must not hold them for the step's length."""
+    assert due(10.5, 10.0, 0.5) and not due(10.4, 10.0, 0.5)
+    assert due(8.0, 10.0, 0.5)  # stepped back 2 s: due at once, not at 10.5
+    assert due(40.0, 10.0, 0.5)  # a forward step: due as well
+
