@@ -38,12 +38,19 @@ MAX_HOLD_US = HOLD_UNIT_US * 0xFFFF
 STEP_US = 20_000
 
 
+#: a clock reading this far below the last one is a backwards step, not jitter (s): in
+#: simulation the vehicle's clock is extrapolated between the simulator's clock messages
+#: and falls back by up to a few tenths of a second when one arrives on a loaded machine
+STEP_BACK_S = 1.0
+
+
 def due(now_s: float, last_s: float, period_s: float) -> bool:
     """True when ``period_s`` seconds have passed since ``last_s`` on a clock that may step
-    (this vehicle's clock, ``agent.shell.AgentShell.now``). A clock that went back
-    (``now_s < last_s``: a backwards step) counts as due: without that a step of -2 s
-    silenced the agent's status for 2.5 s and the ground counted the vehicle lost."""
-    return now_s - last_s >= period_s or now_s < last_s
+    (this vehicle's clock, ``agent.shell.AgentShell.now``). A clock that went back by more
+    than :data:`STEP_BACK_S` (a backwards step) counts as due: without that a step of -2 s
+    silenced the agent's status for 2.5 s and the ground counted the vehicle lost. A
+    smaller fall (jitter) does not: messages would go out of order and twice as often."""
+    return now_s - last_s >= period_s or now_s < last_s - STEP_BACK_S
 
 
 @dataclass(frozen=True)

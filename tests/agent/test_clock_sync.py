@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agent.clock_sync import ClockSync, due
+from agent.clock_sync import STEP_BACK_S, ClockSync, due
 from protocol.errors import DecodeError
 from protocol.messages import AgentReport
 
@@ -139,4 +139,7 @@ def test_due_counts_a_clock_that_stepped_back_as_due() -> None:
     assert due(10.5, 10.0, 0.5) and not due(10.4, 10.0, 0.5)
     assert due(8.0, 10.0, 0.5)  # stepped back 2 s: due at once, not at 10.5
     assert due(40.0, 10.0, 0.5)  # a forward step: due as well
+    # a clock extrapolated between the simulator's clock messages falls back a little when
+    # one arrives: that is no step (a status sent at once would go out of order)
+    assert not due(9.8, 10.0, 0.5) and not due(10.0 - STEP_BACK_S + 0.01, 10.0, 0.5)
 
