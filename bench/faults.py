@@ -41,6 +41,7 @@ import argparse
 import json
 import os
 import random
+import signal
 import statistics
 import subprocess
 import sys
@@ -351,13 +352,41 @@ def run_one(mission: str, args_f: list[str], run: Path, port_offset: int, speed:
     env = dict(os.environ)
     env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH")
                                      else "")
+    return run_stoppable(cmd, env, timeout_s + (1800 if lock else 120))
+
+
+def run_stoppable(cmd: list[str], env: dict[str, str], timeout_s: float,
+                  grace_s: float = 40.0) -> tuple[int, str]:
+    """Run a launcher to its end and return (exit code, its output). On a timeout, or when
+    this process is interrupted (SIGINT, or SIGTERM: :func:`main` turns it into
+    KeyboardInterrupt), the launcher gets SIGINT and ``grace_s`` seconds to stop its own
+    children and write its records (it escalates to TERM and KILL itself), then SIGKILL.
+    Before, a timeout killed the launcher outright and a stopped bench left it running:
+    either way the run's processes outlived the bench. Exit code -1 on a timeout."""
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            cwd=ROOT, env=env)
+
+    def stop() -> str:
+        proc.send_signal(signal.SIGINT)
+        try:
+            return proc.communicate(timeout=grace_s)[0] or ""
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            return proc.communicate()[0] or ""
+
     try:
-        r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env,
-                           timeout=timeout_s + (1800 if lock else 120))
-        return r.returncode, r.stdout + r.stderr
-    except subprocess.TimeoutExpired as exc:
-        out = exc.stdout.decode() if isinstance(exc.stdout, bytes) else (exc.stdout or "")
-        return -1, out + "\nbench: launcher timed out"
+        out = proc.communicate(timeout=timeout_s)[0] or ""
+        return proc.returncode, out
+    except subprocess.TimeoutExpired:
+        return -1, stop() + "\nbench: launcher timed out"
+    except BaseException:
+        stop()
+        raise
+
+
+def _raise_interrupt(_sig: int, _frame: object) -> None:
+    """SIGTERM handler: stop like Ctrl-C (the running launcher is stopped first)."""
+    raise KeyboardInterrupt
 
 
 def _per_mission(rs: list[dict[str, Any]]) -> dict[str, Any]:
@@ -503,6 +532,7 @@ def main(argv: list[str] | None = None) -> int:
         return reevaluate(args.reevaluate, args.json)
     if args.merge is not None:
         return merge(args.merge, args.json, args.retire, args.mission)
+    signal.signal(signal.SIGTERM, _raise_interrupt)  # stopped: the running launch stops too
     missions = args.mission or ["triangle3"]
     kinds = [k.strip() for k in args.faults.split(",") if k.strip()]
     bad = [k for k in kinds if k not in TABLE]

@@ -4,9 +4,10 @@ entry): a clock step counts as applied only once the simulator counted it."""
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
-from bench.faults import detection, launcher_faults, main, run_faults
+from bench.faults import detection, launcher_faults, main, run_faults, run_stoppable
 
 
 def test_clock_step_applied_at_its_time_once_the_simulator_counted_it(tmp_path: Path) -> None:
@@ -86,3 +87,19 @@ def test_merge_joins_campaigns_as_judged_without_their_run_folders(tmp_path: Pat
         {**_run("new/5", "agent_kill", True, 0.3), "mission": "grid9"}]}))
     assert main(["--json", str(g), "--merge", str(c), "--mission", "grid9"]) == 0
     assert [r["run"] for r in json.loads(g.read_text())["runs"]] == ["new/5"]
+
+
+def test_a_launcher_out_of_time_is_asked_to_stop_not_killed(tmp_path: Path) -> None:
+    """A run over its time gets SIGINT (the launcher then stops its children and writes its
+    records) rather than SIGKILL, which left the run's processes running."""
+    mark = tmp_path / "stopped"
+    child = ("import signal, sys, time\n"
+             "def stop(*_):\n"
+             f"    open({str(mark)!r}, 'w').write('sigint')\n"
+             "    sys.exit(3)\n"
+             "signal.signal(signal.SIGINT, stop)\n"
+             "print('up', flush=True)\n"
+             "time.sleep(60)\n")
+    rc, out = run_stoppable([sys.executable, "-c", child], {}, timeout_s=2.0)
+    assert rc == -1 and "timed out" in out and "up" in out
+    assert mark.read_text() == "sigint"
