@@ -48,7 +48,7 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 
 from agent.camera import Camera, FrozenFrameCheck, NotifyingCamera
-from agent.clock_sync import STEP_BACK_S, due
+from agent.clock_sync import due
 from agent.link_budget import agent_link_budget
 from agent.types import NeighbourFix
 from agent.vision.delta_plan import delta_planner
@@ -469,7 +469,7 @@ class VisionLink:
             return None
         now = self.port.clock()
         turn = min(self._last_nb.get(j, -1e9) for j in self._pending)
-        if now < turn - STEP_BACK_S:  # the clock stepped back: due (agent.clock_sync.due)
+        if due(now, turn, self.MIN_NEIGHBOUR_INTERVAL_S):  # also after a backwards step
             return 0.001
         return max(0.001, turn + self.MIN_NEIGHBOUR_INTERVAL_S - now)
 
